@@ -1,0 +1,435 @@
+//! Every key expression cairn uses, built by typed functions. No other crate formats a key.
+//!
+//! Layout: `cairn/<site>/<service>/<topic>` for data, `cairn/<site>/<service>/rpc/<method>` for
+//! requests, `cairn/<site>/alive/<service>/<machine>` for presence, and
+//! `cairn/<site>/sim/truth/...` for the simulator's ground truth (tests and evaluation only).
+//! Machine names never appear in data keys, so a service can move between machines unchanged.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+/// The first segment of every key.
+pub const ROOT: &str = "cairn";
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    #[error("{what} is empty")]
+    Empty { what: &'static str },
+    #[error("{what} {value:?} contains {found:?}; ids are one key segment of letters, digits, '-', '_' and '.'")]
+    BadCharacter {
+        what: &'static str,
+        value: String,
+        found: char,
+    },
+    #[error("{what} {value:?} is longer than {max} characters")]
+    TooLong {
+        what: &'static str,
+        value: String,
+        max: usize,
+    },
+    #[error("unknown service {0:?}; known services: {known}", known = ServiceName::ALL.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "))]
+    UnknownService(String),
+    #[error("key {key:?} is not a cairn key: {why}")]
+    NotACairnKey { key: String, why: &'static str },
+}
+
+/// One key segment: a site, machine, stone or sensor id. Never contains `/ * $ ? # @`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Id(String);
+
+impl Id {
+    pub const MAX_LEN: usize = 64;
+
+    /// Checks `value` as an id; `what` names it in the error ("site id", "machine name", ...).
+    pub fn parse(what: &'static str, value: &str) -> Result<Self, KeyError> {
+        if value.is_empty() {
+            return Err(KeyError::Empty { what });
+        }
+        if value.len() > Self::MAX_LEN {
+            return Err(KeyError::TooLong {
+                what,
+                value: value.to_string(),
+                max: Self::MAX_LEN,
+            });
+        }
+        if let Some(found) = value
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.')))
+        {
+            return Err(KeyError::BadCharacter {
+                what,
+                value: value.to_string(),
+                found,
+            });
+        }
+        Ok(Self(value.to_string()))
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for Id {
+    type Error = KeyError;
+    fn try_from(value: String) -> Result<Self, Self::Error> {
+        Id::parse("id", &value)
+    }
+}
+
+impl From<Id> for String {
+    fn from(id: Id) -> String {
+        id.0
+    }
+}
+
+impl fmt::Display for Id {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// The services of a site. Each one's name is its key segment and its `cairn serve` argument.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(try_from = "String", into = "String")]
+pub enum ServiceName {
+    Sim,
+    Mapping,
+    Scanning,
+    WallPlanner,
+    GraspPlanner,
+    Mission,
+    Viewer,
+}
+
+impl ServiceName {
+    pub const ALL: [ServiceName; 7] = [
+        ServiceName::Sim,
+        ServiceName::Mapping,
+        ServiceName::Scanning,
+        ServiceName::WallPlanner,
+        ServiceName::GraspPlanner,
+        ServiceName::Mission,
+        ServiceName::Viewer,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ServiceName::Sim => "sim",
+            ServiceName::Mapping => "mapping",
+            ServiceName::Scanning => "scanning",
+            ServiceName::WallPlanner => "wall-planner",
+            ServiceName::GraspPlanner => "grasp-planner",
+            ServiceName::Mission => "mission",
+            ServiceName::Viewer => "viewer",
+        }
+    }
+}
+
+impl FromStr for ServiceName {
+    type Err = KeyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        ServiceName::ALL
+            .into_iter()
+            .find(|n| n.as_str() == s)
+            .ok_or_else(|| KeyError::UnknownService(s.to_string()))
+    }
+}
+
+impl TryFrom<String> for ServiceName {
+    type Error = KeyError;
+    fn try_from(value: String) -> Result<Self, Self::Error> {
+        value.parse()
+    }
+}
+
+impl From<ServiceName> for String {
+    fn from(s: ServiceName) -> String {
+        s.as_str().to_string()
+    }
+}
+
+impl fmt::Display for ServiceName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Which of the two roof LiDARs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LidarSide {
+    Left,
+    Right,
+}
+
+impl LidarSide {
+    pub const BOTH: [LidarSide; 2] = [LidarSide::Left, LidarSide::Right];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LidarSide::Left => "left",
+            LidarSide::Right => "right",
+        }
+    }
+}
+
+/// The segment under which the machine interface publishes and listens. A real machine driver
+/// uses the same segment, so no service can tell the simulator from the machine.
+const MACHINE: &str = "excavator";
+
+/// Builds every key of one site.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SiteKeys {
+    site: Id,
+}
+
+impl SiteKeys {
+    pub fn new(site: Id) -> Self {
+        Self { site }
+    }
+
+    pub fn site(&self) -> &Id {
+        &self.site
+    }
+
+    fn key(&self, rest: &[&str]) -> String {
+        let mut key = format!("{ROOT}/{}", self.site);
+        for part in rest {
+            key.push('/');
+            key.push_str(part);
+        }
+        key
+    }
+
+    /// Everything of this site: what the viewer subscribes to.
+    pub fn all(&self) -> String {
+        self.key(&["**"])
+    }
+
+    // --- presence -------------------------------------------------------------------------
+
+    /// The liveliness token a node declares while it runs.
+    pub fn alive(&self, service: ServiceName, machine: &Id) -> String {
+        self.key(&["alive", service.as_str(), machine.as_str()])
+    }
+
+    /// Every liveliness token of the site.
+    pub fn alive_all(&self) -> String {
+        self.key(&["alive", "**"])
+    }
+
+    /// Reads `(service, machine)` back from a liveliness key of this site.
+    pub fn parse_alive(&self, key: &str) -> Result<(ServiceName, Id), KeyError> {
+        let prefix = self.key(&["alive", ""]);
+        let rest = key.strip_prefix(&prefix).ok_or_else(|| KeyError::NotACairnKey {
+            key: key.to_string(),
+            why: "not a liveliness key of this site",
+        })?;
+        let mut parts = rest.split('/');
+        match (parts.next(), parts.next(), parts.next()) {
+            (Some(service), Some(machine), None) => {
+                Ok((service.parse()?, Id::parse("machine name", machine)?))
+            }
+            _ => Err(KeyError::NotACairnKey {
+                key: key.to_string(),
+                why: "expected alive/<service>/<machine>",
+            }),
+        }
+    }
+
+    // --- requests and diagnostics ---------------------------------------------------------
+
+    /// The queryable of one rpc method of a service.
+    pub fn rpc(&self, service: ServiceName, method: RpcMethod) -> String {
+        self.key(&[service.as_str(), "rpc", method.as_str()])
+    }
+
+    /// Every service's rpc of one method (e.g. `ping` them all).
+    pub fn rpc_all_services(&self, method: RpcMethod) -> String {
+        self.key(&["*", "rpc", method.as_str()])
+    }
+
+    /// Where a service reports the input it rejected (wrong schema, garbage).
+    pub fn rejected(&self, service: ServiceName) -> String {
+        self.key(&[service.as_str(), "rejected"])
+    }
+
+    /// A service's metric, for the viewer's `metrics/<service>/<name>`.
+    pub fn metric(&self, service: ServiceName, name: &Id) -> String {
+        self.key(&[service.as_str(), "metrics", name.as_str()])
+    }
+
+    // --- the machine interface (simulator or a real driver) -------------------------------
+
+    pub fn lidar(&self, side: LidarSide) -> String {
+        self.key(&[MACHINE, "lidar", side.as_str()])
+    }
+    pub fn lidar_all(&self) -> String {
+        self.key(&[MACHINE, "lidar", "*"])
+    }
+    pub fn gnss(&self) -> String {
+        self.key(&[MACHINE, "gnss"])
+    }
+    pub fn imu(&self) -> String {
+        self.key(&[MACHINE, "imu"])
+    }
+    pub fn joint_states(&self) -> String {
+        self.key(&[MACHINE, "joint_states"])
+    }
+    /// The site clock. The machine interface publishes it: simulated time from the simulator,
+    /// wall time from a real driver. Every service timestamps with it.
+    pub fn clock(&self) -> String {
+        self.key(&[MACHINE, "clock"])
+    }
+    /// The machine's refusals and faults, with a reason.
+    pub fn machine_alert(&self) -> String {
+        self.key(&[MACHINE, "alert"])
+    }
+    /// Joint trajectories: only the mission sequencer publishes here.
+    pub fn cmd_trajectory(&self) -> String {
+        self.key(&[MACHINE, "cmd", "trajectory"])
+    }
+    /// Gripper commands: only the mission sequencer publishes here.
+    pub fn cmd_gripper(&self) -> String {
+        self.key(&[MACHINE, "cmd", "gripper"])
+    }
+
+    // --- operator -------------------------------------------------------------------------
+
+    /// Operator commands (e-stop, pause, resume). Any console may publish an e-stop here.
+    pub fn operator_command(&self) -> String {
+        self.key(&["operator", "command"])
+    }
+
+    // --- services' data -------------------------------------------------------------------
+
+    pub fn machine_pose(&self) -> String {
+        self.key(&[ServiceName::Mapping.as_str(), "pose"])
+    }
+    pub fn map(&self) -> String {
+        self.key(&[ServiceName::Mapping.as_str(), "map"])
+    }
+    pub fn elevation(&self) -> String {
+        self.key(&[ServiceName::Mapping.as_str(), "elevation"])
+    }
+    pub fn stone_detections(&self) -> String {
+        self.key(&[ServiceName::Mapping.as_str(), "stones"])
+    }
+    pub fn stone_model(&self, stone: &Id) -> String {
+        self.key(&[ServiceName::Scanning.as_str(), "models", stone.as_str()])
+    }
+    pub fn stone_models_all(&self) -> String {
+        self.key(&[ServiceName::Scanning.as_str(), "models", "*"])
+    }
+    pub fn plan(&self) -> String {
+        self.key(&[ServiceName::WallPlanner.as_str(), "plan"])
+    }
+    pub fn grasp(&self) -> String {
+        self.key(&[ServiceName::GraspPlanner.as_str(), "grasp"])
+    }
+    pub fn mission_state(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "state"])
+    }
+    pub fn mission_log(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "log"])
+    }
+    pub fn mission_alert(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "alert"])
+    }
+    pub fn design(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "design"])
+    }
+    pub fn as_built(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "as_built"])
+    }
+
+    // --- simulator ground truth and scenario setup: tests and evaluation only -------------
+
+    pub fn truth_machine(&self) -> String {
+        self.key(&["sim", "truth", "machine"])
+    }
+    pub fn truth_stone(&self, stone: &Id) -> String {
+        self.key(&["sim", "truth", "stones", stone.as_str()])
+    }
+    pub fn truth_stones_all(&self) -> String {
+        self.key(&["sim", "truth", "stones", "*"])
+    }
+    pub fn truth_all(&self) -> String {
+        self.key(&["sim", "truth", "**"])
+    }
+    /// Scenario setup of the simulator (e.g. put a stone into the gripper), sim-only like truth.
+    pub fn sim_scenario(&self) -> String {
+        self.key(&["sim", "scenario"])
+    }
+}
+
+/// Rpc methods. Every node answers `ping`; the rest come with the services' real work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RpcMethod {
+    Ping,
+}
+
+impl RpcMethod {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RpcMethod::Ping => "ping",
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn keys() -> SiteKeys {
+        SiteKeys::new(Id::parse("site id", "quarry-7").unwrap())
+    }
+
+    #[test]
+    fn ids_reject_key_syntax() {
+        for bad in ["a/b", "*", "a$", "x?", "#", "me@host", "", "with space"] {
+            assert!(Id::parse("site id", bad).is_err(), "{bad:?} accepted");
+        }
+        assert!(Id::parse("site id", &"a".repeat(65)).is_err());
+        assert_eq!(Id::parse("stone", "stone_0007.b").unwrap().as_str(), "stone_0007.b");
+    }
+
+    #[test]
+    fn keys_follow_the_design() {
+        let k = keys();
+        assert_eq!(k.lidar(LidarSide::Left), "cairn/quarry-7/excavator/lidar/left");
+        assert_eq!(k.stone_detections(), "cairn/quarry-7/mapping/stones");
+        assert_eq!(k.mission_state(), "cairn/quarry-7/mission/state");
+        assert_eq!(
+            k.rpc(ServiceName::WallPlanner, RpcMethod::Ping),
+            "cairn/quarry-7/wall-planner/rpc/ping"
+        );
+        let m = Id::parse("machine", "laptop").unwrap();
+        assert_eq!(k.alive(ServiceName::Mapping, &m), "cairn/quarry-7/alive/mapping/laptop");
+        assert_eq!(k.truth_machine(), "cairn/quarry-7/sim/truth/machine");
+    }
+
+    #[test]
+    fn alive_keys_parse_back() {
+        let k = keys();
+        let m = Id::parse("machine", "cloud").unwrap();
+        for s in ServiceName::ALL {
+            assert_eq!(k.parse_alive(&k.alive(s, &m)).unwrap(), (s, m.clone()));
+        }
+        assert!(k.parse_alive("cairn/other/alive/sim/x").is_err());
+        assert!(k.parse_alive("cairn/quarry-7/alive/nope/x").is_err());
+        assert!(k.parse_alive("cairn/quarry-7/alive/sim/x/y").is_err());
+    }
+
+    #[test]
+    fn service_names_round_trip() {
+        for s in ServiceName::ALL {
+            assert_eq!(s.as_str().parse::<ServiceName>().unwrap(), s);
+        }
+        assert!("planner".parse::<ServiceName>().is_err());
+    }
+}

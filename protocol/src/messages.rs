@@ -1,0 +1,473 @@
+//! Message bodies. Each is a `Message` with its schema `"cairn.<Type>/<major>"`.
+//!
+//! Units are SI unless a field's name says otherwise (`*_deg`, `*_ns`, `*_ms`). Poses are
+//! `world_from_<frame>` isometries. Fields added within a major version are `#[serde(default)]`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::blob::{BlobError, F32x3Blob, U32x3Blob, U8Blob};
+use crate::codec::Message;
+use crate::keys::ServiceName;
+
+macro_rules! message {
+    ($($ty:ident => $schema:literal),* $(,)?) => {
+        $(impl Message for $ty {
+            const SCHEMA: &'static str = $schema;
+        })*
+        /// Every message schema, for generic consumers (the viewer) and for the tests.
+        pub const ALL_SCHEMAS: &[&str] = &[$($schema),*];
+    };
+}
+
+message! {
+    PointCloud => "cairn.PointCloud/1",
+    PoseEstimate => "cairn.PoseEstimate/1",
+    GnssFix => "cairn.GnssFix/1",
+    ImuSample => "cairn.ImuSample/1",
+    JointState => "cairn.JointState/1",
+    JointTrajectory => "cairn.JointTrajectory/1",
+    GripperCommand => "cairn.GripperCommand/1",
+    StoneDetections => "cairn.StoneDetections/1",
+    StoneModel => "cairn.StoneModel/1",
+    Design => "cairn.Design/1",
+    AsBuilt => "cairn.AsBuilt/1",
+    MissionState => "cairn.MissionState/1",
+    OperatorCommand => "cairn.OperatorCommand/1",
+    Alert => "cairn.Alert/1",
+    Clock => "cairn.Clock/1",
+    Ping => "cairn.Ping/1",
+    ServiceInfo => "cairn.ServiceInfo/1",
+    Rejected => "cairn.Rejected/1",
+    RpcError => "cairn.RpcError/1",
+}
+
+/// A rigid transform: translation in metres and a unit quaternion (x, y, z, w).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Pose {
+    pub translation: [f64; 3],
+    pub rotation_xyzw: [f64; 4],
+}
+
+impl Pose {
+    pub const IDENTITY: Pose = Pose {
+        translation: [0.0; 3],
+        rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+    };
+}
+
+impl Default for Pose {
+    fn default() -> Self {
+        Pose::IDENTITY
+    }
+}
+
+/// Points in the envelope's frame, with optional per-point channels.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct PointCloud {
+    pub points: F32x3Blob,
+    /// One byte per point, 0–255.
+    #[serde(default)]
+    pub intensities: Option<U8Blob>,
+    /// Three bytes (r, g, b) per point.
+    #[serde(default)]
+    pub rgb: Option<U8Blob>,
+    /// The laser ring (beam index) per point, for multi-beam LiDARs.
+    #[serde(default)]
+    pub rings: Option<U8Blob>,
+}
+
+impl PointCloud {
+    pub fn from_points(points: &[[f32; 3]]) -> Self {
+        Self {
+            points: F32x3Blob::from_slice(points),
+            ..Self::default()
+        }
+    }
+
+    /// The number of points, after checking that every channel has one entry per point.
+    pub fn checked_len(&self) -> Result<usize, BlobError> {
+        let n = self.points.len("points")?;
+        let channels = [("intensities", &self.intensities, 1), ("rgb", &self.rgb, 3), ("rings", &self.rings, 1)];
+        for (what, channel, per_point) in channels {
+            if let Some(channel) = channel {
+                if channel.0.len() != n * per_point {
+                    return Err(BlobError::CountMismatch {
+                        what,
+                        expected: n * per_point,
+                        found: channel.0.len(),
+                    });
+                }
+            }
+        }
+        Ok(n)
+    }
+}
+
+/// A pose estimate of the envelope's frame (e.g. `cabin`), with 1-σ uncertainties.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct PoseEstimate {
+    pub world_from_frame: Pose,
+    /// σ of x, y, z (m) and roll, pitch, yaw (rad).
+    pub std_dev: [f64; 6],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum GnssFixQuality {
+    NoFix,
+    Single,
+    RtkFloat,
+    RtkFixed,
+}
+
+/// A GNSS antenna position in the site's local east-north-up frame. A machine driver converts
+/// from WGS84 with the site origin, so that no service needs geodesy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct GnssFix {
+    pub position_enu: [f64; 3],
+    /// 1-σ of east, north, up.
+    pub std_dev: [f64; 3],
+    pub quality: GnssFixQuality,
+    pub satellites: u32,
+    /// Heading from a dual-antenna receiver, if it has one.
+    #[serde(default)]
+    pub heading_deg: Option<f64>,
+}
+
+/// One IMU reading in the IMU's frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ImuSample {
+    /// rad/s
+    pub angular_velocity: [f64; 3],
+    /// m/s², including gravity
+    pub linear_acceleration: [f64; 3],
+    /// The unit's own attitude estimate, if it gives one.
+    #[serde(default)]
+    pub orientation_xyzw: Option<[f64; 4]>,
+}
+
+/// Positions (rad or m) and velocities of named joints.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct JointState {
+    pub names: Vec<String>,
+    pub positions: Vec<f64>,
+    pub velocities: Vec<f64>,
+    #[serde(default)]
+    pub efforts: Vec<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct TrajectoryPoint {
+    /// Seconds from the trajectory's start.
+    pub time_from_start: f64,
+    pub positions: Vec<f64>,
+    #[serde(default)]
+    pub velocities: Vec<f64>,
+}
+
+/// A timed joint-space path. Only the mission sequencer sends these to the machine.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct JointTrajectory {
+    pub trajectory_id: u64,
+    pub joint_names: Vec<String>,
+    pub points: Vec<TrajectoryPoint>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum GripperAction {
+    Open,
+    Close,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct GripperCommand {
+    pub command_id: u64,
+    pub action: GripperAction,
+    /// Newtons of jaw force at most.
+    pub max_force: f64,
+}
+
+/// A low-resolution grasp suggestion from a detection's cluster.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct GraspHint {
+    pub world_from_grasp: Pose,
+    pub jaw_opening: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneDetection {
+    pub detection_id: String,
+    /// The cluster's points in the world frame.
+    pub points: F32x3Blob,
+    pub centroid: [f64; 3],
+    /// Axis-aligned size of the cluster.
+    pub extent: [f64; 3],
+    #[serde(default)]
+    pub grasp_hint: Option<GraspHint>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneDetections {
+    pub detections: Vec<StoneDetection>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct TriangleMesh {
+    pub vertices: F32x3Blob,
+    pub triangles: U32x3Blob,
+}
+
+impl TriangleMesh {
+    pub fn new(vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Self {
+        Self {
+            vertices: F32x3Blob::from_slice(vertices),
+            triangles: U32x3Blob::from_slice(triangles),
+        }
+    }
+
+    /// Decodes the mesh, checking that every index names a vertex.
+    pub fn decode(&self) -> Result<(Vec<[f32; 3]>, Vec<[u32; 3]>), BlobError> {
+        let vertices = self.vertices.to_vec("vertices")?;
+        let triangles = self.triangles.to_vec("triangles")?;
+        for (triangle, t) in triangles.iter().enumerate() {
+            if let Some(&index) = t.iter().find(|&&i| i as usize >= vertices.len()) {
+                return Err(BlobError::IndexOutOfRange {
+                    what: "triangles",
+                    triangle,
+                    index,
+                    vertices: vertices.len(),
+                });
+            }
+        }
+        Ok((vertices, triangles))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct MassProperties {
+    /// m³
+    pub volume: f64,
+    /// kg
+    pub mass: f64,
+    /// kg/m³
+    pub density: f64,
+    /// In the stone frame.
+    pub center_of_mass: [f64; 3],
+    /// kg·m² about the centre of mass: xx, yy, zz, xy, xz, yz.
+    pub inertia: [f64; 6],
+}
+
+/// A scanned stone: its closed mesh in its own frame and its mass properties. The scanning
+/// issue adds faces, edges and descriptors as `#[serde(default)]` fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneModel {
+    pub stone_id: String,
+    pub mesh: TriangleMesh,
+    pub mass: MassProperties,
+    /// Where the stone is now, if known.
+    #[serde(default)]
+    pub world_from_stone: Option<Pose>,
+}
+
+/// A parametric double-faced dry-stone wall, centred on the design frame's origin, running
+/// along its x axis, standing on z = 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct WallSpec {
+    pub length: f64,
+    pub height: f64,
+    pub base_width: f64,
+    pub top_width: f64,
+    /// Inclination of each face from vertical; follows from the widths and the height.
+    pub batter_deg: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum DesignShape {
+    Wall(WallSpec),
+    /// Target surfaces from a mesh file, in the design frame.
+    Mesh(TriangleMesh),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Design {
+    pub design_id: String,
+    pub world_from_design: Pose,
+    pub shape: DesignShape,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct PlacedStone {
+    pub stone_id: String,
+    pub world_from_stone: Pose,
+    pub placed_stamp_ns: u64,
+    /// Whether the pose is the ICP-refined one from a rescan, or only the commanded one.
+    pub refined: bool,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct AsBuilt {
+    pub placed: Vec<PlacedStone>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum MissionStep {
+    Idle,
+    Mapping,
+    Scanning,
+    Planning,
+    Grasping,
+    Placing,
+    Refining,
+    WaitingForStones,
+    Paused,
+    EStopped,
+    Done,
+    Failed,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct MissionState {
+    pub step: MissionStep,
+    pub stones_scanned: u32,
+    pub stones_placed: u32,
+    #[serde(default)]
+    pub current_stone: Option<String>,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum OperatorAction {
+    /// Stop all motion now. Any console may send it; the machine obeys at once.
+    EStop,
+    /// Clear an e-stop; motion resumes only on new commands.
+    ClearEStop,
+    Pause,
+    Resume,
+    Abort,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct OperatorCommand {
+    pub action: OperatorAction,
+    pub operator: String,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum Severity {
+    Info,
+    Warning,
+    Error,
+    Critical,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Alert {
+    pub severity: Severity,
+    /// A stable machine-readable code, e.g. `joint_limit`, `watchdog`.
+    pub code: String,
+    /// What happened and why, for a person.
+    pub message: String,
+    /// What it concerns (a command id, a joint, a stone), if anything.
+    #[serde(default)]
+    pub subject: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum ClockMode {
+    RealTime,
+    /// N× real time.
+    Scaled(f64),
+    AsFastAsPossible,
+}
+
+/// The site clock.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Clock {
+    pub time_ns: u64,
+    pub mode: ClockMode,
+    pub paused: bool,
+}
+
+/// The `ping` request: no arguments.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Ping {}
+
+/// What a node counts of one input key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct InputStats {
+    pub key: String,
+    pub schema: String,
+    pub accepted: u64,
+    pub rejected: u64,
+}
+
+/// A node's answer to `ping`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ServiceInfo {
+    pub service: ServiceName,
+    pub machine: String,
+    pub pid: u32,
+    /// The crate version of the binary.
+    pub version: String,
+    pub protocol_version: u32,
+    pub uptime_ms: u64,
+    pub inputs: Vec<InputStats>,
+}
+
+/// A node's report of an input it refused, published on its `rejected` key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Rejected {
+    pub key: String,
+    pub error: String,
+    /// All rejections of this node so far.
+    pub rejected_total: u64,
+}
+
+/// The error reply of an rpc.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct RpcError {
+    pub method: String,
+    pub message: String,
+}
