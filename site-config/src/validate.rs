@@ -1,0 +1,251 @@
+//! Semantic checks of a parsed site file. Syntax and unknown fields are the parser's; this finds
+//! what parses but cannot work: clashing ports, a service on two machines, a negative height,
+//! a missing mesh file.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use crate::model::*;
+use crate::Problem;
+
+/// The joints of the HEAP-like machine model, in chain order.
+pub const JOINT_NAMES: [&str; 6] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate", "gripper"];
+
+/// The transports this build of cairn carries.
+pub const TRANSPORTS: [&str; 2] = ["tcp", "tls"];
+
+struct Problems(Vec<Problem>);
+
+impl Problems {
+    fn add(&mut self, field: impl Into<String>, problem: impl Into<String>) {
+        self.0.push(Problem {
+            field: field.into(),
+            problem: problem.into(),
+        });
+    }
+
+    /// `value` must be a finite number > 0 (NaN fails too).
+    fn positive(&mut self, field: &str, value: f64) {
+        if !(value.is_finite() && value > 0.0) {
+            self.add(field, format!("must be a positive number, found {value}"));
+        }
+    }
+
+    fn in_range(&mut self, field: &str, value: f64, lo: f64, hi: f64) {
+        if !(value >= lo && value <= hi) {
+            self.add(field, format!("must lie in [{lo}, {hi}], found {value}"));
+        }
+    }
+}
+
+/// A parsed zenoh endpoint `<transport>/<host>:<port>`.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Endpoint {
+    pub transport: String,
+    pub host: String,
+    pub port: u16,
+}
+
+pub fn parse_endpoint(text: &str) -> Result<Endpoint, String> {
+    let (transport, address) = text
+        .split_once('/')
+        .ok_or_else(|| format!("{text:?} is not an endpoint; expected <transport>/<host>:<port>, e.g. tcp/127.0.0.1:7447"))?;
+    if !TRANSPORTS.contains(&transport) {
+        return Err(format!("{text:?}: transport {transport:?} is not one of {}", TRANSPORTS.join(", ")));
+    }
+    // Zenoh puts endpoint options after '#' or '?'.
+    let address = address.split(['#', '?']).next().unwrap_or(address);
+    let (host, port) = address
+        .rsplit_once(':')
+        .ok_or_else(|| format!("{text:?} has no port; expected <host>:<port>"))?;
+    if host.is_empty() {
+        return Err(format!("{text:?} has no host"));
+    }
+    let port: u16 = port
+        .parse()
+        .map_err(|_| format!("{text:?}: port {port:?} is not a number in 0..=65535"))?;
+    Ok(Endpoint {
+        transport: transport.to_string(),
+        host: host.trim_start_matches('[').trim_end_matches(']').to_string(),
+        port,
+    })
+}
+
+fn is_loopback(host: &str) -> bool {
+    host == "localhost" || host == "::1" || host.starts_with("127.")
+}
+
+pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
+    let mut p = Problems(Vec::new());
+    check_fabric(site, &mut p);
+    check_machines(site, &mut p);
+    check_design(site, &mut p);
+    check_inventory(site, &mut p);
+    check_sim(&site.sim, &mut p);
+    check_limits(&site.limits, &mut p);
+    p.0
+}
+
+fn check_fabric(site: &SiteConfig, p: &mut Problems) {
+    let f = &site.fabric;
+    if f.lease_ms < 500 {
+        p.add("fabric.lease_ms", format!("must be at least 500 ms, found {}", f.lease_ms));
+    }
+    if f.reconnect_ms == 0 {
+        p.add("fabric.reconnect_ms", "must be more than 0");
+    }
+}
+
+fn check_machines(site: &SiteConfig, p: &mut Problems) {
+    if site.machines.is_empty() {
+        p.add("machines", "a site needs at least one machine");
+    }
+    // Who listens where: a port clashes with another listen on the same machine, or on a
+    // loopback address of any machine (loopback is one host).
+    let mut listeners: BTreeMap<(String, u16), String> = BTreeMap::new();
+    let mut hosts_of_service: BTreeMap<cairn_protocol::ServiceName, Vec<String>> = BTreeMap::new();
+    for (name, machine) in &site.machines {
+        let here = format!("machines.{name}");
+        if machine.listen.is_empty() {
+            p.add(format!("{here}.listen"), "a machine's router needs at least one listen endpoint");
+        }
+        let mut own = BTreeSet::new();
+        for (i, text) in machine.listen.iter().enumerate() {
+            let field = format!("{here}.listen[{i}]");
+            match parse_endpoint(text) {
+                Err(e) => p.add(field, e),
+                Ok(ep) => {
+                    if ep.port == 0 {
+                        p.add(&field, format!("{text:?}: a router needs a fixed port, not 0"));
+                    }
+                    if !own.insert(ep.port) {
+                        p.add(&field, format!("port {} is already used by another listen endpoint of {name}", ep.port));
+                    }
+                    if is_loopback(&ep.host) {
+                        let key = ("loopback".to_string(), ep.port);
+                        if let Some(other) = listeners.get(&key).filter(|other| *other != name.as_str()) {
+                            p.add(&field, format!("port {} clashes with machine {other}, which listens on it on this host too", ep.port));
+                        }
+                        listeners.insert(key, name.to_string());
+                    }
+                }
+            }
+        }
+        for (i, text) in machine.connect.iter().enumerate() {
+            let field = format!("{here}.connect[{i}]");
+            match parse_endpoint(text) {
+                Err(e) => p.add(field, e),
+                Ok(ep) if ep.port == 0 => p.add(field, format!("{text:?}: cannot connect to port 0")),
+                Ok(_) if machine.listen.contains(text) => {
+                    p.add(field, format!("{text:?} is this machine's own listen endpoint"))
+                }
+                Ok(_) => {}
+            }
+        }
+        for service in &machine.services {
+            hosts_of_service.entry(*service).or_default().push(name.to_string());
+        }
+    }
+    for (service, machines) in hosts_of_service {
+        if machines.len() > 1 {
+            p.add(
+                format!("machines.*.services ({service})"),
+                format!("runs on {} machines ({}); each service runs on exactly one", machines.len(), machines.join(", ")),
+            );
+        }
+    }
+}
+
+fn check_design(site: &SiteConfig, p: &mut Problems) {
+    match &site.design {
+        DesignConfig::Wall { length, height, base_width, top_width, batter_deg } => {
+            p.positive("design.length", *length);
+            p.positive("design.height", *height);
+            p.positive("design.base_width", *base_width);
+            p.positive("design.top_width", *top_width);
+            if top_width > base_width {
+                p.add("design.top_width", format!("{top_width} m is wider than the base ({base_width} m); a dry-stone wall narrows upwards"));
+            }
+            if let Some(given) = batter_deg {
+                let derived = DesignConfig::derived_batter_deg(*base_width, *top_width, *height);
+                if !((given - derived).abs() <= 0.5) {
+                    p.add("design.batter_deg", format!("{given}° disagrees with the widths and height, which give {derived:.2}°; drop it or fix it"));
+                }
+            }
+        }
+        DesignConfig::Mesh { path } => {
+            let full = site.resolve(path);
+            let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+            if !matches!(ext.as_deref(), Some("obj" | "stl")) {
+                p.add("design.path", format!("{} is not an OBJ or STL file", path.display()));
+            }
+            if !full.is_file() {
+                p.add("design.path", format!("mesh file {} does not exist", full.display()));
+            }
+        }
+    }
+}
+
+fn check_inventory(site: &SiteConfig, p: &mut Problems) {
+    match &site.inventory {
+        InventoryConfig::Simulated { count, .. } => {
+            if *count == 0 || *count > 10_000 {
+                p.add("inventory.count", format!("must be 1..=10000 stones, found {count}"));
+            }
+        }
+        InventoryConfig::Meshes { folder } => {
+            let full = site.resolve(folder);
+            if !full.is_dir() {
+                p.add("inventory.folder", format!("folder {} does not exist", full.display()));
+            }
+        }
+    }
+}
+
+fn check_sim(sim: &SimConfig, p: &mut Problems) {
+    if !(sim.speed.is_finite() && sim.speed >= 0.0) {
+        p.add("sim.speed", format!("must be ≥ 0 (0 = as fast as possible), found {}", sim.speed));
+    }
+    p.positive("sim.terrain_size[0]", sim.terrain_size[0]);
+    p.positive("sim.terrain_size[1]", sim.terrain_size[1]);
+    p.in_range("sim.terrain_relief", sim.terrain_relief, 0.0, 5.0);
+    p.positive("sim.stock_area_radius", sim.stock_area_radius);
+    let half = [sim.terrain_size[0] / 2.0, sim.terrain_size[1] / 2.0];
+    for axis in 0..2 {
+        if !(sim.stock_area_center[axis].abs() + sim.stock_area_radius <= half[axis]) {
+            p.add("sim.stock_area_center", "the stock area must lie inside the terrain".to_string());
+            break;
+        }
+    }
+    p.in_range("sim.friction", sim.friction, 0.0, 2.0);
+    p.in_range("sim.restitution", sim.restitution, 0.0, 1.0);
+    p.in_range("sim.stone_density", sim.stone_density, 500.0, 6000.0);
+    p.in_range("sim.gnss_std_dev", sim.gnss_std_dev, 0.0, 10.0);
+    p.in_range("sim.lidar_range_std_dev", sim.lidar_range_std_dev, 0.0, 1.0);
+    p.in_range("sim.physics_hz", sim.physics_hz, 10.0, 2000.0);
+}
+
+fn check_limits(limits: &LimitsConfig, p: &mut Problems) {
+    if limits.watchdog_ms == 0 {
+        p.add("limits.watchdog_ms", "must be more than 0");
+    }
+    p.positive("limits.max_payload", limits.max_payload);
+    p.positive("limits.max_reach", limits.max_reach);
+    let mut seen = BTreeSet::new();
+    for (i, joint) in limits.joints.iter().enumerate() {
+        let here = format!("limits.joints[{i}]");
+        if !JOINT_NAMES.contains(&joint.name.as_str()) {
+            p.add(format!("{here}.name"), format!("unknown joint {:?}; the machine's joints are {}", joint.name, JOINT_NAMES.join(", ")));
+        } else if !seen.insert(joint.name.as_str()) {
+            p.add(format!("{here}.name"), format!("joint {:?} is limited twice", joint.name));
+        }
+        if !(joint.min < joint.max) {
+            p.add(format!("{here}.max"), format!("{}: max ({}) must exceed min ({})", joint.name, joint.max, joint.min));
+        }
+        p.positive(&format!("{here}.max_speed"), joint.max_speed);
+    }
+    for name in JOINT_NAMES {
+        if !seen.contains(name) && limits.joints.iter().all(|j| j.name != name) {
+            p.add("limits.joints", format!("joint {name:?} has no limits"));
+        }
+    }
+}
