@@ -1,1 +1,193 @@
-fn main(){}
+//! `cairn`: run a router, a service, the whole site on this machine, or look at who is alive.
+
+mod bench;
+mod status;
+mod up;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use cairn_fabric::{router_config, shutdown_signal, Node};
+use cairn_protocol::{Id, ServiceName};
+use cairn_site_config::SiteConfig;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cairn", version, about = "Autonomous dry-stone construction with an excavator: services, router and tools")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Clone)]
+struct SiteArgs {
+    /// Site file (TOML); without it, the embedded localhost default.
+    #[arg(long, global = true)]
+    site: Option<PathBuf>,
+}
+
+impl SiteArgs {
+    fn load(&self) -> Result<SiteConfig> {
+        Ok(match &self.site {
+            Some(path) => SiteConfig::load(path)?,
+            None => SiteConfig::embedded_default()?,
+        })
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run this machine's zenoh router.
+    Router {
+        #[command(flatten)]
+        site: SiteArgs,
+        /// Which machine of the site this is; needed when the site has several.
+        #[arg(long)]
+        machine: Option<String>,
+    },
+    /// Run one service as a client of its machine's router.
+    Serve {
+        /// sim, mapping, scanning, wall-planner, grasp-planner, mission or viewer.
+        service: ServiceName,
+        #[command(flatten)]
+        site: SiteArgs,
+        /// Run on this machine instead of the one the site file places the service on.
+        #[arg(long)]
+        machine: Option<String>,
+    },
+    /// Run the router and every service of the site as child processes on loopback.
+    Up {
+        #[command(flatten)]
+        site: SiteArgs,
+        /// The router's port on 127.0.0.1 (default: the site's first listen port).
+        #[arg(long)]
+        port: Option<u16>,
+    },
+    /// Who is alive, from liveliness tokens, with machine and protocol version.
+    Status {
+        #[command(flatten)]
+        site: SiteArgs,
+        /// Which machine's router to ask; defaults to the first of the site.
+        #[arg(long)]
+        machine: Option<String>,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// How long to wait for answers.
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+    },
+    /// Check a site file and print what it describes.
+    Check {
+        #[command(flatten)]
+        site: SiteArgs,
+    },
+    /// Run the benchmarks: one line per figure, the same figures as JSON.
+    Bench {
+        /// Only benchmarks whose name contains this.
+        #[arg(long)]
+        filter: Option<String>,
+        /// Where to write the JSON figures.
+        #[arg(long, default_value = "target/bench.json")]
+        json: PathBuf,
+    },
+}
+
+/// The machine named on the command line, or the only/first machine of the site.
+fn pick_machine(site: &SiteConfig, name: Option<&str>) -> Result<Id> {
+    match name {
+        Some(name) => {
+            let id = Id::parse("machine name", name)?;
+            anyhow::ensure!(
+                site.machines.contains_key(&id),
+                "machine {name:?} is not in the site file; it has {}",
+                site.machines.keys().map(|m| m.as_str()).collect::<Vec<_>>().join(", ")
+            );
+            Ok(id)
+        }
+        None => site.machines.keys().next().cloned().context("the site has no machines"),
+    }
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=error")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    // zenoh needs a multi-thread runtime.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(run(cli))
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Router { site, machine } => {
+            let site = site.load()?;
+            let machine = pick_machine(&site, machine.as_deref())?;
+            router(&site, &machine).await
+        }
+        Command::Serve { service, site, machine } => {
+            let site = site.load()?;
+            serve(site, service, machine.as_deref()).await
+        }
+        Command::Up { site, port } => up::run(site.load()?, port).await,
+        Command::Status { site, machine, json, timeout_ms } => {
+            let site = site.load()?;
+            let machine = pick_machine(&site, machine.as_deref())?;
+            status::run(&site, &machine, json, std::time::Duration::from_millis(timeout_ms)).await
+        }
+        Command::Check { site } => {
+            let site = site.load()?;
+            println!("site {}: valid", site.site_id());
+            for (name, m) in &site.machines {
+                let services: Vec<&str> = m.services.iter().map(|s| s.as_str()).collect();
+                println!("  {name} ({:?}): listen {:?}, connect {:?}, runs {}", m.role, m.listen, m.connect, services.join(", "));
+            }
+            Ok(())
+        }
+        Command::Bench { filter, json } => bench::run(filter.as_deref(), &json),
+    }
+}
+
+async fn router(site: &SiteConfig, machine: &Id) -> Result<()> {
+    let config = router_config(site, machine)?;
+    let listen = &site.machines[machine].listen;
+    let session = zenoh::open(config)
+        .await
+        .map_err(|e| anyhow::anyhow!("the router of {machine} cannot start on {listen:?}: {e}"))?;
+    tracing::info!(%machine, ?listen, connect = ?site.machines[machine].connect, "router up");
+    let reason = shutdown_signal().await?;
+    tracing::info!(%machine, "router stopping on {reason}");
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot close the router: {e}"))?;
+    Ok(())
+}
+
+async fn serve(site: SiteConfig, service: ServiceName, machine: Option<&str>) -> Result<()> {
+    let node = match machine {
+        Some(name) => {
+            let machine = pick_machine(&site, Some(name))?;
+            Node::connect_on(site, service, machine).await?
+        }
+        None => Node::connect(site, service).await?,
+    };
+    match service {
+        ServiceName::Sim => cairn_sim::node::serve(node).await?,
+        ServiceName::Mapping => cairn_mapping::node::serve(node).await?,
+        ServiceName::Scanning => cairn_scanning::node::serve(node).await?,
+        ServiceName::WallPlanner => cairn_wall_planner::node::serve(node).await?,
+        ServiceName::GraspPlanner => cairn_grasp_planner::node::serve(node).await?,
+        ServiceName::Mission => cairn_mission::node::serve(node).await?,
+        ServiceName::Viewer => cairn_viewer::node::serve(node).await?,
+    };
+    Ok(())
+}

@@ -1,0 +1,81 @@
+//! The benchmarks behind `cairn bench`: each suite adds figures to a report, which prints one
+//! line per figure and writes the same figures as JSON. Later issues add suites to `SUITES`.
+
+mod protocol;
+
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+/// One measured figure.
+#[derive(Debug, Clone, Serialize)]
+pub struct Figure {
+    /// `<suite>/<what>`, e.g. `protocol/point_cloud_60k/encode`.
+    pub name: String,
+    pub value: f64,
+    pub unit: String,
+    /// How it was measured (sample count, input size) and the target where an issue names one.
+    pub note: String,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct Report {
+    pub figures: Vec<Figure>,
+}
+
+impl Report {
+    pub fn add(&mut self, name: impl Into<String>, value: f64, unit: &str, note: impl Into<String>) {
+        let figure = Figure {
+            name: name.into(),
+            value,
+            unit: unit.to_string(),
+            note: note.into(),
+        };
+        println!("{:<48} {:>14.3} {:<8} {}", figure.name, figure.value, figure.unit, figure.note);
+        self.figures.push(figure);
+    }
+}
+
+/// A suite: its name and the function that measures it.
+pub type Suite = (&'static str, fn(&mut Report) -> anyhow::Result<()>);
+
+pub const SUITES: &[Suite] = &[("protocol", protocol::run)];
+
+/// Timing of a repeated operation.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    pub median: Duration,
+    pub min: Duration,
+    pub samples: usize,
+}
+
+/// Runs `op` for at least `budget` (and at least 5 times) after a warm-up, timing each call.
+pub fn measure(budget: Duration, mut op: impl FnMut()) -> Timing {
+    for _ in 0..3 {
+        op();
+    }
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while times.len() < 5 || start.elapsed() < budget {
+        let t = Instant::now();
+        op();
+        times.push(t.elapsed());
+    }
+    times.sort();
+    Timing {
+        median: times[times.len() / 2],
+        min: times[0],
+        samples: times.len(),
+    }
+}
+
+/// Runs every suite whose name contains `filter` (all without one).
+pub fn run(filter: Option<&str>) -> anyhow::Result<Report> {
+    let mut report = Report::default();
+    for (name, suite) in SUITES {
+        if filter.is_none_or(|f| name.contains(f)) {
+            suite(&mut report)?;
+        }
+    }
+    Ok(report)
+}

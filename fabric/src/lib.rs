@@ -1,0 +1,16 @@
+//! The zenoh fabric every cairn process stands on: zenoh configs from the site file, a router,
+//! and `Node`, the thin shell around a service's library: a client session that retries until
+//! its router answers, typed subscriptions that count and report what they reject, typed
+//! publishers, rpcs, a liveliness token, and a clean stop on SIGINT and SIGTERM.
+
+mod config;
+mod node;
+pub mod probe;
+mod shutdown;
+
+pub use config::{client_config, router_config, ConfigError};
+pub use node::{Node, NodeError, Publisher, RpcReply};
+pub use shutdown::{shutdown_signal, ShutdownReason};
+
+/// How long a publish, rpc or declaration may take before it counts as failed.
+pub const IO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);

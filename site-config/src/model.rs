@@ -19,6 +19,9 @@ pub struct SiteConfig {
     pub inventory: InventoryConfig,
     pub sim: SimConfig,
     pub limits: LimitsConfig,
+    /// Where the viewer sends what it logs.
+    #[serde(default)]
+    pub viewer: ViewerConfig,
     /// The folder relative paths are resolved against; not part of the file.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -174,6 +177,31 @@ pub struct JointLimit {
     pub max: f64,
     /// rad/s or m/s.
     pub max_speed: f64,
+}
+
+/// Where the viewer service sends its rerun log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "sink", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ViewerConfig {
+    /// Serve it over gRPC, keeping recent history in memory, for viewers that connect with
+    /// `rerun --connect rerun+http://<host>:<port>/proxy` — locally or from a remote laptop.
+    Serve { bind: String, port: u16, memory_limit_mb: u64 },
+    /// Stream it to a viewer already listening at `url` (e.g. `rerun+http://laptop:9876/proxy`).
+    Connect { url: String },
+    /// Write an `.rrd` file, relative to the site file.
+    Save { path: PathBuf },
+    /// Start a local `rerun` viewer (from `pip install rerun-sdk==0.36.3`) and stream to it.
+    Spawn,
+}
+
+impl Default for ViewerConfig {
+    fn default() -> Self {
+        ViewerConfig::Serve {
+            bind: "0.0.0.0".to_string(),
+            port: 9876,
+            memory_limit_mb: 1024,
+        }
+    }
 }
 
 /// Where a service runs.

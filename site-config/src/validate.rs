@@ -82,6 +82,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_inventory(site, &mut p);
     check_sim(&site.sim, &mut p);
     check_limits(&site.limits, &mut p);
+    check_viewer(site, &mut p);
     p.0
 }
 
@@ -247,5 +248,37 @@ fn check_limits(limits: &LimitsConfig, p: &mut Problems) {
         if !seen.contains(name) && limits.joints.iter().all(|j| j.name != name) {
             p.add("limits.joints", format!("joint {name:?} has no limits"));
         }
+    }
+}
+
+fn check_viewer(site: &SiteConfig, p: &mut Problems) {
+    match &site.viewer {
+        ViewerConfig::Serve { port, memory_limit_mb, .. } => {
+            if *port == 0 {
+                p.add("viewer.port", "the viewer needs a fixed port, not 0");
+            }
+            if *memory_limit_mb == 0 {
+                p.add("viewer.memory_limit_mb", "must be more than 0");
+            }
+            let viewer_machine = site.machine_of(cairn_protocol::ServiceName::Viewer);
+            for (name, machine) in &site.machines {
+                let same_host = viewer_machine.as_ref() == Some(name);
+                let clash = machine.listen.iter().filter_map(|e| parse_endpoint(e).ok()).any(|e| e.port == *port);
+                if same_host && clash {
+                    p.add("viewer.port", format!("port {port} is also the router's listen port on {name}"));
+                }
+            }
+        }
+        ViewerConfig::Connect { url } => {
+            if !(url.starts_with("rerun+http://") || url.starts_with("rerun+https://")) {
+                p.add("viewer.url", format!("{url:?} is not a rerun url; expected rerun+http://<host>:<port>/proxy"));
+            }
+        }
+        ViewerConfig::Save { path } => {
+            if path.as_os_str().is_empty() {
+                p.add("viewer.path", "is empty");
+            }
+        }
+        ViewerConfig::Spawn => {}
     }
 }

@@ -1,0 +1,5 @@
+//! Grasp and motion planner: grasps valid at pick and place, IK, trajectories.
+//!
+//! The library holds the algorithms, the node (`cairn serve grasp-planner`) is a thin shell around it.
+
+pub mod node;

@@ -1,0 +1,163 @@
+//! Looking at a site from outside: who is alive, and what they say to `ping`. Used by
+//! `cairn status`, `cairn up` and the tests.
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+use cairn_protocol::keys::RpcMethod;
+use cairn_protocol::messages::{Ping, RpcError, ServiceInfo};
+use cairn_protocol::{decode, encode, Id, ServiceName, SiteKeys, Stamped};
+use cairn_site_config::SiteConfig;
+use zenoh::sample::SampleKind;
+use zenoh::Session;
+
+use crate::config::{client_config, ConfigError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ProbeError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("cannot reach the router of {machine} at {endpoint}: {detail}")]
+    Unreachable { machine: String, endpoint: String, detail: String },
+    #[error("{what}: {detail}")]
+    Zenoh { what: String, detail: String },
+    #[error("{service} did not answer ping within {timeout_ms} ms")]
+    NoAnswer { service: ServiceName, timeout_ms: u128 },
+    #[error("{service} answered ping with an error: {message}")]
+    RpcFailed { service: ServiceName, message: String },
+    #[error("{service} answered ping with a malformed reply: {detail}")]
+    BadReply { service: ServiceName, detail: String },
+    #[error("timed out after {timeout_ms} ms waiting for {missing:?}")]
+    Timeout { timeout_ms: u128, missing: Vec<String> },
+}
+
+/// A client session on `machine`'s router, for observing the site. Fails at once if the
+/// router is not there.
+pub async fn open_observer(site: &SiteConfig, machine: &Id) -> Result<Session, ProbeError> {
+    let config = client_config(site, machine)?;
+    zenoh::open(config).await.map_err(|e| ProbeError::Unreachable {
+        machine: machine.to_string(),
+        endpoint: site.local_router_endpoint(machine).unwrap_or_default(),
+        detail: e.to_string(),
+    })
+}
+
+/// One live node: its service and machine, from its liveliness token.
+pub type Alive = (ServiceName, Id);
+
+/// The nodes alive now. Tokens that are not cairn's are skipped.
+pub async fn alive_now(session: &Session, keys: &SiteKeys, timeout: Duration) -> Result<BTreeSet<Alive>, ProbeError> {
+    let replies = session
+        .liveliness()
+        .get(keys.alive_all())
+        .timeout(timeout)
+        .await
+        .map_err(|e| ProbeError::Zenoh {
+            what: "liveliness query".into(),
+            detail: e.to_string(),
+        })?;
+    let mut out = BTreeSet::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            if let Ok(alive) = keys.parse_alive(sample.key_expr().as_str()) {
+                out.insert(alive);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Waits, on liveliness events, until every one of `services` is alive, or `timeout`.
+pub async fn wait_alive(session: &Session, keys: &SiteKeys, services: &[ServiceName], timeout: Duration) -> Result<BTreeSet<Alive>, ProbeError> {
+    wait_liveliness(session, keys, timeout, |alive| services.iter().all(|s| alive.iter().any(|(a, _)| a == s)), || {
+        services.iter().map(|s| s.to_string()).collect()
+    })
+    .await
+}
+
+/// Waits, on liveliness events, until `service` is no longer alive, or `timeout`.
+pub async fn wait_gone(session: &Session, keys: &SiteKeys, service: ServiceName, timeout: Duration) -> Result<BTreeSet<Alive>, ProbeError> {
+    wait_liveliness(session, keys, timeout, |alive| alive.iter().all(|(a, _)| *a != service), || {
+        vec![format!("{service} to leave")]
+    })
+    .await
+}
+
+async fn wait_liveliness(
+    session: &Session,
+    keys: &SiteKeys,
+    timeout: Duration,
+    done: impl Fn(&BTreeSet<Alive>) -> bool,
+    missing: impl Fn() -> Vec<String>,
+) -> Result<BTreeSet<Alive>, ProbeError> {
+    let subscriber = session
+        .liveliness()
+        .declare_subscriber(keys.alive_all())
+        .history(true)
+        .await
+        .map_err(|e| ProbeError::Zenoh {
+            what: "liveliness subscription".into(),
+            detail: e.to_string(),
+        })?;
+    let mut alive = BTreeSet::new();
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        if done(&alive) {
+            return Ok(alive);
+        }
+        match tokio::time::timeout_at(deadline, subscriber.recv_async()).await {
+            Ok(Ok(sample)) => {
+                if let Ok(entry) = keys.parse_alive(sample.key_expr().as_str()) {
+                    match sample.kind() {
+                        SampleKind::Put => alive.insert(entry),
+                        SampleKind::Delete => alive.remove(&entry),
+                    };
+                }
+            }
+            Ok(Err(e)) => {
+                return Err(ProbeError::Zenoh {
+                    what: "liveliness subscription".into(),
+                    detail: e.to_string(),
+                })
+            }
+            Err(_) => {
+                return Err(ProbeError::Timeout {
+                    timeout_ms: timeout.as_millis(),
+                    missing: missing(),
+                })
+            }
+        }
+    }
+}
+
+/// Asks `service` for its `ServiceInfo`.
+pub async fn ping(session: &Session, keys: &SiteKeys, service: ServiceName, timeout: Duration) -> Result<ServiceInfo, ProbeError> {
+    let request = encode(&Stamped::new(0, 0, "", "cairn-probe", Ping {})).map_err(|e| ProbeError::Zenoh {
+        what: "encode ping".into(),
+        detail: e.to_string(),
+    })?;
+    let replies = session
+        .get(keys.rpc(service, RpcMethod::Ping))
+        .payload(request)
+        .timeout(timeout)
+        .await
+        .map_err(|e| ProbeError::Zenoh {
+            what: format!("ping {service}"),
+            detail: e.to_string(),
+        })?;
+    match replies.recv_async().await {
+        Err(_) => Err(ProbeError::NoAnswer {
+            service,
+            timeout_ms: timeout.as_millis(),
+        }),
+        Ok(reply) => match reply.result() {
+            Ok(sample) => decode::<ServiceInfo>(&sample.payload().to_bytes())
+                .map(|m| m.body)
+                .map_err(|e| ProbeError::BadReply { service, detail: e.to_string() }),
+            Err(err) => Err(match decode::<RpcError>(&err.payload().to_bytes()) {
+                Ok(m) => ProbeError::RpcFailed { service, message: m.body.message },
+                Err(e) => ProbeError::BadReply { service, detail: e.to_string() },
+            }),
+        },
+    }
+}

@@ -1,0 +1,113 @@
+//! `cairn status`: who is alive, from liveliness tokens, and what each says to `ping`.
+
+use std::time::Duration;
+
+use anyhow::Result;
+use cairn_fabric::probe;
+use cairn_protocol::{Id, SiteKeys, PROTOCOL_VERSION};
+use cairn_site_config::SiteConfig;
+use serde::Serialize;
+
+#[derive(Serialize)]
+struct Row {
+    service: String,
+    /// The machine from the liveliness token; empty for a service that is down.
+    machine: String,
+    alive: bool,
+    pid: Option<u32>,
+    version: Option<String>,
+    protocol_version: Option<u32>,
+    uptime_ms: Option<u64>,
+    accepted: Option<u64>,
+    rejected: Option<u64>,
+    /// Why ping failed, for a live node that did not answer.
+    error: Option<String>,
+}
+
+pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration) -> Result<()> {
+    let keys = SiteKeys::new(site.site_id().clone());
+    let session = probe::open_observer(site, machine).await?;
+    let alive = probe::alive_now(&session, &keys, timeout).await?;
+    let pings = alive.iter().map(|(service, _)| probe::ping(&session, &keys, *service, timeout));
+    let answers = futures::future::join_all(pings).await;
+    let mut rows: Vec<Row> = alive
+        .iter()
+        .zip(answers)
+        .map(|((service, machine), answer)| match answer {
+            Ok(info) => Row {
+                service: service.to_string(),
+                machine: machine.to_string(),
+                alive: true,
+                pid: Some(info.pid),
+                version: Some(info.version),
+                protocol_version: Some(info.protocol_version),
+                uptime_ms: Some(info.uptime_ms),
+                accepted: Some(info.inputs.iter().map(|i| i.accepted).sum()),
+                rejected: Some(info.inputs.iter().map(|i| i.rejected).sum()),
+                error: None,
+            },
+            Err(e) => Row {
+                service: service.to_string(),
+                machine: machine.to_string(),
+                alive: true,
+                pid: None,
+                version: None,
+                protocol_version: None,
+                uptime_ms: None,
+                accepted: None,
+                rejected: None,
+                error: Some(e.to_string()),
+            },
+        })
+        .collect();
+    for placement in site.placements() {
+        if !alive.iter().any(|(s, _)| *s == placement.service) {
+            rows.push(Row {
+                service: placement.service.to_string(),
+                machine: String::new(),
+                alive: false,
+                pid: None,
+                version: None,
+                protocol_version: None,
+                uptime_ms: None,
+                accepted: None,
+                rejected: None,
+                error: None,
+            });
+        }
+    }
+    if let Err(e) = session.close().await {
+        tracing::warn!("cannot close the session: {e}");
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    let up = rows.iter().filter(|r| r.alive).count();
+    println!("site {} — {up} of {} services alive (this cairn speaks protocol {PROTOCOL_VERSION})", site.site_id(), rows.len());
+    println!("{:<14} {:<10} {:<6} {:>8} {:<8} {:<9} {:>9} {:>10} {:>9}", "SERVICE", "STATE", "MACHINE", "PID", "VERSION", "PROTOCOL", "UPTIME", "ACCEPTED", "REJECTED");
+    let dash = || "-".to_string();
+    for r in &rows {
+        let state = match (r.alive, &r.error) {
+            (false, _) => "down",
+            (true, Some(_)) => "silent",
+            (true, None) => "alive",
+        };
+        println!(
+            "{:<14} {:<10} {:<6} {:>8} {:<8} {:<9} {:>9} {:>10} {:>9}",
+            r.service,
+            state,
+            r.machine,
+            r.pid.map(|p| p.to_string()).unwrap_or_else(dash),
+            r.version.clone().unwrap_or_else(dash),
+            r.protocol_version.map(|v| v.to_string()).unwrap_or_else(dash),
+            r.uptime_ms.map(|u| format!("{:.1}s", u as f64 / 1000.0)).unwrap_or_else(dash),
+            r.accepted.map(|a| a.to_string()).unwrap_or_else(dash),
+            r.rejected.map(|a| a.to_string()).unwrap_or_else(dash),
+        );
+        if let Some(e) = &r.error {
+            println!("    {e}");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,160 @@
+//! From cairn messages to rerun entities.
+
+use cairn_protocol::keys::LidarSide;
+use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, Rejected, Severity};
+use cairn_protocol::{decode, DecodeError, Message, SiteKeys, Stamped};
+use rerun::RecordingStream;
+
+/// The timeline every message is placed on, by its stamp.
+pub const TIMELINE: &str = "site_time";
+
+/// What the bridge did with a message.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Logged {
+    /// Logged at this entity path.
+    At(String),
+    /// A type the viewer does not show (yet).
+    Skipped,
+}
+
+pub struct Bridge {
+    rec: RecordingStream,
+    keys: SiteKeys,
+}
+
+fn text_level(severity: Severity) -> rerun::TextLogLevel {
+    match severity {
+        Severity::Info => rerun::TextLogLevel::INFO.into(),
+        Severity::Warning => rerun::TextLogLevel::WARN.into(),
+        Severity::Error | Severity::Critical => rerun::TextLogLevel::ERROR.into(),
+    }
+}
+
+impl Bridge {
+    pub fn new(rec: RecordingStream, keys: SiteKeys) -> Self {
+        Self { rec, keys }
+    }
+
+    pub fn recording(&self) -> &RecordingStream {
+        &self.rec
+    }
+
+    fn decode_at<T: Message>(&self, bytes: &[u8]) -> Result<Stamped<T>, DecodeError> {
+        let msg = decode::<T>(bytes)?;
+        self.rec
+            .set_timestamp_nanos_since_epoch(TIMELINE, i64::try_from(msg.stamp_ns).unwrap_or(i64::MAX));
+        Ok(msg)
+    }
+
+    fn text(&self, path: &str, text: String, level: rerun::TextLogLevel) -> Logged {
+        if let Err(e) = self.rec.log(path, &rerun::TextLog::new(text).with_level(level)) {
+            tracing::warn!(%path, "rerun refused a text log: {e}");
+        }
+        Logged::At(path.to_string())
+    }
+
+    /// Logs one message received on `key`, whose envelope says `schema`.
+    pub fn log(&mut self, key: &str, schema: &str, bytes: &[u8]) -> Result<Logged, DecodeError> {
+        const LOG: &str = "mission/log";
+        Ok(match schema {
+            s if s == Alert::SCHEMA => {
+                let m = self.decode_at::<Alert>(bytes)?;
+                let b = m.body;
+                let subject = b.subject.map(|s| format!(" [{s}]")).unwrap_or_default();
+                self.text(LOG, format!("{}: {}{subject}: {}", m.source, b.code, b.message), text_level(b.severity))
+            }
+            s if s == Rejected::SCHEMA => {
+                let m = self.decode_at::<Rejected>(bytes)?;
+                let b = m.body;
+                let text = format!("{} dropped a malformed message on {} ({} so far): {}", m.source, b.key, b.rejected_total, b.error);
+                self.text(LOG, text, rerun::TextLogLevel::WARN.into())
+            }
+            s if s == MissionState::SCHEMA => {
+                let m = self.decode_at::<MissionState>(bytes)?;
+                let b = m.body;
+                let text = format!("{:?}: {} (scanned {}, placed {})", b.step, b.message, b.stones_scanned, b.stones_placed);
+                self.text(LOG, text, rerun::TextLogLevel::INFO.into())
+            }
+            s if s == OperatorCommand::SCHEMA => {
+                let m = self.decode_at::<OperatorCommand>(bytes)?;
+                let b = m.body;
+                let text = format!("operator {}: {:?} ({})", b.operator, b.action, b.reason);
+                self.text(LOG, text, rerun::TextLogLevel::WARN.into())
+            }
+            s if s == PointCloud::SCHEMA => {
+                let side = LidarSide::BOTH.into_iter().find(|&side| self.keys.lidar(side) == key);
+                let path = match side {
+                    Some(side) => format!("world/excavator/lidar/{}", side.as_str()),
+                    None if key == self.keys.map() => "world/map/points".to_string(),
+                    None => return Ok(Logged::Skipped),
+                };
+                let m = self.decode_at::<PointCloud>(bytes)?;
+                let points = m.body.points.to_vec("points").map_err(|e| DecodeError::Malformed {
+                    schema: PointCloud::SCHEMA,
+                    detail: e.to_string(),
+                })?;
+                if let Err(e) = self.rec.log(path.as_str(), &rerun::Points3D::new(points).with_radii([0.02])) {
+                    tracing::warn!(%path, "rerun refused points: {e}");
+                }
+                Logged::At(path)
+            }
+            _ => Logged::Skipped,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use cairn_protocol::messages::{MissionStep, Ping};
+    use cairn_protocol::{encode, Id};
+
+    use super::*;
+
+    fn bridge() -> (Bridge, rerun::sink::MemorySinkStorage) {
+        let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
+        (Bridge::new(rec, SiteKeys::new(Id::parse("site", "t").unwrap())), storage)
+    }
+
+    #[test]
+    fn alerts_and_points_reach_their_entities() {
+        let (mut b, storage) = bridge();
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
+        let alert = encode(&Stamped::new(1, 5, "", "sim@local", Alert {
+            severity: Severity::Error,
+            code: "joint_limit".into(),
+            message: "boom beyond limit".into(),
+            subject: None,
+        }))
+        .unwrap();
+        assert_eq!(b.log(&keys.machine_alert(), Alert::SCHEMA, &alert).unwrap(), Logged::At("mission/log".into()));
+        let cloud = encode(&Stamped::new(1, 5, "lidar_left", "sim@local", PointCloud::from_points(&[[1.0, 2.0, 3.0]]))).unwrap();
+        assert_eq!(
+            b.log(&keys.lidar(LidarSide::Left), PointCloud::SCHEMA, &cloud).unwrap(),
+            Logged::At("world/excavator/lidar/left".into())
+        );
+        let state = encode(&Stamped::new(1, 5, "", "mission@local", MissionState {
+            step: MissionStep::Idle,
+            stones_scanned: 0,
+            stones_placed: 0,
+            current_stone: None,
+            message: "waiting".into(),
+        }))
+        .unwrap();
+        assert!(matches!(b.log(&keys.mission_state(), MissionState::SCHEMA, &state).unwrap(), Logged::At(_)));
+        b.recording().flush_blocking().unwrap();
+        assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
+    }
+
+    #[test]
+    fn a_body_that_does_not_match_its_schema_is_an_error() {
+        let (mut b, _storage) = bridge();
+        let ping = encode(&Stamped::new(1, 5, "", "x", Ping {})).unwrap();
+        assert!(b.log("cairn/t/excavator/alert", Alert::SCHEMA, &ping).is_err());
+        let ragged = encode(&Stamped::new(1, 5, "", "x", PointCloud {
+            points: cairn_protocol::F32x3Blob(vec![0; 7]),
+            ..PointCloud::default()
+        }))
+        .unwrap();
+        assert!(b.log("cairn/t/excavator/lidar/left", PointCloud::SCHEMA, &ragged).is_err());
+    }
+}
