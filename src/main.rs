@@ -117,6 +117,7 @@ fn main() -> Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=error")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     // zenoh needs a multi-thread runtime.
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -127,6 +128,7 @@ fn main() -> Result<()> {
 }
 
 async fn run(cli: Cli) -> Result<()> {
+    cairn_fabric::install_signal_handlers().context("cannot install signal handlers")?;
     match cli.command {
         Command::Router { site, machine } => {
             let site = site.load()?;
@@ -176,9 +178,17 @@ async fn serve(site: SiteConfig, service: ServiceName, machine: Option<&str>) ->
     let node = match machine {
         Some(name) => {
             let machine = pick_machine(&site, Some(name))?;
-            Node::connect_on(site, service, machine).await?
+            Node::connect_on(site, service, machine).await
         }
-        None => Node::connect(site, service).await?,
+        None => Node::connect(site, service).await,
+    };
+    let node = match node {
+        Ok(node) => node,
+        Err(cairn_fabric::NodeError::StoppedWhileConnecting { service, reason }) => {
+            tracing::info!(%service, "stopped by {reason} before the router answered");
+            return Ok(());
+        }
+        Err(e) => return Err(e.into()),
     };
     match service {
         ServiceName::Sim => cairn_sim::node::serve(node).await?,

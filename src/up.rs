@@ -105,16 +105,24 @@ pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
 
     let mut router = spawn(&exe, &["router"], &site_file)?;
     tracing::info!("router starting on {endpoint}");
-    let session = loop {
+    let port = local.machines[&machine]
+        .listen
+        .first()
+        .and_then(|e| cairn_site_config::parse_endpoint(e).ok())
+        .map(|e| e.port)
+        .context("the router has no port")?;
+    // The router is a fresh child process: wait until its port accepts, so that neither we nor
+    // the services start with failed connection attempts.
+    loop {
         if let Ok(Some(status)) = router.try_wait() {
             anyhow::bail!("the router exited with {status} before it listened on {endpoint}");
         }
-        match probe::open_observer(&local, &machine).await {
-            Ok(session) => break session,
-            // The router is a fresh child process: give it a moment to bind its port.
-            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        if tokio::net::TcpStream::connect(("127.0.0.1", port)).await.is_ok() {
+            break;
         }
-    };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let session = probe::open_observer(&local, &machine).await?;
 
     let services: Vec<ServiceName> = local.placements().into_iter().map(|p| p.service).collect();
     let mut children: Vec<(ServiceName, Child)> = Vec::new();

@@ -10,7 +10,7 @@ mod shutdown;
 
 pub use config::{client_config, router_config, ConfigError};
 pub use node::{Node, NodeError, Publisher, RpcReply};
-pub use shutdown::{shutdown_signal, ShutdownReason};
+pub use shutdown::{install as install_signal_handlers, shutdown_signal, ShutdownReason};
 
 /// How long a publish, rpc or declaration may take before it counts as failed.
 pub const IO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);

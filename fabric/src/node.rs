@@ -58,7 +58,7 @@ struct Inner {
     started: Instant,
     inputs: Mutex<Vec<Arc<InputCounter>>>,
     rejected_total: AtomicU64,
-    last_rejection_report: Mutex<Option<Instant>>,
+    report_budget: Mutex<ReportBudget>,
     tasks: Mutex<Vec<JoinHandle<()>>>,
 }
 
@@ -68,8 +68,37 @@ pub struct Node {
     inner: Arc<Inner>,
 }
 
-/// How often a node publishes a `Rejected` report at most; the counts stay exact regardless.
-const REJECTION_REPORT_INTERVAL: Duration = Duration::from_millis(200);
+/// A token bucket for `Rejected` reports: a burst of 10, then 5 a second, so that a flood of
+/// garbage is not echoed back at its rate. The counts stay exact regardless.
+struct ReportBudget {
+    tokens: f64,
+    refilled: Instant,
+}
+
+impl ReportBudget {
+    const BURST: f64 = 10.0;
+    const PER_SECOND: f64 = 5.0;
+
+    fn new() -> Self {
+        Self {
+            tokens: Self::BURST,
+            refilled: Instant::now(),
+        }
+    }
+
+    fn take(&mut self) -> bool {
+        let now = Instant::now();
+        let elapsed = now.duration_since(self.refilled).as_secs_f64();
+        self.tokens = (self.tokens + elapsed * Self::PER_SECOND).min(Self::BURST);
+        self.refilled = now;
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
 
 /// The reply of an rpc handler: a body, or an error message for the caller.
 pub type RpcReply<R> = Result<R, String>;
@@ -125,7 +154,7 @@ impl Node {
                 started: Instant::now(),
                 inputs: Mutex::new(Vec::new()),
                 rejected_total: AtomicU64::new(0),
-                last_rejection_report: Mutex::new(None),
+                report_budget: Mutex::new(ReportBudget::new()),
                 tasks: Mutex::new(Vec::new()),
             }),
         };
@@ -187,21 +216,12 @@ impl Node {
         }
     }
 
-    /// Counts a rejected input, logs it and reports it on the node's `rejected` key (at most
-    /// every 200 ms; the counts stay exact).
+    /// Counts a rejected input, logs it and reports it on the node's `rejected` key (within
+    /// the report budget; the counts stay exact).
     async fn reject(&self, counter: &InputCounter, key: &str, error: &DecodeError) {
         counter.rejected.fetch_add(1, Ordering::Relaxed);
         let total = self.inner.rejected_total.fetch_add(1, Ordering::Relaxed) + 1;
-        let due = match self.inner.last_rejection_report.lock() {
-            Ok(mut last) => {
-                let due = last.is_none_or(|t| t.elapsed() >= REJECTION_REPORT_INTERVAL);
-                if due {
-                    *last = Some(Instant::now());
-                }
-                due
-            }
-            Err(_) => false,
-        };
+        let due = self.inner.report_budget.lock().map(|mut b| b.take()).unwrap_or(false);
         if !due {
             return;
         }

@@ -90,16 +90,17 @@ async fn wait_liveliness(
     done: impl Fn(&BTreeSet<Alive>) -> bool,
     missing: impl Fn() -> Vec<String>,
 ) -> Result<BTreeSet<Alive>, ProbeError> {
+    // Subscribe first, then seed with the current tokens: changes between the two are queued on
+    // the subscriber and applied after the seed, so no order of events leaves a stale set.
     let subscriber = session
         .liveliness()
         .declare_subscriber(keys.alive_all())
-        .history(true)
         .await
         .map_err(|e| ProbeError::Zenoh {
             what: "liveliness subscription".into(),
             detail: e.to_string(),
         })?;
-    let mut alive = BTreeSet::new();
+    let mut alive = alive_now(session, keys, timeout).await?;
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
         if done(&alive) {

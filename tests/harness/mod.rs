@@ -1,0 +1,241 @@
+//! Multi-process test harness: a site of real `cairn` processes on loopback, on free ports, with
+//! multicast scouting off and a unique site id, observed over zenoh. Everything waits on events
+//! (liveliness, a log line, a message), each under a timeout; nothing sleeps.
+
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use cairn_fabric::probe;
+use cairn_protocol::{Id, ServiceName, SiteKeys};
+use cairn_site_config::{SiteConfig, ViewerConfig};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::process::{Child, Command};
+use tokio::sync::mpsc;
+
+/// Generous bounds: CI machines are slow and shared, and these are bounds, not expectations.
+pub const START_TIMEOUT: Duration = Duration::from_secs(60);
+pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);
+
+pub fn cairn_exe() -> &'static str {
+    env!("CARGO_BIN_EXE_cairn")
+}
+
+/// A free TCP port on loopback (the OS picks it; we release it for the child to bind).
+pub fn free_port() -> Result<u16> {
+    let listener = std::net::TcpListener::bind(("127.0.0.1", 0))?;
+    Ok(listener.local_addr()?.port())
+}
+
+fn unique_site_id(test: &str) -> Result<Id> {
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let id = format!("t{}-{}-{n}", std::process::id(), test.replace('_', "-"));
+    Ok(Id::parse("site id", &id[..id.len().min(Id::MAX_LEN)])?)
+}
+
+/// A process whose stderr lines are forwarded to the test's output and can be waited for.
+pub struct Proc {
+    pub name: String,
+    pub child: Child,
+    lines: mpsc::UnboundedReceiver<String>,
+}
+
+impl Proc {
+    pub fn spawn(name: &str, args: &[&str]) -> Result<Proc> {
+        let mut child = Command::new(cairn_exe())
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| format!("cannot start cairn {}", args.join(" ")))?;
+        let (tx, lines) = mpsc::unbounded_channel();
+        for stream in [child.stderr.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>), child.stdout.take().map(|s| Box::new(s) as _)]
+            .into_iter()
+            .flatten()
+        {
+            let tx = tx.clone();
+            let label = name.to_string();
+            tokio::spawn(async move {
+                let mut reader = BufReader::new(stream).lines();
+                while let Ok(Some(line)) = reader.next_line().await {
+                    eprintln!("[{label}] {line}");
+                    let _ = tx.send(line);
+                }
+            });
+        }
+        Ok(Proc { name: name.to_string(), child, lines })
+    }
+
+    /// Waits for an output line containing `needle`; returns it.
+    pub async fn wait_for_line(&mut self, needle: &str, timeout: Duration) -> Result<String> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            match tokio::time::timeout_at(deadline, self.lines.recv()).await {
+                Ok(Some(line)) if line.contains(needle) => return Ok(line),
+                Ok(Some(_)) => {}
+                Ok(None) => bail!("{} ended before printing {needle:?}", self.name),
+                Err(_) => bail!("{} did not print {needle:?} within {timeout:?}", self.name),
+            }
+        }
+    }
+
+    pub fn pid(&self) -> Result<i32> {
+        Ok(self.child.id().context("the process has already exited")? as i32)
+    }
+
+    pub fn signal(&self, signal: i32) -> Result<()> {
+        let pid = self.pid()?;
+        // SAFETY: kill(2) has no memory-safety preconditions.
+        if unsafe { libc::kill(pid, signal) } != 0 {
+            bail!("cannot signal {}: {}", self.name, std::io::Error::last_os_error());
+        }
+        Ok(())
+    }
+
+    /// Waits for the process to exit.
+    pub async fn wait_exit(&mut self, timeout: Duration) -> Result<std::process::ExitStatus> {
+        tokio::time::timeout(timeout, self.child.wait())
+            .await
+            .with_context(|| format!("{} did not exit within {timeout:?}", self.name))?
+            .context("wait")
+    }
+}
+
+/// A test site: its file, its router, its services and an observer session.
+pub struct TestSite {
+    pub dir: tempfile::TempDir,
+    pub site_file: PathBuf,
+    pub config: SiteConfig,
+    pub keys: SiteKeys,
+    pub router: Option<Proc>,
+    pub services: BTreeMap<ServiceName, Proc>,
+    session: Option<zenoh::Session>,
+}
+
+impl TestSite {
+    /// The embedded localhost site with a unique id, a free router port, the viewer writing to
+    /// a file in the test's folder, and `edit` applied.
+    pub fn new(test: &str, edit: impl FnOnce(&mut SiteConfig)) -> Result<TestSite> {
+        let mut config = SiteConfig::embedded_default()?;
+        config.site.id = unique_site_id(test)?;
+        let dir = tempfile::Builder::new().prefix("cairn-test-").tempdir()?;
+        let port = free_port()?;
+        for machine in config.machines.values_mut() {
+            machine.listen = vec![format!("tcp/127.0.0.1:{port}")];
+        }
+        config.fabric.reconnect_ms = 100;
+        config.viewer = ViewerConfig::Save { path: dir.path().join("viewer.rrd") };
+        edit(&mut config);
+        assert!(!config.fabric.multicast_scouting, "tests run with multicast scouting off");
+        let site_file = dir.path().join("site.toml");
+        std::fs::write(&site_file, config.to_toml()?)?;
+        // Load it back as the processes will, so that a test site is a valid site.
+        let config = SiteConfig::load(&site_file)?;
+        let keys = SiteKeys::new(config.site_id().clone());
+        Ok(TestSite { dir, site_file, config, keys, router: None, services: BTreeMap::new(), session: None })
+    }
+
+    pub fn site_arg(&self) -> String {
+        self.site_file.display().to_string()
+    }
+
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.path().join(name)
+    }
+
+    /// Starts the router and waits until it says it is up.
+    pub async fn start_router(&mut self) -> Result<()> {
+        let mut router = Proc::spawn("router", &["router", "--site", &self.site_arg()])?;
+        router.wait_for_line("router up", START_TIMEOUT).await?;
+        self.router = Some(router);
+        Ok(())
+    }
+
+    pub fn spawn_service(&mut self, service: ServiceName) -> Result<()> {
+        let proc = Proc::spawn(service.as_str(), &["serve", service.as_str(), "--site", &self.site_arg()])?;
+        self.services.insert(service, proc);
+        Ok(())
+    }
+
+    pub fn service(&mut self, service: ServiceName) -> Result<&mut Proc> {
+        self.services.get_mut(&service).with_context(|| format!("{service} was not started"))
+    }
+
+    /// The observer session, opened on first use (the router must be up).
+    pub async fn session(&mut self) -> Result<zenoh::Session> {
+        if let Some(s) = &self.session {
+            return Ok(s.clone());
+        }
+        let machine = self.machine();
+        let session = probe::open_observer(&self.config, &machine).await?;
+        self.session = Some(session.clone());
+        Ok(session)
+    }
+
+    pub fn machine(&self) -> Id {
+        self.config.machines.keys().next().cloned().unwrap_or_else(|| Id::parse("m", "local").unwrap())
+    }
+
+    /// Starts these services and waits on liveliness until all are alive.
+    pub async fn start(&mut self, services: &[ServiceName]) -> Result<()> {
+        if self.router.is_none() {
+            self.start_router().await?;
+        }
+        for &s in services {
+            self.spawn_service(s)?;
+        }
+        let session = self.session().await?;
+        probe::wait_alive(&session, &self.keys, services, START_TIMEOUT).await?;
+        Ok(())
+    }
+
+    /// Runs a `cairn` subcommand against this site to completion; returns its stdout.
+    pub async fn cairn(&self, args: &[&str]) -> Result<String> {
+        let out = Command::new(cairn_exe())
+            .args(args)
+            .arg("--site")
+            .arg(&self.site_file)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .output();
+        let out = tokio::time::timeout(EVENT_TIMEOUT, out).await.context("cairn timed out")??;
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        if !out.status.success() {
+            bail!("cairn {} failed with {}:\n{stdout}\n{}", args.join(" "), out.status, String::from_utf8_lossy(&out.stderr));
+        }
+        Ok(stdout)
+    }
+}
+
+impl Drop for TestSite {
+    fn drop(&mut self) {
+        // kill_on_drop ends the children; a stopped one (SIGSTOP) must be continued to die.
+        for proc in self.services.values().chain(self.router.iter()) {
+            if let Some(pid) = proc.child.id() {
+                // SAFETY: kill(2) has no memory-safety preconditions.
+                unsafe {
+                    libc::kill(pid as i32, libc::SIGCONT);
+                }
+            }
+        }
+    }
+}
+
+pub fn exists(path: &Path) -> bool {
+    path.exists()
+}
+
+/// Whether a process with this pid still exists.
+pub fn pid_alive(pid: u32) -> bool {
+    // SAFETY: kill(2) with signal 0 only checks for existence.
+    unsafe { libc::kill(pid as i32, 0) == 0 }
+}
