@@ -58,10 +58,8 @@ pub async fn alive_now(session: &Session, keys: &SiteKeys, timeout: Duration) ->
         })?;
     let mut out = BTreeSet::new();
     while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            if let Ok(alive) = keys.parse_alive(sample.key_expr().as_str()) {
-                out.insert(alive);
-            }
+        if let Some(alive) = reply.result().ok().and_then(|s| keys.parse_alive(s.key_expr().as_str()).ok()) {
+            out.insert(alive);
         }
     }
     Ok(out)

@@ -91,14 +91,12 @@ impl PointCloud {
         let n = self.points.len("points")?;
         let channels = [("intensities", &self.intensities, 1), ("rgb", &self.rgb, 3), ("rings", &self.rings, 1)];
         for (what, channel, per_point) in channels {
-            if let Some(channel) = channel {
-                if channel.0.len() != n * per_point {
-                    return Err(BlobError::CountMismatch {
-                        what,
-                        expected: n * per_point,
-                        found: channel.0.len(),
-                    });
-                }
+            if let Some(channel) = channel.as_ref().filter(|c| c.0.len() != n * per_point) {
+                return Err(BlobError::CountMismatch {
+                    what,
+                    expected: n * per_point,
+                    found: channel.0.len(),
+                });
             }
         }
         Ok(n)
@@ -233,6 +231,9 @@ pub struct TriangleMesh {
     pub triangles: U32x3Blob,
 }
 
+/// Vertices and index triples.
+pub type DecodedMesh = (Vec<[f32; 3]>, Vec<[u32; 3]>);
+
 impl TriangleMesh {
     pub fn new(vertices: &[[f32; 3]], triangles: &[[u32; 3]]) -> Self {
         Self {
@@ -241,8 +242,8 @@ impl TriangleMesh {
         }
     }
 
-    /// Decodes the mesh, checking that every index names a vertex.
-    pub fn decode(&self) -> Result<(Vec<[f32; 3]>, Vec<[u32; 3]>), BlobError> {
+    /// Decodes the mesh into vertices and triangles, checking that every index names a vertex.
+    pub fn decode(&self) -> Result<DecodedMesh, BlobError> {
         let vertices = self.vertices.to_vec("vertices")?;
         let triangles = self.triangles.to_vec("triangles")?;
         for (triangle, t) in triangles.iter().enumerate() {

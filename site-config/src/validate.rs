@@ -1,6 +1,9 @@
 //! Semantic checks of a parsed site file. Syntax and unknown fields are the parser's; this finds
 //! what parses but cannot work: clashing ports, a service on two machines, a negative height,
 //! a missing mesh file.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them and is reported.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -210,12 +213,13 @@ fn check_sim(sim: &SimConfig, p: &mut Problems) {
     p.positive("sim.terrain_size[1]", sim.terrain_size[1]);
     p.in_range("sim.terrain_relief", sim.terrain_relief, 0.0, 5.0);
     p.positive("sim.stock_area_radius", sim.stock_area_radius);
-    let half = [sim.terrain_size[0] / 2.0, sim.terrain_size[1] / 2.0];
-    for axis in 0..2 {
-        if !(sim.stock_area_center[axis].abs() + sim.stock_area_radius <= half[axis]) {
-            p.add("sim.stock_area_center", "the stock area must lie inside the terrain".to_string());
-            break;
-        }
+    let inside = sim
+        .stock_area_center
+        .iter()
+        .zip(sim.terrain_size)
+        .all(|(center, size)| center.abs() + sim.stock_area_radius <= size / 2.0);
+    if !inside {
+        p.add("sim.stock_area_center", "the stock area (centre ± radius) must lie inside the terrain");
     }
     p.in_range("sim.friction", sim.friction, 0.0, 2.0);
     p.in_range("sim.restitution", sim.restitution, 0.0, 1.0);
