@@ -54,6 +54,9 @@ enum Command {
         /// Run on this machine instead of the one the site file places the service on.
         #[arg(long)]
         machine: Option<String>,
+        /// The simulator's speed: N× real time, 0 for as fast as it can (overrides sim.speed).
+        #[arg(long)]
+        speed: Option<f64>,
     },
     /// Run the router and every service of the site as child processes on loopback.
     Up {
@@ -62,6 +65,9 @@ enum Command {
         /// The router's port on 127.0.0.1 (default: the site's first listen port).
         #[arg(long)]
         port: Option<u16>,
+        /// The simulator's speed: N× real time, 0 for as fast as it can (overrides sim.speed).
+        #[arg(long)]
+        speed: Option<f64>,
     },
     /// Who is alive, from liveliness tokens, with machine and protocol version.
     Status {
@@ -91,6 +97,14 @@ enum Command {
         #[arg(long, default_value = "target/bench.json")]
         json: PathBuf,
     },
+}
+
+fn with_speed(mut site: SiteConfig, speed: Option<f64>) -> Result<SiteConfig> {
+    if let Some(speed) = speed {
+        anyhow::ensure!(speed.is_finite() && speed >= 0.0, "--speed must be ≥ 0 (0 = as fast as possible), found {speed}");
+        site.sim.speed = speed;
+    }
+    Ok(site)
 }
 
 /// The machine named on the command line, or the only/first machine of the site.
@@ -135,11 +149,11 @@ async fn run(cli: Cli) -> Result<()> {
             let machine = pick_machine(&site, machine.as_deref())?;
             router(&site, &machine).await
         }
-        Command::Serve { service, site, machine } => {
-            let site = site.load()?;
+        Command::Serve { service, site, machine, speed } => {
+            let site = with_speed(site.load()?, speed)?;
             serve(site, service, machine.as_deref()).await
         }
-        Command::Up { site, port } => up::run(site.load()?, port).await,
+        Command::Up { site, port, speed } => up::run(with_speed(site.load()?, speed)?, port).await,
         Command::Status { site, machine, json, timeout_ms } => {
             let site = site.load()?;
             let machine = pick_machine(&site, machine.as_deref())?;

@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{InputStats, Ping, Rejected, RpcError, ServiceInfo};
+use cairn_protocol::messages::{Clock, ClockMode, InputStats, Ping, Rejected, RpcError, ServiceInfo};
 use cairn_protocol::{decode, encode, peek_schema, DecodeError, Id, Message, ServiceName, SiteKeys, Stamped, PROTOCOL_VERSION};
 use cairn_site_config::SiteConfig;
 use tokio::task::JoinHandle;
@@ -60,6 +60,17 @@ struct Inner {
     rejected_total: AtomicU64,
     report_budget: Mutex<ReportBudget>,
     tasks: Mutex<Vec<JoinHandle<()>>>,
+    clock: Mutex<Option<ClockReading>>,
+}
+
+/// The latest site-clock message and when it arrived.
+#[derive(Clone, Copy)]
+struct ClockReading {
+    time_ns: u64,
+    received: Instant,
+    /// How fast site time runs against wall time; 0 when it runs as fast as it can, where
+    /// extrapolating would be a guess.
+    rate: f64,
 }
 
 /// One running service: its session, its inputs and their counts, its rpcs.
@@ -156,9 +167,11 @@ impl Node {
                 rejected_total: AtomicU64::new(0),
                 report_budget: Mutex::new(ReportBudget::new()),
                 tasks: Mutex::new(Vec::new()),
+                clock: Mutex::new(None),
             }),
         };
         node.serve_ping().await?;
+        node.follow_clock().await?;
         Ok(node)
     }
 
@@ -179,12 +192,35 @@ impl Node {
         &self.inner.session
     }
 
-    /// Now on the site clock, in ns. Until the simulator publishes its clock this is wall time.
+    /// Now on the site clock, in ns: the latest clock message, advanced by the wall time since
+    /// it arrived at the clock's rate. Before any clock message arrives, wall time.
     pub fn now_ns(&self) -> u64 {
-        SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0)
+        match self.inner.clock.lock().ok().and_then(|c| *c) {
+            Some(c) => c.time_ns + (c.received.elapsed().as_nanos() as f64 * c.rate) as u64,
+            None => SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0),
+        }
+    }
+
+    /// Whether the site clock has been heard from.
+    pub fn has_site_clock(&self) -> bool {
+        self.inner.clock.lock().map(|c| c.is_some()).unwrap_or(false)
+    }
+
+    async fn follow_clock(&self) -> Result<(), NodeError> {
+        let key = self.inner.keys.clock();
+        let node = self.clone();
+        self.subscribe::<Clock, _>(&key, move |m| {
+            let rate = match m.body.mode {
+                _ if m.body.paused => 0.0,
+                ClockMode::RealTime => 1.0,
+                ClockMode::Scaled(speed) if speed.is_finite() && speed > 0.0 => speed,
+                ClockMode::Scaled(_) | ClockMode::AsFastAsPossible => 0.0,
+            };
+            if let Ok(mut clock) = node.inner.clock.lock() {
+                *clock = Some(ClockReading { time_ns: m.body.time_ns, received: Instant::now(), rate });
+            }
+        })
+        .await
     }
 
     fn zenoh_error(&self, what: &'static str, key: &str, e: impl std::fmt::Display) -> NodeError {

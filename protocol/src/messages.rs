@@ -39,6 +39,8 @@ message! {
     ServiceInfo => "cairn.ServiceInfo/1",
     Rejected => "cairn.Rejected/1",
     RpcError => "cairn.RpcError/1",
+    MachineTruth => "cairn.MachineTruth/1",
+    StoneTruth => "cairn.StoneTruth/1",
 }
 
 /// A rigid transform: translation in metres and a unit quaternion (x, y, z, w).
@@ -132,7 +134,8 @@ pub struct GnssFix {
     pub std_dev: [f64; 3],
     pub quality: GnssFixQuality,
     pub satellites: u32,
-    /// Heading from a dual-antenna receiver, if it has one.
+    /// Heading from a dual-antenna receiver, if it has one: the ENU yaw of the machine's cabin
+    /// x axis, degrees counter-clockwise from east.
     #[serde(default)]
     pub heading_deg: Option<f64>,
 }
@@ -471,4 +474,29 @@ pub struct Rejected {
 pub struct RpcError {
     pub method: String,
     pub message: String,
+}
+
+/// The simulator's truth about the machine. Only on `sim/truth/...`; no service may use it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct MachineTruth {
+    pub world_from_chassis: Pose,
+    pub world_from_cabin: Pose,
+    pub world_from_gripper: Pose,
+    pub world_from_lidar_left: Pose,
+    pub world_from_lidar_right: Pose,
+    pub joints: JointState,
+    /// The stone locked in the gripper, if any.
+    #[serde(default)]
+    pub held_stone: Option<String>,
+}
+
+/// The simulator's truth about one stone: its true mesh (in its own frame), mass and pose.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneTruth {
+    pub stone_id: String,
+    pub world_from_stone: Pose,
+    pub mesh: TriangleMesh,
+    pub mass: MassProperties,
 }

@@ -80,6 +80,8 @@ wire_props! {
     service_info: ServiceInfo,
     rejected: Rejected,
     rpc_error: RpcError,
+    machine_truth: MachineTruth,
+    stone_truth: StoneTruth,
 }
 
 #[test]

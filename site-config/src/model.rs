@@ -19,6 +19,9 @@ pub struct SiteConfig {
     pub inventory: InventoryConfig,
     pub sim: SimConfig,
     pub limits: LimitsConfig,
+    /// The machine's geometry: the kinematic chain, links, gripper and sensor mounts.
+    #[serde(default)]
+    pub machine: MachineGeometry,
     /// Where the viewer sends what it logs.
     #[serde(default)]
     pub viewer: ViewerConfig,
@@ -177,6 +180,81 @@ pub struct JointLimit {
     pub max: f64,
     /// rad/s or m/s.
     pub max_speed: f64,
+}
+
+/// A mount on the machine: position (m) and roll, pitch, yaw (degrees) in its parent's frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mount {
+    pub position: [f64; 3],
+    #[serde(default)]
+    pub rpy_deg: [f64; 3],
+}
+
+/// The HEAP-like machine: a legged chassis, a cabin that yaws on it, a boom and a stick that
+/// pitch, and a wrist that tilts and rotates a two-jaw gripper. Lengths in metres.
+///
+/// Frames: x forward, y left, z up. Zero joint angles stretch the arm forward horizontally;
+/// positive boom raises it, negative stick and wrist tilt fold it down.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MachineGeometry {
+    /// The chassis box (length, width, height), its base at the chassis origin's height.
+    pub chassis_size: [f64; 3],
+    /// Height of the chassis box's base above the ground contact of the legs.
+    pub chassis_clearance: f64,
+    /// Where the four legs touch the ground, ± these x and y from the chassis origin.
+    pub leg_spread: [f64; 2],
+    /// The cabin's yaw axis on the chassis, from the chassis origin (on the ground).
+    pub chassis_from_cabin: [f64; 3],
+    /// The cabin box (length, width, height), centred on the yaw axis, base at its origin.
+    pub cabin_size: [f64; 3],
+    /// The boom's pivot in the cabin frame.
+    pub cabin_from_boom: [f64; 3],
+    pub boom_length: f64,
+    pub stick_length: f64,
+    /// From the stick's end (tilt axis) to the rotator.
+    pub wrist_length: f64,
+    /// From the rotator to the tool point: the centre of the jaw plates, where a grasped
+    /// stone's centre belongs.
+    pub gripper_length: f64,
+    /// Cross-section of the boom and stick links (width, height).
+    pub link_section: [f64; 2],
+    /// Each jaw is a plate: length along the tool axis, width, thickness.
+    pub jaw_size: [f64; 3],
+    /// Two roof LiDARs, mounted orthogonally to each other, in the cabin frame.
+    pub lidar_left: Mount,
+    pub lidar_right: Mount,
+    /// The primary and secondary GNSS antennas in the cabin frame.
+    pub gnss_primary: [f64; 3],
+    pub gnss_secondary: [f64; 3],
+    /// The IMU in the cabin frame.
+    pub imu: Mount,
+}
+
+impl Default for MachineGeometry {
+    fn default() -> Self {
+        Self {
+            chassis_size: [2.6, 1.6, 0.7],
+            chassis_clearance: 0.6,
+            leg_spread: [1.8, 1.4],
+            chassis_from_cabin: [0.0, 0.0, 1.3],
+            cabin_size: [2.2, 1.6, 1.5],
+            cabin_from_boom: [0.9, 0.3, 0.6],
+            boom_length: 3.6,
+            stick_length: 2.4,
+            wrist_length: 0.5,
+            gripper_length: 0.9,
+            link_section: [0.35, 0.45],
+            jaw_size: [0.9, 0.5, 0.08],
+            // At the front edge of the roof, spin axes tilted 45° left and right: orthogonal.
+            lidar_left: Mount { position: [1.05, 0.6, 1.6], rpy_deg: [-45.0, 0.0, 0.0] },
+            lidar_right: Mount { position: [1.05, -0.6, 1.6], rpy_deg: [45.0, 0.0, 0.0] },
+            gnss_primary: [-0.8, 0.6, 1.65],
+            gnss_secondary: [-0.8, -0.6, 1.65],
+            imu: Mount { position: [0.0, 0.0, 0.2], rpy_deg: [0.0, 0.0, 0.0] },
+        }
+    }
 }
 
 /// Where the viewer service sends its rerun log.

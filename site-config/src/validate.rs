@@ -86,6 +86,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_sim(&site.sim, &mut p);
     check_limits(&site.limits, &mut p);
     check_viewer(site, &mut p);
+    check_machine(&site.machine, &mut p);
     p.0
 }
 
@@ -284,5 +285,48 @@ fn check_viewer(site: &SiteConfig, p: &mut Problems) {
             }
         }
         ViewerConfig::Spawn => {}
+    }
+}
+
+fn check_machine(m: &MachineGeometry, p: &mut Problems) {
+    let lengths = [
+        ("machine.boom_length", m.boom_length),
+        ("machine.stick_length", m.stick_length),
+        ("machine.wrist_length", m.wrist_length),
+        ("machine.gripper_length", m.gripper_length),
+        ("machine.chassis_clearance", m.chassis_clearance),
+    ];
+    for (field, value) in lengths {
+        p.positive(field, value);
+    }
+    let sizes = [
+        ("machine.chassis_size", &m.chassis_size[..]),
+        ("machine.cabin_size", &m.cabin_size[..]),
+        ("machine.link_section", &m.link_section[..]),
+        ("machine.jaw_size", &m.jaw_size[..]),
+        ("machine.leg_spread", &m.leg_spread[..]),
+    ];
+    for (field, values) in sizes {
+        for (i, v) in values.iter().enumerate() {
+            p.positive(&format!("{field}[{i}]"), *v);
+        }
+    }
+    let mounts = [
+        ("machine.chassis_from_cabin", m.chassis_from_cabin),
+        ("machine.cabin_from_boom", m.cabin_from_boom),
+        ("machine.gnss_primary", m.gnss_primary),
+        ("machine.gnss_secondary", m.gnss_secondary),
+        ("machine.lidar_left.position", m.lidar_left.position),
+        ("machine.lidar_right.position", m.lidar_right.position),
+        ("machine.imu.position", m.imu.position),
+    ];
+    for (field, v) in mounts {
+        if !v.iter().all(|x| x.is_finite() && x.abs() < 20.0) {
+            p.add(field, format!("must be finite and within 20 m of its parent, found {v:?}"));
+        }
+    }
+    let baseline: f64 = (0..3).map(|i| (m.gnss_primary[i] - m.gnss_secondary[i]).powi(2)).sum::<f64>().sqrt();
+    if !(baseline >= 0.3) {
+        p.add("machine.gnss_secondary", format!("the antennas are {baseline:.2} m apart; a heading needs at least 0.3 m"));
     }
 }

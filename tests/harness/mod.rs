@@ -133,6 +133,10 @@ impl TestSite {
             machine.listen = vec![format!("tcp/127.0.0.1:{port}")];
         }
         config.fabric.reconnect_ms = 100;
+        // Few stones: the simulator settles them before it comes up.
+        if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut config.inventory {
+            *count = 3;
+        }
         config.viewer = ViewerConfig::Save { path: dir.path().join("viewer.rrd") };
         edit(&mut config);
         assert!(!config.fabric.multicast_scouting, "tests run with multicast scouting off");
@@ -182,7 +186,7 @@ impl TestSite {
     }
 
     pub fn machine(&self) -> Id {
-        self.config.machines.keys().next().cloned().unwrap_or_else(|| Id::parse("m", "local").unwrap())
+        self.config.machines.keys().next().cloned().expect("a test site has a machine")
     }
 
     /// Starts these services and waits on liveliness until all are alive.

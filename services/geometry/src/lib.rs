@@ -1,6 +1,11 @@
-//! Pure geometry for every service: transforms now; point clouds, k-d trees, ICP, RANSAC,
-//! clustering, meshes and mass properties as the services' issues need them. No zenoh here.
+//! Pure geometry for every service: transforms, the machine model's kinematics, meshes and
+//! their mass properties; point clouds, k-d trees, ICP, RANSAC and clustering as the services'
+//! issues need them. No zenoh here.
 
 pub mod convert;
+pub mod kinematics;
+pub mod mesh;
 
 pub use convert::GeometryError;
+pub use kinematics::{Joints, MachineModel, MachinePoses};
+pub use mesh::{MassProps, Mesh, MeshError};

@@ -1,5 +1,10 @@
-//! Site simulator: the digital twin of the excavator, its stones and sensors, behind the machine's wire interface.
-//!
-//! The library holds the algorithms, the node (`cairn serve sim`) is a thin shell around it.
+//! Site simulator: the digital twin of the excavator, its stones and sensors, behind the
+//! machine's wire interface (`cairn serve sim`). Only the simulator knows the truth of the twin.
 
+pub mod lidar;
+pub mod machine;
+pub mod sensors;
 pub mod node;
+pub mod stones;
+pub mod terrain;
+pub mod world;

@@ -1,0 +1,36 @@
+//! LiDAR raycasting against the full simulated scene of the embedded site: terrain, every
+//! stone and the machine. Target: ≥ 5 M rays/s per core, so that both sensors at full rate
+//! (2 × 28.8k rays at 10 Hz) take well under one core.
+
+use std::time::Duration;
+
+use cairn_sim::lidar::{scan, LidarModel};
+use cairn_sim::world::SimWorld;
+use cairn_site_config::SiteConfig;
+use rand::SeedableRng;
+
+use crate::{measure, Report};
+
+pub fn run(report: &mut Report) -> anyhow::Result<()> {
+    let site = SiteConfig::embedded_default()?;
+    let mut world = SimWorld::new(&site)?;
+    world.settle(60.0);
+    let poses = world.model.forward(&world.world_from_chassis, &world.joints);
+    let scene = world.scene();
+    let model = LidarModel::vlp16(site.sim.lidar_range_std_dev);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut returns = 0;
+    let t = measure(Duration::from_secs(2), || {
+        let s = scan(&scene, &model, &poses.world_from_lidar_left, &mut rng);
+        returns = s.points.len();
+        std::hint::black_box(&s);
+    });
+    let rays = model.rays_per_scan() as f64;
+    let seconds = t.median.as_secs_f64();
+    let note = format!("median of {} scans; {} stones, {} returns of {} rays; target ≥ 5 M rays/s", t.samples, world.stones.len(), returns, rays);
+    report.add("sim/lidar/scan", seconds * 1e3, "ms", note.clone());
+    report.add("sim/lidar/rays_per_second", rays / seconds / 1e6, "M rays/s", note);
+    let load = 2.0 * model.rate_hz * seconds;
+    report.add("sim/lidar/both_sensors_full_rate", load * 100.0, "% core", "2 sensors × 10 Hz × one scan; target < 100 %");
+    Ok(())
+}

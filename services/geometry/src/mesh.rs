@@ -1,0 +1,205 @@
+//! Closed triangle meshes: exact mass properties by polyhedral integrals, and an icosphere to
+//! build shapes from.
+
+use nalgebra::{Matrix3, Point3, Vector3};
+
+/// An indexed triangle mesh, counter-clockwise seen from outside.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Mesh {
+    pub vertices: Vec<Point3<f64>>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+/// Volume, centre of mass and inertia of a solid of uniform density.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MassProps {
+    /// m³
+    pub volume: f64,
+    /// kg
+    pub mass: f64,
+    pub center_of_mass: Point3<f64>,
+    /// kg·m² about the centre of mass, in the mesh's frame.
+    pub inertia: Matrix3<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MeshError {
+    #[error("triangle {triangle} names vertex {index}, but the mesh has {vertices}")]
+    BadIndex { triangle: usize, index: u32, vertices: usize },
+    #[error("the mesh encloses no volume ({volume:e} m³): it is open, flat or inside out")]
+    NoVolume { volume: f64 },
+}
+
+impl Mesh {
+    fn triangle(&self, t: usize) -> Result<[Point3<f64>; 3], MeshError> {
+        let tri = self.triangles[t];
+        let mut out = [Point3::origin(); 3];
+        for (slot, &index) in out.iter_mut().zip(&tri) {
+            *slot = *self.vertices.get(index as usize).ok_or(MeshError::BadIndex {
+                triangle: t,
+                index,
+                vertices: self.vertices.len(),
+            })?;
+        }
+        Ok(out)
+    }
+
+    /// Exact mass properties of the closed mesh as a solid of `density` (kg/m³): signed
+    /// tetrahedra from the origin, summed.
+    pub fn mass_properties(&self, density: f64) -> Result<MassProps, MeshError> {
+        let mut volume = 0.0;
+        let mut first = Vector3::zeros();
+        let mut second = Matrix3::zeros();
+        for t in 0..self.triangles.len() {
+            let [a, b, c] = self.triangle(t)?.map(|p| p.coords);
+            let v = a.dot(&b.cross(&c)) / 6.0;
+            volume += v;
+            let sum = a + b + c;
+            first += v * sum / 4.0;
+            // ∫ x xᵀ over the tetrahedron (0, a, b, c).
+            second += v / 20.0 * (a * a.transpose() + b * b.transpose() + c * c.transpose() + sum * sum.transpose());
+        }
+        if !(volume > 1e-12) {
+            return Err(MeshError::NoVolume { volume });
+        }
+        let com = first / volume;
+        let mass = density * volume;
+        // Inertia about the origin from the second moment, then moved to the centre of mass.
+        let about_origin = density * (Matrix3::identity() * second.trace() - second);
+        let shift = mass * (Matrix3::identity() * com.norm_squared() - com * com.transpose());
+        Ok(MassProps {
+            volume,
+            mass,
+            center_of_mass: Point3::from(com),
+            inertia: about_origin - shift,
+        })
+    }
+
+    pub fn translate(&mut self, by: &Vector3<f64>) {
+        for v in &mut self.vertices {
+            *v += by;
+        }
+    }
+
+    pub fn scale(&mut self, factor: f64) {
+        for v in &mut self.vertices {
+            v.coords *= factor;
+        }
+    }
+
+    /// Radius of the smallest origin-centred sphere holding the mesh.
+    pub fn radius(&self) -> f64 {
+        self.vertices.iter().map(|v| v.coords.norm()).fold(0.0, f64::max)
+    }
+
+    /// Axis-aligned bounds (min, max).
+    pub fn bounds(&self) -> (Point3<f64>, Point3<f64>) {
+        let mut lo = Point3::new(f64::INFINITY, f64::INFINITY, f64::INFINITY);
+        let mut hi = Point3::new(f64::NEG_INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for v in &self.vertices {
+            lo = lo.inf(v);
+            hi = hi.sup(v);
+        }
+        (lo, hi)
+    }
+
+    /// The mesh for the wire (f32 vertices).
+    pub fn to_wire(&self) -> cairn_protocol::messages::TriangleMesh {
+        let vertices: Vec<[f32; 3]> = self.vertices.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+        cairn_protocol::messages::TriangleMesh::new(&vertices, &self.triangles)
+    }
+}
+
+/// A unit icosphere: an icosahedron subdivided `subdivisions` times, projected on the sphere.
+/// Closed and manifold; 10·4ⁿ + 2 vertices.
+pub fn icosphere(subdivisions: u32) -> Mesh {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut vertices: Vec<Point3<f64>> = [
+        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0],
+        [0.0, -1.0, t], [0.0, 1.0, t], [0.0, -1.0, -t], [0.0, 1.0, -t],
+        [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+    ]
+    .iter()
+    .map(|v| Point3::from(Vector3::from(*v).normalize()))
+    .collect();
+    let mut triangles: Vec<[u32; 3]> = vec![
+        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
+        [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+        [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+    ];
+    for _ in 0..subdivisions {
+        let mut midpoints = std::collections::HashMap::new();
+        let mut midpoint = |a: u32, b: u32, vertices: &mut Vec<Point3<f64>>| -> u32 {
+            let key = (a.min(b), a.max(b));
+            *midpoints.entry(key).or_insert_with(|| {
+                let m = (vertices[a as usize].coords + vertices[b as usize].coords).normalize();
+                vertices.push(Point3::from(m));
+                (vertices.len() - 1) as u32
+            })
+        };
+        let mut next = Vec::with_capacity(triangles.len() * 4);
+        for [a, b, c] in triangles {
+            let ab = midpoint(a, b, &mut vertices);
+            let bc = midpoint(b, c, &mut vertices);
+            let ca = midpoint(c, a, &mut vertices);
+            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        triangles = next;
+    }
+    Mesh { vertices, triangles }
+}
+
+/// A box of half extents `h`, centred on the origin.
+pub fn cuboid(h: Vector3<f64>) -> Mesh {
+    let vertices = (0..8)
+        .map(|i| Point3::new(if i & 1 == 0 { -h.x } else { h.x }, if i & 2 == 0 { -h.y } else { h.y }, if i & 4 == 0 { -h.z } else { h.z }))
+        .collect();
+    let triangles = vec![
+        [0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], // -z, +z
+        [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7], // -y, +y
+        [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5], // -x, +x
+    ];
+    Mesh { vertices, triangles }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_box_has_the_textbook_mass_properties() {
+        let mut b = cuboid(Vector3::new(1.0, 0.5, 0.25));
+        b.translate(&Vector3::new(3.0, -1.0, 2.0));
+        let m = b.mass_properties(2700.0).unwrap();
+        let (x, y, z) = (2.0, 1.0, 0.5);
+        assert!((m.volume - x * y * z).abs() < 1e-12);
+        assert!((m.center_of_mass - Point3::new(3.0, -1.0, 2.0)).norm() < 1e-12);
+        let mass = 2700.0 * x * y * z;
+        let expect = Matrix3::from_diagonal(&Vector3::new(y * y + z * z, x * x + z * z, x * x + y * y)) * mass / 12.0;
+        assert!((m.inertia - expect).norm() < 1e-9 * mass, "{}", m.inertia);
+    }
+
+    #[test]
+    fn an_icosphere_approaches_the_sphere() {
+        let s = icosphere(4);
+        assert_eq!(s.vertices.len(), 10 * 4usize.pow(4) + 2);
+        let m = s.mass_properties(1.0).unwrap();
+        let exact = 4.0 / 3.0 * std::f64::consts::PI;
+        assert!((m.volume - exact).abs() / exact < 0.01, "{}", m.volume);
+        assert!(m.center_of_mass.coords.norm() < 1e-9);
+        let i = 0.4 * m.mass;
+        assert!((m.inertia[(0, 0)] - i).abs() / i < 0.02 && m.inertia[(0, 1)].abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_inside_out_mesh_is_an_error() {
+        let mut b = cuboid(Vector3::new(1.0, 1.0, 1.0));
+        for t in &mut b.triangles {
+            t.swap(1, 2);
+        }
+        assert!(matches!(b.mass_properties(1.0), Err(MeshError::NoVolume { .. })));
+        let bad = Mesh { vertices: vec![Point3::origin()], triangles: vec![[0, 1, 2]] };
+        assert!(matches!(bad.mass_properties(1.0), Err(MeshError::BadIndex { .. })));
+    }
+}

@@ -1,0 +1,126 @@
+//! Irregular stones from a seed: flattened, faceted, noisy and some mildly concave; never
+//! spheres or boxes. Each is a closed mesh in its own frame, centred on its centre of mass.
+
+use cairn_geometry::mesh::{icosphere, MassProps, Mesh, MeshError};
+use cairn_site_config::StonePreset;
+use nalgebra::{Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// One generated stone: its closed mesh (centred on its centre of mass) and mass properties.
+#[derive(Debug, Clone)]
+pub struct StoneShape {
+    pub id: String,
+    pub mesh: Mesh,
+    pub mass: MassProps,
+}
+
+/// The mass range of a preset, kg.
+pub fn mass_range(preset: StonePreset) -> (f64, f64) {
+    match preset {
+        // The reference wall's gneiss boulders.
+        StonePreset::Boulders => (230.0, 1550.0),
+        // Hand-sized stones for tower experiments.
+        StonePreset::HandSized => (0.3, 3.0),
+    }
+}
+
+/// Generates `count` stones of `preset` at `density` (kg/m³) from `seed`.
+pub fn generate(preset: StonePreset, count: u32, seed: u64, density: f64) -> Result<Vec<StoneShape>, MeshError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (lo, hi) = mass_range(preset);
+    (0..count)
+        .map(|i| {
+            let target_mass = rng.random_range(lo..hi);
+            let mut stone_rng = ChaCha8Rng::seed_from_u64(rng.random());
+            one(&mut stone_rng, format!("stone-{i:03}"), target_mass, density)
+        })
+        .collect()
+}
+
+fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
+    loop {
+        let v = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let n = v.norm();
+        if n > 1e-3 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+fn one(rng: &mut ChaCha8Rng, id: String, target_mass: f64, density: f64) -> Result<StoneShape, MeshError> {
+    let mut mesh = icosphere(3);
+    // Flattened and elongated: axes a ≥ b ≥ c.
+    let axes = Vector3::new(1.0, rng.random_range(0.6..0.9), rng.random_range(0.35..0.65));
+    // Low-frequency lumps and, on some stones, a shallow dent (mild concavity).
+    let lumps: Vec<(Vector3<f64>, f64, f64)> = (0..rng.random_range(3..7))
+        .map(|_| (random_unit(rng), rng.random_range(-0.08..0.12), rng.random_range(0.3..0.8)))
+        .collect();
+    let dent = rng.random_bool(0.4).then(|| (random_unit(rng), rng.random_range(0.06..0.14), rng.random_range(0.25..0.45)));
+    for v in &mut mesh.vertices {
+        let dir = v.coords;
+        let mut r = 1.0;
+        for (centre, amplitude, width) in &lumps {
+            r += amplitude * (-(dir - centre).norm_squared() / (width * width)).exp();
+        }
+        if let Some((centre, depth, width)) = &dent {
+            r -= depth * (-(dir - centre).norm_squared() / (width * width)).exp();
+        }
+        // Fine roughness, a few millimetres on a metre-sized stone.
+        r += rng.random_range(-0.01..0.01);
+        *v = Point3::from(dir.component_mul(&axes) * r);
+    }
+    // Facets: flat cleavage planes cut off the rounded sides.
+    for _ in 0..rng.random_range(3..7) {
+        let n = random_unit(rng);
+        let support = mesh.vertices.iter().map(|v| v.coords.dot(&n)).fold(f64::MIN, f64::max);
+        let d = support * rng.random_range(0.7..0.9);
+        for v in &mut mesh.vertices {
+            let over = v.coords.dot(&n) - d;
+            if over > 0.0 {
+                v.coords -= over * n;
+            }
+        }
+    }
+    // Scale to the target mass, then centre on the centre of mass.
+    let raw = mesh.mass_properties(density)?;
+    mesh.scale((target_mass / raw.mass).cbrt());
+    let scaled = mesh.mass_properties(density)?;
+    mesh.translate(&-scaled.center_of_mass.coords);
+    let mass = mesh.mass_properties(density)?;
+    Ok(StoneShape { id, mesh, mass })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn boulders_have_the_reference_masses_and_are_irregular() {
+        let stones = generate(StonePreset::Boulders, 12, 42, 2700.0).unwrap();
+        assert_eq!(stones.len(), 12);
+        for s in &stones {
+            assert!((230.0..=1550.0).contains(&s.mass.mass), "{} kg", s.mass.mass);
+            assert!(s.mass.center_of_mass.coords.norm() < 1e-9);
+            // Not a sphere: its extents differ clearly.
+            let (lo, hi) = s.mesh.bounds();
+            let e = hi - lo;
+            let (min, max) = (e.min(), e.max());
+            assert!(max / min > 1.3, "{}: extents {e}", s.id);
+            // Not a box: its volume is well below its bounding box's.
+            assert!(s.mass.volume < 0.8 * e.x * e.y * e.z, "{} fills its box", s.id);
+        }
+        let masses: Vec<f64> = stones.iter().map(|s| s.mass.mass).collect();
+        assert!(masses.iter().any(|m| *m < 700.0) && masses.iter().any(|m| *m > 900.0), "{masses:?}");
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_stones() {
+        let a = generate(StonePreset::HandSized, 5, 9, 2700.0).unwrap();
+        let b = generate(StonePreset::HandSized, 5, 9, 2700.0).unwrap();
+        let c = generate(StonePreset::HandSized, 5, 10, 2700.0).unwrap();
+        assert!(a.iter().zip(&b).all(|(x, y)| x.mesh == y.mesh));
+        assert!(a.iter().zip(&c).any(|(x, y)| x.mesh != y.mesh));
+        assert!(a.iter().all(|s| (0.3..=3.0).contains(&s.mass.mass)));
+    }
+}

@@ -1,0 +1,354 @@
+//! The twin's physical world: terrain, stones and the machine in rapier, stepped at a fixed
+//! rate. The machine's links are kinematic bodies driven by forward kinematics; a stone is held
+//! only when both jaws touch it with force closure and the grip's friction carries its weight.
+
+use std::sync::Arc;
+
+use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
+use cairn_geometry::{Joints, MachineModel};
+use cairn_site_config::{InventoryConfig, SiteConfig};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use parry3d::math::{Pose, Vec3};
+use parry3d::shape::{HeightField, TriMesh};
+use parry3d::utils::Array2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+
+use crate::lidar::{HitTag, Scene, SceneObject};
+use crate::stones::{self, StoneShape};
+use crate::terrain::Terrain;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("stone generation failed: {0}")]
+    Stone(#[from] cairn_geometry::MeshError),
+    #[error("stone {0}'s mesh cannot be a collider: {1}")]
+    Collider(String, String),
+    #[error("the stock area (radius {radius} m) cannot hold {count} stones loosely; {placed} fit")]
+    StockAreaTooSmall { radius: f64, count: usize, placed: usize },
+    #[error("inventory from a mesh folder is not simulated yet; use source = \"simulated\"")]
+    MeshInventory,
+}
+
+/// A stone in the world.
+pub struct StoneBody {
+    pub shape: StoneShape,
+    pub body: RigidBodyHandle,
+    pub collider: ColliderHandle,
+    /// The true mesh, for LiDAR rays.
+    pub trimesh: Arc<TriMesh>,
+    pub radius: f32,
+}
+
+/// A stone locked to the gripper after force closure.
+#[derive(Debug, Clone, Copy)]
+pub struct Grasp {
+    pub stone: usize,
+    joint: ImpulseJointHandle,
+}
+
+/// Why a closed gripper does not hold a stone.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GraspCheck {
+    Holds { stone: usize },
+    /// Only one jaw, or neither, touches a stone.
+    NoOpposingContact,
+    /// Both touch, but the contacts are not within the friction cones of each other.
+    NoForceClosure { stone: usize, angle_deg: f64, cone_deg: f64 },
+    /// Closure holds, but the grip's friction cannot carry the stone's weight.
+    TooHeavy { stone: usize, weight: f64, friction_capacity: f64 },
+}
+
+struct MachineBody {
+    name: &'static str,
+    body: RigidBodyHandle,
+    collider: ColliderHandle,
+    half_extents: Vector3<f64>,
+}
+
+pub struct SimWorld {
+    pub physics: PhysicsWorld,
+    pub terrain: Terrain,
+    terrain_shape: Arc<HeightField>,
+    terrain_pose: Pose,
+    pub stones: Vec<StoneBody>,
+    pub model: MachineModel,
+    pub world_from_chassis: Isometry3<f64>,
+    pub joints: Joints,
+    machine: Vec<MachineBody>,
+    pub grasp: Option<Grasp>,
+    /// The jaw force of the latest close command, newtons.
+    pub grip_force: f64,
+    pub friction: f64,
+    /// Simulated time, ns since the world began.
+    pub time_ns: u64,
+    pub dt: f64,
+}
+
+/// The heightfield of `terrain` for parry, whose heightfields are y-up: rotated so that its y
+/// is the world's z.
+fn heightfield(terrain: &Terrain) -> (HeightField, Pose) {
+    let [nx, ny] = terrain.samples;
+    // parry: rows advance along its local z, which the rotation maps to world -y.
+    let mut data = Vec::with_capacity(nx * ny);
+    for ix in 0..nx {
+        for row in 0..ny {
+            let iy = ny - 1 - row;
+            data.push(terrain.heights[iy * nx + ix] as f32);
+        }
+    }
+    let heights = Array2::new(ny, nx, data);
+    let scale = Vec3::new(((nx - 1) as f64 * terrain.cell) as f32, 1.0, ((ny - 1) as f64 * terrain.cell) as f32);
+    let pose = Pose::from_parts(Vec3::ZERO, parry3d::math::Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2));
+    (HeightField::new(heights, scale), pose)
+}
+
+fn to_vec3(v: &Vector3<f64>) -> Vec3 {
+    Vec3::new(v.x as f32, v.y as f32, v.z as f32)
+}
+
+impl SimWorld {
+    /// Builds the world of a site: terrain, stones spread loosely in the stock area, and the
+    /// machine at the site origin with its arm folded up. Stones are not yet settled.
+    pub fn new(site: &SiteConfig) -> Result<SimWorld, SimError> {
+        let (preset, seed, count) = match &site.inventory {
+            InventoryConfig::Simulated { preset, seed, count } => (*preset, *seed, *count),
+            InventoryConfig::Meshes { .. } => return Err(SimError::MeshInventory),
+        };
+        let sim = &site.sim;
+        let terrain = Terrain::generate(seed, sim.terrain_size, sim.terrain_relief);
+        let mut physics = PhysicsWorld::new();
+        physics.gravity = Vec3::new(0.0, 0.0, -9.81);
+        physics.integration_parameters.dt = (1.0 / sim.physics_hz) as f32;
+        let (hf, terrain_pose) = heightfield(&terrain);
+        let terrain_shape = Arc::new(hf.clone());
+        let ground = physics.bodies.insert(RigidBodyBuilder::fixed().pose(terrain_pose));
+        physics.colliders.insert_with_parent(
+            ColliderBuilder::new(SharedShape::new(hf)).friction(sim.friction as f32).restitution(sim.restitution as f32),
+            ground,
+            &mut physics.bodies,
+        );
+
+        let shapes = stones::generate(preset, count, seed, sim.stone_density)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51_7043);
+        let centres = spread(&shapes, sim.stock_area_center, sim.stock_area_radius, &mut rng)?;
+        let mut stone_bodies = Vec::with_capacity(shapes.len());
+        for (shape, [x, y]) in shapes.into_iter().zip(centres) {
+            let points: Vec<Vec3> = shape.mesh.vertices.iter().map(|v| to_vec3(&v.coords)).collect();
+            let radius = shape.mesh.radius() as f32;
+            let z = terrain.height_at(x, y) + radius as f64 + 0.05;
+            let rotation = UnitQuaternion::from_euler_angles(rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-3.1..3.1));
+            let pose = parry_from_isometry(&Isometry3::from_parts(Translation3::new(x, y, z), rotation));
+            let collider = ColliderBuilder::convex_hull(&points)
+                .ok_or_else(|| SimError::Collider(shape.id.clone(), "no convex hull".into()))?
+                .density(sim.stone_density as f32)
+                .friction(sim.friction as f32)
+                .restitution(sim.restitution as f32);
+            let body = physics.bodies.insert(RigidBodyBuilder::dynamic().pose(pose).ccd_enabled(true));
+            let collider = physics.colliders.insert_with_parent(collider, body, &mut physics.bodies);
+            let trimesh = TriMesh::new(points, shape.mesh.triangles.clone()).map_err(|e| SimError::Collider(shape.id.clone(), e.to_string()))?;
+            stone_bodies.push(StoneBody { shape, body, collider, trimesh: Arc::new(trimesh), radius });
+        }
+
+        let model = MachineModel::new(site.machine.clone());
+        let world_from_chassis = Isometry3::translation(0.0, 0.0, terrain.height_at(0.0, 0.0));
+        // Parked: arm folded, gripper hanging about 1 m above the ground, open.
+        let joints = Joints { cabin_yaw: 0.0, boom: 0.8, stick: -1.8, wrist_tilt: -0.57, wrist_rotate: 0.0, gripper: 1.0 };
+        let mut world = SimWorld {
+            physics,
+            terrain,
+            terrain_shape,
+            terrain_pose,
+            stones: stone_bodies,
+            model,
+            world_from_chassis,
+            joints,
+            machine: Vec::new(),
+            grasp: None,
+            grip_force: 0.0,
+            friction: sim.friction,
+            time_ns: 0,
+            dt: 1.0 / sim.physics_hz,
+        };
+        world.build_machine(sim.friction);
+        Ok(world)
+    }
+
+    fn build_machine(&mut self, friction: f64) {
+        let poses = self.model.forward(&self.world_from_chassis, &self.joints);
+        for (name, pose, half) in self.model.link_boxes(&poses) {
+            let body = self.physics.bodies.insert(RigidBodyBuilder::kinematic_position_based().pose(parry_from_isometry(&pose)));
+            let mut collider = ColliderBuilder::cuboid(half.x as f32, half.y as f32, half.z as f32).friction(friction as f32);
+            if name.starts_with("jaw") {
+                // Kinematic jaws would squeeze with unlimited force, and their friction would
+                // lift any stone. Holding is the fixed joint after the closure check; without
+                // it, a stone between the jaws must slip, so the jaws are frictionless.
+                collider = collider.friction(0.0).friction_combine_rule(CoefficientCombineRule::Min);
+            }
+            let collider = self.physics.colliders.insert_with_parent(collider, body, &mut self.physics.bodies);
+            self.machine.push(MachineBody { name, body, collider, half_extents: half });
+        }
+    }
+
+    fn machine_body(&self, name: &str) -> Option<&MachineBody> {
+        self.machine.iter().find(|m| m.name == name)
+    }
+
+    /// One physics step: the machine's links follow `self.joints`, then the world moves.
+    pub fn step(&mut self) {
+        let poses = self.model.forward(&self.world_from_chassis, &self.joints);
+        for (link, (_, pose, _)) in self.machine.iter().zip(self.model.link_boxes(&poses)) {
+            if let Some(body) = self.physics.bodies.get_mut(link.body) {
+                body.set_next_kinematic_position(parry_from_isometry(&pose));
+            }
+        }
+        self.physics.step();
+        self.time_ns += (self.dt * 1e9).round() as u64;
+    }
+
+    pub fn stone_pose(&self, stone: usize) -> Option<Isometry3<f64>> {
+        let s = self.stones.get(stone)?;
+        Some(isometry_from_parry(self.physics.bodies.get(s.body)?.position()))
+    }
+
+    pub fn stone_speed(&self, stone: usize) -> f64 {
+        self.stones
+            .get(stone)
+            .and_then(|s| self.physics.bodies.get(s.body))
+            .map(|b| b.linvel().length() as f64)
+            .unwrap_or(0.0)
+    }
+
+    /// Steps until every stone rests (below 1 cm/s, or asleep), or `max_seconds` pass.
+    /// Returns whether they all came to rest.
+    pub fn settle(&mut self, max_seconds: f64) -> bool {
+        let steps = (max_seconds / self.dt).ceil() as usize;
+        for _ in 0..steps {
+            self.step();
+            let resting = self.stones.iter().all(|s| {
+                self.physics.bodies.get(s.body).is_some_and(|b| b.is_sleeping() || b.linvel().length() < 0.01 && b.angvel().length() < 0.01)
+            });
+            if resting {
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Average contact point and normal (pointing into the stone) of `jaw` on `stone`.
+    fn jaw_contact(&self, jaw: ColliderHandle, stone: ColliderHandle) -> Option<(Vec3, Vec3)> {
+        let pair = self.physics.narrow_phase.contact_pair(jaw, stone)?;
+        if !pair.has_any_active_contact() {
+            return None;
+        }
+        let jaw_is_first = pair.collider1 == jaw;
+        let first = self.physics.colliders.get(pair.collider1)?.position();
+        let (mut point, mut normal, mut n) = (Vec3::ZERO, Vec3::ZERO, 0.0f32);
+        for manifold in pair.manifolds() {
+            let towards_second = manifold.data.normal;
+            let into_stone = if jaw_is_first { towards_second } else { -towards_second };
+            for contact in manifold.points.iter().filter(|c| c.dist < 0.01) {
+                point += first.transform_point(contact.local_p1);
+                normal += into_stone;
+                n += 1.0;
+            }
+        }
+        (n > 0.0).then(|| (point / n, normal.normalize_or_zero()))
+    }
+
+    /// Whether the closed jaws hold a stone: contacts on both jaws, each within the friction
+    /// cone of the line between them, and friction enough for the weight.
+    pub fn check_grasp(&self) -> GraspCheck {
+        let (Some(left), Some(right)) = (self.machine_body("jaw_left"), self.machine_body("jaw_right")) else {
+            return GraspCheck::NoOpposingContact;
+        };
+        for (i, stone) in self.stones.iter().enumerate() {
+            let (Some((pl, nl)), Some((pr, nr))) = (self.jaw_contact(left.collider, stone.collider), self.jaw_contact(right.collider, stone.collider)) else {
+                continue;
+            };
+            let line = (pr - pl).normalize_or_zero();
+            let cone = self.friction.atan();
+            let angle_l = (nl.dot(line).clamp(-1.0, 1.0) as f64).acos();
+            let angle_r = (nr.dot(-line).clamp(-1.0, 1.0) as f64).acos();
+            let angle = angle_l.max(angle_r);
+            if angle > cone {
+                return GraspCheck::NoForceClosure { stone: i, angle_deg: angle.to_degrees(), cone_deg: cone.to_degrees() };
+            }
+            let weight = stone.shape.mass.mass * 9.81;
+            let capacity = 2.0 * self.friction * self.grip_force;
+            if capacity < weight {
+                return GraspCheck::TooHeavy { stone: i, weight, friction_capacity: capacity };
+            }
+            return GraspCheck::Holds { stone: i };
+        }
+        GraspCheck::NoOpposingContact
+    }
+
+    /// Locks `stone` to the rotator where it is now.
+    pub fn attach(&mut self, stone: usize) -> bool {
+        let (Some(rotator), Some(s)) = (self.machine_body("rotator").map(|m| m.body), self.stones.get(stone)) else {
+            return false;
+        };
+        let (Some(rb), Some(sb)) = (self.physics.bodies.get(rotator), self.physics.bodies.get(s.body)) else {
+            return false;
+        };
+        let rotator_from_stone = rb.position().inverse() * *sb.position();
+        let joint = FixedJointBuilder::new().local_frame1(rotator_from_stone).local_frame2(Pose::IDENTITY);
+        let handle = self.physics.impulse_joints.insert(rotator, s.body, joint, true);
+        self.grasp = Some(Grasp { stone, joint: handle });
+        true
+    }
+
+    /// Releases a held stone: it falls and settles under physics.
+    pub fn release(&mut self) {
+        if let Some(grasp) = self.grasp.take() {
+            self.physics.impulse_joints.remove(grasp.joint, true);
+        }
+    }
+
+    /// Everything the LiDARs can see now.
+    pub fn scene(&self) -> Scene {
+        let mut objects = Vec::with_capacity(self.stones.len() + self.machine.len());
+        for (i, s) in self.stones.iter().enumerate() {
+            if let Some(pose) = self.stone_pose(i) {
+                objects.push(SceneObject::mesh(s.trimesh.clone(), s.radius, &pose, HitTag::Stone(i as u32)));
+            }
+        }
+        for (i, m) in self.machine.iter().enumerate() {
+            if let Some(body) = self.physics.bodies.get(m.body) {
+                objects.push(SceneObject::cuboid(to_vec3(&m.half_extents), &isometry_from_parry(body.position()), HitTag::Machine(i as u16)));
+            }
+        }
+        Scene { terrain: Some((self.terrain_shape.clone(), self.terrain_pose)), objects }
+    }
+
+    /// The machine link a `HitTag::Machine` names.
+    pub fn machine_link_name(&self, index: u16) -> Option<&'static str> {
+        self.machine.get(index as usize).map(|m| m.name)
+    }
+}
+
+/// Centres for the stones in the stock disc, at least 0.5 m of clearance between bounding
+/// spheres, by rejection sampling.
+fn spread(shapes: &[StoneShape], center: [f64; 2], radius: f64, rng: &mut impl Rng) -> Result<Vec<[f64; 2]>, SimError> {
+    let mut placed: Vec<([f64; 2], f64)> = Vec::with_capacity(shapes.len());
+    for shape in shapes {
+        let r = shape.mesh.radius();
+        let mut found = None;
+        for _ in 0..2000 {
+            let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let d = radius * rng.random_range(0.0f64..1.0).sqrt();
+            let p = [center[0] + d * a.cos(), center[1] + d * a.sin()];
+            if placed.iter().all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + 0.5) {
+                found = Some(p);
+                break;
+            }
+        }
+        match found {
+            Some(p) => placed.push((p, r)),
+            None => return Err(SimError::StockAreaTooSmall { radius, count: shapes.len(), placed: placed.len() }),
+        }
+    }
+    Ok(placed.into_iter().map(|(p, _)| p).collect())
+}

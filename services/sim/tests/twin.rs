@@ -1,0 +1,315 @@
+//! The twin's physics, grasping, LiDAR and control, as a user of the machine interface relies on
+//! them. Pure library tests: no network.
+
+use cairn_geometry::Joints;
+use cairn_protocol::messages::{GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand, TrajectoryPoint};
+use cairn_sim::lidar::{scan, to_world, HitTag, LidarModel};
+use cairn_sim::machine::Controller;
+use cairn_sim::world::{GraspCheck, SimWorld};
+use cairn_site_config::{InventoryConfig, SiteConfig, StonePreset};
+use nalgebra::{Point3, Vector3};
+use parry3d::query::PointQuery;
+use rand::SeedableRng;
+
+fn site(count: u32, seed: u64) -> SiteConfig {
+    let mut site = SiteConfig::embedded_default().unwrap();
+    site.inventory = InventoryConfig::Simulated { preset: StonePreset::Boulders, seed, count };
+    site
+}
+
+#[test]
+fn dropped_stones_come_to_rest_on_the_terrain() {
+    let mut world = SimWorld::new(&site(4, 11)).unwrap();
+    assert!(world.settle(30.0), "stones still moving after 30 s");
+    for i in 0..world.stones.len() {
+        let pose = world.stone_pose(i).unwrap();
+        // Resting on the ground: its lowest vertex is at the terrain, neither floating nor sunk.
+        let lowest = world.stones[i]
+            .shape
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| pose * v)
+            .min_by(|a, b| a.z.total_cmp(&b.z))
+            .unwrap();
+        let ground = world.terrain.height_at(lowest.x, lowest.y);
+        assert!((lowest.z - ground).abs() < 0.05, "stone {i}: lowest point {:.3} vs ground {ground:.3}", lowest.z);
+        assert!(world.stone_speed(i) < 0.02);
+    }
+}
+
+#[test]
+fn the_same_seed_gives_the_same_physics_outcome() {
+    let run = || {
+        let mut w = SimWorld::new(&site(3, 5)).unwrap();
+        for _ in 0..480 {
+            w.step();
+        }
+        (0..3).map(|i| w.stone_pose(i).unwrap()).collect::<Vec<_>>()
+    };
+    assert_eq!(run(), run());
+}
+
+/// Puts the open gripper around stone 0, closing across its narrowest horizontal width.
+fn gripper_around_first_stone(world: &mut SimWorld) -> Joints {
+    assert!(world.settle(30.0));
+    let pose = world.stone_pose(0).unwrap();
+    let centre = Point3::from(pose.translation.vector);
+    let vertices: Vec<Point3<f64>> = world.stones[0].shape.mesh.vertices.iter().map(|v| pose * v).collect();
+    let width = |angle: f64| {
+        let d = Vector3::new(-angle.sin(), angle.cos(), 0.0);
+        let (lo, hi) = vertices.iter().fold((f64::MAX, f64::MIN), |(lo, hi), v| {
+            let s = (v - centre).dot(&d);
+            (lo.min(s), hi.max(s))
+        });
+        hi - lo
+    };
+    // The tool's y (closing direction) for wrist_rotate = r with the tool pointing down.
+    let chassis = world.world_from_chassis;
+    let probe = world.model.reach_down(&chassis, &centre, 0.0, 1.6).unwrap();
+    let best = (0..36)
+        .map(|k| k as f64 * std::f64::consts::PI / 36.0 - std::f64::consts::FRAC_PI_2)
+        .min_by(|a, b| {
+            let w = |r: f64| {
+                let poses = world.model.forward(&chassis, &Joints { wrist_rotate: r, ..probe });
+                let y = poses.world_from_gripper.rotation * Vector3::y();
+                width(y.y.atan2(y.x) - std::f64::consts::FRAC_PI_2)
+            };
+            w(*a).total_cmp(&w(*b))
+        })
+        .unwrap();
+    // Come down from above, open, so that the jaws straddle the stone.
+    let above = world.model.reach_down(&chassis, &(centre + Vector3::z() * 1.0), best, 1.6).unwrap();
+    let at = world.model.reach_down(&chassis, &centre, best, 1.6).unwrap();
+    for k in 0..=240 {
+        let s = k as f64 / 240.0;
+        let blend = |a: f64, b: f64| a + (b - a) * s;
+        world.joints = Joints::from_array(std::array::from_fn(|j| blend(above.to_array()[j], at.to_array()[j])));
+        world.step();
+    }
+    at
+}
+
+fn close(world: &mut SimWorld, controller: &mut Controller, force: f64) {
+    let cmd = GripperCommand { command_id: 1, action: GripperAction::Close, max_force: force };
+    let now = world.time_ns;
+    controller.command_gripper(world, &cmd, now).unwrap();
+    for _ in 0..2400 {
+        let now = world.time_ns;
+        // Feed the watchdog as a sequencer would.
+        controller.command_gripper(world, &cmd, now).ok();
+        controller.update(world, now);
+        world.step();
+        if !controller.is_moving() {
+            break;
+        }
+    }
+}
+
+fn lift(world: &mut SimWorld, from: Joints, by: f64) {
+    let chassis = world.world_from_chassis;
+    let poses = world.model.forward(&chassis, &from);
+    let tool = Point3::from(poses.world_from_gripper.translation.vector);
+    let up = world.model.reach_down(&chassis, &(tool + Vector3::z() * by), from.wrist_rotate, world.joints.gripper).unwrap();
+    let start = world.joints;
+    for k in 0..=480 {
+        let s = k as f64 / 480.0;
+        world.joints = Joints::from_array(std::array::from_fn(|j| start.to_array()[j] + (up.to_array()[j] - start.to_array()[j]) * s));
+        world.step();
+    }
+    for _ in 0..240 {
+        world.step();
+    }
+}
+
+#[test]
+fn a_firmly_grasped_stone_moves_with_the_gripper() {
+    let mut world = SimWorld::new(&site(1, 21)).unwrap();
+    let mut controller = Controller::new(site(1, 21).limits);
+    let at = gripper_around_first_stone(&mut world);
+    let before = world.stone_pose(0).unwrap().translation.vector;
+    close(&mut world, &mut controller, 60_000.0);
+    assert!(world.grasp.is_some(), "not held: {:?}", world.check_grasp());
+    lift(&mut world, at, 1.0);
+    let after = world.stone_pose(0).unwrap().translation.vector;
+    assert!((after.z - before.z - 1.0).abs() < 0.1, "lifted by {:.3} m", after.z - before.z);
+    // Released, it falls and settles.
+    let now = world.time_ns;
+    controller.command_gripper(&mut world, &GripperCommand { command_id: 2, action: GripperAction::Open, max_force: 0.0 }, now).unwrap();
+    assert!(world.grasp.is_none());
+    for _ in 0..1200 {
+        let now = world.time_ns;
+        controller.update(&mut world, now);
+        world.step();
+    }
+    assert!(world.stone_pose(0).unwrap().translation.z < after.z - 0.5);
+}
+
+#[test]
+fn a_weakly_grasped_stone_slips() {
+    let mut world = SimWorld::new(&site(1, 21)).unwrap();
+    let mut controller = Controller::new(site(1, 21).limits);
+    let at = gripper_around_first_stone(&mut world);
+    let before = world.stone_pose(0).unwrap().translation.vector;
+    // 2·μ·F must carry m·g; 500 N cannot carry any boulder.
+    close(&mut world, &mut controller, 500.0);
+    assert!(matches!(world.check_grasp(), GraspCheck::TooHeavy { .. }), "{:?}", world.check_grasp());
+    assert!(world.grasp.is_none());
+    lift(&mut world, at, 1.0);
+    let after = world.stone_pose(0).unwrap().translation.vector;
+    assert!(after.z - before.z < 0.3, "a slipping stone rose {:.3} m", after.z - before.z);
+}
+
+#[test]
+fn the_gripper_never_holds_what_it_does_not_touch() {
+    let mut world = SimWorld::new(&site(1, 21)).unwrap();
+    let mut controller = Controller::new(site(1, 21).limits);
+    assert!(world.settle(30.0));
+    close(&mut world, &mut controller, 60_000.0);
+    assert!(world.grasp.is_none());
+    assert_eq!(world.check_grasp(), GraspCheck::NoOpposingContact);
+}
+
+#[test]
+fn lidar_points_lie_on_the_true_surfaces_within_the_noise() {
+    let mut world = SimWorld::new(&site(6, 3)).unwrap();
+    assert!(world.settle(30.0));
+    let poses = world.model.forward(&world.world_from_chassis, &world.joints);
+    let scene = world.scene();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    for sensor in [poses.world_from_lidar_left, poses.world_from_lidar_right] {
+        let exact = scan(&scene, &LidarModel::vlp16(0.0), &sensor, &mut rng);
+        // Half of each tilted sensor's view is sky, and the terrain ends 20 m out.
+        assert!(exact.points.len() > 5_000, "{} returns", exact.points.len());
+        let mut kinds = std::collections::HashSet::new();
+        for (p, tag) in exact.points.iter().zip(&exact.tags) {
+            let w = to_world(&sensor, *p);
+            let distance = match tag {
+                HitTag::Terrain => (w.z - world.terrain.height_at(w.x, w.y)).abs(),
+                HitTag::Stone(i) => {
+                    let pose = cairn_geometry::convert::parry_from_isometry(&world.stone_pose(*i as usize).unwrap());
+                    let q = parry3d::math::Vec3::new(w.x as f32, w.y as f32, w.z as f32);
+                    world.stones[*i as usize].trimesh.distance_to_point(&pose, q, false) as f64
+                }
+                HitTag::Machine(_) => continue,
+            };
+            kinds.insert(std::mem::discriminant(tag));
+            // Terrain: the physics triangulation differs from bilinear by millimetres.
+            assert!(distance < 0.01, "{tag:?} point {w} is {distance:.4} m off its surface");
+        }
+        assert!(kinds.len() == 2, "saw only {kinds:?}");
+        // With σ = 3 cm the residuals along the rays have that spread.
+        let noisy = scan(&scene, &LidarModel::vlp16(0.03), &sensor, &mut rng);
+        let residuals: Vec<f64> = noisy
+            .points
+            .iter()
+            .zip(&noisy.true_ranges)
+            .map(|(p, r)| Vector3::from(p.map(f64::from)).norm() - *r as f64)
+            .collect();
+        let (sum, n): (f64, f64) = (residuals.iter().map(|r| r * r).sum(), residuals.len() as f64);
+        let sigma = (sum / n).sqrt();
+        assert!((sigma - 0.03).abs() < 0.006, "measured σ {sigma:.4}");
+    }
+}
+
+#[test]
+fn the_lidars_see_the_machine_itself() {
+    let mut world = SimWorld::new(&site(2, 3)).unwrap();
+    world.joints = Joints { boom: 0.3, stick: -1.2, wrist_tilt: -0.6, ..world.joints };
+    world.step();
+    let poses = world.model.forward(&world.world_from_chassis, &world.joints);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let s = scan(&world.scene(), &LidarModel::vlp16(0.0), &poses.world_from_lidar_left, &mut rng);
+    let links: std::collections::HashSet<&str> = s.tags.iter().filter_map(|t| match t {
+        HitTag::Machine(i) => world.machine_link_name(*i),
+        _ => None,
+    }).collect();
+    assert!(links.contains("boom") || links.contains("stick"), "the arm is invisible: {links:?}");
+}
+
+fn trajectory(id: u64, names: &[&str], points: &[(f64, Vec<f64>)]) -> JointTrajectory {
+    JointTrajectory {
+        trajectory_id: id,
+        joint_names: names.iter().map(|s| s.to_string()).collect(),
+        points: points.iter().map(|(t, p)| TrajectoryPoint { time_from_start: *t, positions: p.clone(), velocities: vec![] }).collect(),
+    }
+}
+
+#[test]
+fn commands_outside_the_limits_are_refused_with_a_reason() {
+    let s = site(1, 1);
+    let world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    let now = 0;
+    let r = c.command_trajectory(&world, &trajectory(1, &["boom"], &[(10.0, vec![2.0])]), now).unwrap_err();
+    assert_eq!(r.code, "joint_limit");
+    assert!(r.message.contains("boom") && r.message.contains("outside"), "{}", r.message);
+    let r = c.command_trajectory(&world, &trajectory(2, &["cabin_yaw"], &[(0.5, vec![2.0])]), now).unwrap_err();
+    assert_eq!(r.code, "speed_limit", "{}", r.message);
+    let r = c.command_trajectory(&world, &trajectory(3, &["gripper"], &[(1.0, vec![0.5])]), now).unwrap_err();
+    assert_eq!(r.code, "malformed_trajectory");
+    let r = c.command_trajectory(&world, &trajectory(4, &["cabin_yaw"], &[(1.0, vec![0.1]), (0.5, vec![0.2])]), now).unwrap_err();
+    assert_eq!(r.code, "malformed_trajectory");
+    // Stretched flat and low: the jaws would dig into the ground far beyond the reach limit.
+    let r = c.command_trajectory(&world, &trajectory(5, &["boom", "stick", "wrist_tilt"], &[(20.0, vec![-0.5, -0.5, 0.0])]), now).unwrap_err();
+    assert!(r.code == "workspace", "{}: {}", r.code, r.message);
+    let ok = c.command_trajectory(&world, &trajectory(6, &["cabin_yaw"], &[(5.0, vec![0.5])]), now);
+    assert!(ok.is_ok(), "{ok:?}");
+}
+
+#[test]
+fn the_watchdog_halts_motion_when_commands_stop() {
+    let s = site(1, 1);
+    let mut world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    c.command_trajectory(&world, &trajectory(1, &["cabin_yaw"], &[(10.0, vec![3.0])]), 0).unwrap();
+    let mut halted_at = None;
+    while world.time_ns < 3_000_000_000 {
+        let now = world.time_ns;
+        for e in c.update(&mut world, now) {
+            if e.code == "watchdog" {
+                halted_at = Some((now, world.joints.cabin_yaw));
+            }
+        }
+        world.step();
+    }
+    let (at, yaw) = halted_at.expect("the watchdog never fired");
+    let watchdog_ns = s.limits.watchdog_ms * 1_000_000;
+    assert!(at >= watchdog_ns && at <= watchdog_ns + 10_000_000, "fired at {at} ns");
+    assert!(yaw > 0.0, "it had started moving");
+    assert!((world.joints.cabin_yaw - yaw).abs() < 1e-9, "it kept moving after the halt");
+}
+
+#[test]
+fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
+    let s = site(1, 1);
+    let mut world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    let t = trajectory(7, &["cabin_yaw"], &[(2.0, vec![1.0])]);
+    c.command_trajectory(&world, &t, 0).unwrap();
+    while world.time_ns < 3_000_000_000 {
+        let now = world.time_ns;
+        c.command_trajectory(&world, &t, now).unwrap();
+        c.update(&mut world, now);
+        world.step();
+    }
+    assert!((world.joints.cabin_yaw - 1.0).abs() < 1e-3, "{}", world.joints.cabin_yaw);
+    let back = trajectory(8, &["cabin_yaw"], &[(4.0, vec![0.0])]);
+    c.command_trajectory(&world, &back, world.time_ns).unwrap();
+    for _ in 0..100 {
+        let now = world.time_ns;
+        c.update(&mut world, now);
+        world.step();
+    }
+    let stop = OperatorCommand { action: OperatorAction::EStop, operator: "site lead".into(), reason: "person in the swing radius".into() };
+    assert!(c.operator(&stop).is_some());
+    let yaw = world.joints.cabin_yaw;
+    for _ in 0..100 {
+        let now = world.time_ns;
+        c.update(&mut world, now);
+        world.step();
+    }
+    assert_eq!(world.joints.cabin_yaw, yaw, "moved after the e-stop");
+    let r = c.command_trajectory(&world, &trajectory(9, &["cabin_yaw"], &[(4.0, vec![0.0])]), world.time_ns).unwrap_err();
+    assert_eq!(r.code, "estopped");
+}

@@ -1,0 +1,88 @@
+//! The simulator behind the machine's wire interface, seen from a separate process: sensor
+//! streams and the clock arrive and decode, refused commands come back with a reason, and an
+//! e-stop is obeyed.
+
+mod harness;
+
+use anyhow::{Context, Result};
+use cairn_protocol::keys::LidarSide;
+use cairn_protocol::messages::{Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, TrajectoryPoint};
+use cairn_protocol::{decode, encode, Message, ServiceName, Stamped};
+use harness::{TestSite, EVENT_TIMEOUT};
+
+type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub> {
+    session.declare_subscriber(key).await.map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+async fn next<T: Message>(sub: &Sub) -> Result<Stamped<T>> {
+    let sample = tokio::time::timeout(EVENT_TIMEOUT, sub.recv_async())
+        .await
+        .with_context(|| format!("no {} within {EVENT_TIMEOUT:?}", T::SCHEMA))?
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(decode::<T>(&sample.payload().to_bytes())?)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
+    let mut site = TestSite::new("sim-streams", |_| {})?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let left = subscribe(&session, k.lidar(LidarSide::Left)).await?;
+    let right = subscribe(&session, k.lidar(LidarSide::Right)).await?;
+    let joints = subscribe(&session, k.joint_states()).await?;
+    let clock = subscribe(&session, k.clock()).await?;
+
+    for sub in [&left, &right] {
+        let scan = next::<PointCloud>(sub).await?;
+        let n = scan.body.checked_len()?;
+        assert!(n > 5_000, "a scan of {n} points");
+        assert_eq!(scan.body.rings.as_ref().map(|r| r.0.len()), Some(n));
+        assert!(scan.frame.starts_with("lidar_"));
+    }
+    let state = next::<JointState>(&joints).await?;
+    assert_eq!(state.body.names.len(), 6);
+    assert_eq!(state.body.positions.len(), 6);
+    let a = next::<Clock>(&clock).await?;
+    let b = next::<Clock>(&clock).await?;
+    assert!(b.body.time_ns > a.body.time_ns, "the clock does not advance");
+    // Everything is stamped on the site clock.
+    let later = next::<JointState>(&joints).await?;
+    assert!(later.stamp_ns >= a.body.time_ns);
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Result<()> {
+    let mut site = TestSite::new("sim-refusal", |_| {})?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let alerts = subscribe(&session, k.machine_alert()).await?;
+    let bad = JointTrajectory {
+        trajectory_id: 41,
+        joint_names: vec!["boom".into()],
+        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![3.0], velocities: vec![] }],
+    };
+    session.put(k.cmd_trajectory(), encode(&Stamped::new(0, 0, "", "test", bad))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let alert = next::<Alert>(&alerts).await?;
+    assert_eq!(alert.body.code, "joint_limit");
+    assert_eq!(alert.body.subject.as_deref(), Some("trajectory 41"));
+    assert!(alert.body.message.contains("boom"), "{}", alert.body.message);
+
+    let stop = OperatorCommand { action: OperatorAction::EStop, operator: "test".into(), reason: "drill".into() };
+    session.put(k.operator_command(), encode(&Stamped::new(0, 0, "", "test", stop))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let alert = next::<Alert>(&alerts).await?;
+    assert_eq!(alert.body.code, "estop");
+    let fine = JointTrajectory {
+        trajectory_id: 42,
+        joint_names: vec!["cabin_yaw".into()],
+        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![0.5], velocities: vec![] }],
+    };
+    session.put(k.cmd_trajectory(), encode(&Stamped::new(0, 0, "", "test", fine))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let alert = next::<Alert>(&alerts).await?;
+    assert_eq!(alert.body.code, "estopped", "{alert:?}");
+    Ok(())
+}
