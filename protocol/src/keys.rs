@@ -293,6 +293,10 @@ impl SiteKeys {
     pub fn cmd_trajectory(&self) -> String {
         self.key(&[MACHINE, "cmd", "trajectory"])
     }
+    /// Chassis moves between stations: only the mission sequencer publishes here.
+    pub fn cmd_chassis(&self) -> String {
+        self.key(&[MACHINE, "cmd", "chassis"])
+    }
     /// Gripper commands: only the mission sequencer publishes here.
     pub fn cmd_gripper(&self) -> String {
         self.key(&[MACHINE, "cmd", "gripper"])

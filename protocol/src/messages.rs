@@ -39,6 +39,7 @@ message! {
     ServiceInfo => "cairn.ServiceInfo/1",
     Rejected => "cairn.Rejected/1",
     RpcError => "cairn.RpcError/1",
+    ChassisCommand => "cairn.ChassisCommand/1",
     MachineTruth => "cairn.MachineTruth/1",
     StoneTruth => "cairn.StoneTruth/1",
 }
@@ -198,6 +199,17 @@ pub struct GripperCommand {
     pub action: GripperAction,
     /// Newtons of jaw force at most.
     pub max_force: f64,
+}
+
+/// Move the chassis to another station on the site: to (x, y) in the site frame, facing
+/// `yaw_deg` (counter-clockwise from east). The machine walks there at its own pace, following
+/// the ground. Only the mission sequencer sends these.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ChassisCommand {
+    pub command_id: u64,
+    pub position: [f64; 2],
+    pub yaw_deg: f64,
 }
 
 /// A low-resolution grasp suggestion from a detection's cluster.

@@ -80,6 +80,7 @@ wire_props! {
     service_info: ServiceInfo,
     rejected: Rejected,
     rpc_error: RpcError,
+    chassis_command: ChassisCommand,
     machine_truth: MachineTruth,
     stone_truth: StoneTruth,
 }

@@ -7,4 +7,5 @@ pub mod sensors;
 pub mod node;
 pub mod stones;
 pub mod terrain;
+pub mod twin;
 pub mod world;

@@ -4,9 +4,9 @@
 
 use cairn_geometry::kinematics::check_limits;
 use cairn_geometry::Joints;
-use cairn_protocol::messages::{GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand};
+use cairn_protocol::messages::{ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand};
 use cairn_site_config::LimitsConfig;
-use nalgebra::Point3;
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 use crate::world::{GraspCheck, SimWorld};
 
@@ -48,9 +48,21 @@ enum Gripper {
     Gripping,
 }
 
+/// How fast the chassis walks between stations.
+pub const CHASSIS_SPEED: f64 = 0.5;
+pub const CHASSIS_YAW_RATE: f64 = 0.2;
+
+/// Where the chassis is walking to: (x, y, yaw).
+#[derive(Debug, Clone, Copy)]
+struct Station {
+    id: u64,
+    target: [f64; 3],
+}
+
 pub struct Controller {
     limits: LimitsConfig,
     active: Option<Active>,
+    station: Option<Station>,
     gripper: Gripper,
     last_command_ns: Option<u64>,
     estopped: bool,
@@ -63,7 +75,7 @@ const ARM: [&str; 5] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotat
 
 impl Controller {
     pub fn new(limits: LimitsConfig) -> Self {
-        Self { limits, active: None, gripper: Gripper::Idle, last_command_ns: None, estopped: false, watchdog_reported: false }
+        Self { limits, active: None, station: None, gripper: Gripper::Idle, last_command_ns: None, estopped: false, watchdog_reported: false }
     }
 
     pub fn is_estopped(&self) -> bool {
@@ -71,7 +83,33 @@ impl Controller {
     }
 
     pub fn is_moving(&self) -> bool {
-        self.active.is_some() || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+        self.active.is_some() || self.station.is_some() || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+    }
+
+    /// Walks the chassis to another station on the terrain. Re-sending the running command
+    /// (same id) only feeds the watchdog.
+    pub fn command_chassis(&mut self, world: &SimWorld, c: &ChassisCommand, now_ns: u64) -> Result<(), Refusal> {
+        let subject = format!("chassis command {}", c.command_id);
+        if self.estopped {
+            return Self::refuse("estopped", subject, "the machine is e-stopped; clear the e-stop first".into());
+        }
+        if self.station.is_some_and(|s| s.id == c.command_id) {
+            self.feed(now_ns);
+            return Ok(());
+        }
+        let [x, y] = c.position;
+        if !(x.is_finite() && y.is_finite() && c.yaw_deg.is_finite()) {
+            return Self::refuse("malformed_chassis", subject, "position and yaw must be finite".into());
+        }
+        // The legs must stay on the terrain.
+        let margin = world.model.geometry.leg_spread[0].max(world.model.geometry.leg_spread[1]);
+        let half = [world.terrain.size[0] / 2.0 - margin, world.terrain.size[1] / 2.0 - margin];
+        if x.abs() > half[0] || y.abs() > half[1] {
+            return Self::refuse("workspace", subject, format!("station ({x:.2}, {y:.2}) is off the terrain (±{:.1} × ±{:.1} m usable)", half[0], half[1]));
+        }
+        self.station = Some(Station { id: c.command_id, target: [x, y, c.yaw_deg.to_radians()] });
+        self.feed(now_ns);
+        Ok(())
     }
 
     fn max_speed(&self, joint: usize) -> f64 {
@@ -177,6 +215,7 @@ impl Controller {
             OperatorAction::EStop => {
                 self.estopped = true;
                 self.active = None;
+                self.station = None;
                 if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
                     self.gripper = Gripper::Idle;
                 }
@@ -203,6 +242,7 @@ impl Controller {
         let silent = self.last_command_ns.is_some_and(|t| now_ns.saturating_sub(t) > watchdog_ns);
         if silent && self.is_moving() {
             self.active = None;
+            self.station = None;
             if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
                 self.gripper = Gripper::Idle;
             }
@@ -224,6 +264,12 @@ impl Controller {
             let arrived = active.columns.iter().zip(&last).all(|(&c, v)| (world.joints.to_array()[c] - v).abs() < 1e-4);
             if t >= end && arrived {
                 self.active = None;
+            }
+        }
+        if let Some(station) = self.station {
+            if walk(world, station.target, dt) {
+                self.station = None;
+                events.push(Event { code: "station_reached", message: format!("chassis at station ({:.2}, {:.2})", station.target[0], station.target[1]) });
             }
         }
         self.update_gripper(world, dt, &mut events);
@@ -278,6 +324,23 @@ impl Controller {
             Gripper::Idle | Gripper::Gripping => {}
         }
     }
+}
+
+/// One step of walking towards `target` (x, y, yaw), level on the ground under the chassis;
+/// true on arrival.
+fn walk(world: &mut SimWorld, target: [f64; 3], dt: f64) -> bool {
+    let pose = world.world_from_chassis;
+    let (x, y) = (pose.translation.x, pose.translation.y);
+    let yaw = pose.rotation.euler_angles().2;
+    let (dx, dy) = (target[0] - x, target[1] - y);
+    let distance = (dx * dx + dy * dy).sqrt();
+    let step = (CHASSIS_SPEED * dt).min(distance);
+    let (nx, ny) = if distance > 0.0 { (x + dx / distance * step, y + dy / distance * step) } else { (x, y) };
+    let dyaw = (target[2] - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let nyaw = yaw + dyaw.clamp(-CHASSIS_YAW_RATE * dt, CHASSIS_YAW_RATE * dt);
+    let z = world.terrain.height_at(nx, ny);
+    world.world_from_chassis = Isometry3::from_parts(Translation3::new(nx, ny, z), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nyaw));
+    distance < 1e-6 && dyaw.abs() < 1e-6
 }
 
 /// The setpoint `t` seconds into a trajectory: linear from the start state to the first point,

@@ -2,7 +2,7 @@
 //! them. Pure library tests: no network.
 
 use cairn_geometry::Joints;
-use cairn_protocol::messages::{GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand, TrajectoryPoint};
+use cairn_protocol::messages::{ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand, TrajectoryPoint};
 use cairn_sim::lidar::{scan, to_world, HitTag, LidarModel};
 use cairn_sim::machine::Controller;
 use cairn_sim::world::{GraspCheck, SimWorld};
@@ -312,4 +312,29 @@ fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
     assert_eq!(world.joints.cabin_yaw, yaw, "moved after the e-stop");
     let r = c.command_trajectory(&world, &trajectory(9, &["cabin_yaw"], &[(4.0, vec![0.0])]), world.time_ns).unwrap_err();
     assert_eq!(r.code, "estopped");
+}
+
+#[test]
+fn the_chassis_walks_to_another_station_on_the_ground() {
+    let s = site(1, 1);
+    let mut world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    let go = ChassisCommand { command_id: 1, position: [3.0, -2.0], yaw_deg: 45.0 };
+    c.command_chassis(&world, &go, 0).unwrap();
+    let mut arrived = false;
+    while world.time_ns < 20_000_000_000 && !arrived {
+        let now = world.time_ns;
+        c.command_chassis(&world, &go, now).unwrap();
+        arrived = c.update(&mut world, now).iter().any(|e| e.code == "station_reached");
+        world.step();
+    }
+    assert!(arrived, "never arrived");
+    let p = world.world_from_chassis.translation.vector;
+    assert!((p.x - 3.0).abs() < 1e-6 && (p.y + 2.0).abs() < 1e-6);
+    assert!((p.z - world.terrain.height_at(3.0, -2.0)).abs() < 1e-9, "not on the ground");
+    assert!((world.world_from_chassis.rotation.euler_angles().2 - 45f64.to_radians()).abs() < 1e-6);
+    // 3.6 m at 0.5 m/s: about 7.2 s.
+    assert!(world.time_ns > 7_000_000_000, "walked too fast");
+    let off = ChassisCommand { command_id: 2, position: [500.0, 0.0], yaw_deg: 0.0 };
+    assert_eq!(c.command_chassis(&world, &off, world.time_ns).unwrap_err().code, "workspace");
 }
