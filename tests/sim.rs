@@ -86,3 +86,37 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     assert_eq!(alert.body.code, "estopped", "{alert:?}");
     Ok(())
 }
+
+/// Site time over wall time, from clock messages about a second apart.
+async fn clock_rate(clock: &Sub) -> Result<(f64, cairn_protocol::messages::ClockMode)> {
+    let first = next::<Clock>(clock).await?;
+    let wall = std::time::Instant::now();
+    let mut last = first.clone();
+    while wall.elapsed() < std::time::Duration::from_secs(1) {
+        last = next::<Clock>(clock).await?;
+    }
+    let site = (last.body.time_ns - first.body.time_ns) as f64 / 1e9;
+    Ok((site / wall.elapsed().as_secs_f64(), last.body.mode))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_clock_runs_in_real_time_or_as_fast_as_it_can() -> Result<()> {
+    use cairn_protocol::messages::ClockMode;
+    let mut paced = TestSite::new("sim-clock-paced", |s| s.sim.speed = 1.0)?;
+    paced.start(&[ServiceName::Sim]).await?;
+    let session = paced.session().await?;
+    let clock = subscribe(&session, paced.keys.clock()).await?;
+    let (rate, mode) = clock_rate(&clock).await?;
+    assert_eq!(mode, ClockMode::RealTime);
+    // Paced: never ahead of the wall (it may fall behind on a loaded machine).
+    assert!(rate < 1.1, "real time ran at {rate:.2}×");
+
+    let mut free = TestSite::new("sim-clock-free", |s| s.sim.speed = 0.0)?;
+    free.start(&[ServiceName::Sim]).await?;
+    let session = free.session().await?;
+    let clock = subscribe(&session, free.keys.clock()).await?;
+    let (rate, mode) = clock_rate(&clock).await?;
+    assert_eq!(mode, ClockMode::AsFastAsPossible);
+    assert!(rate > 1.0, "as fast as possible ran at {rate:.2}×");
+    Ok(())
+}

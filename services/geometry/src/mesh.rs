@@ -59,7 +59,7 @@ impl Mesh {
             // ∫ x xᵀ over the tetrahedron (0, a, b, c).
             second += v / 20.0 * (a * a.transpose() + b * b.transpose() + c * c.transpose() + sum * sum.transpose());
         }
-        if !(volume > 1e-12) {
+        if volume.is_nan() || volume <= 1e-12 {
             return Err(MeshError::NoVolume { volume });
         }
         let com = first / volume;

@@ -208,23 +208,21 @@ pub fn scan(scene: &Scene, model: &LidarModel, world_from_sensor: &Isometry3<f64
             let ray = Ray::new(origin, sensor.rotation * local_dir);
             let mut best = max_range;
             let mut tag = None;
-            if let Some((terrain, pose)) = &scene.terrain {
-                if let Some(t) = terrain.cast_ray(pose, &ray, best, true) {
+            if let Some((terrain, pose)) = &scene.terrain
+                && let Some(t) = terrain.cast_ray(pose, &ray, best, true) {
                     best = t;
                     tag = Some(HitTag::Terrain);
                 }
-            }
             for w in &candidates {
                 if local_dir.dot(w.dir) < w.cos_half_angle {
                     continue;
                 }
                 let o = &scene.objects[w.object];
-                if let Some(t) = o.cast(&ray, best) {
-                    if t < best {
+                if let Some(t) = o.cast(&ray, best)
+                    && t < best {
                         best = t;
                         tag = Some(o.tag);
                     }
-                }
             }
             let Some(tag) = tag else { continue };
             let range = best + noise.map(|n| n.sample(rng) as f32).unwrap_or(0.0);

@@ -266,12 +266,11 @@ impl Controller {
                 self.active = None;
             }
         }
-        if let Some(station) = self.station {
-            if walk(world, station.target, dt) {
+        if let Some(station) = self.station
+            && walk(world, station.target, dt) {
                 self.station = None;
                 events.push(Event { code: "station_reached", message: format!("chassis at station ({:.2}, {:.2})", station.target[0], station.target[1]) });
             }
-        }
         self.update_gripper(world, dt, &mut events);
         events
     }

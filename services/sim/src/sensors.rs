@@ -101,8 +101,8 @@ mod tests {
                 mean[3 + i] += s.linear_acceleration[i] / n as f64;
             }
         }
-        for i in 0..3 {
-            assert!((mean[i] - imu.gyro_bias[i]).abs() < 3e-4);
+        for (m, b) in mean.iter().zip(imu.gyro_bias.iter()) {
+            assert!((m - b).abs() < 3e-4);
         }
         assert!((mean[5] - 9.81).abs() < 0.01 && mean[3].abs() < 0.01);
     }

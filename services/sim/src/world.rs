@@ -121,6 +121,9 @@ impl SimWorld {
         let mut physics = PhysicsWorld::new();
         physics.gravity = Vec3::new(0.0, 0.0, -9.81);
         physics.integration_parameters.dt = (1.0 / sim.physics_hz) as f32;
+        // Tonne-class stones stacked on a heightfield: more solver iterations than the default
+        // keep resting contacts from jittering.
+        physics.integration_parameters.num_solver_iterations = 8;
         let (hf, terrain_pose) = heightfield(&terrain);
         let terrain_shape = Arc::new(hf.clone());
         let ground = physics.bodies.insert(RigidBodyBuilder::fixed().pose(terrain_pose));
@@ -145,7 +148,9 @@ impl SimWorld {
                 .density(sim.stone_density as f32)
                 .friction(sim.friction as f32)
                 .restitution(sim.restitution as f32);
-            let body = physics.bodies.insert(RigidBodyBuilder::dynamic().pose(pose).ccd_enabled(true));
+            // Damping stands in for rolling resistance on soil, which rapier does not model: a
+            // rounded boulder would otherwise roll down a gentle slope for ever.
+            let body = physics.bodies.insert(RigidBodyBuilder::dynamic().pose(pose).ccd_enabled(true).angular_damping(1.0).linear_damping(0.1));
             let collider = physics.colliders.insert_with_parent(collider, body, &mut physics.bodies);
             let trimesh = TriMesh::new(points, shape.mesh.triangles.clone()).map_err(|e| SimError::Collider(shape.id.clone(), e.to_string()))?;
             stone_bodies.push(StoneBody { shape, body, collider, trimesh: Arc::new(trimesh), radius });
@@ -220,16 +225,29 @@ impl SimWorld {
             .unwrap_or(0.0)
     }
 
-    /// Steps until every stone rests (below 1 cm/s, or asleep), or `max_seconds` pass.
-    /// Returns whether they all came to rest.
+    /// Steps until every stone rests, or `max_seconds` pass; returns whether they all did.
+    ///
+    /// At rest means moved less than 1 cm and turned less than 1° over the last simulated
+    /// second. Resting stones are then put to sleep: solver jitter would otherwise keep a few
+    /// of them crawling by a degree a minute, which no real boulder does.
     pub fn settle(&mut self, max_seconds: f64) -> bool {
-        let steps = (max_seconds / self.dt).ceil() as usize;
-        for _ in 0..steps {
-            self.step();
-            let resting = self.stones.iter().all(|s| {
-                self.physics.bodies.get(s.body).is_some_and(|b| b.is_sleeping() || b.linvel().length() < 0.01 && b.angvel().length() < 0.01)
+        let window = (1.0 / self.dt).round() as usize;
+        let windows = (max_seconds.max(1.0)).ceil() as usize;
+        for _ in 0..windows {
+            let before: Vec<Option<Isometry3<f64>>> = (0..self.stones.len()).map(|i| self.stone_pose(i)).collect();
+            for _ in 0..window {
+                self.step();
+            }
+            let resting = before.iter().enumerate().all(|(i, b)| match (b, self.stone_pose(i)) {
+                (Some(b), Some(a)) => (a.translation.vector - b.translation.vector).norm() < 0.01 && a.rotation.angle_to(&b.rotation) < 1f64.to_radians(),
+                _ => true,
             });
             if resting {
+                for s in &self.stones {
+                    if let Some(body) = self.physics.bodies.get_mut(s.body) {
+                        body.sleep();
+                    }
+                }
                 return true;
             }
         }
