@@ -464,6 +464,14 @@ impl Node {
     /// Declares the node alive (after its subscriptions and rpcs, so that whoever sees the
     /// token can use them), runs until SIGINT or SIGTERM, then withdraws the token and closes.
     pub async fn run_until_shutdown(self) -> Result<ShutdownReason, NodeError> {
+        let reason = self.alive_until_shutdown().await?;
+        self.close().await;
+        Ok(reason)
+    }
+
+    /// As `run_until_shutdown`, but leaves the session open, for a service that must stop its
+    /// own work (and its last publications) before `close`.
+    pub async fn alive_until_shutdown(&self) -> Result<ShutdownReason, NodeError> {
         let service = self.inner.service;
         let alive = self.inner.keys.alive(service, &self.inner.machine);
         let token = self
@@ -481,7 +489,6 @@ impl Node {
         if let Err(e) = token.undeclare().await {
             tracing::warn!(%service, "cannot withdraw liveliness: {e}");
         }
-        self.close().await;
         Ok(reason)
     }
 

@@ -53,7 +53,8 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         bridge.log(key, schema, bytes).map(|_| ())
     })
     .await?;
-    let reason = node.run_until_shutdown().await?;
+    let reason = node.alive_until_shutdown().await?;
+    node.close().await;
     if let Err(e) = rec.flush_blocking() {
         tracing::warn!("cannot flush the rerun log: {e}");
     }

@@ -72,11 +72,14 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let sim = std::thread::Builder::new()
         .name("sim-physics".into())
         .spawn(move || run(twin, rx, outputs, handle, thread_stop, speed))?;
-    let reason = node.run_until_shutdown().await?;
+    let reason = node.alive_until_shutdown().await?;
     stop.store(true, Ordering::Relaxed);
-    if sim.join().is_err() {
+    // The physics thread's last publications need the session: join it before closing.
+    let joined = tokio::task::spawn_blocking(move || sim.join().is_ok()).await.unwrap_or(false);
+    if !joined {
         tracing::error!("the physics thread panicked");
     }
+    node.close().await;
     Ok(reason)
 }
 
