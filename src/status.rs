@@ -8,7 +8,7 @@ use cairn_protocol::{Id, SiteKeys, PROTOCOL_VERSION};
 use cairn_site_config::SiteConfig;
 use serde::Serialize;
 
-#[derive(Serialize)]
+#[derive(Serialize, Default)]
 struct Row {
     service: String,
     /// The machine from the liveliness token; empty for a service that is down.
@@ -50,13 +50,8 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
                 service: service.to_string(),
                 machine: machine.to_string(),
                 alive: true,
-                pid: None,
-                version: None,
-                protocol_version: None,
-                uptime_ms: None,
-                accepted: None,
-                rejected: None,
                 error: Some(e.to_string()),
+                ..Row::default()
             },
         })
         .collect();
@@ -64,15 +59,7 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
         if !alive.iter().any(|(s, _)| *s == placement.service) {
             rows.push(Row {
                 service: placement.service.to_string(),
-                machine: String::new(),
-                alive: false,
-                pid: None,
-                version: None,
-                protocol_version: None,
-                uptime_ms: None,
-                accepted: None,
-                rejected: None,
-                error: None,
+                ..Row::default()
             });
         }
     }

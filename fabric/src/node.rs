@@ -280,27 +280,7 @@ impl Node {
         T: Message + Send + 'static,
         F: FnMut(Stamped<T>) + Send + 'static,
     {
-        let subscriber = self
-            .inner
-            .session
-            .declare_subscriber(key)
-            .await
-            .map_err(|e| self.zenoh_error("subscribe to", key, e))?;
-        let counter = self.counter(key, T::SCHEMA);
-        let node = self.clone();
-        self.spawn(async move {
-            while let Ok(sample) = subscriber.recv_async().await {
-                let bytes = sample.payload().to_bytes();
-                match decode::<T>(&bytes) {
-                    Ok(msg) => {
-                        counter.accepted.fetch_add(1, Ordering::Relaxed);
-                        handler(msg);
-                    }
-                    Err(e) => node.reject(&counter, sample.key_expr().as_str(), &e).await,
-                }
-            }
-        });
-        Ok(())
+        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| decode::<T>(bytes).map(&mut handler)).await
     }
 
     /// Subscribes to `key` for any cairn message: `handler` gets the key, the schema and the
@@ -310,28 +290,34 @@ impl Node {
     where
         F: FnMut(&str, &str, &[u8]) -> Result<(), DecodeError> + Send + 'static,
     {
+        self.subscribe_raw(key, "*", move |sample_key, bytes| match peek_schema(bytes)? {
+            schema if schema.starts_with("cairn.") => handler(sample_key, &schema, bytes),
+            schema => Err(DecodeError::NotAnEnvelope { detail: format!("schema {schema:?} is not a cairn schema") }),
+        })
+        .await
+    }
+
+    /// The subscription loop both share: `accept` decodes and handles one payload; its error
+    /// counts, reports and drops the sample.
+    async fn subscribe_raw<F>(&self, key: &str, schema: &'static str, mut accept: F) -> Result<(), NodeError>
+    where
+        F: FnMut(&str, &[u8]) -> Result<(), DecodeError> + Send + 'static,
+    {
         let subscriber = self
             .inner
             .session
             .declare_subscriber(key)
             .await
             .map_err(|e| self.zenoh_error("subscribe to", key, e))?;
-        let counter = self.counter(key, "*");
+        let counter = self.counter(key, schema);
         let node = self.clone();
         self.spawn(async move {
             while let Ok(sample) = subscriber.recv_async().await {
                 let bytes = sample.payload().to_bytes();
                 let sample_key = sample.key_expr().as_str();
-                match peek_schema(&bytes) {
-                    Ok(schema) if schema.starts_with("cairn.") => match handler(sample_key, &schema, &bytes) {
-                        Ok(()) => {
-                            counter.accepted.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(e) => node.reject(&counter, sample_key, &e).await,
-                    },
-                    Ok(schema) => {
-                        let e = DecodeError::NotAnEnvelope { detail: format!("schema {schema:?} is not a cairn schema") };
-                        node.reject(&counter, sample_key, &e).await
+                match accept(sample_key, &bytes) {
+                    Ok(()) => {
+                        counter.accepted.fetch_add(1, Ordering::Relaxed);
                     }
                     Err(e) => node.reject(&counter, sample_key, &e).await,
                 }
