@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::messages::{Alert, JointTrajectory, Rejected, Severity, TrajectoryPoint};
-use cairn_protocol::{decode, encode, ServiceName, Stamped, PROTOCOL_VERSION};
-use harness::{pid_alive, Proc, TestSite, EVENT_TIMEOUT, START_TIMEOUT};
+use cairn_protocol::{decode, ServiceName, PROTOCOL_VERSION};
+use harness::{next, pid_alive, put, subscribe, Proc, TestSite, EVENT_TIMEOUT, START_TIMEOUT};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()> {
@@ -70,47 +70,39 @@ async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
     Ok(())
 }
 
-async fn next_rejection(sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>) -> Result<Rejected> {
-    let sample = tokio::time::timeout(EVENT_TIMEOUT, sub.recv_async())
-        .await
-        .context("no rejection report")?
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    Ok(decode::<Rejected>(&sample.payload().to_bytes())?.body)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result<()> {
     let mut site = TestSite::new("malformed", |_| {})?;
     site.start(&[ServiceName::Sim]).await?;
     let session = site.session().await?;
     let keys = site.keys.clone();
-    let reports = session.declare_subscriber(keys.rejected(ServiceName::Sim)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let reports = subscribe(&session, keys.rejected(ServiceName::Sim)).await?;
     let input = keys.cmd_trajectory();
 
     // A well-formed payload of the wrong schema on the trajectory key.
-    let wrong = encode(&Stamped::new(0, 0, "", "test", Alert {
+    let wrong = Alert {
         severity: Severity::Info,
         code: "not_a_trajectory".into(),
         message: "hello".into(),
         subject: None,
-    }))?;
-    session.put(&input, wrong).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let first = next_rejection(&reports).await?;
+    };
+    put(&session, input.clone(), wrong).await?;
+    let first = next::<Rejected>(&reports).await?.body;
     assert_eq!(first.key, input);
     assert!(first.error.contains("schema mismatch") && first.error.contains("cairn.JointTrajectory/1"), "{}", first.error);
     assert_eq!(first.rejected_total, 1);
 
     // A valid trajectory, then random bytes: delivered in order, so when the second report
     // arrives the valid one has been taken.
-    let valid = encode(&Stamped::new(1, 0, "", "test", JointTrajectory {
+    let valid = JointTrajectory {
         trajectory_id: 1,
         joint_names: vec!["boom".into()],
         points: vec![TrajectoryPoint { time_from_start: 0.0, positions: vec![0.1], velocities: vec![] }],
-    }))?;
-    session.put(&input, valid).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    };
+    put(&session, input.clone(), valid).await?;
     let garbage: Vec<u8> = (0..97u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
     session.put(&input, garbage).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let second = next_rejection(&reports).await?;
+    let second = next::<Rejected>(&reports).await?.body;
     assert_eq!(second.rejected_total, 2, "{second:?}");
 
     // Still serving, and the counts are exact.
@@ -141,9 +133,9 @@ async fn the_viewer_counts_garbage_anywhere_on_the_site() -> Result<()> {
     site.start(&[ServiceName::Viewer]).await?;
     let session = site.session().await?;
     let keys = site.keys.clone();
-    let reports = session.declare_subscriber(keys.rejected(ServiceName::Viewer)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let reports = subscribe(&session, keys.rejected(ServiceName::Viewer)).await?;
     session.put(keys.mission_state(), vec![1u8, 2, 3]).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let report = next_rejection(&reports).await?;
+    let report = next::<Rejected>(&reports).await?.body;
     assert_eq!(report.key, keys.mission_state());
     let info = probe::ping(&session, &keys, ServiceName::Viewer, EVENT_TIMEOUT).await?;
     assert!(info.inputs.iter().any(|i| i.rejected >= 1), "{info:?}");

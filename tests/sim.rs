@@ -4,25 +4,11 @@
 
 mod harness;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, TrajectoryPoint};
-use cairn_protocol::{decode, encode, Message, ServiceName, Stamped};
-use harness::{TestSite, EVENT_TIMEOUT};
-
-type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
-
-async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub> {
-    session.declare_subscriber(key).await.map_err(|e| anyhow::anyhow!("{e}"))
-}
-
-async fn next<T: Message>(sub: &Sub) -> Result<Stamped<T>> {
-    let sample = tokio::time::timeout(EVENT_TIMEOUT, sub.recv_async())
-        .await
-        .with_context(|| format!("no {} within {EVENT_TIMEOUT:?}", T::SCHEMA))?
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    Ok(decode::<T>(&sample.payload().to_bytes())?)
-}
+use cairn_protocol::ServiceName;
+use harness::{next, put, subscribe, Sub, TestSite};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
@@ -66,14 +52,14 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
         joint_names: vec!["boom".into()],
         points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![3.0], velocities: vec![] }],
     };
-    session.put(k.cmd_trajectory(), encode(&Stamped::new(0, 0, "", "test", bad))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    put(&session, k.cmd_trajectory(), bad).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "joint_limit");
     assert_eq!(alert.body.subject.as_deref(), Some("trajectory 41"));
     assert!(alert.body.message.contains("boom"), "{}", alert.body.message);
 
     let stop = OperatorCommand { action: OperatorAction::EStop, operator: "test".into(), reason: "drill".into() };
-    session.put(k.operator_command(), encode(&Stamped::new(0, 0, "", "test", stop))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    put(&session, k.operator_command(), stop).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estop");
     let fine = JointTrajectory {
@@ -81,7 +67,7 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
         joint_names: vec!["cabin_yaw".into()],
         points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![0.5], velocities: vec![] }],
     };
-    session.put(k.cmd_trajectory(), encode(&Stamped::new(0, 0, "", "test", fine))?).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    put(&session, k.cmd_trajectory(), fine).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estopped", "{alert:?}");
     Ok(())

@@ -18,6 +18,28 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::process::{Child, Command};
 use tokio::sync::mpsc;
 
+/// A zenoh subscriber with a FIFO channel, as the tests use them.
+pub type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+pub async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub> {
+    session.declare_subscriber(key).await.map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// The next message on `sub`, decoded as `T`, within `EVENT_TIMEOUT`.
+pub async fn next<T: cairn_protocol::Message>(sub: &Sub) -> Result<cairn_protocol::Stamped<T>> {
+    let sample = tokio::time::timeout(EVENT_TIMEOUT, sub.recv_async())
+        .await
+        .with_context(|| format!("no {} within {EVENT_TIMEOUT:?}", T::SCHEMA))?
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(cairn_protocol::decode::<T>(&sample.payload().to_bytes())?)
+}
+
+/// Publishes `body` stamped by "test" on `key`.
+pub async fn put<T: cairn_protocol::Message>(session: &zenoh::Session, key: String, body: T) -> Result<()> {
+    let bytes = cairn_protocol::encode(&cairn_protocol::Stamped::new(0, 0, "", "test", body))?;
+    session.put(key, bytes).await.map_err(|e| anyhow::anyhow!("{e}"))
+}
+
 /// Generous bounds: CI machines are slow and shared, and these are bounds, not expectations.
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);

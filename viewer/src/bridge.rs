@@ -148,13 +148,14 @@ mod tests {
     #[test]
     fn a_body_that_does_not_match_its_schema_is_an_error() {
         let (mut b, _storage) = bridge();
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
         let ping = encode(&Stamped::new(1, 5, "", "x", Ping {})).unwrap();
-        assert!(b.log("cairn/t/excavator/alert", Alert::SCHEMA, &ping).is_err());
+        assert!(b.log(&keys.machine_alert(), Alert::SCHEMA, &ping).is_err());
         let ragged = encode(&Stamped::new(1, 5, "", "x", PointCloud {
             points: cairn_protocol::F32x3Blob(vec![0; 7]),
             ..PointCloud::default()
         }))
         .unwrap();
-        assert!(b.log("cairn/t/excavator/lidar/left", PointCloud::SCHEMA, &ragged).is_err());
+        assert!(b.log(&keys.lidar(LidarSide::Left), PointCloud::SCHEMA, &ragged).is_err());
     }
 }
