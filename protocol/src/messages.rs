@@ -40,6 +40,7 @@ message! {
     Rejected => "cairn.Rejected/1",
     RpcError => "cairn.RpcError/1",
     ChassisCommand => "cairn.ChassisCommand/1",
+    SimScenario => "cairn.SimScenario/1",
     MachineTruth => "cairn.MachineTruth/1",
     StoneTruth => "cairn.StoneTruth/1",
 }
@@ -511,4 +512,15 @@ pub struct StoneTruth {
     pub world_from_stone: Pose,
     pub mesh: TriangleMesh,
     pub mass: MassProperties,
+}
+
+/// Scenario setup of the simulator, on `sim/scenario`: for tests and evaluation only, never a
+/// path for machine commands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum SimScenario {
+    /// Put this stone between the jaws, its thinnest side across them, and lock it there as a
+    /// held stone (before a grasp planner exists to pick it for real).
+    PutStoneInGripper { stone_id: String },
 }

@@ -81,6 +81,7 @@ wire_props! {
     rejected: Rejected,
     rpc_error: RpcError,
     chassis_command: ChassisCommand,
+    sim_scenario: SimScenario,
     machine_truth: MachineTruth,
     stone_truth: StoneTruth,
 }

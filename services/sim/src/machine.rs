@@ -78,6 +78,11 @@ impl Controller {
         Self { limits, active: None, station: None, gripper: Gripper::Idle, last_command_ns: None, estopped: false, watchdog_reported: false }
     }
 
+    /// After a scenario put a stone into the gripper: the jaws are closed on it.
+    pub fn set_gripping(&mut self) {
+        self.gripper = Gripper::Gripping;
+    }
+
     pub fn is_estopped(&self) -> bool {
         self.estopped
     }

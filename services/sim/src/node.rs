@@ -11,7 +11,7 @@ use anyhow::Context;
 use cairn_fabric::{Node, NodeError, Publisher, ShutdownReason};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, Clock, ClockMode, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, OperatorCommand, PointCloud, StoneTruth,
+    Alert, ChassisCommand, Clock, ClockMode, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, OperatorCommand, PointCloud, SimScenario, StoneTruth,
 };
 use cairn_protocol::{Id, Message, Stamped};
 
@@ -49,6 +49,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     forward::<JointTrajectory>(&node, keys.cmd_trajectory(), &tx, Command::Trajectory).await?;
     forward::<GripperCommand>(&node, keys.cmd_gripper(), &tx, Command::Gripper).await?;
     forward::<OperatorCommand>(&node, keys.operator_command(), &tx, Command::Operator).await?;
+    forward::<SimScenario>(&node, keys.sim_scenario(), &tx, Command::Scenario).await?;
 
     let mut stone_truth = Vec::with_capacity(twin.world.stones.len());
     for s in &twin.world.stones {

@@ -5,7 +5,7 @@
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::Joints;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, MassProperties, OperatorCommand, PointCloud, Severity, StoneTruth,
+    Alert, ChassisCommand, GnssFix, SimScenario, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, MassProperties, OperatorCommand, PointCloud, Severity, StoneTruth,
 };
 use cairn_protocol::U8Blob;
 use cairn_site_config::{InventoryConfig, SiteConfig};
@@ -24,6 +24,8 @@ pub enum Command {
     Trajectory(JointTrajectory),
     Gripper(GripperCommand),
     Operator(OperatorCommand),
+    /// Sim-only setup, from `sim/scenario`.
+    Scenario(SimScenario),
 }
 
 /// What one step produced, each with its simulated time (ns since the twin began).
@@ -146,6 +148,16 @@ impl Twin {
             Command::Trajectory(m) => c.command_trajectory(w, &m, now).err().map(refusal),
             Command::Gripper(m) => c.command_gripper(w, &m, now).err().map(refusal),
             Command::Operator(m) => c.operator(&m).map(|e| alert(Severity::Critical, e.code, e.message, None)),
+            Command::Scenario(SimScenario::PutStoneInGripper { stone_id }) => {
+                let outcome = w.stone_index(&stone_id).ok_or_else(|| format!("no stone {stone_id:?}")).and_then(|i| w.put_stone_in_gripper(i));
+                Some(match outcome {
+                    Ok(()) => {
+                        c.set_gripping();
+                        alert(Severity::Info, "scenario", format!("{stone_id} put into the gripper"), Some(stone_id))
+                    }
+                    Err(e) => alert(Severity::Warning, "scenario_refused", e, Some(stone_id)),
+                })
+            }
         }
     }
 

@@ -318,6 +318,44 @@ impl SimWorld {
         true
     }
 
+    /// Scenario setup (not a machine command): puts `stone` between the jaws, its local z (the
+    /// thinnest axis of a generated stone) across them, closes the jaws on it and locks it.
+    pub fn put_stone_in_gripper(&mut self, stone: usize) -> Result<(), String> {
+        if self.grasp.is_some() {
+            return Err("the gripper already holds a stone".into());
+        }
+        let s = self.stones.get(stone).ok_or_else(|| format!("no stone {stone}"))?;
+        let (lo, hi) = s.shape.mesh.bounds();
+        let width = hi.z - lo.z;
+        let body = s.body;
+        self.joints.gripper = width;
+        let poses = self.model.forward(&self.world_from_chassis, &self.joints);
+        // Stone x along the tool axis, stone z across the jaws (gripper y).
+        let gripper_from_stone = Isometry3::rotation(Vector3::x() * -std::f64::consts::FRAC_PI_2) * Isometry3::translation(0.0, 0.0, -(hi.z + lo.z) / 2.0);
+        let world_from_stone = poses.world_from_gripper * gripper_from_stone;
+        if let Some(b) = self.physics.bodies.get_mut(body) {
+            b.set_position(parry_from_isometry(&world_from_stone), true);
+            b.set_linvel(Vec3::ZERO, true);
+            b.set_angvel(Vec3::ZERO, true);
+        }
+        // Move the links there now, not on the next step, so the joint locks the pose above.
+        for (link, (_, pose, _)) in self.machine.iter().zip(self.model.link_boxes(&poses)) {
+            if let Some(b) = self.physics.bodies.get_mut(link.body) {
+                b.set_position(parry_from_isometry(&pose), true);
+            }
+        }
+        if self.attach(stone) {
+            Ok(())
+        } else {
+            Err("cannot lock the stone to the rotator".into())
+        }
+    }
+
+    /// The index of the stone with this id.
+    pub fn stone_index(&self, id: &str) -> Option<usize> {
+        self.stones.iter().position(|s| s.shape.id == id)
+    }
+
     /// Releases a held stone: it falls and settles under physics.
     pub fn release(&mut self) {
         if let Some(grasp) = self.grasp.take() {

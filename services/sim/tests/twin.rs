@@ -338,3 +338,24 @@ fn the_chassis_walks_to_another_station_on_the_ground() {
     let off = ChassisCommand { command_id: 2, position: [500.0, 0.0], yaw_deg: 0.0 };
     assert_eq!(c.command_chassis(&world, &off, world.time_ns).unwrap_err().code, "workspace");
 }
+
+#[test]
+fn a_scenario_can_put_a_stone_into_the_gripper() {
+    let mut world = SimWorld::new(&site(2, 4)).unwrap();
+    assert!(world.settle(30.0));
+    world.put_stone_in_gripper(1).unwrap();
+    assert!(world.put_stone_in_gripper(0).is_err(), "two stones in one gripper");
+    for _ in 0..240 {
+        world.step();
+    }
+    let tool = |w: &SimWorld| w.model.forward(&w.world_from_chassis, &w.joints).world_from_gripper;
+    let offset = |w: &SimWorld| (tool(w).inverse() * w.stone_pose(1).unwrap()).translation.vector.norm();
+    assert!(offset(&world) < 0.3, "held {:.3} m from the tool point", offset(&world));
+    let before = offset(&world);
+    // It turns with the wrist.
+    for _ in 0..480 {
+        world.joints.wrist_rotate += 0.002;
+        world.step();
+    }
+    assert!((offset(&world) - before).abs() < 0.02, "it slid in the jaws");
+}
