@@ -19,7 +19,9 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
     assert_eq!(services.len(), ServiceName::ALL.len(), "localhost.toml runs every service");
     site.start(&services).await?;
 
-    let json = site.cairn(&["status", "--json"]).await?;
+    // A generous ping timeout: on a loaded machine a node may answer slowly, and a slow answer
+    // is not what this test is about.
+    let json = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&json).context("status --json")?;
     for service in &services {
         let row = rows
@@ -56,8 +58,9 @@ async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
     let t = Instant::now();
     probe::wait_gone(&session, &site.keys, ServiceName::Scanning, lease * 4).await?;
     let took = t.elapsed();
-    // Zenoh expires a link after one lease of silence; allow one lease more for scheduling.
-    assert!(took <= lease * 2, "a frozen service took {took:?} to leave with a {lease:?} lease");
+    // Zenoh checks once per lease whether anything arrived during it, so silence is noticed
+    // between one and two leases after it began; half a lease more covers scheduling.
+    assert!(took <= lease * 5 / 2, "a frozen service took {took:?} to leave with a {lease:?} lease");
 
     let status = site.cairn(&["status", "--json"]).await?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&status)?;
@@ -183,7 +186,7 @@ async fn cairn_up_runs_the_site_and_ctrl_c_stops_it_all() -> Result<()> {
     let site = TestSite::new("up", |_| {})?;
     let mut up = Proc::spawn("up", &["up", "--site", &site.site_arg()])?;
     up.wait_for_line("services alive", START_TIMEOUT).await?;
-    let json = site.cairn(&["status", "--json"]).await?;
+    let json = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&json)?;
     let pids: Vec<u32> = rows.iter().filter_map(|r| r["pid"].as_u64()).map(|p| p as u32).collect();
     assert_eq!(pids.len(), ServiceName::ALL.len(), "{json}");
