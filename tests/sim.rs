@@ -40,6 +40,15 @@ async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
     Ok(())
 }
 
+/// A trajectory moving one joint to `position` in 5 s.
+fn one_joint(id: u64, joint: &str, position: f64) -> JointTrajectory {
+    JointTrajectory {
+        trajectory_id: id,
+        joint_names: vec![joint.into()],
+        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![position], velocities: vec![] }],
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Result<()> {
     let mut site = TestSite::new("sim-refusal", |_| {})?;
@@ -47,12 +56,7 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     let session = site.session().await?;
     let k = site.keys.clone();
     let alerts = subscribe(&session, k.machine_alert()).await?;
-    let bad = JointTrajectory {
-        trajectory_id: 41,
-        joint_names: vec!["boom".into()],
-        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![3.0], velocities: vec![] }],
-    };
-    put(&session, k.cmd_trajectory(), bad).await?;
+    put(&session, k.cmd_trajectory(), one_joint(41, "boom", 3.0)).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "joint_limit");
     assert_eq!(alert.body.subject.as_deref(), Some("trajectory 41"));
@@ -62,12 +66,7 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     put(&session, k.operator_command(), stop).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estop");
-    let fine = JointTrajectory {
-        trajectory_id: 42,
-        joint_names: vec!["cabin_yaw".into()],
-        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![0.5], velocities: vec![] }],
-    };
-    put(&session, k.cmd_trajectory(), fine).await?;
+    put(&session, k.cmd_trajectory(), one_joint(42, "cabin_yaw", 0.5)).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estopped", "{alert:?}");
     Ok(())

@@ -5,7 +5,7 @@
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Stdio;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
@@ -254,10 +254,6 @@ impl Drop for TestSite {
             }
         }
     }
-}
-
-pub fn exists(path: &Path) -> bool {
-    path.exists()
 }
 
 /// Whether a process with this pid still exists.

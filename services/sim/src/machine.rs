@@ -5,7 +5,7 @@
 use cairn_geometry::kinematics::check_limits;
 use cairn_geometry::Joints;
 use cairn_protocol::messages::{ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand};
-use cairn_site_config::LimitsConfig;
+use cairn_site_config::{JointLimit, LimitsConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 use crate::world::{GraspCheck, SimWorld};
@@ -95,9 +95,7 @@ impl Controller {
     /// (same id) only feeds the watchdog.
     pub fn command_chassis(&mut self, world: &SimWorld, c: &ChassisCommand, now_ns: u64) -> Result<(), Refusal> {
         let subject = format!("chassis command {}", c.command_id);
-        if self.estopped {
-            return Self::refuse("estopped", subject, "the machine is e-stopped; clear the e-stop first".into());
-        }
+        self.refuse_if_estopped(&subject)?;
         if self.station.is_some_and(|s| s.id == c.command_id) {
             self.feed(now_ns);
             return Ok(());
@@ -117,22 +115,32 @@ impl Controller {
         Ok(())
     }
 
-    fn max_speed(&self, joint: usize) -> f64 {
+    fn limit(&self, joint: usize) -> Option<&JointLimit> {
         let name = Joints::NAMES[joint];
-        self.limits.joints.iter().find(|l| l.name == name).map(|l| l.max_speed).unwrap_or(0.0)
+        self.limits.joints.iter().find(|l| l.name == name)
+    }
+
+    fn max_speed(&self, joint: usize) -> f64 {
+        self.limit(joint).map(|l| l.max_speed).unwrap_or(0.0)
     }
 
     fn refuse(code: &'static str, subject: String, message: String) -> Result<(), Refusal> {
         Err(Refusal { code, message, subject })
     }
 
+    /// Every motion command is refused while the e-stop holds.
+    fn refuse_if_estopped(&self, subject: &str) -> Result<(), Refusal> {
+        if self.estopped {
+            return Self::refuse("estopped", subject.to_string(), "the machine is e-stopped; clear the e-stop first".into());
+        }
+        Ok(())
+    }
+
     /// Checks a trajectory against the limits and the workspace and, if it passes, follows it
     /// from now. Re-sending the running trajectory (same id) only feeds the watchdog.
     pub fn command_trajectory(&mut self, world: &SimWorld, t: &JointTrajectory, now_ns: u64) -> Result<(), Refusal> {
         let subject = format!("trajectory {}", t.trajectory_id);
-        if self.estopped {
-            return Self::refuse("estopped", subject, "the machine is e-stopped; clear the e-stop first".into());
-        }
+        self.refuse_if_estopped(&subject)?;
         if self.active.as_ref().is_some_and(|a| a.id == t.trajectory_id) {
             self.feed(now_ns);
             return Ok(());
@@ -194,9 +202,7 @@ impl Controller {
 
     pub fn command_gripper(&mut self, world: &mut SimWorld, c: &GripperCommand, now_ns: u64) -> Result<(), Refusal> {
         let subject = format!("gripper command {}", c.command_id);
-        if self.estopped {
-            return Self::refuse("estopped", subject, "the machine is e-stopped; clear the e-stop first".into());
-        }
+        self.refuse_if_estopped(&subject)?;
         if !(c.max_force.is_finite() && c.max_force >= 0.0) {
             return Self::refuse("malformed_gripper", subject, format!("max_force must be ≥ 0 N, found {}", c.max_force));
         }
@@ -283,13 +289,7 @@ impl Controller {
     fn update_gripper(&mut self, world: &mut SimWorld, dt: f64, events: &mut Vec<Event>) {
         let gripper = Joints::NAMES.len() - 1;
         let step = self.max_speed(gripper) * dt;
-        let (min, max) = self
-            .limits
-            .joints
-            .iter()
-            .find(|l| l.name == "gripper")
-            .map(|l| (l.min, l.max))
-            .unwrap_or((0.0, 1.0));
+        let (min, max) = self.limit(gripper).map(|l| (l.min, l.max)).unwrap_or((0.0, 1.0));
         match self.gripper {
             Gripper::Opening => {
                 world.joints.gripper = (world.joints.gripper + step).min(max);

@@ -63,31 +63,6 @@ impl Terrain {
         let h11 = self.sample(ix + 1, iy + 1);
         (h00 * (1.0 - tx) + h10 * tx) * (1.0 - ty) + (h01 * (1.0 - tx) + h11 * tx) * ty
     }
-
-    /// The triangle mesh of the grid (two triangles per cell, counter-clockwise from above).
-    pub fn to_mesh(&self) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
-        let [nx, ny] = self.samples;
-        let mut vertices = Vec::with_capacity(nx * ny);
-        for iy in 0..ny {
-            for ix in 0..nx {
-                let x = -self.size[0] / 2.0 + ix as f64 * self.cell;
-                let y = -self.size[1] / 2.0 + iy as f64 * self.cell;
-                vertices.push([x as f32, y as f32, self.sample(ix, iy) as f32]);
-            }
-        }
-        let mut triangles = Vec::with_capacity((nx - 1) * (ny - 1) * 2);
-        for iy in 0..ny - 1 {
-            for ix in 0..nx - 1 {
-                let a = (iy * nx + ix) as u32;
-                let b = a + 1;
-                let c = a + nx as u32;
-                let d = c + 1;
-                triangles.push([a, b, d]);
-                triangles.push([a, d, c]);
-            }
-        }
-        (vertices, triangles)
-    }
 }
 
 #[cfg(test)]
