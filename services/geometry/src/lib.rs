@@ -3,6 +3,8 @@
 //! issues need them. No zenoh here.
 
 pub mod convert;
+pub mod fpfh;
+pub mod grid;
 pub mod kinematics;
 pub mod mesh;
 

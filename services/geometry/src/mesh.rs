@@ -103,6 +103,38 @@ impl Mesh {
         (lo, hi)
     }
 
+    /// Points spread over the surface about `spacing` apart, each with its face's outward
+    /// normal: every triangle gets points in proportion to its area, on a deterministic
+    /// low-discrepancy pattern (so that the same mesh samples the same way every time).
+    pub fn sample_surface(&self, spacing: f64) -> Result<Vec<(Point3<f64>, Vector3<f64>)>, MeshError> {
+        let spacing = if spacing.is_finite() && spacing > 0.0 { spacing } else { 0.05 };
+        let per_area = 1.0 / (spacing * spacing);
+        let mut out = Vec::new();
+        let mut carry = 0.0;
+        let mut k = 0u64;
+        for t in 0..self.triangles.len() {
+            let [a, b, c] = self.triangle(t)?;
+            let cross = (b - a).cross(&(c - a));
+            let area = cross.norm() / 2.0;
+            if !(area > 0.0) {
+                continue;
+            }
+            let normal = cross / (2.0 * area);
+            carry += area * per_area;
+            while carry >= 1.0 {
+                carry -= 1.0;
+                k += 1;
+                // R2 sequence (Roberts 2018), folded into the triangle.
+                let (mut u, mut v) = ((k as f64 * 0.754_877_666_246_692_8).fract(), (k as f64 * 0.569_840_290_998_053_2).fract());
+                if u + v > 1.0 {
+                    (u, v) = (1.0 - u, 1.0 - v);
+                }
+                out.push((a + (b - a) * u + (c - a) * v, normal));
+            }
+        }
+        Ok(out)
+    }
+
     /// The mesh for the wire (f32 vertices).
     pub fn to_wire(&self) -> cairn_protocol::messages::TriangleMesh {
         let vertices: Vec<[f32; 3]> = self.vertices.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
@@ -166,6 +198,20 @@ pub fn cuboid(h: Vector3<f64>) -> Mesh {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn surface_samples_cover_the_area_with_outward_normals() {
+        let mesh = cuboid(Vector3::new(1.0, 0.5, 0.25));
+        let samples = mesh.sample_surface(0.05).unwrap();
+        let area = 2.0 * (2.0 * 1.0 + 2.0 * 0.5 + 1.0 * 0.5);
+        assert!(((samples.len() as f64) - area / 0.0025).abs() < 3.0, "{}", samples.len());
+        for (p, n) in &samples {
+            let on_face = (p.x.abs() - 1.0).abs() < 1e-9 || (p.y.abs() - 0.5).abs() < 1e-9 || (p.z.abs() - 0.25).abs() < 1e-9;
+            assert!(on_face && n.dot(&p.coords) > 0.0);
+        }
+        // Every face is sampled, not only the first ones.
+        assert!(samples.iter().any(|(p, _)| p.z < -0.2499) && samples.iter().any(|(p, _)| p.x > 0.9999));
+    }
 
     #[test]
     fn a_box_has_the_textbook_mass_properties() {
