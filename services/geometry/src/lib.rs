@@ -5,8 +5,11 @@
 pub mod convert;
 pub mod fpfh;
 pub mod grid;
+pub mod icp;
 pub mod kinematics;
 pub mod mesh;
+pub mod segment;
+pub mod voxel_map;
 
 pub use convert::GeometryError;
 pub use kinematics::{Joints, MachineModel, MachinePoses};
