@@ -1,5 +1,12 @@
 //! Mapping: GNSS/IMU state estimate, LiDAR SLAM map, segmentation, stone detection, pose refinement.
 //!
-//! The library holds the algorithms, the node (`cairn serve mapping`) is a thin shell around it.
+//! The library holds the algorithms (the generic ones are in `cairn-geometry`); the node
+//! (`cairn serve mapping`) is a thin shell around `Pipeline`.
 
+pub mod detect;
+pub mod estimator;
 pub mod node;
+pub mod pipeline;
+pub mod slam;
+
+pub use pipeline::{Counters, Pipeline, PipelineError};

@@ -5,6 +5,7 @@ pub mod lidar;
 pub mod machine;
 pub mod sensors;
 pub mod node;
+pub mod scripted;
 pub mod stones;
 pub mod terrain;
 pub mod twin;

@@ -1,0 +1,303 @@
+//! Scan-to-map registration and the maps it builds, after KISS-ICP: each scan is voxel
+//! downsampled twice (once to insert, coarser to register), registered by robust
+//! point-to-plane ICP against a bounded voxel map with an adaptive correspondence threshold,
+//! and inserted at the registered pose. Unlike LiDAR-only odometry the motion prior is the
+//! GNSS/IMU state estimate, tied in with its own uncertainty, so that a ground-dominated sweep
+//! cannot slide. The machine's own points (arm, legs, a held stone) are removed first with the
+//! machine model.
+//!
+//! Two maps come out: the registration map (KISS-style, a few points per voxel) and a dense
+//! map of 5 cm cells averaging every return, which is what is published, segmented and used
+//! to refine stone poses: averaging beats the range noise down.
+
+use cairn_geometry::grid::{voxel_downsample, voxel_key, VoxelHashMap};
+use cairn_geometry::icp::{icp, IcpParams, IcpTarget};
+use cairn_geometry::voxel_map::{Correspondence, VoxelMap, VoxelMapParams};
+use nalgebra::{Isometry3, Matrix6, Point3, Translation3, Vector3, Vector6};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapperParams {
+    pub map: VoxelMapParams,
+    /// Scans are downsampled to this voxel before insertion, and to 1.5× it to register.
+    pub frame_voxel: f64,
+    /// Returns nearer than this (the sensor's own housing) or farther are dropped, m.
+    pub min_range: f64,
+    pub max_range: f64,
+    /// Points within this of a machine link are its own, m.
+    pub self_filter_margin: f64,
+    /// Everything within this of the tool point while a stone is held is the stone, m.
+    pub held_stone_radius: f64,
+    /// Adaptive threshold: the start and the floor of σ, m.
+    pub initial_sigma: f64,
+    pub min_sigma: f64,
+    /// Use the state estimate as a prior in ICP (off: plain LiDAR odometry with a constant-
+    /// velocity guess, for comparison).
+    pub use_prior: bool,
+    pub dense_voxel: f64,
+}
+
+impl Default for MapperParams {
+    fn default() -> Self {
+        Self {
+            map: VoxelMapParams { voxel_size: 0.5, max_points_per_voxel: 20, min_spacing: 0.1, max_distance: 60.0 },
+            frame_voxel: 0.25,
+            min_range: 1.0,
+            max_range: 80.0,
+            self_filter_margin: 0.15,
+            held_stone_radius: 1.0,
+            initial_sigma: 0.5,
+            min_sigma: 0.07,
+            use_prior: true,
+            dense_voxel: 0.05,
+        }
+    }
+}
+
+/// The machine around a scan, from the state estimate.
+#[derive(Debug, Clone)]
+pub struct ScanContext {
+    /// Which sensor took the scan (for the constant-velocity guess without a prior).
+    pub sensor: usize,
+    pub world_from_sensor: Isometry3<f64>,
+    /// 1-σ of the sensor pose's position (m) and rotation (rad) in the prior.
+    pub position_sd: f64,
+    pub rotation_sd: f64,
+    /// The machine's links: world_from_box and half extents.
+    pub self_boxes: Vec<(Isometry3<f64>, Vector3<f64>)>,
+    /// The tool point, if a stone may be in the gripper.
+    pub held_at: Option<Point3<f64>>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ScanReport {
+    pub world_from_sensor: Isometry3<f64>,
+    pub input_points: usize,
+    pub dropped_invalid: usize,
+    pub dropped_range: usize,
+    pub dropped_self: usize,
+    pub registered_points: usize,
+    pub fitness: f64,
+    pub rmse: f64,
+    pub iterations: usize,
+    /// How far registration moved the prior: m and rad.
+    pub correction_translation: f64,
+    pub correction_rotation: f64,
+    pub sigma: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScanError {
+    #[error("the scan has no usable points ({invalid} invalid, {out_of_range} out of range, {own} on the machine, of {total})")]
+    Empty { total: usize, invalid: usize, out_of_range: usize, own: usize },
+}
+
+/// A cell-averaged dense map: bounded by dropping cells far from the machine.
+#[derive(Debug, Clone, Default)]
+pub struct DenseMap {
+    voxel: f64,
+    cells: VoxelHashMap<(Vector3<f64>, u32)>,
+}
+
+impl DenseMap {
+    pub fn new(voxel: f64) -> Self {
+        Self { voxel, cells: VoxelHashMap::default() }
+    }
+
+    pub fn insert(&mut self, points: &[Point3<f64>]) {
+        for p in points {
+            let cell = self.cells.entry(voxel_key(p, self.voxel)).or_insert((Vector3::zeros(), 0));
+            cell.0 += p.coords;
+            cell.1 += 1;
+        }
+    }
+
+    pub fn remove_far(&mut self, center: &Point3<f64>, max_distance: f64) {
+        let max2 = max_distance * max_distance;
+        self.cells.retain(|_, (sum, n)| (sum.unscale(*n as f64) - center.coords).norm_squared() <= max2);
+    }
+
+    pub fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
+    }
+
+    /// Each cell's mean, for cells with at least `min_hits` returns.
+    pub fn points(&self, min_hits: u32) -> Vec<Point3<f64>> {
+        let mut keyed: Vec<_> = self.cells.iter().filter(|(_, (_, n))| *n >= min_hits).map(|(k, (sum, n))| (*k, Point3::from(sum.unscale(*n as f64)))).collect();
+        // Deterministic order: the hash map's is not.
+        keyed.sort_unstable_by_key(|(k, _)| *k);
+        keyed.into_iter().map(|(_, p)| p).collect()
+    }
+}
+
+/// A target seen from a shifted origin, so that ICP linearises about the sensor rather than
+/// the site's origin (and the prior's rotation and translation stay uncoupled).
+struct Shifted<'a, T> {
+    target: &'a T,
+    origin: Vector3<f64>,
+}
+
+impl<T: IcpTarget> IcpTarget for Shifted<'_, T> {
+    fn correspond(&self, q: &Point3<f64>, max_distance: f64) -> Option<Correspondence> {
+        let mut c = self.target.correspond(&(q + self.origin), max_distance)?;
+        c.point -= self.origin;
+        Some(c)
+    }
+}
+
+pub struct Mapper {
+    params: MapperParams,
+    map: VoxelMap,
+    dense: DenseMap,
+    /// Sum of squared model deviations and their count, for the adaptive threshold.
+    deviation_sse: f64,
+    deviation_count: usize,
+    /// Without the prior: each sensor's last two poses, for a constant-velocity guess.
+    last_poses: Vec<Vec<Isometry3<f64>>>,
+    scans: usize,
+}
+
+/// Whether `p` is inside the box (with margin).
+fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f64>, margin: f64) -> bool {
+    let local = world_from_box.inverse_transform_point(p);
+    (0..3).all(|i| local[i].abs() <= half[i] + margin)
+}
+
+impl Mapper {
+    pub fn new(params: MapperParams) -> Self {
+        Self {
+            map: VoxelMap::new(params.map),
+            dense: DenseMap::new(params.dense_voxel),
+            params,
+            deviation_sse: 0.0,
+            deviation_count: 0,
+            last_poses: Vec::new(),
+            scans: 0,
+        }
+    }
+
+    pub fn params(&self) -> &MapperParams {
+        &self.params
+    }
+
+    pub fn map(&self) -> &VoxelMap {
+        &self.map
+    }
+
+    pub fn dense(&self) -> &DenseMap {
+        &self.dense
+    }
+
+    pub fn scans(&self) -> usize {
+        self.scans
+    }
+
+    fn sigma(&self) -> f64 {
+        if self.deviation_count == 0 {
+            self.params.initial_sigma
+        } else {
+            (self.deviation_sse / self.deviation_count as f64).sqrt().clamp(self.params.min_sigma, self.params.initial_sigma)
+        }
+    }
+
+    /// Filters, registers and inserts one scan of points in the sensor frame.
+    pub fn add_scan(&mut self, points: &[[f32; 3]], context: &ScanContext) -> Result<ScanReport, ScanError> {
+        let mut report = ScanReport { input_points: points.len(), ..ScanReport::default() };
+        let (min2, max2) = (self.params.min_range.powi(2), self.params.max_range.powi(2));
+        let mut kept = Vec::with_capacity(points.len());
+        for p in points {
+            if !p.iter().all(|c| c.is_finite()) {
+                report.dropped_invalid += 1;
+                continue;
+            }
+            let p = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let r2 = p.coords.norm_squared();
+            if r2 < min2 || r2 > max2 {
+                report.dropped_range += 1;
+                continue;
+            }
+            let w = context.world_from_sensor * p;
+            let own = context.self_boxes.iter().any(|(pose, half)| in_box(&w, pose, half, self.params.self_filter_margin))
+                || context.held_at.is_some_and(|t| (w - t).norm() <= self.params.held_stone_radius);
+            if own {
+                report.dropped_self += 1;
+                continue;
+            }
+            kept.push(p);
+        }
+        if kept.is_empty() {
+            return Err(ScanError::Empty { total: points.len(), invalid: report.dropped_invalid, out_of_range: report.dropped_range, own: report.dropped_self });
+        }
+        let frame = voxel_downsample(&kept, self.params.frame_voxel);
+        let source = voxel_downsample(&frame, 1.5 * self.params.frame_voxel);
+        report.registered_points = source.len();
+        let guess = if self.params.use_prior {
+            context.world_from_sensor
+        } else {
+            match self.last_poses.get(context.sensor).map(Vec::as_slice).unwrap_or_default() {
+                [.., a, b] => b * (a.inverse() * b),
+                [b] => *b,
+                [] => context.world_from_sensor,
+            }
+        };
+        let sigma = self.sigma();
+        report.sigma = sigma;
+        let pose = if self.map.is_empty() {
+            guess
+        } else {
+            let origin = guess.translation.vector;
+            let shifted = Shifted { target: &self.map, origin };
+            let prior_information = self.params.use_prior.then(|| {
+                let (r, t) = (context.rotation_sd.max(1e-4), context.position_sd.max(0.005));
+                Matrix6::from_diagonal(&Vector6::new(1.0 / (r * r), 1.0 / (r * r), 1.0 / (r * r), 1.0 / (t * t), 1.0 / (t * t), 1.0 / (t * t)))
+            });
+            let params = IcpParams {
+                max_iterations: 20,
+                max_correspondence_distance: 3.0 * sigma,
+                kernel_scale: sigma / 3.0,
+                convergence_translation: 1e-4,
+                convergence_rotation: 1e-5,
+                prior_information,
+            };
+            let initial = Translation3::from(-origin) * guess;
+            let result = icp(&source, &shifted, &initial, &params);
+            report.fitness = result.fitness;
+            report.rmse = result.rmse;
+            report.iterations = result.iterations;
+            Translation3::from(origin) * result.target_from_source
+        };
+        // The model deviation, as KISS-ICP measures it: how far the correction moves a point
+        // at the sensor's range.
+        let deviation = guess.inverse() * pose;
+        report.correction_translation = deviation.translation.vector.norm();
+        report.correction_rotation = deviation.rotation.angle();
+        if self.scans > 0 {
+            let error = report.correction_translation + 2.0 * self.params.max_range.min(30.0) * (report.correction_rotation / 2.0).sin();
+            self.deviation_sse += error * error;
+            self.deviation_count += 1;
+        }
+        report.world_from_sensor = pose;
+        let world_frame: Vec<_> = frame.iter().map(|p| pose * p).collect();
+        self.map.insert(&world_frame);
+        let world_all: Vec<_> = kept.iter().map(|p| pose * p).collect();
+        self.dense.insert(&world_all);
+        let center = Point3::from(pose.translation.vector);
+        self.map.remove_far(&center);
+        if self.scans % 50 == 0 {
+            self.dense.remove_far(&center, self.params.map.max_distance);
+        }
+        if self.last_poses.len() <= context.sensor {
+            self.last_poses.resize(context.sensor + 1, Vec::new());
+        }
+        let history = &mut self.last_poses[context.sensor];
+        history.push(pose);
+        if history.len() > 2 {
+            history.remove(0);
+        }
+        self.scans += 1;
+        Ok(report)
+    }
+}

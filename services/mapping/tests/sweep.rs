@@ -1,0 +1,161 @@
+//! Mapping on the twin, measured against its ground truth: a full cabin sweep of the default
+//! site through the whole pipeline, in-process (the wire is covered by the node's tests).
+
+use cairn_mapping::Pipeline;
+use cairn_protocol::messages::PointCloud;
+use cairn_protocol::keys::LidarSide;
+use cairn_sim::scripted::{cabin_sweep, TruthSurfaces};
+use cairn_sim::twin::Twin;
+use cairn_site_config::SiteConfig;
+use nalgebra::Point3;
+
+struct Swept {
+    twin: Twin,
+    pipeline: Pipeline,
+    /// Per scan: sensor, |prior − truth| and |registered − truth| translation (m).
+    scans: Vec<(usize, f64, f64)>,
+    position_errors: Vec<f64>,
+    heading_errors_deg: Vec<f64>,
+}
+
+fn wrap_deg(a: f64) -> f64 {
+    (a + 180.0).rem_euclid(360.0) - 180.0
+}
+
+/// Sweeps the cabin through 350° with the pipeline listening, comparing against truth as it
+/// goes.
+fn sweep(site: &SiteConfig) -> Swept {
+    let (mut twin, _) = Twin::new(site, 10.0).unwrap();
+    twin.world.joints.cabin_yaw = -3.05;
+    let mut pipeline = Pipeline::new(site);
+    let mut scans = Vec::new();
+    let mut position_errors = Vec::new();
+    let mut heading_errors_deg = Vec::new();
+    let mut pending: Vec<(LidarSide, u64, PointCloud)> = Vec::new();
+    let mut failures = Vec::new();
+    let mut truth_history = std::collections::VecDeque::new();
+    cabin_sweep(&mut twin, 3.05, 0.5, |twin, t, out| {
+        if let Some(m) = &out.imu {
+            pipeline.imu(t, m).unwrap();
+        }
+        if let Some(m) = &out.gnss {
+            pipeline.gnss(t, m).unwrap();
+        }
+        if let Some(m) = &out.joint_states {
+            pipeline.joint_states(t, m).unwrap();
+        }
+        for (i, cloud) in out.lidar.iter().enumerate() {
+            if let Some(cloud) = cloud {
+                pending.push((LidarSide::BOTH[i], t, cloud.clone()));
+            }
+        }
+        // Scans wait for the state estimate to pass their stamp, as they do on the wire.
+        let ready: Vec<_> = pending.iter().filter(|(_, stamp, _)| *stamp + 20_000_000 <= t).cloned().collect();
+        pending.retain(|(_, stamp, _)| *stamp + 20_000_000 > t);
+        let w = &twin.world;
+        let truth = w.model.forward(&w.world_from_chassis, &w.joints);
+        truth_history.push_back((t, [truth.world_from_lidar_left, truth.world_from_lidar_right]));
+        if truth_history.len() > 100 {
+            truth_history.pop_front();
+        }
+        for (side, stamp, cloud) in ready {
+            match pipeline.scan(side, stamp, &cloud) {
+                Ok(report) => {
+                    let sensor = if side == LidarSide::Left { 0 } else { 1 };
+                    let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == stamp) else { continue };
+                    let true_sensor = sensors[sensor];
+                    let prior = pipeline.scan_context(side, stamp).map(|(c, _)| c.world_from_sensor).unwrap();
+                    scans.push((sensor, (prior.translation.vector - true_sensor.translation.vector).norm(), (report.world_from_sensor.translation.vector - true_sensor.translation.vector).norm()));
+                }
+                Err(e) => failures.push(e.to_string()),
+            }
+        }
+        if out.machine_truth.is_some() {
+            if let (Some(chassis), Some(state)) = (pipeline.world_from_chassis(), pipeline.estimator.latest()) {
+                position_errors.push((chassis.translation.vector - truth.world_from_chassis.translation.vector).norm());
+                let yaw = |r: &nalgebra::UnitQuaternion<f64>| {
+                    let x = r * nalgebra::Vector3::x();
+                    x.y.atan2(x.x).to_degrees()
+                };
+                heading_errors_deg.push(wrap_deg(yaw(&state.world_from_cabin.rotation) - yaw(&truth.world_from_cabin.rotation)).abs());
+            }
+        }
+    })
+    .unwrap();
+    // Only the first scans, before the estimate exists, may be refused.
+    assert!(failures.len() <= 4, "{failures:?}");
+    Swept { twin, pipeline, scans, position_errors, heading_errors_deg }
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    (sum / n.max(1) as f64).sqrt()
+}
+
+#[test]
+fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
+    let site = SiteConfig::embedded_default().unwrap();
+    let swept = sweep(&site);
+    let Swept { twin, mut pipeline, scans, position_errors, heading_errors_deg } = swept;
+
+    // 1. The state estimate, after the sweep (the first second is the filter starting).
+    let settled = position_errors.len() / 10;
+    let worst_position = position_errors[settled..].iter().copied().fold(0.0, f64::max);
+    let worst_heading = heading_errors_deg[settled..].iter().copied().fold(0.0, f64::max);
+    let (end_position, end_heading) = (*position_errors.last().unwrap(), *heading_errors_deg.last().unwrap());
+    println!("state: end position error {end_position:.4} m, heading {end_heading:.3}°; worst after start {worst_position:.4} m, {worst_heading:.3}°");
+    assert!(end_position < 0.05 && worst_position < 0.05, "position error {end_position} (worst {worst_position}) m");
+    assert!(end_heading < 0.5 && worst_heading < 0.5, "heading error {end_heading}° (worst {worst_heading}°)");
+
+    // 2. Registration keeps the sensors where they are.
+    assert!(scans.len() > 150, "{} scans", scans.len());
+    let registered = rms(scans.iter().map(|s| s.2));
+    println!("scans: {}, sensor position rms prior {:.4} m, registered {registered:.4} m", scans.len(), rms(scans.iter().map(|s| s.1)));
+    assert!(registered < 0.05, "registered sensor position rms {registered}");
+
+    // 3. The map lies on the true surfaces.
+    let truth = TruthSurfaces::new(&twin, 0.01);
+    let map = pipeline.map_points();
+    let near: Vec<&Point3<f64>> = map.iter().filter(|p| p.coords.xy().norm() < 18.0).collect();
+    let map_rmse = rms(near.iter().map(|p| truth.distance(p, 1.0)));
+    let far_off = near.iter().filter(|p| truth.distance(p, 1.0) > 0.2).count();
+    println!("map: {} points within 18 m, rmse {map_rmse:.4} m, {far_off} more than 20 cm off", near.len());
+    assert!(near.len() > 20_000);
+    assert!(map_rmse < 0.05, "map rmse {map_rmse}");
+    assert!(pipeline.counters.points_self > 0, "the arm was never filtered out");
+
+    // 4. Every stone 30 cm clear of the others is one detection; no detection is two stones.
+    let detections = pipeline.detect();
+    let owner = |p: &Point3<f64>| (0..truth.stones.len()).find(|&i| truth.stone_distance(i, p, 0.1).is_some());
+    let mut covering = vec![Vec::new(); truth.stones.len()];
+    let mut phantom = 0;
+    for (d, detection) in detections.iter().enumerate() {
+        let mut votes = vec![0usize; truth.stones.len()];
+        for p in &detection.points {
+            if let Some(i) = owner(p) {
+                votes[i] += 1;
+            }
+        }
+        let total: usize = votes.iter().sum();
+        match votes.iter().enumerate().max_by_key(|(_, v)| **v) {
+            Some((i, &v)) if v * 2 > detection.points.len() => {
+                covering[i].push(d);
+                assert!(v * 10 >= total * 9, "detection {d} merges stones: {votes:?}");
+            }
+            _ => phantom += 1,
+        }
+    }
+    let mut isolated = 0;
+    for (i, (id, _, grid)) in truth.stones.iter().enumerate() {
+        let clearance = truth.stones.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, (_, _, other))| grid.points().iter().step_by(10).filter_map(|p| other.nearest(p, 0.3)).count()).sum::<usize>();
+        let seen = map.iter().filter(|p| truth.stone_distance(i, p, 0.05).is_some()).count();
+        if clearance > 0 || seen < 20 {
+            continue;
+        }
+        isolated += 1;
+        assert_eq!(covering[i].len(), 1, "stone {id} ({seen} map points) is covered by {} detections", covering[i].len());
+    }
+    println!("detections: {} for {} stones ({isolated} isolated and seen), {phantom} not on a stone", detections.len(), truth.stones.len());
+    assert!(isolated >= truth.stones.len() / 2, "only {isolated} stones were isolated and seen");
+    assert!(phantom <= 1, "{phantom} detections are not on a stone");
+}

@@ -1,0 +1,80 @@
+//! Scripted runs of the twin for tests, benchmarks and data export: what a sequencer would
+//! command, driven in-process and as fast as the machine can step.
+
+use cairn_protocol::messages::{Alert, JointTrajectory, TrajectoryPoint};
+
+use crate::twin::{Command, Emitted, Twin};
+
+/// Turns the cabin from where it is to `to_yaw` (rad) at `speed` (rad/s), feeding the watchdog
+/// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
+/// Returns the refusal if the machine refused the motion.
+pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, mut on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
+    let from = twin.world.joints.cabin_yaw;
+    let duration = ((to_yaw - from).abs() / speed.max(1e-3)).max(0.1);
+    let trajectory = JointTrajectory {
+        trajectory_id: 0x5eed,
+        joint_names: vec!["cabin_yaw".into()],
+        points: vec![TrajectoryPoint { time_from_start: duration, positions: vec![to_yaw], velocities: vec![] }],
+    };
+    let end_ns = twin.elapsed_ns() + ((duration + 0.3) * 1e9) as u64;
+    let mut next_feed = 0;
+    while twin.elapsed_ns() < end_ns {
+        if twin.elapsed_ns() >= next_feed {
+            if let Some(refusal) = twin.command(Command::Trajectory(trajectory.clone())) {
+                return Err(refusal);
+            }
+            next_feed = twin.elapsed_ns() + 100_000_000;
+        }
+        let out = twin.step();
+        on_step(twin, twin.elapsed_ns(), &out);
+    }
+    Ok(())
+}
+
+/// The twin's true surfaces, to measure maps and poses against (tests and benchmarks only).
+pub struct TruthSurfaces {
+    /// Each stone's id, world pose, and its surface densely sampled in the world frame.
+    pub stones: Vec<(String, nalgebra::Isometry3<f64>, cairn_geometry::grid::PointGrid)>,
+    terrain: crate::terrain::Terrain,
+}
+
+impl TruthSurfaces {
+    /// The surfaces now, stones sampled every `spacing` m.
+    pub fn new(twin: &Twin, spacing: f64) -> Self {
+        let w = &twin.world;
+        let stones = w
+            .stones
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| {
+                let pose = w.stone_pose(i)?;
+                let samples = s.shape.mesh.sample_surface(spacing).ok()?;
+                let points = samples.iter().map(|(p, _)| pose * p).collect();
+                Some((s.shape.id.clone(), pose, cairn_geometry::grid::PointGrid::new(points, 0.1)))
+            })
+            .collect();
+        Self { stones, terrain: w.terrain.clone() }
+    }
+
+    /// Height above the terrain (vertical; the relief is gentle enough to stand for the normal
+    /// distance).
+    pub fn above_terrain(&self, p: &nalgebra::Point3<f64>) -> f64 {
+        p.z - self.terrain.height_at(p.x, p.y)
+    }
+
+    /// Distance from `p` to stone `i`'s surface, if within `max`.
+    pub fn stone_distance(&self, i: usize, p: &nalgebra::Point3<f64>, max: f64) -> Option<f64> {
+        self.stones.get(i)?.2.nearest(p, max).map(|(_, d)| d)
+    }
+
+    /// Distance to the nearest true surface (terrain or any stone), capped at `max`.
+    pub fn distance(&self, p: &nalgebra::Point3<f64>, max: f64) -> f64 {
+        let mut best = self.above_terrain(p).abs().min(max);
+        for i in 0..self.stones.len() {
+            if let Some(d) = self.stone_distance(i, p, best) {
+                best = best.min(d);
+            }
+        }
+        best
+    }
+}
