@@ -62,42 +62,14 @@ pub fn segment_ground(points: &[Point3<f64>], params: &GroundParams) -> (Vec<boo
     for (i, p) in points.iter().enumerate() {
         tiles.entry(tile(p)).or_default().push(i);
     }
-    let min_normal_z = params.max_slope_deg.to_radians().cos();
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
     let mut planes: VoxelHashMap<Plane> = VoxelHashMap::default();
     let mut keys: Vec<_> = tiles.keys().copied().collect();
     // Deterministic order, so that the seeded RANSAC gives the same planes each time.
     keys.sort_unstable();
     for key in &keys {
-        let members = &tiles[key];
-        if members.len() < params.min_tile_points {
-            continue;
-        }
-        let mut best: Option<(usize, f64, Plane)> = None;
-        for _ in 0..params.iterations {
-            let pick = |rng: &mut ChaCha8Rng| &points[members[rng.random_range(0..members.len())]];
-            let Some(plane) = Plane::through(pick(&mut rng), pick(&mut rng), pick(&mut rng)) else { continue };
-            if plane.normal.z < min_normal_z {
-                continue;
-            }
-            let (mut count, mut below) = (0usize, 0.0);
-            for &i in members {
-                let d = plane.distance(&points[i]);
-                if d.abs() <= params.distance_threshold {
-                    count += 1;
-                } else if d < 0.0 {
-                    below += 1.0;
-                }
-            }
-            // Ground is the plane with the most support, and among equals the lower one: no
-            // real point lies under the ground, while a stone's top can be flat too.
-            let score = count as f64 - 2.0 * below;
-            if best.is_none_or(|(_, s, _)| score > s) {
-                best = Some((count, score, plane));
-            }
-        }
-        if let Some((_, _, plane)) = best {
-            planes.insert(*key, refine_plane(points, members, &plane, params.distance_threshold).unwrap_or(plane));
+        if let Some(plane) = ransac_ground_plane(points, &tiles[key], params, &mut rng) {
+            planes.insert(*key, plane);
         }
     }
     let labels = points
@@ -109,6 +81,45 @@ pub fn segment_ground(points: &[Point3<f64>], params: &GroundParams) -> (Vec<boo
         })
         .collect();
     (labels, planes)
+}
+
+/// The ground plane under `points` taken as one patch (for a small neighbourhood).
+pub fn ground_plane(points: &[Point3<f64>], params: &GroundParams) -> Option<Plane> {
+    let all: Vec<usize> = (0..points.len()).collect();
+    ransac_ground_plane(points, &all, params, &mut ChaCha8Rng::seed_from_u64(params.seed))
+}
+
+/// RANSAC for the ground among `members`, refined by least squares on its inliers.
+fn ransac_ground_plane(points: &[Point3<f64>], members: &[usize], params: &GroundParams, rng: &mut ChaCha8Rng) -> Option<Plane> {
+    if members.len() < params.min_tile_points.max(3) {
+        return None;
+    }
+    let min_normal_z = params.max_slope_deg.to_radians().cos();
+    let mut best: Option<(f64, Plane)> = None;
+    for _ in 0..params.iterations {
+        let mut pick = || &points[members[rng.random_range(0..members.len())]];
+        let Some(plane) = Plane::through(pick(), pick(), pick()) else { continue };
+        if plane.normal.z < min_normal_z {
+            continue;
+        }
+        let (mut count, mut below) = (0usize, 0.0);
+        for &i in members {
+            let d = plane.distance(&points[i]);
+            if d.abs() <= params.distance_threshold {
+                count += 1;
+            } else if d < 0.0 {
+                below += 1.0;
+            }
+        }
+        // Ground is the plane with the most support, and among equals the lower one: no
+        // real point lies under the ground, while a stone's top can be flat too.
+        let score = count as f64 - 2.0 * below;
+        if best.is_none_or(|(s, _)| score > s) {
+            best = Some((score, plane));
+        }
+    }
+    let (_, plane) = best?;
+    Some(refine_plane(points, members, &plane, params.distance_threshold).unwrap_or(plane))
 }
 
 /// A least-squares plane z = ax + by + c through a tile's inliers.

@@ -7,6 +7,7 @@ pub mod detect;
 pub mod estimator;
 pub mod node;
 pub mod pipeline;
+pub mod refine;
 pub mod slam;
 
 pub use pipeline::{Counters, Pipeline, PipelineError};

@@ -33,6 +33,10 @@ pub struct MapperParams {
     /// Use the state estimate as a prior in ICP (off: plain LiDAR odometry with a constant-
     /// velocity guess, for comparison).
     pub use_prior: bool,
+    /// The prior is never trusted beyond these σ (m, rad): scans must stay free to agree
+    /// with each other by a little more than the state estimate's own noise.
+    pub prior_position_floor: f64,
+    pub prior_rotation_floor: f64,
     pub dense_voxel: f64,
 }
 
@@ -48,6 +52,8 @@ impl Default for MapperParams {
             initial_sigma: 0.5,
             min_sigma: 0.07,
             use_prior: true,
+            prior_position_floor: 0.03,
+            prior_rotation_floor: 0.003,
             dense_voxel: 0.05,
         }
     }
@@ -251,7 +257,7 @@ impl Mapper {
             let origin = guess.translation.vector;
             let shifted = Shifted { target: &self.map, origin };
             let prior_information = self.params.use_prior.then(|| {
-                let (r, t) = (context.rotation_sd.max(1e-4), context.position_sd.max(0.005));
+                let (r, t) = (context.rotation_sd.max(self.params.prior_rotation_floor), context.position_sd.max(self.params.prior_position_floor));
                 Matrix6::from_diagonal(&Vector6::new(1.0 / (r * r), 1.0 / (r * r), 1.0 / (r * r), 1.0 / (t * t), 1.0 / (t * t), 1.0 / (t * t)))
             });
             let params = IcpParams {

@@ -159,3 +159,59 @@ fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
     assert!(isolated >= truth.stones.len() / 2, "only {isolated} stones were isolated and seen");
     assert!(phantom <= 1, "{phantom} detections are not on a stone");
 }
+
+#[test]
+fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orientation() {
+    use cairn_mapping::refine::{refine_pose, RefineMode, RefineParams};
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    let mut site = SiteConfig::embedded_default().unwrap();
+    if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut site.inventory {
+        *count = 8;
+    }
+    let Swept { twin, pipeline, .. } = sweep(&site);
+    let map = pipeline.map_points();
+    let truth = TruthSurfaces::new(&twin, 0.01);
+    let mut worst_position: f64 = 0.0;
+    let mut multi_ok = 0;
+    let mut tried = 0;
+    let mut rotations = Vec::new();
+    for (k, (id, world_from_stone, _)) in truth.stones.iter().enumerate() {
+        let mesh = &twin.world.stones[k].shape.mesh;
+        // 20 cm and 15° off, in a different direction for each stone.
+        let a = k as f64 * 2.4;
+        let offset = Vector3::new(a.cos(), a.sin(), 0.5).normalize() * 0.2;
+        let axis = nalgebra::Unit::new_normalize(Vector3::new((a * 1.7).sin(), (a * 0.9).cos(), 0.6));
+        let initial = Isometry3::from_parts(Translation3::from(world_from_stone.translation.vector + offset), UnitQuaternion::from_axis_angle(&axis, 15f64.to_radians()) * world_from_stone.rotation);
+        let error = |p: &Isometry3<f64>| ((p.translation.vector - world_from_stone.translation.vector).norm(), p.rotation.angle_to(&world_from_stone.rotation).to_degrees());
+        let refined = refine_pose(mesh, &initial, &map, RefineMode::Local, &RefineParams::default()).unwrap_or_else(|e| panic!("{id}: {e}"));
+        let (dt, dr) = error(&refined.world_from_stone);
+        println!("{id}: local from 20 cm/15° → {:.1} cm, {dr:.2}°, fitness {:.2}, rmse {:.3} m over {} points", dt * 100.0, refined.fitness, refined.rmse, refined.scene_points);
+        if refined.scene_points >= 150 {
+            worst_position = worst_position.max(dt);
+            rotations.push(dr);
+        }
+        if k % 2 == 1 {
+            continue;
+        }
+        tried += 1;
+        // Unknown orientation: only the position guess.
+        let blind = Isometry3::from_parts(initial.translation, UnitQuaternion::identity());
+        if let Ok(r) = refine_pose(mesh, &blind, &map, RefineMode::MultiStart, &RefineParams::default()) {
+            let (dt, dr) = error(&r.world_from_stone);
+            println!("{id}: multi-start ({} starts) → {:.1} cm, {dr:.2}°, fitness {:.2}", r.starts_tried, dt * 100.0, r.fitness);
+            if dt < 0.02 && dr < 2.0 {
+                multi_ok += 1;
+            }
+        }
+    }
+    rotations.sort_by(f64::total_cmp);
+    let median = rotations[rotations.len() / 2];
+    println!("local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}", worst_position * 100.0);
+    // The position meets 2 cm on every stone seen well; the rotation of a rounded stone seen
+    // from one side is weakly observable (its cost is flat to within the map's noise), so only
+    // the typical rotation is held to 2° here. The benchmark reports each.
+    assert!(rotations.len() >= truth.stones.len() / 2, "only {} stones seen well", rotations.len());
+    assert!(worst_position < 0.02, "worst refined position error {worst_position} m");
+    assert!(median < 2.0 && rotations.iter().all(|r| *r < 6.0), "rotation errors {rotations:?}°");
+    assert!(multi_ok * 2 >= tried, "multi-start found only {multi_ok} of {tried}");
+}

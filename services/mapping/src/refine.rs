@@ -1,0 +1,143 @@
+//! A known stone's pose in the map: robust point-to-plane ICP of the map's points onto the
+//! stone's model surface, coarse to fine; several starting orientations when the orientation is
+//! unknown; and global registration (FPFH keypoints, consistent correspondence groups, then
+//! ICP) when neither is known, as the ICRA 2017 stone-stacking system did.
+
+use cairn_geometry::fpfh::{register_global, GlobalParams};
+use cairn_geometry::grid::{estimate_normals, PointGrid};
+use cairn_geometry::icp::{evaluate, icp, IcpParams, SurfaceTarget};
+use cairn_geometry::segment::{ground_plane, GroundParams};
+use cairn_geometry::Mesh;
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RefineMode {
+    /// Start from the given pose.
+    Local,
+    /// The position is roughly known, the orientation not: try many orientations.
+    MultiStart,
+    /// Search the whole neighbourhood by descriptors first.
+    Global,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineParams {
+    /// Map points within the model's radius plus this of the initial position are searched, m.
+    pub search_margin: f64,
+    /// Correspondence distances of the coarse-to-fine ICP stages, m.
+    pub stages: Vec<f64>,
+    /// The final match distance: fitness and RMSE are measured with it, m.
+    pub inlier_distance: f64,
+    /// Results matching less of the scene than this are refused.
+    pub min_fitness: f64,
+    pub surface_spacing: f64,
+    /// Map points this close above the local ground are ground, not stone, m.
+    pub ground_clearance: f64,
+}
+
+impl Default for RefineParams {
+    fn default() -> Self {
+        Self { search_margin: 0.35, stages: vec![0.4, 0.2, 0.1, 0.05], inlier_distance: 0.05, min_fitness: 0.2, surface_spacing: 0.015, ground_clearance: 0.06 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refined {
+    pub world_from_stone: Isometry3<f64>,
+    /// Share of the stone's neighbourhood in the map (off the ground) within the inlier
+    /// distance of the placed model.
+    pub fitness: f64,
+    pub rmse: f64,
+    pub scene_points: usize,
+    pub starts_tried: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RefineError {
+    #[error("the stone model: {0}")]
+    Model(String),
+    #[error("only {found} map points off the ground near {at:?}: the stone is not in the map there")]
+    NoScene { found: usize, at: [f64; 3] },
+    #[error("global registration: {0}")]
+    Global(String),
+    #[error("the best fit matches {fitness:.0}% of the scene, under the {min:.0}% required", fitness = fitness * 100.0, min = min * 100.0)]
+    PoorFit { fitness: f64, min: f64 },
+}
+
+/// The 24 rotations of a cube, as starting orientations.
+fn cube_rotations() -> Vec<UnitQuaternion<f64>> {
+    let faces = [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y(), Vector3::z(), -Vector3::z()];
+    let mut out = Vec::new();
+    for up in faces {
+        let to_up = UnitQuaternion::rotation_between(&Vector3::z(), &up).unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI));
+        for k in 0..4 {
+            out.push(to_up * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), k as f64 * std::f64::consts::FRAC_PI_2));
+        }
+    }
+    out
+}
+
+/// Refines the pose of `mesh` (in the stone's frame) among `map` points (world frame) from
+/// `initial` (world_from_stone).
+pub fn refine_pose(mesh: &Mesh, initial: &Isometry3<f64>, map: &[Point3<f64>], mode: RefineMode, params: &RefineParams) -> Result<Refined, RefineError> {
+    let samples = mesh.sample_surface(params.surface_spacing).map_err(|e| RefineError::Model(e.to_string()))?;
+    if samples.len() < 50 {
+        return Err(RefineError::Model(format!("its surface gives only {} samples: too small or degenerate", samples.len())));
+    }
+    let radius = samples.iter().map(|(p, _)| p.coords.norm()).fold(0.0, f64::max);
+    let center = initial.translation.vector;
+    // The ground is fitted on a ring around the stone, so that the stone cannot pass for it
+    // and the plane is local enough to follow the terrain under the stone.
+    let reach = radius + params.search_margin;
+    let ring: Vec<Point3<f64>> = map.iter().filter(|p| (reach..reach + 1.5).contains(&(p.coords - center).xy().norm())).copied().collect();
+    let ground = ground_plane(&ring, &GroundParams { distance_threshold: 0.05, ..GroundParams::default() });
+    let scene: Vec<Point3<f64>> = map
+        .iter()
+        .filter(|p| (p.coords - center).norm() < reach && ground.is_none_or(|g| g.distance(p) > params.ground_clearance))
+        .copied()
+        .collect();
+    if scene.len() < 30 {
+        return Err(RefineError::NoScene { found: scene.len(), at: center.into() });
+    }
+    let target = SurfaceTarget::new(&samples, params.stages.first().copied().unwrap_or(0.4).max(0.1));
+    let run = |start: &Isometry3<f64>, stages: &[f64]| -> Isometry3<f64> {
+        // ICP moves the scene onto the model: stone_from_world.
+        let mut pose = start.inverse();
+        for &d in stages {
+            let p = IcpParams { max_iterations: 25, max_correspondence_distance: d, kernel_scale: d / 2.0, ..IcpParams::default() };
+            pose = icp(&scene, &target, &pose, &p).target_from_source;
+        }
+        pose.inverse()
+    };
+    let score = |world_from_stone: &Isometry3<f64>| {
+        let (fitness, rmse, _) = evaluate(&scene, &target, &world_from_stone.inverse(), params.inlier_distance);
+        (fitness, rmse)
+    };
+    let (starts, coarse): (Vec<Isometry3<f64>>, usize) = match mode {
+        RefineMode::Local => (vec![*initial], params.stages.len()),
+        RefineMode::MultiStart => {
+            let starts = cube_rotations().into_iter().flat_map(|r| [0.0f64, 45.0].map(|yaw| Isometry3::from_parts(initial.translation, initial.rotation * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw.to_radians()) * r))).collect();
+            (starts, 2)
+        }
+        RefineMode::Global => {
+            let grid = PointGrid::new(scene.clone(), 0.15);
+            let normals = estimate_normals(&grid, 0.15, 6, Some(&Point3::from(center + Vector3::new(0.0, 0.0, 50.0))));
+            let found = register_global(&samples, &scene, &normals, &GlobalParams::default()).map_err(|e| RefineError::Global(e.to_string()))?;
+            (vec![found.scene_from_model], params.stages.len())
+        }
+    };
+    // Every start gets the coarse stages; the best few finish.
+    let mut candidates: Vec<(Isometry3<f64>, (f64, f64))> = starts.iter().map(|s| run(s, &params.stages[..coarse.min(params.stages.len())])).map(|p| (p, score(&p))).collect();
+    candidates.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0).then(a.1 .1.total_cmp(&b.1 .1)));
+    candidates.truncate(3);
+    let finished = candidates.into_iter().map(|(p, s)| if coarse < params.stages.len() { let p = run(&p, &params.stages[coarse..]); (p, score(&p)) } else { (p, s) });
+    let best = finished.max_by(|a, b| a.1 .0.total_cmp(&b.1 .0).then(b.1 .1.total_cmp(&a.1 .1)));
+    let Some((world_from_stone, (fitness, rmse))) = best else {
+        return Err(RefineError::NoScene { found: scene.len(), at: center.into() });
+    };
+    if fitness < params.min_fitness {
+        return Err(RefineError::PoorFit { fitness, min: params.min_fitness });
+    }
+    Ok(Refined { world_from_stone, fitness, rmse, scene_points: scene.len(), starts_tried: starts.len() })
+}
