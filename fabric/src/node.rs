@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{Clock, ClockMode, InputStats, Ping, Rejected, RpcError, ServiceInfo};
+use cairn_protocol::messages::{Clock, ClockMode, InputStats, Metric, Ping, Rejected, RpcError, ServiceInfo};
 use cairn_protocol::{decode, encode, peek_schema, DecodeError, Id, Message, ServiceName, SiteKeys, Stamped, PROTOCOL_VERSION};
 use cairn_site_config::SiteConfig;
 use tokio::task::JoinHandle;
@@ -57,6 +57,7 @@ struct Inner {
     source: String,
     started: Instant,
     inputs: Mutex<Vec<Arc<InputCounter>>>,
+    metrics: Mutex<Vec<(String, Arc<AtomicU64>)>>,
     rejected_total: AtomicU64,
     report_budget: Mutex<ReportBudget>,
     tasks: Mutex<Vec<JoinHandle<()>>>,
@@ -164,6 +165,7 @@ impl Node {
                 source,
                 started: Instant::now(),
                 inputs: Mutex::new(Vec::new()),
+                metrics: Mutex::new(Vec::new()),
                 rejected_total: AtomicU64::new(0),
                 report_budget: Mutex::new(ReportBudget::new()),
                 tasks: Mutex::new(Vec::new()),
@@ -271,6 +273,33 @@ impl Node {
         if let Err(e) = self.put(&rejected_key, "", report).await {
             tracing::warn!("{e}");
         }
+    }
+
+    /// A named count of this service's (dropped points, registered scans...), reported by
+    /// `ping`; the same name gives the same counter.
+    pub fn metric(&self, name: &str) -> Arc<AtomicU64> {
+        let Ok(mut metrics) = self.inner.metrics.lock() else { return Arc::new(AtomicU64::new(0)) };
+        if let Some((_, m)) = metrics.iter().find(|(n, _)| n == name) {
+            return m.clone();
+        }
+        let m = Arc::new(AtomicU64::new(0));
+        metrics.push((name.to_string(), m.clone()));
+        m
+    }
+
+    /// Like `subscribe`, but `handler` may refuse a well-formed message whose content is
+    /// unusable (NaN readings, an empty scan): it is then counted, reported and dropped like a
+    /// malformed one.
+    pub async fn subscribe_checked<T, F>(&self, key: &str, mut handler: F) -> Result<(), NodeError>
+    where
+        T: Message + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+    {
+        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| {
+            let message = decode::<T>(bytes)?;
+            handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
+        })
+        .await
     }
 
     /// Subscribes to `key`, decoding each sample as `T`; `handler` sees only well-formed
@@ -444,6 +473,12 @@ impl Node {
             protocol_version: PROTOCOL_VERSION,
             uptime_ms: self.inner.started.elapsed().as_millis() as u64,
             inputs,
+            metrics: self
+                .inner
+                .metrics
+                .lock()
+                .map(|m| m.iter().map(|(name, v)| Metric { name: name.clone(), value: v.load(Ordering::Relaxed) }).collect())
+                .unwrap_or_default(),
         }
     }
 

@@ -81,6 +81,26 @@ triple_blob!(
 #[serde(transparent)]
 pub struct U8Blob(#[serde(with = "serde_bytes")] pub Vec<u8>);
 
+/// Scalars of f32 (a grid's heights), little-endian.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(transparent)]
+pub struct F32Blob(#[serde(with = "serde_bytes")] pub Vec<u8>);
+
+impl F32Blob {
+    pub fn from_slice(items: &[f32]) -> Self {
+        Self(items.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+
+    /// Decodes the scalars; `what` names the field in the error.
+    pub fn to_vec(&self, what: &'static str) -> Result<Vec<f32>, BlobError> {
+        if self.0.len() % 4 != 0 {
+            return Err(BlobError::Ragged { what, len: self.0.len(), stride: 4 });
+        }
+        Ok(self.0.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

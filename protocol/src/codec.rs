@@ -66,6 +66,9 @@ pub enum DecodeError {
     TrailingBytes { schema: &'static str, count: usize },
     #[error("{schema} payload is malformed: {detail}")]
     Malformed { schema: &'static str, detail: String },
+    /// Well-formed, but its content is unusable (set by the receiving service).
+    #[error("{schema} message is invalid: {detail}")]
+    Invalid { schema: &'static str, detail: String },
 }
 
 /// Encodes a stamped message. The schema written is always `T::SCHEMA`, whatever `msg.schema`

@@ -314,6 +314,10 @@ impl SiteKeys {
     pub fn machine_pose(&self) -> String {
         self.key(&[ServiceName::Mapping.as_str(), "pose"])
     }
+    /// The gripper's pose from the state estimate (`machine_pose` is the cabin's).
+    pub fn gripper_pose(&self) -> String {
+        self.key(&[ServiceName::Mapping.as_str(), "gripper"])
+    }
     pub fn map(&self) -> String {
         self.key(&[ServiceName::Mapping.as_str(), "map"])
     }
@@ -375,12 +379,15 @@ impl SiteKeys {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum RpcMethod {
     Ping,
+    /// mapping: refine a stone's pose against the map.
+    RefinePose,
 }
 
 impl RpcMethod {
     pub fn as_str(self) -> &'static str {
         match self {
             RpcMethod::Ping => "ping",
+            RpcMethod::RefinePose => "refine_pose",
         }
     }
 }

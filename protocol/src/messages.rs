@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::blob::{BlobError, F32x3Blob, U32x3Blob, U8Blob};
+use crate::blob::{BlobError, F32Blob, F32x3Blob, U32x3Blob, U8Blob};
 use crate::codec::Message;
 use crate::keys::ServiceName;
 
@@ -43,6 +43,63 @@ message! {
     SimScenario => "cairn.SimScenario/1",
     MachineTruth => "cairn.MachineTruth/1",
     StoneTruth => "cairn.StoneTruth/1",
+    ElevationGrid => "cairn.ElevationGrid/1",
+    RefinePoseRequest => "cairn.RefinePoseRequest/1",
+    RefinedPose => "cairn.RefinedPose/1",
+}
+
+/// The highest mapped point per cell of a square grid in the world's x-y plane, row-major from
+/// `origin` (x fastest); NaN where nothing was seen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ElevationGrid {
+    pub origin: [f64; 2],
+    pub cell_size: f64,
+    pub columns: u32,
+    pub rows: u32,
+    pub heights: F32Blob,
+}
+
+/// How much of a stone's pose is known when asking for it to be refined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case")]
+pub enum RefineMode {
+    /// The initial pose is close (tens of centimetres, tens of degrees).
+    Local,
+    /// The position is roughly known, the orientation not.
+    MultiStart,
+    /// Only the neighbourhood is known: find the stone by its descriptors first.
+    Global,
+}
+
+/// `mapping/rpc/refine_pose`: where is this stone, given its model and a guess?
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct RefinePoseRequest {
+    /// The stone's closed mesh in its own frame.
+    pub mesh: TriangleMesh,
+    pub initial: Pose,
+    pub mode: RefineMode,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct RefinedPose {
+    pub world_from_stone: Pose,
+    /// Share of the map's points near the stone (off the ground) that the placed model explains.
+    pub fitness: f64,
+    /// RMS distance of those points to the model, m.
+    pub rmse: f64,
+    pub scene_points: u32,
+}
+
+/// A named count a service keeps (dropped points, registered scans...), reported by `ping`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Metric {
+    pub name: String,
+    pub value: u64,
 }
 
 /// A rigid transform: translation in metres and a unit quaternion (x, y, z, w).
@@ -469,6 +526,8 @@ pub struct ServiceInfo {
     pub protocol_version: u32,
     pub uptime_ms: u64,
     pub inputs: Vec<InputStats>,
+    #[serde(default)]
+    pub metrics: Vec<Metric>,
 }
 
 /// A node's report of an input it refused, published on its `rejected` key.

@@ -104,6 +104,31 @@ fn finite(v: &[f64]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+/// Whether an IMU reading can be used at all (before it is queued).
+pub fn check_imu(sample: &ImuSample) -> Result<(), InputError> {
+    if !finite(&sample.angular_velocity) || !finite(&sample.linear_acceleration) {
+        return Err(invalid("imu", "a reading is not a finite number"));
+    }
+    Ok(())
+}
+
+pub fn check_gnss(fix: &GnssFix) -> Result<(), InputError> {
+    if !finite(&fix.position_enu) || !finite(&fix.std_dev) || fix.heading_deg.is_some_and(|h| !h.is_finite()) {
+        return Err(invalid("gnss", "a field is not a finite number"));
+    }
+    Ok(())
+}
+
+pub fn check_joint_state(state: &JointState) -> Result<(), InputError> {
+    if state.names.len() != state.positions.len() {
+        return Err(invalid("joint_states", format!("{} names but {} positions", state.names.len(), state.positions.len())));
+    }
+    if let Some((name, _)) = state.names.iter().zip(&state.positions).find(|(_, v)| !v.is_finite()) {
+        return Err(invalid("joint_states", format!("joint {name} is not a finite number")));
+    }
+    Ok(())
+}
+
 impl StateEstimator {
     pub fn new(model: MachineModel, params: EstimatorParams) -> Self {
         let imu_from_cabin = cairn_geometry::kinematics::mount_pose(&model.geometry.imu).rotation.inverse();
@@ -136,9 +161,7 @@ impl StateEstimator {
     }
 
     pub fn imu(&mut self, stamp_ns: u64, sample: &ImuSample) -> Result<(), InputError> {
-        if !finite(&sample.angular_velocity) || !finite(&sample.linear_acceleration) {
-            return Err(invalid("imu", "a reading is not a finite number"));
-        }
+        check_imu(sample)?;
         let accel = Vector3::from(sample.linear_acceleration);
         let omega = Vector3::from(sample.angular_velocity);
         let Some(q) = self.world_from_imu else {
@@ -184,9 +207,7 @@ impl StateEstimator {
     }
 
     pub fn gnss(&mut self, stamp_ns: u64, fix: &GnssFix) -> Result<(), InputError> {
-        if !finite(&fix.position_enu) || !finite(&fix.std_dev) || fix.heading_deg.is_some_and(|h| !h.is_finite()) {
-            return Err(invalid("gnss", "a field is not a finite number"));
-        }
+        check_gnss(fix)?;
         if matches!(fix.quality, GnssFixQuality::NoFix) {
             return Ok(());
         }
@@ -227,16 +248,11 @@ impl StateEstimator {
     }
 
     pub fn joint_states(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), InputError> {
-        if state.names.len() != state.positions.len() {
-            return Err(invalid("joint_states", format!("{} names but {} positions", state.names.len(), state.positions.len())));
-        }
+        check_joint_state(state)?;
         let mut joints = self.joints.back().map(|j| j.1.to_array());
         let mut seen = [false; 6];
         for (name, &value) in state.names.iter().zip(&state.positions) {
             let Some(i) = Joints::index(name) else { continue };
-            if !value.is_finite() {
-                return Err(invalid("joint_states", format!("joint {name} is not a finite number")));
-            }
             seen[i] = true;
             joints.get_or_insert([0.0; 6])[i] = value;
         }

@@ -1,16 +1,240 @@
-//! The `mapping` node: subscribes to its inputs and serves its rpcs.
+//! The `mapping` node: the machine's sensor streams in; the state estimate (cabin and gripper,
+//! at IMU rate), the map, the elevation grid and stone detections out; `refine_pose` served.
 //!
-//! So far it only declares its inputs: each message is decoded and counted (malformed ones are
-//! rejected and reported); the service's work comes with its own issue.
+//! Subscriptions only check and queue; one worker thread owns the `Pipeline` (registration is
+//! CPU work that must not stall the network tasks). Scans wait in the worker until the state
+//! estimate has passed their stamp, so that their prior is interpolated, not extrapolated.
 
-use cairn_fabric::{Node, ShutdownReason};
-use cairn_protocol::messages::{PointCloud, GnssFix, ImuSample, JointState};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use cairn_fabric::{Node, NodeError, Publisher, ShutdownReason};
+use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+use cairn_geometry::grid::voxel_downsample;
+use cairn_geometry::segment::elevation_grid;
+use cairn_geometry::Mesh;
+use cairn_protocol::keys::{LidarSide, RpcMethod};
+use cairn_protocol::messages::{
+    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, PointCloud, PoseEstimate, RefineMode as WireMode, RefinePoseRequest, RefinedPose, StoneDetection, StoneDetections,
+};
+use cairn_protocol::{F32Blob, F32x3Blob, Stamped};
+use nalgebra::Point3;
+
+use crate::estimator::{check_gnss, check_imu, check_joint_state};
+use crate::pipeline::Pipeline;
+use crate::refine::{refine_pose, RefineMode, RefineParams};
+
+/// How often the map, elevation and detections are republished, in wall time.
+const PUBLISH_EVERY: Duration = Duration::from_secs(2);
+/// The published map's voxel, m.
+const MAP_VOXEL: f64 = 0.1;
+/// A scan waits at most this long for the state estimate to reach its stamp.
+const SCAN_WAIT: Duration = Duration::from_millis(500);
+
+enum Input {
+    Imu(u64, ImuSample),
+    Gnss(u64, GnssFix),
+    Joints(u64, JointState),
+    Scan(LidarSide, u64, PointCloud, Instant),
+}
+
+struct Outputs {
+    cabin: Publisher<PoseEstimate>,
+    gripper: Publisher<PoseEstimate>,
+    map: Publisher<PointCloud>,
+    elevation: Publisher<ElevationGrid>,
+    stones: Publisher<StoneDetections>,
+}
+
+struct Metrics {
+    scans: Arc<AtomicU64>,
+    scans_dropped: Arc<AtomicU64>,
+    points_invalid: Arc<AtomicU64>,
+    points_out_of_range: Arc<AtomicU64>,
+    points_self: Arc<AtomicU64>,
+    inputs_refused: Arc<AtomicU64>,
+    registration_us: Arc<AtomicU64>,
+    map_points: Arc<AtomicU64>,
+}
+
+fn queue<T>(tx: mpsc::SyncSender<Input>, what: &'static str, check: impl Fn(&T) -> Result<(), String>, wrap: fn(u64, T) -> Input) -> impl FnMut(Stamped<T>) -> Result<(), String> {
+    move |m: Stamped<T>| {
+        check(&m.body)?;
+        tx.try_send(wrap(m.stamp_ns, m.body)).map_err(|_| format!("{what}: mapping is behind, the input queue is full"))
+    }
+}
 
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
+    let site = node.site().clone();
     let keys = node.keys().clone();
-    node.subscribe::<PointCloud, _>(&keys.lidar_all(), |_| {}).await?;
-    node.subscribe::<GnssFix, _>(&keys.gnss(), |_| {}).await?;
-    node.subscribe::<ImuSample, _>(&keys.imu(), |_| {}).await?;
-    node.subscribe::<JointState, _>(&keys.joint_states(), |_| {}).await?;
-    Ok(node.run_until_shutdown().await?)
+    let pipeline = Pipeline::new(&site);
+    let (tx, rx) = mpsc::sync_channel::<Input>(4096);
+    node.subscribe_checked::<ImuSample, _>(&keys.imu(), queue(tx.clone(), "imu", |m| check_imu(m).map_err(|e| e.to_string()), Input::Imu)).await?;
+    node.subscribe_checked::<GnssFix, _>(&keys.gnss(), queue(tx.clone(), "gnss", |m| check_gnss(m).map_err(|e| e.to_string()), Input::Gnss)).await?;
+    node.subscribe_checked::<JointState, _>(&keys.joint_states(), queue(tx.clone(), "joint_states", |m| check_joint_state(m).map_err(|e| e.to_string()), Input::Joints)).await?;
+    for side in LidarSide::BOTH {
+        let tx = tx.clone();
+        node.subscribe_checked::<PointCloud, _>(&keys.lidar(side), move |m| {
+            let n = m.body.checked_len().map_err(|e| format!("{} scan: {e}", side.as_str()))?;
+            if n == 0 {
+                return Err(format!("{} scan is empty", side.as_str()));
+            }
+            tx.try_send(Input::Scan(side, m.stamp_ns, m.body, Instant::now())).map_err(|_| "mapping is behind, the input queue is full".to_string())
+        })
+        .await?;
+    }
+    let outputs = Outputs {
+        cabin: node.publisher(&keys.machine_pose()).await?,
+        gripper: node.publisher(&keys.gripper_pose()).await?,
+        map: node.publisher(&keys.map()).await?,
+        elevation: node.publisher(&keys.elevation()).await?,
+        stones: node.publisher(&keys.stone_detections()).await?,
+    };
+    let metrics = Metrics {
+        scans: node.metric("scans_registered"),
+        scans_dropped: node.metric("scans_dropped"),
+        points_invalid: node.metric("points_invalid"),
+        points_out_of_range: node.metric("points_out_of_range"),
+        points_self: node.metric("points_self_filtered"),
+        inputs_refused: node.metric("inputs_refused"),
+        registration_us: node.metric("last_registration_us"),
+        map_points: node.metric("map_points"),
+    };
+    // The rpc reads the latest map snapshot; the worker replaces it at each publication.
+    let snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>> = Arc::new(Mutex::new(Arc::new(Vec::new())));
+    let rpc_snapshot = snapshot.clone();
+    node.serve_rpc::<RefinePoseRequest, RefinedPose, _>(RpcMethod::RefinePose, move |_, request| {
+        let map = rpc_snapshot.lock().map(|m| m.clone()).map_err(|_| "the map is unavailable".to_string())?;
+        tokio::task::block_in_place(|| refine(&request.body, &map))
+    })
+    .await?;
+    drop(tx);
+    let rt = tokio::runtime::Handle::current();
+    let stop = Arc::new(AtomicBool::new(false));
+    let worker_stop = stop.clone();
+    let worker = std::thread::Builder::new().name("mapping".into()).spawn(move || run(pipeline, rx, outputs, metrics, snapshot, rt, worker_stop))?;
+    let reason = node.alive_until_shutdown().await?;
+    // The worker's last publications need the session: stop and join it before closing.
+    stop.store(true, Ordering::Relaxed);
+    if !tokio::task::spawn_blocking(move || worker.join().is_ok()).await.unwrap_or(false) {
+        tracing::error!("the mapping worker panicked");
+    }
+    node.close().await;
+    Ok(reason)
+}
+
+fn refine(request: &RefinePoseRequest, map: &[Point3<f64>]) -> Result<RefinedPose, String> {
+    let (vertices, triangles) = request.mesh.decode().map_err(|e| format!("mesh: {e}"))?;
+    let mesh = Mesh { vertices: vertices.iter().map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64)).collect(), triangles };
+    let initial = isometry_from_pose("initial", &request.initial).map_err(|e| e.to_string())?;
+    let mode = match request.mode {
+        WireMode::Local => RefineMode::Local,
+        WireMode::MultiStart => RefineMode::MultiStart,
+        WireMode::Global => RefineMode::Global,
+    };
+    let r = refine_pose(&mesh, &initial, map, mode, &RefineParams::default()).map_err(|e| e.to_string())?;
+    Ok(RefinedPose { world_from_stone: pose_from_isometry(&r.world_from_stone), fitness: r.fitness, rmse: r.rmse, scene_points: r.scene_points as u32 })
+}
+
+fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics: Metrics, snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>>, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>) {
+    let put = |r: Result<(), NodeError>| {
+        if let Err(e) = r {
+            tracing::warn!("{e}");
+        }
+    };
+    let mut pending: Vec<(LidarSide, u64, PointCloud, Instant)> = Vec::new();
+    let mut last_publish = Instant::now();
+    let mut scans_at_publish = 0;
+    while !stop.load(Ordering::Relaxed) {
+        let input = match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(input) => Some(input),
+            Err(mpsc::RecvTimeoutError::Timeout) => None,
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        };
+        let refused = match input {
+            Some(Input::Imu(t, m)) => {
+                let r = pipeline.imu(t, &m);
+                if r.is_ok() {
+                    if let Some(state) = pipeline.estimator.latest().filter(|s| s.stamp_ns == t) {
+                        let poses = pipeline.estimator.poses(&state);
+                        let estimate = |pose| PoseEstimate { world_from_frame: pose_from_isometry(pose), std_dev: state.std_dev };
+                        put(rt.block_on(out.cabin.put_stamped(t, "cabin", estimate(&state.world_from_cabin))));
+                        put(rt.block_on(out.gripper.put_stamped(t, "gripper", estimate(&poses.world_from_gripper))));
+                    }
+                }
+                r.err()
+            }
+            Some(Input::Gnss(t, m)) => pipeline.gnss(t, &m).err(),
+            Some(Input::Joints(t, m)) => pipeline.joint_states(t, &m).err(),
+            Some(Input::Scan(side, t, cloud, at)) => {
+                pending.push((side, t, cloud, at));
+                None
+            }
+            None => None,
+        };
+        if let Some(e) = refused {
+            metrics.inputs_refused.fetch_add(1, Ordering::Relaxed);
+            tracing::debug!("{e}");
+        }
+        let latest = pipeline.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
+        let (ready, waiting): (Vec<_>, Vec<_>) = pending.drain(..).partition(|(_, t, _, at)| *t <= latest || at.elapsed() > SCAN_WAIT);
+        pending = waiting;
+        for (side, t, cloud, _) in ready {
+            let started = Instant::now();
+            match pipeline.scan(side, t, &cloud) {
+                Ok(_) => metrics.registration_us.store(started.elapsed().as_micros() as u64, Ordering::Relaxed),
+                Err(e) => tracing::debug!("{e}"),
+            }
+            let c = pipeline.counters;
+            metrics.scans.store(c.scans, Ordering::Relaxed);
+            metrics.scans_dropped.store(c.scans_dropped, Ordering::Relaxed);
+            metrics.points_invalid.store(c.points_invalid, Ordering::Relaxed);
+            metrics.points_out_of_range.store(c.points_out_of_range, Ordering::Relaxed);
+            metrics.points_self.store(c.points_self, Ordering::Relaxed);
+        }
+        if last_publish.elapsed() >= PUBLISH_EVERY && pipeline.counters.scans > scans_at_publish {
+            last_publish = Instant::now();
+            scans_at_publish = pipeline.counters.scans;
+            publish_map(&mut pipeline, &out, &metrics, &snapshot, &rt, latest);
+        }
+    }
+}
+
+fn publish_map(pipeline: &mut Pipeline, out: &Outputs, metrics: &Metrics, snapshot: &Mutex<Arc<Vec<Point3<f64>>>>, rt: &tokio::runtime::Handle, stamp: u64) {
+    let put = |r: Result<(), NodeError>| {
+        if let Err(e) = r {
+            tracing::warn!("{e}");
+        }
+    };
+    let points = pipeline.map_points();
+    metrics.map_points.store(points.len() as u64, Ordering::Relaxed);
+    let coarse: Vec<[f32; 3]> = voxel_downsample(&points, MAP_VOXEL).iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+    put(rt.block_on(out.map.put_stamped(stamp, "world", PointCloud::from_points(&coarse))));
+    let center = pipeline.world_from_chassis().map(|c| [c.translation.x, c.translation.y]).unwrap_or([0.0, 0.0]);
+    let grid = elevation_grid(points.iter(), center, 30.0, 0.25);
+    put(rt.block_on(out.elevation.put_stamped(stamp, "world", ElevationGrid {
+        origin: grid.origin,
+        cell_size: grid.cell_size,
+        columns: grid.columns as u32,
+        rows: grid.rows as u32,
+        heights: F32Blob::from_slice(&grid.heights),
+    })));
+    let detections = pipeline.detect();
+    let wire = StoneDetections {
+        detections: detections
+            .iter()
+            .map(|d| StoneDetection {
+                detection_id: d.id.clone(),
+                points: F32x3Blob::from_slice(&d.points.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect::<Vec<_>>()),
+                centroid: d.centroid.coords.into(),
+                extent: d.extent.into(),
+                grasp_hint: Some(GraspHint { world_from_grasp: pose_from_isometry(&d.world_from_grasp), jaw_opening: d.jaw_opening }),
+            })
+            .collect(),
+    };
+    put(rt.block_on(out.stones.put_stamped(stamp, "world", wire)));
+    if let Ok(mut s) = snapshot.lock() {
+        *s = Arc::new(points);
+    }
 }
