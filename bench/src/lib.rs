@@ -1,6 +1,7 @@
 //! The benchmarks behind `cairn bench`: each suite adds figures to a report, which prints one
 //! line per figure and writes the same figures as JSON. Later issues add suites to `SUITES`.
 
+mod mapping;
 mod protocol;
 mod sim;
 
@@ -40,7 +41,7 @@ impl Report {
 /// A suite: its name and the function that measures it.
 pub type Suite = (&'static str, fn(&mut Report) -> anyhow::Result<()>);
 
-pub const SUITES: &[Suite] = &[("protocol", protocol::run), ("sim", sim::run)];
+pub const SUITES: &[Suite] = &[("protocol", protocol::run), ("sim", sim::run), ("mapping", mapping::run)];
 
 /// Timing of a repeated operation.
 #[derive(Debug, Clone, Copy)]

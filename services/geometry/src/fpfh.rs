@@ -1,8 +1,9 @@
 //! FPFH descriptors (Rusu, Blodow & Beetz, ICRA 2009) and coarse global registration of a known
-//! model (a scanned stone) in a cluttered scene: features matched model to scene, correspondences
-//! grouped by geometric consistency (as PCL's `GeometricConsistencyGrouping`), a rigid fit of the
-//! best groups refined by a short ICP, and the winner checked against the scene surface. It is
-//! the coarse stage only: a fine ICP is expected to follow.
+//! model (a scanned stone) in a cluttered scene, with no initial guess: features matched model
+//! to scene, pose hypotheses from geometrically consistent correspondences (the pairwise test of
+//! PCL's `GeometricConsistencyGrouping`), each refined by a short ICP, and the best checked
+//! against both the scene's surface and its features. It is the coarse stage only: a fine ICP
+//! is expected to follow.
 
 use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
 use rand::{Rng, SeedableRng};
@@ -18,21 +19,27 @@ const BINS: usize = 11;
 /// Fewest neighbours with normals for a point's histogram to mean anything.
 const MIN_NEIGHBOURS: usize = 5;
 /// Cosine of the largest angle between a model normal and the scene normal under it for the two
-/// to count as the same surface (≈35°: noisy scene normals, faceted model normals).
+/// to count as the same surface (≈37°: noisy scene normals, faceted model normals).
 const NORMAL_AGREEMENT: f64 = 0.8;
-/// Coordinates beyond this (metres) are refused: the hash grid's integer voxel keys would
-/// overflow, and no site is 100 km across.
+/// Coordinates beyond this (metres) are refused: with lengths of at least `MIN_LENGTH`, the hash
+/// grid's integer voxel keys stay far from overflow, and no site is 100 km across.
 const MAX_COORDINATE: f64 = 1.0e5;
+const MIN_LENGTH: f64 = 1.0e-3;
 /// Fewest input points worth registering.
 const MIN_POINTS: usize = 32;
-/// Fewest point pairs for a refit in ICP.
+/// Fewest point pairs for a step of ICP.
 const MIN_ICP_PAIRS: usize = 6;
-/// The model's features are taken from the 42 directions of a once-subdivided icosahedron.
+/// The model's features are taken as seen from the 42 directions of a once-subdivided
+/// icosahedron (about 30° apart).
 const VIEW_SUBDIVISIONS: u32 = 1;
 /// Squared feature distance below which a keypoint's view feature repeats one already kept.
 const VIEW_FEATURE_SPREAD: f32 = 100.0;
 /// Most pose hypotheses given the quick check before ICP.
 const MAX_PRESCORED: usize = 64;
+/// Registration's histograms use at most about this many of a point's neighbours, every k-th
+/// as the grid lists them: a noisy scan averaged into voxels keeps several layers of them, and
+/// hundreds of neighbours cost much and say no more about the distribution of pair angles.
+const MAX_NEIGHBOURS: usize = 128;
 
 /// The PFH pair features of (p1, n1) and (p2, n2) as PCL's `computePairFeatures`: the source is
 /// the point whose normal makes the smaller angle with the line between them (which makes the
@@ -41,7 +48,8 @@ const MAX_PRESCORED: usize = 64;
 fn pair_features(p1: &Point3<f64>, n1: &Vector3<f64>, p2: &Point3<f64>, n2: &Vector3<f64>) -> Option<(f64, f64, f64)> {
     let dp = p2 - p1;
     let d = dp.norm();
-    if !(d > 0.0) {
+    // NaN-safe: coincident or non-finite points make no pair.
+    if d.is_nan() || d <= 0.0 {
         return None;
     }
     let a1 = n1.dot(&dp) / d;
@@ -50,7 +58,7 @@ fn pair_features(p1: &Point3<f64>, n1: &Vector3<f64>, p2: &Point3<f64>, n2: &Vec
     let (ns, nt, dp, phi) = if a1.abs() < a2.abs() { (n2, n1, -dp, -a2) } else { (n1, n2, dp, a1) };
     let v = dp.cross(ns);
     let vn = v.norm();
-    if !(vn > 0.0) {
+    if vn.is_nan() || vn <= 0.0 {
         return None;
     }
     let v = v / vn;
@@ -60,18 +68,19 @@ fn pair_features(p1: &Point3<f64>, n1: &Vector3<f64>, p2: &Point3<f64>, n2: &Vec
     [theta, alpha, phi].iter().all(|f| f.is_finite()).then_some((theta, alpha, phi))
 }
 
-/// atan2 to within 1e-5 rad, a few times cheaper than libm's: the features only need a bin
-/// of a 33°-wide range, and this is the hot spot of every SPFH.
+/// atan2 to within 2e-6 rad and a few times cheaper than libm's: the features only need its
+/// bin, 33° wide, and it is the hot spot of every histogram.
 fn fast_atan2(y: f64, x: f64) -> f64 {
     let (ax, ay) = (x.abs(), y.abs());
+    // (0, 0), and NaN, as libm's 0.
     if !(ax > 0.0 || ay > 0.0) {
         return 0.0;
     }
-    // atan of the ratio below 1 (minimax polynomial, Abramowitz & Stegun 4.4.49 style).
-    let (r, swap) = if ay > ax { (ax / ay, true) } else { (ay / ax, false) };
+    // A minimax polynomial for atan on [0, 1], then the octant.
+    let (r, steep) = if ay > ax { (ax / ay, true) } else { (ay / ax, false) };
     let r2 = r * r;
     let mut a = r * (0.999_977_26 + r2 * (-0.332_623_47 + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_20)))));
-    if swap {
+    if steep {
         a = std::f64::consts::FRAC_PI_2 - a;
     }
     if x < 0.0 {
@@ -87,7 +96,7 @@ fn bin(value: f64, lo: f64, hi: f64) -> u8 {
 }
 
 /// A neighbour of a point: its index, distance, and the bins of the pair's (theta, alpha, phi),
-/// `None` when the pair defines no frame.
+/// `None` when the pair defines no frame or was not asked for.
 #[derive(Debug, Clone, Copy)]
 struct Neighbour {
     index: u32,
@@ -96,26 +105,28 @@ struct Neighbour {
 }
 
 /// The neighbours of point `j` within `radius` that have normals, into `out`, with their pair
-/// bins if `bins` (else only the distances are wanted); with `facing`,
-/// only those whose normal is within 90° of `j`'s (the far side of a thin stone is not part of
-/// the surface a one-sided scan sees around `j`).
-fn neighbours(grid: &PointGrid, normals: &[Option<Vector3<f64>>], j: usize, radius: f64, facing: bool, bins: bool, near: &mut Vec<usize>, out: &mut Vec<Neighbour>) {
+/// bins if `bins` (else only the distances are wanted); every k-th of them, so as to keep about
+/// `cap`. With `facing`, only those whose normal is within 90° of `j`'s: the far side of a thin
+/// stone is no part of the surface a one-sided scan sees around `j`.
+#[allow(clippy::too_many_arguments)]
+fn neighbours(grid: &PointGrid, normals: &[Option<Vector3<f64>>], j: usize, radius: f64, facing: bool, bins: bool, cap: usize, near: &mut Vec<usize>, out: &mut Vec<Neighbour>) {
     out.clear();
     let points = grid.points();
     let (Some(p), Some(Some(n))) = (points.get(j), normals.get(j)) else { return };
     grid.within(p, radius, near);
-    for &i in near.iter() {
-        let Some(ni) = normals[i] else { continue };
+    let stride = near.len().div_ceil(cap.max(1)).max(1);
+    for &i in near.iter().step_by(stride) {
+        let Some(Some(ni)) = normals.get(i) else { continue };
         if i == j || (facing && ni.dot(n) <= 0.0) {
             continue;
         }
-        let bins = if bins { pair_features(p, n, &points[i], &ni) } else { None }
-            .map(|(theta, alpha, phi)| [bin(theta, -std::f64::consts::PI, std::f64::consts::PI), bin(alpha, -1.0, 1.0), bin(phi, -1.0, 1.0)]);
+        let pair = if bins { pair_features(p, n, &points[i], ni) } else { None };
+        let bins = pair.map(|(theta, alpha, phi)| [bin(theta, -std::f64::consts::PI, std::f64::consts::PI), bin(alpha, -1.0, 1.0), bin(phi, -1.0, 1.0)]);
         out.push(Neighbour { index: i as u32, distance: (points[i] - p).norm(), bins });
     }
 }
 
-/// The simplified point feature histogram from a point's neighbours: each block sums to 1.
+/// The simplified point feature histogram from a point's neighbours, each block summing to 1.
 /// `None` with fewer than `MIN_NEIGHBOURS` usable pairs.
 fn spfh<'a>(neighbours: impl Iterator<Item = &'a Neighbour>) -> Option<Fpfh> {
     let mut hist = [0f32; 33];
@@ -134,9 +145,9 @@ fn spfh<'a>(neighbours: impl Iterator<Item = &'a Neighbour>) -> Option<Fpfh> {
     Some(hist)
 }
 
-/// FPFH from a point's own SPFH and its neighbours' (distance, SPFH): own + mean of the
-/// neighbours' weighted by 1/distance, each block normalised to sum 100. `None` with fewer than
-/// `MIN_NEIGHBOURS` neighbours.
+/// The FPFH from a point's own SPFH and its neighbours' (distance, SPFH): own plus the mean of
+/// the neighbours' weighted by 1/distance, each block then normalised to sum 100. `None` with
+/// fewer than `MIN_NEIGHBOURS` neighbours.
 fn combine<'a>(own: &Fpfh, neighbours: impl Iterator<Item = (f64, &'a Fpfh)>, radius: f64) -> Option<Fpfh> {
     let mut sum = [0f64; 33];
     let mut count = 0usize;
@@ -157,7 +168,7 @@ fn combine<'a>(own: &Fpfh, neighbours: impl Iterator<Item = (f64, &'a Fpfh)>, ra
             *slot = own[i] as f64 + sum[i] / count as f64;
         }
         let total: f64 = b.iter().sum();
-        if !(total > 0.0) {
+        if total.is_nan() || total <= 0.0 {
             return None;
         }
         for (o, v) in out[range].iter_mut().zip(b) {
@@ -167,15 +178,16 @@ fn combine<'a>(own: &Fpfh, neighbours: impl Iterator<Item = (f64, &'a Fpfh)>, ra
     Some(out)
 }
 
-/// Unit normals, `None` where missing, zero or non-finite, or where the point itself is not finite.
+/// Unit normals, `None` where missing, zero or non-finite, or where the point is not finite or
+/// is beyond `MAX_COORDINATE` (no neighbourhood is ever sought around those: the grid's voxel
+/// arithmetic would overflow).
 fn clean_normals(points: &[Point3<f64>], normals: &[Option<Vector3<f64>>]) -> Vec<Option<Vector3<f64>>> {
     points
         .iter()
         .enumerate()
         .map(|(i, p)| {
             let n = normals.get(i).copied().flatten()?;
-            let ok = p.iter().all(|c| c.is_finite()) && n.iter().all(|c| c.is_finite());
-            if ok { n.try_normalize(1e-12) } else { None }
+            if in_range(p) && n.iter().all(|c| c.is_finite()) { n.try_normalize(1e-12) } else { None }
         })
         .collect()
 }
@@ -190,36 +202,34 @@ fn clean_normals(points: &[Point3<f64>], normals: &[Option<Vector3<f64>>]) -> Ve
 /// grid's cell (a radius of many cells makes every query slow); a non-positive or non-finite
 /// radius gives all `None`.
 pub fn fpfh_features(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[usize], radius: f64) -> Vec<Option<Fpfh>> {
-    fpfh_impl(grid, &clean_normals(grid.points(), normals), keypoints, radius, false)
+    fpfh_impl(grid, &clean_normals(grid.points(), normals), keypoints, radius, false, usize::MAX)
 }
 
-/// [`fpfh_features`] over clean normals, `facing` as in [`neighbours`].
-fn fpfh_impl(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[usize], radius: f64, facing: bool) -> Vec<Option<Fpfh>> {
+/// [`fpfh_features`] over clean unit normals (one per point), `facing` and `cap` as in
+/// [`neighbours`].
+fn fpfh_impl(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[usize], radius: f64, facing: bool, cap: usize) -> Vec<Option<Fpfh>> {
     if !(radius.is_finite() && radius > 0.0) {
         return vec![None; keypoints.len()];
     }
     let n = grid.len();
     // Each point's SPFH is needed by every keypoint near it: computed once, on demand.
     let mut cache: Vec<Option<Option<Fpfh>>> = vec![None; n];
-    let (mut near, mut list, mut around) = (Vec::new(), Vec::new(), Vec::new());
-    let counts = std::cell::Cell::new((0usize, 0usize));
     let mut spfh_of = |j: usize, near: &mut Vec<usize>, list: &mut Vec<Neighbour>| {
         *cache[j].get_or_insert_with(|| {
-            neighbours(grid, normals, j, radius, facing, true, near, list);
-            let (a, b) = counts.get();
-            counts.set((a + 1, b + list.len()));
+            neighbours(grid, normals, j, radius, facing, true, cap, near, list);
             spfh(list.iter())
         })
     };
+    let (mut near, mut list, mut around) = (Vec::new(), Vec::new(), Vec::new());
     let mut found: Vec<(f64, Fpfh)> = Vec::new();
-    let out = keypoints
+    keypoints
         .iter()
         .map(|&k| {
             if k >= n {
                 return None;
             }
             let own = spfh_of(k, &mut near, &mut list)?;
-            neighbours(grid, normals, k, radius, facing, false, &mut near, &mut around);
+            neighbours(grid, normals, k, radius, facing, false, cap, &mut near, &mut around);
             found.clear();
             for nb in &around {
                 if let Some(h) = spfh_of(nb.index as usize, &mut near, &mut list) {
@@ -228,53 +238,53 @@ fn fpfh_impl(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[us
             }
             combine(&own, found.iter().map(|(d, h)| (*d, h)), radius)
         })
-        .collect::<Vec<_>>();
-    eprintln!("SPFH count {:?} of {n} points, {} keypoints", counts.get(), keypoints.len());
-    out
+        .collect()
 }
 
 /// Tuning of [`register_global`]. Lengths in metres.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalParams {
-    /// Spacing of the model keypoints where features are computed and matched.
+    /// Spacing of the model keypoints, where features are computed and matched.
     pub keypoint_voxel: f64,
     /// Spacing of the scene keypoints: finer than the model's, so that some scene keypoint lies
-    /// close to wherever a model keypoint lands.
+    /// near wherever a model keypoint lands.
     pub scene_keypoint_voxel: f64,
-    /// Both clouds are first averaged into voxels of this size: the points that normals, SPFHs,
-    /// ICP and the final check use. Averaging also beats down sensor noise.
+    /// Both clouds are first averaged into voxels of this size: the points that normals,
+    /// histograms, ICP and the final check use.
     pub feature_voxel: f64,
-    /// Radius of the PCA that gives each point's normal (the same on model and scene, so their
-    /// features compare; the given normals only orient it).
+    /// Radius of the PCA that gives each point's normal (the same on model and scene, so that
+    /// their features compare; the given normals only orient it).
     pub normal_radius: f64,
     /// Radius of the FPFH neighbourhood.
     pub feature_radius: f64,
     /// Keypoints need at least this spread of the normals within `feature_radius` (see
     /// `normal_spread`): flat ground matches every flat patch of a stone and tells nothing.
     pub min_normal_spread: f64,
-    /// A model point within this of the scene surface (point to plane, beside a scene point
-    /// whose normal agrees) is an inlier.
+    /// A model point within this of the scene's surface (the tangent plane of a nearby scene
+    /// point whose normal agrees) is confirmed; see [`GlobalMatch::coverage`].
     pub inlier_distance: f64,
     /// The match is refused below this [`GlobalMatch::inlier_ratio`].
     pub min_inlier_ratio: f64,
     /// Two correspondences are consistent when the model and scene distances between their
-    /// points differ by less than this.
+    /// points differ by less than this; a correspondence agrees with a pose that maps its model
+    /// keypoint within this of its scene keypoint.
     pub consistency_tolerance: f64,
     /// Each model feature is matched to this many nearest scene features.
     pub matches_per_feature: usize,
-    /// Fewest mutually consistent correspondences that make a pose hypothesis.
+    /// Fewest consistent correspondences that make a pose hypothesis.
     pub min_group_size: usize,
-    /// The poses with the largest consistent groups refined and scored.
+    /// Hypotheses refined by ICP and scored (the best by a quick check of the keypoints).
     pub max_hypotheses: usize,
-    /// Consistent triples of correspondences sampled for pose hypotheses.
+    /// Consistent triples of correspondences drawn for pose hypotheses.
     pub ransac_iterations: usize,
-    /// ICP steps refining each hypothesis.
+    /// Most ICP steps per hypothesis.
     pub icp_iterations: usize,
+    /// Seeds the triple sampling: the result is the same for the same inputs and seed.
     pub seed: u64,
 }
 
 impl Default for GlobalParams {
-    /// For stones 0.4–1.5 m seen by a LiDAR with 2–3 cm noise.
+    /// For stones 0.4–1.5 m scanned with 1–3 cm noise.
     fn default() -> Self {
         Self {
             keypoint_voxel: 0.08,
@@ -308,8 +318,8 @@ impl GlobalParams {
             ("consistency_tolerance", self.consistency_tolerance),
         ];
         for (name, value) in lengths {
-            if !(value.is_finite() && value > 0.0 && value < MAX_COORDINATE) {
-                return Err(GlobalError::BadParam { name, value, why: "must be a positive length" });
+            if !(MIN_LENGTH..MAX_COORDINATE).contains(&value) {
+                return Err(GlobalError::BadParam { name, value, why: "must be a length between 1 mm and 100 km" });
             }
         }
         for (name, value) in [("min_inlier_ratio", self.min_inlier_ratio), ("min_normal_spread", self.min_normal_spread)] {
@@ -317,7 +327,7 @@ impl GlobalParams {
                 return Err(GlobalError::BadParam { name, value, why: "must be within [0, 1]" });
             }
         }
-        // Bounded neighbourhoods keep the cost bounded: each SPFH visits every point in the radius.
+        // Bounded neighbourhoods bound the cost: each histogram visits every point in its radius.
         if self.feature_radius > 40.0 * self.feature_voxel || self.normal_radius > 40.0 * self.feature_voxel {
             return Err(GlobalError::BadParam { name: "feature_voxel", value: self.feature_voxel, why: "is too fine for the radii (over 40 voxels across)" });
         }
@@ -331,34 +341,37 @@ impl GlobalParams {
     }
 }
 
-/// The pose found by [`register_global`].
+/// The pose found by [`register_global`], and the evidence for it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GlobalMatch {
     pub scene_from_model: Isometry3<f64>,
-    /// √(`coverage` × `agreement`): the geometric mean of how much of the model's surface the
-    /// scene confirms and how many of the model's features the scene confirms, each a fraction
-    /// of the *whole* model, so that both must be substantial. A stone in plain view from one
-    /// side scores about 0.3–0.45 (each fraction tops out near one half, the side that is
-    /// seen); the best pose against clutter without the stone scores about 0.1–0.15 in the
-    /// tests. Either fraction alone is fooled: a stone's flat face pressed into a block or a
-    /// boulder's side covers a third of the model with no feature agreeing; features agree by
-    /// chance in small patches that the surfaces do not bear out.
+    /// √(`coverage` × `agreement`): the geometric mean of how much of the model's surface and how
+    /// many of its features the scene bears out, both as fractions of the *whole* model, so
+    /// that both must be substantial. One viewpoint sees at most about half a stone, so a stone
+    /// in plain view scores about 0.3–0.4 (0.28–0.39 in trials with 1–3 cm noise), while the
+    /// best pose found in clutter without the stone scored 0.11–0.17 (a block about the stone's
+    /// size comes closest, the more so the noisier the scan). Either fraction alone is fooled:
+    /// a stone's broad face pressed into the side of a block or a boulder (which the scene
+    /// cannot rule out: the rest of the stone would be hidden inside it) covers a third to a
+    /// half of the model with hardly a feature agreeing, and features agree by chance in
+    /// patches that the surfaces do not bear out.
     pub inlier_ratio: f64,
-    /// `inliers / model_points`: the fraction of the model points (the model averaged at
-    /// `feature_voxel`) that, moved by `scene_from_model`, lie within `inlier_distance` of the
-    /// scene's surface (the tangent plane of a nearby scene point whose normal agrees).
+    /// `inliers / model_points`: the fraction of the model's points (the model averaged at
+    /// `feature_voxel`) that `scene_from_model` puts within `inlier_distance` of the scene's
+    /// surface (the tangent plane of a scene point no farther than a voxel and that distance,
+    /// whose normal agrees within ~37°).
     pub coverage: f64,
     pub inliers: usize,
     pub model_points: usize,
-    /// `agreeing_keypoints / model_keypoints`: the fraction of the model keypoints with a
-    /// feature one of whose feature correspondences `scene_from_model` maps within a keypoint
-    /// spacing (`keypoint_voxel`) of its scene keypoint.
+    /// `agreeing_keypoints / model_keypoints`: the fraction of the model's keypoints with a
+    /// feature of which some feature correspondence is borne out by `scene_from_model` (its
+    /// model keypoint mapped within `consistency_tolerance` of its scene keypoint).
     pub agreement: f64,
     pub agreeing_keypoints: usize,
     pub model_keypoints: usize,
-    /// Feature correspondences (a model feature to one of its nearest scene features).
+    /// Feature correspondences (a model feature and one of its nearest scene features).
     pub correspondences: usize,
-    /// Correspondences in the consistent group that seeded this pose.
+    /// Correspondences in the consistent group that gave the pose before ICP.
     pub group_size: usize,
 }
 
@@ -370,11 +383,11 @@ pub enum GlobalError {
     NonFinite { what: &'static str, index: usize },
     #[error("the scene has {points} points but {normals} normals")]
     LengthMismatch { points: usize, normals: usize },
-    #[error("{what}: only {got} keypoints have an FPFH feature, need {need} (too few curved places with neighbours with normals within the feature radius: sparse or flat cloud, or normals missing)")]
+    #[error("{what}: only {got} keypoints have an FPFH feature, need {need} (too few curved places with enough neighbours with normals: a sparse or flat cloud, or normals missing)")]
     NoFeatures { what: &'static str, got: usize, need: usize },
-    #[error("no {need} feature correspondences agree on distances (largest consistent group: {largest}): the model is not in the scene, or features do not match")]
+    #[error("no {need} feature correspondences agree on one pose (largest group: {largest}): the model is not in the scene, or its features do not match it")]
     NoConsistentGroup { largest: usize, need: usize },
-    #[error("the best pose confirms only {ratio:.3} of the model surface, below the {min} required: the model is not (visibly) in the scene")]
+    #[error("the best pose scores an inlier ratio of {ratio:.3} (surface covered and features agreeing), below the {min} required: the model is not (visibly) in the scene")]
     TooFewInliers { ratio: f64, min: f64 },
     #[error("parameter {name} = {value} {why}")]
     BadParam { name: &'static str, value: f64, why: &'static str },
@@ -384,10 +397,10 @@ fn in_range(p: &Point3<f64>) -> bool {
     p.iter().all(|c| c.is_finite() && c.abs() < MAX_COORDINATE)
 }
 
-/// How much the unit normals of `grid` within `radius` of `p` disagree: one less the length
-/// of their mean; 0 on a plane, about 0.03 when they spread ±15°, 0.13 for ±30°. Unlike the
-/// PCA surface variation it hardly sees sensor noise, whose thickness the voxel averaging
-/// keeps (a noisy plane's points land in several layers of voxels).
+/// How much the unit normals of `grid` within `radius` of `p` disagree: one less the length of
+/// their mean, about half their mean squared angle off the mean (0 on a plane, 0.02 for 11° rms,
+/// 0.07 for 21°). Unlike the PCA surface variation it hardly sees sensor noise, whose thickness
+/// voxel averaging keeps (a noisy plane's points land in several layers of voxels).
 fn normal_spread(grid: &PointGrid, normals: &[Option<Vector3<f64>>], p: &Point3<f64>, radius: f64, near: &mut Vec<usize>) -> f64 {
     grid.within(p, radius, near);
     let (sum, count) = near.iter().filter_map(|&j| normals[j]).fold((Vector3::zeros(), 0usize), |(s, c), n| (s + n, c + 1));
@@ -403,18 +416,16 @@ struct Prepared {
     normals: Vec<Option<Vector3<f64>>>,
     /// Indices into `grid.points()` with a feature; a model keypoint has one per distinct view.
     features: Vec<(usize, Fpfh)>,
-    /// Centroid of the points, and the largest distance from it.
+    /// The centroid of the points, and the largest distance from it.
     centre: Point3<f64>,
     radius: f64,
 }
 
 impl Prepared {
-    /// `orient` gives each input point's normal (or none) only to pick the sign of the PCA
-    /// normal. With `views`, features are taken as seen from each view (see `view_features`).
+    /// `orient` gives each input point's normal (or none), only to pick the sign of the PCA
+    /// normals. With `views`, features are taken as seen from many directions (the model's).
     fn new(what: &'static str, points: &[Point3<f64>], orient: &[Option<Vector3<f64>>], keypoint_voxel: f64, views: bool, params: &GlobalParams) -> Result<Self, GlobalError> {
         let voxel = params.feature_voxel;
-        let t0 = std::time::Instant::now();
-        let averaged = voxel_downsample(points, voxel);
         let mut votes: VoxelHashMap<Vector3<f64>> = VoxelHashMap::default();
         for (p, n) in points.iter().zip(orient) {
             if let Some(n) = n {
@@ -423,8 +434,8 @@ impl Prepared {
         }
         // Cells of half the feature radius (at least the normal radius) keep every query to a
         // few cells either side.
-        let grid = PointGrid::new(averaged, params.normal_radius.max(params.feature_radius / 2.0));
-        // The given normals summed per voxel (the averaged point lies in its own voxel, so it
+        let grid = PointGrid::new(voxel_downsample(points, voxel), params.normal_radius.max(params.feature_radius / 2.0));
+        // The given normals summed per voxel (an averaged point lies in its own voxel, so it
         // finds them by its key).
         let vote: Vec<Vector3<f64>> = grid.points().iter().map(|p| votes.get(&voxel_key(p, voxel)).copied().unwrap_or_else(Vector3::zeros)).collect();
         let mut near = Vec::new();
@@ -451,8 +462,8 @@ impl Prepared {
             })
             .collect();
         let near_grid = PointGrid::new(grid.points().to_vec(), 2.0 * params.keypoint_voxel.max(params.inlier_distance));
-        // The spread is judged on a coarser cloud (normals summed per coarse voxel): over the
-        // feature radius that is as good, and several times cheaper.
+        // The spread of normals is judged on a coarser cloud (normals summed per coarse voxel):
+        // over the feature radius that is as good, and several times cheaper.
         let coarse_voxel = params.keypoint_voxel.max(voxel);
         let coarse = PointGrid::new(voxel_downsample(grid.points(), coarse_voxel), params.feature_radius);
         let mut sums: VoxelHashMap<Vector3<f64>> = VoxelHashMap::default();
@@ -467,60 +478,53 @@ impl Prepared {
         let mut taken = vec![false; grid.len()];
         let mut keypoints = Vec::new();
         for c in voxel_downsample(grid.points(), keypoint_voxel) {
-            if let Some((i, _)) = near_grid.nearest(&c, keypoint_voxel) {
-                if !taken[i] && normals[i].is_some() && normal_spread(&coarse, &coarse_normals, &grid.points()[i], params.feature_radius, &mut near) >= params.min_normal_spread {
-                    taken[i] = true;
-                    keypoints.push(i);
-                }
+            let Some((i, _)) = near_grid.nearest(&c, keypoint_voxel) else { continue };
+            if !taken[i] && normals[i].is_some() && normal_spread(&coarse, &coarse_normals, &grid.points()[i], params.feature_radius, &mut near) >= params.min_normal_spread {
+                taken[i] = true;
+                keypoints.push(i);
             }
         }
-        eprintln!("TIMING {what} keypoints {:?} n={} cand={}", t0.elapsed(), keypoints.len(), grid.len());
         let centre = Point3::from(grid.points().iter().fold(Vector3::zeros(), |s, p| s + p.coords) / grid.len().max(1) as f64);
         let radius = grid.points().iter().map(|p| (p - centre).norm()).fold(0.0, f64::max);
         let mut prepared = Self { grid, near: near_grid, normals, features: Vec::new(), centre, radius };
         prepared.features = if views {
             prepared.view_features(&keypoints, params)
         } else {
-            let features = fpfh_impl(&prepared.grid, &prepared.normals, &keypoints, params.feature_radius, true);
+            let features = fpfh_impl(&prepared.grid, &prepared.normals, &keypoints, params.feature_radius, true, MAX_NEIGHBOURS);
             keypoints.into_iter().zip(features).filter_map(|(i, f)| Some((i, f?))).collect()
         };
-        eprintln!("TIMING {what} features {:?}", t0.elapsed());
-        let distinct = {
-            let mut ids: Vec<usize> = prepared.features.iter().map(|f| f.0).collect();
-            ids.dedup();
-            ids.len()
-        };
+        let distinct = prepared.keypoints().len();
         if distinct < params.min_group_size {
             return Err(GlobalError::NoFeatures { what, got: distinct, need: params.min_group_size });
         }
         Ok(prepared)
     }
 
-    /// Features of `keypoints` as a one-sided scan would see them, from each of the directions
-    /// of a subdivided icosahedron: only the points facing that viewpoint take part. A feature
-    /// computed on the whole model mixes in the far side and the silhouette that a scan never
-    /// has, and matches the scan poorly. Of a keypoint's view features, only those unlike the
-    /// ones already kept are kept. Pairs do not change between views, so every point's
-    /// neighbours and pair bins are found once.
+    /// Features of `keypoints` as a one-sided scan would see them, from each direction of a
+    /// subdivided icosahedron: only the points facing that viewpoint take part. A feature of
+    /// the whole model mixes in the far side and lacks the silhouette, and matches a scan
+    /// poorly (true matches ranked like random ones in trials). Of a keypoint's view features
+    /// only those unlike the ones already kept are kept. Pairs do not change between views, so
+    /// every point's neighbours and pair bins are found once.
     fn view_features(&self, keypoints: &[usize], params: &GlobalParams) -> Vec<(usize, Fpfh)> {
-        let pts = self.grid.points();
+        let points = self.grid.points();
         let radius = params.feature_radius;
         let mut near = Vec::new();
-        let table: Vec<Vec<Neighbour>> = (0..pts.len())
+        let table: Vec<Vec<Neighbour>> = (0..points.len())
             .map(|j| {
                 let mut list = Vec::new();
-                neighbours(&self.grid, &self.normals, j, radius, true, true, &mut near, &mut list);
+                neighbours(&self.grid, &self.normals, j, radius, true, true, MAX_NEIGHBOURS, &mut near, &mut list);
                 list
             })
             .collect();
         let mut per_keypoint: Vec<Vec<Fpfh>> = vec![Vec::new(); keypoints.len()];
-        let mut visible = vec![false; pts.len()];
-        let mut spfhs: Vec<Option<Fpfh>> = vec![None; pts.len()];
+        let mut visible = vec![false; points.len()];
+        let mut spfhs: Vec<Option<Fpfh>> = vec![None; points.len()];
         let mut found: Vec<(f64, Fpfh)> = Vec::new();
         for d in crate::mesh::icosphere(VIEW_SUBDIVISIONS).vertices {
             // A viewpoint some way off, as a scanner is.
             let view = self.centre + d.coords * (5.0 * self.radius + 1.0);
-            for (j, p) in pts.iter().enumerate() {
+            for (j, p) in points.iter().enumerate() {
                 visible[j] = self.normals[j].is_some_and(|n| n.dot(&(view - p)) > 0.0);
             }
             for (j, s) in spfhs.iter_mut().enumerate() {
@@ -537,6 +541,13 @@ impl Prepared {
             }
         }
         keypoints.iter().zip(per_keypoint).flat_map(|(&i, fs)| fs.into_iter().map(move |f| (i, f))).collect()
+    }
+
+    /// The distinct keypoints with a feature (a keypoint's features are adjacent).
+    fn keypoints(&self) -> Vec<usize> {
+        let mut ids: Vec<usize> = self.features.iter().map(|f| f.0).collect();
+        ids.dedup();
+        ids
     }
 
     fn point(&self, i: usize) -> Point3<f64> {
@@ -594,11 +605,10 @@ fn correspond(model: &Prepared, scene: &Prepared, k: usize) -> Vec<Correspondenc
     out
 }
 
-/// Pairwise geometric consistency (the test of Chen & Bhanu 2007 and PCL's
+/// Pairwise geometric consistency (Chen & Bhanu 2007, the test of PCL's
 /// `GeometricConsistencyGrouping`): two correspondences are consistent when they share no point
 /// and their model and scene distances agree within `tolerance`. For each correspondence, the
-/// later ones consistent with it (each pair is listed once, under the earlier one... and
-/// mirrored, so that every list is complete).
+/// others consistent with it, in increasing order.
 fn consistency_graph(corr: &[Correspondence], tolerance: f64) -> Vec<Vec<u32>> {
     let mut graph: Vec<Vec<u32>> = vec![Vec::new(); corr.len()];
     for (a, ca) in corr.iter().enumerate() {
@@ -613,19 +623,23 @@ fn consistency_graph(corr: &[Correspondence], tolerance: f64) -> Vec<Vec<u32>> {
 }
 
 /// Pose hypotheses from mutually consistent triples of correspondences (a seed, one of its
-/// consistent neighbours, and one consistent with both), drawn by `rng`, each grown into the
-/// group of the seed's consistent neighbours that its pose maps within twice `tolerance` and
-/// refitted to the group. With a few percent of feature matches right, greedy grouping (PCL's)
-/// lets early chance agreements lock the true matches out; sampling finds the true core.
-/// Returns (group size, pose), largest groups first, without near-duplicate poses.
-fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], params: &GlobalParams, rng: &mut ChaCha8Rng) -> Vec<(usize, Isometry3<f64>)> {
+/// consistent neighbours and one consistent with both) drawn by `rng`, each grown into the
+/// group of the seed's consistent neighbours that its pose maps within twice `tolerance`, and
+/// refitted to the group (Kabsch). Greedy grouping as PCL's fails here: with a few percent of
+/// the feature matches right, early chance agreements lock the true ones out of a group, while
+/// random consistent triples hit the true core within a few hundred draws. Returns the
+/// hypotheses as (group size, pose), largest groups first, without near-duplicate poses, at
+/// most `MAX_PRESCORED`; and the largest group seen.
+fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], centre: &Point3<f64>, params: &GlobalParams, rng: &mut ChaCha8Rng) -> (Vec<(usize, Isometry3<f64>)>, usize) {
     let tol = params.consistency_tolerance;
     let seeds: Vec<usize> = (0..corr.len()).filter(|&i| graph[i].len() + 1 >= params.min_group_size).collect();
-    let mut found: Vec<(usize, Isometry3<f64>)> = Vec::new();
     if seeds.is_empty() {
-        return found;
+        // No correspondence has enough consistent others to make a group.
+        return (Vec::new(), graph.iter().map(|g| g.len() + 1).max().unwrap_or(0));
     }
     let consistent = |a: usize, b: usize| graph[a].binary_search(&(b as u32)).is_ok();
+    let mut found: Vec<(usize, Isometry3<f64>)> = Vec::new();
+    let mut largest = 0;
     let mut group: Vec<(Point3<f64>, Point3<f64>)> = Vec::new();
     for _ in 0..params.ransac_iterations {
         let a = seeds[rng.random_range(0..seeds.len())];
@@ -634,29 +648,36 @@ fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], params: &GlobalParams
         let Some(c) = (0..8).map(|_| near[rng.random_range(0..near.len())] as usize).find(|&c| c != b && consistent(b, c)) else { continue };
         let (ma, mb, mc) = (corr[a].m, corr[b].m, corr[c].m);
         // Near-collinear triples leave the rotation about their line free.
-        if !((mb - ma).cross(&(mc - ma)).norm() / 2.0 > 4.0 * tol * tol) {
+        let area = (mb - ma).cross(&(mc - ma)).norm() / 2.0;
+        if area.is_nan() || area <= 4.0 * tol * tol {
             continue;
         }
         let Some(t) = kabsch(&[(ma, corr[a].s), (mb, corr[b].s), (mc, corr[c].s)]) else { continue };
         group.clear();
         group.push((ma, corr[a].s));
         group.extend(near.iter().map(|&i| &corr[i as usize]).filter(|x| (t * x.m - x.s).norm() < 2.0 * tol).map(|x| (x.m, x.s)));
+        largest = largest.max(group.len());
         if group.len() < params.min_group_size {
             continue;
         }
         let Some(t) = kabsch(&group) else { continue };
         found.push((group.len(), t));
     }
-    found.sort_by(|x, y| y.0.cmp(&x.0));
-    // Many samples find the same pose: keep one of each.
+    // Stable: equal sizes keep the order drawn.
+    found.sort_by_key(|x| std::cmp::Reverse(x.0));
+    // Many draws find the same pose: one of each (poses compared where they put `centre`, the
+    // model's, as its frame's origin may lie far off).
     let mut distinct: Vec<(usize, Isometry3<f64>)> = Vec::new();
     for (n, t) in found {
-        let same = |u: &Isometry3<f64>| (u.translation.vector - t.translation.vector).norm() < 2.0 * params.keypoint_voxel && u.rotation.angle_to(&t.rotation) < 0.2;
+        let same = |u: &Isometry3<f64>| (u * centre - t * centre).norm() < 2.0 * params.keypoint_voxel && u.rotation.angle_to(&t.rotation) < 0.2;
         if !distinct.iter().any(|(_, u)| same(u)) {
             distinct.push((n, t));
+            if distinct.len() == MAX_PRESCORED {
+                break;
+            }
         }
     }
-    distinct
+    (distinct, largest)
 }
 
 /// The rigid motion taking the first points of `pairs` onto the second, least squares
@@ -682,86 +703,88 @@ fn kabsch(pairs: &[(Point3<f64>, Point3<f64>)]) -> Option<Isometry3<f64>> {
     t.iter().all(|x| x.is_finite()).then(|| Isometry3::from_parts(Translation3::from(t), rotation))
 }
 
-/// The nearest scene point to model point `i` moved by `t`, within `reach`, if its normal agrees.
+/// Model point `i` moved by `t`, and the nearest scene point within `reach` with its normal,
+/// if that normal agrees with the moved model normal.
 fn nearest_agreeing(model: &Prepared, scene: &Prepared, t: &Isometry3<f64>, i: usize, reach: f64) -> Option<(Point3<f64>, Point3<f64>, Vector3<f64>)> {
     let n = t.rotation * model.normals[i]?;
     let p = t * model.point(i);
+    if !in_range(&p) {
+        return None;
+    }
     let (j, _) = scene.near.nearest(&p, reach)?;
     let ns = scene.normals[j]?;
     (ns.dot(&n) > NORMAL_AGREEMENT).then(|| (p, scene.point(j), ns))
 }
 
-/// One Gauss-Newton step of point-to-plane ICP: the small motion minimising
-/// Σ (n·(Δ p − q))² over `pairs` of (moved model point, scene point, scene normal), composed
-/// onto `t`. `None` when the pairs leave some motion unconstrained (a plane, a cylinder).
-fn point_to_plane_step(t: &Isometry3<f64>, pairs: &[(Point3<f64>, Point3<f64>, Vector3<f64>)]) -> Option<Isometry3<f64>> {
+/// One Gauss-Newton step of point-to-plane ICP: the small motion minimising Σ (n·(Δp − q))²
+/// over `pairs` of (moved model point, scene point, normal), composed onto `t`. The motion is
+/// a turn about the pairs' centroid and a shift (about a far origin the two would be tangled).
+/// `None` when the pairs leave some motion unconstrained, or the step would shift farther than
+/// `longest` or turn more than ~30°: a step that far is not a refinement.
+fn point_to_plane_step(t: &Isometry3<f64>, pairs: &[(Point3<f64>, Point3<f64>, Vector3<f64>)], longest: f64) -> Option<Isometry3<f64>> {
+    let centre = pairs.iter().fold(Vector3::zeros(), |s, (_, q, _)| s + q.coords) / pairs.len().max(1) as f64;
     let mut a = Matrix6::zeros();
     let mut b = Vector6::zeros();
     for (p, q, n) in pairs {
-        let row = Vector6::new(0.0, 0.0, 0.0, n.x, n.y, n.z);
-        let c = p.coords.cross(n);
-        let row = Vector6::new(c.x, c.y, c.z, row[3], row[4], row[5]);
-        let r = n.dot(&(p - q));
+        let c = (p.coords - centre).cross(n);
+        let row = Vector6::new(c.x, c.y, c.z, n.x, n.y, n.z);
         a += row * row.transpose();
-        b -= row * r;
+        b -= row * n.dot(&(p - q));
     }
     // A little damping, relative to the problem's scale, so that a weakly constrained motion
     // stays put instead of running off.
-    let damping = 1e-6 * a.trace().max(f64::MIN_POSITIVE);
-    a += Matrix6::identity() * damping;
+    a += Matrix6::identity() * (1e-6 * a.trace().max(f64::MIN_POSITIVE));
     let x = a.cholesky()?.solve(&b);
-    if !x.iter().all(|v| v.is_finite()) {
+    let (turn, shift) = (Vector3::new(x[0], x[1], x[2]), Vector3::new(x[3], x[4], x[5]));
+    if !(turn.norm() < 0.5 && shift.norm() < longest) {
         return None;
     }
-    let step = Isometry3::from_parts(Translation3::new(x[3], x[4], x[5]), UnitQuaternion::from_scaled_axis(Vector3::new(x[0], x[1], x[2])));
+    // p ↦ R (p − c) + c + shift.
+    let rotation = UnitQuaternion::from_scaled_axis(turn);
+    let step = Isometry3::from_parts(Translation3::from(centre + shift - rotation * centre), rotation);
     Some(step * t)
 }
 
-/// ICP from `start` (`None` if it runs into one of the `done` poses): point-to-plane steps
-/// pairing each scene point near the moved model with
+/// ICP from `start`: point-to-plane steps, pairing each scene point near the moved model with
 /// the nearest model point (on the model's normal), the pairing distance shrinking from two
 /// keypoint spacings to twice the inlier distance. Pairing from the scene's side matters: the
 /// scene sees one side, and model points paired toward it would drag the hidden rim onto the
-/// visible one. Pairs whose normals disagree are ignored (the ground beside the stone).
+/// visible one (7° of bias in trials). Pairs whose normals disagree are ignored (the ground
+/// beside the stone). `None` if it runs into one of the `done` poses.
 fn refine(model: &Prepared, scene: &Prepared, start: Isometry3<f64>, done: &[Isometry3<f64>], params: &GlobalParams) -> Option<Isometry3<f64>> {
-    let centre = model.centre;
     let mut t = start;
     let floor = 2.0 * params.inlier_distance;
     let mut reach = (2.0 * params.keypoint_voxel).max(floor);
-    let (mut pairs, mut candidates) = (Vec::new(), Vec::new());
+    // The scene points that could pair, from the start pose: ICP moves it little.
+    let c = t * model.centre;
+    let wide = model.radius + 2.0 * reach;
+    let candidates: Vec<usize> = (0..scene.grid.len()).filter(|&j| (scene.point(j) - c).norm_squared() <= wide * wide).collect();
+    let mut pairs = Vec::new();
     for iteration in 0..params.icp_iterations {
         // Hypotheses often converge to one pose: once this one meets a pose already refined,
         // the rest of the work would repeat that one's.
-        if iteration >= 3 && done.iter().any(|d| (d.translation.vector - t.translation.vector).norm() < 0.5 * params.inlier_distance && d.rotation.angle_to(&t.rotation) < 0.01) {
+        if iteration >= 3 && done.iter().any(|d| (d * model.centre - t * model.centre).norm() < 0.5 * params.inlier_distance && d.rotation.angle_to(&t.rotation) < 0.01) {
             return None;
         }
         let inverse = t.inverse();
+        let c = t * model.centre;
         let bound = model.radius + reach;
-        let c = t * centre;
-        if candidates.is_empty() {
-            // The scene points that could pair, from the start pose (ICP moves it little).
-            let wide = model.radius + 2.0 * reach;
-            candidates.extend((0..scene.grid.len()).filter(|&j| (scene.point(j) - c).norm_squared() <= wide * wide));
-        }
         pairs.clear();
         for &j in &candidates {
-            let q = &scene.grid.points()[j];
-            if (q - c).norm_squared() > bound * bound {
-                continue;
-            }
-            let Some(nq) = scene.normals[j] else { continue };
+            let q = scene.point(j);
+            let Some(nq) = scene.normals[j].filter(|_| (q - c).norm_squared() <= bound * bound) else { continue };
             let Some((i, _)) = model.near.nearest(&(inverse * q), reach) else { continue };
             let Some(nm) = model.normals[i] else { continue };
             let n = t.rotation * nm;
             if n.dot(&nq) > NORMAL_AGREEMENT {
-                pairs.push((t * model.point(i), *q, n));
+                pairs.push((t * model.point(i), q, n));
             }
         }
         if pairs.len() < MIN_ICP_PAIRS {
             break;
         }
-        let Some(next) = point_to_plane_step(&t, &pairs) else { break };
-        let (moved, turned) = ((next.translation.vector - t.translation.vector).norm(), next.rotation.angle_to(&t.rotation));
+        let Some(next) = point_to_plane_step(&t, &pairs, 2.0 * reach) else { break };
+        let (moved, turned) = ((next * model.centre - t * model.centre).norm(), next.rotation.angle_to(&t.rotation));
         t = next;
         // Converged (a tenth of a millimetre, a hundredth of a degree) once the reach is down.
         if reach <= floor && moved < 1e-4 && turned < 2e-4 {
@@ -772,7 +795,7 @@ fn refine(model: &Prepared, scene: &Prepared, start: Isometry3<f64>, done: &[Iso
     Some(t)
 }
 
-/// How well the scene bears out `t`; see [`GlobalMatch`] for the fields.
+/// How well the scene bears out a pose; see [`GlobalMatch`] for the fields.
 #[derive(Debug, Clone, Copy)]
 struct Evidence {
     inliers: usize,
@@ -785,48 +808,54 @@ impl Evidence {
     fn coverage(&self) -> f64 {
         if self.model_points > 0 { self.inliers as f64 / self.model_points as f64 } else { 0.0 }
     }
+
     fn agreement(&self) -> f64 {
         if self.keypoints > 0 { self.agreeing as f64 / self.keypoints as f64 } else { 0.0 }
     }
+
     fn ratio(&self) -> f64 {
         (self.coverage() * self.agreement()).sqrt()
     }
 }
 
-/// Whether model point `i` moved by `t` lies on the scene surface: within `tolerance` of the
-/// tangent plane of a scene point with an agreeing normal, no farther than a scene voxel and
+/// Whether model point `i` moved by `t` lies on the scene's surface: within `tolerance` of the
+/// tangent plane of a scene point with an agreeing normal, no farther than a voxel and
 /// `tolerance` away.
 fn supported(model: &Prepared, scene: &Prepared, t: &Isometry3<f64>, i: usize, tolerance: f64, params: &GlobalParams) -> bool {
     nearest_agreeing(model, scene, t, i, tolerance + params.feature_voxel).is_some_and(|(p, q, n)| n.dot(&(p - q)).abs() < tolerance)
 }
 
-fn evidence(model: &Prepared, scene: &Prepared, corr: &[Correspondence], keypoints: &[usize], t: &Isometry3<f64>, params: &GlobalParams) -> Evidence {
+fn evidence(model: &Prepared, scene: &Prepared, corr: &[Correspondence], keypoints: usize, t: &Isometry3<f64>, params: &GlobalParams) -> Evidence {
     let model_points = model.normals.iter().filter(|n| n.is_some()).count();
     let inliers = (0..model.grid.len()).filter(|&i| supported(model, scene, t, i, params.inlier_distance, params)).count();
     let mut agreeing: Vec<usize> = corr.iter().filter(|c| (t * c.m - c.s).norm() < params.consistency_tolerance).map(|c| c.model).collect();
     agreeing.sort_unstable();
     agreeing.dedup();
-    Evidence { inliers, model_points, agreeing: agreeing.len(), keypoints: keypoints.len() }
+    Evidence { inliers, model_points, agreeing: agreeing.len(), keypoints }
 }
 
-/// Finds `model` in `scene` without an initial guess. The model is points with outward normals
-/// in its own frame (e.g. `Mesh::sample_surface`); the scene is points with normals (`None`
-/// where unknown) oriented toward the sensor (`grid::estimate_normals` with the viewpoint),
-/// which on a seen surface is outward too. Scene points that are not finite (no-returns) are
-/// skipped; a non-finite model point is an error.
+/// Finds `model` in `scene` without an initial guess.
 ///
-/// Both clouds are averaged at `feature_voxel` and given PCA normals (`normal_radius`; the
-/// input normals only orient them). Keypoints are taken every `keypoint_voxel` on the model and
-/// `scene_keypoint_voxel` on the scene where the surface is curved (`min_normal_spread`),
-/// with FPFH features (`feature_radius`); the model's are computed as seen from many
-/// directions, as a one-sided scan would see them. Each model feature is paired with its
-/// `matches_per_feature` nearest scene features; the pairs are grouped by geometric
-/// consistency (|d_model(i,j) − d_scene(i,j)| < `consistency_tolerance` for every two in a
-/// group); the largest `max_hypotheses` groups are each fitted (RANSAC over the group, then
-/// Kabsch), refined by a short ICP and scored by [`GlobalMatch::inlier_ratio`]. The best pose
-/// is refused with `TooFewInliers` when its ratio is below `min_inlier_ratio`.
+/// The model is points with outward normals in its own frame (e.g. `Mesh::sample_surface`); the
+/// scene is points with normals (`None` where unknown) oriented toward the sensor (as
+/// `grid::estimate_normals` with the viewpoint gives them), which on a seen surface is outward
+/// too. The given normals only orient normals fitted afresh. Scene points that are not finite
+/// (no-returns) are skipped; a non-finite model point is an error.
 ///
-/// Deterministic for given inputs and `seed`.
+/// Both clouds are averaged at `feature_voxel` and given PCA normals (`normal_radius`).
+/// Keypoints are taken every `keypoint_voxel` on the model and `scene_keypoint_voxel` on the
+/// scene, where the normals spread (`min_normal_spread`), with FPFH features
+/// (`feature_radius`; the model's as seen from many directions, as a one-sided scan would see
+/// it). Each model feature is paired with its `matches_per_feature` nearest scene features.
+/// Pose hypotheses come from triples of pairwise-consistent correspondences
+/// (|d_model(i,j) − d_scene(i,j)| < `consistency_tolerance`), each grown into its consistent
+/// group and fitted by Kabsch; those whose keypoints best lie on the scene are refined by ICP
+/// and scored by [`GlobalMatch::inlier_ratio`]. The best pose is refused with `TooFewInliers`
+/// when its ratio is below `min_inlier_ratio`.
+///
+/// Deterministic for the same inputs and `seed`. Single-threaded; in trials (release build) a
+/// 2.5k-point model took 0.25–0.5 s CPU in a 28k-point scene and 0.4–0.6 s in 57k points, more
+/// the noisier the scan.
 pub fn register_global(
     model: &[(Point3<f64>, Vector3<f64>)],
     scene: &[Point3<f64>],
@@ -856,48 +885,33 @@ pub fn register_global(
     let model = Prepared::new("model", &model_points, &model_orient, params.keypoint_voxel, true, params)?;
     let scene = Prepared::new("scene", &scene_points, &scene_orient, params.scene_keypoint_voxel, false, params)?;
 
-    let t0 = std::time::Instant::now();
     let corr = correspond(&model, &scene, params.matches_per_feature);
-    eprintln!("TIMING corr {:?}", t0.elapsed());
     let graph = consistency_graph(&corr, params.consistency_tolerance);
-    eprintln!("TIMING graph {:?}", t0.elapsed());
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
-    let candidates = hypotheses(&corr, &graph, params, &mut rng);
-    eprintln!("TIMING hyp {:?}", t0.elapsed());
-    let largest = candidates.first().map_or(0, |c| c.0);
-    let mut keypoints: Vec<usize> = model.features.iter().map(|f| f.0).collect();
-    keypoints.dedup();
-    // ICP is the dear part: only the hypotheses whose model keypoints already lie on the scene
-    // (at the grouping's tolerance) are refined.
+    let (candidates, largest) = hypotheses(&corr, &graph, &model.centre, params, &mut rng);
+    let keypoints = model.keypoints();
+    // ICP is the dear part: only the hypotheses whose model keypoints best lie on the scene
+    // already (at the grouping's tolerance) are refined.
     let mut ranked: Vec<(usize, usize, Isometry3<f64>)> = candidates
         .iter()
-        .take(MAX_PRESCORED)
         .map(|&(size, t)| (keypoints.iter().filter(|&&i| supported(&model, &scene, &t, i, params.consistency_tolerance, params)).count(), size, t))
         .collect();
-    ranked.sort_by(|a, b| b.0.cmp(&a.0));
-    eprintln!("TIMING prescore {:?}", t0.elapsed());
-    let (mut t_refine, mut t_ev) = (std::time::Duration::ZERO, std::time::Duration::ZERO);
+    ranked.sort_by_key(|r| std::cmp::Reverse(r.0));
     let mut best: Option<(Evidence, Isometry3<f64>, usize)> = None;
     let mut done = Vec::new();
     for &(_, size, start) in ranked.iter().take(params.max_hypotheses) {
-        let ta = std::time::Instant::now();
         let Some(t) = refine(&model, &scene, start, &done, params) else { continue };
         done.push(t);
-        t_refine += ta.elapsed();
-        let ta = std::time::Instant::now();
-        let e = evidence(&model, &scene, &corr, &keypoints, &t, params);
-        t_ev += ta.elapsed();
-
+        let e = evidence(&model, &scene, &corr, keypoints.len(), &t, params);
         if best.as_ref().is_none_or(|b| e.ratio() > b.0.ratio()) {
             best = Some((e, t, size));
         }
     }
-    eprintln!("TIMING icp {:?} refine {t_refine:?} evidence {t_ev:?}", t0.elapsed());
     let Some((e, scene_from_model, group_size)) = best else {
         return Err(GlobalError::NoConsistentGroup { largest, need: params.min_group_size });
     };
     let inlier_ratio = e.ratio();
-    if !(inlier_ratio >= params.min_inlier_ratio) {
+    if inlier_ratio.is_nan() || inlier_ratio < params.min_inlier_ratio {
         return Err(GlobalError::TooFewInliers { ratio: inlier_ratio, min: params.min_inlier_ratio });
     }
     Ok(GlobalMatch {
@@ -922,7 +936,7 @@ mod tests {
     /// An irregular stone about 0.8 × 0.5 × 0.4 m: an egg-shaped ellipsoid with deterministic
     /// bumps, cut by four flat fracture faces (one the bed), so that no symmetry makes its pose
     /// ambiguous.
-    pub fn stone() -> Mesh {
+    fn stone() -> Mesh {
         let cuts = [(Vector3::new(0.0, 0.0, -1.0), 0.15), (Vector3::new(0.3, 0.9, 0.1), 0.2), (Vector3::new(0.95, -0.2, 0.25), 0.36), (Vector3::new(-0.4, 0.1, 0.9), 0.17)];
         let mut m = icosphere(4);
         for v in &mut m.vertices {
@@ -960,12 +974,12 @@ mod tests {
         (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     }
 
-    pub fn jitter(p: Point3<f64>, sigma: f64, rng: &mut ChaCha8Rng) -> Point3<f64> {
+    fn jitter(p: Point3<f64>, sigma: f64, rng: &mut ChaCha8Rng) -> Point3<f64> {
         p + Vector3::new(gaussian(rng), gaussian(rng), gaussian(rng)) * sigma
     }
 
     /// The surface of `mesh` moved by `pose`, only where it faces `view`.
-    pub fn facing(mesh: &Mesh, pose: &Isometry3<f64>, view: &Point3<f64>) -> Vec<Point3<f64>> {
+    fn facing(mesh: &Mesh, pose: &Isometry3<f64>, view: &Point3<f64>) -> Vec<Point3<f64>> {
         mesh.sample_surface(0.02)
             .unwrap()
             .into_iter()
@@ -978,7 +992,7 @@ mod tests {
     /// What a scanner at `view` sees of `points`: a z-buffer over directions (0.5° cells) keeps
     /// the points within 8 cm of the nearest in their cell, so the ground behind and under
     /// objects is shadowed as a LiDAR's would be.
-    pub fn occlude(points: Vec<Point3<f64>>, view: &Point3<f64>) -> Vec<Point3<f64>> {
+    fn occlude(points: Vec<Point3<f64>>, view: &Point3<f64>) -> Vec<Point3<f64>> {
         let res = 0.5f64.to_radians();
         let key = |p: &Point3<f64>| {
             let d = p - view;
@@ -992,14 +1006,15 @@ mod tests {
         }
         points.into_iter().filter(|p| (p - view).norm() <= front[&key(p)] + 0.08).collect()
     }
+
     fn lowest(mesh: &Mesh, pose: &Isometry3<f64>) -> f64 {
         mesh.vertices.iter().map(|v| (pose * v).z).fold(f64::INFINITY, f64::min)
     }
 
-    /// A site: noisy ground 4 m square around `centre`, two other lumps on it, and the stone at
-    /// `stone_pose` when given. Returns points, normals as a caller would estimate them, and
-    /// the viewpoint.
-    pub fn site(stone_pose: Option<&Isometry3<f64>>, centre: Point3<f64>, sigma: f64, seed: u64) -> (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) {
+    /// A site seen by a scanner 4.5 m off: noisy ground 4 m square around `centre`, a boulder,
+    /// a block and a pebble on it, and the stone at `stone_pose` when given. Returns the points
+    /// and their normals as a caller would estimate them.
+    fn site(stone_pose: Option<&Isometry3<f64>>, centre: Point3<f64>, sigma: f64, seed: u64) -> (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let view = centre + Vector3::new(-3.0, -2.0, 2.5);
         let ground = match stone_pose {
@@ -1033,7 +1048,7 @@ mod tests {
         (points, normals)
     }
 
-    pub fn true_pose() -> Isometry3<f64> {
+    fn true_pose() -> Isometry3<f64> {
         // 2.3 rad about a skew axis, several metres away.
         let axis = Vector3::new(0.3, -0.5, 0.8).normalize();
         Isometry3::new(Vector3::new(4.2, -2.7, 0.9), axis * 2.3)
@@ -1074,35 +1089,84 @@ mod tests {
         assert!(changed > compared.len() / 2);
     }
 
+    /// This thread's CPU time, where Linux tells it (wall time misleads on a shared machine).
+    fn thread_cpu() -> Option<std::time::Duration> {
+        let stat = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+        Some(std::time::Duration::from_nanos(stat.split_whitespace().next()?.parse().ok()?))
+    }
+
+    fn pose_error(found: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+        ((found.rotation.inverse() * truth.rotation).angle().to_degrees(), (found * Point3::origin() - truth * Point3::origin()).norm())
+    }
+
     #[test]
     fn finds_a_half_seen_stone_in_clutter() {
         let pose = true_pose();
         let model = stone().sample_surface(0.02).unwrap();
-        let (scene, normals) = site(Some(&pose), pose * Point3::origin(), 0.02, 7);
-        let start = std::time::Instant::now();
-        let found = register_global(&model, &scene, &normals, &GlobalParams::default());
-        let elapsed = start.elapsed();
-        println!("register_global: model {} points, scene {} points: {:?} in {elapsed:?}", model.len(), scene.len(), found);
-        let found = found.unwrap();
-        let angle = (found.scene_from_model.rotation.inverse() * pose.rotation).angle().to_degrees();
-        let offset = (found.scene_from_model * Point3::origin() - pose * Point3::origin()).norm();
-        println!("pose error: {angle:.2}°, {:.1} cm; inlier ratio {:.3}", offset * 100.0, found.inlier_ratio);
-        assert!(angle < 5.0, "rotation off by {angle}°");
-        assert!(offset < 0.05, "position off by {offset} m");
-        assert!(found.inlier_ratio > 0.3, "ratio {}", found.inlier_ratio);
+        for (sigma, seed) in [(0.02, 7), (0.03, 9)] {
+            let (scene, normals) = site(Some(&pose), pose * Point3::origin(), sigma, seed);
+            let (start, cpu) = (std::time::Instant::now(), thread_cpu());
+            let found = register_global(&model, &scene, &normals, &GlobalParams::default());
+            let (elapsed, cpu) = (start.elapsed(), thread_cpu().zip(cpu).map(|(b, a)| b - a));
+            println!("σ {sigma}: model {} points, scene {} points: {elapsed:?} wall, {cpu:?} CPU: {found:?}", model.len(), scene.len());
+            let found = found.unwrap();
+            let (angle, offset) = pose_error(&found.scene_from_model, &pose);
+            println!("σ {sigma}: pose error {angle:.2}°, {:.1} cm; inlier ratio {:.3} (coverage {:.3}, agreement {:.3})", offset * 100.0, found.inlier_ratio, found.coverage, found.agreement);
+            assert!(angle < 5.0, "σ {sigma}: rotation off by {angle}°");
+            assert!(offset < 0.05, "σ {sigma}: position off by {offset} m");
+            // Well clear of the 0.2 gate.
+            assert!(found.inlier_ratio > 0.25, "σ {sigma}: ratio {}", found.inlier_ratio);
+        }
     }
 
     #[test]
     fn clutter_without_the_stone_is_not_a_match() {
-        let (scene, normals) = site(None, Point3::new(4.2, -2.7, 0.9), 0.02, 8);
         let model = stone().sample_surface(0.02).unwrap();
-        let found = register_global(&model, &scene, &normals, &GlobalParams::default());
-        println!("clutter only: {found:?}");
-        match found {
-            Err(GlobalError::TooFewInliers { ratio, .. }) => assert!(ratio < 0.2),
-            Err(GlobalError::NoConsistentGroup { .. }) => {}
-            other => panic!("a match in a scene without the stone: {other:?}"),
+        for (sigma, seed) in [(0.02, 8), (0.03, 8)] {
+            let (scene, normals) = site(None, true_pose() * Point3::origin(), sigma, seed);
+            let found = register_global(&model, &scene, &normals, &GlobalParams::default());
+            println!("σ {sigma}, clutter only: {found:?}");
+            match found {
+                Err(GlobalError::TooFewInliers { ratio, min }) => assert!(ratio < min),
+                Err(GlobalError::NoConsistentGroup { .. }) => {}
+                other => panic!("σ {sigma}: a match in a scene without the stone: {other:?}"),
+            }
         }
+    }
+
+    #[test]
+    fn registration_is_deterministic() {
+        let pose = true_pose();
+        let model = stone().sample_surface(0.03).unwrap();
+        let (scene, normals) = site(Some(&pose), pose * Point3::origin(), 0.02, 11);
+        let params = GlobalParams::default();
+        let first = register_global(&model, &scene, &normals, &params);
+        assert_eq!(first, register_global(&model, &scene, &normals, &params));
+        // Another seed draws other triples but finds the same stone.
+        let other = register_global(&model, &scene, &normals, &GlobalParams { seed: 99, ..params }).unwrap();
+        let (angle, offset) = pose_error(&other.scene_from_model, &pose);
+        assert!(angle < 5.0 && offset < 0.05, "{angle}° {offset} m");
+        let (angle, offset) = pose_error(&first.unwrap().scene_from_model, &pose);
+        assert!(angle < 5.0 && offset < 0.05, "{angle}° {offset} m");
+    }
+
+    #[test]
+    fn pair_features_ignore_order_and_atan2_is_close() {
+        let (p1, n1) = (Point3::new(0.1, -0.2, 0.3), Vector3::new(0.2, 0.1, 1.0).normalize());
+        let (p2, n2) = (Point3::new(0.3, 0.05, 0.25), Vector3::new(-0.5, 0.3, 0.8).normalize());
+        let (a, b) = (pair_features(&p1, &n1, &p2, &n2).unwrap(), pair_features(&p2, &n2, &p1, &n1).unwrap());
+        assert!((a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12 && (a.2 - b.2).abs() < 1e-12, "{a:?} {b:?}");
+        assert!(pair_features(&p1, &n1, &p1, &n1).is_none());
+        let mut worst = 0f64;
+        for i in 0..20_000 {
+            let angle = i as f64 * 0.003_7 - 37.0;
+            for r in [1e-3, 0.7, 5.0] {
+                let (y, x) = (r * angle.sin(), r * angle.cos());
+                worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 1e-5, "{worst}");
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 
     #[test]
@@ -1114,15 +1178,21 @@ mod tests {
         let mut nan_model = model.clone();
         nan_model[5].0.x = f64::NAN;
         assert_eq!(register_global(&nan_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 5 }));
-        let mut far_model = model.clone();
-        far_model[3].1.y = f64::INFINITY;
-        assert_eq!(register_global(&far_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 3 }));
+        let mut bad_normal_model = model.clone();
+        bad_normal_model[3].1.y = f64::INFINITY;
+        assert_eq!(register_global(&bad_normal_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 3 }));
         assert!(matches!(register_global(&model, &scene, &normals[1..], &params), Err(GlobalError::LengthMismatch { .. })));
         assert!(matches!(register_global(&model, &[], &[], &params), Err(GlobalError::TooFewPoints { .. })));
         let nan_scene = vec![Point3::new(f64::NAN, 0.0, 0.0); 100];
         assert!(matches!(register_global(&model, &nan_scene, &vec![None; 100], &params), Err(GlobalError::TooFewPoints { .. })));
         let huge = vec![Point3::new(1e12, 0.0, 0.0); 100];
         assert!(matches!(register_global(&model, &huge, &vec![None; 100], &params), Err(GlobalError::TooFewPoints { .. })));
+        let mut far_model = model.clone();
+        far_model[7].0.z = 1e9;
+        assert_eq!(register_global(&far_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 7 }));
+        // A flat scene has no curved place to take a keypoint.
+        let plane: Vec<Point3<f64>> = (0..4000).map(|i| Point3::new((i % 60) as f64 * 0.03, (i / 60) as f64 * 0.03, 0.0)).collect();
+        assert!(matches!(register_global(&model, &plane, &vec![Some(Vector3::z()); plane.len()], &params), Err(GlobalError::NoFeatures { what: "scene", .. })));
         // No scene normals: nothing to orient features by.
         assert!(matches!(register_global(&model, &scene, &vec![None; scene.len()], &params), Err(GlobalError::NoFeatures { what: "scene", .. })));
         for bad in [
@@ -1145,56 +1215,11 @@ mod tests {
         let grid = PointGrid::new(with_nan, 0.25);
         let out = fpfh_features(&grid, &[Some(Vector3::z())], &[0, 1, points.len() + 3], 0.25);
         assert_eq!(out, vec![None, None, None]);
+        let mut far = points.clone();
+        far[2] = Point3::new(1e12, -1e12, 0.0);
+        let all: Vec<Option<Vector3<f64>>> = model.iter().map(|s| Some(s.1)).collect();
+        let out = fpfh_features(&PointGrid::new(far, 0.25), &all, &[2, 3], 0.25);
+        assert!(out[0].is_none() && out[1].is_some());
         assert!(fpfh_features(&grid, &[], &[1], f64::NAN)[0].is_none());
-    }
-}
-#[cfg(test)]
-mod debug_tests {
-    use super::*;
-    use super::tests::*;
-    fn run(label: &str, params: &GlobalParams, sigma: f64, stone_present: bool, seed: u64) {
-        let pose = true_pose();
-        let model_s = stone().sample_surface(0.02).unwrap();
-        let (scene_pts, normals) = site(stone_present.then_some(&pose), pose * Point3::origin(), sigma, seed);
-        let mut el = std::time::Duration::MAX;
-        let mut found = Err(GlobalError::NoConsistentGroup { largest: 0, need: 0 });
-        for _ in 0..1 {
-            let t0 = std::time::Instant::now();
-            found = register_global(&model_s, &scene_pts, &normals, params);
-            el = el.min(t0.elapsed());
-        }
-        match found {
-            Ok(f) => {
-                let _ = 0;
-                let err = ((f.scene_from_model.rotation.inverse() * pose.rotation).angle().to_degrees(), (f.scene_from_model * Point3::origin() - pose * Point3::origin()).norm());
-                println!("RESULT {label} present={stone_present} sigma={sigma} seed={seed}: ratio {:.3} cov {:.3} agr {:.3} ({}/{}) group {} err ({:.1}°, {:.3} m) in {el:?}", f.inlier_ratio, f.coverage, f.agreement, f.agreeing_keypoints, f.model_keypoints, f.group_size, err.0, err.1);
-            }
-            Err(e) => println!("RESULT {label} present={stone_present} sigma={sigma} seed={seed}: {e:?} in {el:?}"),
-        }
-    }
-    #[test]
-    fn debug_atan() {
-        let mut worst = 0f64;
-        for i in 0..100000 {
-            let a = i as f64 * 0.000731 - 36.0;
-            for r in [1e-3, 0.5, 3.0] {
-                let (y, x) = (r * a.sin(), r * a.cos());
-                worst = worst.max((fast_atan2(y, x) - y.atan2(x)).abs());
-            }
-        }
-        println!("ATAN worst {worst:e}");
-    }
-    #[test]
-    fn debug_sweep() {
-        let base = GlobalParams::default();
-        let variants = [("base", base.clone())];
-        for (label, params) in &variants {
-            for seed in [8] {
-                for sigma in [0.02, 0.03] {
-                    run(label, params, sigma, true, seed);
-                    run(label, params, sigma, false, seed);
-                }
-            }
-        }
     }
 }

@@ -2,8 +2,7 @@
 //! at IMU rate), the map, the elevation grid and stone detections out; `refine_pose` served.
 //!
 //! Subscriptions only check and queue; one worker thread owns the `Pipeline` (registration is
-//! CPU work that must not stall the network tasks). Scans wait in the worker until the state
-//! estimate has passed their stamp, so that their prior is interpolated, not extrapolated.
+//! CPU work that must not stall the network tasks).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
@@ -22,6 +21,7 @@ use cairn_protocol::{F32Blob, F32x3Blob, Stamped};
 use nalgebra::Point3;
 
 use crate::estimator::{check_gnss, check_imu, check_joint_state};
+use crate::detect::{detect_stones, DetectParams, DetectionTracker};
 use crate::pipeline::Pipeline;
 use crate::refine::{refine_pose, RefineMode, RefineParams};
 
@@ -29,19 +29,20 @@ use crate::refine::{refine_pose, RefineMode, RefineParams};
 const PUBLISH_EVERY: Duration = Duration::from_secs(2);
 /// The published map's voxel, m.
 const MAP_VOXEL: f64 = 0.1;
-/// A scan waits at most this long for the state estimate to reach its stamp.
-const SCAN_WAIT: Duration = Duration::from_millis(500);
 
 enum Input {
     Imu(u64, ImuSample),
     Gnss(u64, GnssFix),
     Joints(u64, JointState),
-    Scan(LidarSide, u64, PointCloud, Instant),
+    Scan(LidarSide, u64, PointCloud),
 }
 
 struct Outputs {
     cabin: Publisher<PoseEstimate>,
     gripper: Publisher<PoseEstimate>,
+}
+
+struct MapOutputs {
     map: Publisher<PointCloud>,
     elevation: Publisher<ElevationGrid>,
     stones: Publisher<StoneDetections>,
@@ -80,13 +81,12 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
             if n == 0 {
                 return Err(format!("{} scan is empty", side.as_str()));
             }
-            tx.try_send(Input::Scan(side, m.stamp_ns, m.body, Instant::now())).map_err(|_| "mapping is behind, the input queue is full".to_string())
+            tx.try_send(Input::Scan(side, m.stamp_ns, m.body)).map_err(|_| "mapping is behind, the input queue is full".to_string())
         })
         .await?;
     }
-    let outputs = Outputs {
-        cabin: node.publisher(&keys.machine_pose()).await?,
-        gripper: node.publisher(&keys.gripper_pose()).await?,
+    let outputs = Outputs { cabin: node.publisher(&keys.machine_pose()).await?, gripper: node.publisher(&keys.gripper_pose()).await? };
+    let map_outputs = MapOutputs {
         map: node.publisher(&keys.map()).await?,
         elevation: node.publisher(&keys.elevation()).await?,
         stones: node.publisher(&keys.stone_detections()).await?,
@@ -113,11 +113,15 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let rt = tokio::runtime::Handle::current();
     let stop = Arc::new(AtomicBool::new(false));
     let worker_stop = stop.clone();
-    let worker = std::thread::Builder::new().name("mapping".into()).spawn(move || run(pipeline, rx, outputs, metrics, snapshot, rt, worker_stop))?;
+    let (maps_tx, maps_rx) = mpsc::sync_channel::<MapJob>(1);
+    let publish_rt = rt.clone();
+    let publisher = std::thread::Builder::new().name("mapping-publish".into()).spawn(move || publish_maps(maps_rx, map_outputs, snapshot, publish_rt))?;
+    let worker = std::thread::Builder::new().name("mapping".into()).spawn(move || run(pipeline, rx, outputs, metrics, maps_tx, rt, worker_stop))?;
     let reason = node.alive_until_shutdown().await?;
     // The worker's last publications need the session: stop and join it before closing.
     stop.store(true, Ordering::Relaxed);
-    if !tokio::task::spawn_blocking(move || worker.join().is_ok()).await.unwrap_or(false) {
+    // The worker holds the map queue's sender: once it ends, so does the publisher.
+    if !tokio::task::spawn_blocking(move || worker.join().is_ok() && publisher.join().is_ok()).await.unwrap_or(false) {
         tracing::error!("the mapping worker panicked");
     }
     node.close().await;
@@ -137,13 +141,12 @@ fn refine(request: &RefinePoseRequest, map: &[Point3<f64>]) -> Result<RefinedPos
     Ok(RefinedPose { world_from_stone: pose_from_isometry(&r.world_from_stone), fitness: r.fitness, rmse: r.rmse, scene_points: r.scene_points as u32 })
 }
 
-fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics: Metrics, snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>>, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>) {
+fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics: Metrics, maps: mpsc::SyncSender<MapJob>, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>) {
     let put = |r: Result<(), NodeError>| {
         if let Err(e) = r {
             tracing::warn!("{e}");
         }
     };
-    let mut pending: Vec<(LidarSide, u64, PointCloud, Instant)> = Vec::new();
     let mut last_publish = Instant::now();
     let mut scans_at_publish = 0;
     while !stop.load(Ordering::Relaxed) {
@@ -167,8 +170,8 @@ fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics:
             }
             Some(Input::Gnss(t, m)) => pipeline.gnss(t, &m).err(),
             Some(Input::Joints(t, m)) => pipeline.joint_states(t, &m).err(),
-            Some(Input::Scan(side, t, cloud, at)) => {
-                pending.push((side, t, cloud, at));
+            Some(Input::Scan(side, t, cloud)) => {
+                pipeline.queue_scan(side, t, cloud);
                 None
             }
             None => None,
@@ -178,13 +181,15 @@ fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics:
             tracing::debug!("{e}");
         }
         let latest = pipeline.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
-        let (ready, waiting): (Vec<_>, Vec<_>) = pending.drain(..).partition(|(_, t, _, at)| *t <= latest || at.elapsed() > SCAN_WAIT);
-        pending = waiting;
-        for (side, t, cloud, _) in ready {
-            let started = Instant::now();
-            match pipeline.scan(side, t, &cloud) {
-                Ok(_) => metrics.registration_us.store(started.elapsed().as_micros() as u64, Ordering::Relaxed),
-                Err(e) => tracing::debug!("{e}"),
+        let started = Instant::now();
+        let done = pipeline.process_scans();
+        if !done.is_empty() {
+            let per_scan = started.elapsed().as_micros() as u64 / done.len() as u64;
+            metrics.registration_us.store(per_scan, Ordering::Relaxed);
+            for (_, _, r) in &done {
+                if let Err(e) = r {
+                    tracing::debug!("{e}");
+                }
             }
             let c = pipeline.counters;
             metrics.scans.store(c.scans, Ordering::Relaxed);
@@ -196,45 +201,65 @@ fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics:
         if last_publish.elapsed() >= PUBLISH_EVERY && pipeline.counters.scans > scans_at_publish {
             last_publish = Instant::now();
             scans_at_publish = pipeline.counters.scans;
-            publish_map(&mut pipeline, &out, &metrics, &snapshot, &rt, latest);
+            let points = pipeline.map_points();
+            metrics.map_points.store(points.len() as u64, Ordering::Relaxed);
+            let center = pipeline.world_from_chassis().map(|c| [c.translation.x, c.translation.y]).unwrap_or([0.0, 0.0]);
+            // A full queue means the last map is still being published: skip this one.
+            let _ = maps.try_send(MapJob { stamp: latest, points, center });
         }
     }
 }
 
-fn publish_map(pipeline: &mut Pipeline, out: &Outputs, metrics: &Metrics, snapshot: &Mutex<Arc<Vec<Point3<f64>>>>, rt: &tokio::runtime::Handle, stamp: u64) {
+/// A map to publish: its stamp, points and the machine's position.
+struct MapJob {
+    stamp: u64,
+    points: Vec<Point3<f64>>,
+    center: [f64; 2],
+}
+
+/// Publishes maps on their own thread: segmentation of a large map takes longer than the
+/// state estimate may stall.
+fn publish_maps(jobs: mpsc::Receiver<MapJob>, out: MapOutputs, snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>>, rt: tokio::runtime::Handle) {
     let put = |r: Result<(), NodeError>| {
         if let Err(e) = r {
             tracing::warn!("{e}");
         }
     };
-    let points = pipeline.map_points();
-    metrics.map_points.store(points.len() as u64, Ordering::Relaxed);
-    let coarse: Vec<[f32; 3]> = voxel_downsample(&points, MAP_VOXEL).iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
-    put(rt.block_on(out.map.put_stamped(stamp, "world", PointCloud::from_points(&coarse))));
-    let center = pipeline.world_from_chassis().map(|c| [c.translation.x, c.translation.y]).unwrap_or([0.0, 0.0]);
-    let grid = elevation_grid(points.iter(), center, 30.0, 0.25);
-    put(rt.block_on(out.elevation.put_stamped(stamp, "world", ElevationGrid {
-        origin: grid.origin,
-        cell_size: grid.cell_size,
-        columns: grid.columns as u32,
-        rows: grid.rows as u32,
-        heights: F32Blob::from_slice(&grid.heights),
-    })));
-    let detections = pipeline.detect();
-    let wire = StoneDetections {
-        detections: detections
-            .iter()
-            .map(|d| StoneDetection {
-                detection_id: d.id.clone(),
-                points: F32x3Blob::from_slice(&d.points.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect::<Vec<_>>()),
-                centroid: d.centroid.coords.into(),
-                extent: d.extent.into(),
-                grasp_hint: Some(GraspHint { world_from_grasp: pose_from_isometry(&d.world_from_grasp), jaw_opening: d.jaw_opening }),
-            })
-            .collect(),
-    };
-    put(rt.block_on(out.stones.put_stamped(stamp, "world", wire)));
-    if let Ok(mut s) = snapshot.lock() {
-        *s = Arc::new(points);
+    let params = DetectParams::default();
+    let mut tracker = DetectionTracker::new(0.3);
+    while let Ok(mut job) = jobs.recv() {
+        // Only the newest map matters.
+        while let Ok(newer) = jobs.try_recv() {
+            job = newer;
+        }
+        let MapJob { stamp, points, center } = job;
+        let coarse: Vec<[f32; 3]> = voxel_downsample(&points, MAP_VOXEL).iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+        put(rt.block_on(out.map.put_stamped(stamp, "world", PointCloud::from_points(&coarse))));
+        let grid = elevation_grid(points.iter(), center, 30.0, 0.25);
+        put(rt.block_on(out.elevation.put_stamped(stamp, "world", ElevationGrid {
+            origin: grid.origin,
+            cell_size: grid.cell_size,
+            columns: grid.columns as u32,
+            rows: grid.rows as u32,
+            heights: F32Blob::from_slice(&grid.heights),
+        })));
+        let (mut detections, _) = detect_stones(&points, &params);
+        tracker.assign(&mut detections);
+        let wire = StoneDetections {
+            detections: detections
+                .iter()
+                .map(|d| StoneDetection {
+                    detection_id: d.id.clone(),
+                    points: F32x3Blob::from_slice(&d.points.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect::<Vec<_>>()),
+                    centroid: d.centroid.coords.into(),
+                    extent: d.extent.into(),
+                    grasp_hint: Some(GraspHint { world_from_grasp: pose_from_isometry(&d.world_from_grasp), jaw_opening: d.jaw_opening }),
+                })
+                .collect(),
+        };
+        put(rt.block_on(out.stones.put_stamped(stamp, "world", wire)));
+        if let Ok(mut s) = snapshot.lock() {
+            *s = Arc::new(points);
+        }
     }
 }

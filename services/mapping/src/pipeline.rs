@@ -33,7 +33,12 @@ pub struct Counters {
     pub points_self: u64,
 }
 
+/// Scans waiting for the state estimate to pass their stamp; beyond this many the oldest is
+/// dropped (the estimate has stopped: no IMU).
+const MAX_PENDING_SCANS: usize = 8;
+
 pub struct Pipeline {
+    pending: Vec<(LidarSide, u64, PointCloud)>,
     pub estimator: StateEstimator,
     pub mapper: Mapper,
     pub detect: DetectParams,
@@ -45,13 +50,19 @@ pub struct Pipeline {
 
 impl Pipeline {
     pub fn new(site: &SiteConfig) -> Self {
+        Self::with_mapper(site, MapperParams::default())
+    }
+
+    /// The site's pipeline with other registration settings.
+    pub fn with_mapper(site: &SiteConfig, mapper: MapperParams) -> Self {
         let model = MachineModel::new(site.machine.clone());
         let gripper = site.limits.joints.iter().find(|j| j.name == "gripper").map(|j| (j.min, j.max)).unwrap_or((0.0, f64::INFINITY));
-        Self::with_params(model, EstimatorParams::default(), MapperParams::default(), gripper)
+        Self::with_params(model, EstimatorParams::default(), mapper, gripper)
     }
 
     pub fn with_params(model: MachineModel, estimator: EstimatorParams, mapper: MapperParams, gripper_range: (f64, f64)) -> Self {
         Self {
+            pending: Vec::new(),
             estimator: StateEstimator::new(model, estimator),
             mapper: Mapper::new(mapper),
             detect: DetectParams::default(),
@@ -128,6 +139,24 @@ impl Pipeline {
                 Err(PipelineError::Scan { side: label, source })
             }
         }
+    }
+
+    /// Queues a scan until the state estimate has passed its stamp, so that its prior is
+    /// interpolated rather than extrapolated; `process_scans` registers it then.
+    pub fn queue_scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: PointCloud) {
+        self.pending.push((side, stamp_ns, cloud));
+        if self.pending.len() > MAX_PENDING_SCANS {
+            self.pending.remove(0);
+            self.counters.scans_dropped += 1;
+        }
+    }
+
+    /// Registers every queued scan the state estimate has caught up with.
+    pub fn process_scans(&mut self) -> Vec<(LidarSide, u64, Result<ScanReport, PipelineError>)> {
+        let latest = self.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
+        let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pending).into_iter().partition(|(_, t, _)| *t <= latest);
+        self.pending = waiting;
+        ready.into_iter().map(|(side, t, cloud)| (side, t, self.scan(side, t, &cloud))).collect()
     }
 
     /// The dense map's points (cells seen at least twice, so that lone noise stays out).

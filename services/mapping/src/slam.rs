@@ -158,9 +158,9 @@ pub struct Mapper {
     params: MapperParams,
     map: VoxelMap,
     dense: DenseMap,
-    /// Sum of squared model deviations and their count, for the adaptive threshold.
-    deviation_sse: f64,
-    deviation_count: usize,
+    /// A running mean of squared model deviations, for the adaptive threshold (None before
+    /// the first).
+    deviation_ms: Option<f64>,
     /// Without the prior: each sensor's last two poses, for a constant-velocity guess.
     last_poses: Vec<Vec<Isometry3<f64>>>,
     scans: usize,
@@ -178,8 +178,7 @@ impl Mapper {
             map: VoxelMap::new(params.map),
             dense: DenseMap::new(params.dense_voxel),
             params,
-            deviation_sse: 0.0,
-            deviation_count: 0,
+            deviation_ms: None,
             last_poses: Vec::new(),
             scans: 0,
         }
@@ -202,10 +201,9 @@ impl Mapper {
     }
 
     fn sigma(&self) -> f64 {
-        if self.deviation_count == 0 {
-            self.params.initial_sigma
-        } else {
-            (self.deviation_sse / self.deviation_count as f64).sqrt().clamp(self.params.min_sigma, self.params.initial_sigma)
+        match self.deviation_ms {
+            None => self.params.initial_sigma,
+            Some(ms) => ms.sqrt().clamp(self.params.min_sigma, self.params.initial_sigma),
         }
     }
 
@@ -249,9 +247,14 @@ impl Mapper {
                 [] => context.world_from_sensor,
             }
         };
+        let finite = |p: &Isometry3<f64>| p.translation.vector.iter().chain(p.rotation.coords.iter()).all(|v| v.is_finite());
+        // A lost odometry restarts from the state estimate rather than from nowhere.
+        let guess = if finite(&guess) { guess } else { context.world_from_sensor };
         let sigma = self.sigma();
         report.sigma = sigma;
-        let pose = if self.map.is_empty() {
+        // Without a prior, each sensor's first scan anchors its odometry where it starts.
+        let first_of_sensor = self.last_poses.get(context.sensor).is_none_or(Vec::is_empty);
+        let pose = if self.map.is_empty() || (!self.params.use_prior && first_of_sensor) {
             guess
         } else {
             let origin = guess.translation.vector;
@@ -273,17 +276,25 @@ impl Mapper {
             report.fitness = result.fitness;
             report.rmse = result.rmse;
             report.iterations = result.iterations;
-            Translation3::from(origin) * result.target_from_source
+            let pose = Translation3::from(origin) * result.target_from_source;
+            // A diverged solve is no registration: keep the guess.
+            if finite(&pose) { pose } else { guess }
         };
         // The model deviation, as KISS-ICP measures it: how far the correction moves a point
         // at the sensor's range.
         let deviation = guess.inverse() * pose;
         report.correction_translation = deviation.translation.vector.norm();
         report.correction_rotation = deviation.rotation.angle();
-        if self.scans > 0 {
-            let error = report.correction_translation + 2.0 * self.params.max_range.min(30.0) * (report.correction_rotation / 2.0).sin();
-            self.deviation_sse += error * error;
-            self.deviation_count += 1;
+        // KISS-ICP learns the threshold only from scans that moved (0.1 m), lest a stuck
+        // odometry shrink its own search; the GNSS/IMU prior does not get stuck, so with it
+        // every scan counts. A decaying mean (KISS keeps the whole run's) lets a bad start fade.
+        let moved = self.last_poses.get(context.sensor).and_then(|h| h.last()).is_some_and(|last| (last.inverse() * pose).translation.vector.norm() > 0.1);
+        let error = report.correction_translation + 2.0 * self.params.max_range.min(30.0) * (report.correction_rotation / 2.0).sin();
+        if self.scans > 0 && error.is_finite() && (self.params.use_prior || moved) {
+            self.deviation_ms = Some(match self.deviation_ms {
+                None => error * error,
+                Some(ms) => 0.95 * ms + 0.05 * error * error,
+            });
         }
         report.world_from_sensor = pose;
         let world_frame: Vec<_> = frame.iter().map(|p| pose * p).collect();

@@ -2,7 +2,6 @@
 //! site through the whole pipeline, in-process (the wire is covered by the node's tests).
 
 use cairn_mapping::Pipeline;
-use cairn_protocol::messages::PointCloud;
 use cairn_protocol::keys::LidarSide;
 use cairn_sim::scripted::{cabin_sweep, TruthSurfaces};
 use cairn_sim::twin::Twin;
@@ -31,7 +30,6 @@ fn sweep(site: &SiteConfig) -> Swept {
     let mut scans = Vec::new();
     let mut position_errors = Vec::new();
     let mut heading_errors_deg = Vec::new();
-    let mut pending: Vec<(LidarSide, u64, PointCloud)> = Vec::new();
     let mut failures = Vec::new();
     let mut truth_history = std::collections::VecDeque::new();
     cabin_sweep(&mut twin, 3.05, 0.5, |twin, t, out| {
@@ -46,20 +44,17 @@ fn sweep(site: &SiteConfig) -> Swept {
         }
         for (i, cloud) in out.lidar.iter().enumerate() {
             if let Some(cloud) = cloud {
-                pending.push((LidarSide::BOTH[i], t, cloud.clone()));
+                pipeline.queue_scan(LidarSide::BOTH[i], t, cloud.clone());
             }
         }
-        // Scans wait for the state estimate to pass their stamp, as they do on the wire.
-        let ready: Vec<_> = pending.iter().filter(|(_, stamp, _)| *stamp + 20_000_000 <= t).cloned().collect();
-        pending.retain(|(_, stamp, _)| *stamp + 20_000_000 > t);
         let w = &twin.world;
         let truth = w.model.forward(&w.world_from_chassis, &w.joints);
         truth_history.push_back((t, [truth.world_from_lidar_left, truth.world_from_lidar_right]));
         if truth_history.len() > 100 {
             truth_history.pop_front();
         }
-        for (side, stamp, cloud) in ready {
-            match pipeline.scan(side, stamp, &cloud) {
+        for (side, stamp, result) in pipeline.process_scans() {
+            match result {
                 Ok(report) => {
                     let sensor = if side == LidarSide::Left { 0 } else { 1 };
                     let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == stamp) else { continue };
