@@ -88,6 +88,18 @@ enum Command {
         #[command(flatten)]
         site: SiteArgs,
     },
+    /// Sweep the simulated cabin and export both LiDARs' scans with the true trajectory in
+    /// KITTI layout (velodyne/*.bin, poses.txt), for running other odometry on the same data.
+    ExportSweep {
+        #[command(flatten)]
+        site: SiteArgs,
+        /// The folder to write (left/ and right/ go under it).
+        #[arg(long)]
+        out: PathBuf,
+        /// How far the cabin turns, degrees (at most 350).
+        #[arg(long, default_value_t = 350.0)]
+        sweep_deg: f64,
+    },
     /// Run the benchmarks: one line per figure, the same figures as JSON.
     Bench {
         /// Only benchmarks whose name contains this.
@@ -169,6 +181,21 @@ async fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench { filter, json } => bench::run(filter.as_deref(), &json),
+        Command::ExportSweep { site, out, sweep_deg } => {
+            anyhow::ensure!(sweep_deg.is_finite() && sweep_deg > 0.0, "--sweep-deg must be a positive number of degrees, found {sweep_deg}");
+            let site = site.load()?;
+            eprintln!("sweeping {sweep_deg}° and writing scans under {}", out.display());
+            let summary = tokio::task::spawn_blocking(move || {
+                cairn_sim::export::export_kitti(&site, &out, sweep_deg, |n| {
+                    if n % 50 == 0 {
+                        eprintln!("  {n} scans written");
+                    }
+                })
+            })
+            .await??;
+            eprintln!("done: {} left and {} right scans, {} points", summary.scans[0], summary.scans[1], summary.points);
+            Ok(())
+        }
     }
 }
 

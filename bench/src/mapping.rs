@@ -116,7 +116,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let after = |scans: &[(Duration, usize, f64, usize)], k: usize| scans.iter().filter(|s| s.3 == 0).nth(k).map(|s| s.2).unwrap_or(f64::NAN);
     report.add("mapping/lidar_only/sensor_error_2s", after(&lidar_only.scans, 20), "m", "left sensor, LiDAR only, 2 s into the sweep");
     report.add("mapping/sweep/sensor_error_2s", after(&fused.scans, 20), "m", "left sensor, GNSS/IMU prior, 2 s into the sweep");
-    let lost = lidar_only.scans.iter().filter(|s| s.3 == 0).position(|s| !(s.2 < 1.0)).map(|k| k as f64 / 10.0).unwrap_or(f64::INFINITY);
+    let lost = lidar_only.scans.iter().filter(|s| s.3 == 0).position(|s| s.2.is_nan() || s.2 >= 1.0).map(|k| k as f64 / 10.0).unwrap_or(f64::INFINITY);
     report.add("mapping/lidar_only/lost_after", lost, "s", "until the left sensor is 1 m off, LiDAR only (inf: never)");
 
     // Map accuracy and stone poses, on the fused run.

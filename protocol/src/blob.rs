@@ -94,7 +94,7 @@ impl F32Blob {
 
     /// Decodes the scalars; `what` names the field in the error.
     pub fn to_vec(&self, what: &'static str) -> Result<Vec<f32>, BlobError> {
-        if self.0.len() % 4 != 0 {
+        if !self.0.len().is_multiple_of(4) {
             return Err(BlobError::Ragged { what, len: self.0.len(), stride: 4 });
         }
         Ok(self.0.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())

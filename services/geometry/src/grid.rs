@@ -157,7 +157,7 @@ pub fn plane_normal(cov: &Matrix3<f64>) -> Option<(Vector3<f64>, f64)> {
     let eig = SymmetricEigen::new(*cov);
     let (i, &smallest) = eig.eigenvalues.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
     let total = eig.eigenvalues.sum();
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return None;
     }
     let n = eig.eigenvectors.column(i).into_owned();

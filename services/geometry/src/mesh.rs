@@ -10,6 +10,9 @@ pub struct Mesh {
     pub triangles: Vec<[u32; 3]>,
 }
 
+/// A point on a surface and the surface's outward normal there.
+pub type SurfaceSample = (Point3<f64>, Vector3<f64>);
+
 /// Volume, centre of mass and inertia of a solid of uniform density.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MassProps {
@@ -106,7 +109,7 @@ impl Mesh {
     /// Points spread over the surface about `spacing` apart, each with its face's outward
     /// normal: every triangle gets points in proportion to its area, on a deterministic
     /// low-discrepancy pattern (so that the same mesh samples the same way every time).
-    pub fn sample_surface(&self, spacing: f64) -> Result<Vec<(Point3<f64>, Vector3<f64>)>, MeshError> {
+    pub fn sample_surface(&self, spacing: f64) -> Result<Vec<SurfaceSample>, MeshError> {
         let spacing = if spacing.is_finite() && spacing > 0.0 { spacing } else { 0.05 };
         let per_area = 1.0 / (spacing * spacing);
         let mut out = Vec::new();
@@ -116,7 +119,7 @@ impl Mesh {
             let [a, b, c] = self.triangle(t)?;
             let cross = (b - a).cross(&(c - a));
             let area = cross.norm() / 2.0;
-            if !(area > 0.0) {
+            if area.is_nan() || area <= 0.0 {
                 continue;
             }
             let normal = cross / (2.0 * area);

@@ -39,7 +39,7 @@ impl Plane {
     pub fn through(a: &Point3<f64>, b: &Point3<f64>, c: &Point3<f64>) -> Option<Plane> {
         let n = (b - a).cross(&(c - a));
         let norm = n.norm();
-        if !(norm > 1e-12) {
+        if norm.is_nan() || norm <= 1e-12 {
             return None;
         }
         let n = if n.z < 0.0 { -n / norm } else { n / norm };

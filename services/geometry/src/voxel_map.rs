@@ -211,7 +211,7 @@ mod tests {
         map.insert(&plane_points(50, 0.0));
         let before = map.len();
         map.remove_far(&Point3::origin());
-        assert!(map.len() < before && map.len() > 0);
+        assert!(map.len() < before && !map.is_empty());
         assert!(map.points().all(|p| p.coords.norm() < 0.5 + 0.25 * 3f64.sqrt()));
         assert_eq!(map.len(), map.points().count());
     }

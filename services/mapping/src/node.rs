@@ -158,13 +158,11 @@ fn run(mut pipeline: Pipeline, rx: mpsc::Receiver<Input>, out: Outputs, metrics:
         let refused = match input {
             Some(Input::Imu(t, m)) => {
                 let r = pipeline.imu(t, &m);
-                if r.is_ok() {
-                    if let Some(state) = pipeline.estimator.latest().filter(|s| s.stamp_ns == t) {
-                        let poses = pipeline.estimator.poses(&state);
-                        let estimate = |pose| PoseEstimate { world_from_frame: pose_from_isometry(pose), std_dev: state.std_dev };
-                        put(rt.block_on(out.cabin.put_stamped(t, "cabin", estimate(&state.world_from_cabin))));
-                        put(rt.block_on(out.gripper.put_stamped(t, "gripper", estimate(&poses.world_from_gripper))));
-                    }
+                if let Some(state) = pipeline.estimator.latest().filter(|s| r.is_ok() && s.stamp_ns == t) {
+                    let poses = pipeline.estimator.poses(&state);
+                    let estimate = |pose| PoseEstimate { world_from_frame: pose_from_isometry(pose), std_dev: state.std_dev };
+                    put(rt.block_on(out.cabin.put_stamped(t, "cabin", estimate(&state.world_from_cabin))));
+                    put(rt.block_on(out.gripper.put_stamped(t, "gripper", estimate(&poses.world_from_gripper))));
                 }
                 r.err()
             }

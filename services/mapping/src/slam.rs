@@ -303,7 +303,7 @@ impl Mapper {
         self.dense.insert(&world_all);
         let center = Point3::from(pose.translation.vector);
         self.map.remove_far(&center);
-        if self.scans % 50 == 0 {
+        if self.scans.is_multiple_of(50) {
             self.dense.remove_far(&center, self.params.map.max_distance);
         }
         if self.last_poses.len() <= context.sensor {

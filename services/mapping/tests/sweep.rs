@@ -65,15 +65,13 @@ fn sweep(site: &SiteConfig) -> Swept {
                 Err(e) => failures.push(e.to_string()),
             }
         }
-        if out.machine_truth.is_some() {
-            if let (Some(chassis), Some(state)) = (pipeline.world_from_chassis(), pipeline.estimator.latest()) {
-                position_errors.push((chassis.translation.vector - truth.world_from_chassis.translation.vector).norm());
-                let yaw = |r: &nalgebra::UnitQuaternion<f64>| {
-                    let x = r * nalgebra::Vector3::x();
-                    x.y.atan2(x.x).to_degrees()
-                };
-                heading_errors_deg.push(wrap_deg(yaw(&state.world_from_cabin.rotation) - yaw(&truth.world_from_cabin.rotation)).abs());
-            }
+        if let (true, Some(chassis), Some(state)) = (out.machine_truth.is_some(), pipeline.world_from_chassis(), pipeline.estimator.latest()) {
+            position_errors.push((chassis.translation.vector - truth.world_from_chassis.translation.vector).norm());
+            let yaw = |r: &nalgebra::UnitQuaternion<f64>| {
+                let x = r * nalgebra::Vector3::x();
+                x.y.atan2(x.x).to_degrees()
+            };
+            heading_errors_deg.push(wrap_deg(yaw(&state.world_from_cabin.rotation) - yaw(&truth.world_from_cabin.rotation)).abs());
         }
     })
     .unwrap();
@@ -169,6 +167,7 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
     let mut worst_position: f64 = 0.0;
     let mut multi_ok = 0;
     let mut tried = 0;
+    let mut global_ok = 0;
     let mut rotations = Vec::new();
     for (k, (id, world_from_stone, _)) in truth.stones.iter().enumerate() {
         let mesh = &twin.world.stones[k].shape.mesh;
@@ -198,10 +197,22 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
                 multi_ok += 1;
             }
         }
+        match refine_pose(mesh, &blind, &map, RefineMode::Global, &RefineParams::default()) {
+            Ok(r) => {
+                let (dt, dr) = error(&r.world_from_stone);
+                println!("{id}: global → {:.1} cm, {dr:.2}°, fitness {:.2}", dt * 100.0, r.fitness);
+                if dt < 0.02 && dr < 2.0 {
+                    global_ok += 1;
+                }
+                // It may refuse; it must not be confidently wrong.
+                assert!(dt < 0.05 && dr < 10.0, "{id}: global registration accepted a wrong pose ({dt} m, {dr}°)");
+            }
+            Err(e) => println!("{id}: global refused: {e}"),
+        }
     }
     rotations.sort_by(f64::total_cmp);
     let median = rotations[rotations.len() / 2];
-    println!("local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}", worst_position * 100.0);
+    println!("local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}, global: {global_ok} of {tried}", worst_position * 100.0);
     // The position meets 2 cm on every stone seen well; the rotation of a rounded stone seen
     // from one side is weakly observable (its cost is flat to within the map's noise), so only
     // the typical rotation is held to 2° here. The benchmark reports each.
@@ -209,4 +220,5 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
     assert!(worst_position < 0.02, "worst refined position error {worst_position} m");
     assert!(median < 2.0 && rotations.iter().all(|r| *r < 6.0), "rotation errors {rotations:?}°");
     assert!(multi_ok * 2 >= tried, "multi-start found only {multi_ok} of {tried}");
+    assert!(global_ok >= 1, "global registration found none of {tried}");
 }

@@ -1,6 +1,7 @@
 //! Site simulator: the digital twin of the excavator, its stones and sensors, behind the
 //! machine's wire interface (`cairn serve sim`). Only the simulator knows the truth of the twin.
 
+pub mod export;
 pub mod lidar;
 pub mod machine;
 pub mod sensors;
