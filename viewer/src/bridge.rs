@@ -1,7 +1,7 @@
 //! From cairn messages to rerun entities.
 
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, Rejected, Severity};
+use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections};
 use cairn_protocol::{decode, DecodeError, Message, SiteKeys, Stamped};
 use rerun::RecordingStream;
 
@@ -98,6 +98,36 @@ impl Bridge {
                 }
                 Logged::At(path)
             }
+            s if s == PoseEstimate::SCHEMA => {
+                let path = if key == self.keys.machine_pose() {
+                    "world/excavator/cabin"
+                } else if key == self.keys.gripper_pose() {
+                    "world/excavator/gripper"
+                } else {
+                    return Ok(Logged::Skipped);
+                };
+                let m = self.decode_at::<PoseEstimate>(bytes)?;
+                let p = m.body.world_from_frame;
+                let t = p.translation.map(|v| v as f32);
+                let q = p.rotation_xyzw.map(|v| v as f32);
+                let transform = rerun::Transform3D::from_translation_rotation(t, rerun::Quaternion::from_xyzw(q));
+                if let Err(e) = self.rec.log(path, &transform) {
+                    tracing::warn!(%path, "rerun refused a transform: {e}");
+                }
+                Logged::At(path.to_string())
+            }
+            s if s == StoneDetections::SCHEMA => {
+                const PATH: &str = "world/stones/detected";
+                let m = self.decode_at::<StoneDetections>(bytes)?;
+                let d = &m.body.detections;
+                let centers: Vec<[f32; 3]> = d.iter().map(|d| d.centroid.map(|v| v as f32)).collect();
+                let half: Vec<[f32; 3]> = d.iter().map(|d| d.extent.map(|v| v as f32 / 2.0)).collect();
+                let labels: Vec<String> = d.iter().map(|d| d.detection_id.clone()).collect();
+                if let Err(e) = self.rec.log(PATH, &rerun::Boxes3D::from_centers_and_half_sizes(centers, half).with_labels(labels)) {
+                    tracing::warn!(path = PATH, "rerun refused boxes: {e}");
+                }
+                Logged::At(PATH.to_string())
+            }
             _ => Logged::Skipped,
         })
     }
@@ -113,6 +143,21 @@ mod tests {
     fn bridge() -> (Bridge, rerun::sink::MemorySinkStorage) {
         let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
         (Bridge::new(rec, SiteKeys::new(Id::parse("site", "t").unwrap())), storage)
+    }
+
+    #[test]
+    fn the_machine_pose_and_detected_stones_reach_the_scene() {
+        use cairn_protocol::messages::{Pose, StoneDetection};
+        let (mut b, storage) = bridge();
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
+        let pose = encode(&Stamped::new(1, 5, "cabin", "mapping@local", PoseEstimate { world_from_frame: Pose::IDENTITY, std_dev: [0.01; 6] })).unwrap();
+        assert_eq!(b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &pose).unwrap(), Logged::At("world/excavator/cabin".into()));
+        assert_eq!(b.log(&keys.gripper_pose(), PoseEstimate::SCHEMA, &pose).unwrap(), Logged::At("world/excavator/gripper".into()));
+        let stone = StoneDetection { detection_id: "stone-1".into(), points: Default::default(), centroid: [8.0, 1.0, 0.4], extent: [0.8, 0.5, 0.5], grasp_hint: None };
+        let stones = encode(&Stamped::new(1, 5, "world", "mapping@local", StoneDetections { detections: vec![stone] })).unwrap();
+        assert_eq!(b.log(&keys.stone_detections(), StoneDetections::SCHEMA, &stones).unwrap(), Logged::At("world/stones/detected".into()));
+        b.recording().flush_blocking().unwrap();
+        assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
     }
 
     #[test]
