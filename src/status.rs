@@ -20,6 +20,8 @@ struct Row {
     uptime_ms: Option<u64>,
     accepted: Option<u64>,
     rejected: Option<u64>,
+    /// The service's own counters (scans registered, points dropped...).
+    metrics: std::collections::BTreeMap<String, u64>,
     /// Why ping failed, for a live node that did not answer.
     error: Option<String>,
 }
@@ -44,6 +46,7 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
                 uptime_ms: Some(info.uptime_ms),
                 accepted: Some(info.inputs.iter().map(|i| i.accepted).sum()),
                 rejected: Some(info.inputs.iter().map(|i| i.rejected).sum()),
+                metrics: info.metrics.iter().map(|m| (m.name.clone(), m.value)).collect(),
                 error: None,
             },
             Err(e) => Row {
@@ -94,6 +97,9 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
         );
         if let Some(e) = &r.error {
             println!("    {e}");
+        }
+        if !r.metrics.is_empty() {
+            println!("    {}", r.metrics.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
         }
     }
     Ok(())

@@ -133,6 +133,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let mut position = Vec::new();
     let mut rotation = Vec::new();
     let mut times = Vec::new();
+    let mut poorly_seen = Vec::new();
     for (k, (_, world_from_stone, _)) in truth.stones.iter().enumerate().take(12) {
         let a = k as f64 * 2.4;
         let offset = Vector3::new(a.cos(), a.sin(), 0.5).normalize() * 0.2;
@@ -141,10 +142,15 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         let started = Instant::now();
         let Ok(r) = refine_pose(&fused.twin.world.stones[k].shape.mesh, &initial, &map, RefineMode::Local, &RefineParams::default()) else { continue };
         times.push(started.elapsed().as_secs_f64() * 1e3);
+        // Stones the map barely saw (behind others) are counted apart.
+        if r.scene_points < 150 {
+            poorly_seen.push(format!("{:.1} cm/{:.1}° over {} cells", (r.world_from_stone.translation.vector - world_from_stone.translation.vector).norm() * 100.0, r.world_from_stone.rotation.angle_to(&world_from_stone.rotation).to_degrees(), r.scene_points));
+            continue;
+        }
         position.push((r.world_from_stone.translation.vector - world_from_stone.translation.vector).norm());
         rotation.push(r.world_from_stone.rotation.angle_to(&world_from_stone.rotation).to_degrees());
     }
-    let note = format!("{} stones from 20 cm / 15° off; target 0.02 m / 2°", position.len());
+    let note = format!("{} stones seen by ≥ 150 map cells, from 20 cm / 15° off; target 0.02 m / 2°; poorly seen: [{}]", position.len(), poorly_seen.join(", "));
     report.add("mapping/refine/position_error_median", percentile(position.clone(), 0.5), "m", note.clone());
     report.add("mapping/refine/position_error_max", percentile(position, 1.0), "m", "");
     report.add("mapping/refine/rotation_error_median", percentile(rotation.clone(), 0.5), "deg", "");

@@ -27,15 +27,17 @@ pub struct EstimatorParams {
     /// Heading correction per GNSS heading, proportional and integral (bias, 1/s) gains.
     pub heading_gain: f64,
     pub heading_bias_gain: f64,
-    /// Acceleration noise of the constant-velocity position model, m/s².
+    /// Acceleration noise of the constant-velocity position model, m/s²: while the chassis
+    /// stands (fixes agree with the prediction), and while it walks (they stop agreeing).
     pub acceleration_noise: f64,
+    pub acceleration_noise_moving: f64,
     /// How long a history of poses to keep for looking up a scan's pose, s.
     pub history_seconds: f64,
 }
 
 impl Default for EstimatorParams {
     fn default() -> Self {
-        Self { tilt_gain: 1.0, tilt_bias_gain: 0.02, heading_gain: 0.05, heading_bias_gain: 0.01, acceleration_noise: 0.05, history_seconds: 5.0 }
+        Self { tilt_gain: 1.0, tilt_bias_gain: 0.02, heading_gain: 0.05, heading_bias_gain: 0.01, acceleration_noise: 0.01, acceleration_noise_moving: 0.5, history_seconds: 5.0 }
     }
 }
 
@@ -59,13 +61,15 @@ impl Axis {
         self.p = f * self.p * f.transpose() + qm;
     }
 
-    fn update(&mut self, z: f64, r: f64) {
+    /// Updates with a measurement; returns its normalised innovation squared.
+    fn update(&mut self, z: f64, r: f64) -> f64 {
         let s = self.p[(0, 0)] + r;
         let k = Vector2::new(self.p[(0, 0)], self.p[(1, 0)]) / s;
         let innovation = z - self.x[0];
         self.x += k * innovation;
         let p = self.p;
         self.p = p - k * Vector2::new(p[(0, 0)], p[(0, 1)]).transpose();
+        innovation * innovation / s
     }
 }
 
@@ -92,6 +96,9 @@ pub struct StateEstimator {
     position: Option<([Axis; 3], u64)>,
     /// Mean square of heading innovations, for the heading's σ.
     heading_innovation2: f64,
+    /// A running mean of the position fixes' normalised innovations: about 1 while the model
+    /// holds, large once the chassis moves.
+    position_nis: f64,
     joints: VecDeque<(u64, Joints)>,
     history: VecDeque<(u64, Isometry3<f64>)>,
 }
@@ -142,6 +149,7 @@ impl StateEstimator {
             first_heading: None,
             position: None,
             heading_innovation2: 0.0,
+            position_nis: 1.0,
             joints: VecDeque::new(),
             history: VecDeque::new(),
         }
@@ -236,11 +244,15 @@ impl StateEstimator {
             }
             Some((axes, last)) => {
                 let dt = stamp_ns.saturating_sub(*last) as f64 / 1e9;
-                let q = self.params.acceleration_noise * self.params.acceleration_noise;
+                // A standing machine is averaged hard; one that walks is followed.
+                let moving = self.position_nis > 4.0;
+                let a = if moving { self.params.acceleration_noise_moving } else { self.params.acceleration_noise };
+                let mut nis = 0.0;
                 for (i, axis) in axes.iter_mut().enumerate() {
-                    axis.predict(dt, q);
-                    axis.update(origin[i], var[i]);
+                    axis.predict(dt, a * a);
+                    nis += axis.update(origin[i], var[i]) / 3.0;
                 }
+                self.position_nis = 0.7 * self.position_nis + 0.3 * nis.min(100.0);
                 *last = stamp_ns.max(*last);
             }
         }
