@@ -157,7 +157,8 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
     IcpResult { target_from_source: pose, fitness, rmse, inliers, iterations, converged }
 }
 
-fn geman_mcclure(r2: f64, k2: f64) -> f64 {
+/// The Geman-McClure weight of a squared residual, for scale² `k2`.
+pub fn geman_mcclure(r2: f64, k2: f64) -> f64 {
     let d = k2 + r2;
     k2 * k2 / (d * d)
 }

@@ -5,10 +5,10 @@
 
 use cairn_geometry::fpfh::{register_global, GlobalParams};
 use cairn_geometry::grid::{estimate_normals, PointGrid};
-use cairn_geometry::icp::{evaluate, icp, IcpParams, SurfaceTarget};
-use cairn_geometry::segment::{ground_plane, GroundParams};
+use cairn_geometry::icp::{evaluate, exp_se3, geman_mcclure, icp, IcpParams, IcpTarget, SurfaceTarget};
+use cairn_geometry::segment::{ground_plane, GroundParams, Plane};
 use cairn_geometry::Mesh;
-use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -34,11 +34,15 @@ pub struct RefineParams {
     pub surface_spacing: f64,
     /// Map points this close above the local ground are ground, not stone, m.
     pub ground_clearance: f64,
+    /// Finish with the ground as a constraint: a stone lying there does not sink into it by
+    /// more than `ground_tolerance` (the terrain under it is not quite the plane around it).
+    pub rest_on_ground: bool,
+    pub ground_tolerance: f64,
 }
 
 impl Default for RefineParams {
     fn default() -> Self {
-        Self { search_margin: 0.35, stages: vec![0.4, 0.2, 0.1, 0.05], inlier_distance: 0.05, min_fitness: 0.2, surface_spacing: 0.015, ground_clearance: 0.06 }
+        Self { search_margin: 0.35, stages: vec![0.4, 0.2, 0.1, 0.05], inlier_distance: 0.05, min_fitness: 0.2, surface_spacing: 0.015, ground_clearance: 0.06, rest_on_ground: true, ground_tolerance: 0.0 }
     }
 }
 
@@ -133,11 +137,67 @@ pub fn refine_pose(mesh: &Mesh, initial: &Isometry3<f64>, map: &[Point3<f64>], m
     candidates.truncate(3);
     let finished = candidates.into_iter().map(|(p, s)| if coarse < params.stages.len() { let p = run(&p, &params.stages[coarse..]); (p, score(&p)) } else { (p, s) });
     let best = finished.max_by(|a, b| a.1 .0.total_cmp(&b.1 .0).then(b.1 .1.total_cmp(&a.1 .1)));
-    let Some((world_from_stone, (fitness, rmse))) = best else {
+    let Some((world_from_stone, _)) = best else {
         return Err(RefineError::NoScene { found: scene.len(), at: center.into() });
     };
+    let world_from_stone = match &ground {
+        Some(plane) if params.rest_on_ground => {
+            let points: Vec<Point3<f64>> = samples.iter().map(|s| s.0).collect();
+            rest_on_ground(&world_from_stone, &scene, &target, &points, plane, params)
+        }
+        _ => world_from_stone,
+    };
+    let (fitness, rmse) = score(&world_from_stone);
     if fitness < params.min_fitness {
         return Err(RefineError::PoorFit { fitness, min: params.min_fitness });
     }
     Ok(Refined { world_from_stone, fitness, rmse, scene_points: scene.len(), starts_tried: starts.len() })
+}
+
+/// The final fit with the ground as a one-sided constraint: the map's points pull the model's
+/// surface (point-to-plane, robust), and model points sunk into the local ground push it out.
+/// The map sees a stone from one side and above, which leaves it free to pitch towards the
+/// viewer; its underside resting on the ground is what pins that.
+fn rest_on_ground(world_from_stone: &Isometry3<f64>, scene: &[Point3<f64>], target: &SurfaceTarget, model: &[Point3<f64>], ground: &Plane, params: &RefineParams) -> Isometry3<f64> {
+    let d = params.inlier_distance;
+    let k2 = (d / 2.0) * (d / 2.0);
+    // stone_from_world, perturbed on the left as in ICP.
+    let mut pose = world_from_stone.inverse();
+    for _ in 0..20 {
+        let mut h = Matrix6::zeros();
+        let mut g = Vector6::zeros();
+        for p in scene {
+            let q = pose * p;
+            let Some(c) = target.correspond(&q, d) else { continue };
+            let Some(n) = c.normal else { continue };
+            let r = n.dot(&(q - c.point));
+            let a = q.coords.cross(&n);
+            let j = Vector6::new(a.x, a.y, a.z, n.x, n.y, n.z);
+            let w = geman_mcclure(r * r, k2);
+            h += w * j * j.transpose();
+            g += w * r * j;
+        }
+        // A model point m lies at world_from_stone·m; under the left perturbation its height
+        // above the ground changes by −(m × n_s)·ω − n_s·v, n_s the ground normal in the stone.
+        let n_s = pose.rotation * ground.normal;
+        let world = pose.inverse();
+        for m in model {
+            let sunk = ground.distance(&(world * m)) + params.ground_tolerance;
+            if sunk < 0.0 {
+                let a = m.coords.cross(&n_s);
+                let j = -Vector6::new(a.x, a.y, a.z, n_s.x, n_s.y, n_s.z);
+                h += j * j.transpose();
+                g += sunk * j;
+            }
+        }
+        let Some(step) = h.cholesky().map(|c| c.solve(&-g)) else { break };
+        if !step.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        pose = exp_se3(&step) * pose;
+        if step.norm() < 1e-6 {
+            break;
+        }
+    }
+    pose.inverse()
 }
