@@ -104,36 +104,7 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
         iterations += 1;
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
-        let mut matched = 0usize;
-        for p in source {
-            let q = pose * p;
-            let Some(c) = target.correspond(&q, params.max_correspondence_distance) else { continue };
-            matched += 1;
-            match c.normal {
-                Some(n) => {
-                    let r = n.dot(&(q - c.point));
-                    // d(n·(q + ω×q + v))/d(ω, v) = (q×n, n)
-                    let a = q.coords.cross(&n);
-                    let j = Vector6::new(a.x, a.y, a.z, n.x, n.y, n.z);
-                    let w = geman_mcclure(r * r, k2);
-                    h += w * j * j.transpose();
-                    g += w * r * j;
-                }
-                None => {
-                    let r = q - c.point;
-                    let w = geman_mcclure(r.norm_squared(), k2);
-                    // d(q + ω×q + v)/d(ω, v) = [-[q]×, I]
-                    for axis in 0..3 {
-                        let mut e = Vector3::zeros();
-                        e[axis] = 1.0;
-                        let a = q.coords.cross(&e);
-                        let j = Vector6::new(a.x, a.y, a.z, e.x, e.y, e.z);
-                        h += w * j * j.transpose();
-                        g += w * r[axis] * j;
-                    }
-                }
-            }
-        }
+        let matched = accumulate(source, target, &pose, params.max_correspondence_distance, k2, &mut h, &mut g);
         if matched < 6 {
             break;
         }
@@ -157,8 +128,46 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
     IcpResult { target_from_source: pose, fitness, rmse, inliers, iterations, converged }
 }
 
+/// Adds the robust Gauss-Newton terms of `source` placed by `pose` against `target` (matches
+/// within `max_distance`, Geman-McClure scale² `k2`) to `h` and `g`, for a left perturbation
+/// (rotation vector, translation); returns how many points matched. Point-to-plane where the
+/// target has a normal, point-to-point where it has none.
+pub fn accumulate(source: &[Point3<f64>], target: &impl IcpTarget, pose: &Isometry3<f64>, max_distance: f64, k2: f64, h: &mut Matrix6<f64>, g: &mut Vector6<f64>) -> usize {
+    let mut matched = 0usize;
+    for p in source {
+        let q = pose * p;
+        let Some(c) = target.correspond(&q, max_distance) else { continue };
+        matched += 1;
+        match c.normal {
+            Some(n) => {
+                let r = n.dot(&(q - c.point));
+                // d(n·(q + ω×q + v))/d(ω, v) = (q×n, n)
+                let a = q.coords.cross(&n);
+                let j = Vector6::new(a.x, a.y, a.z, n.x, n.y, n.z);
+                let w = geman_mcclure(r * r, k2);
+                *h += w * j * j.transpose();
+                *g += w * r * j;
+            }
+            None => {
+                let r = q - c.point;
+                let w = geman_mcclure(r.norm_squared(), k2);
+                // d(q + ω×q + v)/d(ω, v) = [-[q]×, I]
+                for axis in 0..3 {
+                    let mut e = Vector3::zeros();
+                    e[axis] = 1.0;
+                    let a = q.coords.cross(&e);
+                    let j = Vector6::new(a.x, a.y, a.z, e.x, e.y, e.z);
+                    *h += w * j * j.transpose();
+                    *g += w * r[axis] * j;
+                }
+            }
+        }
+    }
+    matched
+}
+
 /// The Geman-McClure weight of a squared residual, for scale² `k2`.
-pub fn geman_mcclure(r2: f64, k2: f64) -> f64 {
+fn geman_mcclure(r2: f64, k2: f64) -> f64 {
     let d = k2 + r2;
     k2 * k2 / (d * d)
 }

@@ -5,7 +5,7 @@
 
 use cairn_geometry::fpfh::{register_global, GlobalParams};
 use cairn_geometry::grid::{estimate_normals, PointGrid};
-use cairn_geometry::icp::{evaluate, exp_se3, geman_mcclure, icp, IcpParams, IcpTarget, SurfaceTarget};
+use cairn_geometry::icp::{accumulate, evaluate, exp_se3, icp, IcpParams, SurfaceTarget};
 use cairn_geometry::segment::{ground_plane, GroundParams, Plane};
 use cairn_geometry::Mesh;
 use nalgebra::{Isometry3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
@@ -166,17 +166,8 @@ fn rest_on_ground(world_from_stone: &Isometry3<f64>, scene: &[Point3<f64>], targ
     for _ in 0..20 {
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
-        for p in scene {
-            let q = pose * p;
-            let Some(c) = target.correspond(&q, d) else { continue };
-            let Some(n) = c.normal else { continue };
-            let r = n.dot(&(q - c.point));
-            let a = q.coords.cross(&n);
-            let j = Vector6::new(a.x, a.y, a.z, n.x, n.y, n.z);
-            let w = geman_mcclure(r * r, k2);
-            h += w * j * j.transpose();
-            g += w * r * j;
-        }
+        // The model's samples all carry normals: these are point-to-plane terms, as in ICP.
+        accumulate(scene, target, &pose, d, k2, &mut h, &mut g);
         // A model point m lies at world_from_stone·m; under the left perturbation its height
         // above the ground changes by −(m × n_s)·ω − n_s·v, n_s the ground normal in the stone.
         let n_s = pose.rotation * ground.normal;
