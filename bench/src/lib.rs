@@ -3,6 +3,7 @@
 
 mod mapping;
 mod protocol;
+mod scanning;
 mod sim;
 
 use std::time::{Duration, Instant};
@@ -41,7 +42,7 @@ impl Report {
 /// A suite: its name and the function that measures it.
 pub type Suite = (&'static str, fn(&mut Report) -> anyhow::Result<()>);
 
-pub const SUITES: &[Suite] = &[("protocol", protocol::run), ("sim", sim::run), ("mapping", mapping::run)];
+pub const SUITES: &[Suite] = &[("protocol", protocol::run), ("sim", sim::run), ("mapping", mapping::run), ("scanning", scanning::run)];
 
 /// Timing of a repeated operation.
 #[derive(Debug, Clone, Copy)]

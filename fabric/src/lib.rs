@@ -9,7 +9,7 @@ pub mod probe;
 mod shutdown;
 
 pub use config::{client_config, router_config, ConfigError};
-pub use node::{Node, NodeError, Publisher, RpcReply};
+pub use node::{Node, NodeError, Publisher, RpcReply, Subscription};
 pub use shutdown::{install as install_signal_handlers, shutdown_signal, ShutdownReason};
 
 /// How long a publish, rpc or declaration may take before it counts as failed.

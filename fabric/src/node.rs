@@ -247,11 +247,13 @@ impl Node {
         counter
     }
 
-    fn spawn(&self, task: impl std::future::Future<Output = ()> + Send + 'static) {
+    fn spawn(&self, task: impl std::future::Future<Output = ()> + Send + 'static) -> tokio::task::AbortHandle {
         let handle = tokio::spawn(task);
+        let abort = handle.abort_handle();
         if let Ok(mut tasks) = self.inner.tasks.lock() {
             tasks.push(handle);
         }
+        abort
     }
 
     /// Counts a rejected input, logs it and reports it on the node's `rejected` key (within
@@ -300,6 +302,23 @@ impl Node {
             handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
         })
         .await
+        .map(drop)
+    }
+
+    /// Like `subscribe_checked`, but the subscription ends when the returned guard drops. For
+    /// fast streams a node reads only now and then: a subscriber left unread fills up and
+    /// stalls the whole session, and a frozen process's subscriptions load its router.
+    pub async fn subscribe_checked_while<T, F>(&self, key: &str, mut handler: F) -> Result<Subscription, NodeError>
+    where
+        T: Message + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+    {
+        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| {
+            let message = decode::<T>(bytes)?;
+            handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
+        })
+        .await
+        .map(Subscription)
     }
 
     /// Subscribes to `key`, decoding each sample as `T`; `handler` sees only well-formed
@@ -309,7 +328,7 @@ impl Node {
         T: Message + Send + 'static,
         F: FnMut(Stamped<T>) + Send + 'static,
     {
-        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| decode::<T>(bytes).map(&mut handler)).await
+        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| decode::<T>(bytes).map(&mut handler)).await.map(drop)
     }
 
     /// Subscribes to `key` for any cairn message: `handler` gets the key, the schema and the
@@ -324,11 +343,12 @@ impl Node {
             schema => Err(DecodeError::NotAnEnvelope { detail: format!("schema {schema:?} is not a cairn schema") }),
         })
         .await
+        .map(drop)
     }
 
     /// The subscription loop both share: `accept` decodes and handles one payload; its error
     /// counts, reports and drops the sample.
-    async fn subscribe_raw<F>(&self, key: &str, schema: &'static str, mut accept: F) -> Result<(), NodeError>
+    async fn subscribe_raw<F>(&self, key: &str, schema: &'static str, mut accept: F) -> Result<tokio::task::AbortHandle, NodeError>
     where
         F: FnMut(&str, &[u8]) -> Result<(), DecodeError> + Send + 'static,
     {
@@ -340,7 +360,7 @@ impl Node {
             .map_err(|e| self.zenoh_error("subscribe to", key, e))?;
         let counter = self.counter(key, schema);
         let node = self.clone();
-        self.spawn(async move {
+        Ok(self.spawn(async move {
             while let Ok(sample) = subscriber.recv_async().await {
                 let bytes = sample.payload().to_bytes();
                 let sample_key = sample.key_expr().as_str();
@@ -351,8 +371,7 @@ impl Node {
                     Err(e) => node.reject(&counter, sample_key, &e).await,
                 }
             }
-        });
-        Ok(())
+        }))
     }
 
     /// A typed publisher on `key`, stamping `seq`, time and source.
@@ -523,6 +542,15 @@ impl Node {
         if let Err(e) = tokio::time::timeout(IO_TIMEOUT, self.inner.session.close()).await.unwrap_or_else(|_| Err("timed out".into())) {
             tracing::warn!(service = %self.inner.service, "cannot close the session: {e}");
         }
+    }
+}
+
+/// A subscription that ends when dropped; see `Node::subscribe_checked_while`.
+pub struct Subscription(tokio::task::AbortHandle);
+
+impl Drop for Subscription {
+    fn drop(&mut self) {
+        self.0.abort();
     }
 }
 

@@ -381,6 +381,10 @@ pub enum RpcMethod {
     Ping,
     /// mapping: refine a stone's pose against the map.
     RefinePose,
+    /// scanning: plan the scan motion for the held stone, and start recording.
+    ScanMotion,
+    /// scanning: the stone model from what was recorded since `scan_motion`.
+    BuildModel,
 }
 
 impl RpcMethod {
@@ -388,6 +392,8 @@ impl RpcMethod {
         match self {
             RpcMethod::Ping => "ping",
             RpcMethod::RefinePose => "refine_pose",
+            RpcMethod::ScanMotion => "scan_motion",
+            RpcMethod::BuildModel => "build_model",
         }
     }
 }

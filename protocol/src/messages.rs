@@ -46,6 +46,9 @@ message! {
     ElevationGrid => "cairn.ElevationGrid/1",
     RefinePoseRequest => "cairn.RefinePoseRequest/1",
     RefinedPose => "cairn.RefinedPose/1",
+    ScanMotionRequest => "cairn.ScanMotionRequest/1",
+    ScanMotionPlan => "cairn.ScanMotionPlan/1",
+    BuildModelRequest => "cairn.BuildModelRequest/1",
 }
 
 /// The highest mapped point per cell of a square grid in the world's x-y plane, row-major from
@@ -354,11 +357,106 @@ pub struct MassProperties {
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 pub struct StoneModel {
     pub stone_id: String,
+    /// Closed and manifold, in the stone frame: origin at the centre of mass, x along the
+    /// longest principal axis, z along the shortest.
     pub mesh: TriangleMesh,
     pub mass: MassProperties,
     /// Where the stone is now, if known.
     #[serde(default)]
     pub world_from_stone: Option<Pose>,
+    /// Where the stone sits in the gripper, while it is held.
+    #[serde(default)]
+    pub gripper_from_stone: Option<Pose>,
+    /// Near-planar regions of the surface.
+    #[serde(default)]
+    pub faces: Vec<StoneFace>,
+    /// Where two faces meet; each pair once.
+    #[serde(default)]
+    pub edges: Vec<StoneEdge>,
+    /// Convex parts for physics: each a hull's vertices in the stone frame.
+    #[serde(default)]
+    pub convex_parts: Vec<F32x3Blob>,
+    /// Where the model came from and how good it is.
+    #[serde(default)]
+    pub provenance: Option<ModelProvenance>,
+}
+
+/// A near-planar face region of a stone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneFace {
+    /// Area-weighted mean outward normal, unit, stone frame.
+    pub normal: [f64; 3],
+    pub centroid: [f64; 3],
+    /// m²
+    pub area: f64,
+    /// Indices of its triangles in the model's mesh.
+    pub triangles: Vec<u32>,
+}
+
+/// The boundary between two adjacent faces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneEdge {
+    /// Indices into `faces`.
+    pub faces: [u32; 2],
+    /// Halfway along the boundary, stone frame.
+    pub midpoint: [f64; 3],
+    /// m
+    pub length: f64,
+    /// The angle between the faces' normals, rad.
+    pub bend: f64,
+    /// FPFH (33 bins) at the midpoint; empty where the surface gave it no support.
+    pub descriptor: Vec<f32>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum ModelProvenance {
+    /// Scanned in the gripper.
+    Scan {
+        scan_id: u64,
+        /// LiDAR returns on the stone.
+        points: u64,
+        /// Shares of the sphere of directions seen, closed against a jaw, and filled in.
+        seen_fraction: f64,
+        jaw_fraction: f64,
+        unseen_fraction: f64,
+        /// RMS of the returns about the fitted surface, m.
+        rms_residual: f64,
+        /// Processing time from the accumulated returns to the model, s.
+        processing_s: f64,
+    },
+    /// Imported from a mesh file.
+    Imported { file: String },
+}
+
+/// scanning `scan_motion`: plan the wrist motion that shows the held stone to the LiDARs.
+/// The scanning service records from this call on, until `build_model` for the same scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ScanMotionRequest {
+    pub stone_id: String,
+    /// The machine's joints now; the motion starts here.
+    pub start: JointState,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ScanMotionPlan {
+    pub scan_id: u64,
+    /// For the sequencer to execute (arm joints only; the gripper keeps its grip).
+    pub trajectory: JointTrajectory,
+}
+
+/// scanning `build_model`: the model from what the LiDARs saw since `scan_motion`. Published on
+/// `scanning/models/<stone_id>` as well as returned.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct BuildModelRequest {
+    pub scan_id: u64,
+    pub stone_id: String,
 }
 
 /// A parametric double-faced dry-stone wall, centred on the design frame's origin, running

@@ -87,6 +87,9 @@ wire_props! {
     sim_scenario: SimScenario,
     machine_truth: MachineTruth,
     stone_truth: StoneTruth,
+    scan_motion_request: ScanMotionRequest,
+    scan_motion_plan: ScanMotionPlan,
+    build_model_request: BuildModelRequest,
 }
 
 #[test]

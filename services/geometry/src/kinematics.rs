@@ -170,6 +170,13 @@ impl MachineModel {
     /// `world_from_chassis` (assumed level), the stick folded below the boom. `None` if out of
     /// reach. Joint limits are not checked here; see `check_limits`.
     pub fn reach_down(&self, world_from_chassis: &Isometry3<f64>, world_target: &Point3<f64>, wrist_rotate: f64, gripper: f64) -> Option<Joints> {
+        self.reach(world_from_chassis, world_target, -std::f64::consts::FRAC_PI_2, wrist_rotate, gripper)
+    }
+
+    /// Analytic inverse kinematics: joints that put the tool point at `world_target` with the
+    /// tool axis at `tool_pitch` (rad, above the horizontal; −π/2 is straight down, below that
+    /// it points back towards the cabin) in the arm's vertical plane. As `reach_down` otherwise.
+    pub fn reach(&self, world_from_chassis: &Isometry3<f64>, world_target: &Point3<f64>, tool_pitch: f64, wrist_rotate: f64, gripper: f64) -> Option<Joints> {
         let g = &self.geometry;
         let target = world_from_chassis.inverse() * world_target;
         let axis = Vector3::from(g.chassis_from_cabin);
@@ -182,9 +189,11 @@ impl MachineModel {
         // The arm's plane is offset sideways by the boom pivot's y.
         let yaw = ty.atan2(tx) - (lateral / r).asin();
         let along = (r * r - lateral * lateral).sqrt();
-        // The tilt axis sits straight above the tool point.
-        let wrist_z = target.z + g.wrist_length + g.gripper_length;
-        let dx = along - g.cabin_from_boom[0];
+        // The tilt axis sits back along the tool axis from the tool point.
+        let tool = g.wrist_length + g.gripper_length;
+        let wrist_along = along - tool * tool_pitch.cos();
+        let wrist_z = target.z - tool * tool_pitch.sin();
+        let dx = wrist_along - g.cabin_from_boom[0];
         let dz = wrist_z - (axis.z + g.cabin_from_boom[2]);
         let (l1, l2) = (g.boom_length, g.stick_length);
         let c = (dx * dx + dz * dz - l1 * l1 - l2 * l2) / (2.0 * l1 * l2);
@@ -193,7 +202,7 @@ impl MachineModel {
         }
         let stick = -c.acos();
         let boom = dz.atan2(dx) - (l2 * stick.sin()).atan2(l1 + l2 * stick.cos());
-        let wrist_tilt = -std::f64::consts::FRAC_PI_2 - boom - stick;
+        let wrist_tilt = tool_pitch - boom - stick;
         let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
         Some(Joints { cabin_yaw: wrap(yaw), boom, stick, wrist_tilt, wrist_rotate, gripper })
     }

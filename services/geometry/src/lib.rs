@@ -8,6 +8,7 @@ pub mod grid;
 pub mod icp;
 pub mod kinematics;
 pub mod mesh;
+pub mod mesh_io;
 pub mod segment;
 pub mod voxel_map;
 

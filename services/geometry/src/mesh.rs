@@ -25,12 +25,28 @@ pub struct MassProps {
     pub inertia: Matrix3<f64>,
 }
 
+impl MassProps {
+    /// For the wire: the inertia's six independent terms, the density recovered.
+    pub fn to_wire(&self) -> cairn_protocol::messages::MassProperties {
+        let i = &self.inertia;
+        cairn_protocol::messages::MassProperties {
+            volume: self.volume,
+            mass: self.mass,
+            density: self.mass / self.volume,
+            center_of_mass: self.center_of_mass.coords.into(),
+            inertia: [i[(0, 0)], i[(1, 1)], i[(2, 2)], i[(0, 1)], i[(0, 2)], i[(1, 2)]],
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MeshError {
     #[error("triangle {triangle} names vertex {index}, but the mesh has {vertices}")]
     BadIndex { triangle: usize, index: u32, vertices: usize },
     #[error("the mesh encloses no volume ({volume:e} m³): it is open, flat or inside out")]
     NoVolume { volume: f64 },
+    #[error("not a valid triangle mesh: {0}")]
+    Invalid(String),
 }
 
 impl Mesh {
@@ -143,6 +159,23 @@ impl Mesh {
         let vertices: Vec<[f32; 3]> = self.vertices.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
         cairn_protocol::messages::TriangleMesh::new(&vertices, &self.triangles)
     }
+}
+
+/// Distances from points sampled every `spacing` m on `from`'s surface to `to`'s surface
+/// (exact point-to-triangle), for comparing a reconstruction with the truth.
+pub fn surface_distances(from: &Mesh, to: &Mesh, spacing: f64) -> Result<Vec<f64>, MeshError> {
+    use parry3d::query::PointQuery;
+    let vertices = to.vertices.iter().map(|v| parry3d::math::Vector::new(v.x as f32, v.y as f32, v.z as f32)).collect();
+    let target = parry3d::shape::TriMesh::new(vertices, to.triangles.clone()).map_err(|e| MeshError::Invalid(e.to_string()))?;
+    Ok(from
+        .sample_surface(spacing)?
+        .iter()
+        .map(|(p, _)| {
+            let q = parry3d::math::Vector::new(p.x as f32, p.y as f32, p.z as f32);
+            let projected = target.project_local_point(q, false).point;
+            (projected - q).length() as f64
+        })
+        .collect())
 }
 
 /// A unit icosphere: an icosahedron subdivided `subdivisions` times, projected on the sphere.

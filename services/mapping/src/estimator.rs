@@ -313,14 +313,24 @@ impl StateEstimator {
     /// The state at `stamp_ns`, interpolated in the recent history.
     pub fn at(&self, stamp_ns: u64) -> Option<StateAt> {
         let world_from_cabin = interpolate(&self.history, stamp_ns, |a, b, s| a.lerp_slerp(b, s))?;
-        let joints = interpolate(&self.joints, stamp_ns, |a, b, s| {
-            let (a, b) = (a.to_array(), b.to_array());
-            Joints::from_array(std::array::from_fn(|i| a[i] + (b[i] - a[i]) * s))
-        })?;
+        let joints = interpolate(&self.joints, stamp_ns, blend_joints)?;
         let position_sd = self.position.as_ref().map(|(axes, _)| axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt())).unwrap_or([f64::INFINITY; 3]);
         // The filter averages about 2/gain headings; tilt comes from gravity at ~1e-4 rad.
         let heading_sd = (self.heading_innovation2 * self.params.heading_gain / (2.0 - self.params.heading_gain)).sqrt();
         Some(StateAt { stamp_ns, world_from_cabin, joints, std_dev: [position_sd[0], position_sd[1], position_sd[2], 2e-4, 2e-4, heading_sd] })
+    }
+
+    /// The joints at `stamp_ns`, interpolated between the states on either side of it: `None`
+    /// until a state after it has arrived, or once it has left the history. Unlike `at`, never
+    /// held past the newest state, for frames that must not lag a moving joint.
+    pub fn joints_at(&self, stamp_ns: u64) -> Option<Joints> {
+        let (first, last) = (self.joints.front()?.0, self.joints.back()?.0);
+        (first..=last).contains(&stamp_ns).then(|| interpolate(&self.joints, stamp_ns, blend_joints)).flatten()
+    }
+
+    /// The stamp of the newest joint state.
+    pub fn latest_joints_ns(&self) -> Option<u64> {
+        self.joints.back().map(|j| j.0)
     }
 
     /// The chassis under a cabin pose: undo the cabin's yaw about its axis.
@@ -334,6 +344,11 @@ impl StateEstimator {
     pub fn poses(&self, state: &StateAt) -> MachinePoses {
         self.model.forward(&self.world_from_chassis(state), &state.joints)
     }
+}
+
+fn blend_joints(a: &Joints, b: &Joints, s: f64) -> Joints {
+    let (a, b) = (a.to_array(), b.to_array());
+    Joints::from_array(std::array::from_fn(|i| a[i] + (b[i] - a[i]) * s))
 }
 
 /// Linear interpolation in a time-ordered history; the ends are held (up to 0.5 s beyond).

@@ -1,5 +1,48 @@
-//! Stone scanning in the gripper: points, closed mesh, mass properties, faces, edges, descriptors.
+//! Stone scanning in the gripper: the scan motion, returns accumulated in the gripper frame, a
+//! closed mesh, and the stone model (mass properties, principal frame, faces, edges,
+//! descriptors, convex parts).
 //!
 //! The library holds the algorithms, the node (`cairn serve scanning`) is a thin shell around it.
 
+pub mod accumulate;
+pub mod evaluate;
+pub mod model;
+pub mod motion;
 pub mod node;
+pub mod reconstruct;
+pub mod wire;
+
+use cairn_geometry::mesh::Mesh;
+use nalgebra::Point3;
+
+pub use accumulate::{AccumulateParams, Accumulator};
+pub use model::{ModelParams, StoneGeometry};
+pub use reconstruct::{HalfSpace, ReconstructParams, ReconstructionStats};
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScanError {
+    #[error("the gripper holds nothing: its opening is {opening:.3} m, at its limit")]
+    EmptyGripper { opening: f64 },
+    #[error("no scan arrived with joint states to place it")]
+    NoScans,
+    #[error(transparent)]
+    Reconstruct(#[from] reconstruct::ReconstructError),
+    #[error(transparent)]
+    Model(#[from] model::ModelError),
+}
+
+/// A stone model from a scan, and how the scan went.
+#[derive(Debug, Clone)]
+pub struct ScannedStone {
+    pub geometry: StoneGeometry,
+    pub stats: ReconstructionStats,
+    /// The closed mesh as fitted, in the frame of the points (the gripper's).
+    pub fitted: Mesh,
+}
+
+/// The model from points in the gripper frame, the jaws' bounds and the density (kg/m³).
+pub fn model_from_points(points: &[Point3<f64>], bounds: &[HalfSpace], density: f64, reconstruct_params: &ReconstructParams, model_params: &ModelParams) -> Result<ScannedStone, ScanError> {
+    let (fitted, stats) = reconstruct::reconstruct(points, bounds, reconstruct_params)?;
+    let geometry = model::build(&fitted, density, model_params)?;
+    Ok(ScannedStone { geometry, stats, fitted })
+}

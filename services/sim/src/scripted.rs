@@ -8,7 +8,7 @@ use crate::twin::{Command, Emitted, Twin};
 /// Turns the cabin from where it is to `to_yaw` (rad) at `speed` (rad/s), feeding the watchdog
 /// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
 /// Returns the refusal if the machine refused the motion.
-pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, mut on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
+pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
     let from = twin.world.joints.cabin_yaw;
     let duration = ((to_yaw - from).abs() / speed.max(1e-3)).max(0.1);
     let trajectory = JointTrajectory {
@@ -16,10 +16,22 @@ pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, mut on_step: impl F
         joint_names: vec!["cabin_yaw".into()],
         points: vec![TrajectoryPoint { time_from_start: duration, positions: vec![to_yaw], velocities: vec![] }],
     };
-    let end_ns = twin.elapsed_ns() + ((duration + 0.3) * 1e9) as u64;
+    execute_trajectory(twin, &trajectory, on_step)
+}
+
+/// Runs `trajectory` to its end (and 0.3 s more to settle), feeding the watchdog every 0.1 s
+/// until its end
+/// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
+/// Returns the refusal if the machine refused the motion.
+pub fn execute_trajectory(twin: &mut Twin, trajectory: &JointTrajectory, mut on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
+    let duration = trajectory.points.last().map(|p| p.time_from_start).unwrap_or(0.0);
+    let start_ns = twin.elapsed_ns();
+    let done_ns = start_ns + (duration.max(0.0) * 1e9) as u64;
+    let end_ns = done_ns + 300_000_000;
     let mut next_feed = 0;
     while twin.elapsed_ns() < end_ns {
-        if twin.elapsed_ns() >= next_feed {
+        // Once it is over, sending it again would be a new trajectory from where the arm is.
+        if twin.elapsed_ns() >= next_feed && twin.elapsed_ns() < done_ns {
             if let Some(refusal) = twin.command(Command::Trajectory(trajectory.clone())) {
                 return Err(refusal);
             }
@@ -77,4 +89,13 @@ impl TruthSurfaces {
         }
         best
     }
+}
+
+/// The stone in the gripper now, if any: its index and where it truly sits in the gripper
+/// frame (tests and benchmarks only).
+pub fn held_stone(twin: &Twin) -> Option<(usize, nalgebra::Isometry3<f64>)> {
+    let w = &twin.world;
+    let stone = w.grasp?.stone;
+    let world_from_gripper = w.model.forward(&w.world_from_chassis, &w.joints).world_from_gripper;
+    Some((stone, world_from_gripper.inverse() * w.stone_pose(stone)?))
 }

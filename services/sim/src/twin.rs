@@ -5,7 +5,7 @@
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::Joints;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, GnssFix, SimScenario, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, MassProperties, OperatorCommand, PointCloud, Severity, StoneTruth,
+    Alert, ChassisCommand, GnssFix, SimScenario, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, OperatorCommand, PointCloud, Severity, StoneTruth,
 };
 use cairn_protocol::U8Blob;
 use cairn_site_config::{InventoryConfig, SiteConfig};
@@ -216,18 +216,11 @@ impl Twin {
         if self.stones_every.due(t) {
             for (i, s) in w.stones.iter().enumerate() {
                 let Some(pose) = w.stone_pose(i) else { continue };
-                let m = &s.shape.mass;
                 out.stone_truth.push(StoneTruth {
                     stone_id: s.shape.id.clone(),
                     world_from_stone: pose_from_isometry(&pose),
                     mesh: s.shape.mesh.to_wire(),
-                    mass: MassProperties {
-                        volume: m.volume,
-                        mass: m.mass,
-                        density: m.mass / m.volume,
-                        center_of_mass: m.center_of_mass.coords.into(),
-                        inertia: [m.inertia[(0, 0)], m.inertia[(1, 1)], m.inertia[(2, 2)], m.inertia[(0, 1)], m.inertia[(0, 2)], m.inertia[(1, 2)]],
-                    },
+                    mass: s.shape.mass.to_wire(),
                 });
             }
         }

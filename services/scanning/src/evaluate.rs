@@ -1,0 +1,43 @@
+//! A scanned model against the true stone (tests and benchmarks): the figures the scanning
+//! issue names.
+
+use cairn_geometry::mesh::{surface_distances, MassProps, Mesh, MeshError};
+use nalgebra::Isometry3;
+
+use crate::ScannedStone;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Accuracy {
+    /// |V − V_true| / V_true
+    pub volume_error: f64,
+    /// m, in the gripper frame
+    pub center_of_mass_error: f64,
+    /// Symmetric surface distance (both ways, pooled): 95th percentile, maximum (Hausdorff)
+    /// and mean, m.
+    pub surface_p95: f64,
+    pub hausdorff: f64,
+    pub surface_mean: f64,
+    /// The true stone's longest extent, m.
+    pub size: f64,
+}
+
+/// Compares `scanned` (its fitted mesh, in the gripper frame) with the true `mesh` (in the
+/// stone's frame, centred on its centre of mass) at `gripper_from_stone`.
+pub fn compare(scanned: &ScannedStone, mesh: &Mesh, mass: &MassProps, gripper_from_stone: &Isometry3<f64>) -> Result<Accuracy, MeshError> {
+    let truth = Mesh { vertices: mesh.vertices.iter().map(|v| gripper_from_stone * v).collect(), triangles: mesh.triangles.clone() };
+    let mut distances = surface_distances(&scanned.fitted, &truth, 0.01)?;
+    distances.extend(surface_distances(&truth, &scanned.fitted, 0.01)?);
+    distances.sort_by(f64::total_cmp);
+    let at = |q: f64| distances.get(((distances.len() as f64 * q) as usize).min(distances.len().saturating_sub(1))).copied().unwrap_or(f64::NAN);
+    let true_com = gripper_from_stone * mass.center_of_mass;
+    let com = scanned.geometry.input_from_stone * scanned.geometry.mass.center_of_mass;
+    let (lo, hi) = mesh.bounds();
+    Ok(Accuracy {
+        volume_error: (scanned.geometry.mass.volume - mass.volume).abs() / mass.volume,
+        center_of_mass_error: (com - true_com).norm(),
+        surface_p95: at(0.95),
+        hausdorff: distances.last().copied().unwrap_or(f64::NAN),
+        surface_mean: distances.iter().sum::<f64>() / distances.len().max(1) as f64,
+        size: (hi - lo).max(),
+    })
+}
