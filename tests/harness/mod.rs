@@ -40,6 +40,22 @@ pub async fn put<T: cairn_protocol::Message>(session: &zenoh::Session, key: Stri
     session.put(key, bytes).await.map_err(|e| anyhow::anyhow!("{e}"))
 }
 
+/// Calls an rpc: the reply, or the service's `RpcError` as `Err` inside `Ok`.
+pub async fn rpc<Q: cairn_protocol::Message, R: cairn_protocol::Message>(
+    session: &zenoh::Session,
+    key: String,
+    body: Q,
+    timeout: Duration,
+) -> Result<std::result::Result<cairn_protocol::Stamped<R>, cairn_protocol::messages::RpcError>> {
+    let payload = cairn_protocol::encode(&cairn_protocol::Stamped::new(0, 0, "", "test", body))?;
+    let replies = session.get(&key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let reply = replies.recv_async().await.map_err(|e| anyhow::anyhow!("no reply on {key}: {e}"))?;
+    Ok(match reply.result() {
+        Ok(sample) => Ok(cairn_protocol::decode::<R>(&sample.payload().to_bytes())?),
+        Err(e) => Err(cairn_protocol::decode::<cairn_protocol::messages::RpcError>(&e.payload().to_bytes())?.body),
+    })
+}
+
 /// Generous bounds: CI machines are slow and shared, and these are bounds, not expectations.
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);

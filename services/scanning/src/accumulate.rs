@@ -45,6 +45,10 @@ pub struct AccumulateCounters {
     pub out_of_reach: u64,
     pub machine: u64,
     pub kept: u64,
+    /// Kept returns between the jaws (within the plates' outline): none means nothing is held.
+    pub between_jaws: u64,
+    /// Scans moved into the gripper frame.
+    pub placed: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -123,6 +127,7 @@ impl Accumulator {
             .collect();
         let jaws = jaw_outline(model, joints.gripper);
         self.openings.push(joints.gripper);
+        self.counters.placed += 1;
         let reach2 = self.params.reach * self.params.reach;
         for p in points {
             self.counters.returns += 1;
@@ -145,6 +150,9 @@ impl Accumulator {
                 continue;
             }
             self.counters.kept += 1;
+            if jaws.covers(&q) && q.y.abs() < jaws.inner {
+                self.counters.between_jaws += 1;
+            }
             self.points.push(q);
         }
     }

@@ -22,14 +22,21 @@ pub use reconstruct::{HalfSpace, ReconstructParams, ReconstructionStats};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ScanError {
     #[error("the gripper holds nothing: its opening is {opening:.3} m, at its limit")]
-    EmptyGripper { opening: f64 },
-    #[error("no scan arrived with joint states to place it")]
-    NoScans,
+    ShutOrOpen { opening: f64 },
+    #[error("the gripper holds nothing: {returns} returns between the jaws in {scans} scans")]
+    EmptyGripper { returns: u64, scans: u64 },
+    #[error("only {scans} scans arrived with joint states to place them (at least {needed})")]
+    TooFewScans { scans: u64, needed: u64 },
     #[error(transparent)]
     Reconstruct(#[from] reconstruct::ReconstructError),
     #[error(transparent)]
     Model(#[from] model::ModelError),
 }
+
+/// Fewest scans for a verdict on what the gripper holds.
+pub const MIN_SCANS: u64 = 5;
+/// Fewer returns than this between the jaws over a scan: nothing is held.
+pub const MIN_RETURNS_BETWEEN_JAWS: u64 = 200;
 
 /// A stone model from a scan, and how the scan went.
 #[derive(Debug, Clone)]

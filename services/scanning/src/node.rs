@@ -19,7 +19,7 @@ use nalgebra::Isometry3;
 
 use crate::accumulate::{holds_something, AccumulateParams, Accumulator};
 use crate::motion::{scan_motion, MotionParams};
-use crate::{model_from_points, ModelParams, ReconstructParams, ScanError};
+use crate::{model_from_points, ModelParams, ReconstructParams, ScanError, MIN_RETURNS_BETWEEN_JAWS, MIN_SCANS};
 
 struct Recording {
     scan_id: u64,
@@ -64,7 +64,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         node.serve_rpc::<ScanMotionRequest, ScanMotionPlan, _>(RpcMethod::ScanMotion, move |node, request| {
             let start = joints_from_state(&request.body.start)?;
             if !holds_something(start.gripper, &limits) {
-                return Err(ScanError::EmptyGripper { opening: start.gripper }.to_string());
+                return Err(ScanError::ShutOrOpen { opening: start.gripper }.to_string());
             }
             let waypoints = scan_motion(&model, &limits, &start, &MotionParams::default()).map_err(|e| e.to_string())?;
             let mut s = state.lock().map_err(|_| "the scanning state is poisoned".to_string())?;
@@ -202,9 +202,15 @@ fn build(state: &Arc<Mutex<State>>, request: &BuildModelRequest, density: f64, l
     metrics.scans.fetch_add(c.scans, Ordering::Relaxed);
     metrics.returns_kept.fetch_add(c.kept, Ordering::Relaxed);
     metrics.returns_machine.fetch_add(c.machine, Ordering::Relaxed);
-    let opening = r.accumulator.opening().ok_or_else(|| ScanError::NoScans.to_string())?;
+    if c.placed < MIN_SCANS {
+        return Err(ScanError::TooFewScans { scans: c.placed, needed: MIN_SCANS }.to_string());
+    }
+    if c.between_jaws < MIN_RETURNS_BETWEEN_JAWS {
+        return Err(ScanError::EmptyGripper { returns: c.between_jaws, scans: c.placed }.to_string());
+    }
+    let opening = r.accumulator.opening().unwrap_or(0.0);
     if !holds_something(opening, limits) {
-        return Err(ScanError::EmptyGripper { opening }.to_string());
+        return Err(ScanError::ShutOrOpen { opening }.to_string());
     }
     let started = Instant::now();
     let bounds = r.accumulator.jaw_bounds();

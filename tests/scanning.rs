@@ -1,0 +1,106 @@
+//! The scanning service between the simulator and a sequencer, each its own process: an empty
+//! gripper is refused; a stone put into the gripper (sim scenario, never the machine interface)
+//! is scanned by executing the planned motion, and its model comes back, is published on its
+//! key and matches the twin's true stone.
+
+mod harness;
+
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use cairn_protocol::keys::RpcMethod;
+use cairn_protocol::messages::{BuildModelRequest, JointState, ModelProvenance, ScanMotionPlan, ScanMotionRequest, SimScenario, StoneModel, StoneTruth};
+use cairn_protocol::{Id, ServiceName};
+use harness::{next, put, rpc, subscribe, TestSite, EVENT_TIMEOUT};
+
+async fn joints(session: &zenoh::Session, key: String) -> Result<JointState> {
+    let sub = subscribe(session, key).await?;
+    Ok(next::<JointState>(&sub).await?.body)
+}
+
+fn opening(state: &JointState) -> f64 {
+    state.names.iter().position(|n| n == "gripper").map(|i| state.positions[i]).unwrap_or(f64::NAN)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result<()> {
+    let mut site = TestSite::new("scanning", |s| s.sim.speed = 3.0)?;
+    site.start(&[ServiceName::Sim, ServiceName::Scanning]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let scan_motion = k.rpc(ServiceName::Scanning, RpcMethod::ScanMotion);
+    let build_model = k.rpc(ServiceName::Scanning, RpcMethod::BuildModel);
+    let stone = "stone-001";
+    let models = subscribe(&session, k.stone_model(&Id::parse("stone", stone)?)).await?;
+
+    // The parked gripper is open and empty: the scan records, sees nothing between the jaws,
+    // and says so.
+    let start = joints(&session, k.joint_states()).await?;
+    let empty = rpc::<_, ScanMotionPlan>(&session, scan_motion.clone(), ScanMotionRequest { stone_id: stone.into(), start }, EVENT_TIMEOUT)
+        .await?
+        .map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?
+        .body;
+    // Let a second of machine time (ten scans per LiDAR) pass.
+    let sub = subscribe(&session, k.joint_states()).await?;
+    for _ in 0..100 {
+        next::<JointState>(&sub).await?;
+    }
+    drop(sub);
+    let refused = rpc::<_, StoneModel>(&session, build_model.clone(), BuildModelRequest { scan_id: empty.scan_id, stone_id: stone.into() }, EVENT_TIMEOUT).await?;
+    let error = refused.err().context("a model of an empty gripper")?;
+    assert!(error.message.contains("holds nothing"), "{error:?}");
+
+    put(&session, k.sim_scenario(), SimScenario::PutStoneInGripper { stone_id: stone.into() }).await?;
+    let sub = subscribe(&session, k.joint_states()).await?;
+    let held = loop {
+        let state = next::<JointState>(&sub).await?.body;
+        if opening(&state) < 0.99 {
+            break state;
+        }
+    };
+    drop(sub);
+
+    // The scan: the sequencer's part is to execute the motion, feeding the watchdog. the sequencer's part is to execute the motion, feeding the watchdog.
+    let plan = rpc::<_, ScanMotionPlan>(&session, scan_motion.clone(), ScanMotionRequest { stone_id: stone.into(), start: held }, EVENT_TIMEOUT).await?.map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?.body;
+    let trajectory = plan.trajectory.clone();
+    let last = trajectory.points.last().context("an empty scan motion")?.positions.clone();
+    let sub = subscribe(&session, k.joint_states()).await?;
+    let mut feed = tokio::time::interval(Duration::from_millis(100));
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
+    loop {
+        tokio::select! {
+            _ = feed.tick() => put(&session, k.cmd_trajectory(), trajectory.clone()).await?,
+            state = next::<JointState>(&sub) => {
+                let state = state?.body;
+                let there = trajectory.joint_names.iter().zip(&last).all(|(name, goal)| {
+                    state.names.iter().position(|n| n == name).is_some_and(|i| (state.positions[i] - goal).abs() < 1e-3)
+                });
+                if there {
+                    break;
+                }
+            }
+        }
+        anyhow::ensure!(tokio::time::Instant::now() < deadline, "the scan motion did not finish");
+    }
+    drop(sub);
+    let model = rpc::<_, StoneModel>(&session, build_model.clone(), BuildModelRequest { scan_id: plan.scan_id, stone_id: stone.into() }, Duration::from_secs(60)).await?.map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?.body;
+    let published = next::<StoneModel>(&models).await?.body;
+    assert_eq!(published, model, "the published model is the one returned");
+
+    let truth_sub = subscribe(&session, k.truth_stone(&Id::parse("stone", stone)?)).await?;
+    let truth = next::<StoneTruth>(&truth_sub).await?.body;
+    let volume_error = (model.mass.volume - truth.mass.volume).abs() / truth.mass.volume;
+    assert!(volume_error < 0.1, "volume {} m³ against {} m³", model.mass.volume, truth.mass.volume);
+    assert!((model.mass.density - 2700.0).abs() < 1e-6);
+    assert!(matches!(model.provenance, Some(ModelProvenance::Scan { seen_fraction, .. }) if seen_fraction > 0.3), "{:?}", model.provenance);
+    assert!(model.gripper_from_stone.is_some());
+    assert!(model.faces.len() >= 4 && !model.edges.is_empty() && !model.convex_parts.is_empty());
+    assert!(model.edges.iter().any(|e| e.descriptor.len() == 33));
+    let (vertices, triangles) = model.mesh.decode()?;
+    assert!((500..=2000).contains(&triangles.len()) && vertices.len() > 100);
+
+    // Once built, the scan is over.
+    let again = rpc::<_, StoneModel>(&session, build_model, BuildModelRequest { scan_id: plan.scan_id, stone_id: stone.into() }, EVENT_TIMEOUT).await?;
+    assert!(again.is_err_and(|e| e.message.contains("not recording")));
+    Ok(())
+}
