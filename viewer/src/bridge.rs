@@ -1,7 +1,7 @@
 //! From cairn messages to rerun entities.
 
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections};
+use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections, StoneModel};
 use cairn_protocol::{decode, DecodeError, Message, SiteKeys, Stamped};
 use rerun::RecordingStream;
 
@@ -128,6 +128,26 @@ impl Bridge {
                 }
                 Logged::At(PATH.to_string())
             }
+            s if s == StoneModel::SCHEMA => {
+                let m = self.decode_at::<StoneModel>(bytes)?;
+                let path = format!("world/inventory/{}", m.body.stone_id);
+                let (vertices, triangles) = m.body.mesh.decode().map_err(|e| DecodeError::Invalid { schema: StoneModel::SCHEMA, detail: e.to_string() })?;
+                let mesh = rerun::Mesh3D::new(vertices).with_triangle_indices(triangles);
+                if let Err(e) = self.rec.log(path.as_str(), &mesh) {
+                    tracing::warn!(%path, "rerun refused a mesh: {e}");
+                }
+                let midpoints: Vec<[f32; 3]> = m.body.edges.iter().map(|e| e.midpoint.map(|v| v as f32)).collect();
+                if let Err(e) = self.rec.log(format!("{path}/edge_midpoints"), &rerun::Points3D::new(midpoints).with_radii([0.015])) {
+                    tracing::warn!(%path, "rerun refused points: {e}");
+                }
+                if let Some(p) = m.body.world_from_stone {
+                    let transform = rerun::Transform3D::from_translation_rotation(p.translation.map(|v| v as f32), rerun::Quaternion::from_xyzw(p.rotation_xyzw.map(|v| v as f32)));
+                    if let Err(e) = self.rec.log(path.as_str(), &transform) {
+                        tracing::warn!(%path, "rerun refused a transform: {e}");
+                    }
+                }
+                Logged::At(path)
+            }
             _ => Logged::Skipped,
         })
     }
@@ -156,6 +176,20 @@ mod tests {
         let stone = StoneDetection { detection_id: "stone-1".into(), points: Default::default(), centroid: [8.0, 1.0, 0.4], extent: [0.8, 0.5, 0.5], grasp_hint: None };
         let stones = encode(&Stamped::new(1, 5, "world", "mapping@local", StoneDetections { detections: vec![stone] })).unwrap();
         assert_eq!(b.log(&keys.stone_detections(), StoneDetections::SCHEMA, &stones).unwrap(), Logged::At("world/stones/detected".into()));
+        let model = StoneModel {
+            stone_id: "stone-1".into(),
+            mesh: cairn_protocol::messages::TriangleMesh::new(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], &[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
+            mass: cairn_protocol::messages::MassProperties { volume: 1.0 / 6.0, mass: 450.0, density: 2700.0, center_of_mass: [0.25; 3], inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0] },
+            world_from_stone: Some(Pose::IDENTITY),
+            gripper_from_stone: None,
+            faces: vec![],
+            edges: vec![],
+            convex_parts: vec![],
+            provenance: None,
+        };
+        let model = encode(&Stamped::new(1, 5, "stone", "scanning@local", model)).unwrap();
+        let key = keys.stone_model(&Id::parse("stone", "stone-1").unwrap());
+        assert_eq!(b.log(&key, StoneModel::SCHEMA, &model).unwrap(), Logged::At("world/inventory/stone-1".into()));
         b.recording().flush_blocking().unwrap();
         assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
     }

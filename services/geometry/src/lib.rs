@@ -6,6 +6,7 @@ pub mod convert;
 pub mod fpfh;
 pub mod grid;
 pub mod icp;
+pub mod joint_history;
 pub mod kinematics;
 pub mod mesh;
 pub mod mesh_io;

@@ -5,6 +5,7 @@
 
 use std::collections::VecDeque;
 
+use cairn_geometry::joint_history::JointHistory;
 use cairn_geometry::{Joints, MachineModel, MachinePoses};
 use cairn_protocol::messages::{GnssFix, GnssFixQuality, ImuSample, JointState};
 use nalgebra::{Isometry3, Matrix2, Translation3, UnitQuaternion, Vector2, Vector3};
@@ -99,7 +100,7 @@ pub struct StateEstimator {
     /// A running mean of the position fixes' normalised innovations: about 1 while the model
     /// holds, large once the chassis moves.
     position_nis: f64,
-    joints: VecDeque<(u64, Joints)>,
+    joints: JointHistory,
     history: VecDeque<(u64, Isometry3<f64>)>,
 }
 
@@ -127,17 +128,12 @@ pub fn check_gnss(fix: &GnssFix) -> Result<(), InputError> {
 }
 
 pub fn check_joint_state(state: &JointState) -> Result<(), InputError> {
-    if state.names.len() != state.positions.len() {
-        return Err(invalid("joint_states", format!("{} names but {} positions", state.names.len(), state.positions.len())));
-    }
-    if let Some((name, _)) = state.names.iter().zip(&state.positions).find(|(_, v)| !v.is_finite()) {
-        return Err(invalid("joint_states", format!("joint {name} is not a finite number")));
-    }
-    Ok(())
+    cairn_geometry::joint_history::check_joint_state(state).map_err(|e| invalid("joint_states", e.to_string()))
 }
 
 impl StateEstimator {
     pub fn new(model: MachineModel, params: EstimatorParams) -> Self {
+        let history_seconds = params.history_seconds;
         let imu_from_cabin = cairn_geometry::kinematics::mount_pose(&model.geometry.imu).rotation.inverse();
         Self {
             model,
@@ -150,7 +146,7 @@ impl StateEstimator {
             position: None,
             heading_innovation2: 0.0,
             position_nis: 1.0,
-            joints: VecDeque::new(),
+            joints: JointHistory::new(history_seconds),
             history: VecDeque::new(),
         }
     }
@@ -260,22 +256,7 @@ impl StateEstimator {
     }
 
     pub fn joint_states(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), InputError> {
-        check_joint_state(state)?;
-        let mut joints = self.joints.back().map(|j| j.1.to_array());
-        let mut seen = [false; 6];
-        for (name, &value) in state.names.iter().zip(&state.positions) {
-            let Some(i) = Joints::index(name) else { continue };
-            seen[i] = true;
-            joints.get_or_insert([0.0; 6])[i] = value;
-        }
-        if self.joints.is_empty() && !seen.iter().all(|s| *s) {
-            let missing: Vec<_> = Joints::NAMES.iter().zip(seen).filter(|(_, s)| !s).map(|(n, _)| *n).collect();
-            return Err(invalid("joint_states", format!("the first state lacks joints {missing:?}")));
-        }
-        let Some(joints) = joints else { return Ok(()) };
-        self.joints.push_back((stamp_ns, Joints::from_array(joints)));
-        self.trim(stamp_ns);
-        Ok(())
+        self.joints.push(stamp_ns, state).map_err(|e| invalid("joint_states", e.to_string()))
     }
 
     fn record(&mut self, stamp_ns: u64) {
@@ -289,9 +270,6 @@ impl StateEstimator {
         let keep_ns = (self.params.history_seconds * 1e9) as u64;
         while self.history.front().is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns) && self.history.len() > 1 {
             self.history.pop_front();
-        }
-        while self.joints.front().is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns) && self.joints.len() > 1 {
-            self.joints.pop_front();
         }
     }
 
@@ -313,24 +291,11 @@ impl StateEstimator {
     /// The state at `stamp_ns`, interpolated in the recent history.
     pub fn at(&self, stamp_ns: u64) -> Option<StateAt> {
         let world_from_cabin = interpolate(&self.history, stamp_ns, |a, b, s| a.lerp_slerp(b, s))?;
-        let joints = interpolate(&self.joints, stamp_ns, blend_joints)?;
+        let joints = self.joints.at_or_held(stamp_ns, HOLD_NS)?;
         let position_sd = self.position.as_ref().map(|(axes, _)| axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt())).unwrap_or([f64::INFINITY; 3]);
         // The filter averages about 2/gain headings; tilt comes from gravity at ~1e-4 rad.
         let heading_sd = (self.heading_innovation2 * self.params.heading_gain / (2.0 - self.params.heading_gain)).sqrt();
         Some(StateAt { stamp_ns, world_from_cabin, joints, std_dev: [position_sd[0], position_sd[1], position_sd[2], 2e-4, 2e-4, heading_sd] })
-    }
-
-    /// The joints at `stamp_ns`, interpolated between the states on either side of it: `None`
-    /// until a state after it has arrived, or once it has left the history. Unlike `at`, never
-    /// held past the newest state, for frames that must not lag a moving joint.
-    pub fn joints_at(&self, stamp_ns: u64) -> Option<Joints> {
-        let (first, last) = (self.joints.front()?.0, self.joints.back()?.0);
-        (first..=last).contains(&stamp_ns).then(|| interpolate(&self.joints, stamp_ns, blend_joints)).flatten()
-    }
-
-    /// The stamp of the newest joint state.
-    pub fn latest_joints_ns(&self) -> Option<u64> {
-        self.joints.back().map(|j| j.0)
     }
 
     /// The chassis under a cabin pose: undo the cabin's yaw about its axis.
@@ -346,14 +311,11 @@ impl StateEstimator {
     }
 }
 
-fn blend_joints(a: &Joints, b: &Joints, s: f64) -> Joints {
-    let (a, b) = (a.to_array(), b.to_array());
-    Joints::from_array(std::array::from_fn(|i| a[i] + (b[i] - a[i]) * s))
-}
+/// How far beyond its ends a history is held.
+const HOLD_NS: u64 = 500_000_000;
 
-/// Linear interpolation in a time-ordered history; the ends are held (up to 0.5 s beyond).
+/// Linear interpolation in a time-ordered history; the ends are held (up to `HOLD_NS` beyond).
 fn interpolate<T: Clone>(history: &VecDeque<(u64, T)>, t: u64, blend: impl Fn(&T, &T, f64) -> T) -> Option<T> {
-    const HOLD_NS: u64 = 500_000_000;
     let (first, last) = (history.front()?, history.back()?);
     if t <= first.0 {
         return (first.0 - t <= HOLD_NS).then(|| first.1.clone());

@@ -8,7 +8,7 @@
 use std::collections::VecDeque;
 
 use cairn_geometry::{Joints, MachineModel};
-use cairn_mapping::estimator::{EstimatorParams, InputError, StateEstimator};
+use cairn_geometry::joint_history::{JointHistory, JointStateError};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{JointState, PointCloud};
 use cairn_site_config::JointLimit;
@@ -55,13 +55,14 @@ pub struct AccumulateCounters {
 pub enum AccumulateError {
     #[error("{side} scan: {detail}")]
     Cloud { side: &'static str, detail: String },
-    #[error(transparent)]
-    Joints(#[from] InputError),
+    #[error("joint_states: {0}")]
+    Joints(#[from] JointStateError),
 }
 
 /// The accumulation of one scan session.
 pub struct Accumulator {
-    estimator: StateEstimator,
+    model: MachineModel,
+    joints: JointHistory,
     params: AccumulateParams,
     pending: VecDeque<(u64, LidarSide, Vec<[f32; 3]>)>,
     points: Vec<Point3<f64>>,
@@ -72,7 +73,8 @@ pub struct Accumulator {
 impl Accumulator {
     pub fn new(model: MachineModel, params: AccumulateParams) -> Self {
         Self {
-            estimator: StateEstimator::new(model, EstimatorParams::default()),
+            model,
+            joints: JointHistory::new(5.0),
             params,
             pending: VecDeque::new(),
             points: Vec::new(),
@@ -82,7 +84,7 @@ impl Accumulator {
     }
 
     pub fn joint_state(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), AccumulateError> {
-        self.estimator.joint_states(stamp_ns, state)?;
+        self.joints.push(stamp_ns, state)?;
         self.process();
         Ok(())
     }
@@ -98,10 +100,10 @@ impl Accumulator {
 
     /// Moves every scan whose joints are known into the gripper frame.
     pub fn process(&mut self) {
-        let Some(latest) = self.estimator.latest_joints_ns() else { return };
+        let Some(latest) = self.joints.latest_ns() else { return };
         let mut waiting = VecDeque::new();
         while let Some((stamp, side, points)) = self.pending.pop_front() {
-            match self.estimator.joints_at(stamp) {
+            match self.joints.at(stamp) {
                 Some(joints) => self.add(side, &joints, &points),
                 None if stamp > latest && stamp - latest <= self.params.max_wait_ns => waiting.push_back((stamp, side, points)),
                 None => self.counters.scans_without_joints += 1,
@@ -111,7 +113,7 @@ impl Accumulator {
     }
 
     fn add(&mut self, side: LidarSide, joints: &Joints, points: &[[f32; 3]]) {
-        let model = self.estimator.model();
+        let model = &self.model;
         let poses = model.forward(&Isometry3::identity(), joints);
         let gripper_from_world = poses.world_from_gripper.inverse();
         let gripper_from_sensor = gripper_from_world

@@ -6,6 +6,7 @@
 
 pub mod accumulate;
 pub mod evaluate;
+pub mod import;
 pub mod model;
 pub mod motion;
 pub mod node;

@@ -119,11 +119,37 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         .await?;
     }
 
+    if let cairn_site_config::InventoryConfig::Meshes { folder } = &site.inventory {
+        import_inventory(&node, &site.resolve(folder), site.sim.stone_density, &metrics).await?;
+    }
     Ok(node.run_until_shutdown().await?)
 }
 
+/// Publishes a model for every mesh in the site's inventory folder; a file that cannot be a
+/// model is reported by name and reason and skipped.
+async fn import_inventory(node: &Node, folder: &std::path::Path, density: f64, metrics: &Metrics) -> anyhow::Result<()> {
+    let results = tokio::task::block_in_place(|| crate::import::import_folder(folder, density, &ModelParams::default()))?;
+    for result in results {
+        match result {
+            Ok(imported) => {
+                let provenance = ModelProvenance::Imported { file: imported.file.display().to_string() };
+                let model = crate::wire::model_to_wire(&imported.stone_id, &imported.geometry, provenance);
+                let key = node.keys().stone_model(&Id::parse("stone id", &imported.stone_id)?);
+                node.put(&key, "stone", model).await?;
+                metrics.models_built.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(stone = %imported.stone_id, file = %imported.file.display(), mass_kg = imported.geometry.mass.mass, "stone model imported");
+            }
+            Err(e) => {
+                metrics.models_refused.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!("not imported: {e}");
+            }
+        }
+    }
+    Ok(())
+}
+
 fn joints_from_state(state: &JointState) -> Result<Joints, String> {
-    cairn_mapping::estimator::check_joint_state(state).map_err(|e| e.to_string())?;
+    cairn_geometry::joint_history::check_joint_state(state).map_err(|e| format!("start: {e}"))?;
     let mut joints = [f64::NAN; 6];
     for (name, value) in state.names.iter().zip(&state.positions) {
         if let Some(i) = Joints::index(name) {
