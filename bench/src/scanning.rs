@@ -4,12 +4,12 @@
 
 use std::time::Instant;
 
-use cairn_geometry::{Joints, MachineModel};
+use cairn_geometry::MachineModel;
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{JointTrajectory, SimScenario, TrajectoryPoint};
+use cairn_protocol::messages::SimScenario;
 use cairn_scanning::accumulate::{AccumulateParams, Accumulator};
 use cairn_scanning::evaluate::{compare, Accuracy};
-use cairn_scanning::motion::{scan_motion, MotionParams};
+use cairn_scanning::motion::{scan_motion, to_trajectory, MotionParams};
 use cairn_scanning::{model_from_points, ModelParams, ReconstructParams, ScannedStone};
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
@@ -33,11 +33,7 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
     anyhow::ensure!(alert.as_ref().is_some_and(|a| a.code == "scenario"), "{stone}: {alert:?}");
     let model = MachineModel::new(site.machine.clone());
     let waypoints = scan_motion(&model, &site.limits.joints, &twin.world.joints, &MotionParams::default())?;
-    let trajectory = JointTrajectory {
-        trajectory_id: 1,
-        joint_names: Joints::NAMES[..5].iter().map(|s| s.to_string()).collect(),
-        points: waypoints.iter().skip(1).map(|(t, j)| TrajectoryPoint { time_from_start: *t, positions: j.to_array()[..5].to_vec(), velocities: vec![] }).collect(),
-    };
+    let trajectory = to_trajectory(1, &waypoints);
     let mut accumulator = Accumulator::new(model, AccumulateParams::default());
     execute_trajectory(&mut twin, &trajectory, |_, t, out| {
         if let Some(j) = &out.joint_states {

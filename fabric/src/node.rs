@@ -292,23 +292,26 @@ impl Node {
     /// Like `subscribe`, but `handler` may refuse a well-formed message whose content is
     /// unusable (NaN readings, an empty scan): it is then counted, reported and dropped like a
     /// malformed one.
-    pub async fn subscribe_checked<T, F>(&self, key: &str, mut handler: F) -> Result<(), NodeError>
+    pub async fn subscribe_checked<T, F>(&self, key: &str, handler: F) -> Result<(), NodeError>
     where
         T: Message + Send + 'static,
         F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
     {
-        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| {
-            let message = decode::<T>(bytes)?;
-            handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
-        })
-        .await
-        .map(drop)
+        self.subscribe_checked_raw(key, handler).await.map(drop)
     }
 
     /// Like `subscribe_checked`, but the subscription ends when the returned guard drops. For
     /// fast streams a node reads only now and then: a subscriber left unread fills up and
     /// stalls the whole session, and a frozen process's subscriptions load its router.
-    pub async fn subscribe_checked_while<T, F>(&self, key: &str, mut handler: F) -> Result<Subscription, NodeError>
+    pub async fn subscribe_checked_while<T, F>(&self, key: &str, handler: F) -> Result<Subscription, NodeError>
+    where
+        T: Message + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+    {
+        self.subscribe_checked_raw(key, handler).await.map(Subscription)
+    }
+
+    async fn subscribe_checked_raw<T, F>(&self, key: &str, mut handler: F) -> Result<tokio::task::AbortHandle, NodeError>
     where
         T: Message + Send + 'static,
         F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
@@ -318,7 +321,6 @@ impl Node {
             handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
         })
         .await
-        .map(Subscription)
     }
 
     /// Subscribes to `key`, decoding each sample as `T`; `handler` sees only well-formed

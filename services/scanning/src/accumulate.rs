@@ -3,7 +3,9 @@
 //! The LiDARs sit on the cabin and the gripper at the end of the arm, so the gripper from a
 //! sensor is the arm's forward kinematics alone: joint states, interpolated at each scan's
 //! stamp, give it exactly, whatever the chassis does meanwhile. A scan waits until a joint
-//! state after its stamp has arrived, so a spinning wrist is never extrapolated.
+//! state after its stamp has arrived, so a spinning wrist is never extrapolated. A return is
+//! the machine's when its own ray meets a link of the machine model no farther than the range
+//! noise's reach behind it.
 
 use std::collections::VecDeque;
 
@@ -18,20 +20,19 @@ use crate::reconstruct::HalfSpace;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct AccumulateParams {
-    /// Returns farther than this from the tool point are not the stone, m.
+    /// Returns farther than this from the tool point are not the stone (the largest boulders,
+    /// held towards their near end, reach 1.3 m beyond it), m.
     pub reach: f64,
-    /// The machine's link boxes grow by this before they cut returns (the range noise's 3σ), m.
+    /// How far before a link's face, along its ray, a return may still be the link's: the
+    /// range noise's 3σ, m.
     pub link_margin: f64,
-    /// Within the jaw plates' outline, returns this close to their inner faces are the jaws', m.
-    /// (A narrower cut lets the plates' own returns, spread by the range noise, into the fit.)
-    pub jaw_margin: f64,
     /// Scans waiting longer than this for a joint state after them are dropped, ns.
     pub max_wait_ns: u64,
 }
 
 impl Default for AccumulateParams {
     fn default() -> Self {
-        Self { reach: 1.0, link_margin: 0.09, jaw_margin: 0.05, max_wait_ns: 2_000_000_000 }
+        Self { reach: 1.6, link_margin: 0.09, max_wait_ns: 2_000_000_000 }
     }
 }
 
@@ -121,12 +122,9 @@ impl Accumulator {
                 LidarSide::Left => poses.world_from_lidar_left,
                 LidarSide::Right => poses.world_from_lidar_right,
             };
-        // Boxes in the gripper frame: (box_from_gripper, grown half extents).
-        let boxes: Vec<(Isometry3<f64>, Vector3<f64>)> = model
-            .link_boxes(&poses)
-            .into_iter()
-            .map(|(_, world_from_box, half)| ((gripper_from_world * world_from_box).inverse(), half.add_scalar(self.params.link_margin)))
-            .collect();
+        // Boxes in the gripper frame: (box_from_gripper, half extents).
+        let boxes: Vec<(Isometry3<f64>, Vector3<f64>)> = model.link_boxes(&poses).into_iter().map(|(_, world_from_box, half)| ((gripper_from_world * world_from_box).inverse(), half)).collect();
+        let sensor = Point3::from(gripper_from_sensor.translation.vector);
         let jaws = jaw_outline(model, joints.gripper);
         self.openings.push(joints.gripper);
         self.counters.placed += 1;
@@ -142,12 +140,15 @@ impl Accumulator {
                 self.counters.out_of_reach += 1;
                 continue;
             }
+            // Range noise moves a return along its own ray: a return is the machine's when its
+            // ray meets a link and it lies no nearer than the noise's reach before the link's
+            // face. Stone returns beside the jaws, on rays that miss them, are kept.
+            let range = (q - sensor).norm();
+            let direction = (q - sensor) / range.max(1e-9);
             let on_link = boxes.iter().any(|(box_from_gripper, half)| {
-                let local = box_from_gripper * q;
-                local.x.abs() <= half.x && local.y.abs() <= half.y && local.z.abs() <= half.z
+                ray_box_entry(&(box_from_gripper * sensor), &(box_from_gripper.rotation * direction), half).is_some_and(|t| range >= t - self.params.link_margin)
             });
-            let on_jaw_face = jaws.covers(&q) && q.y.abs() >= jaws.inner - self.params.jaw_margin;
-            if on_link || on_jaw_face {
+            if on_link {
                 self.counters.machine += 1;
                 continue;
             }
@@ -177,6 +178,24 @@ impl Accumulator {
     }
 }
 
+/// Where a ray (origin and unit direction in the box's frame) enters the box of half extents
+/// `half` centred on the origin, if it meets it ahead.
+fn ray_box_entry(origin: &Point3<f64>, direction: &Vector3<f64>, half: &Vector3<f64>) -> Option<f64> {
+    let (mut near, mut far) = (f64::NEG_INFINITY, f64::INFINITY);
+    for k in 0..3 {
+        if direction[k].abs() < 1e-12 {
+            if origin[k].abs() > half[k] {
+                return None;
+            }
+            continue;
+        }
+        let (a, b) = ((-half[k] - origin[k]) / direction[k], (half[k] - origin[k]) / direction[k]);
+        near = near.max(a.min(b));
+        far = far.min(a.max(b));
+    }
+    (near <= far && far >= 0.0).then_some(near.max(0.0))
+}
+
 /// The jaws' inner faces at ±opening/2 across y: the stone lies between them.
 pub fn jaw_bounds(opening: f64) -> Vec<HalfSpace> {
     vec![HalfSpace { normal: Vector3::y(), offset: opening / 2.0 }, HalfSpace { normal: -Vector3::y(), offset: opening / 2.0 }]
@@ -204,4 +223,19 @@ impl JawOutline {
 fn jaw_outline(model: &MachineModel, opening: f64) -> JawOutline {
     let size = model.geometry.jaw_size;
     JawOutline { half_length: size[0] / 2.0, half_height: size[1] / 2.0, inner: opening / 2.0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_ray_enters_a_box_at_its_face_or_misses_it() {
+        let half = Vector3::new(0.5, 0.1, 0.2);
+        let t = ray_box_entry(&Point3::new(-3.0, 0.0, 0.0), &Vector3::x(), &half).unwrap();
+        assert!((t - 2.5).abs() < 1e-12);
+        assert!(ray_box_entry(&Point3::new(-3.0, 0.15, 0.0), &Vector3::x(), &half).is_none(), "beside the box");
+        assert!(ray_box_entry(&Point3::new(3.0, 0.0, 0.0), &Vector3::x(), &half).is_none(), "behind the ray");
+        assert_eq!(ray_box_entry(&Point3::origin(), &Vector3::y(), &half), Some(0.0), "from inside");
+    }
 }

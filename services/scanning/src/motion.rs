@@ -4,6 +4,7 @@
 
 use cairn_geometry::kinematics::check_limits;
 use cairn_geometry::{Joints, MachineModel};
+use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_site_config::JointLimit;
 use nalgebra::{Isometry3, Point3};
 
@@ -92,6 +93,17 @@ pub fn scan_motion(model: &MachineModel, limits: &[JointLimit], start: &Joints, 
         }
     }
     Ok(waypoints)
+}
+
+/// The waypoints as the machine interface's trajectory: the arm joints only (the gripper keeps
+/// its grip), the start point left out (the arm is there).
+pub fn to_trajectory(trajectory_id: u64, waypoints: &[(f64, Joints)]) -> JointTrajectory {
+    const ARM: usize = 5;
+    JointTrajectory {
+        trajectory_id,
+        joint_names: Joints::NAMES[..ARM].iter().map(|s| s.to_string()).collect(),
+        points: waypoints.iter().skip(1).map(|(t, j)| TrajectoryPoint { time_from_start: *t, positions: j.to_array()[..ARM].to_vec(), velocities: Vec::new() }).collect(),
+    }
 }
 
 #[cfg(test)]

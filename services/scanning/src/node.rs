@@ -13,12 +13,12 @@ use cairn_fabric::{Node, NodeError, ShutdownReason, Subscription};
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::keys::{LidarSide, RpcMethod};
-use cairn_protocol::messages::{BuildModelRequest, JointState, JointTrajectory, ModelProvenance, PointCloud, PoseEstimate, ScanMotionPlan, ScanMotionRequest, StoneModel, TrajectoryPoint};
+use cairn_protocol::messages::{BuildModelRequest, JointState, ModelProvenance, PointCloud, PoseEstimate, ScanMotionPlan, ScanMotionRequest, StoneModel};
 use cairn_protocol::Id;
 use nalgebra::Isometry3;
 
 use crate::accumulate::{holds_something, AccumulateParams, Accumulator};
-use crate::motion::{scan_motion, MotionParams};
+use crate::motion::{scan_motion, to_trajectory, MotionParams};
 use crate::{model_from_points, ModelParams, ReconstructParams, ScanError, MIN_RETURNS_BETWEEN_JAWS, MIN_SCANS};
 
 struct Recording {
@@ -86,13 +86,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
                 s.subscriptions = subscriptions;
             }
             tracing::info!(scan_id, stone = %request.body.stone_id, waypoints = waypoints.len(), "scan motion planned; recording");
-            let names: Vec<String> = Joints::NAMES[..5].iter().map(|s| s.to_string()).collect();
-            let points = waypoints
-                .iter()
-                .skip(1)
-                .map(|(t, j)| TrajectoryPoint { time_from_start: *t, positions: j.to_array()[..5].to_vec(), velocities: Vec::new() })
-                .collect();
-            Ok(ScanMotionPlan { scan_id, trajectory: JointTrajectory { trajectory_id: scan_id, joint_names: names, points } })
+            Ok(ScanMotionPlan { scan_id, trajectory: to_trajectory(scan_id, &waypoints) })
         })
         .await?;
     }

@@ -2,12 +2,12 @@
 //! scan motion executed by the twin's controller, its LiDAR and joint streams accumulated, and
 //! the model compared with the twin's true stone.
 
-use cairn_geometry::{Joints, MachineModel};
+use cairn_geometry::MachineModel;
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{JointTrajectory, SimScenario, TrajectoryPoint};
+use cairn_protocol::messages::SimScenario;
 use cairn_scanning::accumulate::{AccumulateParams, Accumulator};
 use cairn_scanning::evaluate::compare;
-use cairn_scanning::motion::{scan_motion, MotionParams};
+use cairn_scanning::motion::{scan_motion, to_trajectory, MotionParams};
 use cairn_scanning::{model_from_points, ModelParams, ReconstructParams};
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
@@ -20,11 +20,7 @@ fn scan_one(stone: &str) -> (cairn_scanning::evaluate::Accuracy, cairn_scanning:
     assert_eq!(alert.code, "scenario", "{alert:?}");
     let model = MachineModel::new(site.machine.clone());
     let waypoints = scan_motion(&model, &site.limits.joints, &twin.world.joints, &MotionParams::default()).unwrap();
-    let trajectory = JointTrajectory {
-        trajectory_id: 7,
-        joint_names: Joints::NAMES[..5].iter().map(|s| s.to_string()).collect(),
-        points: waypoints.iter().skip(1).map(|(t, j)| TrajectoryPoint { time_from_start: *t, positions: j.to_array()[..5].to_vec(), velocities: vec![] }).collect(),
-    };
+    let trajectory = to_trajectory(1, &waypoints);
     let mut accumulator = Accumulator::new(model, AccumulateParams::default());
     execute_trajectory(&mut twin, &trajectory, |_, t, out| {
         if let Some(j) = &out.joint_states {
@@ -49,16 +45,14 @@ fn scan_one(stone: &str) -> (cairn_scanning::evaluate::Accuracy, cairn_scanning:
     (accuracy, scanned, seconds)
 }
 
-/// The bounds here are what a planner can rely on from every scan; the tighter
-/// figures (volume 5 %, centre of mass 2 cm, p95 3 cm per metre) are measured over 20 stones
-/// by `cairn bench --filter scanning`, where not all are met (see the design notes).
+/// The figures, on one stone; `cairn bench --filter scanning` measures them over 20.
 #[test]
 fn a_scanned_stone_matches_the_true_one() {
     let (a, scanned, _) = scan_one("stone-003");
-    assert!(a.volume_error < 0.10, "{a:?}");
-    assert!(a.center_of_mass_error < 0.03, "{a:?}");
-    assert!(a.surface_p95 < 0.06 * a.size.max(1.0), "{a:?}");
-    assert!(a.hausdorff < 0.25, "{a:?}");
+    assert!(a.volume_error < 0.05, "{a:?}");
+    assert!(a.center_of_mass_error < 0.02, "{a:?}");
+    assert!(a.surface_p95 < 0.03 * a.size.max(1.0), "{a:?}");
+    assert!(a.hausdorff < 0.15, "{a:?}");
     let g = &scanned.geometry;
     assert!(g.faces.len() >= 4 && g.edges.len() >= 4, "{} faces, {} edges", g.faces.len(), g.edges.len());
     assert!((500..=2000).contains(&g.mesh.triangles.len()));

@@ -330,8 +330,10 @@ impl SimWorld {
         let body = s.body;
         self.joints.gripper = width;
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
-        // Stone x along the tool axis, stone z across the jaws (gripper y).
-        let gripper_from_stone = Isometry3::rotation(Vector3::x() * -std::f64::consts::FRAC_PI_2) * Isometry3::translation(0.0, 0.0, -(hi.z + lo.z) / 2.0);
+        // Stone x along the tool axis, stone z across the jaws (gripper y). A stone longer than
+        // the jaws is held towards its near end, clear of the rotator behind them (2 cm gap).
+        let clear = (-self.model.geometry.jaw_size[0] / 2.0 + 0.02 - lo.x).max(0.0);
+        let gripper_from_stone = Isometry3::translation(clear, 0.0, 0.0) * Isometry3::rotation(Vector3::x() * -std::f64::consts::FRAC_PI_2) * Isometry3::translation(0.0, 0.0, -(hi.z + lo.z) / 2.0);
         let world_from_stone = poses.world_from_gripper * gripper_from_stone;
         if let Some(b) = self.physics.bodies.get_mut(body) {
             b.set_position(parry_from_isometry(&world_from_stone), true);
