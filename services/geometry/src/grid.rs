@@ -120,6 +120,11 @@ impl PointGrid {
 
 /// One point per occupied voxel (the centroid of its points), in first-seen voxel order.
 pub fn voxel_downsample(points: &[Point3<f64>], voxel: f64) -> Vec<Point3<f64>> {
+    voxel_means(points, voxel).into_iter().map(|(p, _)| p).collect()
+}
+
+/// Each occupied voxel's centroid and how many points it holds, in first-seen voxel order.
+pub fn voxel_means(points: &[Point3<f64>], voxel: f64) -> Vec<(Point3<f64>, u32)> {
     let mut order = Vec::new();
     let mut sums: VoxelHashMap<(Vector3<f64>, u32)> = VoxelHashMap::default();
     for p in points {
@@ -131,7 +136,7 @@ pub fn voxel_downsample(points: &[Point3<f64>], voxel: f64) -> Vec<Point3<f64>> 
         entry.0 += p.coords;
         entry.1 += 1;
     }
-    order.iter().filter_map(|k| sums.get(k)).map(|(sum, n)| Point3::from(sum / *n as f64)).collect()
+    order.iter().filter_map(|k| sums.get(k)).map(|(sum, n)| (Point3::from(sum / *n as f64), *n)).collect()
 }
 
 /// The covariance of some points about their mean, and the mean.

@@ -12,7 +12,7 @@
 //! Boulders are close to that; a stone with a deep overhang is not, and the fit says so through
 //! its residuals (`ReconstructionStats::rms_residual`).
 
-use cairn_geometry::grid::{voxel_key, PointGrid, VoxelHashMap};
+use cairn_geometry::grid::{voxel_means, PointGrid};
 use cairn_geometry::mesh::{icosphere, Mesh};
 use cairn_geometry::segment::{euclidean_clusters, ClusterParams};
 use nalgebra::{Matrix3, Point3, Vector3};
@@ -461,18 +461,7 @@ fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], sol
 /// count, so thinning loses no averaging), and of those the largest Euclidean cluster: the
 /// stone, without stray returns.
 fn largest_cluster(points: &[Point3<f64>], params: &ReconstructParams) -> (Vec<Point3<f64>>, Vec<u32>) {
-    let mut order = Vec::new();
-    let mut sums: VoxelHashMap<(Vector3<f64>, u32)> = VoxelHashMap::default();
-    for p in points {
-        let key = voxel_key(p, params.voxel);
-        let entry = sums.entry(key).or_insert_with(|| {
-            order.push(key);
-            (Vector3::zeros(), 0)
-        });
-        entry.0 += p.coords;
-        entry.1 += 1;
-    }
-    let (means, counts): (Vec<Point3<f64>>, Vec<u32>) = order.iter().filter_map(|k| sums.get(k)).map(|(s, n)| (Point3::from(s / *n as f64), *n)).unzip();
+    let (means, counts): (Vec<Point3<f64>>, Vec<u32>) = voxel_means(points, params.voxel).into_iter().unzip();
     let cluster_params = ClusterParams { tolerance: params.cluster_tolerance, min_points: 1, max_points: usize::MAX };
     let Some(stone) = euclidean_clusters(&means, &cluster_params).into_iter().next() else {
         return (Vec::new(), Vec::new());
