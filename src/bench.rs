@@ -12,7 +12,8 @@ pub fn run(filter: Option<&str>, json: &Path) -> Result<()> {
     if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot make {}", dir.display()))?;
     }
-    std::fs::write(json, serde_json::to_string_pretty(&report)?).with_context(|| format!("cannot write {}", json.display()))?;
+    std::fs::write(json, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("cannot write {}", json.display()))?;
     eprintln!("{} figures written to {}", report.figures.len(), json.display());
     Ok(())
 }

@@ -7,13 +7,17 @@ mod up;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use cairn_fabric::{router_config, shutdown_signal, Node};
+use cairn_fabric::{Node, router_config, shutdown_signal};
 use cairn_protocol::{Id, ServiceName};
 use cairn_site_config::SiteConfig;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "cairn", version, about = "Autonomous dry-stone construction with an excavator: services, router and tools")]
+#[command(
+    name = "cairn",
+    version,
+    about = "Autonomous dry-stone construction with an excavator: services, router and tools"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -113,7 +117,10 @@ enum Command {
 
 fn with_speed(mut site: SiteConfig, speed: Option<f64>) -> Result<SiteConfig> {
     if let Some(speed) = speed {
-        anyhow::ensure!(speed.is_finite() && speed >= 0.0, "--speed must be ≥ 0 (0 = as fast as possible), found {speed}");
+        anyhow::ensure!(
+            speed.is_finite() && speed >= 0.0,
+            "--speed must be ≥ 0 (0 = as fast as possible), found {speed}"
+        );
         site.sim.speed = speed;
     }
     Ok(site)
@@ -161,12 +168,22 @@ async fn run(cli: Cli) -> Result<()> {
             let machine = pick_machine(&site, machine.as_deref())?;
             router(&site, &machine).await
         }
-        Command::Serve { service, site, machine, speed } => {
+        Command::Serve {
+            service,
+            site,
+            machine,
+            speed,
+        } => {
             let site = with_speed(site.load()?, speed)?;
             serve(site, service, machine.as_deref()).await
         }
         Command::Up { site, port, speed } => up::run(with_speed(site.load()?, speed)?, port).await,
-        Command::Status { site, machine, json, timeout_ms } => {
+        Command::Status {
+            site,
+            machine,
+            json,
+            timeout_ms,
+        } => {
             let site = site.load()?;
             let machine = pick_machine(&site, machine.as_deref())?;
             status::run(&site, &machine, json, std::time::Duration::from_millis(timeout_ms)).await
@@ -176,13 +193,22 @@ async fn run(cli: Cli) -> Result<()> {
             println!("site {}: valid", site.site_id());
             for (name, m) in &site.machines {
                 let services: Vec<&str> = m.services.iter().map(|s| s.as_str()).collect();
-                println!("  {name} ({:?}): listen {:?}, connect {:?}, runs {}", m.role, m.listen, m.connect, services.join(", "));
+                println!(
+                    "  {name} ({:?}): listen {:?}, connect {:?}, runs {}",
+                    m.role,
+                    m.listen,
+                    m.connect,
+                    services.join(", ")
+                );
             }
             Ok(())
         }
         Command::Bench { filter, json } => bench::run(filter.as_deref(), &json),
         Command::ExportSweep { site, out, sweep_deg } => {
-            anyhow::ensure!(sweep_deg.is_finite() && sweep_deg > 0.0, "--sweep-deg must be a positive number of degrees, found {sweep_deg}");
+            anyhow::ensure!(
+                sweep_deg.is_finite() && sweep_deg > 0.0,
+                "--sweep-deg must be a positive number of degrees, found {sweep_deg}"
+            );
             let site = site.load()?;
             eprintln!("sweeping {sweep_deg}° and writing scans under {}", out.display());
             let summary = tokio::task::spawn_blocking(move || {
@@ -193,7 +219,10 @@ async fn run(cli: Cli) -> Result<()> {
                 })
             })
             .await??;
-            eprintln!("done: {} left and {} right scans, {} points", summary.scans[0], summary.scans[1], summary.points);
+            eprintln!(
+                "done: {} left and {} right scans, {} points",
+                summary.scans[0], summary.scans[1], summary.points
+            );
             Ok(())
         }
     }

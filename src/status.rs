@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use anyhow::Result;
 use cairn_fabric::probe;
-use cairn_protocol::{Id, SiteKeys, PROTOCOL_VERSION};
+use cairn_protocol::{Id, PROTOCOL_VERSION, SiteKeys};
 use cairn_site_config::SiteConfig;
 use serde::Serialize;
 
@@ -30,7 +30,9 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
     let keys = SiteKeys::new(site.site_id().clone());
     let session = probe::open_observer(site, machine).await?;
     let alive = probe::alive_now(&session, &keys, timeout).await?;
-    let pings = alive.iter().map(|(service, _)| probe::ping(&session, &keys, *service, timeout));
+    let pings = alive
+        .iter()
+        .map(|(service, _)| probe::ping(&session, &keys, *service, timeout));
     let answers = futures::future::join_all(pings).await;
     let mut rows: Vec<Row> = alive
         .iter()
@@ -74,8 +76,15 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
         return Ok(());
     }
     let up = rows.iter().filter(|r| r.alive).count();
-    println!("site {} — {up} of {} services alive (this cairn speaks protocol {PROTOCOL_VERSION})", site.site_id(), rows.len());
-    println!("{:<14} {:<10} {:<6} {:>8} {:<8} {:<9} {:>9} {:>10} {:>9}", "SERVICE", "STATE", "MACHINE", "PID", "VERSION", "PROTOCOL", "UPTIME", "ACCEPTED", "REJECTED");
+    println!(
+        "site {} — {up} of {} services alive (this cairn speaks protocol {PROTOCOL_VERSION})",
+        site.site_id(),
+        rows.len()
+    );
+    println!(
+        "{:<14} {:<10} {:<6} {:>8} {:<8} {:<9} {:>9} {:>10} {:>9}",
+        "SERVICE", "STATE", "MACHINE", "PID", "VERSION", "PROTOCOL", "UPTIME", "ACCEPTED", "REJECTED"
+    );
     let dash = || "-".to_string();
     for r in &rows {
         let state = match (r.alive, &r.error) {
@@ -91,7 +100,9 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
             r.pid.map(|p| p.to_string()).unwrap_or_else(dash),
             r.version.clone().unwrap_or_else(dash),
             r.protocol_version.map(|v| v.to_string()).unwrap_or_else(dash),
-            r.uptime_ms.map(|u| format!("{:.1}s", u as f64 / 1000.0)).unwrap_or_else(dash),
+            r.uptime_ms
+                .map(|u| format!("{:.1}s", u as f64 / 1000.0))
+                .unwrap_or_else(dash),
             r.accepted.map(|a| a.to_string()).unwrap_or_else(dash),
             r.rejected.map(|a| a.to_string()).unwrap_or_else(dash),
         );
@@ -99,7 +110,14 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
             println!("    {e}");
         }
         if !r.metrics.is_empty() {
-            println!("    {}", r.metrics.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(" "));
+            println!(
+                "    {}",
+                r.metrics
+                    .iter()
+                    .map(|(k, v)| format!("{k}={v}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
         }
     }
     Ok(())

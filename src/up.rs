@@ -27,11 +27,17 @@ pub fn loopback_site(site: &SiteConfig, port: Option<u16>) -> Result<SiteConfig>
         .flat_map(|m| m.listen.iter())
         .find_map(|e| cairn_site_config::parse_endpoint(e).ok())
         .map(|e| e.port);
-    let port = port.or(first_port).context("the site has no listen endpoint to take a port from; pass --port")?;
+    let port = port
+        .or(first_port)
+        .context("the site has no listen endpoint to take a port from; pass --port")?;
     let mut local = site.clone();
     let services: Vec<ServiceName> = site.placements().into_iter().map(|p| p.service).collect();
     let name = if site.machines.len() == 1 {
-        site.machines.keys().next().cloned().context("the site has no machines")?
+        site.machines
+            .keys()
+            .next()
+            .cloned()
+            .context("the site has no machines")?
     } else {
         Id::parse("machine name", "local")?
     };
@@ -53,7 +59,7 @@ fn absolutize(site: &mut SiteConfig) {
     if let DesignConfig::Mesh { path } = &mut site.design {
         *path = site.base_dir.join(&*path);
     }
-    if let InventoryConfig::Meshes { folder } = &mut site.inventory {
+    if let InventoryConfig::Meshes { folder, .. } = &mut site.inventory {
         *folder = site.base_dir.join(&*folder);
     }
 }
@@ -95,7 +101,10 @@ async fn stop(name: &str, child: &mut Child) {
 
 pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
     let local = loopback_site(&site, port)?;
-    let dir = tempfile::Builder::new().prefix("cairn-up-").tempdir().context("cannot make a temporary folder")?;
+    let dir = tempfile::Builder::new()
+        .prefix("cairn-up-")
+        .tempdir()
+        .context("cannot make a temporary folder")?;
     let site_file = dir.path().join("site.toml");
     std::fs::write(&site_file, local.to_toml()?).with_context(|| format!("cannot write {}", site_file.display()))?;
     let exe = std::env::current_exe().context("cannot find the cairn executable")?;
@@ -156,7 +165,9 @@ pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
 async fn supervise(
     children: &mut Vec<(ServiceName, Child)>,
     router: &mut Child,
-    stop_signal: &mut std::pin::Pin<&mut impl std::future::Future<Output = std::io::Result<cairn_fabric::ShutdownReason>>>,
+    stop_signal: &mut std::pin::Pin<
+        &mut impl std::future::Future<Output = std::io::Result<cairn_fabric::ShutdownReason>>,
+    >,
 ) -> Result<()> {
     loop {
         let exited = async {

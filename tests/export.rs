@@ -1,6 +1,9 @@
 //! `cairn export-sweep`: the scans and the true trajectory in KITTI layout, consistent with each
 //! other (each scan, placed by its pose, lies on the site's terrain and stones).
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod harness;
 
 use anyhow::{Context, Result};
@@ -11,7 +14,8 @@ fn poses(path: &std::path::Path) -> Result<Vec<[f64; 12]>> {
         .lines()
         .map(|l| {
             let v: Vec<f64> = l.split_whitespace().map(str::parse).collect::<Result<_, _>>()?;
-            v.try_into().map_err(|v: Vec<f64>| anyhow::anyhow!("{} numbers on a pose line", v.len()))
+            v.try_into()
+                .map_err(|v: Vec<f64>| anyhow::anyhow!("{} numbers on a pose line", v.len()))
         })
         .collect()
 }
@@ -21,7 +25,8 @@ async fn an_exported_sweep_is_kitti_shaped_and_matches_the_truth() -> Result<()>
     let site = TestSite::new("export", |_| {})?;
     let out = site.path("sweep");
     let out_arg = out.to_string_lossy().to_string();
-    site.cairn(&["export-sweep", "--out", &out_arg, "--sweep-deg", "20"]).await?;
+    site.cairn(&["export-sweep", "--out", &out_arg, "--sweep-deg", "20"])
+        .await?;
     for side in ["left", "right"] {
         let dir = out.join(side);
         let relative = poses(&dir.join("poses.txt"))?;
@@ -32,9 +37,20 @@ async fn an_exported_sweep_is_kitti_shaped_and_matches_the_truth() -> Result<()>
         assert_eq!((relative.len(), world.len(), times), (scans, scans, scans));
         // KITTI poses start at the identity.
         let identity = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
-        assert!(relative[0].iter().zip(identity).all(|(a, b)| (a - b).abs() < 1e-9), "{:?}", relative[0]);
+        assert!(
+            relative[0].iter().zip(identity).all(|(a, b)| (a - b).abs() < 1e-9),
+            "{:?}",
+            relative[0]
+        );
         // The sensor turns with the cabin: later poses differ from the first.
-        assert!(relative.last().context("no poses")?.iter().zip(identity).any(|(a, b)| (a - b).abs() > 0.05));
+        assert!(
+            relative
+                .last()
+                .context("no poses")?
+                .iter()
+                .zip(identity)
+                .any(|(a, b)| (a - b).abs() > 0.05)
+        );
         // Scan 0 placed in the world sits on and above the ground around the machine (relief
         // ±0.3 m), none of it metres under, as a wrong pose or layout would put it.
         let bytes = std::fs::read(dir.join("velodyne").join("000000.bin"))?;
@@ -54,7 +70,10 @@ async fn an_exported_sweep_is_kitti_shaped_and_matches_the_truth() -> Result<()>
             }
         }
         // Most returns are ground; the rest are stones and the machine, all above it.
-        assert!(low * 2 > n && underground * 100 < n, "{side}: {low} of {n} points near the ground, {underground} under it");
+        assert!(
+            low * 2 > n && underground * 100 < n,
+            "{side}: {low} of {n} points near the ground, {underground} under it"
+        );
     }
     Ok(())
 }

@@ -2,6 +2,9 @@
 //! frozen service leaves within the lease, malformed input is counted and dropped while the
 //! service goes on, a service without its router retries, and `cairn up` starts and stops a site.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod harness;
 
 use std::time::{Duration, Instant};
@@ -9,14 +12,18 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::messages::{Alert, JointTrajectory, Rejected, Severity, TrajectoryPoint};
-use cairn_protocol::{decode, ServiceName, PROTOCOL_VERSION};
-use harness::{next, pid_alive, put, subscribe, Proc, TestSite, EVENT_TIMEOUT, START_TIMEOUT};
+use cairn_protocol::{PROTOCOL_VERSION, ServiceName, decode};
+use harness::{EVENT_TIMEOUT, Proc, START_TIMEOUT, TestSite, next, pid_alive, put, subscribe};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()> {
     let mut site = TestSite::new("status", |_| {})?;
     let services: Vec<ServiceName> = site.config.placements().iter().map(|p| p.service).collect();
-    assert_eq!(services.len(), ServiceName::ALL.len(), "localhost.toml runs every service");
+    assert_eq!(
+        services.len(),
+        ServiceName::ALL.len(),
+        "localhost.toml runs every service"
+    );
     site.start(&services).await?;
 
     // A generous ping timeout: on a loaded machine a node may answer slowly, and a slow answer
@@ -35,7 +42,10 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
         assert_eq!(Some(pid), site.services[service].child.id(), "{service}'s pid");
     }
     let table = site.cairn(&["status"]).await?;
-    assert!(table.contains(&format!("{} of {} services alive", services.len(), services.len())), "{table}");
+    assert!(
+        table.contains(&format!("{} of {} services alive", services.len(), services.len())),
+        "{table}"
+    );
     Ok(())
 }
 
@@ -43,7 +53,8 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
 async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
     let mut site = TestSite::new("killed", |s| s.fabric.lease_ms = 1000)?;
     let lease = Duration::from_millis(site.config.fabric.lease_ms);
-    site.start(&[ServiceName::Sim, ServiceName::Mapping, ServiceName::Scanning]).await?;
+    site.start(&[ServiceName::Sim, ServiceName::Mapping, ServiceName::Scanning])
+        .await?;
     let session = site.session().await?;
 
     // Killed outright: its connection closes and it leaves at once.
@@ -51,7 +62,10 @@ async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
     let t = Instant::now();
     let left = probe::wait_gone(&session, &site.keys, ServiceName::Mapping, lease * 3).await?;
     assert!(t.elapsed() <= lease, "a killed service took {:?} to leave", t.elapsed());
-    assert!(left.iter().any(|(s, _)| *s == ServiceName::Sim), "the others stay: {left:?}");
+    assert!(
+        left.iter().any(|(s, _)| *s == ServiceName::Sim),
+        "the others stay: {left:?}"
+    );
 
     // Frozen: its connection stays open but silent, so only the lease can expire it.
     site.service(ServiceName::Scanning)?.signal(libc::SIGSTOP)?;
@@ -60,7 +74,10 @@ async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
     let took = t.elapsed();
     // Zenoh checks once per lease whether anything arrived during it, so silence is noticed
     // between one and two leases after it began; half a lease more covers scheduling.
-    assert!(took <= lease * 5 / 2, "a frozen service took {took:?} to leave with a {lease:?} lease");
+    assert!(
+        took <= lease * 5 / 2,
+        "a frozen service took {took:?} to leave with a {lease:?} lease"
+    );
 
     let status = site.cairn(&["status", "--json"]).await?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&status)?;
@@ -92,7 +109,11 @@ async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result
     put(&session, input.clone(), wrong).await?;
     let first = next::<Rejected>(&reports).await?.body;
     assert_eq!(first.key, input);
-    assert!(first.error.contains("schema mismatch") && first.error.contains("cairn.JointTrajectory/1"), "{}", first.error);
+    assert!(
+        first.error.contains("schema mismatch") && first.error.contains("cairn.JointTrajectory/1"),
+        "{}",
+        first.error
+    );
     assert_eq!(first.rejected_total, 1);
 
     // A valid trajectory, then random bytes: delivered in order, so when the second report
@@ -100,19 +121,34 @@ async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result
     let valid = JointTrajectory {
         trajectory_id: 1,
         joint_names: vec!["boom".into()],
-        points: vec![TrajectoryPoint { time_from_start: 0.0, positions: vec![0.1], velocities: vec![] }],
+        points: vec![TrajectoryPoint {
+            time_from_start: 0.0,
+            positions: vec![0.1],
+            velocities: vec![],
+        }],
     };
     put(&session, input.clone(), valid).await?;
-    let garbage: Vec<u8> = (0..97u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    let garbage: Vec<u8> = (0..97u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
     session.put(&input, garbage).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     let second = next::<Rejected>(&reports).await?.body;
     assert_eq!(second.rejected_total, 2, "{second:?}");
 
     // Still serving, and the counts are exact.
     let info = probe::ping(&session, &keys, ServiceName::Sim, EVENT_TIMEOUT).await?;
-    let stats = info.inputs.iter().find(|i| i.key == input).context("no stats for the trajectory key")?;
+    let stats = info
+        .inputs
+        .iter()
+        .find(|i| i.key == input)
+        .context("no stats for the trajectory key")?;
     assert_eq!((stats.accepted, stats.rejected), (1, 2), "{stats:?}");
-    assert!(probe::alive_now(&session, &keys, EVENT_TIMEOUT).await?.iter().any(|(s, _)| *s == ServiceName::Sim));
+    assert!(
+        probe::alive_now(&session, &keys, EVENT_TIMEOUT)
+            .await?
+            .iter()
+            .any(|(s, _)| *s == ServiceName::Sim)
+    );
 
     // A malformed rpc request is an error reply, not silence or a crash.
     let reply = session
@@ -126,7 +162,11 @@ async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result
         .map_err(|e| anyhow::anyhow!("no reply: {e}"))?;
     let err = reply.result().err().context("a garbage ping got a normal reply")?;
     let err = decode::<cairn_protocol::messages::RpcError>(&err.payload().to_bytes())?;
-    assert!(err.body.message.contains("malformed cairn.Ping/1 request"), "{}", err.body.message);
+    assert!(
+        err.body.message.contains("malformed cairn.Ping/1 request"),
+        "{}",
+        err.body.message
+    );
     Ok(())
 }
 
@@ -137,7 +177,10 @@ async fn the_viewer_counts_garbage_anywhere_on_the_site() -> Result<()> {
     let session = site.session().await?;
     let keys = site.keys.clone();
     let reports = subscribe(&session, keys.rejected(ServiceName::Viewer)).await?;
-    session.put(keys.mission_state(), vec![1u8, 2, 3]).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    session
+        .put(keys.mission_state(), vec![1u8, 2, 3])
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     let report = next::<Rejected>(&reports).await?.body;
     assert_eq!(report.key, keys.mission_state());
     let info = probe::ping(&session, &keys, ServiceName::Viewer, EVENT_TIMEOUT).await?;
@@ -153,7 +196,10 @@ async fn a_service_without_its_router_says_so_and_retries() -> Result<()> {
         .wait_for_line("cannot reach the router", START_TIMEOUT)
         .await?;
     // Still running, still trying.
-    assert!(site.service(ServiceName::Mapping)?.child.try_wait()?.is_none(), "it crashed");
+    assert!(
+        site.service(ServiceName::Mapping)?.child.try_wait()?.is_none(),
+        "it crashed"
+    );
     site.start_router().await?;
     let session = site.session().await?;
     probe::wait_alive(&session, &site.keys, &[ServiceName::Mapping], START_TIMEOUT).await?;
@@ -188,7 +234,11 @@ async fn cairn_up_runs_the_site_and_ctrl_c_stops_it_all() -> Result<()> {
     up.wait_for_line("services alive", START_TIMEOUT).await?;
     let json = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
     let rows: Vec<serde_json::Value> = serde_json::from_str(&json)?;
-    let pids: Vec<u32> = rows.iter().filter_map(|r| r["pid"].as_u64()).map(|p| p as u32).collect();
+    let pids: Vec<u32> = rows
+        .iter()
+        .filter_map(|r| r["pid"].as_u64())
+        .map(|p| p as u32)
+        .collect();
     assert_eq!(pids.len(), ServiceName::ALL.len(), "{json}");
     up.signal(libc::SIGINT)?;
     let status = up.wait_exit(START_TIMEOUT).await?;

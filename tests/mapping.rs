@@ -3,19 +3,28 @@
 //! sensor input is counted and dropped; the refine rpc answers, and refuses a bad request with
 //! a reason.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod harness;
 
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
-    ElevationGrid, ImuSample, MachineTruth, PointCloud, Pose, PoseEstimate, RefineMode, RefinePoseRequest, RpcError, StoneDetections, TriangleMesh,
+    ElevationGrid, ImuSample, MachineTruth, PointCloud, Pose, PoseEstimate, RefineMode, RefinePoseRequest, RpcError,
+    StoneDetections, TriangleMesh,
 };
-use cairn_protocol::{decode, encode, ServiceName, Stamped};
-use harness::{next, put, subscribe, TestSite, EVENT_TIMEOUT};
+use cairn_protocol::{ServiceName, Stamped, decode, encode};
+use harness::{EVENT_TIMEOUT, TestSite, next, put, subscribe};
 
 fn distance(a: &Pose, b: &Pose) -> f64 {
-    a.translation.iter().zip(&b.translation).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
+    a.translation
+        .iter()
+        .zip(&b.translation)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f64>()
+        .sqrt()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -49,7 +58,11 @@ async fn mapping_estimates_the_pose_maps_and_detects_and_survives_bad_input() ->
     drop(truth);
 
     let cloud = next::<PointCloud>(&map).await?;
-    assert!(cloud.body.checked_len()? > 1000, "a map of {} points", cloud.body.checked_len()?);
+    assert!(
+        cloud.body.checked_len()? > 1000,
+        "a map of {} points",
+        cloud.body.checked_len()?
+    );
     let grid = next::<ElevationGrid>(&elevation).await?;
     let heights = grid.body.heights.to_vec("heights")?;
     assert_eq!(heights.len(), (grid.body.columns * grid.body.rows) as usize);
@@ -61,7 +74,11 @@ async fn mapping_estimates_the_pose_maps_and_detects_and_survives_bad_input() ->
 
     // Bad input: a NaN IMU reading and an empty scan are refused; NaN points are dropped from
     // an otherwise good scan. The service goes on.
-    let bad_imu = ImuSample { angular_velocity: [f64::NAN, 0.0, 0.0], linear_acceleration: [0.0, 0.0, 9.81], orientation_xyzw: None };
+    let bad_imu = ImuSample {
+        angular_velocity: [f64::NAN, 0.0, 0.0],
+        linear_acceleration: [0.0, 0.0, 9.81],
+        orientation_xyzw: None,
+    };
     put(&session, k.imu(), bad_imu).await?;
     put(&session, k.lidar(LidarSide::Left), PointCloud::default()).await?;
     let mut points = vec![[f32::NAN, 1.0, 2.0], [f32::INFINITY, 0.0, 0.0], [1.0, f32::NAN, 1.0]];
@@ -69,26 +86,58 @@ async fn mapping_estimates_the_pose_maps_and_detects_and_survives_bad_input() ->
     let pose = subscribe(&session, k.machine_pose()).await?;
     let stamp = next::<PoseEstimate>(&pose).await?.stamp_ns;
     drop(pose);
-    let bytes = encode(&Stamped::new(0, stamp, "lidar_left", "test", PointCloud::from_points(&points)))?;
-    session.put(k.lidar(LidarSide::Left), bytes).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let bytes = encode(&Stamped::new(
+        0,
+        stamp,
+        "lidar_left",
+        "test",
+        PointCloud::from_points(&points),
+    ))?;
+    session
+        .put(k.lidar(LidarSide::Left), bytes)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     let deadline = tokio::time::Instant::now() + EVENT_TIMEOUT;
     let info = loop {
         let info = probe::ping(&session, &k, ServiceName::Mapping, EVENT_TIMEOUT).await?;
-        let rejected = |key: String| info.inputs.iter().find(|i| i.key == key).map(|i| i.rejected).unwrap_or(0);
-        let invalid = info.metrics.iter().find(|m| m.name == "points_invalid").map(|m| m.value).unwrap_or(0);
+        let rejected = |key: String| {
+            info.inputs
+                .iter()
+                .find(|i| i.key == key)
+                .map(|i| i.rejected)
+                .unwrap_or(0)
+        };
+        let invalid = info
+            .metrics
+            .iter()
+            .find(|m| m.name == "points_invalid")
+            .map(|m| m.value)
+            .unwrap_or(0);
         if rejected(k.imu()) >= 1 && rejected(k.lidar(LidarSide::Left)) >= 1 && invalid >= 3 {
             break info;
         }
-        anyhow::ensure!(tokio::time::Instant::now() < deadline, "bad input not counted: {info:?}");
+        anyhow::ensure!(
+            tokio::time::Instant::now() < deadline,
+            "bad input not counted: {info:?}"
+        );
         tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     };
-    assert!(info.metrics.iter().any(|m| m.name == "scans_registered" && m.value > 0), "{info:?}");
+    assert!(
+        info.metrics.iter().any(|m| m.name == "scans_registered" && m.value > 0),
+        "{info:?}"
+    );
     let pose = subscribe(&session, k.machine_pose()).await?;
-    next::<PoseEstimate>(&pose).await.context("mapping stopped after bad input")?;
+    next::<PoseEstimate>(&pose)
+        .await
+        .context("mapping stopped after bad input")?;
     drop(pose);
 
     // The refine rpc refuses a broken mesh with a reason.
-    let broken = RefinePoseRequest { mesh: TriangleMesh::new(&[[0.0, 0.0, 0.0]], &[[0, 1, 2]]), initial: Pose::IDENTITY, mode: RefineMode::Local };
+    let broken = RefinePoseRequest {
+        mesh: TriangleMesh::new(&[[0.0, 0.0, 0.0]], &[[0, 1, 2]]),
+        initial: Pose::IDENTITY,
+        mode: RefineMode::Local,
+    };
     let replies = session
         .get(k.rpc(ServiceName::Mapping, RpcMethod::RefinePose))
         .payload(encode(&Stamped::new(0, 0, "", "test", broken))?)

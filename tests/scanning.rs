@@ -3,15 +3,21 @@
 //! is scanned by executing the planned motion, and its model comes back, is published on its
 //! key and matches the twin's true stone.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod harness;
 
 use std::time::Duration;
 
 use anyhow::{Context, Result};
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{BuildModelRequest, JointState, ModelProvenance, ScanMotionPlan, ScanMotionRequest, SimScenario, StoneModel, StoneTruth};
+use cairn_protocol::messages::{
+    BuildModelRequest, JointState, ModelProvenance, ScanMotionPlan, ScanMotionRequest, SimScenario, StoneModel,
+    StoneTruth,
+};
 use cairn_protocol::{Id, ServiceName};
-use harness::{next, put, rpc, subscribe, TestSite, EVENT_TIMEOUT};
+use harness::{EVENT_TIMEOUT, TestSite, next, put, rpc, subscribe};
 
 async fn joints(session: &zenoh::Session, key: String) -> Result<JointState> {
     let sub = subscribe(session, key).await?;
@@ -19,7 +25,12 @@ async fn joints(session: &zenoh::Session, key: String) -> Result<JointState> {
 }
 
 fn opening(state: &JointState) -> f64 {
-    state.names.iter().position(|n| n == "gripper").map(|i| state.positions[i]).unwrap_or(f64::NAN)
+    state
+        .names
+        .iter()
+        .position(|n| n == "gripper")
+        .map(|i| state.positions[i])
+        .unwrap_or(f64::NAN)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -36,21 +47,43 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     // The parked gripper is open and empty: the scan records, sees nothing between the jaws,
     // and says so.
     let start = joints(&session, k.joint_states()).await?;
-    let empty = rpc::<_, ScanMotionPlan>(&session, scan_motion.clone(), ScanMotionRequest { stone_id: stone.into(), start }, EVENT_TIMEOUT)
-        .await?
-        .map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?
-        .body;
+    let empty = rpc::<_, ScanMotionPlan>(
+        &session,
+        scan_motion.clone(),
+        ScanMotionRequest {
+            stone_id: stone.into(),
+            start,
+        },
+        EVENT_TIMEOUT,
+    )
+    .await?
+    .map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?
+    .body;
     // Let a second of machine time (ten scans per LiDAR) pass.
     let sub = subscribe(&session, k.joint_states()).await?;
     for _ in 0..100 {
         next::<JointState>(&sub).await?;
     }
     drop(sub);
-    let refused = rpc::<_, StoneModel>(&session, build_model.clone(), BuildModelRequest { scan_id: empty.scan_id, stone_id: stone.into() }, EVENT_TIMEOUT).await?;
+    let refused = rpc::<_, StoneModel>(
+        &session,
+        build_model.clone(),
+        BuildModelRequest {
+            scan_id: empty.scan_id,
+            stone_id: stone.into(),
+        },
+        EVENT_TIMEOUT,
+    )
+    .await?;
     let error = refused.err().context("a model of an empty gripper")?;
     assert!(error.message.contains("holds nothing"), "{error:?}");
 
-    put(&session, k.sim_scenario(), SimScenario::PutStoneInGripper { stone_id: stone.into() }).await?;
+    put(
+        &session,
+        k.sim_scenario(),
+        SimScenario::PutStoneInGripper { stone_id: stone.into() },
+    )
+    .await?;
     let sub = subscribe(&session, k.joint_states()).await?;
     let held = loop {
         let state = next::<JointState>(&sub).await?.body;
@@ -61,9 +94,25 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     drop(sub);
 
     // The scan: the sequencer's part is to execute the motion, feeding the watchdog. the sequencer's part is to execute the motion, feeding the watchdog.
-    let plan = rpc::<_, ScanMotionPlan>(&session, scan_motion.clone(), ScanMotionRequest { stone_id: stone.into(), start: held }, EVENT_TIMEOUT).await?.map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?.body;
+    let plan = rpc::<_, ScanMotionPlan>(
+        &session,
+        scan_motion.clone(),
+        ScanMotionRequest {
+            stone_id: stone.into(),
+            start: held,
+        },
+        EVENT_TIMEOUT,
+    )
+    .await?
+    .map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?
+    .body;
     let trajectory = plan.trajectory.clone();
-    let last = trajectory.points.last().context("an empty scan motion")?.positions.clone();
+    let last = trajectory
+        .points
+        .last()
+        .context("an empty scan motion")?
+        .positions
+        .clone();
     let sub = subscribe(&session, k.joint_states()).await?;
     let mut feed = tokio::time::interval(Duration::from_millis(100));
     let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
@@ -83,16 +132,36 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         anyhow::ensure!(tokio::time::Instant::now() < deadline, "the scan motion did not finish");
     }
     drop(sub);
-    let model = rpc::<_, StoneModel>(&session, build_model.clone(), BuildModelRequest { scan_id: plan.scan_id, stone_id: stone.into() }, Duration::from_secs(60)).await?.map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?.body;
+    let model = rpc::<_, StoneModel>(
+        &session,
+        build_model.clone(),
+        BuildModelRequest {
+            scan_id: plan.scan_id,
+            stone_id: stone.into(),
+        },
+        Duration::from_secs(60),
+    )
+    .await?
+    .map_err(|e| anyhow::anyhow!("{}: {}", e.method, e.message))?
+    .body;
     let published = next::<StoneModel>(&models).await?.body;
     assert_eq!(published, model, "the published model is the one returned");
 
     let truth_sub = subscribe(&session, k.truth_stone(&Id::parse("stone", stone)?)).await?;
     let truth = next::<StoneTruth>(&truth_sub).await?.body;
     let volume_error = (model.mass.volume - truth.mass.volume).abs() / truth.mass.volume;
-    assert!(volume_error < 0.1, "volume {} m³ against {} m³", model.mass.volume, truth.mass.volume);
+    assert!(
+        volume_error < 0.1,
+        "volume {} m³ against {} m³",
+        model.mass.volume,
+        truth.mass.volume
+    );
     assert!((model.mass.density - 2700.0).abs() < 1e-6);
-    assert!(matches!(model.provenance, Some(ModelProvenance::Scan { seen_fraction, .. }) if seen_fraction > 0.3), "{:?}", model.provenance);
+    assert!(
+        matches!(model.provenance, Some(ModelProvenance::Scan { seen_fraction, .. }) if seen_fraction > 0.3),
+        "{:?}",
+        model.provenance
+    );
     assert!(model.gripper_from_stone.is_some());
     assert!(model.faces.len() >= 4 && !model.edges.is_empty() && !model.convex_parts.is_empty());
     assert!(model.edges.iter().any(|e| e.descriptor.len() == 33));
@@ -100,7 +169,16 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     assert!((500..=2000).contains(&triangles.len()) && vertices.len() > 100);
 
     // Once built, the scan is over.
-    let again = rpc::<_, StoneModel>(&session, build_model, BuildModelRequest { scan_id: plan.scan_id, stone_id: stone.into() }, EVENT_TIMEOUT).await?;
+    let again = rpc::<_, StoneModel>(
+        &session,
+        build_model,
+        BuildModelRequest {
+            scan_id: plan.scan_id,
+            stone_id: stone.into(),
+        },
+        EVENT_TIMEOUT,
+    )
+    .await?;
     assert!(again.is_err_and(|e| e.message.contains("not recording")));
     Ok(())
 }

@@ -2,13 +2,18 @@
 //! streams and the clock arrive and decode, refused commands come back with a reason, and an
 //! e-stop is obeyed.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod harness;
 
 use anyhow::Result;
-use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, TrajectoryPoint};
 use cairn_protocol::ServiceName;
-use harness::{next, put, subscribe, Sub, TestSite};
+use cairn_protocol::keys::LidarSide;
+use cairn_protocol::messages::{
+    Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, TrajectoryPoint,
+};
+use harness::{Sub, TestSite, next, put, subscribe};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
@@ -45,7 +50,11 @@ fn one_joint(id: u64, joint: &str, position: f64) -> JointTrajectory {
     JointTrajectory {
         trajectory_id: id,
         joint_names: vec![joint.into()],
-        points: vec![TrajectoryPoint { time_from_start: 5.0, positions: vec![position], velocities: vec![] }],
+        points: vec![TrajectoryPoint {
+            time_from_start: 5.0,
+            positions: vec![position],
+            velocities: vec![],
+        }],
     }
 }
 
@@ -62,7 +71,11 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     assert_eq!(alert.body.subject.as_deref(), Some("trajectory 41"));
     assert!(alert.body.message.contains("boom"), "{}", alert.body.message);
 
-    let stop = OperatorCommand { action: OperatorAction::EStop, operator: "test".into(), reason: "drill".into() };
+    let stop = OperatorCommand {
+        action: OperatorAction::EStop,
+        operator: "test".into(),
+        reason: "drill".into(),
+    };
     put(&session, k.operator_command(), stop).await?;
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estop");

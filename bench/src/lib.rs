@@ -34,7 +34,10 @@ impl Report {
             unit: unit.to_string(),
             note: note.into(),
         };
-        println!("{:<48} {:>14.3} {:<8} {}", figure.name, figure.value, figure.unit, figure.note);
+        println!(
+            "{:<48} {:>14.3} {:<8} {}",
+            figure.name, figure.value, figure.unit, figure.note
+        );
         self.figures.push(figure);
     }
 }
@@ -42,7 +45,12 @@ impl Report {
 /// A suite: its name and the function that measures it.
 pub type Suite = (&'static str, fn(&mut Report) -> anyhow::Result<()>);
 
-pub const SUITES: &[Suite] = &[("protocol", protocol::run), ("sim", sim::run), ("mapping", mapping::run), ("scanning", scanning::run)];
+pub const SUITES: &[Suite] = &[
+    ("protocol", protocol::run),
+    ("sim", sim::run),
+    ("mapping", mapping::run),
+    ("scanning", scanning::run),
+];
 
 /// Timing of a repeated operation.
 #[derive(Debug, Clone, Copy)]

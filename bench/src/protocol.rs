@@ -4,9 +4,9 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use cairn_protocol::messages::PointCloud;
-use cairn_protocol::{decode, encode, Stamped, U8Blob};
+use cairn_protocol::{Stamped, U8Blob, decode, encode};
 
-use crate::{measure, Report};
+use crate::{Report, measure};
 
 const POINTS: usize = 60_000;
 
@@ -36,9 +36,24 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let note = |t: crate::Timing| format!("median of {} runs, {} bytes", t.samples, bytes.len());
     let us = |t: crate::Timing| t.median.as_secs_f64() * 1e6;
     report.add("protocol/point_cloud_60k/encode", us(enc), "µs", note(enc));
-    report.add("protocol/point_cloud_60k/encode_rate", mb / enc.median.as_secs_f64(), "MB/s", note(enc));
+    report.add(
+        "protocol/point_cloud_60k/encode_rate",
+        mb / enc.median.as_secs_f64(),
+        "MB/s",
+        note(enc),
+    );
     report.add("protocol/point_cloud_60k/decode", us(dec), "µs", note(dec));
-    report.add("protocol/point_cloud_60k/decode_rate", mb / dec.median.as_secs_f64(), "MB/s", note(dec));
-    report.add("protocol/point_cloud_60k/blob_to_points", us(to_points), "µs", note(to_points));
+    report.add(
+        "protocol/point_cloud_60k/decode_rate",
+        mb / dec.median.as_secs_f64(),
+        "MB/s",
+        note(dec),
+    );
+    report.add(
+        "protocol/point_cloud_60k/blob_to_points",
+        us(to_points),
+        "µs",
+        note(to_points),
+    );
     Ok(())
 }

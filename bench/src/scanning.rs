@@ -8,9 +8,9 @@ use cairn_geometry::MachineModel;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
 use cairn_scanning::accumulate::{AccumulateParams, Accumulator};
-use cairn_scanning::evaluate::{compare, Accuracy};
-use cairn_scanning::motion::{scan_motion, to_trajectory, MotionParams};
-use cairn_scanning::{model_from_points, ModelParams, ReconstructParams, ScannedStone};
+use cairn_scanning::evaluate::{Accuracy, compare};
+use cairn_scanning::motion::{MotionParams, scan_motion, to_trajectory};
+use cairn_scanning::{ModelParams, ReconstructParams, ScannedStone, model_from_points};
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
@@ -29,10 +29,20 @@ struct Run {
 
 fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
     let (mut twin, _) = Twin::new(site, 5.0)?;
-    let alert = twin.command(Command::Scenario(SimScenario::PutStoneInGripper { stone_id: stone.into() }));
-    anyhow::ensure!(alert.as_ref().is_some_and(|a| a.code == "scenario"), "{stone}: {alert:?}");
+    let alert = twin.command(Command::Scenario(SimScenario::PutStoneInGripper {
+        stone_id: stone.into(),
+    }));
+    anyhow::ensure!(
+        alert.as_ref().is_some_and(|a| a.code == "scenario"),
+        "{stone}: {alert:?}"
+    );
     let model = MachineModel::new(site.machine.clone());
-    let waypoints = scan_motion(&model, &site.limits.joints, &twin.world.joints, &MotionParams::default())?;
+    let waypoints = scan_motion(
+        &model,
+        &site.limits.joints,
+        &twin.world.joints,
+        &MotionParams::default(),
+    )?;
     let trajectory = to_trajectory(1, &waypoints);
     let mut accumulator = Accumulator::new(model, AccumulateParams::default());
     execute_trajectory(&mut twin, &trajectory, |_, t, out| {
@@ -48,17 +58,33 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
     .map_err(|a| anyhow::anyhow!("{stone}: the scan motion was refused: {}", a.message))?;
     accumulator.process();
     let started = Instant::now();
-    let scanned = model_from_points(accumulator.points(), &accumulator.jaw_bounds(), site.sim.stone_density, &ReconstructParams::default(), &ModelParams::default())?;
+    let scanned = model_from_points(
+        accumulator.points(),
+        &accumulator.jaw_bounds(),
+        site.inventory.density(),
+        &ReconstructParams::default(),
+        &ModelParams::default(),
+    )?;
     let processing_s = started.elapsed().as_secs_f64();
-    let (index, gripper_from_stone) = held_stone(&twin).ok_or_else(|| anyhow::anyhow!("{stone} fell out of the gripper"))?;
+    let (index, gripper_from_stone) =
+        held_stone(&twin).ok_or_else(|| anyhow::anyhow!("{stone} fell out of the gripper"))?;
     let truth = &twin.world.stones[index].shape;
     let accuracy = compare(&scanned, &truth.mesh, &truth.mass, &gripper_from_stone)?;
-    Ok(Run { accuracy, scanned, processing_s, motion_s: waypoints.last().map(|w| w.0).unwrap_or(0.0), returns: accumulator.counters.kept })
+    Ok(Run {
+        accuracy,
+        scanned,
+        processing_s,
+        motion_s: waypoints.last().map(|w| w.0).unwrap_or(0.0),
+        returns: accumulator.counters.kept,
+    })
 }
 
 fn percentile(values: &mut [f64], q: f64) -> f64 {
     values.sort_by(f64::total_cmp);
-    values.get(((values.len() as f64 * q) as usize).min(values.len().saturating_sub(1))).copied().unwrap_or(f64::NAN)
+    values
+        .get(((values.len() as f64 * q) as usize).min(values.len().saturating_sub(1)))
+        .copied()
+        .unwrap_or(f64::NAN)
 }
 
 pub fn run(report: &mut Report) -> anyhow::Result<()> {
@@ -89,17 +115,64 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let mut volume: Vec<f64> = runs.iter().map(|r| r.accuracy.volume_error * 100.0).collect();
     let mut com: Vec<f64> = runs.iter().map(|r| r.accuracy.center_of_mass_error * 100.0).collect();
     // The surface figure is for a 1 m stone: scaled to each stone's size.
-    let mut p95: Vec<f64> = runs.iter().map(|r| r.accuracy.surface_p95 * 100.0 / r.accuracy.size.max(1e-3)).collect();
+    let mut p95: Vec<f64> = runs
+        .iter()
+        .map(|r| r.accuracy.surface_p95 * 100.0 / r.accuracy.size.max(1e-3))
+        .collect();
     let mut hausdorff: Vec<f64> = runs.iter().map(|r| r.accuracy.hausdorff * 100.0).collect();
     let mut processing: Vec<f64> = runs.iter().map(|r| r.processing_s).collect();
-    let faces: Vec<f64> = runs.iter().map(|r| r.scanned.geometry.mesh.triangles.len() as f64).collect();
+    let faces: Vec<f64> = runs
+        .iter()
+        .map(|r| r.scanned.geometry.mesh.triangles.len() as f64)
+        .collect();
     let within = |v: &[f64], limit: f64| v.iter().filter(|x| **x < limit).count();
-    report.add("scanning/volume_error_median", percentile(&mut volume, 0.5), "%", format!("{n} stones; max {:.1} %; {} of {n} under 5 % (target < 5 %)", percentile(&mut volume, 1.0), within(&volume, 5.0)));
-    report.add("scanning/center_of_mass_error_median", percentile(&mut com, 0.5), "cm", format!("max {:.1} cm; {} of {n} under 2 cm (target < 2 cm)", percentile(&mut com, 1.0), within(&com, 2.0)));
+    report.add(
+        "scanning/volume_error_median",
+        percentile(&mut volume, 0.5),
+        "%",
+        format!(
+            "{n} stones; max {:.1} %; {} of {n} under 5 % (target < 5 %)",
+            percentile(&mut volume, 1.0),
+            within(&volume, 5.0)
+        ),
+    );
+    report.add(
+        "scanning/center_of_mass_error_median",
+        percentile(&mut com, 0.5),
+        "cm",
+        format!(
+            "max {:.1} cm; {} of {n} under 2 cm (target < 2 cm)",
+            percentile(&mut com, 1.0),
+            within(&com, 2.0)
+        ),
+    );
     report.add("scanning/surface_p95_per_metre_median", percentile(&mut p95, 0.5), "cm", format!("symmetric surface distance, 95th percentile, per metre of stone; max {:.1}; {} of {n} under 3 cm (target < 3 cm for a 1 m stone)", percentile(&mut p95, 1.0), within(&p95, 3.0)));
-    report.add("scanning/hausdorff_median", percentile(&mut hausdorff, 0.5), "cm", format!("max {:.1} cm", percentile(&mut hausdorff, 1.0)));
-    report.add("scanning/processing_median", percentile(&mut processing, 0.5), "s", format!("returns → closed mesh → model, one core; max {:.2} s (target < 2 s)", percentile(&mut processing, 1.0)));
-    report.add("scanning/faces", faces.iter().sum::<f64>() / n as f64, "faces", "per model (target 500–2000)");
-    report.add("scanning/motion", runs.iter().map(|r| r.motion_s).sum::<f64>() / n as f64, "s", format!("scan motion, machine time; models written to {}", export.display()));
+    report.add(
+        "scanning/hausdorff_median",
+        percentile(&mut hausdorff, 0.5),
+        "cm",
+        format!("max {:.1} cm", percentile(&mut hausdorff, 1.0)),
+    );
+    report.add(
+        "scanning/processing_median",
+        percentile(&mut processing, 0.5),
+        "s",
+        format!(
+            "returns → closed mesh → model, one core; max {:.2} s (target < 2 s)",
+            percentile(&mut processing, 1.0)
+        ),
+    );
+    report.add(
+        "scanning/faces",
+        faces.iter().sum::<f64>() / n as f64,
+        "faces",
+        "per model (target 500–2000)",
+    );
+    report.add(
+        "scanning/motion",
+        runs.iter().map(|r| r.motion_s).sum::<f64>() / n as f64,
+        "s",
+        format!("scan motion, machine time; models written to {}", export.display()),
+    );
     Ok(())
 }

@@ -5,13 +5,13 @@
 
 use std::time::Duration;
 
-use cairn_sim::lidar::{scan, LidarModel};
+use cairn_sim::lidar::{LidarModel, scan};
 use cairn_sim::twin::Twin;
 use cairn_sim::world::SimWorld;
 use cairn_site_config::SiteConfig;
 use rand::SeedableRng;
 
-use crate::{measure, Report};
+use crate::{Report, measure};
 
 pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let site = SiteConfig::embedded_default()?;
@@ -29,15 +29,31 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     });
     let rays = model.rays_per_scan() as f64;
     let seconds = t.median.as_secs_f64();
-    let note = format!("median of {} scans; {} stones, {} returns of {} rays; target ≥ 5 M rays/s", t.samples, world.stones.len(), returns, rays);
+    let note = format!(
+        "median of {} scans; {} stones, {} returns of {} rays; target ≥ 5 M rays/s",
+        t.samples,
+        world.stones.len(),
+        returns,
+        rays
+    );
     report.add("sim/lidar/scan", seconds * 1e3, "ms", note.clone());
     report.add("sim/lidar/rays_per_second", rays / seconds / 1e6, "M rays/s", note);
     let load = 2.0 * model.rate_hz * seconds;
-    report.add("sim/lidar/both_sensors_full_rate", load * 100.0, "% core", "2 sensors × 10 Hz × one scan; target < 100 %");
+    report.add(
+        "sim/lidar/both_sensors_full_rate",
+        load * 100.0,
+        "% core",
+        "2 sensors × 10 Hz × one scan; target < 100 %",
+    );
 
     let t0 = std::time::Instant::now();
     let (mut twin, settled) = Twin::new(&site, 60.0)?;
-    report.add("sim/twin/build_and_settle", t0.elapsed().as_secs_f64(), "s", format!("{} stones, settled: {settled}", twin.world.stones.len()));
+    report.add(
+        "sim/twin/build_and_settle",
+        t0.elapsed().as_secs_f64(),
+        "s",
+        format!("{} stones, settled: {settled}", twin.world.stones.len()),
+    );
     let simulated = 10.0;
     let t0 = std::time::Instant::now();
     while (twin.elapsed_ns() as f64) < simulated * 1e9 {
@@ -48,7 +64,10 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "sim/twin/realtime_factor",
         simulated / wall,
         "x",
-        format!("{simulated} s simulated in {wall:.2} s: physics at {} Hz, both LiDARs, IMU, GNSS, truth", site.sim.physics_hz),
+        format!(
+            "{simulated} s simulated in {wall:.2} s: physics at {} Hz, both LiDARs, IMU, GNSS, truth",
+            site.sim.physics_hz
+        ),
     );
     Ok(())
 }

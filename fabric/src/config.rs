@@ -29,10 +29,18 @@ fn json_list(items: &[String]) -> String {
 fn common(site: &SiteConfig, mode: &str) -> Result<zenoh::Config, ConfigError> {
     let mut config = zenoh::Config::default();
     set(&mut config, "mode", &format!("{mode:?}"))?;
-    let multicast = if site.fabric.multicast_scouting { "true" } else { "false" };
+    let multicast = if site.fabric.multicast_scouting {
+        "true"
+    } else {
+        "false"
+    };
     set(&mut config, "scouting/multicast/enabled", multicast)?;
     set(&mut config, "scouting/gossip/enabled", "false")?;
-    set(&mut config, "transport/link/tx/lease", &site.fabric.lease_ms.to_string())?;
+    set(
+        &mut config,
+        "transport/link/tx/lease",
+        &site.fabric.lease_ms.to_string(),
+    )?;
     // Four keep-alives per lease, zenoh's own ratio.
     set(&mut config, "transport/link/tx/keep_alive", "4")?;
     // No zenoh admin space or timestamps needed; keep the router lean.

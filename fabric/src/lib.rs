@@ -8,9 +8,11 @@ mod node;
 pub mod probe;
 mod shutdown;
 
-pub use config::{client_config, router_config, ConfigError};
-pub use node::{Node, NodeError, Publisher, RpcReply, Subscription};
-pub use shutdown::{install as install_signal_handlers, shutdown_signal, ShutdownReason};
+pub use config::{ConfigError, client_config, router_config};
+pub use node::{Node, NodeError, Publisher, Refusal, RpcRefusal, RpcReply, StopFlag, Subscription, Worker};
+
+pub mod fault;
+pub use shutdown::{ShutdownReason, install as install_signal_handlers, shutdown_signal};
 
 /// How long a publish, rpc or declaration may take before it counts as failed.
 pub const IO_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);

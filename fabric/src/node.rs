@@ -5,15 +5,17 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{Clock, ClockMode, InputStats, Metric, Ping, Rejected, RpcError, ServiceInfo};
-use cairn_protocol::{decode, encode, peek_schema, DecodeError, Id, Message, ServiceName, SiteKeys, Stamped, PROTOCOL_VERSION};
+use cairn_protocol::messages::{Clock, ClockMode, InputStats, Metric, Ping, Rejected, RpcCode, RpcError, ServiceInfo};
+use cairn_protocol::{
+    DecodeError, Id, Message, PROTOCOL_VERSION, ServiceName, SiteKeys, Stamped, decode, encode, peek_schema,
+};
 use cairn_site_config::SiteConfig;
 use tokio::task::JoinHandle;
 use zenoh::Session;
 
-use crate::config::{client_config, ConfigError};
-use crate::shutdown::{shutdown_signal, ShutdownReason};
 use crate::IO_TIMEOUT;
+use crate::config::{ConfigError, client_config};
+use crate::shutdown::{ShutdownReason, shutdown_signal};
 
 #[derive(Debug, thiserror::Error)]
 pub enum NodeError {
@@ -26,7 +28,10 @@ pub enum NodeError {
     #[error("{service} is not placed on any machine of site {site}")]
     NotPlaced { service: ServiceName, site: String },
     #[error("{service}: stopped by {reason} before its router answered")]
-    StoppedWhileConnecting { service: ServiceName, reason: ShutdownReason },
+    StoppedWhileConnecting {
+        service: ServiceName,
+        reason: ShutdownReason,
+    },
     #[error("{service}: cannot {what} {key}: {detail}")]
     Zenoh {
         service: ServiceName,
@@ -35,9 +40,78 @@ pub enum NodeError {
         detail: String,
     },
     #[error("{service}: cannot encode for {key}: {detail}")]
-    Encode { service: ServiceName, key: String, detail: String },
+    Encode {
+        service: ServiceName,
+        key: String,
+        detail: String,
+    },
     #[error("{service}: cannot listen for signals: {detail}")]
     Signals { service: ServiceName, detail: String },
+    #[error("{service}: cannot start worker {worker}: {source}")]
+    Spawn {
+        service: ServiceName,
+        worker: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A worker or a handler of the node ended unexpectedly; the node withdrew its liveliness.
+    #[error("{service} failed: {reason}")]
+    Failed { service: ServiceName, reason: String },
+}
+
+/// An rpc's refusal: a stable code for the caller to act on and a message for people.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Refusal {
+    pub code: RpcCode,
+    pub message: String,
+}
+
+impl Refusal {
+    pub fn new(code: RpcCode, message: impl std::fmt::Display) -> Self {
+        Self {
+            code,
+            message: message.to_string(),
+        }
+    }
+
+    /// The request itself is wrong (out of bounds, inconsistent); resending it fails again.
+    pub fn bad_request(message: impl std::fmt::Display) -> Self {
+        Self::new(RpcCode::BadRequest, message)
+    }
+
+    /// A fault inside the service.
+    pub fn internal(message: impl std::fmt::Display) -> Self {
+        Self::new(RpcCode::Internal, message)
+    }
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.code, self.message)
+    }
+}
+
+/// A library error that an rpc can refuse with: it names its own code, so that `?` in a handler
+/// turns it into a `Refusal` and the message keeps the error's whole chain.
+pub trait RpcRefusal: std::error::Error {
+    fn code(&self) -> RpcCode;
+}
+
+impl<E: RpcRefusal> From<E> for Refusal {
+    fn from(error: E) -> Self {
+        let mut message = error.to_string();
+        let mut source = error.source();
+        while let Some(cause) = source {
+            let text = cause.to_string();
+            // `#[error(transparent)]` and "{0}" wrappers repeat their source's text.
+            if !message.ends_with(&text) {
+                message.push_str(": ");
+                message.push_str(&text);
+            }
+            source = cause.source();
+        }
+        Refusal::new(error.code(), message)
+    }
 }
 
 /// What one input key has seen.
@@ -62,6 +136,8 @@ struct Inner {
     report_budget: Mutex<ReportBudget>,
     tasks: Mutex<Vec<JoinHandle<()>>>,
     clock: Mutex<Option<ClockReading>>,
+    /// The first fault of a worker or handler; the node stops being alive when it is set.
+    fault: tokio::sync::watch::Sender<Option<String>>,
 }
 
 /// The latest site-clock message and when it arrived.
@@ -112,8 +188,25 @@ impl ReportBudget {
     }
 }
 
-/// The reply of an rpc handler: a body, or an error message for the caller.
-pub type RpcReply<R> = Result<R, String>;
+/// The reply of an rpc handler: a body, or a refusal for the caller.
+pub type RpcReply<R> = Result<R, Refusal>;
+
+/// The clock's speed beyond which a `Clock` message is refused: no simulator runs a site ten
+/// thousand times faster than real time, and larger rates overflow the extrapolation.
+const MAX_CLOCK_RATE: f64 = 10_000.0;
+/// Site times beyond this (2200-01-01) are refused as corrupt, ns since the Unix epoch.
+const MAX_CLOCK_NS: u64 = 7_258_118_400_000_000_000;
+
+/// What a panic carried, for the fault report.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = panic.downcast_ref::<&str>() {
+        (*s).to_string()
+    } else if let Some(s) = panic.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_string()
+    }
+}
 
 impl Node {
     /// Connects `service` to its machine's router, retrying (and saying so) until the router
@@ -170,6 +263,7 @@ impl Node {
                 report_budget: Mutex::new(ReportBudget::new()),
                 tasks: Mutex::new(Vec::new()),
                 clock: Mutex::new(None),
+                fault: tokio::sync::watch::Sender::new(None),
             }),
         };
         node.serve_ping().await?;
@@ -198,8 +292,14 @@ impl Node {
     /// it arrived at the clock's rate. Before any clock message arrives, wall time.
     pub fn now_ns(&self) -> u64 {
         match self.inner.clock.lock().ok().and_then(|c| *c) {
-            Some(c) => c.time_ns + (c.received.elapsed().as_nanos() as f64 * c.rate) as u64,
-            None => SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0),
+            // `as` saturates a float; the sum saturates too: no input can overflow the clock.
+            Some(c) => c
+                .time_ns
+                .saturating_add((c.received.elapsed().as_nanos() as f64 * c.rate) as u64),
+            None => SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0),
         }
     }
 
@@ -211,18 +311,67 @@ impl Node {
     async fn follow_clock(&self) -> Result<(), NodeError> {
         let key = self.inner.keys.clock();
         let node = self.clone();
-        self.subscribe::<Clock, _>(&key, move |m| {
-            let rate = match m.body.mode {
-                _ if m.body.paused => 0.0,
-                ClockMode::RealTime => 1.0,
-                ClockMode::Scaled(speed) if speed.is_finite() && speed > 0.0 => speed,
-                ClockMode::Scaled(_) | ClockMode::AsFastAsPossible => 0.0,
-            };
+        self.subscribe_checked::<Clock, _, _>(&key, move |m| {
+            let rate = clock_rate(&m.body)?;
             if let Ok(mut clock) = node.inner.clock.lock() {
-                *clock = Some(ClockReading { time_ns: m.body.time_ns, received: Instant::now(), rate });
+                *clock = Some(ClockReading {
+                    time_ns: m.body.time_ns,
+                    received: Instant::now(),
+                    rate,
+                });
             }
+            Ok::<(), String>(())
         })
         .await
+    }
+
+    /// Records the node's first fault: it is logged, and `alive_until_shutdown` withdraws the
+    /// liveliness token and returns it, so that the process exits non-zero with the reason.
+    pub fn fail(&self, reason: impl Into<String>) {
+        let reason = reason.into();
+        tracing::error!(service = %self.inner.service, "{reason}");
+        self.inner.fault.send_if_modified(|fault| {
+            if fault.is_none() {
+                *fault = Some(reason);
+                true
+            } else {
+                false
+            }
+        });
+    }
+
+    /// Runs `work` on a thread of its own (physics, registration: CPU work that must not stall
+    /// the network tasks). It gets a flag that `Worker::stop` raises. If it ends before it is
+    /// asked to, returns an error or panics, the node fails: see `fail`.
+    pub fn spawn_worker<F, E>(&self, name: &str, work: F) -> Result<Worker, NodeError>
+    where
+        F: FnOnce(StopFlag) -> Result<(), E> + Send + 'static,
+        E: std::fmt::Display,
+    {
+        let stop = StopFlag::default();
+        let node = self.clone();
+        let (flag, worker) = (stop.clone(), name.to_string());
+        let handle = std::thread::Builder::new()
+            .name(name.to_string())
+            .spawn(move || {
+                let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(flag.clone())));
+                let reason = match outcome {
+                    Ok(Ok(())) if flag.is_raised() => return,
+                    Ok(Ok(())) => format!("worker {worker} ended unexpectedly"),
+                    Ok(Err(e)) => format!("worker {worker} failed: {e}"),
+                    Err(panic) => format!("worker {worker} panicked: {}", panic_message(&*panic)),
+                };
+                node.fail(reason);
+            })
+            .map_err(|source| NodeError::Spawn {
+                service: self.inner.service,
+                worker: name.to_string(),
+                source,
+            })?;
+        Ok(Worker {
+            stop,
+            handle: Some(handle),
+        })
     }
 
     fn zenoh_error(&self, what: &'static str, key: &str, e: impl std::fmt::Display) -> NodeError {
@@ -280,7 +429,9 @@ impl Node {
     /// A named count of this service's (dropped points, registered scans...), reported by
     /// `ping`; the same name gives the same counter.
     pub fn metric(&self, name: &str) -> Arc<AtomicU64> {
-        let Ok(mut metrics) = self.inner.metrics.lock() else { return Arc::new(AtomicU64::new(0)) };
+        let Ok(mut metrics) = self.inner.metrics.lock() else {
+            return Arc::new(AtomicU64::new(0));
+        };
         if let Some((_, m)) = metrics.iter().find(|(n, _)| n == name) {
             return m.clone();
         }
@@ -292,10 +443,11 @@ impl Node {
     /// Like `subscribe`, but `handler` may refuse a well-formed message whose content is
     /// unusable (NaN readings, an empty scan): it is then counted, reported and dropped like a
     /// malformed one.
-    pub async fn subscribe_checked<T, F>(&self, key: &str, handler: F) -> Result<(), NodeError>
+    pub async fn subscribe_checked<T, F, E>(&self, key: &str, handler: F) -> Result<(), NodeError>
     where
         T: Message + Send + 'static,
-        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), E> + Send + 'static,
+        E: std::fmt::Display,
     {
         self.subscribe_checked_raw(key, handler).await.map(drop)
     }
@@ -303,22 +455,31 @@ impl Node {
     /// Like `subscribe_checked`, but the subscription ends when the returned guard drops. For
     /// fast streams a node reads only now and then: a subscriber left unread fills up and
     /// stalls the whole session, and a frozen process's subscriptions load its router.
-    pub async fn subscribe_checked_while<T, F>(&self, key: &str, handler: F) -> Result<Subscription, NodeError>
+    pub async fn subscribe_checked_while<T, F, E>(&self, key: &str, handler: F) -> Result<Subscription, NodeError>
     where
         T: Message + Send + 'static,
-        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), E> + Send + 'static,
+        E: std::fmt::Display,
     {
         self.subscribe_checked_raw(key, handler).await.map(Subscription)
     }
 
-    async fn subscribe_checked_raw<T, F>(&self, key: &str, mut handler: F) -> Result<tokio::task::AbortHandle, NodeError>
+    async fn subscribe_checked_raw<T, F, E>(
+        &self,
+        key: &str,
+        mut handler: F,
+    ) -> Result<tokio::task::AbortHandle, NodeError>
     where
         T: Message + Send + 'static,
-        F: FnMut(Stamped<T>) -> Result<(), String> + Send + 'static,
+        F: FnMut(Stamped<T>) -> Result<(), E> + Send + 'static,
+        E: std::fmt::Display,
     {
         self.subscribe_raw(key, T::SCHEMA, move |_, bytes| {
             let message = decode::<T>(bytes)?;
-            handler(message).map_err(|detail| DecodeError::Invalid { schema: T::SCHEMA, detail })
+            handler(message).map_err(|e| DecodeError::Invalid {
+                schema: T::SCHEMA,
+                detail: e.to_string(),
+            })
         })
         .await
     }
@@ -330,7 +491,9 @@ impl Node {
         T: Message + Send + 'static,
         F: FnMut(Stamped<T>) + Send + 'static,
     {
-        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| decode::<T>(bytes).map(&mut handler)).await.map(drop)
+        self.subscribe_raw(key, T::SCHEMA, move |_, bytes| decode::<T>(bytes).map(&mut handler))
+            .await
+            .map(drop)
     }
 
     /// Subscribes to `key` for any cairn message: `handler` gets the key, the schema and the
@@ -342,7 +505,9 @@ impl Node {
     {
         self.subscribe_raw(key, "*", move |sample_key, bytes| match peek_schema(bytes)? {
             schema if schema.starts_with("cairn.") => handler(sample_key, &schema, bytes),
-            schema => Err(DecodeError::NotAnEnvelope { detail: format!("schema {schema:?} is not a cairn schema") }),
+            schema => Err(DecodeError::NotAnEnvelope {
+                detail: format!("schema {schema:?} is not a cairn schema"),
+            }),
         })
         .await
         .map(drop)
@@ -350,7 +515,12 @@ impl Node {
 
     /// The subscription loop both share: `accept` decodes and handles one payload; its error
     /// counts, reports and drops the sample.
-    async fn subscribe_raw<F>(&self, key: &str, schema: &'static str, mut accept: F) -> Result<tokio::task::AbortHandle, NodeError>
+    async fn subscribe_raw<F>(
+        &self,
+        key: &str,
+        schema: &'static str,
+        mut accept: F,
+    ) -> Result<tokio::task::AbortHandle, NodeError>
     where
         F: FnMut(&str, &[u8]) -> Result<(), DecodeError> + Send + 'static,
     {
@@ -362,15 +532,23 @@ impl Node {
             .map_err(|e| self.zenoh_error("subscribe to", key, e))?;
         let counter = self.counter(key, schema);
         let node = self.clone();
+        let key = key.to_string();
         Ok(self.spawn(async move {
             while let Ok(sample) = subscriber.recv_async().await {
                 let bytes = sample.payload().to_bytes();
                 let sample_key = sample.key_expr().as_str();
-                match accept(sample_key, &bytes) {
-                    Ok(()) => {
+                // A handler that panics has left its state unknown: the node fails rather than
+                // go on looking healthy.
+                let accepted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| accept(sample_key, &bytes)));
+                match accepted {
+                    Ok(Ok(())) => {
                         counter.accepted.fetch_add(1, Ordering::Relaxed);
                     }
-                    Err(e) => node.reject(&counter, sample_key, &e).await,
+                    Ok(Err(e)) => node.reject(&counter, sample_key, &e).await,
+                    Err(panic) => {
+                        node.fail(format!("the handler of {key} panicked: {}", panic_message(&*panic)));
+                        break;
+                    }
                 }
             }
         }))
@@ -431,21 +609,36 @@ impl Node {
                 let reply = match decode::<Q>(&bytes) {
                     Ok(request) => {
                         counter.accepted.fetch_add(1, Ordering::Relaxed);
-                        handler(&node, request)
+                        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| handler(&node, request))) {
+                            Ok(reply) => reply,
+                            Err(panic) => {
+                                let reason =
+                                    format!("the {} rpc panicked: {}", method.as_str(), panic_message(&*panic));
+                                node.fail(reason.clone());
+                                Err(Refusal::internal(reason))
+                            }
+                        }
                     }
                     Err(e) => {
                         node.reject(&counter, &key, &e).await;
-                        Err(format!("malformed {} request: {e}", Q::SCHEMA))
+                        Err(Refusal::bad_request(format!("malformed {} request: {e}", Q::SCHEMA)))
                     }
                 };
                 let stamp = node.now_ns();
                 let source = node.inner.source.clone();
                 let encoded = match reply {
                     Ok(body) => encode(&Stamped::new(0, stamp, "", source, body)).map(Ok),
-                    Err(message) => encode(&Stamped::new(0, stamp, "", source, RpcError {
-                        method: method.as_str().to_string(),
-                        message,
-                    }))
+                    Err(refusal) => encode(&Stamped::new(
+                        0,
+                        stamp,
+                        "",
+                        source,
+                        RpcError {
+                            method: method.as_str().to_string(),
+                            message: refusal.message,
+                            code: refusal.code,
+                        },
+                    ))
                     .map(Err),
                 };
                 let sent = match encoded {
@@ -465,7 +658,8 @@ impl Node {
     }
 
     async fn serve_ping(&self) -> Result<(), NodeError> {
-        self.serve_rpc::<Ping, ServiceInfo, _>(RpcMethod::Ping, |node, _| Ok(node.info())).await
+        self.serve_rpc::<Ping, ServiceInfo, _>(RpcMethod::Ping, |node, _| Ok(node.info()))
+            .await
     }
 
     /// What `ping` answers: who and where this node is, and what its inputs have seen.
@@ -498,24 +692,38 @@ impl Node {
                 .inner
                 .metrics
                 .lock()
-                .map(|m| m.iter().map(|(name, v)| Metric { name: name.clone(), value: v.load(Ordering::Relaxed) }).collect())
+                .map(|m| {
+                    m.iter()
+                        .map(|(name, v)| Metric {
+                            name: name.clone(),
+                            value: v.load(Ordering::Relaxed),
+                        })
+                        .collect()
+                })
                 .unwrap_or_default(),
         }
     }
 
     /// Declares the node alive (after its subscriptions and rpcs, so that whoever sees the
-    /// token can use them), runs until SIGINT or SIGTERM, then withdraws the token and closes.
+    /// token can use them), runs until SIGINT or SIGTERM (or a fault), then withdraws the token
+    /// and closes.
     pub async fn run_until_shutdown(self) -> Result<ShutdownReason, NodeError> {
-        let reason = self.alive_until_shutdown().await?;
+        let outcome = self.alive_until_shutdown().await;
         self.close().await;
-        Ok(reason)
+        outcome
     }
 
     /// As `run_until_shutdown`, but leaves the session open, for a service that must stop its
-    /// own work (and its last publications) before `close`.
+    /// own work (and its last publications) before `close`. A fault (`fail`) ends it as a
+    /// signal does, with `NodeError::Failed`; the token is withdrawn either way.
     pub async fn alive_until_shutdown(&self) -> Result<ShutdownReason, NodeError> {
         let service = self.inner.service;
         let alive = self.inner.keys.alive(service, &self.inner.machine);
+        let mut faults = self.inner.fault.subscribe();
+        // A fault before the token would be declared: never alive at all.
+        if let Some(reason) = faults.borrow().clone() {
+            return Err(NodeError::Failed { service, reason });
+        }
         let token = self
             .inner
             .session
@@ -524,14 +732,24 @@ impl Node {
             .await
             .map_err(|e| self.zenoh_error("declare liveliness", &alive, e))?;
         tracing::info!(%service, machine = %self.inner.machine, "alive");
-        let reason = shutdown_signal()
+        let outcome = tokio::select! {
+            reason = shutdown_signal() => reason.map_err(|e| NodeError::Signals { service, detail: e.to_string() }),
+            fault = faults.wait_for(Option::is_some) => {
+                let reason = fault.map(|f| f.clone().unwrap_or_default()).unwrap_or_else(|_| "the fault channel closed".into());
+                Err(NodeError::Failed { service, reason })
+            }
+        };
+        match &outcome {
+            Ok(reason) => tracing::info!(%service, "stopping on {reason}"),
+            Err(e) => tracing::error!(%service, "withdrawing liveliness: {e}"),
+        }
+        if let Err(e) = tokio::time::timeout(IO_TIMEOUT, token.undeclare())
             .await
-            .map_err(|e| NodeError::Signals { service, detail: e.to_string() })?;
-        tracing::info!(%service, "stopping on {reason}");
-        if let Err(e) = token.undeclare().await {
+            .unwrap_or_else(|_| Err("timed out".into()))
+        {
             tracing::warn!(%service, "cannot withdraw liveliness: {e}");
         }
-        Ok(reason)
+        outcome
     }
 
     /// Stops the node's tasks and closes its session.
@@ -541,9 +759,60 @@ impl Node {
                 task.abort();
             }
         }
-        if let Err(e) = tokio::time::timeout(IO_TIMEOUT, self.inner.session.close()).await.unwrap_or_else(|_| Err("timed out".into())) {
+        if let Err(e) = tokio::time::timeout(IO_TIMEOUT, self.inner.session.close())
+            .await
+            .unwrap_or_else(|_| Err("timed out".into()))
+        {
             tracing::warn!(service = %self.inner.service, "cannot close the session: {e}");
         }
+    }
+}
+
+/// Raised when a worker is asked to stop; the worker polls it.
+#[derive(Debug, Clone, Default)]
+pub struct StopFlag(Arc<std::sync::atomic::AtomicBool>);
+
+impl StopFlag {
+    pub fn is_raised(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+
+    pub fn raise(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// A worker thread of a node; see `Node::spawn_worker`.
+pub struct Worker {
+    stop: StopFlag,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Worker {
+    /// Whether the worker is still running.
+    pub fn is_running(&self) -> bool {
+        self.handle.as_ref().is_some_and(|h| !h.is_finished())
+    }
+
+    /// Asks the worker to stop without waiting for it: for a worker that ends on its own once
+    /// another one (that feeds it) has stopped.
+    pub fn request_stop(&self) {
+        self.stop.raise();
+    }
+
+    /// Asks the worker to stop and waits for it (its last publications still go out).
+    pub async fn stop(mut self) {
+        self.stop.raise();
+        if let Some(handle) = self.handle.take() {
+            // A panic was already reported as the node's fault.
+            let _ = tokio::task::spawn_blocking(move || handle.join()).await;
+        }
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.stop.raise();
     }
 }
 
@@ -585,4 +854,21 @@ impl<T: Message> Publisher<T> {
             .await
             .map_err(|e| self.node.zenoh_error("publish on", &self.key, e))
     }
+}
+
+/// How fast site time runs against wall time, from a clock message; 0 when it is paused or runs
+/// as fast as it can, where extrapolating would be a guess. Absurd readings are refused.
+fn clock_rate(clock: &Clock) -> Result<f64, String> {
+    if clock.time_ns > MAX_CLOCK_NS {
+        return Err(format!("site time {} ns is beyond the year 2200", clock.time_ns));
+    }
+    Ok(match clock.mode {
+        _ if clock.paused => 0.0,
+        ClockMode::RealTime => 1.0,
+        ClockMode::Scaled(speed) if speed.is_finite() && speed > 0.0 && speed <= MAX_CLOCK_RATE => speed,
+        ClockMode::Scaled(speed) => {
+            return Err(format!("clock speed {speed} is not in (0, {MAX_CLOCK_RATE}]"));
+        }
+        ClockMode::AsFastAsPossible => 0.0,
+    })
 }

@@ -6,25 +6,33 @@ use std::time::Duration;
 
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{Ping, RpcError, ServiceInfo};
-use cairn_protocol::{decode, encode, Id, ServiceName, SiteKeys, Stamped};
+use cairn_protocol::{Id, ServiceName, SiteKeys, Stamped, decode, encode};
 use cairn_site_config::SiteConfig;
-use zenoh::sample::SampleKind;
 use zenoh::Session;
+use zenoh::sample::SampleKind;
 
-use crate::config::{client_config, ConfigError};
+use crate::config::{ConfigError, client_config};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ProbeError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     #[error("cannot reach the router of {machine} at {endpoint}: {detail}")]
-    Unreachable { machine: String, endpoint: String, detail: String },
+    Unreachable {
+        machine: String,
+        endpoint: String,
+        detail: String,
+    },
     #[error("{what}: {detail}")]
     Zenoh { what: String, detail: String },
     #[error("{service} did not answer ping within {timeout_ms} ms")]
     NoAnswer { service: ServiceName, timeout_ms: u128 },
-    #[error("{service} answered ping with an error: {message}")]
-    RpcFailed { service: ServiceName, message: String },
+    #[error("{service} answered ping with an error ({code}): {message}")]
+    RpcFailed {
+        service: ServiceName,
+        code: cairn_protocol::messages::RpcCode,
+        message: String,
+    },
     #[error("{service} answered ping with a malformed reply: {detail}")]
     BadReply { service: ServiceName, detail: String },
     #[error("timed out after {timeout_ms} ms waiting for {missing:?}")]
@@ -58,7 +66,11 @@ pub async fn alive_now(session: &Session, keys: &SiteKeys, timeout: Duration) ->
         })?;
     let mut out = BTreeSet::new();
     while let Ok(reply) = replies.recv_async().await {
-        if let Some(alive) = reply.result().ok().and_then(|s| keys.parse_alive(s.key_expr().as_str()).ok()) {
+        if let Some(alive) = reply
+            .result()
+            .ok()
+            .and_then(|s| keys.parse_alive(s.key_expr().as_str()).ok())
+        {
             out.insert(alive);
         }
     }
@@ -66,18 +78,36 @@ pub async fn alive_now(session: &Session, keys: &SiteKeys, timeout: Duration) ->
 }
 
 /// Waits, on liveliness events, until every one of `services` is alive, or `timeout`.
-pub async fn wait_alive(session: &Session, keys: &SiteKeys, services: &[ServiceName], timeout: Duration) -> Result<BTreeSet<Alive>, ProbeError> {
-    wait_liveliness(session, keys, timeout, |alive| services.iter().all(|s| alive.iter().any(|(a, _)| a == s)), || {
-        services.iter().map(|s| s.to_string()).collect()
-    })
+pub async fn wait_alive(
+    session: &Session,
+    keys: &SiteKeys,
+    services: &[ServiceName],
+    timeout: Duration,
+) -> Result<BTreeSet<Alive>, ProbeError> {
+    wait_liveliness(
+        session,
+        keys,
+        timeout,
+        |alive| services.iter().all(|s| alive.iter().any(|(a, _)| a == s)),
+        || services.iter().map(|s| s.to_string()).collect(),
+    )
     .await
 }
 
 /// Waits, on liveliness events, until `service` is no longer alive, or `timeout`.
-pub async fn wait_gone(session: &Session, keys: &SiteKeys, service: ServiceName, timeout: Duration) -> Result<BTreeSet<Alive>, ProbeError> {
-    wait_liveliness(session, keys, timeout, |alive| alive.iter().all(|(a, _)| *a != service), || {
-        vec![format!("{service} to leave")]
-    })
+pub async fn wait_gone(
+    session: &Session,
+    keys: &SiteKeys,
+    service: ServiceName,
+    timeout: Duration,
+) -> Result<BTreeSet<Alive>, ProbeError> {
+    wait_liveliness(
+        session,
+        keys,
+        timeout,
+        |alive| alive.iter().all(|(a, _)| *a != service),
+        || vec![format!("{service} to leave")],
+    )
     .await
 }
 
@@ -117,20 +147,25 @@ async fn wait_liveliness(
                 return Err(ProbeError::Zenoh {
                     what: "liveliness subscription".into(),
                     detail: e.to_string(),
-                })
+                });
             }
             Err(_) => {
                 return Err(ProbeError::Timeout {
                     timeout_ms: timeout.as_millis(),
                     missing: missing(),
-                })
+                });
             }
         }
     }
 }
 
 /// Asks `service` for its `ServiceInfo`.
-pub async fn ping(session: &Session, keys: &SiteKeys, service: ServiceName, timeout: Duration) -> Result<ServiceInfo, ProbeError> {
+pub async fn ping(
+    session: &Session,
+    keys: &SiteKeys,
+    service: ServiceName,
+    timeout: Duration,
+) -> Result<ServiceInfo, ProbeError> {
     let request = encode(&Stamped::new(0, 0, "", "cairn-probe", Ping {})).map_err(|e| ProbeError::Zenoh {
         what: "encode ping".into(),
         detail: e.to_string(),
@@ -152,10 +187,20 @@ pub async fn ping(session: &Session, keys: &SiteKeys, service: ServiceName, time
         Ok(reply) => match reply.result() {
             Ok(sample) => decode::<ServiceInfo>(&sample.payload().to_bytes())
                 .map(|m| m.body)
-                .map_err(|e| ProbeError::BadReply { service, detail: e.to_string() }),
+                .map_err(|e| ProbeError::BadReply {
+                    service,
+                    detail: e.to_string(),
+                }),
             Err(err) => Err(match decode::<RpcError>(&err.payload().to_bytes()) {
-                Ok(m) => ProbeError::RpcFailed { service, message: m.body.message },
-                Err(e) => ProbeError::BadReply { service, detail: e.to_string() },
+                Ok(m) => ProbeError::RpcFailed {
+                    service,
+                    code: m.body.code,
+                    message: m.body.message,
+                },
+                Err(e) => ProbeError::BadReply {
+                    service,
+                    detail: e.to_string(),
+                },
             }),
         },
     }

@@ -6,11 +6,24 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum BlobError {
     #[error("{what}: {len} bytes is not a whole number of {stride}-byte elements")]
-    Ragged { what: &'static str, len: usize, stride: usize },
+    Ragged {
+        what: &'static str,
+        len: usize,
+        stride: usize,
+    },
     #[error("{what}: {found} elements where {expected} were expected")]
-    CountMismatch { what: &'static str, expected: usize, found: usize },
+    CountMismatch {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
     #[error("{what}: index {index} at triangle {triangle} is out of range for {vertices} vertices")]
-    IndexOutOfRange { what: &'static str, triangle: usize, index: u32, vertices: usize },
+    IndexOutOfRange {
+        what: &'static str,
+        triangle: usize,
+        index: u32,
+        vertices: usize,
+    },
 }
 
 macro_rules! triple_blob {
@@ -95,9 +108,17 @@ impl F32Blob {
     /// Decodes the scalars; `what` names the field in the error.
     pub fn to_vec(&self, what: &'static str) -> Result<Vec<f32>, BlobError> {
         if !self.0.len().is_multiple_of(4) {
-            return Err(BlobError::Ragged { what, len: self.0.len(), stride: 4 });
+            return Err(BlobError::Ragged {
+                what,
+                len: self.0.len(),
+                stride: 4,
+            });
         }
-        Ok(self.0.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(self
+            .0
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
 }
 
@@ -120,7 +141,11 @@ mod tests {
         let blob = F32x3Blob(vec![0; 13]);
         assert_eq!(
             blob.to_vec("points"),
-            Err(BlobError::Ragged { what: "points", len: 13, stride: 12 })
+            Err(BlobError::Ragged {
+                what: "points",
+                len: 13,
+                stride: 12
+            })
         );
         assert!(U32x3Blob(vec![0; 11]).len("indices").is_err());
     }

@@ -231,9 +231,7 @@ impl SiteKeys {
         })?;
         let mut parts = rest.split('/');
         match (parts.next(), parts.next(), parts.next()) {
-            (Some(service), Some(machine), None) => {
-                Ok((service.parse()?, Id::parse("machine name", machine)?))
-            }
+            (Some(service), Some(machine), None) => Ok((service.parse()?, Id::parse("machine name", machine)?)),
             _ => Err(KeyError::NotACairnKey {
                 key: key.to_string(),
                 why: "expected alive/<service>/<machine>",

@@ -7,7 +7,7 @@ pub mod codec;
 pub mod keys;
 pub mod messages;
 
-pub use blob::{BlobError, F32Blob, F32x3Blob, U32x3Blob, U8Blob};
+pub use blob::{BlobError, F32Blob, F32x3Blob, U8Blob, U32x3Blob};
 pub use codec::{DecodeError, EncodeError, Message, Stamped, decode, encode, peek_schema};
 pub use keys::{Id, KeyError, ServiceName, SiteKeys};
 

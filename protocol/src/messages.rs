@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::blob::{BlobError, F32Blob, F32x3Blob, U32x3Blob, U8Blob};
+use crate::blob::{BlobError, F32Blob, F32x3Blob, U8Blob, U32x3Blob};
 use crate::codec::Message;
 use crate::keys::ServiceName;
 
@@ -153,7 +153,11 @@ impl PointCloud {
     /// The number of points, after checking that every channel has one entry per point.
     pub fn checked_len(&self) -> Result<usize, BlobError> {
         let n = self.points.len("points")?;
-        let channels = [("intensities", &self.intensities, 1), ("rgb", &self.rgb, 3), ("rings", &self.rings, 1)];
+        let channels = [
+            ("intensities", &self.intensities, 1),
+            ("rgb", &self.rgb, 3),
+            ("rings", &self.rings, 1),
+        ];
         for (what, channel, per_point) in channels {
             if let Some(channel) = channel.as_ref().filter(|c| c.0.len() != n * per_point) {
                 return Err(BlobError::CountMismatch {
@@ -638,12 +642,112 @@ pub struct Rejected {
     pub rejected_total: u64,
 }
 
-/// The error reply of an rpc.
+/// The error reply of an rpc: why it refused, as a stable code for the caller to act on and a
+/// message for people. Callers match on `code`, never on `message`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 pub struct RpcError {
     pub method: String,
     pub message: String,
+    #[serde(default)]
+    pub code: RpcCode,
+}
+
+/// Why an rpc refused. On the wire each is its snake_case name; a code this build does not know
+/// arrives as `Other`, so that a newer service's refusals still decode.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(from = "String", into = "String")]
+pub enum RpcCode {
+    /// The request is malformed or out of bounds (wrong schema, NaN, too large); resending it
+    /// unchanged fails the same way.
+    BadRequest,
+    /// The service is doing other work that this request would disturb; retry later.
+    Busy,
+    /// What the request needs is not there yet (no map, no state estimate); retry later.
+    NotReady,
+    /// A fault inside the service; the message says what.
+    Internal,
+    /// scanning: the gripper holds nothing (returns between the jaws, or its opening, say so).
+    NoStoneHeld,
+    /// scanning: the scan leaves part of the stone unseen; the message gives the gap's direction.
+    ScanNotClosed,
+    /// scanning or mapping: too few points on the stone to fit or to refine.
+    TooFewPoints,
+    /// scanning: too few LiDAR scans could be placed in the gripper frame.
+    TooFewScans,
+    /// scanning: no recording of that scan id (never started, already built, or replaced).
+    NotRecording,
+    /// scanning: the scan was of another stone.
+    WrongStone,
+    /// mapping: the model does not explain enough of the map near the guess.
+    PoorFit,
+    /// mapping: the stone was not found around the guess (global registration).
+    NotFound,
+    /// An older peer sent no code.
+    #[default]
+    Unspecified,
+    /// A code this build does not know.
+    Other(#[cfg_attr(test, proptest(regex = "x_[a-z]{1,8}"))] String),
+}
+
+impl RpcCode {
+    pub fn as_str(&self) -> &str {
+        match self {
+            RpcCode::BadRequest => "bad_request",
+            RpcCode::Busy => "busy",
+            RpcCode::NotReady => "not_ready",
+            RpcCode::Internal => "internal",
+            RpcCode::NoStoneHeld => "no_stone_held",
+            RpcCode::ScanNotClosed => "scan_not_closed",
+            RpcCode::TooFewPoints => "too_few_points",
+            RpcCode::TooFewScans => "too_few_scans",
+            RpcCode::NotRecording => "not_recording",
+            RpcCode::WrongStone => "wrong_stone",
+            RpcCode::PoorFit => "poor_fit",
+            RpcCode::NotFound => "not_found",
+            RpcCode::Unspecified => "unspecified",
+            RpcCode::Other(code) => code,
+        }
+    }
+
+    /// Every code this build knows, for the docs and the tests.
+    pub const KNOWN: [RpcCode; 13] = [
+        RpcCode::BadRequest,
+        RpcCode::Busy,
+        RpcCode::NotReady,
+        RpcCode::Internal,
+        RpcCode::NoStoneHeld,
+        RpcCode::ScanNotClosed,
+        RpcCode::TooFewPoints,
+        RpcCode::TooFewScans,
+        RpcCode::NotRecording,
+        RpcCode::WrongStone,
+        RpcCode::PoorFit,
+        RpcCode::NotFound,
+        RpcCode::Unspecified,
+    ];
+}
+
+impl From<String> for RpcCode {
+    fn from(code: String) -> Self {
+        RpcCode::KNOWN
+            .into_iter()
+            .find(|known| known.as_str() == code)
+            .unwrap_or(RpcCode::Other(code))
+    }
+}
+
+impl From<RpcCode> for String {
+    fn from(code: RpcCode) -> String {
+        code.as_str().to_string()
+    }
+}
+
+impl std::fmt::Display for RpcCode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// The simulator's truth about the machine. Only on `sim/truth/...`; no service may use it.

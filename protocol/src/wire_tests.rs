@@ -26,10 +26,20 @@ fn round_trip<T: Message + std::fmt::Debug + PartialEq>(msg: &Stamped<T>) -> Res
 
 /// Every strict prefix must fail (CBOR items are self-delimiting), every bit flip must decode or
 /// fail cleanly, and trailing bytes must be refused.
-fn hostile<T: Message>(msg: &Stamped<T>, cut: prop::sample::Index, flip: prop::sample::Index, bit: u8) -> Result<(), TestCaseError> {
+fn hostile<T: Message>(
+    msg: &Stamped<T>,
+    cut: prop::sample::Index,
+    flip: prop::sample::Index,
+    bit: u8,
+) -> Result<(), TestCaseError> {
     let bytes = encode(msg).map_err(|e| TestCaseError::fail(e.to_string()))?;
     let len = cut.index(bytes.len());
-    prop_assert!(decode::<T>(&bytes[..len]).is_err(), "prefix of {} bytes of {} decoded", len, bytes.len());
+    prop_assert!(
+        decode::<T>(&bytes[..len]).is_err(),
+        "prefix of {} bytes of {} decoded",
+        len,
+        bytes.len()
+    );
     let mut flipped = bytes.clone();
     let at = flip.index(flipped.len());
     flipped[at] ^= 1 << (bit % 8);
@@ -94,12 +104,17 @@ wire_props! {
 
 #[test]
 fn wrong_schema_is_refused_before_the_body() {
-    let alert = stamped(1, 2, "world".into(), Alert {
-        severity: Severity::Warning,
-        code: "joint_limit".into(),
-        message: "boom beyond 1.2 rad".into(),
-        subject: None,
-    });
+    let alert = stamped(
+        1,
+        2,
+        "world".into(),
+        Alert {
+            severity: Severity::Warning,
+            code: "joint_limit".into(),
+            message: "boom beyond 1.2 rad".into(),
+            subject: None,
+        },
+    );
     let bytes = encode(&alert).unwrap();
     assert_eq!(peek_schema(&bytes).unwrap(), "cairn.Alert/1");
     match decode::<Clock>(&bytes) {
@@ -118,16 +133,25 @@ fn a_new_major_version_is_a_mismatch() {
     // "cairn.Ping/1" -> "cairn.Ping/2": same length, so the CBOR stays well-formed.
     let at = bytes.windows(12).position(|w| w == b"cairn.Ping/1").unwrap();
     bytes[at + 11] = b'2';
-    assert!(matches!(decode::<Ping>(&bytes), Err(DecodeError::SchemaMismatch { .. })));
+    assert!(matches!(
+        decode::<Ping>(&bytes),
+        Err(DecodeError::SchemaMismatch { .. })
+    ));
 }
 
 #[test]
 fn empty_and_non_envelope_payloads_are_typed_errors() {
     assert_eq!(decode::<Ping>(&[]), Err(DecodeError::Empty));
     // A valid CBOR integer, but no envelope.
-    assert!(matches!(decode::<Ping>(&[0x01]), Err(DecodeError::NotAnEnvelope { .. })));
+    assert!(matches!(
+        decode::<Ping>(&[0x01]),
+        Err(DecodeError::NotAnEnvelope { .. })
+    ));
     // A map with a truncated first key.
-    assert!(matches!(decode::<Ping>(&[0xa1, 0x66, b's']), Err(DecodeError::Truncated { .. })));
+    assert!(matches!(
+        decode::<Ping>(&[0xa1, 0x66, b's']),
+        Err(DecodeError::Truncated { .. })
+    ));
 }
 
 #[test]
@@ -182,4 +206,21 @@ fn mesh_indices_are_checked() {
     assert!(mesh.decode().is_err());
     let mesh = TriangleMesh::new(&[[0.0; 3]; 3], &[[0, 1, 2]]);
     assert_eq!(mesh.decode().unwrap().1, vec![[0, 1, 2]]);
+}
+
+#[test]
+fn rpc_codes_round_trip_by_name_and_unknown_ones_survive() {
+    for code in RpcCode::KNOWN {
+        assert_eq!(RpcCode::from(code.as_str().to_string()), code);
+    }
+    let names: std::collections::BTreeSet<&str> = RpcCode::KNOWN.iter().map(|c| c.as_str()).collect();
+    assert_eq!(names.len(), RpcCode::KNOWN.len(), "two codes share a name");
+    let newer = RpcError {
+        method: "plan_next".into(),
+        message: "m".into(),
+        code: RpcCode::from("wall_complete".to_string()),
+    };
+    let bytes = encode(&stamped(0, 0, String::new(), newer.clone())).unwrap();
+    assert_eq!(decode::<RpcError>(&bytes).unwrap().body, newer);
+    assert_eq!(newer.code.as_str(), "wall_complete");
 }

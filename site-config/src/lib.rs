@@ -5,9 +5,11 @@
 //! once: an operator fixing a site file in the field should not have to iterate.
 
 mod model;
+pub mod params;
 mod validate;
 
-pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
+pub use params::{Check, ParamsError};
+pub use validate::{Endpoint, JOINT_NAMES, Problems, TRANSPORTS, parse_endpoint};
 
 use std::path::{Path, PathBuf};
 
@@ -70,7 +72,10 @@ impl SiteConfig {
             file: file.clone(),
             source,
         })?;
-        let base = path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
+        let base = path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from("."));
         Self::from_toml_str(&text, &file, &base)
     }
 

@@ -2,7 +2,7 @@ use std::path::Path;
 
 use cairn_protocol::ServiceName;
 
-use crate::{DesignConfig, SiteConfig, SiteError, LOCALHOST_TOML};
+use crate::{DesignConfig, LOCALHOST_TOML, SiteConfig, SiteError};
 
 fn with(edit: impl FnOnce(&str) -> String) -> Result<SiteConfig, SiteError> {
     SiteConfig::from_toml_str(&edit(LOCALHOST_TOML), "edited.toml", Path::new("."))
@@ -40,14 +40,21 @@ fn clients_dial_their_router_on_loopback() {
 fn an_unknown_service_is_named_with_its_line() {
     let msg = problems(with(|t| t.replace("\"viewer\"]", "\"viewer\", \"planner\"]")));
     assert_eq!(msg.len(), 1);
-    assert!(msg[0].contains("edited.toml") && msg[0].contains("unknown service \"planner\""), "{msg:?}");
+    assert!(
+        msg[0].contains("edited.toml") && msg[0].contains("unknown service \"planner\""),
+        "{msg:?}"
+    );
     assert!(msg[0].contains("line"), "{msg:?}");
 }
 
 #[test]
 fn a_negative_height_names_the_field() {
     let msg = problems(with(|t| t.replace("height = 1.2", "height = -1.2")));
-    assert!(msg.iter().any(|m| m.starts_with("design.height: must be a positive number")), "{msg:?}");
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("design.height: must be a positive number")),
+        "{msg:?}"
+    );
 }
 
 #[test]
@@ -59,11 +66,21 @@ fn nan_is_not_a_number_we_accept() {
 #[test]
 fn a_port_clash_on_one_host_is_found() {
     let msg = problems(with(|t| {
-        format!("{t}\n[machines.other]\nrole = \"laptop\"\nlisten = [\"tcp/127.0.0.1:7447\"]\n")
-            .replace("[design]", "[machines.zz]\nrole = \"cloud\"\nlisten = [\"tcp/127.0.0.1:7448\", \"tcp/127.0.0.1:7448\"]\n\n[design]")
+        format!("{t}\n[machines.other]\nrole = \"laptop\"\nlisten = [\"tcp/127.0.0.1:7447\"]\n").replace(
+            "[design]",
+            "[machines.zz]\nrole = \"cloud\"\nlisten = [\"tcp/127.0.0.1:7448\", \"tcp/127.0.0.1:7448\"]\n\n[design]",
+        )
     }));
-    assert!(msg.iter().any(|m| m.starts_with("machines.other.listen[0]") && m.contains("clashes with machine local")), "{msg:?}");
-    assert!(msg.iter().any(|m| m.starts_with("machines.zz.listen[1]") && m.contains("already used")), "{msg:?}");
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("machines.other.listen[0]") && m.contains("clashes with machine local")),
+        "{msg:?}"
+    );
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("machines.zz.listen[1]") && m.contains("already used")),
+        "{msg:?}"
+    );
 }
 
 #[test]
@@ -71,7 +88,10 @@ fn a_service_on_two_machines_is_refused() {
     let msg = problems(with(|t| {
         t.replace("[design]", "[machines.second]\nrole = \"cloud\"\nlisten = [\"tcp/127.0.0.1:7450\"]\nservices = [\"mapping\"]\n\n[design]")
     }));
-    assert!(msg.iter().any(|m| m.contains("(mapping)") && m.contains("exactly one")), "{msg:?}");
+    assert!(
+        msg.iter().any(|m| m.contains("(mapping)") && m.contains("exactly one")),
+        "{msg:?}"
+    );
 }
 
 #[test]
@@ -79,9 +99,18 @@ fn a_missing_mesh_file_is_named() {
     let msg = problems(with(|t| {
         let start = t.find("[design]").unwrap();
         let end = t.find("[inventory]").unwrap();
-        format!("{}[design]\nkind = \"mesh\"\npath = \"designs/nowhere.obj\"\n\n{}", &t[..start], &t[end..])
+        format!(
+            "{}[design]\nkind = \"mesh\"\npath = \"designs/nowhere.obj\"\n\n{}",
+            &t[..start],
+            &t[end..]
+        )
     }));
-    assert!(msg.iter().any(|m| m.starts_with("design.path: mesh file") && m.contains("nowhere.obj") && m.contains("does not exist")), "{msg:?}");
+    assert!(
+        msg.iter().any(|m| m.starts_with("design.path: mesh file")
+            && m.contains("nowhere.obj")
+            && m.contains("does not exist")),
+        "{msg:?}"
+    );
 }
 
 #[test]
@@ -91,7 +120,11 @@ fn an_existing_mesh_design_loads_relative_to_the_site_file() {
     std::fs::write(dir.path().join("designs/wall.obj"), "v 0 0 0\n").unwrap();
     let start = LOCALHOST_TOML.find("[design]").unwrap();
     let end = LOCALHOST_TOML.find("[inventory]").unwrap();
-    let text = format!("{}[design]\nkind = \"mesh\"\npath = \"designs/wall.obj\"\n\n{}", &LOCALHOST_TOML[..start], &LOCALHOST_TOML[end..]);
+    let text = format!(
+        "{}[design]\nkind = \"mesh\"\npath = \"designs/wall.obj\"\n\n{}",
+        &LOCALHOST_TOML[..start],
+        &LOCALHOST_TOML[end..]
+    );
     let path = dir.path().join("site.toml");
     std::fs::write(&path, text).unwrap();
     let site = SiteConfig::load(&path).unwrap();
@@ -101,7 +134,11 @@ fn an_existing_mesh_design_loads_relative_to_the_site_file() {
 #[test]
 fn bad_endpoints_say_what_is_expected() {
     let msg = problems(with(|t| t.replace("tcp/127.0.0.1:7447", "udp/127.0.0.1:99999")));
-    assert!(msg.iter().any(|m| m.starts_with("machines.local.listen[0]") && m.contains("transport \"udp\"")), "{msg:?}");
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("machines.local.listen[0]") && m.contains("transport \"udp\"")),
+        "{msg:?}"
+    );
     let msg = problems(with(|t| t.replace("tcp/127.0.0.1:7447", "tcp/127.0.0.1:99999")));
     assert!(msg.iter().any(|m| m.contains("port \"99999\"")), "{msg:?}");
 }
@@ -120,18 +157,38 @@ fn a_bad_site_id_is_refused() {
 
 #[test]
 fn joint_limits_are_checked() {
-    let msg = problems(with(|t| t.replace("name = \"stick\"\nmin = -2.6", "name = \"stick\"\nmin = 0.5")));
-    assert!(msg.iter().any(|m| m.starts_with("limits.joints[2].max") && m.contains("must exceed min")), "{msg:?}");
+    let msg = problems(with(|t| {
+        t.replace("name = \"stick\"\nmin = -2.6", "name = \"stick\"\nmin = 0.5")
+    }));
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("limits.joints[2].max") && m.contains("must exceed min")),
+        "{msg:?}"
+    );
     let msg = problems(with(|t| t.replace("name = \"gripper\"", "name = \"grabber\"")));
     assert!(msg.iter().any(|m| m.contains("unknown joint \"grabber\"")), "{msg:?}");
-    assert!(msg.iter().any(|m| m.contains("joint \"gripper\" has no limits")), "{msg:?}");
+    assert!(
+        msg.iter().any(|m| m.contains("joint \"gripper\" has no limits")),
+        "{msg:?}"
+    );
 }
 
 #[test]
 fn an_inconsistent_batter_is_refused() {
-    let msg = problems(with(|t| t.replace("top_width = 0.7", "top_width = 0.7\nbatter_deg = 30.0")));
-    assert!(msg.iter().any(|m| m.starts_with("design.batter_deg") && m.contains("11.77")), "{msg:?}");
-    assert!(problems(with(|t| t.replace("top_width = 0.7", "top_width = 0.7\nbatter_deg = 11.8"))).is_empty());
+    let msg = problems(with(|t| {
+        t.replace("top_width = 0.7", "top_width = 0.7\nbatter_deg = 30.0")
+    }));
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("design.batter_deg") && m.contains("11.77")),
+        "{msg:?}"
+    );
+    assert!(
+        problems(with(
+            |t| t.replace("top_width = 0.7", "top_width = 0.7\nbatter_deg = 11.8")
+        ))
+        .is_empty()
+    );
 }
 
 #[test]
@@ -143,6 +200,9 @@ fn a_site_survives_a_trip_through_toml() {
 
 #[test]
 fn all_problems_are_reported_at_once() {
-    let msg = problems(with(|t| t.replace("height = 1.2", "height = 0").replace("count = 24", "count = 0")));
+    let msg = problems(with(|t| {
+        t.replace("height = 1.2", "height = 0")
+            .replace("count = 24", "count = 0")
+    }));
     assert!(msg.len() >= 2, "{msg:?}");
 }

@@ -7,8 +7,9 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use crate::model::*;
 use crate::Problem;
+use crate::model::*;
+use crate::params::Check;
 
 /// The joints of the HEAP-like machine model, in chain order.
 pub const JOINT_NAMES: [&str; 6] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate", "gripper"];
@@ -16,10 +17,20 @@ pub const JOINT_NAMES: [&str; 6] = ["cabin_yaw", "boom", "stick", "wrist_tilt", 
 /// The transports this build of cairn carries.
 pub const TRANSPORTS: [&str; 2] = ["tcp", "tls"];
 
-struct Problems(Vec<Problem>);
+/// The problems found so far, each naming its field.
+#[derive(Debug, Default)]
+pub struct Problems(pub(crate) Vec<Problem>);
 
 impl Problems {
-    fn add(&mut self, field: impl Into<String>, problem: impl Into<String>) {
+    pub(crate) fn into_result(self) -> Result<(), crate::params::ParamsError> {
+        if self.0.is_empty() {
+            Ok(())
+        } else {
+            Err(crate::params::ParamsError { problems: self.0 })
+        }
+    }
+
+    pub(crate) fn add(&mut self, field: impl Into<String>, problem: impl Into<String>) {
         self.0.push(Problem {
             field: field.into(),
             problem: problem.into(),
@@ -49,11 +60,14 @@ pub struct Endpoint {
 }
 
 pub fn parse_endpoint(text: &str) -> Result<Endpoint, String> {
-    let (transport, address) = text
-        .split_once('/')
-        .ok_or_else(|| format!("{text:?} is not an endpoint; expected <transport>/<host>:<port>, e.g. tcp/127.0.0.1:7447"))?;
+    let (transport, address) = text.split_once('/').ok_or_else(|| {
+        format!("{text:?} is not an endpoint; expected <transport>/<host>:<port>, e.g. tcp/127.0.0.1:7447")
+    })?;
     if !TRANSPORTS.contains(&transport) {
-        return Err(format!("{text:?}: transport {transport:?} is not one of {}", TRANSPORTS.join(", ")));
+        return Err(format!(
+            "{text:?}: transport {transport:?} is not one of {}",
+            TRANSPORTS.join(", ")
+        ));
     }
     // Zenoh puts endpoint options after '#' or '?'.
     let address = address.split(['#', '?']).next().unwrap_or(address);
@@ -87,13 +101,18 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_limits(&site.limits, &mut p);
     check_viewer(site, &mut p);
     check_machine(&site.machine, &mut p);
+    site.mapping.check("mapping", &mut p);
+    site.scanning.check("scanning", &mut p);
     p.0
 }
 
 fn check_fabric(site: &SiteConfig, p: &mut Problems) {
     let f = &site.fabric;
     if f.lease_ms < 500 {
-        p.add("fabric.lease_ms", format!("must be at least 500 ms, found {}", f.lease_ms));
+        p.add(
+            "fabric.lease_ms",
+            format!("must be at least 500 ms, found {}", f.lease_ms),
+        );
     }
     if f.reconnect_ms == 0 {
         p.add("fabric.reconnect_ms", "must be more than 0");
@@ -111,7 +130,10 @@ fn check_machines(site: &SiteConfig, p: &mut Problems) {
     for (name, machine) in &site.machines {
         let here = format!("machines.{name}");
         if machine.listen.is_empty() {
-            p.add(format!("{here}.listen"), "a machine's router needs at least one listen endpoint");
+            p.add(
+                format!("{here}.listen"),
+                "a machine's router needs at least one listen endpoint",
+            );
         }
         let mut own = BTreeSet::new();
         for (i, text) in machine.listen.iter().enumerate() {
@@ -123,12 +145,21 @@ fn check_machines(site: &SiteConfig, p: &mut Problems) {
                         p.add(&field, format!("{text:?}: a router needs a fixed port, not 0"));
                     }
                     if !own.insert(ep.port) {
-                        p.add(&field, format!("port {} is already used by another listen endpoint of {name}", ep.port));
+                        p.add(
+                            &field,
+                            format!("port {} is already used by another listen endpoint of {name}", ep.port),
+                        );
                     }
                     if is_loopback(&ep.host) {
                         let key = ("loopback".to_string(), ep.port);
                         if let Some(other) = listeners.get(&key).filter(|other| *other != name.as_str()) {
-                            p.add(&field, format!("port {} clashes with machine {other}, which listens on it on this host too", ep.port));
+                            p.add(
+                                &field,
+                                format!(
+                                    "port {} clashes with machine {other}, which listens on it on this host too",
+                                    ep.port
+                                ),
+                            );
                         }
                         listeners.insert(key, name.to_string());
                     }
@@ -154,7 +185,11 @@ fn check_machines(site: &SiteConfig, p: &mut Problems) {
         if machines.len() > 1 {
             p.add(
                 format!("machines.*.services ({service})"),
-                format!("runs on {} machines ({}); each service runs on exactly one", machines.len(), machines.join(", ")),
+                format!(
+                    "runs on {} machines ({}); each service runs on exactly one",
+                    machines.len(),
+                    machines.join(", ")
+                ),
             );
         }
     }
@@ -162,18 +197,32 @@ fn check_machines(site: &SiteConfig, p: &mut Problems) {
 
 fn check_design(site: &SiteConfig, p: &mut Problems) {
     match &site.design {
-        DesignConfig::Wall { length, height, base_width, top_width, batter_deg } => {
+        DesignConfig::Wall {
+            length,
+            height,
+            base_width,
+            top_width,
+            batter_deg,
+        } => {
             p.positive("design.length", *length);
             p.positive("design.height", *height);
             p.positive("design.base_width", *base_width);
             p.positive("design.top_width", *top_width);
             if top_width > base_width {
-                p.add("design.top_width", format!("{top_width} m is wider than the base ({base_width} m); a dry-stone wall narrows upwards"));
+                p.add(
+                    "design.top_width",
+                    format!("{top_width} m is wider than the base ({base_width} m); a dry-stone wall narrows upwards"),
+                );
             }
             if let Some(given) = batter_deg {
                 let derived = DesignConfig::derived_batter_deg(*base_width, *top_width, *height);
                 if !((given - derived).abs() <= 0.5) {
-                    p.add("design.batter_deg", format!("{given}° disagrees with the widths and height, which give {derived:.2}°; drop it or fix it"));
+                    p.add(
+                        "design.batter_deg",
+                        format!(
+                            "{given}° disagrees with the widths and height, which give {derived:.2}°; drop it or fix it"
+                        ),
+                    );
                 }
             }
         }
@@ -197,18 +246,30 @@ fn check_inventory(site: &SiteConfig, p: &mut Problems) {
                 p.add("inventory.count", format!("must be 1..=10000 stones, found {count}"));
             }
         }
-        InventoryConfig::Meshes { folder } => {
+        InventoryConfig::Meshes { folder, .. } => {
             let full = site.resolve(folder);
             if !full.is_dir() {
                 p.add("inventory.folder", format!("folder {} does not exist", full.display()));
             }
         }
     }
+    let (density, spread) = (site.inventory.density(), site.inventory.density_std_dev());
+    p.in_range("inventory.density", density, 500.0, 6000.0);
+    // Drawn densities stay positive: the spread is well below the density itself.
+    if !(spread >= 0.0 && spread <= density / 5.0) {
+        p.add(
+            "inventory.density_std_dev",
+            format!("must lie in [0, density / 5 = {}], found {spread}", density / 5.0),
+        );
+    }
 }
 
 fn check_sim(sim: &SimConfig, p: &mut Problems) {
     if !(sim.speed.is_finite() && sim.speed >= 0.0) {
-        p.add("sim.speed", format!("must be ≥ 0 (0 = as fast as possible), found {}", sim.speed));
+        p.add(
+            "sim.speed",
+            format!("must be ≥ 0 (0 = as fast as possible), found {}", sim.speed),
+        );
     }
     p.positive("sim.terrain_size[0]", sim.terrain_size[0]);
     p.positive("sim.terrain_size[1]", sim.terrain_size[1]);
@@ -220,11 +281,13 @@ fn check_sim(sim: &SimConfig, p: &mut Problems) {
         .zip(sim.terrain_size)
         .all(|(center, size)| center.abs() + sim.stock_area_radius <= size / 2.0);
     if !inside {
-        p.add("sim.stock_area_center", "the stock area (centre ± radius) must lie inside the terrain");
+        p.add(
+            "sim.stock_area_center",
+            "the stock area (centre ± radius) must lie inside the terrain",
+        );
     }
     p.in_range("sim.friction", sim.friction, 0.0, 2.0);
     p.in_range("sim.restitution", sim.restitution, 0.0, 1.0);
-    p.in_range("sim.stone_density", sim.stone_density, 500.0, 6000.0);
     p.in_range("sim.gnss_std_dev", sim.gnss_std_dev, 0.0, 10.0);
     p.in_range("sim.lidar_range_std_dev", sim.lidar_range_std_dev, 0.0, 1.0);
     p.in_range("sim.physics_hz", sim.physics_hz, 10.0, 2000.0);
@@ -240,12 +303,25 @@ fn check_limits(limits: &LimitsConfig, p: &mut Problems) {
     for (i, joint) in limits.joints.iter().enumerate() {
         let here = format!("limits.joints[{i}]");
         if !JOINT_NAMES.contains(&joint.name.as_str()) {
-            p.add(format!("{here}.name"), format!("unknown joint {:?}; the machine's joints are {}", joint.name, JOINT_NAMES.join(", ")));
+            p.add(
+                format!("{here}.name"),
+                format!(
+                    "unknown joint {:?}; the machine's joints are {}",
+                    joint.name,
+                    JOINT_NAMES.join(", ")
+                ),
+            );
         } else if !seen.insert(joint.name.as_str()) {
-            p.add(format!("{here}.name"), format!("joint {:?} is limited twice", joint.name));
+            p.add(
+                format!("{here}.name"),
+                format!("joint {:?} is limited twice", joint.name),
+            );
         }
         if !(joint.min < joint.max) {
-            p.add(format!("{here}.max"), format!("{}: max ({}) must exceed min ({})", joint.name, joint.max, joint.min));
+            p.add(
+                format!("{here}.max"),
+                format!("{}: max ({}) must exceed min ({})", joint.name, joint.max, joint.min),
+            );
         }
         p.positive(&format!("{here}.max_speed"), joint.max_speed);
     }
@@ -258,7 +334,9 @@ fn check_limits(limits: &LimitsConfig, p: &mut Problems) {
 
 fn check_viewer(site: &SiteConfig, p: &mut Problems) {
     match &site.viewer {
-        ViewerConfig::Serve { port, memory_limit_mb, .. } => {
+        ViewerConfig::Serve {
+            port, memory_limit_mb, ..
+        } => {
             if *port == 0 {
                 p.add("viewer.port", "the viewer needs a fixed port, not 0");
             }
@@ -268,15 +346,25 @@ fn check_viewer(site: &SiteConfig, p: &mut Problems) {
             let viewer_machine = site.machine_of(cairn_protocol::ServiceName::Viewer);
             for (name, machine) in &site.machines {
                 let same_host = viewer_machine.as_ref() == Some(name);
-                let clash = machine.listen.iter().filter_map(|e| parse_endpoint(e).ok()).any(|e| e.port == *port);
+                let clash = machine
+                    .listen
+                    .iter()
+                    .filter_map(|e| parse_endpoint(e).ok())
+                    .any(|e| e.port == *port);
                 if same_host && clash {
-                    p.add("viewer.port", format!("port {port} is also the router's listen port on {name}"));
+                    p.add(
+                        "viewer.port",
+                        format!("port {port} is also the router's listen port on {name}"),
+                    );
                 }
             }
         }
         ViewerConfig::Connect { url } => {
             if !(url.starts_with("rerun+http://") || url.starts_with("rerun+https://")) {
-                p.add("viewer.url", format!("{url:?} is not a rerun url; expected rerun+http://<host>:<port>/proxy"));
+                p.add(
+                    "viewer.url",
+                    format!("{url:?} is not a rerun url; expected rerun+http://<host>:<port>/proxy"),
+                );
             }
         }
         ViewerConfig::Save { path } => {
@@ -322,11 +410,20 @@ fn check_machine(m: &MachineGeometry, p: &mut Problems) {
     ];
     for (field, v) in mounts {
         if !v.iter().all(|x| x.is_finite() && x.abs() < 20.0) {
-            p.add(field, format!("must be finite and within 20 m of its parent, found {v:?}"));
+            p.add(
+                field,
+                format!("must be finite and within 20 m of its parent, found {v:?}"),
+            );
         }
     }
-    let baseline: f64 = (0..3).map(|i| (m.gnss_primary[i] - m.gnss_secondary[i]).powi(2)).sum::<f64>().sqrt();
+    let baseline: f64 = (0..3)
+        .map(|i| (m.gnss_primary[i] - m.gnss_secondary[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
     if !(baseline >= 0.3) {
-        p.add("machine.gnss_secondary", format!("the antennas are {baseline:.2} m apart; a heading needs at least 0.3 m"));
+        p.add(
+            "machine.gnss_secondary",
+            format!("the antennas are {baseline:.2} m apart; a heading needs at least 0.3 m"),
+        );
     }
 }

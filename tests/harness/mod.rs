@@ -10,7 +10,7 @@ use std::process::Stdio;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result, bail};
 use cairn_fabric::probe;
 use cairn_protocol::{Id, ServiceName, SiteKeys};
 use cairn_site_config::{SiteConfig, ViewerConfig};
@@ -22,7 +22,10 @@ use tokio::sync::mpsc;
 pub type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 pub async fn subscribe(session: &zenoh::Session, key: String) -> Result<Sub> {
-    session.declare_subscriber(key).await.map_err(|e| anyhow::anyhow!("{e}"))
+    session
+        .declare_subscriber(key)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// The next message on `sub`, decoded as `T`, within `EVENT_TIMEOUT`.
@@ -48,8 +51,16 @@ pub async fn rpc<Q: cairn_protocol::Message, R: cairn_protocol::Message>(
     timeout: Duration,
 ) -> Result<std::result::Result<cairn_protocol::Stamped<R>, cairn_protocol::messages::RpcError>> {
     let payload = cairn_protocol::encode(&cairn_protocol::Stamped::new(0, 0, "", "test", body))?;
-    let replies = session.get(&key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("{e}"))?;
-    let reply = replies.recv_async().await.map_err(|e| anyhow::anyhow!("no reply on {key}: {e}"))?;
+    let replies = session
+        .get(&key)
+        .payload(payload)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let reply = replies
+        .recv_async()
+        .await
+        .map_err(|e| anyhow::anyhow!("no reply on {key}: {e}"))?;
     Ok(match reply.result() {
         Ok(sample) => Ok(cairn_protocol::decode::<R>(&sample.payload().to_bytes())?),
         Err(e) => Err(cairn_protocol::decode::<cairn_protocol::messages::RpcError>(&e.payload().to_bytes())?.body),
@@ -96,9 +107,15 @@ impl Proc {
             .spawn()
             .with_context(|| format!("cannot start cairn {}", args.join(" ")))?;
         let (tx, lines) = mpsc::unbounded_channel();
-        for stream in [child.stderr.take().map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>), child.stdout.take().map(|s| Box::new(s) as _)]
-            .into_iter()
-            .flatten()
+        for stream in [
+            child
+                .stderr
+                .take()
+                .map(|s| Box::new(s) as Box<dyn tokio::io::AsyncRead + Unpin + Send>),
+            child.stdout.take().map(|s| Box::new(s) as _),
+        ]
+        .into_iter()
+        .flatten()
         {
             let tx = tx.clone();
             let label = name.to_string();
@@ -110,7 +127,11 @@ impl Proc {
                 }
             });
         }
-        Ok(Proc { name: name.to_string(), child, lines })
+        Ok(Proc {
+            name: name.to_string(),
+            child,
+            lines,
+        })
     }
 
     /// Waits for an output line containing `needle`; returns it.
@@ -175,15 +196,28 @@ impl TestSite {
         if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut config.inventory {
             *count = 3;
         }
-        config.viewer = ViewerConfig::Save { path: dir.path().join("viewer.rrd") };
+        config.viewer = ViewerConfig::Save {
+            path: dir.path().join("viewer.rrd"),
+        };
         edit(&mut config);
-        assert!(!config.fabric.multicast_scouting, "tests run with multicast scouting off");
+        assert!(
+            !config.fabric.multicast_scouting,
+            "tests run with multicast scouting off"
+        );
         let site_file = dir.path().join("site.toml");
         std::fs::write(&site_file, config.to_toml()?)?;
         // Load it back as the processes will, so that a test site is a valid site.
         let config = SiteConfig::load(&site_file)?;
         let keys = SiteKeys::new(config.site_id().clone());
-        Ok(TestSite { dir, site_file, config, keys, router: None, services: BTreeMap::new(), session: None })
+        Ok(TestSite {
+            dir,
+            site_file,
+            config,
+            keys,
+            router: None,
+            services: BTreeMap::new(),
+            session: None,
+        })
     }
 
     pub fn site_arg(&self) -> String {
@@ -203,13 +237,18 @@ impl TestSite {
     }
 
     pub fn spawn_service(&mut self, service: ServiceName) -> Result<()> {
-        let proc = Proc::spawn(service.as_str(), &["serve", service.as_str(), "--site", &self.site_arg()])?;
+        let proc = Proc::spawn(
+            service.as_str(),
+            &["serve", service.as_str(), "--site", &self.site_arg()],
+        )?;
         self.services.insert(service, proc);
         Ok(())
     }
 
     pub fn service(&mut self, service: ServiceName) -> Result<&mut Proc> {
-        self.services.get_mut(&service).with_context(|| format!("{service} was not started"))
+        self.services
+            .get_mut(&service)
+            .with_context(|| format!("{service} was not started"))
     }
 
     /// The observer session, opened on first use (the router must be up).
@@ -224,7 +263,12 @@ impl TestSite {
     }
 
     pub fn machine(&self) -> Id {
-        self.config.machines.keys().next().cloned().expect("a test site has a machine")
+        self.config
+            .machines
+            .keys()
+            .next()
+            .cloned()
+            .expect("a test site has a machine")
     }
 
     /// Starts these services and waits on liveliness until all are alive.
@@ -249,10 +293,17 @@ impl TestSite {
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .output();
-        let out = tokio::time::timeout(EVENT_TIMEOUT, out).await.context("cairn timed out")??;
+        let out = tokio::time::timeout(EVENT_TIMEOUT, out)
+            .await
+            .context("cairn timed out")??;
         let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
         if !out.status.success() {
-            bail!("cairn {} failed with {}:\n{stdout}\n{}", args.join(" "), out.status, String::from_utf8_lossy(&out.stderr));
+            bail!(
+                "cairn {} failed with {}:\n{stdout}\n{}",
+                args.join(" "),
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            );
         }
         Ok(stdout)
     }

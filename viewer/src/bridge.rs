@@ -1,8 +1,10 @@
 //! From cairn messages to rerun entities.
 
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections, StoneModel};
-use cairn_protocol::{decode, DecodeError, Message, SiteKeys, Stamped};
+use cairn_protocol::messages::{
+    Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections, StoneModel,
+};
+use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use rerun::RecordingStream;
 
 /// The timeline every message is placed on, by its stamp.
@@ -61,18 +63,28 @@ impl Bridge {
                 let m = self.decode_at::<Alert>(bytes)?;
                 let b = m.body;
                 let subject = b.subject.map(|s| format!(" [{s}]")).unwrap_or_default();
-                self.text(LOG, format!("{}: {}{subject}: {}", m.source, b.code, b.message), text_level(b.severity))
+                self.text(
+                    LOG,
+                    format!("{}: {}{subject}: {}", m.source, b.code, b.message),
+                    text_level(b.severity),
+                )
             }
             s if s == Rejected::SCHEMA => {
                 let m = self.decode_at::<Rejected>(bytes)?;
                 let b = m.body;
-                let text = format!("{} dropped a malformed message on {} ({} so far): {}", m.source, b.key, b.rejected_total, b.error);
+                let text = format!(
+                    "{} dropped a malformed message on {} ({} so far): {}",
+                    m.source, b.key, b.rejected_total, b.error
+                );
                 self.text(LOG, text, rerun::TextLogLevel::WARN.into())
             }
             s if s == MissionState::SCHEMA => {
                 let m = self.decode_at::<MissionState>(bytes)?;
                 let b = m.body;
-                let text = format!("{:?}: {} (scanned {}, placed {})", b.step, b.message, b.stones_scanned, b.stones_placed);
+                let text = format!(
+                    "{:?}: {} (scanned {}, placed {})",
+                    b.step, b.message, b.stones_scanned, b.stones_placed
+                );
                 self.text(LOG, text, rerun::TextLogLevel::INFO.into())
             }
             s if s == OperatorCommand::SCHEMA => {
@@ -93,7 +105,10 @@ impl Bridge {
                     schema: PointCloud::SCHEMA,
                     detail: e.to_string(),
                 })?;
-                if let Err(e) = self.rec.log(path.as_str(), &rerun::Points3D::new(points).with_radii([0.02])) {
+                if let Err(e) = self
+                    .rec
+                    .log(path.as_str(), &rerun::Points3D::new(points).with_radii([0.02]))
+                {
                     tracing::warn!(%path, "rerun refused points: {e}");
                 }
                 Logged::At(path)
@@ -123,7 +138,10 @@ impl Bridge {
                 let centers: Vec<[f32; 3]> = d.iter().map(|d| d.centroid.map(|v| v as f32)).collect();
                 let half: Vec<[f32; 3]> = d.iter().map(|d| d.extent.map(|v| v as f32 / 2.0)).collect();
                 let labels: Vec<String> = d.iter().map(|d| d.detection_id.clone()).collect();
-                if let Err(e) = self.rec.log(PATH, &rerun::Boxes3D::from_centers_and_half_sizes(centers, half).with_labels(labels)) {
+                if let Err(e) = self.rec.log(
+                    PATH,
+                    &rerun::Boxes3D::from_centers_and_half_sizes(centers, half).with_labels(labels),
+                ) {
                     tracing::warn!(path = PATH, "rerun refused boxes: {e}");
                 }
                 Logged::At(PATH.to_string())
@@ -131,17 +149,26 @@ impl Bridge {
             s if s == StoneModel::SCHEMA => {
                 let m = self.decode_at::<StoneModel>(bytes)?;
                 let path = format!("world/inventory/{}", m.body.stone_id);
-                let (vertices, triangles) = m.body.mesh.decode().map_err(|e| DecodeError::Invalid { schema: StoneModel::SCHEMA, detail: e.to_string() })?;
+                let (vertices, triangles) = m.body.mesh.decode().map_err(|e| DecodeError::Invalid {
+                    schema: StoneModel::SCHEMA,
+                    detail: e.to_string(),
+                })?;
                 let mesh = rerun::Mesh3D::new(vertices).with_triangle_indices(triangles);
                 if let Err(e) = self.rec.log(path.as_str(), &mesh) {
                     tracing::warn!(%path, "rerun refused a mesh: {e}");
                 }
                 let midpoints: Vec<[f32; 3]> = m.body.edges.iter().map(|e| e.midpoint.map(|v| v as f32)).collect();
-                if let Err(e) = self.rec.log(format!("{path}/edge_midpoints"), &rerun::Points3D::new(midpoints).with_radii([0.015])) {
+                if let Err(e) = self.rec.log(
+                    format!("{path}/edge_midpoints"),
+                    &rerun::Points3D::new(midpoints).with_radii([0.015]),
+                ) {
                     tracing::warn!(%path, "rerun refused points: {e}");
                 }
                 if let Some(p) = m.body.world_from_stone {
-                    let transform = rerun::Transform3D::from_translation_rotation(p.translation.map(|v| v as f32), rerun::Quaternion::from_xyzw(p.rotation_xyzw.map(|v| v as f32)));
+                    let transform = rerun::Transform3D::from_translation_rotation(
+                        p.translation.map(|v| v as f32),
+                        rerun::Quaternion::from_xyzw(p.rotation_xyzw.map(|v| v as f32)),
+                    );
                     if let Err(e) = self.rec.log(path.as_str(), &transform) {
                         tracing::warn!(%path, "rerun refused a transform: {e}");
                     }
@@ -156,13 +183,16 @@ impl Bridge {
 #[cfg(test)]
 mod tests {
     use cairn_protocol::messages::{MissionStep, Ping};
-    use cairn_protocol::{encode, Id};
+    use cairn_protocol::{Id, encode};
 
     use super::*;
 
     fn bridge() -> (Bridge, rerun::sink::MemorySinkStorage) {
         let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
-        (Bridge::new(rec, SiteKeys::new(Id::parse("site", "t").unwrap())), storage)
+        (
+            Bridge::new(rec, SiteKeys::new(Id::parse("site", "t").unwrap())),
+            storage,
+        )
     }
 
     #[test]
@@ -170,16 +200,60 @@ mod tests {
         use cairn_protocol::messages::{Pose, StoneDetection};
         let (mut b, storage) = bridge();
         let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
-        let pose = encode(&Stamped::new(1, 5, "cabin", "mapping@local", PoseEstimate { world_from_frame: Pose::IDENTITY, std_dev: [0.01; 6] })).unwrap();
-        assert_eq!(b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &pose).unwrap(), Logged::At("world/excavator/cabin".into()));
-        assert_eq!(b.log(&keys.gripper_pose(), PoseEstimate::SCHEMA, &pose).unwrap(), Logged::At("world/excavator/gripper".into()));
-        let stone = StoneDetection { detection_id: "stone-1".into(), points: Default::default(), centroid: [8.0, 1.0, 0.4], extent: [0.8, 0.5, 0.5], grasp_hint: None };
-        let stones = encode(&Stamped::new(1, 5, "world", "mapping@local", StoneDetections { detections: vec![stone] })).unwrap();
-        assert_eq!(b.log(&keys.stone_detections(), StoneDetections::SCHEMA, &stones).unwrap(), Logged::At("world/stones/detected".into()));
+        let pose = encode(&Stamped::new(
+            1,
+            5,
+            "cabin",
+            "mapping@local",
+            PoseEstimate {
+                world_from_frame: Pose::IDENTITY,
+                std_dev: [0.01; 6],
+            },
+        ))
+        .unwrap();
+        assert_eq!(
+            b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &pose).unwrap(),
+            Logged::At("world/excavator/cabin".into())
+        );
+        assert_eq!(
+            b.log(&keys.gripper_pose(), PoseEstimate::SCHEMA, &pose).unwrap(),
+            Logged::At("world/excavator/gripper".into())
+        );
+        let stone = StoneDetection {
+            detection_id: "stone-1".into(),
+            points: Default::default(),
+            centroid: [8.0, 1.0, 0.4],
+            extent: [0.8, 0.5, 0.5],
+            grasp_hint: None,
+        };
+        let stones = encode(&Stamped::new(
+            1,
+            5,
+            "world",
+            "mapping@local",
+            StoneDetections {
+                detections: vec![stone],
+            },
+        ))
+        .unwrap();
+        assert_eq!(
+            b.log(&keys.stone_detections(), StoneDetections::SCHEMA, &stones)
+                .unwrap(),
+            Logged::At("world/stones/detected".into())
+        );
         let model = StoneModel {
             stone_id: "stone-1".into(),
-            mesh: cairn_protocol::messages::TriangleMesh::new(&[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], &[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]),
-            mass: cairn_protocol::messages::MassProperties { volume: 1.0 / 6.0, mass: 450.0, density: 2700.0, center_of_mass: [0.25; 3], inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0] },
+            mesh: cairn_protocol::messages::TriangleMesh::new(
+                &[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                &[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+            ),
+            mass: cairn_protocol::messages::MassProperties {
+                volume: 1.0 / 6.0,
+                mass: 450.0,
+                density: 2700.0,
+                center_of_mass: [0.25; 3],
+                inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+            },
             world_from_stone: Some(Pose::IDENTITY),
             gripper_from_stone: None,
             faces: vec![],
@@ -189,7 +263,10 @@ mod tests {
         };
         let model = encode(&Stamped::new(1, 5, "stone", "scanning@local", model)).unwrap();
         let key = keys.stone_model(&Id::parse("stone", "stone-1").unwrap());
-        assert_eq!(b.log(&key, StoneModel::SCHEMA, &model).unwrap(), Logged::At("world/inventory/stone-1".into()));
+        assert_eq!(
+            b.log(&key, StoneModel::SCHEMA, &model).unwrap(),
+            Logged::At("world/inventory/stone-1".into())
+        );
         b.recording().flush_blocking().unwrap();
         assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
     }
@@ -198,28 +275,53 @@ mod tests {
     fn alerts_and_points_reach_their_entities() {
         let (mut b, storage) = bridge();
         let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
-        let alert = encode(&Stamped::new(1, 5, "", "sim@local", Alert {
-            severity: Severity::Error,
-            code: "joint_limit".into(),
-            message: "boom beyond limit".into(),
-            subject: None,
-        }))
+        let alert = encode(&Stamped::new(
+            1,
+            5,
+            "",
+            "sim@local",
+            Alert {
+                severity: Severity::Error,
+                code: "joint_limit".into(),
+                message: "boom beyond limit".into(),
+                subject: None,
+            },
+        ))
         .unwrap();
-        assert_eq!(b.log(&keys.machine_alert(), Alert::SCHEMA, &alert).unwrap(), Logged::At("mission/log".into()));
-        let cloud = encode(&Stamped::new(1, 5, "lidar_left", "sim@local", PointCloud::from_points(&[[1.0, 2.0, 3.0]]))).unwrap();
+        assert_eq!(
+            b.log(&keys.machine_alert(), Alert::SCHEMA, &alert).unwrap(),
+            Logged::At("mission/log".into())
+        );
+        let cloud = encode(&Stamped::new(
+            1,
+            5,
+            "lidar_left",
+            "sim@local",
+            PointCloud::from_points(&[[1.0, 2.0, 3.0]]),
+        ))
+        .unwrap();
         assert_eq!(
             b.log(&keys.lidar(LidarSide::Left), PointCloud::SCHEMA, &cloud).unwrap(),
             Logged::At("world/excavator/lidar/left".into())
         );
-        let state = encode(&Stamped::new(1, 5, "", "mission@local", MissionState {
-            step: MissionStep::Idle,
-            stones_scanned: 0,
-            stones_placed: 0,
-            current_stone: None,
-            message: "waiting".into(),
-        }))
+        let state = encode(&Stamped::new(
+            1,
+            5,
+            "",
+            "mission@local",
+            MissionState {
+                step: MissionStep::Idle,
+                stones_scanned: 0,
+                stones_placed: 0,
+                current_stone: None,
+                message: "waiting".into(),
+            },
+        ))
         .unwrap();
-        assert!(matches!(b.log(&keys.mission_state(), MissionState::SCHEMA, &state).unwrap(), Logged::At(_)));
+        assert!(matches!(
+            b.log(&keys.mission_state(), MissionState::SCHEMA, &state).unwrap(),
+            Logged::At(_)
+        ));
         b.recording().flush_blocking().unwrap();
         assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
     }
@@ -230,11 +332,20 @@ mod tests {
         let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
         let ping = encode(&Stamped::new(1, 5, "", "x", Ping {})).unwrap();
         assert!(b.log(&keys.machine_alert(), Alert::SCHEMA, &ping).is_err());
-        let ragged = encode(&Stamped::new(1, 5, "", "x", PointCloud {
-            points: cairn_protocol::F32x3Blob(vec![0; 7]),
-            ..PointCloud::default()
-        }))
+        let ragged = encode(&Stamped::new(
+            1,
+            5,
+            "",
+            "x",
+            PointCloud {
+                points: cairn_protocol::F32x3Blob(vec![0; 7]),
+                ..PointCloud::default()
+            },
+        ))
         .unwrap();
-        assert!(b.log(&keys.lidar(LidarSide::Left), PointCloud::SCHEMA, &ragged).is_err());
+        assert!(
+            b.log(&keys.lidar(LidarSide::Left), PointCloud::SCHEMA, &ragged)
+                .is_err()
+        );
     }
 }

@@ -14,7 +14,11 @@ fn recording(node: &Node) -> anyhow::Result<rerun::RecordingStream> {
     let site = node.site();
     let builder = rerun::RecordingStreamBuilder::new("cairn").recording_id(format!("cairn-{}", site.site_id()));
     let rec = match &site.viewer {
-        ViewerConfig::Serve { bind, port, memory_limit_mb } => {
+        ViewerConfig::Serve {
+            bind,
+            port,
+            memory_limit_mb,
+        } => {
             let options = rerun::ServerOptions {
                 memory_limit: rerun::MemoryLimit::from_bytes(memory_limit_mb.saturating_mul(1024 * 1024)),
                 ..Default::default()

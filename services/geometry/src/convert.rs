@@ -28,7 +28,10 @@ pub fn isometry_from_pose(what: &'static str, pose: &Pose) -> Result<Isometry3<f
     if (norm - 1.0).abs() > UNIT_TOLERANCE {
         return Err(GeometryError::NotUnitQuaternion { what, norm });
     }
-    Ok(Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::from_quaternion(q)))
+    Ok(Isometry3::from_parts(
+        Translation3::new(x, y, z),
+        UnitQuaternion::from_quaternion(q),
+    ))
 }
 
 pub fn pose_from_isometry(iso: &Isometry3<f64>) -> Pose {
@@ -83,7 +86,11 @@ mod tests {
         let p = Point3::new(0.4, 0.1, -0.7);
         let ours = iso * p;
         let theirs = parry.transform_point(parry3d::math::Vec3::new(0.4, 0.1, -0.7));
-        assert!((ours.x - theirs.x as f64).abs() < 1e-5 && (ours.y - theirs.y as f64).abs() < 1e-5 && (ours.z - theirs.z as f64).abs() < 1e-5);
+        assert!(
+            (ours.x - theirs.x as f64).abs() < 1e-5
+                && (ours.y - theirs.y as f64).abs() < 1e-5
+                && (ours.z - theirs.z as f64).abs() < 1e-5
+        );
         let back = isometry_from_parry(&parry);
         assert!((back.to_homogeneous() - iso.to_homogeneous()).norm() < 1e-5);
     }
@@ -92,8 +99,14 @@ mod tests {
     fn bad_poses_are_refused() {
         let mut pose = pose_from_isometry(&sample());
         pose.rotation_xyzw = [0.0, 0.0, 0.0, 2.0];
-        assert!(matches!(isometry_from_pose("p", &pose), Err(GeometryError::NotUnitQuaternion { .. })));
+        assert!(matches!(
+            isometry_from_pose("p", &pose),
+            Err(GeometryError::NotUnitQuaternion { .. })
+        ));
         pose.translation[0] = f64::NAN;
-        assert!(matches!(isometry_from_pose("p", &pose), Err(GeometryError::NonFinitePose { .. })));
+        assert!(matches!(
+            isometry_from_pose("p", &pose),
+            Err(GeometryError::NonFinitePose { .. })
+        ));
     }
 }

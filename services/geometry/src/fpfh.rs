@@ -55,7 +55,11 @@ fn pair_features(p1: &Point3<f64>, n1: &Vector3<f64>, p2: &Point3<f64>, n2: &Vec
     let a1 = n1.dot(&dp) / d;
     let a2 = n2.dot(&dp) / d;
     // acos(|a1|) > acos(|a2|)  <=>  |a1| < |a2|.
-    let (ns, nt, dp, phi) = if a1.abs() < a2.abs() { (n2, n1, -dp, -a2) } else { (n1, n2, dp, a1) };
+    let (ns, nt, dp, phi) = if a1.abs() < a2.abs() {
+        (n2, n1, -dp, -a2)
+    } else {
+        (n1, n2, dp, a1)
+    };
     let v = dp.cross(ns);
     let vn = v.norm();
     if vn.is_nan() || vn <= 0.0 {
@@ -65,7 +69,10 @@ fn pair_features(p1: &Point3<f64>, n1: &Vector3<f64>, p2: &Point3<f64>, n2: &Vec
     let w = ns.cross(&v);
     let alpha = v.dot(nt);
     let theta = fast_atan2(w.dot(nt), ns.dot(nt));
-    [theta, alpha, phi].iter().all(|f| f.is_finite()).then_some((theta, alpha, phi))
+    [theta, alpha, phi]
+        .iter()
+        .all(|f| f.is_finite())
+        .then_some((theta, alpha, phi))
 }
 
 /// atan2 to within 2e-6 rad and a few times cheaper than libm's: the features only need its
@@ -79,7 +86,10 @@ fn fast_atan2(y: f64, x: f64) -> f64 {
     // A minimax polynomial for atan on [0, 1], then the octant.
     let (r, steep) = if ay > ax { (ax / ay, true) } else { (ay / ax, false) };
     let r2 = r * r;
-    let mut a = r * (0.999_977_26 + r2 * (-0.332_623_47 + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_20)))));
+    let mut a = r
+        * (0.999_977_26
+            + r2 * (-0.332_623_47
+                + r2 * (0.193_543_46 + r2 * (-0.116_432_87 + r2 * (0.052_653_32 + r2 * -0.011_721_20)))));
     if steep {
         a = std::f64::consts::FRAC_PI_2 - a;
     }
@@ -109,10 +119,22 @@ struct Neighbour {
 /// `cap`. With `facing`, only those whose normal is within 90° of `j`'s: the far side of a thin
 /// stone is no part of the surface a one-sided scan sees around `j`.
 #[allow(clippy::too_many_arguments)]
-fn neighbours(grid: &PointGrid, normals: &[Option<Vector3<f64>>], j: usize, radius: f64, facing: bool, bins: bool, cap: usize, near: &mut Vec<usize>, out: &mut Vec<Neighbour>) {
+fn neighbours(
+    grid: &PointGrid,
+    normals: &[Option<Vector3<f64>>],
+    j: usize,
+    radius: f64,
+    facing: bool,
+    bins: bool,
+    cap: usize,
+    near: &mut Vec<usize>,
+    out: &mut Vec<Neighbour>,
+) {
     out.clear();
     let points = grid.points();
-    let (Some(p), Some(Some(n))) = (points.get(j), normals.get(j)) else { return };
+    let (Some(p), Some(Some(n))) = (points.get(j), normals.get(j)) else {
+        return;
+    };
     grid.within(p, radius, near);
     let stride = near.len().div_ceil(cap.max(1)).max(1);
     for &i in near.iter().step_by(stride) {
@@ -120,9 +142,23 @@ fn neighbours(grid: &PointGrid, normals: &[Option<Vector3<f64>>], j: usize, radi
         if i == j || (facing && ni.dot(n) <= 0.0) {
             continue;
         }
-        let pair = if bins { pair_features(p, n, &points[i], ni) } else { None };
-        let bins = pair.map(|(theta, alpha, phi)| [bin(theta, -std::f64::consts::PI, std::f64::consts::PI), bin(alpha, -1.0, 1.0), bin(phi, -1.0, 1.0)]);
-        out.push(Neighbour { index: i as u32, distance: (points[i] - p).norm(), bins });
+        let pair = if bins {
+            pair_features(p, n, &points[i], ni)
+        } else {
+            None
+        };
+        let bins = pair.map(|(theta, alpha, phi)| {
+            [
+                bin(theta, -std::f64::consts::PI, std::f64::consts::PI),
+                bin(alpha, -1.0, 1.0),
+                bin(phi, -1.0, 1.0),
+            ]
+        });
+        out.push(Neighbour {
+            index: i as u32,
+            distance: (points[i] - p).norm(),
+            bins,
+        });
     }
 }
 
@@ -187,7 +223,11 @@ fn clean_normals(points: &[Point3<f64>], normals: &[Option<Vector3<f64>>]) -> Ve
         .enumerate()
         .map(|(i, p)| {
             let n = normals.get(i).copied().flatten()?;
-            if in_range(p) && n.iter().all(|c| c.is_finite()) { n.try_normalize(1e-12) } else { None }
+            if in_range(p) && n.iter().all(|c| c.is_finite()) {
+                n.try_normalize(1e-12)
+            } else {
+                None
+            }
         })
         .collect()
 }
@@ -201,13 +241,32 @@ fn clean_normals(points: &[Point3<f64>], normals: &[Option<Vector3<f64>>]) -> Ve
 /// normals. `normals` shorter than the cloud count as missing. `radius` should be about the
 /// grid's cell (a radius of many cells makes every query slow); a non-positive or non-finite
 /// radius gives all `None`.
-pub fn fpfh_features(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[usize], radius: f64) -> Vec<Option<Fpfh>> {
-    fpfh_impl(grid, &clean_normals(grid.points(), normals), keypoints, radius, false, usize::MAX)
+pub fn fpfh_features(
+    grid: &PointGrid,
+    normals: &[Option<Vector3<f64>>],
+    keypoints: &[usize],
+    radius: f64,
+) -> Vec<Option<Fpfh>> {
+    fpfh_impl(
+        grid,
+        &clean_normals(grid.points(), normals),
+        keypoints,
+        radius,
+        false,
+        usize::MAX,
+    )
 }
 
 /// [`fpfh_features`] over clean unit normals (one per point), `facing` and `cap` as in
 /// [`neighbours`].
-fn fpfh_impl(grid: &PointGrid, normals: &[Option<Vector3<f64>>], keypoints: &[usize], radius: f64, facing: bool, cap: usize) -> Vec<Option<Fpfh>> {
+fn fpfh_impl(
+    grid: &PointGrid,
+    normals: &[Option<Vector3<f64>>],
+    keypoints: &[usize],
+    radius: f64,
+    facing: bool,
+    cap: usize,
+) -> Vec<Option<Fpfh>> {
     if !(radius.is_finite() && radius > 0.0) {
         return vec![None; keypoints.len()];
     }
@@ -319,22 +378,45 @@ impl GlobalParams {
         ];
         for (name, value) in lengths {
             if !(MIN_LENGTH..MAX_COORDINATE).contains(&value) {
-                return Err(GlobalError::BadParam { name, value, why: "must be a length between 1 mm and 100 km" });
+                return Err(GlobalError::BadParam {
+                    name,
+                    value,
+                    why: "must be a length between 1 mm and 100 km",
+                });
             }
         }
-        for (name, value) in [("min_inlier_ratio", self.min_inlier_ratio), ("min_normal_spread", self.min_normal_spread)] {
+        for (name, value) in [
+            ("min_inlier_ratio", self.min_inlier_ratio),
+            ("min_normal_spread", self.min_normal_spread),
+        ] {
             if !(0.0..=1.0).contains(&value) {
-                return Err(GlobalError::BadParam { name, value, why: "must be within [0, 1]" });
+                return Err(GlobalError::BadParam {
+                    name,
+                    value,
+                    why: "must be within [0, 1]",
+                });
             }
         }
         // Bounded neighbourhoods bound the cost: each histogram visits every point in its radius.
         if self.feature_radius > 40.0 * self.feature_voxel || self.normal_radius > 40.0 * self.feature_voxel {
-            return Err(GlobalError::BadParam { name: "feature_voxel", value: self.feature_voxel, why: "is too fine for the radii (over 40 voxels across)" });
+            return Err(GlobalError::BadParam {
+                name: "feature_voxel",
+                value: self.feature_voxel,
+                why: "is too fine for the radii (over 40 voxels across)",
+            });
         }
-        let counts = [("matches_per_feature", self.matches_per_feature, 1), ("min_group_size", self.min_group_size, 3), ("max_hypotheses", self.max_hypotheses, 1)];
+        let counts = [
+            ("matches_per_feature", self.matches_per_feature, 1),
+            ("min_group_size", self.min_group_size, 3),
+            ("max_hypotheses", self.max_hypotheses, 1),
+        ];
         for (name, value, least) in counts {
             if value < least {
-                return Err(GlobalError::BadParam { name, value: value as f64, why: "is too small (a rigid fit needs 3 correspondences)" });
+                return Err(GlobalError::BadParam {
+                    name,
+                    value: value as f64,
+                    why: "is too small (a rigid fit needs 3 correspondences)",
+                });
             }
         }
         Ok(())
@@ -378,19 +460,37 @@ pub struct GlobalMatch {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GlobalError {
     #[error("{what}: {got} usable points, need at least {need}")]
-    TooFewPoints { what: &'static str, got: usize, need: usize },
+    TooFewPoints {
+        what: &'static str,
+        got: usize,
+        need: usize,
+    },
     #[error("{what}: point {index} or its normal is not finite or is beyond {MAX_COORDINATE} m")]
     NonFinite { what: &'static str, index: usize },
     #[error("the scene has {points} points but {normals} normals")]
     LengthMismatch { points: usize, normals: usize },
-    #[error("{what}: only {got} keypoints have an FPFH feature, need {need} (too few curved places with enough neighbours with normals: a sparse or flat cloud, or normals missing)")]
-    NoFeatures { what: &'static str, got: usize, need: usize },
-    #[error("no {need} feature correspondences agree on one pose (largest group: {largest}): the model is not in the scene, or its features do not match it")]
+    #[error(
+        "{what}: only {got} keypoints have an FPFH feature, need {need} (too few curved places with enough neighbours with normals: a sparse or flat cloud, or normals missing)"
+    )]
+    NoFeatures {
+        what: &'static str,
+        got: usize,
+        need: usize,
+    },
+    #[error(
+        "no {need} feature correspondences agree on one pose (largest group: {largest}): the model is not in the scene, or its features do not match it"
+    )]
     NoConsistentGroup { largest: usize, need: usize },
-    #[error("the best pose scores an inlier ratio of {ratio:.3} (surface covered and features agreeing), below the {min} required: the model is not (visibly) in the scene")]
+    #[error(
+        "the best pose scores an inlier ratio of {ratio:.3} (surface covered and features agreeing), below the {min} required: the model is not (visibly) in the scene"
+    )]
     TooFewInliers { ratio: f64, min: f64 },
     #[error("parameter {name} = {value} {why}")]
-    BadParam { name: &'static str, value: f64, why: &'static str },
+    BadParam {
+        name: &'static str,
+        value: f64,
+        why: &'static str,
+    },
 }
 
 fn in_range(p: &Point3<f64>) -> bool {
@@ -401,10 +501,23 @@ fn in_range(p: &Point3<f64>) -> bool {
 /// their mean, about half their mean squared angle off the mean (0 on a plane, 0.02 for 11° rms,
 /// 0.07 for 21°). Unlike the PCA surface variation it hardly sees sensor noise, whose thickness
 /// voxel averaging keeps (a noisy plane's points land in several layers of voxels).
-fn normal_spread(grid: &PointGrid, normals: &[Option<Vector3<f64>>], p: &Point3<f64>, radius: f64, near: &mut Vec<usize>) -> f64 {
+fn normal_spread(
+    grid: &PointGrid,
+    normals: &[Option<Vector3<f64>>],
+    p: &Point3<f64>,
+    radius: f64,
+    near: &mut Vec<usize>,
+) -> f64 {
     grid.within(p, radius, near);
-    let (sum, count) = near.iter().filter_map(|&j| normals[j]).fold((Vector3::zeros(), 0usize), |(s, c), n| (s + n, c + 1));
-    if count == 0 { 0.0 } else { 1.0 - sum.norm() / count as f64 }
+    let (sum, count) = near
+        .iter()
+        .filter_map(|&j| normals[j])
+        .fold((Vector3::zeros(), 0usize), |(s, c), n| (s + n, c + 1));
+    if count == 0 {
+        0.0
+    } else {
+        1.0 - sum.norm() / count as f64
+    }
 }
 
 /// A cloud prepared for matching: averaged points with PCA normals, keypoints and their features.
@@ -424,7 +537,14 @@ struct Prepared {
 impl Prepared {
     /// `orient` gives each input point's normal (or none), only to pick the sign of the PCA
     /// normals. With `views`, features are taken as seen from many directions (the model's).
-    fn new(what: &'static str, points: &[Point3<f64>], orient: &[Option<Vector3<f64>>], keypoint_voxel: f64, views: bool, params: &GlobalParams) -> Result<Self, GlobalError> {
+    fn new(
+        what: &'static str,
+        points: &[Point3<f64>],
+        orient: &[Option<Vector3<f64>>],
+        keypoint_voxel: f64,
+        views: bool,
+        params: &GlobalParams,
+    ) -> Result<Self, GlobalError> {
         let voxel = params.feature_voxel;
         let mut votes: VoxelHashMap<Vector3<f64>> = VoxelHashMap::default();
         for (p, n) in points.iter().zip(orient) {
@@ -434,10 +554,17 @@ impl Prepared {
         }
         // Cells of half the feature radius (at least the normal radius) keep every query to a
         // few cells either side.
-        let grid = PointGrid::new(voxel_downsample(points, voxel), params.normal_radius.max(params.feature_radius / 2.0));
+        let grid = PointGrid::new(
+            voxel_downsample(points, voxel),
+            params.normal_radius.max(params.feature_radius / 2.0),
+        );
         // The given normals summed per voxel (an averaged point lies in its own voxel, so it
         // finds them by its key).
-        let vote: Vec<Vector3<f64>> = grid.points().iter().map(|p| votes.get(&voxel_key(p, voxel)).copied().unwrap_or_else(Vector3::zeros)).collect();
+        let vote: Vec<Vector3<f64>> = grid
+            .points()
+            .iter()
+            .map(|p| votes.get(&voxel_key(p, voxel)).copied().unwrap_or_else(Vector3::zeros))
+            .collect();
         let mut near = Vec::new();
         let normals: Vec<Option<Vector3<f64>>> = grid
             .points()
@@ -461,7 +588,10 @@ impl Prepared {
                 }
             })
             .collect();
-        let near_grid = PointGrid::new(grid.points().to_vec(), 2.0 * params.keypoint_voxel.max(params.inlier_distance));
+        let near_grid = PointGrid::new(
+            grid.points().to_vec(),
+            2.0 * params.keypoint_voxel.max(params.inlier_distance),
+        );
         // The spread of normals is judged on a coarser cloud (normals summed per coarse voxel):
         // over the feature radius that is as good, and several times cheaper.
         let coarse_voxel = params.keypoint_voxel.max(voxel);
@@ -472,30 +602,71 @@ impl Prepared {
                 *sums.entry(voxel_key(p, coarse_voxel)).or_insert_with(Vector3::zeros) += n;
             }
         }
-        let coarse_normals: Vec<Option<Vector3<f64>>> = coarse.points().iter().map(|p| sums.get(&voxel_key(p, coarse_voxel)).and_then(|s| s.try_normalize(1e-9))).collect();
+        let coarse_normals: Vec<Option<Vector3<f64>>> = coarse
+            .points()
+            .iter()
+            .map(|p| {
+                sums.get(&voxel_key(p, coarse_voxel))
+                    .and_then(|s| s.try_normalize(1e-9))
+            })
+            .collect();
         // One keypoint per keypoint voxel, the averaged point nearest its centroid, where the
         // surface is curved enough to say something.
         let mut taken = vec![false; grid.len()];
         let mut keypoints = Vec::new();
         for c in voxel_downsample(grid.points(), keypoint_voxel) {
-            let Some((i, _)) = near_grid.nearest(&c, keypoint_voxel) else { continue };
-            if !taken[i] && normals[i].is_some() && normal_spread(&coarse, &coarse_normals, &grid.points()[i], params.feature_radius, &mut near) >= params.min_normal_spread {
+            let Some((i, _)) = near_grid.nearest(&c, keypoint_voxel) else {
+                continue;
+            };
+            if !taken[i]
+                && normals[i].is_some()
+                && normal_spread(
+                    &coarse,
+                    &coarse_normals,
+                    &grid.points()[i],
+                    params.feature_radius,
+                    &mut near,
+                ) >= params.min_normal_spread
+            {
                 taken[i] = true;
                 keypoints.push(i);
             }
         }
-        let centre = Point3::from(grid.points().iter().fold(Vector3::zeros(), |s, p| s + p.coords) / grid.len().max(1) as f64);
+        let centre =
+            Point3::from(grid.points().iter().fold(Vector3::zeros(), |s, p| s + p.coords) / grid.len().max(1) as f64);
         let radius = grid.points().iter().map(|p| (p - centre).norm()).fold(0.0, f64::max);
-        let mut prepared = Self { grid, near: near_grid, normals, features: Vec::new(), centre, radius };
+        let mut prepared = Self {
+            grid,
+            near: near_grid,
+            normals,
+            features: Vec::new(),
+            centre,
+            radius,
+        };
         prepared.features = if views {
             prepared.view_features(&keypoints, params)
         } else {
-            let features = fpfh_impl(&prepared.grid, &prepared.normals, &keypoints, params.feature_radius, true, MAX_NEIGHBOURS);
-            keypoints.into_iter().zip(features).filter_map(|(i, f)| Some((i, f?))).collect()
+            let features = fpfh_impl(
+                &prepared.grid,
+                &prepared.normals,
+                &keypoints,
+                params.feature_radius,
+                true,
+                MAX_NEIGHBOURS,
+            );
+            keypoints
+                .into_iter()
+                .zip(features)
+                .filter_map(|(i, f)| Some((i, f?)))
+                .collect()
         };
         let distinct = prepared.keypoints().len();
         if distinct < params.min_group_size {
-            return Err(GlobalError::NoFeatures { what, got: distinct, need: params.min_group_size });
+            return Err(GlobalError::NoFeatures {
+                what,
+                got: distinct,
+                need: params.min_group_size,
+            });
         }
         Ok(prepared)
     }
@@ -513,7 +684,17 @@ impl Prepared {
         let table: Vec<Vec<Neighbour>> = (0..points.len())
             .map(|j| {
                 let mut list = Vec::new();
-                neighbours(&self.grid, &self.normals, j, radius, true, true, MAX_NEIGHBOURS, &mut near, &mut list);
+                neighbours(
+                    &self.grid,
+                    &self.normals,
+                    j,
+                    radius,
+                    true,
+                    true,
+                    MAX_NEIGHBOURS,
+                    &mut near,
+                    &mut list,
+                );
                 list
             })
             .collect();
@@ -528,19 +709,36 @@ impl Prepared {
                 visible[j] = self.normals[j].is_some_and(|n| n.dot(&(view - p)) > 0.0);
             }
             for (j, s) in spfhs.iter_mut().enumerate() {
-                *s = if visible[j] { spfh(table[j].iter().filter(|nb| visible[nb.index as usize])) } else { None };
+                *s = if visible[j] {
+                    spfh(table[j].iter().filter(|nb| visible[nb.index as usize]))
+                } else {
+                    None
+                };
             }
             for (k, &i) in keypoints.iter().enumerate() {
                 let Some(own) = spfhs[i] else { continue };
                 found.clear();
-                found.extend(table[i].iter().filter_map(|nb| Some((nb.distance, spfhs[nb.index as usize]?))));
-                let Some(f) = combine(&own, found.iter().map(|(d, h)| (*d, h)), radius) else { continue };
-                if per_keypoint[k].iter().all(|g| feature_distance(g, &f) > VIEW_FEATURE_SPREAD) {
+                found.extend(
+                    table[i]
+                        .iter()
+                        .filter_map(|nb| Some((nb.distance, spfhs[nb.index as usize]?))),
+                );
+                let Some(f) = combine(&own, found.iter().map(|(d, h)| (*d, h)), radius) else {
+                    continue;
+                };
+                if per_keypoint[k]
+                    .iter()
+                    .all(|g| feature_distance(g, &f) > VIEW_FEATURE_SPREAD)
+                {
                     per_keypoint[k].push(f);
                 }
             }
         }
-        keypoints.iter().zip(per_keypoint).flat_map(|(&i, fs)| fs.into_iter().map(move |f| (i, f))).collect()
+        keypoints
+            .iter()
+            .zip(per_keypoint)
+            .flat_map(|(&i, fs)| fs.into_iter().map(move |f| (i, f)))
+            .collect()
     }
 
     /// The distinct keypoints with a feature (a keypoint's features are adjacent).
@@ -596,12 +794,28 @@ fn correspond(model: &Prepared, scene: &Prepared, k: usize) -> Vec<Correspondenc
         }
         for &(d, si) in &best {
             let sp = scene.features[si].0;
-            out.push(Correspondence { model: *mp, scene: sp, m: model.point(*mp), s: scene.point(sp), distance: d });
+            out.push(Correspondence {
+                model: *mp,
+                scene: sp,
+                m: model.point(*mp),
+                s: scene.point(sp),
+                distance: d,
+            });
         }
     }
-    out.sort_by(|a, b| a.model.cmp(&b.model).then(a.scene.cmp(&b.scene)).then(a.distance.total_cmp(&b.distance)));
+    out.sort_by(|a, b| {
+        a.model
+            .cmp(&b.model)
+            .then(a.scene.cmp(&b.scene))
+            .then(a.distance.total_cmp(&b.distance))
+    });
     out.dedup_by(|later, first| later.model == first.model && later.scene == first.scene);
-    out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.model.cmp(&b.model)).then(a.scene.cmp(&b.scene)));
+    out.sort_by(|a, b| {
+        a.distance
+            .total_cmp(&b.distance)
+            .then(a.model.cmp(&b.model))
+            .then(a.scene.cmp(&b.scene))
+    });
     out
 }
 
@@ -613,7 +827,10 @@ fn consistency_graph(corr: &[Correspondence], tolerance: f64) -> Vec<Vec<u32>> {
     let mut graph: Vec<Vec<u32>> = vec![Vec::new(); corr.len()];
     for (a, ca) in corr.iter().enumerate() {
         for (b, cb) in corr.iter().enumerate().skip(a + 1) {
-            if ca.model != cb.model && ca.scene != cb.scene && ((ca.m - cb.m).norm() - (ca.s - cb.s).norm()).abs() < tolerance {
+            if ca.model != cb.model
+                && ca.scene != cb.scene
+                && ((ca.m - cb.m).norm() - (ca.s - cb.s).norm()).abs() < tolerance
+            {
                 graph[a].push(b as u32);
                 graph[b].push(a as u32);
             }
@@ -630,9 +847,17 @@ fn consistency_graph(corr: &[Correspondence], tolerance: f64) -> Vec<Vec<u32>> {
 /// random consistent triples hit the true core within a few hundred draws. Returns the
 /// hypotheses as (group size, pose), largest groups first, without near-duplicate poses, at
 /// most `MAX_PRESCORED`; and the largest group seen.
-fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], centre: &Point3<f64>, params: &GlobalParams, rng: &mut ChaCha8Rng) -> (Vec<(usize, Isometry3<f64>)>, usize) {
+fn hypotheses(
+    corr: &[Correspondence],
+    graph: &[Vec<u32>],
+    centre: &Point3<f64>,
+    params: &GlobalParams,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<(usize, Isometry3<f64>)>, usize) {
     let tol = params.consistency_tolerance;
-    let seeds: Vec<usize> = (0..corr.len()).filter(|&i| graph[i].len() + 1 >= params.min_group_size).collect();
+    let seeds: Vec<usize> = (0..corr.len())
+        .filter(|&i| graph[i].len() + 1 >= params.min_group_size)
+        .collect();
     if seeds.is_empty() {
         // No correspondence has enough consistent others to make a group.
         return (Vec::new(), graph.iter().map(|g| g.len() + 1).max().unwrap_or(0));
@@ -645,17 +870,29 @@ fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], centre: &Point3<f64>,
         let a = seeds[rng.random_range(0..seeds.len())];
         let near = &graph[a];
         let b = near[rng.random_range(0..near.len())] as usize;
-        let Some(c) = (0..8).map(|_| near[rng.random_range(0..near.len())] as usize).find(|&c| c != b && consistent(b, c)) else { continue };
+        let Some(c) = (0..8)
+            .map(|_| near[rng.random_range(0..near.len())] as usize)
+            .find(|&c| c != b && consistent(b, c))
+        else {
+            continue;
+        };
         let (ma, mb, mc) = (corr[a].m, corr[b].m, corr[c].m);
         // Near-collinear triples leave the rotation about their line free.
         let area = (mb - ma).cross(&(mc - ma)).norm() / 2.0;
         if area.is_nan() || area <= 4.0 * tol * tol {
             continue;
         }
-        let Some(t) = kabsch(&[(ma, corr[a].s), (mb, corr[b].s), (mc, corr[c].s)]) else { continue };
+        let Some(t) = kabsch(&[(ma, corr[a].s), (mb, corr[b].s), (mc, corr[c].s)]) else {
+            continue;
+        };
         group.clear();
         group.push((ma, corr[a].s));
-        group.extend(near.iter().map(|&i| &corr[i as usize]).filter(|x| (t * x.m - x.s).norm() < 2.0 * tol).map(|x| (x.m, x.s)));
+        group.extend(
+            near.iter()
+                .map(|&i| &corr[i as usize])
+                .filter(|x| (t * x.m - x.s).norm() < 2.0 * tol)
+                .map(|x| (x.m, x.s)),
+        );
         largest = largest.max(group.len());
         if group.len() < params.min_group_size {
             continue;
@@ -669,7 +906,9 @@ fn hypotheses(corr: &[Correspondence], graph: &[Vec<u32>], centre: &Point3<f64>,
     // model's, as its frame's origin may lie far off).
     let mut distinct: Vec<(usize, Isometry3<f64>)> = Vec::new();
     for (n, t) in found {
-        let same = |u: &Isometry3<f64>| (u * centre - t * centre).norm() < 2.0 * params.keypoint_voxel && u.rotation.angle_to(&t.rotation) < 0.2;
+        let same = |u: &Isometry3<f64>| {
+            (u * centre - t * centre).norm() < 2.0 * params.keypoint_voxel && u.rotation.angle_to(&t.rotation) < 0.2
+        };
         if !distinct.iter().any(|(_, u)| same(u)) {
             distinct.push((n, t));
             if distinct.len() == MAX_PRESCORED {
@@ -689,7 +928,9 @@ fn kabsch(pairs: &[(Point3<f64>, Point3<f64>)]) -> Option<Isometry3<f64>> {
     let n = pairs.len() as f64;
     let ca = pairs.iter().fold(Vector3::zeros(), |s, (a, _)| s + a.coords) / n;
     let cb = pairs.iter().fold(Vector3::zeros(), |s, (_, b)| s + b.coords) / n;
-    let h = pairs.iter().fold(Matrix3::zeros(), |h, (a, b)| h + (a.coords - ca) * (b.coords - cb).transpose());
+    let h = pairs.iter().fold(Matrix3::zeros(), |h, (a, b)| {
+        h + (a.coords - ca) * (b.coords - cb).transpose()
+    });
     let svd = h.svd(true, true);
     let (u, v) = (svd.u?, svd.v_t?.transpose());
     // Flip the weakest axis if the best orthogonal fit is a reflection.
@@ -700,12 +941,20 @@ fn kabsch(pairs: &[(Point3<f64>, Point3<f64>)]) -> Option<Isometry3<f64>> {
     }
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
     let t = cb - rotation * ca;
-    t.iter().all(|x| x.is_finite()).then(|| Isometry3::from_parts(Translation3::from(t), rotation))
+    t.iter()
+        .all(|x| x.is_finite())
+        .then(|| Isometry3::from_parts(Translation3::from(t), rotation))
 }
 
 /// Model point `i` moved by `t`, and the nearest scene point within `reach` with its normal,
 /// if that normal agrees with the moved model normal.
-fn nearest_agreeing(model: &Prepared, scene: &Prepared, t: &Isometry3<f64>, i: usize, reach: f64) -> Option<(Point3<f64>, Point3<f64>, Vector3<f64>)> {
+fn nearest_agreeing(
+    model: &Prepared,
+    scene: &Prepared,
+    t: &Isometry3<f64>,
+    i: usize,
+    reach: f64,
+) -> Option<(Point3<f64>, Point3<f64>, Vector3<f64>)> {
     let n = t.rotation * model.normals[i]?;
     let p = t * model.point(i);
     if !in_range(&p) {
@@ -721,7 +970,11 @@ fn nearest_agreeing(model: &Prepared, scene: &Prepared, t: &Isometry3<f64>, i: u
 /// a turn about the pairs' centroid and a shift (about a far origin the two would be tangled).
 /// `None` when the pairs leave some motion unconstrained, or the step would shift farther than
 /// `longest` or turn more than ~30°: a step that far is not a refinement.
-fn point_to_plane_step(t: &Isometry3<f64>, pairs: &[(Point3<f64>, Point3<f64>, Vector3<f64>)], longest: f64) -> Option<Isometry3<f64>> {
+fn point_to_plane_step(
+    t: &Isometry3<f64>,
+    pairs: &[(Point3<f64>, Point3<f64>, Vector3<f64>)],
+    longest: f64,
+) -> Option<Isometry3<f64>> {
     let centre = pairs.iter().fold(Vector3::zeros(), |s, (_, q, _)| s + q.coords) / pairs.len().max(1) as f64;
     let mut a = Matrix6::zeros();
     let mut b = Vector6::zeros();
@@ -751,19 +1004,32 @@ fn point_to_plane_step(t: &Isometry3<f64>, pairs: &[(Point3<f64>, Point3<f64>, V
 /// scene sees one side, and model points paired toward it would drag the hidden rim onto the
 /// visible one (7° of bias in trials). Pairs whose normals disagree are ignored (the ground
 /// beside the stone). `None` if it runs into one of the `done` poses.
-fn refine(model: &Prepared, scene: &Prepared, start: Isometry3<f64>, done: &[Isometry3<f64>], params: &GlobalParams) -> Option<Isometry3<f64>> {
+fn refine(
+    model: &Prepared,
+    scene: &Prepared,
+    start: Isometry3<f64>,
+    done: &[Isometry3<f64>],
+    params: &GlobalParams,
+) -> Option<Isometry3<f64>> {
     let mut t = start;
     let floor = 2.0 * params.inlier_distance;
     let mut reach = (2.0 * params.keypoint_voxel).max(floor);
     // The scene points that could pair, from the start pose: ICP moves it little.
     let c = t * model.centre;
     let wide = model.radius + 2.0 * reach;
-    let candidates: Vec<usize> = (0..scene.grid.len()).filter(|&j| (scene.point(j) - c).norm_squared() <= wide * wide).collect();
+    let candidates: Vec<usize> = (0..scene.grid.len())
+        .filter(|&j| (scene.point(j) - c).norm_squared() <= wide * wide)
+        .collect();
     let mut pairs = Vec::new();
     for iteration in 0..params.icp_iterations {
         // Hypotheses often converge to one pose: once this one meets a pose already refined,
         // the rest of the work would repeat that one's.
-        if iteration >= 3 && done.iter().any(|d| (d * model.centre - t * model.centre).norm() < 0.5 * params.inlier_distance && d.rotation.angle_to(&t.rotation) < 0.01) {
+        if iteration >= 3
+            && done.iter().any(|d| {
+                (d * model.centre - t * model.centre).norm() < 0.5 * params.inlier_distance
+                    && d.rotation.angle_to(&t.rotation) < 0.01
+            })
+        {
             return None;
         }
         let inverse = t.inverse();
@@ -772,8 +1038,12 @@ fn refine(model: &Prepared, scene: &Prepared, start: Isometry3<f64>, done: &[Iso
         pairs.clear();
         for &j in &candidates {
             let q = scene.point(j);
-            let Some(nq) = scene.normals[j].filter(|_| (q - c).norm_squared() <= bound * bound) else { continue };
-            let Some((i, _)) = model.near.nearest(&(inverse * q), reach) else { continue };
+            let Some(nq) = scene.normals[j].filter(|_| (q - c).norm_squared() <= bound * bound) else {
+                continue;
+            };
+            let Some((i, _)) = model.near.nearest(&(inverse * q), reach) else {
+                continue;
+            };
             let Some(nm) = model.normals[i] else { continue };
             let n = t.rotation * nm;
             if n.dot(&nq) > NORMAL_AGREEMENT {
@@ -783,8 +1053,13 @@ fn refine(model: &Prepared, scene: &Prepared, start: Isometry3<f64>, done: &[Iso
         if pairs.len() < MIN_ICP_PAIRS {
             break;
         }
-        let Some(next) = point_to_plane_step(&t, &pairs, 2.0 * reach) else { break };
-        let (moved, turned) = ((next * model.centre - t * model.centre).norm(), next.rotation.angle_to(&t.rotation));
+        let Some(next) = point_to_plane_step(&t, &pairs, 2.0 * reach) else {
+            break;
+        };
+        let (moved, turned) = (
+            (next * model.centre - t * model.centre).norm(),
+            next.rotation.angle_to(&t.rotation),
+        );
         t = next;
         // Converged (a tenth of a millimetre, a hundredth of a degree) once the reach is down.
         if reach <= floor && moved < 1e-4 && turned < 2e-4 {
@@ -806,11 +1081,19 @@ struct Evidence {
 
 impl Evidence {
     fn coverage(&self) -> f64 {
-        if self.model_points > 0 { self.inliers as f64 / self.model_points as f64 } else { 0.0 }
+        if self.model_points > 0 {
+            self.inliers as f64 / self.model_points as f64
+        } else {
+            0.0
+        }
     }
 
     fn agreement(&self) -> f64 {
-        if self.keypoints > 0 { self.agreeing as f64 / self.keypoints as f64 } else { 0.0 }
+        if self.keypoints > 0 {
+            self.agreeing as f64 / self.keypoints as f64
+        } else {
+            0.0
+        }
     }
 
     fn ratio(&self) -> f64 {
@@ -821,17 +1104,43 @@ impl Evidence {
 /// Whether model point `i` moved by `t` lies on the scene's surface: within `tolerance` of the
 /// tangent plane of a scene point with an agreeing normal, no farther than a voxel and
 /// `tolerance` away.
-fn supported(model: &Prepared, scene: &Prepared, t: &Isometry3<f64>, i: usize, tolerance: f64, params: &GlobalParams) -> bool {
-    nearest_agreeing(model, scene, t, i, tolerance + params.feature_voxel).is_some_and(|(p, q, n)| n.dot(&(p - q)).abs() < tolerance)
+fn supported(
+    model: &Prepared,
+    scene: &Prepared,
+    t: &Isometry3<f64>,
+    i: usize,
+    tolerance: f64,
+    params: &GlobalParams,
+) -> bool {
+    nearest_agreeing(model, scene, t, i, tolerance + params.feature_voxel)
+        .is_some_and(|(p, q, n)| n.dot(&(p - q)).abs() < tolerance)
 }
 
-fn evidence(model: &Prepared, scene: &Prepared, corr: &[Correspondence], keypoints: usize, t: &Isometry3<f64>, params: &GlobalParams) -> Evidence {
+fn evidence(
+    model: &Prepared,
+    scene: &Prepared,
+    corr: &[Correspondence],
+    keypoints: usize,
+    t: &Isometry3<f64>,
+    params: &GlobalParams,
+) -> Evidence {
     let model_points = model.normals.iter().filter(|n| n.is_some()).count();
-    let inliers = (0..model.grid.len()).filter(|&i| supported(model, scene, t, i, params.inlier_distance, params)).count();
-    let mut agreeing: Vec<usize> = corr.iter().filter(|c| (t * c.m - c.s).norm() < params.consistency_tolerance).map(|c| c.model).collect();
+    let inliers = (0..model.grid.len())
+        .filter(|&i| supported(model, scene, t, i, params.inlier_distance, params))
+        .count();
+    let mut agreeing: Vec<usize> = corr
+        .iter()
+        .filter(|c| (t * c.m - c.s).norm() < params.consistency_tolerance)
+        .map(|c| c.model)
+        .collect();
     agreeing.sort_unstable();
     agreeing.dedup();
-    Evidence { inliers, model_points, agreeing: agreeing.len(), keypoints }
+    Evidence {
+        inliers,
+        model_points,
+        agreeing: agreeing.len(),
+        keypoints,
+    }
 }
 
 /// Finds `model` in `scene` without an initial guess.
@@ -864,13 +1173,23 @@ pub fn register_global(
 ) -> Result<GlobalMatch, GlobalError> {
     params.validate()?;
     if scene_normals.len() != scene.len() {
-        return Err(GlobalError::LengthMismatch { points: scene.len(), normals: scene_normals.len() });
+        return Err(GlobalError::LengthMismatch {
+            points: scene.len(),
+            normals: scene_normals.len(),
+        });
     }
-    if let Some(index) = model.iter().position(|(p, n)| !in_range(p) || !n.iter().all(|c| c.is_finite())) {
+    if let Some(index) = model
+        .iter()
+        .position(|(p, n)| !in_range(p) || !n.iter().all(|c| c.is_finite()))
+    {
         return Err(GlobalError::NonFinite { what: "model", index });
     }
     if model.len() < MIN_POINTS {
-        return Err(GlobalError::TooFewPoints { what: "model", got: model.len(), need: MIN_POINTS });
+        return Err(GlobalError::TooFewPoints {
+            what: "model",
+            got: model.len(),
+            need: MIN_POINTS,
+        });
     }
     let (scene_points, scene_orient): (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) = scene
         .iter()
@@ -879,11 +1198,30 @@ pub fn register_global(
         .map(|(p, n)| (*p, n.filter(|n| n.iter().all(|c| c.is_finite()))))
         .unzip();
     if scene_points.len() < MIN_POINTS {
-        return Err(GlobalError::TooFewPoints { what: "scene (finite points)", got: scene_points.len(), need: MIN_POINTS });
+        return Err(GlobalError::TooFewPoints {
+            what: "scene (finite points)",
+            got: scene_points.len(),
+            need: MIN_POINTS,
+        });
     }
-    let (model_points, model_orient): (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) = model.iter().map(|(p, n)| (*p, Some(*n))).unzip();
-    let model = Prepared::new("model", &model_points, &model_orient, params.keypoint_voxel, true, params)?;
-    let scene = Prepared::new("scene", &scene_points, &scene_orient, params.scene_keypoint_voxel, false, params)?;
+    let (model_points, model_orient): (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) =
+        model.iter().map(|(p, n)| (*p, Some(*n))).unzip();
+    let model = Prepared::new(
+        "model",
+        &model_points,
+        &model_orient,
+        params.keypoint_voxel,
+        true,
+        params,
+    )?;
+    let scene = Prepared::new(
+        "scene",
+        &scene_points,
+        &scene_orient,
+        params.scene_keypoint_voxel,
+        false,
+        params,
+    )?;
 
     let corr = correspond(&model, &scene, params.matches_per_feature);
     let graph = consistency_graph(&corr, params.consistency_tolerance);
@@ -894,13 +1232,24 @@ pub fn register_global(
     // already (at the grouping's tolerance) are refined.
     let mut ranked: Vec<(usize, usize, Isometry3<f64>)> = candidates
         .iter()
-        .map(|&(size, t)| (keypoints.iter().filter(|&&i| supported(&model, &scene, &t, i, params.consistency_tolerance, params)).count(), size, t))
+        .map(|&(size, t)| {
+            (
+                keypoints
+                    .iter()
+                    .filter(|&&i| supported(&model, &scene, &t, i, params.consistency_tolerance, params))
+                    .count(),
+                size,
+                t,
+            )
+        })
         .collect();
     ranked.sort_by_key(|r| std::cmp::Reverse(r.0));
     let mut best: Option<(Evidence, Isometry3<f64>, usize)> = None;
     let mut done = Vec::new();
     for &(_, size, start) in ranked.iter().take(params.max_hypotheses) {
-        let Some(t) = refine(&model, &scene, start, &done, params) else { continue };
+        let Some(t) = refine(&model, &scene, start, &done, params) else {
+            continue;
+        };
         done.push(t);
         let e = evidence(&model, &scene, &corr, keypoints.len(), &t, params);
         if best.as_ref().is_none_or(|b| e.ratio() > b.0.ratio()) {
@@ -908,11 +1257,17 @@ pub fn register_global(
         }
     }
     let Some((e, scene_from_model, group_size)) = best else {
-        return Err(GlobalError::NoConsistentGroup { largest, need: params.min_group_size });
+        return Err(GlobalError::NoConsistentGroup {
+            largest,
+            need: params.min_group_size,
+        });
     };
     let inlier_ratio = e.ratio();
     if inlier_ratio.is_nan() || inlier_ratio < params.min_inlier_ratio {
-        return Err(GlobalError::TooFewInliers { ratio: inlier_ratio, min: params.min_inlier_ratio });
+        return Err(GlobalError::TooFewInliers {
+            ratio: inlier_ratio,
+            min: params.min_inlier_ratio,
+        });
     }
     Ok(GlobalMatch {
         scene_from_model,
@@ -937,11 +1292,19 @@ mod tests {
     /// bumps, cut by four flat fracture faces (one the bed), so that no symmetry makes its pose
     /// ambiguous.
     fn stone() -> Mesh {
-        let cuts = [(Vector3::new(0.0, 0.0, -1.0), 0.15), (Vector3::new(0.3, 0.9, 0.1), 0.2), (Vector3::new(0.95, -0.2, 0.25), 0.36), (Vector3::new(-0.4, 0.1, 0.9), 0.17)];
+        let cuts = [
+            (Vector3::new(0.0, 0.0, -1.0), 0.15),
+            (Vector3::new(0.3, 0.9, 0.1), 0.2),
+            (Vector3::new(0.95, -0.2, 0.25), 0.36),
+            (Vector3::new(-0.4, 0.1, 0.9), 0.17),
+        ];
         let mut m = icosphere(4);
         for v in &mut m.vertices {
             let d = v.coords;
-            let bump = 1.0 + 0.08 * (3.0 * d.x + 1.0).sin() * (2.0 * d.y - 0.5).cos() + 0.05 * (5.0 * d.z + 2.0 * d.x).sin() + 0.03 * (7.0 * d.y + 3.0 * d.z).cos();
+            let bump = 1.0
+                + 0.08 * (3.0 * d.x + 1.0).sin() * (2.0 * d.y - 0.5).cos()
+                + 0.05 * (5.0 * d.z + 2.0 * d.x).sin()
+                + 0.03 * (7.0 * d.y + 3.0 * d.z).cos();
             let egg = 1.0 + 0.3 * d.x;
             let mut p = Vector3::new(0.42 * d.x * bump, 0.27 * d.y * bump * egg, 0.22 * d.z * bump * egg);
             for (n, depth) in &cuts {
@@ -996,7 +1359,10 @@ mod tests {
         let res = 0.5f64.to_radians();
         let key = |p: &Point3<f64>| {
             let d = p - view;
-            ((d.y.atan2(d.x) / res).floor() as i64, (d.z.atan2(d.xy().norm()) / res).floor() as i64)
+            (
+                (d.y.atan2(d.x) / res).floor() as i64,
+                (d.z.atan2(d.xy().norm()) / res).floor() as i64,
+            )
         };
         let mut front: std::collections::HashMap<(i64, i64), f64> = std::collections::HashMap::new();
         for p in &points {
@@ -1004,7 +1370,10 @@ mod tests {
             let e = front.entry(key(p)).or_insert(r);
             *e = e.min(r);
         }
-        points.into_iter().filter(|p| (p - view).norm() <= front[&key(p)] + 0.08).collect()
+        points
+            .into_iter()
+            .filter(|p| (p - view).norm() <= front[&key(p)] + 0.08)
+            .collect()
     }
 
     fn lowest(mesh: &Mesh, pose: &Isometry3<f64>) -> f64 {
@@ -1014,7 +1383,12 @@ mod tests {
     /// A site seen by a scanner 4.5 m off: noisy ground 4 m square around `centre`, a boulder,
     /// a block and a pebble on it, and the stone at `stone_pose` when given. Returns the points
     /// and their normals as a caller would estimate them.
-    fn site(stone_pose: Option<&Isometry3<f64>>, centre: Point3<f64>, sigma: f64, seed: u64) -> (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) {
+    fn site(
+        stone_pose: Option<&Isometry3<f64>>,
+        centre: Point3<f64>,
+        sigma: f64,
+        seed: u64,
+    ) -> (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let view = centre + Vector3::new(-3.0, -2.0, 2.5);
         let ground = match stone_pose {
@@ -1027,22 +1401,39 @@ mod tests {
         }
         // A boulder twice the stone's size, a block and a pebble.
         let clutter = [
-            (lump(0.55), Isometry3::new(Vector3::new(1.4, 0.9, 0.0), Vector3::new(0.4, 1.0, -0.3))),
-            (cuboid(Vector3::new(0.3, 0.25, 0.2)), Isometry3::new(Vector3::new(-0.5, 1.3, 0.0), Vector3::new(0.0, 0.0, 0.7))),
-            (lump(0.15), Isometry3::new(Vector3::new(0.9, -0.8, 0.0), Vector3::new(-1.0, 0.2, 0.5))),
+            (
+                lump(0.55),
+                Isometry3::new(Vector3::new(1.4, 0.9, 0.0), Vector3::new(0.4, 1.0, -0.3)),
+            ),
+            (
+                cuboid(Vector3::new(0.3, 0.25, 0.2)),
+                Isometry3::new(Vector3::new(-0.5, 1.3, 0.0), Vector3::new(0.0, 0.0, 0.7)),
+            ),
+            (
+                lump(0.15),
+                Isometry3::new(Vector3::new(0.9, -0.8, 0.0), Vector3::new(-1.0, 0.2, 0.5)),
+            ),
         ];
         for (mesh, offset) in clutter {
-            let mut pose = Isometry3::from_parts(Translation3::from(centre.coords), UnitQuaternion::identity()) * offset;
+            let mut pose =
+                Isometry3::from_parts(Translation3::from(centre.coords), UnitQuaternion::identity()) * offset;
             pose.translation.vector.z += ground - lowest(&mesh, &pose);
             points.extend(facing(&mesh, &pose, &view));
         }
         let step = 0.025;
         for i in 0..160 {
             for j in 0..160 {
-                points.push(Point3::new(centre.x - 2.0 + i as f64 * step, centre.y - 2.0 + j as f64 * step, ground));
+                points.push(Point3::new(
+                    centre.x - 2.0 + i as f64 * step,
+                    centre.y - 2.0 + j as f64 * step,
+                    ground,
+                ));
             }
         }
-        let points: Vec<Point3<f64>> = occlude(points, &view).into_iter().map(|p| jitter(p, sigma, &mut rng)).collect();
+        let points: Vec<Point3<f64>> = occlude(points, &view)
+            .into_iter()
+            .map(|p| jitter(p, sigma, &mut rng))
+            .collect();
         let grid = PointGrid::new(points.clone(), 0.1);
         let normals = crate::grid::estimate_normals(&grid, 0.1, 5, Some(&view));
         (points, normals)
@@ -1083,20 +1474,33 @@ mod tests {
         let spread = compared.iter().map(|f| l1(f, &compared[0])).fold(0.0, f32::max);
         assert!(spread > 20.0, "features barely differ ({spread})");
         // Flipping the normals changes them: the features see orientation.
-        let flipped: Vec<Option<Vector3<f64>>> = normals.iter().enumerate().map(|(i, n)| n.map(|n| if i % 2 == 0 { -n } else { n })).collect();
+        let flipped: Vec<Option<Vector3<f64>>> = normals
+            .iter()
+            .enumerate()
+            .map(|(i, n)| n.map(|n| if i % 2 == 0 { -n } else { n }))
+            .collect();
         let other = fpfh_features(&PointGrid::new(points.clone(), 0.25), &flipped, &keypoints, 0.25);
-        let changed = before.iter().zip(&other).filter(|(a, b)| matches!((a, b), (Some(a), Some(b)) if l1(a, b) > 5.0)).count();
+        let changed = before
+            .iter()
+            .zip(&other)
+            .filter(|(a, b)| matches!((a, b), (Some(a), Some(b)) if l1(a, b) > 5.0))
+            .count();
         assert!(changed > compared.len() / 2);
     }
 
     /// This thread's CPU time, where Linux tells it (wall time misleads on a shared machine).
     fn thread_cpu() -> Option<std::time::Duration> {
         let stat = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-        Some(std::time::Duration::from_nanos(stat.split_whitespace().next()?.parse().ok()?))
+        Some(std::time::Duration::from_nanos(
+            stat.split_whitespace().next()?.parse().ok()?,
+        ))
     }
 
     fn pose_error(found: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
-        ((found.rotation.inverse() * truth.rotation).angle().to_degrees(), (found * Point3::origin() - truth * Point3::origin()).norm())
+        (
+            (found.rotation.inverse() * truth.rotation).angle().to_degrees(),
+            (found * Point3::origin() - truth * Point3::origin()).norm(),
+        )
     }
 
     #[test]
@@ -1108,10 +1512,20 @@ mod tests {
             let (start, cpu) = (std::time::Instant::now(), thread_cpu());
             let found = register_global(&model, &scene, &normals, &GlobalParams::default());
             let (elapsed, cpu) = (start.elapsed(), thread_cpu().zip(cpu).map(|(b, a)| b - a));
-            println!("σ {sigma}: model {} points, scene {} points: {elapsed:?} wall, {cpu:?} CPU: {found:?}", model.len(), scene.len());
+            println!(
+                "σ {sigma}: model {} points, scene {} points: {elapsed:?} wall, {cpu:?} CPU: {found:?}",
+                model.len(),
+                scene.len()
+            );
             let found = found.unwrap();
             let (angle, offset) = pose_error(&found.scene_from_model, &pose);
-            println!("σ {sigma}: pose error {angle:.2}°, {:.1} cm; inlier ratio {:.3} (coverage {:.3}, agreement {:.3})", offset * 100.0, found.inlier_ratio, found.coverage, found.agreement);
+            println!(
+                "σ {sigma}: pose error {angle:.2}°, {:.1} cm; inlier ratio {:.3} (coverage {:.3}, agreement {:.3})",
+                offset * 100.0,
+                found.inlier_ratio,
+                found.coverage,
+                found.agreement
+            );
             assert!(angle < 5.0, "σ {sigma}: rotation off by {angle}°");
             assert!(offset < 0.05, "σ {sigma}: position off by {offset} m");
             // Well clear of the 0.2 gate.
@@ -1154,8 +1568,14 @@ mod tests {
     fn pair_features_ignore_order_and_atan2_is_close() {
         let (p1, n1) = (Point3::new(0.1, -0.2, 0.3), Vector3::new(0.2, 0.1, 1.0).normalize());
         let (p2, n2) = (Point3::new(0.3, 0.05, 0.25), Vector3::new(-0.5, 0.3, 0.8).normalize());
-        let (a, b) = (pair_features(&p1, &n1, &p2, &n2).unwrap(), pair_features(&p2, &n2, &p1, &n1).unwrap());
-        assert!((a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12 && (a.2 - b.2).abs() < 1e-12, "{a:?} {b:?}");
+        let (a, b) = (
+            pair_features(&p1, &n1, &p2, &n2).unwrap(),
+            pair_features(&p2, &n2, &p1, &n1).unwrap(),
+        );
+        assert!(
+            (a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12 && (a.2 - b.2).abs() < 1e-12,
+            "{a:?} {b:?}"
+        );
         assert!(pair_features(&p1, &n1, &p1, &n1).is_none());
         let mut worst = 0f64;
         for i in 0..20_000 {
@@ -1174,35 +1594,97 @@ mod tests {
         let model = stone().sample_surface(0.03).unwrap();
         let (scene, normals) = site(Some(&true_pose()), true_pose() * Point3::origin(), 0.02, 9);
         let params = GlobalParams::default();
-        assert!(matches!(register_global(&[], &scene, &normals, &params), Err(GlobalError::TooFewPoints { what: "model", .. })));
+        assert!(matches!(
+            register_global(&[], &scene, &normals, &params),
+            Err(GlobalError::TooFewPoints { what: "model", .. })
+        ));
         let mut nan_model = model.clone();
         nan_model[5].0.x = f64::NAN;
-        assert_eq!(register_global(&nan_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 5 }));
+        assert_eq!(
+            register_global(&nan_model, &scene, &normals, &params),
+            Err(GlobalError::NonFinite {
+                what: "model",
+                index: 5
+            })
+        );
         let mut bad_normal_model = model.clone();
         bad_normal_model[3].1.y = f64::INFINITY;
-        assert_eq!(register_global(&bad_normal_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 3 }));
-        assert!(matches!(register_global(&model, &scene, &normals[1..], &params), Err(GlobalError::LengthMismatch { .. })));
-        assert!(matches!(register_global(&model, &[], &[], &params), Err(GlobalError::TooFewPoints { .. })));
+        assert_eq!(
+            register_global(&bad_normal_model, &scene, &normals, &params),
+            Err(GlobalError::NonFinite {
+                what: "model",
+                index: 3
+            })
+        );
+        assert!(matches!(
+            register_global(&model, &scene, &normals[1..], &params),
+            Err(GlobalError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            register_global(&model, &[], &[], &params),
+            Err(GlobalError::TooFewPoints { .. })
+        ));
         let nan_scene = vec![Point3::new(f64::NAN, 0.0, 0.0); 100];
-        assert!(matches!(register_global(&model, &nan_scene, &vec![None; 100], &params), Err(GlobalError::TooFewPoints { .. })));
+        assert!(matches!(
+            register_global(&model, &nan_scene, &vec![None; 100], &params),
+            Err(GlobalError::TooFewPoints { .. })
+        ));
         let huge = vec![Point3::new(1e12, 0.0, 0.0); 100];
-        assert!(matches!(register_global(&model, &huge, &vec![None; 100], &params), Err(GlobalError::TooFewPoints { .. })));
+        assert!(matches!(
+            register_global(&model, &huge, &vec![None; 100], &params),
+            Err(GlobalError::TooFewPoints { .. })
+        ));
         let mut far_model = model.clone();
         far_model[7].0.z = 1e9;
-        assert_eq!(register_global(&far_model, &scene, &normals, &params), Err(GlobalError::NonFinite { what: "model", index: 7 }));
+        assert_eq!(
+            register_global(&far_model, &scene, &normals, &params),
+            Err(GlobalError::NonFinite {
+                what: "model",
+                index: 7
+            })
+        );
         // A flat scene has no curved place to take a keypoint.
-        let plane: Vec<Point3<f64>> = (0..4000).map(|i| Point3::new((i % 60) as f64 * 0.03, (i / 60) as f64 * 0.03, 0.0)).collect();
-        assert!(matches!(register_global(&model, &plane, &vec![Some(Vector3::z()); plane.len()], &params), Err(GlobalError::NoFeatures { what: "scene", .. })));
+        let plane: Vec<Point3<f64>> = (0..4000)
+            .map(|i| Point3::new((i % 60) as f64 * 0.03, (i / 60) as f64 * 0.03, 0.0))
+            .collect();
+        assert!(matches!(
+            register_global(&model, &plane, &vec![Some(Vector3::z()); plane.len()], &params),
+            Err(GlobalError::NoFeatures { what: "scene", .. })
+        ));
         // No scene normals: nothing to orient features by.
-        assert!(matches!(register_global(&model, &scene, &vec![None; scene.len()], &params), Err(GlobalError::NoFeatures { what: "scene", .. })));
+        assert!(matches!(
+            register_global(&model, &scene, &vec![None; scene.len()], &params),
+            Err(GlobalError::NoFeatures { what: "scene", .. })
+        ));
         for bad in [
-            GlobalParams { feature_radius: f64::NAN, ..params.clone() },
-            GlobalParams { keypoint_voxel: -1.0, ..params.clone() },
-            GlobalParams { feature_voxel: 1e-6, ..params.clone() },
-            GlobalParams { min_inlier_ratio: 2.0, ..params.clone() },
-            GlobalParams { min_group_size: 2, ..params.clone() },
+            GlobalParams {
+                feature_radius: f64::NAN,
+                ..params.clone()
+            },
+            GlobalParams {
+                keypoint_voxel: -1.0,
+                ..params.clone()
+            },
+            GlobalParams {
+                feature_voxel: 1e-6,
+                ..params.clone()
+            },
+            GlobalParams {
+                min_inlier_ratio: 2.0,
+                ..params.clone()
+            },
+            GlobalParams {
+                min_group_size: 2,
+                ..params.clone()
+            },
         ] {
-            assert!(matches!(register_global(&model, &scene, &normals, &bad), Err(GlobalError::BadParam { .. })), "{bad:?}");
+            assert!(
+                matches!(
+                    register_global(&model, &scene, &normals, &bad),
+                    Err(GlobalError::BadParam { .. })
+                ),
+                "{bad:?}"
+            );
         }
         // A few NaN returns in the scene are skipped, not fatal.
         let mut holes = scene.clone();

@@ -12,7 +12,11 @@ pub type VoxelKey = [i32; 3];
 
 /// The voxel of `p` for cells of `cell` metres.
 pub fn voxel_key(p: &Point3<f64>, cell: f64) -> VoxelKey {
-    [(p.x / cell).floor() as i32, (p.y / cell).floor() as i32, (p.z / cell).floor() as i32]
+    [
+        (p.x / cell).floor() as i32,
+        (p.y / cell).floor() as i32,
+        (p.z / cell).floor() as i32,
+    ]
 }
 
 /// A multiply-xor hasher for voxel keys: std's SipHash costs more than the lookups it guards.
@@ -136,7 +140,11 @@ pub fn voxel_means(points: &[Point3<f64>], voxel: f64) -> Vec<(Point3<f64>, u32)
         entry.0 += p.coords;
         entry.1 += 1;
     }
-    order.iter().filter_map(|k| sums.get(k)).map(|(sum, n)| (Point3::from(sum / *n as f64), *n)).collect()
+    order
+        .iter()
+        .filter_map(|k| sums.get(k))
+        .map(|(sum, n)| (Point3::from(sum / *n as f64), *n))
+        .collect()
 }
 
 /// The covariance of some points about their mean, and the mean.
@@ -172,7 +180,12 @@ pub fn plane_normal(cov: &Matrix3<f64>) -> Option<(Vector3<f64>, f64)> {
 
 /// Normals of every point from its neighbours within `radius` (at least `min_neighbours`, else
 /// `None`), turned to face `viewpoint` when given.
-pub fn estimate_normals(grid: &PointGrid, radius: f64, min_neighbours: usize, viewpoint: Option<&Point3<f64>>) -> Vec<Option<Vector3<f64>>> {
+pub fn estimate_normals(
+    grid: &PointGrid,
+    radius: f64,
+    min_neighbours: usize,
+    viewpoint: Option<&Point3<f64>>,
+) -> Vec<Option<Vector3<f64>>> {
     let mut near = Vec::new();
     grid.points()
         .iter()
@@ -199,7 +212,11 @@ mod tests {
         let mut v = Vec::new();
         for x in 0..n {
             for y in 0..n {
-                v.push(Point3::new(x as f64 * step, y as f64 * step, 0.01 * ((x * 7 + y * 3) % 5) as f64));
+                v.push(Point3::new(
+                    x as f64 * step,
+                    y as f64 * step,
+                    0.01 * ((x * 7 + y * 3) % 5) as f64,
+                ));
             }
         }
         v
@@ -210,8 +227,17 @@ mod tests {
         let points = lattice(30, 0.07);
         let grid = PointGrid::new(points.clone(), 0.2);
         let mut out = Vec::new();
-        for q in [Point3::new(0.5, 0.5, 0.1), Point3::new(1.9, 0.03, -0.2), Point3::new(-0.4, 1.0, 0.0)] {
-            let brute = points.iter().enumerate().map(|(i, p)| (i, (p - q).norm())).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+        for q in [
+            Point3::new(0.5, 0.5, 0.1),
+            Point3::new(1.9, 0.03, -0.2),
+            Point3::new(-0.4, 1.0, 0.0),
+        ] {
+            let brute = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| (i, (p - q).norm()))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .unwrap();
             match grid.nearest(&q, 0.5) {
                 Some((i, d)) => assert!((d - brute.1).abs() < 1e-12 && (points[i] - q).norm() == d),
                 None => assert!(brute.1 > 0.5),
@@ -233,7 +259,10 @@ mod tests {
 
     #[test]
     fn normals_of_a_plane_face_the_viewpoint() {
-        let points: Vec<_> = lattice(20, 0.05).into_iter().map(|p| Point3::new(p.x, p.y, 0.3 * p.x)).collect();
+        let points: Vec<_> = lattice(20, 0.05)
+            .into_iter()
+            .map(|p| Point3::new(p.x, p.y, 0.3 * p.x))
+            .collect();
         let grid = PointGrid::new(points, 0.15);
         let expect = Vector3::new(-0.3, 0.0, 1.0).normalize();
         for n in estimate_normals(&grid, 0.15, 5, Some(&Point3::new(0.5, 0.5, 10.0))) {

@@ -31,7 +31,10 @@ pub struct SurfaceTarget {
 impl SurfaceTarget {
     /// `samples` as from `Mesh::sample_surface`; `cell` about the largest match distance.
     pub fn new(samples: &[(Point3<f64>, Vector3<f64>)], cell: f64) -> Self {
-        Self { grid: PointGrid::new(samples.iter().map(|s| s.0).collect(), cell), normals: samples.iter().map(|s| s.1).collect() }
+        Self {
+            grid: PointGrid::new(samples.iter().map(|s| s.0).collect(), cell),
+            normals: samples.iter().map(|s| s.1).collect(),
+        }
     }
 
     pub fn points(&self) -> &[Point3<f64>] {
@@ -42,7 +45,11 @@ impl SurfaceTarget {
 impl IcpTarget for SurfaceTarget {
     fn correspond(&self, q: &Point3<f64>, max_distance: f64) -> Option<Correspondence> {
         let (i, distance) = self.grid.nearest(q, max_distance)?;
-        Some(Correspondence { point: self.grid.points()[i], normal: self.normals.get(i).copied(), distance })
+        Some(Correspondence {
+            point: self.grid.points()[i],
+            normal: self.normals.get(i).copied(),
+            distance,
+        })
     }
 }
 
@@ -89,7 +96,10 @@ pub struct IcpResult {
 /// The rigid motion exp(δ) for δ = (rotation vector, translation).
 pub fn exp_se3(delta: &Vector6<f64>) -> Isometry3<f64> {
     let w = Vector3::new(delta[0], delta[1], delta[2]);
-    Isometry3::from_parts(Translation3::new(delta[3], delta[4], delta[5]), UnitQuaternion::from_scaled_axis(w))
+    Isometry3::from_parts(
+        Translation3::new(delta[3], delta[4], delta[5]),
+        UnitQuaternion::from_scaled_axis(w),
+    )
 }
 
 /// Registers `source` onto `target` from `initial` (target_from_source).
@@ -104,7 +114,15 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
         iterations += 1;
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
-        let matched = accumulate(source, target, &pose, params.max_correspondence_distance, k2, &mut h, &mut g);
+        let matched = accumulate(
+            source,
+            target,
+            &pose,
+            params.max_correspondence_distance,
+            k2,
+            &mut h,
+            &mut g,
+        );
         if matched < 6 {
             break;
         }
@@ -112,31 +130,53 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
             h += info;
             g += info * total;
         }
-        let Some(step) = h.cholesky().map(|c| c.solve(&-g)) else { break };
+        let Some(step) = h.cholesky().map(|c| c.solve(&-g)) else {
+            break;
+        };
         if !step.iter().all(|v| v.is_finite()) {
             break;
         }
         pose = exp_se3(&step) * pose;
         total += step;
-        let (rot, trans) = (Vector3::new(step[0], step[1], step[2]).norm(), Vector3::new(step[3], step[4], step[5]).norm());
+        let (rot, trans) = (
+            Vector3::new(step[0], step[1], step[2]).norm(),
+            Vector3::new(step[3], step[4], step[5]).norm(),
+        );
         if rot < params.convergence_rotation && trans < params.convergence_translation {
             converged = true;
             break;
         }
     }
     let (fitness, rmse, inliers) = evaluate(source, target, &pose, params.max_correspondence_distance);
-    IcpResult { target_from_source: pose, fitness, rmse, inliers, iterations, converged }
+    IcpResult {
+        target_from_source: pose,
+        fitness,
+        rmse,
+        inliers,
+        iterations,
+        converged,
+    }
 }
 
 /// Adds the robust Gauss-Newton terms of `source` placed by `pose` against `target` (matches
 /// within `max_distance`, Geman-McClure scale² `k2`) to `h` and `g`, for a left perturbation
 /// (rotation vector, translation); returns how many points matched. Point-to-plane where the
 /// target has a normal, point-to-point where it has none.
-pub fn accumulate(source: &[Point3<f64>], target: &impl IcpTarget, pose: &Isometry3<f64>, max_distance: f64, k2: f64, h: &mut Matrix6<f64>, g: &mut Vector6<f64>) -> usize {
+pub fn accumulate(
+    source: &[Point3<f64>],
+    target: &impl IcpTarget,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+    k2: f64,
+    h: &mut Matrix6<f64>,
+    g: &mut Vector6<f64>,
+) -> usize {
     let mut matched = 0usize;
     for p in source {
         let q = pose * p;
-        let Some(c) = target.correspond(&q, max_distance) else { continue };
+        let Some(c) = target.correspond(&q, max_distance) else {
+            continue;
+        };
         matched += 1;
         match c.normal {
             Some(n) => {
@@ -174,7 +214,12 @@ fn geman_mcclure(r2: f64, k2: f64) -> f64 {
 
 /// Fitness (matched share of the source), RMSE of the matches' residuals, and the match count,
 /// for `source` placed by `target_from_source`.
-pub fn evaluate(source: &[Point3<f64>], target: &impl IcpTarget, target_from_source: &Isometry3<f64>, max_distance: f64) -> (f64, f64, usize) {
+pub fn evaluate(
+    source: &[Point3<f64>],
+    target: &impl IcpTarget,
+    target_from_source: &Isometry3<f64>,
+    max_distance: f64,
+) -> (f64, f64, usize) {
     let mut sum2 = 0.0;
     let mut inliers = 0usize;
     for p in source {
@@ -185,8 +230,16 @@ pub fn evaluate(source: &[Point3<f64>], target: &impl IcpTarget, target_from_sou
             inliers += 1;
         }
     }
-    let fitness = if source.is_empty() { 0.0 } else { inliers as f64 / source.len() as f64 };
-    let rmse = if inliers == 0 { 0.0 } else { (sum2 / inliers as f64).sqrt() };
+    let fitness = if source.is_empty() {
+        0.0
+    } else {
+        inliers as f64 / source.len() as f64
+    };
+    let rmse = if inliers == 0 {
+        0.0
+    } else {
+        (sum2 / inliers as f64).sqrt()
+    };
     (fitness, rmse, inliers)
 }
 
@@ -218,7 +271,10 @@ mod tests {
         // The source is the surface seen in the target under `truth⁻¹`, every third point.
         let source: Vec<_> = samples.iter().step_by(3).map(|(p, _)| truth.inverse() * p).collect();
         let result = icp(&source, &target, &Isometry3::identity(), &IcpParams::default());
-        assert!((result.target_from_source.translation.vector - truth.translation.vector).norm() < 0.005, "{result:?}");
+        assert!(
+            (result.target_from_source.translation.vector - truth.translation.vector).norm() < 0.005,
+            "{result:?}"
+        );
         assert!(angle_deg(&result.target_from_source, &truth) < 0.3);
         assert!(result.fitness > 0.99 && result.rmse < 0.01 && result.converged);
     }
@@ -228,13 +284,22 @@ mod tests {
         // A flat floor only constrains z, roll and pitch: without a prior ICP may wander along
         // it; with one it stays at the guess in the free directions and corrects the rest.
         let mut map = VoxelMap::new(VoxelMapParams::default());
-        let floor: Vec<_> = (0..200 * 200).map(|i| Point3::new((i % 200) as f64 * 0.05 - 5.0, (i / 200) as f64 * 0.05 - 5.0, 0.0)).collect();
+        let floor: Vec<_> = (0..200 * 200)
+            .map(|i| Point3::new((i % 200) as f64 * 0.05 - 5.0, (i / 200) as f64 * 0.05 - 5.0, 0.0))
+            .collect();
         map.insert(&floor);
-        let source: Vec<_> = floor.iter().step_by(7).map(|p| p + Vector3::new(0.0, 0.0, 0.04)).collect();
+        let source: Vec<_> = floor
+            .iter()
+            .step_by(7)
+            .map(|p| p + Vector3::new(0.0, 0.0, 0.04))
+            .collect();
         let guess = Isometry3::translation(0.1, 0.0, 0.0);
         // Firm in x and y, loose in z, which the floor measures well.
         let info = Matrix6::from_diagonal(&Vector6::new(1e4, 1e4, 1e4, 1e3, 1e3, 1.0));
-        let params = IcpParams { prior_information: Some(info), ..IcpParams::default() };
+        let params = IcpParams {
+            prior_information: Some(info),
+            ..IcpParams::default()
+        };
         let result = icp(&source, &map, &guess, &params);
         let t = result.target_from_source.translation.vector;
         assert!((t.x - 0.1).abs() < 1e-3 && t.y.abs() < 1e-3, "{t:?}");
@@ -247,15 +312,35 @@ mod tests {
         impl IcpTarget for Points {
             fn correspond(&self, q: &Point3<f64>, max_distance: f64) -> Option<Correspondence> {
                 let (i, distance) = self.0.nearest(q, max_distance)?;
-                Some(Correspondence { point: self.0.points()[i], normal: None, distance })
+                Some(Correspondence {
+                    point: self.0.points()[i],
+                    normal: None,
+                    distance,
+                })
             }
         }
-        let samples: Vec<_> = cuboid(Vector3::new(0.5, 0.3, 0.2)).sample_surface(0.02).unwrap().into_iter().map(|s| s.0).collect();
+        let samples: Vec<_> = cuboid(Vector3::new(0.5, 0.3, 0.2))
+            .sample_surface(0.02)
+            .unwrap()
+            .into_iter()
+            .map(|s| s.0)
+            .collect();
         let target = Points(PointGrid::new(samples.clone(), 0.1));
         let truth = Isometry3::new(Vector3::new(0.04, 0.02, -0.03), Vector3::new(0.0, 0.0, 0.06));
         let source: Vec<_> = samples.iter().step_by(2).map(|p| truth.inverse() * p).collect();
-        let result = icp(&source, &target, &Isometry3::identity(), &IcpParams { max_iterations: 60, ..IcpParams::default() });
-        assert!((result.target_from_source.translation.vector - truth.translation.vector).norm() < 0.01, "{result:?}");
+        let result = icp(
+            &source,
+            &target,
+            &Isometry3::identity(),
+            &IcpParams {
+                max_iterations: 60,
+                ..IcpParams::default()
+            },
+        );
+        assert!(
+            (result.target_from_source.translation.vector - truth.translation.vector).norm() < 0.01,
+            "{result:?}"
+        );
         assert!(angle_deg(&result.target_from_source, &truth) < 0.5);
     }
 }

@@ -20,7 +20,10 @@ pub enum JointStateError {
 /// Checks a joint state's shape and values.
 pub fn check_joint_state(state: &JointState) -> Result<(), JointStateError> {
     if state.names.len() != state.positions.len() {
-        return Err(JointStateError::Ragged { names: state.names.len(), positions: state.positions.len() });
+        return Err(JointStateError::Ragged {
+            names: state.names.len(),
+            positions: state.positions.len(),
+        });
     }
     if let Some((name, _)) = state.names.iter().zip(&state.positions).find(|(_, v)| !v.is_finite()) {
         return Err(JointStateError::NotFinite { joint: name.clone() });
@@ -37,7 +40,10 @@ pub struct JointHistory {
 
 impl JointHistory {
     pub fn new(keep_seconds: f64) -> Self {
-        Self { states: VecDeque::new(), keep_ns: (keep_seconds.max(0.0) * 1e9) as u64 }
+        Self {
+            states: VecDeque::new(),
+            keep_ns: (keep_seconds.max(0.0) * 1e9) as u64,
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -55,12 +61,22 @@ impl JointHistory {
             joints.get_or_insert([0.0; 6])[i] = value;
         }
         if self.states.is_empty() && !seen.iter().all(|s| *s) {
-            let missing = Joints::NAMES.iter().zip(seen).filter(|(_, s)| !s).map(|(n, _)| *n).collect();
+            let missing = Joints::NAMES
+                .iter()
+                .zip(seen)
+                .filter(|(_, s)| !s)
+                .map(|(n, _)| *n)
+                .collect();
             return Err(JointStateError::Incomplete { missing });
         }
         let Some(joints) = joints else { return Ok(()) };
         self.states.push_back((stamp_ns, Joints::from_array(joints)));
-        while self.states.front().is_some_and(|(t, _)| stamp_ns.saturating_sub(*t) > self.keep_ns) && self.states.len() > 1 {
+        while self
+            .states
+            .front()
+            .is_some_and(|(t, _)| stamp_ns.saturating_sub(*t) > self.keep_ns)
+            && self.states.len() > 1
+        {
             self.states.pop_front();
         }
         Ok(())
@@ -103,14 +119,23 @@ mod tests {
     use super::*;
 
     fn state(names: &[&str], positions: &[f64]) -> JointState {
-        JointState { names: names.iter().map(|s| s.to_string()).collect(), positions: positions.to_vec(), velocities: vec![], efforts: vec![] }
+        JointState {
+            names: names.iter().map(|s| s.to_string()).collect(),
+            positions: positions.to_vec(),
+            velocities: vec![],
+            efforts: vec![],
+        }
     }
 
     #[test]
     fn states_interpolate_inside_and_refuse_outside() {
         let mut h = JointHistory::new(5.0);
-        assert!(matches!(h.push(0, &state(&["boom"], &[0.1])), Err(JointStateError::Incomplete { .. })));
-        h.push(1_000, &state(&Joints::NAMES, &[0.0, 0.0, -1.0, 0.0, 0.0, 0.5])).unwrap();
+        assert!(matches!(
+            h.push(0, &state(&["boom"], &[0.1])),
+            Err(JointStateError::Incomplete { .. })
+        ));
+        h.push(1_000, &state(&Joints::NAMES, &[0.0, 0.0, -1.0, 0.0, 0.0, 0.5]))
+            .unwrap();
         h.push(2_000, &state(&["wrist_rotate"], &[1.0])).unwrap();
         let mid = h.at(1_500).unwrap();
         assert!((mid.wrist_rotate - 0.5).abs() < 1e-12 && mid.stick == -1.0);

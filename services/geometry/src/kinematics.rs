@@ -21,7 +21,14 @@ impl Joints {
     pub const NAMES: [&'static str; 6] = cairn_site_config::JOINT_NAMES;
 
     pub fn to_array(&self) -> [f64; 6] {
-        [self.cabin_yaw, self.boom, self.stick, self.wrist_tilt, self.wrist_rotate, self.gripper]
+        [
+            self.cabin_yaw,
+            self.boom,
+            self.stick,
+            self.wrist_tilt,
+            self.wrist_rotate,
+            self.gripper,
+        ]
     }
 
     pub fn from_array(a: [f64; 6]) -> Self {
@@ -100,11 +107,15 @@ impl MachineModel {
     /// `world_from_chassis` (its origin on the ground between the legs).
     pub fn forward(&self, world_from_chassis: &Isometry3<f64>, joints: &Joints) -> MachinePoses {
         let g = &self.geometry;
-        let world_from_cabin = world_from_chassis * translation(g.chassis_from_cabin) * Isometry3::rotation(Vector3::z() * joints.cabin_yaw);
+        let world_from_cabin = world_from_chassis
+            * translation(g.chassis_from_cabin)
+            * Isometry3::rotation(Vector3::z() * joints.cabin_yaw);
         let world_from_boom = world_from_cabin * translation(g.cabin_from_boom) * pitch_up(joints.boom);
         let world_from_stick = world_from_boom * translation([g.boom_length, 0.0, 0.0]) * pitch_up(joints.stick);
         let world_from_wrist = world_from_stick * translation([g.stick_length, 0.0, 0.0]) * pitch_up(joints.wrist_tilt);
-        let world_from_rotator = world_from_wrist * translation([g.wrist_length, 0.0, 0.0]) * Isometry3::rotation(Vector3::x() * joints.wrist_rotate);
+        let world_from_rotator = world_from_wrist
+            * translation([g.wrist_length, 0.0, 0.0])
+            * Isometry3::rotation(Vector3::x() * joints.wrist_rotate);
         let world_from_gripper = world_from_rotator * translation([g.gripper_length, 0.0, 0.0]);
         // Jaw plates are centred on the tool point along x, their inner faces at ±opening/2.
         let jaw_offset = |side: f64| translation([0.0, side * (joints.gripper / 2.0 + g.jaw_size[2] / 2.0), 0.0]);
@@ -133,17 +144,37 @@ impl MachineModel {
     pub fn link_boxes(&self, poses: &MachinePoses) -> Vec<(&'static str, Isometry3<f64>, Vector3<f64>)> {
         let g = &self.geometry;
         let along = |pose: &Isometry3<f64>, length: f64, section: [f64; 2]| {
-            (pose * translation([length / 2.0, 0.0, 0.0]), Vector3::new(length / 2.0, section[0] / 2.0, section[1] / 2.0))
+            (
+                pose * translation([length / 2.0, 0.0, 0.0]),
+                Vector3::new(length / 2.0, section[0] / 2.0, section[1] / 2.0),
+            )
         };
         let mut boxes = Vec::new();
         let chassis_centre = translation([0.0, 0.0, g.chassis_clearance + g.chassis_size[2] / 2.0]);
-        boxes.push(("chassis", poses.world_from_chassis * chassis_centre, Vector3::from(g.chassis_size) / 2.0));
+        boxes.push((
+            "chassis",
+            poses.world_from_chassis * chassis_centre,
+            Vector3::from(g.chassis_size) / 2.0,
+        ));
         let cabin_centre = translation([0.0, 0.0, g.cabin_size[2] / 2.0]);
-        boxes.push(("cabin", poses.world_from_cabin * cabin_centre, Vector3::from(g.cabin_size) / 2.0));
+        boxes.push((
+            "cabin",
+            poses.world_from_cabin * cabin_centre,
+            Vector3::from(g.cabin_size) / 2.0,
+        ));
         let leg_height = g.chassis_clearance;
-        for (name, sx, sy) in [("leg_front_left", 1.0, 1.0), ("leg_front_right", 1.0, -1.0), ("leg_rear_left", -1.0, 1.0), ("leg_rear_right", -1.0, -1.0)] {
+        for (name, sx, sy) in [
+            ("leg_front_left", 1.0, 1.0),
+            ("leg_front_right", 1.0, -1.0),
+            ("leg_rear_left", -1.0, 1.0),
+            ("leg_rear_right", -1.0, -1.0),
+        ] {
             let leg = translation([sx * g.leg_spread[0] / 2.0, sy * g.leg_spread[1] / 2.0, leg_height / 2.0]);
-            boxes.push((name, poses.world_from_chassis * leg, Vector3::new(0.2, 0.2, leg_height / 2.0)));
+            boxes.push((
+                name,
+                poses.world_from_chassis * leg,
+                Vector3::new(0.2, 0.2, leg_height / 2.0),
+            ));
         }
         let (pose, half) = along(&poses.world_from_boom, g.boom_length, g.link_section);
         boxes.push(("boom", pose, half));
@@ -169,14 +200,33 @@ impl MachineModel {
     /// `world_target` with the tool axis pointing straight down, the chassis at
     /// `world_from_chassis` (assumed level), the stick folded below the boom. `None` if out of
     /// reach. Joint limits are not checked here; see `check_limits`.
-    pub fn reach_down(&self, world_from_chassis: &Isometry3<f64>, world_target: &Point3<f64>, wrist_rotate: f64, gripper: f64) -> Option<Joints> {
-        self.reach(world_from_chassis, world_target, -std::f64::consts::FRAC_PI_2, wrist_rotate, gripper)
+    pub fn reach_down(
+        &self,
+        world_from_chassis: &Isometry3<f64>,
+        world_target: &Point3<f64>,
+        wrist_rotate: f64,
+        gripper: f64,
+    ) -> Option<Joints> {
+        self.reach(
+            world_from_chassis,
+            world_target,
+            -std::f64::consts::FRAC_PI_2,
+            wrist_rotate,
+            gripper,
+        )
     }
 
     /// Analytic inverse kinematics: joints that put the tool point at `world_target` with the
     /// tool axis at `tool_pitch` (rad, above the horizontal; −π/2 is straight down, below that
     /// it points back towards the cabin) in the arm's vertical plane. As `reach_down` otherwise.
-    pub fn reach(&self, world_from_chassis: &Isometry3<f64>, world_target: &Point3<f64>, tool_pitch: f64, wrist_rotate: f64, gripper: f64) -> Option<Joints> {
+    pub fn reach(
+        &self,
+        world_from_chassis: &Isometry3<f64>,
+        world_target: &Point3<f64>,
+        tool_pitch: f64,
+        wrist_rotate: f64,
+        gripper: f64,
+    ) -> Option<Joints> {
         let g = &self.geometry;
         let target = world_from_chassis.inverse() * world_target;
         let axis = Vector3::from(g.chassis_from_cabin);
@@ -204,7 +254,14 @@ impl MachineModel {
         let boom = dz.atan2(dx) - (l2 * stick.sin()).atan2(l1 + l2 * stick.cos());
         let wrist_tilt = tool_pitch - boom - stick;
         let wrap = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-        Some(Joints { cabin_yaw: wrap(yaw), boom, stick, wrist_tilt, wrist_rotate, gripper })
+        Some(Joints {
+            cabin_yaw: wrap(yaw),
+            boom,
+            stick,
+            wrist_tilt,
+            wrist_rotate,
+            gripper,
+        })
     }
 }
 
@@ -212,7 +269,12 @@ impl MachineModel {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LimitError {
     #[error("joint {joint} at {value:.3} is outside [{min}, {max}]")]
-    OutOfRange { joint: &'static str, value: f64, min: f64, max: f64 },
+    OutOfRange {
+        joint: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
     #[error("joint {joint} is not a finite number")]
     NotFinite { joint: &'static str },
     #[error("joint {joint} has no limits in the site file")]
@@ -225,9 +287,17 @@ pub fn check_limits(joints: &Joints, limits: &[JointLimit]) -> Result<(), LimitE
         if !value.is_finite() {
             return Err(LimitError::NotFinite { joint: name });
         }
-        let limit = limits.iter().find(|l| l.name == *name).ok_or(LimitError::NoLimits { joint: name })?;
+        let limit = limits
+            .iter()
+            .find(|l| l.name == *name)
+            .ok_or(LimitError::NoLimits { joint: name })?;
         if value < limit.min || value > limit.max {
-            return Err(LimitError::OutOfRange { joint: name, value, min: limit.min, max: limit.max });
+            return Err(LimitError::OutOfRange {
+                joint: name,
+                value,
+                min: limit.min,
+                max: limit.max,
+            });
         }
     }
     Ok(())
@@ -256,7 +326,13 @@ mod tests {
     fn cabin_yaw_turns_the_arm_about_the_vertical() {
         let m = model();
         let straight = m.forward(&Isometry3::identity(), &Joints::default());
-        let turned = m.forward(&Isometry3::identity(), &Joints { cabin_yaw: std::f64::consts::FRAC_PI_2, ..Joints::default() });
+        let turned = m.forward(
+            &Isometry3::identity(),
+            &Joints {
+                cabin_yaw: std::f64::consts::FRAC_PI_2,
+                ..Joints::default()
+            },
+        );
         let a = straight.world_from_gripper.translation.vector;
         let b = turned.world_from_gripper.translation.vector;
         // +90° yaw maps forward (x) to left (y).
@@ -266,10 +342,24 @@ mod tests {
     #[test]
     fn positive_boom_raises_and_folding_points_the_gripper_down() {
         let m = model();
-        let raised = m.forward(&Isometry3::identity(), &Joints { boom: 0.5, ..Joints::default() });
+        let raised = m.forward(
+            &Isometry3::identity(),
+            &Joints {
+                boom: 0.5,
+                ..Joints::default()
+            },
+        );
         let flat = m.forward(&Isometry3::identity(), &Joints::default());
         assert!(raised.world_from_stick.translation.z > flat.world_from_stick.translation.z);
-        let folded = m.forward(&Isometry3::identity(), &Joints { boom: 0.8, stick: -1.8, wrist_tilt: -0.5708, ..Joints::default() });
+        let folded = m.forward(
+            &Isometry3::identity(),
+            &Joints {
+                boom: 0.8,
+                stick: -1.8,
+                wrist_tilt: -0.5708,
+                ..Joints::default()
+            },
+        );
         let tool_axis = folded.world_from_gripper.rotation * Vector3::x();
         assert!((tool_axis - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-3, "{tool_axis}");
     }
@@ -277,7 +367,13 @@ mod tests {
     #[test]
     fn the_jaws_open_symmetrically_about_the_tool_point() {
         let m = model();
-        let poses = m.forward(&Isometry3::identity(), &Joints { gripper: 0.8, ..Joints::default() });
+        let poses = m.forward(
+            &Isometry3::identity(),
+            &Joints {
+                gripper: 0.8,
+                ..Joints::default()
+            },
+        );
         let gripper_from_left = poses.world_from_gripper.inverse() * poses.world_from_jaw_left;
         let gripper_from_right = poses.world_from_gripper.inverse() * poses.world_from_jaw_right;
         let inner_gap = gripper_from_left.translation.y - gripper_from_right.translation.y - m.geometry.jaw_size[2];
@@ -288,7 +384,11 @@ mod tests {
     fn reach_down_puts_the_tool_on_target_pointing_down() {
         let m = model();
         let chassis = Isometry3::translation(1.0, -2.0, 0.3);
-        for target in [Point3::new(7.0, -2.0, 0.8), Point3::new(-3.0, 3.0, 0.2), Point3::new(4.0, 4.0, 1.5)] {
+        for target in [
+            Point3::new(7.0, -2.0, 0.8),
+            Point3::new(-3.0, 3.0, 0.2),
+            Point3::new(4.0, 4.0, 1.5),
+        ] {
             let joints = m.reach_down(&chassis, &target, 0.4, 0.9).unwrap();
             let poses = m.forward(&chassis, &joints);
             let tool = Point3::from(poses.world_from_gripper.translation.vector);
@@ -302,9 +402,35 @@ mod tests {
     #[test]
     fn limits_are_checked_by_name() {
         let limits = cairn_site_config::SiteConfig::embedded_default().unwrap().limits.joints;
-        assert!(check_limits(&Joints { stick: -1.0, ..Joints::default() }, &limits).is_ok());
-        let err = check_limits(&Joints { stick: 0.0, ..Joints::default() }, &limits).unwrap_err();
+        assert!(
+            check_limits(
+                &Joints {
+                    stick: -1.0,
+                    ..Joints::default()
+                },
+                &limits
+            )
+            .is_ok()
+        );
+        let err = check_limits(
+            &Joints {
+                stick: 0.0,
+                ..Joints::default()
+            },
+            &limits,
+        )
+        .unwrap_err();
         assert!(matches!(err, LimitError::OutOfRange { joint: "stick", .. }), "{err}");
-        assert!(check_limits(&Joints { boom: f64::NAN, stick: -1.0, ..Joints::default() }, &limits).is_err());
+        assert!(
+            check_limits(
+                &Joints {
+                    boom: f64::NAN,
+                    stick: -1.0,
+                    ..Joints::default()
+                },
+                &limits
+            )
+            .is_err()
+        );
     }
 }

@@ -42,7 +42,11 @@ impl MassProps {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MeshError {
     #[error("triangle {triangle} names vertex {index}, but the mesh has {vertices}")]
-    BadIndex { triangle: usize, index: u32, vertices: usize },
+    BadIndex {
+        triangle: usize,
+        index: u32,
+        vertices: usize,
+    },
     #[error("the mesh encloses no volume ({volume:e} m³): it is open, flat or inside out")]
     NoVolume { volume: f64 },
     #[error("not a valid triangle mesh: {0}")]
@@ -126,7 +130,11 @@ impl Mesh {
     /// normal: every triangle gets points in proportion to its area, on a deterministic
     /// low-discrepancy pattern (so that the same mesh samples the same way every time).
     pub fn sample_surface(&self, spacing: f64) -> Result<Vec<SurfaceSample>, MeshError> {
-        let spacing = if spacing.is_finite() && spacing > 0.0 { spacing } else { 0.05 };
+        let spacing = if spacing.is_finite() && spacing > 0.0 {
+            spacing
+        } else {
+            0.05
+        };
         let per_area = 1.0 / (spacing * spacing);
         let mut out = Vec::new();
         let mut carry = 0.0;
@@ -144,7 +152,10 @@ impl Mesh {
                 carry -= 1.0;
                 k += 1;
                 // R2 sequence (Roberts 2018), folded into the triangle.
-                let (mut u, mut v) = ((k as f64 * 0.754_877_666_246_692_8).fract(), (k as f64 * 0.569_840_290_998_053_2).fract());
+                let (mut u, mut v) = (
+                    (k as f64 * 0.754_877_666_246_692_8).fract(),
+                    (k as f64 * 0.569_840_290_998_053_2).fract(),
+                );
                 if u + v > 1.0 {
                     (u, v) = (1.0 - u, 1.0 - v);
                 }
@@ -156,7 +167,11 @@ impl Mesh {
 
     /// The mesh for the wire (f32 vertices).
     pub fn to_wire(&self) -> cairn_protocol::messages::TriangleMesh {
-        let vertices: Vec<[f32; 3]> = self.vertices.iter().map(|v| [v.x as f32, v.y as f32, v.z as f32]).collect();
+        let vertices: Vec<[f32; 3]> = self
+            .vertices
+            .iter()
+            .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+            .collect();
         cairn_protocol::messages::TriangleMesh::new(&vertices, &self.triangles)
     }
 }
@@ -165,8 +180,13 @@ impl Mesh {
 /// (exact point-to-triangle), for comparing a reconstruction with the truth.
 pub fn surface_distances(from: &Mesh, to: &Mesh, spacing: f64) -> Result<Vec<f64>, MeshError> {
     use parry3d::query::PointQuery;
-    let vertices = to.vertices.iter().map(|v| parry3d::math::Vector::new(v.x as f32, v.y as f32, v.z as f32)).collect();
-    let target = parry3d::shape::TriMesh::new(vertices, to.triangles.clone()).map_err(|e| MeshError::Invalid(e.to_string()))?;
+    let vertices = to
+        .vertices
+        .iter()
+        .map(|v| parry3d::math::Vector::new(v.x as f32, v.y as f32, v.z as f32))
+        .collect();
+    let target =
+        parry3d::shape::TriMesh::new(vertices, to.triangles.clone()).map_err(|e| MeshError::Invalid(e.to_string()))?;
     Ok(from
         .sample_surface(spacing)?
         .iter()
@@ -183,18 +203,43 @@ pub fn surface_distances(from: &Mesh, to: &Mesh, spacing: f64) -> Result<Vec<f64
 pub fn icosphere(subdivisions: u32) -> Mesh {
     let t = (1.0 + 5f64.sqrt()) / 2.0;
     let mut vertices: Vec<Point3<f64>> = [
-        [-1.0, t, 0.0], [1.0, t, 0.0], [-1.0, -t, 0.0], [1.0, -t, 0.0],
-        [0.0, -1.0, t], [0.0, 1.0, t], [0.0, -1.0, -t], [0.0, 1.0, -t],
-        [t, 0.0, -1.0], [t, 0.0, 1.0], [-t, 0.0, -1.0], [-t, 0.0, 1.0],
+        [-1.0, t, 0.0],
+        [1.0, t, 0.0],
+        [-1.0, -t, 0.0],
+        [1.0, -t, 0.0],
+        [0.0, -1.0, t],
+        [0.0, 1.0, t],
+        [0.0, -1.0, -t],
+        [0.0, 1.0, -t],
+        [t, 0.0, -1.0],
+        [t, 0.0, 1.0],
+        [-t, 0.0, -1.0],
+        [-t, 0.0, 1.0],
     ]
     .iter()
     .map(|v| Point3::from(Vector3::from(*v).normalize()))
     .collect();
     let mut triangles: Vec<[u32; 3]> = vec![
-        [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
-        [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-        [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
-        [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
     ];
     for _ in 0..subdivisions {
         let mut midpoints = std::collections::HashMap::new();
@@ -221,12 +266,27 @@ pub fn icosphere(subdivisions: u32) -> Mesh {
 /// A box of half extents `h`, centred on the origin.
 pub fn cuboid(h: Vector3<f64>) -> Mesh {
     let vertices = (0..8)
-        .map(|i| Point3::new(if i & 1 == 0 { -h.x } else { h.x }, if i & 2 == 0 { -h.y } else { h.y }, if i & 4 == 0 { -h.z } else { h.z }))
+        .map(|i| {
+            Point3::new(
+                if i & 1 == 0 { -h.x } else { h.x },
+                if i & 2 == 0 { -h.y } else { h.y },
+                if i & 4 == 0 { -h.z } else { h.z },
+            )
+        })
         .collect();
     let triangles = vec![
-        [0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], // -z, +z
-        [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7], // -y, +y
-        [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5], // -x, +x
+        [0, 2, 1],
+        [1, 2, 3],
+        [4, 5, 6],
+        [5, 7, 6], // -z, +z
+        [0, 1, 4],
+        [1, 5, 4],
+        [2, 6, 3],
+        [3, 6, 7], // -y, +y
+        [0, 4, 2],
+        [2, 4, 6],
+        [1, 3, 5],
+        [3, 7, 5], // -x, +x
     ];
     Mesh { vertices, triangles }
 }
@@ -240,9 +300,14 @@ mod tests {
         let mesh = cuboid(Vector3::new(1.0, 0.5, 0.25));
         let samples = mesh.sample_surface(0.05).unwrap();
         let area = 2.0 * (2.0 * 1.0 + 2.0 * 0.5 + 1.0 * 0.5);
-        assert!(((samples.len() as f64) - area / 0.0025).abs() < 3.0, "{}", samples.len());
+        assert!(
+            ((samples.len() as f64) - area / 0.0025).abs() < 3.0,
+            "{}",
+            samples.len()
+        );
         for (p, n) in &samples {
-            let on_face = (p.x.abs() - 1.0).abs() < 1e-9 || (p.y.abs() - 0.5).abs() < 1e-9 || (p.z.abs() - 0.25).abs() < 1e-9;
+            let on_face =
+                (p.x.abs() - 1.0).abs() < 1e-9 || (p.y.abs() - 0.5).abs() < 1e-9 || (p.z.abs() - 0.25).abs() < 1e-9;
             assert!(on_face && n.dot(&p.coords) > 0.0);
         }
         // Every face is sampled, not only the first ones.
@@ -281,7 +346,10 @@ mod tests {
             t.swap(1, 2);
         }
         assert!(matches!(b.mass_properties(1.0), Err(MeshError::NoVolume { .. })));
-        let bad = Mesh { vertices: vec![Point3::origin()], triangles: vec![[0, 1, 2]] };
+        let bad = Mesh {
+            vertices: vec![Point3::origin()],
+            triangles: vec![[0, 1, 2]],
+        };
         assert!(matches!(bad.mass_properties(1.0), Err(MeshError::BadIndex { .. })));
     }
 }

@@ -21,7 +21,10 @@ pub enum MeshIoError {
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> MeshIoError + '_ {
-    move |source| MeshIoError::Io { file: path.display().to_string(), source }
+    move |source| MeshIoError::Io {
+        file: path.display().to_string(),
+        source,
+    }
 }
 
 pub fn write_obj(path: &Path, mesh: &Mesh) -> Result<(), MeshIoError> {
@@ -55,10 +58,17 @@ pub fn write_ply(path: &Path, mesh: &Mesh) -> Result<(), MeshIoError> {
 
 /// Reads an OBJ or PLY mesh, by extension. Polygons are fanned into triangles.
 pub fn read_mesh(path: &Path) -> Result<Mesh, MeshIoError> {
-    match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+    match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
         Some("obj") => read_obj(path),
         Some("ply") => read_ply(path),
-        _ => Err(MeshIoError::UnknownFormat { file: path.display().to_string() }),
+        _ => Err(MeshIoError::UnknownFormat {
+            file: path.display().to_string(),
+        }),
     }
 }
 
@@ -70,11 +80,22 @@ fn fan(polygon: &[u32], out: &mut Vec<[u32; 3]>) {
 
 fn check_indices(path: &Path, mesh: &Mesh) -> Result<(), MeshIoError> {
     let n = mesh.vertices.len();
-    if let Some((i, t)) = mesh.triangles.iter().enumerate().find(|(_, t)| t.iter().any(|&k| k as usize >= n)) {
-        return Err(MeshIoError::Format { file: path.display().to_string(), detail: format!("face {i} names vertex {t:?}, but there are {n}") });
+    if let Some((i, t)) = mesh
+        .triangles
+        .iter()
+        .enumerate()
+        .find(|(_, t)| t.iter().any(|&k| k as usize >= n))
+    {
+        return Err(MeshIoError::Format {
+            file: path.display().to_string(),
+            detail: format!("face {i} names vertex {t:?}, but there are {n}"),
+        });
     }
     if mesh.triangles.is_empty() {
-        return Err(MeshIoError::Format { file: path.display().to_string(), detail: "no faces".into() });
+        return Err(MeshIoError::Format {
+            file: path.display().to_string(),
+            detail: "no faces".into(),
+        });
     }
     Ok(())
 }
@@ -82,13 +103,21 @@ fn check_indices(path: &Path, mesh: &Mesh) -> Result<(), MeshIoError> {
 pub fn read_obj(path: &Path) -> Result<Mesh, MeshIoError> {
     let file = std::fs::File::open(path).map_err(io(path))?;
     let mut mesh = Mesh::default();
-    let parse_error = |line: usize, detail: String| MeshIoError::Parse { file: path.display().to_string(), line, detail };
+    let parse_error = |line: usize, detail: String| MeshIoError::Parse {
+        file: path.display().to_string(),
+        line,
+        detail,
+    };
     for (n, line) in BufReader::new(file).lines().enumerate() {
         let line = line.map_err(io(path))?;
         let mut words = line.split_whitespace();
         match words.next() {
             Some("v") => {
-                let xyz: Vec<f64> = words.take(3).map(|w| w.parse::<f64>()).collect::<Result<_, _>>().map_err(|e| parse_error(n + 1, format!("vertex: {e}")))?;
+                let xyz: Vec<f64> = words
+                    .take(3)
+                    .map(|w| w.parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| parse_error(n + 1, format!("vertex: {e}")))?;
                 if xyz.len() != 3 || !xyz.iter().all(|c| c.is_finite()) {
                     return Err(parse_error(n + 1, "a vertex needs three finite coordinates".into()));
                 }
@@ -99,9 +128,15 @@ pub fn read_obj(path: &Path) -> Result<Mesh, MeshIoError> {
                 let polygon: Vec<u32> = words
                     .map(|w| {
                         // "7", "7/1", "7//3", "-1": the vertex index is before the first slash.
-                        let index: i64 = w.split('/').next().unwrap_or("").parse().map_err(|e| parse_error(n + 1, format!("face index {w:?}: {e}")))?;
+                        let index: i64 = w
+                            .split('/')
+                            .next()
+                            .unwrap_or("")
+                            .parse()
+                            .map_err(|e| parse_error(n + 1, format!("face index {w:?}: {e}")))?;
                         let zero_based = if index < 0 { count + index } else { index - 1 };
-                        u32::try_from(zero_based).map_err(|_| parse_error(n + 1, format!("face index {w} is out of range")))
+                        u32::try_from(zero_based)
+                            .map_err(|_| parse_error(n + 1, format!("face index {w} is out of range")))
                     })
                     .collect::<Result<_, _>>()?;
                 if polygon.len() < 3 {
@@ -118,8 +153,15 @@ pub fn read_obj(path: &Path) -> Result<Mesh, MeshIoError> {
 
 pub fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
     let bytes = std::fs::read(path).map_err(io(path))?;
-    let format_error = |detail: String| MeshIoError::Format { file: path.display().to_string(), detail };
-    let end = bytes.windows(11).position(|w| w == b"end_header\n").ok_or_else(|| format_error("no end_header".into()))? + 11;
+    let format_error = |detail: String| MeshIoError::Format {
+        file: path.display().to_string(),
+        detail,
+    };
+    let end = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .ok_or_else(|| format_error("no end_header".into()))?
+        + 11;
     let header = std::str::from_utf8(&bytes[..end]).map_err(|_| format_error("the header is not text".into()))?;
     let (mut vertices, mut faces, mut binary) = (0usize, 0usize, false);
     let mut vertex_props: Vec<String> = Vec::new();
@@ -141,7 +183,9 @@ pub fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
             ["element", ..] => in_vertex = false,
             ["property", kind, name] if in_vertex => {
                 if *kind != "float" && *kind != "double" && *kind != "float32" && *kind != "float64" {
-                    return Err(format_error(format!("vertex property {name} is {kind}; only float and double are read")));
+                    return Err(format_error(format!(
+                        "vertex property {name} is {kind}; only float and double are read"
+                    )));
                 }
                 vertex_props.push(format!("{kind} {name}"));
             }
@@ -155,23 +199,39 @@ pub fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
     let mut mesh = Mesh::default();
     if binary {
         let mut r = &bytes[end..];
-        let sizes: Vec<usize> = vertex_props.iter().map(|p| if p.starts_with("double") || p.starts_with("float64") { 8 } else { 4 }).collect();
+        let sizes: Vec<usize> = vertex_props
+            .iter()
+            .map(|p| {
+                if p.starts_with("double") || p.starts_with("float64") {
+                    8
+                } else {
+                    4
+                }
+            })
+            .collect();
         for _ in 0..vertices {
             let mut values = Vec::with_capacity(sizes.len());
             for &size in &sizes {
                 let mut b = [0u8; 8];
-                r.read_exact(&mut b[..size]).map_err(|_| format_error("vertex data ends early".into()))?;
-                values.push(if size == 8 { f64::from_le_bytes(b) } else { f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64 });
+                r.read_exact(&mut b[..size])
+                    .map_err(|_| format_error("vertex data ends early".into()))?;
+                values.push(if size == 8 {
+                    f64::from_le_bytes(b)
+                } else {
+                    f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64
+                });
             }
             mesh.vertices.push(Point3::new(values[ix], values[iy], values[iz]));
         }
         for _ in 0..faces {
             let mut count = [0u8; 1];
-            r.read_exact(&mut count).map_err(|_| format_error("face data ends early".into()))?;
+            r.read_exact(&mut count)
+                .map_err(|_| format_error("face data ends early".into()))?;
             let mut polygon = Vec::with_capacity(count[0] as usize);
             for _ in 0..count[0] {
                 let mut b = [0u8; 4];
-                r.read_exact(&mut b).map_err(|_| format_error("face data ends early".into()))?;
+                r.read_exact(&mut b)
+                    .map_err(|_| format_error("face data ends early".into()))?;
                 polygon.push(u32::from_le_bytes(b));
             }
             fan(&polygon, &mut mesh.triangles);
@@ -180,17 +240,39 @@ pub fn read_ply(path: &Path) -> Result<Mesh, MeshIoError> {
         let body = std::str::from_utf8(&bytes[end..]).map_err(|_| format_error("the body is not text".into()))?;
         let mut lines = body.lines().filter(|l| !l.trim().is_empty());
         for i in 0..vertices {
-            let line = lines.next().ok_or_else(|| format_error(format!("vertex {i} is missing")))?;
-            let values: Vec<f64> = line.split_whitespace().map(str::parse).collect::<Result<_, _>>().map_err(|e| format_error(format!("vertex {i}: {e}")))?;
-            let get = |k: usize| values.get(k).copied().ok_or_else(|| format_error(format!("vertex {i} is short")));
+            let line = lines
+                .next()
+                .ok_or_else(|| format_error(format!("vertex {i} is missing")))?;
+            let values: Vec<f64> = line
+                .split_whitespace()
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|e| format_error(format!("vertex {i}: {e}")))?;
+            let get = |k: usize| {
+                values
+                    .get(k)
+                    .copied()
+                    .ok_or_else(|| format_error(format!("vertex {i} is short")))
+            };
             mesh.vertices.push(Point3::new(get(ix)?, get(iy)?, get(iz)?));
         }
         for i in 0..faces {
-            let line = lines.next().ok_or_else(|| format_error(format!("face {i} is missing")))?;
-            let values: Vec<u32> = line.split_whitespace().map(str::parse).collect::<Result<_, _>>().map_err(|e| format_error(format!("face {i}: {e}")))?;
-            let Some((&count, polygon)) = values.split_first() else { return Err(format_error(format!("face {i} is empty"))) };
+            let line = lines
+                .next()
+                .ok_or_else(|| format_error(format!("face {i} is missing")))?;
+            let values: Vec<u32> = line
+                .split_whitespace()
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|e| format_error(format!("face {i}: {e}")))?;
+            let Some((&count, polygon)) = values.split_first() else {
+                return Err(format_error(format!("face {i} is empty")));
+            };
             if polygon.len() != count as usize {
-                return Err(format_error(format!("face {i} says {count} vertices but lists {}", polygon.len())));
+                return Err(format_error(format!(
+                    "face {i} says {count} vertices but lists {}",
+                    polygon.len()
+                )));
             }
             fan(polygon, &mut mesh.triangles);
         }
@@ -211,10 +293,20 @@ mod tests {
         let mesh = icosphere(2);
         for name in ["a.obj", "a.ply"] {
             let path = dir.join(name);
-            if name.ends_with("obj") { write_obj(&path, &mesh).unwrap() } else { write_ply(&path, &mesh).unwrap() }
+            if name.ends_with("obj") {
+                write_obj(&path, &mesh).unwrap()
+            } else {
+                write_ply(&path, &mesh).unwrap()
+            }
             let back = read_mesh(&path).unwrap();
             assert_eq!(back.triangles, mesh.triangles, "{name}");
-            assert!(back.vertices.iter().zip(&mesh.vertices).all(|(a, b)| (a - b).norm() < 1e-5), "{name}");
+            assert!(
+                back.vertices
+                    .iter()
+                    .zip(&mesh.vertices)
+                    .all(|(a, b)| (a - b).norm() < 1e-5),
+                "{name}"
+            );
         }
         std::fs::remove_dir_all(&dir).ok();
     }

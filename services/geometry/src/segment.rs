@@ -6,27 +6,10 @@ use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::grid::{voxel_key, PointGrid, VoxelHashMap};
+use crate::grid::{PointGrid, VoxelHashMap, voxel_key};
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct GroundParams {
-    /// Edge of a square tile, m.
-    pub tile_size: f64,
-    /// Points this close to their tile's plane are ground, m.
-    pub distance_threshold: f64,
-    pub iterations: usize,
-    /// Planes steeper than this are not ground, degrees from horizontal.
-    pub max_slope_deg: f64,
-    /// Tiles with fewer points keep the plane of the nearest fitted tile.
-    pub min_tile_points: usize,
-    pub seed: u64,
-}
-
-impl Default for GroundParams {
-    fn default() -> Self {
-        Self { tile_size: 4.0, distance_threshold: 0.08, iterations: 120, max_slope_deg: 25.0, min_tile_points: 30, seed: 1 }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::{ClusterParams, GroundParams};
 
 /// A plane n·p = d with n a unit normal pointing up.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,7 +26,10 @@ impl Plane {
             return None;
         }
         let n = if n.z < 0.0 { -n / norm } else { n / norm };
-        Some(Plane { normal: n, offset: n.dot(&a.coords) })
+        Some(Plane {
+            normal: n,
+            offset: n.dot(&a.coords),
+        })
     }
 
     /// Signed distance, positive above.
@@ -90,7 +76,12 @@ pub fn ground_plane(points: &[Point3<f64>], params: &GroundParams) -> Option<Pla
 }
 
 /// RANSAC for the ground among `members`, refined by least squares on its inliers.
-fn ransac_ground_plane(points: &[Point3<f64>], members: &[usize], params: &GroundParams, rng: &mut ChaCha8Rng) -> Option<Plane> {
+fn ransac_ground_plane(
+    points: &[Point3<f64>],
+    members: &[usize],
+    params: &GroundParams,
+    rng: &mut ChaCha8Rng,
+) -> Option<Plane> {
     if members.len() < params.min_tile_points.max(3) {
         return None;
     }
@@ -98,7 +89,9 @@ fn ransac_ground_plane(points: &[Point3<f64>], members: &[usize], params: &Groun
     let mut best: Option<(f64, Plane)> = None;
     for _ in 0..params.iterations {
         let mut pick = || &points[members[rng.random_range(0..members.len())]];
-        let Some(plane) = Plane::through(pick(), pick(), pick()) else { continue };
+        let Some(plane) = Plane::through(pick(), pick(), pick()) else {
+            continue;
+        };
         if plane.normal.z < min_normal_z {
             continue;
         }
@@ -124,7 +117,11 @@ fn ransac_ground_plane(points: &[Point3<f64>], members: &[usize], params: &Groun
 
 /// A least-squares plane z = ax + by + c through a tile's inliers.
 fn refine_plane(points: &[Point3<f64>], members: &[usize], plane: &Plane, threshold: f64) -> Option<Plane> {
-    let inliers: Vec<&Point3<f64>> = members.iter().map(|&i| &points[i]).filter(|p| plane.distance(p).abs() <= threshold).collect();
+    let inliers: Vec<&Point3<f64>> = members
+        .iter()
+        .map(|&i| &points[i])
+        .filter(|p| plane.distance(p).abs() <= threshold)
+        .collect();
     if inliers.len() < 3 {
         return None;
     }
@@ -138,25 +135,17 @@ fn refine_plane(points: &[Point3<f64>], members: &[usize], plane: &Plane, thresh
     let [a, b, c] = ata.cholesky()?.solve(&atb).into();
     let n = Vector3::new(-a, -b, 1.0);
     let norm = n.norm();
-    Some(Plane { normal: n / norm, offset: c / norm })
+    Some(Plane {
+        normal: n / norm,
+        offset: c / norm,
+    })
 }
 
 fn nearest_plane(planes: &VoxelHashMap<Plane>, key: [i32; 3]) -> Option<&Plane> {
-    planes.iter().min_by_key(|(k, _)| (k[0] - key[0]).abs() + (k[1] - key[1]).abs()).map(|(_, p)| p)
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct ClusterParams {
-    /// Points closer than this join one cluster, m.
-    pub tolerance: f64,
-    pub min_points: usize,
-    pub max_points: usize,
-}
-
-impl Default for ClusterParams {
-    fn default() -> Self {
-        Self { tolerance: 0.15, min_points: 20, max_points: 200_000 }
-    }
+    planes
+        .iter()
+        .min_by_key(|(k, _)| (k[0] - key[0]).abs() + (k[1] - key[1]).abs())
+        .map(|(_, p)| p)
 }
 
 /// Euclidean clusters of `points` (indices into it), largest first; clusters outside the size
@@ -203,8 +192,17 @@ pub struct ElevationGrid {
 }
 
 /// An elevation grid of `points` over the square `[center ± half_size]`.
-pub fn elevation_grid<'a>(points: impl Iterator<Item = &'a Point3<f64>>, center: [f64; 2], half_size: f64, cell_size: f64) -> ElevationGrid {
-    let cell_size = if cell_size > 0.0 && cell_size.is_finite() { cell_size } else { 0.25 };
+pub fn elevation_grid<'a>(
+    points: impl Iterator<Item = &'a Point3<f64>>,
+    center: [f64; 2],
+    half_size: f64,
+    cell_size: f64,
+) -> ElevationGrid {
+    let cell_size = if cell_size > 0.0 && cell_size.is_finite() {
+        cell_size
+    } else {
+        0.25
+    };
     let n = ((2.0 * half_size / cell_size).ceil().max(1.0) as usize).min(4096);
     let origin = [center[0] - half_size, center[1] - half_size];
     let mut heights = vec![f32::NAN; n * n];
@@ -218,7 +216,13 @@ pub fn elevation_grid<'a>(points: impl Iterator<Item = &'a Point3<f64>>, center:
             *h = p.z as f32;
         }
     }
-    ElevationGrid { origin, cell_size, columns: n, rows: n, heights }
+    ElevationGrid {
+        origin,
+        cell_size,
+        columns: n,
+        rows: n,
+        heights,
+    }
 }
 
 #[cfg(test)]
@@ -233,7 +237,11 @@ mod tests {
         for i in 0..300 {
             for j in 0..300 {
                 let (x, y) = (i as f64 * 0.07 - 10.0, j as f64 * 0.07 - 10.0);
-                points.push(Point3::new(x, y, ground(x, y) + 0.01 * ((i * 13 + j * 7) % 5) as f64 - 0.02));
+                points.push(Point3::new(
+                    x,
+                    y,
+                    ground(x, y) + 0.01 * ((i * 13 + j * 7) % 5) as f64 - 0.02,
+                ));
                 labels.push(0);
             }
         }
@@ -261,8 +269,20 @@ mod tests {
         assert!(missed_ground < points.len() / 200, "{missed_ground} ground points left");
         let rest: Vec<usize> = (0..points.len()).filter(|&i| !ground[i]).collect();
         let rest_points: Vec<_> = rest.iter().map(|&i| points[i]).collect();
-        let clusters = euclidean_clusters(&rest_points, &ClusterParams { tolerance: 0.15, min_points: 20, max_points: 10_000 });
-        assert_eq!(clusters.len(), 2, "{:?}", clusters.iter().map(|c| c.len()).collect::<Vec<_>>());
+        let clusters = euclidean_clusters(
+            &rest_points,
+            &ClusterParams {
+                tolerance: 0.15,
+                min_points: 20,
+                max_points: 10_000,
+            },
+        );
+        assert_eq!(
+            clusters.len(),
+            2,
+            "{:?}",
+            clusters.iter().map(|c| c.len()).collect::<Vec<_>>()
+        );
         for c in &clusters {
             let first = labels[rest[c[0]]];
             assert!(first > 0 && c.iter().all(|&i| labels[rest[i]] == first));
@@ -271,7 +291,12 @@ mod tests {
 
     #[test]
     fn elevation_keeps_the_highest_point_per_cell() {
-        let points = [Point3::new(0.1, 0.1, 1.0), Point3::new(0.2, 0.1, 2.0), Point3::new(0.9, 0.9, 0.5), Point3::new(9.0, 0.0, 7.0)];
+        let points = [
+            Point3::new(0.1, 0.1, 1.0),
+            Point3::new(0.2, 0.1, 2.0),
+            Point3::new(0.9, 0.9, 0.5),
+            Point3::new(9.0, 0.0, 7.0),
+        ];
         let grid = elevation_grid(points.iter(), [0.5, 0.5], 0.5, 0.5);
         assert_eq!((grid.columns, grid.rows), (2, 2));
         assert_eq!(grid.heights[0], 2.0);

@@ -5,24 +5,10 @@
 
 use nalgebra::{Point3, Vector3};
 
-use crate::grid::{covariance, plane_normal, voxel_key, VoxelHashMap, VoxelKey};
+use crate::grid::{VoxelHashMap, VoxelKey, covariance, plane_normal, voxel_key};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct VoxelMapParams {
-    /// Edge of a voxel, m.
-    pub voxel_size: f64,
-    pub max_points_per_voxel: usize,
-    /// A new point closer than this to one already in its voxel is not added.
-    pub min_spacing: f64,
-    /// Voxels farther than this from the machine are dropped.
-    pub max_distance: f64,
-}
-
-impl Default for VoxelMapParams {
-    fn default() -> Self {
-        Self { voxel_size: 0.25, max_points_per_voxel: 27, min_spacing: 0.06, max_distance: 60.0 }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::VoxelMapParams;
 
 #[derive(Debug, Clone, Default)]
 struct Voxel {
@@ -54,7 +40,11 @@ pub struct Correspondence {
 
 impl VoxelMap {
     pub fn new(params: VoxelMapParams) -> Self {
-        Self { params, voxels: VoxelHashMap::default(), len: 0 }
+        Self {
+            params,
+            voxels: VoxelHashMap::default(),
+            len: 0,
+        }
     }
 
     pub fn params(&self) -> &VoxelMapParams {
@@ -76,7 +66,10 @@ impl VoxelMap {
 
     /// Adds world points, respecting the per-voxel cap and spacing; returns how many were kept.
     pub fn insert(&mut self, points: &[Point3<f64>]) -> usize {
-        let (cap, spacing2) = (self.params.max_points_per_voxel, self.params.min_spacing * self.params.min_spacing);
+        let (cap, spacing2) = (
+            self.params.max_points_per_voxel,
+            self.params.min_spacing * self.params.min_spacing,
+        );
         let mut touched: Vec<VoxelKey> = Vec::new();
         let mut added = 0;
         for p in points.iter().filter(|p| p.coords.iter().all(|c| c.is_finite())) {
@@ -123,7 +116,12 @@ impl VoxelMap {
         let key = voxel_key(q, size);
         let mut best: Option<(f64, Point3<f64>, &Voxel)> = None;
         let mut visit = |offset: [i32; 3]| {
-            let Some(v) = self.voxels.get(&[key[0] + offset[0], key[1] + offset[1], key[2] + offset[2]]) else { return };
+            let Some(v) = self
+                .voxels
+                .get(&[key[0] + offset[0], key[1] + offset[1], key[2] + offset[2]])
+            else {
+                return;
+            };
             for p in &v.points {
                 let d = (p - q).norm_squared();
                 if best.is_none_or(|(b, _, _)| d < b) {
@@ -134,7 +132,13 @@ impl VoxelMap {
         if max_distance <= size / 2.0 {
             // Within half a voxel, only the 2×2×2 block on q's side of its voxel can hold a
             // match: an exact search at 8 lookups instead of 27.
-            let side = |axis: usize| if q[axis] / size - key[axis] as f64 >= 0.5 { 1 } else { -1 };
+            let side = |axis: usize| {
+                if q[axis] / size - key[axis] as f64 >= 0.5 {
+                    1
+                } else {
+                    -1
+                }
+            };
             let (sx, sy, sz) = (side(0), side(1), side(2));
             for dx in [0, sx] {
                 for dy in [0, sy] {
@@ -173,12 +177,19 @@ mod tests {
     use super::*;
 
     fn plane_points(n: usize, z: f64) -> Vec<Point3<f64>> {
-        (0..n * n).map(|i| Point3::new((i % n) as f64 * 0.02, (i / n) as f64 * 0.02, z)).collect()
+        (0..n * n)
+            .map(|i| Point3::new((i % n) as f64 * 0.02, (i / n) as f64 * 0.02, z))
+            .collect()
     }
 
     #[test]
     fn voxels_hold_at_most_their_cap() {
-        let params = VoxelMapParams { voxel_size: 0.2, max_points_per_voxel: 5, min_spacing: 0.0, max_distance: 100.0 };
+        let params = VoxelMapParams {
+            voxel_size: 0.2,
+            max_points_per_voxel: 5,
+            min_spacing: 0.0,
+            max_distance: 100.0,
+        };
         let mut map = VoxelMap::new(params);
         let points = plane_points(100, 0.05);
         map.insert(&points);
@@ -190,7 +201,12 @@ mod tests {
 
     #[test]
     fn nearest_finds_the_plane_and_its_normal() {
-        let mut map = VoxelMap::new(VoxelMapParams { voxel_size: 0.2, max_points_per_voxel: 30, min_spacing: 0.03, max_distance: 100.0 });
+        let mut map = VoxelMap::new(VoxelMapParams {
+            voxel_size: 0.2,
+            max_points_per_voxel: 30,
+            min_spacing: 0.03,
+            max_distance: 100.0,
+        });
         map.insert(&plane_points(50, 0.05));
         let c = map.nearest(&Point3::new(0.5, 0.5, 0.12), 0.3).unwrap();
         assert!((c.point.z - 0.05).abs() < 1e-12 && (c.distance - 0.07).abs() < 0.03);
@@ -198,7 +214,11 @@ mod tests {
         assert!(map.nearest(&Point3::new(0.5, 0.5, 0.6), 0.3).is_none());
         // The 8-voxel search agrees with the full one wherever it applies.
         for i in 0..200 {
-            let q = Point3::new(0.013 * i as f64 % 1.0, 0.029 * i as f64 % 1.0, 0.05 + 0.001 * (i % 90) as f64);
+            let q = Point3::new(
+                0.013 * i as f64 % 1.0,
+                0.029 * i as f64 % 1.0,
+                0.05 + 0.001 * (i % 90) as f64,
+            );
             let near = map.nearest(&q, 0.1).map(|c| c.distance);
             let full = map.nearest(&q, 0.25).map(|c| c.distance).filter(|&d| d <= 0.1);
             assert_eq!(near, full, "{q:?}");
@@ -207,7 +227,10 @@ mod tests {
 
     #[test]
     fn far_voxels_are_dropped() {
-        let mut map = VoxelMap::new(VoxelMapParams { max_distance: 0.5, ..VoxelMapParams::default() });
+        let mut map = VoxelMap::new(VoxelMapParams {
+            max_distance: 0.5,
+            ..VoxelMapParams::default()
+        });
         map.insert(&plane_points(50, 0.0));
         let before = map.len();
         map.remove_far(&Point3::origin());

@@ -9,6 +9,7 @@ use cairn_protocol::messages::{PointCloud, StoneModel};
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let keys = node.keys().clone();
     node.subscribe::<PointCloud, _>(&keys.map(), |_| {}).await?;
-    node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {}).await?;
+    node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {})
+        .await?;
     Ok(node.run_until_shutdown().await?)
 }

@@ -3,32 +3,11 @@
 //! keep their ids across map updates while they stay put.
 
 use cairn_geometry::grid::covariance;
-use cairn_geometry::segment::{euclidean_clusters, segment_ground, ClusterParams, GroundParams};
+use cairn_geometry::segment::{euclidean_clusters, segment_ground};
 use nalgebra::{Isometry3, Matrix2, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct DetectParams {
-    pub ground: GroundParams,
-    pub cluster: ClusterParams,
-    /// A cluster must rise this far above the ground, m.
-    pub min_height: f64,
-    /// Clusters larger than this in any horizontal direction are not one stone, m.
-    pub max_extent: f64,
-    /// The jaws open this much wider than the stone, m.
-    pub jaw_clearance: f64,
-}
-
-impl Default for DetectParams {
-    fn default() -> Self {
-        Self {
-            ground: GroundParams::default(),
-            cluster: ClusterParams { tolerance: 0.12, min_points: 25, max_points: 100_000 },
-            min_height: 0.12,
-            max_extent: 3.0,
-            jaw_clearance: 0.15,
-        }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::DetectParams;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Detection {
@@ -45,7 +24,12 @@ pub struct Detection {
 /// Stones among `points` (world frame, e.g. the dense map's cells); ground labels too.
 pub fn detect_stones(points: &[Point3<f64>], params: &DetectParams) -> (Vec<Detection>, Vec<bool>) {
     let (ground, planes) = segment_ground(points, &params.ground);
-    let rest: Vec<Point3<f64>> = points.iter().zip(&ground).filter(|(_, g)| !**g).map(|(p, _)| *p).collect();
+    let rest: Vec<Point3<f64>> = points
+        .iter()
+        .zip(&ground)
+        .filter(|(_, g)| !**g)
+        .map(|(p, _)| *p)
+        .collect();
     let clusters = euclidean_clusters(&rest, &params.cluster);
     let tile = |p: &Point3<f64>| {
         let k = cairn_geometry::grid::voxel_key(p, params.ground.tile_size);
@@ -59,8 +43,13 @@ pub fn detect_stones(points: &[Point3<f64>], params: &DetectParams) -> (Vec<Dete
         if extent.x > params.max_extent || extent.y > params.max_extent {
             continue;
         }
-        let Some((centroid, _)) = covariance(cluster.iter()) else { continue };
-        let ground_z = planes.get(&tile(&centroid)).map(|pl| (pl.offset - pl.normal.x * centroid.x - pl.normal.y * centroid.y) / pl.normal.z).unwrap_or(min.z);
+        let Some((centroid, _)) = covariance(cluster.iter()) else {
+            continue;
+        };
+        let ground_z = planes
+            .get(&tile(&centroid))
+            .map(|pl| (pl.offset - pl.normal.x * centroid.x - pl.normal.y * centroid.y) / pl.normal.z)
+            .unwrap_or(min.z);
         if max.z - ground_z < params.min_height {
             continue;
         }
@@ -97,12 +86,23 @@ fn grasp_hint(cluster: &[Point3<f64>], centroid: &Point3<f64>, ground_z: f64, to
     let eig = SymmetricEigen::new(cov);
     let minor = if eig.eigenvalues[0] <= eig.eigenvalues[1] { 0 } else { 1 };
     let axis = eig.eigenvectors.column(minor);
-    let across = Vector3::new(axis[0], axis[1], 0.0).try_normalize(1e-9).unwrap_or_else(Vector3::y);
-    let width = cluster.iter().map(|p| (p - centroid).dot(&across)).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| (lo.min(d), hi.max(d)));
+    let across = Vector3::new(axis[0], axis[1], 0.0)
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::y);
+    let width = cluster
+        .iter()
+        .map(|p| (p - centroid).dot(&across))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| (lo.min(d), hi.max(d)));
     let down = -Vector3::z();
     let rotation = Rotation3::from_basis_unchecked(&[down, across, down.cross(&across)]);
     let at = Point3::new(centroid.x, centroid.y, (ground_z + top_z) / 2.0);
-    (Isometry3::from_parts(Translation3::from(at.coords), UnitQuaternion::from_rotation_matrix(&rotation)), width.1 - width.0)
+    (
+        Isometry3::from_parts(
+            Translation3::from(at.coords),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        ),
+        width.1 - width.0,
+    )
 }
 
 /// Gives detections stable ids: a detection near one of the last update's keeps its id.
@@ -116,7 +116,10 @@ pub struct DetectionTracker {
 
 impl DetectionTracker {
     pub fn new(max_shift: f64) -> Self {
-        Self { max_shift, ..Self::default() }
+        Self {
+            max_shift,
+            ..Self::default()
+        }
     }
 
     pub fn assign(&mut self, detections: &mut [Detection]) {
@@ -158,7 +161,10 @@ mod tests {
             for j in 0..8 {
                 for k in 1..10 {
                     if i == 0 || i == 15 || j == 0 || j == 7 || k == 9 {
-                        points.push(Point3::new(1.0, 0.5, 0.0) + r * Vector3::new(i as f64 * 0.05 - 0.4, j as f64 * 0.05 - 0.2, k as f64 * 0.05));
+                        points.push(
+                            Point3::new(1.0, 0.5, 0.0)
+                                + r * Vector3::new(i as f64 * 0.05 - 0.4, j as f64 * 0.05 - 0.2, k as f64 * 0.05),
+                        );
                     }
                 }
             }

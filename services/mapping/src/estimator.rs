@@ -10,6 +10,9 @@ use cairn_geometry::{Joints, MachineModel, MachinePoses};
 use cairn_protocol::messages::{GnssFix, GnssFixQuality, ImuSample, JointState};
 use nalgebra::{Isometry3, Matrix2, Translation3, UnitQuaternion, Vector2, Vector3};
 
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::EstimatorParams;
+
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum InputError {
     #[error("{what}: {detail}")]
@@ -17,28 +20,9 @@ pub enum InputError {
 }
 
 fn invalid(what: &'static str, detail: impl Into<String>) -> InputError {
-    InputError::Invalid { what, detail: detail.into() }
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct EstimatorParams {
-    /// Tilt correction from gravity: proportional (1/s) and integral (1/s²) gains.
-    pub tilt_gain: f64,
-    pub tilt_bias_gain: f64,
-    /// Heading correction per GNSS heading, proportional and integral (bias, 1/s) gains.
-    pub heading_gain: f64,
-    pub heading_bias_gain: f64,
-    /// Acceleration noise of the constant-velocity position model, m/s²: while the chassis
-    /// stands (fixes agree with the prediction), and while it walks (they stop agreeing).
-    pub acceleration_noise: f64,
-    pub acceleration_noise_moving: f64,
-    /// How long a history of poses to keep for looking up a scan's pose, s.
-    pub history_seconds: f64,
-}
-
-impl Default for EstimatorParams {
-    fn default() -> Self {
-        Self { tilt_gain: 1.0, tilt_bias_gain: 0.02, heading_gain: 0.05, heading_bias_gain: 0.01, acceleration_noise: 0.01, acceleration_noise_moving: 0.5, history_seconds: 5.0 }
+    InputError::Invalid {
+        what,
+        detail: detail.into(),
     }
 }
 
@@ -51,7 +35,10 @@ struct Axis {
 
 impl Axis {
     fn new(position: f64, variance: f64) -> Self {
-        Self { x: Vector2::new(position, 0.0), p: Matrix2::new(variance, 0.0, 0.0, 1.0) }
+        Self {
+            x: Vector2::new(position, 0.0),
+            p: Matrix2::new(variance, 0.0, 0.0, 1.0),
+        }
     }
 
     fn predict(&mut self, dt: f64, q: f64) {
@@ -134,7 +121,9 @@ pub fn check_joint_state(state: &JointState) -> Result<(), InputError> {
 impl StateEstimator {
     pub fn new(model: MachineModel, params: EstimatorParams) -> Self {
         let history_seconds = params.history_seconds;
-        let imu_from_cabin = cairn_geometry::kinematics::mount_pose(&model.geometry.imu).rotation.inverse();
+        let imu_from_cabin = cairn_geometry::kinematics::mount_pose(&model.geometry.imu)
+            .rotation
+            .inverse();
         Self {
             model,
             params,
@@ -170,7 +159,9 @@ impl StateEstimator {
         let omega = Vector3::from(sample.angular_velocity);
         let Some(q) = self.world_from_imu else {
             // Start level to gravity, facing the first GNSS heading.
-            let Some(heading) = self.first_heading else { return Ok(()) };
+            let Some(heading) = self.first_heading else {
+                return Ok(());
+            };
             if accel.norm() < 1.0 {
                 return Err(invalid("imu", "no gravity in the accelerometer reading"));
             }
@@ -179,14 +170,20 @@ impl StateEstimator {
             let q = tilt;
             let cabin_x = q * self.imu_from_cabin * Vector3::x();
             let yaw_now = cabin_x.y.atan2(cabin_x.x);
-            self.world_from_imu = Some(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), wrap(heading - yaw_now)) * q);
+            self.world_from_imu =
+                Some(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), wrap(heading - yaw_now)) * q);
             self.last_imu_ns = Some(stamp_ns);
             self.record(stamp_ns);
             return Ok(());
         };
         let dt = match self.last_imu_ns {
             Some(last) if stamp_ns > last => (stamp_ns - last) as f64 / 1e9,
-            Some(_) => return Err(invalid("imu", format!("stamp {stamp_ns} is not after the previous one"))),
+            Some(_) => {
+                return Err(invalid(
+                    "imu",
+                    format!("stamp {stamp_ns} is not after the previous one"),
+                ));
+            }
             None => 0.0,
         };
         self.last_imu_ns = Some(stamp_ns);
@@ -230,19 +227,32 @@ impl StateEstimator {
                 }
             }
         }
-        let Some(rotation) = self.cabin_rotation() else { return Ok(()) };
+        let Some(rotation) = self.cabin_rotation() else {
+            return Ok(());
+        };
         let antenna = Vector3::from(self.model.geometry.gnss_primary);
         let origin = Vector3::from(fix.position_enu) - rotation * antenna;
         let var = fix.std_dev.map(|s| (s * s).max(1e-6));
         match &mut self.position {
             None => {
-                self.position = Some(([Axis::new(origin.x, var[0]), Axis::new(origin.y, var[1]), Axis::new(origin.z, var[2])], stamp_ns));
+                self.position = Some((
+                    [
+                        Axis::new(origin.x, var[0]),
+                        Axis::new(origin.y, var[1]),
+                        Axis::new(origin.z, var[2]),
+                    ],
+                    stamp_ns,
+                ));
             }
             Some((axes, last)) => {
                 let dt = stamp_ns.saturating_sub(*last) as f64 / 1e9;
                 // A standing machine is averaged hard; one that walks is followed.
                 let moving = self.position_nis > 4.0;
-                let a = if moving { self.params.acceleration_noise_moving } else { self.params.acceleration_noise };
+                let a = if moving {
+                    self.params.acceleration_noise_moving
+                } else {
+                    self.params.acceleration_noise
+                };
                 let mut nis = 0.0;
                 for (i, axis) in axes.iter_mut().enumerate() {
                     axis.predict(dt, a * a);
@@ -256,7 +266,9 @@ impl StateEstimator {
     }
 
     pub fn joint_states(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), InputError> {
-        self.joints.push(stamp_ns, state).map_err(|e| invalid("joint_states", e.to_string()))
+        self.joints
+            .push(stamp_ns, state)
+            .map_err(|e| invalid("joint_states", e.to_string()))
     }
 
     fn record(&mut self, stamp_ns: u64) {
@@ -268,7 +280,12 @@ impl StateEstimator {
 
     fn trim(&mut self, now_ns: u64) {
         let keep_ns = (self.params.history_seconds * 1e9) as u64;
-        while self.history.front().is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns) && self.history.len() > 1 {
+        while self
+            .history
+            .front()
+            .is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns)
+            && self.history.len() > 1
+        {
             self.history.pop_front();
         }
     }
@@ -278,7 +295,11 @@ impl StateEstimator {
         let rotation = self.cabin_rotation()?;
         let (axes, last) = self.position.as_ref()?;
         let dt = (stamp_ns as f64 - *last as f64) / 1e9;
-        let p = Vector3::new(axes[0].x[0] + axes[0].x[1] * dt, axes[1].x[0] + axes[1].x[1] * dt, axes[2].x[0] + axes[2].x[1] * dt);
+        let p = Vector3::new(
+            axes[0].x[0] + axes[0].x[1] * dt,
+            axes[1].x[0] + axes[1].x[1] * dt,
+            axes[2].x[0] + axes[2].x[1] * dt,
+        );
         Some(Isometry3::from_parts(Translation3::from(p), rotation))
     }
 
@@ -292,17 +313,29 @@ impl StateEstimator {
     pub fn at(&self, stamp_ns: u64) -> Option<StateAt> {
         let world_from_cabin = interpolate(&self.history, stamp_ns, |a, b, s| a.lerp_slerp(b, s))?;
         let joints = self.joints.at_or_held(stamp_ns, HOLD_NS)?;
-        let position_sd = self.position.as_ref().map(|(axes, _)| axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt())).unwrap_or([f64::INFINITY; 3]);
+        let position_sd = self
+            .position
+            .as_ref()
+            .map(|(axes, _)| axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt()))
+            .unwrap_or([f64::INFINITY; 3]);
         // The filter averages about 2/gain headings; tilt comes from gravity at ~1e-4 rad.
-        let heading_sd = (self.heading_innovation2 * self.params.heading_gain / (2.0 - self.params.heading_gain)).sqrt();
-        Some(StateAt { stamp_ns, world_from_cabin, joints, std_dev: [position_sd[0], position_sd[1], position_sd[2], 2e-4, 2e-4, heading_sd] })
+        let heading_sd =
+            (self.heading_innovation2 * self.params.heading_gain / (2.0 - self.params.heading_gain)).sqrt();
+        Some(StateAt {
+            stamp_ns,
+            world_from_cabin,
+            joints,
+            std_dev: [position_sd[0], position_sd[1], position_sd[2], 2e-4, 2e-4, heading_sd],
+        })
     }
 
     /// The chassis under a cabin pose: undo the cabin's yaw about its axis.
     pub fn world_from_chassis(&self, state: &StateAt) -> Isometry3<f64> {
         let g = &self.model.geometry;
         let c = g.chassis_from_cabin;
-        state.world_from_cabin * Isometry3::rotation(Vector3::z() * -state.joints.cabin_yaw) * Isometry3::translation(-c[0], -c[1], -c[2])
+        state.world_from_cabin
+            * Isometry3::rotation(Vector3::z() * -state.joints.cabin_yaw)
+            * Isometry3::translation(-c[0], -c[1], -c[2])
     }
 
     /// Every frame of the machine at `state`.

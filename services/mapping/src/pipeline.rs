@@ -2,14 +2,15 @@
 //! detections out. The node feeds it from the wire; tests and benchmarks feed it from the twin.
 
 use cairn_geometry::{Joints, MachineModel};
-use cairn_protocol::messages::{GnssFix, ImuSample, JointState, PointCloud};
 use cairn_protocol::keys::LidarSide;
+use cairn_protocol::messages::{GnssFix, ImuSample, JointState, PointCloud};
 use cairn_site_config::SiteConfig;
+use cairn_site_config::params::MappingConfig;
 use nalgebra::{Isometry3, Point3};
 
-use crate::detect::{detect_stones, DetectParams, Detection, DetectionTracker};
-use crate::estimator::{EstimatorParams, InputError, StateAt, StateEstimator};
-use crate::slam::{Mapper, MapperParams, ScanContext, ScanError, ScanReport};
+use crate::detect::{DetectParams, Detection, DetectionTracker, detect_stones};
+use crate::estimator::{InputError, StateAt, StateEstimator};
+use crate::slam::{Mapper, ScanContext, ScanError, ScanReport};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PipelineError {
@@ -33,10 +34,6 @@ pub struct Counters {
     pub points_self: u64,
 }
 
-/// Scans waiting for the state estimate to pass their stamp; beyond this many the oldest is
-/// dropped (the estimate has stopped: no IMU).
-const MAX_PENDING_SCANS: usize = 8;
-
 pub struct Pipeline {
     pending: Vec<(LidarSide, u64, PointCloud)>,
     pub estimator: StateEstimator,
@@ -49,24 +46,26 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
+    /// The site's pipeline: its machine model and its `[mapping]` parameters.
     pub fn new(site: &SiteConfig) -> Self {
-        Self::with_mapper(site, MapperParams::default())
-    }
-
-    /// The site's pipeline with other registration settings.
-    pub fn with_mapper(site: &SiteConfig, mapper: MapperParams) -> Self {
         let model = MachineModel::new(site.machine.clone());
-        let gripper = site.limits.joints.iter().find(|j| j.name == "gripper").map(|j| (j.min, j.max)).unwrap_or((0.0, f64::INFINITY));
-        Self::with_params(model, EstimatorParams::default(), mapper, gripper)
+        let gripper = site
+            .limits
+            .joints
+            .iter()
+            .find(|j| j.name == "gripper")
+            .map(|j| (j.min, j.max))
+            .unwrap_or((0.0, f64::INFINITY));
+        Self::with_params(model, &site.mapping, gripper)
     }
 
-    pub fn with_params(model: MachineModel, estimator: EstimatorParams, mapper: MapperParams, gripper_range: (f64, f64)) -> Self {
+    pub fn with_params(model: MachineModel, params: &MappingConfig, gripper_range: (f64, f64)) -> Self {
         Self {
             pending: Vec::new(),
-            estimator: StateEstimator::new(model, estimator),
-            mapper: Mapper::new(mapper),
-            detect: DetectParams::default(),
-            tracker: DetectionTracker::new(0.3),
+            estimator: StateEstimator::new(model, params.estimator.clone()),
+            mapper: Mapper::new(params.mapper.clone()),
+            detect: params.detect.clone(),
+            tracker: DetectionTracker::new(params.detect.track_distance),
             gripper_range,
             counters: Counters::default(),
         }
@@ -102,13 +101,31 @@ impl Pipeline {
         let lever = (world_from_sensor.translation.vector - state.world_from_cabin.translation.vector).norm();
         let rotation_sd = state.std_dev[3..].iter().copied().fold(0.0, f64::max);
         let position_sd = state.std_dev[..3].iter().copied().fold(0.0, f64::max) + rotation_sd * lever;
-        let self_boxes = self.estimator.model().link_boxes(&poses).into_iter().map(|(_, pose, half)| (pose, half)).collect();
-        let held_at = self.holding(&state.joints).then(|| Point3::from(poses.world_from_gripper.translation.vector));
+        let self_boxes = self
+            .estimator
+            .model()
+            .link_boxes(&poses)
+            .into_iter()
+            .map(|(_, pose, half)| (pose, half))
+            .collect();
+        let held_at = self
+            .holding(&state.joints)
+            .then(|| Point3::from(poses.world_from_gripper.translation.vector));
         let sensor = match side {
             LidarSide::Left => 0,
             LidarSide::Right => 1,
         };
-        Some((ScanContext { sensor, world_from_sensor, position_sd, rotation_sd, self_boxes, held_at }, state))
+        Some((
+            ScanContext {
+                sensor,
+                world_from_sensor,
+                position_sd,
+                rotation_sd,
+                self_boxes,
+                held_at,
+            },
+            state,
+        ))
     }
 
     /// Registers one LiDAR scan (points in the sensor's frame) into the map.
@@ -116,7 +133,10 @@ impl Pipeline {
         let label = side.as_str();
         let points = cloud.points.to_vec("points").map_err(|e| {
             self.counters.scans_dropped += 1;
-            PipelineError::Cloud { side: label, detail: e.to_string() }
+            PipelineError::Cloud {
+                side: label,
+                detail: e.to_string(),
+            }
         })?;
         let Some((context, _)) = self.scan_context(side, stamp_ns) else {
             self.counters.scans_dropped += 1;
@@ -132,7 +152,12 @@ impl Pipeline {
             }
             Err(source) => {
                 self.counters.scans_dropped += 1;
-                let ScanError::Empty { invalid, out_of_range, own, .. } = source;
+                let ScanError::Empty {
+                    invalid,
+                    out_of_range,
+                    own,
+                    ..
+                } = source;
                 self.counters.points_invalid += invalid as u64;
                 self.counters.points_out_of_range += out_of_range as u64;
                 self.counters.points_self += own as u64;
@@ -145,7 +170,7 @@ impl Pipeline {
     /// interpolated rather than extrapolated; `process_scans` registers it then.
     pub fn queue_scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: PointCloud) {
         self.pending.push((side, stamp_ns, cloud));
-        if self.pending.len() > MAX_PENDING_SCANS {
+        if self.pending.len() > self.mapper.params().max_pending_scans {
             self.pending.remove(0);
             self.counters.scans_dropped += 1;
         }
@@ -154,9 +179,14 @@ impl Pipeline {
     /// Registers every queued scan the state estimate has caught up with.
     pub fn process_scans(&mut self) -> Vec<(LidarSide, u64, Result<ScanReport, PipelineError>)> {
         let latest = self.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
-        let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pending).into_iter().partition(|(_, t, _)| *t <= latest);
+        let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pending)
+            .into_iter()
+            .partition(|(_, t, _)| *t <= latest);
         self.pending = waiting;
-        ready.into_iter().map(|(side, t, cloud)| (side, t, self.scan(side, t, &cloud))).collect()
+        ready
+            .into_iter()
+            .map(|(side, t, cloud)| (side, t, self.scan(side, t, &cloud)))
+            .collect()
     }
 
     /// The dense map's points (cells seen at least twice, so that lone noise stays out).

@@ -10,54 +10,13 @@
 //! map of 5 cm cells averaging every return, which is what is published, segmented and used
 //! to refine stone poses: averaging beats the range noise down.
 
-use cairn_geometry::grid::{voxel_downsample, voxel_key, VoxelHashMap};
-use cairn_geometry::icp::{icp, IcpParams, IcpTarget};
-use cairn_geometry::voxel_map::{Correspondence, VoxelMap, VoxelMapParams};
+use cairn_geometry::grid::{VoxelHashMap, voxel_downsample, voxel_key};
+use cairn_geometry::icp::{IcpParams, IcpTarget, icp};
+use cairn_geometry::voxel_map::{Correspondence, VoxelMap};
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, Vector3, Vector6};
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct MapperParams {
-    pub map: VoxelMapParams,
-    /// Scans are downsampled to this voxel before insertion, and to 1.5× it to register.
-    pub frame_voxel: f64,
-    /// Returns nearer than this (the sensor's own housing) or farther are dropped, m.
-    pub min_range: f64,
-    pub max_range: f64,
-    /// Points within this of a machine link are its own, m.
-    pub self_filter_margin: f64,
-    /// Everything within this of the tool point while a stone is held is the stone, m.
-    pub held_stone_radius: f64,
-    /// Adaptive threshold: the start and the floor of σ, m.
-    pub initial_sigma: f64,
-    pub min_sigma: f64,
-    /// Use the state estimate as a prior in ICP (off: plain LiDAR odometry with a constant-
-    /// velocity guess, for comparison).
-    pub use_prior: bool,
-    /// The prior is never trusted beyond these σ (m, rad): scans must stay free to agree
-    /// with each other by a little more than the state estimate's own noise.
-    pub prior_position_floor: f64,
-    pub prior_rotation_floor: f64,
-    pub dense_voxel: f64,
-}
-
-impl Default for MapperParams {
-    fn default() -> Self {
-        Self {
-            map: VoxelMapParams { voxel_size: 0.5, max_points_per_voxel: 20, min_spacing: 0.1, max_distance: 60.0 },
-            frame_voxel: 0.25,
-            min_range: 1.0,
-            max_range: 80.0,
-            self_filter_margin: 0.15,
-            held_stone_radius: 1.0,
-            initial_sigma: 0.5,
-            min_sigma: 0.07,
-            use_prior: true,
-            prior_position_floor: 0.03,
-            prior_rotation_floor: 0.003,
-            dense_voxel: 0.05,
-        }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::MapperParams;
 
 /// The machine around a scan, from the state estimate.
 #[derive(Debug, Clone)]
@@ -93,8 +52,15 @@ pub struct ScanReport {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ScanError {
-    #[error("the scan has no usable points ({invalid} invalid, {out_of_range} out of range, {own} on the machine, of {total})")]
-    Empty { total: usize, invalid: usize, out_of_range: usize, own: usize },
+    #[error(
+        "the scan has no usable points ({invalid} invalid, {out_of_range} out of range, {own} on the machine, of {total})"
+    )]
+    Empty {
+        total: usize,
+        invalid: usize,
+        out_of_range: usize,
+        own: usize,
+    },
 }
 
 /// A cell-averaged dense map: bounded by dropping cells far from the machine.
@@ -106,12 +72,18 @@ pub struct DenseMap {
 
 impl DenseMap {
     pub fn new(voxel: f64) -> Self {
-        Self { voxel, cells: VoxelHashMap::default() }
+        Self {
+            voxel,
+            cells: VoxelHashMap::default(),
+        }
     }
 
     pub fn insert(&mut self, points: &[Point3<f64>]) {
         for p in points {
-            let cell = self.cells.entry(voxel_key(p, self.voxel)).or_insert((Vector3::zeros(), 0));
+            let cell = self
+                .cells
+                .entry(voxel_key(p, self.voxel))
+                .or_insert((Vector3::zeros(), 0));
             cell.0 += p.coords;
             cell.1 += 1;
         }
@@ -119,7 +91,8 @@ impl DenseMap {
 
     pub fn remove_far(&mut self, center: &Point3<f64>, max_distance: f64) {
         let max2 = max_distance * max_distance;
-        self.cells.retain(|_, (sum, n)| (sum.unscale(*n as f64) - center.coords).norm_squared() <= max2);
+        self.cells
+            .retain(|_, (sum, n)| (sum.unscale(*n as f64) - center.coords).norm_squared() <= max2);
     }
 
     pub fn len(&self) -> usize {
@@ -132,7 +105,12 @@ impl DenseMap {
 
     /// Each cell's mean, for cells with at least `min_hits` returns.
     pub fn points(&self, min_hits: u32) -> Vec<Point3<f64>> {
-        let mut keyed: Vec<_> = self.cells.iter().filter(|(_, (_, n))| *n >= min_hits).map(|(k, (sum, n))| (*k, Point3::from(sum.unscale(*n as f64)))).collect();
+        let mut keyed: Vec<_> = self
+            .cells
+            .iter()
+            .filter(|(_, (_, n))| *n >= min_hits)
+            .map(|(k, (sum, n))| (*k, Point3::from(sum.unscale(*n as f64))))
+            .collect();
         // Deterministic order: the hash map's is not.
         keyed.sort_unstable_by_key(|(k, _)| *k);
         keyed.into_iter().map(|(_, p)| p).collect()
@@ -209,7 +187,10 @@ impl Mapper {
 
     /// Filters, registers and inserts one scan of points in the sensor frame.
     pub fn add_scan(&mut self, points: &[[f32; 3]], context: &ScanContext) -> Result<ScanReport, ScanError> {
-        let mut report = ScanReport { input_points: points.len(), ..ScanReport::default() };
+        let mut report = ScanReport {
+            input_points: points.len(),
+            ..ScanReport::default()
+        };
         let (min2, max2) = (self.params.min_range.powi(2), self.params.max_range.powi(2));
         let mut kept = Vec::with_capacity(points.len());
         for p in points {
@@ -224,8 +205,13 @@ impl Mapper {
                 continue;
             }
             let w = context.world_from_sensor * p;
-            let own = context.self_boxes.iter().any(|(pose, half)| in_box(&w, pose, half, self.params.self_filter_margin))
-                || context.held_at.is_some_and(|t| (w - t).norm() <= self.params.held_stone_radius);
+            let own = context
+                .self_boxes
+                .iter()
+                .any(|(pose, half)| in_box(&w, pose, half, self.params.self_filter_margin))
+                || context
+                    .held_at
+                    .is_some_and(|t| (w - t).norm() <= self.params.held_stone_radius);
             if own {
                 report.dropped_self += 1;
                 continue;
@@ -233,7 +219,12 @@ impl Mapper {
             kept.push(p);
         }
         if kept.is_empty() {
-            return Err(ScanError::Empty { total: points.len(), invalid: report.dropped_invalid, out_of_range: report.dropped_range, own: report.dropped_self });
+            return Err(ScanError::Empty {
+                total: points.len(),
+                invalid: report.dropped_invalid,
+                out_of_range: report.dropped_range,
+                own: report.dropped_self,
+            });
         }
         let frame = voxel_downsample(&kept, self.params.frame_voxel);
         let source = voxel_downsample(&frame, 1.5 * self.params.frame_voxel);
@@ -241,15 +232,30 @@ impl Mapper {
         let guess = if self.params.use_prior {
             context.world_from_sensor
         } else {
-            match self.last_poses.get(context.sensor).map(Vec::as_slice).unwrap_or_default() {
+            match self
+                .last_poses
+                .get(context.sensor)
+                .map(Vec::as_slice)
+                .unwrap_or_default()
+            {
                 [.., a, b] => b * (a.inverse() * b),
                 [b] => *b,
                 [] => context.world_from_sensor,
             }
         };
-        let finite = |p: &Isometry3<f64>| p.translation.vector.iter().chain(p.rotation.coords.iter()).all(|v| v.is_finite());
+        let finite = |p: &Isometry3<f64>| {
+            p.translation
+                .vector
+                .iter()
+                .chain(p.rotation.coords.iter())
+                .all(|v| v.is_finite())
+        };
         // A lost odometry restarts from the state estimate rather than from nowhere.
-        let guess = if finite(&guess) { guess } else { context.world_from_sensor };
+        let guess = if finite(&guess) {
+            guess
+        } else {
+            context.world_from_sensor
+        };
         let sigma = self.sigma();
         report.sigma = sigma;
         // Without a prior, each sensor's first scan anchors its odometry where it starts.
@@ -258,10 +264,23 @@ impl Mapper {
             guess
         } else {
             let origin = guess.translation.vector;
-            let shifted = Shifted { target: &self.map, origin };
+            let shifted = Shifted {
+                target: &self.map,
+                origin,
+            };
             let prior_information = self.params.use_prior.then(|| {
-                let (r, t) = (context.rotation_sd.max(self.params.prior_rotation_floor), context.position_sd.max(self.params.prior_position_floor));
-                Matrix6::from_diagonal(&Vector6::new(1.0 / (r * r), 1.0 / (r * r), 1.0 / (r * r), 1.0 / (t * t), 1.0 / (t * t), 1.0 / (t * t)))
+                let (r, t) = (
+                    context.rotation_sd.max(self.params.prior_rotation_floor),
+                    context.position_sd.max(self.params.prior_position_floor),
+                );
+                Matrix6::from_diagonal(&Vector6::new(
+                    1.0 / (r * r),
+                    1.0 / (r * r),
+                    1.0 / (r * r),
+                    1.0 / (t * t),
+                    1.0 / (t * t),
+                    1.0 / (t * t),
+                ))
             });
             let params = IcpParams {
                 max_iterations: 20,
@@ -288,8 +307,13 @@ impl Mapper {
         // KISS-ICP learns the threshold only from scans that moved (0.1 m), lest a stuck
         // odometry shrink its own search; the GNSS/IMU prior does not get stuck, so with it
         // every scan counts. A decaying mean (KISS keeps the whole run's) lets a bad start fade.
-        let moved = self.last_poses.get(context.sensor).and_then(|h| h.last()).is_some_and(|last| (last.inverse() * pose).translation.vector.norm() > 0.1);
-        let error = report.correction_translation + 2.0 * self.params.max_range.min(30.0) * (report.correction_rotation / 2.0).sin();
+        let moved = self
+            .last_poses
+            .get(context.sensor)
+            .and_then(|h| h.last())
+            .is_some_and(|last| (last.inverse() * pose).translation.vector.norm() > 0.1);
+        let error = report.correction_translation
+            + 2.0 * self.params.max_range.min(30.0) * (report.correction_rotation / 2.0).sin();
         if self.scans > 0 && error.is_finite() && (self.params.use_prior || moved) {
             self.deviation_ms = Some(match self.deviation_ms {
                 None => error * error,

@@ -1,9 +1,12 @@
 //! Mapping on the twin, measured against its ground truth: a full cabin sweep of the default
 //! site through the whole pipeline, in-process (the wire is covered by the node's tests).
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use cairn_mapping::Pipeline;
 use cairn_protocol::keys::LidarSide;
-use cairn_sim::scripted::{cabin_sweep, TruthSurfaces};
+use cairn_sim::scripted::{TruthSurfaces, cabin_sweep};
 use cairn_sim::twin::Twin;
 use cairn_site_config::SiteConfig;
 use nalgebra::Point3;
@@ -57,27 +60,47 @@ fn sweep(site: &SiteConfig) -> Swept {
             match result {
                 Ok(report) => {
                     let sensor = if side == LidarSide::Left { 0 } else { 1 };
-                    let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == stamp) else { continue };
+                    let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == stamp) else {
+                        continue;
+                    };
                     let true_sensor = sensors[sensor];
-                    let prior = pipeline.scan_context(side, stamp).map(|(c, _)| c.world_from_sensor).unwrap();
-                    scans.push((sensor, (prior.translation.vector - true_sensor.translation.vector).norm(), (report.world_from_sensor.translation.vector - true_sensor.translation.vector).norm()));
+                    let prior = pipeline
+                        .scan_context(side, stamp)
+                        .map(|(c, _)| c.world_from_sensor)
+                        .unwrap();
+                    scans.push((
+                        sensor,
+                        (prior.translation.vector - true_sensor.translation.vector).norm(),
+                        (report.world_from_sensor.translation.vector - true_sensor.translation.vector).norm(),
+                    ));
                 }
                 Err(e) => failures.push(e.to_string()),
             }
         }
-        if let (true, Some(chassis), Some(state)) = (out.machine_truth.is_some(), pipeline.world_from_chassis(), pipeline.estimator.latest()) {
+        if let (true, Some(chassis), Some(state)) = (
+            out.machine_truth.is_some(),
+            pipeline.world_from_chassis(),
+            pipeline.estimator.latest(),
+        ) {
             position_errors.push((chassis.translation.vector - truth.world_from_chassis.translation.vector).norm());
             let yaw = |r: &nalgebra::UnitQuaternion<f64>| {
                 let x = r * nalgebra::Vector3::x();
                 x.y.atan2(x.x).to_degrees()
             };
-            heading_errors_deg.push(wrap_deg(yaw(&state.world_from_cabin.rotation) - yaw(&truth.world_from_cabin.rotation)).abs());
+            heading_errors_deg
+                .push(wrap_deg(yaw(&state.world_from_cabin.rotation) - yaw(&truth.world_from_cabin.rotation)).abs());
         }
     })
     .unwrap();
     // Only the first scans, before the estimate exists, may be refused.
     assert!(failures.len() <= 4, "{failures:?}");
-    Swept { twin, pipeline, scans, position_errors, heading_errors_deg }
+    Swept {
+        twin,
+        pipeline,
+        scans,
+        position_errors,
+        heading_errors_deg,
+    }
 }
 
 fn rms(v: impl Iterator<Item = f64>) -> f64 {
@@ -89,21 +112,39 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
 fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
     let site = SiteConfig::embedded_default().unwrap();
     let swept = sweep(&site);
-    let Swept { twin, mut pipeline, scans, position_errors, heading_errors_deg } = swept;
+    let Swept {
+        twin,
+        mut pipeline,
+        scans,
+        position_errors,
+        heading_errors_deg,
+    } = swept;
 
     // 1. The state estimate, after the sweep (the first second is the filter starting).
     let settled = position_errors.len() / 10;
     let worst_position = position_errors[settled..].iter().copied().fold(0.0, f64::max);
     let worst_heading = heading_errors_deg[settled..].iter().copied().fold(0.0, f64::max);
     let (end_position, end_heading) = (*position_errors.last().unwrap(), *heading_errors_deg.last().unwrap());
-    println!("state: end position error {end_position:.4} m, heading {end_heading:.3}°; worst after start {worst_position:.4} m, {worst_heading:.3}°");
-    assert!(end_position < 0.05 && worst_position < 0.05, "position error {end_position} (worst {worst_position}) m");
-    assert!(end_heading < 0.5 && worst_heading < 0.5, "heading error {end_heading}° (worst {worst_heading}°)");
+    println!(
+        "state: end position error {end_position:.4} m, heading {end_heading:.3}°; worst after start {worst_position:.4} m, {worst_heading:.3}°"
+    );
+    assert!(
+        end_position < 0.05 && worst_position < 0.05,
+        "position error {end_position} (worst {worst_position}) m"
+    );
+    assert!(
+        end_heading < 0.5 && worst_heading < 0.5,
+        "heading error {end_heading}° (worst {worst_heading}°)"
+    );
 
     // 2. Registration keeps the sensors where they are.
     assert!(scans.len() > 150, "{} scans", scans.len());
     let registered = rms(scans.iter().map(|s| s.2));
-    println!("scans: {}, sensor position rms prior {:.4} m, registered {registered:.4} m", scans.len(), rms(scans.iter().map(|s| s.1)));
+    println!(
+        "scans: {}, sensor position rms prior {:.4} m, registered {registered:.4} m",
+        scans.len(),
+        rms(scans.iter().map(|s| s.1))
+    );
     assert!(registered < 0.05, "registered sensor position rms {registered}");
 
     // 3. The map lies on the true surfaces.
@@ -112,7 +153,10 @@ fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
     let near: Vec<&Point3<f64>> = map.iter().filter(|p| p.coords.xy().norm() < 18.0).collect();
     let map_rmse = rms(near.iter().map(|p| truth.distance(p, 1.0)));
     let far_off = near.iter().filter(|p| truth.distance(p, 1.0) > 0.2).count();
-    println!("map: {} points within 18 m, rmse {map_rmse:.4} m, {far_off} more than 20 cm off", near.len());
+    println!(
+        "map: {} points within 18 m, rmse {map_rmse:.4} m, {far_off} more than 20 cm off",
+        near.len()
+    );
     assert!(near.len() > 20_000);
     assert!(map_rmse < 0.05, "map rmse {map_rmse}");
     assert!(pipeline.counters.points_self > 0, "the arm was never filtered out");
@@ -140,22 +184,49 @@ fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
     }
     let mut isolated = 0;
     for (i, (id, _, grid)) in truth.stones.iter().enumerate() {
-        let clearance = truth.stones.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, (_, _, other))| grid.points().iter().step_by(10).filter_map(|p| other.nearest(p, 0.3)).count()).sum::<usize>();
-        let seen = map.iter().filter(|p| truth.stone_distance(i, p, 0.05).is_some()).count();
+        let clearance = truth
+            .stones
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, (_, _, other))| {
+                grid.points()
+                    .iter()
+                    .step_by(10)
+                    .filter_map(|p| other.nearest(p, 0.3))
+                    .count()
+            })
+            .sum::<usize>();
+        let seen = map
+            .iter()
+            .filter(|p| truth.stone_distance(i, p, 0.05).is_some())
+            .count();
         if clearance > 0 || seen < 20 {
             continue;
         }
         isolated += 1;
-        assert_eq!(covering[i].len(), 1, "stone {id} ({seen} map points) is covered by {} detections", covering[i].len());
+        assert_eq!(
+            covering[i].len(),
+            1,
+            "stone {id} ({seen} map points) is covered by {} detections",
+            covering[i].len()
+        );
     }
-    println!("detections: {} for {} stones ({isolated} isolated and seen), {phantom} not on a stone", detections.len(), truth.stones.len());
-    assert!(isolated >= truth.stones.len() / 2, "only {isolated} stones were isolated and seen");
+    println!(
+        "detections: {} for {} stones ({isolated} isolated and seen), {phantom} not on a stone",
+        detections.len(),
+        truth.stones.len()
+    );
+    assert!(
+        isolated >= truth.stones.len() / 2,
+        "only {isolated} stones were isolated and seen"
+    );
     assert!(phantom <= 1, "{phantom} detections are not on a stone");
 }
 
 #[test]
 fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orientation() {
-    use cairn_mapping::refine::{refine_pose, RefineMode, RefineParams};
+    use cairn_mapping::refine::{RefineMode, RefineParams, refine_pose};
     use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
     let mut site = SiteConfig::embedded_default().unwrap();
     if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut site.inventory {
@@ -175,11 +246,26 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
         let a = k as f64 * 2.4;
         let offset = Vector3::new(a.cos(), a.sin(), 0.5).normalize() * 0.2;
         let axis = nalgebra::Unit::new_normalize(Vector3::new((a * 1.7).sin(), (a * 0.9).cos(), 0.6));
-        let initial = Isometry3::from_parts(Translation3::from(world_from_stone.translation.vector + offset), UnitQuaternion::from_axis_angle(&axis, 15f64.to_radians()) * world_from_stone.rotation);
-        let error = |p: &Isometry3<f64>| ((p.translation.vector - world_from_stone.translation.vector).norm(), p.rotation.angle_to(&world_from_stone.rotation).to_degrees());
-        let refined = refine_pose(mesh, &initial, &map, RefineMode::Local, &RefineParams::default()).unwrap_or_else(|e| panic!("{id}: {e}"));
+        let initial = Isometry3::from_parts(
+            Translation3::from(world_from_stone.translation.vector + offset),
+            UnitQuaternion::from_axis_angle(&axis, 15f64.to_radians()) * world_from_stone.rotation,
+        );
+        let error = |p: &Isometry3<f64>| {
+            (
+                (p.translation.vector - world_from_stone.translation.vector).norm(),
+                p.rotation.angle_to(&world_from_stone.rotation).to_degrees(),
+            )
+        };
+        let refined = refine_pose(mesh, &initial, &map, RefineMode::Local, &RefineParams::default())
+            .unwrap_or_else(|e| panic!("{id}: {e}"));
         let (dt, dr) = error(&refined.world_from_stone);
-        println!("{id}: local from 20 cm/15° → {:.1} cm, {dr:.2}°, fitness {:.2}, rmse {:.3} m over {} points", dt * 100.0, refined.fitness, refined.rmse, refined.scene_points);
+        println!(
+            "{id}: local from 20 cm/15° → {:.1} cm, {dr:.2}°, fitness {:.2}, rmse {:.3} m over {} points",
+            dt * 100.0,
+            refined.fitness,
+            refined.rmse,
+            refined.scene_points
+        );
         if refined.scene_points >= 150 {
             worst_position = worst_position.max(dt);
             rotations.push(dr);
@@ -192,7 +278,12 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
         let blind = Isometry3::from_parts(initial.translation, UnitQuaternion::identity());
         if let Ok(r) = refine_pose(mesh, &blind, &map, RefineMode::MultiStart, &RefineParams::default()) {
             let (dt, dr) = error(&r.world_from_stone);
-            println!("{id}: multi-start ({} starts) → {:.1} cm, {dr:.2}°, fitness {:.2}", r.starts_tried, dt * 100.0, r.fitness);
+            println!(
+                "{id}: multi-start ({} starts) → {:.1} cm, {dr:.2}°, fitness {:.2}",
+                r.starts_tried,
+                dt * 100.0,
+                r.fitness
+            );
             if dt < 0.02 && dr < 2.0 {
                 multi_ok += 1;
             }
@@ -200,25 +291,42 @@ fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orienta
         match refine_pose(mesh, &blind, &map, RefineMode::Global, &RefineParams::default()) {
             Ok(r) => {
                 let (dt, dr) = error(&r.world_from_stone);
-                println!("{id}: global → {:.1} cm, {dr:.2}°, fitness {:.2}", dt * 100.0, r.fitness);
+                println!(
+                    "{id}: global → {:.1} cm, {dr:.2}°, fitness {:.2}",
+                    dt * 100.0,
+                    r.fitness
+                );
                 if dt < 0.02 && dr < 2.0 {
                     global_ok += 1;
                 }
                 // It may refuse; it must not be confidently wrong.
-                assert!(dt < 0.05 && dr < 10.0, "{id}: global registration accepted a wrong pose ({dt} m, {dr}°)");
+                assert!(
+                    dt < 0.05 && dr < 10.0,
+                    "{id}: global registration accepted a wrong pose ({dt} m, {dr}°)"
+                );
             }
             Err(e) => println!("{id}: global refused: {e}"),
         }
     }
     rotations.sort_by(f64::total_cmp);
     let median = rotations[rotations.len() / 2];
-    println!("local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}, global: {global_ok} of {tried}", worst_position * 100.0);
+    println!(
+        "local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}, global: {global_ok} of {tried}",
+        worst_position * 100.0
+    );
     // The position meets 2 cm on every stone seen well; the rotation of a rounded stone seen
     // from one side is weakly observable (its cost is flat to within the map's noise), so only
     // the typical rotation is held to 2° here. The benchmark reports each.
-    assert!(rotations.len() >= truth.stones.len() / 2, "only {} stones seen well", rotations.len());
+    assert!(
+        rotations.len() >= truth.stones.len() / 2,
+        "only {} stones seen well",
+        rotations.len()
+    );
     assert!(worst_position < 0.02, "worst refined position error {worst_position} m");
-    assert!(median < 2.0 && rotations.iter().all(|r| *r < 6.0), "rotation errors {rotations:?}°");
+    assert!(
+        median < 2.0 && rotations.iter().all(|r| *r < 6.0),
+        "rotation errors {rotations:?}°"
+    );
     assert!(multi_ok * 2 >= tried, "multi-start found only {multi_ok} of {tried}");
     assert!(global_ok >= 1, "global registration found none of {tried}");
 }

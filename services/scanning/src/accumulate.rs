@@ -9,8 +9,8 @@
 
 use std::collections::VecDeque;
 
-use cairn_geometry::{Joints, MachineModel};
 use cairn_geometry::joint_history::{JointHistory, JointStateError};
+use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{JointState, PointCloud};
 use cairn_site_config::JointLimit;
@@ -18,23 +18,8 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::reconstruct::HalfSpace;
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct AccumulateParams {
-    /// Returns farther than this from the tool point are not the stone (the largest boulders,
-    /// held towards their near end, reach 1.3 m beyond it), m.
-    pub reach: f64,
-    /// How far before a link's face, along its ray, a return may still be the link's: the
-    /// range noise's 3σ, m.
-    pub link_margin: f64,
-    /// Scans waiting longer than this for a joint state after them are dropped, ns.
-    pub max_wait_ns: u64,
-}
-
-impl Default for AccumulateParams {
-    fn default() -> Self {
-        Self { reach: 1.6, link_margin: 0.09, max_wait_ns: 2_000_000_000 }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::AccumulateParams;
 
 /// What happened to the returns, for the service's metrics and the model's quality record.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -92,7 +77,10 @@ impl Accumulator {
 
     /// Queues a scan (points in the sensor's frame) until the joints at its stamp are known.
     pub fn scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: &PointCloud) -> Result<(), AccumulateError> {
-        let points = cloud.points.to_vec("points").map_err(|e| AccumulateError::Cloud { side: side.as_str(), detail: e.to_string() })?;
+        let points = cloud.points.to_vec("points").map_err(|e| AccumulateError::Cloud {
+            side: side.as_str(),
+            detail: e.to_string(),
+        })?;
         self.counters.scans += 1;
         self.pending.push_back((stamp_ns, side, points));
         self.process();
@@ -106,7 +94,9 @@ impl Accumulator {
         while let Some((stamp, side, points)) = self.pending.pop_front() {
             match self.joints.at(stamp) {
                 Some(joints) => self.add(side, &joints, &points),
-                None if stamp > latest && stamp - latest <= self.params.max_wait_ns => waiting.push_back((stamp, side, points)),
+                None if stamp > latest && stamp - latest <= self.params.max_wait_ns => {
+                    waiting.push_back((stamp, side, points))
+                }
                 None => self.counters.scans_without_joints += 1,
             }
         }
@@ -123,7 +113,11 @@ impl Accumulator {
                 LidarSide::Right => poses.world_from_lidar_right,
             };
         // Boxes in the gripper frame: (box_from_gripper, half extents).
-        let boxes: Vec<(Isometry3<f64>, Vector3<f64>)> = model.link_boxes(&poses).into_iter().map(|(_, world_from_box, half)| ((gripper_from_world * world_from_box).inverse(), half)).collect();
+        let boxes: Vec<(Isometry3<f64>, Vector3<f64>)> = model
+            .link_boxes(&poses)
+            .into_iter()
+            .map(|(_, world_from_box, half)| ((gripper_from_world * world_from_box).inverse(), half))
+            .collect();
         let sensor = Point3::from(gripper_from_sensor.translation.vector);
         let jaws = jaw_outline(model, joints.gripper);
         self.openings.push(joints.gripper);
@@ -146,7 +140,12 @@ impl Accumulator {
             let range = (q - sensor).norm();
             let direction = (q - sensor) / range.max(1e-9);
             let on_link = boxes.iter().any(|(box_from_gripper, half)| {
-                ray_box_entry(&(box_from_gripper * sensor), &(box_from_gripper.rotation * direction), half).is_some_and(|t| range >= t - self.params.link_margin)
+                ray_box_entry(
+                    &(box_from_gripper * sensor),
+                    &(box_from_gripper.rotation * direction),
+                    half,
+                )
+                .is_some_and(|t| range >= t - self.params.link_margin)
             });
             if on_link {
                 self.counters.machine += 1;
@@ -174,7 +173,7 @@ impl Accumulator {
 
     /// The half-spaces the jaws hold the stone in, in the gripper frame.
     pub fn jaw_bounds(&self) -> Vec<HalfSpace> {
-        self.opening().map(|w| jaw_bounds(w)).unwrap_or_default()
+        self.opening().map(jaw_bounds).unwrap_or_default()
     }
 }
 
@@ -189,7 +188,10 @@ fn ray_box_entry(origin: &Point3<f64>, direction: &Vector3<f64>, half: &Vector3<
             }
             continue;
         }
-        let (a, b) = ((-half[k] - origin[k]) / direction[k], (half[k] - origin[k]) / direction[k]);
+        let (a, b) = (
+            (-half[k] - origin[k]) / direction[k],
+            (half[k] - origin[k]) / direction[k],
+        );
         near = near.max(a.min(b));
         far = far.min(a.max(b));
     }
@@ -198,12 +200,23 @@ fn ray_box_entry(origin: &Point3<f64>, direction: &Vector3<f64>, half: &Vector3<
 
 /// The jaws' inner faces at ±opening/2 across y: the stone lies between them.
 pub fn jaw_bounds(opening: f64) -> Vec<HalfSpace> {
-    vec![HalfSpace { normal: Vector3::y(), offset: opening / 2.0 }, HalfSpace { normal: -Vector3::y(), offset: opening / 2.0 }]
+    vec![
+        HalfSpace {
+            normal: Vector3::y(),
+            offset: opening / 2.0,
+        },
+        HalfSpace {
+            normal: -Vector3::y(),
+            offset: opening / 2.0,
+        },
+    ]
 }
 
 /// Whether the gripper can hold anything at `opening`: not shut, not wide open.
 pub fn holds_something(opening: f64, limits: &[JointLimit]) -> bool {
-    let Some(limit) = limits.iter().find(|l| l.name == "gripper") else { return opening > 0.02 };
+    let Some(limit) = limits.iter().find(|l| l.name == "gripper") else {
+        return opening > 0.02;
+    };
     opening > limit.min + 0.02 && opening < limit.max - 0.02
 }
 
@@ -222,7 +235,11 @@ impl JawOutline {
 
 fn jaw_outline(model: &MachineModel, opening: f64) -> JawOutline {
     let size = model.geometry.jaw_size;
-    JawOutline { half_length: size[0] / 2.0, half_height: size[1] / 2.0, inner: opening / 2.0 }
+    JawOutline {
+        half_length: size[0] / 2.0,
+        half_height: size[1] / 2.0,
+        inner: opening / 2.0,
+    }
 }
 
 #[cfg(test)]
@@ -234,8 +251,18 @@ mod tests {
         let half = Vector3::new(0.5, 0.1, 0.2);
         let t = ray_box_entry(&Point3::new(-3.0, 0.0, 0.0), &Vector3::x(), &half).unwrap();
         assert!((t - 2.5).abs() < 1e-12);
-        assert!(ray_box_entry(&Point3::new(-3.0, 0.15, 0.0), &Vector3::x(), &half).is_none(), "beside the box");
-        assert!(ray_box_entry(&Point3::new(3.0, 0.0, 0.0), &Vector3::x(), &half).is_none(), "behind the ray");
-        assert_eq!(ray_box_entry(&Point3::origin(), &Vector3::y(), &half), Some(0.0), "from inside");
+        assert!(
+            ray_box_entry(&Point3::new(-3.0, 0.15, 0.0), &Vector3::x(), &half).is_none(),
+            "beside the box"
+        );
+        assert!(
+            ray_box_entry(&Point3::new(3.0, 0.0, 0.0), &Vector3::x(), &half).is_none(),
+            "behind the ray"
+        );
+        assert_eq!(
+            ray_box_entry(&Point3::origin(), &Vector3::y(), &half),
+            Some(0.0),
+            "from inside"
+        );
     }
 }

@@ -1,7 +1,7 @@
 //! A scanned model against the true stone (tests and benchmarks): the figures the scanning
 //! issue names.
 
-use cairn_geometry::mesh::{surface_distances, MassProps, Mesh, MeshError};
+use cairn_geometry::mesh::{MassProps, Mesh, MeshError, surface_distances};
 use nalgebra::Isometry3;
 
 use crate::ScannedStone;
@@ -23,12 +23,25 @@ pub struct Accuracy {
 
 /// Compares `scanned` (its fitted mesh, in the gripper frame) with the true `mesh` (in the
 /// stone's frame, centred on its centre of mass) at `gripper_from_stone`.
-pub fn compare(scanned: &ScannedStone, mesh: &Mesh, mass: &MassProps, gripper_from_stone: &Isometry3<f64>) -> Result<Accuracy, MeshError> {
-    let truth = Mesh { vertices: mesh.vertices.iter().map(|v| gripper_from_stone * v).collect(), triangles: mesh.triangles.clone() };
+pub fn compare(
+    scanned: &ScannedStone,
+    mesh: &Mesh,
+    mass: &MassProps,
+    gripper_from_stone: &Isometry3<f64>,
+) -> Result<Accuracy, MeshError> {
+    let truth = Mesh {
+        vertices: mesh.vertices.iter().map(|v| gripper_from_stone * v).collect(),
+        triangles: mesh.triangles.clone(),
+    };
     let mut distances = surface_distances(&scanned.fitted, &truth, 0.01)?;
     distances.extend(surface_distances(&truth, &scanned.fitted, 0.01)?);
     distances.sort_by(f64::total_cmp);
-    let at = |q: f64| distances.get(((distances.len() as f64 * q) as usize).min(distances.len().saturating_sub(1))).copied().unwrap_or(f64::NAN);
+    let at = |q: f64| {
+        distances
+            .get(((distances.len() as f64 * q) as usize).min(distances.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
     let true_com = gripper_from_stone * mass.center_of_mass;
     let com = scanned.geometry.input_from_stone * scanned.geometry.mass.center_of_mass;
     let (lo, hi) = mesh.bounds();

@@ -3,9 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use cairn_geometry::mesh_io::{read_mesh, MeshIoError};
+use cairn_geometry::mesh_io::{MeshIoError, read_mesh};
 
-use crate::model::{build, ModelError, ModelParams, StoneGeometry};
+use crate::model::{ModelError, ModelParams, StoneGeometry, build};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
@@ -29,23 +29,46 @@ pub struct Imported {
 
 /// Every mesh file in `folder` (sorted by name), each imported or refused with its reason;
 /// files of other kinds are skipped.
-pub fn import_folder(folder: &Path, density: f64, params: &ModelParams) -> Result<Vec<Result<Imported, ImportError>>, ImportError> {
-    let entries = std::fs::read_dir(folder).map_err(|source| ImportError::Folder { folder: folder.display().to_string(), source })?;
+pub fn import_folder(
+    folder: &Path,
+    density: f64,
+    params: &ModelParams,
+) -> Result<Vec<Result<Imported, ImportError>>, ImportError> {
+    let entries = std::fs::read_dir(folder).map_err(|source| ImportError::Folder {
+        folder: folder.display().to_string(),
+        source,
+    })?;
     let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("obj") || e.eq_ignore_ascii_case("ply")))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| e.eq_ignore_ascii_case("obj") || e.eq_ignore_ascii_case("ply"))
+        })
         .collect();
     files.sort();
-    Ok(files.into_iter().map(|file| import_file(&file, density, params)).collect())
+    Ok(files
+        .into_iter()
+        .map(|file| import_file(&file, density, params))
+        .collect())
 }
 
 pub fn import_file(file: &Path, density: f64, params: &ModelParams) -> Result<Imported, ImportError> {
     let name = file.display().to_string();
     let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
-    let stone_id = cairn_protocol::Id::parse("stone id", stem).map_err(|e| ImportError::Name { file: name.clone(), detail: e.to_string() })?.to_string();
+    let stone_id = cairn_protocol::Id::parse("stone id", stem)
+        .map_err(|e| ImportError::Name {
+            file: name.clone(),
+            detail: e.to_string(),
+        })?
+        .to_string();
     let mesh = read_mesh(file)?;
     let geometry = build(&mesh, density, params).map_err(|source| ImportError::Model { file: name, source })?;
-    Ok(Imported { stone_id, file: file.to_path_buf(), geometry })
+    Ok(Imported {
+        stone_id,
+        file: file.to_path_buf(),
+        geometry,
+    })
 }
 
 #[cfg(test)]

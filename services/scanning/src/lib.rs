@@ -34,11 +34,6 @@ pub enum ScanError {
     Model(#[from] model::ModelError),
 }
 
-/// Fewest scans for a verdict on what the gripper holds.
-pub const MIN_SCANS: u64 = 5;
-/// Fewer returns than this between the jaws over a scan: nothing is held.
-pub const MIN_RETURNS_BETWEEN_JAWS: u64 = 200;
-
 /// A stone model from a scan, and how the scan went.
 #[derive(Debug, Clone)]
 pub struct ScannedStone {
@@ -49,8 +44,18 @@ pub struct ScannedStone {
 }
 
 /// The model from points in the gripper frame, the jaws' bounds and the density (kg/m³).
-pub fn model_from_points(points: &[Point3<f64>], bounds: &[HalfSpace], density: f64, reconstruct_params: &ReconstructParams, model_params: &ModelParams) -> Result<ScannedStone, ScanError> {
+pub fn model_from_points(
+    points: &[Point3<f64>],
+    bounds: &[HalfSpace],
+    density: f64,
+    reconstruct_params: &ReconstructParams,
+    model_params: &ModelParams,
+) -> Result<ScannedStone, ScanError> {
     let (fitted, stats) = reconstruct::reconstruct(points, bounds, reconstruct_params)?;
     let geometry = model::build(&fitted, density, model_params)?;
-    Ok(ScannedStone { geometry, stats, fitted })
+    Ok(ScannedStone {
+        geometry,
+        stats,
+        fitted,
+    })
 }

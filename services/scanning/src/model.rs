@@ -2,39 +2,14 @@
 //! near-planar faces with their normals and adjacency, the edges between faces with FPFH
 //! descriptors at their midpoints, and a convex decomposition for physics.
 
-use cairn_geometry::fpfh::{fpfh_features, Fpfh};
+use cairn_geometry::fpfh::{Fpfh, fpfh_features};
 use cairn_geometry::grid::PointGrid;
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 use std::collections::HashMap;
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelParams {
-    /// A triangle joins a face region while its normal stays within this of the region's mean.
-    pub face_normal_deviation_deg: f64,
-    /// Regions smaller than this share of the surface merge into their most similar neighbour.
-    pub min_face_area_fraction: f64,
-    /// Surface samples for the descriptors, m apart.
-    pub descriptor_spacing: f64,
-    /// The FPFH support radius, m.
-    pub descriptor_radius: f64,
-    /// V-HACD voxel resolution and hull cap.
-    pub decomposition_resolution: u32,
-    pub max_convex_parts: u32,
-}
-
-impl Default for ModelParams {
-    fn default() -> Self {
-        Self {
-            face_normal_deviation_deg: 22.0,
-            min_face_area_fraction: 0.01,
-            descriptor_spacing: 0.025,
-            descriptor_radius: 0.12,
-            decomposition_resolution: 32,
-            max_convex_parts: 8,
-        }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::ModelParams;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
@@ -107,7 +82,12 @@ pub fn clean(mesh: &Mesh) -> Mesh {
         .triangles
         .iter()
         .filter(|t| {
-            let Some([a, b, c]) = t.iter().map(|&i| mesh.vertices.get(i as usize)).collect::<Option<Vec<_>>>().map(|v| [*v[0], *v[1], *v[2]]) else {
+            let Some([a, b, c]) = t
+                .iter()
+                .map(|&i| mesh.vertices.get(i as usize))
+                .collect::<Option<Vec<_>>>()
+                .map(|v| [*v[0], *v[1], *v[2]])
+            else {
                 return false;
             };
             t[0] != t[1] && t[1] != t[2] && t[0] != t[2] && (b - a).cross(&(c - a)).norm() > 1e-12
@@ -138,13 +118,23 @@ pub fn build(mesh: &Mesh, density: f64, params: &ModelParams) -> Result<StoneGeo
     let raw = mesh.mass_properties(density)?;
     let input_from_stone = principal_frame(&raw);
     let stone_from_input = input_from_stone.inverse();
-    let stone_mesh = Mesh { vertices: mesh.vertices.iter().map(|v| stone_from_input * v).collect(), triangles: mesh.triangles.clone() };
+    let stone_mesh = Mesh {
+        vertices: mesh.vertices.iter().map(|v| stone_from_input * v).collect(),
+        triangles: mesh.triangles.clone(),
+    };
     let mass = stone_mesh.mass_properties(density)?;
     let faces = segment_faces(&stone_mesh, params);
     let mut edges = face_edges(&stone_mesh, &faces);
     describe_edges(&stone_mesh, &mut edges, params)?;
     let convex_parts = convex_decomposition(&stone_mesh, params);
-    Ok(StoneGeometry { mesh: stone_mesh, mass, input_from_stone, faces, edges, convex_parts })
+    Ok(StoneGeometry {
+        mesh: stone_mesh,
+        mass,
+        input_from_stone,
+        faces,
+        edges,
+        convex_parts,
+    })
 }
 
 /// The principal frame from the solid's second moments (the inertia's eigenvectors): x along
@@ -159,11 +149,34 @@ fn principal_frame(mass: &MassProps) -> Isometry3<f64> {
     let x = eig.eigenvectors.column(order[0]).into_owned();
     let y = eig.eigenvectors.column(order[1]).into_owned();
     // Signs are arbitrary in an eigenbasis; fix them so the same stone gets the same frame.
-    let x = if x.iter().map(|c| c.abs()).enumerate().max_by(|a, b| a.1.total_cmp(&b.1)).is_some_and(|(i, _)| x[i] < 0.0) { -x } else { x };
-    let y = if y.iter().map(|c| c.abs()).enumerate().max_by(|a, b| a.1.total_cmp(&b.1)).is_some_and(|(i, _)| y[i] < 0.0) { -y } else { y };
+    let x = if x
+        .iter()
+        .map(|c| c.abs())
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .is_some_and(|(i, _)| x[i] < 0.0)
+    {
+        -x
+    } else {
+        x
+    };
+    let y = if y
+        .iter()
+        .map(|c| c.abs())
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .is_some_and(|(i, _)| y[i] < 0.0)
+    {
+        -y
+    } else {
+        y
+    };
     let z = x.cross(&y);
     let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-    Isometry3::from_parts(Translation3::from(mass.center_of_mass.coords), UnitQuaternion::from_rotation_matrix(&rotation))
+    Isometry3::from_parts(
+        Translation3::from(mass.center_of_mass.coords),
+        UnitQuaternion::from_rotation_matrix(&rotation),
+    )
 }
 
 fn triangle_normals(mesh: &Mesh) -> Vec<(Vector3<f64>, f64)> {
@@ -209,7 +222,14 @@ fn segment_faces(mesh: &Mesh, params: &ModelParams) -> Vec<Face> {
     let cos_bound = params.face_normal_deviation_deg.to_radians().cos();
     // Flattest first: a seed on a facet grows the facet, not a rim between two.
     let mut seeds: Vec<usize> = (0..normals.len()).collect();
-    let roughness: Vec<f64> = (0..normals.len()).map(|i| neighbours[i].iter().map(|&j| 1.0 - normals[i].0.dot(&normals[j].0)).sum::<f64>()).collect();
+    let roughness: Vec<f64> = (0..normals.len())
+        .map(|i| {
+            neighbours[i]
+                .iter()
+                .map(|&j| 1.0 - normals[i].0.dot(&normals[j].0))
+                .sum::<f64>()
+        })
+        .collect();
     seeds.sort_by(|a, b| roughness[*a].total_cmp(&roughness[*b]));
     let mut label = vec![usize::MAX; normals.len()];
     let mut regions: Vec<Vec<usize>> = Vec::new();
@@ -244,7 +264,12 @@ fn segment_faces(mesh: &Mesh, params: &ModelParams) -> Vec<Face> {
     // Merge small regions, smallest first, into the neighbour whose normal is closest.
     loop {
         let areas: Vec<f64> = regions.iter().map(|r| r.iter().map(|&t| normals[t].1).sum()).collect();
-        let Some((small, _)) = areas.iter().enumerate().filter(|(i, a)| **a < min_area && !regions[*i].is_empty()).min_by(|a, b| a.1.total_cmp(b.1)) else {
+        let Some((small, _)) = areas
+            .iter()
+            .enumerate()
+            .filter(|(i, a)| **a < min_area && !regions[*i].is_empty())
+            .min_by(|a, b| a.1.total_cmp(b.1))
+        else {
             break;
         };
         let mean = region_normal(&regions[small], &normals);
@@ -276,13 +301,22 @@ fn segment_faces(mesh: &Mesh, params: &ModelParams) -> Vec<Face> {
                 let [a, b, c] = mesh.triangles[t].map(|i| mesh.vertices[i as usize].coords);
                 acc + (a + b + c) / 3.0 * normals[t].1
             }) / area.max(1e-15);
-            Face { normal: region_normal(&members, &normals), centroid: Point3::from(centroid), area, triangles: members.iter().map(|&t| t as u32).collect() }
+            Face {
+                normal: region_normal(&members, &normals),
+                centroid: Point3::from(centroid),
+                area,
+                triangles: members.iter().map(|&t| t as u32).collect(),
+            }
         })
         .collect()
 }
 
 fn region_normal(members: &[usize], normals: &[(Vector3<f64>, f64)]) -> Vector3<f64> {
-    members.iter().fold(Vector3::zeros(), |acc, &t| acc + normals[t].0 * normals[t].1).try_normalize(1e-15).unwrap_or_else(Vector3::z)
+    members
+        .iter()
+        .fold(Vector3::zeros(), |acc, &t| acc + normals[t].0 * normals[t].1)
+        .try_normalize(1e-15)
+        .unwrap_or_else(Vector3::z)
 }
 
 /// The edges between adjacent faces: the mesh edges on their shared boundary, its length and
@@ -301,12 +335,17 @@ fn face_edges(mesh: &Mesh, faces: &[Face]) -> Vec<Edge> {
             by_edge.entry((a.min(b), a.max(b))).or_default().push(face_of[i]);
         }
     }
-    let mut boundaries: HashMap<[u32; 2], Vec<(Point3<f64>, Point3<f64>)>> = HashMap::new();
+    // The mesh edges between each pair of faces.
+    type Segments = Vec<(Point3<f64>, Point3<f64>)>;
+    let mut boundaries: HashMap<[u32; 2], Segments> = HashMap::new();
     for (&(a, b), fs) in &by_edge {
-        if let [f, g] = fs[..] {
-            if f != g {
-                boundaries.entry([f.min(g), f.max(g)]).or_default().push((mesh.vertices[a as usize], mesh.vertices[b as usize]));
-            }
+        if let [f, g] = fs[..]
+            && f != g
+        {
+            boundaries
+                .entry([f.min(g), f.max(g)])
+                .or_default()
+                .push((mesh.vertices[a as usize], mesh.vertices[b as usize]));
         }
     }
     let mut edges: Vec<Edge> = boundaries
@@ -314,14 +353,30 @@ fn face_edges(mesh: &Mesh, faces: &[Face]) -> Vec<Edge> {
         .map(|(pair, segments)| {
             let length: f64 = segments.iter().map(|(a, b)| (b - a).norm()).sum();
             // Halfway along: the segment midpoint nearest the boundary's length-weighted centre.
-            let centre = segments.iter().fold(Vector3::zeros(), |acc, (a, b)| acc + (a.coords + b.coords) / 2.0 * (b - a).norm()) / length.max(1e-15);
+            let centre = segments.iter().fold(Vector3::zeros(), |acc, (a, b)| {
+                acc + (a.coords + b.coords) / 2.0 * (b - a).norm()
+            }) / length.max(1e-15);
             let midpoint = segments
                 .iter()
                 .map(|(a, b)| Point3::from((a.coords + b.coords) / 2.0))
-                .min_by(|p, q| (p.coords - centre).norm_squared().total_cmp(&(q.coords - centre).norm_squared()))
+                .min_by(|p, q| {
+                    (p.coords - centre)
+                        .norm_squared()
+                        .total_cmp(&(q.coords - centre).norm_squared())
+                })
                 .unwrap_or(Point3::from(centre));
-            let bend = faces[pair[0] as usize].normal.dot(&faces[pair[1] as usize].normal).clamp(-1.0, 1.0).acos();
-            Edge { faces: pair, midpoint, length, bend, descriptor: None }
+            let bend = faces[pair[0] as usize]
+                .normal
+                .dot(&faces[pair[1] as usize].normal)
+                .clamp(-1.0, 1.0)
+                .acos();
+            Edge {
+                faces: pair,
+                midpoint,
+                length,
+                bend,
+                descriptor: None,
+            }
         })
         .collect();
     edges.sort_by_key(|e| e.faces);
@@ -331,9 +386,13 @@ fn face_edges(mesh: &Mesh, faces: &[Face]) -> Vec<Edge> {
 /// FPFH at each edge's midpoint, over the stone's sampled surface (outward normals).
 fn describe_edges(mesh: &Mesh, edges: &mut [Edge], params: &ModelParams) -> Result<(), ModelError> {
     let samples = mesh.sample_surface(params.descriptor_spacing)?;
-    let (points, normals): (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) = samples.into_iter().map(|(p, n)| (p, Some(n))).unzip();
+    let (points, normals): (Vec<Point3<f64>>, Vec<Option<Vector3<f64>>>) =
+        samples.into_iter().map(|(p, n)| (p, Some(n))).unzip();
     let grid = PointGrid::new(points, params.descriptor_radius);
-    let keypoints: Vec<Option<usize>> = edges.iter().map(|e| grid.nearest(&e.midpoint, params.descriptor_radius).map(|(i, _)| i)).collect();
+    let keypoints: Vec<Option<usize>> = edges
+        .iter()
+        .map(|e| grid.nearest(&e.midpoint, params.descriptor_radius).map(|(i, _)| i))
+        .collect();
     let present: Vec<usize> = keypoints.iter().flatten().copied().collect();
     let features = fpfh_features(&grid, &normals, &present, params.descriptor_radius);
     let mut next = features.into_iter();
@@ -347,14 +406,27 @@ fn describe_edges(mesh: &Mesh, edges: &mut [Edge], params: &ModelParams) -> Resu
 
 /// V-HACD convex parts of the closed mesh, each as its hull's vertices.
 fn convex_decomposition(mesh: &Mesh, params: &ModelParams) -> Vec<Vec<Point3<f64>>> {
-    use parry3d::transformation::vhacd::{VHACDParameters, VHACD};
-    let points: Vec<parry3d::math::Vector> = mesh.vertices.iter().map(|v| parry3d::math::Vector::new(v.x as f32, v.y as f32, v.z as f32)).collect();
-    let vhacd_params = VHACDParameters { resolution: params.decomposition_resolution, max_convex_hulls: params.max_convex_parts, ..VHACDParameters::default() };
+    use parry3d::transformation::vhacd::{VHACD, VHACDParameters};
+    let points: Vec<parry3d::math::Vector> = mesh
+        .vertices
+        .iter()
+        .map(|v| parry3d::math::Vector::new(v.x as f32, v.y as f32, v.z as f32))
+        .collect();
+    let vhacd_params = VHACDParameters {
+        resolution: params.decomposition_resolution,
+        max_convex_hulls: params.max_convex_parts,
+        ..VHACDParameters::default()
+    };
     let decomposition = VHACD::decompose(&vhacd_params, &points, &mesh.triangles, false);
     decomposition
         .compute_convex_hulls(4)
         .into_iter()
-        .map(|(vertices, _)| vertices.iter().map(|v| Point3::new(v.x as f64, v.y as f64, v.z as f64)).collect::<Vec<_>>())
+        .map(|(vertices, _)| {
+            vertices
+                .iter()
+                .map(|v| Point3::new(v.x as f64, v.y as f64, v.z as f64))
+                .collect::<Vec<_>>()
+        })
         .filter(|v: &Vec<Point3<f64>>| v.len() >= 4)
         .collect()
 }
@@ -381,7 +453,10 @@ mod tests {
         assert!(model.mass.center_of_mass.coords.norm() < 1e-9);
         let (lo, hi) = model.mesh.bounds();
         let extent = hi - lo;
-        assert!((extent - Vector3::new(1.0, 0.6, 0.4)).norm() < 1e-6, "not in its principal frame: {extent}");
+        assert!(
+            (extent - Vector3::new(1.0, 0.6, 0.4)).norm() < 1e-6,
+            "not in its principal frame: {extent}"
+        );
         assert_eq!(model.faces.len(), 6);
         assert_eq!(model.edges.len(), 12);
         for e in &model.edges {
@@ -409,7 +484,10 @@ mod tests {
     fn an_open_mesh_is_refused() {
         let mut mesh = rotated_box();
         mesh.triangles.pop();
-        assert!(matches!(build(&mesh, 2700.0, &ModelParams::default()), Err(ModelError::NotManifold { faces: 1, .. })));
+        assert!(matches!(
+            build(&mesh, 2700.0, &ModelParams::default()),
+            Err(ModelError::NotManifold { faces: 1, .. })
+        ));
     }
 
     #[test]

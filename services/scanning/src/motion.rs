@@ -8,30 +8,8 @@ use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_site_config::JointLimit;
 use nalgebra::{Isometry3, Point3};
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct MotionParams {
-    /// Where the tool point holds the stone, in the cabin frame (x forward, z up), m.
-    pub cabin_from_stone: [f64; 3],
-    /// Tool pitches of the spins, rad above the horizontal: straight down shows the sides,
-    /// tipped back towards the cabin shows the far end, tipped forward the side by the jaws' root.
-    pub pitches: Vec<f64>,
-    /// The wrist's spin covers this much either side of zero, rad.
-    pub spin_half_range: f64,
-    /// Share of each joint's speed limit the motion uses.
-    pub speed_fraction: f64,
-}
-
-impl Default for MotionParams {
-    fn default() -> Self {
-        use std::f64::consts::FRAC_PI_2;
-        Self {
-            cabin_from_stone: [5.0, 0.3, 0.8],
-            pitches: vec![-FRAC_PI_2, -FRAC_PI_2 - 0.4, -FRAC_PI_2 + 0.4],
-            spin_half_range: 3.0,
-            speed_fraction: 0.8,
-        }
-    }
-}
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::MotionParams;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MotionError {
@@ -45,7 +23,12 @@ pub enum MotionError {
 
 /// Timed waypoints (s from the start, joints) from `start`, every segment at the pace of its
 /// slowest joint. The cabin does not slew and the gripper keeps its opening.
-pub fn scan_motion(model: &MachineModel, limits: &[JointLimit], start: &Joints, params: &MotionParams) -> Result<Vec<(f64, Joints)>, MotionError> {
+pub fn scan_motion(
+    model: &MachineModel,
+    limits: &[JointLimit],
+    start: &Joints,
+    params: &MotionParams,
+) -> Result<Vec<(f64, Joints)>, MotionError> {
     let speeds: Vec<f64> = Joints::NAMES
         .iter()
         .map(|name| {
@@ -63,7 +46,11 @@ pub fn scan_motion(model: &MachineModel, limits: &[JointLimit], start: &Joints, 
     let [x, y, z] = params.cabin_from_stone;
     let target = chassis * Point3::new(cabin[0] + x, cabin[1] + y, cabin[2] + z);
     let pose = |pitch: f64, spin: f64| -> Result<Joints, MotionError> {
-        let mut j = model.reach(&chassis, &target, pitch, spin, start.gripper).ok_or(MotionError::OutOfReach { pitch_deg: pitch.to_degrees() })?;
+        let mut j = model
+            .reach(&chassis, &target, pitch, spin, start.gripper)
+            .ok_or(MotionError::OutOfReach {
+                pitch_deg: pitch.to_degrees(),
+            })?;
         j.cabin_yaw = start.cabin_yaw;
         check_limits(&j, limits).map_err(|e| MotionError::Limit(e.to_string()))?;
         Ok(j)
@@ -102,7 +89,15 @@ pub fn to_trajectory(trajectory_id: u64, waypoints: &[(f64, Joints)]) -> JointTr
     JointTrajectory {
         trajectory_id,
         joint_names: Joints::NAMES[..ARM].iter().map(|s| s.to_string()).collect(),
-        points: waypoints.iter().skip(1).map(|(t, j)| TrajectoryPoint { time_from_start: *t, positions: j.to_array()[..ARM].to_vec(), velocities: Vec::new() }).collect(),
+        points: waypoints
+            .iter()
+            .skip(1)
+            .map(|(t, j)| TrajectoryPoint {
+                time_from_start: *t,
+                positions: j.to_array()[..ARM].to_vec(),
+                velocities: Vec::new(),
+            })
+            .collect(),
     }
 }
 
@@ -119,29 +114,55 @@ mod tests {
     fn the_motion_holds_the_stone_still_in_front_of_the_lidars_and_respects_the_limits() {
         let site = site();
         let model = MachineModel::new(site.machine.clone());
-        let start = Joints { cabin_yaw: 0.7, boom: 0.8, stick: -1.8, wrist_tilt: -0.57, wrist_rotate: 0.0, gripper: 0.6 };
+        let start = Joints {
+            cabin_yaw: 0.7,
+            boom: 0.8,
+            stick: -1.8,
+            wrist_tilt: -0.57,
+            wrist_rotate: 0.0,
+            gripper: 0.6,
+        };
         let params = MotionParams::default();
         let waypoints = scan_motion(&model, &site.limits.joints, &start, &params).unwrap();
         let chassis = Isometry3::identity();
-        let station: Vec<Point3<f64>> = waypoints[1..].iter().map(|(_, j)| model.forward(&chassis, j).world_from_gripper.translation.vector.into()).collect();
+        let station: Vec<Point3<f64>> = waypoints[1..]
+            .iter()
+            .map(|(_, j)| model.forward(&chassis, j).world_from_gripper.translation.vector.into())
+            .collect();
         for p in &station {
-            assert!((p - station[0]).norm() < 1e-6, "the tool point moves: {p} against {}", station[0]);
+            assert!(
+                (p - station[0]).norm() < 1e-6,
+                "the tool point moves: {p} against {}",
+                station[0]
+            );
         }
         let lidar = model.forward(&chassis, &start).world_from_lidar_left.translation.vector;
         let distance = (station[0].coords - lidar).norm();
-        assert!((2.0..5.0).contains(&distance), "the stone is {distance} m from the LiDAR");
+        assert!(
+            (2.0..5.0).contains(&distance),
+            "the stone is {distance} m from the LiDAR"
+        );
         for pair in waypoints.windows(2) {
             let ((t0, a), (t1, b)) = (pair[0], pair[1]);
             assert!(t1 > t0);
             for ((x, y), name) in a.to_array().iter().zip(b.to_array()).zip(Joints::NAMES) {
-                let limit = site.limits.joints.iter().find(|l| l.name == name).map(|l| l.max_speed).unwrap();
+                let limit = site
+                    .limits
+                    .joints
+                    .iter()
+                    .find(|l| l.name == name)
+                    .map(|l| l.max_speed)
+                    .unwrap();
                 assert!((y - x).abs() / (t1 - t0) <= limit + 1e-9, "{name} too fast");
             }
             assert_eq!(b.cabin_yaw, 0.7);
             assert_eq!(b.gripper, 0.6);
         }
         // Three full spins.
-        let turned: f64 = waypoints.windows(2).map(|w| (w[1].1.wrist_rotate - w[0].1.wrist_rotate).abs()).sum();
+        let turned: f64 = waypoints
+            .windows(2)
+            .map(|w| (w[1].1.wrist_rotate - w[0].1.wrist_rotate).abs())
+            .sum();
         assert!(turned > 3.0 * 2.0 * params.spin_half_range - 1e-6, "{turned}");
         let total = waypoints.last().unwrap().0;
         assert!((15.0..90.0).contains(&total), "{total} s");
@@ -151,7 +172,13 @@ mod tests {
     fn an_unreachable_station_is_an_error() {
         let site = site();
         let model = MachineModel::new(site.machine.clone());
-        let params = MotionParams { cabin_from_stone: [20.0, 0.0, 0.0], ..MotionParams::default() };
-        assert!(matches!(scan_motion(&model, &site.limits.joints, &Joints::default(), &params), Err(MotionError::OutOfReach { .. })));
+        let params = MotionParams {
+            cabin_from_stone: [20.0, 0.0, 0.0],
+            ..MotionParams::default()
+        };
+        assert!(matches!(
+            scan_motion(&model, &site.limits.joints, &Joints::default(), &params),
+            Err(MotionError::OutOfReach { .. })
+        ));
     }
 }

@@ -12,56 +12,19 @@
 //! Boulders are close to that; a stone with a deep overhang is not, and the fit says so through
 //! its residuals (`ReconstructionStats::rms_residual`).
 
-use cairn_geometry::grid::{voxel_means, PointGrid};
-use cairn_geometry::mesh::{icosphere, Mesh};
-use cairn_geometry::segment::{euclidean_clusters, ClusterParams};
+use cairn_geometry::grid::{PointGrid, voxel_means};
+use cairn_geometry::mesh::{Mesh, icosphere};
+use cairn_geometry::segment::{ClusterParams, euclidean_clusters};
 use nalgebra::{Matrix3, Point3, Vector3};
+
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::ReconstructParams;
 
 /// A half-space `normal · p ≤ offset` the stone is known to lie in (a jaw's inner face).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HalfSpace {
     pub normal: Vector3<f64>,
     pub offset: f64,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct ReconstructParams {
-    /// Icosphere subdivisions: 3 → 642 vertices, 1280 faces.
-    pub subdivisions: u32,
-    /// Points within this angle of a direction fit its plane, deg.
-    pub window_deg: f64,
-    /// Fewest points for a direction to count as seen.
-    pub min_points_per_direction: usize,
-    /// Fewest points in the stone's cluster at all.
-    pub min_points: usize,
-    /// Points closer than this are one cluster (the stone), m.
-    pub cluster_tolerance: f64,
-    /// Points are thinned to the mean of each voxel this size (weighted by their count), m.
-    pub voxel: f64,
-    /// The largest share of the sphere of directions (by solid angle) that may be unseen and
-    /// not explained by the jaws, before the scan counts as not closed.
-    pub max_unseen_fraction: f64,
-    /// Passes that move the centre to the fitted mesh's centroid and fit again.
-    pub recentre_passes: usize,
-    /// Unseen directions whose ray meets a bound within this many mean radii are in its
-    /// shadow (the jaws'), not a hole in the scan.
-    pub bound_shadow: f64,
-}
-
-impl Default for ReconstructParams {
-    fn default() -> Self {
-        Self {
-            subdivisions: 3,
-            window_deg: 7.0,
-            min_points_per_direction: 12,
-            min_points: 2000,
-            cluster_tolerance: 0.08,
-            voxel: 0.015,
-            max_unseen_fraction: 0.15,
-            recentre_passes: 2,
-            bound_shadow: 1.6,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -72,7 +35,11 @@ pub enum ReconstructError {
         "the scan does not close the stone: {unseen_percent:.0} % of its directions were never seen (at most {allowed_percent:.0} %), the largest gap around ({:.2}, {:.2}, {:.2}) in the gripper frame",
         gap_direction[0], gap_direction[1], gap_direction[2]
     )]
-    NotClosed { unseen_percent: f64, allowed_percent: f64, gap_direction: [f64; 3] },
+    NotClosed {
+        unseen_percent: f64,
+        allowed_percent: f64,
+        gap_direction: [f64; 3],
+    },
 }
 
 /// How the fit went, for the model's quality record and the benchmark.
@@ -93,12 +60,23 @@ pub struct ReconstructionStats {
 
 /// The closed mesh through `points` (in any frame; the result is in the same one), and how the
 /// fit went. `bounds` are half-spaces the stone is known to lie in.
-pub fn reconstruct(points: &[Point3<f64>], bounds: &[HalfSpace], params: &ReconstructParams) -> Result<(Mesh, ReconstructionStats), ReconstructError> {
-    let finite: Vec<Point3<f64>> = points.iter().filter(|p| p.coords.iter().all(|c| c.is_finite())).copied().collect();
+pub fn reconstruct(
+    points: &[Point3<f64>],
+    bounds: &[HalfSpace],
+    params: &ReconstructParams,
+) -> Result<(Mesh, ReconstructionStats), ReconstructError> {
+    let finite: Vec<Point3<f64>> = points
+        .iter()
+        .filter(|p| p.coords.iter().all(|c| c.is_finite()))
+        .copied()
+        .collect();
     let (stone, counts) = largest_cluster(&finite, params);
     let used: usize = counts.iter().map(|c| *c as usize).sum();
     if used < params.min_points {
-        return Err(ReconstructError::TooFewPoints { found: used, needed: params.min_points });
+        return Err(ReconstructError::TooFewPoints {
+            found: used,
+            needed: params.min_points,
+        });
     }
     let sphere = icosphere(params.subdivisions);
     let directions: Vec<Vector3<f64>> = sphere.vertices.iter().map(|v| v.coords).collect();
@@ -108,9 +86,22 @@ pub fn reconstruct(points: &[Point3<f64>], bounds: &[HalfSpace], params: &Recons
     let mut centre = weighted_centroid(&stone, &counts);
     let mut result = None;
     for _ in 0..=params.recentre_passes {
-        let fit = fit_radii(&stone, &counts, &centre, &directions, &neighbours, &solid_angle, bounds, params);
+        let fit = fit_radii(
+            &stone,
+            &counts,
+            &centre,
+            &directions,
+            &neighbours,
+            &solid_angle,
+            bounds,
+            params,
+        );
         let mesh = Mesh {
-            vertices: directions.iter().zip(&fit.radii).map(|(d, r)| centre + d * *r).collect(),
+            vertices: directions
+                .iter()
+                .zip(&fit.radii)
+                .map(|(d, r)| centre + d * *r)
+                .collect(),
             triangles: sphere.triangles.clone(),
         };
         let next = mesh.mass_properties(1.0).map(|m| m.center_of_mass).unwrap_or(centre);
@@ -122,10 +113,21 @@ pub fn reconstruct(points: &[Point3<f64>], bounds: &[HalfSpace], params: &Recons
         centre = next;
     }
     let Some((mesh, fit)) = result else {
-        return Err(ReconstructError::TooFewPoints { found: 0, needed: params.min_points });
+        return Err(ReconstructError::TooFewPoints {
+            found: 0,
+            needed: params.min_points,
+        });
     };
     let total: f64 = solid_angle.iter().sum();
-    let share = |state: Seen| fit.state.iter().zip(&solid_angle).filter(|(s, _)| **s == state).map(|(_, a)| a).sum::<f64>() / total;
+    let share = |state: Seen| {
+        fit.state
+            .iter()
+            .zip(&solid_angle)
+            .filter(|(s, _)| **s == state)
+            .map(|(_, a)| a)
+            .sum::<f64>()
+            / total
+    };
     let stats = ReconstructionStats {
         points_in: points.len(),
         points_used: used,
@@ -136,7 +138,12 @@ pub fn reconstruct(points: &[Point3<f64>], bounds: &[HalfSpace], params: &Recons
         vertex_source: fit.state.clone(),
     };
     if stats.unseen_fraction > params.max_unseen_fraction {
-        let gap = directions.iter().zip(&fit.state).zip(&solid_angle).filter(|((_, s), _)| **s == Seen::Filled).fold(Vector3::zeros(), |acc, ((d, _), a)| acc + d * *a);
+        let gap = directions
+            .iter()
+            .zip(&fit.state)
+            .zip(&solid_angle)
+            .filter(|((_, s), _)| **s == Seen::Filled)
+            .fold(Vector3::zeros(), |acc, ((d, _), a)| acc + d * *a);
         let gap = gap.try_normalize(1e-9).unwrap_or_else(Vector3::zeros);
         return Err(ReconstructError::NotClosed {
             unseen_percent: stats.unseen_fraction * 100.0,
@@ -164,6 +171,8 @@ struct Fit {
     rms_residual: f64,
 }
 
+// Every argument is one of the fit's inputs; bundling them would only rename them.
+#[allow(clippy::too_many_arguments)]
 fn fit_radii(
     points: &[Point3<f64>],
     counts: &[u32],
@@ -177,7 +186,10 @@ fn fit_radii(
     let window = params.window_deg.to_radians().clamp(1e-3, 0.5);
     // Directions of the points as points on the unit sphere: angular neighbourhoods become
     // ball queries (the chord of the window angle).
-    let unit: Vec<Point3<f64>> = points.iter().map(|p| Point3::from((p - centre).try_normalize(1e-9).unwrap_or_else(Vector3::x))).collect();
+    let unit: Vec<Point3<f64>> = points
+        .iter()
+        .map(|p| Point3::from((p - centre).try_normalize(1e-9).unwrap_or_else(Vector3::x)))
+        .collect();
     let chord = 2.0 * (window / 2.0).sin();
     let grid = PointGrid::new(unit, chord);
     let mut near = Vec::new();
@@ -228,11 +240,21 @@ fn fit_radii(
     }
     let bump = pressure_bump(&state, neighbours);
     for (k, h) in bounds.iter().enumerate() {
-        let region: Vec<usize> = (0..radii.len()).filter(|&i| state[i] == Seen::AgainstBound && limit[i].1 == Some(k)).collect();
+        let region: Vec<usize> = (0..radii.len())
+            .filter(|&i| state[i] == Seen::AgainstBound && limit[i].1 == Some(k))
+            .collect();
         if region.is_empty() {
             continue;
         }
-        let reach = |scale: f64| region.iter().map(|&i| h.normal.dot(&(centre.coords + directions[i] * (radii[i] + scale * bump[i])))).fold(f64::MIN, f64::max);
+        let reach = |scale: f64| {
+            region
+                .iter()
+                .map(|&i| {
+                    h.normal
+                        .dot(&(centre.coords + directions[i] * (radii[i] + scale * bump[i])))
+                })
+                .fold(f64::MIN, f64::max)
+        };
         let (mut lo, mut hi) = (0.0, 2.0 * mean_radius.max(0.01));
         if reach(lo) >= h.offset || reach(hi) < h.offset {
             continue;
@@ -252,14 +274,29 @@ fn fit_radii(
     for i in 0..radii.len() {
         radii[i] = radii[i].min(limit[i].0);
     }
-    let rms_residual = if residual_count > 0 { (residual_sum / residual_count as f64).sqrt() } else { 0.0 };
-    Fit { radii, state, rms_residual }
+    let rms_residual = if residual_count > 0 {
+        (residual_sum / residual_count as f64).sqrt()
+    } else {
+        0.0
+    };
+    Fit {
+        radii,
+        state,
+        rms_residual,
+    }
 }
 
 /// The radius along `d` where it meets the surface fitted to the points `near` (weighted by
 /// their returns and angle): a plane, one trimming pass at 2.5 robust σ, then a quadric height
 /// field over it. With the residuals' weighted sum of squares and the returns it covers.
-fn ray_surface_radius(points: &[Point3<f64>], counts: &[u32], near: &[usize], centre: &Point3<f64>, d: &Vector3<f64>, window: f64) -> Option<(f64, f64, usize)> {
+fn ray_surface_radius(
+    points: &[Point3<f64>],
+    counts: &[u32],
+    near: &[usize],
+    centre: &Point3<f64>,
+    d: &Vector3<f64>,
+    window: f64,
+) -> Option<(f64, f64, usize)> {
     // A cone of directions takes in more of a noisy shell's outer side than of its inner
     // (its cross-section grows as r²): weighting by 1/r² undoes that, else the fit sits about
     // 2σ²/r outside the surface (5 mm for σ = 3 cm on a 0.35 m radius).
@@ -293,7 +330,10 @@ fn ray_surface_radius(points: &[Point3<f64>], counts: &[u32], near: &[usize], ce
     // radius of the points instead.
     if along <= 0.35 {
         let r = members.iter().map(|&j| (points[j] - centre).norm()).sum::<f64>() / members.len() as f64;
-        let rss: f64 = members.iter().map(|&j| counts[j] as f64 * normal.dot(&(points[j] - mean)).powi(2)).sum();
+        let rss: f64 = members
+            .iter()
+            .map(|&j| counts[j] as f64 * normal.dot(&(points[j] - mean)).powi(2))
+            .sum();
         let returns = members.iter().map(|&j| counts[j] as usize).sum();
         return (r.is_finite() && r > 0.0).then_some((r, rss, returns));
     }
@@ -306,7 +346,8 @@ fn ray_surface_radius(points: &[Point3<f64>], counts: &[u32], near: &[usize], ce
         (q.dot(&u), q.dot(&v), q.dot(&normal))
     };
     let quadric = fit_quadric(members.iter().map(|&j| (local(&points[j]), weight(j))));
-    let (r, residual): (f64, Box<dyn Fn(&Point3<f64>) -> f64>) = match quadric {
+    type Residual<'a> = Box<dyn Fn(&Point3<f64>) -> f64 + 'a>;
+    let (r, residual): (f64, Residual<'_>) = match quadric {
         Some(k) => {
             let height = move |x: f64, y: f64| k[0] + k[1] * x + k[2] * y + k[3] * x * x + k[4] * x * y + k[5] * y * y;
             // Newton on g(t) = h_ray(t) − height(x(t), y(t)), from the plane's answer.
@@ -322,15 +363,25 @@ fn ray_surface_radius(points: &[Point3<f64>], counts: &[u32], near: &[usize], ce
                 t -= g / slope;
             }
             // A quadric that bends the answer far from the plane's is fitting noise.
-            let t = if (t - plane_r).abs() <= 0.05 * plane_r.abs().max(0.1) { t } else { plane_r };
-            (t, Box::new(move |p: &Point3<f64>| {
-                let (x, y, h) = local(p);
-                h - height(x, y)
-            }))
+            let t = if (t - plane_r).abs() <= 0.05 * plane_r.abs().max(0.1) {
+                t
+            } else {
+                plane_r
+            };
+            (
+                t,
+                Box::new(move |p: &Point3<f64>| {
+                    let (x, y, h) = local(p);
+                    h - height(x, y)
+                }),
+            )
         }
         None => (plane_r, Box::new(move |p: &Point3<f64>| normal.dot(&(p - mean)))),
     };
-    let rss: f64 = members.iter().map(|&j| counts[j] as f64 * residual(&points[j]).powi(2)).sum();
+    let rss: f64 = members
+        .iter()
+        .map(|&j| counts[j] as f64 * residual(&points[j]).powi(2))
+        .sum();
     let returns = members.iter().map(|&j| counts[j] as usize).sum();
     (r.is_finite() && r > 0.0).then_some((r, rss, returns))
 }
@@ -356,10 +407,23 @@ fn fit_quadric(samples: impl Iterator<Item = ((f64, f64, f64), f64)>) -> Option<
         return None;
     }
     let solution = ata.cholesky()?.solve(&atb);
-    solution.iter().all(|c| c.is_finite()).then(|| [solution[0], solution[1], solution[2], solution[3], solution[4], solution[5]])
+    solution.iter().all(|c| c.is_finite()).then(|| {
+        [
+            solution[0],
+            solution[1],
+            solution[2],
+            solution[3],
+            solution[4],
+            solution[5],
+        ]
+    })
 }
 
-fn weighted_plane(points: &[Point3<f64>], members: &[usize], weight: &impl Fn(usize) -> f64) -> Option<(Point3<f64>, Vector3<f64>)> {
+fn weighted_plane(
+    points: &[Point3<f64>],
+    members: &[usize],
+    weight: &impl Fn(usize) -> f64,
+) -> Option<(Point3<f64>, Vector3<f64>)> {
     let mut total = 0.0;
     let mut sum = Vector3::zeros();
     for &j in members {
@@ -392,7 +456,8 @@ fn pressure_bump(state: &[Seen], neighbours: &[Vec<usize>]) -> Vec<f64> {
             if !free[i] || neighbours[i].is_empty() {
                 continue;
             }
-            let next = neighbours[i].iter().map(|&j| bump[j]).sum::<f64>() / neighbours[i].len() as f64 + 1.0 / neighbours[i].len() as f64;
+            let next = neighbours[i].iter().map(|&j| bump[j]).sum::<f64>() / neighbours[i].len() as f64
+                + 1.0 / neighbours[i].len() as f64;
             change = change.max((next - bump[i]).abs());
             bump[i] = next;
         }
@@ -435,7 +500,11 @@ fn pressure_bump(state: &[Seen], neighbours: &[Vec<usize>]) -> Vec<f64> {
 fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64]) {
     let seen: Vec<usize> = (0..radii.len()).filter(|&i| state[i] == Seen::Fitted).collect();
     let weight: f64 = seen.iter().map(|&i| solid_angle[i]).sum();
-    let mean = if weight > 0.0 { seen.iter().map(|&i| radii[i] * solid_angle[i]).sum::<f64>() / weight } else { 1.0 };
+    let mean = if weight > 0.0 {
+        seen.iter().map(|&i| radii[i] * solid_angle[i]).sum::<f64>() / weight
+    } else {
+        1.0
+    };
     for i in 0..radii.len() {
         if state[i] != Seen::Fitted {
             radii[i] = mean;
@@ -462,7 +531,11 @@ fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], sol
 /// stone, without stray returns.
 fn largest_cluster(points: &[Point3<f64>], params: &ReconstructParams) -> (Vec<Point3<f64>>, Vec<u32>) {
     let (means, counts): (Vec<Point3<f64>>, Vec<u32>) = voxel_means(points, params.voxel).into_iter().unzip();
-    let cluster_params = ClusterParams { tolerance: params.cluster_tolerance, min_points: 1, max_points: usize::MAX };
+    let cluster_params = ClusterParams {
+        tolerance: params.cluster_tolerance,
+        min_points: 1,
+        max_points: usize::MAX,
+    };
     let Some(stone) = euclidean_clusters(&means, &cluster_params).into_iter().next() else {
         return (Vec::new(), Vec::new());
     };
@@ -474,7 +547,13 @@ fn weighted_centroid(points: &[Point3<f64>], counts: &[u32]) -> Point3<f64> {
     if total <= 0.0 {
         return Point3::origin();
     }
-    Point3::from(points.iter().zip(counts).fold(Vector3::zeros(), |acc, (p, c)| acc + p.coords * *c as f64) / total)
+    Point3::from(
+        points
+            .iter()
+            .zip(counts)
+            .fold(Vector3::zeros(), |acc, (p, c)| acc + p.coords * *c as f64)
+            / total,
+    )
 }
 
 /// Each vertex's neighbours along the mesh's edges.
@@ -516,11 +595,21 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     /// Noisy points on an ellipsoid's surface, except for a cap around `hidden`.
-    fn ellipsoid_points(axes: Vector3<f64>, n: usize, noise: f64, hidden: Option<(Vector3<f64>, f64)>, seed: u64) -> Vec<Point3<f64>> {
+    fn ellipsoid_points(
+        axes: Vector3<f64>,
+        n: usize,
+        noise: f64,
+        hidden: Option<(Vector3<f64>, f64)>,
+        seed: u64,
+    ) -> Vec<Point3<f64>> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut out = Vec::new();
         while out.len() < n {
-            let v = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let v = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             let Some(u) = v.try_normalize(1e-3) else { continue };
             if hidden.is_some_and(|(h, cos)| u.dot(&h) > cos) {
                 continue;
@@ -548,7 +637,10 @@ mod tests {
         // Every vertex near the true surface.
         for v in &mesh.vertices {
             let level = (v.x / axes.x).powi(2) + (v.y / axes.y).powi(2) + (v.z / axes.z).powi(2);
-            assert!((level.sqrt() - 1.0).abs() < 0.05, "vertex {v} off the surface ({level})");
+            assert!(
+                (level.sqrt() - 1.0).abs() < 0.05,
+                "vertex {v} off the surface ({level})"
+            );
         }
     }
 
@@ -557,12 +649,18 @@ mod tests {
         let axes = Vector3::new(0.6, 0.45, 0.3);
         // The cap around +y hidden (as behind a jaw touching the stone at y = 0.45).
         let points = ellipsoid_points(axes, 60_000, 0.01, Some((Vector3::y(), 0.8)), 2);
-        let jaw = HalfSpace { normal: Vector3::y(), offset: 0.45 };
+        let jaw = HalfSpace {
+            normal: Vector3::y(),
+            offset: 0.45,
+        };
         let (mesh, stats) = reconstruct(&points, &[jaw], &ReconstructParams::default()).unwrap();
         assert!(mesh.vertices.iter().all(|v| v.y <= 0.45 + 1e-9));
         let top = mesh.vertices.iter().map(|v| v.y).fold(f64::MIN, f64::max);
         assert!(top > 0.40, "the fill stops short of the jaw: {top}");
-        assert!(stats.seen_fraction < 0.95 && stats.unseen_fraction + stats.jaw_fraction > 0.05, "{stats:?}");
+        assert!(
+            stats.seen_fraction < 0.95 && stats.unseen_fraction + stats.jaw_fraction > 0.05,
+            "{stats:?}"
+        );
     }
 
     #[test]
@@ -570,7 +668,9 @@ mod tests {
         let axes = Vector3::new(0.5, 0.4, 0.3);
         let points = ellipsoid_points(axes, 40_000, 0.01, Some((Vector3::z(), 0.0)), 3);
         match reconstruct(&points, &[], &ReconstructParams::default()) {
-            Err(ReconstructError::NotClosed { gap_direction, .. }) => assert!(gap_direction[2] > 0.9, "{gap_direction:?}"),
+            Err(ReconstructError::NotClosed { gap_direction, .. }) => {
+                assert!(gap_direction[2] > 0.9, "{gap_direction:?}")
+            }
             other => panic!("expected NotClosed, got {other:?}"),
         }
     }
@@ -578,14 +678,22 @@ mod tests {
     #[test]
     fn a_few_points_are_refused() {
         let points = ellipsoid_points(Vector3::new(0.5, 0.4, 0.3), 300, 0.01, None, 4);
-        assert!(matches!(reconstruct(&points, &[], &ReconstructParams::default()), Err(ReconstructError::TooFewPoints { found: ..=300, .. })));
+        assert!(matches!(
+            reconstruct(&points, &[], &ReconstructParams::default()),
+            Err(ReconstructError::TooFewPoints { found: ..=300, .. })
+        ));
     }
 
     #[test]
     fn stray_returns_away_from_the_stone_are_left_out() {
         let axes = Vector3::new(0.5, 0.4, 0.3);
         let mut points = ellipsoid_points(axes, 40_000, 0.01, None, 5);
-        let clean = reconstruct(&points, &[], &ReconstructParams::default()).unwrap().0.mass_properties(1.0).unwrap().volume;
+        let clean = reconstruct(&points, &[], &ReconstructParams::default())
+            .unwrap()
+            .0
+            .mass_properties(1.0)
+            .unwrap()
+            .volume;
         points.extend((0..500).map(|i| Point3::new(2.0 + 0.001 * i as f64, 0.0, 0.0)));
         let (mesh, stats) = reconstruct(&points, &[], &ReconstructParams::default()).unwrap();
         assert_eq!(stats.points_used, 40_000);

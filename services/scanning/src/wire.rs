@@ -1,8 +1,8 @@
 //! Stone models to and from the wire.
 
 use cairn_geometry::mesh::Mesh;
-use cairn_protocol::messages::{ModelProvenance, StoneEdge, StoneFace, StoneModel};
 use cairn_protocol::F32x3Blob;
+use cairn_protocol::messages::{ModelProvenance, StoneEdge, StoneFace, StoneModel};
 
 use crate::model::StoneGeometry;
 
@@ -18,7 +18,12 @@ pub fn model_to_wire(stone_id: &str, geometry: &StoneGeometry, provenance: Model
         faces: geometry
             .faces
             .iter()
-            .map(|f| StoneFace { normal: v3(&f.normal), centroid: v3(&f.centroid.coords), area: f.area, triangles: f.triangles.clone() })
+            .map(|f| StoneFace {
+                normal: v3(&f.normal),
+                centroid: v3(&f.centroid.coords),
+                area: f.area,
+                triangles: f.triangles.clone(),
+            })
             .collect(),
         edges: geometry
             .edges
@@ -34,7 +39,14 @@ pub fn model_to_wire(stone_id: &str, geometry: &StoneGeometry, provenance: Model
         convex_parts: geometry
             .convex_parts
             .iter()
-            .map(|hull| F32x3Blob::from_slice(&hull.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect::<Vec<_>>()))
+            .map(|hull| {
+                F32x3Blob::from_slice(
+                    &hull
+                        .iter()
+                        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                        .collect::<Vec<_>>(),
+                )
+            })
             .collect(),
         provenance: Some(provenance),
     }
@@ -43,5 +55,11 @@ pub fn model_to_wire(stone_id: &str, geometry: &StoneGeometry, provenance: Model
 /// The model's mesh back as a `Mesh`, checking its indices.
 pub fn mesh_from_wire(model: &StoneModel) -> Result<Mesh, cairn_protocol::BlobError> {
     let (vertices, triangles) = model.mesh.decode()?;
-    Ok(Mesh { vertices: vertices.iter().map(|v| nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64)).collect(), triangles })
+    Ok(Mesh {
+        vertices: vertices
+            .iter()
+            .map(|v| nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .collect(),
+        triangles,
+    })
 }

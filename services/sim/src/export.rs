@@ -28,12 +28,19 @@ pub enum ExportError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ExportError + '_ {
-    move |source| ExportError::Io { path: path.to_path_buf(), source }
+    move |source| ExportError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn row_major(pose: &Isometry3<f64>) -> String {
     let m = pose.to_homogeneous();
-    (0..3).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| format!("{:e}", m[(r, c)])).collect::<Vec<_>>().join(" ")
+    (0..3)
+        .flat_map(|r| (0..4).map(move |c| (r, c)))
+        .map(|(r, c)| format!("{:e}", m[(r, c)]))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// What was written.
@@ -45,7 +52,12 @@ pub struct ExportSummary {
 
 /// Sweeps the cabin from −`sweep_deg`/2 to +`sweep_deg`/2 and writes both sensors' scans
 /// under `out`; `progress` hears each scan written.
-pub fn export_kitti(site: &SiteConfig, out: &Path, sweep_deg: f64, mut progress: impl FnMut(usize)) -> Result<ExportSummary, ExportError> {
+pub fn export_kitti(
+    site: &SiteConfig,
+    out: &Path,
+    sweep_deg: f64,
+    mut progress: impl FnMut(usize),
+) -> Result<ExportSummary, ExportError> {
     let (mut twin, _) = Twin::new(site, 10.0)?;
     let half = (sweep_deg.to_radians() / 2.0).clamp(0.0, 3.05);
     twin.world.joints.cabin_yaw = -half;
@@ -57,27 +69,49 @@ pub fn export_kitti(site: &SiteConfig, out: &Path, sweep_deg: f64, mut progress:
         std::fs::create_dir_all(dir.join("velodyne")).map_err(io(&dir))?;
         let open = |name: &str| {
             let path = dir.join(name);
-            std::fs::File::create(&path).map(std::io::BufWriter::new).map_err(io(&path))
+            std::fs::File::create(&path)
+                .map(std::io::BufWriter::new)
+                .map_err(io(&path))
         };
-        files.push((dir.clone(), open("poses.txt")?, open("poses_world.txt")?, open("times.txt")?));
+        files.push((
+            dir.clone(),
+            open("poses.txt")?,
+            open("poses_world.txt")?,
+            open("times.txt")?,
+        ));
     }
     let mut failure = None;
     cabin_sweep(&mut twin, half, 0.5, |twin, t, emitted| {
         let w = &twin.world;
         let poses = w.model.forward(&w.world_from_chassis, &w.joints);
         for (i, cloud) in emitted.lidar.iter().enumerate() {
-            let (Some(cloud), None) = (cloud, &failure) else { continue };
-            let world_from_sensor = if i == 0 { poses.world_from_lidar_left } else { poses.world_from_lidar_right };
+            let (Some(cloud), None) = (cloud, &failure) else {
+                continue;
+            };
+            let world_from_sensor = if i == 0 {
+                poses.world_from_lidar_left
+            } else {
+                poses.world_from_lidar_right
+            };
             let (origin, t0) = *first[i].get_or_insert((world_from_sensor, t));
             let (dir, poses_file, world_file, times_file) = &mut files[i];
             let n = summary.scans[i];
             let path = dir.join("velodyne").join(format!("{n:06}.bin"));
             let points = cloud.points.to_vec("points").unwrap_or_default();
-            let bytes: Vec<u8> = points.iter().flat_map(|p| [p[0], p[1], p[2], 0.0f32]).flat_map(f32::to_le_bytes).collect();
+            let bytes: Vec<u8> = points
+                .iter()
+                .flat_map(|p| [p[0], p[1], p[2], 0.0f32])
+                .flat_map(f32::to_le_bytes)
+                .collect();
             let written = std::fs::write(&path, bytes)
                 .map_err(io(&path))
-                .and_then(|_| writeln!(poses_file, "{}", row_major(&(origin.inverse() * world_from_sensor))).map_err(io(&dir.join("poses.txt"))))
-                .and_then(|_| writeln!(world_file, "{}", row_major(&world_from_sensor)).map_err(io(&dir.join("poses_world.txt"))))
+                .and_then(|_| {
+                    writeln!(poses_file, "{}", row_major(&(origin.inverse() * world_from_sensor)))
+                        .map_err(io(&dir.join("poses.txt")))
+                })
+                .and_then(|_| {
+                    writeln!(world_file, "{}", row_major(&world_from_sensor)).map_err(io(&dir.join("poses_world.txt")))
+                })
                 .and_then(|_| writeln!(times_file, "{:.6}", (t - t0) as f64 / 1e9).map_err(io(&dir.join("times.txt"))));
             match written {
                 Ok(()) => {

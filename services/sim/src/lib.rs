@@ -4,9 +4,9 @@
 pub mod export;
 pub mod lidar;
 pub mod machine;
-pub mod sensors;
 pub mod node;
 pub mod scripted;
+pub mod sensors;
 pub mod stones;
 pub mod terrain;
 pub mod twin;

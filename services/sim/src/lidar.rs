@@ -54,7 +54,9 @@ impl LidarModel {
 
     fn elevations(&self) -> Vec<f32> {
         let step = (self.max_elevation_deg - self.min_elevation_deg) / (self.beams - 1) as f64;
-        (0..self.beams).map(|b| (self.min_elevation_deg + b as f64 * step).to_radians() as f32).collect()
+        (0..self.beams)
+            .map(|b| (self.min_elevation_deg + b as f64 * step).to_radians() as f32)
+            .collect()
     }
 }
 
@@ -97,7 +99,13 @@ impl SceneObject {
     /// A mesh whose vertices lie within `radius` of its frame's origin.
     pub fn mesh(mesh: Arc<TriMesh>, radius: f32, world_from_shape: &Isometry3<f64>, tag: HitTag) -> Self {
         let pose = parry_from_isometry(world_from_shape);
-        Self { shape: SceneShape::Mesh(mesh), world_from_shape: pose, center: pose.translation, radius, tag }
+        Self {
+            shape: SceneShape::Mesh(mesh),
+            world_from_shape: pose,
+            center: pose.translation,
+            radius,
+            tag,
+        }
     }
 
     fn cast(&self, ray: &Ray, max: f32) -> Option<f32> {
@@ -176,7 +184,12 @@ pub fn scan(scene: &Scene, model: &LidarModel, world_from_sensor: &Isometry3<f64
                 return None;
             }
             if d <= o.radius * 1.001 {
-                return Some(Window { object, azimuth: None, dir: Vec3::Z, cos_half_angle: -1.0 });
+                return Some(Window {
+                    object,
+                    azimuth: None,
+                    dir: Vec3::Z,
+                    cos_half_angle: -1.0,
+                });
             }
             let half = (o.radius / d).asin();
             let dir = local / d;
@@ -188,13 +201,21 @@ pub fn scan(scene: &Scene, model: &LidarModel, world_from_sensor: &Isometry3<f64
             let half_az = (half / cos_el).min(std::f32::consts::PI);
             let az = dir.y.atan2(dir.x);
             let azimuth = (half_az < std::f32::consts::PI).then(|| (wrap(az - half_az), wrap(az + half_az)));
-            Some(Window { object, azimuth, dir, cos_half_angle: half.cos() })
+            Some(Window {
+                object,
+                azimuth,
+                dir,
+                cos_half_angle: half.cos(),
+            })
         })
         .collect();
 
     let noise = Normal::new(0.0, model.range_std_dev.max(0.0)).ok();
     let columns = model.columns();
-    let mut out = Scan { rays: columns * model.beams, ..Scan::default() };
+    let mut out = Scan {
+        rays: columns * model.beams,
+        ..Scan::default()
+    };
     out.points.reserve(out.rays);
     let mut candidates: Vec<&Window> = Vec::with_capacity(windows.len());
     let (cos_el, sin_el): (Vec<f32>, Vec<f32>) = elevations.iter().map(|e| (e.cos(), e.sin())).unzip();
@@ -209,20 +230,22 @@ pub fn scan(scene: &Scene, model: &LidarModel, world_from_sensor: &Isometry3<f64
             let mut best = max_range;
             let mut tag = None;
             if let Some((terrain, pose)) = &scene.terrain
-                && let Some(t) = terrain.cast_ray(pose, &ray, best, true) {
-                    best = t;
-                    tag = Some(HitTag::Terrain);
-                }
+                && let Some(t) = terrain.cast_ray(pose, &ray, best, true)
+            {
+                best = t;
+                tag = Some(HitTag::Terrain);
+            }
             for w in &candidates {
                 if local_dir.dot(w.dir) < w.cos_half_angle {
                     continue;
                 }
                 let o = &scene.objects[w.object];
                 if let Some(t) = o.cast(&ray, best)
-                    && t < best {
-                        best = t;
-                        tag = Some(o.tag);
-                    }
+                    && t < best
+                {
+                    best = t;
+                    tag = Some(o.tag);
+                }
             }
             let Some(tag) = tag else { continue };
             let range = best + noise.map(|n| n.sample(rng) as f32).unwrap_or(0.0);

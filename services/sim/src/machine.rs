@@ -2,9 +2,11 @@
 //! refuses what breaks the limits or the workspace with a reason, follows what it accepts
 //! within the joint speed limits, and stops on e-stop or when commands stop arriving.
 
-use cairn_geometry::kinematics::check_limits;
 use cairn_geometry::Joints;
-use cairn_protocol::messages::{ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand};
+use cairn_geometry::kinematics::check_limits;
+use cairn_protocol::messages::{
+    ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand,
+};
 use cairn_site_config::{JointLimit, LimitsConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
@@ -75,12 +77,28 @@ const ARM: [&str; 5] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotat
 
 impl Controller {
     pub fn new(limits: LimitsConfig) -> Self {
-        Self { limits, active: None, station: None, gripper: Gripper::Idle, last_command_ns: None, estopped: false, watchdog_reported: false }
+        Self {
+            limits,
+            active: None,
+            station: None,
+            gripper: Gripper::Idle,
+            last_command_ns: None,
+            estopped: false,
+            watchdog_reported: false,
+        }
     }
 
     /// After a scenario put a stone into the gripper: the jaws are closed on it.
     pub fn set_gripping(&mut self) {
         self.gripper = Gripper::Gripping;
+    }
+
+    /// The force the jaws press with: the commanded one once they stopped on contact, else 0.
+    pub fn jaw_force(&self, world: &SimWorld) -> f64 {
+        match self.gripper {
+            Gripper::Gripping => world.grip_force,
+            Gripper::Idle | Gripper::Opening | Gripper::Closing => 0.0,
+        }
     }
 
     pub fn is_estopped(&self) -> bool {
@@ -106,11 +124,24 @@ impl Controller {
         }
         // The legs must stay on the terrain.
         let margin = world.model.geometry.leg_spread[0].max(world.model.geometry.leg_spread[1]);
-        let half = [world.terrain.size[0] / 2.0 - margin, world.terrain.size[1] / 2.0 - margin];
+        let half = [
+            world.terrain.size[0] / 2.0 - margin,
+            world.terrain.size[1] / 2.0 - margin,
+        ];
         if x.abs() > half[0] || y.abs() > half[1] {
-            return Self::refuse("workspace", subject, format!("station ({x:.2}, {y:.2}) is off the terrain (±{:.1} × ±{:.1} m usable)", half[0], half[1]));
+            return Self::refuse(
+                "workspace",
+                subject,
+                format!(
+                    "station ({x:.2}, {y:.2}) is off the terrain (±{:.1} × ±{:.1} m usable)",
+                    half[0], half[1]
+                ),
+            );
         }
-        self.station = Some(Station { id: c.command_id, target: [x, y, c.yaw_deg.to_radians()] });
+        self.station = Some(Station {
+            id: c.command_id,
+            target: [x, y, c.yaw_deg.to_radians()],
+        });
         self.feed(now_ns);
         Ok(())
     }
@@ -131,7 +162,11 @@ impl Controller {
     /// Every motion command is refused while the e-stop holds.
     fn refuse_if_estopped(&self, subject: &str) -> Result<(), Refusal> {
         if self.estopped {
-            return Self::refuse("estopped", subject.to_string(), "the machine is e-stopped; clear the e-stop first".into());
+            return Self::refuse(
+                "estopped",
+                subject.to_string(),
+                "the machine is e-stopped; clear the e-stop first".into(),
+            );
         }
         Ok(())
     }
@@ -148,7 +183,11 @@ impl Controller {
         let mut columns = Vec::with_capacity(t.joint_names.len());
         for name in &t.joint_names {
             let Some(index) = ARM.iter().position(|n| n == name) else {
-                return Self::refuse("malformed_trajectory", subject, format!("joint {name:?} is not an arm joint; arm joints are {}", ARM.join(", ")));
+                return Self::refuse(
+                    "malformed_trajectory",
+                    subject,
+                    format!("joint {name:?} is not an arm joint; arm joints are {}", ARM.join(", ")),
+                );
             };
             if columns.contains(&index) {
                 return Self::refuse("malformed_trajectory", subject, format!("joint {name:?} appears twice"));
@@ -156,17 +195,32 @@ impl Controller {
             columns.push(index);
         }
         if t.points.is_empty() || columns.is_empty() {
-            return Self::refuse("malformed_trajectory", subject, "a trajectory needs joints and at least one point".into());
+            return Self::refuse(
+                "malformed_trajectory",
+                subject,
+                "a trajectory needs joints and at least one point".into(),
+            );
         }
         let mut previous_time = 0.0;
         let mut previous = world.joints;
         let mut points = Vec::with_capacity(t.points.len());
         for (i, p) in t.points.iter().enumerate() {
             if p.positions.len() != columns.len() || !p.positions.iter().all(|v| v.is_finite()) {
-                return Self::refuse("malformed_trajectory", subject, format!("point {i} needs {} finite positions", columns.len()));
+                return Self::refuse(
+                    "malformed_trajectory",
+                    subject,
+                    format!("point {i} needs {} finite positions", columns.len()),
+                );
             }
             if !(p.time_from_start.is_finite() && p.time_from_start > previous_time) {
-                return Self::refuse("malformed_trajectory", subject, format!("point {i}: times must be after the start and increase, found {} s", p.time_from_start));
+                return Self::refuse(
+                    "malformed_trajectory",
+                    subject,
+                    format!(
+                        "point {i}: times must be after the start and increase, found {} s",
+                        p.time_from_start
+                    ),
+                );
             }
             let mut joints = previous.to_array();
             for (&column, &value) in columns.iter().zip(&p.positions) {
@@ -184,7 +238,10 @@ impl Controller {
                     return Self::refuse(
                         "speed_limit",
                         subject,
-                        format!("point {i}: {} would move at {speed:.3}/s, above its limit of {max}/s", Joints::NAMES[column]),
+                        format!(
+                            "point {i}: {} would move at {speed:.3}/s, above its limit of {max}/s",
+                            Joints::NAMES[column]
+                        ),
                     );
                 }
             }
@@ -195,7 +252,13 @@ impl Controller {
             previous = joints;
             previous_time = p.time_from_start;
         }
-        self.active = Some(Active { id: t.trajectory_id, columns, points, start: world.joints, started_ns: now_ns });
+        self.active = Some(Active {
+            id: t.trajectory_id,
+            columns,
+            points,
+            start: world.joints,
+            started_ns: now_ns,
+        });
         self.feed(now_ns);
         Ok(())
     }
@@ -204,7 +267,11 @@ impl Controller {
         let subject = format!("gripper command {}", c.command_id);
         self.refuse_if_estopped(&subject)?;
         if !(c.max_force.is_finite() && c.max_force >= 0.0) {
-            return Self::refuse("malformed_gripper", subject, format!("max_force must be ≥ 0 N, found {}", c.max_force));
+            return Self::refuse(
+                "malformed_gripper",
+                subject,
+                format!("max_force must be ≥ 0 N, found {}", c.max_force),
+            );
         }
         match c.action {
             GripperAction::Open => {
@@ -230,11 +297,17 @@ impl Controller {
                 if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
                     self.gripper = Gripper::Idle;
                 }
-                Some(Event { code: "estop", message: format!("e-stop by {}: {}; all motion stopped", c.operator, c.reason) })
+                Some(Event {
+                    code: "estop",
+                    message: format!("e-stop by {}: {}; all motion stopped", c.operator, c.reason),
+                })
             }
             OperatorAction::ClearEStop if self.estopped => {
                 self.estopped = false;
-                Some(Event { code: "estop_cleared", message: format!("e-stop cleared by {}; motion resumes only on new commands", c.operator) })
+                Some(Event {
+                    code: "estop_cleared",
+                    message: format!("e-stop cleared by {}; motion resumes only on new commands", c.operator),
+                })
             }
             _ => None,
         }
@@ -250,7 +323,9 @@ impl Controller {
         let dt = world.dt;
         let mut events = Vec::new();
         let watchdog_ns = self.limits.watchdog_ms * 1_000_000;
-        let silent = self.last_command_ns.is_some_and(|t| now_ns.saturating_sub(t) > watchdog_ns);
+        let silent = self
+            .last_command_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) > watchdog_ns);
         if silent && self.is_moving() {
             self.active = None;
             self.station = None;
@@ -259,7 +334,10 @@ impl Controller {
             }
             if !self.watchdog_reported {
                 self.watchdog_reported = true;
-                events.push(Event { code: "watchdog", message: format!("no command for more than {} ms; motion halted", self.limits.watchdog_ms) });
+                events.push(Event {
+                    code: "watchdog",
+                    message: format!("no command for more than {} ms; motion halted", self.limits.watchdog_ms),
+                });
             }
         }
         if let Some(active) = &self.active {
@@ -272,16 +350,27 @@ impl Controller {
             }
             world.joints = Joints::from_array(joints);
             let (end, last) = active.points.last().map(|(t, p)| (*t, p.clone())).unwrap_or_default();
-            let arrived = active.columns.iter().zip(&last).all(|(&c, v)| (world.joints.to_array()[c] - v).abs() < 1e-4);
+            let arrived = active
+                .columns
+                .iter()
+                .zip(&last)
+                .all(|(&c, v)| (world.joints.to_array()[c] - v).abs() < 1e-4);
             if t >= end && arrived {
                 self.active = None;
             }
         }
         if let Some(station) = self.station
-            && walk(world, station.target, dt) {
-                self.station = None;
-                events.push(Event { code: "station_reached", message: format!("chassis at station ({:.2}, {:.2})", station.target[0], station.target[1]) });
-            }
+            && walk(world, station.target, dt)
+        {
+            self.station = None;
+            events.push(Event {
+                code: "station_reached",
+                message: format!(
+                    "chassis at station ({:.2}, {:.2})",
+                    station.target[0], station.target[1]
+                ),
+            });
+        }
         self.update_gripper(world, dt, &mut events);
         events
     }
@@ -301,16 +390,27 @@ impl Controller {
                 GraspCheck::Holds { stone } => {
                     self.gripper = Gripper::Gripping;
                     world.attach(stone);
-                    events.push(Event { code: "grasped", message: format!("holding {} with force closure", world.stones[stone].shape.id) });
+                    events.push(Event {
+                        code: "grasped",
+                        message: format!("holding {} with force closure", world.stones[stone].shape.id),
+                    });
                 }
-                GraspCheck::NoForceClosure { stone, angle_deg, cone_deg } => {
+                GraspCheck::NoForceClosure {
+                    stone,
+                    angle_deg,
+                    cone_deg,
+                } => {
                     self.gripper = Gripper::Gripping;
                     events.push(Event {
                         code: "grasp_failed",
                         message: format!("{}: the contacts are {angle_deg:.0}° off the line between the jaws, beyond the {cone_deg:.0}° friction cone; it will slip", world.stones[stone].shape.id),
                     });
                 }
-                GraspCheck::TooHeavy { stone, weight, friction_capacity } => {
+                GraspCheck::TooHeavy {
+                    stone,
+                    weight,
+                    friction_capacity,
+                } => {
                     self.gripper = Gripper::Gripping;
                     events.push(Event {
                         code: "grasp_failed",
@@ -321,7 +421,10 @@ impl Controller {
                     world.joints.gripper = (world.joints.gripper - step).max(min);
                     if world.joints.gripper <= min {
                         self.gripper = Gripper::Idle;
-                        events.push(Event { code: "grasp_empty", message: "the gripper closed on nothing".into() });
+                        events.push(Event {
+                            code: "grasp_empty",
+                            message: "the gripper closed on nothing".into(),
+                        });
                     }
                 }
             },
@@ -339,11 +442,18 @@ fn walk(world: &mut SimWorld, target: [f64; 3], dt: f64) -> bool {
     let (dx, dy) = (target[0] - x, target[1] - y);
     let distance = (dx * dx + dy * dy).sqrt();
     let step = (CHASSIS_SPEED * dt).min(distance);
-    let (nx, ny) = if distance > 0.0 { (x + dx / distance * step, y + dy / distance * step) } else { (x, y) };
+    let (nx, ny) = if distance > 0.0 {
+        (x + dx / distance * step, y + dy / distance * step)
+    } else {
+        (x, y)
+    };
     let dyaw = (target[2] - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
     let nyaw = yaw + dyaw.clamp(-CHASSIS_YAW_RATE * dt, CHASSIS_YAW_RATE * dt);
     let z = world.terrain.height_at(nx, ny);
-    world.world_from_chassis = Isometry3::from_parts(Translation3::new(nx, ny, z), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nyaw));
+    world.world_from_chassis = Isometry3::from_parts(
+        Translation3::new(nx, ny, z),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nyaw),
+    );
     distance < 1e-6 && dyaw.abs() < 1e-6
 }
 
@@ -355,7 +465,11 @@ fn interpolate(active: &Active, t: f64) -> Vec<f64> {
     for (time, positions) in &active.points {
         if t <= *time {
             let span = time - before.0;
-            let s = if span > 0.0 { ((t - before.0) / span).clamp(0.0, 1.0) } else { 1.0 };
+            let s = if span > 0.0 {
+                ((t - before.0) / span).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
             return before.1.iter().zip(positions).map(|(a, b)| a + (b - a) * s).collect();
         }
         before = (*time, positions.clone());
@@ -370,13 +484,18 @@ fn workspace_problem(world: &SimWorld, joints: &Joints, max_reach: f64) -> Optio
     let axis = poses.world_from_cabin.translation.vector;
     let reach = ((tool.x - axis.x).powi(2) + (tool.y - axis.y).powi(2)).sqrt();
     if reach > max_reach {
-        return Some(format!("the tool would be {reach:.2} m from the cabin axis, beyond the {max_reach} m limit"));
+        return Some(format!(
+            "the tool would be {reach:.2} m from the cabin axis, beyond the {max_reach} m limit"
+        ));
     }
     let ground = world.terrain.height_at(tool.x, tool.y);
     // The jaws reach half their length below the tool point.
     let lowest = tool.z - world.model.geometry.jaw_size[0] / 2.0;
     if lowest < ground - 0.3 {
-        return Some(format!("the jaws would reach {:.2} m below the ground", ground - lowest));
+        return Some(format!(
+            "the jaws would reach {:.2} m below the ground",
+            ground - lowest
+        ));
     }
     None
 }

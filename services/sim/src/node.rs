@@ -3,15 +3,15 @@
 //! real time or as fast as it can; commands reach it through a queue, and every output is
 //! stamped with simulated time, which it also publishes as the site clock.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
-use cairn_fabric::{Node, NodeError, Publisher, ShutdownReason};
+use cairn_fabric::{Node, NodeError, Publisher, ShutdownReason, StopFlag};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, Clock, ClockMode, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, OperatorCommand, PointCloud, SimScenario, StoneTruth,
+    Alert, ChassisCommand, Clock, ClockMode, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory,
+    MachineTruth, OperatorCommand, PointCloud, SimScenario, StoneTruth,
 };
 use cairn_protocol::{Id, Message, Stamped};
 
@@ -28,7 +28,12 @@ struct Outputs {
     stone_truth: Vec<Publisher<StoneTruth>>,
 }
 
-async fn forward<T: Message + Send + 'static>(node: &Node, key: String, tx: &mpsc::Sender<Command>, wrap: fn(T) -> Command) -> Result<(), NodeError> {
+async fn forward<T: Message + Send + 'static>(
+    node: &Node,
+    key: String,
+    tx: &mpsc::Sender<Command>,
+    wrap: fn(T) -> Command,
+) -> Result<(), NodeError> {
     let tx = tx.clone();
     node.subscribe::<T, _>(&key, move |m: Stamped<T>| {
         let _ = tx.send(wrap(m.body));
@@ -42,7 +47,12 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     tracing::info!("building the twin and settling its stones");
     let started = Instant::now();
     let (twin, settled) = Twin::new(&site, 60.0).context("cannot build the simulated site")?;
-    tracing::info!(stones = twin.world.stones.len(), settled, wall_s = started.elapsed().as_secs_f64(), "twin ready");
+    tracing::info!(
+        stones = twin.world.stones.len(),
+        settled,
+        wall_s = started.elapsed().as_secs_f64(),
+        "twin ready"
+    );
 
     let (tx, rx) = mpsc::channel::<Command>();
     forward::<ChassisCommand>(&node, keys.cmd_chassis(), &tx, Command::Chassis).await?;
@@ -53,44 +63,55 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
 
     let mut stone_truth = Vec::with_capacity(twin.world.stones.len());
     for s in &twin.world.stones {
-        stone_truth.push(node.publisher(&keys.truth_stone(&Id::parse("stone id", &s.shape.id)?)).await?);
+        stone_truth.push(
+            node.publisher(&keys.truth_stone(&Id::parse("stone id", &s.shape.id)?))
+                .await?,
+        );
     }
     let outputs = Outputs {
         joints: node.publisher(&keys.joint_states()).await?,
         imu: node.publisher(&keys.imu()).await?,
         gnss: node.publisher(&keys.gnss()).await?,
-        lidar: [node.publisher(&keys.lidar(LidarSide::Left)).await?, node.publisher(&keys.lidar(LidarSide::Right)).await?],
+        lidar: [
+            node.publisher(&keys.lidar(LidarSide::Left)).await?,
+            node.publisher(&keys.lidar(LidarSide::Right)).await?,
+        ],
         clock: node.publisher(&keys.clock()).await?,
         alert: node.publisher(&keys.machine_alert()).await?,
         machine_truth: node.publisher(&keys.truth_machine()).await?,
         stone_truth,
     };
 
-    let stop = Arc::new(AtomicBool::new(false));
     let handle = tokio::runtime::Handle::current();
     let speed = site.sim.speed;
-    let thread_stop = stop.clone();
-    let sim = std::thread::Builder::new()
-        .name("sim-physics".into())
-        .spawn(move || run(twin, rx, outputs, handle, thread_stop, speed))?;
-    let reason = node.alive_until_shutdown().await?;
-    stop.store(true, Ordering::Relaxed);
-    // The physics thread's last publications need the session: join it before closing.
-    let joined = tokio::task::spawn_blocking(move || sim.join().is_ok()).await.unwrap_or(false);
-    if !joined {
-        tracing::error!("the physics thread panicked");
-    }
+    let physics = node.spawn_worker("sim-physics", move |stop| {
+        run(twin, rx, outputs, handle, stop, speed);
+        Ok::<(), std::convert::Infallible>(())
+    })?;
+    let outcome = node.alive_until_shutdown().await;
+    // The physics thread's last publications need the session: stop it before closing.
+    physics.stop().await;
     node.close().await;
-    Ok(reason)
+    Ok(outcome?)
 }
 
-fn run(mut twin: Twin, commands: mpsc::Receiver<Command>, out: Outputs, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, speed: f64) {
+fn run(
+    mut twin: Twin,
+    commands: mpsc::Receiver<Command>,
+    out: Outputs,
+    rt: tokio::runtime::Handle,
+    stop: StopFlag,
+    speed: f64,
+) {
     // Simulated time runs from the wall time at start, so that stamps read as dates.
-    let epoch_ns = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+    let epoch_ns = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
     let wall_start = Instant::now();
     let mode = if speed == 0.0 {
         ClockMode::AsFastAsPossible
-    } else if speed == 1.0 {
+    } else if (speed - 1.0).abs() < 1e-9 {
         ClockMode::RealTime
     } else {
         ClockMode::Scaled(speed)
@@ -101,7 +122,8 @@ fn run(mut twin: Twin, commands: mpsc::Receiver<Command>, out: Outputs, rt: toki
         }
     };
     let frames = ["lidar_left", "lidar_right"];
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.is_raised() {
+        cairn_fabric::fault::point("sim.physics");
         let stamp = epoch_ns + twin.elapsed_ns();
         while let Ok(command) = commands.try_recv() {
             if let Some(alert) = twin.command(command) {
@@ -130,7 +152,15 @@ fn run(mut twin: Twin, commands: mpsc::Receiver<Command>, out: Outputs, rt: toki
             }
         }
         if e.clock {
-            put(rt.block_on(out.clock.put_stamped(stamp, "", Clock { time_ns: stamp, mode, paused: false })));
+            put(rt.block_on(out.clock.put_stamped(
+                stamp,
+                "",
+                Clock {
+                    time_ns: stamp,
+                    mode,
+                    paused: false,
+                },
+            )));
         }
         if let Some(m) = e.machine_truth {
             put(rt.block_on(out.machine_truth.put_stamped(stamp, "world", m)));

@@ -8,13 +8,22 @@ use crate::twin::{Command, Emitted, Twin};
 /// Turns the cabin from where it is to `to_yaw` (rad) at `speed` (rad/s), feeding the watchdog
 /// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
 /// Returns the refusal if the machine refused the motion.
-pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
+pub fn cabin_sweep(
+    twin: &mut Twin,
+    to_yaw: f64,
+    speed: f64,
+    on_step: impl FnMut(&Twin, u64, &Emitted),
+) -> Result<(), Alert> {
     let from = twin.world.joints.cabin_yaw;
     let duration = ((to_yaw - from).abs() / speed.max(1e-3)).max(0.1);
     let trajectory = JointTrajectory {
         trajectory_id: 0x5eed,
         joint_names: vec!["cabin_yaw".into()],
-        points: vec![TrajectoryPoint { time_from_start: duration, positions: vec![to_yaw], velocities: vec![] }],
+        points: vec![TrajectoryPoint {
+            time_from_start: duration,
+            positions: vec![to_yaw],
+            velocities: vec![],
+        }],
     };
     execute_trajectory(twin, &trajectory, on_step)
 }
@@ -23,7 +32,11 @@ pub fn cabin_sweep(twin: &mut Twin, to_yaw: f64, speed: f64, on_step: impl FnMut
 /// until its end
 /// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
 /// Returns the refusal if the machine refused the motion.
-pub fn execute_trajectory(twin: &mut Twin, trajectory: &JointTrajectory, mut on_step: impl FnMut(&Twin, u64, &Emitted)) -> Result<(), Alert> {
+pub fn execute_trajectory(
+    twin: &mut Twin,
+    trajectory: &JointTrajectory,
+    mut on_step: impl FnMut(&Twin, u64, &Emitted),
+) -> Result<(), Alert> {
     let duration = trajectory.points.last().map(|p| p.time_from_start).unwrap_or(0.0);
     let start_ns = twin.elapsed_ns();
     let done_ns = start_ns + (duration.max(0.0) * 1e9) as u64;
@@ -62,10 +75,17 @@ impl TruthSurfaces {
                 let pose = w.stone_pose(i)?;
                 let samples = s.shape.mesh.sample_surface(spacing).ok()?;
                 let points = samples.iter().map(|(p, _)| pose * p).collect();
-                Some((s.shape.id.clone(), pose, cairn_geometry::grid::PointGrid::new(points, 0.1)))
+                Some((
+                    s.shape.id.clone(),
+                    pose,
+                    cairn_geometry::grid::PointGrid::new(points, 0.1),
+                ))
             })
             .collect();
-        Self { stones, terrain: w.terrain.clone() }
+        Self {
+            stones,
+            terrain: w.terrain.clone(),
+        }
     }
 
     /// Height above the terrain (vertical; the relief is gentle enough to stand for the normal

@@ -17,14 +17,19 @@ pub struct GnssModel {
 
 impl GnssModel {
     pub fn fix(&self, poses: &MachinePoses, rng: &mut impl Rng) -> GnssFix {
-        let n = |s: f64, rng: &mut dyn rand::RngCore| Normal::new(0.0, s.max(0.0)).map(|d| d.sample(rng)).unwrap_or(0.0);
+        let n =
+            |s: f64, rng: &mut dyn rand::RngCore| Normal::new(0.0, s.max(0.0)).map(|d| d.sample(rng)).unwrap_or(0.0);
         let p = poses.gnss_primary;
         let baseline = poses.gnss_primary - poses.gnss_secondary;
         // The antennas sit across the cabin (primary on the left), so the cabin's x axis is
         // the baseline turned 90° clockwise.
         let heading = baseline.y.atan2(baseline.x) - std::f64::consts::FRAC_PI_2;
         GnssFix {
-            position_enu: [p.x + n(self.std_dev, rng), p.y + n(self.std_dev, rng), p.z + n(2.0 * self.std_dev, rng)],
+            position_enu: [
+                p.x + n(self.std_dev, rng),
+                p.y + n(self.std_dev, rng),
+                p.z + n(2.0 * self.std_dev, rng),
+            ],
             std_dev: [self.std_dev, self.std_dev, 2.0 * self.std_dev],
             quality: GnssFixQuality::RtkFixed,
             satellites: 18,
@@ -45,12 +50,22 @@ impl ImuModel {
     /// A unit with a bias drawn from `rng` (about 0.05°/s).
     pub fn new(rng: &mut impl Rng) -> Self {
         let b = Normal::new(0.0, 0.001).unwrap_or_else(|_| unreachable!("constant σ"));
-        Self { gyro_std_dev: 0.002, accel_std_dev: 0.02, gyro_bias: Vector3::new(b.sample(rng), b.sample(rng), b.sample(rng)) }
+        Self {
+            gyro_std_dev: 0.002,
+            accel_std_dev: 0.02,
+            gyro_bias: Vector3::new(b.sample(rng), b.sample(rng), b.sample(rng)),
+        }
     }
 
     /// The reading between two attitudes `dt` apart, the IMU at rest in translation (the
     /// cabin turns on a standing chassis).
-    pub fn sample(&self, world_from_imu_before: &UnitQuaternion<f64>, world_from_imu_now: &UnitQuaternion<f64>, dt: f64, rng: &mut impl Rng) -> ImuSample {
+    pub fn sample(
+        &self,
+        world_from_imu_before: &UnitQuaternion<f64>,
+        world_from_imu_now: &UnitQuaternion<f64>,
+        dt: f64,
+        rng: &mut impl Rng,
+    ) -> ImuSample {
         let delta = world_from_imu_before.inverse() * world_from_imu_now;
         let omega = delta.scaled_axis() / dt.max(1e-9);
         let specific_force = world_from_imu_now.inverse() * Vector3::new(0.0, 0.0, 9.81);
@@ -78,12 +93,24 @@ mod tests {
     fn gnss_heading_follows_the_cabin() {
         let m = MachineModel::new(MachineGeometry::default());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let model = GnssModel { std_dev: 0.0, heading_std_dev_deg: 0.0 };
+        let model = GnssModel {
+            std_dev: 0.0,
+            heading_std_dev_deg: 0.0,
+        };
         for yaw in [0.0f64, 0.7, -2.0] {
-            let poses = m.forward(&Isometry3::identity(), &Joints { cabin_yaw: yaw, ..Joints::default() });
+            let poses = m.forward(
+                &Isometry3::identity(),
+                &Joints {
+                    cabin_yaw: yaw,
+                    ..Joints::default()
+                },
+            );
             let fix = model.fix(&poses, &mut rng);
             let h = fix.heading_deg.unwrap().to_radians();
-            assert!(((h - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI).abs() < 1e-9);
+            assert!(
+                ((h - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI).abs()
+                    < 1e-9
+            );
         }
     }
 

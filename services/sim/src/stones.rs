@@ -1,7 +1,7 @@
 //! Irregular stones from a seed: flattened, faceted, noisy and some mildly concave; never
 //! spheres or boxes. Each is a closed mesh in its own frame, centred on its centre of mass.
 
-use cairn_geometry::mesh::{icosphere, MassProps, Mesh, MeshError};
+use cairn_geometry::mesh::{MassProps, Mesh, MeshError, icosphere};
 use cairn_site_config::StonePreset;
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -25,22 +25,47 @@ pub fn mass_range(preset: StonePreset) -> (f64, f64) {
     }
 }
 
-/// Generates `count` stones of `preset` at `density` (kg/m³) from `seed`.
-pub fn generate(preset: StonePreset, count: u32, seed: u64, density: f64) -> Result<Vec<StoneShape>, MeshError> {
+/// The rock of a simulated inventory: its nominal density and the spread of the true
+/// densities around it, kg/m³.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rock {
+    pub density: f64,
+    pub density_std_dev: f64,
+}
+
+/// Generates `count` stones of `preset` from `seed`. Each is shaped and sized at the rock's
+/// nominal density (so the shapes do not depend on the spread), then takes its own true density,
+/// drawn around the nominal one (normal, clipped at 3σ): its true mass is what a scan at the
+/// nominal density cannot know.
+pub fn generate(preset: StonePreset, count: u32, seed: u64, rock: Rock) -> Result<Vec<StoneShape>, MeshError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // A stream of its own, so that the shapes stay those of the seed whatever the spread.
+    let mut density_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517);
     let (lo, hi) = mass_range(preset);
     (0..count)
         .map(|i| {
             let target_mass = rng.random_range(lo..hi);
             let mut stone_rng = ChaCha8Rng::seed_from_u64(rng.random());
-            one(&mut stone_rng, format!("stone-{i:03}"), target_mass, density)
+            let z: f64 = density_rng.sample(rand_distr::StandardNormal);
+            let density = rock.density + rock.density_std_dev * z.clamp(-3.0, 3.0);
+            one(
+                &mut stone_rng,
+                format!("stone-{i:03}"),
+                target_mass,
+                rock.density,
+                density,
+            )
         })
         .collect()
 }
 
 fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
     loop {
-        let v = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let v = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
         let n = v.norm();
         if n > 1e-3 && n <= 1.0 {
             return v / n;
@@ -48,15 +73,33 @@ fn random_unit(rng: &mut impl Rng) -> Vector3<f64> {
     }
 }
 
-fn one(rng: &mut ChaCha8Rng, id: String, target_mass: f64, density: f64) -> Result<StoneShape, MeshError> {
+fn one(
+    rng: &mut ChaCha8Rng,
+    id: String,
+    target_mass: f64,
+    nominal_density: f64,
+    density: f64,
+) -> Result<StoneShape, MeshError> {
     let mut mesh = icosphere(3);
     // Flattened and elongated: axes a ≥ b ≥ c.
     let axes = Vector3::new(1.0, rng.random_range(0.6..0.9), rng.random_range(0.35..0.65));
     // Low-frequency lumps and, on some stones, a shallow dent (mild concavity).
     let lumps: Vec<(Vector3<f64>, f64, f64)> = (0..rng.random_range(3..7))
-        .map(|_| (random_unit(rng), rng.random_range(-0.08..0.12), rng.random_range(0.3..0.8)))
+        .map(|_| {
+            (
+                random_unit(rng),
+                rng.random_range(-0.08..0.12),
+                rng.random_range(0.3..0.8),
+            )
+        })
         .collect();
-    let dent = rng.random_bool(0.4).then(|| (random_unit(rng), rng.random_range(0.06..0.14), rng.random_range(0.25..0.45)));
+    let dent = rng.random_bool(0.4).then(|| {
+        (
+            random_unit(rng),
+            rng.random_range(0.06..0.14),
+            rng.random_range(0.25..0.45),
+        )
+    });
     for v in &mut mesh.vertices {
         let dir = v.coords;
         let mut r = 1.0;
@@ -82,8 +125,8 @@ fn one(rng: &mut ChaCha8Rng, id: String, target_mass: f64, density: f64) -> Resu
             }
         }
     }
-    // Scale to the target mass, then centre on the centre of mass.
-    let raw = mesh.mass_properties(density)?;
+    // Scale to the target mass at the nominal density, then centre on the centre of mass.
+    let raw = mesh.mass_properties(nominal_density)?;
     mesh.scale((target_mass / raw.mass).cbrt());
     let scaled = mesh.mass_properties(density)?;
     mesh.translate(&-scaled.center_of_mass.coords);
@@ -95,12 +138,27 @@ fn one(rng: &mut ChaCha8Rng, id: String, target_mass: f64, density: f64) -> Resu
 mod tests {
     use super::*;
 
+    const ROCK: Rock = Rock {
+        density: 2700.0,
+        density_std_dev: 100.0,
+    };
+
     #[test]
     fn boulders_have_the_reference_masses_and_are_irregular() {
-        let stones = generate(StonePreset::Boulders, 12, 42, 2700.0).unwrap();
+        let stones = generate(StonePreset::Boulders, 12, 42, ROCK).unwrap();
         assert_eq!(stones.len(), 12);
+        let mut densities = Vec::new();
         for s in &stones {
-            assert!((230.0..=1550.0).contains(&s.mass.mass), "{} kg", s.mass.mass);
+            // Sized at the nominal density; the true density moves the mass by up to 3σ.
+            let spread = 3.0 * ROCK.density_std_dev / ROCK.density;
+            let (lo, hi) = (230.0 * (1.0 - spread), 1550.0 * (1.0 + spread));
+            assert!((lo..=hi).contains(&s.mass.mass), "{} kg", s.mass.mass);
+            let density = s.mass.mass / s.mass.volume;
+            assert!(
+                (density - ROCK.density).abs() <= 3.0 * ROCK.density_std_dev + 1e-6,
+                "{density}"
+            );
+            densities.push(density);
             assert!(s.mass.center_of_mass.coords.norm() < 1e-9);
             // Not a sphere: its extents differ clearly.
             let (lo, hi) = s.mesh.bounds();
@@ -111,14 +169,39 @@ mod tests {
             assert!(s.mass.volume < 0.8 * e.x * e.y * e.z, "{} fills its box", s.id);
         }
         let masses: Vec<f64> = stones.iter().map(|s| s.mass.mass).collect();
-        assert!(masses.iter().any(|m| *m < 700.0) && masses.iter().any(|m| *m > 900.0), "{masses:?}");
+        assert!(
+            masses.iter().any(|m| *m < 700.0) && masses.iter().any(|m| *m > 900.0),
+            "{masses:?}"
+        );
+        // The densities differ from stone to stone, around the nominal one.
+        let mean = densities.iter().sum::<f64>() / densities.len() as f64;
+        let spread = (densities.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / densities.len() as f64).sqrt();
+        assert!(
+            (mean - ROCK.density).abs() < 80.0 && spread > 30.0,
+            "mean {mean}, spread {spread}"
+        );
+    }
+
+    #[test]
+    fn the_spread_changes_masses_but_not_shapes() {
+        let exact = Rock {
+            density_std_dev: 0.0,
+            ..ROCK
+        };
+        let a = generate(StonePreset::Boulders, 6, 3, exact).unwrap();
+        let b = generate(StonePreset::Boulders, 6, 3, ROCK).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x.mass.mass / x.mass.volume - exact.density).abs() < 1e-6);
+            assert!((x.mass.volume - y.mass.volume).abs() < 1e-9 * x.mass.volume, "{}", x.id);
+        }
+        assert!(a.iter().zip(&b).any(|(x, y)| (x.mass.mass - y.mass.mass).abs() > 1.0));
     }
 
     #[test]
     fn the_same_seed_gives_the_same_stones() {
-        let a = generate(StonePreset::HandSized, 5, 9, 2700.0).unwrap();
-        let b = generate(StonePreset::HandSized, 5, 9, 2700.0).unwrap();
-        let c = generate(StonePreset::HandSized, 5, 10, 2700.0).unwrap();
+        let a = generate(StonePreset::HandSized, 5, 9, ROCK).unwrap();
+        let b = generate(StonePreset::HandSized, 5, 9, ROCK).unwrap();
+        let c = generate(StonePreset::HandSized, 5, 10, ROCK).unwrap();
         assert!(a.iter().zip(&b).all(|(x, y)| x.mesh == y.mesh));
         assert!(a.iter().zip(&c).any(|(x, y)| x.mesh != y.mesh));
         assert!(a.iter().all(|s| (0.3..=3.0).contains(&s.mass.mass)));

@@ -28,11 +28,18 @@ impl Terrain {
                 let angle: f64 = rng.random_range(0.0..std::f64::consts::TAU);
                 let length: f64 = rng.random_range(6.0..25.0);
                 let k = std::f64::consts::TAU / length;
-                ([angle.cos() * k, angle.sin() * k], rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.5..1.0))
+                (
+                    [angle.cos() * k, angle.sin() * k],
+                    rng.random_range(0.0..std::f64::consts::TAU),
+                    rng.random_range(0.5..1.0),
+                )
             })
             .collect();
         let total: f64 = waves.iter().map(|w| w.2).sum();
-        let samples = [(size[0] / CELL).ceil() as usize + 1, (size[1] / CELL).ceil() as usize + 1];
+        let samples = [
+            (size[0] / CELL).ceil() as usize + 1,
+            (size[1] / CELL).ceil() as usize + 1,
+        ];
         // Whole cells, so the grid's samples are exactly where the physics heightfield has them.
         let size = [(samples[0] - 1) as f64 * CELL, (samples[1] - 1) as f64 * CELL];
         let mut heights = Vec::with_capacity(samples[0] * samples[1]);
@@ -40,11 +47,19 @@ impl Terrain {
             for ix in 0..samples[0] {
                 let x = -size[0] / 2.0 + ix as f64 * CELL;
                 let y = -size[1] / 2.0 + iy as f64 * CELL;
-                let h: f64 = waves.iter().map(|(k, phase, amp)| amp * (k[0] * x + k[1] * y + phase).sin()).sum();
+                let h: f64 = waves
+                    .iter()
+                    .map(|(k, phase, amp)| amp * (k[0] * x + k[1] * y + phase).sin())
+                    .sum();
                 heights.push(relief / 2.0 * h / total);
             }
         }
-        Terrain { size, cell: CELL, samples, heights }
+        Terrain {
+            size,
+            cell: CELL,
+            samples,
+            heights,
+        }
     }
 
     fn sample(&self, ix: usize, iy: usize) -> f64 {
@@ -72,7 +87,10 @@ mod tests {
     #[test]
     fn the_terrain_is_gently_uneven_and_repeatable() {
         let t = Terrain::generate(3, [40.0, 30.0], 0.4);
-        let (lo, hi) = t.heights.iter().fold((f64::MAX, f64::MIN), |(lo, hi), h| (lo.min(*h), hi.max(*h)));
+        let (lo, hi) = t
+            .heights
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(lo, hi), h| (lo.min(*h), hi.max(*h)));
         assert!(hi - lo <= 0.4 + 1e-9 && hi - lo > 0.05, "relief {}", hi - lo);
         // Gentle: no slope steeper than 20 %.
         for iy in 0..t.samples[1] {

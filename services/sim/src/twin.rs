@@ -2,17 +2,18 @@
 //! schedules. Each step returns what the machine interface would emit; the node only
 //! publishes it. Pure: no network, benchmarkable.
 
-use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::Joints;
-use cairn_protocol::messages::{
-    Alert, ChassisCommand, GnssFix, SimScenario, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth, OperatorCommand, PointCloud, Severity, StoneTruth,
-};
+use cairn_geometry::convert::pose_from_isometry;
 use cairn_protocol::U8Blob;
+use cairn_protocol::messages::{
+    Alert, ChassisCommand, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth,
+    OperatorCommand, PointCloud, Severity, SimScenario, StoneTruth,
+};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::lidar::{scan, LidarModel};
+use crate::lidar::{LidarModel, scan};
 use crate::machine::{Controller, Refusal};
 use crate::sensors::{GnssModel, ImuModel};
 use crate::world::{SimError, SimWorld};
@@ -58,7 +59,10 @@ struct Every {
 
 impl Every {
     fn new(hz: f64, offset_ns: u64) -> Self {
-        Self { period_ns: (1e9 / hz) as u64, next_ns: offset_ns }
+        Self {
+            period_ns: (1e9 / hz) as u64,
+            next_ns: offset_ns,
+        }
     }
     fn due(&mut self, now_ns: u64) -> bool {
         if now_ns >= self.next_ns {
@@ -87,10 +91,17 @@ pub struct Twin {
     truth_every: Every,
     stones_every: Every,
     last_imu: (nalgebra::UnitQuaternion<f64>, u64),
+    /// Joint rates over the last physics step, rad/s or m/s.
+    velocities: [f64; 6],
 }
 
 fn alert(severity: Severity, code: &str, message: String, subject: Option<String>) -> Alert {
-    Alert { severity, code: code.to_string(), message, subject }
+    Alert {
+        severity,
+        code: code.to_string(),
+        message,
+        subject,
+    }
 }
 
 fn refusal(r: Refusal) -> Alert {
@@ -110,11 +121,18 @@ impl Twin {
         let imu = ImuModel::new(&mut rng);
         let lidar = LidarModel::vlp16(site.sim.lidar_range_std_dev);
         let lidar_period_ns = (1e9 / lidar.rate_hz) as u64;
-        let attitude = world.model.forward(&world.world_from_chassis, &world.joints).world_from_imu.rotation;
+        let attitude = world
+            .model
+            .forward(&world.world_from_chassis, &world.joints)
+            .world_from_imu
+            .rotation;
         let start_ns = world.time_ns;
         let twin = Twin {
             controller: Controller::new(site.limits.clone()),
-            gnss: GnssModel { std_dev: site.sim.gnss_std_dev, heading_std_dev_deg: 0.1 },
+            gnss: GnssModel {
+                std_dev: site.sim.gnss_std_dev,
+                heading_std_dev_deg: 0.1,
+            },
             imu,
             rng,
             start_ns,
@@ -122,11 +140,15 @@ impl Twin {
             imu_every: Every::new(IMU_HZ, 0),
             gnss_every: Every::new(GNSS_HZ, 0),
             // The two sensors run half a revolution apart, as two free-running units would.
-            lidar_every: [Every::new(lidar.rate_hz, 0), Every::new(lidar.rate_hz, lidar_period_ns / 2)],
+            lidar_every: [
+                Every::new(lidar.rate_hz, 0),
+                Every::new(lidar.rate_hz, lidar_period_ns / 2),
+            ],
             clock_every: Every::new(CLOCK_HZ, 0),
             truth_every: Every::new(MACHINE_TRUTH_HZ, 0),
             stones_every: Every::new(STONE_TRUTH_HZ, 0),
             last_imu: (attitude, 0),
+            velocities: [0.0; 6],
             lidar,
             world,
         };
@@ -147,13 +169,23 @@ impl Twin {
             Command::Chassis(m) => c.command_chassis(w, &m, now).err().map(refusal),
             Command::Trajectory(m) => c.command_trajectory(w, &m, now).err().map(refusal),
             Command::Gripper(m) => c.command_gripper(w, &m, now).err().map(refusal),
-            Command::Operator(m) => c.operator(&m).map(|e| alert(Severity::Critical, e.code, e.message, None)),
+            Command::Operator(m) => c
+                .operator(&m)
+                .map(|e| alert(Severity::Critical, e.code, e.message, None)),
             Command::Scenario(SimScenario::PutStoneInGripper { stone_id }) => {
-                let outcome = w.stone_index(&stone_id).ok_or_else(|| format!("no stone {stone_id:?}")).and_then(|i| w.put_stone_in_gripper(i));
+                let outcome = w
+                    .stone_index(&stone_id)
+                    .ok_or_else(|| format!("no stone {stone_id:?}"))
+                    .and_then(|i| w.put_stone_in_gripper(i));
                 Some(match outcome {
                     Ok(()) => {
                         c.set_gripping();
-                        alert(Severity::Info, "scenario", format!("{stone_id} put into the gripper"), Some(stone_id))
+                        alert(
+                            Severity::Info,
+                            "scenario",
+                            format!("{stone_id} put into the gripper"),
+                            Some(stone_id),
+                        )
                     }
                     Err(e) => alert(Severity::Warning, "scenario_refused", e, Some(stone_id)),
                 })
@@ -165,19 +197,28 @@ impl Twin {
     pub fn step(&mut self) -> Emitted {
         let mut out = Emitted::default();
         let now = self.elapsed_ns();
+        let before = self.world.joints.to_array();
         for e in self.controller.update(&mut self.world, now) {
-            let severity = if matches!(e.code, "grasped" | "station_reached") { Severity::Info } else { Severity::Warning };
+            let severity = if matches!(e.code, "grasped" | "station_reached") {
+                Severity::Info
+            } else {
+                Severity::Warning
+            };
             out.alerts.push(alert(severity, e.code, e.message, None));
         }
         self.world.step();
+        let after = self.world.joints.to_array();
+        for ((v, a), b) in self.velocities.iter_mut().zip(after).zip(before) {
+            *v = (a - b) / self.world.dt;
+        }
         let t = self.elapsed_ns();
         let w = &self.world;
         let poses = w.model.forward(&w.world_from_chassis, &w.joints);
         let joint_state = || JointState {
             names: Joints::NAMES.iter().map(|s| s.to_string()).collect(),
-            positions: w.joints.to_array().to_vec(),
-            velocities: Vec::new(),
-            efforts: Vec::new(),
+            positions: after.to_vec(),
+            velocities: self.velocities.to_vec(),
+            efforts: efforts(w, &poses, self.controller.jaw_force(w)).to_vec(),
         };
         if self.joints_every.due(t) {
             out.joint_states = Some(joint_state());
@@ -192,7 +233,10 @@ impl Twin {
             out.gnss = Some(self.gnss.fix(&poses, &mut self.rng));
         }
         let mut scene = None;
-        for (i, sensor) in [poses.world_from_lidar_left, poses.world_from_lidar_right].iter().enumerate() {
+        for (i, sensor) in [poses.world_from_lidar_left, poses.world_from_lidar_right]
+            .iter()
+            .enumerate()
+        {
             if self.lidar_every[i].due(t) {
                 let scene = scene.get_or_insert_with(|| w.scene());
                 let s = scan(scene, &self.lidar, sensor, &mut self.rng);
@@ -226,4 +270,37 @@ impl Twin {
         }
         out
     }
+}
+
+/// What a driver's pressure sensors would report, per joint: for the arm, the torque (N·m) its
+/// actuator exerts to hold the payload against gravity, positive in the joint's positive
+/// direction (the twin's links are massless, so an empty arm reads zero); for the gripper, the
+/// jaw force (N) while the jaws press on something, zero while they are open or moving freely.
+fn efforts(world: &crate::world::SimWorld, poses: &cairn_geometry::MachinePoses, jaw_force: f64) -> [f64; 6] {
+    let mut out = [0.0; 6];
+    out[5] = jaw_force;
+    let Some((mass, centre)) = world.held_payload() else {
+        return out;
+    };
+    let weight = nalgebra::Vector3::new(0.0, 0.0, -9.81 * mass);
+    // Each joint's axis of positive motion and a point on it; the cabin's yaw axis is vertical,
+    // so gravity has no torque about it.
+    let pitch = |frame: &nalgebra::Isometry3<f64>| (frame.rotation * -nalgebra::Vector3::y(), frame.translation.vector);
+    let joints = [
+        (1, pitch(&poses.world_from_boom)),
+        (2, pitch(&poses.world_from_stick)),
+        (3, pitch(&poses.world_from_wrist)),
+        (
+            4,
+            (
+                poses.world_from_rotator.rotation * nalgebra::Vector3::x(),
+                poses.world_from_rotator.translation.vector,
+            ),
+        ),
+    ];
+    for (index, (axis, origin)) in joints {
+        // Gravity's torque about the axis; the actuator holds against it.
+        out[index] = -(centre.coords - origin).cross(&weight).dot(&axis);
+    }
+    out
 }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
 use cairn_geometry::{Joints, MachineModel};
 use cairn_site_config::{InventoryConfig, SiteConfig};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::{Pose, Vec3};
 use parry3d::shape::{HeightField, TriMesh};
 use parry3d::utils::Array2;
@@ -51,13 +51,23 @@ pub struct Grasp {
 /// Why a closed gripper does not hold a stone.
 #[derive(Debug, Clone, PartialEq)]
 pub enum GraspCheck {
-    Holds { stone: usize },
+    Holds {
+        stone: usize,
+    },
     /// Only one jaw, or neither, touches a stone.
     NoOpposingContact,
     /// Both touch, but the contacts are not within the friction cones of each other.
-    NoForceClosure { stone: usize, angle_deg: f64, cone_deg: f64 },
+    NoForceClosure {
+        stone: usize,
+        angle_deg: f64,
+        cone_deg: f64,
+    },
     /// Closure holds, but the grip's friction cannot carry the stone's weight.
-    TooHeavy { stone: usize, weight: f64, friction_capacity: f64 },
+    TooHeavy {
+        stone: usize,
+        weight: f64,
+        friction_capacity: f64,
+    },
 }
 
 struct MachineBody {
@@ -99,8 +109,15 @@ fn heightfield(terrain: &Terrain) -> (HeightField, Pose) {
         }
     }
     let heights = Array2::new(ny, nx, data);
-    let scale = Vec3::new(((nx - 1) as f64 * terrain.cell) as f32, 1.0, ((ny - 1) as f64 * terrain.cell) as f32);
-    let pose = Pose::from_parts(Vec3::ZERO, parry3d::math::Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2));
+    let scale = Vec3::new(
+        ((nx - 1) as f64 * terrain.cell) as f32,
+        1.0,
+        ((ny - 1) as f64 * terrain.cell) as f32,
+    );
+    let pose = Pose::from_parts(
+        Vec3::ZERO,
+        parry3d::math::Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2),
+    );
     (HeightField::new(heights, scale), pose)
 }
 
@@ -113,7 +130,9 @@ impl SimWorld {
     /// machine at the site origin with its arm folded up. Stones are not yet settled.
     pub fn new(site: &SiteConfig) -> Result<SimWorld, SimError> {
         let (preset, seed, count) = match &site.inventory {
-            InventoryConfig::Simulated { preset, seed, count } => (*preset, *seed, *count),
+            InventoryConfig::Simulated {
+                preset, seed, count, ..
+            } => (*preset, *seed, *count),
             InventoryConfig::Meshes { .. } => return Err(SimError::MeshInventory),
         };
         let sim = &site.sim;
@@ -128,12 +147,22 @@ impl SimWorld {
         let terrain_shape = Arc::new(hf.clone());
         let ground = physics.bodies.insert(RigidBodyBuilder::fixed().pose(terrain_pose));
         physics.colliders.insert_with_parent(
-            ColliderBuilder::new(SharedShape::new(hf)).friction(sim.friction as f32).restitution(sim.restitution as f32),
+            ColliderBuilder::new(SharedShape::new(hf))
+                .friction(sim.friction as f32)
+                .restitution(sim.restitution as f32),
             ground,
             &mut physics.bodies,
         );
 
-        let shapes = stones::generate(preset, count, seed, sim.stone_density)?;
+        let shapes = stones::generate(
+            preset,
+            count,
+            seed,
+            stones::Rock {
+                density: site.inventory.density(),
+                density_std_dev: site.inventory.density_std_dev(),
+            },
+        )?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51_7043);
         let centres = spread(&shapes, sim.stock_area_center, sim.stock_area_radius, &mut rng)?;
         let mut stone_bodies = Vec::with_capacity(shapes.len());
@@ -141,25 +170,51 @@ impl SimWorld {
             let points: Vec<Vec3> = shape.mesh.vertices.iter().map(|v| to_vec3(&v.coords)).collect();
             let radius = shape.mesh.radius() as f32;
             let z = terrain.height_at(x, y) + radius as f64 + 0.05;
-            let rotation = UnitQuaternion::from_euler_angles(rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), rng.random_range(-3.1..3.1));
+            let rotation = UnitQuaternion::from_euler_angles(
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-3.1..3.1),
+            );
             let pose = parry_from_isometry(&Isometry3::from_parts(Translation3::new(x, y, z), rotation));
             let collider = ColliderBuilder::convex_hull(&points)
                 .ok_or_else(|| SimError::Collider(shape.id.clone(), "no convex hull".into()))?
-                .density(sim.stone_density as f32)
+                .density((shape.mass.mass / shape.mass.volume) as f32)
                 .friction(sim.friction as f32)
                 .restitution(sim.restitution as f32);
             // Damping stands in for rolling resistance on soil, which rapier does not model: a
             // rounded boulder would otherwise roll down a gentle slope for ever.
-            let body = physics.bodies.insert(RigidBodyBuilder::dynamic().pose(pose).ccd_enabled(true).angular_damping(1.0).linear_damping(0.1));
-            let collider = physics.colliders.insert_with_parent(collider, body, &mut physics.bodies);
-            let trimesh = TriMesh::new(points, shape.mesh.triangles.clone()).map_err(|e| SimError::Collider(shape.id.clone(), e.to_string()))?;
-            stone_bodies.push(StoneBody { shape, body, collider, trimesh: Arc::new(trimesh), radius });
+            let body = physics.bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .pose(pose)
+                    .ccd_enabled(true)
+                    .angular_damping(1.0)
+                    .linear_damping(0.1),
+            );
+            let collider = physics
+                .colliders
+                .insert_with_parent(collider, body, &mut physics.bodies);
+            let trimesh = TriMesh::new(points, shape.mesh.triangles.clone())
+                .map_err(|e| SimError::Collider(shape.id.clone(), e.to_string()))?;
+            stone_bodies.push(StoneBody {
+                shape,
+                body,
+                collider,
+                trimesh: Arc::new(trimesh),
+                radius,
+            });
         }
 
         let model = MachineModel::new(site.machine.clone());
         let world_from_chassis = Isometry3::translation(0.0, 0.0, terrain.height_at(0.0, 0.0));
         // Parked: arm folded, gripper hanging about 1 m above the ground, open.
-        let joints = Joints { cabin_yaw: 0.0, boom: 0.8, stick: -1.8, wrist_tilt: -0.57, wrist_rotate: 0.0, gripper: 1.0 };
+        let joints = Joints {
+            cabin_yaw: 0.0,
+            boom: 0.8,
+            stick: -1.8,
+            wrist_tilt: -0.57,
+            wrist_rotate: 0.0,
+            gripper: 1.0,
+        };
         let mut world = SimWorld {
             physics,
             terrain,
@@ -183,16 +238,30 @@ impl SimWorld {
     fn build_machine(&mut self, friction: f64) {
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
         for (name, pose, half) in self.model.link_boxes(&poses) {
-            let body = self.physics.bodies.insert(RigidBodyBuilder::kinematic_position_based().pose(parry_from_isometry(&pose)));
-            let mut collider = ColliderBuilder::cuboid(half.x as f32, half.y as f32, half.z as f32).friction(friction as f32);
+            let body = self
+                .physics
+                .bodies
+                .insert(RigidBodyBuilder::kinematic_position_based().pose(parry_from_isometry(&pose)));
+            let mut collider =
+                ColliderBuilder::cuboid(half.x as f32, half.y as f32, half.z as f32).friction(friction as f32);
             if name.starts_with("jaw") {
                 // Kinematic jaws would squeeze with unlimited force, and their friction would
                 // lift any stone. Holding is the fixed joint after the closure check; without
                 // it, a stone between the jaws must slip, so the jaws are frictionless.
-                collider = collider.friction(0.0).friction_combine_rule(CoefficientCombineRule::Min);
+                collider = collider
+                    .friction(0.0)
+                    .friction_combine_rule(CoefficientCombineRule::Min);
             }
-            let collider = self.physics.colliders.insert_with_parent(collider, body, &mut self.physics.bodies);
-            self.machine.push(MachineBody { name, body, collider, half_extents: half });
+            let collider = self
+                .physics
+                .colliders
+                .insert_with_parent(collider, body, &mut self.physics.bodies);
+            self.machine.push(MachineBody {
+                name,
+                body,
+                collider,
+                half_extents: half,
+            });
         }
     }
 
@@ -239,7 +308,10 @@ impl SimWorld {
                 self.step();
             }
             let resting = before.iter().enumerate().all(|(i, b)| match (b, self.stone_pose(i)) {
-                (Some(b), Some(a)) => (a.translation.vector - b.translation.vector).norm() < 0.01 && a.rotation.angle_to(&b.rotation) < 1f64.to_radians(),
+                (Some(b), Some(a)) => {
+                    (a.translation.vector - b.translation.vector).norm() < 0.01
+                        && a.rotation.angle_to(&b.rotation) < 1f64.to_radians()
+                }
                 _ => true,
             });
             if resting {
@@ -282,7 +354,10 @@ impl SimWorld {
             return GraspCheck::NoOpposingContact;
         };
         for (i, stone) in self.stones.iter().enumerate() {
-            let (Some((pl, nl)), Some((pr, nr))) = (self.jaw_contact(left.collider, stone.collider), self.jaw_contact(right.collider, stone.collider)) else {
+            let (Some((pl, nl)), Some((pr, nr))) = (
+                self.jaw_contact(left.collider, stone.collider),
+                self.jaw_contact(right.collider, stone.collider),
+            ) else {
                 continue;
             };
             let line = (pr - pl).normalize_or_zero();
@@ -291,12 +366,20 @@ impl SimWorld {
             let angle_r = (nr.dot(-line).clamp(-1.0, 1.0) as f64).acos();
             let angle = angle_l.max(angle_r);
             if angle > cone {
-                return GraspCheck::NoForceClosure { stone: i, angle_deg: angle.to_degrees(), cone_deg: cone.to_degrees() };
+                return GraspCheck::NoForceClosure {
+                    stone: i,
+                    angle_deg: angle.to_degrees(),
+                    cone_deg: cone.to_degrees(),
+                };
             }
             let weight = stone.shape.mass.mass * 9.81;
             let capacity = 2.0 * self.friction * self.grip_force;
             if capacity < weight {
-                return GraspCheck::TooHeavy { stone: i, weight, friction_capacity: capacity };
+                return GraspCheck::TooHeavy {
+                    stone: i,
+                    weight,
+                    friction_capacity: capacity,
+                };
             }
             return GraspCheck::Holds { stone: i };
         }
@@ -312,7 +395,9 @@ impl SimWorld {
             return false;
         };
         let rotator_from_stone = rb.position().inverse() * *sb.position();
-        let joint = FixedJointBuilder::new().local_frame1(rotator_from_stone).local_frame2(Pose::IDENTITY);
+        let joint = FixedJointBuilder::new()
+            .local_frame1(rotator_from_stone)
+            .local_frame2(Pose::IDENTITY);
         let handle = self.physics.impulse_joints.insert(rotator, s.body, joint, true);
         self.grasp = Some(Grasp { stone, joint: handle });
         true
@@ -329,11 +414,15 @@ impl SimWorld {
         let width = hi.z - lo.z;
         let body = s.body;
         self.joints.gripper = width;
+        // The jaws press as a grasp that holds would: twice what friction needs to carry it.
+        self.grip_force = 2.0 * s.shape.mass.mass * 9.81 / (2.0 * self.friction.max(0.1));
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
         // Stone x along the tool axis, stone z across the jaws (gripper y). A stone longer than
         // the jaws is held towards its near end, clear of the rotator behind them (2 cm gap).
         let clear = (-self.model.geometry.jaw_size[0] / 2.0 + 0.02 - lo.x).max(0.0);
-        let gripper_from_stone = Isometry3::translation(clear, 0.0, 0.0) * Isometry3::rotation(Vector3::x() * -std::f64::consts::FRAC_PI_2) * Isometry3::translation(0.0, 0.0, -(hi.z + lo.z) / 2.0);
+        let gripper_from_stone = Isometry3::translation(clear, 0.0, 0.0)
+            * Isometry3::rotation(Vector3::x() * -std::f64::consts::FRAC_PI_2)
+            * Isometry3::translation(0.0, 0.0, -(hi.z + lo.z) / 2.0);
         let world_from_stone = poses.world_from_gripper * gripper_from_stone;
         if let Some(b) = self.physics.bodies.get_mut(body) {
             b.set_position(parry_from_isometry(&world_from_stone), true);
@@ -353,6 +442,16 @@ impl SimWorld {
         }
     }
 
+    /// The held stone's true mass (kg) and centre of mass in the world, if one is locked in the
+    /// gripper.
+    pub fn held_payload(&self) -> Option<(f64, Point3<f64>)> {
+        let grasp = self.grasp.as_ref()?;
+        let stone = self.stones.get(grasp.stone)?;
+        // Stone meshes are centred on their centre of mass.
+        let pose = self.stone_pose(grasp.stone)?;
+        Some((stone.shape.mass.mass, pose * Point3::origin()))
+    }
+
     /// The index of the stone with this id.
     pub fn stone_index(&self, id: &str) -> Option<usize> {
         self.stones.iter().position(|s| s.shape.id == id)
@@ -370,15 +469,27 @@ impl SimWorld {
         let mut objects = Vec::with_capacity(self.stones.len() + self.machine.len());
         for (i, s) in self.stones.iter().enumerate() {
             if let Some(pose) = self.stone_pose(i) {
-                objects.push(SceneObject::mesh(s.trimesh.clone(), s.radius, &pose, HitTag::Stone(i as u32)));
+                objects.push(SceneObject::mesh(
+                    s.trimesh.clone(),
+                    s.radius,
+                    &pose,
+                    HitTag::Stone(i as u32),
+                ));
             }
         }
         for (i, m) in self.machine.iter().enumerate() {
             if let Some(body) = self.physics.bodies.get(m.body) {
-                objects.push(SceneObject::cuboid(to_vec3(&m.half_extents), &isometry_from_parry(body.position()), HitTag::Machine(i as u16)));
+                objects.push(SceneObject::cuboid(
+                    to_vec3(&m.half_extents),
+                    &isometry_from_parry(body.position()),
+                    HitTag::Machine(i as u16),
+                ));
             }
         }
-        Scene { terrain: Some((self.terrain_shape.clone(), self.terrain_pose)), objects }
+        Scene {
+            terrain: Some((self.terrain_shape.clone(), self.terrain_pose)),
+            objects,
+        }
     }
 
     /// The machine link a `HitTag::Machine` names.
@@ -398,14 +509,23 @@ fn spread(shapes: &[StoneShape], center: [f64; 2], radius: f64, rng: &mut impl R
             let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
             let d = radius * rng.random_range(0.0f64..1.0).sqrt();
             let p = [center[0] + d * a.cos(), center[1] + d * a.sin()];
-            if placed.iter().all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + 0.5) {
+            if placed
+                .iter()
+                .all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + 0.5)
+            {
                 found = Some(p);
                 break;
             }
         }
         match found {
             Some(p) => placed.push((p, r)),
-            None => return Err(SimError::StockAreaTooSmall { radius, count: shapes.len(), placed: placed.len() }),
+            None => {
+                return Err(SimError::StockAreaTooSmall {
+                    radius,
+                    count: shapes.len(),
+                    placed: placed.len(),
+                });
+            }
         }
     }
     Ok(placed.into_iter().map(|(p, _)| p).collect())

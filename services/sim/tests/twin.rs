@@ -1,9 +1,14 @@
 //! The twin's physics, grasping, LiDAR and control, as a user of the machine interface relies on
 //! them. Pure library tests: no network.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use cairn_geometry::Joints;
-use cairn_protocol::messages::{ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand, TrajectoryPoint};
-use cairn_sim::lidar::{scan, to_world, HitTag, LidarModel};
+use cairn_protocol::messages::{
+    ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand, TrajectoryPoint,
+};
+use cairn_sim::lidar::{HitTag, LidarModel, scan, to_world};
 use cairn_sim::machine::Controller;
 use cairn_sim::world::{GraspCheck, SimWorld};
 use cairn_site_config::{InventoryConfig, SiteConfig, StonePreset};
@@ -13,7 +18,13 @@ use rand::SeedableRng;
 
 fn site(count: u32, seed: u64) -> SiteConfig {
     let mut site = SiteConfig::embedded_default().unwrap();
-    site.inventory = InventoryConfig::Simulated { preset: StonePreset::Boulders, seed, count };
+    site.inventory = InventoryConfig::Simulated {
+        preset: StonePreset::Boulders,
+        seed,
+        count,
+        density: 2700.0,
+        density_std_dev: 100.0,
+    };
     site
 }
 
@@ -33,7 +44,11 @@ fn dropped_stones_come_to_rest_on_the_terrain() {
             .min_by(|a, b| a.z.total_cmp(&b.z))
             .unwrap();
         let ground = world.terrain.height_at(lowest.x, lowest.y);
-        assert!((lowest.z - ground).abs() < 0.05, "stone {i}: lowest point {:.3} vs ground {ground:.3}", lowest.z);
+        assert!(
+            (lowest.z - ground).abs() < 0.05,
+            "stone {i}: lowest point {:.3} vs ground {ground:.3}",
+            lowest.z
+        );
         assert!(world.stone_speed(i) < 0.02);
     }
 }
@@ -71,7 +86,13 @@ fn gripper_around_first_stone(world: &mut SimWorld) -> Joints {
         .map(|k| k as f64 * std::f64::consts::PI / 36.0 - std::f64::consts::FRAC_PI_2)
         .min_by(|a, b| {
             let w = |r: f64| {
-                let poses = world.model.forward(&chassis, &Joints { wrist_rotate: r, ..probe });
+                let poses = world.model.forward(
+                    &chassis,
+                    &Joints {
+                        wrist_rotate: r,
+                        ..probe
+                    },
+                );
                 let y = poses.world_from_gripper.rotation * Vector3::y();
                 width(y.y.atan2(y.x) - std::f64::consts::FRAC_PI_2)
             };
@@ -79,7 +100,10 @@ fn gripper_around_first_stone(world: &mut SimWorld) -> Joints {
         })
         .unwrap();
     // Come down from above, open, so that the jaws straddle the stone.
-    let above = world.model.reach_down(&chassis, &(centre + Vector3::z() * 1.0), best, 1.6).unwrap();
+    let above = world
+        .model
+        .reach_down(&chassis, &(centre + Vector3::z() * 1.0), best, 1.6)
+        .unwrap();
     let at = world.model.reach_down(&chassis, &centre, best, 1.6).unwrap();
     for k in 0..=240 {
         let s = k as f64 / 240.0;
@@ -91,7 +115,11 @@ fn gripper_around_first_stone(world: &mut SimWorld) -> Joints {
 }
 
 fn close(world: &mut SimWorld, controller: &mut Controller, force: f64) {
-    let cmd = GripperCommand { command_id: 1, action: GripperAction::Close, max_force: force };
+    let cmd = GripperCommand {
+        command_id: 1,
+        action: GripperAction::Close,
+        max_force: force,
+    };
     let now = world.time_ns;
     controller.command_gripper(world, &cmd, now).unwrap();
     for _ in 0..2400 {
@@ -110,11 +138,21 @@ fn lift(world: &mut SimWorld, from: Joints, by: f64) {
     let chassis = world.world_from_chassis;
     let poses = world.model.forward(&chassis, &from);
     let tool = Point3::from(poses.world_from_gripper.translation.vector);
-    let up = world.model.reach_down(&chassis, &(tool + Vector3::z() * by), from.wrist_rotate, world.joints.gripper).unwrap();
+    let up = world
+        .model
+        .reach_down(
+            &chassis,
+            &(tool + Vector3::z() * by),
+            from.wrist_rotate,
+            world.joints.gripper,
+        )
+        .unwrap();
     let start = world.joints;
     for k in 0..=480 {
         let s = k as f64 / 480.0;
-        world.joints = Joints::from_array(std::array::from_fn(|j| start.to_array()[j] + (up.to_array()[j] - start.to_array()[j]) * s));
+        world.joints = Joints::from_array(std::array::from_fn(|j| {
+            start.to_array()[j] + (up.to_array()[j] - start.to_array()[j]) * s
+        }));
         world.step();
     }
     for _ in 0..240 {
@@ -132,10 +170,24 @@ fn a_firmly_grasped_stone_moves_with_the_gripper() {
     assert!(world.grasp.is_some(), "not held: {:?}", world.check_grasp());
     lift(&mut world, at, 1.0);
     let after = world.stone_pose(0).unwrap().translation.vector;
-    assert!((after.z - before.z - 1.0).abs() < 0.1, "lifted by {:.3} m", after.z - before.z);
+    assert!(
+        (after.z - before.z - 1.0).abs() < 0.1,
+        "lifted by {:.3} m",
+        after.z - before.z
+    );
     // Released, it falls and settles.
     let now = world.time_ns;
-    controller.command_gripper(&mut world, &GripperCommand { command_id: 2, action: GripperAction::Open, max_force: 0.0 }, now).unwrap();
+    controller
+        .command_gripper(
+            &mut world,
+            &GripperCommand {
+                command_id: 2,
+                action: GripperAction::Open,
+                max_force: 0.0,
+            },
+            now,
+        )
+        .unwrap();
     assert!(world.grasp.is_none());
     for _ in 0..1200 {
         let now = world.time_ns;
@@ -153,11 +205,19 @@ fn a_weakly_grasped_stone_slips() {
     let before = world.stone_pose(0).unwrap().translation.vector;
     // 2·μ·F must carry m·g; 500 N cannot carry any boulder.
     close(&mut world, &mut controller, 500.0);
-    assert!(matches!(world.check_grasp(), GraspCheck::TooHeavy { .. }), "{:?}", world.check_grasp());
+    assert!(
+        matches!(world.check_grasp(), GraspCheck::TooHeavy { .. }),
+        "{:?}",
+        world.check_grasp()
+    );
     assert!(world.grasp.is_none());
     lift(&mut world, at, 1.0);
     let after = world.stone_pose(0).unwrap().translation.vector;
-    assert!(after.z - before.z < 0.3, "a slipping stone rose {:.3} m", after.z - before.z);
+    assert!(
+        after.z - before.z < 0.3,
+        "a slipping stone rose {:.3} m",
+        after.z - before.z
+    );
 }
 
 #[test]
@@ -215,23 +275,47 @@ fn lidar_points_lie_on_the_true_surfaces_within_the_noise() {
 #[test]
 fn the_lidars_see_the_machine_itself() {
     let mut world = SimWorld::new(&site(2, 3)).unwrap();
-    world.joints = Joints { boom: 0.3, stick: -1.2, wrist_tilt: -0.6, ..world.joints };
+    world.joints = Joints {
+        boom: 0.3,
+        stick: -1.2,
+        wrist_tilt: -0.6,
+        ..world.joints
+    };
     world.step();
     let poses = world.model.forward(&world.world_from_chassis, &world.joints);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
-    let s = scan(&world.scene(), &LidarModel::vlp16(0.0), &poses.world_from_lidar_left, &mut rng);
-    let links: std::collections::HashSet<&str> = s.tags.iter().filter_map(|t| match t {
-        HitTag::Machine(i) => world.machine_link_name(*i),
-        _ => None,
-    }).collect();
-    assert!(links.contains("boom") || links.contains("stick"), "the arm is invisible: {links:?}");
+    let s = scan(
+        &world.scene(),
+        &LidarModel::vlp16(0.0),
+        &poses.world_from_lidar_left,
+        &mut rng,
+    );
+    let links: std::collections::HashSet<&str> = s
+        .tags
+        .iter()
+        .filter_map(|t| match t {
+            HitTag::Machine(i) => world.machine_link_name(*i),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        links.contains("boom") || links.contains("stick"),
+        "the arm is invisible: {links:?}"
+    );
 }
 
 fn trajectory(id: u64, names: &[&str], points: &[(f64, Vec<f64>)]) -> JointTrajectory {
     JointTrajectory {
         trajectory_id: id,
         joint_names: names.iter().map(|s| s.to_string()).collect(),
-        points: points.iter().map(|(t, p)| TrajectoryPoint { time_from_start: *t, positions: p.clone(), velocities: vec![] }).collect(),
+        points: points
+            .iter()
+            .map(|(t, p)| TrajectoryPoint {
+                time_from_start: *t,
+                positions: p.clone(),
+                velocities: vec![],
+            })
+            .collect(),
     }
 }
 
@@ -241,17 +325,39 @@ fn commands_outside_the_limits_are_refused_with_a_reason() {
     let world = SimWorld::new(&s).unwrap();
     let mut c = Controller::new(s.limits.clone());
     let now = 0;
-    let r = c.command_trajectory(&world, &trajectory(1, &["boom"], &[(10.0, vec![2.0])]), now).unwrap_err();
+    let r = c
+        .command_trajectory(&world, &trajectory(1, &["boom"], &[(10.0, vec![2.0])]), now)
+        .unwrap_err();
     assert_eq!(r.code, "joint_limit");
-    assert!(r.message.contains("boom") && r.message.contains("outside"), "{}", r.message);
-    let r = c.command_trajectory(&world, &trajectory(2, &["cabin_yaw"], &[(0.5, vec![2.0])]), now).unwrap_err();
+    assert!(
+        r.message.contains("boom") && r.message.contains("outside"),
+        "{}",
+        r.message
+    );
+    let r = c
+        .command_trajectory(&world, &trajectory(2, &["cabin_yaw"], &[(0.5, vec![2.0])]), now)
+        .unwrap_err();
     assert_eq!(r.code, "speed_limit", "{}", r.message);
-    let r = c.command_trajectory(&world, &trajectory(3, &["gripper"], &[(1.0, vec![0.5])]), now).unwrap_err();
+    let r = c
+        .command_trajectory(&world, &trajectory(3, &["gripper"], &[(1.0, vec![0.5])]), now)
+        .unwrap_err();
     assert_eq!(r.code, "malformed_trajectory");
-    let r = c.command_trajectory(&world, &trajectory(4, &["cabin_yaw"], &[(1.0, vec![0.1]), (0.5, vec![0.2])]), now).unwrap_err();
+    let r = c
+        .command_trajectory(
+            &world,
+            &trajectory(4, &["cabin_yaw"], &[(1.0, vec![0.1]), (0.5, vec![0.2])]),
+            now,
+        )
+        .unwrap_err();
     assert_eq!(r.code, "malformed_trajectory");
     // Stretched flat and low: the jaws would dig into the ground far beyond the reach limit.
-    let r = c.command_trajectory(&world, &trajectory(5, &["boom", "stick", "wrist_tilt"], &[(20.0, vec![-0.5, -0.5, 0.0])]), now).unwrap_err();
+    let r = c
+        .command_trajectory(
+            &world,
+            &trajectory(5, &["boom", "stick", "wrist_tilt"], &[(20.0, vec![-0.5, -0.5, 0.0])]),
+            now,
+        )
+        .unwrap_err();
     assert!(r.code == "workspace", "{}: {}", r.code, r.message);
     let ok = c.command_trajectory(&world, &trajectory(6, &["cabin_yaw"], &[(5.0, vec![0.5])]), now);
     assert!(ok.is_ok(), "{ok:?}");
@@ -262,7 +368,8 @@ fn the_watchdog_halts_motion_when_commands_stop() {
     let s = site(1, 1);
     let mut world = SimWorld::new(&s).unwrap();
     let mut c = Controller::new(s.limits.clone());
-    c.command_trajectory(&world, &trajectory(1, &["cabin_yaw"], &[(10.0, vec![3.0])]), 0).unwrap();
+    c.command_trajectory(&world, &trajectory(1, &["cabin_yaw"], &[(10.0, vec![3.0])]), 0)
+        .unwrap();
     let mut halted_at = None;
     while world.time_ns < 3_000_000_000 {
         let now = world.time_ns;
@@ -277,7 +384,10 @@ fn the_watchdog_halts_motion_when_commands_stop() {
     let watchdog_ns = s.limits.watchdog_ms * 1_000_000;
     assert!(at >= watchdog_ns && at <= watchdog_ns + 10_000_000, "fired at {at} ns");
     assert!(yaw > 0.0, "it had started moving");
-    assert!((world.joints.cabin_yaw - yaw).abs() < 1e-9, "it kept moving after the halt");
+    assert!(
+        (world.joints.cabin_yaw - yaw).abs() < 1e-9,
+        "it kept moving after the halt"
+    );
 }
 
 #[test]
@@ -293,7 +403,11 @@ fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
         c.update(&mut world, now);
         world.step();
     }
-    assert!((world.joints.cabin_yaw - 1.0).abs() < 1e-3, "{}", world.joints.cabin_yaw);
+    assert!(
+        (world.joints.cabin_yaw - 1.0).abs() < 1e-3,
+        "{}",
+        world.joints.cabin_yaw
+    );
     let back = trajectory(8, &["cabin_yaw"], &[(4.0, vec![0.0])]);
     c.command_trajectory(&world, &back, world.time_ns).unwrap();
     for _ in 0..100 {
@@ -301,7 +415,11 @@ fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
         c.update(&mut world, now);
         world.step();
     }
-    let stop = OperatorCommand { action: OperatorAction::EStop, operator: "site lead".into(), reason: "person in the swing radius".into() };
+    let stop = OperatorCommand {
+        action: OperatorAction::EStop,
+        operator: "site lead".into(),
+        reason: "person in the swing radius".into(),
+    };
     assert!(c.operator(&stop).is_some());
     let yaw = world.joints.cabin_yaw;
     for _ in 0..100 {
@@ -310,7 +428,13 @@ fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
         world.step();
     }
     assert_eq!(world.joints.cabin_yaw, yaw, "moved after the e-stop");
-    let r = c.command_trajectory(&world, &trajectory(9, &["cabin_yaw"], &[(4.0, vec![0.0])]), world.time_ns).unwrap_err();
+    let r = c
+        .command_trajectory(
+            &world,
+            &trajectory(9, &["cabin_yaw"], &[(4.0, vec![0.0])]),
+            world.time_ns,
+        )
+        .unwrap_err();
     assert_eq!(r.code, "estopped");
 }
 
@@ -319,7 +443,11 @@ fn the_chassis_walks_to_another_station_on_the_ground() {
     let s = site(1, 1);
     let mut world = SimWorld::new(&s).unwrap();
     let mut c = Controller::new(s.limits.clone());
-    let go = ChassisCommand { command_id: 1, position: [3.0, -2.0], yaw_deg: 45.0 };
+    let go = ChassisCommand {
+        command_id: 1,
+        position: [3.0, -2.0],
+        yaw_deg: 45.0,
+    };
     c.command_chassis(&world, &go, 0).unwrap();
     let mut arrived = false;
     while world.time_ns < 20_000_000_000 && !arrived {
@@ -331,12 +459,22 @@ fn the_chassis_walks_to_another_station_on_the_ground() {
     assert!(arrived, "never arrived");
     let p = world.world_from_chassis.translation.vector;
     assert!((p.x - 3.0).abs() < 1e-6 && (p.y + 2.0).abs() < 1e-6);
-    assert!((p.z - world.terrain.height_at(3.0, -2.0)).abs() < 1e-9, "not on the ground");
+    assert!(
+        (p.z - world.terrain.height_at(3.0, -2.0)).abs() < 1e-9,
+        "not on the ground"
+    );
     assert!((world.world_from_chassis.rotation.euler_angles().2 - 45f64.to_radians()).abs() < 1e-6);
     // 3.6 m at 0.5 m/s: about 7.2 s.
     assert!(world.time_ns > 7_000_000_000, "walked too fast");
-    let off = ChassisCommand { command_id: 2, position: [500.0, 0.0], yaw_deg: 0.0 };
-    assert_eq!(c.command_chassis(&world, &off, world.time_ns).unwrap_err().code, "workspace");
+    let off = ChassisCommand {
+        command_id: 2,
+        position: [500.0, 0.0],
+        yaw_deg: 0.0,
+    };
+    assert_eq!(
+        c.command_chassis(&world, &off, world.time_ns).unwrap_err().code,
+        "workspace"
+    );
 }
 
 #[test]

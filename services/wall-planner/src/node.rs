@@ -4,12 +4,13 @@
 //! rejected and reported); the service's work comes with its own issue.
 
 use cairn_fabric::{Node, ShutdownReason};
-use cairn_protocol::messages::{Design, AsBuilt, StoneModel};
+use cairn_protocol::messages::{AsBuilt, Design, StoneModel};
 
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let keys = node.keys().clone();
     node.subscribe::<Design, _>(&keys.design(), |_| {}).await?;
     node.subscribe::<AsBuilt, _>(&keys.as_built(), |_| {}).await?;
-    node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {}).await?;
+    node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {})
+        .await?;
     Ok(node.run_until_shutdown().await?)
 }
