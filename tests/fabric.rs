@@ -167,6 +167,12 @@ async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result
         "{}",
         err.body.message
     );
+    assert_eq!(
+        err.body.code,
+        cairn_protocol::messages::RpcCode::BadRequest,
+        "{:?}",
+        err.body
+    );
     Ok(())
 }
 

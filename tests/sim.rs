@@ -118,3 +118,141 @@ async fn the_clock_runs_in_real_time_or_as_fast_as_it_can() -> Result<()> {
     assert!(rate > 1.0, "as fast as possible ran at {rate:.2}×");
     Ok(())
 }
+
+/// Messages per second of site time over `count` messages, from their stamps: a publisher that
+/// loses half its messages on the wire halves this.
+async fn rate_of<T: cairn_protocol::Message>(sub: &Sub, count: usize) -> Result<f64> {
+    let first = next::<T>(sub).await?.stamp_ns;
+    let mut last = first;
+    for _ in 1..count {
+        last = next::<T>(sub).await?.stamp_ns;
+    }
+    Ok((count - 1) as f64 / ((last - first) as f64 / 1e9))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_machine_streams_at_their_rates() -> Result<()> {
+    let mut site = TestSite::new("sim-rates", |_| {})?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    // One stream at a time: a subscriber left unread would hold up the others.
+    let streams: [(&str, f64); 4] = [("lidar", 10.0), ("joint_states", 100.0), ("imu", 200.0), ("gnss", 10.0)];
+    for (stream, nominal) in streams {
+        let (key, count) = match stream {
+            "lidar" => (k.lidar(LidarSide::Left), 15),
+            "joint_states" => (k.joint_states(), 150),
+            "imu" => (k.imu(), 300),
+            _ => (k.gnss(), 15),
+        };
+        let sub = subscribe(&session, key).await?;
+        let rate = match stream {
+            "lidar" => rate_of::<PointCloud>(&sub, count).await?,
+            "joint_states" => rate_of::<JointState>(&sub, count).await?,
+            "imu" => rate_of::<cairn_protocol::messages::ImuSample>(&sub, count).await?,
+            _ => rate_of::<cairn_protocol::messages::GnssFix>(&sub, count).await?,
+        };
+        // Within a factor that catches a 2× drop (or a doubled stream).
+        assert!(
+            rate > nominal * 0.7 && rate < nominal * 1.4,
+            "{stream}: {rate:.1} Hz, nominal {nominal} Hz"
+        );
+    }
+    Ok(())
+}
+
+fn joint(state: &JointState, name: &str, values: &[f64]) -> f64 {
+    state
+        .names
+        .iter()
+        .position(|n| n == name)
+        .and_then(|i| values.get(i).copied())
+        .unwrap_or(f64::NAN)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn joint_states_carry_velocities_and_the_jaws_effort() -> Result<()> {
+    use cairn_protocol::messages::{GripperAction, GripperCommand, SimScenario};
+    let mut site = TestSite::new("sim-joint-rates", |_| {})?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let joints = subscribe(&session, k.joint_states()).await?;
+
+    // Standing still, empty: no velocity, no effort.
+    let rest = next::<JointState>(&joints).await?.body;
+    assert_eq!(rest.velocities.len(), rest.names.len());
+    assert_eq!(rest.efforts.len(), rest.names.len());
+    assert!(rest.velocities.iter().all(|v| v.abs() < 1e-9), "{rest:?}");
+    assert!(rest.efforts.iter().all(|e| e.abs() < 1e-9), "{rest:?}");
+
+    // Slewing the cabin: the velocity it reports is the rate its position changes at.
+    let slew = one_joint(7, "cabin_yaw", 1.0);
+    let feed = tokio::time::interval(std::time::Duration::from_millis(100));
+    tokio::pin!(feed);
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(60);
+    let mut previous: Option<(u64, f64)> = None;
+    let mut checked = 0;
+    while checked < 20 {
+        anyhow::ensure!(tokio::time::Instant::now() < deadline, "the cabin did not slew");
+        tokio::select! {
+            _ = feed.tick() => put(&session, k.cmd_trajectory(), slew.clone()).await?,
+            state = next::<JointState>(&joints) => {
+                let state = state?;
+                let (position, velocity) = (joint(&state.body, "cabin_yaw", &state.body.positions), joint(&state.body, "cabin_yaw", &state.body.velocities));
+                if let Some((t0, p0)) = previous
+                    && velocity.abs() > 0.05
+                {
+                    let rate = (position - p0) / ((state.stamp_ns - t0) as f64 / 1e9);
+                    assert!((rate - velocity).abs() < 0.2 * velocity.abs() + 1e-3, "reported {velocity} rad/s, moving at {rate} rad/s");
+                    checked += 1;
+                }
+                previous = Some((state.stamp_ns, position));
+            }
+        }
+    }
+
+    // A held stone: the jaws press, and the arm carries its weight.
+    put(
+        &session,
+        k.sim_scenario(),
+        SimScenario::PutStoneInGripper {
+            stone_id: "stone-001".into(),
+        },
+    )
+    .await?;
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(20);
+    let held = loop {
+        anyhow::ensure!(
+            tokio::time::Instant::now() < deadline,
+            "no effort after the stone was put in the gripper"
+        );
+        let state = next::<JointState>(&joints).await?.body;
+        if joint(&state, "gripper", &state.efforts) > 0.0 {
+            break state;
+        }
+    };
+    assert!(
+        joint(&held, "boom", &held.efforts) > 0.0,
+        "the boom carries nothing: {held:?}"
+    );
+    // Opened: the stone is let go and the jaws press on nothing.
+    let open = GripperCommand {
+        command_id: 3,
+        action: GripperAction::Open,
+        max_force: 0.0,
+    };
+    put(&session, k.cmd_gripper(), open).await?;
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(20);
+    loop {
+        anyhow::ensure!(
+            tokio::time::Instant::now() < deadline,
+            "the jaws still press after opening"
+        );
+        let state = next::<JointState>(&joints).await?.body;
+        if state.efforts.iter().all(|e| e.abs() < 1e-9) {
+            break;
+        }
+    }
+    Ok(())
+}

@@ -24,6 +24,12 @@ pub struct Figure {
 #[derive(Debug, Default, Serialize)]
 pub struct Report {
     pub figures: Vec<Figure>,
+    /// What the figures were measured with: the site every suite starts from (the embedded
+    /// default, its `[mapping]` and `[scanning]` stage parameters among it; a suite that varies
+    /// one says so in the figure's note), and the machine.
+    pub site: Option<cairn_site_config::SiteConfig>,
+    pub cores: usize,
+    pub version: String,
 }
 
 impl Report {
@@ -82,7 +88,12 @@ pub fn measure(budget: Duration, mut op: impl FnMut()) -> Timing {
 
 /// Runs every suite whose name contains `filter` (all without one).
 pub fn run(filter: Option<&str>) -> anyhow::Result<Report> {
-    let mut report = Report::default();
+    let mut report = Report {
+        site: Some(cairn_site_config::SiteConfig::embedded_default()?),
+        cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        ..Report::default()
+    };
     for (name, suite) in SUITES {
         if filter.is_none_or(|f| name.contains(f)) {
             suite(&mut report)?;

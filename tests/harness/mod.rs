@@ -97,8 +97,14 @@ pub struct Proc {
 
 impl Proc {
     pub fn spawn(name: &str, args: &[&str]) -> Result<Proc> {
+        Self::spawn_with_env(name, args, &[])
+    }
+
+    /// As `spawn`, with extra environment variables (e.g. `CAIRN_FAULT` in debug builds).
+    pub fn spawn_with_env(name: &str, args: &[&str], env: &[(&str, &str)]) -> Result<Proc> {
         let mut child = Command::new(cairn_exe())
             .args(args)
+            .envs(env.iter().copied())
             .env("RUST_LOG", "info,zenoh=warn")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -237,9 +243,15 @@ impl TestSite {
     }
 
     pub fn spawn_service(&mut self, service: ServiceName) -> Result<()> {
-        let proc = Proc::spawn(
+        self.spawn_service_with_env(service, &[])
+    }
+
+    /// As `spawn_service`, with extra environment variables.
+    pub fn spawn_service_with_env(&mut self, service: ServiceName, env: &[(&str, &str)]) -> Result<()> {
+        let proc = Proc::spawn_with_env(
             service.as_str(),
             &["serve", service.as_str(), "--site", &self.site_arg()],
+            env,
         )?;
         self.services.insert(service, proc);
         Ok(())
