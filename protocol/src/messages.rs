@@ -784,4 +784,7 @@ pub enum SimScenario {
     /// Put this stone between the jaws, its thinnest side across them, and lock it there as a
     /// held stone (before a grasp planner exists to pick it for real).
     PutStoneInGripper { stone_id: String },
+    /// Take this stone out of the site, as if carried off: it stops colliding and being seen by
+    /// the LiDARs, and its truth reports it frozen far above where it lay.
+    LiftStoneAway { stone_id: String },
 }

@@ -306,6 +306,8 @@ pub struct MapperParams {
     /// Scans waiting for the state estimate to pass their stamp; beyond this many the oldest
     /// is dropped and counted (default 8).
     pub max_pending_scans: usize,
+    /// Free-space carving of the dense map (default as `CarveParams`).
+    pub carve: CarveParams,
 }
 
 impl Default for MapperParams {
@@ -329,6 +331,7 @@ impl Default for MapperParams {
             prior_rotation_floor: 0.003,
             dense_voxel: 0.05,
             max_pending_scans: 8,
+            carve: CarveParams::default(),
         }
     }
 }
@@ -348,6 +351,68 @@ impl Check for MapperParams {
         p.length(at, "prior_rotation_floor", self.prior_rotation_floor, 1e-5, 1.0);
         p.length(at, "dense_voxel", self.dense_voxel, 0.005, 1.0);
         p.count(at, "max_pending_scans", self.max_pending_scans, 1, 1000);
+        self.carve.check(&field(at, "carve"), p);
+    }
+}
+
+/// Free-space carving: the dense map forgets cells that new rays see through. Each scan becomes
+/// a range image (one row per ring, one column per azimuth bin, the nearest return in each
+/// pixel); a map cell between two rings whose neighbourhood of pixels all saw past it by the
+/// margin counts a miss, and a cell with `max_misses` misses since its last return is removed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CarveParams {
+    /// Carve at all; off, the dense map only ever adds (default true).
+    pub enabled: bool,
+    /// A pixel sees past a cell only beyond the cell's range plus this, m: 3σ of the range
+    /// noise (default 0.09).
+    pub range_margin: f64,
+    /// Misses since the cell's last return that remove it (default 3).
+    pub max_misses: u32,
+    /// Rings of the sensor, the range image's rows (default 16).
+    pub rings: usize,
+    /// Elevation of the lowest ring in the sensor frame, degrees (default -15).
+    pub min_elevation_deg: f64,
+    /// Elevation of the highest ring, degrees (default 15).
+    pub max_elevation_deg: f64,
+    /// Azimuth bins of the range image over 360° (default 1800: 0.2°).
+    pub azimuth_bins: usize,
+    /// Pixels either side of a cell's own angular extent whose returns must also see past it,
+    /// so that a ray grazing an object's silhouette does not carve its edge (default 1).
+    pub column_reach: usize,
+}
+
+impl Default for CarveParams {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            range_margin: 0.09,
+            max_misses: 3,
+            rings: 16,
+            min_elevation_deg: -15.0,
+            max_elevation_deg: 15.0,
+            azimuth_bins: 1800,
+            column_reach: 1,
+        }
+    }
+}
+
+impl Check for CarveParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        p.length(at, "range_margin", self.range_margin, 0.0, 5.0);
+        p.count(at, "max_misses", self.max_misses as usize, 1, 1000);
+        p.count(at, "rings", self.rings, 2, 256);
+        p.length(at, "min_elevation_deg", self.min_elevation_deg, -90.0, 90.0);
+        p.length(at, "max_elevation_deg", self.max_elevation_deg, -90.0, 90.0);
+        p.less(
+            at,
+            "min_elevation_deg",
+            self.min_elevation_deg,
+            "max_elevation_deg",
+            self.max_elevation_deg,
+        );
+        p.count(at, "azimuth_bins", self.azimuth_bins, 8, 36_000);
+        p.count(at, "column_reach", self.column_reach, 0, 64);
     }
 }
 

@@ -3,6 +3,8 @@
 //! The library holds the algorithms (the generic ones are in `cairn-geometry`); the node
 //! (`cairn serve mapping`) is a thin shell around `Pipeline`.
 
+pub mod carve;
+pub mod dense;
 pub mod detect;
 pub mod estimator;
 pub mod node;

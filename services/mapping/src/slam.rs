@@ -10,13 +10,16 @@
 //! map of 5 cm cells averaging every return, which is what is published, segmented and used
 //! to refine stone poses: averaging beats the range noise down.
 
-use cairn_geometry::grid::{VoxelHashMap, voxel_downsample, voxel_key};
+use cairn_geometry::grid::voxel_downsample;
 use cairn_geometry::icp::{IcpParams, IcpTarget, icp};
 use cairn_geometry::voxel_map::{Correspondence, VoxelMap};
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, Vector3, Vector6};
 
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
 pub use cairn_site_config::params::MapperParams;
+
+use crate::carve::{CarveReport, RangeImage};
+pub use crate::dense::DenseMap;
 
 /// The machine around a scan, from the state estimate.
 #[derive(Debug, Clone)]
@@ -48,6 +51,8 @@ pub struct ScanReport {
     pub correction_translation: f64,
     pub correction_rotation: f64,
     pub sigma: f64,
+    /// What free-space carving did to the dense map.
+    pub carve: CarveReport,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -61,60 +66,6 @@ pub enum ScanError {
         out_of_range: usize,
         own: usize,
     },
-}
-
-/// A cell-averaged dense map: bounded by dropping cells far from the machine.
-#[derive(Debug, Clone, Default)]
-pub struct DenseMap {
-    voxel: f64,
-    cells: VoxelHashMap<(Vector3<f64>, u32)>,
-}
-
-impl DenseMap {
-    pub fn new(voxel: f64) -> Self {
-        Self {
-            voxel,
-            cells: VoxelHashMap::default(),
-        }
-    }
-
-    pub fn insert(&mut self, points: &[Point3<f64>]) {
-        for p in points {
-            let cell = self
-                .cells
-                .entry(voxel_key(p, self.voxel))
-                .or_insert((Vector3::zeros(), 0));
-            cell.0 += p.coords;
-            cell.1 += 1;
-        }
-    }
-
-    pub fn remove_far(&mut self, center: &Point3<f64>, max_distance: f64) {
-        let max2 = max_distance * max_distance;
-        self.cells
-            .retain(|_, (sum, n)| (sum.unscale(*n as f64) - center.coords).norm_squared() <= max2);
-    }
-
-    pub fn len(&self) -> usize {
-        self.cells.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.cells.is_empty()
-    }
-
-    /// Each cell's mean, for cells with at least `min_hits` returns.
-    pub fn points(&self, min_hits: u32) -> Vec<Point3<f64>> {
-        let mut keyed: Vec<_> = self
-            .cells
-            .iter()
-            .filter(|(_, (_, n))| *n >= min_hits)
-            .map(|(k, (sum, n))| (*k, Point3::from(sum.unscale(*n as f64))))
-            .collect();
-        // Deterministic order: the hash map's is not.
-        keyed.sort_unstable_by_key(|(k, _)| *k);
-        keyed.into_iter().map(|(_, p)| p).collect()
-    }
 }
 
 /// A target seen from a shifted origin, so that ICP linearises about the sensor rather than
@@ -325,6 +276,10 @@ impl Mapper {
         self.map.insert(&world_frame);
         let world_all: Vec<_> = kept.iter().map(|p| pose * p).collect();
         self.dense.insert(&world_all);
+        if self.params.carve.enabled {
+            let image = RangeImage::new(&kept, &self.params.carve);
+            report.carve = self.dense.carve(&image, &pose, &self.params.carve);
+        }
         let center = Point3::from(pose.translation.vector);
         self.map.remove_far(&center);
         if self.scans.is_multiple_of(50) {

@@ -190,6 +190,24 @@ impl Twin {
                     Err(e) => alert(Severity::Warning, "scenario_refused", e, Some(stone_id)),
                 })
             }
+            Command::Scenario(SimScenario::LiftStoneAway { stone_id }) => {
+                let outcome = w
+                    .stone_index(&stone_id)
+                    .ok_or_else(|| format!("no stone {stone_id:?}"))
+                    .and_then(|i| w.lift_stone_away(i));
+                Some(match outcome {
+                    Ok(pose) => alert(
+                        Severity::Info,
+                        "scenario",
+                        format!(
+                            "{stone_id} lifted away, to ({:.1}, {:.1}, {:.1})",
+                            pose.translation.x, pose.translation.y, pose.translation.z
+                        ),
+                        Some(stone_id),
+                    ),
+                    Err(e) => alert(Severity::Warning, "scenario_refused", e, Some(stone_id)),
+                })
+            }
         }
     }
 

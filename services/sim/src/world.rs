@@ -39,7 +39,12 @@ pub struct StoneBody {
     /// The true mesh, for LiDAR rays.
     pub trimesh: Arc<TriMesh>,
     pub radius: f32,
+    /// Taken out of the site by the scenario: frozen far off, colliding with nothing, unseen.
+    pub lifted_away: bool,
 }
+
+/// How far above where it lay a stone lifted away is frozen, m: beyond any sensor's range.
+pub const LIFTED_AWAY_HEIGHT: f64 = 1000.0;
 
 /// A stone locked to the gripper after force closure.
 #[derive(Debug, Clone, Copy)]
@@ -201,6 +206,7 @@ impl SimWorld {
                 collider,
                 trimesh: Arc::new(trimesh),
                 radius,
+                lifted_away: false,
             });
         }
 
@@ -353,7 +359,7 @@ impl SimWorld {
         let (Some(left), Some(right)) = (self.machine_body("jaw_left"), self.machine_body("jaw_right")) else {
             return GraspCheck::NoOpposingContact;
         };
-        for (i, stone) in self.stones.iter().enumerate() {
+        for (i, stone) in self.stones.iter().enumerate().filter(|(_, s)| !s.lifted_away) {
             let (Some((pl, nl)), Some((pr, nr))) = (
                 self.jaw_contact(left.collider, stone.collider),
                 self.jaw_contact(right.collider, stone.collider),
@@ -410,6 +416,9 @@ impl SimWorld {
             return Err("the gripper already holds a stone".into());
         }
         let s = self.stones.get(stone).ok_or_else(|| format!("no stone {stone}"))?;
+        if s.lifted_away {
+            return Err("the stone was lifted away".into());
+        }
         let (lo, hi) = s.shape.mesh.bounds();
         let width = hi.z - lo.z;
         let body = s.body;
@@ -442,6 +451,48 @@ impl SimWorld {
         }
     }
 
+    /// Scenario setup (not a machine command): takes `stone` out of the site, as if a crane had
+    /// carried it off. It is frozen `LIFTED_AWAY_HEIGHT` above where it lay (its truth says so),
+    /// collides with nothing and is no longer in the LiDARs' scene; the stones it touched are
+    /// woken, so that one resting on it falls. Returns its new pose.
+    pub fn lift_stone_away(&mut self, stone: usize) -> Result<Isometry3<f64>, String> {
+        let s = self.stones.get(stone).ok_or_else(|| format!("no stone {stone}"))?;
+        if s.lifted_away {
+            return Err("the stone was lifted away already".into());
+        }
+        if self.grasp.is_some_and(|g| g.stone == stone) {
+            return Err("the stone is in the gripper".into());
+        }
+        let (body, collider, radius) = (s.body, s.collider, s.radius as f64);
+        let pose = self
+            .stone_pose(stone)
+            .ok_or_else(|| format!("stone {stone} has no body"))?;
+        let away = Translation3::new(0.0, 0.0, LIFTED_AWAY_HEIGHT) * pose;
+        if let Some(b) = self.physics.bodies.get_mut(body) {
+            b.set_body_type(RigidBodyType::Fixed, true);
+            b.set_position(parry_from_isometry(&away), true);
+            b.set_linvel(Vec3::ZERO, true);
+            b.set_angvel(Vec3::ZERO, true);
+        }
+        if let Some(c) = self.physics.colliders.get_mut(collider) {
+            c.set_enabled(false);
+        }
+        self.stones[stone].lifted_away = true;
+        for i in 0..self.stones.len() {
+            let other = &self.stones[i];
+            let near = self.stone_pose(i).is_some_and(|p| {
+                (p.translation.vector - pose.translation.vector).norm() < radius + other.radius as f64 + 0.1
+            });
+            if near
+                && !other.lifted_away
+                && let Some(b) = self.physics.bodies.get_mut(other.body)
+            {
+                b.wake_up(true);
+            }
+        }
+        Ok(away)
+    }
+
     /// The held stone's true mass (kg) and centre of mass in the world, if one is locked in the
     /// gripper.
     pub fn held_payload(&self) -> Option<(f64, Point3<f64>)> {
@@ -467,7 +518,7 @@ impl SimWorld {
     /// Everything the LiDARs can see now.
     pub fn scene(&self) -> Scene {
         let mut objects = Vec::with_capacity(self.stones.len() + self.machine.len());
-        for (i, s) in self.stones.iter().enumerate() {
+        for (i, s) in self.stones.iter().enumerate().filter(|(_, s)| !s.lifted_away) {
             if let Some(pose) = self.stone_pose(i) {
                 objects.push(SceneObject::mesh(
                     s.trimesh.clone(),

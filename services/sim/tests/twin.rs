@@ -497,3 +497,68 @@ fn a_scenario_can_put_a_stone_into_the_gripper() {
     }
     assert!((offset(&world) - before).abs() < 0.02, "it slid in the jaws");
 }
+
+#[test]
+fn a_scenario_can_lift_a_stone_out_of_the_site() {
+    use cairn_protocol::messages::SimScenario;
+    use cairn_sim::twin::{Command, Twin};
+    let (mut twin, settled) = Twin::new(&site(3, 4), 30.0).unwrap();
+    assert!(settled);
+    let seen = |twin: &Twin| {
+        let w = &twin.world;
+        let poses = w.model.forward(&w.world_from_chassis, &w.joints);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut tags = std::collections::HashSet::new();
+        for sensor in [poses.world_from_lidar_left, poses.world_from_lidar_right] {
+            tags.extend(scan(&w.scene(), &LidarModel::vlp16(0.0), &sensor, &mut rng).tags);
+        }
+        tags
+    };
+    // A stone the LiDARs see now.
+    let stone = (0..3u32)
+        .find(|i| seen(&twin).contains(&HitTag::Stone(*i)))
+        .expect("the LiDARs see no stone") as usize;
+    let id = twin.world.stones[stone].shape.id.clone();
+    let before = twin.world.stone_pose(stone).unwrap();
+    let others: Vec<_> = (0..3)
+        .filter(|&i| i != stone)
+        .map(|i| twin.world.stone_pose(i).unwrap())
+        .collect();
+
+    let alert = twin
+        .command(Command::Scenario(SimScenario::LiftStoneAway { stone_id: id.clone() }))
+        .unwrap();
+    assert_eq!(alert.code, "scenario", "{}", alert.message);
+    assert!(!seen(&twin).contains(&HitTag::Stone(stone as u32)), "still seen");
+    // Frozen where it went, for as long as the twin runs; the truth says where that is.
+    let mut truth = None;
+    for _ in 0..(1.5 * twin.world.dt.recip()) as usize {
+        let out = twin.step();
+        if let Some(t) = out.stone_truth.iter().find(|t| t.stone_id == id) {
+            truth = Some(t.world_from_stone.clone());
+        }
+    }
+    let after = twin.world.stone_pose(stone).unwrap();
+    let lifted = after.translation.vector - before.translation.vector;
+    assert!(
+        (lifted - Vector3::z() * cairn_sim::world::LIFTED_AWAY_HEIGHT).norm() < 1e-3,
+        "moved by {lifted:?}"
+    );
+    let truth = truth.expect("no stone truth within 1.5 s");
+    assert!((truth.translation[2] - after.translation.z).abs() < 1e-3, "{truth:?}");
+    // Nothing else moved, and the stone is out of reach of the gripper and of the scenario.
+    for (i, pose) in (0..3).filter(|&i| i != stone).zip(others) {
+        let moved = (twin.world.stone_pose(i).unwrap().translation.vector - pose.translation.vector).norm();
+        assert!(moved < 0.01, "stone {i} moved {moved} m");
+    }
+    assert!(twin.world.put_stone_in_gripper(stone).is_err());
+    for scenario in [
+        SimScenario::LiftStoneAway { stone_id: id },
+        SimScenario::LiftStoneAway {
+            stone_id: "no-such-stone".into(),
+        },
+    ] {
+        let alert = twin.command(Command::Scenario(scenario)).unwrap();
+        assert_eq!(alert.code, "scenario_refused", "{}", alert.message);
+    }
+}
