@@ -380,6 +380,9 @@ pub struct CarveParams {
     /// Pixels either side of a cell's own angular extent whose returns must also see past it,
     /// so that a ray grazing an object's silhouette does not carve its edge (default 1).
     pub column_reach: usize,
+    /// The map's blocks are tested in this many interleaved shares, one share per scan, to
+    /// bound the time per scan (default 1: all of them every scan).
+    pub interleave: usize,
 }
 
 impl Default for CarveParams {
@@ -393,6 +396,7 @@ impl Default for CarveParams {
             max_elevation_deg: 15.0,
             azimuth_bins: 1800,
             column_reach: 1,
+            interleave: 1,
         }
     }
 }
@@ -412,7 +416,8 @@ impl Check for CarveParams {
             self.max_elevation_deg,
         );
         p.count(at, "azimuth_bins", self.azimuth_bins, 8, 36_000);
-        p.count(at, "column_reach", self.column_reach, 0, 64);
+        p.count(at, "column_reach", self.column_reach, 0, 16);
+        p.count(at, "interleave", self.interleave, 1, 64);
     }
 }
 

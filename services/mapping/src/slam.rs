@@ -8,7 +8,9 @@
 //!
 //! Two maps come out: the registration map (KISS-style, a few points per voxel) and a dense
 //! map of 5 cm cells averaging every return, which is what is published, segmented and used
-//! to refine stone poses: averaging beats the range noise down.
+//! to refine stone poses: averaging beats the range noise down. The dense map also forgets what
+//! new scans see through (`carve`); the registration map does not need to: its robust kernel
+//! and the prior outweigh a ghost's few points, and it is bounded by distance.
 
 use cairn_geometry::grid::voxel_downsample;
 use cairn_geometry::icp::{IcpParams, IcpTarget, icp};
@@ -93,6 +95,8 @@ pub struct Mapper {
     /// Without the prior: each sensor's last two poses, for a constant-velocity guess.
     last_poses: Vec<Vec<Isometry3<f64>>>,
     scans: usize,
+    /// Each sensor's scans carved so far: which share of the dense map its next scan tests.
+    carve_turns: Vec<usize>,
 }
 
 /// Whether `p` is inside the box (with margin).
@@ -110,6 +114,7 @@ impl Mapper {
             deviation_ms: None,
             last_poses: Vec::new(),
             scans: 0,
+            carve_turns: Vec::new(),
         }
     }
 
@@ -278,7 +283,12 @@ impl Mapper {
         self.dense.insert(&world_all);
         if self.params.carve.enabled {
             let image = RangeImage::new(&kept, &self.params.carve);
-            report.carve = self.dense.carve(&image, &pose, &self.params.carve);
+            if self.carve_turns.len() <= context.sensor {
+                self.carve_turns.resize(context.sensor + 1, 0);
+            }
+            let turn = &mut self.carve_turns[context.sensor];
+            report.carve = self.dense.carve(&image, &pose, &self.params.carve, *turn);
+            *turn = turn.wrapping_add(1);
         }
         let center = Point3::from(pose.translation.vector);
         self.map.remove_far(&center);

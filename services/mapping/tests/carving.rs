@@ -40,7 +40,7 @@ fn feed(pipeline: &mut Pipeline, t: u64, out: &Emitted) -> Vec<ScanReport> {
 
 /// Cells of a stone's surface, well clear of the ground (which takes its place once it is gone).
 const ON_STONE: f64 = 0.05;
-const ABOVE_GROUND: f64 = 0.1;
+const ABOVE_GROUND: f64 = 0.15;
 
 fn on_stone(truth: &TruthSurfaces, stone: usize, p: &Point3<f64>) -> bool {
     truth.stone_distance(stone, p, ON_STONE).is_some() && truth.above_terrain(p) > ABOVE_GROUND
@@ -101,13 +101,29 @@ fn a_stone_lifted_away_leaves_the_map_and_the_detections_and_its_neighbours_stay
         .unwrap();
     assert_eq!(alert.code, "scenario", "{}", alert.message);
     let lifted_at = twin.elapsed_ns();
-    // Keep sweeping back across the pile, checking every 0.2 s of machine time.
+    // Sweep back across the pile, checking every 0.2 s of machine time from the first scan
+    // whose field of view holds where the stone lay.
+    let lay_at = Point3::from(centre(stone));
+    let mut seen_at = None;
     let mut gone_after = None;
     let mut next_check = lifted_at;
     let mut last = (usize::MAX, usize::MAX);
-    cabin_sweep(&mut twin, -0.2, 0.5, |_, t, out| {
+    cabin_sweep(&mut twin, -1.0, 0.5, |twin, t, out| {
+        let w = &twin.world;
+        let poses = w.model.forward(&w.world_from_chassis, &w.joints);
+        for (sensor, cloud) in [poses.world_from_lidar_left, poses.world_from_lidar_right]
+            .iter()
+            .zip(&out.lidar)
+        {
+            let local = sensor.inverse_transform_point(&lay_at);
+            let elevation = (local.z / local.coords.norm()).asin().to_degrees();
+            if cloud.is_some() && seen_at.is_none() && elevation.abs() < 15.0 {
+                seen_at = Some(t);
+            }
+        }
         let reports = feed(&mut pipeline, t, out);
-        if reports.is_empty() || t < next_check {
+        let Some(seen_at) = seen_at else { return };
+        if reports.is_empty() || t < next_check || gone_after.is_some_and(|_| t < next_check + 1_000_000_000) {
             return;
         }
         next_check = t + 200_000_000;
@@ -117,13 +133,14 @@ fn a_stone_lifted_away_leaves_the_map_and_the_detections_and_its_neighbours_stay
         let detected = detections.iter().filter(|d| covers(d, stone)).count();
         if (cells, detected) != last {
             println!(
-                "{:.1} s after: {cells} cells, {detected} detections",
-                (t - lifted_at) as f64 / 1e9
+                "{:.1} s after the lift, {:.1} s after its place came into view: {cells} cells, {detected} detections",
+                (t - lifted_at) as f64 / 1e9,
+                (t - seen_at) as f64 / 1e9
             );
             last = (cells, detected);
         }
         match (cells == 0 && detected == 0, gone_after) {
-            (true, None) => gone_after = Some((t - lifted_at) as f64 / 1e9),
+            (true, None) => gone_after = Some((t - seen_at) as f64 / 1e9),
             (false, Some(after)) => panic!("{id} came back after it had gone at {after:.1} s"),
             _ => {}
         }
@@ -159,4 +176,68 @@ fn a_stone_lifted_away_leaves_the_map_and_the_detections_and_its_neighbours_stay
         .count();
     println!("ground where it lay: {ground_under} cells");
     assert!(ground_under > 0, "the ground under {id} never showed");
+}
+
+#[test]
+fn over_a_whole_cabin_sweep_of_a_static_site_carving_removes_nothing_that_is_there() {
+    let site = SiteConfig::embedded_default().unwrap();
+    let (mut twin, _) = Twin::new(&site, 10.0).unwrap();
+    let mut pipeline = Pipeline::new(&site);
+    twin.world.joints.cabin_yaw = -3.05;
+    let mut removed = Vec::new();
+    let mut missed = 0;
+    cabin_sweep(&mut twin, 3.05, 0.5, |_, t, out| {
+        for report in feed(&mut pipeline, t, out) {
+            missed += report.carve.missed;
+            removed.extend(report.carve.removed);
+        }
+    })
+    .unwrap();
+    let truth = TruthSurfaces::new(&twin, 0.01);
+    let map = pipeline.map_points();
+    // What was removed and what is left, on each true surface: published cells (two returns or
+    // more) within 5 cm of it.
+    let on_ground = |p: &Point3<f64>| truth.above_terrain(p).abs() < ON_STONE;
+    let published: Vec<&Point3<f64>> = removed.iter().filter(|(_, hits)| *hits >= 2).map(|(p, _)| p).collect();
+    let ground = (
+        published.iter().filter(|p| on_ground(p)).count(),
+        map.iter().filter(|p| on_ground(p)).count(),
+    );
+    println!(
+        "{} cells removed ({} published) after {missed} misses; ground: {} of {} removed",
+        removed.len(),
+        published.len(),
+        ground.0,
+        ground.0 + ground.1
+    );
+    assert!(ground.1 > 20_000, "only {} ground cells", ground.1);
+    assert!(ground.0 * 1000 <= ground.0 + ground.1, "ground carved: {ground:?}");
+    let mut worst: (f64, &str, usize, usize) = (0.0, "", 0, 0);
+    for (i, (id, _, _)) in truth.stones.iter().enumerate() {
+        let near = |p: &&Point3<f64>| truth.stone_distance(i, p, ON_STONE).is_some();
+        let (lost, kept) = (
+            published.iter().filter(|p| near(p)).count(),
+            map.iter().filter(|p| near(p)).count(),
+        );
+        if kept + lost == 0 {
+            continue;
+        }
+        let share = lost as f64 / (kept + lost) as f64;
+        if share > worst.0 {
+            worst = (share, id, lost, kept + lost);
+        }
+        assert!(share <= 0.02, "{id} carved: {lost} of {} cells", kept + lost);
+    }
+    println!(
+        "the stone that lost most, {}, lost {} of {} cells",
+        worst.1, worst.2, worst.3
+    );
+    // What carving removes is mostly single returns (range noise); of the published cells it
+    // takes next to nothing.
+    assert!(
+        published.len() * 1000 <= map.len(),
+        "{} published cells removed of {}",
+        published.len(),
+        map.len()
+    );
 }

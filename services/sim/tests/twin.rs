@@ -535,7 +535,7 @@ fn a_scenario_can_lift_a_stone_out_of_the_site() {
     for _ in 0..(1.5 * twin.world.dt.recip()) as usize {
         let out = twin.step();
         if let Some(t) = out.stone_truth.iter().find(|t| t.stone_id == id) {
-            truth = Some(t.world_from_stone.clone());
+            truth = Some(t.world_from_stone);
         }
     }
     let after = twin.world.stone_pose(stone).unwrap();
