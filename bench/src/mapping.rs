@@ -2,27 +2,62 @@
 //! full cabin sweep against truth, with the GNSS/IMU prior and without it (LiDAR-only
 //! odometry with a constant-velocity guess, for comparison); stone pose refinement.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use cairn_mapping::Pipeline;
-use cairn_mapping::refine::{RefineMode, RefineParams, refine_pose};
+use cairn_mapping::evaluate::{TrueStone, perturbed_start, pose_error, score_detections};
+use cairn_mapping::refine::{RefineMode, refine_pose};
+use cairn_mapping::{Input, Pipeline};
 use cairn_protocol::keys::LidarSide;
 use cairn_sim::scripted::{TruthSurfaces, cabin_sweep};
-use cairn_sim::twin::Twin;
+use cairn_sim::twin::{Emitted, Twin};
 use cairn_site_config::SiteConfig;
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
 use crate::Report;
 
 struct SweepRun {
     twin: Twin,
     pipeline: Pipeline,
-    /// Per registered scan: wall time, returns, |registered − truth| (m), sensor.
+    /// Per registered scan: wall time of its registration, returns, |registered − truth| (m),
+    /// sensor.
     scans: Vec<(Duration, usize, f64, usize)>,
     /// Per sensor: true and estimated path length (m).
     paths: [(f64, f64); 2],
     end_position_error: f64,
     end_heading_error_deg: f64,
+}
+
+/// The twin's output of one step as the pipeline's inputs, in the order the node gets them.
+fn inputs(stamp_ns: u64, out: &Emitted) -> Vec<Input> {
+    let mut inputs = Vec::new();
+    if let Some(sample) = &out.imu {
+        inputs.push(Input::Imu {
+            stamp_ns,
+            sample: sample.clone(),
+        });
+    }
+    if let Some(fix) = &out.gnss {
+        inputs.push(Input::Gnss {
+            stamp_ns,
+            fix: fix.clone(),
+        });
+    }
+    if let Some(state) = &out.joint_states {
+        inputs.push(Input::Joints {
+            stamp_ns,
+            state: state.clone(),
+        });
+    }
+    for (side, cloud) in LidarSide::BOTH.into_iter().zip(&out.lidar) {
+        if let Some(cloud) = cloud {
+            inputs.push(Input::Scan {
+                side,
+                stamp_ns,
+                cloud: cloud.clone(),
+            });
+        }
+    }
+    inputs
 }
 
 fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {
@@ -36,40 +71,38 @@ fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {
     let mut last: [Option<(Isometry3<f64>, Isometry3<f64>)>; 2] = [None, None];
     let mut paths = [(0.0, 0.0); 2];
     cabin_sweep(&mut twin, 3.05, 0.5, |twin, t, out| {
-        let _ = out.imu.as_ref().map(|m| pipeline.imu(t, m));
-        let _ = out.gnss.as_ref().map(|m| pipeline.gnss(t, m));
-        let _ = out.joint_states.as_ref().map(|m| pipeline.joint_states(t, m));
-        for (i, cloud) in out.lidar.iter().enumerate() {
-            if let Some(cloud) = cloud {
-                pipeline.queue_scan(LidarSide::BOTH[i], t, cloud.clone());
-            }
-        }
         let w = &twin.world;
         let poses = w.model.forward(&w.world_from_chassis, &w.joints);
         truth_history.push_back((t, [poses.world_from_lidar_left, poses.world_from_lidar_right]));
         if truth_history.len() > 100 {
             truth_history.pop_front();
         }
-        let started = Instant::now();
-        let done = pipeline.process_scans();
-        let each = started.elapsed() / done.len().max(1) as u32;
-        for (side, stamp, result) in done {
-            let (Ok(report), Some((_, truth))) = (result, truth_history.iter().find(|(at, _)| *at == stamp)) else {
-                continue;
-            };
-            let sensor = if side == LidarSide::Left { 0 } else { 1 };
-            let truth = truth[sensor];
-            let error = (report.world_from_sensor.translation.vector - truth.translation.vector).norm();
-            scans.push((each, report.input_points - report.dropped_invalid, error, sensor));
-            // Paths over the first 2 s of each sensor, before a lost odometry drifts away.
-            if let Some((prev_truth, prev_estimate)) =
-                last[sensor].filter(|_| scans.iter().filter(|s| s.3 == sensor).count() <= 20)
-            {
-                paths[sensor].0 += (truth.translation.vector - prev_truth.translation.vector).norm();
-                paths[sensor].1 +=
-                    (report.world_from_sensor.translation.vector - prev_estimate.translation.vector).norm();
+        for input in inputs(t, out) {
+            for scan in pipeline.feed(input).scans {
+                let (Ok(report), Some((_, truth))) =
+                    (scan.result, truth_history.iter().find(|(at, _)| *at == scan.stamp_ns))
+                else {
+                    continue;
+                };
+                let sensor = if scan.side == LidarSide::Left { 0 } else { 1 };
+                let truth = truth[sensor];
+                let error = (report.world_from_sensor.translation.vector - truth.translation.vector).norm();
+                scans.push((
+                    scan.elapsed,
+                    report.input_points - report.dropped_invalid,
+                    error,
+                    sensor,
+                ));
+                // Paths over the first 2 s of each sensor, before a lost odometry drifts away.
+                if let Some((prev_truth, prev_estimate)) =
+                    last[sensor].filter(|_| scans.iter().filter(|s| s.3 == sensor).count() <= 20)
+                {
+                    paths[sensor].0 += (truth.translation.vector - prev_truth.translation.vector).norm();
+                    paths[sensor].1 +=
+                        (report.world_from_sensor.translation.vector - prev_estimate.translation.vector).norm();
+                }
+                last[sensor] = Some((truth, report.world_from_sensor));
             }
-            last[sensor] = Some((truth, report.world_from_sensor));
         }
     })
     .map_err(|a| anyhow::anyhow!("the twin refused the sweep: {}", a.message))?;
@@ -119,11 +152,18 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "points/s",
         "LiDAR returns registered per second of one core",
     );
+    let rays_per_second = n as f64 * 28_800.0 / seconds;
     report.add(
         "mapping/registration/rays_per_second",
-        n as f64 * 28_800.0 / seconds,
+        rays_per_second,
         "rays/s",
         "full scans (28.8k rays each) per second × 28.8k; real time needs 2 × 10 × 28.8k = 576k",
+    );
+    report.add(
+        "mapping/registration/real_time_factor",
+        rays_per_second / 576_000.0,
+        "x",
+        "both LiDARs' registration against real time (10 Hz each), one core; target ≥ 10",
     );
     report.add(
         "mapping/sweep/end_position_error",
@@ -198,7 +238,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "until the left sensor is 1 m off, LiDAR only (inf: never)",
     );
 
-    // Map accuracy and stone poses, on the fused run.
+    // Map accuracy, detections and stone poses, on the fused run.
     let truth = TruthSurfaces::new(&fused.twin, 0.01);
     let map = fused.pipeline.map_points();
     let near: Vec<_> = map.iter().filter(|p| p.coords.xy().norm() < 18.0).collect();
@@ -209,74 +249,115 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "m",
         format!("{} dense-map cells within 18 m; target < 0.05", near.len()),
     );
-    let started = Instant::now();
-    let detections = fused.pipeline.mapper.dense().len();
+    let cells = fused.pipeline.mapper.dense().len();
     let mut pipeline = fused.pipeline;
+    let started = std::time::Instant::now();
     let found = pipeline.detect();
     report.add(
         "mapping/detection/time",
         started.elapsed().as_secs_f64() * 1e3,
         "ms",
         format!(
-            "ground + clustering of {detections} cells: {} detections for {} stones",
+            "ground + clustering of {cells} cells: {} detections for {} stones",
             found.len(),
             truth.stones.len()
         ),
     );
+    let stones: Vec<TrueStone> = truth
+        .stones
+        .iter()
+        .map(|(id, _, surface)| TrueStone { id, surface })
+        .collect();
+    let score = score_detections(&found, &map, &stones, 0.3);
+    let missed: Vec<String> = score
+        .stones
+        .iter()
+        .filter(|s| s.findable() && s.detections != 1)
+        .map(|s| format!("{} ({} detections)", s.id, s.detections))
+        .collect();
+    report.add(
+        "mapping/detection/isolated_found",
+        score.found_once() as f64,
+        "stones",
+        format!(
+            "isolated (≥ 30 cm from any other) and seen stones found as exactly one cluster, of {} ({} stones in all); not: [{}]; target all",
+            score.findable(),
+            stones.len(),
+            missed.join(", ")
+        ),
+    );
+    report.add(
+        "mapping/detection/isolated",
+        score.findable() as f64,
+        "stones",
+        "isolated (≥ 30 cm) and seen by ≥ 20 map cells",
+    );
+    report.add(
+        "mapping/detection/phantoms",
+        score.phantoms as f64,
+        "detections",
+        "detections mostly on no stone; target 0",
+    );
+    report.add(
+        "mapping/detection/merged",
+        score.merged as f64,
+        "detections",
+        "detections with more than a tenth of their points on other stones",
+    );
+
+    // Every stone, from 20 cm / 15° off; the well-seen ones are held to the target.
+    let params = &site.mapping.refine;
     let mut position = Vec::new();
     let mut rotation = Vec::new();
     let mut times = Vec::new();
+    let mut not_met = Vec::new();
     let mut poorly_seen = Vec::new();
-    for (k, (_, world_from_stone, _)) in truth.stones.iter().enumerate().take(12) {
-        let a = k as f64 * 2.4;
-        let offset = Vector3::new(a.cos(), a.sin(), 0.5).normalize() * 0.2;
-        let axis = nalgebra::Unit::new_normalize(Vector3::new((a * 1.7).sin(), (a * 0.9).cos(), 0.6));
-        let initial = Isometry3::from_parts(
-            Translation3::from(world_from_stone.translation.vector + offset),
-            UnitQuaternion::from_axis_angle(&axis, 15f64.to_radians()) * world_from_stone.rotation,
-        );
-        let started = Instant::now();
-        let Ok(r) = refine_pose(
+    let mut refused = Vec::new();
+    for (k, (id, world_from_stone, _)) in truth.stones.iter().enumerate() {
+        let initial = perturbed_start(world_from_stone, k);
+        let started = std::time::Instant::now();
+        let result = refine_pose(
             &fused.twin.world.stones[k].shape.mesh,
             &initial,
             &map,
             RefineMode::Local,
-            &RefineParams::default(),
-        ) else {
-            continue;
-        };
+            params,
+        );
         times.push(started.elapsed().as_secs_f64() * 1e3);
+        let r = match result {
+            Ok(r) => r,
+            Err(e) => {
+                refused.push(format!("{id}: {e}"));
+                continue;
+            }
+        };
+        let (dt, dr) = pose_error(&r.world_from_stone, world_from_stone);
         // Stones the map barely saw (behind others) are counted apart.
         if r.scene_points < 150 {
-            poorly_seen.push(format!(
-                "{:.1} cm/{:.1}° over {} cells",
-                (r.world_from_stone.translation.vector - world_from_stone.translation.vector).norm() * 100.0,
-                r.world_from_stone
-                    .rotation
-                    .angle_to(&world_from_stone.rotation)
-                    .to_degrees(),
-                r.scene_points
+            poorly_seen.push((
+                dt,
+                dr,
+                format!("{id} {:.1} cm/{dr:.1}° over {} cells", dt * 100.0, r.scene_points),
             ));
             continue;
         }
-        position.push((r.world_from_stone.translation.vector - world_from_stone.translation.vector).norm());
-        rotation.push(
-            r.world_from_stone
-                .rotation
-                .angle_to(&world_from_stone.rotation)
-                .to_degrees(),
-        );
+        if dt > 0.02 || dr > 2.0 {
+            not_met.push(format!("{id} {:.1} cm/{dr:.1}°", dt * 100.0));
+        }
+        position.push(dt);
+        rotation.push(dr);
     }
+    let tried = truth.stones.len();
+    let well_seen = position.len();
     let note = format!(
-        "{} stones seen by ≥ 150 map cells, from 20 cm / 15° off; target 0.02 m / 2°; poorly seen: [{}]",
-        position.len(),
-        poorly_seen.join(", ")
+        "{well_seen} of {tried} stones seen by ≥ 150 map cells, from 20 cm / 15° off; target 0.02 m / 2°; refused: [{}]",
+        refused.join("; ")
     );
     report.add(
         "mapping/refine/position_error_median",
         percentile(position.clone(), 0.5),
         "m",
-        note.clone(),
+        note,
     );
     report.add("mapping/refine/position_error_max", percentile(position, 1.0), "m", "");
     report.add(
@@ -292,10 +373,52 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "",
     );
     report.add(
+        "mapping/refine/not_met",
+        not_met.len() as f64,
+        "stones",
+        format!(
+            "of {well_seen} well-seen stones, beyond 2 cm or 2°: [{}]",
+            not_met.join(", ")
+        ),
+    );
+    report.add(
+        "mapping/refine/well_seen",
+        well_seen as f64,
+        "stones",
+        format!("of {tried}"),
+    );
+    report.add(
+        "mapping/refine/refused",
+        refused.len() as f64,
+        "stones",
+        format!("of {tried}"),
+    );
+    report.add(
+        "mapping/refine/poorly_seen",
+        poorly_seen.len() as f64,
+        "stones",
+        format!(
+            "seen by < 150 map cells: [{}]",
+            poorly_seen.iter().map(|p| p.2.as_str()).collect::<Vec<_>>().join(", ")
+        ),
+    );
+    report.add(
+        "mapping/refine/poorly_seen_position_error_max",
+        poorly_seen.iter().map(|p| p.0).fold(f64::NAN, f64::max),
+        "m",
+        "",
+    );
+    report.add(
+        "mapping/refine/poorly_seen_rotation_error_max",
+        poorly_seen.iter().map(|p| p.1).fold(f64::NAN, f64::max),
+        "deg",
+        "",
+    );
+    report.add(
         "mapping/refine/time_median",
         percentile(times, 0.5),
         "ms",
-        "local mode, one stone",
+        format!("local mode, one stone per call, {tried} calls"),
     );
     Ok(())
 }

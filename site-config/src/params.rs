@@ -231,6 +231,14 @@ pub struct EstimatorParams {
     pub max_angular_rate: f64,
     /// Accelerations beyond this are refused as not physical, m/s² (default 160, 16 g).
     pub max_acceleration: f64,
+    /// A jump in time that the readings keep up for this long (by their own stamps) is a new
+    /// clock, a restarted machine: the estimate restarts on it, s (default 1).
+    pub clock_reset_after_s: f64,
+    /// Poses and joint states kept at most, whatever their stamps, so that a flood of closely
+    /// stamped readings cannot grow the history (default 10 000).
+    pub max_history_entries: usize,
+    /// GNSS fixes farther than this from the site's origin are refused, m (default 100 000).
+    pub max_fix_distance: f64,
 }
 
 impl Default for EstimatorParams {
@@ -246,6 +254,9 @@ impl Default for EstimatorParams {
             max_time_jump_s: 10.0,
             max_angular_rate: 35.0,
             max_acceleration: 160.0,
+            clock_reset_after_s: 1.0,
+            max_history_entries: 10_000,
+            max_fix_distance: 100_000.0,
         }
     }
 }
@@ -268,6 +279,9 @@ impl Check for EstimatorParams {
         p.length(at, "max_time_jump_s", self.max_time_jump_s, 0.01, 3600.0);
         p.length(at, "max_angular_rate", self.max_angular_rate, 0.1, 1000.0);
         p.length(at, "max_acceleration", self.max_acceleration, 10.0, 10_000.0);
+        p.length(at, "clock_reset_after_s", self.clock_reset_after_s, 0.01, 3600.0);
+        p.count(at, "max_history_entries", self.max_history_entries, 16, 10_000_000);
+        p.length(at, "max_fix_distance", self.max_fix_distance, 1.0, 1.0e7);
     }
 }
 
@@ -422,6 +436,24 @@ pub struct RefineParams {
     /// How far the model may sink below the local ground plane (the terrain under a stone is
     /// not quite the plane around it), m (default 0).
     pub ground_tolerance: f64,
+    /// Models with more vertices are refused (default 100 000).
+    pub max_vertices: usize,
+    /// Models with more triangles are refused (default 200 000).
+    pub max_triangles: usize,
+    /// Every model vertex lies within this of the model's own origin, m (default 5).
+    pub max_model_radius: f64,
+    /// Models whose surface would give more samples at `surface_spacing` are refused
+    /// (default 250 000).
+    pub max_surface_samples: usize,
+    /// Models whose surface gives fewer samples are refused as too small or degenerate
+    /// (default 50).
+    pub min_model_samples: usize,
+    /// Fewer map points than this off the ground around the guess: the stone is not in the
+    /// map there (default 30).
+    pub min_scene_points: usize,
+    /// The initial position lies within this of the site's origin on every axis, m
+    /// (default 10 000).
+    pub max_initial_distance: f64,
 }
 
 impl Default for RefineParams {
@@ -435,6 +467,13 @@ impl Default for RefineParams {
             ground_clearance: 0.06,
             rest_on_ground: true,
             ground_tolerance: 0.0,
+            max_vertices: 100_000,
+            max_triangles: 200_000,
+            max_model_radius: 5.0,
+            max_surface_samples: 250_000,
+            min_model_samples: 50,
+            min_scene_points: 30,
+            max_initial_distance: 10_000.0,
         }
     }
 }
@@ -457,6 +496,19 @@ impl Check for RefineParams {
         p.length(at, "surface_spacing", self.surface_spacing, 0.005, 0.5);
         p.length(at, "ground_clearance", self.ground_clearance, 0.0, 1.0);
         p.length(at, "ground_tolerance", self.ground_tolerance, 0.0, 1.0);
+        p.count(at, "max_vertices", self.max_vertices, 3, 10_000_000);
+        p.count(at, "max_triangles", self.max_triangles, 1, 10_000_000);
+        p.length(at, "max_model_radius", self.max_model_radius, 0.01, 100.0);
+        p.count(at, "max_surface_samples", self.max_surface_samples, 100, 10_000_000);
+        p.count(
+            at,
+            "min_model_samples",
+            self.min_model_samples,
+            3,
+            self.max_surface_samples,
+        );
+        p.count(at, "min_scene_points", self.min_scene_points, 3, 1_000_000);
+        p.length(at, "max_initial_distance", self.max_initial_distance, 1.0, 1.0e7);
     }
 }
 

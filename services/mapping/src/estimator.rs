@@ -2,10 +2,14 @@
 //! integrated, tilt corrected by gravity, heading by the dual-antenna GNSS, gyro bias learned
 //! from both), its position from RTK fixes through a constant-velocity Kalman filter, and every
 //! other frame (chassis, gripper, LiDARs) through the machine model and the joint states.
+//!
+//! Every reading is checked before it is used: finite, within physical ranges, and on the
+//! estimate's timeline (no jump in time, no stream going backwards). A jump that every reading
+//! keeps up (a restarted machine clock) restarts the estimate's time instead of freezing it.
 
 use std::collections::VecDeque;
 
-use cairn_geometry::joint_history::JointHistory;
+use cairn_geometry::joint_history::{JointHistory, JointStateError};
 use cairn_geometry::{Joints, MachineModel, MachinePoses};
 use cairn_protocol::messages::{GnssFix, GnssFixQuality, ImuSample, JointState};
 use nalgebra::{Isometry3, Matrix2, Translation3, UnitQuaternion, Vector2, Vector3};
@@ -13,17 +17,39 @@ use nalgebra::{Isometry3, Matrix2, Translation3, UnitQuaternion, Vector2, Vector
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
 pub use cairn_site_config::params::EstimatorParams;
 
+/// Why a reading was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum InputError {
-    #[error("{what}: {detail}")]
-    Invalid { what: &'static str, detail: String },
-}
-
-fn invalid(what: &'static str, detail: impl Into<String>) -> InputError {
-    InputError::Invalid {
-        what,
-        detail: detail.into(),
-    }
+    #[error("{what}: a reading is not a finite number")]
+    NotFinite { what: &'static str },
+    #[error("{what}: {quantity} of {value} is beyond the physical range (±{max})")]
+    OutOfRange {
+        what: &'static str,
+        quantity: &'static str,
+        value: f64,
+        max: f64,
+    },
+    #[error(
+        "{what}: stamped {stamp_ns} ns, more than {max_jump_s} s from the estimate's time ({latest_ns} ns): a jump in time"
+    )]
+    TimeJump {
+        what: &'static str,
+        stamp_ns: u64,
+        latest_ns: u64,
+        max_jump_s: f64,
+    },
+    #[error("{what}: stamped {stamp_ns} ns, not after the previous reading ({previous_ns} ns)")]
+    OutOfOrder {
+        what: &'static str,
+        stamp_ns: u64,
+        previous_ns: u64,
+    },
+    #[error("imu: no gravity in the accelerometer reading ({norm} m/s²)")]
+    NoGravity { norm: f64 },
+    #[error("imu: the attitude would not be finite after this reading")]
+    Diverged,
+    #[error("joint_states: {0}")]
+    Joints(#[from] JointStateError),
 }
 
 /// One axis of a constant-velocity Kalman filter.
@@ -61,6 +87,58 @@ impl Axis {
     }
 }
 
+/// The position filter and the stamp of its last fix.
+#[derive(Debug, Clone)]
+struct Position {
+    axes: [Axis; 3],
+    last_fix_ns: u64,
+}
+
+/// The estimate's time: the newest stamp accepted from any reading, and a jump away from it
+/// that later readings may confirm as a new clock.
+#[derive(Debug, Clone, Default)]
+struct Timeline {
+    latest_ns: Option<u64>,
+    /// The stamps of the readings refused since the jump, while they agree with each other:
+    /// the first and the last.
+    jump_ns: Option<(u64, u64)>,
+}
+
+enum Admit {
+    Accept,
+    Refuse {
+        latest_ns: u64,
+    },
+    /// The jump has held long enough: the reading starts a new timeline.
+    Restart,
+}
+
+impl Timeline {
+    fn admit(&mut self, stamp_ns: u64, max_jump_ns: u64, restart_after_ns: u64) -> Admit {
+        let Some(latest_ns) = self.latest_ns else {
+            self.latest_ns = Some(stamp_ns);
+            return Admit::Accept;
+        };
+        if stamp_ns.abs_diff(latest_ns) <= max_jump_ns {
+            self.latest_ns = Some(latest_ns.max(stamp_ns));
+            // A reading on the old timeline: whatever jumped was not the clock.
+            self.jump_ns = None;
+            return Admit::Accept;
+        }
+        let (first, last) = match self.jump_ns {
+            Some((first, last)) if stamp_ns.abs_diff(last) <= max_jump_ns => (first.min(stamp_ns), last.max(stamp_ns)),
+            _ => (stamp_ns, stamp_ns),
+        };
+        if last - first >= restart_after_ns {
+            self.latest_ns = Some(last);
+            self.jump_ns = None;
+            return Admit::Restart;
+        }
+        self.jump_ns = Some((first, last));
+        Admit::Refuse { latest_ns }
+    }
+}
+
 /// A full state at one instant.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateAt {
@@ -81,7 +159,7 @@ pub struct StateEstimator {
     last_imu_ns: Option<u64>,
     /// A heading waiting for the first tilt, before the attitude exists.
     first_heading: Option<f64>,
-    position: Option<([Axis; 3], u64)>,
+    position: Option<Position>,
     /// Mean square of heading innovations, for the heading's σ.
     heading_innovation2: f64,
     /// A running mean of the position fixes' normalised innovations: about 1 while the model
@@ -89,6 +167,8 @@ pub struct StateEstimator {
     position_nis: f64,
     joints: JointHistory,
     history: VecDeque<(u64, Isometry3<f64>)>,
+    timeline: Timeline,
+    clock_restarts: u64,
 }
 
 fn wrap(a: f64) -> f64 {
@@ -99,23 +179,54 @@ fn finite(v: &[f64]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
-/// Whether an IMU reading can be used at all (before it is queued).
-pub fn check_imu(sample: &ImuSample) -> Result<(), InputError> {
-    if !finite(&sample.angular_velocity) || !finite(&sample.linear_acceleration) {
-        return Err(invalid("imu", "a reading is not a finite number"));
+/// The first component of `v` beyond ±`max`, if any.
+fn beyond(v: &[f64], max: f64) -> Option<f64> {
+    v.iter().copied().find(|x| x.abs() > max)
+}
+
+/// Whether an IMU reading can be used at all (before it is queued): finite, and within the
+/// ranges a real sensor measures.
+pub fn check_imu(sample: &ImuSample, params: &EstimatorParams) -> Result<(), InputError> {
+    if !finite(&sample.angular_velocity)
+        || !finite(&sample.linear_acceleration)
+        || sample.orientation_xyzw.is_some_and(|q| !finite(&q))
+    {
+        return Err(InputError::NotFinite { what: "imu" });
+    }
+    let out_of_range = |quantity, value, max| InputError::OutOfRange {
+        what: "imu",
+        quantity,
+        value,
+        max,
+    };
+    if let Some(value) = beyond(&sample.angular_velocity, params.max_angular_rate) {
+        return Err(out_of_range("angular rate (rad/s)", value, params.max_angular_rate));
+    }
+    if let Some(value) = beyond(&sample.linear_acceleration, params.max_acceleration) {
+        return Err(out_of_range("acceleration (m/s²)", value, params.max_acceleration));
     }
     Ok(())
 }
 
-pub fn check_gnss(fix: &GnssFix) -> Result<(), InputError> {
+/// Whether a GNSS fix can be used at all: finite, and on the site.
+pub fn check_gnss(fix: &GnssFix, params: &EstimatorParams) -> Result<(), InputError> {
     if !finite(&fix.position_enu) || !finite(&fix.std_dev) || fix.heading_deg.is_some_and(|h| !h.is_finite()) {
-        return Err(invalid("gnss", "a field is not a finite number"));
+        return Err(InputError::NotFinite { what: "gnss" });
+    }
+    let distance = Vector3::from(fix.position_enu).norm();
+    if distance > params.max_fix_distance {
+        return Err(InputError::OutOfRange {
+            what: "gnss",
+            quantity: "distance from the site's origin (m)",
+            value: distance,
+            max: params.max_fix_distance,
+        });
     }
     Ok(())
 }
 
 pub fn check_joint_state(state: &JointState) -> Result<(), InputError> {
-    cairn_geometry::joint_history::check_joint_state(state).map_err(|e| invalid("joint_states", e.to_string()))
+    Ok(cairn_geometry::joint_history::check_joint_state(state)?)
 }
 
 impl StateEstimator {
@@ -126,7 +237,6 @@ impl StateEstimator {
             .inverse();
         Self {
             model,
-            params,
             world_from_imu: None,
             imu_from_cabin,
             gyro_bias: Vector3::zeros(),
@@ -135,8 +245,69 @@ impl StateEstimator {
             position: None,
             heading_innovation2: 0.0,
             position_nis: 1.0,
-            joints: JointHistory::new(history_seconds),
+            joints: JointHistory::bounded(history_seconds, params.max_history_entries),
             history: VecDeque::new(),
+            timeline: Timeline::default(),
+            clock_restarts: 0,
+            params,
+        }
+    }
+
+    pub fn params(&self) -> &EstimatorParams {
+        &self.params
+    }
+
+    /// How often a persistent jump in time has restarted the estimate's timeline.
+    pub fn clock_restarts(&self) -> u64 {
+        self.clock_restarts
+    }
+
+    /// Checks that a reading's stamp is on the estimate's timeline, and restarts the timeline
+    /// once a jump has held for `clock_reset_after_s`.
+    fn admit(&mut self, what: &'static str, stamp_ns: u64) -> Result<(), InputError> {
+        let max_jump_ns = seconds_to_ns(self.params.max_time_jump_s);
+        match self
+            .timeline
+            .admit(stamp_ns, max_jump_ns, seconds_to_ns(self.params.clock_reset_after_s))
+        {
+            Admit::Accept => Ok(()),
+            Admit::Refuse { latest_ns } => Err(InputError::TimeJump {
+                what,
+                stamp_ns,
+                latest_ns,
+                max_jump_s: self.params.max_time_jump_s,
+            }),
+            Admit::Restart => {
+                tracing::warn!("{what}: the readings' clock jumped and stayed; the estimate restarts on it");
+                self.restart_time(stamp_ns);
+                Ok(())
+            }
+        }
+    }
+
+    /// Forgets every stamp, keeping what the machine is (attitude, position, velocity, bias).
+    fn restart_time(&mut self, stamp_ns: u64) {
+        self.last_imu_ns = None;
+        self.history.clear();
+        if let Some(position) = &mut self.position {
+            position.last_fix_ns = stamp_ns;
+        }
+        self.joints.restart();
+        self.clock_restarts += 1;
+    }
+
+    /// Whether a scan's stamp is on the estimate's timeline (scans never move it).
+    pub fn check_stamp(&self, what: &'static str, stamp_ns: u64) -> Result<(), InputError> {
+        match self.timeline.latest_ns {
+            Some(latest_ns) if stamp_ns.abs_diff(latest_ns) > seconds_to_ns(self.params.max_time_jump_s) => {
+                Err(InputError::TimeJump {
+                    what,
+                    stamp_ns,
+                    latest_ns,
+                    max_jump_s: self.params.max_time_jump_s,
+                })
+            }
+            _ => Ok(()),
         }
     }
 
@@ -154,7 +325,15 @@ impl StateEstimator {
     }
 
     pub fn imu(&mut self, stamp_ns: u64, sample: &ImuSample) -> Result<(), InputError> {
-        check_imu(sample)?;
+        check_imu(sample, &self.params)?;
+        self.admit("imu", stamp_ns)?;
+        if let Some(previous_ns) = self.last_imu_ns.filter(|last| stamp_ns <= *last) {
+            return Err(InputError::OutOfOrder {
+                what: "imu",
+                stamp_ns,
+                previous_ns,
+            });
+        }
         let accel = Vector3::from(sample.linear_acceleration);
         let omega = Vector3::from(sample.angular_velocity);
         let Some(q) = self.world_from_imu else {
@@ -163,7 +342,7 @@ impl StateEstimator {
                 return Ok(());
             };
             if accel.norm() < 1.0 {
-                return Err(invalid("imu", "no gravity in the accelerometer reading"));
+                return Err(InputError::NoGravity { norm: accel.norm() });
             }
             let up = accel.normalize();
             let tilt = UnitQuaternion::rotation_between(&up, &Vector3::z()).unwrap_or_else(UnitQuaternion::identity);
@@ -176,16 +355,10 @@ impl StateEstimator {
             self.record(stamp_ns);
             return Ok(());
         };
-        let dt = match self.last_imu_ns {
-            Some(last) if stamp_ns > last => (stamp_ns - last) as f64 / 1e9,
-            Some(_) => {
-                return Err(invalid(
-                    "imu",
-                    format!("stamp {stamp_ns} is not after the previous one"),
-                ));
-            }
-            None => 0.0,
-        };
+        let dt = self
+            .last_imu_ns
+            .map(|last| stamp_ns.saturating_sub(last) as f64 / 1e9)
+            .unwrap_or(0.0);
         self.last_imu_ns = Some(stamp_ns);
         if dt > 1.0 {
             // A gap this long: integrate nothing across it, let the corrections catch up.
@@ -194,21 +367,40 @@ impl StateEstimator {
         }
         // Mahony: the error between measured and predicted up, in the IMU frame.
         let mut correction = Vector3::zeros();
+        let mut gyro_bias = self.gyro_bias;
         let g = accel.norm();
         if (g - 9.81).abs() < 1.5 {
             let predicted_up = q.inverse() * Vector3::z();
             let error = (accel / g).cross(&predicted_up);
             correction += self.params.tilt_gain * error;
-            self.gyro_bias -= self.params.tilt_bias_gain * error * dt;
+            gyro_bias -= self.params.tilt_bias_gain * error * dt;
         }
-        let rate = omega - self.gyro_bias + correction;
-        self.world_from_imu = Some(q * UnitQuaternion::from_scaled_axis(rate * dt));
+        let rate = omega - gyro_bias + correction;
+        let next = q * UnitQuaternion::from_scaled_axis(rate * dt);
+        if !next.coords.iter().chain(gyro_bias.iter()).all(|v| v.is_finite()) {
+            return Err(InputError::Diverged);
+        }
+        self.gyro_bias = gyro_bias;
+        self.world_from_imu = Some(next);
         self.record(stamp_ns);
         Ok(())
     }
 
     pub fn gnss(&mut self, stamp_ns: u64, fix: &GnssFix) -> Result<(), InputError> {
-        check_gnss(fix)?;
+        check_gnss(fix, &self.params)?;
+        self.admit("gnss", stamp_ns)?;
+        if let Some(previous_ns) = self
+            .position
+            .as_ref()
+            .map(|p| p.last_fix_ns)
+            .filter(|last| stamp_ns < *last)
+        {
+            return Err(InputError::OutOfOrder {
+                what: "gnss",
+                stamp_ns,
+                previous_ns,
+            });
+        }
         if matches!(fix.quality, GnssFixQuality::NoFix) {
             return Ok(());
         }
@@ -235,17 +427,17 @@ impl StateEstimator {
         let var = fix.std_dev.map(|s| (s * s).max(1e-6));
         match &mut self.position {
             None => {
-                self.position = Some((
-                    [
+                self.position = Some(Position {
+                    axes: [
                         Axis::new(origin.x, var[0]),
                         Axis::new(origin.y, var[1]),
                         Axis::new(origin.z, var[2]),
                     ],
-                    stamp_ns,
-                ));
+                    last_fix_ns: stamp_ns,
+                });
             }
-            Some((axes, last)) => {
-                let dt = stamp_ns.saturating_sub(*last) as f64 / 1e9;
+            Some(Position { axes, last_fix_ns }) => {
+                let dt = stamp_ns.saturating_sub(*last_fix_ns) as f64 / 1e9;
                 // A standing machine is averaged hard; one that walks is followed.
                 let moving = self.position_nis > 4.0;
                 let a = if moving {
@@ -259,16 +451,16 @@ impl StateEstimator {
                     nis += axis.update(origin[i], var[i]) / 3.0;
                 }
                 self.position_nis = 0.7 * self.position_nis + 0.3 * nis.min(100.0);
-                *last = stamp_ns.max(*last);
+                *last_fix_ns = stamp_ns;
             }
         }
         Ok(())
     }
 
     pub fn joint_states(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), InputError> {
-        self.joints
-            .push(stamp_ns, state)
-            .map_err(|e| invalid("joint_states", e.to_string()))
+        check_joint_state(state)?;
+        self.admit("joint_states", stamp_ns)?;
+        Ok(self.joints.push(stamp_ns, state)?)
     }
 
     fn record(&mut self, stamp_ns: u64) {
@@ -279,12 +471,13 @@ impl StateEstimator {
     }
 
     fn trim(&mut self, now_ns: u64) {
-        let keep_ns = (self.params.history_seconds * 1e9) as u64;
-        while self
-            .history
-            .front()
-            .is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns)
-            && self.history.len() > 1
+        let keep_ns = seconds_to_ns(self.params.history_seconds);
+        while self.history.len() > 1
+            && (self.history.len() > self.params.max_history_entries
+                || self
+                    .history
+                    .front()
+                    .is_some_and(|(t, _)| now_ns.saturating_sub(*t) > keep_ns))
         {
             self.history.pop_front();
         }
@@ -293,8 +486,8 @@ impl StateEstimator {
     /// The cabin's pose predicted to `stamp_ns` from the current filter state.
     fn cabin_now(&self, stamp_ns: u64) -> Option<Isometry3<f64>> {
         let rotation = self.cabin_rotation()?;
-        let (axes, last) = self.position.as_ref()?;
-        let dt = (stamp_ns as f64 - *last as f64) / 1e9;
+        let Position { axes, last_fix_ns } = self.position.as_ref()?;
+        let dt = (stamp_ns as f64 - *last_fix_ns as f64) / 1e9;
         let p = Vector3::new(
             axes[0].x[0] + axes[0].x[1] * dt,
             axes[1].x[0] + axes[1].x[1] * dt,
@@ -316,9 +509,10 @@ impl StateEstimator {
         let position_sd = self
             .position
             .as_ref()
-            .map(|(axes, _)| axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt()))
+            .map(|p| p.axes.each_ref().map(|a| a.p[(0, 0)].max(0.0).sqrt()))
             .unwrap_or([f64::INFINITY; 3]);
-        // The filter averages about 2/gain headings; tilt comes from gravity at ~1e-4 rad.
+        // The filter averages about 2/gain headings; tilt, corrected by gravity at every
+        // sample, is given a fixed small σ.
         let heading_sd =
             (self.heading_innovation2 * self.params.heading_gain / (2.0 - self.params.heading_gain)).sqrt();
         Some(StateAt {
@@ -342,6 +536,10 @@ impl StateEstimator {
     pub fn poses(&self, state: &StateAt) -> MachinePoses {
         self.model.forward(&self.world_from_chassis(state), &state.joints)
     }
+}
+
+fn seconds_to_ns(seconds: f64) -> u64 {
+    (seconds * 1e9) as u64
 }
 
 /// How far beyond its ends a history is held.

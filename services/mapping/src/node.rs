@@ -1,39 +1,38 @@
 //! The `mapping` node: the machine's sensor streams in; the state estimate (cabin and gripper,
 //! at IMU rate), the map, the elevation grid and stone detections out; `refine_pose` served.
 //!
-//! Subscriptions only check and queue; one worker thread owns the `Pipeline` (registration is
-//! CPU work that must not stall the network tasks).
+//! The node is only the wire: subscriptions check and queue; one worker thread owns the
+//! `Pipeline` (registration is CPU work that must not stall the network tasks) and feeds it;
+//! another builds and publishes the map products.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
 use cairn_fabric::{Node, NodeError, Publisher, Refusal, RpcRefusal, ShutdownReason, StopFlag};
-use cairn_geometry::Mesh;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_geometry::grid::voxel_downsample;
-use cairn_geometry::segment::elevation_grid;
+use cairn_geometry::fpfh::GlobalError;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
-    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, PointCloud, PoseEstimate, RefineMode as WireMode,
-    RefinePoseRequest, RefinedPose, StoneDetection, StoneDetections,
+    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, PointCloud, PoseEstimate, RefinePoseRequest, RefinedPose,
+    RpcCode, StoneDetection, StoneDetections,
 };
 use cairn_protocol::{F32Blob, F32x3Blob, Stamped};
 use nalgebra::Point3;
 
-use cairn_site_config::params::MappingOutputParams;
+use crate::estimator::{InputError, check_gnss, check_imu, check_joint_state};
+use crate::pipeline::{Counters, Input, MapProducer, MapProducts, MapSnapshot, Pipeline, PipelineError, check_scan};
+use crate::refine::{RefineError, RefineParams, model_from_wire, refine_pose};
 
-use crate::detect::{DetectParams, DetectionTracker, detect_stones};
-use crate::estimator::{check_gnss, check_imu, check_joint_state};
-use crate::pipeline::Pipeline;
-use crate::refine::{RefineError, RefineMode, RefineParams, refine_pose};
-use cairn_protocol::messages::RpcCode;
-
-enum Input {
-    Imu(u64, ImuSample),
-    Gnss(u64, GnssFix),
-    Joints(u64, JointState),
-    Scan(LidarSide, u64, PointCloud),
+/// Why a subscription refused a message before queueing it.
+#[derive(Debug, thiserror::Error)]
+enum Refused {
+    #[error(transparent)]
+    Input(#[from] InputError),
+    #[error(transparent)]
+    Scan(#[from] PipelineError),
+    #[error("{what}: mapping is behind, the input queue is full")]
+    QueueFull { what: &'static str },
 }
 
 struct Outputs {
@@ -54,46 +53,62 @@ struct Metrics {
     points_out_of_range: Arc<AtomicU64>,
     points_self: Arc<AtomicU64>,
     inputs_refused: Arc<AtomicU64>,
+    clock_restarts: Arc<AtomicU64>,
     registration_us: Arc<AtomicU64>,
     map_points: Arc<AtomicU64>,
 }
 
+impl Metrics {
+    fn store(&self, c: &Counters) {
+        self.scans.store(c.scans, Ordering::Relaxed);
+        self.scans_dropped.store(c.scans_dropped, Ordering::Relaxed);
+        self.points_invalid.store(c.points_invalid, Ordering::Relaxed);
+        self.points_out_of_range.store(c.points_out_of_range, Ordering::Relaxed);
+        self.points_self.store(c.points_self, Ordering::Relaxed);
+        self.inputs_refused.store(c.inputs_refused, Ordering::Relaxed);
+        self.clock_restarts.store(c.clock_restarts, Ordering::Relaxed);
+    }
+}
+
+/// A subscription handler that checks a message and queues it for the worker.
 fn queue<T>(
     tx: mpsc::SyncSender<Input>,
     what: &'static str,
-    check: impl Fn(&T) -> Result<(), String>,
+    check: impl Fn(&T) -> Result<(), Refused>,
     wrap: fn(u64, T) -> Input,
-) -> impl FnMut(Stamped<T>) -> Result<(), String> {
+) -> impl FnMut(Stamped<T>) -> Result<(), Refused> {
     move |m: Stamped<T>| {
         check(&m.body)?;
         tx.try_send(wrap(m.stamp_ns, m.body))
-            .map_err(|_| format!("{what}: mapping is behind, the input queue is full"))
+            .map_err(|_| Refused::QueueFull { what })
     }
 }
 
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let site = node.site().clone();
     let keys = node.keys().clone();
+    let params = site.mapping.clone();
     let pipeline = Pipeline::new(&site);
-    let outputs_params = site.mapping.outputs.clone();
-    let (tx, rx) = mpsc::sync_channel::<Input>(outputs_params.input_queue);
+    let (tx, rx) = mpsc::sync_channel::<Input>(params.outputs.input_queue);
+    let estimator = params.estimator.clone();
     node.subscribe_checked::<ImuSample, _, _>(
         &keys.imu(),
         queue(
             tx.clone(),
             "imu",
-            |m| check_imu(m).map_err(|e| e.to_string()),
-            Input::Imu,
+            move |m| Ok(check_imu(m, &estimator)?),
+            |stamp_ns, sample| Input::Imu { stamp_ns, sample },
         ),
     )
     .await?;
+    let estimator = params.estimator.clone();
     node.subscribe_checked::<GnssFix, _, _>(
         &keys.gnss(),
         queue(
             tx.clone(),
             "gnss",
-            |m| check_gnss(m).map_err(|e| e.to_string()),
-            Input::Gnss,
+            move |m| Ok(check_gnss(m, &estimator)?),
+            |stamp_ns, fix| Input::Gnss { stamp_ns, fix },
         ),
     )
     .await?;
@@ -102,24 +117,28 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         queue(
             tx.clone(),
             "joint_states",
-            |m| check_joint_state(m).map_err(|e| e.to_string()),
-            Input::Joints,
+            |m| Ok(check_joint_state(m)?),
+            |stamp_ns, state| Input::Joints { stamp_ns, state },
         ),
     )
     .await?;
     for side in LidarSide::BOTH {
-        let tx = tx.clone();
-        node.subscribe_checked::<PointCloud, _, _>(&keys.lidar(side), move |m| {
-            let n = m
-                .body
-                .checked_len()
-                .map_err(|e| format!("{} scan: {e}", side.as_str()))?;
-            if n == 0 {
-                return Err(format!("{} scan is empty", side.as_str()));
-            }
-            tx.try_send(Input::Scan(side, m.stamp_ns, m.body))
-                .map_err(|_| "mapping is behind, the input queue is full".to_string())
-        })
+        let wrap = match side {
+            LidarSide::Left => |stamp_ns, cloud| Input::Scan {
+                side: LidarSide::Left,
+                stamp_ns,
+                cloud,
+            },
+            LidarSide::Right => |stamp_ns, cloud| Input::Scan {
+                side: LidarSide::Right,
+                stamp_ns,
+                cloud,
+            },
+        };
+        node.subscribe_checked::<PointCloud, _, _>(
+            &keys.lidar(side),
+            queue(tx.clone(), side.as_str(), move |m| Ok(check_scan(side, m)?), wrap),
+        )
         .await?;
     }
     let outputs = Outputs {
@@ -138,13 +157,14 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         points_out_of_range: node.metric("points_out_of_range"),
         points_self: node.metric("points_self_filtered"),
         inputs_refused: node.metric("inputs_refused"),
+        clock_restarts: node.metric("clock_restarts"),
         registration_us: node.metric("last_registration_us"),
         map_points: node.metric("map_points"),
     };
-    // The rpc reads the latest map snapshot; the worker replaces it at each publication.
+    // The rpc reads the latest map snapshot; the publisher replaces it at each publication.
     let snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>> = Arc::new(Mutex::new(Arc::new(Vec::new())));
     let rpc_snapshot = snapshot.clone();
-    let refine_params = site.mapping.refine.clone();
+    let refine_params = params.refine.clone();
     node.serve_rpc::<RefinePoseRequest, RefinedPose, _>(RpcMethod::RefinePose, move |_, request| {
         let map = rpc_snapshot
             .lock()
@@ -155,17 +175,24 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     .await?;
     drop(tx);
     let rt = tokio::runtime::Handle::current();
-    let (maps_tx, maps_rx) = mpsc::sync_channel::<MapJob>(1);
+    let (maps_tx, maps_rx) = mpsc::sync_channel::<MapSnapshot>(1);
     let publish_rt = rt.clone();
-    let publisher = node.spawn_worker("mapping-publish", {
-        let (params, publish) = (site.mapping.detect.clone(), outputs_params.clone());
-        move |_| {
-            publish_maps(maps_rx, map_outputs, snapshot, publish_rt, &params, &publish);
-            Ok::<(), std::convert::Infallible>(())
-        }
+    let producer = MapProducer::new(&params);
+    let publisher = node.spawn_worker("mapping-publish", move |_| {
+        publish_maps(maps_rx, map_outputs, snapshot, publish_rt, producer);
+        Ok::<(), std::convert::Infallible>(())
     })?;
+    let worker = Worker {
+        pipeline,
+        inputs: rx,
+        outputs,
+        metrics,
+        maps: maps_tx,
+        rt,
+        publish_period: Duration::from_secs_f64(params.outputs.period_s),
+    };
     let worker = node.spawn_worker("mapping", move |stop| {
-        run(pipeline, rx, outputs, metrics, maps_tx, rt, stop, &outputs_params);
+        worker.run(stop);
         Ok::<(), std::convert::Infallible>(())
     })?;
     let outcome = node.alive_until_shutdown().await;
@@ -178,31 +205,11 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     Ok(outcome?)
 }
 
+/// The rpc: the request's model and pose from the wire, refined against the latest map.
 fn refine(request: &RefinePoseRequest, map: &[Point3<f64>], params: &RefineParams) -> Result<RefinedPose, Refusal> {
-    if map.is_empty() {
-        return Err(Refusal::new(
-            RpcCode::NotReady,
-            "no map yet: nothing has been registered",
-        ));
-    }
-    let (vertices, triangles) = request
-        .mesh
-        .decode()
-        .map_err(|e| Refusal::bad_request(format!("mesh: {e}")))?;
-    let mesh = Mesh {
-        vertices: vertices
-            .iter()
-            .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
-            .collect(),
-        triangles,
-    };
-    let initial = isometry_from_pose("initial", &request.initial).map_err(Refusal::bad_request)?;
-    let mode = match request.mode {
-        WireMode::Local => RefineMode::Local,
-        WireMode::MultiStart => RefineMode::MultiStart,
-        WireMode::Global => RefineMode::Global,
-    };
-    let r = refine_pose(&mesh, &initial, map, mode, params)?;
+    let mesh = model_from_wire(&request.mesh, params)?;
+    let initial = isometry_from_pose("initial", &request.initial).map_err(RefineError::from)?;
+    let r = refine_pose(&mesh, &initial, map, request.mode, params)?;
     Ok(RefinedPose {
         world_from_stone: pose_from_isometry(&r.world_from_stone),
         fitness: r.fitness,
@@ -211,164 +218,125 @@ fn refine(request: &RefinePoseRequest, map: &[Point3<f64>], params: &RefineParam
     })
 }
 
-// The worker owns every piece it needs; a struct for them comes with the pipeline entry point.
-#[allow(clippy::too_many_arguments)]
-fn run(
-    mut pipeline: Pipeline,
-    rx: mpsc::Receiver<Input>,
-    out: Outputs,
+/// The worker: owns the pipeline, feeds it the queued inputs and publishes what comes out.
+struct Worker {
+    pipeline: Pipeline,
+    inputs: mpsc::Receiver<Input>,
+    outputs: Outputs,
     metrics: Metrics,
-    maps: mpsc::SyncSender<MapJob>,
+    maps: mpsc::SyncSender<MapSnapshot>,
     rt: tokio::runtime::Handle,
-    stop: StopFlag,
-    publish: &MappingOutputParams,
-) {
-    let put = |r: Result<(), NodeError>| {
-        if let Err(e) = r {
-            tracing::warn!("{e}");
-        }
-    };
-    let mut last_publish = Instant::now();
-    let mut scans_at_publish = 0;
-    while !stop.is_raised() {
-        cairn_fabric::fault::point("mapping.worker");
-        let input = match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(input) => Some(input),
-            Err(mpsc::RecvTimeoutError::Timeout) => None,
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        };
-        let refused = match input {
-            Some(Input::Imu(t, m)) => {
-                let r = pipeline.imu(t, &m);
-                if let Some(state) = pipeline.estimator.latest().filter(|s| r.is_ok() && s.stamp_ns == t) {
-                    let poses = pipeline.estimator.poses(&state);
-                    let estimate = |pose| PoseEstimate {
-                        world_from_frame: pose_from_isometry(pose),
-                        std_dev: state.std_dev,
-                    };
-                    put(rt.block_on(out.cabin.put_stamped(t, "cabin", estimate(&state.world_from_cabin))));
-                    put(rt.block_on(
-                        out.gripper
-                            .put_stamped(t, "gripper", estimate(&poses.world_from_gripper)),
-                    ));
-                }
-                r.err()
-            }
-            Some(Input::Gnss(t, m)) => pipeline.gnss(t, &m).err(),
-            Some(Input::Joints(t, m)) => pipeline.joint_states(t, &m).err(),
-            Some(Input::Scan(side, t, cloud)) => {
-                pipeline.queue_scan(side, t, cloud);
-                None
-            }
-            None => None,
-        };
-        if let Some(e) = refused {
-            metrics.inputs_refused.fetch_add(1, Ordering::Relaxed);
-            tracing::debug!("{e}");
-        }
-        let latest = pipeline.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
-        let started = Instant::now();
-        let done = pipeline.process_scans();
-        if !done.is_empty() {
-            let per_scan = started.elapsed().as_micros() as u64 / done.len() as u64;
-            metrics.registration_us.store(per_scan, Ordering::Relaxed);
-            for (_, _, r) in &done {
-                if let Err(e) = r {
-                    tracing::debug!("{e}");
-                }
-            }
-            let c = pipeline.counters;
-            metrics.scans.store(c.scans, Ordering::Relaxed);
-            metrics.scans_dropped.store(c.scans_dropped, Ordering::Relaxed);
-            metrics.points_invalid.store(c.points_invalid, Ordering::Relaxed);
-            metrics
-                .points_out_of_range
-                .store(c.points_out_of_range, Ordering::Relaxed);
-            metrics.points_self.store(c.points_self, Ordering::Relaxed);
-        }
-        if last_publish.elapsed().as_secs_f64() >= publish.period_s && pipeline.counters.scans > scans_at_publish {
-            last_publish = Instant::now();
-            scans_at_publish = pipeline.counters.scans;
-            let points = pipeline.map_points();
-            metrics.map_points.store(points.len() as u64, Ordering::Relaxed);
-            let center = pipeline
-                .world_from_chassis()
-                .map(|c| [c.translation.x, c.translation.y])
-                .unwrap_or([0.0, 0.0]);
-            // A full queue means the last map is still being published: skip this one.
-            let _ = maps.try_send(MapJob {
-                stamp: latest,
-                points,
-                center,
-            });
-        }
+    publish_period: Duration,
+}
+
+fn warn_on_error(r: Result<(), NodeError>) {
+    if let Err(e) = r {
+        tracing::warn!("{e}");
     }
 }
 
-/// A map to publish: its stamp, points and the machine's position.
-struct MapJob {
-    stamp: u64,
-    points: Vec<Point3<f64>>,
-    center: [f64; 2],
+impl Worker {
+    fn run(mut self, stop: StopFlag) {
+        let mut last_publish = Instant::now();
+        let mut scans_at_publish = 0;
+        while !stop.is_raised() {
+            cairn_fabric::fault::point("mapping.worker");
+            match self.inputs.recv_timeout(Duration::from_millis(100)) {
+                Ok(input) => self.feed(input),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+            let scans = self.pipeline.counters.scans;
+            if last_publish.elapsed() >= self.publish_period && scans > scans_at_publish {
+                last_publish = Instant::now();
+                scans_at_publish = scans;
+                let snapshot = self.pipeline.snapshot();
+                self.metrics
+                    .map_points
+                    .store(snapshot.points.len() as u64, Ordering::Relaxed);
+                // A full queue means the last map is still being published: skip this one.
+                let _ = self.maps.try_send(snapshot);
+            }
+        }
+    }
+
+    fn feed(&mut self, input: Input) {
+        let fed = self.pipeline.feed(input);
+        if let Some(e) = &fed.refused {
+            tracing::debug!("refused: {e}");
+        }
+        if let Some(pose) = &fed.pose {
+            let estimate = |world_from_frame| PoseEstimate {
+                world_from_frame: pose_from_isometry(world_from_frame),
+                std_dev: pose.std_dev,
+            };
+            let out = &self.outputs;
+            warn_on_error(
+                self.rt.block_on(
+                    out.cabin
+                        .put_stamped(pose.stamp_ns, "cabin", estimate(&pose.world_from_cabin)),
+                ),
+            );
+            warn_on_error(self.rt.block_on(out.gripper.put_stamped(
+                pose.stamp_ns,
+                "gripper",
+                estimate(&pose.world_from_gripper),
+            )));
+        }
+        for scan in &fed.scans {
+            match &scan.result {
+                Ok(_) => self
+                    .metrics
+                    .registration_us
+                    .store(scan.elapsed.as_micros() as u64, Ordering::Relaxed),
+                Err(e) => tracing::debug!("{e}"),
+            }
+        }
+        self.metrics.store(&self.pipeline.counters);
+    }
 }
 
-/// Publishes maps on their own thread: segmentation of a large map takes longer than the
-/// state estimate may stall.
+/// Builds and publishes the map products on their own thread: segmentation of a large map
+/// takes longer than the state estimate may stall.
 fn publish_maps(
-    jobs: mpsc::Receiver<MapJob>,
+    jobs: mpsc::Receiver<MapSnapshot>,
     out: MapOutputs,
-    snapshot: Arc<Mutex<Arc<Vec<Point3<f64>>>>>,
+    rpc_map: Arc<Mutex<Arc<Vec<Point3<f64>>>>>,
     rt: tokio::runtime::Handle,
-    params: &DetectParams,
-    publish: &MappingOutputParams,
+    mut producer: MapProducer,
 ) {
-    let put = |r: Result<(), NodeError>| {
-        if let Err(e) = r {
-            tracing::warn!("{e}");
-        }
-    };
-    let mut tracker = DetectionTracker::new(params.track_distance);
     while let Ok(mut job) = jobs.recv() {
         // Only the newest map matters.
         while let Ok(newer) = jobs.try_recv() {
             job = newer;
         }
-        let MapJob { stamp, points, center } = job;
-        let coarse: Vec<[f32; 3]> = voxel_downsample(&points, publish.map_voxel)
-            .iter()
-            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-            .collect();
-        put(rt.block_on(out.map.put_stamped(stamp, "world", PointCloud::from_points(&coarse))));
-        let grid = elevation_grid(
-            points.iter(),
-            center,
-            publish.elevation_half_size,
-            publish.elevation_cell,
-        );
-        put(rt.block_on(out.elevation.put_stamped(
-            stamp,
+        let MapProducts {
+            stamp_ns,
+            points,
+            coarse,
+            elevation,
+            detections,
+        } = producer.produce(job);
+        let to_f32 = |p: &Point3<f64>| [p.x as f32, p.y as f32, p.z as f32];
+        let coarse: Vec<[f32; 3]> = coarse.iter().map(to_f32).collect();
+        warn_on_error(rt.block_on(out.map.put_stamped(stamp_ns, "world", PointCloud::from_points(&coarse))));
+        warn_on_error(rt.block_on(out.elevation.put_stamped(
+            stamp_ns,
             "world",
             ElevationGrid {
-                origin: grid.origin,
-                cell_size: grid.cell_size,
-                columns: grid.columns as u32,
-                rows: grid.rows as u32,
-                heights: F32Blob::from_slice(&grid.heights),
+                origin: elevation.origin,
+                cell_size: elevation.cell_size,
+                columns: elevation.columns as u32,
+                rows: elevation.rows as u32,
+                heights: F32Blob::from_slice(&elevation.heights),
             },
         )));
-        let (mut detections, _) = detect_stones(&points, params);
-        tracker.assign(&mut detections);
         let wire = StoneDetections {
             detections: detections
                 .iter()
                 .map(|d| StoneDetection {
                     detection_id: d.id.clone(),
-                    points: F32x3Blob::from_slice(
-                        &d.points
-                            .iter()
-                            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-                            .collect::<Vec<_>>(),
-                    ),
+                    points: F32x3Blob::from_slice(&d.points.iter().map(to_f32).collect::<Vec<_>>()),
                     centroid: d.centroid.coords.into(),
                     extent: d.extent.into(),
                     grasp_hint: Some(GraspHint {
@@ -378,9 +346,9 @@ fn publish_maps(
                 })
                 .collect(),
         };
-        put(rt.block_on(out.stones.put_stamped(stamp, "world", wire)));
-        if let Ok(mut s) = snapshot.lock() {
-            *s = Arc::new(points);
+        warn_on_error(rt.block_on(out.stones.put_stamped(stamp_ns, "world", wire)));
+        if let Ok(mut map) = rpc_map.lock() {
+            *map = Arc::new(points);
         }
     }
 }
@@ -388,8 +356,26 @@ fn publish_maps(
 impl RpcRefusal for RefineError {
     fn code(&self) -> RpcCode {
         match self {
-            RefineError::Model(_) => RpcCode::BadRequest,
-            RefineError::NoScene { .. } | RefineError::Global(_) => RpcCode::NotFound,
+            RefineError::TooLarge { .. }
+            | RefineError::Wire(_)
+            | RefineError::Mesh(_)
+            | RefineError::NonFiniteVertex { .. }
+            | RefineError::VertexOutOfRange { .. }
+            | RefineError::DegenerateTriangle { .. }
+            | RefineError::TooManySamples { .. }
+            | RefineError::TooFewSamples { .. }
+            | RefineError::Pose(_)
+            | RefineError::InitialOutOfRange { .. } => RpcCode::BadRequest,
+            RefineError::NoMap => RpcCode::NotReady,
+            RefineError::NoScene { .. } => RpcCode::TooFewPoints,
+            RefineError::Global(e) => match e {
+                GlobalError::TooFewPoints { .. } | GlobalError::NoFeatures { .. } => RpcCode::TooFewPoints,
+                GlobalError::NoConsistentGroup { .. } | GlobalError::TooFewInliers { .. } => RpcCode::NotFound,
+                // The service's own data or parameters, not the caller's.
+                GlobalError::NonFinite { .. } | GlobalError::LengthMismatch { .. } | GlobalError::BadParam { .. } => {
+                    RpcCode::Internal
+                }
+            },
             RefineError::PoorFit { .. } => RpcCode::PoorFit,
         }
     }

@@ -1,11 +1,16 @@
-//! The whole of mapping as one pure object: sensor messages in, state estimate, maps and
-//! detections out. The node feeds it from the wire; tests and benchmarks feed it from the twin.
+//! The whole of mapping as one pure object: sensor messages in (`Pipeline::feed`), the state
+//! estimate, registered scans and map products out. The node feeds it from the wire; tests and
+//! benchmarks feed it from the twin. Every check on the input is inside.
 
+use std::time::{Duration, Instant};
+
+use cairn_geometry::grid::voxel_downsample;
+use cairn_geometry::segment::{ElevationGrid, elevation_grid};
 use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{GnssFix, ImuSample, JointState, PointCloud};
 use cairn_site_config::SiteConfig;
-use cairn_site_config::params::MappingConfig;
+use cairn_site_config::params::{MappingConfig, MappingOutputParams};
 use nalgebra::{Isometry3, Point3};
 
 use crate::detect::{DetectParams, Detection, DetectionTracker, detect_stones};
@@ -16,12 +21,30 @@ use crate::slam::{Mapper, ScanContext, ScanError, ScanReport};
 pub enum PipelineError {
     #[error(transparent)]
     Input(#[from] InputError),
-    #[error("{side} scan: {source}")]
-    Scan { side: &'static str, source: ScanError },
-    #[error("{side} scan: malformed cloud: {detail}")]
-    Cloud { side: &'static str, detail: String },
+    #[error("{side} scan")]
+    Scan {
+        side: &'static str,
+        #[source]
+        source: ScanError,
+    },
+    #[error("{side} scan: malformed cloud")]
+    Cloud {
+        side: &'static str,
+        #[source]
+        source: cairn_protocol::BlobError,
+    },
+    #[error("{side} scan is empty")]
+    EmptyScan { side: &'static str },
     #[error("{side} scan at {stamp_ns} ns: no state estimate for that time yet")]
     NoState { side: &'static str, stamp_ns: u64 },
+    #[error("{side} scan at {stamp_ns} ns: dropped, {waiting} newer scans wait for the state estimate")]
+    Overflow {
+        side: &'static str,
+        stamp_ns: u64,
+        waiting: usize,
+    },
+    #[error("{side} scan at {stamp_ns} ns: dropped, the readings' clock restarted")]
+    ClockRestarted { side: &'static str, stamp_ns: u64 },
 }
 
 /// What mapping has seen go wrong, for the service's counters.
@@ -32,14 +55,153 @@ pub struct Counters {
     pub points_invalid: u64,
     pub points_out_of_range: u64,
     pub points_self: u64,
+    /// Readings refused whole (not finite, out of range, a jump in time, out of order).
+    pub inputs_refused: u64,
+    /// Jumps in time that held and restarted the estimate's timeline.
+    pub clock_restarts: u64,
+}
+
+/// One sensor message, as the node receives it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    Imu {
+        stamp_ns: u64,
+        sample: ImuSample,
+    },
+    Gnss {
+        stamp_ns: u64,
+        fix: GnssFix,
+    },
+    Joints {
+        stamp_ns: u64,
+        state: JointState,
+    },
+    Scan {
+        side: LidarSide,
+        stamp_ns: u64,
+        cloud: PointCloud,
+    },
+}
+
+/// The state estimate at one IMU sample: what the node publishes at IMU rate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseUpdate {
+    pub stamp_ns: u64,
+    pub world_from_cabin: Isometry3<f64>,
+    pub world_from_gripper: Isometry3<f64>,
+    /// 1-σ of the cabin's x, y, z (m) and roll, pitch, yaw (rad).
+    pub std_dev: [f64; 6],
+}
+
+/// One scan's registration, or why it was dropped, and how long its registration took.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanOutcome {
+    pub side: LidarSide,
+    pub stamp_ns: u64,
+    pub result: Result<ScanReport, PipelineError>,
+    /// Wall time of this scan's registration alone (zero for a scan dropped unregistered).
+    pub elapsed: Duration,
+}
+
+/// What one input did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Fed {
+    /// Why the input was refused, if it was (counted in `Counters::inputs_refused`).
+    pub refused: Option<PipelineError>,
+    /// The state estimate at the input's stamp, when the input moved it (an IMU sample).
+    pub pose: Option<PoseUpdate>,
+    /// The scans that this input let through: registered, or dropped and why.
+    pub scans: Vec<ScanOutcome>,
+}
+
+/// Whether a scan can be used at all (before it is queued): a well-formed cloud with points.
+pub fn check_scan(side: LidarSide, cloud: &PointCloud) -> Result<(), PipelineError> {
+    let n = cloud.checked_len().map_err(|source| PipelineError::Cloud {
+        side: side.as_str(),
+        source,
+    })?;
+    if n == 0 {
+        return Err(PipelineError::EmptyScan { side: side.as_str() });
+    }
+    Ok(())
+}
+
+/// The dense map at one instant: what the map products are built from, off the worker's thread.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MapSnapshot {
+    pub stamp_ns: u64,
+    /// The dense map's points (cells seen at least twice, so that lone noise stays out).
+    pub points: Vec<Point3<f64>>,
+    /// The machine's position, which the elevation grid is centred on.
+    pub centre: [f64; 2],
+}
+
+/// What mapping publishes of its map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapProducts {
+    pub stamp_ns: u64,
+    /// The dense map's points, in full.
+    pub points: Vec<Point3<f64>>,
+    /// The map for the wire: `points` downsampled to `outputs.map_voxel`.
+    pub coarse: Vec<Point3<f64>>,
+    pub elevation: ElevationGrid,
+    /// Stones on the ground, with ids kept from one map to the next.
+    pub detections: Vec<Detection>,
+}
+
+/// Builds the map products from snapshots; keeps the detections' ids across them.
+#[derive(Debug, Clone)]
+pub struct MapProducer {
+    detect: DetectParams,
+    outputs: MappingOutputParams,
+    tracker: DetectionTracker,
+}
+
+impl MapProducer {
+    pub fn new(params: &MappingConfig) -> Self {
+        Self {
+            detect: params.detect.clone(),
+            outputs: params.outputs.clone(),
+            tracker: DetectionTracker::new(params.detect.track_distance),
+        }
+    }
+
+    /// Stones among `points`, with stable ids.
+    pub fn detect(&mut self, points: &[Point3<f64>]) -> Vec<Detection> {
+        let (mut detections, _) = detect_stones(points, &self.detect);
+        self.tracker.assign(&mut detections);
+        detections
+    }
+
+    pub fn produce(&mut self, snapshot: MapSnapshot) -> MapProducts {
+        let MapSnapshot {
+            stamp_ns,
+            points,
+            centre,
+        } = snapshot;
+        let coarse = voxel_downsample(&points, self.outputs.map_voxel);
+        let elevation = elevation_grid(
+            points.iter(),
+            centre,
+            self.outputs.elevation_half_size,
+            self.outputs.elevation_cell,
+        );
+        let detections = self.detect(&points);
+        MapProducts {
+            stamp_ns,
+            points,
+            coarse,
+            elevation,
+            detections,
+        }
+    }
 }
 
 pub struct Pipeline {
     pending: Vec<(LidarSide, u64, PointCloud)>,
     pub estimator: StateEstimator,
     pub mapper: Mapper,
-    pub detect: DetectParams,
-    tracker: DetectionTracker,
+    producer: MapProducer,
     /// Gripper openings strictly between these may hold a stone.
     gripper_range: (f64, f64),
     pub counters: Counters,
@@ -64,23 +226,72 @@ impl Pipeline {
             pending: Vec::new(),
             estimator: StateEstimator::new(model, params.estimator.clone()),
             mapper: Mapper::new(params.mapper.clone()),
-            detect: params.detect.clone(),
-            tracker: DetectionTracker::new(params.detect.track_distance),
+            producer: MapProducer::new(params),
             gripper_range,
             counters: Counters::default(),
         }
     }
 
-    pub fn imu(&mut self, stamp_ns: u64, sample: &ImuSample) -> Result<(), PipelineError> {
-        Ok(self.estimator.imu(stamp_ns, sample)?)
+    /// Takes one sensor message: checks it, updates the state estimate or queues the scan,
+    /// and registers every queued scan that the estimate has caught up with.
+    pub fn feed(&mut self, input: Input) -> Fed {
+        let restarts = self.estimator.clock_restarts();
+        let mut fed = Fed::default();
+        let accepted = match input {
+            Input::Imu { stamp_ns, sample } => match self.estimator.imu(stamp_ns, &sample) {
+                Ok(()) => {
+                    fed.pose = self.pose_at(stamp_ns);
+                    Ok(())
+                }
+                Err(e) => Err(e.into()),
+            },
+            Input::Gnss { stamp_ns, fix } => self.estimator.gnss(stamp_ns, &fix).map_err(PipelineError::from),
+            Input::Joints { stamp_ns, state } => self
+                .estimator
+                .joint_states(stamp_ns, &state)
+                .map_err(PipelineError::from),
+            Input::Scan { side, stamp_ns, cloud } => match self.queue_scan(side, stamp_ns, cloud) {
+                Ok(dropped) => {
+                    fed.scans.extend(dropped);
+                    Ok(())
+                }
+                Err(e) => Err(e),
+            },
+        };
+        if let Err(e) = accepted {
+            self.counters.inputs_refused += 1;
+            fed.refused = Some(e);
+        }
+        if self.estimator.clock_restarts() != restarts {
+            self.counters.clock_restarts = self.estimator.clock_restarts();
+            // Their stamps are on the old clock: they would wait for ever.
+            for (side, stamp_ns, _) in std::mem::take(&mut self.pending) {
+                self.counters.scans_dropped += 1;
+                fed.scans.push(ScanOutcome {
+                    side,
+                    stamp_ns,
+                    result: Err(PipelineError::ClockRestarted {
+                        side: side.as_str(),
+                        stamp_ns,
+                    }),
+                    elapsed: Duration::ZERO,
+                });
+            }
+        }
+        fed.scans.extend(self.process_scans());
+        fed
     }
 
-    pub fn gnss(&mut self, stamp_ns: u64, fix: &GnssFix) -> Result<(), PipelineError> {
-        Ok(self.estimator.gnss(stamp_ns, fix)?)
-    }
-
-    pub fn joint_states(&mut self, stamp_ns: u64, state: &JointState) -> Result<(), PipelineError> {
-        Ok(self.estimator.joint_states(stamp_ns, state)?)
+    /// The estimate at `stamp_ns` if it is the latest, as published.
+    fn pose_at(&self, stamp_ns: u64) -> Option<PoseUpdate> {
+        let state = self.estimator.latest().filter(|s| s.stamp_ns == stamp_ns)?;
+        let poses = self.estimator.poses(&state);
+        Some(PoseUpdate {
+            stamp_ns,
+            world_from_cabin: state.world_from_cabin,
+            world_from_gripper: poses.world_from_gripper,
+            std_dev: state.std_dev,
+        })
     }
 
     fn holding(&self, joints: &Joints) -> bool {
@@ -129,14 +340,11 @@ impl Pipeline {
     }
 
     /// Registers one LiDAR scan (points in the sensor's frame) into the map.
-    pub fn scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: &PointCloud) -> Result<ScanReport, PipelineError> {
+    fn scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: &PointCloud) -> Result<ScanReport, PipelineError> {
         let label = side.as_str();
-        let points = cloud.points.to_vec("points").map_err(|e| {
+        let points = cloud.points.to_vec("points").map_err(|source| {
             self.counters.scans_dropped += 1;
-            PipelineError::Cloud {
-                side: label,
-                detail: e.to_string(),
-            }
+            PipelineError::Cloud { side: label, source }
         })?;
         let Some((context, _)) = self.scan_context(side, stamp_ns) else {
             self.counters.scans_dropped += 1;
@@ -167,17 +375,36 @@ impl Pipeline {
     }
 
     /// Queues a scan until the state estimate has passed its stamp, so that its prior is
-    /// interpolated rather than extrapolated; `process_scans` registers it then.
-    pub fn queue_scan(&mut self, side: LidarSide, stamp_ns: u64, cloud: PointCloud) {
+    /// interpolated rather than extrapolated; `process_scans` registers it then. Beyond
+    /// `max_pending_scans` the oldest is dropped (returned).
+    fn queue_scan(
+        &mut self,
+        side: LidarSide,
+        stamp_ns: u64,
+        cloud: PointCloud,
+    ) -> Result<Option<ScanOutcome>, PipelineError> {
+        check_scan(side, &cloud)?;
+        self.estimator.check_stamp(side.as_str(), stamp_ns)?;
         self.pending.push((side, stamp_ns, cloud));
-        if self.pending.len() > self.mapper.params().max_pending_scans {
-            self.pending.remove(0);
-            self.counters.scans_dropped += 1;
+        if self.pending.len() <= self.mapper.params().max_pending_scans {
+            return Ok(None);
         }
+        let (side, stamp_ns, _) = self.pending.remove(0);
+        self.counters.scans_dropped += 1;
+        Ok(Some(ScanOutcome {
+            side,
+            stamp_ns,
+            result: Err(PipelineError::Overflow {
+                side: side.as_str(),
+                stamp_ns,
+                waiting: self.pending.len(),
+            }),
+            elapsed: Duration::ZERO,
+        }))
     }
 
-    /// Registers every queued scan the state estimate has caught up with.
-    pub fn process_scans(&mut self) -> Vec<(LidarSide, u64, Result<ScanReport, PipelineError>)> {
+    /// Registers every queued scan the state estimate has caught up with, each timed alone.
+    fn process_scans(&mut self) -> Vec<ScanOutcome> {
         let latest = self.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0);
         let (ready, waiting): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pending)
             .into_iter()
@@ -185,7 +412,16 @@ impl Pipeline {
         self.pending = waiting;
         ready
             .into_iter()
-            .map(|(side, t, cloud)| (side, t, self.scan(side, t, &cloud)))
+            .map(|(side, stamp_ns, cloud)| {
+                let started = Instant::now();
+                let result = self.scan(side, stamp_ns, &cloud);
+                ScanOutcome {
+                    side,
+                    stamp_ns,
+                    result,
+                    elapsed: started.elapsed(),
+                }
+            })
             .collect()
     }
 
@@ -194,11 +430,30 @@ impl Pipeline {
         self.mapper.dense().points(2)
     }
 
+    /// The map now, with the stamp of the latest state and the machine's position.
+    pub fn snapshot(&self) -> MapSnapshot {
+        let centre = self
+            .world_from_chassis()
+            .map(|c| [c.translation.x, c.translation.y])
+            .unwrap_or([0.0, 0.0]);
+        MapSnapshot {
+            stamp_ns: self.estimator.latest().map(|s| s.stamp_ns).unwrap_or(0),
+            points: self.map_points(),
+            centre,
+        }
+    }
+
+    /// The map, elevation grid and detections now (in-process; the node builds them from
+    /// `snapshot` on its own thread).
+    pub fn products(&mut self) -> MapProducts {
+        let snapshot = self.snapshot();
+        self.producer.produce(snapshot)
+    }
+
     /// Stones on the ground in the current map, with stable ids.
     pub fn detect(&mut self) -> Vec<Detection> {
-        let (mut detections, _) = detect_stones(&self.map_points(), &self.detect);
-        self.tracker.assign(&mut detections);
-        detections
+        let points = self.map_points();
+        self.producer.detect(&points)
     }
 
     /// The latest chassis pose, for reports.

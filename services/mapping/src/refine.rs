@@ -2,26 +2,26 @@
 //! stone's model surface, coarse to fine; several starting orientations when the orientation is
 //! unknown; and global registration (FPFH keypoints, consistent correspondence groups, then
 //! ICP) when neither is known, as the ICRA 2017 stone-stacking system did.
+//!
+//! The model comes from a caller (over the wire, from anyone): it is bounded before any work is
+//! done on it (vertex and triangle counts, coordinates, the samples its surface would give),
+//! so that no request can exhaust the service.
 
 use cairn_geometry::Mesh;
-use cairn_geometry::fpfh::{GlobalParams, register_global};
+use cairn_geometry::convert::GeometryError;
+use cairn_geometry::fpfh::{GlobalError, GlobalParams, register_global};
 use cairn_geometry::grid::{PointGrid, estimate_normals};
 use cairn_geometry::icp::{IcpParams, SurfaceTarget, accumulate, evaluate, exp_se3, icp};
+use cairn_geometry::mesh::MeshError;
 use cairn_geometry::segment::{GroundParams, Plane, ground_plane};
+use cairn_protocol::BlobError;
+use cairn_protocol::messages::TriangleMesh;
 use nalgebra::{Isometry3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 
+/// How much of the pose is known: the wire's definition, the only one.
+pub use cairn_protocol::messages::RefineMode;
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
 pub use cairn_site_config::params::RefineParams;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum RefineMode {
-    /// Start from the given pose.
-    Local,
-    /// The position is roughly known, the orientation not: try many orientations.
-    MultiStart,
-    /// Search the whole neighbourhood by descriptors first.
-    Global,
-}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refined {
@@ -36,14 +36,129 @@ pub struct Refined {
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RefineError {
+    #[error("the stone model has {count} {what}, more than the {max} allowed")]
+    TooLarge {
+        what: &'static str,
+        count: usize,
+        max: usize,
+    },
     #[error("the stone model: {0}")]
-    Model(String),
-    #[error("only {found} map points off the ground near {at:?}: the stone is not in the map there")]
-    NoScene { found: usize, at: [f64; 3] },
+    Wire(#[from] BlobError),
+    #[error("the stone model: {0}")]
+    Mesh(#[from] MeshError),
+    #[error("the stone model: vertex {vertex} is not a finite number")]
+    NonFiniteVertex { vertex: usize },
+    #[error("the stone model: vertex {vertex} lies {distance} m from the model's origin, beyond {max} m")]
+    VertexOutOfRange { vertex: usize, distance: f64, max: f64 },
+    #[error("the stone model: triangle {triangle} names one vertex twice")]
+    DegenerateTriangle { triangle: usize },
+    #[error(
+        "the stone model: its surface ({area:.1} m²) would give {samples:.0} samples {spacing} m apart, more than the {max} allowed"
+    )]
+    TooManySamples {
+        area: f64,
+        samples: f64,
+        spacing: f64,
+        max: usize,
+    },
+    #[error("the stone model: its surface gives only {samples} samples, fewer than {min}: too small or degenerate")]
+    TooFewSamples { samples: usize, min: usize },
+    #[error("the initial pose: {0}")]
+    Pose(#[from] GeometryError),
+    #[error("the initial position {at:?} lies more than {max} m from the site's origin")]
+    InitialOutOfRange { at: [f64; 3], max: f64 },
+    #[error("no map yet: nothing has been registered")]
+    NoMap,
+    #[error("only {found} map points off the ground near {at:?}, fewer than {min}: the stone is not in the map there")]
+    NoScene { found: usize, min: usize, at: [f64; 3] },
     #[error("global registration: {0}")]
-    Global(String),
+    Global(#[from] GlobalError),
     #[error("the best fit matches {fitness:.0}% of the scene, under the {min:.0}% required", fitness = fitness * 100.0, min = min * 100.0)]
     PoorFit { fitness: f64, min: f64 },
+}
+
+/// A caller's model from the wire: its size bounded before it is decoded, then checked as
+/// `check_model` does.
+pub fn model_from_wire(mesh: &TriangleMesh, params: &RefineParams) -> Result<Mesh, RefineError> {
+    let too_large = |what, count: usize, max: usize| {
+        if count > max {
+            Err(RefineError::TooLarge { what, count, max })
+        } else {
+            Ok(())
+        }
+    };
+    too_large("vertices", mesh.vertices.len("vertices")?, params.max_vertices)?;
+    too_large("triangles", mesh.triangles.len("triangles")?, params.max_triangles)?;
+    let (vertices, triangles) = mesh.decode()?;
+    let mesh = Mesh {
+        vertices: vertices
+            .iter()
+            .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .collect(),
+        triangles,
+    };
+    check_model(&mesh, params)?;
+    Ok(mesh)
+}
+
+/// Whether a stone model (in its own frame) can be refined at all, and at a bounded cost:
+/// counts, finite coordinates near its origin, no triangle naming a vertex twice, and a
+/// surface that gives between `min_model_samples` and `max_surface_samples` samples.
+pub fn check_model(mesh: &Mesh, params: &RefineParams) -> Result<(), RefineError> {
+    for (what, count, max) in [
+        ("vertices", mesh.vertices.len(), params.max_vertices),
+        ("triangles", mesh.triangles.len(), params.max_triangles),
+    ] {
+        if count > max {
+            return Err(RefineError::TooLarge { what, count, max });
+        }
+    }
+    for (vertex, v) in mesh.vertices.iter().enumerate() {
+        if !v.iter().all(|c| c.is_finite()) {
+            return Err(RefineError::NonFiniteVertex { vertex });
+        }
+        let distance = v.coords.norm();
+        if distance > params.max_model_radius {
+            return Err(RefineError::VertexOutOfRange {
+                vertex,
+                distance,
+                max: params.max_model_radius,
+            });
+        }
+    }
+    let mut area = 0.0;
+    for (triangle, t) in mesh.triangles.iter().enumerate() {
+        let [a, b, c] = t.map(|i| mesh.vertices.get(i as usize));
+        let (Some(a), Some(b), Some(c)) = (a, b, c) else {
+            let index = t
+                .iter()
+                .copied()
+                .find(|&i| i as usize >= mesh.vertices.len())
+                .unwrap_or(0);
+            return Err(MeshError::BadIndex {
+                triangle,
+                index,
+                vertices: mesh.vertices.len(),
+            }
+            .into());
+        };
+        if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
+            return Err(RefineError::DegenerateTriangle { triangle });
+        }
+        // Zero-area slivers are legal (exports make them); sampling skips them.
+        area += (b - a).cross(&(c - a)).norm() / 2.0;
+    }
+    let spacing = params.surface_spacing;
+    let samples = area / (spacing * spacing);
+    if samples > params.max_surface_samples as f64 {
+        return Err(RefineError::TooManySamples {
+            area,
+            samples,
+            spacing,
+            max: params.max_surface_samples,
+        });
+    }
+    Ok(())
 }
 
 /// The 24 rotations of a cube, as starting orientations.
@@ -78,23 +193,31 @@ pub fn refine_pose(
     mode: RefineMode,
     params: &RefineParams,
 ) -> Result<Refined, RefineError> {
-    let samples = mesh
-        .sample_surface(params.surface_spacing)
-        .map_err(|e| RefineError::Model(e.to_string()))?;
-    if samples.len() < 50 {
-        return Err(RefineError::Model(format!(
-            "its surface gives only {} samples: too small or degenerate",
-            samples.len()
-        )));
+    check_model(mesh, params)?;
+    let centre = initial.translation.vector;
+    if !centre.iter().all(|c| c.abs() <= params.max_initial_distance) {
+        return Err(RefineError::InitialOutOfRange {
+            at: centre.into(),
+            max: params.max_initial_distance,
+        });
+    }
+    let samples = mesh.sample_surface(params.surface_spacing)?;
+    if samples.len() < params.min_model_samples {
+        return Err(RefineError::TooFewSamples {
+            samples: samples.len(),
+            min: params.min_model_samples,
+        });
+    }
+    if map.is_empty() {
+        return Err(RefineError::NoMap);
     }
     let radius = samples.iter().map(|(p, _)| p.coords.norm()).fold(0.0, f64::max);
-    let center = initial.translation.vector;
     // The ground is fitted on a ring around the stone, so that the stone cannot pass for it
     // and the plane is local enough to follow the terrain under the stone.
     let reach = radius + params.search_margin;
     let ring: Vec<Point3<f64>> = map
         .iter()
-        .filter(|p| (reach..reach + 1.5).contains(&(p.coords - center).xy().norm()))
+        .filter(|p| (reach..reach + 1.5).contains(&(p.coords - centre).xy().norm()))
         .copied()
         .collect();
     let ground = ground_plane(
@@ -107,14 +230,15 @@ pub fn refine_pose(
     let scene: Vec<Point3<f64>> = map
         .iter()
         .filter(|p| {
-            (p.coords - center).norm() < reach && ground.is_none_or(|g| g.distance(p) > params.ground_clearance)
+            (p.coords - centre).norm() < reach && ground.is_none_or(|g| g.distance(p) > params.ground_clearance)
         })
         .copied()
         .collect();
-    if scene.len() < 30 {
+    if scene.len() < params.min_scene_points {
         return Err(RefineError::NoScene {
             found: scene.len(),
-            at: center.into(),
+            min: params.min_scene_points,
+            at: centre.into(),
         });
     }
     let target = SurfaceTarget::new(&samples, params.stages.first().copied().unwrap_or(0.4).max(0.1));
@@ -160,10 +284,9 @@ pub fn refine_pose(
                 &grid,
                 0.15,
                 6,
-                Some(&Point3::from(center + Vector3::new(0.0, 0.0, 50.0))),
+                Some(&Point3::from(centre + Vector3::new(0.0, 0.0, 50.0))),
             );
-            let found = register_global(&samples, &scene, &normals, &GlobalParams::default())
-                .map_err(|e| RefineError::Global(e.to_string()))?;
+            let found = register_global(&samples, &scene, &normals, &GlobalParams::default())?;
             (vec![found.scene_from_model], params.stages.len())
         }
     };
@@ -187,7 +310,8 @@ pub fn refine_pose(
     let Some((world_from_stone, _)) = best else {
         return Err(RefineError::NoScene {
             found: scene.len(),
-            at: center.into(),
+            min: params.min_scene_points,
+            at: centre.into(),
         });
     };
     let world_from_stone = match &ground {
@@ -259,4 +383,155 @@ fn rest_on_ground(
         }
     }
     pose.inverse()
+}
+
+#[cfg(test)]
+mod tests {
+    use cairn_fabric::RpcRefusal;
+    use cairn_geometry::mesh::icosphere;
+    use cairn_protocol::messages::RpcCode;
+
+    use super::*;
+
+    /// A 30 cm ball in its own frame.
+    fn ball() -> Mesh {
+        let mut mesh = icosphere(3);
+        mesh.scale(0.3);
+        mesh
+    }
+
+    /// A floor 6 m square and the ball's upper part resting on it at `at`, as a map sees them.
+    fn scene(at: &Point3<f64>) -> Vec<Point3<f64>> {
+        let mut map = Vec::new();
+        for i in -60..60 {
+            for j in -60..60 {
+                map.push(Point3::new(i as f64 * 0.05, j as f64 * 0.05, 0.0));
+            }
+        }
+        let surface = ball().sample_surface(0.02).unwrap();
+        map.extend(
+            surface
+                .iter()
+                .map(|(p, _)| at + p.coords)
+                .filter(|p| p.z > 0.02 && p.z - at.z > -0.1),
+        );
+        map
+    }
+
+    fn code(e: &RefineError) -> RpcCode {
+        e.code()
+    }
+
+    #[test]
+    fn a_stone_in_the_map_refines_and_every_refusal_has_its_code() {
+        let params = RefineParams::default();
+        let at = Point3::new(1.0, 0.5, 0.31);
+        let map = scene(&at);
+        let near = Isometry3::translation(1.08, 0.45, 0.36);
+        let refined = refine_pose(&ball(), &near, &map, RefineMode::Local, &params).unwrap();
+        assert!((refined.world_from_stone.translation.vector - at.coords).norm() < 0.02);
+
+        let refuse = |mesh: &Mesh, initial: &Isometry3<f64>, map: &[Point3<f64>], params: &RefineParams| {
+            refine_pose(mesh, initial, map, RefineMode::Local, params).unwrap_err()
+        };
+        // Nothing registered yet.
+        let e = refuse(&ball(), &near, &[], &params);
+        assert_eq!((code(&e), &e), (RpcCode::NotReady, &RefineError::NoMap));
+        // Nothing there.
+        let e = refuse(&ball(), &Isometry3::translation(-2.0, -2.0, 0.3), &map, &params);
+        assert!(
+            matches!(e, RefineError::NoScene { .. }) && code(&e) == RpcCode::TooFewPoints,
+            "{e}"
+        );
+        // Something there, but not enough of it explained.
+        let strict = RefineParams {
+            min_fitness: 1.0,
+            ..params.clone()
+        };
+        let mut cluttered = map.clone();
+        cluttered.extend((0..40).map(|k| Point3::new(1.0 + 0.01 * k as f64, 0.9, 0.3)));
+        let e = refuse(&ball(), &near, &cluttered, &strict);
+        assert!(
+            matches!(e, RefineError::PoorFit { .. }) && code(&e) == RpcCode::PoorFit,
+            "{e}"
+        );
+        // Global registration on a few scattered points finds nothing to match.
+        let sparse: Vec<Point3<f64>> = (0..40)
+            .map(|k| Point3::new(1.0 + 0.013 * k as f64, 0.5 + 0.007 * k as f64, 0.2 + 0.005 * k as f64))
+            .collect();
+        let e = refine_pose(&ball(), &near, &sparse, RefineMode::Global, &params).unwrap_err();
+        assert!(matches!(e, RefineError::Global(_)), "{e}");
+        assert!(matches!(code(&e), RpcCode::TooFewPoints | RpcCode::NotFound), "{e}");
+        // The initial position off the site.
+        let e = refuse(&ball(), &Isometry3::translation(1e9, 0.0, 0.0), &map, &params);
+        assert!(matches!(e, RefineError::InitialOutOfRange { .. }) && code(&e) == RpcCode::BadRequest);
+    }
+
+    #[test]
+    fn models_beyond_the_bounds_are_refused_before_any_work() {
+        let params = RefineParams::default();
+        let ball = ball();
+        let vertices: Vec<[f32; 3]> = ball
+            .vertices
+            .iter()
+            .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+            .collect();
+        let wire = |vertices: &[[f32; 3]], triangles: &[[u32; 3]]| {
+            model_from_wire(&TriangleMesh::new(vertices, triangles), &params)
+        };
+        assert!(wire(&vertices, &ball.triangles).is_ok());
+        let bad = |e: Result<Mesh, RefineError>| {
+            let e = e.unwrap_err();
+            assert_eq!(code(&e), RpcCode::BadRequest, "{e}");
+            e
+        };
+        // f32::MAX and NaN coordinates.
+        let mut huge = vertices.clone();
+        huge[3] = [f32::MAX, 0.0, f32::MAX];
+        assert!(matches!(
+            bad(wire(&huge, &ball.triangles)),
+            RefineError::VertexOutOfRange { vertex: 3, .. }
+        ));
+        huge[3] = [f32::NAN, 0.0, 0.0];
+        assert!(matches!(
+            bad(wire(&huge, &ball.triangles)),
+            RefineError::NonFiniteVertex { vertex: 3 }
+        ));
+        // A surface too large to sample at the spacing: a ball of 4.9 m.
+        let large: Vec<[f32; 3]> = vertices.iter().map(|v| v.map(|c| c / 0.3 * 4.9)).collect();
+        assert!(matches!(
+            bad(wire(&large, &ball.triangles)),
+            RefineError::TooManySamples { .. }
+        ));
+        // Too small to refine, degenerate, or naming a vertex that is not there.
+        let tiny: Vec<[f32; 3]> = vertices.iter().map(|v| v.map(|c| c / 30.0)).collect();
+        let tiny = wire(&tiny, &ball.triangles).unwrap();
+        let e = refine_pose(
+            &tiny,
+            &Isometry3::identity(),
+            &[Point3::origin()],
+            RefineMode::Local,
+            &params,
+        );
+        assert!(matches!(e, Err(RefineError::TooFewSamples { .. })), "{e:?}");
+        let mut triangles = ball.triangles.clone();
+        triangles[7] = [4, 9, 4];
+        assert!(matches!(
+            bad(wire(&vertices, &triangles)),
+            RefineError::DegenerateTriangle { triangle: 7 }
+        ));
+        triangles[7] = [4, 9, 100_000];
+        assert!(matches!(bad(wire(&vertices, &triangles)), RefineError::Wire(_)));
+        // Counts beyond the bounds are refused on the blob's length, before it is decoded.
+        let many = vec![[0.0f32; 3]; params.max_vertices + 1];
+        assert!(matches!(
+            bad(wire(&many, &ball.triangles)),
+            RefineError::TooLarge { what: "vertices", .. }
+        ));
+        let many = vec![[0, 1, 2]; params.max_triangles + 1];
+        assert!(matches!(
+            bad(wire(&vertices, &many)),
+            RefineError::TooLarge { what: "triangles", .. }
+        ));
+    }
 }

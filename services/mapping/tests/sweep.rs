@@ -4,10 +4,11 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use cairn_mapping::Pipeline;
+use cairn_mapping::evaluate::{TrueStone, score_detections};
+use cairn_mapping::{Input, Pipeline};
 use cairn_protocol::keys::LidarSide;
 use cairn_sim::scripted::{TruthSurfaces, cabin_sweep};
-use cairn_sim::twin::Twin;
+use cairn_sim::twin::{Emitted, Twin};
 use cairn_site_config::SiteConfig;
 use nalgebra::Point3;
 
@@ -24,6 +25,39 @@ fn wrap_deg(a: f64) -> f64 {
     (a + 180.0).rem_euclid(360.0) - 180.0
 }
 
+/// The twin's output of one step as the pipeline's inputs, in the order the node gets them.
+fn inputs(stamp_ns: u64, out: &Emitted) -> Vec<Input> {
+    let mut inputs = Vec::new();
+    if let Some(sample) = &out.imu {
+        inputs.push(Input::Imu {
+            stamp_ns,
+            sample: sample.clone(),
+        });
+    }
+    if let Some(fix) = &out.gnss {
+        inputs.push(Input::Gnss {
+            stamp_ns,
+            fix: fix.clone(),
+        });
+    }
+    if let Some(state) = &out.joint_states {
+        inputs.push(Input::Joints {
+            stamp_ns,
+            state: state.clone(),
+        });
+    }
+    for (side, cloud) in LidarSide::BOTH.into_iter().zip(&out.lidar) {
+        if let Some(cloud) = cloud {
+            inputs.push(Input::Scan {
+                side,
+                stamp_ns,
+                cloud: cloud.clone(),
+            });
+        }
+    }
+    inputs
+}
+
 /// Sweeps the cabin through 350° with the pipeline listening, comparing against truth as it
 /// goes.
 fn sweep(site: &SiteConfig) -> Swept {
@@ -34,47 +68,40 @@ fn sweep(site: &SiteConfig) -> Swept {
     let mut position_errors = Vec::new();
     let mut heading_errors_deg = Vec::new();
     let mut failures = Vec::new();
+    let mut refused = Vec::new();
     let mut truth_history = std::collections::VecDeque::new();
     cabin_sweep(&mut twin, 3.05, 0.5, |twin, t, out| {
-        if let Some(m) = &out.imu {
-            pipeline.imu(t, m).unwrap();
-        }
-        if let Some(m) = &out.gnss {
-            pipeline.gnss(t, m).unwrap();
-        }
-        if let Some(m) = &out.joint_states {
-            pipeline.joint_states(t, m).unwrap();
-        }
-        for (i, cloud) in out.lidar.iter().enumerate() {
-            if let Some(cloud) = cloud {
-                pipeline.queue_scan(LidarSide::BOTH[i], t, cloud.clone());
-            }
-        }
         let w = &twin.world;
         let truth = w.model.forward(&w.world_from_chassis, &w.joints);
         truth_history.push_back((t, [truth.world_from_lidar_left, truth.world_from_lidar_right]));
         if truth_history.len() > 100 {
             truth_history.pop_front();
         }
-        for (side, stamp, result) in pipeline.process_scans() {
-            match result {
-                Ok(report) => {
-                    let sensor = if side == LidarSide::Left { 0 } else { 1 };
-                    let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == stamp) else {
-                        continue;
-                    };
-                    let true_sensor = sensors[sensor];
-                    let prior = pipeline
-                        .scan_context(side, stamp)
-                        .map(|(c, _)| c.world_from_sensor)
-                        .unwrap();
-                    scans.push((
-                        sensor,
-                        (prior.translation.vector - true_sensor.translation.vector).norm(),
-                        (report.world_from_sensor.translation.vector - true_sensor.translation.vector).norm(),
-                    ));
+        for input in inputs(t, out) {
+            let fed = pipeline.feed(input);
+            if let Some(e) = &fed.refused {
+                refused.push((t, e.to_string()));
+            }
+            for scan in fed.scans {
+                match scan.result {
+                    Ok(report) => {
+                        let sensor = if scan.side == LidarSide::Left { 0 } else { 1 };
+                        let Some((_, sensors)) = truth_history.iter().find(|(at, _)| *at == scan.stamp_ns) else {
+                            continue;
+                        };
+                        let true_sensor = sensors[sensor];
+                        let prior = pipeline
+                            .scan_context(scan.side, scan.stamp_ns)
+                            .map(|(c, _)| c.world_from_sensor)
+                            .unwrap();
+                        scans.push((
+                            sensor,
+                            (prior.translation.vector - true_sensor.translation.vector).norm(),
+                            (report.world_from_sensor.translation.vector - true_sensor.translation.vector).norm(),
+                        ));
+                    }
+                    Err(e) => failures.push(e.to_string()),
                 }
-                Err(e) => failures.push(e.to_string()),
             }
         }
         if let (true, Some(chassis), Some(state)) = (
@@ -92,8 +119,13 @@ fn sweep(site: &SiteConfig) -> Swept {
         }
     })
     .unwrap();
-    // Only the first scans, before the estimate exists, may be refused.
+    // Only the first scans, before the estimate exists, may be dropped; and only the first IMU
+    // sample refused (the test turns the cabin to its start at once: it sees that turn).
     assert!(failures.len() <= 4, "{failures:?}");
+    assert!(
+        refused.len() <= 1 && refused.iter().all(|(t, _)| *t <= 10_000_000),
+        "{refused:?}"
+    );
     Swept {
         twin,
         pipeline,
@@ -161,172 +193,160 @@ fn a_cabin_sweep_localises_the_machine_maps_the_site_and_finds_every_stone() {
     assert!(map_rmse < 0.05, "map rmse {map_rmse}");
     assert!(pipeline.counters.points_self > 0, "the arm was never filtered out");
 
-    // 4. Every stone 30 cm clear of the others is one detection; no detection is two stones.
-    let detections = pipeline.detect();
-    let owner = |p: &Point3<f64>| (0..truth.stones.len()).find(|&i| truth.stone_distance(i, p, 0.1).is_some());
-    let mut covering = vec![Vec::new(); truth.stones.len()];
-    let mut phantom = 0;
-    for (d, detection) in detections.iter().enumerate() {
-        let mut votes = vec![0usize; truth.stones.len()];
-        for p in &detection.points {
-            if let Some(i) = owner(p) {
-                votes[i] += 1;
-            }
-        }
-        let total: usize = votes.iter().sum();
-        match votes.iter().enumerate().max_by_key(|(_, v)| **v) {
-            Some((i, &v)) if v * 2 > detection.points.len() => {
-                covering[i].push(d);
-                assert!(v * 10 >= total * 9, "detection {d} merges stones: {votes:?}");
-            }
-            _ => phantom += 1,
-        }
-    }
-    let mut isolated = 0;
-    for (i, (id, _, grid)) in truth.stones.iter().enumerate() {
-        let clearance = truth
-            .stones
-            .iter()
-            .enumerate()
-            .filter(|(j, _)| *j != i)
-            .map(|(_, (_, _, other))| {
-                grid.points()
-                    .iter()
-                    .step_by(10)
-                    .filter_map(|p| other.nearest(p, 0.3))
-                    .count()
-            })
-            .sum::<usize>();
-        let seen = map
-            .iter()
-            .filter(|p| truth.stone_distance(i, p, 0.05).is_some())
-            .count();
-        if clearance > 0 || seen < 20 {
-            continue;
-        }
-        isolated += 1;
-        assert_eq!(
-            covering[i].len(),
-            1,
-            "stone {id} ({seen} map points) is covered by {} detections",
-            covering[i].len()
+    // 4. Every stone 30 cm clear of the others is one detection; no detection is two stones,
+    // and none is on no stone. On this site every stone is clear of the others and seen: all
+    // of them must be found, the poorly seen ones too.
+    let products = pipeline.products();
+    let stones: Vec<TrueStone> = truth
+        .stones
+        .iter()
+        .map(|(id, _, surface)| TrueStone { id, surface })
+        .collect();
+    let score = score_detections(&products.detections, &map, &stones, 0.3);
+    for stone in &score.stones {
+        println!(
+            "{}: isolated {}, {} map points, {} detections",
+            stone.id, stone.isolated, stone.seen, stone.detections
         );
     }
     println!(
-        "detections: {} for {} stones ({isolated} isolated and seen), {phantom} not on a stone",
-        detections.len(),
-        truth.stones.len()
+        "detections: {} for {} stones ({} isolated and seen, {} found once), {} not on a stone, {} merging stones",
+        products.detections.len(),
+        stones.len(),
+        score.findable(),
+        score.found_once(),
+        score.phantoms,
+        score.merged
     );
-    assert!(
-        isolated >= truth.stones.len() / 2,
-        "only {isolated} stones were isolated and seen"
-    );
-    assert!(phantom <= 1, "{phantom} detections are not on a stone");
+    for stone in &score.stones {
+        assert!(
+            stone.findable(),
+            "{} is no longer isolated and seen: {stone:?}",
+            stone.id
+        );
+        assert_eq!(
+            stone.detections, 1,
+            "{} is covered by {} detections",
+            stone.id, stone.detections
+        );
+    }
+    assert_eq!(score.phantoms, 0, "detections not on a stone");
+    assert_eq!(score.merged, 0, "detections merging stones");
+    // The products agree with the map they came from.
+    assert_eq!(products.points, map);
+    assert!(products.coarse.len() < map.len() && products.coarse.len() > map.len() / 20);
+    assert!(products.elevation.heights.iter().filter(|h| h.is_finite()).count() > 1000);
 }
+
+/// The refinement's bounds on the 8-stone site, stone by stone (position m, rotation °): the
+/// issue's 2 cm and 2° where a stone meets them today, and its error today with a little room
+/// where it does not (the rotation of a rounded stone seen from one side is weakly observable),
+/// so that a regression on the hard stones fails too. stone-007 is the poorly seen one (about
+/// a hundred map cells, half hidden behind its neighbours).
+const BOUNDS: &[(&str, f64, f64)] = &[
+    ("stone-000", 0.02, 6.0),
+    ("stone-001", 0.02, 2.0),
+    ("stone-002", 0.02, 2.5),
+    ("stone-003", 0.02, 4.0),
+    ("stone-004", 0.02, 2.0),
+    ("stone-005", 0.02, 3.5),
+    ("stone-006", 0.02, 2.0),
+    ("stone-007", 0.02, 2.0),
+];
+
+/// Stones that global registration finds (within their bounds) today, among the even ones
+/// tried; on the others it may refuse, but never accept a wrong pose.
+const GLOBAL_FOUND: &[&str] = &["stone-000", "stone-004"];
 
 #[test]
 fn stone_poses_refine_to_truth_from_20_cm_and_15_degrees_off_and_from_no_orientation() {
-    use cairn_mapping::refine::{RefineMode, RefineParams, refine_pose};
-    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    use cairn_mapping::evaluate::{perturbed_start, pose_error};
+    use cairn_mapping::refine::{RefineMode, refine_pose};
+    use nalgebra::{Isometry3, UnitQuaternion};
     let mut site = SiteConfig::embedded_default().unwrap();
     if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut site.inventory {
         *count = 8;
     }
+    let params = site.mapping.refine.clone();
     let Swept { twin, pipeline, .. } = sweep(&site);
     let map = pipeline.map_points();
     let truth = TruthSurfaces::new(&twin, 0.01);
-    let mut worst_position: f64 = 0.0;
-    let mut multi_ok = 0;
-    let mut tried = 0;
-    let mut global_ok = 0;
-    let mut rotations = Vec::new();
+    assert_eq!(truth.stones.len(), 8);
+    let mut failures = Vec::new();
+    let within = |id: &str, what: &str, (dt, dr): (f64, f64), failures: &mut Vec<String>| match BOUNDS
+        .iter()
+        .find(|(b, ..)| *b == id)
+    {
+        Some((_, position, rotation)) if dt < *position && dr < *rotation => true,
+        Some((_, position, rotation)) => {
+            failures.push(format!(
+                "{id}: {what} {:.2} cm, {dr:.2}° beyond {:.1} cm, {rotation}°",
+                dt * 100.0,
+                position * 100.0
+            ));
+            false
+        }
+        None => {
+            failures.push(format!("{id}: no bound ({what} {:.2} cm, {dr:.2}°)", dt * 100.0));
+            false
+        }
+    };
     for (k, (id, world_from_stone, _)) in truth.stones.iter().enumerate() {
         let mesh = &twin.world.stones[k].shape.mesh;
-        // 20 cm and 15° off, in a different direction for each stone.
-        let a = k as f64 * 2.4;
-        let offset = Vector3::new(a.cos(), a.sin(), 0.5).normalize() * 0.2;
-        let axis = nalgebra::Unit::new_normalize(Vector3::new((a * 1.7).sin(), (a * 0.9).cos(), 0.6));
-        let initial = Isometry3::from_parts(
-            Translation3::from(world_from_stone.translation.vector + offset),
-            UnitQuaternion::from_axis_angle(&axis, 15f64.to_radians()) * world_from_stone.rotation,
-        );
-        let error = |p: &Isometry3<f64>| {
-            (
-                (p.translation.vector - world_from_stone.translation.vector).norm(),
-                p.rotation.angle_to(&world_from_stone.rotation).to_degrees(),
-            )
-        };
-        let refined = refine_pose(mesh, &initial, &map, RefineMode::Local, &RefineParams::default())
-            .unwrap_or_else(|e| panic!("{id}: {e}"));
-        let (dt, dr) = error(&refined.world_from_stone);
+        let initial = perturbed_start(world_from_stone, k);
+        let refined =
+            refine_pose(mesh, &initial, &map, RefineMode::Local, &params).unwrap_or_else(|e| panic!("{id}: {e}"));
+        let (dt, dr) = pose_error(&refined.world_from_stone, world_from_stone);
         println!(
-            "{id}: local from 20 cm/15° → {:.1} cm, {dr:.2}°, fitness {:.2}, rmse {:.3} m over {} points",
+            "{id}: local from 20 cm/15° → {:.2} cm, {dr:.2}°, fitness {:.2}, rmse {:.3} m over {} points",
             dt * 100.0,
             refined.fitness,
             refined.rmse,
             refined.scene_points
         );
-        if refined.scene_points >= 150 {
-            worst_position = worst_position.max(dt);
-            rotations.push(dr);
-        }
+        within(id, "local", (dt, dr), &mut failures);
         if k % 2 == 1 {
             continue;
         }
-        tried += 1;
         // Unknown orientation: only the position guess.
         let blind = Isometry3::from_parts(initial.translation, UnitQuaternion::identity());
-        if let Ok(r) = refine_pose(mesh, &blind, &map, RefineMode::MultiStart, &RefineParams::default()) {
-            let (dt, dr) = error(&r.world_from_stone);
-            println!(
-                "{id}: multi-start ({} starts) → {:.1} cm, {dr:.2}°, fitness {:.2}",
-                r.starts_tried,
-                dt * 100.0,
-                r.fitness
-            );
-            if dt < 0.02 && dr < 2.0 {
-                multi_ok += 1;
-            }
-        }
-        match refine_pose(mesh, &blind, &map, RefineMode::Global, &RefineParams::default()) {
+        // Every stone tried is found as well as from a close guess.
+        match refine_pose(mesh, &blind, &map, RefineMode::MultiStart, &params) {
             Ok(r) => {
-                let (dt, dr) = error(&r.world_from_stone);
+                let error = pose_error(&r.world_from_stone, world_from_stone);
                 println!(
-                    "{id}: global → {:.1} cm, {dr:.2}°, fitness {:.2}",
+                    "{id}: multi-start ({} starts) → {:.2} cm, {:.2}°, fitness {:.2}",
+                    r.starts_tried,
+                    error.0 * 100.0,
+                    error.1,
+                    r.fitness
+                );
+                within(id, "multi-start", error, &mut failures);
+            }
+            Err(e) => failures.push(format!("{id}: multi-start refused: {e}")),
+        }
+        match refine_pose(mesh, &blind, &map, RefineMode::Global, &params) {
+            Ok(r) => {
+                let (dt, dr) = pose_error(&r.world_from_stone, world_from_stone);
+                println!(
+                    "{id}: global → {:.2} cm, {dr:.2}°, fitness {:.2}",
                     dt * 100.0,
                     r.fitness
                 );
-                if dt < 0.02 && dr < 2.0 {
-                    global_ok += 1;
-                }
                 // It may refuse; it must not be confidently wrong.
-                assert!(
-                    dt < 0.05 && dr < 10.0,
-                    "{id}: global registration accepted a wrong pose ({dt} m, {dr}°)"
-                );
+                if !(dt < 0.05 && dr < 10.0) {
+                    failures.push(format!(
+                        "{id}: global registration accepted a wrong pose ({dt} m, {dr}°)"
+                    ));
+                } else if GLOBAL_FOUND.contains(&id.as_str()) {
+                    within(id, "global", (dt, dr), &mut failures);
+                }
+            }
+            Err(e) if GLOBAL_FOUND.contains(&id.as_str()) => {
+                failures.push(format!("{id}: global registration no longer finds it: {e}"))
             }
             Err(e) => println!("{id}: global refused: {e}"),
         }
     }
-    rotations.sort_by(f64::total_cmp);
-    let median = rotations[rotations.len() / 2];
-    println!(
-        "local refinement, stones seen by ≥150 map cells: worst {:.1} cm, rotation errors {rotations:.2?}°; multi-start within 2 cm/2°: {multi_ok} of {tried}, global: {global_ok} of {tried}",
-        worst_position * 100.0
-    );
-    // The position meets 2 cm on every stone seen well; the rotation of a rounded stone seen
-    // from one side is weakly observable (its cost is flat to within the map's noise), so only
-    // the typical rotation is held to 2° here. The benchmark reports each.
-    assert!(
-        rotations.len() >= truth.stones.len() / 2,
-        "only {} stones seen well",
-        rotations.len()
-    );
-    assert!(worst_position < 0.02, "worst refined position error {worst_position} m");
-    assert!(
-        median < 2.0 && rotations.iter().all(|r| *r < 6.0),
-        "rotation errors {rotations:?}°"
-    );
-    assert!(multi_ok * 2 >= tried, "multi-start found only {multi_ok} of {tried}");
-    assert!(global_ok >= 1, "global registration found none of {tried}");
+    assert!(failures.is_empty(), "{failures:#?}");
 }
