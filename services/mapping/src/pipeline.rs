@@ -461,3 +461,121 @@ impl Pipeline {
         self.estimator.latest().map(|s| self.estimator.world_from_chassis(&s))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use cairn_protocol::messages::GnssFixQuality;
+
+    use super::*;
+
+    /// A standing machine's level readings for steps `from..to` (5 ms apart) from `epoch_ns`.
+    fn readings(epoch_ns: u64, from: u64, to: u64) -> Vec<Input> {
+        let mut inputs = Vec::new();
+        for k in from..to {
+            let stamp_ns = epoch_ns + k * 5_000_000;
+            if k.is_multiple_of(20) {
+                inputs.push(Input::Gnss {
+                    stamp_ns,
+                    fix: GnssFix {
+                        position_enu: [3.0, -2.0, 1.5],
+                        std_dev: [0.01, 0.01, 0.02],
+                        quality: GnssFixQuality::RtkFixed,
+                        satellites: 20,
+                        heading_deg: Some(30.0),
+                    },
+                });
+            }
+            if k.is_multiple_of(2) {
+                inputs.push(Input::Joints {
+                    stamp_ns,
+                    state: JointState {
+                        names: Joints::NAMES.iter().map(|s| s.to_string()).collect(),
+                        positions: vec![0.0, 0.0, -1.0, 0.0, 0.0, 0.5],
+                        ..JointState::default()
+                    },
+                });
+            }
+            inputs.push(Input::Imu {
+                stamp_ns,
+                sample: ImuSample {
+                    angular_velocity: [0.0; 3],
+                    linear_acceleration: [0.0, 0.0, 9.81],
+                    orientation_xyzw: None,
+                },
+            });
+        }
+        inputs
+    }
+
+    fn scan(stamp_ns: u64, points: &[[f32; 3]]) -> Input {
+        Input::Scan {
+            side: LidarSide::Left,
+            stamp_ns,
+            cloud: PointCloud::from_points(points),
+        }
+    }
+
+    #[test]
+    fn bad_scans_are_refused_waiting_ones_are_bounded_and_a_clock_restart_drops_them() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let mut pipeline = Pipeline::new(&site);
+        let epoch_ns = 1_000_000_000_000;
+        let mut poses = 0;
+        for input in readings(epoch_ns, 0, 200) {
+            let fed = pipeline.feed(input);
+            assert_eq!(fed.refused, None);
+            poses += usize::from(fed.pose.is_some());
+        }
+        assert!(poses > 150, "{poses} poses out of 200 IMU samples");
+        let now_ns = epoch_ns + 199 * 5_000_000;
+        let points = [[5.0, 0.0, -1.0]; 10];
+        // Far in the future, and empty: refused whole.
+        let fed = pipeline.feed(scan(now_ns + 1_000_000 * 1_000_000_000, &points));
+        assert!(
+            matches!(fed.refused, Some(PipelineError::Input(InputError::TimeJump { .. }))),
+            "{fed:?}"
+        );
+        let fed = pipeline.feed(scan(now_ns, &[]));
+        assert!(matches!(fed.refused, Some(PipelineError::EmptyScan { .. })), "{fed:?}");
+        assert_eq!(pipeline.counters.inputs_refused, 2);
+        // A second ahead: they wait for the estimate, at most `max_pending_scans` of them.
+        let max = site.mapping.mapper.max_pending_scans;
+        for k in 0..max as u64 {
+            let fed = pipeline.feed(scan(now_ns + 1_000_000_000 + k, &points));
+            assert!(fed.refused.is_none() && fed.scans.is_empty(), "{fed:?}");
+        }
+        let fed = pipeline.feed(scan(now_ns + 2_000_000_000, &points));
+        assert!(
+            matches!(
+                fed.scans.as_slice(),
+                [ScanOutcome {
+                    result: Err(PipelineError::Overflow { .. }),
+                    ..
+                }]
+            ),
+            "{fed:?}"
+        );
+        assert_eq!(pipeline.counters.scans_dropped, 1);
+        // The machine's clock restarts: once the jump has held, the waiting scans (on the old
+        // clock) are dropped, and the estimate runs on the new one.
+        let restart_after_s = site.mapping.estimator.clock_reset_after_s;
+        let steps = (restart_after_s / 0.005) as u64 + 40;
+        let mut dropped = 0;
+        let mut refused = 0;
+        let mut last_pose = None;
+        for input in readings(5_000_000_000, 0, steps) {
+            let fed = pipeline.feed(input);
+            refused += usize::from(fed.refused.is_some());
+            dropped += fed
+                .scans
+                .iter()
+                .filter(|s| matches!(s.result, Err(PipelineError::ClockRestarted { .. })))
+                .count();
+            last_pose = fed.pose.map(|p| p.stamp_ns).or(last_pose);
+        }
+        assert_eq!(pipeline.counters.clock_restarts, 1);
+        assert_eq!(dropped, max);
+        assert!(refused > 200, "{refused} readings refused before the restart");
+        assert_eq!(last_pose, Some(5_000_000_000 + (steps - 1) * 5_000_000));
+    }
+}
