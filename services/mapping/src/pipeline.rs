@@ -21,13 +21,13 @@ use crate::slam::{Mapper, ScanContext, ScanError, ScanReport};
 pub enum PipelineError {
     #[error(transparent)]
     Input(#[from] InputError),
-    #[error("{side} scan")]
+    #[error("{side} scan: {source}")]
     Scan {
         side: &'static str,
         #[source]
         source: ScanError,
     },
-    #[error("{side} scan: malformed cloud")]
+    #[error("{side} scan: malformed cloud: {source}")]
     Cloud {
         side: &'static str,
         #[source]
