@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use cairn_mapping::evaluate::{TrueStone, perturbed_start, pose_error, score_detections};
 use cairn_mapping::refine::{RefineMode, refine_pose};
-use cairn_mapping::{Input, Pipeline};
+use cairn_mapping::{Input, MachineStep, Pipeline};
 use cairn_protocol::keys::LidarSide;
 use cairn_sim::scripted::{TruthSurfaces, cabin_sweep};
 use cairn_sim::twin::{Emitted, Twin};
@@ -29,35 +29,14 @@ struct SweepRun {
 
 /// The twin's output of one step as the pipeline's inputs, in the order the node gets them.
 fn inputs(stamp_ns: u64, out: &Emitted) -> Vec<Input> {
-    let mut inputs = Vec::new();
-    if let Some(sample) = &out.imu {
-        inputs.push(Input::Imu {
-            stamp_ns,
-            sample: sample.clone(),
-        });
+    let [left, right] = &out.lidar;
+    MachineStep {
+        imu: out.imu.as_ref(),
+        gnss: out.gnss.as_ref(),
+        joints: out.joint_states.as_ref(),
+        lidar: [left.as_ref(), right.as_ref()],
     }
-    if let Some(fix) = &out.gnss {
-        inputs.push(Input::Gnss {
-            stamp_ns,
-            fix: fix.clone(),
-        });
-    }
-    if let Some(state) = &out.joint_states {
-        inputs.push(Input::Joints {
-            stamp_ns,
-            state: state.clone(),
-        });
-    }
-    for (side, cloud) in LidarSide::BOTH.into_iter().zip(&out.lidar) {
-        if let Some(cloud) = cloud {
-            inputs.push(Input::Scan {
-                side,
-                stamp_ns,
-                cloud: cloud.clone(),
-            });
-        }
-    }
-    inputs
+    .inputs(stamp_ns)
 }
 
 fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {

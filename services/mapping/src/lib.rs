@@ -14,5 +14,6 @@ pub mod refine;
 pub mod slam;
 
 pub use pipeline::{
-    Counters, Fed, Input, MapProducer, MapProducts, MapSnapshot, Pipeline, PipelineError, PoseUpdate, ScanOutcome,
+    Counters, Fed, Input, MachineStep, MapProducer, MapProducts, MapSnapshot, Pipeline, PipelineError, PoseUpdate,
+    ScanOutcome,
 };

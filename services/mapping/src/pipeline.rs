@@ -83,6 +83,52 @@ pub enum Input {
     },
 }
 
+/// What a machine emitted at one instant: the messages that arrived together.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MachineStep<'a> {
+    pub imu: Option<&'a ImuSample>,
+    pub gnss: Option<&'a GnssFix>,
+    pub joints: Option<&'a JointState>,
+    /// Left and right.
+    pub lidar: [Option<&'a PointCloud>; 2],
+}
+
+impl MachineStep<'_> {
+    /// The pipeline's inputs, in the order the node would get them (the estimate before the
+    /// scans it places), for callers that drive the pipeline from a twin or a log.
+    pub fn inputs(&self, stamp_ns: u64) -> Vec<Input> {
+        let mut inputs = Vec::new();
+        if let Some(sample) = self.imu {
+            inputs.push(Input::Imu {
+                stamp_ns,
+                sample: sample.clone(),
+            });
+        }
+        if let Some(fix) = self.gnss {
+            inputs.push(Input::Gnss {
+                stamp_ns,
+                fix: fix.clone(),
+            });
+        }
+        if let Some(state) = self.joints {
+            inputs.push(Input::Joints {
+                stamp_ns,
+                state: state.clone(),
+            });
+        }
+        for (side, cloud) in LidarSide::BOTH.into_iter().zip(self.lidar) {
+            if let Some(cloud) = cloud {
+                inputs.push(Input::Scan {
+                    side,
+                    stamp_ns,
+                    cloud: cloud.clone(),
+                });
+            }
+        }
+        inputs
+    }
+}
+
 /// The state estimate at one IMU sample: what the node publishes at IMU rate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoseUpdate {

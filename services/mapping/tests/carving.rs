@@ -6,9 +6,8 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use cairn_mapping::Pipeline;
 use cairn_mapping::slam::ScanReport;
-use cairn_protocol::keys::LidarSide;
+use cairn_mapping::{MachineStep, Pipeline};
 use cairn_protocol::messages::SimScenario;
 use cairn_sim::scripted::{TruthSurfaces, cabin_sweep};
 use cairn_sim::twin::{Command, Emitted, Twin};
@@ -17,24 +16,17 @@ use nalgebra::Point3;
 
 /// Hands one step of the twin to the pipeline; the scans it registered.
 fn feed(pipeline: &mut Pipeline, t: u64, out: &Emitted) -> Vec<ScanReport> {
-    if let Some(m) = &out.imu {
-        pipeline.imu(t, m).unwrap();
-    }
-    if let Some(m) = &out.gnss {
-        pipeline.gnss(t, m).unwrap();
-    }
-    if let Some(m) = &out.joint_states {
-        pipeline.joint_states(t, m).unwrap();
-    }
-    for (i, cloud) in out.lidar.iter().enumerate() {
-        if let Some(cloud) = cloud {
-            pipeline.queue_scan(LidarSide::BOTH[i], t, cloud.clone());
-        }
-    }
-    pipeline
-        .process_scans()
+    let [left, right] = &out.lidar;
+    let step = MachineStep {
+        imu: out.imu.as_ref(),
+        gnss: out.gnss.as_ref(),
+        joints: out.joint_states.as_ref(),
+        lidar: [left.as_ref(), right.as_ref()],
+    };
+    step.inputs(t)
         .into_iter()
-        .filter_map(|(_, _, r)| r.ok())
+        .flat_map(|input| pipeline.feed(input).scans)
+        .filter_map(|s| s.result.ok())
         .collect()
 }
 
