@@ -15,12 +15,25 @@ use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
 use crate::Report;
 
+/// One registered scan of the sweep.
+struct ScanRun {
+    /// Wall time of its registration (filter, ICP, insertion), without carving.
+    registration: Duration,
+    /// Wall time of its carving pass.
+    carve: Duration,
+    returns: usize,
+    /// |registered − true| sensor position, m.
+    error: f64,
+    /// 0 left, 1 right.
+    sensor: usize,
+}
+
 struct SweepRun {
     twin: Twin,
     pipeline: Pipeline,
     /// Per registered scan: wall time of its registration, returns, |registered − truth| (m),
     /// sensor.
-    scans: Vec<(Duration, usize, f64, usize)>,
+    scans: Vec<ScanRun>,
     /// Per sensor: true and estimated path length (m).
     paths: [(f64, f64); 2],
     end_position_error: f64,
@@ -66,15 +79,16 @@ fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {
                 let sensor = if scan.side == LidarSide::Left { 0 } else { 1 };
                 let truth = truth[sensor];
                 let error = (report.world_from_sensor.translation.vector - truth.translation.vector).norm();
-                scans.push((
-                    scan.elapsed,
-                    report.input_points - report.dropped_invalid,
+                scans.push(ScanRun {
+                    registration: scan.elapsed.saturating_sub(report.carve.elapsed),
+                    carve: report.carve.elapsed,
+                    returns: report.input_points - report.dropped_invalid,
                     error,
                     sensor,
-                ));
+                });
                 // Paths over the first 2 s of each sensor, before a lost odometry drifts away.
                 if let Some((prev_truth, prev_estimate)) =
-                    last[sensor].filter(|_| scans.iter().filter(|s| s.3 == sensor).count() <= 20)
+                    last[sensor].filter(|_| scans.iter().filter(|s| s.sensor == sensor).count() <= 20)
                 {
                     paths[sensor].0 += (truth.translation.vector - prev_truth.translation.vector).norm();
                     paths[sensor].1 +=
@@ -119,12 +133,32 @@ fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
 pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let site = SiteConfig::embedded_default()?;
     let fused = sweep(&site, true)?;
-    let ms: Vec<f64> = fused.scans.iter().map(|s| s.0.as_secs_f64() * 1e3).collect();
-    let returns: usize = fused.scans.iter().map(|s| s.1).sum();
-    let seconds: f64 = fused.scans.iter().map(|s| s.0.as_secs_f64()).sum();
+    let ms: Vec<f64> = fused.scans.iter().map(|s| s.registration.as_secs_f64() * 1e3).collect();
+    let carve_ms: Vec<f64> = fused.scans.iter().map(|s| s.carve.as_secs_f64() * 1e3).collect();
+    let total_ms: Vec<f64> = ms.iter().zip(&carve_ms).map(|(a, b)| a + b).collect();
+    let returns: usize = fused.scans.iter().map(|s| s.returns).sum();
+    let seconds: f64 = fused
+        .scans
+        .iter()
+        .map(|s| (s.registration + s.carve).as_secs_f64())
+        .sum();
     let n = fused.scans.len();
-    report.add("mapping/registration/per_scan_median", percentile(ms.clone(), 0.5), "ms", format!("{n} scans of 28.8k rays ({} returns on average), filter + downsample + ICP + insert, one core; target ≤ 5 ms", returns / n.max(1)));
+    report.add("mapping/registration/per_scan_median", percentile(ms.clone(), 0.5), "ms", format!("{n} scans of 28.8k rays ({} returns on average), filter + downsample + ICP + insert into both maps, one core, per call; target ≤ 5 ms", returns / n.max(1)));
     report.add("mapping/registration/per_scan_p95", percentile(ms, 0.95), "ms", "");
+    report.add(
+        "mapping/carve/per_scan_median",
+        percentile(carve_ms.clone(), 0.5),
+        "ms",
+        "free-space carving of the dense map by one scan (range image + sight tests), per call",
+    );
+    report.add("mapping/carve/per_scan_p95", percentile(carve_ms, 0.95), "ms", "");
+    report.add(
+        "mapping/scan/total_median",
+        percentile(total_ms.clone(), 0.5),
+        "ms",
+        "one scan's whole mapping work: registration and carving",
+    );
+    report.add("mapping/scan/total_p95", percentile(total_ms, 0.95), "ms", "");
     report.add(
         "mapping/registration/returns_per_second",
         returns as f64 / seconds,
@@ -142,7 +176,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "mapping/registration/real_time_factor",
         rays_per_second / 576_000.0,
         "x",
-        "both LiDARs' registration against real time (10 Hz each), one core; target ≥ 10",
+        "both LiDARs' whole mapping work (registration and carving) against real time (10 Hz each), one core; target ≥ 10",
     );
     report.add(
         "mapping/sweep/end_position_error",
@@ -156,8 +190,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         "deg",
         "cabin; target < 0.5",
     );
-    let rms =
-        |v: &[(Duration, usize, f64, usize)]| (v.iter().map(|s| s.2 * s.2).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let rms = |v: &[ScanRun]| (v.iter().map(|s| s.error * s.error).sum::<f64>() / v.len().max(1) as f64).sqrt();
     report.add(
         "mapping/sweep/sensor_position_rms",
         rms(&fused.scans),
@@ -183,12 +216,12 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
             ),
         );
     }
-    let after = |scans: &[(Duration, usize, f64, usize)], k: usize| {
+    let after = |scans: &[ScanRun], k: usize| {
         scans
             .iter()
-            .filter(|s| s.3 == 0)
+            .filter(|s| s.sensor == 0)
             .nth(k)
-            .map(|s| s.2)
+            .map(|s| s.error)
             .unwrap_or(f64::NAN)
     };
     report.add(
@@ -206,8 +239,8 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     let lost = lidar_only
         .scans
         .iter()
-        .filter(|s| s.3 == 0)
-        .position(|s| s.2.is_nan() || s.2 >= 1.0)
+        .filter(|s| s.sensor == 0)
+        .position(|s| s.error.is_nan() || s.error >= 1.0)
         .map(|k| k as f64 / 10.0)
         .unwrap_or(f64::INFINITY);
     report.add(

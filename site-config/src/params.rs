@@ -397,6 +397,10 @@ pub struct CarveParams {
     /// The map's blocks are tested in this many interleaved shares, one share per scan, to
     /// bound the time per scan (default 1: all of them every scan).
     pub interleave: usize,
+    /// Only cells within this of the sensor are carved, m (default 25): the working area (stock
+    /// and wall) lies well within it, and farther cells, seen by few grazing rays, would cost
+    /// most of the time for little.
+    pub max_range: f64,
 }
 
 impl Default for CarveParams {
@@ -404,13 +408,14 @@ impl Default for CarveParams {
         Self {
             enabled: true,
             range_margin: 0.09,
-            max_misses: 3,
+            max_misses: 2,
             rings: 16,
             min_elevation_deg: -15.0,
             max_elevation_deg: 15.0,
             azimuth_bins: 1800,
             column_reach: 1,
-            interleave: 1,
+            interleave: 2,
+            max_range: 25.0,
         }
     }
 }
@@ -432,6 +437,7 @@ impl Check for CarveParams {
         p.count(at, "azimuth_bins", self.azimuth_bins, 8, 36_000);
         p.count(at, "column_reach", self.column_reach, 0, 16);
         p.count(at, "interleave", self.interleave, 1, 64);
+        p.length(at, "max_range", self.max_range, 1.0, 1000.0);
     }
 }
 

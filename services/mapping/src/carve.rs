@@ -318,6 +318,8 @@ pub struct CarveReport {
     pub missed: usize,
     /// Cells removed, with their returns: their means in the world.
     pub removed: Vec<(Point3<f64>, u32)>,
+    /// Wall time of the pass (the range image and the tests), for the benchmark.
+    pub elapsed: std::time::Duration,
 }
 
 #[cfg(test)]

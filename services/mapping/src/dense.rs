@@ -163,7 +163,9 @@ impl DenseMap {
             }
             let corner = Point3::new(key[0] as f64, key[1] as f64, key[2] as f64) * edge;
             let centre = sensor_from_world * (corner + Vector3::repeat(edge / 2.0));
-            if !image.may_see_past(&centre, block_radius, radius as f64, params.range_margin) {
+            if centre.coords.norm() - block_radius > params.max_range
+                || !image.may_see_past(&centre, block_radius, radius as f64, params.range_margin)
+            {
                 return true;
             }
             let origin: Vector3<f32> = (sensor_from_world * corner).coords.cast();

@@ -282,12 +282,14 @@ impl Mapper {
         let world_all: Vec<_> = kept.iter().map(|p| pose * p).collect();
         self.dense.insert(&world_all);
         if self.params.carve.enabled {
+            let started = std::time::Instant::now();
             let image = RangeImage::new(&kept, &self.params.carve);
             if self.carve_turns.len() <= context.sensor {
                 self.carve_turns.resize(context.sensor + 1, 0);
             }
             let turn = &mut self.carve_turns[context.sensor];
             report.carve = self.dense.carve(&image, &pose, &self.params.carve, *turn);
+            report.carve.elapsed = started.elapsed();
             *turn = turn.wrapping_add(1);
         }
         let center = Point3::from(pose.translation.vector);
