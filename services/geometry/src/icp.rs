@@ -1,18 +1,66 @@
 //! Robust point-to-plane ICP (Gauss-Newton on SE(3), Geman-McClure weights), against any target
 //! that can match a point: the voxel map for scan registration, a model's surface for pose
-//! refinement. An optional prior ties the result to the initial guess with the guess's
-//! information matrix: the GNSS/IMU motion prior for scans, so that a ground-dominated scan
-//! cannot slide along the ground.
+//! refinement and for global registration's hypotheses. An optional prior ties the result to the
+//! initial guess with the guess's information matrix: the GNSS/IMU motion prior for scans, so
+//! that a ground-dominated scan cannot slide along the ground.
+//!
+//! The crate's one Gauss-Newton step is here: [`accumulate`] builds its normal equations and
+//! [`solve_step`] solves them, for [`icp`] and for callers that drive their own iterations.
 
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 
 use crate::grid::PointGrid;
 use crate::voxel_map::{Correspondence, VoxelMap};
 
+/// Fewest matched points for a step of ICP: a rigid motion has six degrees of freedom.
+pub const MIN_MATCHES: usize = 6;
+
 /// Something ICP can register against.
 pub trait IcpTarget {
     /// The target point nearest to `q` within `max_distance`, with its surface normal if known.
     fn correspond(&self, q: &Point3<f64>, max_distance: f64) -> Option<Correspondence>;
+
+    /// The match for a source point `q` whose surface normal, turned into the target's frame, is
+    /// `normal`: by default the nearest point whatever its normal; a target may refuse a match
+    /// that faces another way.
+    fn correspond_oriented(&self, q: &Point3<f64>, normal: &Vector3<f64>, max_distance: f64) -> Option<Correspondence> {
+        let _ = normal;
+        self.correspond(q, max_distance)
+    }
+
+    /// Whether each match's rotation Jacobian is taken at the matched target point instead of at
+    /// the placed source point (the exact derivative). An exact, sparsely sampled target under
+    /// noisy sources (a model's voxel means under scan points) settles closer with the former:
+    /// the lever arm then carries no offset of the source point along the surface.
+    fn linearise_at_match(&self) -> bool {
+        false
+    }
+}
+
+/// A point ICP moves onto its target, with its surface normal where it has one (which only
+/// serves the target's [`IcpTarget::correspond_oriented`]).
+pub trait IcpSource {
+    fn point(&self) -> &Point3<f64>;
+
+    fn normal(&self) -> Option<&Vector3<f64>> {
+        None
+    }
+}
+
+impl IcpSource for Point3<f64> {
+    fn point(&self) -> &Point3<f64> {
+        self
+    }
+}
+
+impl IcpSource for (Point3<f64>, Vector3<f64>) {
+    fn point(&self) -> &Point3<f64> {
+        &self.0
+    }
+
+    fn normal(&self) -> Option<&Vector3<f64>> {
+        Some(&self.1)
+    }
 }
 
 impl IcpTarget for VoxelMap {
@@ -58,7 +106,8 @@ pub struct IcpParams {
     pub max_iterations: usize,
     /// Matches farther than this are ignored, m.
     pub max_correspondence_distance: f64,
-    /// Geman-McClure scale, m: residuals well beyond it barely count.
+    /// Geman-McClure scale, m: residuals well beyond it barely count (infinite: plain least
+    /// squares).
     pub kernel_scale: f64,
     /// Stop when a step moves less than this (m) and turns less than this (rad).
     pub convergence_translation: f64,
@@ -103,7 +152,12 @@ pub fn exp_se3(delta: &Vector6<f64>) -> Isometry3<f64> {
 }
 
 /// Registers `source` onto `target` from `initial` (target_from_source).
-pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<f64>, params: &IcpParams) -> IcpResult {
+pub fn icp<S: IcpSource>(
+    source: &[S],
+    target: &impl IcpTarget,
+    initial: &Isometry3<f64>,
+    params: &IcpParams,
+) -> IcpResult {
     let mut pose = *initial;
     // The accumulated correction from the initial guess, for the prior term.
     let mut total = Vector6::zeros();
@@ -123,19 +177,16 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
             &mut h,
             &mut g,
         );
-        if matched < 6 {
+        if matched < MIN_MATCHES {
             break;
         }
         if let Some(info) = &params.prior_information {
             h += info;
             g += info * total;
         }
-        let Some(step) = h.cholesky().map(|c| c.solve(&-g)) else {
+        let Some(step) = solve_step(&h, &g) else {
             break;
         };
-        if !step.iter().all(|v| v.is_finite()) {
-            break;
-        }
         pose = exp_se3(&step) * pose;
         total += step;
         let (rot, trans) = (
@@ -158,12 +209,35 @@ pub fn icp(source: &[Point3<f64>], target: &impl IcpTarget, initial: &Isometry3<
     }
 }
 
+/// The Gauss-Newton step solving `h δ = −g`, as [`accumulate`] sets them up; `None` when `h` is
+/// not positive definite (the matches leave some motion free) or the step is not finite.
+pub fn solve_step(h: &Matrix6<f64>, g: &Vector6<f64>) -> Option<Vector6<f64>> {
+    let step = h.cholesky()?.solve(&-g);
+    step.iter().all(|v| v.is_finite()).then_some(step)
+}
+
+/// Source point `s` placed by `pose`, and its match in `target` within `max_distance`.
+fn place_and_match<S: IcpSource>(
+    s: &S,
+    target: &impl IcpTarget,
+    pose: &Isometry3<f64>,
+    max_distance: f64,
+) -> Option<(Point3<f64>, Correspondence)> {
+    let q = pose * s.point();
+    let c = match s.normal() {
+        Some(n) => target.correspond_oriented(&q, &(pose.rotation * n), max_distance),
+        None => target.correspond(&q, max_distance),
+    }?;
+    Some((q, c))
+}
+
 /// Adds the robust Gauss-Newton terms of `source` placed by `pose` against `target` (matches
 /// within `max_distance`, Geman-McClure scale² `k2`) to `h` and `g`, for a left perturbation
-/// (rotation vector, translation); returns how many points matched. Point-to-plane where the
-/// target has a normal, point-to-point where it has none.
-pub fn accumulate(
-    source: &[Point3<f64>],
+/// (rotation vector, translation) about the target frame's origin; returns how many points
+/// matched. Point-to-plane where the target has a normal, point-to-point where it has none; the
+/// rotation's lever arm where [`IcpTarget::linearise_at_match`] says.
+pub fn accumulate<S: IcpSource>(
+    source: &[S],
     target: &impl IcpTarget,
     pose: &Isometry3<f64>,
     max_distance: f64,
@@ -171,18 +245,19 @@ pub fn accumulate(
     h: &mut Matrix6<f64>,
     g: &mut Vector6<f64>,
 ) -> usize {
+    let at_match = target.linearise_at_match();
     let mut matched = 0usize;
-    for p in source {
-        let q = pose * p;
-        let Some(c) = target.correspond(&q, max_distance) else {
+    for s in source {
+        let Some((q, c)) = place_and_match(s, target, pose, max_distance) else {
             continue;
         };
         matched += 1;
+        let lever = if at_match { c.point.coords } else { q.coords };
         match c.normal {
             Some(n) => {
                 let r = n.dot(&(q - c.point));
                 // d(n·(q + ω×q + v))/d(ω, v) = (q×n, n)
-                let a = q.coords.cross(&n);
+                let a = lever.cross(&n);
                 let j = Vector6::new(a.x, a.y, a.z, n.x, n.y, n.z);
                 let w = geman_mcclure(r * r, k2);
                 *h += w * j * j.transpose();
@@ -195,7 +270,7 @@ pub fn accumulate(
                 for axis in 0..3 {
                     let mut e = Vector3::zeros();
                     e[axis] = 1.0;
-                    let a = q.coords.cross(&e);
+                    let a = lever.cross(&e);
                     let j = Vector6::new(a.x, a.y, a.z, e.x, e.y, e.z);
                     *h += w * j * j.transpose();
                     *g += w * r[axis] * j;
@@ -206,25 +281,27 @@ pub fn accumulate(
     matched
 }
 
-/// The Geman-McClure weight of a squared residual, for scale² `k2`.
+/// The Geman-McClure weight of a squared residual, for scale² `k2` (1 for an infinite scale).
 fn geman_mcclure(r2: f64, k2: f64) -> f64 {
+    if k2.is_infinite() {
+        return 1.0;
+    }
     let d = k2 + r2;
     k2 * k2 / (d * d)
 }
 
 /// Fitness (matched share of the source), RMSE of the matches' residuals, and the match count,
 /// for `source` placed by `target_from_source`.
-pub fn evaluate(
-    source: &[Point3<f64>],
+pub fn evaluate<S: IcpSource>(
+    source: &[S],
     target: &impl IcpTarget,
     target_from_source: &Isometry3<f64>,
     max_distance: f64,
 ) -> (f64, f64, usize) {
     let mut sum2 = 0.0;
     let mut inliers = 0usize;
-    for p in source {
-        let q = target_from_source * p;
-        if let Some(c) = target.correspond(&q, max_distance) {
+    for s in source {
+        if let Some((q, c)) = place_and_match(s, target, target_from_source, max_distance) {
             let r = c.normal.map(|n| n.dot(&(q - c.point))).unwrap_or(c.distance);
             sum2 += r * r;
             inliers += 1;
