@@ -3,13 +3,14 @@
 //! issues need them. No zenoh here.
 
 pub mod convert;
-pub mod fpfh;
+pub mod fit;
 pub mod grid;
 pub mod icp;
 pub mod joint_history;
 pub mod kinematics;
 pub mod mesh;
 pub mod mesh_io;
+pub mod registration;
 pub mod segment;
 pub mod voxel_map;
 

@@ -4,9 +4,9 @@
 //! ICP) when neither is known, as the ICRA 2017 stone-stacking system did.
 
 use cairn_geometry::Mesh;
-use cairn_geometry::fpfh::{GlobalParams, register_global};
 use cairn_geometry::grid::{PointGrid, estimate_normals};
 use cairn_geometry::icp::{IcpParams, SurfaceTarget, accumulate, evaluate, exp_se3, icp};
+use cairn_geometry::registration::{GlobalParams, register_global};
 use cairn_geometry::segment::{GroundParams, Plane, ground_plane};
 use nalgebra::{Isometry3, Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 

@@ -2,9 +2,9 @@
 //! near-planar faces with their normals and adjacency, the edges between faces with FPFH
 //! descriptors at their midpoints, and a convex decomposition for physics.
 
-use cairn_geometry::fpfh::{Fpfh, fpfh_features};
 use cairn_geometry::grid::PointGrid;
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError};
+use cairn_geometry::registration::{Fpfh, fpfh_features};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 use std::collections::HashMap;
 
