@@ -63,10 +63,10 @@ pub(super) fn refine(
     let floor = 2.0 * params.inlier_distance;
     let mut reach = (2.0 * params.keypoint_voxel).max(floor);
     // The scene points that could pair, from the start pose: ICP moves it little.
-    let c = scene_from_model * model.centre;
+    let start_centre = scene_from_model * model.centre;
     let wide = model.radius + 2.0 * reach;
     let candidates: Vec<usize> = (0..scene.grid.len())
-        .filter(|&j| (scene.point(j) - c).norm_squared() <= wide * wide)
+        .filter(|&j| (scene.point(j) - start_centre).norm_squared() <= wide * wide)
         .collect();
     let target = CentredModel { model };
     let centred_from_model = Isometry3::from(Translation3::from(-model.centre.coords));
@@ -82,13 +82,13 @@ pub(super) fn refine(
         {
             return None;
         }
-        let c = scene_from_model * model.centre;
+        let centre = scene_from_model * model.centre;
         let bound = model.radius + reach;
         source.clear();
         source.extend(candidates.iter().filter_map(|&j| {
             let q = scene.point(j);
             let n = scene.normals[j]?;
-            ((q - c).norm_squared() <= bound * bound).then_some((q, n))
+            ((q - centre).norm_squared() <= bound * bound).then_some((q, n))
         }));
         let centred_from_scene = centred_from_model * scene_from_model.inverse();
         let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
