@@ -341,7 +341,8 @@ pub fn register_global(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::registration::test_scenes::{pose_error, site, stone, thread_cpu, true_pose};
+    use crate::registration::test_scenes::{gaussian, pose_error, site, stone, thread_cpu, true_pose};
+    use rand::Rng;
 
     #[test]
     fn finds_a_half_seen_stone_in_clutter() {
@@ -371,6 +372,61 @@ mod tests {
             // Well clear of the 0.2 gate.
             assert!(found.inlier_ratio > 0.25, "σ {sigma}: ratio {}", found.inlier_ratio);
         }
+    }
+
+    /// Twenty scenes drawn at random (the stone's pose, noise of 1–3 cm, and every fifth scene
+    /// without the stone), held to what registration does today. Its known failure is counted,
+    /// not left out: a stone turned over can fit the visible half about as well as the truth,
+    /// and score as high.
+    #[test]
+    fn finds_the_stone_over_random_poses_and_refuses_clutter() {
+        let model = stone().sample_surface(0.02).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4242);
+        let (mut right, mut present, mut rotations) = (0, 0, Vec::new());
+        for case in 0..20 {
+            let axis = Vector3::new(gaussian(&mut rng), gaussian(&mut rng), gaussian(&mut rng)).normalize();
+            let angle = rng.random::<f64>() * std::f64::consts::PI;
+            let position = Vector3::new(
+                rng.random::<f64>() * 20.0 - 10.0,
+                rng.random::<f64>() * 20.0 - 10.0,
+                rng.random::<f64>(),
+            );
+            let pose = Isometry3::new(position, axis * angle);
+            let sigma = [0.01, 0.02, 0.03][case % 3];
+            let with_stone = case % 5 != 4;
+            let (scene, normals) = site(
+                with_stone.then_some(&pose),
+                pose * Point3::origin(),
+                sigma,
+                1000 + case as u64,
+            );
+            let found = register_global(&model, &scene, &normals, &GlobalParams::default());
+            if !with_stone {
+                println!("case {case}, σ {sigma}, clutter only: {found:?}");
+                assert!(found.is_err(), "case {case}: a match in a scene without the stone");
+                continue;
+            }
+            present += 1;
+            match found {
+                Ok(m) => {
+                    let (angle, offset) = pose_error(&m.scene_from_model, &pose);
+                    println!(
+                        "case {case}, σ {sigma}: {angle:.2}°, {:.1} cm, ratio {:.3}",
+                        offset * 100.0,
+                        m.inlier_ratio
+                    );
+                    if angle < 5.0 && offset < 0.05 {
+                        right += 1;
+                        rotations.push(angle);
+                    }
+                }
+                Err(e) => println!("case {case}, σ {sigma}: refused: {e}"),
+            }
+        }
+        let mean = rotations.iter().sum::<f64>() / rotations.len().max(1) as f64;
+        println!("within 5° and 5 cm: {right} of {present}, mean rotation error {mean:.2}°");
+        assert!(right >= 10, "found {right} of {present}");
+        assert!(mean < 2.0, "mean rotation error {mean}°");
     }
 
     #[test]
