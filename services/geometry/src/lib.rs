@@ -2,14 +2,16 @@
 //! their mass properties; point clouds, k-d trees, ICP, RANSAC and clustering as the services'
 //! issues need them. No zenoh here.
 
+pub mod angle;
 pub mod convert;
-pub mod fpfh;
+pub mod fit;
 pub mod grid;
 pub mod icp;
 pub mod joint_history;
 pub mod kinematics;
 pub mod mesh;
 pub mod mesh_io;
+pub mod registration;
 pub mod segment;
 pub mod voxel_map;
 

@@ -66,25 +66,10 @@ pub struct RangeImage {
     tiles: usize,
 }
 
-/// atan2 by a polynomial on [0, 1]; its error (at most 1e-5 rad) is far below a pixel.
+/// atan2 in f32, by the f64 polynomial: its error (at most 1e-5 rad) is far below a pixel.
 #[inline]
 fn fast_atan2(y: f32, x: f32) -> f32 {
-    let (ax, ay) = (x.abs(), y.abs());
-    let (small, large) = if ax < ay { (ax, ay) } else { (ay, ax) };
-    if large == 0.0 {
-        return 0.0;
-    }
-    let a = small / large;
-    let s = a * a;
-    // Abramowitz & Stegun 4.4.47.
-    let mut r = a * (0.999_866 + s * (-0.330_299_5 + s * (0.180_141 + s * (-0.085_133 + s * 0.020_835_1))));
-    if ay > ax {
-        r = std::f32::consts::FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = std::f32::consts::PI - r;
-    }
-    if y < 0.0 { -r } else { r }
+    cairn_geometry::angle::fast_atan2(y as f64, x as f64) as f32
 }
 
 impl RangeImage {

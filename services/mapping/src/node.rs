@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use cairn_fabric::{Node, NodeError, Publisher, Refusal, RpcRefusal, ShutdownReason, StopFlag};
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_geometry::fpfh::GlobalError;
+use cairn_geometry::registration::GlobalError;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
     ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, PointCloud, PoseEstimate, RefinePoseRequest, RefinedPose,

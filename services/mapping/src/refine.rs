@@ -9,10 +9,10 @@
 
 use cairn_geometry::Mesh;
 use cairn_geometry::convert::GeometryError;
-use cairn_geometry::fpfh::{GlobalError, GlobalParams, register_global};
 use cairn_geometry::grid::{PointGrid, estimate_normals};
 use cairn_geometry::icp::{IcpParams, SurfaceTarget, accumulate, evaluate, exp_se3, icp};
 use cairn_geometry::mesh::MeshError;
+use cairn_geometry::registration::{GlobalError, GlobalParams, register_global};
 use cairn_geometry::segment::{GroundParams, Plane, ground_plane};
 use cairn_protocol::BlobError;
 use cairn_protocol::messages::TriangleMesh;
