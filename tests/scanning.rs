@@ -1,7 +1,8 @@
 //! The scanning service between the simulator and a sequencer, each its own process: an empty
 //! gripper is refused; a stone put into the gripper (sim scenario, never the machine interface)
 //! is scanned by executing the planned motion, and its model comes back, is published on its
-//! key and matches the twin's true stone.
+//! key and matches the twin's true stone. Refusals are judged by their code, and every wait has
+//! a deadline.
 
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -13,15 +14,29 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
-    BuildModelRequest, JointState, ModelProvenance, ScanMotionPlan, ScanMotionRequest, SimScenario, StoneModel,
-    StoneTruth,
+    BuildModelRequest, JointState, ModelProvenance, RpcCode, ScanMotionPlan, ScanMotionRequest, SimScenario,
+    StoneModel, StoneTruth,
 };
 use cairn_protocol::{Id, ServiceName};
-use harness::{EVENT_TIMEOUT, TestSite, next, put, rpc, subscribe};
+use harness::{EVENT_TIMEOUT, Sub, TestSite, next, put, rpc, subscribe};
+use tokio::time::Instant;
 
 async fn joints(session: &zenoh::Session, key: String) -> Result<JointState> {
     let sub = subscribe(session, key).await?;
     Ok(next::<JointState>(&sub).await?.body)
+}
+
+/// The next joint state that satisfies `done`, before `deadline`.
+async fn joints_until(sub: &Sub, deadline: Instant, done: impl Fn(&JointState) -> bool) -> Result<JointState> {
+    loop {
+        let state = tokio::time::timeout_at(deadline, next::<JointState>(sub))
+            .await
+            .context("the awaited joint state did not come before the deadline")??
+            .body;
+        if done(&state) {
+            return Ok(state);
+        }
+    }
 }
 
 fn opening(state: &JointState) -> f64 {
@@ -61,8 +76,9 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     .body;
     // Let a second of machine time (ten scans per LiDAR) pass.
     let sub = subscribe(&session, k.joint_states()).await?;
+    let deadline = Instant::now() + EVENT_TIMEOUT;
     for _ in 0..100 {
-        next::<JointState>(&sub).await?;
+        joints_until(&sub, deadline, |_| true).await?;
     }
     drop(sub);
     let refused = rpc::<_, StoneModel>(
@@ -76,7 +92,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     )
     .await?;
     let error = refused.err().context("a model of an empty gripper")?;
-    assert!(error.message.contains("holds nothing"), "{error:?}");
+    assert_eq!(error.code, RpcCode::NoStoneHeld, "{error:?}");
 
     put(
         &session,
@@ -85,15 +101,10 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     )
     .await?;
     let sub = subscribe(&session, k.joint_states()).await?;
-    let held = loop {
-        let state = next::<JointState>(&sub).await?.body;
-        if opening(&state) < 0.99 {
-            break state;
-        }
-    };
+    let held = joints_until(&sub, Instant::now() + EVENT_TIMEOUT, |state| opening(state) < 0.99).await?;
     drop(sub);
 
-    // The scan: the sequencer's part is to execute the motion, feeding the watchdog. the sequencer's part is to execute the motion, feeding the watchdog.
+    // The scan: the sequencer's part is to execute the motion, feeding the watchdog.
     let plan = rpc::<_, ScanMotionPlan>(
         &session,
         scan_motion.clone(),
@@ -115,10 +126,11 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         .clone();
     let sub = subscribe(&session, k.joint_states()).await?;
     let mut feed = tokio::time::interval(Duration::from_millis(100));
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
+    let deadline = Instant::now() + Duration::from_secs(180);
     loop {
         tokio::select! {
             _ = feed.tick() => put(&session, k.cmd_trajectory(), trajectory.clone()).await?,
+            _ = tokio::time::sleep_until(deadline) => anyhow::bail!("the scan motion did not finish"),
             state = next::<JointState>(&sub) => {
                 let state = state?.body;
                 let there = trajectory.joint_names.iter().zip(&last).all(|(name, goal)| {
@@ -129,7 +141,6 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
                 }
             }
         }
-        anyhow::ensure!(tokio::time::Instant::now() < deadline, "the scan motion did not finish");
     }
     drop(sub);
     let model = rpc::<_, StoneModel>(
@@ -157,6 +168,13 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         truth.mass.volume
     );
     assert!((model.mass.density - 2700.0).abs() < 1e-6);
+    // The inventory's density spread is the mass's uncertainty.
+    let spread = site.config.inventory.density_std_dev();
+    assert!(
+        (model.mass.mass_std_dev - model.mass.volume * spread).abs() < 1e-6 && model.mass.mass_std_dev > 0.0,
+        "{:?}",
+        model.mass
+    );
     assert!(
         matches!(model.provenance, Some(ModelProvenance::Scan { seen_fraction, .. }) if seen_fraction > 0.3),
         "{:?}",
@@ -165,8 +183,15 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     assert!(model.gripper_from_stone.is_some());
     assert!(model.faces.len() >= 4 && !model.edges.is_empty() && !model.convex_parts.is_empty());
     assert!(model.edges.iter().any(|e| e.descriptor.len() == 33));
-    let (vertices, triangles) = model.mesh.decode()?;
-    assert!((500..=2000).contains(&triangles.len()) && vertices.len() > 100);
+    // The mesh on the wire is closed and is the solid whose mass properties came with it.
+    let mesh = cairn_scanning::wire::mesh_from_wire(&model)?;
+    cairn_scanning::model::check_closed(&mesh)?;
+    let volume = mesh.mass_properties(1.0)?.volume;
+    assert!(
+        (volume - model.mass.volume).abs() < 1e-3 * model.mass.volume,
+        "{volume} against {}",
+        model.mass.volume
+    );
 
     // Once built, the scan is over.
     let again = rpc::<_, StoneModel>(
@@ -179,6 +204,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         EVENT_TIMEOUT,
     )
     .await?;
-    assert!(again.is_err_and(|e| e.message.contains("not recording")));
+    let again = again.err().context("a second model of one scan")?;
+    assert_eq!(again.code, RpcCode::NotRecording, "{again:?}");
     Ok(())
 }

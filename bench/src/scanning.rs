@@ -7,10 +7,10 @@ use std::time::Instant;
 use cairn_geometry::MachineModel;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
-use cairn_scanning::accumulate::{AccumulateParams, Accumulator};
+use cairn_scanning::accumulate::to_joint_state;
 use cairn_scanning::evaluate::{Accuracy, compare};
-use cairn_scanning::motion::{MotionParams, scan_motion, to_trajectory};
-use cairn_scanning::{ModelParams, ReconstructParams, ScannedStone, model_from_points};
+use cairn_scanning::motion::to_trajectory;
+use cairn_scanning::{RockDensity, ScannedStone, Scanner};
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
@@ -36,35 +36,32 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
         alert.as_ref().is_some_and(|a| a.code == "scenario"),
         "{stone}: {alert:?}"
     );
-    let model = MachineModel::new(site.machine.clone());
-    let waypoints = scan_motion(
-        &model,
+    let mut scanner = Scanner::new(
+        MachineModel::new(site.machine.clone()),
         &site.limits.joints,
-        &twin.world.joints,
-        &MotionParams::default(),
-    )?;
+        &site.scanning,
+    );
+    let waypoints = scanner.plan(&to_joint_state(&twin.world.joints))?;
     let trajectory = to_trajectory(1, &waypoints);
-    let mut accumulator = Accumulator::new(model, AccumulateParams::default());
     execute_trajectory(&mut twin, &trajectory, |_, t, out| {
+        // The twin's streams are well formed: a refusal here would show in the counters.
         if let Some(j) = &out.joint_states {
-            let _ = accumulator.joint_state(t, j);
+            let _ = scanner.joint_state(t, j);
         }
         for (side, cloud) in LidarSide::BOTH.iter().zip(&out.lidar) {
             if let Some(cloud) = cloud {
-                let _ = accumulator.scan(*side, t, cloud);
+                let _ = scanner.scan(*side, t, cloud);
             }
         }
     })
     .map_err(|a| anyhow::anyhow!("{stone}: the scan motion was refused: {}", a.message))?;
-    accumulator.process();
+    let c = scanner.counters();
+    anyhow::ensure!(
+        c.scans_refused == 0 && c.joint_states_refused == 0,
+        "{stone}: the twin's input was refused: {c:?}"
+    );
     let started = Instant::now();
-    let scanned = model_from_points(
-        accumulator.points(),
-        &accumulator.jaw_bounds(),
-        site.inventory.density(),
-        &ReconstructParams::default(),
-        &ModelParams::default(),
-    )?;
+    let scanned = scanner.finish(&RockDensity::of_inventory(&site.inventory))?;
     let processing_s = started.elapsed().as_secs_f64();
     let (index, gripper_from_stone) =
         held_stone(&twin).ok_or_else(|| anyhow::anyhow!("{stone} fell out of the gripper"))?;
@@ -75,7 +72,7 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
         scanned,
         processing_s,
         motion_s: waypoints.last().map(|w| w.0).unwrap_or(0.0),
-        returns: accumulator.counters.kept,
+        returns: scanner.counters().kept,
     })
 }
 
@@ -97,9 +94,11 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         let run = scan(&site, &stone)?;
         let a = &run.accuracy;
         println!(
-            "  {stone}: {:.2} m, volume {:+.1} %, centre of mass {:.1} cm, surface p95 {:.1} cm, Hausdorff {:.1} cm, seen {:.0} %, jaw {:.0} %, {} returns, {:.2} s",
+            "  {stone}: {:.2} m, volume {:+.1} %, mass {:+.1} % ({:+.1} σ), centre of mass {:.1} cm, surface p95 {:.1} cm, Hausdorff {:.1} cm, seen {:.0} %, jaw {:.0} %, {} returns, {:.2} s",
             a.size,
-            a.volume_error * 100.0,
+            a.volume_error_signed * 100.0,
+            a.mass_error_signed * 100.0,
+            a.mass_error_in_std_devs,
             a.center_of_mass_error * 100.0,
             a.surface_p95 * 100.0,
             a.hausdorff * 100.0,
@@ -134,6 +133,47 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
             "{n} stones; max {:.1} %; {} of {n} under 5 % (target < 5 %)",
             percentile(&mut volume, 1.0),
             within(&volume, 5.0)
+        ),
+    );
+    let mut volume_signed: Vec<f64> = runs.iter().map(|r| r.accuracy.volume_error_signed * 100.0).collect();
+    let too_big = volume_signed.iter().filter(|v| **v > 0.0).count();
+    report.add(
+        "scanning/volume_error_signed_median",
+        percentile(&mut volume_signed, 0.5),
+        "%",
+        format!(
+            "(V − V_true) / V_true; min {:+.1} %, max {:+.1} %; {too_big} of {n} too big",
+            percentile(&mut volume_signed, 0.0),
+            percentile(&mut volume_signed, 1.0)
+        ),
+    );
+    let mut mass: Vec<f64> = runs
+        .iter()
+        .map(|r| r.accuracy.mass_error_signed.abs() * 100.0)
+        .collect();
+    let mut mass_signed: Vec<f64> = runs.iter().map(|r| r.accuracy.mass_error_signed * 100.0).collect();
+    let within_two_sigma = runs
+        .iter()
+        .filter(|r| r.accuracy.mass_error_in_std_devs.abs() <= 2.0)
+        .count();
+    report.add(
+        "scanning/mass_error_median",
+        percentile(&mut mass, 0.5),
+        "%",
+        format!(
+            "|m − m_true| / m_true against the twin's true mass (each stone its own density); max {:.1} %; {within_two_sigma} of {n} within 2 σ of the model's mass_std_dev",
+            percentile(&mut mass, 1.0)
+        ),
+    );
+    let heavy = mass_signed.iter().filter(|v| **v > 0.0).count();
+    report.add(
+        "scanning/mass_error_signed_median",
+        percentile(&mut mass_signed, 0.5),
+        "%",
+        format!(
+            "(m − m_true) / m_true; min {:+.1} %, max {:+.1} %; {heavy} of {n} too heavy",
+            percentile(&mut mass_signed, 0.0),
+            percentile(&mut mass_signed, 1.0)
         ),
     );
     report.add(

@@ -353,6 +353,9 @@ pub struct MassProperties {
     pub center_of_mass: [f64; 3],
     /// kg·m² about the centre of mass: xx, yy, zz, xy, xz, yz.
     pub inertia: [f64; 6],
+    /// 1-σ uncertainty of `mass`, kg: the rock's density spread (0 where mass is exact).
+    #[serde(default)]
+    pub mass_std_dev: f64,
 }
 
 /// A scanned stone: its closed mesh in its own frame and its mass properties. The scanning

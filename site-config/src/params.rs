@@ -584,7 +584,8 @@ impl Check for MotionParams {
     }
 }
 
-/// Returns accumulated in the gripper frame, with the self-filter.
+/// Returns accumulated in the gripper frame, with the self-filter, and the bounds on what the
+/// network may make a recording hold.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AccumulateParams {
@@ -594,8 +595,8 @@ pub struct AccumulateParams {
     /// How far before a link's face, along its ray, a return may still be the link's: the
     /// range noise's 3σ, m (default 0.09).
     pub link_margin: f64,
-    /// Scans waiting longer than this for a joint state after them are dropped, ns
-    /// (default 2 000 000 000).
+    /// A scan stamped more than this after the latest joint state is refused; one within it
+    /// waits for the joint state after it, ns (default 2 000 000 000).
     pub max_wait_ns: u64,
     /// Scans waiting for a joint state at most; beyond it the oldest is dropped and counted
     /// (default 16).
@@ -604,6 +605,22 @@ pub struct AccumulateParams {
     pub min_scans: u64,
     /// Fewer returns than this between the jaws over the scan: nothing is held (default 200).
     pub min_returns_between_jaws: u64,
+    /// A scan with more points than this is refused (default 500 000).
+    pub max_points_per_scan: usize,
+    /// Returns a recording keeps at most; later ones are dropped and counted (default 1 000 000).
+    pub max_returns: usize,
+    /// Scans a recording places at most; later ones are refused (default 12 000: ten minutes of
+    /// both LiDARs at 10 Hz).
+    pub max_scans: u64,
+    /// A joint state stamped more than this after the previous one is a jump: refused, unless
+    /// the next one follows it (the stream really moved on), ns (default 1 000 000 000).
+    pub max_joint_gap_ns: u64,
+    /// A joint state stamped less than this after the previous one is refused: it bounds the
+    /// joint history a flood of states can fill, ns (default 100 000).
+    pub min_joint_interval_ns: u64,
+    /// A joint position farther than this outside its site limits is not a reading, rad or m
+    /// (default 0.2).
+    pub joint_range_margin: f64,
 }
 
 impl Default for AccumulateParams {
@@ -615,6 +632,12 @@ impl Default for AccumulateParams {
             max_pending_scans: 16,
             min_scans: 5,
             min_returns_between_jaws: 200,
+            max_points_per_scan: 500_000,
+            max_returns: 1_000_000,
+            max_scans: 12_000,
+            max_joint_gap_ns: 1_000_000_000,
+            min_joint_interval_ns: 100_000,
+            joint_range_margin: 0.2,
         }
     }
 }
@@ -631,6 +654,43 @@ impl Check for AccumulateParams {
         }
         p.count(at, "max_pending_scans", self.max_pending_scans, 1, 1000);
         p.count(at, "min_scans", self.min_scans as usize, 1, 10_000);
+        p.count(
+            at,
+            "min_returns_between_jaws",
+            self.min_returns_between_jaws as usize,
+            1,
+            10_000_000,
+        );
+        p.count(at, "max_points_per_scan", self.max_points_per_scan, 1000, 10_000_000);
+        p.count(at, "max_returns", self.max_returns, 10_000, 100_000_000);
+        p.count(at, "max_scans", self.max_scans as usize, 10, 1_000_000);
+        if self.max_scans < self.min_scans {
+            p.add(
+                field(at, "max_scans"),
+                format!(
+                    "must be at least min_scans ({}), found {}",
+                    self.min_scans, self.max_scans
+                ),
+            );
+        }
+        if !(1_000_000..=60_000_000_000).contains(&self.max_joint_gap_ns) {
+            p.add(
+                field(at, "max_joint_gap_ns"),
+                format!("must lie in 1 ms..60 s, found {} ns", self.max_joint_gap_ns),
+            );
+        }
+        if !(1..=100_000_000).contains(&self.min_joint_interval_ns)
+            || self.min_joint_interval_ns >= self.max_joint_gap_ns
+        {
+            p.add(
+                field(at, "min_joint_interval_ns"),
+                format!(
+                    "must lie in 1 ns..100 ms and below max_joint_gap_ns, found {} ns",
+                    self.min_joint_interval_ns
+                ),
+            );
+        }
+        p.length(at, "joint_range_margin", self.joint_range_margin, 0.0, 1.0);
     }
 }
 

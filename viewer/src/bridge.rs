@@ -253,6 +253,7 @@ mod tests {
                 density: 2700.0,
                 center_of_mass: [0.25; 3],
                 inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+                mass_std_dev: 0.0,
             },
             world_from_stone: Some(Pose::IDENTITY),
             gripper_from_stone: None,

@@ -35,6 +35,7 @@ impl MassProps {
             density: self.mass / self.volume,
             center_of_mass: self.center_of_mass.coords.into(),
             inertia: [i[(0, 0)], i[(1, 1)], i[(2, 2)], i[(0, 1)], i[(0, 2)], i[(1, 2)]],
+            mass_std_dev: 0.0,
         }
     }
 }

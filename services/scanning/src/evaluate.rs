@@ -10,6 +10,13 @@ use crate::ScannedStone;
 pub struct Accuracy {
     /// |V − V_true| / V_true
     pub volume_error: f64,
+    /// (V − V_true) / V_true: positive when the model is too big.
+    pub volume_error_signed: f64,
+    /// (m − m_true) / m_true: the volume's error and the density's (the model's mass is at
+    /// the inventory's nominal density, the true stone's at its own).
+    pub mass_error_signed: f64,
+    /// (m − m_true) / σ_m: the mass error in the model's own uncertainty.
+    pub mass_error_in_std_devs: f64,
     /// m, in the gripper frame
     pub center_of_mass_error: f64,
     /// Symmetric surface distance (both ways, pooled): 95th percentile, maximum (Hausdorff)
@@ -22,7 +29,8 @@ pub struct Accuracy {
 }
 
 /// Compares `scanned` (its fitted mesh, in the gripper frame) with the true `mesh` (in the
-/// stone's frame, centred on its centre of mass) at `gripper_from_stone`.
+/// stone's frame, centred on its centre of mass; `mass` at its true density) at
+/// `gripper_from_stone`.
 pub fn compare(
     scanned: &ScannedStone,
     mesh: &Mesh,
@@ -45,8 +53,13 @@ pub fn compare(
     let true_com = gripper_from_stone * mass.center_of_mass;
     let com = scanned.geometry.input_from_stone * scanned.geometry.mass.center_of_mass;
     let (lo, hi) = mesh.bounds();
+    let volume_error_signed = (scanned.geometry.mass.volume - mass.volume) / mass.volume;
+    let mass_error = scanned.geometry.mass.mass - mass.mass;
     Ok(Accuracy {
-        volume_error: (scanned.geometry.mass.volume - mass.volume).abs() / mass.volume,
+        volume_error: volume_error_signed.abs(),
+        volume_error_signed,
+        mass_error_signed: mass_error / mass.mass,
+        mass_error_in_std_devs: mass_error / scanned.geometry.mass_std_dev,
         center_of_mass_error: (com - true_com).norm(),
         surface_p95: at(0.95),
         hausdorff: distances.last().copied().unwrap_or(f64::NAN),

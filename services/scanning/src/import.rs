@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use cairn_geometry::mesh_io::{MeshIoError, read_mesh};
 
-use crate::model::{ModelError, ModelParams, StoneGeometry, build};
+use crate::model::{ModelError, ModelParams, RockDensity, StoneGeometry, build};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
@@ -31,7 +31,7 @@ pub struct Imported {
 /// files of other kinds are skipped.
 pub fn import_folder(
     folder: &Path,
-    density: f64,
+    density: &RockDensity,
     params: &ModelParams,
 ) -> Result<Vec<Result<Imported, ImportError>>, ImportError> {
     let entries = std::fs::read_dir(folder).map_err(|source| ImportError::Folder {
@@ -53,7 +53,7 @@ pub fn import_folder(
         .collect())
 }
 
-pub fn import_file(file: &Path, density: f64, params: &ModelParams) -> Result<Imported, ImportError> {
+pub fn import_file(file: &Path, density: &RockDensity, params: &ModelParams) -> Result<Imported, ImportError> {
     let name = file.display().to_string();
     let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
     let stone_id = cairn_protocol::Id::parse("stone id", stem)
@@ -90,7 +90,7 @@ mod tests {
         open.triangles.pop();
         write_obj(&dir.join("open.obj"), &open).unwrap();
         std::fs::write(dir.join("notes.txt"), "not a mesh").unwrap();
-        let results = import_folder(&dir, 2700.0, &ModelParams::default()).unwrap();
+        let results = import_folder(&dir, &RockDensity::exact(2700.0), &ModelParams::default()).unwrap();
         assert_eq!(results.len(), 3, "the text file is skipped");
         let block = results[0].as_ref().unwrap();
         assert_eq!(block.stone_id, "block-1");

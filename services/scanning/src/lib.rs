@@ -2,7 +2,9 @@
 //! closed mesh, and the stone model (mass properties, principal frame, faces, edges,
 //! descriptors, convex parts).
 //!
-//! The library holds the algorithms, the node (`cairn serve scanning`) is a thin shell around it.
+//! `Scanner` is the one entry point: the node, the twin test and the benchmark all drive a scan
+//! through it, and every check on what the scan saw is inside it. The node
+//! (`cairn serve scanning`) is a thin shell around it: subscriptions, rpcs, publication.
 
 pub mod accumulate;
 pub mod evaluate;
@@ -11,17 +13,26 @@ pub mod model;
 pub mod motion;
 pub mod node;
 pub mod reconstruct;
+pub mod scanner;
 pub mod wire;
 
 use cairn_geometry::mesh::Mesh;
 use nalgebra::Point3;
 
-pub use accumulate::{AccumulateParams, Accumulator};
-pub use model::{ModelParams, StoneGeometry};
+pub use accumulate::{AccumulateCounters, AccumulateError, AccumulateParams, Accumulator};
+pub use model::{ModelParams, RockDensity, StoneGeometry};
 pub use reconstruct::{HalfSpace, ReconstructParams, ReconstructionStats};
+pub use scanner::Scanner;
+
+/// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
+pub use cairn_site_config::params::ScanningConfig;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ScanError {
+    #[error("the start of the scan")]
+    Start(#[source] AccumulateError),
+    #[error(transparent)]
+    Motion(#[from] motion::MotionError),
     #[error("the gripper holds nothing: its opening is {opening:.3} m, at its limit")]
     ShutOrOpen { opening: f64 },
     #[error("the gripper holds nothing: {returns} returns between the jaws in {scans} scans")]
@@ -43,11 +54,11 @@ pub struct ScannedStone {
     pub fitted: Mesh,
 }
 
-/// The model from points in the gripper frame, the jaws' bounds and the density (kg/m³).
+/// The model from points in the gripper frame, the jaws' bounds and the rock's density.
 pub fn model_from_points(
     points: &[Point3<f64>],
     bounds: &[HalfSpace],
-    density: f64,
+    density: &RockDensity,
     reconstruct_params: &ReconstructParams,
     model_params: &ModelParams,
 ) -> Result<ScannedStone, ScanError> {

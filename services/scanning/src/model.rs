@@ -45,12 +45,40 @@ pub struct Edge {
     pub descriptor: Option<Fpfh>,
 }
 
+/// The rock's density as the inventory knows it: its nominal value and 1-σ spread from stone
+/// to stone, kg/m³. A model's mass is its volume at the nominal density, and its uncertainty
+/// the volume at the spread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RockDensity {
+    pub kg_per_m3: f64,
+    pub std_dev_kg_per_m3: f64,
+}
+
+impl RockDensity {
+    pub fn of_inventory(inventory: &cairn_site_config::InventoryConfig) -> Self {
+        Self {
+            kg_per_m3: inventory.density(),
+            std_dev_kg_per_m3: inventory.density_std_dev(),
+        }
+    }
+
+    /// A density known exactly.
+    pub fn exact(kg_per_m3: f64) -> Self {
+        Self {
+            kg_per_m3,
+            std_dev_kg_per_m3: 0.0,
+        }
+    }
+}
+
 /// The model of one stone, in its principal frame (origin at the centre of mass, x along the
 /// longest axis, z along the shortest).
 #[derive(Debug, Clone)]
 pub struct StoneGeometry {
     pub mesh: Mesh,
     pub mass: MassProps,
+    /// 1-σ uncertainty of `mass.mass` from the density's spread, kg.
+    pub mass_std_dev: f64,
     /// Where the principal frame sits in the frame the mesh came in.
     pub input_from_stone: Isometry3<f64>,
     pub faces: Vec<Face>,
@@ -111,8 +139,9 @@ pub fn clean(mesh: &Mesh) -> Mesh {
     Mesh { vertices, triangles }
 }
 
-/// The stone model of a closed `mesh` (any frame) of uniform `density` (kg/m³).
-pub fn build(mesh: &Mesh, density: f64, params: &ModelParams) -> Result<StoneGeometry, ModelError> {
+/// The stone model of a closed `mesh` (any frame) of uniform `density`.
+pub fn build(mesh: &Mesh, density: &RockDensity, params: &ModelParams) -> Result<StoneGeometry, ModelError> {
+    let (density, density_std_dev) = (density.kg_per_m3, density.std_dev_kg_per_m3);
     let mesh = clean(mesh);
     check_closed(&mesh)?;
     let raw = mesh.mass_properties(density)?;
@@ -127,9 +156,11 @@ pub fn build(mesh: &Mesh, density: f64, params: &ModelParams) -> Result<StoneGeo
     let mut edges = face_edges(&stone_mesh, &faces);
     describe_edges(&stone_mesh, &mut edges, params)?;
     let convex_parts = convex_decomposition(&stone_mesh, params);
+    let mass_std_dev = mass.volume * density_std_dev;
     Ok(StoneGeometry {
         mesh: stone_mesh,
         mass,
+        mass_std_dev,
         input_from_stone,
         faces,
         edges,
@@ -447,9 +478,18 @@ mod tests {
 
     #[test]
     fn a_box_has_six_faces_twelve_edges_and_its_principal_frame() {
-        let model = build(&rotated_box(), 2700.0, &ModelParams::default()).unwrap();
+        let model = build(
+            &rotated_box(),
+            &RockDensity {
+                kg_per_m3: 2700.0,
+                std_dev_kg_per_m3: 100.0,
+            },
+            &ModelParams::default(),
+        )
+        .unwrap();
         assert!((model.mass.volume - 0.24).abs() < 1e-9, "{}", model.mass.volume);
         assert!((model.mass.mass - 0.24 * 2700.0).abs() < 1e-6);
+        assert!((model.mass_std_dev - 0.24 * 100.0).abs() < 1e-9);
         assert!(model.mass.center_of_mass.coords.norm() < 1e-9);
         let (lo, hi) = model.mesh.bounds();
         let extent = hi - lo;
@@ -473,7 +513,7 @@ mod tests {
     fn a_sphere_is_one_smooth_region_split_only_by_the_bound() {
         let mut sphere = icosphere(3);
         sphere.scale(0.5);
-        let model = build(&sphere, 2700.0, &ModelParams::default()).unwrap();
+        let model = build(&sphere, &RockDensity::exact(2700.0), &ModelParams::default()).unwrap();
         // A 22° bound tiles a sphere into a handful of caps, not hundreds of triangles.
         assert!((4..=40).contains(&model.faces.len()), "{} faces", model.faces.len());
         let area: f64 = model.faces.iter().map(|f| f.area).sum();
@@ -485,7 +525,7 @@ mod tests {
         let mut mesh = rotated_box();
         mesh.triangles.pop();
         assert!(matches!(
-            build(&mesh, 2700.0, &ModelParams::default()),
+            build(&mesh, &RockDensity::exact(2700.0), &ModelParams::default()),
             Err(ModelError::NotManifold { faces: 1, .. })
         ));
     }
@@ -498,6 +538,6 @@ mod tests {
         let cleaned = clean(&mesh);
         assert_eq!(cleaned.triangles.len(), 12);
         assert_eq!(cleaned.vertices.len(), 8);
-        assert!(build(&mesh, 2700.0, &ModelParams::default()).is_ok());
+        assert!(build(&mesh, &RockDensity::exact(2700.0), &ModelParams::default()).is_ok());
     }
 }

@@ -2,7 +2,7 @@
 //! axis at three tool pitches, so that every side, the far end and the underside face a sensor
 //! at some point. The sequencer executes it; this only plans it.
 
-use cairn_geometry::kinematics::check_limits;
+use cairn_geometry::kinematics::{LimitError, check_limits};
 use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_site_config::JointLimit;
@@ -15,8 +15,8 @@ pub use cairn_site_config::params::MotionParams;
 pub enum MotionError {
     #[error("the scan station is out of the arm's reach at tool pitch {pitch_deg:.0}°")]
     OutOfReach { pitch_deg: f64 },
-    #[error("the scan motion would break a joint limit: {0}")]
-    Limit(String),
+    #[error("the scan motion would break a joint limit")]
+    Limit(#[from] LimitError),
     #[error("joint {joint} has no speed limit in the site file")]
     NoSpeedLimit { joint: &'static str },
 }
@@ -52,7 +52,7 @@ pub fn scan_motion(
                 pitch_deg: pitch.to_degrees(),
             })?;
         j.cabin_yaw = start.cabin_yaw;
-        check_limits(&j, limits).map_err(|e| MotionError::Limit(e.to_string()))?;
+        check_limits(&j, limits)?;
         Ok(j)
     };
     let mut waypoints = vec![(0.0, *start)];

@@ -2,7 +2,8 @@
 //! turns what the LiDARs saw into a stone model, publishes it on `scanning/models/<id>` and
 //! returns it. The mission keeps the inventory (in its journal), so a model is published once.
 //!
-//! The LiDAR, joint and gripper streams are subscribed only while a scan records: an idle node
+//! The node holds only the wire: the scan itself, with every check on it, is a `Scanner`. The
+//! LiDAR, joint and gripper streams are subscribed only while a scan records: an idle node
 //! loads nothing, and a fast stream left unread cannot stall the session.
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -10,28 +11,28 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use cairn_fabric::{Node, NodeError, Refusal, RpcRefusal, ShutdownReason, Subscription};
+use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::Id;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
-    BuildModelRequest, JointState, ModelProvenance, PointCloud, PoseEstimate, ScanMotionPlan, ScanMotionRequest,
-    StoneModel,
+    BuildModelRequest, JointState, ModelProvenance, PointCloud, PoseEstimate, RpcCode, ScanMotionPlan,
+    ScanMotionRequest, StoneModel,
 };
 use nalgebra::Isometry3;
 
-use crate::accumulate::{Accumulator, holds_something};
-use crate::motion::MotionError;
-use crate::motion::{scan_motion, to_trajectory};
+use crate::accumulate::AccumulateCounters;
+use crate::model::RockDensity;
+use crate::motion::{MotionError, to_trajectory};
 use crate::reconstruct::ReconstructError;
-use crate::{ScanError, model_from_points};
-use cairn_protocol::messages::RpcCode;
-use cairn_site_config::params::ScanningConfig;
+use crate::{ScanError, Scanner};
 
 struct Recording {
     scan_id: u64,
     stone_id: String,
-    accumulator: Accumulator,
+    scanner: Scanner,
+    /// The scanner's counters as last added to the node's metrics.
+    reported: AccumulateCounters,
     world_from_gripper: Option<Isometry3<f64>>,
     started: Instant,
 }
@@ -44,13 +45,50 @@ struct State {
     next_scan_id: u64,
 }
 
+/// Reads one of the scanner's counters.
+type Counter = fn(&AccumulateCounters) -> u64;
+
+/// A metric that mirrors one of the scanner's counters, summed over recordings.
+type Mirrored = (Arc<AtomicU64>, Counter);
+
 struct Metrics {
-    scans: Arc<AtomicU64>,
-    returns_kept: Arc<AtomicU64>,
-    returns_machine: Arc<AtomicU64>,
+    mirrored: Vec<Mirrored>,
     models_built: Arc<AtomicU64>,
     models_refused: Arc<AtomicU64>,
     processing_ms: Arc<AtomicU64>,
+}
+
+impl Metrics {
+    fn new(node: &Node) -> Self {
+        let counters: [(&str, Counter); 11] = [
+            ("scans", |c| c.scans),
+            ("scans_refused", |c| c.scans_refused),
+            ("scans_dropped", |c| c.scans_dropped),
+            ("scans_without_joints", |c| c.scans_without_joints),
+            ("joint_states_refused", |c| c.joint_states_refused),
+            ("joint_restarts", |c| c.joint_restarts),
+            ("returns_kept", |c| c.kept),
+            ("returns_machine", |c| c.machine),
+            ("returns_invalid", |c| c.invalid),
+            ("returns_over_limit", |c| c.over_limit),
+            ("scans_placed", |c| c.placed),
+        ];
+        Self {
+            mirrored: counters.iter().map(|(name, get)| (node.metric(name), *get)).collect(),
+            models_built: node.metric("models_built"),
+            models_refused: node.metric("models_refused"),
+            processing_ms: node.metric("last_processing_ms"),
+        }
+    }
+
+    /// Adds what the recording's counters gained since they were last reported.
+    fn report(&self, recording: &mut Recording) {
+        let now = recording.scanner.counters();
+        for (metric, get) in &self.mirrored {
+            metric.fetch_add(get(now).saturating_sub(get(&recording.reported)), Ordering::Relaxed);
+        }
+        recording.reported = now.clone();
+    }
 }
 
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
@@ -60,25 +98,16 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         next_scan_id: 1,
         ..State::default()
     }));
-    let metrics = Arc::new(Metrics {
-        scans: node.metric("scans"),
-        returns_kept: node.metric("returns_kept"),
-        returns_machine: node.metric("returns_machine"),
-        models_built: node.metric("models_built"),
-        models_refused: node.metric("models_refused"),
-        processing_ms: node.metric("last_processing_ms"),
-    });
+    let metrics = Arc::new(Metrics::new(&node));
 
     {
-        let (state, model, limits) = (state.clone(), model.clone(), site.limits.joints.clone());
-        let params = site.scanning.clone();
+        let (state, metrics, model, site) = (state.clone(), metrics.clone(), model.clone(), site.clone());
         node.serve_rpc::<ScanMotionRequest, ScanMotionPlan, _>(RpcMethod::ScanMotion, move |node, request| {
-            let start = joints_from_state(&request.body.start).map_err(Refusal::bad_request)?;
-            if !holds_something(start.gripper, &limits) {
-                return Err(ScanError::ShutOrOpen { opening: start.gripper }.into());
-            }
-            let waypoints = scan_motion(&model, &limits, &start, &params.motion)?;
-            let mut s = state.lock().map_err(|_| Refusal::internal("the scanning state is poisoned"))?;
+            let scanner = Scanner::new(model.clone(), &site.limits.joints, &site.scanning);
+            let waypoints = scanner.plan(&request.body.start)?;
+            let mut s = state
+                .lock()
+                .map_err(|_| Refusal::internal("the scanning state is poisoned"))?;
             let scan_id = s.next_scan_id;
             s.next_scan_id += 1;
             // A new scan replaces one never built: its returns belong to whatever was held then.
@@ -86,29 +115,33 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
             s.recording = Some(Recording {
                 scan_id,
                 stone_id: request.body.stone_id.clone(),
-                accumulator: Accumulator::new(model.clone(), params.accumulate.clone()),
+                scanner,
+                reported: AccumulateCounters::default(),
                 world_from_gripper: None,
                 started: Instant::now(),
             });
             drop(s);
-            let subscriptions = tokio::task::block_in_place(|| tokio::runtime::Handle::current().block_on(record(node, &state)));
+            let subscriptions = tokio::task::block_in_place(|| {
+                tokio::runtime::Handle::current().block_on(record(node, &state, &metrics))
+            });
             let subscriptions = subscriptions.map_err(|e| Refusal::internal(format!("cannot record: {e}")))?;
             if let Ok(mut s) = state.lock() {
                 s.subscriptions = subscriptions;
             }
             tracing::info!(scan_id, stone = %request.body.stone_id, waypoints = waypoints.len(), "scan motion planned; recording");
-            Ok(ScanMotionPlan { scan_id, trajectory: to_trajectory(scan_id, &waypoints) })
+            Ok(ScanMotionPlan {
+                scan_id,
+                trajectory: to_trajectory(scan_id, &waypoints),
+            })
         })
         .await?;
     }
 
     {
-        let (state, metrics, limits) = (state.clone(), metrics.clone(), site.limits.joints.clone());
-        let params = site.scanning.clone();
-        let density = site.inventory.density();
+        let (state, metrics) = (state.clone(), metrics.clone());
+        let density = RockDensity::of_inventory(&site.inventory);
         node.serve_rpc::<BuildModelRequest, StoneModel, _>(RpcMethod::BuildModel, move |node, request| {
-            let result = build(&state, &request.body, density, &limits, &params, &metrics);
-            let model = match result {
+            let model = match build(&state, &request.body, &density, &metrics) {
                 Ok(model) => model,
                 Err(e) => {
                     metrics.models_refused.fetch_add(1, Ordering::Relaxed);
@@ -130,7 +163,13 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     }
 
     if let cairn_site_config::InventoryConfig::Meshes { folder, .. } = &site.inventory {
-        import_inventory(&node, &site.resolve(folder), site.inventory.density(), &metrics).await?;
+        import_inventory(
+            &node,
+            &site.resolve(folder),
+            &RockDensity::of_inventory(&site.inventory),
+            &metrics,
+        )
+        .await?;
     }
     Ok(node.run_until_shutdown().await?)
 }
@@ -140,7 +179,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
 async fn import_inventory(
     node: &Node,
     folder: &std::path::Path,
-    density: f64,
+    density: &RockDensity,
     metrics: &Metrics,
 ) -> anyhow::Result<()> {
     let results =
@@ -166,54 +205,56 @@ async fn import_inventory(
     Ok(())
 }
 
-fn joints_from_state(state: &JointState) -> Result<Joints, String> {
-    cairn_geometry::joint_history::check_joint_state(state).map_err(|e| format!("start: {e}"))?;
-    let mut joints = [f64::NAN; 6];
-    for (name, value) in state.names.iter().zip(&state.positions) {
-        if let Some(i) = Joints::index(name) {
-            joints[i] = *value;
-        }
+/// Hands a message to the recording's scanner (if one records) and reports its counters; the
+/// scanner's refusal counts the message as rejected.
+fn feed(
+    state: &Mutex<State>,
+    metrics: &Metrics,
+    input: impl FnOnce(&mut Scanner) -> Result<(), crate::AccumulateError>,
+) -> Result<(), String> {
+    let mut s = state.lock().map_err(|_| "the scanning state is poisoned".to_string())?;
+    let Some(r) = s.recording.as_mut() else { return Ok(()) };
+    let result = input(&mut r.scanner);
+    metrics.report(r);
+    result.map_err(|e| error_chain(&e))
+}
+
+/// An error with its sources, for the rejection report.
+fn error_chain(error: &dyn std::error::Error) -> String {
+    let mut message = error.to_string();
+    let mut source = error.source();
+    while let Some(cause) = source {
+        message.push_str(": ");
+        message.push_str(&cause.to_string());
+        source = cause.source();
     }
-    if let Some(missing) = Joints::NAMES
-        .iter()
-        .zip(&joints)
-        .find(|(_, v)| v.is_nan())
-        .map(|(n, _)| n)
-    {
-        return Err(format!("start: the joint state lacks {missing}"));
-    }
-    Ok(Joints::from_array(joints))
+    message
 }
 
 /// The subscriptions of one recording: both LiDARs, the joint states, and the state estimate's
 /// gripper pose (for where the stone is in the world when the model is built).
-async fn record(node: &Node, state: &Arc<Mutex<State>>) -> Result<Vec<Subscription>, NodeError> {
+async fn record(
+    node: &Node,
+    state: &Arc<Mutex<State>>,
+    metrics: &Arc<Metrics>,
+) -> Result<Vec<Subscription>, NodeError> {
     let keys = node.keys().clone();
     let mut subscriptions = Vec::new();
     for side in LidarSide::BOTH {
-        let state = state.clone();
+        let (state, metrics) = (state.clone(), metrics.clone());
         subscriptions.push(
             node.subscribe_checked_while::<PointCloud, _, _>(&keys.lidar(side), move |m| {
-                let mut s = state.lock().map_err(|_| "poisoned".to_string())?;
-                match s.recording.as_mut() {
-                    Some(r) => r.accumulator.scan(side, m.stamp_ns, &m.body).map_err(|e| e.to_string()),
-                    None => Ok(()),
-                }
+                feed(&state, &metrics, |scanner| scanner.scan(side, m.stamp_ns, &m.body))
             })
             .await?,
         );
     }
-    let joints_state = state.clone();
+    let (joints_state, joints_metrics) = (state.clone(), metrics.clone());
     subscriptions.push(
         node.subscribe_checked_while::<JointState, _, _>(&keys.joint_states(), move |m| {
-            let mut s = joints_state.lock().map_err(|_| "poisoned".to_string())?;
-            match s.recording.as_mut() {
-                Some(r) => r
-                    .accumulator
-                    .joint_state(m.stamp_ns, &m.body)
-                    .map_err(|e| e.to_string()),
-                None => Ok(()),
-            }
+            feed(&joints_state, &joints_metrics, |scanner| {
+                scanner.joint_state(m.stamp_ns, &m.body)
+            })
         })
         .await?,
     );
@@ -236,9 +277,7 @@ async fn record(node: &Node, state: &Arc<Mutex<State>>) -> Result<Vec<Subscripti
 fn build(
     state: &Arc<Mutex<State>>,
     request: &BuildModelRequest,
-    density: f64,
-    limits: &[cairn_site_config::JointLimit],
-    params: &ScanningConfig,
+    density: &RockDensity,
     metrics: &Metrics,
 ) -> Result<StoneModel, Refusal> {
     // Take the recording out: its subscriptions end, and the (long) fit runs without the lock.
@@ -261,47 +300,23 @@ fn build(
                 ));
             }
         }
+        // The scan of another stone stays recording: the request, not the scan, is wrong.
+        if let Some(r) = s.recording.as_ref().filter(|r| r.stone_id != request.stone_id) {
+            return Err(Refusal::new(
+                RpcCode::WrongStone,
+                format!("scan {} is of {}, not {}", r.scan_id, r.stone_id, request.stone_id),
+            ));
+        }
         s.subscriptions.clear();
         s.recording.take()
     };
     let Some(mut r) = recording else {
         return Err(Refusal::internal("the recording vanished"));
     };
-    if r.stone_id != request.stone_id {
-        return Err(Refusal::new(
-            RpcCode::WrongStone,
-            format!("scan {} was of {}, not {}", r.scan_id, r.stone_id, request.stone_id),
-        ));
-    }
-    r.accumulator.process();
-    let c = &r.accumulator.counters;
-    metrics.scans.fetch_add(c.scans, Ordering::Relaxed);
-    metrics.returns_kept.fetch_add(c.kept, Ordering::Relaxed);
-    metrics.returns_machine.fetch_add(c.machine, Ordering::Relaxed);
-    if c.placed < params.accumulate.min_scans {
-        return Err(ScanError::TooFewScans {
-            scans: c.placed,
-            needed: params.accumulate.min_scans,
-        }
-        .into());
-    }
-    if c.between_jaws < params.accumulate.min_returns_between_jaws {
-        return Err(ScanError::EmptyGripper {
-            returns: c.between_jaws,
-            scans: c.placed,
-        }
-        .into());
-    }
-    let opening = r.accumulator.opening().unwrap_or(0.0);
-    if !holds_something(opening, limits) {
-        return Err(ScanError::ShutOrOpen { opening }.into());
-    }
     let started = Instant::now();
-    let bounds = r.accumulator.jaw_bounds();
-    let points = r.accumulator.points();
-    let scanned = tokio::task::block_in_place(|| {
-        model_from_points(points, &bounds, density, &params.reconstruct, &params.model)
-    })?;
+    let scanned = tokio::task::block_in_place(|| r.scanner.finish(density));
+    metrics.report(&mut r);
+    let scanned = scanned?;
     let processing_s = started.elapsed().as_secs_f64();
     metrics
         .processing_ms
@@ -328,6 +343,7 @@ fn build(
         returns = stats.points_used,
         seen = stats.seen_fraction,
         mass_kg = scanned.geometry.mass.mass,
+        mass_std_dev_kg = scanned.geometry.mass_std_dev,
         recorded_s = r.started.elapsed().as_secs_f64(),
         processing_s,
         "stone model built"
@@ -338,6 +354,9 @@ fn build(
 impl RpcRefusal for ScanError {
     fn code(&self) -> RpcCode {
         match self {
+            // The start is the caller's: joints that cannot be read, a station out of reach from
+            // them, or a motion breaking a limit from there, are the request's fault.
+            ScanError::Start(_) | ScanError::Motion(_) => RpcCode::BadRequest,
             ScanError::ShutOrOpen { .. } | ScanError::EmptyGripper { .. } => RpcCode::NoStoneHeld,
             ScanError::TooFewScans { .. } => RpcCode::TooFewScans,
             ScanError::Reconstruct(ReconstructError::TooFewPoints { .. }) => RpcCode::TooFewPoints,
@@ -349,8 +368,56 @@ impl RpcRefusal for ScanError {
 
 impl RpcRefusal for MotionError {
     fn code(&self) -> RpcCode {
-        // The start is the caller's: a station out of reach from it, or a motion breaking a
-        // limit from there, is the request's fault.
         RpcCode::BadRequest
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::accumulate::AccumulateError;
+    use cairn_geometry::joint_history::JointStateError;
+
+    #[test]
+    fn every_scan_error_has_its_code_and_keeps_its_source() {
+        let cases = [
+            (
+                ScanError::Start(AccumulateError::Joints(JointStateError::NotFinite {
+                    joint: "boom".into(),
+                })),
+                RpcCode::BadRequest,
+            ),
+            (
+                ScanError::Motion(MotionError::OutOfReach { pitch_deg: -90.0 }),
+                RpcCode::BadRequest,
+            ),
+            (ScanError::ShutOrOpen { opening: 0.0 }, RpcCode::NoStoneHeld),
+            (ScanError::EmptyGripper { returns: 0, scans: 9 }, RpcCode::NoStoneHeld),
+            (ScanError::TooFewScans { scans: 1, needed: 5 }, RpcCode::TooFewScans),
+            (
+                ScanError::Reconstruct(ReconstructError::TooFewPoints { found: 3, needed: 2000 }),
+                RpcCode::TooFewPoints,
+            ),
+            (
+                ScanError::Reconstruct(ReconstructError::NotClosed {
+                    unseen_percent: 40.0,
+                    allowed_percent: 15.0,
+                    gap_direction: [0.0, 0.0, 1.0],
+                }),
+                RpcCode::ScanNotClosed,
+            ),
+            (
+                ScanError::Model(crate::model::ModelError::NotManifold { a: 0, b: 1, faces: 1 }),
+                RpcCode::Internal,
+            ),
+        ];
+        for (error, code) in cases {
+            let refusal = Refusal::from(error.clone());
+            assert_eq!(refusal.code, code, "{error:?}");
+        }
+        let refusal = Refusal::from(ScanError::Start(AccumulateError::Joints(JointStateError::NotFinite {
+            joint: "boom".into(),
+        })));
+        assert!(refusal.message.contains("boom"), "the source is kept: {refusal}");
     }
 }

@@ -2,7 +2,7 @@
 
 use cairn_geometry::mesh::Mesh;
 use cairn_protocol::F32x3Blob;
-use cairn_protocol::messages::{ModelProvenance, StoneEdge, StoneFace, StoneModel};
+use cairn_protocol::messages::{MassProperties, ModelProvenance, StoneEdge, StoneFace, StoneModel};
 
 use crate::model::StoneGeometry;
 
@@ -12,7 +12,10 @@ pub fn model_to_wire(stone_id: &str, geometry: &StoneGeometry, provenance: Model
     StoneModel {
         stone_id: stone_id.to_string(),
         mesh: geometry.mesh.to_wire(),
-        mass: geometry.mass.to_wire(),
+        mass: MassProperties {
+            mass_std_dev: geometry.mass_std_dev,
+            ..geometry.mass.to_wire()
+        },
         world_from_stone: None,
         gripper_from_stone: None,
         faces: geometry
