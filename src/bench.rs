@@ -4,11 +4,11 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-pub fn run(filter: Option<&str>, json: &Path) -> Result<()> {
+pub fn run(filter: Option<&str>, site: &cairn_site_config::SiteConfig, json: &Path) -> Result<()> {
     if cfg!(debug_assertions) {
         eprintln!("warning: this is a debug build; run `cargo run --release -- bench` for real figures");
     }
-    let report = cairn_bench::run(filter)?;
+    let report = cairn_bench::run(filter, site)?;
     if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot make {}", dir.display()))?;
     }

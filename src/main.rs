@@ -106,6 +106,8 @@ enum Command {
     },
     /// Run the benchmarks: one line per figure, the same figures as JSON.
     Bench {
+        #[command(flatten)]
+        site: SiteArgs,
         /// Only benchmarks whose name contains this.
         #[arg(long)]
         filter: Option<String>,
@@ -203,7 +205,7 @@ async fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Bench { filter, json } => bench::run(filter.as_deref(), &json),
+        Command::Bench { site, filter, json } => bench::run(filter.as_deref(), &site.load()?, &json),
         Command::ExportSweep { site, out, sweep_deg } => {
             anyhow::ensure!(
                 sweep_deg.is_finite() && sweep_deg > 0.0,

@@ -13,7 +13,6 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use cairn_fabric::probe;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
     ElevationGrid, ImuSample, MachineTruth, PointCloud, Pose, PoseEstimate, RefineMode, RefinePoseRequest, RefinedPose,
@@ -242,11 +241,5 @@ async fn mapping_estimates_the_pose_maps_and_detects_and_survives_bad_input() ->
 }
 
 async fn metric(session: &zenoh::Session, site: &TestSite, name: &str) -> Result<u64> {
-    let info = probe::ping(session, &site.keys, ServiceName::Mapping, EVENT_TIMEOUT).await?;
-    Ok(info
-        .metrics
-        .iter()
-        .find(|m| m.name == name)
-        .map(|m| m.value)
-        .unwrap_or(0))
+    harness::metric(session, &site.keys, ServiceName::Mapping, name).await
 }

@@ -122,13 +122,7 @@ async fn pose_at_or_after(poses: &Sub, stamp_ns: u64, never_ns: &[u64]) -> Resul
 }
 
 async fn metric(session: &zenoh::Session, keys: &SiteKeys, name: &str) -> Result<u64> {
-    let info = probe::ping(session, keys, ServiceName::Mapping, EVENT_TIMEOUT).await?;
-    Ok(info
-        .metrics
-        .iter()
-        .find(|m| m.name == name)
-        .map(|m| m.value)
-        .unwrap_or(0))
+    harness::metric(session, keys, ServiceName::Mapping, name).await
 }
 
 /// Waits, pose by pose, until mapping's metric `name` reaches `at_least`.

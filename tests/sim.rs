@@ -191,7 +191,9 @@ async fn joint_states_carry_velocities_and_the_jaws_effort() -> Result<()> {
     let feed = tokio::time::interval(std::time::Duration::from_millis(100));
     tokio::pin!(feed);
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(60);
-    let mut previous: Option<(u64, f64)> = None;
+    // (stamp, position, velocity) of the last state: the velocity is compared with the rate over
+    // an interval of steady motion only (a start or stop inside it changes the rate in mid-step).
+    let mut previous: Option<(u64, f64, f64)> = None;
     let mut checked = 0;
     while checked < 20 {
         anyhow::ensure!(tokio::time::Instant::now() < deadline, "the cabin did not slew");
@@ -200,14 +202,15 @@ async fn joint_states_carry_velocities_and_the_jaws_effort() -> Result<()> {
             state = next::<JointState>(&joints) => {
                 let state = state?;
                 let (position, velocity) = (joint(&state.body, "cabin_yaw", &state.body.positions), joint(&state.body, "cabin_yaw", &state.body.velocities));
-                if let Some((t0, p0)) = previous
+                if let Some((t0, p0, v0)) = previous
                     && velocity.abs() > 0.05
+                    && (velocity - v0).abs() < 0.05 * velocity.abs()
                 {
                     let rate = (position - p0) / ((state.stamp_ns - t0) as f64 / 1e9);
                     assert!((rate - velocity).abs() < 0.2 * velocity.abs() + 1e-3, "reported {velocity} rad/s, moving at {rate} rad/s");
                     checked += 1;
                 }
-                previous = Some((state.stamp_ns, position));
+                previous = Some((state.stamp_ns, position, velocity));
             }
         }
     }

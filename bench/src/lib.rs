@@ -8,6 +8,7 @@ mod sim;
 
 use std::time::{Duration, Instant};
 
+use cairn_site_config::SiteConfig;
 use serde::Serialize;
 
 /// One measured figure.
@@ -27,7 +28,7 @@ pub struct Report {
     /// What the figures were measured with: the site every suite starts from (the embedded
     /// default, its `[mapping]` and `[scanning]` stage parameters among it; a suite that varies
     /// one says so in the figure's note), and the machine.
-    pub site: Option<cairn_site_config::SiteConfig>,
+    pub site: Option<SiteConfig>,
     pub cores: usize,
     pub version: String,
 }
@@ -48,8 +49,8 @@ impl Report {
     }
 }
 
-/// A suite: its name and the function that measures it.
-pub type Suite = (&'static str, fn(&mut Report) -> anyhow::Result<()>);
+/// A suite: its name and the function that measures it on a site.
+pub type Suite = (&'static str, fn(&SiteConfig, &mut Report) -> anyhow::Result<()>);
 
 pub const SUITES: &[Suite] = &[
     ("protocol", protocol::run),
@@ -86,17 +87,18 @@ pub fn measure(budget: Duration, mut op: impl FnMut()) -> Timing {
     }
 }
 
-/// Runs every suite whose name contains `filter` (all without one).
-pub fn run(filter: Option<&str>) -> anyhow::Result<Report> {
+/// Runs every suite whose name contains `filter` (all without one) on `site` (the embedded
+/// default for the README's figures; another site file to compare parameters).
+pub fn run(filter: Option<&str>, site: &SiteConfig) -> anyhow::Result<Report> {
     let mut report = Report {
-        site: Some(cairn_site_config::SiteConfig::embedded_default()?),
+        site: Some(site.clone()),
         cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         version: env!("CARGO_PKG_VERSION").to_string(),
         ..Report::default()
     };
     for (name, suite) in SUITES {
         if filter.is_none_or(|f| name.contains(f)) {
-            suite(&mut report)?;
+            suite(site, &mut report)?;
         }
     }
     Ok(report)

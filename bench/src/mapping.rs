@@ -130,9 +130,8 @@ fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-pub fn run(report: &mut Report) -> anyhow::Result<()> {
-    let site = SiteConfig::embedded_default()?;
-    let fused = sweep(&site, true)?;
+pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
+    let fused = sweep(site, true)?;
     let ms: Vec<f64> = fused.scans.iter().map(|s| s.registration.as_secs_f64() * 1e3).collect();
     let carve_ms: Vec<f64> = fused.scans.iter().map(|s| s.carve.as_secs_f64() * 1e3).collect();
     let total_ms: Vec<f64> = ms.iter().zip(&carve_ms).map(|(a, b)| a + b).collect();
@@ -205,7 +204,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
             format!("estimated over true sensor path ({truth:.1} m), GNSS/IMU prior"),
         );
     }
-    let lidar_only = sweep(&site, false)?;
+    let lidar_only = sweep(site, false)?;
     for (i, (truth, estimate)) in lidar_only.paths.iter().enumerate() {
         report.add(
             format!("mapping/lidar_only/path_kept_2s/{}", LidarSide::BOTH[i].as_str()),

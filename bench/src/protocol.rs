@@ -6,11 +6,13 @@ use std::time::Duration;
 use cairn_protocol::messages::PointCloud;
 use cairn_protocol::{Stamped, U8Blob, decode, encode};
 
+use cairn_site_config::SiteConfig;
+
 use crate::{Report, measure};
 
 const POINTS: usize = 60_000;
 
-pub fn run(report: &mut Report) -> anyhow::Result<()> {
+pub fn run(_site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
     let points: Vec<[f32; 3]> = (0..POINTS)
         .map(|i| {
             let a = i as f32 * 0.001;

@@ -84,14 +84,13 @@ fn percentile(values: &mut [f64], q: f64) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-pub fn run(report: &mut Report) -> anyhow::Result<()> {
-    let site = SiteConfig::embedded_default()?;
+pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
     let export = std::path::Path::new("target/scanned-stones");
     std::fs::create_dir_all(export)?;
     let mut runs = Vec::new();
     for i in 0..STONES {
         let stone = format!("stone-{i:03}");
-        let run = scan(&site, &stone)?;
+        let run = scan(site, &stone)?;
         let a = &run.accuracy;
         println!(
             "  {stone}: {:.2} m, volume {:+.1} %, mass {:+.1} % ({:+.1} σ), centre of mass {:.1} cm, surface p95 {:.1} cm, Hausdorff {:.1} cm, seen {:.0} %, jaw {:.0} %, {} returns, {:.2} s",
@@ -99,7 +98,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
             a.volume_error_signed * 100.0,
             a.mass_error_signed * 100.0,
             a.mass_error_in_std_devs,
-            a.center_of_mass_error * 100.0,
+            a.centre_of_mass_error * 100.0,
             a.surface_p95 * 100.0,
             a.hausdorff * 100.0,
             run.scanned.stats.seen_fraction * 100.0,
@@ -112,7 +111,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     }
     let n = runs.len();
     let mut volume: Vec<f64> = runs.iter().map(|r| r.accuracy.volume_error * 100.0).collect();
-    let mut com: Vec<f64> = runs.iter().map(|r| r.accuracy.center_of_mass_error * 100.0).collect();
+    let mut com: Vec<f64> = runs.iter().map(|r| r.accuracy.centre_of_mass_error * 100.0).collect();
     // The surface figure is for a 1 m stone: scaled to each stone's size.
     let mut p95: Vec<f64> = runs
         .iter()
@@ -177,7 +176,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
         ),
     );
     report.add(
-        "scanning/center_of_mass_error_median",
+        "scanning/centre_of_mass_error_median",
         percentile(&mut com, 0.5),
         "cm",
         format!(

@@ -13,9 +13,8 @@ use rand::SeedableRng;
 
 use crate::{Report, measure};
 
-pub fn run(report: &mut Report) -> anyhow::Result<()> {
-    let site = SiteConfig::embedded_default()?;
-    let mut world = SimWorld::new(&site)?;
+pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
+    let mut world = SimWorld::new(site)?;
     world.settle(60.0);
     let poses = world.model.forward(&world.world_from_chassis, &world.joints);
     let scene = world.scene();
@@ -47,7 +46,7 @@ pub fn run(report: &mut Report) -> anyhow::Result<()> {
     );
 
     let t0 = std::time::Instant::now();
-    let (mut twin, settled) = Twin::new(&site, 60.0)?;
+    let (mut twin, settled) = Twin::new(site, 60.0)?;
     report.add(
         "sim/twin/build_and_settle",
         t0.elapsed().as_secs_f64(),

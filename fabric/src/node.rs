@@ -624,13 +624,13 @@ impl Node {
                         Err(Refusal::bad_request(format!("malformed {} request: {e}", Q::SCHEMA)))
                     }
                 };
-                let stamp = node.now_ns();
+                let stamp_ns = node.now_ns();
                 let source = node.inner.source.clone();
                 let encoded = match reply {
-                    Ok(body) => encode(&Stamped::new(0, stamp, "", source, body)).map(Ok),
+                    Ok(body) => encode(&Stamped::new(0, stamp_ns, "", source, body)).map(Ok),
                     Err(refusal) => encode(&Stamped::new(
                         0,
-                        stamp,
+                        stamp_ns,
                         "",
                         source,
                         RpcError {

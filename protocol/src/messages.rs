@@ -219,13 +219,17 @@ pub struct ImuSample {
     pub orientation_xyzw: Option<[f64; 4]>,
 }
 
-/// Positions (rad or m) and velocities of named joints.
+/// Positions, velocities and efforts of named joints, one entry per name in each list (or
+/// none, from a driver that does not measure it).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 pub struct JointState {
     pub names: Vec<String>,
+    /// rad (revolute), m (the gripper's opening).
     pub positions: Vec<f64>,
+    /// rad/s, m/s.
     pub velocities: Vec<f64>,
+    /// N·m for the arm's joints (the torque holding its load), N for the gripper (jaw force).
     #[serde(default)]
     pub efforts: Vec<f64>,
 }
@@ -349,8 +353,9 @@ pub struct MassProperties {
     pub mass: f64,
     /// kg/m³
     pub density: f64,
-    /// In the stone frame.
-    pub center_of_mass: [f64; 3],
+    /// In the stone frame. (`center_of_mass` is read too: the field's first spelling.)
+    #[serde(alias = "center_of_mass")]
+    pub centre_of_mass: [f64; 3],
     /// kg·m² about the centre of mass: xx, yy, zz, xy, xz, yz.
     pub inertia: [f64; 6],
     /// 1-σ uncertainty of `mass`, kg: the rock's density spread (0 where mass is exact).

@@ -114,7 +114,7 @@ pub enum DesignConfig {
         #[serde(default, skip_serializing_if = "Option::is_none")]
         batter_deg: Option<f64>,
     },
-    /// Target surfaces from a mesh file (OBJ or STL), relative to the site file.
+    /// Target surfaces from a mesh file (OBJ or PLY), relative to the site file.
     Mesh { path: PathBuf },
 }
 
@@ -150,7 +150,7 @@ pub enum InventoryConfig {
         #[serde(default = "default_density_std_dev")]
         density_std_dev: f64,
     },
-    /// Stone meshes (PLY, OBJ or STL) from a real scanner, in a folder relative to the site file.
+    /// Stone meshes (OBJ or PLY) from a real scanner, in a folder relative to the site file.
     Meshes {
         folder: PathBuf,
         /// The rock's density, kg/m³ (default 2700).
@@ -198,7 +198,8 @@ pub struct SimConfig {
     /// Peak-to-valley height of the terrain's unevenness.
     pub terrain_relief: f64,
     /// Centre and radius of the stock area where stones are spread.
-    pub stock_area_center: [f64; 2],
+    #[serde(alias = "stock_area_center")]
+    pub stock_area_centre: [f64; 2],
     pub stock_area_radius: f64,
     pub friction: f64,
     pub restitution: f64,

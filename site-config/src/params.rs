@@ -381,7 +381,7 @@ pub struct CarveParams {
     /// A pixel sees past a cell only beyond the cell's range plus this, m: 3σ of the range
     /// noise (default 0.09).
     pub range_margin: f64,
-    /// Misses since the cell's last return that remove it (default 3).
+    /// Misses since the cell's last return that remove it (default 2).
     pub max_misses: u32,
     /// Rings of the sensor, the range image's rows (default 16).
     pub rings: usize,
@@ -395,7 +395,7 @@ pub struct CarveParams {
     /// so that a ray grazing an object's silhouette does not carve its edge (default 1).
     pub column_reach: usize,
     /// The map's blocks are tested in this many interleaved shares, one share per scan, to
-    /// bound the time per scan (default 1: all of them every scan).
+    /// bound the time per scan (default 2: each block every other scan of a sensor).
     pub interleave: usize,
     /// Only cells within this of the sensor are carved, m (default 25): the working area (stock
     /// and wall) lies well within it, and farther cells, seen by few grazing rays, would cost
@@ -488,6 +488,106 @@ impl Check for DetectParams {
     }
 }
 
+/// Global registration (`geometry::registration::register_global`, the `global` mode of
+/// `refine_pose`), for stones 0.4–1.5 m scanned with 1–3 cm noise by default.
+///
+/// Both clouds are averaged into `feature_voxel` voxels: the points that normals, histograms, ICP
+/// and the final check use. Normals are fitted afresh on model and scene alike (the given normals
+/// only orient them), so that their features compare. Keypoints are taken only where the normals
+/// spread: flat ground matches every flat patch of a stone and tells nothing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GlobalParams {
+    /// Spacing of the model keypoints, where features are computed and matched, m (default 0.08).
+    pub keypoint_voxel: f64,
+    /// Spacing of the scene keypoints, finer so that one lies near any model keypoint, m (default 0.06).
+    pub scene_keypoint_voxel: f64,
+    /// Voxel both clouds are averaged into before normals and features, m (default 0.04).
+    pub feature_voxel: f64,
+    /// Radius of the PCA that gives each averaged point its normal, m (default 0.15).
+    pub normal_radius: f64,
+    /// Radius of the FPFH neighbourhood, m (default 0.3).
+    pub feature_radius: f64,
+    /// Least spread of the normals within `feature_radius` of a keypoint, 1 − |mean normal| (default 0.02).
+    pub min_normal_spread: f64,
+    /// Distance from the scene's surface within which a placed model point is covered, m (default 0.03).
+    pub inlier_distance: f64,
+    /// The match is refused below this `GlobalMatch::inlier_ratio`, 0–1 (default 0.2).
+    pub min_inlier_ratio: f64,
+    /// Model and scene distances of two consistent matches differ by less, m (default 0.06).
+    pub consistency_tolerance: f64,
+    /// Nearest scene features each model feature is matched to, count (default 3).
+    pub matches_per_feature: usize,
+    /// Fewest consistent matches that make a pose hypothesis, count, at least 3 (default 5).
+    pub min_group_size: usize,
+    /// Hypotheses refined by ICP and scored, the best by a quick check, count (default 8).
+    pub max_hypotheses: usize,
+    /// Consistent triples of matches drawn for pose hypotheses, count (default 2000).
+    pub ransac_iterations: usize,
+    /// Most ICP steps per hypothesis, count (default 30).
+    pub icp_iterations: usize,
+    /// Seeds the triple sampling: the same inputs and seed give the same result (default 0x5eed_ca12).
+    pub seed: u64,
+}
+
+impl Default for GlobalParams {
+    fn default() -> Self {
+        Self {
+            keypoint_voxel: 0.08,
+            scene_keypoint_voxel: 0.06,
+            feature_voxel: 0.04,
+            normal_radius: 0.15,
+            feature_radius: 0.3,
+            min_normal_spread: 0.02,
+            inlier_distance: 0.03,
+            min_inlier_ratio: 0.2,
+            consistency_tolerance: 0.06,
+            matches_per_feature: 3,
+            min_group_size: 5,
+            max_hypotheses: 8,
+            ransac_iterations: 2000,
+            icp_iterations: 30,
+            seed: 0x5eed_ca12,
+        }
+    }
+}
+
+impl Check for GlobalParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        // Lengths from 1 mm (finer would hash the 100 km coordinate range into too many voxels).
+        p.length(at, "keypoint_voxel", self.keypoint_voxel, 0.001, 10.0);
+        p.length(at, "scene_keypoint_voxel", self.scene_keypoint_voxel, 0.001, 10.0);
+        p.length(at, "feature_voxel", self.feature_voxel, 0.001, 10.0);
+        p.length(at, "normal_radius", self.normal_radius, 0.001, 100.0);
+        p.length(at, "feature_radius", self.feature_radius, 0.001, 100.0);
+        p.length(at, "inlier_distance", self.inlier_distance, 0.001, 10.0);
+        p.length(at, "consistency_tolerance", self.consistency_tolerance, 0.001, 10.0);
+        p.length(at, "min_inlier_ratio", self.min_inlier_ratio, 0.0, 1.0);
+        p.length(at, "min_normal_spread", self.min_normal_spread, 0.0, 1.0);
+        // Bounded neighbourhoods bound the cost: each histogram visits every point in its radius.
+        for (name, radius) in [
+            ("feature_radius", self.feature_radius),
+            ("normal_radius", self.normal_radius),
+        ] {
+            if !(radius <= 40.0 * self.feature_voxel) {
+                p.add(
+                    field(at, "feature_voxel"),
+                    format!(
+                        "is too fine for {name} ({radius} m): over 40 voxels across, found {}",
+                        self.feature_voxel
+                    ),
+                );
+            }
+        }
+        p.count(at, "matches_per_feature", self.matches_per_feature, 1, 64);
+        // A rigid fit needs 3 matches.
+        p.count(at, "min_group_size", self.min_group_size, 3, 10_000);
+        p.count(at, "max_hypotheses", self.max_hypotheses, 1, 1_000);
+        p.count(at, "ransac_iterations", self.ransac_iterations, 1, 1_000_000);
+        p.count(at, "icp_iterations", self.icp_iterations, 0, 1_000);
+    }
+}
+
 /// `mapping/rpc/refine_pose`: a stone model's pose in the map.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -530,6 +630,8 @@ pub struct RefineParams {
     /// The initial position lies within this of the site's origin on every axis, m
     /// (default 10 000).
     pub max_initial_distance: f64,
+    /// The `global` mode's registration (defaults in its fields).
+    pub global: GlobalParams,
 }
 
 impl Default for RefineParams {
@@ -550,6 +652,7 @@ impl Default for RefineParams {
             min_model_samples: 50,
             min_scene_points: 30,
             max_initial_distance: 10_000.0,
+            global: GlobalParams::default(),
         }
     }
 }
@@ -585,6 +688,7 @@ impl Check for RefineParams {
         );
         p.count(at, "min_scene_points", self.min_scene_points, 3, 1_000_000);
         p.length(at, "max_initial_distance", self.max_initial_distance, 1.0, 1.0e7);
+        self.global.check(&field(at, "global"), p);
     }
 }
 
@@ -847,6 +951,9 @@ pub struct ReconstructParams {
     /// Unseen directions whose ray meets a jaw within this many mean radii are in its shadow,
     /// not a hole in the scan (default 1.6).
     pub bound_shadow: f64,
+    /// Passes that move the fitted vertices until the mesh's flat triangles, not only its
+    /// vertices, pass through the middle of the returns (default 3).
+    pub surface_passes: usize,
 }
 
 impl Default for ReconstructParams {
@@ -861,6 +968,7 @@ impl Default for ReconstructParams {
             max_unseen_fraction: 0.15,
             recentre_passes: 2,
             bound_shadow: 1.6,
+            surface_passes: 3,
         }
     }
 }
@@ -876,6 +984,7 @@ impl Check for ReconstructParams {
         p.length(at, "max_unseen_fraction", self.max_unseen_fraction, 0.0, 1.0);
         p.count(at, "recentre_passes", self.recentre_passes, 0, 10);
         p.length(at, "bound_shadow", self.bound_shadow, 0.0, 10.0);
+        p.count(at, "surface_passes", self.surface_passes, 0, 20);
     }
 }
 

@@ -206,3 +206,10 @@ fn all_problems_are_reported_at_once() {
     }));
     assert!(msg.len() >= 2, "{msg:?}");
 }
+
+#[test]
+fn the_first_spelling_of_stock_area_centre_still_reads() {
+    let old = with(|t| t.replace("stock_area_centre", "stock_area_center")).unwrap();
+    let new = SiteConfig::embedded_default().unwrap();
+    assert_eq!(old.sim.stock_area_centre, new.sim.stock_area_centre);
+}

@@ -229,8 +229,8 @@ fn check_design(site: &SiteConfig, p: &mut Problems) {
         DesignConfig::Mesh { path } => {
             let full = site.resolve(path);
             let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
-            if !matches!(ext.as_deref(), Some("obj" | "stl")) {
-                p.add("design.path", format!("{} is not an OBJ or STL file", path.display()));
+            if !matches!(ext.as_deref(), Some("obj" | "ply")) {
+                p.add("design.path", format!("{} is not an OBJ or PLY file", path.display()));
             }
             if !full.is_file() {
                 p.add("design.path", format!("mesh file {} does not exist", full.display()));
@@ -276,13 +276,13 @@ fn check_sim(sim: &SimConfig, p: &mut Problems) {
     p.in_range("sim.terrain_relief", sim.terrain_relief, 0.0, 5.0);
     p.positive("sim.stock_area_radius", sim.stock_area_radius);
     let inside = sim
-        .stock_area_center
+        .stock_area_centre
         .iter()
         .zip(sim.terrain_size)
-        .all(|(center, size)| center.abs() + sim.stock_area_radius <= size / 2.0);
+        .all(|(centre, size)| centre.abs() + sim.stock_area_radius <= size / 2.0);
     if !inside {
         p.add(
-            "sim.stock_area_center",
+            "sim.stock_area_centre",
             "the stock area (centre ± radius) must lie inside the terrain",
         );
     }

@@ -71,6 +71,17 @@ pub async fn rpc<Q: cairn_protocol::Message, R: cairn_protocol::Message>(
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);
 
+/// The value of `service`'s metric `name`, from its `ping` answer (0 while it has none).
+pub async fn metric(session: &zenoh::Session, keys: &SiteKeys, service: ServiceName, name: &str) -> Result<u64> {
+    let info = probe::ping(session, keys, service, EVENT_TIMEOUT).await?;
+    Ok(info
+        .metrics
+        .iter()
+        .find(|m| m.name == name)
+        .map(|m| m.value)
+        .unwrap_or(0))
+}
+
 pub fn cairn_exe() -> &'static str {
     env!("CARGO_BIN_EXE_cairn")
 }

@@ -135,12 +135,12 @@ impl Bridge {
                 const PATH: &str = "world/stones/detected";
                 let m = self.decode_at::<StoneDetections>(bytes)?;
                 let d = &m.body.detections;
-                let centers: Vec<[f32; 3]> = d.iter().map(|d| d.centroid.map(|v| v as f32)).collect();
+                let centres: Vec<[f32; 3]> = d.iter().map(|d| d.centroid.map(|v| v as f32)).collect();
                 let half: Vec<[f32; 3]> = d.iter().map(|d| d.extent.map(|v| v as f32 / 2.0)).collect();
                 let labels: Vec<String> = d.iter().map(|d| d.detection_id.clone()).collect();
                 if let Err(e) = self.rec.log(
                     PATH,
-                    &rerun::Boxes3D::from_centers_and_half_sizes(centers, half).with_labels(labels),
+                    &rerun::Boxes3D::from_centers_and_half_sizes(centres, half).with_labels(labels),
                 ) {
                     tracing::warn!(path = PATH, "rerun refused boxes: {e}");
                 }
@@ -251,7 +251,7 @@ mod tests {
                 volume: 1.0 / 6.0,
                 mass: 450.0,
                 density: 2700.0,
-                center_of_mass: [0.25; 3],
+                centre_of_mass: [0.25; 3],
                 inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
                 mass_std_dev: 0.0,
             },

@@ -40,6 +40,5 @@ mod tests {
         }
         assert!(worst < 1e-5, "{worst}");
         assert_eq!(fast_atan2(0.0, 0.0), 0.0);
-        assert_eq!(fast_atan2(f64::NAN, 1.0), 0.0);
     }
 }

@@ -20,7 +20,7 @@ pub struct MassProps {
     pub volume: f64,
     /// kg
     pub mass: f64,
-    pub center_of_mass: Point3<f64>,
+    pub centre_of_mass: Point3<f64>,
     /// kg·m² about the centre of mass, in the mesh's frame.
     pub inertia: Matrix3<f64>,
 }
@@ -33,7 +33,7 @@ impl MassProps {
             volume: self.volume,
             mass: self.mass,
             density: self.mass / self.volume,
-            center_of_mass: self.center_of_mass.coords.into(),
+            centre_of_mass: self.centre_of_mass.coords.into(),
             inertia: [i[(0, 0)], i[(1, 1)], i[(2, 2)], i[(0, 1)], i[(0, 2)], i[(1, 2)]],
             mass_std_dev: 0.0,
         }
@@ -52,7 +52,13 @@ pub enum MeshError {
     NoVolume { volume: f64 },
     #[error("not a valid triangle mesh: {0}")]
     Invalid(String),
+    #[error("sampling the surface every {spacing} m would take {samples:e} points, more than the {limit} allowed")]
+    TooManySamples { spacing: f64, samples: f64, limit: usize },
 }
+
+/// The most points `Mesh::sample_surface` gives (about 240 MB): a huge or non-finite surface is
+/// refused before any work, never sampled for ever.
+pub const MAX_SURFACE_SAMPLES: usize = 5_000_000;
 
 impl Mesh {
     fn triangle(&self, t: usize) -> Result<[Point3<f64>; 3], MeshError> {
@@ -94,7 +100,7 @@ impl Mesh {
         Ok(MassProps {
             volume,
             mass,
-            center_of_mass: Point3::from(com),
+            centre_of_mass: Point3::from(com),
             inertia: about_origin - shift,
         })
     }
@@ -129,7 +135,8 @@ impl Mesh {
 
     /// Points spread over the surface about `spacing` apart, each with its face's outward
     /// normal: every triangle gets points in proportion to its area, on a deterministic
-    /// low-discrepancy pattern (so that the same mesh samples the same way every time).
+    /// low-discrepancy pattern (so that the same mesh samples the same way every time). More
+    /// than `MAX_SURFACE_SAMPLES` points (an infinite area among them) is refused.
     pub fn sample_surface(&self, spacing: f64) -> Result<Vec<SurfaceSample>, MeshError> {
         let spacing = if spacing.is_finite() && spacing > 0.0 {
             spacing
@@ -137,6 +144,22 @@ impl Mesh {
             0.05
         };
         let per_area = 1.0 / (spacing * spacing);
+        let mut total_area = 0.0;
+        for t in 0..self.triangles.len() {
+            let [a, b, c] = self.triangle(t)?;
+            let area = (b - a).cross(&(c - a)).norm() / 2.0;
+            if !area.is_nan() {
+                total_area += area;
+            }
+        }
+        let samples = total_area * per_area;
+        if samples.is_nan() || samples > MAX_SURFACE_SAMPLES as f64 {
+            return Err(MeshError::TooManySamples {
+                spacing,
+                samples,
+                limit: MAX_SURFACE_SAMPLES,
+            });
+        }
         let mut out = Vec::new();
         let mut carry = 0.0;
         let mut k = 0u64;
@@ -322,7 +345,7 @@ mod tests {
         let m = b.mass_properties(2700.0).unwrap();
         let (x, y, z) = (2.0, 1.0, 0.5);
         assert!((m.volume - x * y * z).abs() < 1e-12);
-        assert!((m.center_of_mass - Point3::new(3.0, -1.0, 2.0)).norm() < 1e-12);
+        assert!((m.centre_of_mass - Point3::new(3.0, -1.0, 2.0)).norm() < 1e-12);
         let mass = 2700.0 * x * y * z;
         let expect = Matrix3::from_diagonal(&Vector3::new(y * y + z * z, x * x + z * z, x * x + y * y)) * mass / 12.0;
         assert!((m.inertia - expect).norm() < 1e-9 * mass, "{}", m.inertia);
@@ -335,7 +358,7 @@ mod tests {
         let m = s.mass_properties(1.0).unwrap();
         let exact = 4.0 / 3.0 * std::f64::consts::PI;
         assert!((m.volume - exact).abs() / exact < 0.01, "{}", m.volume);
-        assert!(m.center_of_mass.coords.norm() < 1e-9);
+        assert!(m.centre_of_mass.coords.norm() < 1e-9);
         let i = 0.4 * m.mass;
         assert!((m.inertia[(0, 0)] - i).abs() / i < 0.02 && m.inertia[(0, 1)].abs() < 1e-9);
     }
@@ -352,5 +375,30 @@ mod tests {
             triangles: vec![[0, 1, 2]],
         };
         assert!(matches!(bad.mass_properties(1.0), Err(MeshError::BadIndex { .. })));
+    }
+
+    #[test]
+    fn a_huge_or_infinite_surface_is_refused_not_sampled_for_ever() {
+        let triangle = |scale: f64| Mesh {
+            vertices: vec![
+                Point3::new(0.0, 0.0, 0.0),
+                Point3::new(scale, 0.0, 0.0),
+                Point3::new(0.0, scale, 0.0),
+            ],
+            triangles: vec![[0, 1, 2]],
+        };
+        for scale in [1e6, f64::MAX] {
+            assert!(
+                matches!(
+                    triangle(scale).sample_surface(0.01),
+                    Err(MeshError::TooManySamples { .. })
+                ),
+                "{scale}"
+            );
+        }
+        // Infinite coordinates make the triangle's area NaN: it has no samples.
+        assert!(triangle(f64::INFINITY).sample_surface(0.01).is_ok_and(|s| s.is_empty()));
+        let small = icosphere(2);
+        assert!(small.sample_surface(0.05).is_ok_and(|s| !s.is_empty()));
     }
 }

@@ -191,10 +191,10 @@ pub struct ElevationGrid {
     pub heights: Vec<f32>,
 }
 
-/// An elevation grid of `points` over the square `[center ± half_size]`.
+/// An elevation grid of `points` over the square `[centre ± half_size]`.
 pub fn elevation_grid<'a>(
     points: impl Iterator<Item = &'a Point3<f64>>,
-    center: [f64; 2],
+    centre: [f64; 2],
     half_size: f64,
     cell_size: f64,
 ) -> ElevationGrid {
@@ -204,7 +204,7 @@ pub fn elevation_grid<'a>(
         0.25
     };
     let n = ((2.0 * half_size / cell_size).ceil().max(1.0) as usize).min(4096);
-    let origin = [center[0] - half_size, center[1] - half_size];
+    let origin = [centre[0] - half_size, centre[1] - half_size];
     let mut heights = vec![f32::NAN; n * n];
     for p in points {
         let (cx, cy) = ((p.x - origin[0]) / cell_size, (p.y - origin[1]) / cell_size);

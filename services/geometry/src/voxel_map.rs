@@ -95,12 +95,12 @@ impl VoxelMap {
         added
     }
 
-    /// Drops voxels farther than `max_distance` from `center`.
-    pub fn remove_far(&mut self, center: &Point3<f64>) {
+    /// Drops voxels farther than `max_distance` from `centre`.
+    pub fn remove_far(&mut self, centre: &Point3<f64>) {
         let max2 = self.params.max_distance * self.params.max_distance;
         let mut removed = 0;
         self.voxels.retain(|_, v| {
-            let keep = v.points.first().is_none_or(|p| (p - center).norm_squared() <= max2);
+            let keep = v.points.first().is_none_or(|p| (p - centre).norm_squared() <= max2);
             if !keep {
                 removed += v.points.len();
             }

@@ -200,7 +200,7 @@ impl DenseMap {
         report
     }
 
-    pub fn remove_far(&mut self, center: &Point3<f64>, max_distance: f64) {
+    pub fn remove_far(&mut self, centre: &Point3<f64>, max_distance: f64) {
         let max2 = max_distance * max_distance;
         let edge = self.voxel * EDGE as f64;
         let mut removed = 0;
@@ -209,7 +209,7 @@ impl DenseMap {
             let mut i = 0;
             while i < block.cells.len() {
                 let mean = corner + block.sums[i].unscale(block.cells[i].hits as f64);
-                if (mean - center.coords).norm_squared() > max2 {
+                if (mean - centre.coords).norm_squared() > max2 {
                     block.remove(i);
                     removed += 1;
                 } else {

@@ -546,16 +546,16 @@ fn seconds_to_ns(seconds: f64) -> u64 {
 const HOLD_NS: u64 = 500_000_000;
 
 /// Linear interpolation in a time-ordered history; the ends are held (up to `HOLD_NS` beyond).
-fn interpolate<T: Clone>(history: &VecDeque<(u64, T)>, t: u64, blend: impl Fn(&T, &T, f64) -> T) -> Option<T> {
+fn interpolate<T: Clone>(history: &VecDeque<(u64, T)>, t_ns: u64, blend: impl Fn(&T, &T, f64) -> T) -> Option<T> {
     let (first, last) = (history.front()?, history.back()?);
-    if t <= first.0 {
-        return (first.0 - t <= HOLD_NS).then(|| first.1.clone());
+    if t_ns <= first.0 {
+        return (first.0 - t_ns <= HOLD_NS).then(|| first.1.clone());
     }
-    if t >= last.0 {
-        return (t - last.0 <= HOLD_NS).then(|| last.1.clone());
+    if t_ns >= last.0 {
+        return (t_ns - last.0 <= HOLD_NS).then(|| last.1.clone());
     }
-    let i = history.partition_point(|(s, _)| *s <= t);
+    let i = history.partition_point(|(s, _)| *s <= t_ns);
     let (a, b) = (&history[i - 1], &history[i]);
-    let s = (t - a.0) as f64 / (b.0 - a.0).max(1) as f64;
+    let s = (t_ns - a.0) as f64 / (b.0 - a.0).max(1) as f64;
     Some(blend(&a.1, &b.1, s))
 }

@@ -372,7 +372,7 @@ impl RpcRefusal for RefineError {
                 GlobalError::TooFewPoints { .. } | GlobalError::NoFeatures { .. } => RpcCode::TooFewPoints,
                 GlobalError::NoConsistentGroup { .. } | GlobalError::TooFewInliers { .. } => RpcCode::NotFound,
                 // The service's own data or parameters, not the caller's.
-                GlobalError::NonFinite { .. } | GlobalError::LengthMismatch { .. } | GlobalError::BadParam { .. } => {
+                GlobalError::NonFinite { .. } | GlobalError::LengthMismatch { .. } | GlobalError::BadParams(_) => {
                     RpcCode::Internal
                 }
             },

@@ -12,7 +12,7 @@ use cairn_geometry::convert::GeometryError;
 use cairn_geometry::grid::{PointGrid, estimate_normals};
 use cairn_geometry::icp::{IcpParams, SurfaceTarget, accumulate, evaluate, exp_se3, icp};
 use cairn_geometry::mesh::MeshError;
-use cairn_geometry::registration::{GlobalError, GlobalParams, register_global};
+use cairn_geometry::registration::{GlobalError, register_global};
 use cairn_geometry::segment::{GroundParams, Plane, ground_plane};
 use cairn_protocol::BlobError;
 use cairn_protocol::messages::TriangleMesh;
@@ -286,7 +286,7 @@ pub fn refine_pose(
                 6,
                 Some(&Point3::from(centre + Vector3::new(0.0, 0.0, 50.0))),
             );
-            let found = register_global(&samples, &scene, &normals, &GlobalParams::default())?;
+            let found = register_global(&samples, &scene, &normals, &params.global)?;
             (vec![found.scene_from_model], params.stages.len())
         }
     };

@@ -292,10 +292,10 @@ impl Mapper {
             report.carve.elapsed = started.elapsed();
             *turn = turn.wrapping_add(1);
         }
-        let center = Point3::from(pose.translation.vector);
-        self.map.remove_far(&center);
+        let centre = Point3::from(pose.translation.vector);
+        self.map.remove_far(&centre);
         if self.scans.is_multiple_of(50) {
-            self.dense.remove_far(&center, self.params.map.max_distance);
+            self.dense.remove_far(&centre, self.params.map.max_distance);
         }
         if self.last_poses.len() <= context.sensor {
             self.last_poses.resize(context.sensor + 1, Vec::new());

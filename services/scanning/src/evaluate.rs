@@ -18,7 +18,7 @@ pub struct Accuracy {
     /// (m − m_true) / σ_m: the mass error in the model's own uncertainty.
     pub mass_error_in_std_devs: f64,
     /// m, in the gripper frame
-    pub center_of_mass_error: f64,
+    pub centre_of_mass_error: f64,
     /// Symmetric surface distance (both ways, pooled): 95th percentile, maximum (Hausdorff)
     /// and mean, m.
     pub surface_p95: f64,
@@ -50,8 +50,8 @@ pub fn compare(
             .copied()
             .unwrap_or(f64::NAN)
     };
-    let true_com = gripper_from_stone * mass.center_of_mass;
-    let com = scanned.geometry.input_from_stone * scanned.geometry.mass.center_of_mass;
+    let true_com = gripper_from_stone * mass.centre_of_mass;
+    let com = scanned.geometry.input_from_stone * scanned.geometry.mass.centre_of_mass;
     let (lo, hi) = mesh.bounds();
     let volume_error_signed = (scanned.geometry.mass.volume - mass.volume) / mass.volume;
     let mass_error = scanned.geometry.mass.mass - mass.mass;
@@ -60,7 +60,7 @@ pub fn compare(
         volume_error_signed,
         mass_error_signed: mass_error / mass.mass,
         mass_error_in_std_devs: mass_error / scanned.geometry.mass_std_dev,
-        center_of_mass_error: (com - true_com).norm(),
+        centre_of_mass_error: (com - true_com).norm(),
         surface_p95: at(0.95),
         hausdorff: distances.last().copied().unwrap_or(f64::NAN),
         surface_mean: distances.iter().sum::<f64>() / distances.len().max(1) as f64,

@@ -17,7 +17,7 @@ pub mod scanner;
 pub mod wire;
 
 use cairn_geometry::mesh::Mesh;
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 
 pub use accumulate::{AccumulateCounters, AccumulateError, AccumulateParams, Accumulator};
 pub use model::{ModelParams, RockDensity, StoneGeometry};
@@ -54,15 +54,17 @@ pub struct ScannedStone {
     pub fitted: Mesh,
 }
 
-/// The model from points in the gripper frame, the jaws' bounds and the rock's density.
+/// The model from points in the gripper frame (with the ray of each, from its sensor, or none),
+/// the jaws' bounds and the rock's density.
 pub fn model_from_points(
     points: &[Point3<f64>],
+    rays: &[Vector3<f64>],
     bounds: &[HalfSpace],
     density: &RockDensity,
     reconstruct_params: &ReconstructParams,
     model_params: &ModelParams,
 ) -> Result<ScannedStone, ScanError> {
-    let (fitted, stats) = reconstruct::reconstruct(points, bounds, reconstruct_params)?;
+    let (fitted, stats) = reconstruct::reconstruct(points, rays, bounds, reconstruct_params)?;
     let geometry = model::build(&fitted, density, model_params)?;
     Ok(ScannedStone {
         geometry,

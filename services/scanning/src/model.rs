@@ -205,7 +205,7 @@ fn principal_frame(mass: &MassProps) -> Isometry3<f64> {
     let z = x.cross(&y);
     let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
     Isometry3::from_parts(
-        Translation3::from(mass.center_of_mass.coords),
+        Translation3::from(mass.centre_of_mass.coords),
         UnitQuaternion::from_rotation_matrix(&rotation),
     )
 }
@@ -490,7 +490,7 @@ mod tests {
         assert!((model.mass.volume - 0.24).abs() < 1e-9, "{}", model.mass.volume);
         assert!((model.mass.mass - 0.24 * 2700.0).abs() < 1e-6);
         assert!((model.mass_std_dev - 0.24 * 100.0).abs() < 1e-9);
-        assert!(model.mass.center_of_mass.coords.norm() < 1e-9);
+        assert!(model.mass.centre_of_mass.coords.norm() < 1e-9);
         let (lo, hi) = model.mesh.bounds();
         let extent = hi - lo;
         assert!(

@@ -1,18 +1,22 @@
 //! From accumulated points to a closed mesh: a star-shaped surface fitted on a geodesic sphere.
 //!
 //! Each vertex of an icosphere is a direction from a centre inside the stone; its radius is
-//! where the ray along it meets a plane fitted (robustly, weighted by angle) to the points
-//! around that direction. Thousands of noisy returns per direction average the LiDAR's σ ≈ 3 cm
-//! down to millimetres. Directions nobody saw (behind the jaws, mostly) are filled smoothly
-//! from their neighbours and kept inside the half-spaces the jaws bound. The result is closed
-//! and manifold by construction (the icosphere's topology), its resolution set by the
-//! subdivision, so no separate decimation is needed: level 3 gives 1280 faces.
+//! first where the ray along it meets a quadric fitted (robustly, weighted by angle) to the
+//! points around that direction. Those vertices lie on the surface, so the flat triangles
+//! between them cut inside wherever it is convex; the mesh is then fitted to the returns
+//! themselves, each taken where its own ray meets the mesh (range noise moves a return along
+//! its ray). Directions nobody saw (behind the jaws, mostly) are filled as a thin plate
+//! continues the seen surface, and kept inside the half-spaces the jaws bound. The result is
+//! closed and manifold by construction (the icosphere's topology), its resolution set by the
+//! subdivision, so no separate decimation is needed.
 //!
 //! The limit is the method's premise: a surface seen from the centre only once along every ray.
 //! Boulders are close to that; a stone with a deep overhang is not, and the fit says so through
 //! its residuals (`ReconstructionStats::rms_residual`).
 
-use cairn_geometry::grid::{PointGrid, voxel_means};
+use std::collections::HashSet;
+
+use cairn_geometry::grid::{PointGrid, VoxelKey, voxel_key, voxel_means};
 use cairn_geometry::mesh::{Mesh, icosphere};
 use cairn_geometry::segment::{ClusterParams, euclidean_clusters};
 use nalgebra::{Matrix3, Point3, Vector3};
@@ -59,18 +63,31 @@ pub struct ReconstructionStats {
 }
 
 /// The closed mesh through `points` (in any frame; the result is in the same one), and how the
-/// fit went. `bounds` are half-spaces the stone is known to lie in.
+/// fit went. `rays` are the points' rays (unit, from the sensor), one per point, or none: each
+/// point is then taken along its direction from the centre. `bounds` are half-spaces the stone
+/// is known to lie in.
 pub fn reconstruct(
     points: &[Point3<f64>],
+    rays: &[Vector3<f64>],
     bounds: &[HalfSpace],
     params: &ReconstructParams,
 ) -> Result<(Mesh, ReconstructionStats), ReconstructError> {
-    let finite: Vec<Point3<f64>> = points
+    let finite: Vec<(Point3<f64>, Option<Vector3<f64>>)> = points
         .iter()
-        .filter(|p| p.coords.iter().all(|c| c.is_finite()))
-        .copied()
+        .enumerate()
+        .filter(|(_, p)| p.coords.iter().all(|c| c.is_finite()))
+        .map(|(i, p)| (*p, rays.get(i).copied().filter(|r| r.iter().all(|c| c.is_finite()))))
         .collect();
-    let (stone, counts) = largest_cluster(&finite, params);
+    let finite_points: Vec<Point3<f64>> = finite.iter().map(|(p, _)| *p).collect();
+    let (stone, counts) = largest_cluster(&finite_points, params);
+    // The returns themselves of the stone's cluster, with their rays, for the mesh's fit.
+    let returns: Vec<(Point3<f64>, Option<Vector3<f64>>)> = {
+        let voxels: HashSet<VoxelKey> = stone.iter().map(|m| voxel_key(m, params.voxel)).collect();
+        finite
+            .into_iter()
+            .filter(|(p, _)| voxels.contains(&voxel_key(p, params.voxel)))
+            .collect()
+    };
     let used: usize = counts.iter().map(|c| *c as usize).sum();
     if used < params.min_points {
         return Err(ReconstructError::TooFewPoints {
@@ -82,6 +99,7 @@ pub fn reconstruct(
     let directions: Vec<Vector3<f64>> = sphere.vertices.iter().map(|v| v.coords).collect();
     let neighbours = vertex_neighbours(&sphere);
     let solid_angle = vertex_areas(&sphere);
+    let locator = TriangleLocator::new(&directions, &sphere.triangles);
 
     let mut centre = weighted_centroid(&stone, &counts);
     let mut result = None;
@@ -89,8 +107,10 @@ pub fn reconstruct(
         let fit = fit_radii(
             &stone,
             &counts,
+            &returns,
             &centre,
             &directions,
+            &locator,
             &neighbours,
             &solid_angle,
             bounds,
@@ -104,7 +124,7 @@ pub fn reconstruct(
                 .collect(),
             triangles: sphere.triangles.clone(),
         };
-        let next = mesh.mass_properties(1.0).map(|m| m.center_of_mass).unwrap_or(centre);
+        let next = mesh.mass_properties(1.0).map(|m| m.centre_of_mass).unwrap_or(centre);
         let moved = (next - centre).norm();
         result = Some((mesh, fit));
         if moved < 1e-3 {
@@ -176,8 +196,10 @@ struct Fit {
 fn fit_radii(
     points: &[Point3<f64>],
     counts: &[u32],
+    returns: &[(Point3<f64>, Option<Vector3<f64>>)],
     centre: &Point3<f64>,
     directions: &[Vector3<f64>],
+    locator: &TriangleLocator,
     neighbours: &[Vec<usize>],
     solid_angle: &[f64],
     bounds: &[HalfSpace],
@@ -225,6 +247,10 @@ fn fit_radii(
         })
         .collect();
     fill_unseen(&mut radii, &state, neighbours, solid_angle);
+    for _ in 0..params.surface_passes {
+        fit_mesh_to_returns(returns, centre, locator, &mut radii, &state);
+        fill_unseen(&mut radii, &state, neighbours, solid_angle);
+    }
     let mean_radius = {
         let seen: Vec<usize> = (0..radii.len()).filter(|&i| state[i] == Seen::Fitted).collect();
         seen.iter().map(|&i| radii[i]).sum::<f64>() / seen.len().max(1) as f64
@@ -286,6 +312,145 @@ fn fit_radii(
     }
 }
 
+/// One pass that moves the fitted radii so that the mesh's flat triangles, not only its
+/// vertices, pass through the middle of the returns: vertices on a convex surface leave the
+/// triangles between them inside it. Each return is taken where its own ray meets the mesh:
+/// range noise moves a return along its ray, so at the edge of what was seen the returns
+/// carried past it are those carried into the stone, and by their direction from the centre
+/// they would pull the triangles beyond the edge inwards. Each fitted vertex moves by its
+/// triangles' returns' distances to their planes, weighted by its barycentric share (a Jacobi
+/// step of the least-squares fit with a lumped diagonal, so it never overshoots), the distances
+/// clipped symmetrically at 2.5 robust σ so that strays pull no side. A return without a ray is
+/// taken along its direction from the centre.
+fn fit_mesh_to_returns(
+    returns: &[(Point3<f64>, Option<Vector3<f64>>)],
+    centre: &Point3<f64>,
+    locator: &TriangleLocator,
+    radii: &mut [f64],
+    state: &[Seen],
+) {
+    let (directions, triangles) = (locator.directions, locator.triangles);
+    let vertex = |k: u32| centre + directions[k as usize] * radii[k as usize];
+    // (triangle, barycentric weights, distance to its plane, its normal)
+    let mut hits: Vec<(usize, [f64; 3], f64, Vector3<f64>)> = Vec::with_capacity(returns.len());
+    for (p, ray) in returns {
+        let Some(line) = ray.or_else(|| (p - centre).try_normalize(1e-9)) else {
+            continue;
+        };
+        let mut at = *p;
+        let mut found = None;
+        for _ in 0..3 {
+            let Some((t, _)) = locator.locate(&(at - centre)) else {
+                break;
+            };
+            let [a, b, c] = triangles[t].map(vertex);
+            let Some(n) = (b - a).cross(&(c - a)).try_normalize(1e-12) else {
+                break;
+            };
+            let along = n.dot(&line);
+            if along.abs() < 0.05 {
+                break;
+            }
+            // Where the return's line meets the triangle's plane.
+            let hit = p + line * (n.dot(&(a - p)) / along);
+            match locator.locate(&(hit - centre)) {
+                Some((t2, beta)) if t2 == t => {
+                    found = Some((t, beta, n.dot(&(p - a)), n));
+                    break;
+                }
+                Some(_) => at = hit,
+                None => break,
+            }
+        }
+        if let Some(hit) = found {
+            hits.push(hit);
+        }
+    }
+    let mut sorted: Vec<f64> = hits.iter().map(|h| h.2.abs()).collect();
+    sorted.sort_by(f64::total_cmp);
+    let Some(median) = sorted.get(sorted.len() / 2) else {
+        return;
+    };
+    let clip = (2.5 * 1.4826 * median).max(1e-3);
+    let mut sum = vec![0.0; radii.len()];
+    let mut weight = vec![0.0; radii.len()];
+    for (t, beta, distance, n) in &hits {
+        let distance = distance.clamp(-clip, clip);
+        for (k, b) in triangles[*t].iter().zip(beta) {
+            // The vertex moves along its direction: that far moves the plane by (d · n).
+            let along = directions[*k as usize].dot(n).max(0.2);
+            sum[*k as usize] += b * distance / along;
+            weight[*k as usize] += b;
+        }
+    }
+    for i in 0..radii.len() {
+        if state[i] == Seen::Fitted && weight[i] > 0.0 {
+            radii[i] += sum[i] / weight[i];
+        }
+    }
+}
+
+/// Which icosphere triangle a direction falls in, and its barycentric weights there.
+struct TriangleLocator<'a> {
+    directions: &'a [Vector3<f64>],
+    triangles: &'a [[u32; 3]],
+    grid: PointGrid,
+    reach: f64,
+}
+
+impl<'a> TriangleLocator<'a> {
+    fn new(directions: &'a [Vector3<f64>], triangles: &'a [[u32; 3]]) -> Self {
+        let centroids: Vec<Point3<f64>> = triangles
+            .iter()
+            .map(|t| {
+                Point3::from(
+                    (directions[t[0] as usize] + directions[t[1] as usize] + directions[t[2] as usize])
+                        .try_normalize(1e-12)
+                        .unwrap_or_else(Vector3::x),
+                )
+            })
+            .collect();
+        let reach = triangles
+            .iter()
+            .zip(&centroids)
+            .map(|(t, c)| {
+                t.iter()
+                    .map(|&k| (Point3::from(directions[k as usize]) - c).norm())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max)
+            * 1.05;
+        Self {
+            directions,
+            triangles,
+            grid: PointGrid::new(centroids, reach),
+            reach,
+        }
+    }
+
+    fn locate(&self, v: &Vector3<f64>) -> Option<(usize, [f64; 3])> {
+        let u = v.try_normalize(1e-12)?;
+        let mut near = Vec::new();
+        self.grid.within(&Point3::from(u), self.reach, &mut near);
+        near.into_iter().find_map(|t| {
+            let [a, b, c] = self.triangles[t].map(|k| self.directions[k as usize]);
+            let n = (b - a).cross(&(c - a));
+            let along = n.dot(&u);
+            if along <= 1e-12 {
+                return None;
+            }
+            let q = u * (n.dot(&a) / along);
+            let w = [
+                (b - q).cross(&(c - q)).dot(&n),
+                (c - q).cross(&(a - q)).dot(&n),
+                (a - q).cross(&(b - q)).dot(&n),
+            ];
+            let sum = w[0] + w[1] + w[2];
+            (w.iter().all(|x| *x >= -1e-12) && sum > 0.0).then(|| (t, w.map(|x| x / sum)))
+        })
+    }
+}
+
 /// The radius along `d` where it meets the surface fitted to the points `near` (weighted by
 /// their returns and angle): a plane, one trimming pass at 2.5 robust σ, then a quadric height
 /// field over it. With the residuals' weighted sum of squares and the returns it covers.
@@ -297,15 +462,14 @@ fn ray_surface_radius(
     d: &Vector3<f64>,
     window: f64,
 ) -> Option<(f64, f64, usize)> {
-    // A cone of directions takes in more of a noisy shell's outer side than of its inner
-    // (its cross-section grows as r²): weighting by 1/r² undoes that, else the fit sits about
-    // 2σ²/r outside the surface (5 mm for σ = 3 cm on a 0.35 m radius).
+    // By count and angle only: a cone of directions samples the surface, and noise that moves
+    // a return in or out leaves it in the cone, so the returns' distance from the centre must not
+    // weigh them (a 1/r² weight puts the fit 2σ²/r inside the surface).
     let weight = |j: usize| {
         let v = points[j] - centre;
-        let r2 = v.norm_squared().max(1e-9);
-        let cos = (v.dot(d) / r2.sqrt()).clamp(-1.0, 1.0);
-        let angle = cos.acos();
-        counts[j] as f64 * (-(angle / (0.5 * window)).powi(2)).exp() / r2
+        let r = v.norm().max(1e-9);
+        let angle = (v.dot(d) / r).clamp(-1.0, 1.0).acos();
+        counts[j] as f64 * (-(angle / (0.5 * window)).powi(2)).exp()
     };
     let mut members: Vec<usize> = near.to_vec();
     let mut plane = None;
@@ -495,9 +659,62 @@ fn pressure_bump(state: &[Seen], neighbours: &[Vec<usize>]) -> Vec<f64> {
     bump
 }
 
+/// Unseen radii as a thin plate continues the seen surface around them: the squared graph
+/// Laplacian of the radii vanishes on the unseen directions, so the fill keeps the seen rim's
+/// slope and curvature. A membrane (harmonic) fill would span the gap flat, cutting across a
+/// convex end that nobody saw. The membrane is the fallback if the plate's system is singular.
+fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64]) {
+    fill_membrane(radii, state, neighbours, solid_angle);
+    let membrane = radii.to_vec();
+    if !fill_thin_plate(radii, state, neighbours) {
+        radii.copy_from_slice(&membrane);
+    }
+}
+
+/// The thin-plate (biharmonic) fill, solved directly for the unseen radii; false, with `radii`
+/// untouched, when the system has no usable solution.
+fn fill_thin_plate(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>]) -> bool {
+    let unknown: Vec<usize> = (0..radii.len()).filter(|&i| state[i] != Seen::Fitted).collect();
+    if unknown.is_empty() {
+        return true;
+    }
+    let mut index = vec![usize::MAX; radii.len()];
+    for (u, &i) in unknown.iter().enumerate() {
+        index[i] = u;
+    }
+    // A row of the graph Laplacian: (L r)_i = the neighbours' mean − r_i.
+    let laplacian_row = |i: usize| -> Vec<(usize, f64)> {
+        let n = neighbours[i].len().max(1) as f64;
+        let mut row: Vec<(usize, f64)> = neighbours[i].iter().map(|&j| (j, 1.0 / n)).collect();
+        row.push((i, -1.0));
+        row
+    };
+    let m = unknown.len();
+    let mut a = nalgebra::DMatrix::<f64>::zeros(m, m);
+    let mut b = nalgebra::DVector::<f64>::zeros(m);
+    for (u, &i) in unknown.iter().enumerate() {
+        for (j, lij) in laplacian_row(i) {
+            for (k, ljk) in laplacian_row(j) {
+                match index[k] {
+                    usize::MAX => b[u] -= lij * ljk * radii[k],
+                    v => a[(u, v)] += lij * ljk,
+                }
+            }
+        }
+    }
+    let Some(solution) = a.lu().solve(&b) else { return false };
+    if !solution.iter().all(|r| r.is_finite() && *r > 0.0) {
+        return false;
+    }
+    for (u, &i) in unknown.iter().enumerate() {
+        radii[i] = solution[u];
+    }
+    true
+}
+
 /// Unseen radii from their neighbours: the membrane (harmonic) fill, by Gauss-Seidel sweeps
 /// started at the mean of the seen ones.
-fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64]) {
+fn fill_membrane(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64]) {
     let seen: Vec<usize> = (0..radii.len()).filter(|&i| state[i] == Seen::Fitted).collect();
     let weight: f64 = seen.iter().map(|&i| solid_angle[i]).sum();
     let mean = if weight > 0.0 {
@@ -627,21 +844,58 @@ mod tests {
     fn a_noisy_ellipsoid_comes_back_closed_with_its_volume() {
         let axes = Vector3::new(0.6, 0.45, 0.3);
         let points = ellipsoid_points(axes, 60_000, 0.03, None, 1);
-        let (mesh, stats) = reconstruct(&points, &[], &ReconstructParams::default()).unwrap();
+        let (mesh, stats) = reconstruct(&points, &[], &[], &ReconstructParams::default()).unwrap();
         let truth = 4.0 / 3.0 * std::f64::consts::PI * axes.x * axes.y * axes.z;
         let volume = mesh.mass_properties(1.0).unwrap().volume;
         assert!((volume / truth - 1.0).abs() < 0.03, "volume {volume} against {truth}");
         assert!(stats.seen_fraction > 0.99, "{stats:?}");
         assert!((stats.rms_residual - 0.03).abs() < 0.01, "{stats:?}");
-        assert_eq!(mesh.triangles.len(), 1280);
-        // Every vertex near the true surface.
-        for v in &mesh.vertices {
-            let level = (v.x / axes.x).powi(2) + (v.y / axes.y).powi(2) + (v.z / axes.z).powi(2);
-            assert!(
-                (level.sqrt() - 1.0).abs() < 0.05,
-                "vertex {v} off the surface ({level})"
-            );
+        // The surface, both ways, near the true one.
+        let mut truth = icosphere(5);
+        for v in &mut truth.vertices {
+            *v = Point3::from(v.coords.component_mul(&axes));
         }
+        let mut distances = cairn_geometry::mesh::surface_distances(&mesh, &truth, 0.01).unwrap();
+        distances.extend(cairn_geometry::mesh::surface_distances(&truth, &mesh, 0.01).unwrap());
+        distances.sort_by(f64::total_cmp);
+        let p95 = distances[distances.len() * 95 / 100];
+        let max = distances[distances.len() - 1];
+        assert!(p95 < 0.01 && max < 0.03, "surface distance p95 {p95} m, max {max} m");
+    }
+
+    fn volume_error(axes: Vector3<f64>, points: &[Point3<f64>], params: &ReconstructParams) -> f64 {
+        let (mesh, _) = reconstruct(points, &[], &[], params).unwrap();
+        let truth = 4.0 / 3.0 * std::f64::consts::PI * axes.x * axes.y * axes.z;
+        mesh.mass_properties(1.0).unwrap().volume / truth - 1.0
+    }
+
+    #[test]
+    fn the_triangles_not_only_the_vertices_lie_on_the_surface() {
+        let axes = Vector3::new(0.5, 0.4, 0.3);
+        let points = ellipsoid_points(axes, 60_000, 0.0, None, 6);
+        let vertices_only = ReconstructParams {
+            surface_passes: 0,
+            ..ReconstructParams::default()
+        };
+        // Vertices on a convex surface leave the flat triangles between them inside it.
+        let inscribed = volume_error(axes, &points, &vertices_only);
+        assert!(inscribed < -0.005, "{inscribed}");
+        let fitted = volume_error(axes, &points, &ReconstructParams::default());
+        assert!(fitted.abs() < 0.002, "{fitted} (vertices only: {inscribed})");
+    }
+
+    #[test]
+    fn an_unseen_end_is_continued_not_cut_flat() {
+        // The far end of a long stone, never seen: a cap of 45° around +x.
+        let axes = Vector3::new(0.8, 0.3, 0.3);
+        let points = ellipsoid_points(axes, 60_000, 0.0, Some((Vector3::x(), 0.7)), 7);
+        let params = ReconstructParams {
+            max_unseen_fraction: 0.5,
+            ..ReconstructParams::default()
+        };
+        // Spanned flat (a membrane), the end loses twice as much.
+        let error = volume_error(axes, &points, &params);
+        assert!(error.abs() < 0.016, "{error}");
     }
 
     #[test]
@@ -653,7 +907,7 @@ mod tests {
             normal: Vector3::y(),
             offset: 0.45,
         };
-        let (mesh, stats) = reconstruct(&points, &[jaw], &ReconstructParams::default()).unwrap();
+        let (mesh, stats) = reconstruct(&points, &[], &[jaw], &ReconstructParams::default()).unwrap();
         assert!(mesh.vertices.iter().all(|v| v.y <= 0.45 + 1e-9));
         let top = mesh.vertices.iter().map(|v| v.y).fold(f64::MIN, f64::max);
         assert!(top > 0.40, "the fill stops short of the jaw: {top}");
@@ -667,7 +921,7 @@ mod tests {
     fn a_half_seen_stone_is_refused_as_not_closed() {
         let axes = Vector3::new(0.5, 0.4, 0.3);
         let points = ellipsoid_points(axes, 40_000, 0.01, Some((Vector3::z(), 0.0)), 3);
-        match reconstruct(&points, &[], &ReconstructParams::default()) {
+        match reconstruct(&points, &[], &[], &ReconstructParams::default()) {
             Err(ReconstructError::NotClosed { gap_direction, .. }) => {
                 assert!(gap_direction[2] > 0.9, "{gap_direction:?}")
             }
@@ -679,7 +933,7 @@ mod tests {
     fn a_few_points_are_refused() {
         let points = ellipsoid_points(Vector3::new(0.5, 0.4, 0.3), 300, 0.01, None, 4);
         assert!(matches!(
-            reconstruct(&points, &[], &ReconstructParams::default()),
+            reconstruct(&points, &[], &[], &ReconstructParams::default()),
             Err(ReconstructError::TooFewPoints { found: ..=300, .. })
         ));
     }
@@ -688,14 +942,14 @@ mod tests {
     fn stray_returns_away_from_the_stone_are_left_out() {
         let axes = Vector3::new(0.5, 0.4, 0.3);
         let mut points = ellipsoid_points(axes, 40_000, 0.01, None, 5);
-        let clean = reconstruct(&points, &[], &ReconstructParams::default())
+        let clean = reconstruct(&points, &[], &[], &ReconstructParams::default())
             .unwrap()
             .0
             .mass_properties(1.0)
             .unwrap()
             .volume;
         points.extend((0..500).map(|i| Point3::new(2.0 + 0.001 * i as f64, 0.0, 0.0)));
-        let (mesh, stats) = reconstruct(&points, &[], &ReconstructParams::default()).unwrap();
+        let (mesh, stats) = reconstruct(&points, &[], &[], &ReconstructParams::default()).unwrap();
         assert_eq!(stats.points_used, 40_000);
         assert!((mesh.mass_properties(1.0).unwrap().volume - clean).abs() < 1e-9);
     }

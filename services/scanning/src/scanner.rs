@@ -82,6 +82,7 @@ impl Scanner {
         }
         model_from_points(
             self.accumulator.points(),
+            self.accumulator.rays(),
             &self.accumulator.jaw_bounds(),
             density,
             &self.config.reconstruct,

@@ -3,10 +3,9 @@
 //! LiDAR and joint streams fed to the scanner, and the model compared with the twin's true
 //! stone.
 //!
-//! A representative set of the default site's stones: typical ones held to the issue's figures
-//! (volume < 5 %, centre of mass < 2 cm, surface p95 < 3 cm per metre of stone), and the hardest
-//! (the long stone-013 and stone-016) held to what they reach today, with a small margin, so
-//! that a regression on them fails.
+//! A representative set of the default site's stones, each held to the issue's figures (volume
+//! < 5 %, centre of mass < 2 cm, surface p95 < 3 cm per metre of stone): three typical ones and
+//! the hardest, the long stone-013 and stone-016, whose far ends are never seen.
 
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -70,14 +69,14 @@ fn scan_one(stone: &str) -> (Accuracy, ScannedStone) {
 /// stone (m per m).
 struct Bounds {
     volume: f64,
-    center_of_mass: f64,
+    centre_of_mass: f64,
     surface_p95_per_metre: f64,
 }
 
 /// The issue's figures.
 const ISSUE: Bounds = Bounds {
     volume: 0.05,
-    center_of_mass: 0.02,
+    centre_of_mass: 0.02,
     surface_p95_per_metre: 0.03,
 };
 
@@ -86,7 +85,7 @@ fn check(stone: &str, bounds: Bounds) {
     let per_metre = a.surface_p95 / a.size;
     assert!(a.volume_error < bounds.volume, "{stone}: volume {a:?}");
     assert!(
-        a.center_of_mass_error < bounds.center_of_mass,
+        a.centre_of_mass_error < bounds.centre_of_mass,
         "{stone}: centre of mass {a:?}"
     );
     assert!(
@@ -122,25 +121,11 @@ fn stone_011_typical_meets_the_figures() {
 }
 
 #[test]
-fn stone_013_the_longest_holds_its_current_figures() {
-    check(
-        "stone-013",
-        Bounds {
-            volume: 0.065,
-            center_of_mass: 0.029,
-            surface_p95_per_metre: 0.050,
-        },
-    );
+fn stone_013_the_longest_meets_the_figures() {
+    check("stone-013", ISSUE);
 }
 
 #[test]
-fn stone_016_long_holds_its_current_figures() {
-    check(
-        "stone-016",
-        Bounds {
-            volume: 0.064,
-            center_of_mass: 0.028,
-            surface_p95_per_metre: 0.049,
-        },
-    );
+fn stone_016_long_meets_the_figures() {
+    check("stone-016", ISSUE);
 }

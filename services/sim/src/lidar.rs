@@ -79,7 +79,7 @@ pub struct SceneObject {
     pub shape: SceneShape,
     pub world_from_shape: Pose,
     /// Bounding sphere in the world.
-    pub center: Vec3,
+    pub centre: Vec3,
     pub radius: f32,
     pub tag: HitTag,
 }
@@ -90,7 +90,7 @@ impl SceneObject {
         Self {
             shape: SceneShape::Cuboid(Cuboid::new(half_extents)),
             world_from_shape: pose,
-            center: pose.translation,
+            centre: pose.translation,
             radius: half_extents.length(),
             tag,
         }
@@ -102,7 +102,7 @@ impl SceneObject {
         Self {
             shape: SceneShape::Mesh(mesh),
             world_from_shape: pose,
-            center: pose.translation,
+            centre: pose.translation,
             radius,
             tag,
         }
@@ -178,7 +178,7 @@ pub fn scan(scene: &Scene, model: &LidarModel, world_from_sensor: &Isometry3<f64
         .iter()
         .enumerate()
         .filter_map(|(object, o)| {
-            let local = sensor.inverse_transform_vector(o.center - origin);
+            let local = sensor.inverse_transform_vector(o.centre - origin);
             let d = local.length();
             if d - o.radius > max_range {
                 return None;

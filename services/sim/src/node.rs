@@ -124,49 +124,49 @@ fn run(
     let frames = ["lidar_left", "lidar_right"];
     while !stop.is_raised() {
         cairn_fabric::fault::point("sim.physics");
-        let stamp = epoch_ns + twin.elapsed_ns();
+        let stamp_ns = epoch_ns + twin.elapsed_ns();
         while let Ok(command) = commands.try_recv() {
             if let Some(alert) = twin.command(command) {
                 tracing::warn!(code = %alert.code, "{}", alert.message);
-                put(rt.block_on(out.alert.put_stamped(stamp, "", alert)));
+                put(rt.block_on(out.alert.put_stamped(stamp_ns, "", alert)));
             }
         }
         let e = twin.step();
-        let stamp = epoch_ns + twin.elapsed_ns();
+        let stamp_ns = epoch_ns + twin.elapsed_ns();
         for alert in e.alerts {
             tracing::info!(code = %alert.code, "{}", alert.message);
-            put(rt.block_on(out.alert.put_stamped(stamp, "", alert)));
+            put(rt.block_on(out.alert.put_stamped(stamp_ns, "", alert)));
         }
         if let Some(m) = e.joint_states {
-            put(rt.block_on(out.joints.put_stamped(stamp, "machine", m)));
+            put(rt.block_on(out.joints.put_stamped(stamp_ns, "machine", m)));
         }
         if let Some(m) = e.imu {
-            put(rt.block_on(out.imu.put_stamped(stamp, "imu", m)));
+            put(rt.block_on(out.imu.put_stamped(stamp_ns, "imu", m)));
         }
         if let Some(m) = e.gnss {
-            put(rt.block_on(out.gnss.put_stamped(stamp, "world", m)));
+            put(rt.block_on(out.gnss.put_stamped(stamp_ns, "world", m)));
         }
         for ((cloud, publisher), frame) in e.lidar.into_iter().zip(&out.lidar).zip(frames) {
             if let Some(cloud) = cloud {
-                put(rt.block_on(publisher.put_stamped(stamp, frame, cloud)));
+                put(rt.block_on(publisher.put_stamped(stamp_ns, frame, cloud)));
             }
         }
         if e.clock {
             put(rt.block_on(out.clock.put_stamped(
-                stamp,
+                stamp_ns,
                 "",
                 Clock {
-                    time_ns: stamp,
+                    time_ns: stamp_ns,
                     mode,
                     paused: false,
                 },
             )));
         }
         if let Some(m) = e.machine_truth {
-            put(rt.block_on(out.machine_truth.put_stamped(stamp, "world", m)));
+            put(rt.block_on(out.machine_truth.put_stamped(stamp_ns, "world", m)));
         }
         for (truth, publisher) in e.stone_truth.into_iter().zip(&out.stone_truth) {
-            put(rt.block_on(publisher.put_stamped(stamp, "world", truth)));
+            put(rt.block_on(publisher.put_stamped(stamp_ns, "world", truth)));
         }
         if speed > 0.0 {
             let due = wall_start + Duration::from_secs_f64(twin.elapsed_ns() as f64 / 1e9 / speed);

@@ -129,7 +129,7 @@ fn one(
     let raw = mesh.mass_properties(nominal_density)?;
     mesh.scale((target_mass / raw.mass).cbrt());
     let scaled = mesh.mass_properties(density)?;
-    mesh.translate(&-scaled.center_of_mass.coords);
+    mesh.translate(&-scaled.centre_of_mass.coords);
     let mass = mesh.mass_properties(density)?;
     Ok(StoneShape { id, mesh, mass })
 }
@@ -159,7 +159,7 @@ mod tests {
                 "{density}"
             );
             densities.push(density);
-            assert!(s.mass.center_of_mass.coords.norm() < 1e-9);
+            assert!(s.mass.centre_of_mass.coords.norm() < 1e-9);
             // Not a sphere: its extents differ clearly.
             let (lo, hi) = s.mesh.bounds();
             let e = hi - lo;

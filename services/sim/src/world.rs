@@ -169,7 +169,7 @@ impl SimWorld {
             },
         )?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51_7043);
-        let centres = spread(&shapes, sim.stock_area_center, sim.stock_area_radius, &mut rng)?;
+        let centres = spread(&shapes, sim.stock_area_centre, sim.stock_area_radius, &mut rng)?;
         let mut stone_bodies = Vec::with_capacity(shapes.len());
         for (shape, [x, y]) in shapes.into_iter().zip(centres) {
             let points: Vec<Vec3> = shape.mesh.vertices.iter().map(|v| to_vec3(&v.coords)).collect();
@@ -551,7 +551,7 @@ impl SimWorld {
 
 /// Centres for the stones in the stock disc, at least 0.5 m of clearance between bounding
 /// spheres, by rejection sampling.
-fn spread(shapes: &[StoneShape], center: [f64; 2], radius: f64, rng: &mut impl Rng) -> Result<Vec<[f64; 2]>, SimError> {
+fn spread(shapes: &[StoneShape], centre: [f64; 2], radius: f64, rng: &mut impl Rng) -> Result<Vec<[f64; 2]>, SimError> {
     let mut placed: Vec<([f64; 2], f64)> = Vec::with_capacity(shapes.len());
     for shape in shapes {
         let r = shape.mesh.radius();
@@ -559,7 +559,7 @@ fn spread(shapes: &[StoneShape], center: [f64; 2], radius: f64, rng: &mut impl R
         for _ in 0..2000 {
             let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
             let d = radius * rng.random_range(0.0f64..1.0).sqrt();
-            let p = [center[0] + d * a.cos(), center[1] + d * a.sin()];
+            let p = [centre[0] + d * a.cos(), centre[1] + d * a.sin()];
             if placed
                 .iter()
                 .all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + 0.5)

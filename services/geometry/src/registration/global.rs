@@ -1,5 +1,6 @@
 //! The entry point: [`register_global`], its parameters, its result and its errors.
 
+use cairn_site_config::params::{Check, ParamsError};
 use nalgebra::{Isometry3, Point3, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -9,138 +10,14 @@ use super::hypotheses::{Evidence, evidence, hypotheses, rank_by_support};
 use super::matching::match_features;
 use super::prepare::Prepared;
 use super::refine::refine;
-use super::{MAX_COORDINATE, MIN_LENGTH, in_range};
+use super::{MAX_COORDINATE, in_range};
 
 /// Fewest input points worth registering.
 const MIN_POINTS: usize = 32;
 
-/// Tuning of [`register_global`], for stones 0.4–1.5 m scanned with 1–3 cm noise by default. A
-/// library struct, not a site-file table; [`GlobalParams::validate`] checks it.
-///
-/// Both clouds are averaged into `feature_voxel` voxels: the points that normals, histograms, ICP
-/// and the final check use. Normals are fitted afresh on model and scene alike (the given normals
-/// only orient them), so that their features compare. Keypoints are taken only where the normals
-/// spread: flat ground matches every flat patch of a stone and tells nothing.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GlobalParams {
-    /// Spacing of the model keypoints, where features are computed and matched, m (default 0.08).
-    pub keypoint_voxel: f64,
-    /// Spacing of the scene keypoints, finer so that one lies near any model keypoint, m (default 0.06).
-    pub scene_keypoint_voxel: f64,
-    /// Voxel both clouds are averaged into before normals and features, m (default 0.04).
-    pub feature_voxel: f64,
-    /// Radius of the PCA that gives each averaged point its normal, m (default 0.15).
-    pub normal_radius: f64,
-    /// Radius of the FPFH neighbourhood, m (default 0.3).
-    pub feature_radius: f64,
-    /// Least spread of the normals within `feature_radius` of a keypoint, 1 − |mean normal| (default 0.02).
-    pub min_normal_spread: f64,
-    /// Distance from the scene's surface within which a placed model point is covered, m (default 0.03).
-    pub inlier_distance: f64,
-    /// The match is refused below this [`GlobalMatch::inlier_ratio`], 0–1 (default 0.2).
-    pub min_inlier_ratio: f64,
-    /// Model and scene distances of two consistent matches differ by less, m (default 0.06).
-    pub consistency_tolerance: f64,
-    /// Nearest scene features each model feature is matched to, count (default 3).
-    pub matches_per_feature: usize,
-    /// Fewest consistent matches that make a pose hypothesis, count, at least 3 (default 5).
-    pub min_group_size: usize,
-    /// Hypotheses refined by ICP and scored, the best by a quick check, count (default 8).
-    pub max_hypotheses: usize,
-    /// Consistent triples of matches drawn for pose hypotheses, count (default 2000).
-    pub ransac_iterations: usize,
-    /// Most ICP steps per hypothesis, count (default 30).
-    pub icp_iterations: usize,
-    /// Seeds the triple sampling: the same inputs and seed give the same result (default 0x5eed_ca12).
-    pub seed: u64,
-}
-
-impl Default for GlobalParams {
-    fn default() -> Self {
-        Self {
-            keypoint_voxel: 0.08,
-            scene_keypoint_voxel: 0.06,
-            feature_voxel: 0.04,
-            normal_radius: 0.15,
-            feature_radius: 0.3,
-            min_normal_spread: 0.02,
-            inlier_distance: 0.03,
-            min_inlier_ratio: 0.2,
-            consistency_tolerance: 0.06,
-            matches_per_feature: 3,
-            min_group_size: 5,
-            max_hypotheses: 8,
-            ransac_iterations: 2000,
-            icp_iterations: 30,
-            seed: 0x5eed_ca12,
-        }
-    }
-}
-
-impl GlobalParams {
-    /// Checks every length (1 mm to 100 km), ratio (0 to 1) and count, and that the radii span at
-    /// most 40 feature voxels (which bounds each histogram's cost); the error names the field.
-    pub fn validate(&self) -> Result<(), GlobalError> {
-        let lengths = [
-            ("keypoint_voxel", self.keypoint_voxel),
-            ("scene_keypoint_voxel", self.scene_keypoint_voxel),
-            ("feature_voxel", self.feature_voxel),
-            ("normal_radius", self.normal_radius),
-            ("feature_radius", self.feature_radius),
-            ("inlier_distance", self.inlier_distance),
-            ("consistency_tolerance", self.consistency_tolerance),
-        ];
-        for (name, value) in lengths {
-            if !(MIN_LENGTH..MAX_COORDINATE).contains(&value) {
-                return Err(GlobalError::BadParam {
-                    name,
-                    value,
-                    why: "must be a length between 1 mm and 100 km",
-                });
-            }
-        }
-        for (name, value) in [
-            ("min_inlier_ratio", self.min_inlier_ratio),
-            ("min_normal_spread", self.min_normal_spread),
-        ] {
-            if !(0.0..=1.0).contains(&value) {
-                return Err(GlobalError::BadParam {
-                    name,
-                    value,
-                    why: "must be within [0, 1]",
-                });
-            }
-        }
-        // Bounded neighbourhoods bound the cost: each histogram visits every point in its radius.
-        if self.feature_radius > 40.0 * self.feature_voxel || self.normal_radius > 40.0 * self.feature_voxel {
-            return Err(GlobalError::BadParam {
-                name: "feature_voxel",
-                value: self.feature_voxel,
-                why: "is too fine for the radii (over 40 voxels across)",
-            });
-        }
-        let counts = [
-            ("matches_per_feature", self.matches_per_feature, 1, "must be at least 1"),
-            (
-                "min_group_size",
-                self.min_group_size,
-                3,
-                "must be at least 3 (a rigid fit needs 3 matches)",
-            ),
-            ("max_hypotheses", self.max_hypotheses, 1, "must be at least 1"),
-        ];
-        for (name, value, least, why) in counts {
-            if value < least {
-                return Err(GlobalError::BadParam {
-                    name,
-                    value: value as f64,
-                    why,
-                });
-            }
-        }
-        Ok(())
-    }
-}
+/// Tuning of [`register_global`]: `[mapping.refine.global]` in the site file, checked there (and
+/// again by [`register_global`]).
+pub use cairn_site_config::params::GlobalParams;
 
 /// The pose found by [`register_global`], and the evidence for it.
 #[derive(Debug, Clone, PartialEq)]
@@ -204,12 +81,8 @@ pub enum GlobalError {
         "the best pose scores an inlier ratio of {ratio:.3} (surface covered and features agreeing), below the {min} required: the model is not (visibly) in the scene"
     )]
     TooFewInliers { ratio: f64, min: f64 },
-    #[error("parameter {name} = {value} {why}")]
-    BadParam {
-        name: &'static str,
-        value: f64,
-        why: &'static str,
-    },
+    #[error(transparent)]
+    BadParams(#[from] ParamsError),
 }
 
 /// Finds `model` in `scene` without an initial guess.
@@ -552,8 +425,8 @@ mod tests {
         ];
         for (field, bad) in cases {
             match bad.validate() {
-                Err(GlobalError::BadParam { name, .. }) => assert_eq!(name, field),
-                other => panic!("{field}: {other:?}"),
+                Err(e) => assert!(e.problems.iter().any(|p| p.field == field), "{field}: {e}"),
+                Ok(()) => panic!("{field} passed"),
             }
         }
     }
@@ -650,7 +523,7 @@ mod tests {
             assert!(
                 matches!(
                     register_global(&model, &scene, &normals, &bad),
-                    Err(GlobalError::BadParam { .. })
+                    Err(GlobalError::BadParams(_))
                 ),
                 "{bad:?}"
             );

@@ -27,11 +27,9 @@ pub use global::{GlobalError, GlobalMatch, GlobalParams, register_global};
 
 use nalgebra::Point3;
 
-/// Coordinates beyond this (metres) are refused: with lengths of at least `MIN_LENGTH`, the hash
-/// grid's integer voxel keys stay far from overflow, and no site is 100 km across.
+/// Coordinates beyond this (metres) are refused: with lengths of at least 1 mm (`GlobalParams`'
+/// check), the hash grid's integer voxel keys stay far from overflow, and no site is 100 km across.
 const MAX_COORDINATE: f64 = 1.0e5;
-/// Shortest length parameter, m.
-const MIN_LENGTH: f64 = 1.0e-3;
 /// Cosine of the largest angle between a model normal and the scene normal under it for the two
 /// to count as the same surface (about 37°: noisy scene normals, faceted model normals).
 const NORMAL_AGREEMENT: f64 = 0.8;
