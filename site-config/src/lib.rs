@@ -6,10 +6,12 @@
 
 mod model;
 pub mod params;
+mod problems;
 mod validate;
 
 pub use params::{Check, ParamsError};
-pub use validate::{Endpoint, JOINT_NAMES, Problems, TRANSPORTS, parse_endpoint};
+pub use problems::Problems;
+pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
 
 use std::path::{Path, PathBuf};
 

@@ -10,15 +10,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::Problem;
-use crate::validate::Problems;
-
-/// What is wrong with a set of parameters: each problem names its field.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{} bad parameter(s): {}", problems.len(), problems.iter().map(|p| p.to_string()).collect::<Vec<_>>().join("; "))]
-pub struct ParamsError {
-    pub problems: Vec<Problem>,
-}
+pub use crate::problems::ParamsError;
+use crate::problems::Problems;
 
 /// Checks one stage's parameters; `at` is the field path of the struct (`mapping.mapper`).
 pub trait Check {
@@ -952,8 +945,25 @@ pub struct ReconstructParams {
     /// not a hole in the scan (default 1.6).
     pub bound_shadow: f64,
     /// Passes that move the fitted vertices until the mesh's flat triangles, not only its
-    /// vertices, pass through the middle of the returns (default 3).
+    /// vertices, pass through the middle of the returns (default 3; 0 leaves the triangles
+    /// inscribed, the model too small).
     pub surface_passes: usize,
+    /// How unseen directions are filled (default `thin_plate`; `membrane` spans gaps flat).
+    pub fill: UnseenFill,
+    /// Weigh each return by 1/r² from the centre in a direction's fit (default false: it pulls
+    /// the fit inside the surface; kept to compare).
+    pub inverse_square_range_weight: bool,
+}
+
+/// How the surface is continued over directions nobody saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UnseenFill {
+    /// Biharmonic: keeps the seen rim's slope and curvature.
+    #[default]
+    ThinPlate,
+    /// Harmonic: spans the gap like a soap film.
+    Membrane,
 }
 
 impl Default for ReconstructParams {
@@ -969,6 +979,8 @@ impl Default for ReconstructParams {
             recentre_passes: 2,
             bound_shadow: 1.6,
             surface_passes: 3,
+            fill: UnseenFill::ThinPlate,
+            inverse_square_range_weight: false,
         }
     }
 }

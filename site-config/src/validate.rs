@@ -10,46 +10,13 @@ use std::collections::{BTreeMap, BTreeSet};
 use crate::Problem;
 use crate::model::*;
 use crate::params::Check;
+use crate::problems::Problems;
 
 /// The joints of the HEAP-like machine model, in chain order.
 pub const JOINT_NAMES: [&str; 6] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate", "gripper"];
 
 /// The transports this build of cairn carries.
 pub const TRANSPORTS: [&str; 2] = ["tcp", "tls"];
-
-/// The problems found so far, each naming its field.
-#[derive(Debug, Default)]
-pub struct Problems(pub(crate) Vec<Problem>);
-
-impl Problems {
-    pub(crate) fn into_result(self) -> Result<(), crate::params::ParamsError> {
-        if self.0.is_empty() {
-            Ok(())
-        } else {
-            Err(crate::params::ParamsError { problems: self.0 })
-        }
-    }
-
-    pub(crate) fn add(&mut self, field: impl Into<String>, problem: impl Into<String>) {
-        self.0.push(Problem {
-            field: field.into(),
-            problem: problem.into(),
-        });
-    }
-
-    /// `value` must be a finite number > 0 (NaN fails too).
-    fn positive(&mut self, field: &str, value: f64) {
-        if !(value.is_finite() && value > 0.0) {
-            self.add(field, format!("must be a positive number, found {value}"));
-        }
-    }
-
-    fn in_range(&mut self, field: &str, value: f64, lo: f64, hi: f64) {
-        if !(value >= lo && value <= hi) {
-            self.add(field, format!("must lie in [{lo}, {hi}], found {value}"));
-        }
-    }
-}
 
 /// A parsed zenoh endpoint `<transport>/<host>:<port>`.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]

@@ -22,7 +22,7 @@ use cairn_geometry::segment::{ClusterParams, euclidean_clusters};
 use nalgebra::{Matrix3, Point3, Vector3};
 
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
-pub use cairn_site_config::params::ReconstructParams;
+pub use cairn_site_config::params::{ReconstructParams, UnseenFill};
 
 /// A half-space `normal · p ≤ offset` the stone is known to lie in (a jaw's inner face).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -224,7 +224,8 @@ fn fit_radii(
         if (returns as usize) < params.min_points_per_direction || near.len() < 4 {
             continue;
         }
-        if let Some((r, rss, n)) = ray_surface_radius(points, counts, &near, centre, d, window) {
+        let inverse_square = params.inverse_square_range_weight;
+        if let Some((r, rss, n)) = ray_surface_radius(points, counts, &near, centre, d, window, inverse_square) {
             radii[i] = r;
             state[i] = Seen::Fitted;
             residual_sum += rss;
@@ -246,10 +247,10 @@ fn fit_radii(
                 .fold((f64::INFINITY, None), |a, b| if b.0 < a.0 { b } else { a })
         })
         .collect();
-    fill_unseen(&mut radii, &state, neighbours, solid_angle);
+    fill_unseen(&mut radii, &state, neighbours, solid_angle, params.fill);
     for _ in 0..params.surface_passes {
         fit_mesh_to_returns(returns, centre, locator, &mut radii, &state);
-        fill_unseen(&mut radii, &state, neighbours, solid_angle);
+        fill_unseen(&mut radii, &state, neighbours, solid_angle, params.fill);
     }
     let mean_radius = {
         let seen: Vec<usize> = (0..radii.len()).filter(|&i| state[i] == Seen::Fitted).collect();
@@ -461,15 +462,18 @@ fn ray_surface_radius(
     centre: &Point3<f64>,
     d: &Vector3<f64>,
     window: f64,
+    inverse_square: bool,
 ) -> Option<(f64, f64, usize)> {
     // By count and angle only: a cone of directions samples the surface, and noise that moves
     // a return in or out leaves it in the cone, so the returns' distance from the centre must not
-    // weigh them (a 1/r² weight puts the fit 2σ²/r inside the surface).
+    // weigh them (a 1/r² weight puts the fit 2σ²/r inside the surface). The 1/r² weight is kept
+    // behind a switch, to compare.
     let weight = |j: usize| {
         let v = points[j] - centre;
         let r = v.norm().max(1e-9);
         let angle = (v.dot(d) / r).clamp(-1.0, 1.0).acos();
-        counts[j] as f64 * (-(angle / (0.5 * window)).powi(2)).exp()
+        let w = counts[j] as f64 * (-(angle / (0.5 * window)).powi(2)).exp();
+        if inverse_square { w / (r * r) } else { w }
     };
     let mut members: Vec<usize> = near.to_vec();
     let mut plane = None;
@@ -663,8 +667,11 @@ fn pressure_bump(state: &[Seen], neighbours: &[Vec<usize>]) -> Vec<f64> {
 /// Laplacian of the radii vanishes on the unseen directions, so the fill keeps the seen rim's
 /// slope and curvature. A membrane (harmonic) fill would span the gap flat, cutting across a
 /// convex end that nobody saw. The membrane is the fallback if the plate's system is singular.
-fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64]) {
+fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64], fill: UnseenFill) {
     fill_membrane(radii, state, neighbours, solid_angle);
+    if fill == UnseenFill::Membrane {
+        return;
+    }
     let membrane = radii.to_vec();
     if !fill_thin_plate(radii, state, neighbours) {
         radii.copy_from_slice(&membrane);
