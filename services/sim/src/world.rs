@@ -9,7 +9,7 @@ use cairn_geometry::{Joints, MachineModel};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::{Pose, Vec3};
-use parry3d::shape::{HeightField, TriMesh};
+use parry3d::shape::{HeightField, HeightFieldFlags, TriMesh};
 use parry3d::utils::Array2;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -123,7 +123,12 @@ fn heightfield(terrain: &Terrain) -> (HeightField, Pose) {
         Vec3::ZERO,
         parry3d::math::Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2),
     );
-    (HeightField::new(heights, scale), pose)
+    // Internal edges fixed: a stone resting across two of the terrain's triangles otherwise meets
+    // the edge between them as a ridge, and rocks on it for ever.
+    (
+        HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
+        pose,
+    )
 }
 
 fn to_vec3(v: &Vector3<f64>) -> Vec3 {
