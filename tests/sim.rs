@@ -71,6 +71,17 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     assert_eq!(alert.body.subject.as_deref(), Some("trajectory 41"));
     assert!(alert.body.message.contains("boom"), "{}", alert.body.message);
 
+    // More jaw force than the machine has.
+    let squeeze = cairn_protocol::messages::GripperCommand {
+        command_id: 43,
+        action: cairn_protocol::messages::GripperAction::Close,
+        max_force: 1.0e6,
+    };
+    put(&session, k.cmd_gripper(), squeeze).await?;
+    let alert = next::<Alert>(&alerts).await?;
+    assert_eq!(alert.body.code, "grip_force_limit", "{alert:?}");
+    assert_eq!(alert.body.subject.as_deref(), Some("gripper command 43"));
+
     let stop = OperatorCommand {
         action: OperatorAction::EStop,
         operator: "test".into(),

@@ -218,7 +218,15 @@ pub struct LimitsConfig {
     pub max_payload: f64,
     /// Horizontal reach from the cabin axis that commands may not exceed.
     pub max_reach: f64,
+    /// The most force the jaws can press with, N (default 80 000): a gripper command asking for
+    /// more is refused (`grip_force_limit`).
+    #[serde(default = "default_max_grip_force")]
+    pub max_grip_force: f64,
     pub joints: Vec<JointLimit>,
+}
+
+fn default_max_grip_force() -> f64 {
+    80_000.0
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -213,3 +213,15 @@ fn the_first_spelling_of_stock_area_centre_still_reads() {
     let new = SiteConfig::embedded_default().unwrap();
     assert_eq!(old.sim.stock_area_centre, new.sim.stock_area_centre);
 }
+
+#[test]
+fn a_grip_that_cannot_hold_the_payload_names_the_field() {
+    let msg = problems(with(|t| {
+        t.replace("max_reach = 9.0", "max_reach = 9.0\nmax_grip_force = 1000.0")
+    }));
+    assert!(
+        msg.iter()
+            .any(|m| m.starts_with("limits.max_grip_force: 1000 N cannot hold max_payload")),
+        "{msg:?}"
+    );
+}

@@ -65,7 +65,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_design(site, &mut p);
     check_inventory(site, &mut p);
     check_sim(&site.sim, &mut p);
-    check_limits(&site.limits, &mut p);
+    check_limits(&site.limits, site.sim.friction, &mut p);
     check_viewer(site, &mut p);
     check_machine(&site.machine, &mut p);
     site.mapping.check("mapping", &mut p);
@@ -260,12 +260,26 @@ fn check_sim(sim: &SimConfig, p: &mut Problems) {
     p.in_range("sim.physics_hz", sim.physics_hz, 10.0, 2000.0);
 }
 
-fn check_limits(limits: &LimitsConfig, p: &mut Problems) {
+fn check_limits(limits: &LimitsConfig, friction: f64, p: &mut Problems) {
     if limits.watchdog_ms == 0 {
         p.add("limits.watchdog_ms", "must be more than 0");
     }
     p.positive("limits.max_payload", limits.max_payload);
     p.positive("limits.max_reach", limits.max_reach);
+    p.positive("limits.max_grip_force", limits.max_grip_force);
+    // Two jaws, each carrying μ·F: the grip at its limit must carry the heaviest payload.
+    let weight = limits.max_payload * 9.81;
+    if friction.is_finite() && friction > 0.0 && 2.0 * friction * limits.max_grip_force < weight {
+        p.add(
+            "limits.max_grip_force",
+            format!(
+                "{} N cannot hold max_payload ({} kg) with friction {friction}: at least {:.0} N is needed",
+                limits.max_grip_force,
+                limits.max_payload,
+                weight / (2.0 * friction)
+            ),
+        );
+    }
     let mut seen = BTreeSet::new();
     for (i, joint) in limits.joints.iter().enumerate() {
         let here = format!("limits.joints[{i}]");

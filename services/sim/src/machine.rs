@@ -16,7 +16,7 @@ use crate::world::{GraspCheck, SimWorld};
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refusal {
     /// Stable code: `malformed_trajectory`, `joint_limit`, `speed_limit`, `workspace`,
-    /// `estopped`, `payload`.
+    /// `estopped`, `payload`, `malformed_gripper`, `grip_force_limit`.
     pub code: &'static str,
     pub message: String,
     pub subject: String,
@@ -271,6 +271,16 @@ impl Controller {
                 "malformed_gripper",
                 subject,
                 format!("max_force must be ≥ 0 N, found {}", c.max_force),
+            );
+        }
+        if c.action == GripperAction::Close && c.max_force > self.limits.max_grip_force {
+            return Self::refuse(
+                "grip_force_limit",
+                subject,
+                format!(
+                    "max_force {} N is above the jaws' limit of {} N",
+                    c.max_force, self.limits.max_grip_force
+                ),
             );
         }
         match c.action {
