@@ -219,10 +219,15 @@ async fn bad_input_is_refused_counted_and_survived() -> Result<()> {
     put_at(session, &left, 1600 * MS, far_scan(10)).await?;
     scanning.wait_until("the old scan", |i| input(i, &left).1 >= 4).await?;
 
-    // Scans placed, but nothing between the jaws: no stone is held.
+    // Scans placed, but nothing between the jaws: no stone is held. The joint states go first,
+    // and are seen taken, so that the scans never wait on them (two keys are not ordered
+    // against each other, and a burst of waiting scans would overflow the bounded queue).
     for i in 0..10u64 {
         put_at(session, &joint_key, (100_020 + 10 * i) * MS, start()).await?;
     }
+    scanning
+        .wait_until("the joint states around the scans", |i| input(i, &joint_key).0 >= 13)
+        .await?;
     for i in 0..6u64 {
         put_at(session, &left, (100_015 + 10 * i) * MS, far_scan(10)).await?;
     }

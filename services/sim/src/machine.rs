@@ -16,7 +16,8 @@ use crate::world::{GraspCheck, SimWorld};
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refusal {
     /// Stable code: `malformed_trajectory`, `joint_limit`, `speed_limit`, `workspace`,
-    /// `estopped`, `payload`, `malformed_gripper`, `grip_force_limit`.
+    /// `estopped`, `payload`, `malformed_gripper`, `grip_force_limit`, `malformed_chassis`,
+    /// `path_blocked`.
     pub code: &'static str,
     pub message: String,
     pub subject: String,
@@ -135,6 +136,17 @@ impl Controller {
                 format!(
                     "station ({x:.2}, {y:.2}) is off the terrain (±{:.1} × ±{:.1} m usable)",
                     half[0], half[1]
+                ),
+            );
+        }
+        let here = world.world_from_chassis.translation.vector;
+        if let Some((stone, edge)) = world.walk_blocked([here.x, here.y], [x, y]) {
+            return Self::refuse(
+                "path_blocked",
+                subject,
+                format!(
+                    "the walk from ({:.2}, {:.2}) to ({x:.2}, {y:.2}) would run into {stone}: its edge comes within {edge:.2} m of the chassis' centre, inside the legs' reach",
+                    here.x, here.y
                 ),
             );
         }

@@ -456,6 +456,38 @@ impl SimWorld {
         }
     }
 
+    /// The first stone that a straight walk of the chassis from `from` to `to` (x, y in the
+    /// world) would run into, and how close its edge would come to the chassis' centre, m. The
+    /// chassis sweeps the circle round its legs (it yaws as it walks); a stone it stands beside
+    /// already may be walked away from, not towards. Held and lifted stones do not count.
+    pub fn walk_blocked(&self, from: [f64; 2], to: [f64; 2]) -> Option<(String, f64)> {
+        let [lx, ly] = self.model.geometry.leg_spread;
+        let footprint = lx.hypot(ly);
+        let (ax, ay) = (from[0], from[1]);
+        let (dx, dy) = (to[0] - ax, to[1] - ay);
+        let length2 = dx * dx + dy * dy;
+        let mut worst: Option<(String, f64, f64)> = None;
+        for (i, stone) in self.stones.iter().enumerate() {
+            if stone.lifted_away || self.grasp.is_some_and(|g| g.stone == i) {
+                continue;
+            }
+            let Some(pose) = self.stone_pose(i) else { continue };
+            let (px, py) = (pose.translation.x, pose.translation.y);
+            let t = if length2 > 0.0 {
+                (((px - ax) * dx + (py - ay) * dy) / length2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let nearest = (px - (ax + t * dx)).hypot(py - (ay + t * dy));
+            let at_start = (px - ax).hypot(py - ay);
+            let edge = nearest - stone.radius as f64;
+            if edge < footprint && nearest < at_start - 1e-6 && worst.as_ref().is_none_or(|w| edge < w.1) {
+                worst = Some((stone.shape.id.clone(), edge, t));
+            }
+        }
+        worst.map(|(id, edge, _)| (id, edge))
+    }
+
     /// Scenario setup (not a machine command): takes `stone` out of the site, as if a crane had
     /// carried it off. It is frozen `LIFTED_AWAY_HEIGHT` above where it lay (its truth says so),
     /// collides with nothing and is no longer in the LiDARs' scene; the stones it touched are

@@ -443,9 +443,10 @@ fn the_chassis_walks_to_another_station_on_the_ground() {
     let s = site(1, 1);
     let mut world = SimWorld::new(&s).unwrap();
     let mut c = Controller::new(s.limits.clone());
+    // Away from the stock area (at +x): nothing in the way.
     let go = ChassisCommand {
         command_id: 1,
-        position: [3.0, -2.0],
+        position: [-3.0, -2.0],
         yaw_deg: 45.0,
     };
     c.command_chassis(&world, &go, 0).unwrap();
@@ -458,9 +459,9 @@ fn the_chassis_walks_to_another_station_on_the_ground() {
     }
     assert!(arrived, "never arrived");
     let p = world.world_from_chassis.translation.vector;
-    assert!((p.x - 3.0).abs() < 1e-6 && (p.y + 2.0).abs() < 1e-6);
+    assert!((p.x + 3.0).abs() < 1e-6 && (p.y + 2.0).abs() < 1e-6);
     assert!(
-        (p.z - world.terrain.height_at(3.0, -2.0)).abs() < 1e-9,
+        (p.z - world.terrain.height_at(-3.0, -2.0)).abs() < 1e-9,
         "not on the ground"
     );
     assert!((world.world_from_chassis.rotation.euler_angles().2 - 45f64.to_radians()).abs() < 1e-6);
@@ -561,4 +562,39 @@ fn a_scenario_can_lift_a_stone_out_of_the_site() {
         let alert = twin.command(Command::Scenario(scenario)).unwrap();
         assert_eq!(alert.code, "scenario_refused", "{}", alert.message);
     }
+}
+
+#[test]
+fn a_walk_through_the_stock_pile_is_refused_and_one_away_from_it_is_not() {
+    let s = SiteConfig::embedded_default().unwrap();
+    let mut world = SimWorld::new(&s).unwrap();
+    assert!(world.settle(30.0));
+    let mut c = Controller::new(s.limits.clone());
+    let centre = s.sim.stock_area_centre;
+    let far_side = [centre[0] + s.sim.stock_area_radius + 4.0, centre[1]];
+    let through = ChassisCommand {
+        command_id: 1,
+        position: far_side,
+        yaw_deg: 0.0,
+    };
+    let refusal = c.command_chassis(&world, &through, 0).unwrap_err();
+    assert_eq!(refusal.code, "path_blocked", "{refusal:?}");
+    assert!(refusal.message.contains("stone-"), "{}", refusal.message);
+    // Backwards, away from every stone: allowed, and the machine walks.
+    let away = ChassisCommand {
+        command_id: 2,
+        position: [centre[0] - s.sim.stock_area_radius - 6.0, centre[1]],
+        yaw_deg: 0.0,
+    };
+    c.command_chassis(&world, &away, 0).unwrap();
+    // A stone taken off the site is no obstacle: with every stone lifted away, the walk through
+    // is allowed.
+    for i in 0..world.stones.len() {
+        world.lift_stone_away(i).unwrap();
+    }
+    let through = ChassisCommand {
+        command_id: 3,
+        ..through
+    };
+    c.command_chassis(&world, &through, 0).unwrap();
 }
