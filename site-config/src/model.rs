@@ -201,7 +201,12 @@ pub struct SimConfig {
     #[serde(alias = "stock_area_center")]
     pub stock_area_centre: [f64; 2],
     pub stock_area_radius: f64,
+    /// Friction between stones, and between stones and the ground.
     pub friction: f64,
+    /// Friction between the jaws' pads and a stone (default 0.7): what a grasp's hold is
+    /// checked with (two pads, each carrying μ·F).
+    #[serde(default = "default_jaw_friction")]
+    pub jaw_friction: f64,
     pub restitution: f64,
     pub gnss_std_dev: f64,
     pub lidar_range_std_dev: f64,
@@ -223,6 +228,10 @@ pub struct LimitsConfig {
     #[serde(default = "default_max_grip_force")]
     pub max_grip_force: f64,
     pub joints: Vec<JointLimit>,
+}
+
+fn default_jaw_friction() -> f64 {
+    0.7
 }
 
 fn default_max_grip_force() -> f64 {

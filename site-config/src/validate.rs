@@ -65,7 +65,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_design(site, &mut p);
     check_inventory(site, &mut p);
     check_sim(&site.sim, &mut p);
-    check_limits(&site.limits, site.sim.friction, &mut p);
+    check_limits(&site.limits, site.sim.jaw_friction, &mut p);
     check_viewer(site, &mut p);
     check_machine(&site.machine, &mut p);
     site.mapping.check("mapping", &mut p);
@@ -254,6 +254,7 @@ fn check_sim(sim: &SimConfig, p: &mut Problems) {
         );
     }
     p.in_range("sim.friction", sim.friction, 0.0, 2.0);
+    p.in_range("sim.jaw_friction", sim.jaw_friction, 0.05, 2.0);
     p.in_range("sim.restitution", sim.restitution, 0.0, 1.0);
     p.in_range("sim.gnss_std_dev", sim.gnss_std_dev, 0.0, 10.0);
     p.in_range("sim.lidar_range_std_dev", sim.lidar_range_std_dev, 0.0, 1.0);
@@ -273,7 +274,7 @@ fn check_limits(limits: &LimitsConfig, friction: f64, p: &mut Problems) {
         p.add(
             "limits.max_grip_force",
             format!(
-                "{} N cannot hold max_payload ({} kg) with friction {friction}: at least {:.0} N is needed",
+                "{} N cannot hold max_payload ({} kg) with the jaws' friction {friction}: at least {:.0} N is needed",
                 limits.max_grip_force,
                 limits.max_payload,
                 weight / (2.0 * friction)

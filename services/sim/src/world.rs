@@ -95,7 +95,8 @@ pub struct SimWorld {
     pub grasp: Option<Grasp>,
     /// The jaw force of the latest close command, newtons.
     pub grip_force: f64,
-    pub friction: f64,
+    /// Friction of the jaws' pads on a stone (`sim.jaw_friction`): the grasp check's μ.
+    pub jaw_friction: f64,
     /// Simulated time, ns since the world began.
     pub time_ns: u64,
     pub dt: f64,
@@ -238,7 +239,7 @@ impl SimWorld {
             machine: Vec::new(),
             grasp: None,
             grip_force: 0.0,
-            friction: sim.friction,
+            jaw_friction: sim.jaw_friction,
             time_ns: 0,
             dt: 1.0 / sim.physics_hz,
         };
@@ -372,7 +373,7 @@ impl SimWorld {
                 continue;
             };
             let line = (pr - pl).normalize_or_zero();
-            let cone = self.friction.atan();
+            let cone = self.jaw_friction.atan();
             let angle_l = (nl.dot(line).clamp(-1.0, 1.0) as f64).acos();
             let angle_r = (nr.dot(-line).clamp(-1.0, 1.0) as f64).acos();
             let angle = angle_l.max(angle_r);
@@ -384,7 +385,7 @@ impl SimWorld {
                 };
             }
             let weight = stone.shape.mass.mass * 9.81;
-            let capacity = 2.0 * self.friction * self.grip_force;
+            let capacity = 2.0 * self.jaw_friction * self.grip_force;
             if capacity < weight {
                 return GraspCheck::TooHeavy {
                     stone: i,
@@ -429,7 +430,7 @@ impl SimWorld {
         let body = s.body;
         self.joints.gripper = width;
         // The jaws press as a grasp that holds would: twice what friction needs to carry it.
-        self.grip_force = 2.0 * s.shape.mass.mass * 9.81 / (2.0 * self.friction.max(0.1));
+        self.grip_force = 2.0 * s.shape.mass.mass * 9.81 / (2.0 * self.jaw_friction.max(0.1));
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
         // Stone x along the tool axis, stone z across the jaws (gripper y). A stone longer than
         // the jaws is held towards its near end, clear of the rotator behind them (2 cm gap).

@@ -598,3 +598,26 @@ fn a_walk_through_the_stock_pile_is_refused_and_one_away_from_it_is_not() {
     };
     c.command_chassis(&world, &through, 0).unwrap();
 }
+
+#[test]
+fn the_jaws_pads_friction_decides_what_a_grip_holds() {
+    // A force that holds the stone with pads of μ = 0.7 (1.5 times its weight) and not with
+    // slippery ones (μ = 0.2: less than half of it).
+    let hold = |jaw_friction: f64| {
+        let mut s = site(1, 21);
+        s.sim.jaw_friction = jaw_friction;
+        let mut world = SimWorld::new(&s).unwrap();
+        let mut controller = Controller::new(s.limits.clone());
+        let weight = world.stones[0].shape.mass.mass * 9.81;
+        gripper_around_first_stone(&mut world);
+        close(&mut world, &mut controller, 1.1 * weight);
+        (world.grasp.is_some(), world.check_grasp())
+    };
+    let (held, check) = hold(0.7);
+    assert!(held, "pads of 0.7: {check:?}");
+    let (held, check) = hold(0.2);
+    assert!(
+        !held && matches!(check, GraspCheck::TooHeavy { .. }),
+        "pads of 0.2: {check:?}"
+    );
+}
