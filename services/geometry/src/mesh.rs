@@ -133,6 +133,20 @@ impl Mesh {
         (lo, hi)
     }
 
+    /// The area of every triangle summed, m²; a triangle whose area is NaN (non-finite
+    /// corners) counts nothing, one whose area overflows makes it infinite.
+    pub fn surface_area(&self) -> Result<f64, MeshError> {
+        let mut total = 0.0;
+        for t in 0..self.triangles.len() {
+            let [a, b, c] = self.triangle(t)?;
+            let area = (b - a).cross(&(c - a)).norm() / 2.0;
+            if !area.is_nan() {
+                total += area;
+            }
+        }
+        Ok(total)
+    }
+
     /// Points spread over the surface about `spacing` apart, each with its face's outward
     /// normal: every triangle gets points in proportion to its area, on a deterministic
     /// low-discrepancy pattern (so that the same mesh samples the same way every time). More
@@ -144,15 +158,7 @@ impl Mesh {
             0.05
         };
         let per_area = 1.0 / (spacing * spacing);
-        let mut total_area = 0.0;
-        for t in 0..self.triangles.len() {
-            let [a, b, c] = self.triangle(t)?;
-            let area = (b - a).cross(&(c - a)).norm() / 2.0;
-            if !area.is_nan() {
-                total_area += area;
-            }
-        }
-        let samples = total_area * per_area;
+        let samples = self.surface_area()? * per_area;
         if samples.is_nan() || samples > MAX_SURFACE_SAMPLES as f64 {
             return Err(MeshError::TooManySamples {
                 spacing,

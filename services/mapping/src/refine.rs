@@ -126,28 +126,21 @@ pub fn check_model(mesh: &Mesh, params: &RefineParams) -> Result<(), RefineError
             });
         }
     }
-    let mut area = 0.0;
     for (triangle, t) in mesh.triangles.iter().enumerate() {
-        let [a, b, c] = t.map(|i| mesh.vertices.get(i as usize));
-        let (Some(a), Some(b), Some(c)) = (a, b, c) else {
-            let index = t
-                .iter()
-                .copied()
-                .find(|&i| i as usize >= mesh.vertices.len())
-                .unwrap_or(0);
+        if let Some(&index) = t.iter().find(|&&i| i as usize >= mesh.vertices.len()) {
             return Err(MeshError::BadIndex {
                 triangle,
                 index,
                 vertices: mesh.vertices.len(),
             }
             .into());
-        };
+        }
         if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
             return Err(RefineError::DegenerateTriangle { triangle });
         }
-        // Zero-area slivers are legal (exports make them); sampling skips them.
-        area += (b - a).cross(&(c - a)).norm() / 2.0;
     }
+    // Zero-area slivers are legal (exports make them); sampling skips them.
+    let area = mesh.surface_area()?;
     let spacing = params.surface_spacing;
     let samples = area / (spacing * spacing);
     if samples > params.max_surface_samples as f64 {

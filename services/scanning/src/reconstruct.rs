@@ -668,14 +668,11 @@ fn pressure_bump(state: &[Seen], neighbours: &[Vec<usize>]) -> Vec<f64> {
 /// slope and curvature. A membrane (harmonic) fill would span the gap flat, cutting across a
 /// convex end that nobody saw. The membrane is the fallback if the plate's system is singular.
 fn fill_unseen(radii: &mut [f64], state: &[Seen], neighbours: &[Vec<usize>], solid_angle: &[f64], fill: UnseenFill) {
-    fill_membrane(radii, state, neighbours, solid_angle);
-    if fill == UnseenFill::Membrane {
+    // The plate reads only the seen radii and leaves all untouched when it fails.
+    if fill == UnseenFill::ThinPlate && fill_thin_plate(radii, state, neighbours) {
         return;
     }
-    let membrane = radii.to_vec();
-    if !fill_thin_plate(radii, state, neighbours) {
-        radii.copy_from_slice(&membrane);
-    }
+    fill_membrane(radii, state, neighbours, solid_angle);
 }
 
 /// The thin-plate (biharmonic) fill, solved directly for the unseen radii; false, with `radii`

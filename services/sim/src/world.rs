@@ -467,7 +467,7 @@ impl SimWorld {
         let (ax, ay) = (from[0], from[1]);
         let (dx, dy) = (to[0] - ax, to[1] - ay);
         let length2 = dx * dx + dy * dy;
-        let mut worst: Option<(String, f64, f64)> = None;
+        let mut worst: Option<(String, f64)> = None;
         for (i, stone) in self.stones.iter().enumerate() {
             if stone.lifted_away || self.grasp.is_some_and(|g| g.stone == i) {
                 continue;
@@ -483,10 +483,10 @@ impl SimWorld {
             let at_start = (px - ax).hypot(py - ay);
             let edge = nearest - stone.radius as f64;
             if edge < footprint && nearest < at_start - 1e-6 && worst.as_ref().is_none_or(|w| edge < w.1) {
-                worst = Some((stone.shape.id.clone(), edge, t));
+                worst = Some((stone.shape.id.clone(), edge));
             }
         }
-        worst.map(|(id, edge, _)| (id, edge))
+        worst
     }
 
     /// Scenario setup (not a machine command): takes `stone` out of the site, as if a crane had
