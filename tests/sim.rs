@@ -11,7 +11,8 @@ use anyhow::Result;
 use cairn_protocol::ServiceName;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, TrajectoryPoint,
+    Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, SimScenario,
+    TrajectoryPoint,
 };
 use harness::{Sub, TestSite, next, put, subscribe};
 
@@ -268,5 +269,38 @@ async fn joint_states_carry_velocities_and_the_jaws_effort() -> Result<()> {
             break;
         }
     }
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_truth_off_no_truth_is_published_and_scenarios_are_refused() -> Result<()> {
+    let mut site = TestSite::new("sim-no-truth", |s| s.sim.truth = false)?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let truth = subscribe(&session, k.truth_all()).await?;
+    let alerts = subscribe(&session, k.machine_alert()).await?;
+    let joints = subscribe(&session, k.joint_states()).await?;
+    put(
+        &session,
+        k.sim_scenario(),
+        SimScenario::PutStoneInGripper {
+            stone_id: "stone-000".into(),
+        },
+    )
+    .await?;
+    let alert = next::<Alert>(&alerts).await?;
+    assert_eq!(alert.body.code, "scenario_disabled", "{:?}", alert.body);
+    // Two seconds of the machine interface: with truth on, 20 machine truths and two of each
+    // stone's would have come.
+    for _ in 0..200 {
+        next::<JointState>(&joints).await?;
+    }
+    let sample = truth.try_recv().map_err(|e| anyhow::anyhow!("{e}"))?;
+    assert!(
+        sample.is_none(),
+        "truth published on {:?}",
+        sample.map(|s| s.key_expr().to_string())
+    );
     Ok(())
 }

@@ -361,6 +361,10 @@ impl SiteKeys {
     pub fn truth_stone(&self, stone: &Id) -> String {
         self.key(&["sim", "truth", "stones", stone.as_str()])
     }
+    /// Every contact of the machine and the held stone, with the grasp's marked.
+    pub fn truth_contacts(&self) -> String {
+        self.key(&["sim", "truth", "contacts"])
+    }
     pub fn truth_stones_all(&self) -> String {
         self.key(&["sim", "truth", "stones", "*"])
     }

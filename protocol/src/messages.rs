@@ -43,6 +43,7 @@ message! {
     SimScenario => "cairn.SimScenario/1",
     MachineTruth => "cairn.MachineTruth/1",
     StoneTruth => "cairn.StoneTruth/1",
+    ContactReport => "cairn.ContactReport/1",
     ElevationGrid => "cairn.ElevationGrid/1",
     RefinePoseRequest => "cairn.RefinePoseRequest/1",
     RefinedPose => "cairn.RefinedPose/1",
@@ -781,6 +782,36 @@ pub struct StoneTruth {
     pub world_from_stone: Pose,
     pub mesh: TriangleMesh,
     pub mass: MassProperties,
+}
+
+/// One touching pair in the twin's physics: the machine (a link, the jaws) or the held stone
+/// against anything else. Only on `sim/truth/contacts`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Contact {
+    /// The machine's side: a link (`boom`, `stick`, `rotator`, `jaw_left`, ...) or the held
+    /// stone's id.
+    pub body: String,
+    /// What it touches: `ground`, a stone's id, or a link.
+    pub other: String,
+    /// The deepest point of the pair over the report's interval, in the world.
+    pub point: [f64; 3],
+    /// The deepest penetration over the interval, m (0 for touching).
+    pub depth: f64,
+    /// The contact impulse summed over the interval, N·s.
+    pub impulse: f64,
+    /// A jaw on the stone it holds: the grasp, not a collision.
+    pub grasp: bool,
+}
+
+/// Every contact pair of the machine and the held stone during the physics steps since the
+/// previous report, on `sim/truth/contacts`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct ContactReport {
+    /// Physics steps the report covers.
+    pub steps: u32,
+    pub contacts: Vec<Contact>,
 }
 
 /// Scenario setup of the simulator, on `sim/scenario`: for tests and evaluation only, never a

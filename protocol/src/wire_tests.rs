@@ -97,6 +97,7 @@ wire_props! {
     sim_scenario: SimScenario,
     machine_truth: MachineTruth,
     stone_truth: StoneTruth,
+    contact_report: ContactReport,
     scan_motion_request: ScanMotionRequest,
     scan_motion_plan: ScanMotionPlan,
     build_model_request: BuildModelRequest,

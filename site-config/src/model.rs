@@ -134,6 +134,36 @@ pub enum StonePreset {
     HandSized,
 }
 
+impl StonePreset {
+    /// The preset's masses, kg: the simulator draws each stone's uniformly in this range.
+    pub fn mass_range(self) -> (f64, f64) {
+        match self {
+            // The reference wall's gneiss boulders.
+            StonePreset::Boulders => (230.0, 1550.0),
+            StonePreset::HandSized => (0.3, 3.0),
+        }
+    }
+
+    /// The free space the simulator leaves between two loose stones' bounding spheres, m: room
+    /// for a jaw beside each.
+    pub fn clearance(self) -> f64 {
+        match self {
+            StonePreset::Boulders => 0.5,
+            StonePreset::HandSized => 0.1,
+        }
+    }
+
+    /// The bounding-sphere radius of a preset stone of middling mass and shape at `density`
+    /// (kg/m³), m: what the stock area's room is reckoned with. The generator's stones are
+    /// tested to average within a fifth of it.
+    pub fn typical_radius(self, density: f64) -> f64 {
+        let (lo, hi) = self.mass_range();
+        let volume = (lo + hi) / 2.0 / density;
+        // Semi-axes 1 : 0.75 : 0.5, lumps adding about a tenth to the longest.
+        (volume / (4.0 / 3.0 * std::f64::consts::PI * 0.75 * 0.5)).cbrt() * 1.1
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
 pub enum InventoryConfig {
@@ -212,6 +242,15 @@ pub struct SimConfig {
     pub lidar_range_std_dev: f64,
     /// Rate of the physics step.
     pub physics_hz: f64,
+    /// Whether the twin publishes its truth (`sim/truth/**`) and takes scenario setup
+    /// (`sim/scenario`) (default true): off, as on a real site, no truth key exists and scenario
+    /// commands are refused.
+    #[serde(default = "default_truth")]
+    pub truth: bool,
+}
+
+fn default_truth() -> bool {
+    true
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -227,7 +266,15 @@ pub struct LimitsConfig {
     /// more is refused (`grip_force_limit`).
     #[serde(default = "default_max_grip_force")]
     pub max_grip_force: f64,
+    /// How many times harder than its `max_accel` each joint brakes on a halt (e-stop,
+    /// watchdog) (default 4): the valves close on the cylinders.
+    #[serde(default = "default_halt_braking")]
+    pub halt_braking: f64,
     pub joints: Vec<JointLimit>,
+}
+
+fn default_halt_braking() -> f64 {
+    4.0
 }
 
 fn default_jaw_friction() -> f64 {
@@ -247,6 +294,9 @@ pub struct JointLimit {
     pub max: f64,
     /// rad/s or m/s.
     pub max_speed: f64,
+    /// rad/s² or m/s²: a trajectory whose velocity changes faster at a point is refused
+    /// (`accel_limit`); the jaws speed up within it, and a halt brakes at `halt_braking` times it.
+    pub max_accel: f64,
 }
 
 /// A mount on the machine: position (m) and roll, pitch, yaw (degrees) in its parent's frame.

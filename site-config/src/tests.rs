@@ -30,6 +30,36 @@ fn the_shipped_sites_are_valid() {
 }
 
 #[test]
+fn the_example_inventories_fit_their_stock_areas() {
+    for (file, count) in [("boulders-40.toml", 40), ("hand-sized-160.toml", 160)] {
+        let site = SiteConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("sites").join(file)).unwrap();
+        match site.inventory {
+            crate::InventoryConfig::Simulated { count: c, .. } => assert_eq!(c, count, "{file}"),
+            crate::InventoryConfig::Meshes { .. } => panic!("{file} is not simulated"),
+        }
+    }
+}
+
+#[test]
+fn a_stock_area_too_small_for_the_inventory_is_refused_with_the_numbers() {
+    let msg = problems(with(|t| t.replace("count = 24", "count = 60")));
+    assert_eq!(msg.len(), 1, "{msg:?}");
+    assert!(
+        msg[0].starts_with("sim.stock_area_radius: 60 Boulders stones")
+            && msg[0].contains("need a stock area of radius ≥")
+            && msg[0].contains("it is 6 m"),
+        "{msg:?}"
+    );
+    // The same count fits a wider area.
+    let wide = with(|t| {
+        t.replace("count = 24", "count = 60")
+            .replace("stock_area_centre = [8.0, 0.0]", "stock_area_centre = [9.0, 0.0]")
+            .replace("stock_area_radius = 6.0", "stock_area_radius = 10.0")
+    });
+    assert!(wide.is_ok(), "{:?}", problems(wide));
+}
+
+#[test]
 fn clients_dial_their_router_on_loopback() {
     let field = SiteConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("sites/field.toml")).unwrap();
     let excavator = field.machine_of(ServiceName::Sim).unwrap();

@@ -220,6 +220,9 @@ fn check_inventory(site: &SiteConfig, p: &mut Problems) {
             }
         }
     }
+    if let InventoryConfig::Simulated { preset, count, .. } = &site.inventory {
+        check_stock_room(*preset, *count, site.inventory.density(), &site.sim, p);
+    }
     let (density, spread) = (site.inventory.density(), site.inventory.density_std_dev());
     p.in_range("inventory.density", density, 500.0, 6000.0);
     // Drawn densities stay positive: the spread is well below the density itself.
@@ -227,6 +230,34 @@ fn check_inventory(site: &SiteConfig, p: &mut Problems) {
         p.add(
             "inventory.density_std_dev",
             format!("must lie in [0, density / 5 = {}], found {spread}", density / 5.0),
+        );
+    }
+}
+
+/// Loose random placement fills about half of a disc before no stone fits any more (random
+/// sequential adsorption jams at 0.547).
+const STOCK_FILL: f64 = 0.5;
+
+/// Whether the stock area holds the inventory loosely: each stone takes a disc of its radius and
+/// half the clearance, and the discs fill `STOCK_FILL` of the area (its centres lie inside it, so
+/// stones overhang its edge by a radius).
+fn check_stock_room(preset: StonePreset, count: u32, density: f64, sim: &SimConfig, p: &mut Problems) {
+    if !(density > 0.0 && sim.stock_area_radius > 0.0) {
+        return;
+    }
+    let radius = preset.typical_radius(density);
+    let disc = radius + preset.clearance() / 2.0;
+    let needed = (count as f64 * disc * disc / STOCK_FILL).sqrt() - radius;
+    if needed > sim.stock_area_radius {
+        p.add(
+            "sim.stock_area_radius",
+            format!(
+                "{count} {preset:?} stones (about {:.2} m across, {} m apart) need a stock area of radius ≥ {needed:.1} m; it is {} m (or lower inventory.count to {})",
+                2.0 * radius,
+                preset.clearance(),
+                sim.stock_area_radius,
+                ((STOCK_FILL * (sim.stock_area_radius + radius).powi(2)) / (disc * disc)).floor()
+            ),
         );
     }
 }
@@ -268,6 +299,7 @@ fn check_limits(limits: &LimitsConfig, friction: f64, p: &mut Problems) {
     p.positive("limits.max_payload", limits.max_payload);
     p.positive("limits.max_reach", limits.max_reach);
     p.positive("limits.max_grip_force", limits.max_grip_force);
+    p.in_range("limits.halt_braking", limits.halt_braking, 1.0, 20.0);
     // Two jaws, each carrying μ·F: the grip at its limit must carry the heaviest payload.
     let weight = limits.max_payload * 9.81;
     if friction.is_finite() && friction > 0.0 && 2.0 * friction * limits.max_grip_force < weight {
@@ -306,6 +338,7 @@ fn check_limits(limits: &LimitsConfig, friction: f64, p: &mut Problems) {
             );
         }
         p.positive(&format!("{here}.max_speed"), joint.max_speed);
+        p.positive(&format!("{here}.max_accel"), joint.max_accel);
     }
     for name in JOINT_NAMES {
         if !seen.contains(name) && limits.joints.iter().all(|j| j.name != name) {

@@ -17,28 +17,37 @@ pub enum MotionError {
     OutOfReach { pitch_deg: f64 },
     #[error("the scan motion would break a joint limit")]
     Limit(#[from] LimitError),
-    #[error("joint {joint} has no speed limit in the site file")]
+    #[error("joint {joint} has no speed or acceleration limit in the site file")]
     NoSpeedLimit { joint: &'static str },
 }
 
+/// The share of a joint's `max_accel` the motion's velocity changes at its points use.
+const ACCEL_SHARE: f64 = 0.9;
+
 /// Timed waypoints (s from the start, joints) from `start`, every segment at the pace of its
-/// slowest joint. The cabin does not slew and the gripper keeps its opening.
+/// slowest joint, slowed where a velocity change at a point would need more than 90 % of a
+/// joint's `max_accel`. The cabin does not slew and the gripper keeps its opening.
 pub fn scan_motion(
     model: &MachineModel,
     limits: &[JointLimit],
     start: &Joints,
     params: &MotionParams,
 ) -> Result<Vec<(f64, Joints)>, MotionError> {
+    let limit = |name: &'static str, of: fn(&JointLimit) -> f64| {
+        limits
+            .iter()
+            .find(|l| l.name == name)
+            .map(of)
+            .filter(|s| s.is_finite() && *s > 0.0)
+            .ok_or(MotionError::NoSpeedLimit { joint: name })
+    };
     let speeds: Vec<f64> = Joints::NAMES
         .iter()
-        .map(|name| {
-            limits
-                .iter()
-                .find(|l| l.name == *name)
-                .map(|l| l.max_speed)
-                .filter(|s| s.is_finite() && *s > 0.0)
-                .ok_or(MotionError::NoSpeedLimit { joint: name })
-        })
+        .map(|name| limit(name, |l| l.max_speed))
+        .collect::<Result<_, _>>()?;
+    let accels: Vec<f64> = Joints::NAMES
+        .iter()
+        .map(|name| limit(name, |l| l.max_accel))
         .collect::<Result<_, _>>()?;
     // The station turns with the cabin: plan in a chassis frame turned to the current yaw.
     let chassis = Isometry3::rotation(nalgebra::Vector3::z() * start.cabin_yaw);
@@ -56,15 +65,33 @@ pub fn scan_motion(
         Ok(j)
     };
     let mut waypoints = vec![(0.0, *start)];
+    // The previous segment's duration and joint velocities: the machine refuses a velocity
+    // change at a point that does not fit within the shorter segment beside it at max_accel.
+    let mut previous: (f64, [f64; 6]) = (f64::INFINITY, [0.0; 6]);
     let mut push = |to: Joints| {
         let (t, from) = *waypoints.last().unwrap_or(&(0.0, *start));
-        let duration = from
-            .to_array()
+        let (from, to_a) = (from.to_array(), to.to_array());
+        let mut duration = from
             .iter()
-            .zip(to.to_array())
+            .zip(to_a)
             .zip(&speeds)
             .map(|((a, b), s)| (b - a).abs() / (s * params.speed_fraction))
             .fold(0.5, f64::max);
+        let fits = |duration: f64| {
+            (0..6).all(|j| {
+                let v = (to_a[j] - from[j]) / duration;
+                let room = ACCEL_SHARE * accels[j];
+                // Into this segment, and out of it to rest should it be the last.
+                (v - previous.1[j]).abs() <= room * duration.min(previous.0) && v.abs() <= room * duration
+            })
+        };
+        for _ in 0..64 {
+            if fits(duration) {
+                break;
+            }
+            duration *= 1.1;
+        }
+        previous = (duration, std::array::from_fn(|j| (to_a[j] - from[j]) / duration));
         waypoints.push((t + duration, to));
     };
     let mut spin = -params.spin_half_range;

@@ -64,7 +64,15 @@ struct Station {
 
 pub struct Controller {
     limits: LimitsConfig,
+    /// The running trajectory; after its time is over, until the arm has settled on its last
+    /// point.
     active: Option<Active>,
+    /// A halt (e-stop, watchdog) brakes the arm to rest at `halt_braking` × `max_accel`.
+    braking: bool,
+    /// Each arm joint's actuator velocity now, rad/s.
+    velocity: [f64; ARM.len()],
+    /// The jaws' opening speed now, m/s (negative while closing).
+    jaw_speed: f64,
     station: Option<Station>,
     gripper: Gripper,
     last_command_ns: Option<u64>,
@@ -72,6 +80,9 @@ pub struct Controller {
     /// Whether the watchdog has already reported the current silence.
     watchdog_reported: bool,
 }
+
+/// How close to its last point, rad, an arm joint must be for a finished trajectory to be over.
+const ARRIVED: f64 = 1e-4;
 
 /// Arm joints a trajectory may drive; the gripper has its own command.
 const ARM: [&str; 5] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate"];
@@ -81,6 +92,9 @@ impl Controller {
         Self {
             limits,
             active: None,
+            braking: false,
+            velocity: [0.0; ARM.len()],
+            jaw_speed: 0.0,
             station: None,
             gripper: Gripper::Idle,
             last_command_ns: None,
@@ -92,6 +106,11 @@ impl Controller {
     /// After a scenario put a stone into the gripper: the jaws are closed on it.
     pub fn set_gripping(&mut self) {
         self.gripper = Gripper::Gripping;
+    }
+
+    /// The held stone slipped out: the jaws press on nothing.
+    pub fn grasp_lost(&mut self) {
+        self.gripper = Gripper::Idle;
     }
 
     /// The force the jaws press with: the commanded one once they stopped on contact, else 0.
@@ -107,7 +126,36 @@ impl Controller {
     }
 
     pub fn is_moving(&self) -> bool {
-        self.active.is_some() || self.station.is_some() || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+        self.active.is_some()
+            || self.braking
+            || self.station.is_some()
+            || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+    }
+
+    /// Whether something runs that the sequencer must keep feeding: a trajectory before its end,
+    /// a walk, the jaws moving. Catching up with a trajectory's last point needs no feeding.
+    pub fn needs_feeding(&self, now_ns: u64) -> bool {
+        let running = self.active.as_ref().is_some_and(|a| {
+            let end = a.points.last().map(|(t, _)| *t).unwrap_or(0.0);
+            (now_ns.saturating_sub(a.started_ns) as f64 / 1e9) < end
+        });
+        running || self.station.is_some() || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+    }
+
+    /// Each arm joint's actuator velocity now, rad/s, in `ARM` order.
+    pub fn arm_velocity(&self) -> [f64; ARM.len()] {
+        self.velocity
+    }
+
+    /// Stops every motion: the arm brakes to rest, the walk and the jaws stop.
+    fn halt(&mut self) {
+        self.active = None;
+        self.braking = self.velocity.iter().any(|v| *v != 0.0);
+        self.station = None;
+        self.jaw_speed = 0.0;
+        if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
+            self.gripper = Gripper::Idle;
+        }
     }
 
     /// Walks the chassis to another station on the terrain. Re-sending the running command
@@ -165,6 +213,10 @@ impl Controller {
 
     fn max_speed(&self, joint: usize) -> f64 {
         self.limit(joint).map(|l| l.max_speed).unwrap_or(0.0)
+    }
+
+    fn max_accel(&self, joint: usize) -> f64 {
+        self.limit(joint).map(|l| l.max_accel).unwrap_or(0.0)
     }
 
     fn refuse(code: &'static str, subject: String, message: String) -> Result<(), Refusal> {
@@ -264,6 +316,24 @@ impl Controller {
             previous = joints;
             previous_time = p.time_from_start;
         }
+        if let Some((knot, column, change, window)) = self.accel_problem(world, &columns, &points) {
+            let at = if knot == 0 {
+                "at the start".to_string()
+            } else {
+                format!("at point {}", knot - 1)
+            };
+            let demand = change / window;
+            return Self::refuse(
+                "accel_limit",
+                subject,
+                format!(
+                    "{at}: {} would change speed by {change:.3}/s within {window:.2} s, {demand:.2}/s², above its limit of {}/s²",
+                    Joints::NAMES[column],
+                    self.max_accel(column)
+                ),
+            );
+        }
+        self.braking = false;
         self.active = Some(Active {
             id: t.trajectory_id,
             columns,
@@ -273,6 +343,38 @@ impl Controller {
         });
         self.feed(now_ns);
         Ok(())
+    }
+
+    /// The first point of a trajectory where a joint's velocity would change faster than its
+    /// `max_accel`: (knot, joint, speed change, window s), knot 0 being the start. A trajectory
+    /// is linear between its points, starts from the actuators' velocity now and ends at rest;
+    /// the change at a point must fit within the shorter of the segments either side of it.
+    fn accel_problem(
+        &self,
+        world: &SimWorld,
+        columns: &[usize],
+        points: &[(f64, Vec<f64>)],
+    ) -> Option<(usize, usize, f64, f64)> {
+        let start = world.joints.to_array();
+        for (k, &column) in columns.iter().enumerate() {
+            // (duration, velocity) of each segment, the start's and the end's as instants.
+            let mut segments = vec![(f64::INFINITY, self.velocity[column])];
+            let (mut time, mut position) = (0.0, start[column]);
+            for (t, p) in points {
+                segments.push((t - time, (p[k] - position) / (t - time).max(1e-9)));
+                (time, position) = (*t, p[k]);
+            }
+            segments.push((f64::INFINITY, 0.0));
+            let max = self.max_accel(column);
+            for (knot, pair) in segments.windows(2).enumerate() {
+                let change = (pair[1].1 - pair[0].1).abs();
+                let window = pair[0].0.min(pair[1].0);
+                if change > max * window * 1.001 + 1e-9 {
+                    return Some((knot, column, change, window));
+                }
+            }
+        }
+        None
     }
 
     pub fn command_gripper(&mut self, world: &mut SimWorld, c: &GripperCommand, now_ns: u64) -> Result<(), Refusal> {
@@ -314,14 +416,10 @@ impl Controller {
         match c.action {
             OperatorAction::EStop => {
                 self.estopped = true;
-                self.active = None;
-                self.station = None;
-                if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
-                    self.gripper = Gripper::Idle;
-                }
+                self.halt();
                 Some(Event {
                     code: "estop",
-                    message: format!("e-stop by {}: {}; all motion stopped", c.operator, c.reason),
+                    message: format!("e-stop by {}: {}; all motion stopping", c.operator, c.reason),
                 })
             }
             OperatorAction::ClearEStop if self.estopped => {
@@ -348,12 +446,8 @@ impl Controller {
         let silent = self
             .last_command_ns
             .is_some_and(|t| now_ns.saturating_sub(t) > watchdog_ns);
-        if silent && self.is_moving() {
-            self.active = None;
-            self.station = None;
-            if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
-                self.gripper = Gripper::Idle;
-            }
+        if silent && self.needs_feeding(now_ns) {
+            self.halt();
             if !self.watchdog_reported {
                 self.watchdog_reported = true;
                 events.push(Event {
@@ -362,25 +456,7 @@ impl Controller {
                 });
             }
         }
-        if let Some(active) = &self.active {
-            let t = now_ns.saturating_sub(active.started_ns) as f64 / 1e9;
-            let setpoint = interpolate(active, t);
-            let mut joints = world.joints.to_array();
-            for (&column, target) in active.columns.iter().zip(setpoint) {
-                let step = self.max_speed(column) * dt;
-                joints[column] += (target - joints[column]).clamp(-step, step);
-            }
-            world.joints = Joints::from_array(joints);
-            let (end, last) = active.points.last().map(|(t, p)| (*t, p.clone())).unwrap_or_default();
-            let arrived = active
-                .columns
-                .iter()
-                .zip(&last)
-                .all(|(&c, v)| (world.joints.to_array()[c] - v).abs() < 1e-4);
-            if t >= end && arrived {
-                self.active = None;
-            }
-        }
+        self.update_arm(world, now_ns, dt);
         if let Some(station) = self.station
             && walk(world, station.target, dt)
         {
@@ -397,21 +473,77 @@ impl Controller {
         events
     }
 
+    /// The arm for one step: each joint follows the trajectory's setpoint within its speed
+    /// limit; a halt brakes it to rest at `halt_braking` × `max_accel`; with nothing to do it
+    /// stays where it is.
+    fn update_arm(&mut self, world: &mut SimWorld, now_ns: u64, dt: f64) {
+        let mut joints = world.joints.to_array();
+        if self.braking {
+            for (j, position) in joints.iter_mut().enumerate().take(ARM.len()) {
+                let step = self.limits.halt_braking * self.max_accel(j) * dt;
+                self.velocity[j] -= self.velocity[j].clamp(-step, step);
+                *position += self.velocity[j] * dt;
+                if let Some(limit) = self.limit(j) {
+                    *position = position.clamp(limit.min, limit.max);
+                }
+            }
+            self.braking = self.velocity.iter().any(|v| *v != 0.0);
+        } else if let Some(active) = &self.active {
+            let t = now_ns.saturating_sub(active.started_ns) as f64 / 1e9;
+            let setpoint = interpolate(active, t);
+            let mut velocity = [0.0; ARM.len()];
+            for (&column, target) in active.columns.iter().zip(setpoint) {
+                let step = self.max_speed(column) * dt;
+                let moved = (target - joints[column]).clamp(-step, step);
+                joints[column] += moved;
+                velocity[column] = moved / dt;
+            }
+            self.velocity = velocity;
+            let (end, last) = active.points.last().map(|(t, p)| (*t, p.clone())).unwrap_or_default();
+            let arrived = active
+                .columns
+                .iter()
+                .zip(&last)
+                .all(|(&c, v)| (joints[c] - v).abs() < ARRIVED);
+            if t >= end && arrived {
+                self.active = None;
+                self.velocity = [0.0; ARM.len()];
+            }
+        } else {
+            return;
+        }
+        world.joints = Joints::from_array([
+            joints[0],
+            joints[1],
+            joints[2],
+            joints[3],
+            joints[4],
+            world.joints.gripper,
+        ]);
+    }
+
     fn update_gripper(&mut self, world: &mut SimWorld, dt: f64, events: &mut Vec<Event>) {
         let gripper = Joints::NAMES.len() - 1;
-        let step = self.max_speed(gripper) * dt;
+        // The jaws speed up within their max_accel, towards their max_speed.
+        let (max_speed, max_accel) = (self.max_speed(gripper), self.max_accel(gripper));
+        let ramp = |jaw_speed: &mut f64, direction: f64| {
+            let speed = ((*jaw_speed * direction).max(0.0) + max_accel * dt).min(max_speed);
+            *jaw_speed = speed * direction;
+            speed * dt
+        };
         let (min, max) = self.limit(gripper).map(|l| (l.min, l.max)).unwrap_or((0.0, 1.0));
         match self.gripper {
             Gripper::Opening => {
-                world.joints.gripper = (world.joints.gripper + step).min(max);
+                world.joints.gripper = (world.joints.gripper + ramp(&mut self.jaw_speed, 1.0)).min(max);
                 if world.joints.gripper >= max {
                     self.gripper = Gripper::Idle;
+                    self.jaw_speed = 0.0;
                 }
             }
-            Gripper::Closing => match world.check_grasp() {
+            Gripper::Closing => match world.grasp() {
                 GraspCheck::Holds { stone } => {
                     self.gripper = Gripper::Gripping;
-                    world.attach(stone);
+                    self.jaw_speed = 0.0;
                     events.push(Event {
                         code: "grasped",
                         message: format!("holding {} with force closure", world.stones[stone].shape.id),
@@ -423,6 +555,7 @@ impl Controller {
                     cone_deg,
                 } => {
                     self.gripper = Gripper::Gripping;
+                    self.jaw_speed = 0.0;
                     events.push(Event {
                         code: "grasp_failed",
                         message: format!("{}: the contacts are {angle_deg:.0}° off the line between the jaws, beyond the {cone_deg:.0}° friction cone; it will slip", world.stones[stone].shape.id),
@@ -434,15 +567,17 @@ impl Controller {
                     friction_capacity,
                 } => {
                     self.gripper = Gripper::Gripping;
+                    self.jaw_speed = 0.0;
                     events.push(Event {
                         code: "grasp_failed",
                         message: format!("{}: its weight of {weight:.0} N needs more than the grip's {friction_capacity:.0} N of friction; it will slip", world.stones[stone].shape.id),
                     });
                 }
                 GraspCheck::NoOpposingContact => {
-                    world.joints.gripper = (world.joints.gripper - step).max(min);
+                    world.joints.gripper = (world.joints.gripper - ramp(&mut self.jaw_speed, -1.0)).max(min);
                     if world.joints.gripper <= min {
                         self.gripper = Gripper::Idle;
+                        self.jaw_speed = 0.0;
                         events.push(Event {
                             code: "grasp_empty",
                             message: "the gripper closed on nothing".into(),

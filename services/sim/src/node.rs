@@ -10,8 +10,8 @@ use anyhow::Context;
 use cairn_fabric::{Node, NodeError, Publisher, ShutdownReason, StopFlag};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, Clock, ClockMode, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory,
-    MachineTruth, OperatorCommand, PointCloud, SimScenario, StoneTruth,
+    Alert, ChassisCommand, Clock, ClockMode, ContactReport, GnssFix, GripperCommand, ImuSample, JointState,
+    JointTrajectory, MachineTruth, OperatorCommand, PointCloud, SimScenario, StoneTruth,
 };
 use cairn_protocol::{Id, Message, Stamped};
 
@@ -24,8 +24,14 @@ struct Outputs {
     lidar: [Publisher<PointCloud>; 2],
     clock: Publisher<Clock>,
     alert: Publisher<Alert>,
-    machine_truth: Publisher<MachineTruth>,
-    stone_truth: Vec<Publisher<StoneTruth>>,
+    /// Declared only where the site has truth on (`sim.truth`).
+    truth: Option<TruthOutputs>,
+}
+
+struct TruthOutputs {
+    machine: Publisher<MachineTruth>,
+    stones: Vec<Publisher<StoneTruth>>,
+    contacts: Publisher<ContactReport>,
 }
 
 async fn forward<T: Message + Send + 'static>(
@@ -61,13 +67,23 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     forward::<OperatorCommand>(&node, keys.operator_command(), &tx, Command::Operator).await?;
     forward::<SimScenario>(&node, keys.sim_scenario(), &tx, Command::Scenario).await?;
 
-    let mut stone_truth = Vec::with_capacity(twin.world.stones.len());
-    for s in &twin.world.stones {
-        stone_truth.push(
-            node.publisher(&keys.truth_stone(&Id::parse("stone id", &s.shape.id)?))
-                .await?,
-        );
-    }
+    let truth = if site.sim.truth {
+        let mut stones = Vec::with_capacity(twin.world.stones.len());
+        for s in &twin.world.stones {
+            stones.push(
+                node.publisher(&keys.truth_stone(&Id::parse("stone id", &s.shape.id)?))
+                    .await?,
+            );
+        }
+        Some(TruthOutputs {
+            machine: node.publisher(&keys.truth_machine()).await?,
+            stones,
+            contacts: node.publisher(&keys.truth_contacts()).await?,
+        })
+    } else {
+        tracing::info!("truth is off (sim.truth = false): no sim/truth key, scenario setup refused");
+        None
+    };
     let outputs = Outputs {
         joints: node.publisher(&keys.joint_states()).await?,
         imu: node.publisher(&keys.imu()).await?,
@@ -78,8 +94,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         ],
         clock: node.publisher(&keys.clock()).await?,
         alert: node.publisher(&keys.machine_alert()).await?,
-        machine_truth: node.publisher(&keys.truth_machine()).await?,
-        stone_truth,
+        truth,
     };
 
     let handle = tokio::runtime::Handle::current();
@@ -162,11 +177,16 @@ fn run(
                 },
             )));
         }
-        if let Some(m) = e.machine_truth {
-            put(rt.block_on(out.machine_truth.put_stamped(stamp_ns, "world", m)));
-        }
-        for (truth, publisher) in e.stone_truth.into_iter().zip(&out.stone_truth) {
-            put(rt.block_on(publisher.put_stamped(stamp_ns, "world", truth)));
+        if let Some(truth) = &out.truth {
+            if let Some(m) = e.machine_truth {
+                put(rt.block_on(truth.machine.put_stamped(stamp_ns, "world", m)));
+            }
+            if let Some(m) = e.contacts {
+                put(rt.block_on(truth.contacts.put_stamped(stamp_ns, "world", m)));
+            }
+            for (m, publisher) in e.stone_truth.into_iter().zip(&truth.stones) {
+                put(rt.block_on(publisher.put_stamped(stamp_ns, "world", m)));
+            }
         }
         if speed > 0.0 {
             let due = wall_start + Duration::from_secs_f64(twin.elapsed_ns() as f64 / 1e9 / speed);

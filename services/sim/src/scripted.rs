@@ -17,7 +17,8 @@ pub fn cabin_sweep(
     let from = twin.world.joints.cabin_yaw;
     let duration = ((to_yaw - from).abs() / speed.max(1e-3)).max(0.1);
     let trajectory = JointTrajectory {
-        trajectory_id: 0x5eed,
+        // Its own id: the machine takes the same id again as a feed of the one it runs.
+        trajectory_id: 0x5eed_0000_0000 + twin.elapsed_ns(),
         joint_names: vec!["cabin_yaw".into()],
         points: vec![TrajectoryPoint {
             time_from_start: duration,
@@ -29,9 +30,8 @@ pub fn cabin_sweep(
 }
 
 /// Runs `trajectory` to its end (and 0.3 s more to settle), feeding the watchdog every 0.1 s
-/// until its end
-/// as a sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
-/// Returns the refusal if the machine refused the motion.
+/// until its end as a sequencer would, and hands every step's output (with its simulated ns) to
+/// `on_step`. Returns the refusal if the machine refused the motion.
 pub fn execute_trajectory(
     twin: &mut Twin,
     trajectory: &JointTrajectory,
@@ -41,14 +41,22 @@ pub fn execute_trajectory(
     let start_ns = twin.elapsed_ns();
     let done_ns = start_ns + (duration.max(0.0) * 1e9) as u64;
     let end_ns = done_ns + 300_000_000;
-    let mut next_feed = 0;
+    if let Some(refusal) = twin.command(Command::Trajectory(trajectory.clone())) {
+        return Err(refusal);
+    }
+    let mut next_feed = twin.elapsed_ns() + 100_000_000;
+    let mut over = false;
     while twin.elapsed_ns() < end_ns {
+        let now = twin.elapsed_ns();
         // Once it is over, sending it again would be a new trajectory from where the arm is.
-        if twin.elapsed_ns() >= next_feed && twin.elapsed_ns() < done_ns {
+        if !over && (now >= done_ns || !twin.controller.needs_feeding(now)) {
+            over = true;
+        }
+        if !over && now >= next_feed {
             if let Some(refusal) = twin.command(Command::Trajectory(trajectory.clone())) {
                 return Err(refusal);
             }
-            next_feed = twin.elapsed_ns() + 100_000_000;
+            next_feed = now + 100_000_000;
         }
         let out = twin.step();
         on_step(twin, twin.elapsed_ns(), &out);

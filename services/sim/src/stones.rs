@@ -15,16 +15,6 @@ pub struct StoneShape {
     pub mass: MassProps,
 }
 
-/// The mass range of a preset, kg.
-pub fn mass_range(preset: StonePreset) -> (f64, f64) {
-    match preset {
-        // The reference wall's gneiss boulders.
-        StonePreset::Boulders => (230.0, 1550.0),
-        // Hand-sized stones for tower experiments.
-        StonePreset::HandSized => (0.3, 3.0),
-    }
-}
-
 /// The rock of a simulated inventory: its nominal density and the spread of the true
 /// densities around it, kg/m³.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,7 +31,7 @@ pub fn generate(preset: StonePreset, count: u32, seed: u64, rock: Rock) -> Resul
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // A stream of its own, so that the shapes stay those of the seed whatever the spread.
     let mut density_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517);
-    let (lo, hi) = mass_range(preset);
+    let (lo, hi) = preset.mass_range();
     (0..count)
         .map(|i| {
             let target_mass = rng.random_range(lo..hi);
@@ -205,5 +195,28 @@ mod tests {
         assert!(a.iter().zip(&b).all(|(x, y)| x.mesh == y.mesh));
         assert!(a.iter().zip(&c).any(|(x, y)| x.mesh != y.mesh));
         assert!(a.iter().all(|s| (0.3..=3.0).contains(&s.mass.mass)));
+    }
+
+    #[test]
+    fn the_site_files_stone_size_is_the_generators() {
+        // The stock area's room is reckoned from `typical_radius`: it must be what the
+        // generator makes, for both presets and several seeds.
+        for preset in [StonePreset::Boulders, StonePreset::HandSized] {
+            let mut radii = Vec::new();
+            for seed in 0..4 {
+                radii.extend(
+                    generate(preset, 30, seed, ROCK)
+                        .unwrap()
+                        .iter()
+                        .map(|s| s.mesh.radius()),
+                );
+            }
+            let mean = radii.iter().sum::<f64>() / radii.len() as f64;
+            let typical = preset.typical_radius(ROCK.density);
+            assert!(
+                (mean / typical - 1.0).abs() < 0.2,
+                "{preset:?}: mean bounding radius {mean:.3} m, the site file reckons {typical:.3} m"
+            );
+        }
     }
 }

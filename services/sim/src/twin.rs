@@ -6,8 +6,8 @@ use cairn_geometry::Joints;
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_protocol::U8Blob;
 use cairn_protocol::messages::{
-    Alert, ChassisCommand, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory, MachineTruth,
-    OperatorCommand, PointCloud, Severity, SimScenario, StoneTruth,
+    Alert, ChassisCommand, ContactReport, GnssFix, GripperCommand, ImuSample, JointState, JointTrajectory,
+    MachineTruth, OperatorCommand, PointCloud, Severity, SimScenario, StoneTruth,
 };
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use rand::SeedableRng;
@@ -41,6 +41,8 @@ pub struct Emitted {
     pub alerts: Vec<Alert>,
     pub machine_truth: Option<MachineTruth>,
     pub stone_truth: Vec<StoneTruth>,
+    /// The machine's and the held stone's contacts since the last report, when there were any.
+    pub contacts: Option<ContactReport>,
 }
 
 /// Output rates in simulated time.
@@ -50,6 +52,7 @@ pub const GNSS_HZ: f64 = 10.0;
 pub const CLOCK_HZ: f64 = 50.0;
 pub const MACHINE_TRUTH_HZ: f64 = 10.0;
 pub const STONE_TRUTH_HZ: f64 = 1.0;
+pub const CONTACTS_HZ: f64 = 50.0;
 
 /// A schedule in simulated nanoseconds.
 struct Every {
@@ -76,6 +79,8 @@ impl Every {
 
 pub struct Twin {
     pub world: SimWorld,
+    /// `sim.truth`: whether truth is emitted and scenario setup taken.
+    truth: bool,
     pub controller: Controller,
     lidar: LidarModel,
     gnss: GnssModel,
@@ -90,6 +95,7 @@ pub struct Twin {
     clock_every: Every,
     truth_every: Every,
     stones_every: Every,
+    contacts_every: Every,
     last_imu: (nalgebra::UnitQuaternion<f64>, u64),
     /// Joint rates over the last physics step, rad/s or m/s.
     velocities: [f64; 6],
@@ -128,6 +134,7 @@ impl Twin {
             .rotation;
         let start_ns = world.time_ns;
         let twin = Twin {
+            truth: site.sim.truth,
             controller: Controller::new(site.limits.clone()),
             gnss: GnssModel {
                 std_dev: site.sim.gnss_std_dev,
@@ -147,6 +154,7 @@ impl Twin {
             clock_every: Every::new(CLOCK_HZ, 0),
             truth_every: Every::new(MACHINE_TRUTH_HZ, 0),
             stones_every: Every::new(STONE_TRUTH_HZ, 0),
+            contacts_every: Every::new(CONTACTS_HZ, 0),
             last_imu: (attitude, 0),
             velocities: [0.0; 6],
             lidar,
@@ -172,6 +180,12 @@ impl Twin {
             Command::Operator(m) => c
                 .operator(&m)
                 .map(|e| alert(Severity::Critical, e.code, e.message, None)),
+            Command::Scenario(scenario) if !self.truth => Some(alert(
+                Severity::Warning,
+                "scenario_disabled",
+                format!("scenario setup is off on this site (sim.truth = false); refused {scenario:?}"),
+                None,
+            )),
             Command::Scenario(SimScenario::PutStoneInGripper { stone_id }) => {
                 let outcome = w
                     .stone_index(&stone_id)
@@ -224,7 +238,29 @@ impl Twin {
             };
             out.alerts.push(alert(severity, e.code, e.message, None));
         }
-        self.world.step();
+        if let Some(lost) = self.world.step() {
+            self.controller.grasp_lost();
+            let id = self
+                .world
+                .stones
+                .get(lost.stone)
+                .map(|s| s.shape.id.clone())
+                .unwrap_or_default();
+            let l = lost.load;
+            out.alerts.push(alert(
+                Severity::Critical,
+                "grasp_lost",
+                format!(
+                    "{id} slipped from the jaws: the load took {:.0}% of the grip's friction ({:.0} N across the jaws against {:.0} N, {:.0} N·m about them against {:.0} N·m)",
+                    100.0 * l.utilisation(),
+                    l.shear,
+                    l.shear_capacity,
+                    l.torque,
+                    l.torque_capacity
+                ),
+                Some(id),
+            ));
+        }
         let after = self.world.joints.to_array();
         for ((v, a), b) in self.velocities.iter_mut().zip(after).zip(before) {
             *v = (a - b) / self.world.dt;
@@ -264,7 +300,7 @@ impl Twin {
             }
         }
         out.clock = self.clock_every.due(t);
-        if self.truth_every.due(t) {
+        if self.truth_every.due(t) && self.truth {
             out.machine_truth = Some(MachineTruth {
                 world_from_chassis: pose_from_isometry(&poses.world_from_chassis),
                 world_from_cabin: pose_from_isometry(&poses.world_from_cabin),
@@ -275,7 +311,12 @@ impl Twin {
                 held_stone: w.grasp.map(|g| w.stones[g.stone].shape.id.clone()),
             });
         }
-        if self.stones_every.due(t) {
+        if self.contacts_every.due(t) {
+            let report = self.world.take_contacts();
+            out.contacts = (self.truth && !report.contacts.is_empty()).then_some(report);
+        }
+        let w = &self.world;
+        if self.stones_every.due(t) && self.truth {
             for (i, s) in w.stones.iter().enumerate() {
                 let Some(pose) = w.stone_pose(i) else { continue };
                 out.stone_truth.push(StoneTruth {

@@ -2,10 +2,12 @@
 //! rate. The machine's links are kinematic bodies driven by forward kinematics; a stone is held
 //! only when both jaws touch it with force closure and the grip's friction carries its weight.
 
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
 use cairn_geometry::{Joints, MachineModel};
+use cairn_protocol::messages::{Contact, ContactReport};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::{Pose, Vec3};
@@ -25,7 +27,9 @@ pub enum SimError {
     Stone(#[from] cairn_geometry::MeshError),
     #[error("stone {0}'s mesh cannot be a collider: {1}")]
     Collider(String, String),
-    #[error("the stock area (radius {radius} m) cannot hold {count} stones loosely; {placed} fit")]
+    #[error(
+        "the stock area (radius {radius} m) cannot hold {count} stones loosely; {placed} fit: widen sim.stock_area_radius or lower inventory.count"
+    )]
     StockAreaTooSmall { radius: f64, count: usize, placed: usize },
     #[error("inventory from a mesh folder is not simulated yet; use source = \"simulated\"")]
     MeshInventory,
@@ -46,11 +50,69 @@ pub struct StoneBody {
 /// How far above where it lay a stone lifted away is frozen, m: beyond any sensor's range.
 pub const LIFTED_AWAY_HEIGHT: f64 = 1000.0;
 
-/// A stone locked to the gripper after force closure.
+/// A stone locked to the gripper after force closure. The lock lasts while the grip's friction
+/// carries the load, which `step` re-checks every physics step.
 #[derive(Debug, Clone, Copy)]
 pub struct Grasp {
     pub stone: usize,
     joint: ImpulseJointHandle,
+    hold: Hold,
+    /// The rotator's poses over the last `LOAD_WINDOW_STEPS` + 1 steps, newest first, for the
+    /// held stone's accelerations.
+    history: [Option<Isometry3<f64>>; LOAD_WINDOW_STEPS + 1],
+}
+
+/// The held stone's load is reckoned with its acceleration averaged over this many physics
+/// steps (0.1 s at 240 Hz): the twin's arm changes speed at a trajectory's points from one
+/// step to the next, which a hydraulic arm with its compliance spreads over about that long.
+pub const LOAD_WINDOW_STEPS: usize = 24;
+
+/// Where the jaws hold a stone, in the rotator's frame (fixed while it is locked).
+#[derive(Debug, Clone, Copy)]
+pub struct Hold {
+    pub rotator_from_stone: Isometry3<f64>,
+    /// Midway between the two jaws' contacts.
+    pub contact_centre: Point3<f64>,
+    /// The line between the contacts, unit.
+    pub jaw_axis: Vector3<f64>,
+    /// Mean distance of a pad's contact points from their centre, m: the lever of the pads'
+    /// friction against a turn about the jaw axis.
+    pub patch_radius: f64,
+}
+
+/// The smallest contact patch a pad makes on rock, m (radius): under tens of kilonewtons the
+/// pad's serrated wear plate beds into the rock over a hand's width even where the shapes
+/// touch at a point.
+pub const MIN_PATCH_RADIUS: f64 = 0.1;
+
+/// What a held stone asks of the grip at one step, and what the grip can give.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GripLoad {
+    /// Force across the jaw axis that friction must carry, N (weight and inertia).
+    pub shear: f64,
+    /// The most shear both pads' friction carries, N: 2 μ F.
+    pub shear_capacity: f64,
+    /// Torque about the jaw axis that friction must carry, N·m (weight's lever and the stone's
+    /// inertia about the axis).
+    pub torque: f64,
+    /// The most torque both pads carry, N·m: 2 μ F r.
+    pub torque_capacity: f64,
+}
+
+impl GripLoad {
+    /// The share of the friction the load uses (elliptic limit of shear and torque); above 1
+    /// the stone slips.
+    pub fn utilisation(&self) -> f64 {
+        let share = |load: f64, capacity: f64| if capacity > 0.0 { load / capacity } else { f64::INFINITY };
+        share(self.shear, self.shear_capacity).hypot(share(self.torque, self.torque_capacity))
+    }
+}
+
+/// A held stone slipped out of the jaws: the lock was released.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GraspLost {
+    pub stone: usize,
+    pub load: GripLoad,
 }
 
 /// Why a closed gripper does not hold a stone.
@@ -97,9 +159,16 @@ pub struct SimWorld {
     pub grip_force: f64,
     /// Friction of the jaws' pads on a stone (`sim.jaw_friction`): the grasp check's μ.
     pub jaw_friction: f64,
+    /// The jaws' strongest squeeze (`limits.max_grip_force`), N.
+    pub max_grip_force: f64,
     /// Simulated time, ns since the world began.
     pub time_ns: u64,
     pub dt: f64,
+    ground_collider: ColliderHandle,
+    stone_by_collider: HashMap<ColliderHandle, usize>,
+    /// The machine's and the held stone's contacts since the last `take_contacts`, by pair.
+    contacts: BTreeMap<(String, String), Contact>,
+    contact_steps: u32,
 }
 
 /// The heightfield of `terrain` for parry, whose heightfields are y-up: rotated so that its y
@@ -157,7 +226,7 @@ impl SimWorld {
         let (hf, terrain_pose) = heightfield(&terrain);
         let terrain_shape = Arc::new(hf.clone());
         let ground = physics.bodies.insert(RigidBodyBuilder::fixed().pose(terrain_pose));
-        physics.colliders.insert_with_parent(
+        let ground_collider = physics.colliders.insert_with_parent(
             ColliderBuilder::new(SharedShape::new(hf))
                 .friction(sim.friction as f32)
                 .restitution(sim.restitution as f32),
@@ -175,7 +244,13 @@ impl SimWorld {
             },
         )?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51_7043);
-        let centres = spread(&shapes, sim.stock_area_centre, sim.stock_area_radius, &mut rng)?;
+        let centres = spread(
+            &shapes,
+            sim.stock_area_centre,
+            sim.stock_area_radius,
+            preset.clearance(),
+            &mut rng,
+        )?;
         let mut stone_bodies = Vec::with_capacity(shapes.len());
         for (shape, [x, y]) in shapes.into_iter().zip(centres) {
             let points: Vec<Vec3> = shape.mesh.vertices.iter().map(|v| to_vec3(&v.coords)).collect();
@@ -187,7 +262,7 @@ impl SimWorld {
                 rng.random_range(-3.1..3.1),
             );
             let pose = parry_from_isometry(&Isometry3::from_parts(Translation3::new(x, y, z), rotation));
-            let collider = ColliderBuilder::convex_hull(&points)
+            let collider = hull_collider(&points, radius)
                 .ok_or_else(|| SimError::Collider(shape.id.clone(), "no convex hull".into()))?
                 .density((shape.mass.mass / shape.mass.volume) as f32)
                 .friction(sim.friction as f32)
@@ -240,9 +315,15 @@ impl SimWorld {
             grasp: None,
             grip_force: 0.0,
             jaw_friction: sim.jaw_friction,
+            max_grip_force: site.limits.max_grip_force,
             time_ns: 0,
             dt: 1.0 / sim.physics_hz,
+            ground_collider,
+            stone_by_collider: HashMap::new(),
+            contacts: BTreeMap::new(),
+            contact_steps: 0,
         };
+        world.stone_by_collider = world.stones.iter().enumerate().map(|(i, s)| (s.collider, i)).collect();
         world.build_machine(sim.friction);
         Ok(world)
     }
@@ -254,8 +335,11 @@ impl SimWorld {
                 .physics
                 .bodies
                 .insert(RigidBodyBuilder::kinematic_position_based().pose(parry_from_isometry(&pose)));
-            let mut collider =
-                ColliderBuilder::cuboid(half.x as f32, half.y as f32, half.z as f32).friction(friction as f32);
+            // Contacts with the ground are computed too (not by default for a kinematic body),
+            // so that a link digging in is reported.
+            let mut collider = ColliderBuilder::cuboid(half.x as f32, half.y as f32, half.z as f32)
+                .friction(friction as f32)
+                .active_collision_types(ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED);
             if name.starts_with("jaw") {
                 // Kinematic jaws would squeeze with unlimited force, and their friction would
                 // lift any stone. Holding is the fixed joint after the closure check; without
@@ -281,16 +365,169 @@ impl SimWorld {
         self.machine.iter().find(|m| m.name == name)
     }
 
-    /// One physics step: the machine's links follow `self.joints`, then the world moves.
-    pub fn step(&mut self) {
+    /// One physics step: the machine's links follow `self.joints`, the grip is re-checked
+    /// against the held stone's load at its new motion (and let go if it no longer carries
+    /// it), then the world moves.
+    pub fn step(&mut self) -> Option<GraspLost> {
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
         for (link, (_, pose, _)) in self.machine.iter().zip(self.model.link_boxes(&poses)) {
             if let Some(body) = self.physics.bodies.get_mut(link.body) {
                 body.set_next_kinematic_position(parry_from_isometry(&pose));
             }
         }
+        let lost = self.recheck_grasp(&poses.world_from_rotator);
         self.physics.step();
         self.time_ns += (self.dt * 1e9).round() as u64;
+        self.gather_contacts();
+        lost
+    }
+
+    /// What a collider is, by name: a machine link, a stone's id, or `ground`.
+    fn collider_name(&self, collider: ColliderHandle) -> Option<String> {
+        if collider == self.ground_collider {
+            return Some("ground".into());
+        }
+        if let Some(link) = self.machine.iter().find(|m| m.collider == collider) {
+            return Some(link.name.to_string());
+        }
+        let stone = self.stone_by_collider.get(&collider)?;
+        Some(self.stones.get(*stone)?.shape.id.clone())
+    }
+
+    /// Adds this step's touching pairs of the machine and the held stone to the report being
+    /// gathered: the deepest point and depth of each pair, its impulse summed.
+    fn gather_contacts(&mut self) {
+        self.contact_steps += 1;
+        let held = self.grasp.and_then(|g| self.stones.get(g.stone)).map(|s| s.collider);
+        let machine_side = |c: ColliderHandle| Some(c) == held || self.machine.iter().any(|m| m.collider == c);
+        let is_jaw = |c: ColliderHandle| {
+            self.machine
+                .iter()
+                .any(|m| m.collider == c && m.name.starts_with("jaw"))
+        };
+        let mut found = Vec::new();
+        for pair in self.physics.narrow_phase.contact_pairs() {
+            let (a, b) = (pair.collider1, pair.collider2);
+            if !(machine_side(a) || machine_side(b)) || !pair.has_any_active_contact() {
+                continue;
+            }
+            let Some(first) = self.physics.colliders.get(a).map(|c| *c.position()) else {
+                continue;
+            };
+            let mut deepest: Option<(f32, Vec3)> = None;
+            for manifold in pair.manifolds() {
+                for point in manifold.points.iter().filter(|p| p.dist <= 0.001) {
+                    if deepest.is_none_or(|(d, _)| point.dist < d) {
+                        deepest = Some((point.dist, first.transform_point(point.local_p1)));
+                    }
+                }
+            }
+            let Some((dist, point)) = deepest else { continue };
+            // The machine's side first; a jaw on the held stone is the grasp.
+            let (body, other) = if machine_side(a) { (a, b) } else { (b, a) };
+            let grasp = held.is_some_and(|h| (h == a && is_jaw(b)) || (h == b && is_jaw(a)));
+            let (body, other) = if grasp && Some(body) == held {
+                (other, body)
+            } else {
+                (body, other)
+            };
+            found.push((body, other, dist, point, pair.total_impulse_magnitude(), grasp));
+        }
+        for (body, other, dist, point, impulse, grasp) in found {
+            let (Some(body), Some(other)) = (self.collider_name(body), self.collider_name(other)) else {
+                continue;
+            };
+            let depth = (-dist as f64).max(0.0);
+            let point = [point.x as f64, point.y as f64, point.z as f64];
+            let entry = self.contacts.entry((body.clone(), other.clone())).or_insert(Contact {
+                body,
+                other,
+                point,
+                depth,
+                impulse: 0.0,
+                grasp,
+            });
+            if depth > entry.depth {
+                entry.depth = depth;
+                entry.point = point;
+            }
+            entry.impulse += impulse as f64;
+            entry.grasp |= grasp;
+        }
+    }
+
+    /// The contacts gathered since the last call, and the steps they cover; starts a new report.
+    pub fn take_contacts(&mut self) -> ContactReport {
+        let contacts = std::mem::take(&mut self.contacts).into_values().collect();
+        let steps = std::mem::replace(&mut self.contact_steps, 0);
+        ContactReport { steps, contacts }
+    }
+
+    /// The load on the grip with the rotator at `world_from_rotator` now: the held stone's
+    /// acceleration and angular acceleration come from the rotator's poses over the last
+    /// `LOAD_WINDOW_STEPS`.
+    pub fn grip_load(&self, world_from_rotator: &Isometry3<f64>) -> Option<GripLoad> {
+        let grasp = self.grasp.as_ref()?;
+        let stone = self.stones.get(grasp.stone)?;
+        let hold = &grasp.hold;
+        let mass = stone.shape.mass.mass;
+        let dt = self.dt;
+        let centre_of_mass = |r: &Isometry3<f64>| r * hold.rotator_from_stone * Point3::origin();
+        // Velocities over the latest step and over the step a window earlier.
+        let (acceleration, angular_acceleration) = match (
+            grasp.history[0],
+            grasp.history[LOAD_WINDOW_STEPS - 1],
+            grasp.history[LOAD_WINDOW_STEPS],
+        ) {
+            (Some(one), Some(old), Some(older)) => {
+                let span = LOAD_WINDOW_STEPS as f64 * dt;
+                let speed =
+                    |to: &Isometry3<f64>, from: &Isometry3<f64>| (centre_of_mass(to) - centre_of_mass(from)) / dt;
+                let spin = |to: &Isometry3<f64>, from: &Isometry3<f64>| {
+                    (to.rotation * from.rotation.inverse()).scaled_axis() / dt
+                };
+                (
+                    (speed(world_from_rotator, &one) - speed(&old, &older)) / span,
+                    (spin(world_from_rotator, &one) - spin(&old, &older)) / span,
+                )
+            }
+            _ => (Vector3::zeros(), Vector3::zeros()),
+        };
+        let gravity = Vector3::new(0.0, 0.0, -9.81);
+        // What the jaws must apply to the stone.
+        let force = mass * (acceleration - gravity);
+        let axis = world_from_rotator.rotation * hold.jaw_axis;
+        let shear = (force - axis * force.dot(&axis)).norm();
+        let lever = centre_of_mass(world_from_rotator) - world_from_rotator * hold.contact_centre;
+        let world_from_stone = world_from_rotator * hold.rotator_from_stone;
+        let inertia_about_axis = {
+            let local = world_from_stone.rotation.inverse() * axis;
+            local.dot(&(stone.shape.mass.inertia * local))
+        };
+        let torque = (lever.cross(&force).dot(&axis) + inertia_about_axis * angular_acceleration.dot(&axis)).abs();
+        let friction = 2.0 * self.jaw_friction * self.grip_force;
+        Some(GripLoad {
+            shear,
+            shear_capacity: friction,
+            torque,
+            torque_capacity: friction * hold.patch_radius,
+        })
+    }
+
+    fn recheck_grasp(&mut self, world_from_rotator: &Isometry3<f64>) -> Option<GraspLost> {
+        let load = self.grip_load(world_from_rotator)?;
+        let grasp = self.grasp.as_mut()?;
+        grasp.history.rotate_right(1);
+        grasp.history[0] = Some(*world_from_rotator);
+        if load.utilisation() <= 1.0 {
+            return None;
+        }
+        let stone = grasp.stone;
+        self.release();
+        if let Some(b) = self.stones.get(stone).and_then(|s| self.physics.bodies.get_mut(s.body)) {
+            b.wake_up(true);
+        }
+        Some(GraspLost { stone, load })
     }
 
     pub fn stone_pose(&self, stone: usize) -> Option<Isometry3<f64>> {
@@ -317,7 +554,8 @@ impl SimWorld {
         for _ in 0..windows {
             let before: Vec<Option<Isometry3<f64>>> = (0..self.stones.len()).map(|i| self.stone_pose(i)).collect();
             for _ in 0..window {
-                self.step();
+                // Settling happens before anything is held.
+                let _ = self.step();
             }
             let resting = before.iter().enumerate().all(|(i, b)| match (b, self.stone_pose(i)) {
                 (Some(b), Some(a)) => {
@@ -338,35 +576,47 @@ impl SimWorld {
         false
     }
 
-    /// Average contact point and normal (pointing into the stone) of `jaw` on `stone`.
-    fn jaw_contact(&self, jaw: ColliderHandle, stone: ColliderHandle) -> Option<(Vec3, Vec3)> {
+    /// Average contact point and normal (pointing into the stone) of `jaw` on `stone`, and the
+    /// contact points' mean distance from their average, m.
+    fn jaw_contact(&self, jaw: ColliderHandle, stone: ColliderHandle) -> Option<(Vec3, Vec3, f64)> {
         let pair = self.physics.narrow_phase.contact_pair(jaw, stone)?;
         if !pair.has_any_active_contact() {
             return None;
         }
         let jaw_is_first = pair.collider1 == jaw;
         let first = self.physics.colliders.get(pair.collider1)?.position();
-        let (mut point, mut normal, mut n) = (Vec3::ZERO, Vec3::ZERO, 0.0f32);
+        let (mut points, mut normal) = (Vec::new(), Vec3::ZERO);
         for manifold in pair.manifolds() {
             let towards_second = manifold.data.normal;
             let into_stone = if jaw_is_first { towards_second } else { -towards_second };
             for contact in manifold.points.iter().filter(|c| c.dist < 0.01) {
-                point += first.transform_point(contact.local_p1);
+                points.push(first.transform_point(contact.local_p1));
                 normal += into_stone;
-                n += 1.0;
             }
         }
-        (n > 0.0).then(|| (point / n, normal.normalize_or_zero()))
+        if points.is_empty() {
+            return None;
+        }
+        let n = points.len() as f32;
+        let centre = points.iter().copied().sum::<Vec3>() / n;
+        let spread = points.iter().map(|p| (*p - centre).length() as f64).sum::<f64>() / n as f64;
+        Some((centre, normal.normalize_or_zero(), spread))
     }
 
     /// Whether the closed jaws hold a stone: contacts on both jaws, each within the friction
     /// cone of the line between them, and friction enough for the weight.
     pub fn check_grasp(&self) -> GraspCheck {
+        self.grasp_geometry().0
+    }
+
+    /// `check_grasp`, and where a stone that holds is held, in the world: the contacts' centre,
+    /// the line between them and the pads' patch radius.
+    fn grasp_geometry(&self) -> (GraspCheck, Option<(Vec3, Vec3, f64)>) {
         let (Some(left), Some(right)) = (self.machine_body("jaw_left"), self.machine_body("jaw_right")) else {
-            return GraspCheck::NoOpposingContact;
+            return (GraspCheck::NoOpposingContact, None);
         };
         for (i, stone) in self.stones.iter().enumerate().filter(|(_, s)| !s.lifted_away) {
-            let (Some((pl, nl)), Some((pr, nr))) = (
+            let (Some((pl, nl, sl)), Some((pr, nr, sr))) = (
                 self.jaw_contact(left.collider, stone.collider),
                 self.jaw_contact(right.collider, stone.collider),
             ) else {
@@ -378,40 +628,83 @@ impl SimWorld {
             let angle_r = (nr.dot(-line).clamp(-1.0, 1.0) as f64).acos();
             let angle = angle_l.max(angle_r);
             if angle > cone {
-                return GraspCheck::NoForceClosure {
+                let check = GraspCheck::NoForceClosure {
                     stone: i,
                     angle_deg: angle.to_degrees(),
                     cone_deg: cone.to_degrees(),
                 };
+                return (check, None);
             }
             let weight = stone.shape.mass.mass * 9.81;
             let capacity = 2.0 * self.jaw_friction * self.grip_force;
             if capacity < weight {
-                return GraspCheck::TooHeavy {
+                let check = GraspCheck::TooHeavy {
                     stone: i,
                     weight,
                     friction_capacity: capacity,
                 };
+                return (check, None);
             }
-            return GraspCheck::Holds { stone: i };
+            let patch = ((sl + sr) / 2.0).max(MIN_PATCH_RADIUS);
+            return (GraspCheck::Holds { stone: i }, Some(((pl + pr) / 2.0, line, patch)));
         }
-        GraspCheck::NoOpposingContact
+        (GraspCheck::NoOpposingContact, None)
     }
 
-    /// Locks `stone` to the rotator where it is now.
-    pub fn attach(&mut self, stone: usize) -> bool {
+    /// Checks the closed jaws and, if they hold a stone, locks it (`attach_at`); returns the
+    /// check.
+    pub fn grasp(&mut self) -> GraspCheck {
+        if let Some(held) = self.grasp {
+            // Closing again on a held stone only changes the squeeze, which the next step's
+            // re-check weighs.
+            return GraspCheck::Holds { stone: held.stone };
+        }
+        let (check, geometry) = self.grasp_geometry();
+        if let (GraspCheck::Holds { stone }, Some((centre, line, patch))) = (&check, geometry) {
+            let centre = Point3::new(centre.x as f64, centre.y as f64, centre.z as f64);
+            let line = Vector3::new(line.x as f64, line.y as f64, line.z as f64);
+            self.attach_at(*stone, centre, line, patch);
+        }
+        check
+    }
+
+    /// Locks `stone` to the rotator where it is now, held at `contact_centre` across
+    /// `jaw_axis` (both in the world) with pads of `patch_radius`.
+    pub fn attach_at(
+        &mut self,
+        stone: usize,
+        contact_centre: Point3<f64>,
+        jaw_axis: Vector3<f64>,
+        patch_radius: f64,
+    ) -> bool {
         let (Some(rotator), Some(s)) = (self.machine_body("rotator").map(|m| m.body), self.stones.get(stone)) else {
             return false;
         };
         let (Some(rb), Some(sb)) = (self.physics.bodies.get(rotator), self.physics.bodies.get(s.body)) else {
             return false;
         };
-        let rotator_from_stone = rb.position().inverse() * *sb.position();
+        let body_from_stone = rb.position().inverse() * *sb.position();
         let joint = FixedJointBuilder::new()
-            .local_frame1(rotator_from_stone)
+            .local_frame1(body_from_stone)
             .local_frame2(Pose::IDENTITY);
+        // The hold is kept in the kinematic rotator frame, which the load check moves with.
+        let world_from_rotator = self
+            .model
+            .forward(&self.world_from_chassis, &self.joints)
+            .world_from_rotator;
+        let rotator_from_stone = world_from_rotator.inverse() * isometry_from_parry(sb.position());
         let handle = self.physics.impulse_joints.insert(rotator, s.body, joint, true);
-        self.grasp = Some(Grasp { stone, joint: handle });
+        self.grasp = Some(Grasp {
+            stone,
+            joint: handle,
+            hold: Hold {
+                rotator_from_stone,
+                contact_centre: world_from_rotator.inverse() * contact_centre,
+                jaw_axis: world_from_rotator.inverse() * jaw_axis.normalize(),
+                patch_radius: patch_radius.max(MIN_PATCH_RADIUS),
+            },
+            history: [None; LOAD_WINDOW_STEPS + 1],
+        });
         true
     }
 
@@ -429,8 +722,8 @@ impl SimWorld {
         let width = hi.z - lo.z;
         let body = s.body;
         self.joints.gripper = width;
-        // The jaws press as a grasp that holds would: twice what friction needs to carry it.
-        self.grip_force = 2.0 * s.shape.mass.mass * 9.81 / (2.0 * self.jaw_friction.max(0.1));
+        // The jaws press as hard as they can, so that the scan motion never shakes it loose.
+        self.grip_force = self.max_grip_force;
         let poses = self.model.forward(&self.world_from_chassis, &self.joints);
         // Stone x along the tool axis, stone z across the jaws (gripper y). A stone longer than
         // the jaws is held towards its near end, clear of the rotator behind them (2 cm gap).
@@ -450,7 +743,11 @@ impl SimWorld {
                 b.set_position(parry_from_isometry(&pose), true);
             }
         }
-        if self.attach(stone) {
+        // Held at the tool point, across the jaws; the pads' patch is not known before a
+        // contact, so the smallest.
+        let centre = Point3::from(poses.world_from_gripper.translation.vector);
+        let across = poses.world_from_gripper.rotation * Vector3::y();
+        if self.attach_at(stone, centre, across, MIN_PATCH_RADIUS) {
             Ok(())
         } else {
             Err("cannot lock the stone to the rotator".into())
@@ -587,9 +884,45 @@ impl SimWorld {
     }
 }
 
-/// Centres for the stones in the stock disc, at least 0.5 m of clearance between bounding
-/// spheres, by rejection sampling.
-fn spread(shapes: &[StoneShape], centre: [f64; 2], radius: f64, rng: &mut impl Rng) -> Result<Vec<[f64; 2]>, SimError> {
+/// A convex-hull collider of `points` (a shape of bounding radius `radius`, m). parry's hull can
+/// fail on the near-coplanar facets of a small stone (a T-junction when merging faces): then
+/// the points are nudged by a thousandth of the radius (0.08 mm on a hand-sized stone), a
+/// different nudge on each of a few tries.
+fn hull_collider(points: &[Vec3], radius: f32) -> Option<ColliderBuilder> {
+    if let Some(collider) = ColliderBuilder::convex_hull(points) {
+        return Some(collider);
+    }
+    for attempt in 1..=5u32 {
+        let nudged: Vec<Vec3> = points
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let noise = |axis: u32| {
+                    let x = (k as u32)
+                        .wrapping_mul(2_654_435_761)
+                        .wrapping_add(axis.wrapping_mul(40_503))
+                        .wrapping_add(attempt.wrapping_mul(7_919));
+                    ((x >> 8) as f32 / (1u32 << 24) as f32) - 0.5
+                };
+                *p + Vec3::new(noise(1), noise(2), noise(3)) * (1e-3 * radius)
+            })
+            .collect();
+        if let Some(collider) = ColliderBuilder::convex_hull(&nudged) {
+            return Some(collider);
+        }
+    }
+    None
+}
+
+/// Centres for the stones in the stock disc, at least `clearance` (m) between bounding spheres,
+/// by rejection sampling.
+fn spread(
+    shapes: &[StoneShape],
+    centre: [f64; 2],
+    radius: f64,
+    clearance: f64,
+    rng: &mut impl Rng,
+) -> Result<Vec<[f64; 2]>, SimError> {
     let mut placed: Vec<([f64; 2], f64)> = Vec::with_capacity(shapes.len());
     for shape in shapes {
         let r = shape.mesh.radius();
@@ -600,7 +933,7 @@ fn spread(shapes: &[StoneShape], centre: [f64; 2], radius: f64, rng: &mut impl R
             let p = [centre[0] + d * a.cos(), centre[1] + d * a.sin()];
             if placed
                 .iter()
-                .all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + 0.5)
+                .all(|(q, rq)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() >= r + rq + clearance)
             {
                 found = Some(p);
                 break;

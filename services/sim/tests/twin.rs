@@ -10,6 +10,7 @@ use cairn_protocol::messages::{
 };
 use cairn_sim::lidar::{HitTag, LidarModel, scan, to_world};
 use cairn_sim::machine::Controller;
+use cairn_sim::twin::{Command, Twin};
 use cairn_sim::world::{GraspCheck, SimWorld};
 use cairn_site_config::{InventoryConfig, SiteConfig, StonePreset};
 use nalgebra::{Point3, Vector3};
@@ -149,7 +150,9 @@ fn lift(world: &mut SimWorld, from: Joints, by: f64) {
         .unwrap();
     let start = world.joints;
     for k in 0..=480 {
+        // Eased in and out, as an arm lifts: a jump in speed would shake the stone loose.
         let s = k as f64 / 480.0;
+        let s = s * s * (3.0 - 2.0 * s);
         world.joints = Joints::from_array(std::array::from_fn(|j| {
             start.to_array()[j] + (up.to_array()[j] - start.to_array()[j]) * s
         }));
@@ -370,12 +373,14 @@ fn the_watchdog_halts_motion_when_commands_stop() {
     let mut c = Controller::new(s.limits.clone());
     c.command_trajectory(&world, &trajectory(1, &["cabin_yaw"], &[(10.0, vec![3.0])]), 0)
         .unwrap();
-    let mut halted_at = None;
+    let (mut halted_at, mut speed_at_halt) = (None, 0.0);
     while world.time_ns < 3_000_000_000 {
         let now = world.time_ns;
+        let (yaw, speed) = (world.joints.cabin_yaw, c.arm_velocity()[0]);
         for e in c.update(&mut world, now) {
             if e.code == "watchdog" {
-                halted_at = Some((now, world.joints.cabin_yaw));
+                halted_at = Some((now, yaw));
+                speed_at_halt = speed;
             }
         }
         world.step();
@@ -384,20 +389,32 @@ fn the_watchdog_halts_motion_when_commands_stop() {
     let watchdog_ns = s.limits.watchdog_ms * 1_000_000;
     assert!(at >= watchdog_ns && at <= watchdog_ns + 10_000_000, "fired at {at} ns");
     assert!(yaw > 0.0, "it had started moving");
+    // It brakes at halt_braking × max_accel: from v it stops within v²/2a (and a step).
+    let cabin = s.limits.joints.iter().find(|l| l.name == "cabin_yaw").unwrap();
+    assert!(speed_at_halt > 0.2, "moving at {speed_at_halt} rad/s");
+    let braking = speed_at_halt.powi(2) / (2.0 * s.limits.halt_braking * cabin.max_accel) + speed_at_halt * world.dt;
+    let stopped = world.joints.cabin_yaw;
     assert!(
-        (world.joints.cabin_yaw - yaw).abs() < 1e-9,
-        "it kept moving after the halt"
+        stopped >= yaw && stopped - yaw <= braking + 1e-3,
+        "braked over {:.4} rad, at most {braking:.4}",
+        stopped - yaw
     );
+    for _ in 0..100 {
+        let now = world.time_ns;
+        c.update(&mut world, now);
+        world.step();
+    }
+    assert_eq!(world.joints.cabin_yaw, stopped, "it kept moving after the halt");
 }
 
 #[test]
-fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
+fn a_fed_trajectory_runs_to_its_end_and_estop_brakes_it_to_rest() {
     let s = site(1, 1);
     let mut world = SimWorld::new(&s).unwrap();
     let mut c = Controller::new(s.limits.clone());
     let t = trajectory(7, &["cabin_yaw"], &[(2.0, vec![1.0])]);
     c.command_trajectory(&world, &t, 0).unwrap();
-    while world.time_ns < 3_000_000_000 {
+    while world.time_ns < 4_000_000_000 {
         let now = world.time_ns;
         c.command_trajectory(&world, &t, now).unwrap();
         c.update(&mut world, now);
@@ -422,12 +439,28 @@ fn a_fed_trajectory_runs_to_its_end_and_estop_stops_it_at_once() {
     };
     assert!(c.operator(&stop).is_some());
     let yaw = world.joints.cabin_yaw;
+    let speed = c.arm_velocity()[0].abs();
     for _ in 0..100 {
         let now = world.time_ns;
         c.update(&mut world, now);
         world.step();
     }
-    assert_eq!(world.joints.cabin_yaw, yaw, "moved after the e-stop");
+    // Braked at halt_braking × max_accel.
+    let cabin = s.limits.joints.iter().find(|l| l.name == "cabin_yaw").unwrap();
+    assert!(speed > 0.05, "moving at {speed} rad/s when stopped");
+    let braking = speed.powi(2) / (2.0 * s.limits.halt_braking * cabin.max_accel) + speed * world.dt;
+    assert!(
+        (world.joints.cabin_yaw - yaw).abs() <= braking + 1e-3,
+        "moved {:.4} rad after the e-stop, braking takes {braking:.4}",
+        (world.joints.cabin_yaw - yaw).abs()
+    );
+    let stopped = world.joints.cabin_yaw;
+    for _ in 0..100 {
+        let now = world.time_ns;
+        c.update(&mut world, now);
+        world.step();
+    }
+    assert_eq!(world.joints.cabin_yaw, stopped, "moved after braking to rest");
     let r = c
         .command_trajectory(
             &world,
@@ -502,7 +535,6 @@ fn a_scenario_can_put_a_stone_into_the_gripper() {
 #[test]
 fn a_scenario_can_lift_a_stone_out_of_the_site() {
     use cairn_protocol::messages::SimScenario;
-    use cairn_sim::twin::{Command, Twin};
     let (mut twin, settled) = Twin::new(&site(3, 4), 30.0).unwrap();
     assert!(settled);
     let seen = |twin: &Twin| {
@@ -620,4 +652,209 @@ fn the_jaws_pads_friction_decides_what_a_grip_holds() {
         !held && matches!(check, GraspCheck::TooHeavy { .. }),
         "pads of 0.2: {check:?}"
     );
+}
+
+#[test]
+fn trajectories_that_accelerate_beyond_the_limits_are_refused_and_others_run_within_them() {
+    let s = site(1, 1);
+    let mut world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    let cabin = s.limits.joints.iter().find(|l| l.name == "cabin_yaw").unwrap().clone();
+    // Out 0.5 rad in 1 s and straight back: the turn at the far end needs 1 rad/s².
+    let t = trajectory(1, &["cabin_yaw"], &[(1.0, vec![0.5]), (2.0, vec![0.0])]);
+    let refused = c.command_trajectory(&world, &t, 0).unwrap_err();
+    assert_eq!(refused.code, "accel_limit", "{refused:?}");
+    assert!(refused.message.contains("at point 0"), "{}", refused.message);
+    // From rest, too quick a start is refused too.
+    let jump = trajectory(2, &["cabin_yaw"], &[(0.5, vec![0.25])]);
+    let refused = c.command_trajectory(&world, &jump, 0).unwrap_err();
+    assert_eq!(refused.code, "accel_limit");
+    assert!(refused.message.contains("at the start"), "{}", refused.message);
+    // 1 rad in 4 s, a pause, and back: accepted, and followed within the speed limit.
+    let t = trajectory(
+        3,
+        &["cabin_yaw"],
+        &[(4.0, vec![1.0]), (5.0, vec![1.0]), (9.0, vec![0.0])],
+    );
+    c.command_trajectory(&world, &t, 0).unwrap();
+    let (mut previous, mut fastest) = (world.joints.cabin_yaw, 0.0f64);
+    while world.time_ns < 10_000_000_000 {
+        let now = world.time_ns;
+        if now < 9_000_000_000 {
+            c.command_trajectory(&world, &t, now).unwrap();
+        }
+        c.update(&mut world, now);
+        world.step();
+        fastest = fastest.max((world.joints.cabin_yaw - previous).abs() / world.dt);
+        previous = world.joints.cabin_yaw;
+    }
+    assert!(fastest <= cabin.max_speed * 1.001, "{fastest} rad/s");
+    assert!(
+        world.joints.cabin_yaw.abs() < 1e-3,
+        "ended at {}",
+        world.joints.cabin_yaw
+    );
+    assert!(!c.is_moving(), "still moving at the end");
+}
+
+#[test]
+fn a_held_stone_holds_at_rest_and_slips_under_a_hard_stop() {
+    let (mut twin, _) = Twin::new(&site(1, 21), 0.0).unwrap();
+    let at = gripper_around_first_stone(&mut twin.world);
+    close(&mut twin.world, &mut twin.controller, 60_000.0);
+    assert!(twin.world.grasp.is_some(), "not held: {:?}", twin.world.check_grasp());
+    // Squeeze just hard enough to hold at rest: the load takes 80 % of the friction.
+    let rotator = |w: &SimWorld| w.model.forward(&w.world_from_chassis, &w.joints).world_from_rotator;
+    let at_rest = twin.world.grip_load(&rotator(&twin.world)).unwrap().utilisation();
+    twin.world.grip_force *= at_rest / 0.8;
+    lift(&mut twin.world, at, 0.6);
+    assert!(twin.world.grasp.is_some(), "lost on a gentle lift");
+    let lifted = twin.world.stone_pose(0).unwrap().translation.z;
+    // Swing the cabin up to 0.6 rad/s and down again at 0.6 rad/s² (points every 0.1 s), and
+    // hit the e-stop at full speed.
+    let yaw = twin.world.joints.cabin_yaw;
+    let ramp: Vec<(f64, Vec<f64>)> = (1..=30)
+        .map(|k| {
+            let t = k as f64 * 0.1;
+            let turned = if t <= 1.0 {
+                0.3 * t * t
+            } else if t <= 2.0 {
+                0.3 + 0.6 * (t - 1.0)
+            } else {
+                0.9 + 0.6 * (t - 2.0) - 0.3 * (t - 2.0).powi(2)
+            };
+            (t, vec![yaw - turned])
+        })
+        .collect();
+    let swing = trajectory(9, &["cabin_yaw"], &ramp);
+    let mut alerts = Vec::new();
+    let start = twin.elapsed_ns();
+    while twin.elapsed_ns() < start + 1_500_000_000 {
+        if let Some(refusal) = twin.command(Command::Trajectory(swing.clone())) {
+            panic!("{refusal:?}");
+        }
+        alerts.extend(twin.step().alerts);
+    }
+    assert!(
+        twin.world.grasp.is_some() && alerts.iter().all(|a| a.code != "grasp_lost"),
+        "lost while swinging: {alerts:?}"
+    );
+    twin.command(Command::Operator(OperatorCommand {
+        action: OperatorAction::EStop,
+        operator: "test".into(),
+        reason: "hard stop".into(),
+    }));
+    for _ in 0..480 {
+        alerts.extend(twin.step().alerts);
+    }
+    let lost = alerts
+        .iter()
+        .find(|a| a.code == "grasp_lost")
+        .expect("it held through a hard stop");
+    assert!(lost.message.contains("slipped"), "{}", lost.message);
+    assert!(twin.world.grasp.is_none());
+    assert!(
+        twin.world.stone_pose(0).unwrap().translation.z < lifted - 0.3,
+        "the stone did not fall"
+    );
+}
+
+#[test]
+fn the_machines_contacts_are_reported_and_the_grasp_is_marked() {
+    let (mut twin, _) = Twin::new(&site(1, 21), 0.0).unwrap();
+    let at = gripper_around_first_stone(&mut twin.world);
+    close(&mut twin.world, &mut twin.controller, 60_000.0);
+    assert!(twin.world.grasp.is_some());
+    let mut reports = Vec::new();
+    for _ in 0..60 {
+        reports.extend(twin.step().contacts);
+    }
+    let grasp: Vec<_> = reports.iter().flat_map(|r| &r.contacts).filter(|c| c.grasp).collect();
+    assert!(
+        grasp
+            .iter()
+            .any(|c| c.body.starts_with("jaw") && c.other == "stone-000"),
+        "no grasp contact in {reports:?}"
+    );
+    assert!(reports.iter().all(|r| r.steps > 0));
+    // Open, and push the jaws into the ground beside the stone.
+    twin.command(Command::Gripper(GripperCommand {
+        command_id: 5,
+        action: GripperAction::Open,
+        max_force: 0.0,
+    }));
+    let chassis = twin.world.world_from_chassis;
+    let beside = {
+        let poses = twin.world.model.forward(&chassis, &at);
+        let p = poses.world_from_gripper.translation.vector;
+        // 1.5 m further out from the machine.
+        let out = Vector3::new(p.x, p.y, 0.0).normalize() * 1.5;
+        let q = Point3::new(p.x + out.x, p.y + out.y, 0.0);
+        Point3::new(q.x, q.y, twin.world.terrain.height_at(q.x, q.y))
+    };
+    let dig = twin
+        .world
+        .model
+        .reach_down(&chassis, &beside, at.wrist_rotate, 1.6)
+        .unwrap();
+    twin.world.joints = dig;
+    let mut reports = Vec::new();
+    for _ in 0..30 {
+        reports.extend(twin.step().contacts);
+    }
+    let ground = reports
+        .iter()
+        .flat_map(|r| &r.contacts)
+        .find(|c| c.other == "ground")
+        .expect("the jaws in the ground were not reported");
+    assert!(!ground.grasp && ground.depth > 0.05, "{ground:?}");
+}
+
+#[test]
+fn with_truth_off_the_twin_emits_no_truth_and_refuses_scenarios() {
+    let mut s = site(2, 3);
+    s.sim.truth = false;
+    let (mut twin, _) = Twin::new(&s, 5.0).unwrap();
+    let refused = twin
+        .command(Command::Scenario(
+            cairn_protocol::messages::SimScenario::PutStoneInGripper {
+                stone_id: "stone-000".into(),
+            },
+        ))
+        .unwrap();
+    assert_eq!(refused.code, "scenario_disabled");
+    assert!(twin.world.grasp.is_none());
+    let (mut joints, mut truth) = (0, 0);
+    for _ in 0..480 {
+        let out = twin.step();
+        joints += usize::from(out.joint_states.is_some());
+        truth += usize::from(out.machine_truth.is_some()) + out.stone_truth.len() + usize::from(out.contacts.is_some());
+    }
+    assert!(joints > 100, "the machine interface stopped too");
+    assert_eq!(truth, 0, "truth emitted with sim.truth off");
+}
+
+#[test]
+fn the_example_sites_stock_areas_hold_their_inventories() {
+    // Hand-sized stones keep jittering at the site's 240 Hz physics rate (small stones want a
+    // finer step, for the towers' issue): for them only the room is checked, after 10 s.
+    for (file, must_settle) in [("boulders-40.toml", true), ("hand-sized-160.toml", false)] {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../site-config/sites")
+            .join(file);
+        let site = SiteConfig::load(&path).unwrap();
+        let mut world = SimWorld::new(&site).unwrap();
+        let settled = world.settle(if must_settle { 60.0 } else { 10.0 });
+        assert!(settled || !must_settle, "{file}: still moving after 60 s");
+        let [cx, cy] = site.sim.stock_area_centre;
+        for (i, stone) in world.stones.iter().enumerate() {
+            let p = world.stone_pose(i).unwrap().translation.vector;
+            let off = (p.x - cx).hypot(p.y - cy);
+            assert!(
+                off <= site.sim.stock_area_radius + 2.0 * stone.radius as f64,
+                "{file}: {} rolled {off:.2} m from the stock area's centre",
+                stone.shape.id
+            );
+        }
+    }
 }
