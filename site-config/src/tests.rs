@@ -247,7 +247,7 @@ fn the_first_spelling_of_stock_area_centre_still_reads() {
 #[test]
 fn a_grip_that_cannot_hold_the_payload_names_the_field() {
     let msg = problems(with(|t| {
-        t.replace("max_reach = 9.0", "max_reach = 9.0\nmax_grip_force = 1000.0")
+        t.replace("max_grip_force = 80000.0", "max_grip_force = 1000.0")
     }));
     assert!(
         msg.iter()
