@@ -205,7 +205,7 @@ async fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Command::Bench { site, filter, json } => bench::run(filter.as_deref(), &site.load()?, &json),
+        Command::Bench { site, filter, json } => bench::run(filter.as_deref(), &site.load()?, &json).await,
         Command::ExportSweep { site, out, sweep_deg } => {
             anyhow::ensure!(
                 sweep_deg.is_finite() && sweep_deg > 0.0,

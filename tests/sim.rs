@@ -304,3 +304,92 @@ async fn with_truth_off_no_truth_is_published_and_scenarios_are_refused() -> Res
     );
     Ok(())
 }
+
+/// The site time now, from one clock message (the subscription is not left unread).
+async fn site_time_ns(session: &zenoh::Session, keys: &cairn_protocol::SiteKeys) -> Result<u64> {
+    let clock = subscribe(session, keys.clock()).await?;
+    Ok(next::<Clock>(&clock).await?.body.time_ns)
+}
+
+/// One service's inputs on `key_part` (e.g. the LiDARs), accepted and rejected, from `ping`.
+async fn inputs(
+    session: &zenoh::Session,
+    keys: &cairn_protocol::SiteKeys,
+    service: ServiceName,
+    key_part: &str,
+) -> Result<(u64, u64)> {
+    let info = cairn_fabric::probe::ping(session, keys, service, harness::EVENT_TIMEOUT).await?;
+    Ok(info
+        .inputs
+        .iter()
+        .filter(|i| i.key.contains(key_part))
+        .fold((0, 0), |(a, r), i| (a + i.accepted, r + i.rejected)))
+}
+
+/// At `speed = 0` the twin runs only as fast as the services taking its streams keep up:
+/// mapping, slowed to 100 ms a scan and with an input queue of 0.4 s, takes in every scan, and
+/// the twin stays within its lockstep lag of it. Mapping gone, the twin runs on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped() -> Result<()> {
+    let mut site = TestSite::new("sim-lockstep", |s| {
+        s.sim.speed = 0.0;
+        // About 0.4 s of sensor messages: a twin that ran ahead would overflow it in a moment.
+        s.mapping.outputs.input_queue = 128;
+    })?;
+    site.start_router().await?;
+    site.spawn_service(ServiceName::Sim)?;
+    site.spawn_service_with_env(ServiceName::Mapping, &[("CAIRN_DELAY", "mapping.scan:100")])?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let both = [ServiceName::Sim, ServiceName::Mapping];
+    cairn_fabric::probe::wait_alive(&session, &k, &both, harness::START_TIMEOUT).await?;
+
+    let wall = std::time::Instant::now();
+    let start_ns = site_time_ns(&session, &k).await?;
+    // Three seconds of site time: at 100 ms for each of 20 scans a second, at least 6 s of wall.
+    let deadline = wall + std::time::Duration::from_secs(60);
+    let mut now_ns = start_ns;
+    while now_ns < start_ns + 3_000_000_000 {
+        anyhow::ensure!(std::time::Instant::now() < deadline, "the twin stalled");
+        now_ns = site_time_ns(&session, &k).await?;
+    }
+    let rate = (now_ns - start_ns) as f64 / 1e9 / wall.elapsed().as_secs_f64();
+    let published = harness::metric(&session, &k, ServiceName::Sim, "lidar_scans_published").await?;
+    let (taken, refused) = inputs(&session, &k, ServiceName::Mapping, "/lidar/").await?;
+    let (_, refused_any) = inputs(&session, &k, ServiceName::Mapping, "/excavator/").await?;
+    let timeouts = harness::metric(&session, &k, ServiceName::Sim, "lockstep_timeouts").await?;
+    println!(
+        "{rate:.2}× real time; {published} scans published, {taken} taken in, {refused_any} inputs refused, {timeouts} timeouts"
+    );
+    assert_eq!(refused_any, 0, "mapping refused sensor messages ({refused} scans)");
+    assert_eq!(timeouts, 0, "the twin gave up waiting for mapping");
+    // Within the lag (0.2 s: 4 scans), those in flight and the few published between the pings.
+    assert!(
+        published <= taken + 12,
+        "the twin ran ahead: {published} scans published, {taken} taken in"
+    );
+    assert!(rate < 0.75, "{rate:.2}× real time: the twin did not wait for mapping");
+
+    // Mapping stops: its token goes, and nothing waits for it.
+    site.service(ServiceName::Mapping)?.signal(libc::SIGKILL)?;
+    cairn_fabric::probe::wait_gone(&session, &k, ServiceName::Mapping, harness::EVENT_TIMEOUT).await?;
+    let waited_ms = || harness::metric(&session, &k, ServiceName::Sim, "lockstep_wait_ms");
+    let waited_before = waited_ms().await?;
+    let start_ns = site_time_ns(&session, &k).await?;
+    let mut now_ns = start_ns;
+    while now_ns < start_ns + 3_000_000_000 {
+        anyhow::ensure!(
+            std::time::Instant::now() < deadline,
+            "the twin waits for a consumer gone"
+        );
+        now_ns = site_time_ns(&session, &k).await?;
+    }
+    let waited_alone = waited_ms().await? - waited_before;
+    println!("alone: waited {waited_alone} ms over 3 s of site time");
+    // With mapping it waited about 1.5 s for every second of site time.
+    assert!(
+        waited_alone < 200,
+        "the twin waited {waited_alone} ms with no consumer left"
+    );
+    Ok(())
+}

@@ -1,8 +1,9 @@
 //! Fault injection for tests, in debug builds only. `point("mapping.worker")` panics when the
 //! environment variable `CAIRN_FAULT` lists that point, as `name` (at once) or `name:ms` (once
 //! the point has been reached for that many milliseconds, so that a test can let the service come
-//! up first). Release builds compile it to nothing: no input, file or message can trigger it in
-//! the field.
+//! up first). `delay("mapping.scan")` sleeps each time it is reached when `CAIRN_DELAY` lists it
+//! as `name:ms` (a slow consumer, for the lockstep test). Release builds compile both to nothing:
+//! no input, file or message can trigger them in the field.
 
 #[cfg(debug_assertions)]
 pub fn point(name: &str) {
@@ -40,3 +41,26 @@ pub fn point(name: &str) {
 #[cfg(not(debug_assertions))]
 #[inline(always)]
 pub fn point(_name: &str) {}
+
+#[cfg(debug_assertions)]
+pub fn delay(name: &str) {
+    use std::collections::HashMap;
+    use std::sync::OnceLock;
+    use std::time::Duration;
+
+    static ARMED: OnceLock<HashMap<String, Duration>> = OnceLock::new();
+    let armed = ARMED.get_or_init(|| {
+        let spec = std::env::var("CAIRN_DELAY").unwrap_or_default();
+        spec.split(',')
+            .filter_map(|p| p.trim().split_once(':'))
+            .filter_map(|(point, ms)| Some((point.to_string(), Duration::from_millis(ms.parse().ok()?))))
+            .collect()
+    });
+    if let Some(pause) = armed.get(name) {
+        std::thread::sleep(*pause);
+    }
+}
+
+#[cfg(not(debug_assertions))]
+#[inline(always)]
+pub fn delay(_name: &str) {}

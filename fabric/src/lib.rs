@@ -6,10 +6,12 @@
 mod config;
 mod node;
 pub mod probe;
+mod progress;
 mod shutdown;
 
 pub use config::{ConfigError, client_config, router_config};
 pub use node::{Node, NodeError, Publisher, Refusal, RpcRefusal, RpcReply, StopFlag, Subscription, Worker};
+pub use progress::{ProgressReporter, StreamConsumer};
 
 pub mod fault;
 pub use shutdown::{ShutdownReason, install as install_signal_handlers, shutdown_signal};

@@ -374,7 +374,7 @@ impl Node {
         })
     }
 
-    fn zenoh_error(&self, what: &'static str, key: &str, e: impl std::fmt::Display) -> NodeError {
+    pub(crate) fn zenoh_error(&self, what: &'static str, key: &str, e: impl std::fmt::Display) -> NodeError {
         NodeError::Zenoh {
             service: self.inner.service,
             what,

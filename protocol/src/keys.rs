@@ -239,6 +239,32 @@ impl SiteKeys {
         }
     }
 
+    /// The liveliness token a service declares while it takes the machine's sensor streams
+    /// and reports its progress on `stream_progress`: the simulator's lockstep waits for it.
+    pub fn stream_consumer(&self, service: ServiceName) -> String {
+        self.key(&["consumers", service.as_str()])
+    }
+
+    /// Every stream consumer's token.
+    pub fn stream_consumers_all(&self) -> String {
+        self.key(&["consumers", "*"])
+    }
+
+    /// Reads the service back from a `stream_consumer` key of this site.
+    pub fn parse_stream_consumer(&self, key: &str) -> Result<ServiceName, KeyError> {
+        let prefix = self.key(&["consumers", ""]);
+        let rest = key.strip_prefix(&prefix).ok_or_else(|| KeyError::NotACairnKey {
+            key: key.to_string(),
+            why: "not a stream consumer key of this site",
+        })?;
+        rest.parse()
+    }
+
+    /// Where a stream consumer reports the newest scan it has taken in (`StreamProgress`).
+    pub fn stream_progress(&self, service: ServiceName) -> String {
+        self.key(&[service.as_str(), "progress"])
+    }
+
     // --- requests and diagnostics ---------------------------------------------------------
 
     /// The queryable of one rpc method of a service.
@@ -442,6 +468,20 @@ mod tests {
         assert!(k.parse_alive("cairn/other/alive/sim/x").is_err());
         assert!(k.parse_alive("cairn/quarry-7/alive/nope/x").is_err());
         assert!(k.parse_alive("cairn/quarry-7/alive/sim/x/y").is_err());
+    }
+
+    #[test]
+    fn stream_consumer_keys_parse_back() {
+        let k = keys();
+        for s in ServiceName::ALL {
+            assert_eq!(k.parse_stream_consumer(&k.stream_consumer(s)).unwrap(), s);
+        }
+        assert_eq!(
+            k.stream_progress(ServiceName::Mapping),
+            "cairn/quarry-7/mapping/progress"
+        );
+        assert!(k.parse_stream_consumer("cairn/other/consumers/mapping").is_err());
+        assert!(k.parse_stream_consumer("cairn/quarry-7/consumers/nope").is_err());
     }
 
     #[test]

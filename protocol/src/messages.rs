@@ -44,6 +44,7 @@ message! {
     MachineTruth => "cairn.MachineTruth/1",
     StoneTruth => "cairn.StoneTruth/1",
     ContactReport => "cairn.ContactReport/1",
+    StreamProgress => "cairn.StreamProgress/1",
     ElevationGrid => "cairn.ElevationGrid/1",
     RefinePoseRequest => "cairn.RefinePoseRequest/1",
     RefinedPose => "cairn.RefinedPose/1",
@@ -608,6 +609,16 @@ pub struct Clock {
     pub time_ns: u64,
     pub mode: ClockMode,
     pub paused: bool,
+}
+
+/// How far a consumer of the machine's sensor streams has got: the stamp of the newest LiDAR
+/// scan it has taken in, with everything published before it. Published on
+/// `<service>/progress` while the service holds its `consumers/<service>` token; the simulator
+/// at `speed = 0` waits on it (lockstep). A real machine driver ignores it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StreamProgress {
+    pub stamp_ns: u64,
 }
 
 /// The `ping` request: no arguments.

@@ -98,6 +98,7 @@ wire_props! {
     machine_truth: MachineTruth,
     stone_truth: StoneTruth,
     contact_report: ContactReport,
+    stream_progress: StreamProgress,
     scan_motion_request: ScanMotionRequest,
     scan_motion_plan: ScanMotionPlan,
     build_model_request: BuildModelRequest,

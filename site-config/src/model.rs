@@ -247,6 +247,9 @@ pub struct SimConfig {
     /// commands are refused.
     #[serde(default = "default_truth")]
     pub truth: bool,
+    /// How the twin waits for its stream consumers at `speed = 0`.
+    #[serde(default)]
+    pub lockstep: crate::params::LockstepParams,
 }
 
 fn default_truth() -> bool {

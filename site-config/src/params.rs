@@ -734,6 +734,39 @@ impl Check for MappingOutputParams {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Simulator.
+
+/// `[sim.lockstep]`: at `sim.speed = 0` the twin runs as fast as its stream consumers keep up.
+/// Before each LiDAR scan it waits until every service holding a `consumers/<service>` token has
+/// taken in the scans older than `lag_s`; one that has not within `timeout_s` is reported,
+/// counted (`lockstep_timeouts`) and left out until it catches up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LockstepParams {
+    /// How far, in simulated time, the twin may run ahead of its slowest consumer, s
+    /// (default 0.2: two scans per LiDAR, so that twin and consumers overlap).
+    pub lag_s: f64,
+    /// Longest wall-time wait for a consumer before going on without it, s (default 2).
+    pub timeout_s: f64,
+}
+
+impl Default for LockstepParams {
+    fn default() -> Self {
+        Self {
+            lag_s: 0.2,
+            timeout_s: 2.0,
+        }
+    }
+}
+
+impl Check for LockstepParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        p.length(at, "lag_s", self.lag_s, 0.0, 10.0);
+        p.length(at, "timeout_s", self.timeout_s, 0.01, 60.0);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Scanning.
 
 /// `[scanning]`: the scan motion, the accumulation of returns, the surface fit and the model.

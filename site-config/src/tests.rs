@@ -255,3 +255,15 @@ fn a_grip_that_cannot_hold_the_payload_names_the_field() {
         "{msg:?}"
     );
 }
+
+#[test]
+fn lockstep_bounds_name_their_field_and_the_table_may_be_left_out() {
+    let msg = problems(with(|t| {
+        t.replace("lag_s = 0.2", "lag_s = -1.0")
+            .replace("timeout_s = 2.0", "timeout_s = 0.0")
+    }));
+    assert!(msg.iter().any(|m| m.starts_with("sim.lockstep.lag_s:")), "{msg:?}");
+    assert!(msg.iter().any(|m| m.starts_with("sim.lockstep.timeout_s:")), "{msg:?}");
+    let without = with(|t| t.replace("[sim.lockstep]\nlag_s = 0.2\ntimeout_s = 2.0\n", "")).unwrap();
+    assert_eq!(without.sim.lockstep, crate::params::LockstepParams::default());
+}

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
-use cairn_fabric::{Node, NodeError, Publisher, Refusal, RpcRefusal, ShutdownReason, StopFlag};
+use cairn_fabric::{Node, NodeError, ProgressReporter, Publisher, Refusal, RpcRefusal, ShutdownReason, StopFlag};
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::registration::GlobalError;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
@@ -182,7 +182,10 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         publish_maps(maps_rx, map_outputs, snapshot, publish_rt, producer);
         Ok::<(), std::convert::Infallible>(())
     })?;
+    // Taking the streams: a simulator running flat out waits for what this reports.
+    let consumer = node.stream_consumer().await?;
     let worker = Worker {
+        progress: consumer.reporter(),
         pipeline,
         inputs: rx,
         outputs,
@@ -201,6 +204,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     publisher.request_stop();
     worker.stop().await;
     publisher.stop().await;
+    drop(consumer);
     node.close().await;
     Ok(outcome?)
 }
@@ -221,6 +225,7 @@ fn refine(request: &RefinePoseRequest, map: &[Point3<f64>], params: &RefineParam
 /// The worker: owns the pipeline, feeds it the queued inputs and publishes what comes out.
 struct Worker {
     pipeline: Pipeline,
+    progress: ProgressReporter,
     inputs: mpsc::Receiver<Input>,
     outputs: Outputs,
     metrics: Metrics,
@@ -261,7 +266,17 @@ impl Worker {
     }
 
     fn feed(&mut self, input: Input) {
+        let scan_ns = match &input {
+            Input::Scan { stamp_ns, .. } => Some(*stamp_ns),
+            _ => None,
+        };
+        if scan_ns.is_some() {
+            cairn_fabric::fault::delay("mapping.scan");
+        }
         let fed = self.pipeline.feed(input);
+        if let Some(stamp_ns) = scan_ns {
+            self.progress.taken_in(stamp_ns);
+        }
         if let Some(e) = &fed.refused {
             tracing::debug!("refused: {e}");
         }

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use cairn_fabric::{Node, NodeError, Refusal, RpcRefusal, ShutdownReason, Subscription};
+use cairn_fabric::{Node, NodeError, Refusal, RpcRefusal, ShutdownReason, StreamConsumer, Subscription};
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_protocol::Id;
@@ -42,6 +42,8 @@ struct State {
     recording: Option<Recording>,
     /// Dropping these ends the recording's subscriptions.
     subscriptions: Vec<Subscription>,
+    /// Held while recording: a simulator running flat out waits for the scans to be taken in.
+    consumer: Option<StreamConsumer>,
     next_scan_id: u64,
 }
 
@@ -112,6 +114,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
             s.next_scan_id += 1;
             // A new scan replaces one never built: its returns belong to whatever was held then.
             s.subscriptions.clear();
+            s.consumer = None;
             s.recording = Some(Recording {
                 scan_id,
                 stone_id: request.body.stone_id.clone(),
@@ -124,9 +127,11 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
             let subscriptions = tokio::task::block_in_place(|| {
                 tokio::runtime::Handle::current().block_on(record(node, &state, &metrics))
             });
-            let subscriptions = subscriptions.map_err(|e| Refusal::internal(format!("cannot record: {e}")))?;
+            let (subscriptions, consumer) =
+                subscriptions.map_err(|e| Refusal::internal(format!("cannot record: {e}")))?;
             if let Ok(mut s) = state.lock() {
                 s.subscriptions = subscriptions;
+                s.consumer = Some(consumer);
             }
             tracing::info!(scan_id, stone = %request.body.stone_id, waypoints = waypoints.len(), "scan motion planned; recording");
             Ok(ScanMotionPlan {
@@ -237,14 +242,17 @@ async fn record(
     node: &Node,
     state: &Arc<Mutex<State>>,
     metrics: &Arc<Metrics>,
-) -> Result<Vec<Subscription>, NodeError> {
+) -> Result<(Vec<Subscription>, StreamConsumer), NodeError> {
     let keys = node.keys().clone();
+    let consumer = node.stream_consumer().await?;
     let mut subscriptions = Vec::new();
     for side in LidarSide::BOTH {
-        let (state, metrics) = (state.clone(), metrics.clone());
+        let (state, metrics, progress) = (state.clone(), metrics.clone(), consumer.reporter());
         subscriptions.push(
             node.subscribe_checked_while::<PointCloud, _, _>(&keys.lidar(side), move |m| {
-                feed(&state, &metrics, |scanner| scanner.scan(side, m.stamp_ns, &m.body))
+                let fed = feed(&state, &metrics, |scanner| scanner.scan(side, m.stamp_ns, &m.body));
+                progress.taken_in(m.stamp_ns);
+                fed
             })
             .await?,
         );
@@ -271,7 +279,7 @@ async fn record(
         })
         .await?,
     );
-    Ok(subscriptions)
+    Ok((subscriptions, consumer))
 }
 
 fn build(
@@ -308,6 +316,7 @@ fn build(
             ));
         }
         s.subscriptions.clear();
+        s.consumer = None;
         s.recording.take()
     };
     let Some(mut r) = recording else {

@@ -3,6 +3,7 @@
 
 pub mod export;
 pub mod lidar;
+pub mod lockstep;
 pub mod machine;
 pub mod node;
 pub mod scripted;

@@ -3,7 +3,8 @@
 //! real time or as fast as it can; commands reach it through a queue, and every output is
 //! stamped with simulated time, which it also publishes as the site clock.
 
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
@@ -15,6 +16,7 @@ use cairn_protocol::messages::{
 };
 use cairn_protocol::{Id, Message, Stamped};
 
+use crate::lockstep::{Lockstep, follow_consumers};
 use crate::twin::{Command, Twin};
 
 struct Outputs {
@@ -97,10 +99,25 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         truth,
     };
 
+    // At speed 0 the twin waits for the services that take its streams.
+    let lockstep = if site.sim.speed == 0.0 {
+        let lockstep = Arc::new(Lockstep::default());
+        follow_consumers(&node, lockstep.clone()).await?;
+        Some(Pacing::Lockstep {
+            lockstep,
+            lag_ns: (site.sim.lockstep.lag_s * 1e9) as u64,
+            timeout: Duration::from_secs_f64(site.sim.lockstep.timeout_s),
+            timeouts: node.metric("lockstep_timeouts"),
+            waited_ms: node.metric("lockstep_wait_ms"),
+        })
+    } else {
+        None
+    };
+    let pacing = lockstep.unwrap_or(Pacing::Speed(site.sim.speed));
+    let scans_published = node.metric("lidar_scans_published");
     let handle = tokio::runtime::Handle::current();
-    let speed = site.sim.speed;
     let physics = node.spawn_worker("sim-physics", move |stop| {
-        run(twin, rx, outputs, handle, stop, speed);
+        run(twin, rx, outputs, handle, stop, pacing, scans_published);
         Ok::<(), std::convert::Infallible>(())
     })?;
     let outcome = node.alive_until_shutdown().await;
@@ -110,13 +127,73 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     Ok(outcome?)
 }
 
+/// How the physics thread keeps time.
+enum Pacing {
+    /// A multiple of real time (`sim.speed` > 0).
+    Speed(f64),
+    /// As fast as the stream consumers keep up (`sim.speed` = 0).
+    Lockstep {
+        lockstep: Arc<Lockstep>,
+        /// How far ahead of the slowest consumer the twin may run, ns of simulated time.
+        lag_ns: u64,
+        timeout: Duration,
+        timeouts: Arc<AtomicU64>,
+        waited_ms: Arc<AtomicU64>,
+    },
+}
+
+impl Pacing {
+    /// After a step that published a LiDAR scan stamped `scan_ns`: wait for the consumers.
+    fn after_scan(&self, scan_ns: u64) {
+        let Pacing::Lockstep {
+            lockstep,
+            lag_ns,
+            timeout,
+            timeouts,
+            waited_ms,
+        } = self
+        else {
+            return;
+        };
+        let t0 = Instant::now();
+        let waited = lockstep.wait(scan_ns.saturating_sub(*lag_ns), *timeout);
+        waited_ms.fetch_add(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
+        for service in waited.rejoined {
+            tracing::info!(%service, "lockstep: caught up; waiting for it again");
+        }
+        for late in waited.timed_out {
+            timeouts.fetch_add(1, Ordering::Relaxed);
+            let behind_ms = late.progress_ns.map(|p| scan_ns.saturating_sub(p) / 1_000_000);
+            tracing::warn!(
+                service = %late.service,
+                behind_ms,
+                "lockstep: not caught up within {:.1} s; going on without it until it does",
+                timeout.as_secs_f64()
+            );
+        }
+    }
+
+    /// After a step: keep to the speed's share of real time.
+    fn after_step(&self, wall_start: Instant, elapsed_ns: u64) {
+        if let Pacing::Speed(speed) = self
+            && *speed > 0.0
+        {
+            let due = wall_start + Duration::from_secs_f64(elapsed_ns as f64 / 1e9 / speed);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+}
+
 fn run(
     mut twin: Twin,
     commands: mpsc::Receiver<Command>,
     out: Outputs,
     rt: tokio::runtime::Handle,
     stop: StopFlag,
-    speed: f64,
+    pacing: Pacing,
+    scans_published: Arc<AtomicU64>,
 ) {
     // Simulated time runs from the wall time at start, so that stamps read as dates.
     let epoch_ns = SystemTime::now()
@@ -124,12 +201,10 @@ fn run(
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(0);
     let wall_start = Instant::now();
-    let mode = if speed == 0.0 {
-        ClockMode::AsFastAsPossible
-    } else if (speed - 1.0).abs() < 1e-9 {
-        ClockMode::RealTime
-    } else {
-        ClockMode::Scaled(speed)
+    let mode = match pacing {
+        Pacing::Lockstep { .. } => ClockMode::AsFastAsPossible,
+        Pacing::Speed(speed) if (speed - 1.0).abs() < 1e-9 => ClockMode::RealTime,
+        Pacing::Speed(speed) => ClockMode::Scaled(speed),
     };
     let put = |r: Result<(), NodeError>| {
         if let Err(e) = r {
@@ -161,9 +236,12 @@ fn run(
         if let Some(m) = e.gnss {
             put(rt.block_on(out.gnss.put_stamped(stamp_ns, "world", m)));
         }
+        let mut scanned = false;
         for ((cloud, publisher), frame) in e.lidar.into_iter().zip(&out.lidar).zip(frames) {
             if let Some(cloud) = cloud {
                 put(rt.block_on(publisher.put_stamped(stamp_ns, frame, cloud)));
+                scans_published.fetch_add(1, Ordering::Relaxed);
+                scanned = true;
             }
         }
         if e.clock {
@@ -188,11 +266,9 @@ fn run(
                 put(rt.block_on(publisher.put_stamped(stamp_ns, "world", m)));
             }
         }
-        if speed > 0.0 {
-            let due = wall_start + Duration::from_secs_f64(twin.elapsed_ns() as f64 / 1e9 / speed);
-            if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                std::thread::sleep(wait);
-            }
+        if scanned {
+            pacing.after_scan(stamp_ns);
         }
+        pacing.after_step(wall_start, twin.elapsed_ns());
     }
 }
