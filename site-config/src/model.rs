@@ -300,6 +300,13 @@ pub struct JointLimit {
     /// rad/s² or m/s²: a trajectory whose velocity changes faster at a point is refused
     /// (`accel_limit`); the jaws speed up within it, and a halt brakes at `halt_braking` times it.
     pub max_accel: f64,
+    /// The actuator's time constant, s (default 0: the setpoint followed exactly, within
+    /// `max_speed`): above 0 an arm joint closes its error to the setpoint at 1/`lag_s` on top
+    /// of the setpoint's own speed, within `max_speed` and `max_accel`, so the executed path
+    /// lags the commanded one as a hydraulic arm's does (0.15 s is typical). Off by default
+    /// until mapping's carving copes with the ramps (docs/design-notes.md). The jaws ignore it.
+    #[serde(default)]
+    pub lag_s: f64,
 }
 
 /// A mount on the machine: position (m) and roll, pitch, yaw (degrees) in its parent's frame.

@@ -340,6 +340,7 @@ fn check_limits(limits: &LimitsConfig, friction: f64, p: &mut Problems) {
         }
         p.positive(&format!("{here}.max_speed"), joint.max_speed);
         p.positive(&format!("{here}.max_accel"), joint.max_accel);
+        p.in_range(&format!("{here}.lag_s"), joint.lag_s, 0.0, 2.0);
     }
     for name in JOINT_NAMES {
         if !seen.contains(name) && limits.joints.iter().all(|j| j.name != name) {

@@ -71,6 +71,8 @@ pub struct Controller {
     braking: bool,
     /// Each arm joint's actuator velocity now, rad/s.
     velocity: [f64; ARM.len()],
+    /// The running trajectory's setpoint minus the joints, after the last step.
+    tracking_error: Option<[f64; ARM.len()]>,
     /// The jaws' opening speed now, m/s (negative while closing).
     jaw_speed: f64,
     station: Option<Station>,
@@ -83,6 +85,44 @@ pub struct Controller {
 
 /// How close to its last point, rad, an arm joint must be for a finished trajectory to be over.
 const ARRIVED: f64 = 1e-4;
+/// How slow, rad/s, an arm joint must be for a finished trajectory to be over.
+const SETTLED: f64 = 1e-3;
+
+/// One hydraulic joint's position loop: the setpoint's slope fed forward, the error closed at
+/// 1/`lag_s`, no faster than the joint can brake to rest on the setpoint or on the trajectory's
+/// last point, within `max_speed`, and reached from the velocity now within `max_accel`.
+struct Servo {
+    max_speed: f64,
+    max_accel: f64,
+    lag_s: f64,
+}
+
+impl Servo {
+    /// The joint's velocity over the next step of `dt`, given its error to the setpoint, the
+    /// setpoint's slope, the next knot (the distance to it and the speed the setpoint goes on
+    /// at from there, 0 at the last point) and its velocity now.
+    fn velocity(&self, error: f64, slope: f64, knot: (f64, f64), now: f64, dt: f64) -> f64 {
+        // The fastest speed v that, moved for this step and then braked down to `then`
+        // (v·dt + (v² − then²)/2a), stays within the distance.
+        let a = self.max_accel;
+        let brake = |distance: f64, then: f64| {
+            let d = distance.abs();
+            (-a * dt + ((a * dt).powi(2) + then * then + 2.0 * a * d).sqrt()).max(0.0)
+        };
+        let correction = (error / self.lag_s).clamp(-brake(error, 0.0), brake(error, 0.0));
+        let mut wanted = (slope + correction).clamp(-self.max_speed, self.max_speed);
+        // Towards a knot where the setpoint slows or turns, no faster than it can slow to the
+        // setpoint's speed there: a hydraulic arm blends a corner, it cannot take it.
+        let (to_knot, then) = knot;
+        if wanted * to_knot > 0.0 {
+            let then = if then * to_knot > 0.0 { then.abs() } else { 0.0 };
+            let limit = brake(to_knot, then);
+            wanted = wanted.clamp(-limit, limit);
+        }
+        let step = self.max_accel * dt;
+        now + (wanted - now).clamp(-step, step)
+    }
+}
 
 /// Arm joints a trajectory may drive; the gripper has its own command.
 const ARM: [&str; 5] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate"];
@@ -94,6 +134,7 @@ impl Controller {
             active: None,
             braking: false,
             velocity: [0.0; ARM.len()],
+            tracking_error: None,
             jaw_speed: 0.0,
             station: None,
             gripper: Gripper::Idle,
@@ -147,9 +188,16 @@ impl Controller {
         self.velocity
     }
 
+    /// While a trajectory runs: each arm joint's setpoint minus where the joint is, rad, in
+    /// `ARM` order (0 for joints the trajectory does not drive).
+    pub fn tracking_error(&self) -> Option<[f64; ARM.len()]> {
+        self.tracking_error
+    }
+
     /// Stops every motion: the arm brakes to rest, the walk and the jaws stop.
     fn halt(&mut self) {
         self.active = None;
+        self.tracking_error = None;
         self.braking = self.velocity.iter().any(|v| *v != 0.0);
         self.station = None;
         self.jaw_speed = 0.0;
@@ -491,22 +539,54 @@ impl Controller {
         } else if let Some(active) = &self.active {
             let t = now_ns.saturating_sub(active.started_ns) as f64 / 1e9;
             let setpoint = interpolate(active, t);
+            let slope = setpoint_slope(active, t);
+            let knots = next_knots(active, t);
+            let (end, last) = active.points.last().map(|(t, p)| (*t, p.clone())).unwrap_or_default();
             let mut velocity = [0.0; ARM.len()];
-            for (&column, target) in active.columns.iter().zip(setpoint) {
-                let step = self.max_speed(column) * dt;
-                let moved = (target - joints[column]).clamp(-step, step);
-                joints[column] += moved;
-                velocity[column] = moved / dt;
+            let mut error = [0.0; ARM.len()];
+            for (k, &column) in active.columns.iter().enumerate() {
+                let (max_speed, max_accel) = (self.max_speed(column), self.max_accel(column));
+                let lag = self.limit(column).map(|l| l.lag_s).unwrap_or(0.0);
+                let v = if lag > 0.0 {
+                    let servo = Servo {
+                        max_speed,
+                        max_accel,
+                        lag_s: lag,
+                    };
+                    let (knot, then) = knots[k];
+                    servo.velocity(
+                        setpoint[k] - joints[column],
+                        slope[k],
+                        (knot - joints[column], then),
+                        self.velocity[column],
+                        dt,
+                    )
+                } else {
+                    let step = max_speed * dt;
+                    (setpoint[k] - joints[column]).clamp(-step, step) / dt
+                };
+                joints[column] += v * dt;
+                if let Some(limit) = self.limit(column)
+                    && (joints[column] < limit.min || joints[column] > limit.max)
+                {
+                    // Against its end stop the joint stops.
+                    joints[column] = joints[column].clamp(limit.min, limit.max);
+                    velocity[column] = 0.0;
+                } else {
+                    velocity[column] = v;
+                }
+                error[column] = setpoint[k] - joints[column];
             }
             self.velocity = velocity;
-            let (end, last) = active.points.last().map(|(t, p)| (*t, p.clone())).unwrap_or_default();
+            self.tracking_error = Some(error);
             let arrived = active
                 .columns
                 .iter()
                 .zip(&last)
-                .all(|(&c, v)| (joints[c] - v).abs() < ARRIVED);
+                .all(|(&c, v)| (joints[c] - v).abs() < ARRIVED && self.velocity[c].abs() < SETTLED);
             if t >= end && arrived {
                 self.active = None;
+                self.tracking_error = None;
                 self.velocity = [0.0; ARM.len()];
             }
         } else {
@@ -616,6 +696,48 @@ fn walk(world: &mut SimWorld, target: [f64; 3], dt: f64) -> bool {
 
 /// The setpoint `t` seconds into a trajectory: linear from the start state to the first point,
 /// then between points; the last point after the end.
+/// Per column, the next knot after `t` where the setpoint's slope slows or turns, and the slope
+/// after it (0 after the last point); a knot where it only speeds up is passed over.
+fn next_knots(active: &Active, t: f64) -> Vec<(f64, f64)> {
+    let start: Vec<f64> = active.columns.iter().map(|&c| active.start.to_array()[c]).collect();
+    (0..active.columns.len())
+        .map(|k| {
+            let mut before = (0.0, start[k]);
+            let mut segments = active.points.iter().map(|(time, p)| (*time, p[k])).peekable();
+            while let Some((time, position)) = segments.next() {
+                let slope = (position - before.1) / (time - before.0).max(1e-9);
+                if t < time {
+                    let after = segments
+                        .peek()
+                        .map(|(next, p)| (p - position) / (next - time).max(1e-9))
+                        .unwrap_or(0.0);
+                    if after * slope <= 0.0 || after.abs() < slope.abs() || segments.peek().is_none() {
+                        return (position, after);
+                    }
+                }
+                before = (time, position);
+            }
+            (before.1, 0.0)
+        })
+        .collect()
+}
+
+/// The setpoint's velocity at `t` (0 before the start and after the end), per column.
+fn setpoint_slope(active: &Active, t: f64) -> Vec<f64> {
+    let mut before: (f64, Vec<f64>) = (
+        0.0,
+        active.columns.iter().map(|&c| active.start.to_array()[c]).collect(),
+    );
+    for (time, positions) in &active.points {
+        if t < *time {
+            let span = (time - before.0).max(1e-9);
+            return before.1.iter().zip(positions).map(|(a, b)| (b - a) / span).collect();
+        }
+        before = (*time, positions.clone());
+    }
+    vec![0.0; active.columns.len()]
+}
+
 fn interpolate(active: &Active, t: f64) -> Vec<f64> {
     let start: Vec<f64> = active.columns.iter().map(|&c| active.start.to_array()[c]).collect();
     let mut before = (0.0, start);

@@ -127,3 +127,24 @@ pub fn held_stone(twin: &Twin) -> Option<(usize, nalgebra::Isometry3<f64>)> {
     let world_from_gripper = w.model.forward(&w.world_from_chassis, &w.joints).world_from_gripper;
     Some((stone, world_from_gripper.inverse() * w.stone_pose(stone)?))
 }
+
+/// How far the arm is off its commanded path now, while a trajectory runs: the largest joint
+/// error, rad, and how far the tool point is from where the setpoints would put it, m.
+pub fn tracking_error(twin: &Twin) -> Option<(f64, f64)> {
+    let error = twin.controller.tracking_error()?;
+    let w = &twin.world;
+    let actual = w.joints.to_array();
+    let mut commanded = actual;
+    for (joint, e) in commanded.iter_mut().zip(error) {
+        *joint += e;
+    }
+    let tool = |joints: [f64; 6]| {
+        w.model
+            .forward(&w.world_from_chassis, &cairn_geometry::Joints::from_array(joints))
+            .world_from_gripper
+            .translation
+            .vector
+    };
+    let joint_error = error.iter().fold(0.0_f64, |m, e| m.max(e.abs()));
+    Some((joint_error, (tool(commanded) - tool(actual)).norm()))
+}

@@ -858,3 +858,46 @@ fn the_example_sites_stock_areas_hold_their_inventories() {
         }
     }
 }
+
+#[test]
+fn with_a_lag_the_arm_trails_its_setpoints_within_its_limits_and_settles_on_the_last_point() {
+    let mut s = site(1, 1);
+    for joint in &mut s.limits.joints {
+        joint.lag_s = 0.15;
+    }
+    let cabin = s.limits.joints.iter().find(|l| l.name == "cabin_yaw").unwrap().clone();
+    let mut world = SimWorld::new(&s).unwrap();
+    let mut c = Controller::new(s.limits.clone());
+    // 0.5 rad/s from rest: the setpoint jumps to speed, the arm cannot.
+    let t = trajectory(7, &["cabin_yaw"], &[(2.0, vec![1.0])]);
+    c.command_trajectory(&world, &t, 0).unwrap();
+    let (mut worst, mut last_speed, mut highest) = (0.0_f64, 0.0_f64, f64::MIN);
+    while world.time_ns < 5_000_000_000 {
+        let now = world.time_ns;
+        if now < 2_000_000_000 {
+            c.command_trajectory(&world, &t, now).unwrap();
+        }
+        c.update(&mut world, now);
+        world.step();
+        let speed = c.arm_velocity()[0];
+        assert!(speed.abs() <= cabin.max_speed + 1e-9, "{speed} rad/s");
+        assert!(
+            (speed - last_speed).abs() <= cabin.max_accel * world.dt + 1e-9,
+            "speed jumped from {last_speed} to {speed} rad/s in one step"
+        );
+        last_speed = speed;
+        highest = highest.max(world.joints.cabin_yaw);
+        if let Some(error) = c.tracking_error() {
+            worst = worst.max(error[0].abs());
+        }
+    }
+    // Speeding up at 0.8 rad/s² to 0.5 rad/s leaves it about 0.16 rad behind.
+    assert!(worst > 0.1 && worst < 0.3, "largest tracking error {worst} rad");
+    assert!(highest <= 1.0 + 1e-3, "overshot the last point to {highest} rad");
+    assert!(
+        (world.joints.cabin_yaw - 1.0).abs() < 1e-3,
+        "settled at {}",
+        world.joints.cabin_yaw
+    );
+    assert!(c.tracking_error().is_none(), "the trajectory never ended");
+}
