@@ -89,8 +89,9 @@ const ARRIVED: f64 = 1e-4;
 const SETTLED: f64 = 1e-3;
 
 /// One hydraulic joint's position loop: the setpoint's slope fed forward, the error closed at
-/// 1/`lag_s`, no faster than the joint can brake to rest on the setpoint or on the trajectory's
-/// last point, within `max_speed`, and reached from the velocity now within `max_accel`.
+/// 1/`lag_s`, no faster than the joint can slow to the setpoint's speed at the next knot where
+/// the setpoint slows or turns (to rest at the last point), within `max_speed`, and reached
+/// from the velocity now within `max_accel`.
 struct Servo {
     max_speed: f64,
     max_accel: f64,
@@ -694,8 +695,6 @@ fn walk(world: &mut SimWorld, target: [f64; 3], dt: f64) -> bool {
     distance < 1e-6 && dyaw.abs() < 1e-6
 }
 
-/// The setpoint `t` seconds into a trajectory: linear from the start state to the first point,
-/// then between points; the last point after the end.
 /// Per column, the next knot after `t` where the setpoint's slope slows or turns, and the slope
 /// after it (0 after the last point); a knot where it only speeds up is passed over.
 fn next_knots(active: &Active, t: f64) -> Vec<(f64, f64)> {
@@ -738,6 +737,8 @@ fn setpoint_slope(active: &Active, t: f64) -> Vec<f64> {
     vec![0.0; active.columns.len()]
 }
 
+/// The setpoint `t` seconds into a trajectory: linear from the start state to the first point,
+/// then between points; the last point after the end.
 fn interpolate(active: &Active, t: f64) -> Vec<f64> {
     let start: Vec<f64> = active.columns.iter().map(|&c| active.start.to_array()[c]).collect();
     let mut before = (0.0, start);
