@@ -257,13 +257,7 @@ async fn put<T: cairn_protocol::Message>(session: &zenoh::Session, key: &str, bo
 }
 
 async fn probe_metric(session: &zenoh::Session, keys: &SiteKeys, service: ServiceName, name: &str) -> Result<u64> {
-    let info = probe::ping(session, keys, service, Duration::from_secs(10)).await?;
-    Ok(info
-        .metrics
-        .iter()
-        .find(|m| m.name == name)
-        .map(|m| m.value)
-        .unwrap_or(0))
+    Ok(probe::metric(session, keys, service, name, Duration::from_secs(10)).await?)
 }
 
 /// The LiDAR scans mapping has accepted, and the sensor messages it has refused.

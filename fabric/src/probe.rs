@@ -205,3 +205,20 @@ pub async fn ping(
         },
     }
 }
+
+/// The value of `service`'s metric `name`, from its `ping` answer (0 while it has none).
+pub async fn metric(
+    session: &Session,
+    keys: &SiteKeys,
+    service: ServiceName,
+    name: &str,
+    timeout: Duration,
+) -> Result<u64, ProbeError> {
+    let info = ping(session, keys, service, timeout).await?;
+    Ok(info
+        .metrics
+        .iter()
+        .find(|m| m.name == name)
+        .map(|m| m.value)
+        .unwrap_or(0))
+}

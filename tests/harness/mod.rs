@@ -73,13 +73,7 @@ pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);
 
 /// The value of `service`'s metric `name`, from its `ping` answer (0 while it has none).
 pub async fn metric(session: &zenoh::Session, keys: &SiteKeys, service: ServiceName, name: &str) -> Result<u64> {
-    let info = probe::ping(session, keys, service, EVENT_TIMEOUT).await?;
-    Ok(info
-        .metrics
-        .iter()
-        .find(|m| m.name == name)
-        .map(|m| m.value)
-        .unwrap_or(0))
+    Ok(probe::metric(session, keys, service, name, EVENT_TIMEOUT).await?)
 }
 
 pub fn cairn_exe() -> &'static str {
