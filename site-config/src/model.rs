@@ -303,8 +303,8 @@ pub struct JointLimit {
     /// The actuator's time constant, s (default 0: the setpoint followed exactly, within
     /// `max_speed`): above 0 an arm joint closes its error to the setpoint at 1/`lag_s` on top
     /// of the setpoint's own speed, within `max_speed` and `max_accel`, so the executed path
-    /// lags the commanded one as a hydraulic arm's does (0.15 s is typical). Off by default
-    /// until mapping's carving copes with the ramps (docs/design-notes.md). The jaws ignore it.
+    /// lags the commanded one as a hydraulic arm's does (0.15 s is typical, and what the
+    /// shipped sites set). The jaws ignore it.
     #[serde(default)]
     pub lag_s: f64,
 }

@@ -308,6 +308,11 @@ pub struct MapperParams {
     pub prior_position_floor: f64,
     /// The same for its rotation, rad (default 0.003).
     pub prior_rotation_floor: f64,
+    /// Scans whose prior's position σ (at the sensor) is above this neither enter the map nor
+    /// carve it, m (default 0.05): the estimate has not settled (no RTK fix yet, or a long
+    /// outage), and a map built from it would keep its error, which later, better scans would
+    /// carve as free space. Ignored without `use_prior`.
+    pub max_prior_position_sd: f64,
     /// Cell of the dense map (the mean of every return in it), m (default 0.05).
     pub dense_voxel: f64,
     /// Scans waiting for the state estimate to pass their stamp; beyond this many the oldest
@@ -336,6 +341,7 @@ impl Default for MapperParams {
             use_prior: true,
             prior_position_floor: 0.03,
             prior_rotation_floor: 0.003,
+            max_prior_position_sd: 0.05,
             dense_voxel: 0.05,
             max_pending_scans: 8,
             carve: CarveParams::default(),
@@ -356,6 +362,7 @@ impl Check for MapperParams {
         p.length(at, "min_sigma", self.min_sigma, 0.001, 10.0);
         p.length(at, "prior_position_floor", self.prior_position_floor, 1e-4, 10.0);
         p.length(at, "prior_rotation_floor", self.prior_rotation_floor, 1e-5, 1.0);
+        p.length(at, "max_prior_position_sd", self.max_prior_position_sd, 1e-4, 10.0);
         p.length(at, "dense_voxel", self.dense_voxel, 0.005, 1.0);
         p.count(at, "max_pending_scans", self.max_pending_scans, 1, 1000);
         self.carve.check(&field(at, "carve"), p);
@@ -374,7 +381,7 @@ pub struct CarveParams {
     /// A pixel sees past a cell only beyond the cell's range plus this, m: 3σ of the range
     /// noise (default 0.09).
     pub range_margin: f64,
-    /// Misses since the cell's last return that remove it (default 2).
+    /// Misses since the cell's last return that remove it (default 3).
     pub max_misses: u32,
     /// Rings of the sensor, the range image's rows (default 16).
     pub rings: usize,
@@ -401,7 +408,7 @@ impl Default for CarveParams {
         Self {
             enabled: true,
             range_margin: 0.09,
-            max_misses: 2,
+            max_misses: 3,
             rings: 16,
             min_elevation_deg: -15.0,
             max_elevation_deg: 15.0,

@@ -49,6 +49,7 @@ struct MapOutputs {
 struct Metrics {
     scans: Arc<AtomicU64>,
     scans_dropped: Arc<AtomicU64>,
+    scans_settling: Arc<AtomicU64>,
     points_invalid: Arc<AtomicU64>,
     points_out_of_range: Arc<AtomicU64>,
     points_self: Arc<AtomicU64>,
@@ -62,6 +63,7 @@ impl Metrics {
     fn store(&self, c: &Counters) {
         self.scans.store(c.scans, Ordering::Relaxed);
         self.scans_dropped.store(c.scans_dropped, Ordering::Relaxed);
+        self.scans_settling.store(c.scans_settling, Ordering::Relaxed);
         self.points_invalid.store(c.points_invalid, Ordering::Relaxed);
         self.points_out_of_range.store(c.points_out_of_range, Ordering::Relaxed);
         self.points_self.store(c.points_self, Ordering::Relaxed);
@@ -153,6 +155,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let metrics = Metrics {
         scans: node.metric("scans_registered"),
         scans_dropped: node.metric("scans_dropped"),
+        scans_settling: node.metric("scans_settling"),
         points_invalid: node.metric("points_invalid"),
         points_out_of_range: node.metric("points_out_of_range"),
         points_self: node.metric("points_self_filtered"),

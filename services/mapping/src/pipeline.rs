@@ -52,6 +52,8 @@ pub enum PipelineError {
 pub struct Counters {
     pub scans: u64,
     pub scans_dropped: u64,
+    /// Scans left out of the map while the state estimate settled (`max_prior_position_sd`).
+    pub scans_settling: u64,
     pub points_invalid: u64,
     pub points_out_of_range: u64,
     pub points_self: u64,
@@ -405,16 +407,20 @@ impl Pipeline {
                 Ok(report)
             }
             Err(source) => {
-                self.counters.scans_dropped += 1;
-                let ScanError::Empty {
-                    invalid,
-                    out_of_range,
-                    own,
-                    ..
-                } = source;
-                self.counters.points_invalid += invalid as u64;
-                self.counters.points_out_of_range += out_of_range as u64;
-                self.counters.points_self += own as u64;
+                match source {
+                    ScanError::Empty {
+                        invalid,
+                        out_of_range,
+                        own,
+                        ..
+                    } => {
+                        self.counters.scans_dropped += 1;
+                        self.counters.points_invalid += invalid as u64;
+                        self.counters.points_out_of_range += out_of_range as u64;
+                        self.counters.points_self += own as u64;
+                    }
+                    ScanError::Settling { .. } => self.counters.scans_settling += 1,
+                }
                 Err(PipelineError::Scan { side: label, source })
             }
         }

@@ -68,6 +68,10 @@ pub enum ScanError {
         out_of_range: usize,
         own: usize,
     },
+    #[error(
+        "the state estimate is still settling: its position σ at the sensor is {position_sd:.3} m, above {max_sd:.3} m"
+    )]
+    Settling { position_sd: f64, max_sd: f64 },
 }
 
 /// A target seen from a shifted origin, so that ICP linearises about the sensor rather than
@@ -143,6 +147,12 @@ impl Mapper {
 
     /// Filters, registers and inserts one scan of points in the sensor frame.
     pub fn add_scan(&mut self, points: &[[f32; 3]], context: &ScanContext) -> Result<ScanReport, ScanError> {
+        if self.params.use_prior && context.position_sd > self.params.max_prior_position_sd {
+            return Err(ScanError::Settling {
+                position_sd: context.position_sd,
+                max_sd: self.params.max_prior_position_sd,
+            });
+        }
         let mut report = ScanReport {
             input_points: points.len(),
             ..ScanReport::default()

@@ -29,9 +29,13 @@ pub fn cabin_sweep(
     execute_trajectory(twin, &trajectory, on_step)
 }
 
-/// Runs `trajectory` to its end (and 0.3 s more to settle), feeding the watchdog every 0.1 s
-/// until its end as a sequencer would, and hands every step's output (with its simulated ns) to
-/// `on_step`. Returns the refusal if the machine refused the motion.
+/// How long after a trajectory's end a lagging arm may take to settle on its last point.
+const SETTLE_DEADLINE_NS: u64 = 5_000_000_000;
+
+/// Runs `trajectory` to its end, and on until the arm has settled on its last point (at least
+/// 0.3 s, at most `SETTLE_DEADLINE_NS`), feeding the watchdog every 0.1 s until its end as a
+/// sequencer would, and hands every step's output (with its simulated ns) to `on_step`.
+/// Returns the refusal if the machine refused the motion.
 pub fn execute_trajectory(
     twin: &mut Twin,
     trajectory: &JointTrajectory,
@@ -46,7 +50,9 @@ pub fn execute_trajectory(
     }
     let mut next_feed = twin.elapsed_ns() + 100_000_000;
     let mut over = false;
-    while twin.elapsed_ns() < end_ns {
+    while twin.elapsed_ns() < end_ns
+        || (twin.controller.is_moving() && twin.elapsed_ns() < done_ns + SETTLE_DEADLINE_NS)
+    {
         let now = twin.elapsed_ns();
         // Once it is over, sending it again would be a new trajectory from where the arm is.
         if !over && (now >= done_ns || !twin.controller.needs_feeding(now)) {
