@@ -568,6 +568,52 @@ mod tests {
     }
 
     #[test]
+    fn scans_stay_out_of_the_map_until_the_position_has_settled() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let mut pipeline = Pipeline::new(&site);
+        let epoch_ns = 1_000_000_000_000;
+        // A float solution, 30 cm: the estimate exists but is far from settled.
+        for mut input in readings(epoch_ns, 0, 200) {
+            if let Input::Gnss { fix, .. } = &mut input {
+                fix.std_dev = [0.3, 0.3, 0.5];
+                fix.quality = GnssFixQuality::RtkFloat;
+            }
+            assert_eq!(pipeline.feed(input).refused, None);
+        }
+        let points = [[5.0, 0.0, -1.0]; 10];
+        let fed = pipeline.feed(scan(epoch_ns + 199 * 5_000_000, &points));
+        assert!(
+            matches!(
+                fed.scans.as_slice(),
+                [ScanOutcome {
+                    result: Err(PipelineError::Scan {
+                        source: ScanError::Settling { .. },
+                        ..
+                    }),
+                    ..
+                }]
+            ),
+            "{fed:?}"
+        );
+        assert_eq!(
+            (pipeline.counters.scans_settling, pipeline.counters.scans_dropped),
+            (1, 0)
+        );
+        assert!(pipeline.mapper.map().is_empty() && pipeline.mapper.dense().is_empty());
+        // RTK fixed, 1 cm, for 5 s: the next scan goes in.
+        for input in readings(epoch_ns, 200, 1200) {
+            assert_eq!(pipeline.feed(input).refused, None);
+        }
+        let fed = pipeline.feed(scan(epoch_ns + 1199 * 5_000_000, &points));
+        assert!(
+            matches!(fed.scans.as_slice(), [ScanOutcome { result: Ok(_), .. }]),
+            "{fed:?}"
+        );
+        assert_eq!(pipeline.counters.scans, 1);
+        assert!(!pipeline.mapper.map().is_empty() && !pipeline.mapper.dense().is_empty());
+    }
+
+    #[test]
     fn bad_scans_are_refused_waiting_ones_are_bounded_and_a_clock_restart_drops_them() {
         let site = SiteConfig::embedded_default().unwrap();
         let mut pipeline = Pipeline::new(&site);
