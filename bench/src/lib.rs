@@ -96,10 +96,51 @@ pub fn run(filter: Option<&str>, site: &SiteConfig) -> anyhow::Result<Report> {
         version: env!("CARGO_PKG_VERSION").to_string(),
         ..Report::default()
     };
+    add_machine_reference(&mut report, "start");
     for (name, suite) in SUITES {
         if filter.is_none_or(|f| name.contains(f)) {
             suite(site, &mut report)?;
         }
     }
+    add_machine_reference(&mut report, "end");
     Ok(report)
+}
+
+/// The machine's speed, before and after the suites: the same fixed work every run, so that
+/// timing figures from different days (or a run on a loaded machine) can be compared. This
+/// machine is a VM whose speed has varied by 3× from one day to the next.
+fn add_machine_reference(report: &mut Report, when: &str) {
+    let timing = measure(Duration::from_millis(500), || {
+        std::hint::black_box(reference_work(std::hint::black_box(2_000_000)));
+    });
+    report.add(
+        format!("machine/reference_{when}"),
+        timing.median.as_secs_f64() * 1e3,
+        "ms",
+        format!(
+            "fixed work (2M pseudo-random numbers, square roots, a sort of 64k), one core, median of {}; \
+             timing figures scale with it",
+            timing.samples
+        ),
+    );
+}
+
+/// Work that does not depend on the project's code, so that it stays the same across versions:
+/// xorshift draws, square roots and a sort, like the hot loops of ray casting and ICP.
+fn reference_work(draws: u64) -> f64 {
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut sum = 0.0;
+    let mut keep = Vec::with_capacity(65_536);
+    for _ in 0..draws {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let x = (state >> 11) as f64 / (1u64 << 53) as f64;
+        sum += x.sqrt();
+        if keep.len() < 65_536 {
+            keep.push(state);
+        }
+    }
+    keep.sort_unstable();
+    sum + keep.get(keep.len() / 2).copied().unwrap_or(0) as f64 * 1e-30
 }

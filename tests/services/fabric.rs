@@ -5,15 +5,13 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
 use std::time::{Duration, Instant};
 
+use crate::harness::{EVENT_TIMEOUT, Proc, START_TIMEOUT, TestSite, next, pid_alive, put, subscribe};
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::messages::{Alert, JointTrajectory, Rejected, Severity, TrajectoryPoint};
 use cairn_protocol::{PROTOCOL_VERSION, ServiceName, decode};
-use harness::{EVENT_TIMEOUT, Proc, START_TIMEOUT, TestSite, next, pid_alive, put, subscribe};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()> {

@@ -7,10 +7,9 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
 use std::time::{Duration, Instant};
 
+use crate::harness::{EVENT_TIMEOUT, Sub, TestSite, next, rpc, subscribe};
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::keys::RpcMethod;
@@ -19,7 +18,6 @@ use cairn_protocol::messages::{
     Rejected, RpcCode, TriangleMesh,
 };
 use cairn_protocol::{ServiceName, SiteKeys, Stamped, encode};
-use harness::{EVENT_TIMEOUT, Sub, TestSite, next, rpc, subscribe};
 
 const STEP_NS: u64 = 5_000_000;
 
@@ -122,7 +120,7 @@ async fn pose_at_or_after(poses: &Sub, stamp_ns: u64, never_ns: &[u64]) -> Resul
 }
 
 async fn metric(session: &zenoh::Session, keys: &SiteKeys, name: &str) -> Result<u64> {
-    harness::metric(session, keys, ServiceName::Mapping, name).await
+    crate::harness::metric(session, keys, ServiceName::Mapping, name).await
 }
 
 /// Waits, pose by pose, until mapping's metric `name` reaches `at_least`.

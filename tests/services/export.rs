@@ -4,10 +4,8 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
+use crate::harness::TestSite;
 use anyhow::{Context, Result};
-use harness::TestSite;
 
 fn poses(path: &std::path::Path) -> Result<Vec<[f64; 12]>> {
     std::fs::read_to_string(path)?

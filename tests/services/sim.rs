@@ -5,8 +5,7 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
+use crate::harness::{Sub, TestSite, next, put, subscribe};
 use anyhow::Result;
 use cairn_protocol::ServiceName;
 use cairn_protocol::keys::LidarSide;
@@ -14,7 +13,6 @@ use cairn_protocol::messages::{
     Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, SimScenario,
     TrajectoryPoint,
 };
-use harness::{Sub, TestSite, next, put, subscribe};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
@@ -318,7 +316,7 @@ async fn inputs(
     service: ServiceName,
     key_part: &str,
 ) -> Result<(u64, u64)> {
-    let info = cairn_fabric::probe::ping(session, keys, service, harness::EVENT_TIMEOUT).await?;
+    let info = cairn_fabric::probe::ping(session, keys, service, crate::harness::EVENT_TIMEOUT).await?;
     Ok(info
         .inputs
         .iter()
@@ -342,7 +340,7 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
     let session = site.session().await?;
     let k = site.keys.clone();
     let both = [ServiceName::Sim, ServiceName::Mapping];
-    cairn_fabric::probe::wait_alive(&session, &k, &both, harness::START_TIMEOUT).await?;
+    cairn_fabric::probe::wait_alive(&session, &k, &both, crate::harness::START_TIMEOUT).await?;
 
     let wall = std::time::Instant::now();
     let start_ns = site_time_ns(&session, &k).await?;
@@ -354,10 +352,10 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
         now_ns = site_time_ns(&session, &k).await?;
     }
     let rate = (now_ns - start_ns) as f64 / 1e9 / wall.elapsed().as_secs_f64();
-    let published = harness::metric(&session, &k, ServiceName::Sim, "lidar_scans_published").await?;
+    let published = crate::harness::metric(&session, &k, ServiceName::Sim, "lidar_scans_published").await?;
     let (taken, refused) = inputs(&session, &k, ServiceName::Mapping, "/lidar/").await?;
     let (_, refused_any) = inputs(&session, &k, ServiceName::Mapping, "/excavator/").await?;
-    let timeouts = harness::metric(&session, &k, ServiceName::Sim, "lockstep_timeouts").await?;
+    let timeouts = crate::harness::metric(&session, &k, ServiceName::Sim, "lockstep_timeouts").await?;
     println!(
         "{rate:.2}× real time; {published} scans published, {taken} taken in, {refused_any} inputs refused, {timeouts} timeouts"
     );
@@ -372,8 +370,8 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
 
     // Mapping stops: its token goes, and nothing waits for it.
     site.service(ServiceName::Mapping)?.signal(libc::SIGKILL)?;
-    cairn_fabric::probe::wait_gone(&session, &k, ServiceName::Mapping, harness::EVENT_TIMEOUT).await?;
-    let waited_ms = || harness::metric(&session, &k, ServiceName::Sim, "lockstep_wait_ms");
+    cairn_fabric::probe::wait_gone(&session, &k, ServiceName::Mapping, crate::harness::EVENT_TIMEOUT).await?;
+    let waited_ms = || crate::harness::metric(&session, &k, ServiceName::Sim, "lockstep_wait_ms");
     let waited_before = waited_ms().await?;
     let start_ns = site_time_ns(&session, &k).await?;
     let mut now_ns = start_ns;

@@ -2,16 +2,15 @@
 //! estimate arrives at the IMU's rate and agrees with the twin's truth, the map, elevation grid
 //! and detections arrive and lie on the twin's stones; bad sensor input is counted and dropped;
 //! the refine rpc refines a true stone and refuses a bad request with its code.
-//! (Inputs meant to exhaust or freeze the service: `tests/mapping_input.rs`.)
+//! (Inputs meant to exhaust or freeze the service: `mapping_input.rs`.)
 
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use crate::harness::{EVENT_TIMEOUT, TestSite, next, put, rpc, subscribe};
 use anyhow::{Context, Result};
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
@@ -19,7 +18,6 @@ use cairn_protocol::messages::{
     Rejected, RpcCode, StoneDetections, StoneTruth, TriangleMesh,
 };
 use cairn_protocol::{ServiceName, Stamped, encode};
-use harness::{EVENT_TIMEOUT, TestSite, next, put, rpc, subscribe};
 
 fn distance(a: &Pose, b: &Pose) -> f64 {
     a.translation
@@ -241,5 +239,5 @@ async fn mapping_estimates_the_pose_maps_and_detects_and_survives_bad_input() ->
 }
 
 async fn metric(session: &zenoh::Session, site: &TestSite, name: &str) -> Result<u64> {
-    harness::metric(session, &site.keys, ServiceName::Mapping, name).await
+    crate::harness::metric(session, &site.keys, ServiceName::Mapping, name).await
 }

@@ -7,10 +7,9 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
 use std::time::Duration;
 
+use crate::harness::{EVENT_TIMEOUT, Sub, TestSite, next, put, rpc, subscribe};
 use anyhow::{Context, Result};
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -18,7 +17,6 @@ use cairn_protocol::messages::{
     StoneModel, StoneTruth,
 };
 use cairn_protocol::{Id, ServiceName};
-use harness::{EVENT_TIMEOUT, Sub, TestSite, next, put, rpc, subscribe};
 use tokio::time::Instant;
 
 async fn joints(session: &zenoh::Session, key: String) -> Result<JointState> {

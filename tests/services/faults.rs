@@ -5,15 +5,13 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
 use std::time::{SystemTime, UNIX_EPOCH};
 
+use crate::harness::{EVENT_TIMEOUT, START_TIMEOUT, TestSite, next, put, subscribe};
 use anyhow::Result;
 use cairn_fabric::probe;
 use cairn_protocol::ServiceName;
 use cairn_protocol::messages::{Clock, ClockMode, Rejected};
-use harness::{EVENT_TIMEOUT, START_TIMEOUT, TestSite, next, put, subscribe};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_service_whose_worker_dies_leaves_liveliness_and_exits_with_the_reason() -> Result<()> {

@@ -7,8 +7,7 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod harness;
-
+use crate::harness::{EVENT_TIMEOUT, TestSite, rpc};
 use anyhow::{Context, Result};
 use cairn_fabric::probe;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
@@ -18,7 +17,6 @@ use cairn_protocol::messages::{
 };
 use cairn_protocol::{F32x3Blob, Message, ServiceName, SiteKeys, Stamped};
 use cairn_site_config::JOINT_NAMES;
-use harness::{EVENT_TIMEOUT, TestSite, rpc};
 use tokio::time::Instant;
 
 const MS: u64 = 1_000_000;
