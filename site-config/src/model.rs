@@ -25,6 +25,9 @@ pub struct SiteConfig {
     /// Where the viewer sends what it logs.
     #[serde(default)]
     pub viewer: ViewerConfig,
+    /// How often the viewer records each stream; every field defaults.
+    #[serde(default)]
+    pub viewer_streams: crate::params::ViewerStreamParams,
     /// Mapping's stage parameters; every field defaults.
     #[serde(default)]
     pub mapping: crate::params::MappingConfig,

@@ -1121,3 +1121,48 @@ mod tests {
         );
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Viewer.
+
+/// `[viewer_streams]`: how often the viewer records each stream, in site time. The machine and
+/// mapping publish far faster than anyone watches (both LiDARs at 10 Hz, poses at 200 Hz, the map
+/// every 2 s): recorded whole, a demo writes about 2 MB/s. Messages between two recorded ones
+/// are counted and skipped; alerts, rejections, the mission's state, operator commands, stone
+/// models and plans are always recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ViewerStreamParams {
+    /// One LiDAR scan per sensor per this period, s (default 1; 0 records every scan).
+    pub lidar_period_s: f64,
+    /// Every n-th point of a recorded LiDAR scan (default 4; 1 keeps them all).
+    pub lidar_point_stride: usize,
+    /// One pose per frame (cabin, gripper) per this period, s (default 0.1).
+    pub pose_period_s: f64,
+    /// One dense map per this period, s (default 20): the map is the largest message.
+    pub map_period_s: f64,
+    /// One set of stone detections per this period, s (default 2).
+    pub detections_period_s: f64,
+}
+
+impl Default for ViewerStreamParams {
+    fn default() -> Self {
+        Self {
+            lidar_period_s: 1.0,
+            lidar_point_stride: 4,
+            pose_period_s: 0.1,
+            map_period_s: 20.0,
+            detections_period_s: 2.0,
+        }
+    }
+}
+
+impl Check for ViewerStreamParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        p.length(at, "lidar_period_s", self.lidar_period_s, 0.0, 3600.0);
+        p.count(at, "lidar_point_stride", self.lidar_point_stride, 1, 1000);
+        p.length(at, "pose_period_s", self.pose_period_s, 0.0, 3600.0);
+        p.length(at, "map_period_s", self.map_period_s, 0.0, 3600.0);
+        p.length(at, "detections_period_s", self.detections_period_s, 0.0, 3600.0);
+    }
+}

@@ -5,6 +5,7 @@ use cairn_protocol::messages::{
     Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections, StoneModel,
 };
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
+use cairn_site_config::params::ViewerStreamParams;
 use rerun::RecordingStream;
 
 /// The timeline every message is placed on, by its stamp.
@@ -17,11 +18,37 @@ pub enum Logged {
     At(String),
     /// A type the viewer does not show (yet).
     Skipped,
+    /// Within its stream's period of the last one recorded (`[viewer_streams]`).
+    Decimated,
 }
 
 pub struct Bridge {
     rec: RecordingStream,
     keys: SiteKeys,
+    streams: ViewerStreamParams,
+    decimator: Decimator,
+}
+
+/// Keeps at most one message per period on each entity path, by the messages' site time.
+#[derive(Debug, Default)]
+struct Decimator {
+    last_recorded_ns: std::collections::HashMap<String, u64>,
+}
+
+impl Decimator {
+    /// Whether a message stamped `stamp_ns` on `path` is due. A stamp before the last recorded
+    /// one (a restarted clock) is due, so that a restart never silences a stream.
+    fn due(&mut self, path: &str, stamp_ns: u64, period_s: f64) -> bool {
+        // Saturating: a period the site file bounds to an hour fits easily.
+        let period_ns = (period_s * 1e9) as u64;
+        match self.last_recorded_ns.get(path) {
+            Some(&last) if period_ns > 0 && stamp_ns >= last && stamp_ns - last < period_ns => false,
+            _ => {
+                self.last_recorded_ns.insert(path.to_string(), stamp_ns);
+                true
+            }
+        }
+    }
 }
 
 fn text_level(severity: Severity) -> rerun::TextLogLevel {
@@ -33,8 +60,13 @@ fn text_level(severity: Severity) -> rerun::TextLogLevel {
 }
 
 impl Bridge {
-    pub fn new(rec: RecordingStream, keys: SiteKeys) -> Self {
-        Self { rec, keys }
+    pub fn new(rec: RecordingStream, keys: SiteKeys, streams: ViewerStreamParams) -> Self {
+        Self {
+            rec,
+            keys,
+            streams,
+            decimator: Decimator::default(),
+        }
     }
 
     pub fn recording(&self) -> &RecordingStream {
@@ -95,16 +127,24 @@ impl Bridge {
             }
             s if s == PointCloud::SCHEMA => {
                 let side = LidarSide::BOTH.into_iter().find(|&side| self.keys.lidar(side) == key);
-                let path = match side {
-                    Some(side) => format!("world/excavator/lidar/{}", side.as_str()),
-                    None if key == self.keys.map() => "world/map/points".to_string(),
+                let (path, period_s, stride) = match side {
+                    Some(side) => (
+                        format!("world/excavator/lidar/{}", side.as_str()),
+                        self.streams.lidar_period_s,
+                        self.streams.lidar_point_stride.max(1),
+                    ),
+                    None if key == self.keys.map() => ("world/map/points".to_string(), self.streams.map_period_s, 1),
                     None => return Ok(Logged::Skipped),
                 };
                 let m = self.decode_at::<PointCloud>(bytes)?;
+                if !self.decimator.due(&path, m.stamp_ns, period_s) {
+                    return Ok(Logged::Decimated);
+                }
                 let points = m.body.points.to_vec("points").map_err(|e| DecodeError::Malformed {
                     schema: PointCloud::SCHEMA,
                     detail: e.to_string(),
                 })?;
+                let points: Vec<[f32; 3]> = points.into_iter().step_by(stride).collect();
                 if let Err(e) = self
                     .rec
                     .log(path.as_str(), &rerun::Points3D::new(points).with_radii([0.02]))
@@ -122,6 +162,9 @@ impl Bridge {
                     return Ok(Logged::Skipped);
                 };
                 let m = self.decode_at::<PoseEstimate>(bytes)?;
+                if !self.decimator.due(path, m.stamp_ns, self.streams.pose_period_s) {
+                    return Ok(Logged::Decimated);
+                }
                 let p = m.body.world_from_frame;
                 let t = p.translation.map(|v| v as f32);
                 let q = p.rotation_xyzw.map(|v| v as f32);
@@ -134,6 +177,9 @@ impl Bridge {
             s if s == StoneDetections::SCHEMA => {
                 const PATH: &str = "world/stones/detected";
                 let m = self.decode_at::<StoneDetections>(bytes)?;
+                if !self.decimator.due(PATH, m.stamp_ns, self.streams.detections_period_s) {
+                    return Ok(Logged::Decimated);
+                }
                 let d = &m.body.detections;
                 let centres: Vec<[f32; 3]> = d.iter().map(|d| d.centroid.map(|v| v as f32)).collect();
                 let half: Vec<[f32; 3]> = d.iter().map(|d| d.extent.map(|v| v as f32 / 2.0)).collect();
@@ -182,6 +228,8 @@ impl Bridge {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use cairn_protocol::messages::{MissionStep, Ping};
     use cairn_protocol::{Id, encode};
 
@@ -190,9 +238,108 @@ mod tests {
     fn bridge() -> (Bridge, rerun::sink::MemorySinkStorage) {
         let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
         (
-            Bridge::new(rec, SiteKeys::new(Id::parse("site", "t").unwrap())),
+            Bridge::new(
+                rec,
+                SiteKeys::new(Id::parse("site", "t").unwrap()),
+                ViewerStreamParams::default(),
+            ),
             storage,
         )
+    }
+
+    /// Messages at the machine's and mapping's real rates for `seconds` of site time; returns the
+    /// recording's size in bytes and how many messages were recorded on each path.
+    fn record_streams(streams: ViewerStreamParams, seconds: u64) -> (usize, BTreeMap<String, usize>) {
+        let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
+        let mut b = Bridge::new(rec, keys.clone(), streams);
+        let scan: Vec<[f32; 3]> = (0..7_800).map(|i| [i as f32 * 1e-3, 2.0, 0.1]).collect();
+        let map: Vec<[f32; 3]> = (0..100_000).map(|i| [i as f32 * 1e-4, 3.0, 0.0]).collect();
+        let mut recorded = BTreeMap::new();
+        let mut count = |logged: Logged| {
+            if let Logged::At(path) = logged {
+                *recorded.entry(path).or_insert(0) += 1;
+            }
+        };
+        const MS: u64 = 1_000_000;
+        for ms in (0..seconds * 1000).step_by(5) {
+            let stamp_ns = 1_000 * MS + ms * MS;
+            let pose = PoseEstimate {
+                world_from_frame: cairn_protocol::messages::Pose::IDENTITY,
+                std_dev: [0.01; 6],
+            };
+            let bytes = encode(&Stamped::new(0, stamp_ns, "cabin", "mapping@t", pose)).unwrap();
+            count(b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &bytes).unwrap());
+            if ms % 100 == 0 {
+                for side in LidarSide::BOTH {
+                    let cloud = PointCloud::from_points(&scan);
+                    let bytes = encode(&Stamped::new(0, stamp_ns, "world", "sim@t", cloud)).unwrap();
+                    count(b.log(&keys.lidar(side), PointCloud::SCHEMA, &bytes).unwrap());
+                }
+            }
+            if ms % 2000 == 0 {
+                let bytes = encode(&Stamped::new(
+                    0,
+                    stamp_ns,
+                    "world",
+                    "mapping@t",
+                    PointCloud::from_points(&map),
+                ))
+                .unwrap();
+                count(b.log(&keys.map(), PointCloud::SCHEMA, &bytes).unwrap());
+            }
+        }
+        b.recording().flush_blocking().unwrap();
+        let bytes = rerun::sink::MemorySinkStorage::concat_memory_sinks_as_bytes(&[&storage]).unwrap();
+        (bytes.len(), recorded)
+    }
+
+    /// A 15-minute demo must record under 300 MB (issue #13): the default periods keep the
+    /// recording to a small share of that, while every stream still shows at its period.
+    #[test]
+    fn the_default_stream_periods_keep_a_demo_recording_small() {
+        let seconds = 20;
+        let (bytes, recorded) = record_streams(ViewerStreamParams::default(), seconds);
+        let per_demo = bytes as f64 / seconds as f64 * 15.0 * 60.0;
+        assert!(
+            per_demo < 150.0e6,
+            "{bytes} bytes in {seconds} s: {:.0} MB per 15 minutes",
+            per_demo / 1e6
+        );
+        assert_eq!(recorded["world/excavator/lidar/left"], 20, "{recorded:?}");
+        assert_eq!(recorded["world/excavator/lidar/right"], 20, "{recorded:?}");
+        assert_eq!(recorded["world/excavator/cabin"], 200, "{recorded:?}");
+        assert_eq!(recorded["world/map/points"], 1, "{recorded:?}");
+
+        // Recorded whole, the same streams are several times the size: the periods are what
+        // keep it small.
+        let everything = ViewerStreamParams {
+            lidar_period_s: 0.0,
+            lidar_point_stride: 1,
+            pose_period_s: 0.0,
+            map_period_s: 0.0,
+            detections_period_s: 0.0,
+        };
+        let (all_bytes, all) = record_streams(everything, 4);
+        assert_eq!(all["world/excavator/lidar/left"], 40, "{all:?}");
+        assert!(
+            all_bytes as f64 / 4.0 > 5.0 * bytes as f64 / seconds as f64,
+            "{all_bytes} vs {bytes}"
+        );
+    }
+
+    #[test]
+    fn a_restarted_clock_does_not_silence_a_stream() {
+        let mut decimator = Decimator::default();
+        assert!(decimator.due("p", 10_000_000_000, 1.0));
+        assert!(!decimator.due("p", 10_500_000_000, 1.0));
+        assert!(decimator.due("p", 11_000_000_000, 1.0));
+        assert!(
+            decimator.due("p", 2_000_000_000, 1.0),
+            "a stamp from before is a restart"
+        );
+        assert!(!decimator.due("p", 2_100_000_000, 1.0));
+        assert!(decimator.due("q", 2_100_000_000, 1.0), "paths are apart");
     }
 
     #[test]

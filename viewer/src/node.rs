@@ -8,7 +8,7 @@ use cairn_fabric::{Node, ShutdownReason};
 use cairn_protocol::DecodeError;
 use cairn_site_config::ViewerConfig;
 
-use crate::bridge::Bridge;
+use crate::bridge::{Bridge, Logged};
 
 fn recording(node: &Node) -> anyhow::Result<rerun::RecordingStream> {
     let site = node.site();
@@ -47,14 +47,19 @@ fn recording(node: &Node) -> anyhow::Result<rerun::RecordingStream> {
 
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let rec = recording(&node)?;
-    let bridge = Arc::new(Mutex::new(Bridge::new(rec.clone(), node.keys().clone())));
+    let streams = node.site().viewer_streams.clone();
+    let bridge = Arc::new(Mutex::new(Bridge::new(rec.clone(), node.keys().clone(), streams)));
+    let decimated = node.metric("messages_decimated");
     let all = node.keys().all();
     node.subscribe_any(&all, move |key, schema, bytes| {
         let mut bridge = bridge.lock().map_err(|_| DecodeError::Malformed {
             schema: "viewer",
             detail: "the bridge's lock is poisoned".into(),
         })?;
-        bridge.log(key, schema, bytes).map(|_| ())
+        if bridge.log(key, schema, bytes)? == Logged::Decimated {
+            decimated.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        Ok(())
     })
     .await?;
     let reason = node.alive_until_shutdown().await?;
