@@ -1,6 +1,7 @@
 //! `cairn`: run a router, a service, the whole site on this machine, or look at who is alive.
 
 mod bench;
+mod op;
 mod status;
 mod up;
 
@@ -85,6 +86,25 @@ enum Command {
         json: bool,
         /// How long to wait for answers.
         #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+    },
+    /// Send an operator command to the site (`operator/command`): any console may e-stop.
+    Op {
+        #[command(subcommand)]
+        action: op::OpAction,
+        #[command(flatten)]
+        site: SiteArgs,
+        /// Which machine's router to send through; defaults to the first of the site.
+        #[arg(long, global = true)]
+        machine: Option<String>,
+        /// Who is sending it (default: $USER@host).
+        #[arg(long, global = true)]
+        operator: Option<String>,
+        /// Why, for the log.
+        #[arg(long, global = true, default_value = "")]
+        reason: String,
+        /// How long an e-stop waits for the machine's confirmation.
+        #[arg(long, global = true, default_value_t = 2000)]
         timeout_ms: u64,
     },
     /// Check a site file and print what it describes.
@@ -189,6 +209,26 @@ async fn run(cli: Cli) -> Result<()> {
             let site = site.load()?;
             let machine = pick_machine(&site, machine.as_deref())?;
             status::run(&site, &machine, json, std::time::Duration::from_millis(timeout_ms)).await
+        }
+        Command::Op {
+            action,
+            site,
+            machine,
+            operator,
+            reason,
+            timeout_ms,
+        } => {
+            let site = site.load()?;
+            let machine = pick_machine(&site, machine.as_deref())?;
+            op::run(
+                &site,
+                &machine,
+                &action,
+                operator,
+                reason,
+                std::time::Duration::from_millis(timeout_ms),
+            )
+            .await
         }
         Command::Check { site } => {
             let site = site.load()?;

@@ -559,6 +559,12 @@ pub enum OperatorAction {
     Pause,
     Resume,
     Abort,
+    /// Take the wall planner's `alternative`-th placement (0 is its best) for the next stone.
+    Choose {
+        alternative: u32,
+    },
+    /// Go ahead with the flip and regrasp the sequencer proposed for the stone in hand.
+    ConfirmFlip,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -9,10 +9,7 @@ use crate::harness::{Sub, TestSite, next, put, subscribe};
 use anyhow::Result;
 use cairn_protocol::ServiceName;
 use cairn_protocol::keys::LidarSide;
-use cairn_protocol::messages::{
-    Alert, Clock, JointState, JointTrajectory, OperatorAction, OperatorCommand, PointCloud, SimScenario,
-    TrajectoryPoint,
-};
+use cairn_protocol::messages::{Alert, Clock, JointState, JointTrajectory, PointCloud, SimScenario, TrajectoryPoint};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
@@ -81,12 +78,11 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
     assert_eq!(alert.body.code, "grip_force_limit", "{alert:?}");
     assert_eq!(alert.body.subject.as_deref(), Some("gripper command 43"));
 
-    let stop = OperatorCommand {
-        action: OperatorAction::EStop,
-        operator: "test".into(),
-        reason: "drill".into(),
-    };
-    put(&session, k.operator_command(), stop).await?;
+    // The operator's e-stop, as a person sends it, comes back confirmed by the machine.
+    let said = site
+        .cairn(&["op", "estop", "--operator", "test", "--reason", "drill"])
+        .await?;
+    assert!(said.contains("machine confirmed: e-stop by test: drill"), "{said}");
     let alert = next::<Alert>(&alerts).await?;
     assert_eq!(alert.body.code, "estop");
     put(&session, k.cmd_trajectory(), one_joint(42, "cabin_yaw", 0.5)).await?;

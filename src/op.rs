@@ -1,0 +1,124 @@
+//! `cairn op`: an operator's command to the site, on `operator/command`. An e-stop waits for the
+//! machine to confirm it and says so; an unconfirmed e-stop is an error, so that a script or a
+//! person never takes silence for a stopped machine.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use cairn_fabric::probe;
+use cairn_protocol::messages::{Alert, OperatorAction, OperatorCommand};
+use cairn_protocol::{Id, SiteKeys, Stamped, decode, encode};
+use cairn_site_config::SiteConfig;
+
+/// What an operator can ask, as `cairn op` spells it.
+#[derive(clap::Subcommand, Clone, Debug)]
+pub enum OpAction {
+    /// Stop all motion now; waits for the machine to confirm.
+    Estop,
+    /// Clear an e-stop; motion resumes only on new commands.
+    ClearEstop,
+    /// Pause the mission after the current motion.
+    Pause,
+    /// Resume a paused mission.
+    Resume,
+    /// Abort the mission: the machine halts and the sequencer stops.
+    Abort,
+    /// Take the planner's N-th alternative (0 = its best) for the next stone.
+    Choose { alternative: u32 },
+    /// Go ahead with the proposed flip and regrasp.
+    ConfirmFlip,
+}
+
+impl OpAction {
+    fn action(&self) -> OperatorAction {
+        match *self {
+            OpAction::Estop => OperatorAction::EStop,
+            OpAction::ClearEstop => OperatorAction::ClearEStop,
+            OpAction::Pause => OperatorAction::Pause,
+            OpAction::Resume => OperatorAction::Resume,
+            OpAction::Abort => OperatorAction::Abort,
+            OpAction::Choose { alternative } => OperatorAction::Choose { alternative },
+            OpAction::ConfirmFlip => OperatorAction::ConfirmFlip,
+        }
+    }
+}
+
+/// Who is at the console: `$USER@host`, or `operator`.
+fn default_operator() -> String {
+    let user = std::env::var("USER").unwrap_or_else(|_| "operator".into());
+    let host = std::fs::read_to_string("/etc/hostname").unwrap_or_default();
+    match host.trim() {
+        "" => user,
+        host => format!("{user}@{host}"),
+    }
+}
+
+pub async fn run(
+    site: &SiteConfig,
+    machine: &Id,
+    action: &OpAction,
+    operator: Option<String>,
+    reason: String,
+    timeout: Duration,
+) -> Result<()> {
+    let keys = SiteKeys::new(site.site_id().clone());
+    let session = probe::open_observer(site, machine).await?;
+    let command = OperatorCommand {
+        action: action.action(),
+        operator: operator.unwrap_or_else(default_operator),
+        reason,
+    };
+    // Listen for the machine's answer before asking, so that a fast answer is not missed
+    // (zenoh's default handler is a bounded queue).
+    let alerts = session
+        .declare_subscriber(keys.machine_alert())
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot subscribe to the machine's alerts: {e}"))?;
+    let stamp_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let bytes = encode(&Stamped::new(0, stamp_ns, "", "operator", command.clone()))?;
+    session
+        .put(keys.operator_command(), bytes)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot send the command: {e}"))?;
+    let confirmed = match command.action {
+        OperatorAction::EStop => Some("estop"),
+        OperatorAction::ClearEStop => Some("estop_cleared"),
+        _ => None,
+    };
+    let Some(code) = confirmed else {
+        println!("sent {:?} as {}", command.action, command.operator);
+        session.close().await.ok();
+        return Ok(());
+    };
+    let answer = tokio::time::timeout(timeout, async {
+        while let Ok(sample) = alerts.recv_async().await {
+            if let Ok(alert) = decode::<Alert>(&sample.payload().to_bytes())
+                && alert.body.code == code
+            {
+                return Some(alert.body);
+            }
+        }
+        None
+    })
+    .await;
+    session.close().await.ok();
+    let outcome: Result<()> = match answer {
+        Ok(Some(alert)) => {
+            println!("machine confirmed: {}", alert.message);
+            Ok(())
+        }
+        // Clearing an e-stop that was not set gets no answer: say so rather than fail.
+        _ if code == "estop_cleared" => {
+            println!("sent; the machine did not answer (it was not e-stopped, or is not running)");
+            Ok(())
+        }
+        _ => bail!(
+            "the e-stop was sent, but the machine did not confirm it within {} ms: check the machine directly",
+            timeout.as_millis()
+        ),
+    };
+    outcome.context("cairn op")
+}
