@@ -1143,6 +1143,8 @@ pub struct ViewerStreamParams {
     pub map_period_s: f64,
     /// One set of stone detections per this period, s (default 2).
     pub detections_period_s: f64,
+    /// One elevation grid per this period, s (default 20).
+    pub elevation_period_s: f64,
 }
 
 impl Default for ViewerStreamParams {
@@ -1153,6 +1155,7 @@ impl Default for ViewerStreamParams {
             pose_period_s: 0.1,
             map_period_s: 20.0,
             detections_period_s: 2.0,
+            elevation_period_s: 20.0,
         }
     }
 }
@@ -1164,5 +1167,6 @@ impl Check for ViewerStreamParams {
         p.length(at, "pose_period_s", self.pose_period_s, 0.0, 3600.0);
         p.length(at, "map_period_s", self.map_period_s, 0.0, 3600.0);
         p.length(at, "detections_period_s", self.detections_period_s, 0.0, 3600.0);
+        p.length(at, "elevation_period_s", self.elevation_period_s, 0.0, 3600.0);
     }
 }

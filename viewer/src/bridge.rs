@@ -2,7 +2,8 @@
 
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections, StoneModel,
+    Alert, ElevationGrid, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections,
+    StoneModel,
 };
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use cairn_site_config::params::ViewerStreamParams;
@@ -192,6 +193,19 @@ impl Bridge {
                 }
                 Logged::At(PATH.to_string())
             }
+            s if s == ElevationGrid::SCHEMA => {
+                const PATH: &str = "world/map/elevation";
+                let m = self.decode_at::<ElevationGrid>(bytes)?;
+                if !self.decimator.due(PATH, m.stamp_ns, self.streams.elevation_period_s) {
+                    return Ok(Logged::Decimated);
+                }
+                let (vertices, triangles) = elevation_mesh(&m.body)?;
+                let mesh = rerun::Mesh3D::new(vertices).with_triangle_indices(triangles);
+                if let Err(e) = self.rec.log(PATH, &mesh) {
+                    tracing::warn!(path = PATH, "rerun refused a mesh: {e}");
+                }
+                Logged::At(PATH.to_string())
+            }
             s if s == StoneModel::SCHEMA => {
                 let m = self.decode_at::<StoneModel>(bytes)?;
                 let path = format!("world/inventory/{}", m.body.stone_id);
@@ -224,6 +238,54 @@ impl Bridge {
             _ => Logged::Skipped,
         })
     }
+}
+
+/// The grid as a surface through its cells' centres: two triangles for each square of four
+/// seen cells; unseen (NaN) cells leave holes.
+fn elevation_mesh(grid: &ElevationGrid) -> Result<(Vec<[f32; 3]>, Vec<[u32; 3]>), DecodeError> {
+    let invalid = |detail: String| DecodeError::Invalid {
+        schema: ElevationGrid::SCHEMA,
+        detail,
+    };
+    let heights = grid.heights.to_vec("heights").map_err(|e| invalid(e.to_string()))?;
+    let (columns, rows) = (grid.columns as usize, grid.rows as usize);
+    if columns.checked_mul(rows) != Some(heights.len()) {
+        return Err(invalid(format!(
+            "{columns} × {rows} cells but {} heights",
+            heights.len()
+        )));
+    }
+    if !(grid.cell_size > 0.0 && grid.cell_size.is_finite() && grid.origin.iter().all(|v| v.is_finite())) {
+        return Err(invalid(format!(
+            "cell size {} and origin {:?} must be finite, the size positive",
+            grid.cell_size, grid.origin
+        )));
+    }
+    let mut index = vec![u32::MAX; heights.len()];
+    let mut vertices = Vec::new();
+    for (i, &h) in heights.iter().enumerate() {
+        if h.is_finite() {
+            index[i] = vertices.len() as u32;
+            let (c, r) = ((i % columns) as f64, (i / columns) as f64);
+            vertices.push([
+                (grid.origin[0] + (c + 0.5) * grid.cell_size) as f32,
+                (grid.origin[1] + (r + 0.5) * grid.cell_size) as f32,
+                h,
+            ]);
+        }
+    }
+    let mut triangles = Vec::new();
+    for r in 0..rows.saturating_sub(1) {
+        for c in 0..columns.saturating_sub(1) {
+            let at = |dc: usize, dr: usize| index[(r + dr) * columns + c + dc];
+            let (a, b, d, e) = (at(0, 0), at(1, 0), at(0, 1), at(1, 1));
+            if [a, b, d, e].iter().all(|&v| v != u32::MAX) {
+                triangles.push([a, b, e]);
+                triangles.push([a, e, d]);
+            }
+        }
+    }
+    Ok((vertices, triangles))
 }
 
 #[cfg(test)]
@@ -319,6 +381,7 @@ mod tests {
             pose_period_s: 0.0,
             map_period_s: 0.0,
             detections_period_s: 0.0,
+            elevation_period_s: 0.0,
         };
         let (all_bytes, all) = record_streams(everything, 4);
         assert_eq!(all["world/excavator/lidar/left"], 40, "{all:?}");
@@ -326,6 +389,35 @@ mod tests {
             all_bytes as f64 / 4.0 > 5.0 * bytes as f64 / seconds as f64,
             "{all_bytes} vs {bytes}"
         );
+    }
+
+    #[test]
+    fn the_elevation_grid_becomes_a_surface_with_holes_where_nothing_was_seen() {
+        let nan = f32::NAN;
+        // 3 × 2 cells; the top-right one unseen.
+        let grid = ElevationGrid {
+            origin: [10.0, 20.0],
+            cell_size: 0.5,
+            columns: 3,
+            rows: 2,
+            heights: cairn_protocol::F32Blob::from_slice(&[1.0, 1.5, 2.0, 1.0, 1.0, nan]),
+        };
+        let (vertices, triangles) = elevation_mesh(&grid).unwrap();
+        assert_eq!(vertices.len(), 5);
+        assert_eq!(vertices[0], [10.25, 20.25, 1.0]);
+        assert_eq!(vertices[4], [10.75, 20.75, 1.0]);
+        assert_eq!(triangles.len(), 2, "only the left square has four seen corners");
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
+        let (mut b, _storage) = bridge();
+        let bytes = encode(&Stamped::new(0, 1, "world", "mapping@t", grid.clone())).unwrap();
+        assert_eq!(
+            b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap(),
+            Logged::At("world/map/elevation".into())
+        );
+        let ragged = ElevationGrid { rows: 3, ..grid };
+        let bytes = encode(&Stamped::new(0, 30_000_000_000, "world", "mapping@t", ragged)).unwrap();
+        let error = b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap_err();
+        assert!(error.to_string().contains("3 × 3 cells but 6 heights"), "{error}");
     }
 
     #[test]
