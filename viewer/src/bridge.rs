@@ -242,7 +242,7 @@ impl Bridge {
 
 /// The grid as a surface through its cells' centres: two triangles for each square of four
 /// seen cells; unseen (NaN) cells leave holes.
-fn elevation_mesh(grid: &ElevationGrid) -> Result<(Vec<[f32; 3]>, Vec<[u32; 3]>), DecodeError> {
+fn elevation_mesh(grid: &ElevationGrid) -> Result<cairn_protocol::messages::DecodedMesh, DecodeError> {
     let invalid = |detail: String| DecodeError::Invalid {
         schema: ElevationGrid::SCHEMA,
         detail,
