@@ -1,9 +1,12 @@
 //! From cairn messages to rerun entities.
 
+use cairn_geometry::convert::isometry_from_pose;
+use cairn_geometry::joint_history::check_joint_state;
+use cairn_geometry::kinematics::{Joints, MachineModel};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, ElevationGrid, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity, StoneDetections,
-    StoneModel,
+    Alert, ElevationGrid, JointState, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity,
+    StoneDetections, StoneModel,
 };
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use cairn_site_config::params::ViewerStreamParams;
@@ -28,6 +31,10 @@ pub struct Bridge {
     keys: SiteKeys,
     streams: ViewerStreamParams,
     decimator: Decimator,
+    /// The machine's links are drawn from its joints and mapping's cabin pose.
+    machine: MachineModel,
+    joints: [f64; 6],
+    world_from_cabin: Option<nalgebra::Isometry3<f64>>,
 }
 
 /// Keeps at most one message per period on each entity path, by the messages' site time.
@@ -61,13 +68,56 @@ fn text_level(severity: Severity) -> rerun::TextLogLevel {
 }
 
 impl Bridge {
-    pub fn new(rec: RecordingStream, keys: SiteKeys, streams: ViewerStreamParams) -> Self {
+    pub fn new(rec: RecordingStream, keys: SiteKeys, streams: ViewerStreamParams, machine: MachineModel) -> Self {
         Self {
             rec,
             keys,
             streams,
             decimator: Decimator::default(),
+            machine,
+            joints: [f64::NAN; 6],
+            world_from_cabin: None,
         }
+    }
+
+    /// Draws the machine's links as boxes (`world/excavator/links`): the chassis from mapping's
+    /// cabin pose and the cabin's yaw, the arm by forward kinematics, the same model the twin,
+    /// the self-filter and the planners use. Nothing until both a pose and every joint arrived.
+    fn log_links(&mut self) -> Logged {
+        const PATH: &str = "world/excavator/links";
+        let (Some(world_from_cabin), true) = (self.world_from_cabin, self.joints.iter().all(|v| v.is_finite())) else {
+            return Logged::Skipped;
+        };
+        let joints = Joints::from_array(self.joints);
+        let g = &self.machine.geometry;
+        let cabin_from_chassis = (nalgebra::Isometry3::translation(
+            g.chassis_from_cabin[0],
+            g.chassis_from_cabin[1],
+            g.chassis_from_cabin[2],
+        ) * nalgebra::Isometry3::rotation(nalgebra::Vector3::z() * joints.cabin_yaw))
+        .inverse();
+        let poses = self.machine.forward(&(world_from_cabin * cabin_from_chassis), &joints);
+        let boxes = self.machine.link_boxes(&poses);
+        let centres: Vec<[f32; 3]> = boxes
+            .iter()
+            .map(|(_, pose, _)| pose.translation.vector.cast::<f32>().into())
+            .collect();
+        let half: Vec<[f32; 3]> = boxes.iter().map(|(_, _, h)| h.cast::<f32>().into()).collect();
+        let rotations: Vec<rerun::Quaternion> = boxes
+            .iter()
+            .map(|(_, pose, _)| {
+                let q = pose.rotation.coords.cast::<f32>();
+                rerun::Quaternion::from_xyzw([q.x, q.y, q.z, q.w])
+            })
+            .collect();
+        let labels: Vec<&str> = boxes.iter().map(|(name, _, _)| *name).collect();
+        let links = rerun::Boxes3D::from_centers_and_half_sizes(centres, half)
+            .with_quaternions(rotations)
+            .with_labels(labels);
+        if let Err(e) = self.rec.log(PATH, &links) {
+            tracing::warn!(path = PATH, "rerun refused boxes: {e}");
+        }
+        Logged::At(PATH.to_string())
     }
 
     pub fn recording(&self) -> &RecordingStream {
@@ -163,6 +213,9 @@ impl Bridge {
                     return Ok(Logged::Skipped);
                 };
                 let m = self.decode_at::<PoseEstimate>(bytes)?;
+                if path == "world/excavator/cabin" {
+                    self.world_from_cabin = isometry_from_pose("the cabin's pose", &m.body.world_from_frame).ok();
+                }
                 if !self.decimator.due(path, m.stamp_ns, self.streams.pose_period_s) {
                     return Ok(Logged::Decimated);
                 }
@@ -192,6 +245,29 @@ impl Bridge {
                     tracing::warn!(path = PATH, "rerun refused boxes: {e}");
                 }
                 Logged::At(PATH.to_string())
+            }
+            s if s == JointState::SCHEMA => {
+                if key != self.keys.joint_states() {
+                    return Ok(Logged::Skipped);
+                }
+                let m = self.decode_at::<JointState>(bytes)?;
+                check_joint_state(&m.body).map_err(|e| DecodeError::Invalid {
+                    schema: JointState::SCHEMA,
+                    detail: e.to_string(),
+                })?;
+                // Every state merges, so that the next drawing has the newest of each joint.
+                for (name, &value) in m.body.names.iter().zip(&m.body.positions) {
+                    if let Some(i) = Joints::index(name) {
+                        self.joints[i] = value;
+                    }
+                }
+                if !self
+                    .decimator
+                    .due("world/excavator/links", m.stamp_ns, self.streams.pose_period_s)
+                {
+                    return Ok(Logged::Decimated);
+                }
+                self.log_links()
             }
             s if s == ElevationGrid::SCHEMA => {
                 const PATH: &str = "world/map/elevation";
@@ -304,6 +380,7 @@ mod tests {
                 rec,
                 SiteKeys::new(Id::parse("site", "t").unwrap()),
                 ViewerStreamParams::default(),
+                MachineModel::new(Default::default()),
             ),
             storage,
         )
@@ -314,7 +391,7 @@ mod tests {
     fn record_streams(streams: ViewerStreamParams, seconds: u64) -> (usize, BTreeMap<String, usize>) {
         let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
         let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
-        let mut b = Bridge::new(rec, keys.clone(), streams);
+        let mut b = Bridge::new(rec, keys.clone(), streams, MachineModel::new(Default::default()));
         let scan: Vec<[f32; 3]> = (0..7_800).map(|i| [i as f32 * 1e-3, 2.0, 0.1]).collect();
         let map: Vec<[f32; 3]> = (0..100_000).map(|i| [i as f32 * 1e-4, 3.0, 0.0]).collect();
         let mut recorded = BTreeMap::new();
@@ -418,6 +495,58 @@ mod tests {
         let bytes = encode(&Stamped::new(0, 30_000_000_000, "world", "mapping@t", ragged)).unwrap();
         let error = b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap_err();
         assert!(error.to_string().contains("3 × 3 cells but 6 heights"), "{error}");
+    }
+
+    #[test]
+    fn the_machine_is_drawn_once_its_pose_and_every_joint_are_known() {
+        let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
+        let (mut b, _storage) = bridge();
+        let joints = |stamp_ns: u64, names: &[&str], positions: &[f64]| {
+            let state = JointState {
+                names: names.iter().map(|n| n.to_string()).collect(),
+                positions: positions.to_vec(),
+                velocities: Vec::new(),
+                efforts: Vec::new(),
+            };
+            encode(&Stamped::new(0, stamp_ns, "", "sim@t", state)).unwrap()
+        };
+        let all = Joints::NAMES;
+        let first = joints(0, &all, &[0.1, 0.5, -1.2, -0.9, 0.0, 0.3]);
+        assert_eq!(
+            b.log(&keys.joint_states(), JointState::SCHEMA, &first).unwrap(),
+            Logged::Skipped,
+            "no pose yet"
+        );
+        let pose = encode(&Stamped::new(
+            0,
+            1,
+            "cabin",
+            "mapping@t",
+            PoseEstimate {
+                world_from_frame: cairn_protocol::messages::Pose::IDENTITY,
+                std_dev: [0.01; 6],
+            },
+        ))
+        .unwrap();
+        b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &pose).unwrap();
+        // A state with only some joints merges into the last full one.
+        let partial = joints(200_000_000, &["boom"], &[0.6]);
+        assert_eq!(
+            b.log(&keys.joint_states(), JointState::SCHEMA, &partial).unwrap(),
+            Logged::At("world/excavator/links".into())
+        );
+        assert_eq!(b.joints[1], 0.6);
+        let soon = joints(210_000_000, &["boom"], &[0.7]);
+        assert_eq!(
+            b.log(&keys.joint_states(), JointState::SCHEMA, &soon).unwrap(),
+            Logged::Decimated
+        );
+        assert_eq!(b.joints[1], 0.7, "a skipped state still updates the joints");
+        let ragged = joints(220_000_000, &["boom", "stick"], &[0.7]);
+        assert!(
+            b.log(&keys.joint_states(), JointState::SCHEMA, &ragged).is_err(),
+            "malformed, even between drawings"
+        );
     }
 
     #[test]

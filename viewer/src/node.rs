@@ -48,7 +48,13 @@ fn recording(node: &Node) -> anyhow::Result<rerun::RecordingStream> {
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let rec = recording(&node)?;
     let streams = node.site().viewer_streams.clone();
-    let bridge = Arc::new(Mutex::new(Bridge::new(rec.clone(), node.keys().clone(), streams)));
+    let machine = cairn_geometry::kinematics::MachineModel::new(node.site().machine.clone());
+    let bridge = Arc::new(Mutex::new(Bridge::new(
+        rec.clone(),
+        node.keys().clone(),
+        streams,
+        machine,
+    )));
     let decimated = node.metric("messages_decimated");
     let all = node.keys().all();
     node.subscribe_any(&all, move |key, schema, bytes| {
