@@ -4,6 +4,7 @@
 //! Loading checks everything and names the file, the field and what is wrong, all problems at
 //! once: an operator fixing a site file in the field should not have to iterate.
 
+pub mod grasp_planner;
 mod model;
 pub mod params;
 mod problems;

@@ -31,6 +31,9 @@ pub struct SiteConfig {
     /// Scanning's stage parameters; every field defaults.
     #[serde(default)]
     pub scanning: crate::params::ScanningConfig,
+    /// The grasp planner's parameters; every field defaults.
+    #[serde(default)]
+    pub grasp_planner: crate::grasp_planner::GraspPlannerParams,
     /// The folder relative paths are resolved against; not part of the file.
     #[serde(skip)]
     pub base_dir: PathBuf,

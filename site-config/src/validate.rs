@@ -70,6 +70,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_machine(&site.machine, &mut p);
     site.mapping.check("mapping", &mut p);
     site.scanning.check("scanning", &mut p);
+    site.grasp_planner.check("grasp_planner", &mut p);
     site.sim.lockstep.check("sim.lockstep", &mut p);
     p.0
 }

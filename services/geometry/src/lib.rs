@@ -5,10 +5,13 @@
 pub mod angle;
 pub mod convert;
 pub mod fit;
+pub mod grip;
 pub mod grid;
 pub mod icp;
+pub mod inverse;
 pub mod joint_history;
 pub mod kinematics;
+pub mod machine_limits;
 pub mod mesh;
 pub mod mesh_io;
 pub mod registration;

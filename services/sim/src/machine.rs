@@ -3,7 +3,7 @@
 //! within the joint speed limits, and stops on e-stop or when commands stop arriving.
 
 use cairn_geometry::Joints;
-use cairn_geometry::kinematics::check_limits;
+use cairn_geometry::machine_limits::{self, ARM};
 use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand,
 };
@@ -125,9 +125,6 @@ impl Servo {
     }
 }
 
-/// Arm joints a trajectory may drive; the gripper has its own command.
-const ARM: [&str; 5] = ["cabin_yaw", "boom", "stick", "wrist_tilt", "wrist_rotate"];
-
 impl Controller {
     pub fn new(limits: LimitsConfig) -> Self {
         Self {
@@ -221,12 +218,7 @@ impl Controller {
             return Self::refuse("malformed_chassis", subject, "position and yaw must be finite".into());
         }
         // The legs must stay on the terrain.
-        let margin = world.model.geometry.leg_spread[0].max(world.model.geometry.leg_spread[1]);
-        let half = [
-            world.terrain.size[0] / 2.0 - margin,
-            world.terrain.size[1] / 2.0 - margin,
-        ];
-        if x.abs() > half[0] || y.abs() > half[1] {
+        if let Some(half) = machine_limits::station_off_terrain(&world.model.geometry, world.terrain.size, x, y) {
             return Self::refuse(
                 "workspace",
                 subject,
@@ -340,47 +332,27 @@ impl Controller {
                 joints[column] = value;
             }
             let joints = Joints::from_array(joints);
-            if let Err(e) = check_limits(&joints, &self.limits.joints) {
-                return Self::refuse("joint_limit", subject, format!("point {i}: {e}"));
-            }
-            let dt = p.time_from_start - previous_time;
-            for &column in &columns {
-                let speed = (joints.to_array()[column] - previous.to_array()[column]).abs() / dt.max(1e-9);
-                let max = self.max_speed(column);
-                if speed > max * 1.001 {
-                    return Self::refuse(
-                        "speed_limit",
-                        subject,
-                        format!(
-                            "point {i}: {} would move at {speed:.3}/s, above its limit of {max}/s",
-                            Joints::NAMES[column]
-                        ),
-                    );
-                }
-            }
-            if let Some(problem) = workspace_problem(world, &joints, self.limits.max_reach) {
-                return Self::refuse("workspace", subject, format!("point {i}: {problem}"));
+            let ground = |x: f64, y: f64| world.terrain.height_at(x, y);
+            if let Err(problem) = machine_limits::check_point(
+                &world.model,
+                &world.world_from_chassis,
+                &self.limits,
+                ground,
+                &columns,
+                i,
+                (previous_time, &previous),
+                (p.time_from_start, &joints),
+            ) {
+                return Self::refuse(problem.code(), subject, problem.to_string());
             }
             points.push((p.time_from_start, p.positions.clone()));
             previous = joints;
             previous_time = p.time_from_start;
         }
-        if let Some((knot, column, change, window)) = self.accel_problem(world, &columns, &points) {
-            let at = if knot == 0 {
-                "at the start".to_string()
-            } else {
-                format!("at point {}", knot - 1)
-            };
-            let demand = change / window;
-            return Self::refuse(
-                "accel_limit",
-                subject,
-                format!(
-                    "{at}: {} would change speed by {change:.3}/s within {window:.2} s, {demand:.2}/s², above its limit of {}/s²",
-                    Joints::NAMES[column],
-                    self.max_accel(column)
-                ),
-            );
+        if let Some(problem) =
+            machine_limits::accel_problem(&self.limits.joints, &world.joints, &self.velocity, &columns, &points)
+        {
+            return Self::refuse(problem.code(), subject, problem.to_string());
         }
         self.braking = false;
         self.active = Some(Active {
@@ -392,38 +364,6 @@ impl Controller {
         });
         self.feed(now_ns);
         Ok(())
-    }
-
-    /// The first point of a trajectory where a joint's velocity would change faster than its
-    /// `max_accel`: (knot, joint, speed change, window s), knot 0 being the start. A trajectory
-    /// is linear between its points, starts from the actuators' velocity now and ends at rest;
-    /// the change at a point must fit within the shorter of the segments either side of it.
-    fn accel_problem(
-        &self,
-        world: &SimWorld,
-        columns: &[usize],
-        points: &[(f64, Vec<f64>)],
-    ) -> Option<(usize, usize, f64, f64)> {
-        let start = world.joints.to_array();
-        for (k, &column) in columns.iter().enumerate() {
-            // (duration, velocity) of each segment, the start's and the end's as instants.
-            let mut segments = vec![(f64::INFINITY, self.velocity[column])];
-            let (mut time, mut position) = (0.0, start[column]);
-            for (t, p) in points {
-                segments.push((t - time, (p[k] - position) / (t - time).max(1e-9)));
-                (time, position) = (*t, p[k]);
-            }
-            segments.push((f64::INFINITY, 0.0));
-            let max = self.max_accel(column);
-            for (knot, pair) in segments.windows(2).enumerate() {
-                let change = (pair[1].1 - pair[0].1).abs();
-                let window = pair[0].0.min(pair[1].0);
-                if change > max * window * 1.001 + 1e-9 {
-                    return Some((knot, column, change, window));
-                }
-            }
-        }
-        None
     }
 
     pub fn command_gripper(&mut self, world: &mut SimWorld, c: &GripperCommand, now_ns: u64) -> Result<(), Refusal> {
@@ -755,27 +695,4 @@ fn interpolate(active: &Active, t: f64) -> Vec<f64> {
         before = (*time, positions.clone());
     }
     before.1
-}
-
-/// Whether `joints` would put the tool beyond the reach limit or into the ground.
-fn workspace_problem(world: &SimWorld, joints: &Joints, max_reach: f64) -> Option<String> {
-    let poses = world.model.forward(&world.world_from_chassis, joints);
-    let tool = Point3::from(poses.world_from_gripper.translation.vector);
-    let axis = poses.world_from_cabin.translation.vector;
-    let reach = ((tool.x - axis.x).powi(2) + (tool.y - axis.y).powi(2)).sqrt();
-    if reach > max_reach {
-        return Some(format!(
-            "the tool would be {reach:.2} m from the cabin axis, beyond the {max_reach} m limit"
-        ));
-    }
-    let ground = world.terrain.height_at(tool.x, tool.y);
-    // The jaws reach half their length below the tool point.
-    let lowest = tool.z - world.model.geometry.jaw_size[0] / 2.0;
-    if lowest < ground - 0.3 {
-        return Some(format!(
-            "the jaws would reach {:.2} m below the ground",
-            ground - lowest
-        ));
-    }
-    None
 }

@@ -6,6 +6,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
+use cairn_geometry::grip::{self, HeldStone, Pads};
+use cairn_geometry::machine_limits::{self, GroundObstacle};
 use cairn_geometry::{Joints, MachineModel};
 use cairn_protocol::messages::{Contact, ContactReport};
 use cairn_site_config::{InventoryConfig, SiteConfig};
@@ -80,33 +82,7 @@ pub struct Hold {
     pub patch_radius: f64,
 }
 
-/// The smallest contact patch a pad makes on rock, m (radius): under tens of kilonewtons the
-/// pad's serrated wear plate beds into the rock over a hand's width even where the shapes
-/// touch at a point.
-pub const MIN_PATCH_RADIUS: f64 = 0.1;
-
-/// What a held stone asks of the grip at one step, and what the grip can give.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GripLoad {
-    /// Force across the jaw axis that friction must carry, N (weight and inertia).
-    pub shear: f64,
-    /// The most shear both pads' friction carries, N: 2 μ F.
-    pub shear_capacity: f64,
-    /// Torque about the jaw axis that friction must carry, N·m (weight's lever and the stone's
-    /// inertia about the axis).
-    pub torque: f64,
-    /// The most torque both pads carry, N·m: 2 μ F r.
-    pub torque_capacity: f64,
-}
-
-impl GripLoad {
-    /// The share of the friction the load uses (elliptic limit of shear and torque); above 1
-    /// the stone slips.
-    pub fn utilisation(&self) -> f64 {
-        let share = |load: f64, capacity: f64| if capacity > 0.0 { load / capacity } else { f64::INFINITY };
-        share(self.shear, self.shear_capacity).hypot(share(self.torque, self.torque_capacity))
-    }
-}
+pub use cairn_geometry::grip::{GripLoad, MIN_PATCH_RADIUS};
 
 /// A held stone slipped out of the jaws: the lock was released.
 #[derive(Debug, Clone, PartialEq)]
@@ -199,6 +175,10 @@ fn heightfield(terrain: &Terrain) -> (HeightField, Pose) {
         HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
         pose,
     )
+}
+
+fn to_vector(v: Vec3) -> Vector3<f64> {
+    Vector3::new(v.x as f64, v.y as f64, v.z as f64)
 }
 
 fn to_vec3(v: &Vector3<f64>) -> Vec3 {
@@ -493,25 +473,19 @@ impl SimWorld {
             }
             _ => (Vector3::zeros(), Vector3::zeros()),
         };
-        let gravity = Vector3::new(0.0, 0.0, -9.81);
-        // What the jaws must apply to the stone.
-        let force = mass * (acceleration - gravity);
-        let axis = world_from_rotator.rotation * hold.jaw_axis;
-        let shear = (force - axis * force.dot(&axis)).norm();
-        let lever = centre_of_mass(world_from_rotator) - world_from_rotator * hold.contact_centre;
-        let world_from_stone = world_from_rotator * hold.rotator_from_stone;
-        let inertia_about_axis = {
-            let local = world_from_stone.rotation.inverse() * axis;
-            local.dot(&(stone.shape.mass.inertia * local))
+        let held = HeldStone {
+            mass,
+            inertia: stone.shape.mass.inertia,
+            world_from_stone: world_from_rotator * hold.rotator_from_stone,
+            contact_centre: world_from_rotator * hold.contact_centre,
+            jaw_axis: world_from_rotator.rotation * hold.jaw_axis,
         };
-        let torque = (lever.cross(&force).dot(&axis) + inertia_about_axis * angular_acceleration.dot(&axis)).abs();
-        let friction = 2.0 * self.jaw_friction * self.grip_force;
-        Some(GripLoad {
-            shear,
-            shear_capacity: friction,
-            torque,
-            torque_capacity: friction * hold.patch_radius,
-        })
+        let pads = Pads {
+            grip_force: self.grip_force,
+            friction: self.jaw_friction,
+            patch_radius: hold.patch_radius,
+        };
+        Some(grip::grip_load(&held, &acceleration, &angular_acceleration, &pads))
     }
 
     fn recheck_grasp(&mut self, world_from_rotator: &Isometry3<f64>) -> Option<GraspLost> {
@@ -623,10 +597,8 @@ impl SimWorld {
                 continue;
             };
             let line = (pr - pl).normalize_or_zero();
-            let cone = self.jaw_friction.atan();
-            let angle_l = (nl.dot(line).clamp(-1.0, 1.0) as f64).acos();
-            let angle_r = (nr.dot(-line).clamp(-1.0, 1.0) as f64).acos();
-            let angle = angle_l.max(angle_r);
+            let cone = grip::friction_cone(self.jaw_friction);
+            let angle = grip::closure_angle(&to_vector(nl), &to_vector(nr), &to_vector(line));
             if angle > cone {
                 let check = GraspCheck::NoForceClosure {
                     stone: i,
@@ -635,9 +607,14 @@ impl SimWorld {
                 };
                 return (check, None);
             }
-            let weight = stone.shape.mass.mass * 9.81;
+            let weight = stone.shape.mass.mass * grip::GRAVITY.norm();
             let capacity = 2.0 * self.jaw_friction * self.grip_force;
-            if capacity < weight {
+            let pads = Pads {
+                grip_force: self.grip_force,
+                friction: self.jaw_friction,
+                patch_radius: MIN_PATCH_RADIUS,
+            };
+            if !grip::carries_weight(stone.shape.mass.mass, &pads) {
                 let check = GraspCheck::TooHeavy {
                     stone: i,
                     weight,
@@ -759,31 +736,21 @@ impl SimWorld {
     /// chassis sweeps the circle round its legs (it yaws as it walks); a stone it stands beside
     /// already may be walked away from, not towards. Held and lifted stones do not count.
     pub fn walk_blocked(&self, from: [f64; 2], to: [f64; 2]) -> Option<(String, f64)> {
-        let [lx, ly] = self.model.geometry.leg_spread;
-        let footprint = lx.hypot(ly);
-        let (ax, ay) = (from[0], from[1]);
-        let (dx, dy) = (to[0] - ax, to[1] - ay);
-        let length2 = dx * dx + dy * dy;
-        let mut worst: Option<(String, f64)> = None;
-        for (i, stone) in self.stones.iter().enumerate() {
-            if stone.lifted_away || self.grasp.is_some_and(|g| g.stone == i) {
-                continue;
-            }
-            let Some(pose) = self.stone_pose(i) else { continue };
-            let (px, py) = (pose.translation.x, pose.translation.y);
-            let t = if length2 > 0.0 {
-                (((px - ax) * dx + (py - ay) * dy) / length2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            let nearest = (px - (ax + t * dx)).hypot(py - (ay + t * dy));
-            let at_start = (px - ax).hypot(py - ay);
-            let edge = nearest - stone.radius as f64;
-            if edge < footprint && nearest < at_start - 1e-6 && worst.as_ref().is_none_or(|w| edge < w.1) {
-                worst = Some((stone.shape.id.clone(), edge));
-            }
-        }
-        worst
+        let obstacles: Vec<GroundObstacle> = self
+            .stones
+            .iter()
+            .enumerate()
+            .filter(|(i, stone)| !stone.lifted_away && !self.grasp.is_some_and(|g| g.stone == *i))
+            .filter_map(|(i, stone)| {
+                let pose = self.stone_pose(i)?;
+                Some(GroundObstacle {
+                    id: stone.shape.id.clone(),
+                    centre: [pose.translation.x, pose.translation.y],
+                    radius: stone.radius as f64,
+                })
+            })
+            .collect();
+        machine_limits::walk_blocked(&self.model.geometry, from, to, &obstacles)
     }
 
     /// Scenario setup (not a machine command): takes `stone` out of the site, as if a crane had
