@@ -4,6 +4,7 @@
 
 pub mod blob;
 pub mod codec;
+pub mod grasp_plan;
 pub mod keys;
 pub mod messages;
 

@@ -704,6 +704,20 @@ pub enum RpcCode {
     PoorFit,
     /// mapping: the stone was not found around the guess (global registration).
     NotFound,
+    /// grasp-planner: no station and configuration put the gripper at any grasp's pose within
+    /// the joint limits; the message names the last reason (out of the arm's plane, too far, a
+    /// joint's limit).
+    Unreachable,
+    /// grasp-planner: every reachable grasp has the jaws, rotator, wrist or stick touching the
+    /// map or a stone, at the pick or at the place.
+    NoCollisionFreeGrasp,
+    /// grasp-planner: no grasp holds the stone: the jaws cannot span it, the contacts are
+    /// outside the friction cones, or the pads' friction cannot carry it under the planned
+    /// accelerations.
+    NoForceClosure,
+    /// grasp-planner: grasps hold the stone where it lies but none fits at the place: put it
+    /// down on another face and regrasp.
+    NeedsFlip,
     /// An older peer sent no code.
     #[default]
     Unspecified,
@@ -726,13 +740,17 @@ impl RpcCode {
             RpcCode::WrongStone => "wrong_stone",
             RpcCode::PoorFit => "poor_fit",
             RpcCode::NotFound => "not_found",
+            RpcCode::Unreachable => "unreachable",
+            RpcCode::NoCollisionFreeGrasp => "no_collision_free_grasp",
+            RpcCode::NoForceClosure => "no_force_closure",
+            RpcCode::NeedsFlip => "needs_flip",
             RpcCode::Unspecified => "unspecified",
             RpcCode::Other(code) => code,
         }
     }
 
     /// Every code this build knows, for the docs and the tests.
-    pub const KNOWN: [RpcCode; 13] = [
+    pub const KNOWN: [RpcCode; 17] = [
         RpcCode::BadRequest,
         RpcCode::Busy,
         RpcCode::NotReady,
@@ -745,6 +763,10 @@ impl RpcCode {
         RpcCode::WrongStone,
         RpcCode::PoorFit,
         RpcCode::NotFound,
+        RpcCode::Unreachable,
+        RpcCode::NoCollisionFreeGrasp,
+        RpcCode::NoForceClosure,
+        RpcCode::NeedsFlip,
         RpcCode::Unspecified,
     ];
 }

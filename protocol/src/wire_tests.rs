@@ -102,6 +102,10 @@ wire_props! {
     scan_motion_request: ScanMotionRequest,
     scan_motion_plan: ScanMotionPlan,
     build_model_request: BuildModelRequest,
+    plan_grasp_request: crate::grasp_plan::PlanGraspRequest,
+    plan_grasp_reply: crate::grasp_plan::PlanGraspReply,
+    plan_motion_request: crate::grasp_plan::PlanMotionRequest,
+    plan_motion_reply: crate::grasp_plan::PlanMotionReply,
 }
 
 #[test]
@@ -225,4 +229,62 @@ fn rpc_codes_round_trip_by_name_and_unknown_ones_survive() {
     let bytes = encode(&stamped(0, 0, String::new(), newer.clone())).unwrap();
     assert_eq!(decode::<RpcError>(&bytes).unwrap().body, newer);
     assert_eq!(newer.code.as_str(), "wall_complete");
+}
+
+#[test]
+fn grasp_plan_requests_name_the_field_out_of_bounds() {
+    use crate::grasp_plan::*;
+    let model = StoneModel {
+        stone_id: "s".into(),
+        mesh: TriangleMesh::new(&[[0.0; 3]; 4], &[[0, 1, 2], [0, 2, 3]]),
+        mass: MassProperties {
+            volume: 0.1,
+            mass: 270.0,
+            density: 2700.0,
+            centre_of_mass: [0.0; 3],
+            inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+            mass_std_dev: 10.0,
+        },
+        world_from_stone: Some(Pose::IDENTITY),
+        gripper_from_stone: None,
+        faces: Vec::new(),
+        edges: Vec::new(),
+        convex_parts: Vec::new(),
+        provenance: None,
+    };
+    let request = PlanGraspRequest {
+        subject: GraspSubject::Model {
+            model: model.clone(),
+            world_from_stone: Pose::IDENTITY,
+        },
+        world_from_stone_place: None,
+        map: PointCloud::from_points(&[[0.0; 3]; 3]),
+        obstacles: vec![model.clone()],
+        keep_out: Vec::new(),
+        start: JointState {
+            names: vec!["boom".into()],
+            positions: vec![0.1],
+            velocities: Vec::new(),
+            efforts: Vec::new(),
+        },
+        world_from_chassis: Pose::IDENTITY,
+    };
+    request.check().unwrap();
+    let mut bad = request.clone();
+    bad.world_from_stone_place = Some(Pose {
+        translation: [f64::NAN, 0.0, 0.0],
+        ..Pose::IDENTITY
+    });
+    assert_eq!(bad.check().unwrap_err().field, "world_from_stone_place");
+    let mut bad = request.clone();
+    bad.obstacles[0].world_from_stone = None;
+    assert_eq!(bad.check().unwrap_err().field, "obstacles[0].world_from_stone");
+    let mut bad = request.clone();
+    bad.obstacles = vec![model; MAX_OBSTACLES + 1];
+    assert_eq!(bad.check().unwrap_err().field, "obstacles");
+    let mut bad = request;
+    if let GraspSubject::Model { model, .. } = &mut bad.subject {
+        model.mass.mass = -1.0;
+    }
+    assert_eq!(bad.check().unwrap_err().field, "subject.model.mass");
 }

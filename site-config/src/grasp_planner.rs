@@ -63,10 +63,11 @@ pub struct GraspPlannerParams {
     /// Score weight of the grasp centre's nearness to the centre of mass (default 1.5).
     pub weight_centre: f64,
     /// Candidate stations stand this far from the target horizontally, m, every
-    /// `station_ring_step` between the two (default 4.5 and 7.5).
+    /// `station_ring_step` between the two (default 4 and 6: straight down, the stick's limits
+    /// reach from about 3 to 6.7 m).
     pub station_min_distance: f64,
     pub station_max_distance: f64,
-    /// m (default 1.5).
+    /// m (default 1).
     pub station_ring_step: f64,
     /// Directions round the target tried for stations, degrees apart (default 15).
     pub station_bearing_step_deg: f64,
@@ -108,9 +109,9 @@ impl Default for GraspPlannerParams {
             weight_alignment: 1.0,
             weight_encompassment: 1.0,
             weight_centre: 1.5,
-            station_min_distance: 4.5,
-            station_max_distance: 7.5,
-            station_ring_step: 1.5,
+            station_min_distance: 4.0,
+            station_max_distance: 6.0,
+            station_ring_step: 1.0,
             station_bearing_step_deg: 15.0,
             station_clearance: 0.3,
             speed_fraction: 0.7,

@@ -2,4 +2,8 @@
 //!
 //! The library holds the algorithms, the node (`cairn serve grasp-planner`) is a thin shell around it.
 
+pub mod grasp;
 pub mod node;
+pub mod scene;
+pub mod station;
+pub mod trajectory;

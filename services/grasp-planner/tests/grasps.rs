@@ -1,0 +1,269 @@
+//! Grasps on stones from the twin's own generator, lying on flat ground among others, with the
+//! map as a LiDAR would give it (ground and every stone's surface).
+
+use cairn_geometry::MachineModel;
+use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
+use cairn_geometry::kinematics::{Joints, check_limits};
+use cairn_geometry::mesh::Mesh;
+use cairn_grasp_planner::grasp::{GraspError, GraspProblem, MachineNow, StoneToMove, gripper_hits, plan_grasps};
+use cairn_grasp_planner::scene::{LocalizedStone, Scene};
+use cairn_site_config::grasp_planner::GraspPlannerParams;
+use cairn_site_config::{SiteConfig, StonePreset};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+
+fn stones(count: u32, seed: u64) -> Vec<cairn_sim::stones::StoneShape> {
+    cairn_sim::stones::generate(
+        StonePreset::Boulders,
+        count,
+        seed,
+        cairn_sim::stones::Rock {
+            density: 2700.0,
+            density_std_dev: 100.0,
+        },
+    )
+    .unwrap()
+}
+
+/// A stone resting on z = 0 at (x, y), turned by `yaw`.
+fn lying(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    let lowest = mesh.vertices.iter().map(|v| (rotation * v).z).fold(f64::INFINITY, f64::min);
+    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
+}
+
+/// The map: ground every 0.1 m over the area, and each stone's surface every 0.05 m.
+fn map(stones: &[LocalizedStone], centre: [f64; 2], half: f64) -> Vec<Point3<f64>> {
+    let mut points = Vec::new();
+    let n = (2.0 * half / 0.1) as i64;
+    for i in 0..=n {
+        for j in 0..=n {
+            points.push(Point3::new(centre[0] - half + i as f64 * 0.1, centre[1] - half + j as f64 * 0.1, 0.0));
+        }
+    }
+    for s in stones {
+        for sample in s.mesh.sample_surface(0.05).unwrap() {
+            points.push(s.world_from_stone * sample.point);
+        }
+    }
+    points
+}
+
+struct Setup {
+    site: SiteConfig,
+    model: MachineModel,
+    params: GraspPlannerParams,
+}
+
+fn setup() -> Setup {
+    let site = SiteConfig::embedded_default().unwrap();
+    let model = MachineModel::new(site.machine.clone());
+    Setup {
+        site,
+        model,
+        params: GraspPlannerParams::default(),
+    }
+}
+
+fn machine<'a>(s: &'a Setup) -> MachineNow<'a> {
+    MachineNow {
+        model: &s.model,
+        limits: &s.site.limits,
+        jaw_friction: s.site.sim.jaw_friction,
+        world_from_chassis: Isometry3::identity(),
+        joints: Joints {
+            boom: 0.5,
+            stick: -1.5,
+            wrist_tilt: -0.6,
+            ..Joints::default()
+        },
+        terrain_size: s.site.sim.terrain_size,
+    }
+}
+
+fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f64>) -> StoneToMove {
+    StoneToMove {
+        id: shape.id.clone(),
+        mesh: shape.mesh.clone(),
+        mass: shape.mass.mass,
+        mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
+        inertia: shape.mass.inertia,
+        faces: Vec::new(),
+        world_from_stone,
+    }
+}
+
+#[test]
+fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds() {
+    let s = setup();
+    let shapes = stones(12, 21);
+    // A row of stones 6 m out, 2.5 m apart: each the target in turn, the others obstacles.
+    let placed: Vec<LocalizedStone> = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, shape)| LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: lying(&shape.mesh, 6.0 + (i % 3) as f64 * 2.5, -4.0 + (i / 3) as f64 * 2.5, i as f64 * 0.7),
+            mesh: shape.mesh.clone(),
+        })
+        .collect();
+    let cloud = map(&placed, [8.5, 0.0], 7.0);
+    let mut refused = Vec::new();
+    for (shape, target) in shapes.iter().zip(&placed) {
+        let stone = to_move(shape, target.world_from_stone);
+        let mut scene = Scene::new(&cloud, &placed, Some(target), s.params.own_points_margin);
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: None,
+            machine: machine(&s),
+            keep_out: &[],
+            params: &s.params,
+        };
+        let (grasps, counts) = match plan_grasps(&problem, &mut scene) {
+            Ok(found) => found,
+            Err(e) => {
+                refused.push(format!("{} ({:.0} kg): {e}", shape.id, shape.mass.mass));
+                continue;
+            }
+        };
+        let best = &grasps[0];
+        assert!(counts.valid >= grasps.len());
+        // The pose is the one the joints give, within every limit.
+        let poses = s.model.forward(&best.pick.world_from_chassis, &best.pick.joints);
+        let error = (poses.world_from_gripper.translation.vector - best.pick.world_from_gripper.translation.vector).norm();
+        assert!(error < 1e-6, "{error}");
+        assert!(poses.world_from_gripper.rotation.angle_to(&best.pick.world_from_gripper.rotation) < 1e-6);
+        check_limits(&best.pick.joints, &s.site.limits.joints).unwrap();
+        let stroke = s.site.limits.joints.iter().find(|l| l.name == "gripper").unwrap();
+        assert!(best.approach_opening <= stroke.max && best.contact_width > 0.0);
+        // The twin's rule at rest with the planned force, the mass's 2σ included, holds.
+        let held = HeldStone {
+            mass: stone.mass + 2.0 * stone.mass_std_dev,
+            inertia: stone.inertia,
+            world_from_stone: stone.world_from_stone,
+            contact_centre: best.pick.world_from_gripper * best.gripper_contact_centre,
+            jaw_axis: best.pick.world_from_gripper.rotation * Vector3::y(),
+        };
+        let pads = Pads {
+            grip_force: best.grip_force,
+            friction: s.site.sim.jaw_friction,
+            patch_radius: MIN_PATCH_RADIUS,
+        };
+        let load = grip::grip_load(&held, &Vector3::zeros(), &Vector3::zeros(), &pads);
+        assert!(load.utilisation() <= s.params.max_grip_utilisation + 1e-9, "{load:?}");
+        assert!(best.grip_force <= s.site.limits.max_grip_force);
+        // The gripper at the pick, jaws open, is clear of the map and of every other stone.
+        let mut open = best.pick.joints;
+        open.gripper = best.approach_opening;
+        let mut check = Scene::new(&cloud, &placed, Some(target), s.params.own_points_margin);
+        assert_eq!(gripper_hits(&s.model, &mut check, &best.pick.world_from_chassis, &open, 0.0, &[]), None);
+        // Ranked.
+        assert!(grasps.windows(2).all(|w| w[0].score.total >= w[1].score.total));
+    }
+    assert!(refused.is_empty(), "{refused:#?}");
+}
+
+#[test]
+fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
+    let s = setup();
+    let shapes = stones(9, 5);
+    let target_shape = &shapes[0];
+    let centre = [6.5, 0.0];
+    let target = LocalizedStone {
+        id: target_shape.id.clone(),
+        world_from_stone: lying(&target_shape.mesh, centre[0], centre[1], 0.0),
+        mesh: target_shape.mesh.clone(),
+    };
+    // Neighbours pressed against it on every side, nearer than a jaw's thickness.
+    let r = target_shape.mesh.radius();
+    let mut placed = vec![target.clone()];
+    for (k, shape) in shapes.iter().enumerate().skip(1) {
+        let angle = k as f64 * std::f64::consts::TAU / 8.0;
+        let d = r + shape.mesh.radius() * 0.6;
+        placed.push(LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: lying(&shape.mesh, centre[0] + d * angle.cos(), centre[1] + d * angle.sin(), angle),
+            mesh: shape.mesh.clone(),
+        });
+    }
+    let cloud = map(&placed, centre, 5.0);
+    let mut scene = Scene::new(&cloud, &placed, Some(&target), s.params.own_points_margin);
+    let stone = to_move(target_shape, target.world_from_stone);
+    let problem = GraspProblem {
+        stone: &stone,
+        world_from_stone_place: None,
+        machine: machine(&s),
+        keep_out: &[],
+        params: &s.params,
+    };
+    let err = plan_grasps(&problem, &mut scene).unwrap_err();
+    assert!(matches!(err, GraspError::NoCollisionFreeGrasp { .. }), "{err}");
+    // Alone, the same stone is grasped.
+    let alone = [target.clone()];
+    let cloud = map(&alone, centre, 5.0);
+    let mut scene = Scene::new(&cloud, &alone, Some(&target), s.params.own_points_margin);
+    assert!(plan_grasps(&problem, &mut scene).is_ok());
+}
+
+#[test]
+fn a_stone_too_heavy_for_the_pads_is_refused_as_no_force_closure() {
+    let s = setup();
+    let shape = &stones(1, 9)[0];
+    let target = LocalizedStone {
+        id: shape.id.clone(),
+        world_from_stone: lying(&shape.mesh, 6.5, 0.0, 0.0),
+        mesh: shape.mesh.clone(),
+    };
+    let cloud = map(std::slice::from_ref(&target), [6.5, 0.0], 4.0);
+    let mut scene = Scene::new(&cloud, std::slice::from_ref(&target), Some(&target), s.params.own_points_margin);
+    let mut stone = to_move(shape, target.world_from_stone);
+    // 2 μ F at the jaws' limit carries 112 kN; ten tonnes do not fit within the margin.
+    stone.mass = 10_000.0;
+    let problem = GraspProblem {
+        stone: &stone,
+        world_from_stone_place: None,
+        machine: machine(&s),
+        keep_out: &[],
+        params: &s.params,
+    };
+    let err = plan_grasps(&problem, &mut scene).unwrap_err();
+    assert!(matches!(err, GraspError::NoForceClosure { .. }), "{err}");
+}
+
+#[test]
+fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
+    let s = setup();
+    let shapes = stones(6, 33);
+    let mut placed_ok = 0;
+    for shape in &shapes {
+        let pick = lying(&shape.mesh, 7.0, 2.0, 0.3);
+        let place = lying(&shape.mesh, -5.0, 5.0, 1.2);
+        let target = LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: pick,
+            mesh: shape.mesh.clone(),
+        };
+        let mut cloud = map(std::slice::from_ref(&target), [7.0, 2.0], 3.0);
+        cloud.extend(map(&[], [-5.0, 5.0], 3.0));
+        let mut scene = Scene::new(&cloud, std::slice::from_ref(&target), Some(&target), s.params.own_points_margin);
+        let stone = to_move(shape, pick);
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: Some(place),
+            machine: machine(&s),
+            keep_out: &[],
+            params: &s.params,
+        };
+        let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else { continue };
+        let best = &grasps[0];
+        let end = best.place.as_ref().unwrap();
+        let poses = s.model.forward(&end.world_from_chassis, &end.joints);
+        // The stone sits at its target with the hold made at the pick.
+        let world_from_stone = poses.world_from_gripper * best.stone_from_gripper.inverse();
+        assert!((world_from_stone.translation.vector - place.translation.vector).norm() < 1e-6);
+        assert!(world_from_stone.rotation.angle_to(&place.rotation) < 1e-6);
+        let at_pick = best.pick.world_from_gripper * best.stone_from_gripper.inverse();
+        assert!((at_pick.translation.vector - pick.translation.vector).norm() < 1e-6);
+        placed_ok += 1;
+    }
+    assert!(placed_ok >= 5, "{placed_ok} of {}", shapes.len());
+}
