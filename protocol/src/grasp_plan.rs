@@ -45,9 +45,12 @@ pub const MAX_PHASES: usize = 16;
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum GraspSubject {
-    Model { model: StoneModel, world_from_stone: Pose },
+    Model {
+        model: Box<StoneModel>,
+        world_from_stone: Pose,
+    },
     Detection {
-        detection: StoneDetection,
+        detection: Box<StoneDetection>,
         /// kg/m³ and its 1-σ spread.
         density: f64,
         density_std_dev: f64,
@@ -172,9 +175,17 @@ pub struct PlanMotionRequest {
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum MotionStep {
-    Walk { command: ChassisCommand },
-    Arm { phase: MotionPhase, trajectory: JointTrajectory },
-    Gripper { phase: MotionPhase, command: GripperCommand },
+    Walk {
+        command: ChassisCommand,
+    },
+    Arm {
+        phase: MotionPhase,
+        trajectory: JointTrajectory,
+    },
+    Gripper {
+        phase: MotionPhase,
+        command: GripperCommand,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -199,7 +210,12 @@ fn problem(field: &str, problem: impl Into<String>) -> RequestProblem {
 }
 
 fn finite_pose(field: &str, pose: &Pose) -> Result<(), RequestProblem> {
-    if pose.translation.iter().chain(&pose.rotation_xyzw).all(|v| v.is_finite()) {
+    if pose
+        .translation
+        .iter()
+        .chain(&pose.rotation_xyzw)
+        .all(|v| v.is_finite())
+    {
         Ok(())
     } else {
         Err(problem(field, "must be finite"))
@@ -207,7 +223,7 @@ fn finite_pose(field: &str, pose: &Pose) -> Result<(), RequestProblem> {
 }
 
 fn bounded_blob(field: &str, blob: &F32x3Blob, max: usize) -> Result<(), RequestProblem> {
-    let n = blob.len(field).map_err(|e| problem(field, e.to_string()))?;
+    let n = blob.len("points").map_err(|e| problem(field, e.to_string()))?;
     if n > max {
         return Err(problem(field, format!("{n} points, more than {max}")));
     }
@@ -215,14 +231,21 @@ fn bounded_blob(field: &str, blob: &F32x3Blob, max: usize) -> Result<(), Request
 }
 
 fn check_model(field: &str, model: &StoneModel) -> Result<(), RequestProblem> {
-    bounded_blob(&format!("{field}.mesh.vertices"), &model.mesh.vertices, MAX_MESH_VERTICES)?;
+    bounded_blob(
+        &format!("{field}.mesh.vertices"),
+        &model.mesh.vertices,
+        MAX_MESH_VERTICES,
+    )?;
     let triangles = model
         .mesh
         .triangles
         .len("triangles")
         .map_err(|e| problem(&format!("{field}.mesh.triangles"), e.to_string()))?;
     if triangles > 2 * MAX_MESH_VERTICES {
-        return Err(problem(&format!("{field}.mesh.triangles"), format!("{triangles} is too many")));
+        return Err(problem(
+            &format!("{field}.mesh.triangles"),
+            format!("{triangles} is too many"),
+        ));
     }
     if !(model.mass.mass.is_finite() && model.mass.mass > 0.0 && model.mass.mass_std_dev.is_finite()) {
         return Err(problem(&format!("{field}.mass"), "mass must be finite and positive"));
@@ -235,7 +258,10 @@ fn check_model(field: &str, model: &StoneModel) -> Result<(), RequestProblem> {
 
 fn check_subject(subject: &GraspSubject) -> Result<(), RequestProblem> {
     match subject {
-        GraspSubject::Model { model, world_from_stone } => {
+        GraspSubject::Model {
+            model,
+            world_from_stone,
+        } => {
             check_model("subject.model", model)?;
             finite_pose("subject.world_from_stone", world_from_stone)
         }
@@ -253,22 +279,38 @@ fn check_subject(subject: &GraspSubject) -> Result<(), RequestProblem> {
     }
 }
 
-fn check_scene(map: &PointCloud, obstacles: &[StoneModel], start: &JointState, chassis: &Pose) -> Result<(), RequestProblem> {
+fn check_scene(
+    map: &PointCloud,
+    obstacles: &[StoneModel],
+    start: &JointState,
+    chassis: &Pose,
+) -> Result<(), RequestProblem> {
     let points = map.checked_len().map_err(|e| problem("map", e.to_string()))?;
     if points > MAX_MAP_POINTS {
         return Err(problem("map", format!("{points} points, more than {MAX_MAP_POINTS}")));
     }
     if obstacles.len() > MAX_OBSTACLES {
-        return Err(problem("obstacles", format!("{} stones, more than {MAX_OBSTACLES}", obstacles.len())));
+        return Err(problem(
+            "obstacles",
+            format!("{} stones, more than {MAX_OBSTACLES}", obstacles.len()),
+        ));
     }
     for (i, o) in obstacles.iter().enumerate() {
         check_model(&format!("obstacles[{i}]"), o)?;
         match &o.world_from_stone {
             Some(pose) => finite_pose(&format!("obstacles[{i}].world_from_stone"), pose)?,
-            None => return Err(problem(&format!("obstacles[{i}].world_from_stone"), "a localized stone needs its pose")),
+            None => {
+                return Err(problem(
+                    &format!("obstacles[{i}].world_from_stone"),
+                    "a localized stone needs its pose",
+                ));
+            }
         }
     }
-    if start.positions.len() != start.names.len() || start.names.len() > 16 || !start.positions.iter().all(|v| v.is_finite()) {
+    if start.positions.len() != start.names.len()
+        || start.names.len() > 16
+        || !start.positions.iter().all(|v| v.is_finite())
+    {
         return Err(problem("start", "names and finite positions must pair up (at most 16)"));
     }
     finite_pose("world_from_chassis", chassis)
@@ -285,7 +327,11 @@ impl PlanGraspRequest {
             return Err(problem("keep_out", format!("more than {MAX_KEEP_OUT} areas")));
         }
         for (i, k) in self.keep_out.iter().enumerate() {
-            let values = k.centre.iter().chain(&k.half_extents).chain(std::iter::once(&k.yaw_deg));
+            let values = k
+                .centre
+                .iter()
+                .chain(&k.half_extents)
+                .chain(std::iter::once(&k.yaw_deg));
             if !values.clone().all(|v| v.is_finite()) || k.half_extents.iter().any(|h| *h < 0.0) {
                 return Err(problem(&format!("keep_out[{i}]"), "must be finite, half extents ≥ 0"));
             }
@@ -299,13 +345,19 @@ impl PlanMotionRequest {
     pub fn check(&self) -> Result<(), RequestProblem> {
         check_subject(&self.subject)?;
         if self.phases.is_empty() || self.phases.len() > MAX_PHASES {
-            return Err(problem("phases", format!("1 to {MAX_PHASES} phases, found {}", self.phases.len())));
+            return Err(problem(
+                "phases",
+                format!("1 to {MAX_PHASES} phases, found {}", self.phases.len()),
+            ));
         }
         if !self.phases.windows(2).all(|w| (w[0] as u8) < (w[1] as u8)) {
             return Err(problem("phases", "must be in the motion's order, each once"));
         }
         let g = &self.grasp;
-        if ![g.contact_width, g.approach_opening, g.grip_force].iter().all(|v| v.is_finite() && *v >= 0.0) {
+        if ![g.contact_width, g.approach_opening, g.grip_force]
+            .iter()
+            .all(|v| v.is_finite() && *v >= 0.0)
+        {
             return Err(problem("grasp", "widths and force must be finite and ≥ 0"));
         }
         finite_pose("grasp.gripper_from_stone", &g.gripper_from_stone)?;

@@ -254,7 +254,7 @@ fn grasp_plan_requests_name_the_field_out_of_bounds() {
     };
     let request = PlanGraspRequest {
         subject: GraspSubject::Model {
-            model: model.clone(),
+            model: Box::new(model.clone()),
             world_from_stone: Pose::IDENTITY,
         },
         world_from_stone_place: None,

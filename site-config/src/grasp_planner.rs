@@ -130,15 +130,29 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("max_face_opposition_deg"), self.max_face_opposition_deg, 1.0, 60.0);
         p.in_range(&f("centre_step"), self.centre_step, 0.005, 1.0);
         if self.centre_steps > 10 {
-            p.add(f("centre_steps"), format!("must lie in 0..=10, found {}", self.centre_steps));
+            p.add(
+                f("centre_steps"),
+                format!("must lie in 0..=10, found {}", self.centre_steps),
+            );
         }
         p.in_range(&f("approach_step_deg"), self.approach_step_deg, 1.0, 90.0);
-        p.in_range(&f("max_approach_from_vertical_deg"), self.max_approach_from_vertical_deg, 0.0, 90.0);
+        p.in_range(
+            &f("max_approach_from_vertical_deg"),
+            self.max_approach_from_vertical_deg,
+            0.0,
+            90.0,
+        );
         if !(1..=100_000).contains(&self.max_hypotheses) {
-            p.add(f("max_hypotheses"), format!("must lie in 1..=100000, found {}", self.max_hypotheses));
+            p.add(
+                f("max_hypotheses"),
+                format!("must lie in 1..=100000, found {}", self.max_hypotheses),
+            );
         }
         if self.alternatives > 64 {
-            p.add(f("alternatives"), format!("must lie in 0..=64, found {}", self.alternatives));
+            p.add(
+                f("alternatives"),
+                format!("must lie in 0..=64, found {}", self.alternatives),
+            );
         }
         p.in_range(&f("clearance"), self.clearance, 0.0, 1.0);
         p.in_range(&f("own_points_margin"), self.own_points_margin, 0.0, 0.5);
@@ -147,7 +161,12 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("max_grip_utilisation"), self.max_grip_utilisation, 0.05, 1.0);
         p.in_range(&f("mass_sigmas"), self.mass_sigmas, 0.0, 6.0);
         p.in_range(&f("design_acceleration"), self.design_acceleration, 0.0, 50.0);
-        p.in_range(&f("design_angular_acceleration"), self.design_angular_acceleration, 0.0, 50.0);
+        p.in_range(
+            &f("design_angular_acceleration"),
+            self.design_angular_acceleration,
+            0.0,
+            50.0,
+        );
         for (name, value) in [
             ("weight_alignment", self.weight_alignment),
             ("weight_encompassment", self.weight_encompassment),
@@ -166,7 +185,12 @@ impl Check for GraspPlannerParams {
             );
         }
         p.in_range(&f("station_ring_step"), self.station_ring_step, 0.1, 50.0);
-        p.in_range(&f("station_bearing_step_deg"), self.station_bearing_step_deg, 1.0, 180.0);
+        p.in_range(
+            &f("station_bearing_step_deg"),
+            self.station_bearing_step_deg,
+            1.0,
+            180.0,
+        );
         p.in_range(&f("station_clearance"), self.station_clearance, 0.0, 5.0);
         p.in_range(&f("speed_fraction"), self.speed_fraction, 0.05, 1.0);
         p.in_range(&f("check_step_s"), self.check_step_s, 0.001, 1.0);

@@ -136,7 +136,12 @@ mod tests {
 
     #[test]
     fn a_stone_held_at_its_centre_of_mass_only_shears() {
-        let load = grip_load(&stone(1000.0, 0.0), &Vector3::zeros(), &Vector3::zeros(), &pads(10_000.0));
+        let load = grip_load(
+            &stone(1000.0, 0.0),
+            &Vector3::zeros(),
+            &Vector3::zeros(),
+            &pads(10_000.0),
+        );
         assert!((load.shear - 9810.0).abs() < 1e-6);
         assert!(load.torque.abs() < 1e-9);
         assert!((load.shear_capacity - 14_000.0).abs() < 1e-9);
@@ -145,8 +150,18 @@ mod tests {
 
     #[test]
     fn an_off_centre_hold_and_acceleration_add_load() {
-        let centred = grip_load(&stone(1000.0, 0.0), &Vector3::zeros(), &Vector3::zeros(), &pads(10_000.0));
-        let levered = grip_load(&stone(1000.0, 0.3), &Vector3::zeros(), &Vector3::zeros(), &pads(10_000.0));
+        let centred = grip_load(
+            &stone(1000.0, 0.0),
+            &Vector3::zeros(),
+            &Vector3::zeros(),
+            &pads(10_000.0),
+        );
+        let levered = grip_load(
+            &stone(1000.0, 0.3),
+            &Vector3::zeros(),
+            &Vector3::zeros(),
+            &pads(10_000.0),
+        );
         assert!((levered.torque - 1000.0 * 9.81 * 0.3).abs() < 1e-6, "{levered:?}");
         assert!(levered.utilisation() > centred.utilisation());
         let lifted = grip_load(

@@ -54,12 +54,18 @@ fn wrap(angle: f64) -> f64 {
 /// The arm's geometry seen from the chassis for a tool point: the cabin's yaw, the arm plane's
 /// heading (horizontal unit along the boom) and its normal (horizontal, the cabin's y), in the
 /// chassis frame. `None` inside the boom pivot's side offset.
-fn arm_plane(model: &MachineModel, chassis_target: &Point3<f64>) -> Result<(f64, Vector3<f64>, Vector3<f64>), Unreachable> {
+fn arm_plane(
+    model: &MachineModel,
+    chassis_target: &Point3<f64>,
+) -> Result<(f64, Vector3<f64>, Vector3<f64>), Unreachable> {
     let g = &model.geometry;
     let (tx, ty) = (target_x(g, chassis_target), target_y(g, chassis_target));
     let radius = tx.hypot(ty);
     let lateral = g.cabin_from_boom[1];
-    if !(radius > lateral.abs()) {
+    // Written to refuse NaN too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+    let inside = !(radius > lateral.abs());
+    if inside {
         return Err(Unreachable::InsideOffset {
             radius,
             lateral: lateral.abs(),
@@ -89,7 +95,10 @@ pub fn arm_plane_at(
 ) -> Result<(Vector3<f64>, Vector3<f64>), Unreachable> {
     let chassis_target = world_from_chassis.inverse() * world_target;
     let (_, heading, normal) = arm_plane(model, &chassis_target)?;
-    Ok((world_from_chassis.rotation * heading, world_from_chassis.rotation * normal))
+    Ok((
+        world_from_chassis.rotation * heading,
+        world_from_chassis.rotation * normal,
+    ))
 }
 
 /// The gripper's rotation for a tool axis and a jaw axis (both unit, perpendicular): x along the
@@ -139,7 +148,13 @@ pub fn solve(
     let jaw = rest * Vector3::y();
     let rotate = jaw.z.atan2(jaw.y);
     let joints = model
-        .reach(world_from_chassis, &Point3::from(world_from_gripper.translation.vector), tool_pitch, rotate, gripper)
+        .reach(
+            world_from_chassis,
+            &Point3::from(world_from_gripper.translation.vector),
+            tool_pitch,
+            rotate,
+            gripper,
+        )
         .ok_or_else(|| too_far_or_close(model, &target, tool_pitch))?;
     // The cabin and the rotator may each turn by 2π either way: of the turns within the
     // limits, the one that moves them least from the reference.
@@ -190,7 +205,14 @@ pub fn solve_either_way(
     reference: &Joints,
 ) -> Result<(Joints, Isometry3<f64>), Unreachable> {
     let flipped = world_from_gripper * Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
-    let first = solve(model, world_from_chassis, world_from_gripper, gripper, limits, reference);
+    let first = solve(
+        model,
+        world_from_chassis,
+        world_from_gripper,
+        gripper,
+        limits,
+        reference,
+    );
     let second = solve(model, world_from_chassis, &flipped, gripper, limits, reference);
     match (first, second) {
         (Ok(a), Ok(b)) => {
@@ -299,7 +321,10 @@ mod tests {
                 .unwrap_or_else(|e| panic!("{joints:?}: {e}"));
             let again = model.forward(&chassis, &solution).world_from_gripper;
             let (position, angle) = pose_error(&pose, &again);
-            assert!(position < 1e-9 && angle < 1e-9, "{joints:?} -> {solution:?}: {position} m, {angle} rad");
+            assert!(
+                position < 1e-9 && angle < 1e-9,
+                "{joints:?} -> {solution:?}: {position} m, {angle} rad"
+            );
             assert!(check_limits(&solution, &limits).is_ok());
             solved += 1;
         }
@@ -317,8 +342,19 @@ mod tests {
         };
         let pose = model.forward(&Isometry3::identity(), &joints).world_from_gripper;
         let tilted = pose * Isometry3::rotation(Vector3::z() * 0.05);
-        let err = solve(&model, &Isometry3::identity(), &tilted, 0.5, &limits, &Joints::default()).unwrap_err();
-        assert!(matches!(err, Unreachable::OutOfPlane { off_plane_deg } if (off_plane_deg.abs() - 2.86).abs() < 0.05), "{err}");
+        let err = solve(
+            &model,
+            &Isometry3::identity(),
+            &tilted,
+            0.5,
+            &limits,
+            &Joints::default(),
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, Unreachable::OutOfPlane { off_plane_deg } if (off_plane_deg.abs() - 2.86).abs() < 0.05),
+            "{err}"
+        );
     }
 
     #[test]
@@ -331,9 +367,20 @@ mod tests {
         // Straight down just in front of the cabin: the boom would have to rise beyond its limit.
         let near = Isometry3::from_parts(nalgebra::Translation3::new(2.0, 0.3, 5.5), down);
         let err = solve(&model, &Isometry3::identity(), &near, 0.5, &limits, &Joints::default()).unwrap_err();
-        assert!(err.joint().is_some() || matches!(err, Unreachable::TooClose { .. }), "{err}");
+        assert!(
+            err.joint().is_some() || matches!(err, Unreachable::TooClose { .. }),
+            "{err}"
+        );
         let inside = Isometry3::from_parts(nalgebra::Translation3::new(0.0, 0.1, 0.5), down);
-        let err = solve(&model, &Isometry3::identity(), &inside, 0.5, &limits, &Joints::default()).unwrap_err();
+        let err = solve(
+            &model,
+            &Isometry3::identity(),
+            &inside,
+            0.5,
+            &limits,
+            &Joints::default(),
+        )
+        .unwrap_err();
         assert!(matches!(err, Unreachable::InsideOffset { .. }), "{err}");
     }
 
@@ -344,9 +391,17 @@ mod tests {
         let chassis = Isometry3::translation(1.0, 2.0, 0.1);
         let mut reached = 0;
         for _ in 0..200 {
-            let target = Point3::new(rng.random_range(4.0..8.0), rng.random_range(-2.0..6.0), rng.random_range(0.2..1.5));
-            let jaw = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-0.4..0.4))
-                .normalize();
+            let target = Point3::new(
+                rng.random_range(4.0..8.0),
+                rng.random_range(-2.0..6.0),
+                rng.random_range(0.2..1.5),
+            );
+            let jaw = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.4..0.4),
+            )
+            .normalize();
             let Some(axis) = approach_in_plane(&model, &chassis, &target, &jaw).unwrap() else {
                 continue;
             };

@@ -5,8 +5,8 @@
 pub mod angle;
 pub mod convert;
 pub mod fit;
-pub mod grip;
 pub mod grid;
+pub mod grip;
 pub mod icp;
 pub mod inverse;
 pub mod joint_history;

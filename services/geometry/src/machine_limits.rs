@@ -99,7 +99,7 @@ pub fn workspace_problem(
     None
 }
 
-fn limit<'a>(limits: &'a [JointLimit], joint: usize) -> Option<&'a JointLimit> {
+fn limit(limits: &[JointLimit], joint: usize) -> Option<&JointLimit> {
     let name = Joints::NAMES.get(joint)?;
     limits.iter().find(|l| l.name == *name)
 }
@@ -282,5 +282,9 @@ pub fn walk_blocked<'a>(
 pub fn station_off_terrain(geometry: &MachineGeometry, terrain_size: [f64; 2], x: f64, y: f64) -> Option<[f64; 2]> {
     let margin = geometry.leg_spread[0].max(geometry.leg_spread[1]);
     let half = [terrain_size[0] / 2.0 - margin, terrain_size[1] / 2.0 - margin];
-    if x.abs() > half[0] || y.abs() > half[1] { Some(half) } else { None }
+    if x.abs() > half[0] || y.abs() > half[1] {
+        Some(half)
+    } else {
+        None
+    }
 }

@@ -3,6 +3,9 @@
 //! design accelerations with the mass's uncertainty), reachability (IK within the joint limits,
 //! from the chassis' station or another) and collisions of the jaws, rotator, wrist and stick
 //! with the map and the localized stones at the pick and at the place pose; ranked by score.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
@@ -177,12 +180,16 @@ fn contacts(
         let (mut centroid, mut normal, mut area_sum) = (Vector3::zeros(), Vector3::zeros(), 0.0);
         for t in &mesh.triangles {
             let [a, b, c] = t.map(|i| mesh.vertices.get(i as usize).copied());
-            let (Some(a), Some(b), Some(c)) = (a, b, c) else { continue };
+            let (Some(a), Some(b), Some(c)) = (a, b, c) else {
+                continue;
+            };
             let mid = Point3::from((a.coords + b.coords + c.coords) / 3.0);
             if !inside(&mid) {
                 continue;
             }
-            let near = [a, b, c].iter().any(|v| (sign * ((v - centre).dot(jaw) - extreme)).abs() <= depth);
+            let near = [a, b, c]
+                .iter()
+                .any(|v| (sign * ((v - centre).dot(jaw) - extreme)).abs() <= depth);
             if !near {
                 continue;
             }
@@ -253,7 +260,7 @@ pub struct GraspProblem<'a> {
 }
 
 /// The joints' limits, by name.
-fn limits(machine: &MachineNow) -> &[JointLimit] {
+fn limits<'a>(machine: &'a MachineNow<'a>) -> &'a [JointLimit] {
     &machine.limits.joints
 }
 
@@ -300,9 +307,23 @@ fn reach_end(
             let fallback = from.world_from_chassis.translation.z;
             station.world_from_chassis(scene.ground_height(station.position[0], station.position[1], fallback))
         };
-        match solve_either_way(m.model, &world_from_chassis, world_from_gripper, opening, limits(m), &from.joints) {
+        match solve_either_way(
+            m.model,
+            &world_from_chassis,
+            world_from_gripper,
+            opening,
+            limits(m),
+            &from.joints,
+        ) {
             Ok((joints, used)) => {
-                if let Some(hit) = gripper_hits(m.model, scene, &world_from_chassis, &joints, problem.params.clearance, ignore) {
+                if let Some(hit) = gripper_hits(
+                    m.model,
+                    scene,
+                    &world_from_chassis,
+                    &joints,
+                    problem.params.clearance,
+                    ignore,
+                ) {
                     failure = EndFailure::Collides(hit);
                     tried_collision += 1;
                     // A few stations at most: the gripper's pose is the same from each.
@@ -414,7 +435,10 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
         )));
     }
     if !(stone.mass.is_finite() && stone.mass > 0.0) {
-        return Err(GraspError::BadRequest(format!("stone {}: mass {} kg", stone.id, stone.mass)));
+        return Err(GraspError::BadRequest(format!(
+            "stone {}: mass {} kg",
+            stone.id, stone.mass
+        )));
     }
     let g = &m.model.geometry;
     let stroke = m
@@ -448,7 +472,12 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
             .collect();
         // The approach the arm takes from where it stands, first.
         let world_jaw = world_from_stone.rotation * jaw;
-        if let Ok(Some(axis)) = approach_in_plane(m.model, &m.world_from_chassis, &(world_from_stone * Point3::origin()), &world_jaw) {
+        if let Ok(Some(axis)) = approach_in_plane(
+            m.model,
+            &m.world_from_chassis,
+            &(world_from_stone * Point3::origin()),
+            &world_jaw,
+        ) {
             approaches.insert(0, world_from_stone.rotation.inverse() * axis);
         }
         for tool in approaches {
@@ -458,15 +487,28 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
             }
             let side = tool.cross(&jaw);
             let n = params.centre_steps as i64;
-            // The centre's offsets, nearest the centre of mass first.
-            let mut offsets: Vec<(i64, i64)> = (-n..=n).flat_map(|a| (-n..=n).map(move |b| (a, b))).collect();
+            // The jaws' tips no deeper than the stone's far side along the approach (less a
+            // clearance): beyond it they would dig into what the stone lies on.
+            let far = stone
+                .mesh
+                .vertices
+                .iter()
+                .map(|v| v.coords.dot(&tool))
+                .fold(f64::NEG_INFINITY, f64::max);
+            // Twice the clearance: the grown box must stay clear of the ground under the stone.
+            let deepest = (far - g.jaw_size[0] / 2.0 - 2.0 * params.clearance).min(0.0);
+            // The centre's offsets: backing out along the approach, and to either side; nearest
+            // the centre of mass first.
+            let mut offsets: Vec<(i64, i64)> = (0..=n).flat_map(|a| (-n..=n).map(move |b| (-a, b))).collect();
             offsets.sort_by_key(|(a, b)| (a * a + b * b, *a, *b));
             for (along, across) in offsets {
                 if counts.hypotheses >= params.max_hypotheses {
                     break 'axes;
                 }
                 counts.hypotheses += 1;
-                let centre = Point3::origin() + tool * (along as f64 * params.centre_step) + side * (across as f64 * params.centre_step);
+                let centre = Point3::origin()
+                    + tool * (deepest + along as f64 * params.centre_step)
+                    + side * (across as f64 * params.centre_step);
                 let Some(c) = contacts(&stone.mesh, &centre, &tool, &jaw, g.jaw_size, params.contact_depth) else {
                     counts.no_contact += 1;
                     continue;
@@ -497,11 +539,21 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                     counts.too_heavy += 1;
                     continue;
                 }
-                // The load's share falls as 1/F: the least force that keeps within the share.
-                let grip_force = (m.limits.max_grip_force * at_max / params.max_grip_utilisation).min(m.limits.max_grip_force);
-                let stone_from_gripper = Isometry3::from_parts(Translation3::from(c.tool_point.coords), gripper_rotation(&tool, &jaw));
+                // The jaws squeeze as hard as they can (as the twin's scan hold does): the
+                // margin is then what the trajectory's own accelerations may use.
+                let grip_force = m.limits.max_grip_force;
+                let stone_from_gripper =
+                    Isometry3::from_parts(Translation3::from(c.tool_point.coords), gripper_rotation(&tool, &jaw));
                 let world_from_gripper = world_from_stone * stone_from_gripper;
-                let pick = match reach_end(problem, scene, &world_from_gripper, approach_opening, &start, &[], &mut counts.stations) {
+                let pick = match reach_end(
+                    problem,
+                    scene,
+                    &world_from_gripper,
+                    approach_opening,
+                    &start,
+                    &[],
+                    &mut counts.stations,
+                ) {
                     Ok(end) => end,
                     Err(EndFailure::Unreachable(why)) => {
                         counts.pick_unreachable += 1;
@@ -514,13 +566,40 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                         continue;
                     }
                 };
+                // The pre-grasp and the lift must be reachable from the same station.
+                let pre_grasp = pick.world_from_gripper * Isometry3::translation(-params.approach_distance, 0.0, 0.0);
+                let lift = Isometry3::translation(0.0, 0.0, params.lift_height) * pick.world_from_gripper;
+                let approach_problem = [pre_grasp, lift].iter().find_map(|pose| {
+                    cairn_geometry::inverse::solve(
+                        m.model,
+                        &pick.world_from_chassis,
+                        pose,
+                        approach_opening,
+                        limits(m),
+                        &pick.joints,
+                    )
+                    .err()
+                });
+                if let Some(why) = approach_problem {
+                    counts.pick_unreachable += 1;
+                    counts.last_unreachable = Some(format!("pre-grasp or lift: {why}"));
+                    continue;
+                }
                 // The gripper may have turned half about its axis: keep the grasp it made.
                 let stone_from_gripper = world_from_stone.inverse() * pick.world_from_gripper;
                 let place = match problem.world_from_stone_place {
                     None => None,
                     Some(world_from_place) => {
                         let at_place = world_from_place * stone_from_gripper;
-                        match reach_end(problem, scene, &at_place, c.width, &pick, &ignore_moved, &mut counts.stations) {
+                        match reach_end(
+                            problem,
+                            scene,
+                            &at_place,
+                            c.width,
+                            &pick,
+                            &ignore_moved,
+                            &mut counts.stations,
+                        ) {
                             Ok(end) => Some(end),
                             Err(EndFailure::Unreachable(why)) => {
                                 counts.place_unreachable += 1;

@@ -4,6 +4,7 @@
 
 pub mod grasp;
 pub mod node;
+pub mod plan;
 pub mod scene;
 pub mod station;
 pub mod trajectory;

@@ -222,7 +222,7 @@ impl Scene {
                     .filter(|s| (s.centre - centre).norm() <= s.radius + radius + clearance)
                     .find(|s| {
                         query::distance(&pose, hull, &parry_from_isometry(&s.world_from_stone), &s.hull)
-                            .map(|d| d <= clearance as f32)
+                            .map(|d| d.distance <= clearance as f32)
                             .unwrap_or(true)
                     })
                     .map(|s| Obstacle::Stone(s.id.clone()))

@@ -4,6 +4,9 @@
 //! checked with the twin's own limit checks (`machine_limits::check_trajectory`), for
 //! collisions along its whole length at a fine step (with a held stone as part of the arm) and
 //! for the grip under its accelerations.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, Pads};
@@ -61,7 +64,11 @@ impl Segment {
 
     /// The joints `t` s into the segment.
     pub fn at(&self, t: f64) -> Joints {
-        let s = if self.duration > 0.0 { quintic(t / self.duration) } else { 1.0 };
+        let s = if self.duration > 0.0 {
+            quintic(t / self.duration)
+        } else {
+            1.0
+        };
         let (a, b) = (self.from.to_array(), self.to.to_array());
         let mut out = [0.0; 6];
         for k in 0..6 {
@@ -100,7 +107,7 @@ pub struct Held<'a> {
 /// Why a segment is not executable.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SegmentProblem {
-    #[error("the twin would refuse it ({}): {0}", .0.code())]
+    #[error("the twin would refuse it ({code}): {0}", code = .0.code())]
     Limits(TrajectoryProblem),
     #[error("at {t:.2} s the {what}")]
     Collision { t: f64, what: String },
@@ -173,7 +180,9 @@ pub fn check_segment(
                 let (before, after) = (stone_pose(t - dt, h), stone_pose(t + dt, h));
                 let centre = |p: &Isometry3<f64>| p.translation.vector;
                 let acceleration = (centre(&after) - 2.0 * centre(&pose) + centre(&before)) / (dt * dt);
-                let spin = |to: &Isometry3<f64>, from: &Isometry3<f64>| (to.rotation * from.rotation.inverse()).scaled_axis() / dt;
+                let spin = |to: &Isometry3<f64>, from: &Isometry3<f64>| {
+                    (to.rotation * from.rotation.inverse()).scaled_axis() / dt
+                };
                 let angular: Vector3<f64> = (spin(&after, &pose) - spin(&pose, &before)) / dt;
                 let gripper = pose * h.gripper_from_stone.inverse();
                 let stone = HeldStone {
@@ -198,4 +207,248 @@ pub fn check_segment(
 
 fn scene_ground(scene: &Scene, x: f64, y: f64, fallback: f64) -> f64 {
     scene.ground_height(x, y, fallback)
+}
+
+/// What the machine does at a step of a pick and place.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Step {
+    /// The arm follows a segment, the chassis standing at `world_from_chassis`.
+    Arm {
+        phase: Phase,
+        segment: Segment,
+        world_from_chassis: Isometry3<f64>,
+    },
+    /// The jaws close with `force` N, or open (`force` 0).
+    Gripper { phase: Phase, close: bool, force: f64 },
+    /// The chassis walks to another station.
+    Walk { station: crate::station::Station },
+}
+
+/// The phases of a pick and place, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Phase {
+    PreGrasp,
+    Grasp,
+    Lift,
+    Transfer,
+    PrePlace,
+    Place,
+    Release,
+    Retreat,
+}
+
+/// Why a motion could not be planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MotionError {
+    #[error("{phase:?}: the waypoint is unreachable: {reason}")]
+    Unreachable { phase: Phase, reason: String },
+    #[error("{phase:?}: {problem}")]
+    Segment { phase: Phase, problem: SegmentProblem },
+    #[error("the grasp has no place end: plan the place phases with a target")]
+    NoPlace,
+}
+
+/// The stone in the hand for the motion's checks.
+pub struct MotionStone<'a> {
+    pub id: &'a str,
+    pub hull: &'a ConvexPolyhedron,
+    pub radius: f64,
+    pub mass: f64,
+    /// 1-σ of `mass`, kg.
+    pub mass_std_dev: f64,
+    pub inertia: nalgebra::Matrix3<f64>,
+}
+
+/// Plans the `phases` of moving a stone with `grasp` from the joints `start`: each arm segment
+/// a checked quintic, the gripper's commands and the walks between them.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_motion(
+    model: &MachineModel,
+    limits: &LimitsConfig,
+    jaw_friction: f64,
+    params: &GraspPlannerParams,
+    scene: &mut Scene,
+    grasp: &crate::grasp::Grasp,
+    stone: &MotionStone,
+    start: &Joints,
+    phases: &[Phase],
+) -> Result<Vec<Step>, MotionError> {
+    use cairn_geometry::inverse::solve;
+    let wants = |p: Phase| phases.contains(&p);
+    let pick = &grasp.pick;
+    let mut steps = Vec::new();
+    let mut joints = *start;
+    let mut chassis = pick.world_from_chassis;
+    let ground = pick.world_from_chassis.translation.z;
+    let back = |pose: &Isometry3<f64>, distance: f64| pose * Isometry3::translation(-distance, 0.0, 0.0);
+    let up = |pose: &Isometry3<f64>, height: f64| Isometry3::translation(0.0, 0.0, height) * pose;
+    let held = Held {
+        hull: stone.hull,
+        radius: stone.radius,
+        gripper_from_stone: grasp.stone_from_gripper.inverse(),
+        id: stone.id,
+        mass: stone.mass + params.mass_sigmas * stone.mass_std_dev.max(0.0),
+        inertia: stone.inertia,
+        contact_centre: grasp.gripper_contact_centre,
+        pads: Pads {
+            grip_force: grasp.grip_force,
+            friction: jaw_friction,
+            patch_radius: grip::MIN_PATCH_RADIUS,
+        },
+    };
+    let moved = [stone.id];
+    let mut go = |phase: Phase,
+                  chassis: &Isometry3<f64>,
+                  pose: &Isometry3<f64>,
+                  opening: f64,
+                  joints: &mut Joints,
+                  holding: bool,
+                  held_check: &dyn Fn(f64, f64) -> bool,
+                  ignore: &[&str],
+                  steps: &mut Vec<Step>|
+     -> Result<(), MotionError> {
+        let goal =
+            solve(model, chassis, pose, opening, &limits.joints, joints).map_err(|e| MotionError::Unreachable {
+                phase,
+                reason: e.to_string(),
+            })?;
+        let segment = Segment::new(*joints, goal, limits, params.speed_fraction, params.knot_step_s);
+        let duration = segment.duration;
+        check_segment(
+            model,
+            chassis,
+            limits,
+            params,
+            scene,
+            &segment,
+            if holding { Some(&held) } else { None },
+            ignore,
+            |t| held_check(t, duration),
+            ground,
+        )
+        .map_err(|problem| MotionError::Segment { phase, problem })?;
+        *joints = goal;
+        steps.push(Step::Arm {
+            phase,
+            segment,
+            world_from_chassis: *chassis,
+        });
+        Ok(())
+    };
+    let always = |_: f64, _: f64| true;
+    // Resting on its supports in the first half of the lift and the last of the place.
+    let after_half = |t: f64, d: f64| t >= d / 2.0;
+    let before_half = |t: f64, d: f64| t <= d / 2.0;
+    if wants(Phase::PreGrasp) {
+        let pose = back(&pick.world_from_gripper, params.approach_distance);
+        go(
+            Phase::PreGrasp,
+            &chassis,
+            &pose,
+            grasp.approach_opening,
+            &mut joints,
+            false,
+            &always,
+            &[],
+            &mut steps,
+        )?;
+    }
+    if wants(Phase::Grasp) {
+        go(
+            Phase::Grasp,
+            &chassis,
+            &pick.world_from_gripper,
+            grasp.approach_opening,
+            &mut joints,
+            false,
+            &always,
+            &[],
+            &mut steps,
+        )?;
+        steps.push(Step::Gripper {
+            phase: Phase::Grasp,
+            close: true,
+            force: grasp.grip_force,
+        });
+        joints.gripper = grasp.contact_width;
+    }
+    if wants(Phase::Lift) {
+        let pose = up(&pick.world_from_gripper, params.lift_height);
+        go(
+            Phase::Lift,
+            &chassis,
+            &pose,
+            grasp.contact_width,
+            &mut joints,
+            true,
+            &after_half,
+            &moved,
+            &mut steps,
+        )?;
+    }
+    let place_phases = [
+        Phase::Transfer,
+        Phase::PrePlace,
+        Phase::Place,
+        Phase::Release,
+        Phase::Retreat,
+    ];
+    if place_phases.iter().any(|p| wants(*p)) {
+        let place = grasp.place.as_ref().ok_or(MotionError::NoPlace)?;
+        if wants(Phase::Transfer) && place.station != pick.station {
+            steps.push(Step::Walk { station: place.station });
+            chassis = place.world_from_chassis;
+        }
+        if wants(Phase::PrePlace) {
+            let pose = up(&place.world_from_gripper, params.lift_height);
+            go(
+                Phase::PrePlace,
+                &chassis,
+                &pose,
+                grasp.contact_width,
+                &mut joints,
+                true,
+                &always,
+                &moved,
+                &mut steps,
+            )?;
+        }
+        if wants(Phase::Place) {
+            go(
+                Phase::Place,
+                &chassis,
+                &place.world_from_gripper,
+                grasp.contact_width,
+                &mut joints,
+                true,
+                &before_half,
+                &moved,
+                &mut steps,
+            )?;
+        }
+        if wants(Phase::Release) {
+            steps.push(Step::Gripper {
+                phase: Phase::Release,
+                close: false,
+                force: 0.0,
+            });
+            joints.gripper = grasp.approach_opening;
+        }
+        if wants(Phase::Retreat) {
+            let pose = back(&place.world_from_gripper, params.approach_distance);
+            // The jaws start beside the stone they set down.
+            go(
+                Phase::Retreat,
+                &chassis,
+                &pose,
+                grasp.approach_opening,
+                &mut joints,
+                false,
+                &always,
+                &moved,
+                &mut steps,
+            )?;
+        }
+    }
+    Ok(steps)
 }

@@ -1,6 +1,9 @@
 //! Grasps on stones from the twin's own generator, lying on flat ground among others, with the
 //! map as a LiDAR would give it (ground and every stone's surface).
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
 use cairn_geometry::kinematics::{Joints, check_limits};
@@ -27,7 +30,11 @@ fn stones(count: u32, seed: u64) -> Vec<cairn_sim::stones::StoneShape> {
 /// A stone resting on z = 0 at (x, y), turned by `yaw`.
 fn lying(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
     let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-    let lowest = mesh.vertices.iter().map(|v| (rotation * v).z).fold(f64::INFINITY, f64::min);
+    let lowest = mesh
+        .vertices
+        .iter()
+        .map(|v| (rotation * v).z)
+        .fold(f64::INFINITY, f64::min);
     Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
 }
 
@@ -37,12 +44,16 @@ fn map(stones: &[LocalizedStone], centre: [f64; 2], half: f64) -> Vec<Point3<f64
     let n = (2.0 * half / 0.1) as i64;
     for i in 0..=n {
         for j in 0..=n {
-            points.push(Point3::new(centre[0] - half + i as f64 * 0.1, centre[1] - half + j as f64 * 0.1, 0.0));
+            points.push(Point3::new(
+                centre[0] - half + i as f64 * 0.1,
+                centre[1] - half + j as f64 * 0.1,
+                0.0,
+            ));
         }
     }
     for s in stones {
         for sample in s.mesh.sample_surface(0.05).unwrap() {
-            points.push(s.world_from_stone * sample.point);
+            points.push(s.world_from_stone * sample.0);
         }
     }
     points
@@ -96,17 +107,30 @@ fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f6
 fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds() {
     let s = setup();
     let shapes = stones(12, 21);
-    // A row of stones 6 m out, 2.5 m apart: each the target in turn, the others obstacles.
+    // A ring of stones round the machine, 5.5 to 6.5 m out and about 3 m apart, each turned
+    // its own way: each the target in turn, its neighbours obstacles.
     let placed: Vec<LocalizedStone> = shapes
         .iter()
         .enumerate()
-        .map(|(i, shape)| LocalizedStone {
-            id: shape.id.clone(),
-            world_from_stone: lying(&shape.mesh, 6.0 + (i % 3) as f64 * 2.5, -4.0 + (i / 3) as f64 * 2.5, i as f64 * 0.7),
-            mesh: shape.mesh.clone(),
+        .map(|(i, shape)| {
+            let bearing = i as f64 * std::f64::consts::TAU / shapes.len() as f64;
+            let distance = 5.5 + (i % 3) as f64 * 0.5;
+            LocalizedStone {
+                id: shape.id.clone(),
+                world_from_stone: lying(
+                    &shape.mesh,
+                    distance * bearing.cos(),
+                    distance * bearing.sin(),
+                    i as f64 * 0.7,
+                ),
+                mesh: shape.mesh.clone(),
+            }
         })
         .collect();
-    let cloud = map(&placed, [8.5, 0.0], 7.0);
+    let cloud: Vec<Point3<f64>> = map(&placed, [0.0, 0.0], 8.0)
+        .into_iter()
+        .filter(|p| p.coords.xy().norm() > 3.0)
+        .collect();
     let mut refused = Vec::new();
     for (shape, target) in shapes.iter().zip(&placed) {
         let stone = to_move(shape, target.world_from_stone);
@@ -129,9 +153,16 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
         assert!(counts.valid >= grasps.len());
         // The pose is the one the joints give, within every limit.
         let poses = s.model.forward(&best.pick.world_from_chassis, &best.pick.joints);
-        let error = (poses.world_from_gripper.translation.vector - best.pick.world_from_gripper.translation.vector).norm();
+        let error =
+            (poses.world_from_gripper.translation.vector - best.pick.world_from_gripper.translation.vector).norm();
         assert!(error < 1e-6, "{error}");
-        assert!(poses.world_from_gripper.rotation.angle_to(&best.pick.world_from_gripper.rotation) < 1e-6);
+        assert!(
+            poses
+                .world_from_gripper
+                .rotation
+                .angle_to(&best.pick.world_from_gripper.rotation)
+                < 1e-6
+        );
         check_limits(&best.pick.joints, &s.site.limits.joints).unwrap();
         let stroke = s.site.limits.joints.iter().find(|l| l.name == "gripper").unwrap();
         assert!(best.approach_opening <= stroke.max && best.contact_width > 0.0);
@@ -155,7 +186,10 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
         let mut open = best.pick.joints;
         open.gripper = best.approach_opening;
         let mut check = Scene::new(&cloud, &placed, Some(target), s.params.own_points_margin);
-        assert_eq!(gripper_hits(&s.model, &mut check, &best.pick.world_from_chassis, &open, 0.0, &[]), None);
+        assert_eq!(
+            gripper_hits(&s.model, &mut check, &best.pick.world_from_chassis, &open, 0.0, &[]),
+            None
+        );
         // Ranked.
         assert!(grasps.windows(2).all(|w| w[0].score.total >= w[1].score.total));
     }
@@ -181,7 +215,12 @@ fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
         let d = r + shape.mesh.radius() * 0.6;
         placed.push(LocalizedStone {
             id: shape.id.clone(),
-            world_from_stone: lying(&shape.mesh, centre[0] + d * angle.cos(), centre[1] + d * angle.sin(), angle),
+            world_from_stone: lying(
+                &shape.mesh,
+                centre[0] + d * angle.cos(),
+                centre[1] + d * angle.sin(),
+                angle,
+            ),
             mesh: shape.mesh.clone(),
         });
     }
@@ -214,7 +253,12 @@ fn a_stone_too_heavy_for_the_pads_is_refused_as_no_force_closure() {
         mesh: shape.mesh.clone(),
     };
     let cloud = map(std::slice::from_ref(&target), [6.5, 0.0], 4.0);
-    let mut scene = Scene::new(&cloud, std::slice::from_ref(&target), Some(&target), s.params.own_points_margin);
+    let mut scene = Scene::new(
+        &cloud,
+        std::slice::from_ref(&target),
+        Some(&target),
+        s.params.own_points_margin,
+    );
     let mut stone = to_move(shape, target.world_from_stone);
     // 2 μ F at the jaws' limit carries 112 kN; ten tonnes do not fit within the margin.
     stone.mass = 10_000.0;
@@ -244,7 +288,12 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
         };
         let mut cloud = map(std::slice::from_ref(&target), [7.0, 2.0], 3.0);
         cloud.extend(map(&[], [-5.0, 5.0], 3.0));
-        let mut scene = Scene::new(&cloud, std::slice::from_ref(&target), Some(&target), s.params.own_points_margin);
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            s.params.own_points_margin,
+        );
         let stone = to_move(shape, pick);
         let problem = GraspProblem {
             stone: &stone,
@@ -253,7 +302,9 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
             keep_out: &[],
             params: &s.params,
         };
-        let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else { continue };
+        let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
+            continue;
+        };
         let best = &grasps[0];
         let end = best.place.as_ref().unwrap();
         let poses = s.model.forward(&end.world_from_chassis, &end.joints);

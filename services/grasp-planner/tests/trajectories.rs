@@ -1,6 +1,9 @@
 //! Planned segments go through the twin's own command checks: the planner's limits are the
 //! twin's, so that an executed plan is never refused.
 
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use cairn_geometry::inverse::{gripper_rotation, solve};
 use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::ARM;
@@ -32,7 +35,9 @@ fn trajectory(id: u64, points: &[(f64, Vec<f64>)]) -> JointTrajectory {
 #[test]
 fn planned_segments_pass_the_twins_checks_and_faster_ones_do_not() {
     let mut site = SiteConfig::embedded_default().unwrap();
-    site.inventory.count = 2;
+    if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut site.inventory {
+        *count = 2;
+    }
     let mut world = SimWorld::new(&site).unwrap();
     let params = GraspPlannerParams::default();
     let limits = site.limits.clone();
@@ -41,7 +46,11 @@ fn planned_segments_pass_the_twins_checks_and_faster_ones_do_not() {
     // Gripper poses over the arm's working range, straight down or tipped, jaws any way.
     let mut configurations = Vec::new();
     while configurations.len() < 30 {
-        let target = Point3::new(rng.random_range(-8.0..8.0), rng.random_range(-8.0..8.0), rng.random_range(0.8..3.0));
+        let target = Point3::new(
+            rng.random_range(-8.0..8.0),
+            rng.random_range(-8.0..8.0),
+            rng.random_range(0.8..3.0),
+        );
         let ground = world.terrain.height_at(target.x, target.y);
         let target = Point3::new(target.x, target.y, target.z + ground);
         let Ok((heading, normal)) = cairn_geometry::inverse::arm_plane_at(&world.model, &chassis, &target) else {
@@ -67,7 +76,11 @@ fn planned_segments_pass_the_twins_checks_and_faster_ones_do_not() {
         let refusal = Controller::new(limits.clone())
             .command_trajectory(&world, &trajectory(2 * k as u64 + 2, &hurried), 0)
             .unwrap_err();
-        assert!(matches!(refusal.code, "speed_limit" | "accel_limit"), "{}", refusal.code);
+        assert!(
+            matches!(refusal.code, "speed_limit" | "accel_limit"),
+            "{}",
+            refusal.code
+        );
         // Where the segment ends is where it was asked to.
         let end = segment.at(segment.duration).to_array();
         let goal = pair[1].to_array();

@@ -8,7 +8,7 @@ use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand,
 };
 use cairn_site_config::{JointLimit, LimitsConfig};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::world::{GraspCheck, SimWorld};
 

@@ -740,7 +740,7 @@ impl SimWorld {
             .stones
             .iter()
             .enumerate()
-            .filter(|(i, stone)| !stone.lifted_away && !self.grasp.is_some_and(|g| g.stone == *i))
+            .filter(|(i, stone)| !stone.lifted_away && self.grasp.is_none_or(|g| g.stone != *i))
             .filter_map(|(i, stone)| {
                 let pose = self.stone_pose(i)?;
                 Some(GroundObstacle {

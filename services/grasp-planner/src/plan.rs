@@ -1,0 +1,252 @@
+//! The one entry point of `plan_grasp`, shared by the node, the tests and the benchmark: the
+//! request off the wire, checked and turned into the library's types, planned, and the reply.
+
+use cairn_geometry::MachineModel;
+use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+use cairn_geometry::kinematics::Joints;
+use cairn_geometry::mesh::Mesh;
+use cairn_protocol::grasp_plan::{
+    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, PlanGraspReply, PlanGraspRequest, PlannedGrasp,
+    RequestProblem,
+};
+use cairn_protocol::messages::{JointState, PointCloud, StoneModel};
+use cairn_site_config::SiteConfig;
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
+
+use crate::grasp::{GraspEnd, GraspError, GraspProblem, MachineNow, StoneToMove, plan_grasps};
+use crate::scene::{LocalizedStone, Scene};
+use crate::station::KeepOut;
+
+/// Why `plan_grasp` refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("bad request: {0}")]
+    Request(#[from] RequestProblem),
+    #[error("bad request: {what}: {problem}")]
+    Decode { what: String, problem: String },
+    #[error(transparent)]
+    Grasp(#[from] GraspError),
+}
+
+fn decode_error(what: impl Into<String>, problem: impl ToString) -> PlanError {
+    PlanError::Decode {
+        what: what.into(),
+        problem: problem.to_string(),
+    }
+}
+
+/// A model's mesh, decoded.
+fn mesh_of(what: &str, model: &StoneModel) -> Result<Mesh, PlanError> {
+    let (vertices, triangles) = model
+        .mesh
+        .decode()
+        .map_err(|e| decode_error(format!("{what}.mesh"), e))?;
+    let vertices = vertices
+        .iter()
+        .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+        .collect::<Vec<_>>();
+    if !vertices.iter().all(|v| v.coords.iter().all(|c| c.is_finite())) {
+        return Err(decode_error(format!("{what}.mesh.vertices"), "must be finite"));
+    }
+    Ok(Mesh { vertices, triangles })
+}
+
+fn inertia_of(six: &[f64; 6]) -> Matrix3<f64> {
+    let [xx, yy, zz, xy, xz, yz] = *six;
+    Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz)
+}
+
+/// The stone to move from the request's subject.
+pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
+    match subject {
+        GraspSubject::Model {
+            model,
+            world_from_stone,
+        } => {
+            let world_from_stone = isometry_from_pose("subject.world_from_stone", world_from_stone)
+                .map_err(|e| decode_error("subject.world_from_stone", e))?;
+            Ok(StoneToMove {
+                id: model.stone_id.clone(),
+                mesh: mesh_of("subject.model", model)?,
+                mass: model.mass.mass,
+                mass_std_dev: model.mass.mass_std_dev,
+                inertia: inertia_of(&model.mass.inertia),
+                faces: model
+                    .faces
+                    .iter()
+                    .filter_map(|f| {
+                        let n = Vector3::from(f.normal).try_normalize(1e-9)?;
+                        Some((n, Point3::from(f.centroid)))
+                    })
+                    .collect(),
+                world_from_stone,
+            })
+        }
+        GraspSubject::Detection {
+            detection,
+            density,
+            density_std_dev,
+        } => {
+            // A stone never scanned: the cluster's hull, in a frame at its centre of mass along
+            // the world's axes.
+            let points = detection
+                .points
+                .to_vec("subject.detection.points")
+                .map_err(|e| decode_error("subject.detection.points", e))?;
+            let hull_points: Vec<parry3d::math::Vector> = points
+                .iter()
+                .map(|p| parry3d::math::Vector::new(p[0], p[1], p[2]))
+                .collect();
+            let (vertices, triangles) = parry3d::transformation::try_convex_hull(&hull_points)
+                .map_err(|e| decode_error("subject.detection.points", format!("no hull: {e:?}")))?;
+            let mut mesh = Mesh {
+                vertices: vertices
+                    .iter()
+                    .map(|v| Point3::new(v.x as f64, v.y as f64, v.z as f64))
+                    .collect(),
+                triangles,
+            };
+            let mass = mesh
+                .mass_properties(*density)
+                .map_err(|e| decode_error("subject.detection.points", e))?;
+            mesh.translate(&-mass.centre_of_mass.coords);
+            Ok(StoneToMove {
+                id: detection.detection_id.clone(),
+                mass_std_dev: mass.mass * density_std_dev / density,
+                mass: mass.mass,
+                inertia: mass.inertia,
+                faces: Vec::new(),
+                mesh,
+                world_from_stone: Isometry3::translation(
+                    mass.centre_of_mass.x,
+                    mass.centre_of_mass.y,
+                    mass.centre_of_mass.z,
+                ),
+            })
+        }
+    }
+}
+
+/// The localized stones from the request's obstacles.
+pub fn obstacles_of(models: &[StoneModel]) -> Result<Vec<LocalizedStone>, PlanError> {
+    models
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let what = format!("obstacles[{i}]");
+            let pose = m
+                .world_from_stone
+                .as_ref()
+                .ok_or_else(|| decode_error(&what, "no world_from_stone"))?;
+            Ok(LocalizedStone {
+                id: m.stone_id.clone(),
+                world_from_stone: isometry_from_pose("obstacle", pose).map_err(|e| decode_error(&what, e))?,
+                mesh: mesh_of(&what, m)?,
+            })
+        })
+        .collect()
+}
+
+/// The map's points.
+pub fn map_of(map: &PointCloud) -> Result<Vec<Point3<f64>>, PlanError> {
+    let points = map.points.to_vec("map").map_err(|e| decode_error("map", e))?;
+    Ok(points
+        .iter()
+        .filter(|p| p.iter().all(|c| c.is_finite()))
+        .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect())
+}
+
+/// The machine's joints from a joint state (joints it does not name stay 0).
+pub fn joints_of(state: &JointState) -> Joints {
+    let mut a = [0.0; 6];
+    for (name, value) in state.names.iter().zip(&state.positions) {
+        if let Some(i) = Joints::index(name) {
+            a[i] = *value;
+        }
+    }
+    Joints::from_array(a)
+}
+
+fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
+    let here = start.translation.vector;
+    let there = end.world_from_chassis.translation.vector;
+    GraspEndpoint {
+        world_from_gripper: pose_from_isometry(&end.world_from_gripper),
+        joints: end.joints.to_array().to_vec(),
+        station: ChassisStation {
+            position: end.station.position,
+            yaw_deg: end.station.yaw.to_degrees(),
+        },
+        walk: (there.x - here.x).hypot(there.y - here.y) > 1e-6,
+    }
+}
+
+/// Plans `request` on `site`'s machine: the best grasp and its ranked alternatives, or why
+/// there is none.
+pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanGraspReply, PlanError> {
+    request.check()?;
+    let stone = stone_of(&request.subject)?;
+    let obstacles = obstacles_of(&request.obstacles)?;
+    let map = map_of(&request.map)?;
+    let world_from_chassis = isometry_from_pose("world_from_chassis", &request.world_from_chassis)
+        .map_err(|e| decode_error("world_from_chassis", e))?;
+    let place = match &request.world_from_stone_place {
+        Some(p) => Some(
+            isometry_from_pose("world_from_stone_place", p).map_err(|e| decode_error("world_from_stone_place", e))?,
+        ),
+        None => None,
+    };
+    let keep_out: Vec<KeepOut> = request
+        .keep_out
+        .iter()
+        .map(|k| KeepOut {
+            centre: k.centre,
+            half_extents: k.half_extents,
+            yaw: k.yaw_deg.to_radians(),
+        })
+        .collect();
+    let model = MachineModel::new(site.machine.clone());
+    let moved = LocalizedStone {
+        id: stone.id.clone(),
+        world_from_stone: stone.world_from_stone,
+        mesh: stone.mesh.clone(),
+    };
+    let params = &site.grasp_planner;
+    let mut scene = Scene::new(&map, &obstacles, Some(&moved), params.own_points_margin);
+    let problem = GraspProblem {
+        stone: &stone,
+        world_from_stone_place: place,
+        machine: MachineNow {
+            model: &model,
+            limits: &site.limits,
+            jaw_friction: site.sim.jaw_friction,
+            world_from_chassis,
+            joints: joints_of(&request.start),
+            terrain_size: site.sim.terrain_size,
+        },
+        keep_out: &keep_out,
+        params,
+    };
+    let (grasps, _) = plan_grasps(&problem, &mut scene)?;
+    Ok(PlanGraspReply {
+        grasps: grasps
+            .iter()
+            .map(|g| PlannedGrasp {
+                gripper_from_stone: pose_from_isometry(&g.stone_from_gripper.inverse()),
+                contact_width: g.contact_width,
+                approach_opening: g.approach_opening,
+                grip_force: g.grip_force,
+                utilisation: g.utilisation,
+                pick: endpoint(&g.pick, &world_from_chassis),
+                place: g.place.as_ref().map(|p| endpoint(p, &g.pick.world_from_chassis)),
+                score: GraspScoreParts {
+                    alignment: g.score.alignment,
+                    encompassment: g.score.encompassment,
+                    centre: g.score.centre,
+                    total: g.score.total,
+                },
+            })
+            .collect(),
+    })
+}

@@ -1,0 +1,180 @@
+//! A whole pick and place: the grasp's phases as checked segments, each accepted by the twin's
+//! own command checks.
+
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use cairn_geometry::MachineModel;
+use cairn_geometry::kinematics::Joints;
+use cairn_geometry::machine_limits::ARM;
+use cairn_grasp_planner::grasp::{GraspProblem, MachineNow, StoneToMove, plan_grasps};
+use cairn_grasp_planner::scene::{LocalizedStone, Scene, hull_of};
+use cairn_grasp_planner::trajectory::{MotionStone, Phase, Step, knots, plan_motion};
+use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
+use cairn_sim::machine::Controller;
+use cairn_sim::world::SimWorld;
+use cairn_site_config::{SiteConfig, StonePreset};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+
+fn lying(mesh: &cairn_geometry::mesh::Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    let lowest = mesh
+        .vertices
+        .iter()
+        .map(|v| (rotation * v).z)
+        .fold(f64::INFINITY, f64::min);
+    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
+}
+
+#[test]
+fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
+    let mut site = SiteConfig::embedded_default().unwrap();
+    if let cairn_site_config::InventoryConfig::Simulated { count, .. } = &mut site.inventory {
+        *count = 1;
+    }
+    let model = MachineModel::new(site.machine.clone());
+    let params = site.grasp_planner.clone();
+    let shapes = cairn_sim::stones::generate(
+        StonePreset::Boulders,
+        6,
+        44,
+        cairn_sim::stones::Rock {
+            density: 2700.0,
+            density_std_dev: 100.0,
+        },
+    )
+    .unwrap();
+    // Flat ground for the twin's workspace check where the planner's map says flat.
+    site.sim.terrain_relief = 0.0;
+    let mut planned = 0;
+    for shape in &shapes {
+        let pick = lying(&shape.mesh, 6.0, 1.0, 0.4);
+        let place = lying(&shape.mesh, 1.0, 6.0, 2.0);
+        let target = LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: pick,
+            mesh: shape.mesh.clone(),
+        };
+        let mut cloud = Vec::new();
+        for i in -80..=80 {
+            for j in -80..=80 {
+                let p = Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0);
+                if p.coords.xy().norm() > 3.0 {
+                    cloud.push(p);
+                }
+            }
+        }
+        for sample in shape.mesh.sample_surface(0.05).unwrap() {
+            cloud.push(pick * sample.0);
+        }
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            params.own_points_margin,
+        );
+        let stone = StoneToMove {
+            id: shape.id.clone(),
+            mesh: shape.mesh.clone(),
+            mass: shape.mass.mass,
+            mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
+            inertia: shape.mass.inertia,
+            faces: Vec::new(),
+            world_from_stone: pick,
+        };
+        let start = Joints {
+            boom: 0.6,
+            stick: -1.6,
+            wrist_tilt: -0.5,
+            ..Joints::default()
+        };
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: Some(place),
+            machine: MachineNow {
+                model: &model,
+                limits: &site.limits,
+                jaw_friction: site.sim.jaw_friction,
+                world_from_chassis: Isometry3::identity(),
+                joints: start,
+                terrain_size: site.sim.terrain_size,
+            },
+            keep_out: &[],
+            params: &params,
+        };
+        let (grasps, _) = plan_grasps(&problem, &mut scene).unwrap();
+        let hull = hull_of(&shape.mesh).unwrap();
+        let held = MotionStone {
+            id: &shape.id,
+            hull: &hull,
+            radius: shape.mesh.radius(),
+            mass: stone.mass,
+            mass_std_dev: stone.mass_std_dev,
+            inertia: stone.inertia,
+        };
+        let phases = [
+            Phase::PreGrasp,
+            Phase::Grasp,
+            Phase::Lift,
+            Phase::Transfer,
+            Phase::PrePlace,
+            Phase::Place,
+            Phase::Release,
+            Phase::Retreat,
+        ];
+        // The best grasp whose whole motion plans (a grasp may hold and reach at both ends and
+        // still have no free path between them).
+        let mut why = Vec::new();
+        let Some(steps) = grasps.iter().find_map(|g| {
+            plan_motion(
+                &model,
+                &site.limits,
+                site.sim.jaw_friction,
+                &params,
+                &mut scene,
+                g,
+                &held,
+                &start,
+                &phases,
+            )
+            .map_err(|e| why.push(e.to_string()))
+            .ok()
+        }) else {
+            eprintln!("{}: {why:?}", shape.id);
+            continue;
+        };
+        planned += 1;
+        let arms: Vec<_> = steps.iter().filter(|s| matches!(s, Step::Arm { .. })).collect();
+        assert_eq!(arms.len(), 6, "{steps:?}");
+        for (k, step) in arms.iter().enumerate() {
+            let Step::Arm {
+                segment,
+                world_from_chassis,
+                ..
+            } = step
+            else {
+                unreachable!()
+            };
+            let mut twin = SimWorld::new(&site).unwrap();
+            twin.world_from_chassis = *world_from_chassis;
+            twin.joints = segment.from;
+            let points = knots(segment, params.knot_step_s);
+            let trajectory = JointTrajectory {
+                trajectory_id: k as u64 + 1,
+                joint_names: ARM.iter().map(|s| s.to_string()).collect(),
+                points: points
+                    .iter()
+                    .map(|(t, p)| TrajectoryPoint {
+                        time_from_start: *t,
+                        positions: p.clone(),
+                        velocities: Vec::new(),
+                    })
+                    .collect(),
+            };
+            Controller::new(site.limits.clone())
+                .command_trajectory(&twin, &trajectory, 0)
+                .unwrap_or_else(|r| panic!("{} step {k}: {} {}", shape.id, r.code, r.message));
+        }
+    }
+    assert!(planned >= 5, "{planned} of {}", shapes.len());
+}
