@@ -1,0 +1,454 @@
+//! Joint-space trajectories: each segment a quintic (rest to rest, smooth in acceleration)
+//! time-scaled so that every joint arrives together within `speed_fraction` of its `max_speed`
+//! and `max_accel` (the margin for the actuators' lag), sampled into knots the twin follows,
+//! checked with the twin's own limit checks (`machine_limits::check_trajectory`), for
+//! collisions along its whole length at a fine step (with a held stone as part of the arm) and
+//! for the grip under its accelerations.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use cairn_geometry::MachineModel;
+use cairn_geometry::grip::{self, HeldStone, Pads};
+use cairn_geometry::kinematics::Joints;
+use cairn_geometry::machine_limits::{self, ARM, TrajectoryProblem};
+use cairn_site_config::LimitsConfig;
+use cairn_site_config::grasp_planner::GraspPlannerParams;
+use nalgebra::{Isometry3, Vector3};
+use parry3d::shape::ConvexPolyhedron;
+
+use crate::grasp::gripper_hits;
+use crate::scene::Scene;
+
+/// The minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and its first two derivatives' peaks.
+fn quintic(tau: f64) -> f64 {
+    let t = tau.clamp(0.0, 1.0);
+    t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+}
+const QUINTIC_PEAK_SPEED: f64 = 1.875;
+const QUINTIC_PEAK_ACCEL: f64 = 5.773_502_691_896_258;
+
+/// One segment: from `from` to `to` (arm joints; the gripper's opening is carried along) in
+/// `duration` s.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub from: Joints,
+    pub to: Joints,
+    pub duration: f64,
+}
+
+impl Segment {
+    /// The quickest synchronised quintic within `fraction` of each arm joint's limits, its
+    /// duration a whole number of `knot_step`s.
+    pub fn new(from: Joints, to: Joints, limits: &LimitsConfig, fraction: f64, knot_step: f64) -> Self {
+        let (a, b) = (from.to_array(), to.to_array());
+        let mut duration: f64 = 0.0;
+        for joint in 0..ARM.len() {
+            let distance = (b[joint] - a[joint]).abs();
+            let speed = machine_limits::max_speed(&limits.joints, joint) * fraction;
+            let accel = machine_limits::max_accel(&limits.joints, joint) * fraction;
+            if distance > 0.0 && speed > 0.0 && accel > 0.0 {
+                duration = duration
+                    .max(QUINTIC_PEAK_SPEED * distance / speed)
+                    .max((QUINTIC_PEAK_ACCEL * distance / accel).sqrt());
+            }
+        }
+        // Two knots at least, so the twin's knot-to-knot accelerations stay those of the curve.
+        let knots = (duration / knot_step).ceil().max(2.0);
+        Self {
+            from,
+            to,
+            duration: knots * knot_step,
+        }
+    }
+
+    /// The joints `t` s into the segment.
+    pub fn at(&self, t: f64) -> Joints {
+        let s = if self.duration > 0.0 {
+            quintic(t / self.duration)
+        } else {
+            1.0
+        };
+        let (a, b) = (self.from.to_array(), self.to.to_array());
+        let mut out = [0.0; 6];
+        for k in 0..6 {
+            out[k] = a[k] + (b[k] - a[k]) * s;
+        }
+        Joints::from_array(out)
+    }
+}
+
+/// A segment as the twin takes it: knots every `knot_step` s, (time from start, positions of
+/// the arm joints in `ARM` order).
+pub fn knots(segment: &Segment, knot_step: f64) -> Vec<(f64, Vec<f64>)> {
+    let count = (segment.duration / knot_step).round().max(1.0) as usize;
+    (1..=count)
+        .map(|k| {
+            let t = k as f64 * segment.duration / count as f64;
+            let joints = segment.at(t).to_array();
+            (t, joints[..ARM.len()].to_vec())
+        })
+        .collect()
+}
+
+/// A held stone, as part of the arm.
+pub struct Held<'a> {
+    pub hull: &'a ConvexPolyhedron,
+    pub radius: f64,
+    pub gripper_from_stone: Isometry3<f64>,
+    pub id: &'a str,
+    pub mass: f64,
+    pub inertia: nalgebra::Matrix3<f64>,
+    /// Contact centre, gripper frame.
+    pub contact_centre: nalgebra::Point3<f64>,
+    pub pads: Pads,
+}
+
+/// Why a segment is not executable.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SegmentProblem {
+    #[error("the twin would refuse it ({code}): {0}", code = .0.code())]
+    Limits(TrajectoryProblem),
+    #[error("at {t:.2} s the {what}")]
+    Collision { t: f64, what: String },
+    #[error("at {t:.2} s the held stone would slip: the load uses {utilisation:.2} of the pads' friction")]
+    Slips { t: f64, utilisation: f64 },
+}
+
+/// Checks a segment: the twin's limit checks on its knots from rest; the gripper (and a held
+/// stone, at the samples `held_check` of the time says) clear of the scene at every
+/// `check_step_s` and at most `check_step_rad` of joint motion; and the grip under the held
+/// stone's accelerations.
+#[allow(clippy::too_many_arguments)]
+pub fn check_segment(
+    model: &MachineModel,
+    world_from_chassis: &Isometry3<f64>,
+    limits: &LimitsConfig,
+    params: &GraspPlannerParams,
+    scene: &mut Scene,
+    segment: &Segment,
+    held: Option<&Held>,
+    ignore: &[&str],
+    // Whether the held stone is checked at this sample (it rests on its supports at the ends
+    // of the lift and the place).
+    held_check: impl Fn(f64) -> bool,
+    ground_fallback: f64,
+) -> Result<(), SegmentProblem> {
+    let points = knots(segment, params.knot_step_s);
+    let columns: Vec<usize> = (0..ARM.len()).collect();
+    let ground = |x: f64, y: f64| scene_ground(scene, x, y, ground_fallback);
+    machine_limits::check_trajectory(
+        model,
+        world_from_chassis,
+        limits,
+        ground,
+        &segment.from,
+        &[0.0; ARM.len()],
+        &columns,
+        &points,
+    )
+    .map_err(SegmentProblem::Limits)?;
+    let (a, b) = (segment.from.to_array(), segment.to.to_array());
+    let travel = (0..ARM.len()).map(|k| (b[k] - a[k]).abs()).fold(0.0, f64::max);
+    let by_time = (segment.duration / params.check_step_s).ceil();
+    // The quintic's steepest part moves 1.875 × the mean: the step in rad holds there too.
+    let by_angle = (QUINTIC_PEAK_SPEED * travel / params.check_step_rad).ceil();
+    let samples = by_time.max(by_angle).max(1.0) as usize;
+    let dt = segment.duration / samples as f64;
+    let stone_pose = |t: f64, held: &Held| -> Isometry3<f64> {
+        model.forward(world_from_chassis, &segment.at(t)).world_from_gripper * held.gripper_from_stone
+    };
+    for k in 0..=samples {
+        let t = k as f64 * dt;
+        let joints = segment.at(t);
+        if let Some(hit) = gripper_hits(model, scene, world_from_chassis, &joints, params.clearance, ignore) {
+            return Err(SegmentProblem::Collision { t, what: hit });
+        }
+        if let Some(h) = held {
+            let pose = stone_pose(t, h);
+            if held_check(t)
+                && let Some(hit) = scene.hull_hits(h.hull, h.radius, &pose, params.clearance, ignore)
+            {
+                return Err(SegmentProblem::Collision {
+                    t,
+                    what: format!("held stone: {hit}"),
+                });
+            }
+            // The centre of mass's acceleration and the stone's angular acceleration by central
+            // differences of the planned motion.
+            if k > 0 && k < samples {
+                let (before, after) = (stone_pose(t - dt, h), stone_pose(t + dt, h));
+                let centre = |p: &Isometry3<f64>| p.translation.vector;
+                let acceleration = (centre(&after) - 2.0 * centre(&pose) + centre(&before)) / (dt * dt);
+                let spin = |to: &Isometry3<f64>, from: &Isometry3<f64>| {
+                    (to.rotation * from.rotation.inverse()).scaled_axis() / dt
+                };
+                let angular: Vector3<f64> = (spin(&after, &pose) - spin(&pose, &before)) / dt;
+                let gripper = pose * h.gripper_from_stone.inverse();
+                let stone = HeldStone {
+                    mass: h.mass,
+                    inertia: h.inertia,
+                    world_from_stone: pose,
+                    contact_centre: gripper * h.contact_centre,
+                    jaw_axis: gripper.rotation * Vector3::y(),
+                };
+                let load = grip::grip_load(&stone, &acceleration, &angular, &h.pads);
+                if !(load.utilisation() <= params.max_grip_utilisation) {
+                    return Err(SegmentProblem::Slips {
+                        t,
+                        utilisation: load.utilisation(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn scene_ground(scene: &Scene, x: f64, y: f64, fallback: f64) -> f64 {
+    scene.ground_height(x, y, fallback)
+}
+
+/// What the machine does at a step of a pick and place.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Step {
+    /// The arm follows a segment, the chassis standing at `world_from_chassis`.
+    Arm {
+        phase: Phase,
+        segment: Segment,
+        world_from_chassis: Isometry3<f64>,
+    },
+    /// The jaws close with `force` N, or open (`force` 0).
+    Gripper { phase: Phase, close: bool, force: f64 },
+    /// The chassis walks to another station.
+    Walk { station: crate::station::Station },
+}
+
+/// The phases of a pick and place, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Phase {
+    PreGrasp,
+    Grasp,
+    Lift,
+    Transfer,
+    PrePlace,
+    Place,
+    Release,
+    Retreat,
+}
+
+/// Why a motion could not be planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MotionError {
+    #[error("{phase:?}: the waypoint is unreachable: {reason}")]
+    Unreachable { phase: Phase, reason: String },
+    #[error("{phase:?}: {problem}")]
+    Segment { phase: Phase, problem: SegmentProblem },
+    #[error("the grasp has no place end: plan the place phases with a target")]
+    NoPlace,
+}
+
+/// The stone in the hand for the motion's checks.
+pub struct MotionStone<'a> {
+    pub id: &'a str,
+    pub hull: &'a ConvexPolyhedron,
+    pub radius: f64,
+    pub mass: f64,
+    /// 1-σ of `mass`, kg.
+    pub mass_std_dev: f64,
+    pub inertia: nalgebra::Matrix3<f64>,
+}
+
+/// Plans the `phases` of moving a stone with `grasp` from the joints `start`: each arm segment
+/// a checked quintic, the gripper's commands and the walks between them.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_motion(
+    model: &MachineModel,
+    limits: &LimitsConfig,
+    jaw_friction: f64,
+    params: &GraspPlannerParams,
+    scene: &mut Scene,
+    grasp: &crate::grasp::Grasp,
+    stone: &MotionStone,
+    start: &Joints,
+    phases: &[Phase],
+) -> Result<Vec<Step>, MotionError> {
+    use cairn_geometry::inverse::solve;
+    let wants = |p: Phase| phases.contains(&p);
+    let pick = &grasp.pick;
+    let mut steps = Vec::new();
+    let mut joints = *start;
+    let mut chassis = pick.world_from_chassis;
+    let ground = pick.world_from_chassis.translation.z;
+    let back = |pose: &Isometry3<f64>, distance: f64| pose * Isometry3::translation(-distance, 0.0, 0.0);
+    let up = |pose: &Isometry3<f64>, height: f64| Isometry3::translation(0.0, 0.0, height) * pose;
+    let held = Held {
+        hull: stone.hull,
+        radius: stone.radius,
+        gripper_from_stone: grasp.stone_from_gripper.inverse(),
+        id: stone.id,
+        mass: stone.mass + params.mass_sigmas * stone.mass_std_dev.max(0.0),
+        inertia: stone.inertia,
+        contact_centre: grasp.gripper_contact_centre,
+        pads: Pads {
+            grip_force: grasp.grip_force,
+            friction: jaw_friction,
+            patch_radius: grip::MIN_PATCH_RADIUS,
+        },
+    };
+    let moved = [stone.id];
+    let mut go = |phase: Phase,
+                  chassis: &Isometry3<f64>,
+                  pose: &Isometry3<f64>,
+                  opening: f64,
+                  joints: &mut Joints,
+                  holding: bool,
+                  held_check: &dyn Fn(f64, f64) -> bool,
+                  ignore: &[&str],
+                  steps: &mut Vec<Step>|
+     -> Result<(), MotionError> {
+        let goal =
+            solve(model, chassis, pose, opening, &limits.joints, joints).map_err(|e| MotionError::Unreachable {
+                phase,
+                reason: e.to_string(),
+            })?;
+        let segment = Segment::new(*joints, goal, limits, params.speed_fraction, params.knot_step_s);
+        let duration = segment.duration;
+        check_segment(
+            model,
+            chassis,
+            limits,
+            params,
+            scene,
+            &segment,
+            if holding { Some(&held) } else { None },
+            ignore,
+            |t| held_check(t, duration),
+            ground,
+        )
+        .map_err(|problem| MotionError::Segment { phase, problem })?;
+        *joints = goal;
+        steps.push(Step::Arm {
+            phase,
+            segment,
+            world_from_chassis: *chassis,
+        });
+        Ok(())
+    };
+    let always = |_: f64, _: f64| true;
+    // Resting on its supports in the first half of the lift and the last of the place.
+    let after_half = |t: f64, d: f64| t >= d / 2.0;
+    let before_half = |t: f64, d: f64| t <= d / 2.0;
+    if wants(Phase::PreGrasp) {
+        let pose = back(&pick.world_from_gripper, params.approach_distance);
+        go(
+            Phase::PreGrasp,
+            &chassis,
+            &pose,
+            grasp.approach_opening,
+            &mut joints,
+            false,
+            &always,
+            &[],
+            &mut steps,
+        )?;
+    }
+    if wants(Phase::Grasp) {
+        go(
+            Phase::Grasp,
+            &chassis,
+            &pick.world_from_gripper,
+            grasp.approach_opening,
+            &mut joints,
+            false,
+            &always,
+            &[],
+            &mut steps,
+        )?;
+        steps.push(Step::Gripper {
+            phase: Phase::Grasp,
+            close: true,
+            force: grasp.grip_force,
+        });
+        joints.gripper = grasp.contact_width;
+    }
+    if wants(Phase::Lift) {
+        let pose = up(&pick.world_from_gripper, params.lift_height);
+        go(
+            Phase::Lift,
+            &chassis,
+            &pose,
+            grasp.contact_width,
+            &mut joints,
+            true,
+            &after_half,
+            &moved,
+            &mut steps,
+        )?;
+    }
+    let place_phases = [
+        Phase::Transfer,
+        Phase::PrePlace,
+        Phase::Place,
+        Phase::Release,
+        Phase::Retreat,
+    ];
+    if place_phases.iter().any(|p| wants(*p)) {
+        let place = grasp.place.as_ref().ok_or(MotionError::NoPlace)?;
+        if wants(Phase::Transfer) && place.station != pick.station {
+            steps.push(Step::Walk { station: place.station });
+            chassis = place.world_from_chassis;
+        }
+        if wants(Phase::PrePlace) {
+            let pose = up(&place.world_from_gripper, params.lift_height);
+            go(
+                Phase::PrePlace,
+                &chassis,
+                &pose,
+                grasp.contact_width,
+                &mut joints,
+                true,
+                &always,
+                &moved,
+                &mut steps,
+            )?;
+        }
+        if wants(Phase::Place) {
+            go(
+                Phase::Place,
+                &chassis,
+                &place.world_from_gripper,
+                grasp.contact_width,
+                &mut joints,
+                true,
+                &before_half,
+                &moved,
+                &mut steps,
+            )?;
+        }
+        if wants(Phase::Release) {
+            steps.push(Step::Gripper {
+                phase: Phase::Release,
+                close: false,
+                force: 0.0,
+            });
+            joints.gripper = grasp.approach_opening;
+        }
+        if wants(Phase::Retreat) {
+            let pose = back(&place.world_from_gripper, params.approach_distance);
+            // The jaws start beside the stone they set down.
+            go(
+                Phase::Retreat,
+                &chassis,
+                &pose,
+                grasp.approach_opening,
+                &mut joints,
+                false,
+                &always,
+                &moved,
+                &mut steps,
+            )?;
+        }
+    }
+    Ok(steps)
+}
