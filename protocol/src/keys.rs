@@ -413,6 +413,10 @@ pub enum RpcMethod {
     ScanMotion,
     /// scanning: the stone model from what was recorded since `scan_motion`.
     BuildModel,
+    /// grasp planner: grasps that hold the stone at the pick and fit at the place.
+    PlanGrasp,
+    /// grasp planner: the arm's trajectories and gripper commands for a planned grasp.
+    PlanMotion,
 }
 
 impl RpcMethod {
@@ -422,6 +426,8 @@ impl RpcMethod {
             RpcMethod::RefinePose => "refine_pose",
             RpcMethod::ScanMotion => "scan_motion",
             RpcMethod::BuildModel => "build_model",
+            RpcMethod::PlanGrasp => "plan_grasp",
+            RpcMethod::PlanMotion => "plan_motion",
         }
     }
 }

@@ -10,6 +10,7 @@ mod harness;
 mod export;
 mod fabric;
 mod faults;
+mod grasp_planner;
 mod mapping;
 mod mapping_input;
 mod scanning;

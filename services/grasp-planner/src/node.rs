@@ -1,11 +1,14 @@
 //! The `grasp-planner` node: subscribes to its inputs and serves its rpcs.
 //!
-//! So far it declares its inputs (each message is decoded and counted; malformed ones are
-//! rejected and reported) and maps the planner's errors to rpc codes; serving
-//! `plan_grasp` and `plan_motion` waits for their two `RpcMethod` variants in
-//! `protocol::keys`.
+//! It serves `plan_grasp` (stateless: everything the plan needs is in the request) and maps the
+//! planner's errors to rpc codes. `plan_motion` is not served yet: its library entry point
+//! (`trajectory::plan_motion`) has no wire conversion.
+
+use std::sync::atomic::Ordering;
 
 use cairn_fabric::{Node, RpcRefusal, ShutdownReason};
+use cairn_protocol::grasp_plan::{PlanGraspReply, PlanGraspRequest};
+use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{PointCloud, RpcCode, StoneModel};
 
 use crate::grasp::GraspError;
@@ -37,6 +40,21 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     node.subscribe::<PointCloud, _>(&keys.map(), |_| {}).await?;
     node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {})
         .await?;
+    let site = node.site().clone();
+    let (planned, refused) = (node.metric("grasps_planned"), node.metric("grasps_refused"));
+    let last_ms = node.metric("last_plan_ms");
+    node.serve_rpc::<PlanGraspRequest, PlanGraspReply, _>(RpcMethod::PlanGrasp, move |_, request| {
+        let started = std::time::Instant::now();
+        // The plan takes a while: let the runtime's other tasks (ping, liveliness) go on.
+        let reply = tokio::task::block_in_place(|| crate::plan::plan_grasp(&request.body, &site));
+        last_ms.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
+        match &reply {
+            Ok(_) => planned.fetch_add(1, Ordering::Relaxed),
+            Err(_) => refused.fetch_add(1, Ordering::Relaxed),
+        };
+        Ok(reply?)
+    })
+    .await?;
     Ok(node.run_until_shutdown().await?)
 }
 

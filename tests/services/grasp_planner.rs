@@ -1,0 +1,171 @@
+//! The grasp planner as its own process, asked over zenoh: a boulder lying in front of the
+//! machine gets ranked grasps whose joints are within the site's limits; a request beyond its
+//! bounds, or for a stone no jaw can hold, is refused with its code, and the service goes on.
+
+// Test code: an unwrap that fails is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::Duration;
+
+use anyhow::Result;
+use cairn_geometry::convert::pose_from_isometry;
+use cairn_geometry::kinematics::Joints;
+use cairn_protocol::ServiceName;
+use cairn_protocol::grasp_plan::{GraspSubject, PlanGraspReply, PlanGraspRequest};
+use cairn_protocol::keys::RpcMethod;
+use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
+use cairn_site_config::StonePreset;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+use crate::harness::{TestSite, rpc};
+
+/// Planning is CPU-bound and CI's 2 cores are shared: a bound, not an expectation.
+const PLAN_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// A generated boulder's model (from its true mesh) lying on flat ground at (x, y), and the map
+/// a LiDAR would give: the ground every 10 cm and the stone's surface every 5 cm.
+fn boulder_at(seed: u64, x: f64, y: f64) -> (StoneModel, Pose, PointCloud) {
+    let shape = cairn_sim::stones::generate(
+        StonePreset::Boulders,
+        1,
+        seed,
+        cairn_sim::stones::Rock {
+            density: 2700.0,
+            density_std_dev: 100.0,
+        },
+    )
+    .unwrap()
+    .remove(0);
+    let geometry = cairn_scanning::model::build(
+        &shape.mesh,
+        &cairn_scanning::model::RockDensity::exact(2700.0),
+        &Default::default(),
+    )
+    .unwrap();
+    let model = cairn_scanning::wire::model_to_wire(
+        &shape.id,
+        &geometry,
+        ModelProvenance::Imported {
+            file: "true mesh".into(),
+        },
+    );
+    let lowest = shape.mesh.vertices.iter().map(|v| v.z).fold(f64::INFINITY, f64::min);
+    let world_from_true = Isometry3::from_parts(Translation3::new(x, y, -lowest), UnitQuaternion::identity());
+    let mut points = Vec::new();
+    for i in -30..=30 {
+        for j in -30..=30 {
+            points.push([(x + f64::from(i) * 0.1) as f32, (y + f64::from(j) * 0.1) as f32, 0.0]);
+        }
+    }
+    for (point, _) in shape.mesh.sample_surface(0.05).unwrap() {
+        let p = world_from_true * point;
+        points.push([p.x as f32, p.y as f32, p.z as f32]);
+    }
+    let world_from_stone = world_from_true * geometry.input_from_stone;
+    (
+        model,
+        pose_from_isometry(&world_from_stone),
+        PointCloud::from_points(&points),
+    )
+}
+
+fn parked() -> JointState {
+    let joints = Joints {
+        cabin_yaw: 0.0,
+        boom: 0.8,
+        stick: -1.8,
+        wrist_tilt: -0.6,
+        wrist_rotate: 0.0,
+        gripper: 0.5,
+    };
+    JointState {
+        names: Joints::NAMES.iter().map(|n| n.to_string()).collect(),
+        positions: joints.to_array().to_vec(),
+        velocities: Vec::new(),
+        efforts: Vec::new(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Result<()> {
+    let mut site = TestSite::new("grasp-rpc", |_| {})?;
+    site.start(&[ServiceName::GraspPlanner]).await?;
+    let session = site.session().await?;
+    let key = site.keys.rpc(ServiceName::GraspPlanner, RpcMethod::PlanGrasp);
+    let limits = site.config.limits.joints.clone();
+
+    let (model, world_from_stone, map) = boulder_at(5, 5.5, 0.5);
+    let request = PlanGraspRequest {
+        subject: GraspSubject::Model {
+            model: Box::new(model.clone()),
+            world_from_stone,
+        },
+        world_from_stone_place: None,
+        map: map.clone(),
+        obstacles: Vec::new(),
+        keep_out: Vec::new(),
+        start: parked(),
+        world_from_chassis: Pose::IDENTITY,
+    };
+    let reply = rpc::<_, PlanGraspReply>(&session, key.clone(), request.clone(), PLAN_TIMEOUT).await?;
+    let reply = reply.map_err(|e| anyhow::anyhow!("refused: {} {}", e.code, e.message))?;
+    assert!(!reply.body.grasps.is_empty());
+    for (rank, grasp) in reply.body.grasps.iter().enumerate() {
+        assert_eq!(grasp.pick.joints.len(), 6, "grasp {rank}");
+        for (name, value) in Joints::NAMES.iter().zip(&grasp.pick.joints) {
+            let limit = limits.iter().find(|l| l.name == *name).unwrap();
+            assert!(
+                (limit.min..=limit.max).contains(value),
+                "grasp {rank}: {name} at {value} outside [{}, {}]",
+                limit.min,
+                limit.max
+            );
+        }
+    }
+    let totals: Vec<f64> = reply.body.grasps.iter().map(|g| g.score.total).collect();
+    assert!(
+        totals.windows(2).all(|w| w[0] >= w[1]) || totals.windows(2).all(|w| w[0] <= w[1]),
+        "ranked: {totals:?}"
+    );
+
+    // A map beyond the request's bounds is refused as bad_request, naming the field.
+    let huge = PointCloud::from_points(&vec![[1.0_f32, 2.0, 0.0]; 5_000_000]);
+    let refused = rpc::<_, PlanGraspReply>(
+        &session,
+        key.clone(),
+        PlanGraspRequest {
+            map: huge,
+            ..request.clone()
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?;
+    let error = refused.expect_err("a map of 5 M points");
+    assert_eq!(error.code, RpcCode::BadRequest, "{}", error.message);
+    assert!(error.message.contains("map"), "{}", error.message);
+
+    // Ten times heavier than any stone the jaws can carry: no grasp holds it.
+    let mut heavy = model;
+    heavy.mass.mass *= 30.0;
+    heavy.mass.density *= 30.0;
+    let refused = rpc::<_, PlanGraspReply>(
+        &session,
+        key.clone(),
+        PlanGraspRequest {
+            subject: GraspSubject::Model {
+                model: Box::new(heavy),
+                world_from_stone,
+            },
+            ..request.clone()
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?;
+    let error = refused.expect_err("a 30-fold mass");
+    assert_eq!(error.code, RpcCode::NoForceClosure, "{}", error.message);
+
+    // And the service is still there and planning.
+    let again = rpc::<_, PlanGraspReply>(&session, key, request, PLAN_TIMEOUT).await?;
+    assert!(again.is_ok_and(|r| !r.body.grasps.is_empty()));
+    Ok(())
+}
