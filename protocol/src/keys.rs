@@ -413,6 +413,8 @@ pub enum RpcMethod {
     ScanMotion,
     /// scanning: the stone model from what was recorded since `scan_motion`.
     BuildModel,
+    /// wall planner: the next stone and its pose.
+    PlanNext,
 }
 
 impl RpcMethod {
@@ -422,6 +424,7 @@ impl RpcMethod {
             RpcMethod::RefinePose => "refine_pose",
             RpcMethod::ScanMotion => "scan_motion",
             RpcMethod::BuildModel => "build_model",
+            RpcMethod::PlanNext => "plan_next",
         }
     }
 }

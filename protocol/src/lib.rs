@@ -6,6 +6,7 @@ pub mod blob;
 pub mod codec;
 pub mod keys;
 pub mod messages;
+pub mod wall_plan;
 
 pub use blob::{BlobError, F32Blob, F32x3Blob, U8Blob, U32x3Blob};
 pub use codec::{DecodeError, EncodeError, Message, Stamped, decode, encode, peek_schema};

@@ -484,6 +484,25 @@ pub struct WallSpec {
     pub top_width: f64,
     /// Inclination of each face from vertical; follows from the widths and the height.
     pub batter_deg: f64,
+    /// The wall's line in plan: straight along the design frame's x, or an arc.
+    #[serde(default)]
+    pub plan: PlanCurve,
+    /// Whether the wall's two ends are finished (their stones face outwards too).
+    #[serde(default)]
+    pub finished_ends: bool,
+}
+
+/// The wall's centre line in plan (the design frame's x-y plane).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum PlanCurve {
+    /// Along x, from −length/2 to +length/2.
+    #[default]
+    Straight,
+    /// An arc through the origin, tangent to x there, bending towards +y about the centre
+    /// (0, radius); `length` is measured along it.
+    Arc { radius: f64 },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -704,6 +723,10 @@ pub enum RpcCode {
     PoorFit,
     /// mapping: the stone was not found around the guess (global registration).
     NotFound,
+    /// wall planner: no candidate stone fits anywhere on the wall now; wait for more stones.
+    NoCandidate,
+    /// wall planner: the wall has reached its design height along its whole length.
+    WallComplete,
     /// An older peer sent no code.
     #[default]
     Unspecified,
@@ -726,13 +749,15 @@ impl RpcCode {
             RpcCode::WrongStone => "wrong_stone",
             RpcCode::PoorFit => "poor_fit",
             RpcCode::NotFound => "not_found",
+            RpcCode::NoCandidate => "no_candidate",
+            RpcCode::WallComplete => "wall_complete",
             RpcCode::Unspecified => "unspecified",
             RpcCode::Other(code) => code,
         }
     }
 
     /// Every code this build knows, for the docs and the tests.
-    pub const KNOWN: [RpcCode; 13] = [
+    pub const KNOWN: [RpcCode; 15] = [
         RpcCode::BadRequest,
         RpcCode::Busy,
         RpcCode::NotReady,
@@ -745,6 +770,8 @@ impl RpcCode {
         RpcCode::WrongStone,
         RpcCode::PoorFit,
         RpcCode::NotFound,
+        RpcCode::NoCandidate,
+        RpcCode::WallComplete,
         RpcCode::Unspecified,
     ];
 }

@@ -5,6 +5,7 @@ use proptest::prelude::*;
 
 use crate::codec::{DecodeError, Message, Stamped, decode, encode, peek_schema};
 use crate::messages::*;
+use crate::wall_plan::*;
 
 fn stamped<T: Message>(seq: u64, stamp_ns: u64, frame: String, body: T) -> Stamped<T> {
     Stamped::new(seq, stamp_ns, frame, "test@here", body)
@@ -102,6 +103,8 @@ wire_props! {
     scan_motion_request: ScanMotionRequest,
     scan_motion_plan: ScanMotionPlan,
     build_model_request: BuildModelRequest,
+    plan_next_request: PlanNextRequest,
+    plan_next_reply: PlanNextReply,
 }
 
 #[test]
@@ -187,7 +190,7 @@ fn unknown_fields_are_ignored_so_minor_versions_can_add_them() {
 #[test]
 fn schemas_are_unique_and_well_formed() {
     let mut seen = std::collections::HashSet::new();
-    for s in ALL_SCHEMAS {
+    for s in ALL_SCHEMAS.iter().chain(WALL_PLAN_SCHEMAS) {
         assert!(seen.insert(*s), "{s} twice");
         let (name, major) = s.strip_prefix("cairn.").and_then(|r| r.split_once('/')).unwrap();
         assert!(!name.is_empty() && major.parse::<u32>().is_ok(), "{s}");
@@ -220,9 +223,9 @@ fn rpc_codes_round_trip_by_name_and_unknown_ones_survive() {
     let newer = RpcError {
         method: "plan_next".into(),
         message: "m".into(),
-        code: RpcCode::from("wall_complete".to_string()),
+        code: RpcCode::from("x_from_the_future".to_string()),
     };
     let bytes = encode(&stamped(0, 0, String::new(), newer.clone())).unwrap();
     assert_eq!(decode::<RpcError>(&bytes).unwrap().body, newer);
-    assert_eq!(newer.code.as_str(), "wall_complete");
+    assert_eq!(newer.code, RpcCode::Other("x_from_the_future".into()));
 }

@@ -8,9 +8,11 @@ mod model;
 pub mod params;
 mod problems;
 mod validate;
+pub mod wall_planner;
 
 pub use params::{Check, ParamsError};
 pub use problems::Problems;
+pub use wall_planner::WallPlannerParams;
 pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
 
 use std::path::{Path, PathBuf};

@@ -31,6 +31,9 @@ pub struct SiteConfig {
     /// Scanning's stage parameters; every field defaults.
     #[serde(default)]
     pub scanning: crate::params::ScanningConfig,
+    /// The wall planner's parameters; every field defaults.
+    #[serde(default)]
+    pub wall_planner: crate::wall_planner::WallPlannerParams,
     /// The folder relative paths are resolved against; not part of the file.
     #[serde(skip)]
     pub base_dir: PathBuf,
@@ -113,6 +116,21 @@ pub enum DesignConfig {
         /// it must agree with them within 0.5°.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         batter_deg: Option<f64>,
+        /// Where the design frame's origin stands in the site frame, m (default 0, 0, 0): the
+        /// middle of the wall's centre line at its foot.
+        #[serde(default)]
+        position: [f64; 3],
+        /// The direction the wall runs from its origin, degrees counter-clockwise from east
+        /// (default 0).
+        #[serde(default)]
+        heading_deg: f64,
+        /// The centre line's radius in plan, m; left out, the wall is straight. Positive bends
+        /// left (towards the design frame's +y), negative right.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        arc_radius: Option<f64>,
+        /// Whether the two ends are finished faces too (default false).
+        #[serde(default)]
+        finished_ends: bool,
     },
     /// Target surfaces from a mesh file (OBJ or PLY), relative to the site file.
     Mesh { path: PathBuf },

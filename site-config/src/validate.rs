@@ -70,6 +70,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     check_machine(&site.machine, &mut p);
     site.mapping.check("mapping", &mut p);
     site.scanning.check("scanning", &mut p);
+    site.wall_planner.check("wall_planner", &mut p);
     site.sim.lockstep.check("sim.lockstep", &mut p);
     p.0
 }
@@ -171,7 +172,30 @@ fn check_design(site: &SiteConfig, p: &mut Problems) {
             base_width,
             top_width,
             batter_deg,
+            position,
+            heading_deg,
+            arc_radius,
+            finished_ends: _,
         } => {
+            if !position.iter().all(|c| c.is_finite() && c.abs() < 1.0e5) {
+                p.add("design.position", format!("must be finite and within 100 km, found {position:?}"));
+            }
+            if !heading_deg.is_finite() {
+                p.add("design.heading_deg", format!("must be finite, found {heading_deg}"));
+            }
+            if let Some(radius) = arc_radius {
+                // A centre line past a half circle would meet itself, and a radius inside the
+                // wall's half width would turn the inner face inside out.
+                if !(radius.abs() >= base_width.max(*length / std::f64::consts::PI)) {
+                    p.add(
+                        "design.arc_radius",
+                        format!(
+                            "{radius} m is too tight: its size must be at least the base width ({base_width} m) and the length over π ({:.3} m)",
+                            length / std::f64::consts::PI
+                        ),
+                    );
+                }
+            }
             p.positive("design.length", *length);
             p.positive("design.height", *height);
             p.positive("design.base_width", *base_width);
