@@ -1,0 +1,762 @@
+//! `plan_next`, the planner's one entry point: the search space and its rim keypoints, candidate
+//! poses from (stone edge, keypoint) pairs pre-filtered by their FPFH descriptors, heuristics,
+//! ICP refinement, the machine's payload and reach, the physics check of the best few, and the
+//! score that ranks what stands.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Instant;
+
+use cairn_geometry::MachineModel;
+use cairn_geometry::convert::{parry_from_isometry, pose_from_isometry};
+use cairn_geometry::icp::{IcpParams, SurfaceTarget, icp};
+use cairn_geometry::kinematics::check_limits;
+use cairn_protocol::wall_plan::{Placement, PlanNextReply, PlanNextRequest, ScoreParts, StageTimings, StoneRefusal};
+use cairn_site_config::{JointLimit, WallPlannerParams};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use parry3d::math::Vec3;
+use parry3d::query::{Ray, RayCast};
+use parry3d::shape::{ConvexPolyhedron, TriMesh};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::design::{DesignError, Face, Wall, WallCoordinates};
+use crate::input::{InputError, Placed, Stone, check_ground, decode, decode_stone};
+use crate::physics;
+use crate::surface::{self, Keypoint, KeypointKind, Owner, PlacedShape, TopSurface, bounds, to_vec3};
+
+/// A rim point this close below the design height counts as built up, m.
+pub const COMPLETE_TOLERANCE: f64 = 0.05;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    #[error(transparent)]
+    Input(#[from] InputError),
+    #[error(transparent)]
+    Design(#[from] DesignError),
+    #[error("the wall is built: its rim is within {COMPLETE_TOLERANCE} m of the design height everywhere")]
+    WallComplete,
+    #[error("no candidate stone fits: {summary}")]
+    NoCandidate {
+        summary: String,
+        refused: Vec<StoneRefusal>,
+    },
+}
+
+/// What the machine can lift and where it can reach.
+#[derive(Debug, Clone)]
+pub struct MachineReach {
+    pub max_payload_kg: f64,
+    pub model: MachineModel,
+    pub limits: Vec<JointLimit>,
+}
+
+/// A stone ready for contact and ray queries.
+struct Shapes {
+    parts: Vec<ConvexPolyhedron>,
+    trimesh: Option<TriMesh>,
+}
+
+impl Shapes {
+    fn new(stone: &Stone) -> Shapes {
+        let parts = stone
+            .convex_parts
+            .iter()
+            .filter_map(|part| ConvexPolyhedron::from_convex_hull(&part.iter().map(to_vec3).collect::<Vec<_>>()))
+            .collect();
+        let trimesh = TriMesh::new(stone.mesh.vertices.iter().map(to_vec3).collect(), stone.mesh.triangles.clone()).ok();
+        Shapes { parts, trimesh }
+    }
+}
+
+/// Everything the stages share for one request.
+struct Context<'a> {
+    params: &'a WallPlannerParams,
+    wall: Wall,
+    surface: TopSurface,
+    placed: Vec<Placed>,
+    placed_shapes: Vec<Shapes>,
+    placed_bounds: Vec<(Point3<f64>, Point3<f64>)>,
+    /// Along-wall positions of the vertical joints between placed stones, per face.
+    joints: BTreeMap<Face, Vec<f64>>,
+}
+
+#[derive(Debug, Clone)]
+struct Candidate {
+    stone: usize,
+    keypoint: usize,
+    orientation: usize,
+    face: Face,
+    pose: Isometry3<f64>,
+    score: ScoreParts,
+    settle: f64,
+}
+
+/// Why heuristics dropped a candidate, for the refusal's message.
+#[derive(Debug, Default, Clone, Copy)]
+struct Drops {
+    thin: u32,
+    steep_top: u32,
+    penetrates: u32,
+    outside: u32,
+    no_pose: u32,
+}
+
+/// Plans the next stone of `request` (see the module's doc).
+pub fn plan_next(
+    request: &PlanNextRequest,
+    params: &WallPlannerParams,
+    machine: &MachineReach,
+) -> Result<PlanNextReply, PlanError> {
+    let start = Instant::now();
+    let mut timings = StageTimings::default();
+    let wall = Wall::new(&request.design)?;
+    let (ground_world, elevation) = check_ground(request)?;
+    let (placed, _) = decode(
+        &PlanNextRequest {
+            candidates: Vec::new(),
+            ..request.clone()
+        },
+        &wall.world_from_design,
+    )?;
+    if request.candidates.len() > cairn_protocol::wall_plan::bounds::MAX_CANDIDATES {
+        decode(request, &wall.world_from_design)?;
+    }
+    let design_from_world = wall.world_from_design.inverse();
+    let ground: Vec<Point3<f64>> = ground_world.iter().map(|p| design_from_world * p).collect();
+    let shapes: Vec<Option<PlacedShape>> = placed.iter().map(PlacedShape::new).collect();
+    let surface = TopSurface::build(&wall, &ground, elevation, &placed, &shapes, params.surface_cell);
+
+    // The rim, its joints and keypoints.
+    let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
+    let phase: f64 = rng.random_range(0.0..1.0);
+    let mut keypoints: Vec<Keypoint> = Vec::new();
+    let mut joints = BTreeMap::new();
+    for face in Face::BOTH {
+        let rim = surface::rim(&wall, &surface, face, params.rim_spacing, phase);
+        let face_joints = rim
+            .windows(2)
+            .filter(|w| matches!((w[0].owner, w[1].owner), (Owner::Stone(a), Owner::Stone(b)) if a != b))
+            .map(|w| (w[0].along + w[1].along) / 2.0)
+            .collect();
+        joints.insert(face, face_joints);
+        keypoints.extend(surface::keypoints(
+            &wall,
+            &rim,
+            params.max_keypoints_per_face as usize,
+            COMPLETE_TOLERANCE,
+        ));
+    }
+    if keypoints.is_empty() {
+        return Err(PlanError::WallComplete);
+    }
+    surface::describe(&wall, &surface, &mut keypoints, params.descriptor_radius);
+    let ctx = Context {
+        params,
+        placed_shapes: placed.iter().map(|p| Shapes::new(&p.stone)).collect(),
+        placed_bounds: placed
+            .iter()
+            .map(|p| bounds(&p.stone.mesh.vertices, &p.design_from_stone))
+            .collect(),
+        wall,
+        surface,
+        placed,
+        joints,
+    };
+    timings.search_space_s = start.elapsed().as_secs_f64();
+
+    // Candidate stones: decoded one by one, so a bad model refuses that stone only.
+    let mut refused: BTreeMap<usize, StoneRefusal> = BTreeMap::new();
+    let mut stones: Vec<Option<Stone>> = Vec::with_capacity(request.candidates.len());
+    let placed_ids: BTreeSet<&str> = ctx.placed.iter().map(|p| p.stone.id.as_str()).collect();
+    let refuse = |reason: &str, id: &str, message: String| StoneRefusal {
+        stone_id: id.to_string(),
+        reason: reason.to_string(),
+        message,
+    };
+    for (i, model) in request.candidates.iter().enumerate() {
+        if placed_ids.contains(model.stone_id.as_str()) {
+            return Err(InputError {
+                at: format!("candidates[{i}].stone_id"),
+                message: format!("{} is already in the as-built wall", model.stone_id),
+            }
+            .into());
+        }
+        match decode_stone(&format!("candidates[{i}]"), model) {
+            Ok(stone) if !(stone.mass <= machine.max_payload_kg) => {
+                refused.insert(
+                    i,
+                    refuse(
+                        "too_heavy",
+                        &stone.id,
+                        format!("{:.0} kg is over the payload of {:.0} kg", stone.mass, machine.max_payload_kg),
+                    ),
+                );
+                stones.push(None);
+            }
+            Ok(stone) => stones.push(Some(stone)),
+            Err(e) => {
+                refused.insert(i, refuse("bad_model", &model.stone_id, e.to_string()));
+                stones.push(None);
+            }
+        }
+    }
+    let duplicate = request
+        .candidates
+        .iter()
+        .enumerate()
+        .find(|(i, m)| request.candidates[..*i].iter().any(|o| o.stone_id == m.stone_id));
+    if let Some((i, m)) = duplicate {
+        return Err(InputError {
+            at: format!("candidates[{i}].stone_id"),
+            message: format!("{} appears twice", m.stone_id),
+        }
+        .into());
+    }
+
+    // Pairs by descriptor: each keypoint's nearest stone edges.
+    let t = Instant::now();
+    let mut edges: Vec<(usize, usize, &[f32; 33])> = Vec::new();
+    for (s, stone) in stones.iter().enumerate() {
+        if let Some(stone) = stone {
+            for (e, edge) in stone.edges.iter().enumerate() {
+                if let Some(d) = &edge.descriptor {
+                    edges.push((s, e, d));
+                }
+            }
+        }
+    }
+    let mut pairs: BTreeSet<(usize, usize, usize)> = BTreeSet::new();
+    for (k, kp) in keypoints.iter().enumerate() {
+        let Some(kd) = &kp.descriptor else { continue };
+        let mut near: Vec<(f32, usize)> = edges
+            .iter()
+            .enumerate()
+            .map(|(i, (_, _, d))| (d.iter().zip(kd.iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>(), i))
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for (_, i) in near.into_iter().take(params.nearest_edges as usize) {
+            let (s, e, _) = edges[i];
+            pairs.insert((s, e, k));
+        }
+    }
+    let stone_shapes: Vec<Option<Shapes>> = stones.iter().map(|s| s.as_ref().map(Shapes::new)).collect();
+    let mut poses: Vec<Candidate> = Vec::new();
+    let mut paired = vec![false; stones.len()];
+    for &(s, e, k) in &pairs {
+        let (Some(stone), Some(shapes)) = (&stones[s], &stone_shapes[s]) else { continue };
+        paired[s] = true;
+        for front in 0..2 {
+            poses.push(Candidate {
+                stone: s,
+                keypoint: k,
+                orientation: e * 2 + front,
+                face: keypoints[k].face,
+                pose: initial_pose(&stone.edges[e], front, &keypoints[k]),
+                score: ScoreParts::default(),
+                settle: 0.0,
+            });
+            let _ = shapes;
+        }
+    }
+    timings.candidates_s = t.elapsed().as_secs_f64();
+    let generated = poses.len();
+
+    // Fit each into place, then the heuristics.
+    let t = Instant::now();
+    let mut drops: Vec<Drops> = vec![Drops::default(); stones.len()];
+    let mut survivors = Vec::new();
+    for mut c in poses {
+        let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else { continue };
+        let Some(pose) = fit(&ctx, stone, shapes, c.face, &c.pose) else {
+            drops[c.stone].no_pose += 1;
+            continue;
+        };
+        c.pose = pose;
+        match heuristics(&ctx, stone, shapes, c.face, &c.pose) {
+            Ok(()) => survivors.push(c),
+            Err(why) => why(&mut drops[c.stone]),
+        }
+    }
+    timings.heuristics_s = t.elapsed().as_secs_f64();
+
+    // ICP against the neighbours and the faces.
+    let t = Instant::now();
+    if params.icp_iterations > 0 && !survivors.is_empty() {
+        let target = icp_target(&ctx);
+        let mut samples: BTreeMap<usize, Vec<Point3<f64>>> = BTreeMap::new();
+        for c in survivors.iter_mut() {
+            let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else { continue };
+            let source = samples.entry(c.stone).or_insert_with(|| {
+                stone
+                    .mesh
+                    .sample_surface(0.05)
+                    .map(|s| s.into_iter().map(|(p, _)| p).collect())
+                    .unwrap_or_default()
+            });
+            let icp_params = IcpParams {
+                max_iterations: params.icp_iterations as usize,
+                max_correspondence_distance: 0.06,
+                kernel_scale: 0.02,
+                ..IcpParams::default()
+            };
+            let refined = icp(source.as_slice(), &target, &c.pose, &icp_params);
+            if let Some(pose) = fit(&ctx, stone, shapes, c.face, &refined.target_from_source)
+                && heuristics(&ctx, stone, shapes, c.face, &pose).is_ok()
+            {
+                c.pose = pose;
+            }
+        }
+    }
+    timings.icp_s = t.elapsed().as_secs_f64();
+
+    // Reach, then rank before physics.
+    let t = Instant::now();
+    let mut reachable = Vec::with_capacity(survivors.len());
+    let mut unreachable = vec![0u32; stones.len()];
+    for mut c in survivors {
+        let Some(stone) = &stones[c.stone] else { continue };
+        if !reach(&ctx, machine, &c.pose) {
+            unreachable[c.stone] += 1;
+            continue;
+        }
+        if let Some(shapes) = &stone_shapes[c.stone] {
+            c.score = score(&ctx, stone, shapes, c.face, &c.pose);
+        }
+        reachable.push(c);
+    }
+    reachable.sort_by(|a, b| {
+        a.score
+            .total
+            .total_cmp(&b.score.total)
+            .then((a.stone, a.keypoint, a.orientation).cmp(&(b.stone, b.keypoint, b.orientation)))
+    });
+    timings.score_s = t.elapsed().as_secs_f64();
+    let after_heuristics = reachable.len();
+
+    // Physics on the best, one placement kept per stone, two tries per stone at most.
+    let t = Instant::now();
+    let want = (params.physics_candidates as usize).max(alternatives(request, params) + 1);
+    let ground_field = physics::ground_heightfield(&ctx.surface);
+    let mut tries = vec![0u32; stones.len()];
+    let mut unstable = vec![0u32; stones.len()];
+    let mut stable: Vec<Candidate> = Vec::new();
+    let mut checked = 0;
+    for c in &reachable {
+        if stable.len() >= want || checked >= 4 * want {
+            break;
+        }
+        if tries[c.stone] >= 2 || stable.iter().any(|s| s.stone == c.stone) {
+            continue;
+        }
+        let Some(stone) = &stones[c.stone] else { continue };
+        tries[c.stone] += 1;
+        checked += 1;
+        let verdict = physics::check(params, &ground_field, &ctx.placed, stone, &c.pose);
+        if verdict.stable(params) {
+            let mut kept = c.clone();
+            kept.pose = verdict.design_from_stone;
+            kept.settle = verdict.candidate_displacement;
+            stable.push(kept);
+        } else {
+            unstable[c.stone] += 1;
+        }
+    }
+    timings.physics_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    for c in stable.iter_mut() {
+        if let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) {
+            c.score = score(&ctx, stone, shapes, c.face, &c.pose);
+        }
+    }
+    stable.sort_by(|a, b| a.score.total.total_cmp(&b.score.total).then(a.stone.cmp(&b.stone)));
+    timings.score_s += t.elapsed().as_secs_f64();
+
+    // Why each stone without a placement has none.
+    let kept = alternatives(request, params) + 1;
+    for (s, stone) in stones.iter().enumerate() {
+        let Some(stone) = stone else { continue };
+        if let Some(rank) = stable.iter().position(|c| c.stone == s) {
+            if rank >= kept {
+                refused.insert(s, refuse("outranked", &stone.id, format!("stands, but ranked {}", rank + 1)));
+            }
+            continue;
+        }
+        let d = drops[s];
+        let (reason, message) = if !paired[s] {
+            ("no_match", "no edge among any keypoint's nearest descriptors".to_string())
+        } else if unstable[s] > 0 {
+            ("unstable", format!("{} placement(s) did not settle within the bounds", unstable[s]))
+        } else if unreachable[s] > 0 && tries[s] == 0 && reachable.iter().all(|c| c.stone != s) {
+            ("out_of_reach", format!("{} placement(s) beyond reach from every station", unreachable[s]))
+        } else if reachable.iter().any(|c| c.stone == s) {
+            ("outranked", "passed the heuristics but ranked below those checked in physics".to_string())
+        } else {
+            (
+                "heuristics",
+                format!(
+                    "thin {}, steep or outward top {}, penetrating {}, outside the envelope {}, no resting pose {}",
+                    d.thin, d.steep_top, d.penetrates, d.outside, d.no_pose
+                ),
+            )
+        };
+        refused.insert(s, refuse(reason, &stone.id, message));
+    }
+    let refused: Vec<StoneRefusal> = refused.into_values().collect();
+    let counts = [generated as u32, after_heuristics as u32, stable.len() as u32];
+    let mut placements = stable.into_iter().take(kept).map(|c| Placement {
+        stone_id: stones[c.stone].as_ref().map(|s| s.id.clone()).unwrap_or_default(),
+        world_from_stone: pose_from_isometry(&(ctx.wall.world_from_design * c.pose)),
+        score: c.score,
+        settle_displacement: c.settle,
+    });
+    let Some(best) = placements.next() else {
+        let mut by_reason: BTreeMap<&str, usize> = BTreeMap::new();
+        for r in &refused {
+            *by_reason.entry(r.reason.as_str()).or_default() += 1;
+        }
+        let summary = if by_reason.is_empty() {
+            "no candidate stones".to_string()
+        } else {
+            by_reason.iter().map(|(r, n)| format!("{n} {r}")).collect::<Vec<_>>().join(", ")
+        };
+        return Err(PlanError::NoCandidate { summary, refused });
+    };
+    timings.total_s = start.elapsed().as_secs_f64();
+    Ok(PlanNextReply {
+        best,
+        alternatives: placements.collect(),
+        refused,
+        timings,
+        counts,
+    })
+}
+
+fn alternatives(request: &PlanNextRequest, params: &WallPlannerParams) -> usize {
+    if request.alternatives == 0 {
+        params.alternatives as usize
+    } else {
+        request.alternatives as usize
+    }
+}
+
+/// The pose that puts `edge` on the keypoint's rim, its face `front` in the wall face and its
+/// other face facing down; the edge runs along the rim whichever way does that.
+fn initial_pose(edge: &crate::input::Edge, front: usize, kp: &Keypoint) -> Isometry3<f64> {
+    let (n_front, n_other) = (edge.normals[front], edge.normals[1 - front]);
+    let along = n_front.cross(&n_other).normalize();
+    let source = Matrix3::from_columns(&[n_front, along, n_front.cross(&along)]);
+    let face = kp.face_normal;
+    // The rim's tangent made exactly perpendicular to the face normal.
+    let tangent = (kp.tangent - face * face.dot(&kp.tangent)).normalize();
+    let mut best: Option<(f64, Rotation3<f64>)> = None;
+    for sign in [1.0, -1.0] {
+        let t = tangent * sign;
+        let target = Matrix3::from_columns(&[face, t, face.cross(&t)]);
+        let rotation = Rotation3::from_matrix_unchecked(target * source.transpose());
+        let down = (rotation * n_other).z;
+        if best.as_ref().is_none_or(|(d, _)| down < *d) {
+            best = Some((down, rotation));
+        }
+    }
+    let rotation = best.map(|(_, r)| r).unwrap_or_else(Rotation3::identity);
+    let rotation = UnitQuaternion::from_rotation_matrix(&rotation);
+    let translation = kp.point - rotation * edge.midpoint;
+    Isometry3::from_parts(Translation3::from(translation), rotation)
+}
+
+/// Moves a pose into place: inside the ends, its proudest point on the face, down onto the top
+/// surface, and sideways off a placed stone it cuts into. `None` if it cannot be freed.
+fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Option<Isometry3<f64>> {
+    let wall = &ctx.wall;
+    let half = wall.spec.length / 2.0;
+    let mut pose = *pose;
+    for _ in 0..3 {
+        let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
+        let centre_along = wall.coordinates(&Point3::from(pose.translation.vector)).along;
+        let (_, tangent, _) = wall.frame_at(centre_along);
+        let coords: Vec<WallCoordinates> = vertices.iter().map(|p| wall.coordinates(p)).collect();
+        let (lo, hi) = coords
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(lo, hi), c| (lo.min(c.along), hi.max(c.along)));
+        let shift_along = if hi - lo > 2.0 * half {
+            return None;
+        } else if lo < -half {
+            -half - lo
+        } else if hi > half {
+            half - hi
+        } else {
+            0.0
+        };
+        let proud = coords.iter().map(|c| wall.face_distance_at(face, c)).fold(f64::MIN, f64::max);
+        let normal = wall.face_normal(face, centre_along);
+        let normal_h = Vector3::new(normal.x, normal.y, 0.0).normalize();
+        let mut shift = tangent * shift_along - normal_h * proud / wall.batter().cos();
+        // Down (or up) onto the top surface.
+        let clearance = vertices
+            .iter()
+            .map(|p| {
+                let q = p + shift;
+                q.z - ctx.surface.top_at(q.x, q.y)
+            })
+            .fold(f64::MAX, f64::min);
+        shift.z -= clearance;
+        pose = Isometry3::from_parts(Translation3::from(pose.translation.vector + shift), pose.rotation);
+        // Off a neighbour it cuts into: along the rim, away from it.
+        match deepest_contact(ctx, stone, shapes, &pose) {
+            Some((depth, other)) if depth > ctx.params.penetration_tolerance => {
+                let (olo, ohi) = ctx.placed_bounds[other];
+                let other_centre = wall.coordinates(&Point3::from((olo.coords + ohi.coords) / 2.0)).along;
+                let away = if centre_along >= other_centre { 1.0 } else { -1.0 };
+                let step = tangent * (away * (depth + 0.01));
+                pose = Isometry3::from_parts(Translation3::from(pose.translation.vector + step), pose.rotation);
+            }
+            _ => return Some(pose),
+        }
+    }
+    None
+}
+
+/// The deepest penetration of the stone at `pose` into a placed stone, and which.
+fn deepest_contact(ctx: &Context, stone: &Stone, shapes: &Shapes, pose: &Isometry3<f64>) -> Option<(f64, usize)> {
+    let (lo, hi) = bounds(&stone.mesh.vertices, pose);
+    let here = parry_from_isometry(pose);
+    let mut deepest: Option<(f64, usize)> = None;
+    for (i, (plo, phi)) in ctx.placed_bounds.iter().enumerate() {
+        if plo.x > hi.x || phi.x < lo.x || plo.y > hi.y || phi.y < lo.y || plo.z > hi.z || phi.z < lo.z {
+            continue;
+        }
+        let there = parry_from_isometry(&ctx.placed[i].design_from_stone);
+        for a in &shapes.parts {
+            for b in &ctx.placed_shapes[i].parts {
+                if let Ok(Some(contact)) = parry3d::query::contact(&here, a, &there, b, 0.0) {
+                    let depth = -contact.dist as f64;
+                    if deepest.is_none_or(|(d, _)| depth > d) {
+                        deepest = Some((depth, i));
+                    }
+                }
+            }
+        }
+    }
+    deepest
+}
+
+type Drop = fn(&mut Drops);
+
+/// d/h, the top's normal, penetration and the envelope.
+fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Drop> {
+    let wall = &ctx.wall;
+    let p = ctx.params;
+    let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
+    let centre_along = wall.coordinates(&Point3::from(pose.translation.vector)).along;
+    let normal = wall.face_normal(face, centre_along);
+    let into = -Vector3::new(normal.x, normal.y, 0.0).normalize();
+    let (dlo, dhi, zlo, zhi) = vertices.iter().fold((f64::MAX, f64::MIN, f64::MAX, f64::MIN), |a, v| {
+        let d = v.coords.dot(&into);
+        (a.0.min(d), a.1.max(d), a.2.min(v.z), a.3.max(v.z))
+    });
+    if !((dhi - dlo) / (zhi - zlo).max(1e-6) > p.min_depth_over_height) {
+        return Err(|d| d.thin += 1);
+    }
+    let mut top = Vector3::zeros();
+    for t in &stone.mesh.triangles {
+        let [a, b, c] = t.map(|i| vertices[i as usize]);
+        let n = (b - a).cross(&(c - a));
+        if n.z > 0.0 {
+            top += n;
+        }
+    }
+    let top = top.try_normalize(1e-12).unwrap_or_else(Vector3::z);
+    if !(top.z >= p.min_top_normal_z && top.dot(&into) >= 0.0) {
+        return Err(|d| d.steep_top += 1);
+    }
+    let ground_depth = vertices
+        .iter()
+        .map(|v| ctx.surface.ground_at(v.x, v.y) - v.z)
+        .fold(f64::MIN, f64::max);
+    let stone_depth = deepest_contact(ctx, stone, shapes, pose).map_or(0.0, |(d, _)| d);
+    if !(ground_depth.max(stone_depth) <= p.penetration_tolerance) {
+        return Err(|d| d.penetrates += 1);
+    }
+    let height = zhi - zlo;
+    let inside = vertices.iter().all(|v| {
+        let c = wall.coordinates(v);
+        c.along.abs() <= wall.spec.length / 2.0 + p.face_tolerance
+            && Face::BOTH.iter().all(|&f| wall.face_distance_at(f, &c) <= p.face_tolerance)
+            // The last course may stand up to half its height proud of the design height.
+            && c.height <= wall.spec.height + 0.5 * height
+    });
+    if !inside {
+        return Err(|d| d.outside += 1);
+    }
+    Ok(())
+}
+
+/// The surfaces a stone is fitted against: placed stones, the ground inside the wall and the
+/// design faces.
+fn icp_target(ctx: &Context) -> SurfaceTarget {
+    let mut samples = Vec::new();
+    for p in &ctx.placed {
+        if let Ok(s) = p.stone.mesh.sample_surface(0.05) {
+            samples.extend(s.into_iter().map(|(q, n)| (p.design_from_stone * q, p.design_from_stone * n)));
+        }
+    }
+    for k in 0..ctx.surface.top.len() {
+        if ctx.surface.owner[k] == Owner::Ground {
+            let q = ctx.surface.point(k);
+            if Face::BOTH.iter().all(|&f| ctx.wall.face_distance(f, &q) <= 0.0) {
+                samples.push((q, ctx.surface.normal(k)));
+            }
+        }
+    }
+    let spec = &ctx.wall.spec;
+    let step = 0.05;
+    for face in Face::BOTH {
+        let mut along = -spec.length / 2.0;
+        while along <= spec.length / 2.0 {
+            let mut height = 0.0;
+            while height <= spec.height {
+                let q = ctx.wall.point(&WallCoordinates {
+                    along,
+                    across: face.side() * ctx.wall.half_width(height),
+                    height,
+                });
+                // The face's normal inward: the stone's front meets it from inside.
+                samples.push((q, -ctx.wall.face_normal(face, along)));
+                height += step;
+            }
+            along += step;
+        }
+    }
+    SurfaceTarget::new(&samples, 0.1)
+}
+
+/// Whether the machine can lift the stone at `pose` from some station (payload is checked on
+/// the stone); with no stations in the site file, reach is not checked.
+fn reach(ctx: &Context, machine: &MachineReach, pose: &Isometry3<f64>) -> bool {
+    let stations = &ctx.params.stations;
+    if stations.is_empty() {
+        return true;
+    }
+    let target = ctx.wall.world_from_design * Point3::from(pose.translation.vector);
+    let gripper = machine
+        .limits
+        .iter()
+        .find(|l| l.name == "gripper")
+        .map_or(0.0, |l| (l.min + l.max) / 2.0);
+    stations.iter().any(|[x, y, yaw_deg]| {
+        let chassis = Isometry3::from_parts(
+            Translation3::new(*x, *y, ctx.wall.world_from_design.translation.vector.z),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_deg.to_radians()),
+        );
+        machine
+            .model
+            .reach_down(&chassis, &target, 0.0, gripper)
+            .is_some_and(|j| check_limits(&j, &machine.limits).is_ok())
+    })
+}
+
+/// The placement's score parts, weighted, and their total.
+fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> ScoreParts {
+    let p = ctx.params;
+    let wall = &ctx.wall;
+    let surface = &ctx.surface;
+    let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
+    let (lo, hi) = bounds(&stone.mesh.vertices, pose);
+    let here = parry_from_isometry(pose);
+    let cell = surface.cell;
+    // Gap under the stone, column by column; and what it rests on.
+    let mut gap_volume = 0.0;
+    let mut resting: BTreeSet<Owner> = BTreeSet::new();
+    if let Some(trimesh) = &shapes.trimesh {
+        let mut x = lo.x;
+        while x <= hi.x {
+            let mut y = lo.y;
+            while y <= hi.y {
+                let k = surface.cell_of(x, y);
+                let floor = surface.top[k];
+                let ray = Ray::new(Vec3::new(x as f32, y as f32, (lo.z - 1.0) as f32), Vec3::new(0.0, 0.0, 1.0));
+                if let Some(t) = trimesh.cast_ray(&here, &ray, (hi.z - lo.z + 2.0) as f32, true) {
+                    let underside = lo.z - 1.0 + t as f64;
+                    let gap = (underside - floor).clamp(0.0, 0.5);
+                    gap_volume += gap * cell * cell;
+                    if gap < 0.03 {
+                        resting.insert(surface.owner[k]);
+                    }
+                }
+                y += cell;
+            }
+            x += cell;
+        }
+    }
+    // Gap between the design face and the stone's front, along rays into the wall.
+    let coords: Vec<WallCoordinates> = vertices.iter().map(|v| wall.coordinates(v)).collect();
+    let (alo, ahi) = coords
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), c| (a.min(c.along), b.max(c.along)));
+    let (mut face_gap, mut rays) = (0.0, 0);
+    if let Some(trimesh) = &shapes.trimesh {
+        let mut along = alo;
+        while along <= ahi {
+            let normal = wall.face_normal(face, along);
+            let mut height = lo.z.max(0.0);
+            while height <= hi.z {
+                let q = wall.point(&WallCoordinates {
+                    along,
+                    across: face.side() * wall.half_width(height),
+                    height,
+                });
+                let ray = Ray::new(to_vec3(&(q + normal * 0.05)), to_vec3(&Point3::from(-normal)));
+                let t = trimesh
+                    .cast_ray(&here, &ray, 0.35, true)
+                    .map_or(0.3, |t| (t as f64 - 0.05).clamp(0.0, 0.3));
+                face_gap += t;
+                rays += 1;
+                height += 0.05;
+            }
+            along += 0.05;
+        }
+    }
+    let face_gap = if rays > 0 { face_gap / rays as f64 } else { 0.3 };
+    let one_over_two = if resting.contains(&Owner::Ground) || resting.len() >= 2 { 0.0 } else { 1.0 };
+    let running = ctx
+        .joints
+        .get(&face)
+        .is_some_and(|js| js.iter().any(|j| (j - alo).abs() < p.joint_tolerance || (j - ahi).abs() < p.joint_tolerance));
+    let centre_along = (alo + ahi) / 2.0;
+    let normal = wall.face_normal(face, centre_along);
+    let into = -Vector3::new(normal.x, normal.y, 0.0).normalize();
+    let (dlo, dhi) = vertices
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v.coords.dot(&into)), b.max(v.coords.dot(&into))));
+    let width = 2.0 * wall.half_width((lo.z + hi.z) / 2.0);
+    let depth_share = ((dhi - dlo) / width).clamp(0.0, 1.0);
+    let through = if depth_share >= 0.9 { -1.0 } else { 0.0 };
+    let mut parts = ScoreParts {
+        gap_volume_m3: gap_volume,
+        face_gap_m: face_gap,
+        height_m: lo.z.max(0.0),
+        one_over_two,
+        running_joint: if running { 1.0 } else { 0.0 },
+        length_into_wall: 1.0 - depth_share,
+        through_stone: through,
+        total: 0.0,
+    };
+    parts.total = p.weight_gap_volume * parts.gap_volume_m3
+        + p.weight_face_gap * parts.face_gap_m
+        + p.weight_height * parts.height_m
+        + p.weight_one_over_two * parts.one_over_two
+        + p.weight_running_joint * parts.running_joint
+        + p.weight_length_into_wall * parts.length_into_wall
+        + p.weight_through_stone * parts.through_stone;
+    parts
+}
+
+/// Keypoint kinds, for reports.
+pub fn keypoint_kind_name(kind: KeypointKind) -> &'static str {
+    match kind {
+        KeypointKind::End => "end",
+        KeypointKind::Junction => "junction",
+        KeypointKind::StoneGround => "stone_ground",
+        KeypointKind::Low => "low",
+    }
+}
