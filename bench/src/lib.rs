@@ -5,6 +5,7 @@ mod mapping;
 mod protocol;
 mod scanning;
 mod sim;
+pub mod wall_planner;
 
 use std::time::{Duration, Instant};
 
@@ -57,6 +58,7 @@ pub const SUITES: &[Suite] = &[
     ("sim", sim::run),
     ("mapping", mapping::run),
     ("scanning", scanning::run),
+    ("wall_planner", wall_planner::run),
 ];
 
 /// Timing of a repeated operation.

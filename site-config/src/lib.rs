@@ -12,8 +12,8 @@ pub mod wall_planner;
 
 pub use params::{Check, ParamsError};
 pub use problems::Problems;
-pub use wall_planner::WallPlannerParams;
 pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
+pub use wall_planner::WallPlannerParams;
 
 use std::path::{Path, PathBuf};
 

@@ -178,7 +178,10 @@ fn check_design(site: &SiteConfig, p: &mut Problems) {
             finished_ends: _,
         } => {
             if !position.iter().all(|c| c.is_finite() && c.abs() < 1.0e5) {
-                p.add("design.position", format!("must be finite and within 100 km, found {position:?}"));
+                p.add(
+                    "design.position",
+                    format!("must be finite and within 100 km, found {position:?}"),
+                );
             }
             if !heading_deg.is_finite() {
                 p.add("design.heading_deg", format!("must be finite, found {heading_deg}"));

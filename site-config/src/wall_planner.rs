@@ -18,7 +18,7 @@ pub struct WallPlannerParams {
     pub rim_spacing: f64,
     /// FPFH support radius on the top surface, m (default 0.12, as scanning's edge descriptors).
     pub descriptor_radius: f64,
-    /// Stone edges kept per rim keypoint by descriptor distance (default 10).
+    /// Rim keypoints kept per stone edge by descriptor distance (default 10).
     pub nearest_edges: u32,
     /// Most keypoints per face (default 24): the lowest first, so that the wall rises evenly.
     pub max_keypoints_per_face: u32,
@@ -40,7 +40,7 @@ pub struct WallPlannerParams {
     pub physics_hz: f64,
     /// Below this speed, m/s, a stone counts as at rest at the end (default 0.05).
     pub rest_speed: f64,
-    /// Largest settle of the new stone in the check, m (default 0.05).
+    /// Largest settle of the new stone in the check, m (default 0.03).
     pub max_candidate_displacement: f64,
     /// Largest move of any placed stone in the check, m (default 0.01).
     pub max_placed_displacement: f64,
@@ -86,7 +86,7 @@ impl Default for WallPlannerParams {
             physics_time_s: 1.5,
             physics_hz: 60.0,
             rest_speed: 0.05,
-            max_candidate_displacement: 0.05,
+            max_candidate_displacement: 0.03,
             max_placed_displacement: 0.01,
             friction: 0.7,
             joint_tolerance: 0.08,
@@ -139,8 +139,22 @@ impl Check for WallPlannerParams {
         within(p, at, "physics_time_s", self.physics_time_s, 0.05, 30.0);
         within(p, at, "physics_hz", self.physics_hz, 10.0, 2000.0);
         within(p, at, "rest_speed", self.rest_speed, 1e-4, 10.0);
-        within(p, at, "max_candidate_displacement", self.max_candidate_displacement, 1e-4, 5.0);
-        within(p, at, "max_placed_displacement", self.max_placed_displacement, 1e-4, 5.0);
+        within(
+            p,
+            at,
+            "max_candidate_displacement",
+            self.max_candidate_displacement,
+            1e-4,
+            5.0,
+        );
+        within(
+            p,
+            at,
+            "max_placed_displacement",
+            self.max_placed_displacement,
+            1e-4,
+            5.0,
+        );
         within(p, at, "friction", self.friction, 0.0, 5.0);
         within(p, at, "joint_tolerance", self.joint_tolerance, 0.0, 2.0);
         for (name, weight) in [
@@ -156,9 +170,44 @@ impl Check for WallPlannerParams {
         }
         for (i, station) in self.stations.iter().enumerate() {
             if !station.iter().all(|c| c.is_finite() && c.abs() < 1.0e5) {
-                p.add(field(at, &format!("stations[{i}]")), format!("must be finite, found {station:?}"));
+                p.add(
+                    field(at, &format!("stations[{i}]")),
+                    format!("must be finite, found {station:?}"),
+                );
             }
         }
         count(p, at, "alternatives", self.alternatives, 0, 50);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_pass_and_bad_fields_are_named() {
+        assert!(WallPlannerParams::default().validate().is_ok());
+        let bad = WallPlannerParams {
+            physics_time_s: f64::NAN,
+            nearest_edges: 0,
+            stations: vec![[0.0, f64::INFINITY, 0.0]],
+            ..WallPlannerParams::default()
+        };
+        let text = bad.validate().unwrap_err().to_string();
+        for field in ["physics_time_s", "nearest_edges", "stations[0]"] {
+            assert!(text.contains(field), "{field} not named in {text}");
+        }
+    }
+
+    #[test]
+    fn a_too_tight_arc_and_a_bad_heading_are_named() {
+        let text = crate::LOCALHOST_TOML
+            .replace("heading_deg = 0.0", "heading_deg = nan\narc_radius = 0.5")
+            .replace("[wall_planner]\n", "[wall_planner]\nrim_spacing = 0.0\n");
+        let error = crate::SiteConfig::from_toml_str(&text, "t.toml", std::path::Path::new(".")).unwrap_err();
+        let message = error.to_string();
+        for field in ["design.arc_radius", "design.heading_deg", "wall_planner.rim_spacing"] {
+            assert!(message.contains(field), "{field} not named in {message}");
+        }
     }
 }

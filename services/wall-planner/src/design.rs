@@ -1,6 +1,9 @@
 //! The parametric double-faced wall in its design frame: a centre line (straight or an arc) with
 //! a battered face either side, from z = 0 to the design height. Points are told which face is
 //! nearest, how far they are from each face, the face's normal and whether they are inside.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them and is refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use cairn_geometry::convert::isometry_from_pose;
 use cairn_protocol::messages::{Design, DesignShape, PlanCurve, Pose, WallSpec};
@@ -87,7 +90,10 @@ impl Wall {
         if let PlanCurve::Arc { radius } = spec.plan
             && !(radius.abs() >= spec.base_width.max(spec.length / std::f64::consts::PI) && radius.abs() < 1.0e5)
         {
-            return invalid("plan.radius", format!("{radius} m is too tight for the wall or not finite"));
+            return invalid(
+                "plan.radius",
+                format!("{radius} m is too tight for the wall or not finite"),
+            );
         }
         let world_from_design = isometry_from_pose("design.world_from_design", &design.world_from_design)?;
         let batter_slope = (spec.base_width - spec.top_width) / 2.0 / spec.height;
@@ -173,7 +179,10 @@ impl Wall {
     /// The face nearer `p` and its signed distance.
     pub fn nearest_face(&self, p: &Point3<f64>) -> (Face, f64) {
         let c = self.coordinates(p);
-        let (l, r) = (self.face_distance_at(Face::Left, &c), self.face_distance_at(Face::Right, &c));
+        let (l, r) = (
+            self.face_distance_at(Face::Left, &c),
+            self.face_distance_at(Face::Right, &c),
+        );
         if l >= r { (Face::Left, l) } else { (Face::Right, r) }
     }
 
@@ -290,9 +299,17 @@ mod tests {
         }
         // A point at the arc's far end, 2 m along at radius 3, is inside; beyond it is not.
         let wall = arc(3.0);
-        let end = wall.point(&WallCoordinates { along: 1.95, across: 0.0, height: 0.2 });
+        let end = wall.point(&WallCoordinates {
+            along: 1.95,
+            across: 0.0,
+            height: 0.2,
+        });
         assert!(wall.inside(&end, 0.0));
-        let past = wall.point(&WallCoordinates { along: 2.1, across: 0.0, height: 0.2 });
+        let past = wall.point(&WallCoordinates {
+            along: 2.1,
+            across: 0.0,
+            height: 0.2,
+        });
         assert!(!wall.inside(&past, 0.0));
     }
 
@@ -304,7 +321,12 @@ mod tests {
             spec.top_width = 0.4;
             spec.plan = PlanCurve::Arc { radius: 0.3 };
         }
-        assert!(Wall::new(&design).unwrap_err().to_string().contains("design.plan.radius"));
+        assert!(
+            Wall::new(&design)
+                .unwrap_err()
+                .to_string()
+                .contains("design.plan.radius")
+        );
         if let DesignShape::Wall(spec) = &mut design.shape {
             spec.plan = PlanCurve::Straight;
             spec.height = f64::NAN;
@@ -332,6 +354,8 @@ mod tests {
         // Heading 90°: the wall runs north from its origin.
         let ahead = wall.world_from_design * Vector3::x();
         assert!((ahead - Vector3::y()).norm() < 1e-9);
-        assert!(matches!(&design.shape, DesignShape::Wall(s) if s.finished_ends && s.plan == PlanCurve::Arc { radius: 8.0 }));
+        assert!(
+            matches!(&design.shape, DesignShape::Wall(s) if s.finished_ends && s.plan == PlanCurve::Arc { radius: 8.0 })
+        );
     }
 }

@@ -1,5 +1,8 @@
 //! The request, checked against its bounds and decoded into what the planner works on: every
 //! stone in the design frame, with its mesh, convex parts and edges.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them and is refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use cairn_geometry::convert::isometry_from_pose;
 use cairn_geometry::mesh::Mesh;
@@ -42,6 +45,50 @@ pub struct Stone {
     pub edges: Vec<Edge>,
     /// Largest distance of a vertex from the origin, m.
     pub radius: f64,
+    /// Outward normals of the hull's facets the stone can rest on, on level ground: those the
+    /// centre of mass (the origin) stands over.
+    pub resting_normals: Vec<Vector3<f64>>,
+}
+
+/// The hull facets (coplanar hull triangles merged) over which the origin projects.
+pub fn resting_normals(vertices: &[Point3<f64>]) -> Vec<Vector3<f64>> {
+    let points: Vec<parry3d::math::Vec3> = vertices
+        .iter()
+        .map(|v| parry3d::math::Vec3::new(v.x as f32, v.y as f32, v.z as f32))
+        .collect();
+    let (hull, triangles) = parry3d::transformation::convex_hull(&points);
+    let p = |i: u32| {
+        let v = hull[i as usize];
+        Point3::new(v.x as f64, v.y as f64, v.z as f64)
+    };
+    let mut facets: Vec<(Vector3<f64>, bool)> = Vec::new();
+    for t in &triangles {
+        let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
+        let Some(winding) = (b - a).cross(&(c - a)).try_normalize(1e-12) else {
+            continue;
+        };
+        // The origin's foot on the triangle's plane, and whether it falls inside it (the test
+        // follows the triangle's own winding, whichever way the hull turns it).
+        let foot = Point3::from(winding * winding.dot(&a.coords));
+        let inside = [(a, b), (b, c), (c, a)]
+            .iter()
+            .all(|(u, v)| (v - u).cross(&(foot - u)).dot(&winding) >= 0.0);
+        // Outward: away from the centre of mass inside the hull.
+        let n = if winding.dot(&a.coords) < 0.0 {
+            -winding
+        } else {
+            winding
+        };
+        match facets.iter_mut().find(|(m, _)| m.dot(&n) > 0.999) {
+            Some(facet) => facet.1 |= inside,
+            None => facets.push((n, inside)),
+        }
+    }
+    facets
+        .into_iter()
+        .filter(|(_, inside)| *inside)
+        .map(|(n, _)| n)
+        .collect()
 }
 
 /// A placed stone: the stone and where it is, in the design frame.
@@ -52,12 +99,16 @@ pub struct Placed {
 }
 
 fn finite_point(p: &[f32; 3]) -> bool {
-    p.iter().all(|c| c.is_finite() && (c.abs() as f64) < bounds::MAX_COORDINATE)
+    p.iter()
+        .all(|c| c.is_finite() && (c.abs() as f64) < bounds::MAX_COORDINATE)
 }
 
 fn check_id(at: &str, id: &str) -> Result<(), InputError> {
     if id.is_empty() || id.len() > bounds::MAX_ID_LEN {
-        return Err(bad(at, format!("must be 1..={} bytes, found {}", bounds::MAX_ID_LEN, id.len())));
+        return Err(bad(
+            at,
+            format!("must be 1..={} bytes, found {}", bounds::MAX_ID_LEN, id.len()),
+        ));
     }
     Ok(())
 }
@@ -65,7 +116,10 @@ fn check_id(at: &str, id: &str) -> Result<(), InputError> {
 /// Decodes one model; `at` names it in the request (`candidates[3]`).
 pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
     check_id(&format!("{at}.stone_id"), &model.stone_id)?;
-    let (vertices, triangles) = model.mesh.decode().map_err(|e| bad(format!("{at}.mesh"), e.to_string()))?;
+    let (vertices, triangles) = model
+        .mesh
+        .decode()
+        .map_err(|e| bad(format!("{at}.mesh"), e.to_string()))?;
     if vertices.len() < 4 || vertices.len() > bounds::MAX_STONE_VERTICES {
         return Err(bad(
             format!("{at}.mesh.vertices"),
@@ -82,27 +136,49 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
         return Err(bad(format!("{at}.mesh.vertices[{i}]"), "not finite or beyond 100 km"));
     }
     let mass = model.mass.mass;
-    if !(mass > 0.0 && mass < 1.0e6) || !(model.mass.volume > 0.0 && model.mass.volume < 1.0e3) {
-        return Err(bad(format!("{at}.mass"), format!("mass {mass} kg or volume {} m³ out of range", model.mass.volume)));
+    if !(mass > 0.0 && mass < 1.0e6 && model.mass.volume > 0.0 && model.mass.volume < 1.0e3) {
+        return Err(bad(
+            format!("{at}.mass"),
+            format!("mass {mass} kg or volume {} m³ out of range", model.mass.volume),
+        ));
     }
     if model.edges.len() > bounds::MAX_STONE_FEATURES || model.faces.len() > bounds::MAX_STONE_FEATURES {
-        return Err(bad(format!("{at}.edges"), format!("more than {} faces or edges", bounds::MAX_STONE_FEATURES)));
+        return Err(bad(
+            format!("{at}.edges"),
+            format!("more than {} faces or edges", bounds::MAX_STONE_FEATURES),
+        ));
     }
     if model.convex_parts.len() > bounds::MAX_CONVEX_PARTS {
-        return Err(bad(format!("{at}.convex_parts"), format!("more than {}", bounds::MAX_CONVEX_PARTS)));
+        return Err(bad(
+            format!("{at}.convex_parts"),
+            format!("more than {}", bounds::MAX_CONVEX_PARTS),
+        ));
     }
     let mut convex_parts = Vec::with_capacity(model.convex_parts.len());
     let mut part_vertices = 0;
     for (k, part) in model.convex_parts.iter().enumerate() {
-        let points = part.to_vec("convex part").map_err(|e| bad(format!("{at}.convex_parts[{k}]"), e.to_string()))?;
+        let points = part
+            .to_vec("convex part")
+            .map_err(|e| bad(format!("{at}.convex_parts[{k}]"), e.to_string()))?;
         part_vertices += points.len();
         if points.len() < 4 || part_vertices > bounds::MAX_STONE_VERTICES || !points.iter().all(finite_point) {
-            return Err(bad(format!("{at}.convex_parts[{k}]"), "fewer than 4 points, too many, or not finite"));
+            return Err(bad(
+                format!("{at}.convex_parts[{k}]"),
+                "fewer than 4 points, too many, or not finite",
+            ));
         }
-        convex_parts.push(points.iter().map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).collect());
+        convex_parts.push(
+            points
+                .iter()
+                .map(|p| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                .collect(),
+        );
     }
     let mesh = Mesh {
-        vertices: vertices.iter().map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64)).collect(),
+        vertices: vertices
+            .iter()
+            .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .collect(),
         triangles,
     };
     if convex_parts.is_empty() {
@@ -120,7 +196,10 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
                 .and_then(|n| n.try_normalize(1e-9))
         };
         let (Some(a), Some(b)) = (normal(edge.faces[0]), normal(edge.faces[1])) else {
-            return Err(bad(format!("{at}.edges[{k}].faces"), "names a face that is missing or has no normal"));
+            return Err(bad(
+                format!("{at}.edges[{k}].faces"),
+                "names a face that is missing or has no normal",
+            ));
         };
         let midpoint = Point3::from(edge.midpoint);
         if !midpoint.iter().all(|c| c.is_finite()) {
@@ -133,7 +212,12 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
                 d.copy_from_slice(&edge.descriptor);
                 Some(d)
             }
-            n => return Err(bad(format!("{at}.edges[{k}].descriptor"), format!("must be 33 finite bins, found {n}"))),
+            n => {
+                return Err(bad(
+                    format!("{at}.edges[{k}].descriptor"),
+                    format!("must be 33 finite bins, found {n}"),
+                ));
+            }
         };
         // Edges between near-parallel faces give no orientation to place by.
         if a.cross(&b).norm() > 0.2 {
@@ -145,7 +229,9 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
         }
     }
     let radius = mesh.radius();
+    let resting_normals = resting_normals(&mesh.vertices);
     Ok(Stone {
+        resting_normals,
         id: model.stone_id.clone(),
         mesh,
         mass,
@@ -162,9 +248,15 @@ pub fn check_ground(request: &PlanNextRequest) -> Result<(Vec<Point3<f64>>, Opti
     if let Some(map) = &request.ground.map {
         let n = map.checked_len().map_err(|e| bad("ground.map", e.to_string()))?;
         if n > bounds::MAX_GROUND_POINTS {
-            return Err(bad("ground.map", format!("{n} points, more than {}", bounds::MAX_GROUND_POINTS)));
+            return Err(bad(
+                "ground.map",
+                format!("{n} points, more than {}", bounds::MAX_GROUND_POINTS),
+            ));
         }
-        let raw = map.points.to_vec("points").map_err(|e| bad("ground.map.points", e.to_string()))?;
+        let raw = map
+            .points
+            .to_vec("points")
+            .map_err(|e| bad("ground.map.points", e.to_string()))?;
         // Non-finite returns are the sensor's misses: dropped, not refused.
         points = raw
             .iter()
@@ -183,11 +275,19 @@ pub fn check_ground(request: &PlanNextRequest) -> Result<(Vec<Point3<f64>>, Opti
         if cells > bounds::MAX_GRID_CELLS || heights != cells {
             return Err(bad(
                 "ground.elevation",
-                format!("{} × {} cells with {heights} heights (at most {} cells)", g.columns, g.rows, bounds::MAX_GRID_CELLS),
+                format!(
+                    "{} × {} cells with {heights} heights (at most {} cells)",
+                    g.columns,
+                    g.rows,
+                    bounds::MAX_GRID_CELLS
+                ),
             ));
         }
-        if !(g.cell_size > 0.01 && g.cell_size < 100.0) || !g.origin.iter().all(|c| c.is_finite()) {
-            return Err(bad("ground.elevation.cell_size", format!("{} m out of range or origin not finite", g.cell_size)));
+        if !(g.cell_size > 0.01 && g.cell_size < 100.0 && g.origin.iter().all(|c| c.is_finite())) {
+            return Err(bad(
+                "ground.elevation.cell_size",
+                format!("{} m out of range or origin not finite", g.cell_size),
+            ));
         }
     }
     if points.is_empty() && grid.is_none() {
@@ -202,16 +302,26 @@ pub fn decode(
     world_from_design: &Isometry3<f64>,
 ) -> Result<(Vec<Placed>, Vec<Stone>), InputError> {
     if request.as_built.len() > bounds::MAX_PLACED {
-        return Err(bad("as_built", format!("{} stones, more than {}", request.as_built.len(), bounds::MAX_PLACED)));
+        return Err(bad(
+            "as_built",
+            format!("{} stones, more than {}", request.as_built.len(), bounds::MAX_PLACED),
+        ));
     }
     if request.candidates.len() > bounds::MAX_CANDIDATES {
         return Err(bad(
             "candidates",
-            format!("{} stones, more than {}", request.candidates.len(), bounds::MAX_CANDIDATES),
+            format!(
+                "{} stones, more than {}",
+                request.candidates.len(),
+                bounds::MAX_CANDIDATES
+            ),
         ));
     }
     if request.alternatives > bounds::MAX_ALTERNATIVES {
-        return Err(bad("alternatives", format!("at most {}, found {}", bounds::MAX_ALTERNATIVES, request.alternatives)));
+        return Err(bad(
+            "alternatives",
+            format!("at most {}, found {}", bounds::MAX_ALTERNATIVES, request.alternatives),
+        ));
     }
     let design_from_world = world_from_design.inverse();
     let mut placed = Vec::with_capacity(request.as_built.len());
@@ -236,9 +346,108 @@ pub fn decode(
     for (i, model) in request.candidates.iter().enumerate() {
         let stone = decode_stone(&format!("candidates[{i}]"), model)?;
         if !seen.insert(stone.id.clone()) {
-            return Err(bad(format!("candidates[{i}].stone_id"), format!("{} appears twice in the request", stone.id)));
+            return Err(bad(
+                format!("candidates[{i}].stone_id"),
+                format!("{} appears twice in the request", stone.id),
+            ));
         }
         candidates.push(stone);
     }
     Ok((placed, candidates))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cairn_geometry::mesh::cuboid;
+    use cairn_protocol::F32x3Blob;
+    use cairn_protocol::messages::{MassProperties, StoneEdge, StoneFace, TriangleMesh};
+
+    fn boulder(id: &str) -> StoneModel {
+        let mesh = cuboid(Vector3::new(0.4, 0.3, 0.2));
+        StoneModel {
+            stone_id: id.into(),
+            mesh: mesh.to_wire(),
+            mass: MassProperties {
+                volume: 0.192,
+                mass: 518.0,
+                density: 2700.0,
+                centre_of_mass: [0.0; 3],
+                inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+                mass_std_dev: 0.0,
+            },
+            world_from_stone: None,
+            gripper_from_stone: None,
+            faces: vec![
+                StoneFace {
+                    normal: [1.0, 0.0, 0.0],
+                    centroid: [0.4, 0.0, 0.0],
+                    area: 0.24,
+                    triangles: vec![],
+                },
+                StoneFace {
+                    normal: [0.0, 0.0, -1.0],
+                    centroid: [0.0, 0.0, -0.2],
+                    area: 0.48,
+                    triangles: vec![],
+                },
+            ],
+            edges: vec![StoneEdge {
+                faces: [0, 1],
+                midpoint: [0.4, 0.0, -0.2],
+                length: 0.6,
+                bend: std::f64::consts::FRAC_PI_2,
+                descriptor: vec![1.0; 33],
+            }],
+            convex_parts: vec![F32x3Blob::from_slice(
+                &mesh
+                    .vertices
+                    .iter()
+                    .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+                    .collect::<Vec<_>>(),
+            )],
+            provenance: None,
+        }
+    }
+
+    #[test]
+    fn a_good_model_decodes_with_its_edge_and_resting_facets() {
+        let stone = decode_stone("candidates[0]", &boulder("a")).unwrap();
+        assert_eq!(stone.edges.len(), 1);
+        assert_eq!(stone.convex_parts.len(), 1);
+        // A box rests on each of its six sides.
+        assert_eq!(stone.resting_normals.len(), 6, "{:?}", stone.resting_normals);
+        assert!(
+            stone
+                .resting_normals
+                .iter()
+                .any(|n| (n - Vector3::new(0.0, 0.0, -1.0)).norm() < 1e-6)
+        );
+    }
+
+    #[test]
+    fn bad_models_are_refused_naming_the_field() {
+        let mut nan = boulder("a");
+        let (mut vertices, triangles) = nan.mesh.decode().unwrap();
+        vertices[3][1] = f32::NAN;
+        nan.mesh = TriangleMesh::new(&vertices, &triangles);
+        let e = decode_stone("candidates[2]", &nan).unwrap_err();
+        assert_eq!(e.at, "candidates[2].mesh.vertices[3]");
+
+        let mut descriptor = boulder("a");
+        descriptor.edges[0].descriptor = vec![0.0; 5];
+        assert_eq!(decode_stone("x", &descriptor).unwrap_err().at, "x.edges[0].descriptor");
+
+        let mut face = boulder("a");
+        face.edges[0].faces = [0, 9];
+        assert_eq!(decode_stone("x", &face).unwrap_err().at, "x.edges[0].faces");
+
+        let mut mass = boulder("a");
+        mass.mass.mass = -1.0;
+        assert_eq!(decode_stone("x", &mass).unwrap_err().at, "x.mass");
+
+        let mut long = boulder("a");
+        long.stone_id = "s".repeat(65);
+        assert_eq!(decode_stone("x", &long).unwrap_err().at, "x.stone_id");
+    }
 }

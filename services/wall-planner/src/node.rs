@@ -69,7 +69,10 @@ mod tests {
                 }),
                 RpcCode::BadRequest,
             ),
-            (PlanError::Design(crate::design::DesignError::MeshNotSupported), RpcCode::BadRequest),
+            (
+                PlanError::Design(crate::design::DesignError::MeshNotSupported),
+                RpcCode::BadRequest,
+            ),
             (PlanError::WallComplete, RpcCode::WallComplete),
             (
                 PlanError::NoCandidate {

@@ -56,7 +56,10 @@ pub fn ground_heightfield(surface: &TopSurface) -> (HeightField, Pose) {
         0.0,
     );
     let pose = Pose::from_parts(centre, Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2));
-    (HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES), pose)
+    (
+        HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
+        pose,
+    )
 }
 
 fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
@@ -79,7 +82,13 @@ fn displacement(stone: &Stone, from: &Isometry3<f64>, to: &Isometry3<f64>) -> f6
         .fold(0.0, f64::max)
 }
 
-fn add_stone(world: &mut PhysicsWorld, stone: &Stone, pose: &Isometry3<f64>, dynamic: bool, friction: f64) -> RigidBodyHandle {
+fn add_stone(
+    world: &mut PhysicsWorld,
+    stone: &Stone,
+    pose: &Isometry3<f64>,
+    dynamic: bool,
+    friction: f64,
+) -> RigidBodyHandle {
     let builder = if dynamic {
         // As in the twin: damping stands in for rolling resistance.
         RigidBodyBuilder::dynamic().angular_damping(1.0).linear_damping(0.1)
@@ -101,14 +110,7 @@ fn add_stone(world: &mut PhysicsWorld, stone: &Stone, pose: &Isometry3<f64>, dyn
     body
 }
 
-/// Simulates `candidate` at `design_from_stone` on the as-built wall.
-pub fn check(
-    params: &WallPlannerParams,
-    ground: &(HeightField, Pose),
-    placed: &[Placed],
-    candidate: &Stone,
-    design_from_stone: &Isometry3<f64>,
-) -> Verdict {
+fn new_world(params: &WallPlannerParams, ground: &(HeightField, Pose)) -> PhysicsWorld {
     let mut world = PhysicsWorld::new();
     world.gravity = Vec3::new(0.0, 0.0, -9.81);
     world.integration_parameters.dt = (1.0 / params.physics_hz) as f32;
@@ -119,6 +121,46 @@ pub fn check(
         ground_body,
         &mut world.bodies,
     );
+    world
+}
+
+/// The as-built wall after the check's simulated time with every stone free: the poses the
+/// checks start from.
+pub fn settle(params: &WallPlannerParams, ground: &(HeightField, Pose), placed: &[Placed]) -> Vec<Placed> {
+    if placed.is_empty() {
+        return Vec::new();
+    }
+    let mut world = new_world(params, ground);
+    let bodies: Vec<RigidBodyHandle> = placed
+        .iter()
+        .map(|p| add_stone(&mut world, &p.stone, &p.design_from_stone, true, params.friction))
+        .collect();
+    let steps = (params.physics_time_s * params.physics_hz).ceil() as usize;
+    for _ in 0..steps {
+        world.step();
+    }
+    placed
+        .iter()
+        .zip(bodies)
+        .map(|(p, h)| Placed {
+            stone: p.stone.clone(),
+            design_from_stone: world
+                .bodies
+                .get(h)
+                .map_or(p.design_from_stone, |b| isometry_from_parry(b.position())),
+        })
+        .collect()
+}
+
+/// Simulates `candidate` at `design_from_stone` on the as-built wall.
+pub fn check(
+    params: &WallPlannerParams,
+    ground: &(HeightField, Pose),
+    placed: &[Placed],
+    candidate: &Stone,
+    design_from_stone: &Isometry3<f64>,
+) -> Verdict {
+    let mut world = new_world(params, ground);
     let (lo, hi) = bounds(&candidate.mesh.vertices, design_from_stone);
     // Stones within this of the candidate's box move; the rest hold them up, fixed.
     let near = 0.25;

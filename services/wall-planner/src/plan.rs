@@ -2,6 +2,9 @@
 //! poses from (stone edge, keypoint) pairs pre-filtered by their FPFH descriptors, heuristics,
 //! ICP refinement, the machine's payload and reach, the physics check of the best few, and the
 //! score that ranks what stands.
+//!
+//! Comparisons are written `!(x <= limit)` on purpose: NaN fails them and is refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
@@ -63,7 +66,11 @@ impl Shapes {
             .iter()
             .filter_map(|part| ConvexPolyhedron::from_convex_hull(&part.iter().map(to_vec3).collect::<Vec<_>>()))
             .collect();
-        let trimesh = TriMesh::new(stone.mesh.vertices.iter().map(to_vec3).collect(), stone.mesh.triangles.clone()).ok();
+        let trimesh = TriMesh::new(
+            stone.mesh.vertices.iter().map(to_vec3).collect(),
+            stone.mesh.triangles.clone(),
+        )
+        .ok();
         Shapes { parts, trimesh }
     }
 }
@@ -99,6 +106,7 @@ struct Drops {
     penetrates: u32,
     outside: u32,
     no_pose: u32,
+    unsupported: u32,
 }
 
 /// Plans the next stone of `request` (see the module's doc).
@@ -188,7 +196,10 @@ pub fn plan_next(
                     refuse(
                         "too_heavy",
                         &stone.id,
-                        format!("{:.0} kg is over the payload of {:.0} kg", stone.mass, machine.max_payload_kg),
+                        format!(
+                            "{:.0} kg is over the payload of {:.0} kg",
+                            stone.mass, machine.max_payload_kg
+                        ),
                     ),
                 );
                 stones.push(None);
@@ -213,49 +224,49 @@ pub fn plan_next(
         .into());
     }
 
-    // Pairs by descriptor: each keypoint's nearest stone edges.
+    // Pairs by descriptor: each stone edge's nearest rim keypoints, so that every stone with a
+    // described edge is tried somewhere.
     let t = Instant::now();
-    let mut edges: Vec<(usize, usize, &[f32; 33])> = Vec::new();
-    for (s, stone) in stones.iter().enumerate() {
-        if let Some(stone) = stone {
-            for (e, edge) in stone.edges.iter().enumerate() {
-                if let Some(d) = &edge.descriptor {
-                    edges.push((s, e, d));
-                }
-            }
-        }
-    }
     let mut pairs: BTreeSet<(usize, usize, usize)> = BTreeSet::new();
-    for (k, kp) in keypoints.iter().enumerate() {
-        let Some(kd) = &kp.descriptor else { continue };
-        let mut near: Vec<(f32, usize)> = edges
-            .iter()
-            .enumerate()
-            .map(|(i, (_, _, d))| (d.iter().zip(kd.iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>(), i))
-            .collect();
-        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for (_, i) in near.into_iter().take(params.nearest_edges as usize) {
-            let (s, e, _) = edges[i];
-            pairs.insert((s, e, k));
+    for (s, stone) in stones.iter().enumerate() {
+        let Some(stone) = stone else { continue };
+        for (e, edge) in stone.edges.iter().enumerate() {
+            let Some(d) = &edge.descriptor else { continue };
+            let mut near: Vec<(f32, usize)> = keypoints
+                .iter()
+                .enumerate()
+                .filter_map(|(k, kp)| {
+                    let kd = kp.descriptor.as_ref()?;
+                    Some((d.iter().zip(kd.iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>(), k))
+                })
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for (_, k) in near.into_iter().take(params.nearest_edges as usize) {
+                pairs.insert((s, e, k));
+            }
         }
     }
     let stone_shapes: Vec<Option<Shapes>> = stones.iter().map(|s| s.as_ref().map(Shapes::new)).collect();
     let mut poses: Vec<Candidate> = Vec::new();
     let mut paired = vec![false; stones.len()];
     for &(s, e, k) in &pairs {
-        let (Some(stone), Some(shapes)) = (&stones[s], &stone_shapes[s]) else { continue };
+        let (Some(stone), Some(shapes)) = (&stones[s], &stone_shapes[s]) else {
+            continue;
+        };
         paired[s] = true;
+        let _ = shapes;
         for front in 0..2 {
-            poses.push(Candidate {
-                stone: s,
-                keypoint: k,
-                orientation: e * 2 + front,
-                face: keypoints[k].face,
-                pose: initial_pose(&stone.edges[e], front, &keypoints[k]),
-                score: ScoreParts::default(),
-                settle: 0.0,
-            });
-            let _ = shapes;
+            for level in [false, true] {
+                poses.push(Candidate {
+                    stone: s,
+                    keypoint: k,
+                    orientation: e * 4 + front * 2 + usize::from(level),
+                    face: keypoints[k].face,
+                    pose: initial_pose(stone, &stone.edges[e], front, &keypoints[k], level),
+                    score: ScoreParts::default(),
+                    settle: 0.0,
+                });
+            }
         }
     }
     timings.candidates_s = t.elapsed().as_secs_f64();
@@ -266,7 +277,9 @@ pub fn plan_next(
     let mut drops: Vec<Drops> = vec![Drops::default(); stones.len()];
     let mut survivors = Vec::new();
     for mut c in poses {
-        let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else { continue };
+        let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
+            continue;
+        };
         let Some(pose) = fit(&ctx, stone, shapes, c.face, &c.pose) else {
             drops[c.stone].no_pose += 1;
             continue;
@@ -285,7 +298,9 @@ pub fn plan_next(
         let target = icp_target(&ctx);
         let mut samples: BTreeMap<usize, Vec<Point3<f64>>> = BTreeMap::new();
         for c in survivors.iter_mut() {
-            let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else { continue };
+            let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
+                continue;
+            };
             let source = samples.entry(c.stone).or_insert_with(|| {
                 stone
                     .mesh
@@ -293,10 +308,16 @@ pub fn plan_next(
                     .map(|s| s.into_iter().map(|(p, _)| p).collect())
                     .unwrap_or_default()
             });
+            // Slide and turn about the vertical only: tilting would take the stone off the
+            // facet it rests on, which physics then punishes.
+            let mut prior = nalgebra::Matrix6::zeros();
+            prior[(0, 0)] = 1.0e6;
+            prior[(1, 1)] = 1.0e6;
             let icp_params = IcpParams {
                 max_iterations: params.icp_iterations as usize,
                 max_correspondence_distance: 0.06,
                 kernel_scale: 0.02,
+                prior_information: Some(prior),
                 ..IcpParams::default()
             };
             let refined = icp(source.as_slice(), &target, &c.pose, &icp_params);
@@ -337,21 +358,24 @@ pub fn plan_next(
     let t = Instant::now();
     let want = (params.physics_candidates as usize).max(alternatives(request, params) + 1);
     let ground_field = physics::ground_heightfield(&ctx.surface);
+    // The as-built poses carry refinement's error: settled once in the planner's own physics,
+    // so that a check measures what the candidate moves, not that error settling out.
+    let settled_placed = physics::settle(params, &ground_field, &ctx.placed);
     let mut tries = vec![0u32; stones.len()];
     let mut unstable = vec![0u32; stones.len()];
     let mut stable: Vec<Candidate> = Vec::new();
     let mut checked = 0;
     for c in &reachable {
-        if stable.len() >= want || checked >= 4 * want {
+        if stable.len() >= want || checked >= 6 * want {
             break;
         }
-        if tries[c.stone] >= 2 || stable.iter().any(|s| s.stone == c.stone) {
+        if tries[c.stone] >= 3 || stable.iter().any(|s| s.stone == c.stone) {
             continue;
         }
         let Some(stone) = &stones[c.stone] else { continue };
         tries[c.stone] += 1;
         checked += 1;
-        let verdict = physics::check(params, &ground_field, &ctx.placed, stone, &c.pose);
+        let verdict = physics::check(params, &ground_field, &settled_placed, stone, &c.pose);
         if verdict.stable(params) {
             let mut kept = c.clone();
             kept.pose = verdict.design_from_stone;
@@ -377,25 +401,40 @@ pub fn plan_next(
         let Some(stone) = stone else { continue };
         if let Some(rank) = stable.iter().position(|c| c.stone == s) {
             if rank >= kept {
-                refused.insert(s, refuse("outranked", &stone.id, format!("stands, but ranked {}", rank + 1)));
+                refused.insert(
+                    s,
+                    refuse("outranked", &stone.id, format!("stands, but ranked {}", rank + 1)),
+                );
             }
             continue;
         }
         let d = drops[s];
         let (reason, message) = if !paired[s] {
-            ("no_match", "no edge among any keypoint's nearest descriptors".to_string())
+            (
+                "no_match",
+                "no edge among any keypoint's nearest descriptors".to_string(),
+            )
         } else if unstable[s] > 0 {
-            ("unstable", format!("{} placement(s) did not settle within the bounds", unstable[s]))
+            (
+                "unstable",
+                format!("{} placement(s) did not settle within the bounds", unstable[s]),
+            )
         } else if unreachable[s] > 0 && tries[s] == 0 && reachable.iter().all(|c| c.stone != s) {
-            ("out_of_reach", format!("{} placement(s) beyond reach from every station", unreachable[s]))
+            (
+                "out_of_reach",
+                format!("{} placement(s) beyond reach from every station", unreachable[s]),
+            )
         } else if reachable.iter().any(|c| c.stone == s) {
-            ("outranked", "passed the heuristics but ranked below those checked in physics".to_string())
+            (
+                "outranked",
+                "passed the heuristics but ranked below those checked in physics".to_string(),
+            )
         } else {
             (
                 "heuristics",
                 format!(
-                    "thin {}, steep or outward top {}, penetrating {}, outside the envelope {}, no resting pose {}",
-                    d.thin, d.steep_top, d.penetrates, d.outside, d.no_pose
+                    "thin {}, steep or outward top {}, penetrating {}, outside the envelope {}, no resting pose {}, centre of mass not over its support {}",
+                    d.thin, d.steep_top, d.penetrates, d.outside, d.no_pose, d.unsupported
                 ),
             )
         };
@@ -417,7 +456,11 @@ pub fn plan_next(
         let summary = if by_reason.is_empty() {
             "no candidate stones".to_string()
         } else {
-            by_reason.iter().map(|(r, n)| format!("{n} {r}")).collect::<Vec<_>>().join(", ")
+            by_reason
+                .iter()
+                .map(|(r, n)| format!("{n} {r}"))
+                .collect::<Vec<_>>()
+                .join(", ")
         };
         return Err(PlanError::NoCandidate { summary, refused });
     };
@@ -440,8 +483,11 @@ fn alternatives(request: &PlanNextRequest, params: &WallPlannerParams) -> usize 
 }
 
 /// The pose that puts `edge` on the keypoint's rim, its face `front` in the wall face and its
-/// other face facing down; the edge runs along the rim whichever way does that.
-fn initial_pose(edge: &crate::input::Edge, front: usize, kp: &Keypoint) -> Isometry3<f64> {
+/// other face facing down; the edge runs along the rim whichever way does that. `level` turns
+/// the stone, by the least rotation, onto the resting facet of its hull nearest that other
+/// face (the front then leans a little): the paper's pose alone tips any stone whose faces do
+/// not meet square.
+fn initial_pose(stone: &Stone, edge: &crate::input::Edge, front: usize, kp: &Keypoint, level: bool) -> Isometry3<f64> {
     let (n_front, n_other) = (edge.normals[front], edge.normals[1 - front]);
     let along = n_front.cross(&n_other).normalize();
     let source = Matrix3::from_columns(&[n_front, along, n_front.cross(&along)]);
@@ -459,7 +505,18 @@ fn initial_pose(edge: &crate::input::Edge, front: usize, kp: &Keypoint) -> Isome
         }
     }
     let rotation = best.map(|(_, r)| r).unwrap_or_else(Rotation3::identity);
-    let rotation = UnitQuaternion::from_rotation_matrix(&rotation);
+    let mut rotation = UnitQuaternion::from_rotation_matrix(&rotation);
+    if level {
+        let resting = stone
+            .resting_normals
+            .iter()
+            .max_by(|a, b| a.dot(&n_other).total_cmp(&b.dot(&n_other)))
+            .copied()
+            .unwrap_or(n_other);
+        if let Some(turn) = UnitQuaternion::rotation_between(&(rotation * resting), &-Vector3::z()) {
+            rotation = turn * rotation;
+        }
+    }
     let translation = kp.point - rotation * edge.midpoint;
     Isometry3::from_parts(Translation3::from(translation), rotation)
 }
@@ -470,7 +527,7 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
     let wall = &ctx.wall;
     let half = wall.spec.length / 2.0;
     let mut pose = *pose;
-    for _ in 0..3 {
+    for _ in 0..6 {
         let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
         let centre_along = wall.coordinates(&Point3::from(pose.translation.vector)).along;
         let (_, tangent, _) = wall.frame_at(centre_along);
@@ -487,13 +544,19 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
         } else {
             0.0
         };
-        let proud = coords.iter().map(|c| wall.face_distance_at(face, c)).fold(f64::MIN, f64::max);
+        let proud = coords
+            .iter()
+            .map(|c| wall.face_distance_at(face, c))
+            .fold(f64::MIN, f64::max);
         let normal = wall.face_normal(face, centre_along);
         let normal_h = Vector3::new(normal.x, normal.y, 0.0).normalize();
         let mut shift = tangent * shift_along - normal_h * proud / wall.batter().cos();
-        // Down (or up) onto the top surface.
+        // Down (or up) onto the top surface, as physics has the stone: its convex parts
+        // stand a little proud of the mesh.
+        let hull_points: Vec<Point3<f64>> = stone.convex_parts.iter().flatten().map(|v| pose * v).collect();
         let clearance = vertices
             .iter()
+            .chain(&hull_points)
             .map(|p| {
                 let q = p + shift;
                 q.z - ctx.surface.top_at(q.x, q.y)
@@ -507,7 +570,7 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
                 let (olo, ohi) = ctx.placed_bounds[other];
                 let other_centre = wall.coordinates(&Point3::from((olo.coords + ohi.coords) / 2.0)).along;
                 let away = if centre_along >= other_centre { 1.0 } else { -1.0 };
-                let step = tangent * (away * (depth + 0.01));
+                let step = tangent * (away * (depth + 0.02));
                 pose = Isometry3::from_parts(Translation3::from(pose.translation.vector + step), pose.rotation);
             }
             _ => return Some(pose),
@@ -542,6 +605,47 @@ fn deepest_contact(ctx: &Context, stone: &Stone, shapes: &Shapes, pose: &Isometr
 
 type Drop = fn(&mut Drops);
 
+/// Hull points this close to the surface under them count as touching it, m.
+const SUPPORT_GAP: f64 = 0.04;
+/// The centre of mass must stand this far inside its support's hull, m.
+const SUPPORT_MARGIN: f64 = 0.01;
+
+/// Whether `q` lies inside the convex hull of `points` by at least `margin` (monotone chain).
+fn inside_hull_2d(points: &[[f64; 2]], q: [f64; 2], margin: f64) -> bool {
+    let mut p: Vec<[f64; 2]> = points.to_vec();
+    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    p.dedup();
+    if p.len() < 3 {
+        return false;
+    }
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+    let mut hull: Vec<[f64; 2]> = Vec::new();
+    for pass in 0..2 {
+        let start = hull.len();
+        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
+            Box::new(p.iter())
+        } else {
+            Box::new(p.iter().rev())
+        };
+        for &pt in iter {
+            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], pt) <= 0.0 {
+                hull.pop();
+            }
+            hull.push(pt);
+        }
+        hull.pop();
+    }
+    if hull.len() < 3 {
+        return false;
+    }
+    (0..hull.len()).all(|i| {
+        let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+        let length = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        // Counter-clockwise hull: q is left of every edge by the margin.
+        length > 0.0 && cross(a, b, q) / length >= margin
+    })
+}
+
 /// d/h, the top's normal, penetration and the envelope.
 fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Drop> {
     let wall = &ctx.wall;
@@ -557,25 +661,46 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
     if !((dhi - dlo) / (zhi - zlo).max(1e-6) > p.min_depth_over_height) {
         return Err(|d| d.thin += 1);
     }
+    // The exposed top: what faces up in the stone's upper third (the front face, tilted up by
+    // the batter, is not its top).
     let mut top = Vector3::zeros();
+    let upper = zlo + (zhi - zlo) * 2.0 / 3.0;
     for t in &stone.mesh.triangles {
         let [a, b, c] = t.map(|i| vertices[i as usize]);
         let n = (b - a).cross(&(c - a));
-        if n.z > 0.0 {
+        if n.z > 0.0 && (a.z + b.z + c.z) / 3.0 > upper {
             top += n;
         }
     }
     let top = top.try_normalize(1e-12).unwrap_or_else(Vector3::z);
-    if !(top.z >= p.min_top_normal_z && top.dot(&into) >= 0.0) {
+    // A level top counts as into the wall: its horizontal part within FLAT_TOP of zero.
+    const FLAT_TOP: f64 = 0.05;
+    if !(top.z >= p.min_top_normal_z && top.dot(&into) >= -FLAT_TOP) {
         return Err(|d| d.steep_top += 1);
     }
     let ground_depth = vertices
         .iter()
+        .copied()
+        .chain(stone.convex_parts.iter().flatten().map(|v| pose * v))
         .map(|v| ctx.surface.ground_at(v.x, v.y) - v.z)
         .fold(f64::MIN, f64::max);
     let stone_depth = deepest_contact(ctx, stone, shapes, pose).map_or(0.0, |(d, _)| d);
     if !(ground_depth.max(stone_depth) <= p.penetration_tolerance) {
         return Err(|d| d.penetrates += 1);
+    }
+    // Statics before dynamics: the centre of mass must stand over the hull of the points that
+    // touch the surface under the stone, or it tips.
+    let centre = pose.translation.vector;
+    let support: Vec<[f64; 2]> = stone
+        .convex_parts
+        .iter()
+        .flatten()
+        .map(|v| pose * v)
+        .filter(|q| q.z - ctx.surface.top_at(q.x, q.y) < SUPPORT_GAP)
+        .map(|q| [q.x, q.y])
+        .collect();
+    if !inside_hull_2d(&support, [centre.x, centre.y], SUPPORT_MARGIN) {
+        return Err(|d| d.unsupported += 1);
     }
     let height = zhi - zlo;
     let inside = vertices.iter().all(|v| {
@@ -597,7 +722,10 @@ fn icp_target(ctx: &Context) -> SurfaceTarget {
     let mut samples = Vec::new();
     for p in &ctx.placed {
         if let Ok(s) = p.stone.mesh.sample_surface(0.05) {
-            samples.extend(s.into_iter().map(|(q, n)| (p.design_from_stone * q, p.design_from_stone * n)));
+            samples.extend(
+                s.into_iter()
+                    .map(|(q, n)| (p.design_from_stone * q, p.design_from_stone * n)),
+            );
         }
     }
     for k in 0..ctx.surface.top.len() {
@@ -674,7 +802,10 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
             while y <= hi.y {
                 let k = surface.cell_of(x, y);
                 let floor = surface.top[k];
-                let ray = Ray::new(Vec3::new(x as f32, y as f32, (lo.z - 1.0) as f32), Vec3::new(0.0, 0.0, 1.0));
+                let ray = Ray::new(
+                    Vec3::new(x as f32, y as f32, (lo.z - 1.0) as f32),
+                    Vec3::new(0.0, 0.0, 1.0),
+                );
                 if let Some(t) = trimesh.cast_ray(&here, &ray, (hi.z - lo.z + 2.0) as f32, true) {
                     let underside = lo.z - 1.0 + t as f64;
                     let gap = (underside - floor).clamp(0.0, 0.5);
@@ -717,17 +848,21 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
         }
     }
     let face_gap = if rays > 0 { face_gap / rays as f64 } else { 0.3 };
-    let one_over_two = if resting.contains(&Owner::Ground) || resting.len() >= 2 { 0.0 } else { 1.0 };
-    let running = ctx
-        .joints
-        .get(&face)
-        .is_some_and(|js| js.iter().any(|j| (j - alo).abs() < p.joint_tolerance || (j - ahi).abs() < p.joint_tolerance));
+    let one_over_two = if resting.contains(&Owner::Ground) || resting.len() >= 2 {
+        0.0
+    } else {
+        1.0
+    };
+    let running = ctx.joints.get(&face).is_some_and(|js| {
+        js.iter()
+            .any(|j| (j - alo).abs() < p.joint_tolerance || (j - ahi).abs() < p.joint_tolerance)
+    });
     let centre_along = (alo + ahi) / 2.0;
     let normal = wall.face_normal(face, centre_along);
     let into = -Vector3::new(normal.x, normal.y, 0.0).normalize();
-    let (dlo, dhi) = vertices
-        .iter()
-        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v.coords.dot(&into)), b.max(v.coords.dot(&into))));
+    let (dlo, dhi) = vertices.iter().fold((f64::MAX, f64::MIN), |(a, b), v| {
+        (a.min(v.coords.dot(&into)), b.max(v.coords.dot(&into)))
+    });
     let width = 2.0 * wall.half_width((lo.z + hi.z) / 2.0);
     let depth_share = ((dhi - dlo) / width).clamp(0.0, 1.0);
     let through = if depth_share >= 0.9 { -1.0 } else { 0.0 };

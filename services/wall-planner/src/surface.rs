@@ -133,7 +133,9 @@ impl TopSurface {
                 count[k] += 1;
             }
         }
-        let mut ground: Vec<Option<f64>> = (0..n).map(|k| (count[k] > 0).then(|| sum[k] / count[k] as f64)).collect();
+        let mut ground: Vec<Option<f64>> = (0..n)
+            .map(|k| (count[k] > 0).then(|| sum[k] / count[k] as f64))
+            .collect();
         if let Some(grid) = elevation
             && let Ok(heights) = grid.heights.to_vec("heights")
         {
@@ -191,8 +193,12 @@ impl TopSurface {
 
     /// The cell nearest (x, y), clamped to the grid.
     pub fn cell_of(&self, x: f64, y: f64) -> usize {
-        let i = ((x - self.origin[0]) / self.cell + 0.5).floor().clamp(0.0, (self.columns - 1) as f64) as usize;
-        let j = ((y - self.origin[1]) / self.cell + 0.5).floor().clamp(0.0, (self.rows - 1) as f64) as usize;
+        let i = ((x - self.origin[0]) / self.cell + 0.5)
+            .floor()
+            .clamp(0.0, (self.columns - 1) as f64) as usize;
+        let j = ((y - self.origin[1]) / self.cell + 0.5)
+            .floor()
+            .clamp(0.0, (self.rows - 1) as f64) as usize;
         j * self.columns + i
     }
 
@@ -255,7 +261,10 @@ fn fill_holes(mut cells: Vec<Option<f64>>, columns: usize, rows: usize) -> Vec<f
                 let mut n = 0;
                 for (di, dj) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
                     let (a, b) = (i as i64 + di, j as i64 + dj);
-                    if a >= 0 && b >= 0 && (a as usize) < columns && (b as usize) < rows
+                    if a >= 0
+                        && b >= 0
+                        && (a as usize) < columns
+                        && (b as usize) < rows
                         && let Some(z) = before[b as usize * columns + a as usize]
                     {
                         sum += z;
@@ -364,6 +373,14 @@ pub fn keypoints(wall: &Wall, rim: &[RimPoint], max: usize, done_tolerance: f64)
             };
             found.push((at, kind));
         } else if z < before.point.z && z <= after.point.z {
+            found.push((i, KeypointKind::Low));
+        }
+    }
+    // A face with few features (the first course on level ground) gets low points spread along
+    // it, so that the wall is not started from its ends alone.
+    if found.len() < 4 && n > 2 {
+        let every = (n / 6).max(1);
+        for i in (every..n - 1).step_by(every) {
             found.push((i, KeypointKind::Low));
         }
     }

@@ -1,0 +1,704 @@
+//! A planner-only wall build: no machine. Stones come from the twin's generator; the planner
+//! chooses among models built from their true meshes by scanning's own model builder; each
+//! planned stone's true mesh is put at the planned pose in a separate judging world (its own
+//! convex decomposition, friction 20 % lower than the planner assumes) and settled; the settled
+//! pose, with refinement's noise (1.5 cm, 2°), is fed back as the as-built. The test in
+//! `bench/tests/wall_planner.rs` and the `wall_planner/...` figures share [`build_wall`].
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Instant;
+
+use cairn_geometry::convert::{isometry_from_parry, isometry_from_pose, parry_from_isometry, pose_from_isometry};
+use cairn_geometry::{MachineModel, Mesh};
+use cairn_protocol::messages::{Design, DesignShape, ModelProvenance, PointCloud, StoneModel};
+use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextRequest, StageTimings};
+use cairn_scanning::RockDensity;
+use cairn_sim::stones::{self, Rock};
+use cairn_site_config::{SiteConfig, StonePreset, WallPlannerParams};
+use cairn_wall_planner::{Face, MachineReach, PlanError, Wall, plan_next};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use parry3d::math::Vec3;
+use parry3d::query::{PointQuery, Ray, RayCast};
+use parry3d::shape::{TriMesh, TriMeshFlags};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rapier3d::prelude::*;
+
+use crate::Report;
+
+/// What to build.
+#[derive(Debug, Clone)]
+pub struct WallBuildConfig {
+    pub name: String,
+    pub design: Design,
+    pub preset: StonePreset,
+    pub stones: u32,
+    pub seed: u64,
+    pub params: WallPlannerParams,
+    pub density: f64,
+    pub density_std_dev: f64,
+    pub max_payload_kg: f64,
+}
+
+/// One placed stone as the judging world has it.
+#[derive(Debug, Clone)]
+pub struct JudgedStone {
+    pub stone_id: String,
+    pub mesh: Mesh,
+    pub world_from_stone: Isometry3<f64>,
+}
+
+/// What a build measured.
+#[derive(Debug, Clone, Default)]
+pub struct WallBuildOutcome {
+    pub available: usize,
+    pub placed: Vec<JudgedStone>,
+    /// Why the build stopped: `wall_complete`, `no_candidate: …`, `inventory_empty`.
+    pub stopped: String,
+    /// The last plan's refusals, by stone: reason and message.
+    pub refused: BTreeMap<String, (String, String)>,
+    /// Mean height of the wall's top along its centre line, m.
+    pub mean_height: f64,
+    /// Share of the length whose top reaches the design height (within 5 cm).
+    pub share_at_height: f64,
+    /// Largest move of any stone over a final 2 s settle, m.
+    pub final_settle: f64,
+    /// Largest move of any stone over the four 0.1 g shakes, m; and stones fallen.
+    pub shake_displacement: f64,
+    pub fallen: usize,
+    pub face_deviation_mean: f64,
+    pub face_deviation_p95: f64,
+    pub hole_share: f64,
+    pub void_ratio: f64,
+    /// Share of the stones above the first course that rest on two or more stones.
+    pub on_two_share: f64,
+    pub timings: Vec<StageTimings>,
+    /// The as-built wall as OBJ, one named object per stone, site frame, metres.
+    pub obj: String,
+}
+
+const JUDGE_HZ: f64 = 60.0;
+
+fn to_vec3(p: &Point3<f64>) -> Vec3 {
+    Vec3::new(p.x as f32, p.y as f32, p.z as f32)
+}
+
+struct Judge {
+    world: PhysicsWorld,
+    bodies: Vec<RigidBodyHandle>,
+}
+
+impl Judge {
+    fn new() -> Judge {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vec3::new(0.0, 0.0, -9.81);
+        world.integration_parameters.dt = (1.0 / JUDGE_HZ) as f32;
+        world.integration_parameters.num_solver_iterations = 8;
+        Judge {
+            world,
+            bodies: Vec::new(),
+        }
+    }
+
+    fn add_ground(&mut self, friction: f64) {
+        let body = self
+            .world
+            .bodies
+            .insert(RigidBodyBuilder::fixed().translation(Vec3::new(0.0, 0.0, -0.5)));
+        self.world.colliders.insert_with_parent(
+            ColliderBuilder::cuboid(50.0, 50.0, 0.5).friction(friction as f32),
+            body,
+            &mut self.world.bodies,
+        );
+    }
+
+    fn add_stone(&mut self, mesh: &Mesh, density: f64, pose: &Isometry3<f64>, friction: f64) {
+        let vertices: Vec<Vec3> = mesh.vertices.iter().map(to_vec3).collect();
+        let body = self.world.bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .pose(parry_from_isometry(pose))
+                .angular_damping(1.0)
+                .linear_damping(0.1),
+        );
+        // Rapier's own V-HACD with its defaults: another decomposition than scanning's.
+        let collider = ColliderBuilder::convex_decomposition(&vertices, &mesh.triangles)
+            .density(density as f32)
+            .friction(friction as f32);
+        self.world
+            .colliders
+            .insert_with_parent(collider, body, &mut self.world.bodies);
+        self.bodies.push(body);
+    }
+
+    fn poses(&self) -> Vec<Isometry3<f64>> {
+        self.bodies
+            .iter()
+            .map(|h| {
+                self.world
+                    .bodies
+                    .get(*h)
+                    .map(|b| isometry_from_parry(b.position()))
+                    .unwrap_or_default()
+            })
+            .collect()
+    }
+
+    fn run(&mut self, seconds: f64) {
+        for _ in 0..(seconds * JUDGE_HZ).ceil() as usize {
+            self.world.step();
+        }
+    }
+}
+
+fn corner_displacement(mesh: &Mesh, from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
+    let (lo, hi) = mesh.bounds();
+    (0..8)
+        .map(|k| {
+            let c = Point3::new(
+                if k & 1 == 0 { lo.x } else { hi.x },
+                if k & 2 == 0 { lo.y } else { hi.y },
+                if k & 4 == 0 { lo.z } else { hi.z },
+            );
+            (from * c - to * c).norm()
+        })
+        .fold(0.0, f64::max)
+}
+
+fn percentile(values: &mut [f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    values[((values.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Builds the wall of `config` (see the module's doc).
+pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> {
+    let wall = Wall::new(&config.design)?;
+    let spec = match &config.design.shape {
+        DesignShape::Wall(spec) => spec.clone(),
+        DesignShape::Mesh(_) => anyhow::bail!("mesh designs are not planned yet"),
+    };
+    let shapes = stones::generate(
+        config.preset,
+        config.stones,
+        config.seed,
+        Rock {
+            density: config.density,
+            density_std_dev: config.density_std_dev,
+        },
+    )?;
+    // Models from the true meshes, at the nominal density (what a scan knows).
+    let density = RockDensity::exact(config.density);
+    let model_params = cairn_site_config::params::ModelParams::default();
+    let mut inventory: Vec<(StoneModel, Isometry3<f64>, usize)> = Vec::new();
+    for (k, shape) in shapes.iter().enumerate() {
+        let geometry = cairn_scanning::model::build(&shape.mesh, &density, &model_params)?;
+        let model = cairn_scanning::wire::model_to_wire(
+            &shape.id,
+            &geometry,
+            ModelProvenance::Imported {
+                file: "true mesh".into(),
+            },
+        );
+        // true_from_model: where the model's principal frame sits on the true mesh.
+        inventory.push((model, geometry.input_from_stone, k));
+    }
+    // Flat ground, sampled as mapping's dense map would be (5 cm).
+    let world_from_design = isometry_from_pose("design", &config.design.world_from_design)?;
+    let mut ground = Vec::new();
+    let reach = spec.length / 2.0 + 1.5;
+    let mut x = -reach;
+    while x <= reach {
+        let mut y = -spec.base_width - 1.5;
+        while y <= spec.base_width + 1.5 {
+            if let Some(p) = planar_point(&wall, x, y) {
+                let w = world_from_design * p;
+                ground.push([w.x as f32, w.y as f32, w.z as f32]);
+            }
+            y += 0.05;
+        }
+        x += 0.05;
+    }
+    let ground = Ground {
+        map: Some(PointCloud::from_points(&ground)),
+        elevation: None,
+    };
+    let machine = MachineReach {
+        max_payload_kg: config.max_payload_kg,
+        model: MachineModel::new(Default::default()),
+        limits: Vec::new(),
+    };
+    let judge_friction = 0.8 * config.params.friction;
+    let mut judge = Judge::new();
+    judge.add_ground(judge_friction);
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x3a11);
+    // Per-axis σ so that the RMS error is 1.5 cm and 2°.
+    let position_noise = Normal::new(0.0, 0.015 / 3f64.sqrt())?;
+    let angle_noise = Normal::new(0.0, 2f64.to_radians() / 3f64.sqrt())?;
+    let mut as_built: Vec<BuiltStone> = Vec::new();
+    let mut outcome = WallBuildOutcome {
+        available: shapes.len(),
+        ..WallBuildOutcome::default()
+    };
+    let mut judged_index: Vec<usize> = Vec::new();
+    let mut step = 0u64;
+    loop {
+        if inventory.is_empty() {
+            outcome.stopped = "inventory_empty".into();
+            break;
+        }
+        let request = PlanNextRequest {
+            design: config.design.clone(),
+            ground: ground.clone(),
+            as_built: as_built.clone(),
+            candidates: inventory.iter().map(|(m, _, _)| m.clone()).collect(),
+            seed: config.seed.wrapping_add(step),
+            alternatives: 5,
+        };
+        step += 1;
+        let reply = match plan_next(&request, &config.params, &machine) {
+            Ok(reply) => reply,
+            Err(PlanError::WallComplete) => {
+                outcome.stopped = "wall_complete".into();
+                break;
+            }
+            Err(PlanError::NoCandidate { summary, refused }) => {
+                outcome.stopped = format!("no_candidate: {summary}");
+                for r in refused {
+                    outcome.refused.insert(r.stone_id, (r.reason, r.message));
+                }
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        outcome.timings.push(reply.timings.clone());
+        outcome.refused.clear();
+        let Some(at) = inventory.iter().position(|(m, _, _)| m.stone_id == reply.best.stone_id) else {
+            anyhow::bail!("the plan chose {}, which is not in the inventory", reply.best.stone_id);
+        };
+        let (model, true_from_model, k) = inventory.remove(at);
+        let world_from_model = isometry_from_pose("plan", &reply.best.world_from_stone)?;
+        let world_from_true = world_from_model * true_from_model.inverse();
+        let shape = &shapes[k];
+        judge.add_stone(
+            &shape.mesh,
+            shape.mass.mass / shape.mass.volume,
+            &world_from_true,
+            judge_friction,
+        );
+        judged_index.push(k);
+        judge.run(3.0);
+        let settled_true = judge.poses().last().copied().unwrap_or(world_from_true);
+        let settled_model = settled_true * true_from_model;
+        let noise = Isometry3::from_parts(
+            Translation3::new(
+                position_noise.sample(&mut rng),
+                position_noise.sample(&mut rng),
+                position_noise.sample(&mut rng),
+            ),
+            UnitQuaternion::from_scaled_axis(Vector3::new(
+                angle_noise.sample(&mut rng),
+                angle_noise.sample(&mut rng),
+                angle_noise.sample(&mut rng),
+            )),
+        );
+        // Noise about the stone's own centre: a refined pose errs where the stone is.
+        let noisy = Isometry3::from_parts(
+            Translation3::from(settled_model.translation.vector + noise.translation.vector),
+            noise.rotation * settled_model.rotation,
+        );
+        as_built.push(BuiltStone {
+            model,
+            world_from_stone: pose_from_isometry(&noisy),
+        });
+    }
+    let _ = rng.random::<u8>();
+
+    // Judge the result.
+    let before = judge.poses();
+    judge.run(2.0);
+    let after = judge.poses();
+    outcome.final_settle = judged_index
+        .iter()
+        .zip(before.iter().zip(&after))
+        .map(|(k, (a, b))| corner_displacement(&shapes[*k].mesh, a, b))
+        .fold(0.0, f64::max);
+    let rested = judge.poses();
+    let mut shake_max: f64 = 0.0;
+    let mut fallen = BTreeSet::new();
+    for (gx, gy) in [(1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
+        judge.world.gravity = Vec3::new(0.981 * gx, 0.981 * gy, -9.81);
+        judge.run(2.0);
+        judge.world.gravity = Vec3::new(0.0, 0.0, -9.81);
+        judge.run(1.0);
+        for (i, (k, pose)) in judged_index.iter().zip(judge.poses()).enumerate() {
+            let moved = corner_displacement(&shapes[*k].mesh, &rested[i], &pose);
+            let turned = (rested[i].rotation.inverse() * pose.rotation).angle();
+            shake_max = shake_max.max(moved);
+            if moved > 0.10 || turned > 15f64.to_radians() {
+                fallen.insert(i);
+            }
+        }
+    }
+    outcome.shake_displacement = shake_max;
+    outcome.fallen = fallen.len();
+    // Measured on the wall as it stood before the shakes.
+    let placed: Vec<JudgedStone> = judged_index
+        .iter()
+        .zip(&rested)
+        .map(|(k, pose)| JudgedStone {
+            stone_id: shapes[*k].id.clone(),
+            mesh: shapes[*k].mesh.clone(),
+            world_from_stone: *pose,
+        })
+        .collect();
+    measure_wall(&wall, &placed, &mut outcome);
+    outcome.on_two_share = on_two_share(&placed);
+    outcome.obj = to_obj(&placed);
+    outcome.placed = placed;
+    Ok(outcome)
+}
+
+/// A ground point of the flat site under design coordinates (x, y), design frame.
+fn planar_point(_wall: &Wall, x: f64, y: f64) -> Option<Point3<f64>> {
+    Some(Point3::new(x, y, 0.0))
+}
+
+struct Solid {
+    trimesh: TriMesh,
+    pose: parry3d::math::Pose,
+}
+
+fn solids(placed: &[JudgedStone], design_from_world: &Isometry3<f64>) -> Vec<Solid> {
+    placed
+        .iter()
+        .filter_map(|s| {
+            let trimesh = TriMesh::with_flags(
+                s.mesh.vertices.iter().map(to_vec3).collect(),
+                s.mesh.triangles.clone(),
+                TriMeshFlags::ORIENTED,
+            )
+            .ok()?;
+            Some(Solid {
+                trimesh,
+                pose: parry_from_isometry(&(design_from_world * s.world_from_stone)),
+            })
+        })
+        .collect()
+}
+
+fn cast(solids: &[Solid], origin: &Point3<f64>, direction: &Vector3<f64>, max: f64) -> Option<f64> {
+    let ray = Ray::new(to_vec3(origin), to_vec3(&Point3::from(*direction)));
+    solids
+        .iter()
+        .filter_map(|s| s.trimesh.cast_ray(&s.pose, &ray, max as f32, true))
+        .map(|t| t as f64)
+        .min_by(f64::total_cmp)
+}
+
+/// Height along the centre line, face deviation and holes, and the void ratio.
+fn measure_wall(wall: &Wall, placed: &[JudgedStone], outcome: &mut WallBuildOutcome) {
+    use cairn_wall_planner::design::WallCoordinates;
+    let spec = &wall.spec;
+    let design_from_world = wall.world_from_design.inverse();
+    let solids = solids(placed, &design_from_world);
+    let step = 0.05;
+    let mut heights = Vec::new();
+    let mut along = -spec.length / 2.0 + step / 2.0;
+    while along < spec.length / 2.0 {
+        let top = wall.point(&WallCoordinates {
+            along,
+            across: 0.0,
+            height: spec.height + 3.0,
+        });
+        let h = cast(&solids, &top, &-Vector3::z(), spec.height + 3.0).map_or(0.0, |t| spec.height + 3.0 - t);
+        heights.push((along, h));
+        along += step;
+    }
+    outcome.mean_height = heights.iter().map(|(_, h)| h).sum::<f64>() / heights.len().max(1) as f64;
+    outcome.share_at_height =
+        heights.iter().filter(|(_, h)| *h >= spec.height - 0.05).count() as f64 / heights.len().max(1) as f64;
+    let mut deviations = Vec::new();
+    let mut holes = 0usize;
+    for face in Face::BOTH {
+        for (along, built) in &heights {
+            let normal = wall.face_normal(face, *along);
+            let mut height = step / 2.0;
+            while height < built.min(spec.height) {
+                let on_face = wall.point(&WallCoordinates {
+                    along: *along,
+                    across: face.side() * wall.half_width(height),
+                    height,
+                });
+                let from = on_face + normal * 0.3;
+                let deviation = match cast(&solids, &from, &-normal, 0.6) {
+                    Some(t) => (t - 0.3).abs().min(0.3),
+                    None => {
+                        holes += 1;
+                        0.3
+                    }
+                };
+                deviations.push(deviation);
+                height += step;
+            }
+        }
+    }
+    outcome.hole_share = holes as f64 / deviations.len().max(1) as f64;
+    outcome.face_deviation_mean = deviations.iter().sum::<f64>() / deviations.len().max(1) as f64;
+    outcome.face_deviation_p95 = percentile(&mut deviations, 0.95);
+    // Void ratio: lattice points inside the envelope, up to the local built height.
+    let (mut inside, mut solid) = (0usize, 0usize);
+    for (along, built) in &heights {
+        let mut height = step / 2.0;
+        while height < built.min(spec.height) {
+            let half = wall.half_width(height);
+            let mut across = -half + step / 2.0;
+            while across < half {
+                let p = wall.point(&WallCoordinates {
+                    along: *along,
+                    across,
+                    height,
+                });
+                inside += 1;
+                let q = to_vec3(&p);
+                if solids.iter().any(|s| s.trimesh.contains_point(&s.pose, q)) {
+                    solid += 1;
+                }
+                across += step;
+            }
+            height += step;
+        }
+    }
+    outcome.void_ratio = if inside == 0 {
+        f64::NAN
+    } else {
+        1.0 - solid as f64 / inside as f64
+    };
+}
+
+/// Share of stones above the first course resting on two or more stones: a stone rests on
+/// another where they are within 2 cm of each other below its centre.
+fn on_two_share(placed: &[JudgedStone]) -> f64 {
+    let world: Vec<Vec<Point3<f64>>> = placed
+        .iter()
+        .map(|s| s.mesh.vertices.iter().map(|v| s.world_from_stone * v).collect())
+        .collect();
+    let trimeshes: Vec<Option<TriMesh>> = placed
+        .iter()
+        .map(|s| {
+            TriMesh::with_flags(
+                s.mesh.vertices.iter().map(to_vec3).collect(),
+                s.mesh.triangles.clone(),
+                TriMeshFlags::ORIENTED,
+            )
+            .ok()
+        })
+        .collect();
+    let (mut upper, mut on_two) = (0, 0);
+    for (i, vertices) in world.iter().enumerate() {
+        let lowest = vertices.iter().map(|v| v.z).fold(f64::MAX, f64::min);
+        if lowest < 0.05 {
+            continue;
+        }
+        upper += 1;
+        let centre = placed[i].world_from_stone.translation.vector.z;
+        let mut under = 0;
+        for (j, trimesh) in trimeshes.iter().enumerate() {
+            let Some(trimesh) = trimesh else { continue };
+            if i == j {
+                continue;
+            }
+            let pose = parry_from_isometry(&placed[j].world_from_stone);
+            let touches = vertices
+                .iter()
+                .filter(|v| v.z < centre)
+                .any(|v| trimesh.distance_to_point(&pose, to_vec3(v), true) < 0.02);
+            if touches {
+                under += 1;
+            }
+        }
+        if under >= 2 {
+            on_two += 1;
+        }
+    }
+    if upper == 0 {
+        f64::NAN
+    } else {
+        on_two as f64 / upper as f64
+    }
+}
+
+/// The as-built wall as OBJ: one object per stone, site frame, metres.
+pub fn to_obj(placed: &[JudgedStone]) -> String {
+    let mut out = String::from("# cairn as-built wall, site frame, metres\n");
+    let mut base = 1;
+    for s in placed {
+        out.push_str(&format!("o {}\n", s.stone_id));
+        for v in &s.mesh.vertices {
+            let p = s.world_from_stone * v;
+            out.push_str(&format!("v {:.5} {:.5} {:.5}\n", p.x, p.y, p.z));
+        }
+        for t in &s.mesh.triangles {
+            out.push_str(&format!(
+                "f {} {} {}\n",
+                t[0] as usize + base,
+                t[1] as usize + base,
+                t[2] as usize + base
+            ));
+        }
+        base += s.mesh.vertices.len();
+    }
+    out
+}
+
+/// The build of `site`'s parameters for a design of the given size.
+pub fn config(site: &SiteConfig, name: &str, design: Design, stones: u32, seed: u64) -> WallBuildConfig {
+    WallBuildConfig {
+        name: name.to_string(),
+        design,
+        preset: StonePreset::Boulders,
+        stones,
+        seed,
+        params: site.wall_planner.clone(),
+        density: site.inventory.density(),
+        density_std_dev: site.inventory.density_std_dev(),
+        max_payload_kg: site.limits.max_payload,
+    }
+}
+
+fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &Design) {
+    let at = |what: &str| format!("wall_planner/{name}/{what}");
+    let spec = match &design.shape {
+        DesignShape::Wall(spec) => format!("{} m × {} m", spec.length, spec.height),
+        DesignShape::Mesh(_) => "mesh".into(),
+    };
+    report.add(
+        at("stones_placed"),
+        outcome.placed.len() as f64,
+        "stones",
+        format!(
+            "of {} available; {spec}; stopped: {}",
+            outcome.available, outcome.stopped
+        ),
+    );
+    report.add(at("mean_height"), outcome.mean_height, "m", "along the centre line");
+    report.add(
+        at("share_at_height"),
+        outcome.share_at_height,
+        "share",
+        "of the length within 5 cm of the design height (target ≥ 0.9)",
+    );
+    report.add(
+        at("final_settle"),
+        outcome.final_settle,
+        "m",
+        "largest move over a final 2 s settle (target ≤ 0.01)",
+    );
+    report.add(
+        at("shake_displacement"),
+        outcome.shake_displacement,
+        "m",
+        "largest move over 0.1 g held 2 s along ±x, ±y",
+    );
+    report.add(
+        at("fallen"),
+        outcome.fallen as f64,
+        "stones",
+        "moved > 10 cm or turned > 15° in the shakes (target 0)",
+    );
+    report.add(
+        at("face_deviation_mean"),
+        outcome.face_deviation_mean,
+        "m",
+        "rays on a 5 cm grid up to the built height",
+    );
+    report.add(
+        at("face_deviation_p95"),
+        outcome.face_deviation_p95,
+        "m",
+        "target ≤ 0.08; a hole counts 0.3",
+    );
+    report.add(
+        at("holes"),
+        outcome.hole_share,
+        "share",
+        "rays meeting no stone within 30 cm (target ≤ 0.05)",
+    );
+    report.add(
+        at("void_ratio"),
+        outcome.void_ratio,
+        "share",
+        "inside the envelope up to the built height (target ≤ 0.35)",
+    );
+    report.add(
+        at("on_two"),
+        outcome.on_two_share,
+        "share",
+        "stones above the first course on ≥ 2 stones (target ≥ 0.7)",
+    );
+    let mut totals: Vec<f64> = outcome.timings.iter().map(|t| t.total_s).collect();
+    let n = totals.len();
+    report.add(
+        at("plan_median"),
+        percentile(&mut totals.clone(), 0.5),
+        "s",
+        format!(
+            "per stone, {n} plans, {} cores",
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        ),
+    );
+    report.add(at("plan_p95"), percentile(&mut totals, 0.95), "s", "per stone");
+    type Stage = fn(&StageTimings) -> f64;
+    let stages: [(&str, Stage); 6] = [
+        ("search_space", |t| t.search_space_s),
+        ("candidates", |t| t.candidates_s),
+        ("heuristics", |t| t.heuristics_s),
+        ("icp", |t| t.icp_s),
+        ("physics", |t| t.physics_s),
+        ("score", |t| t.score_s),
+    ];
+    for (stage, get) in stages {
+        let mut v: Vec<f64> = outcome.timings.iter().map(get).collect();
+        report.add(
+            at(&format!("{stage}_median")),
+            percentile(&mut v.clone(), 0.5),
+            "s",
+            "per stone",
+        );
+        report.add(at(&format!("{stage}_p95")), percentile(&mut v, 0.95), "s", "per stone");
+    }
+    let mut reasons: BTreeMap<&str, usize> = BTreeMap::new();
+    for (reason, _) in outcome.refused.values() {
+        *reasons.entry(reason.as_str()).or_default() += 1;
+    }
+    for (reason, count) in reasons {
+        report.add(
+            at(&format!("refused_{reason}")),
+            count as f64,
+            "stones",
+            "unplaced, by the last plan's reason",
+        );
+    }
+}
+
+pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let short = cairn_wall_planner::design::straight_wall(3.0, 1.0, 1.2, 0.8);
+    let outcome = build_wall(&config(site, "short", short.clone(), 8, 11))?;
+    report(out, "short_8", &outcome, &short);
+    let long = cairn_wall_planner::design::straight_wall(5.0, 2.5, 1.6, 0.9);
+    let outcome = build_wall(&config(site, "long", long.clone(), 40, 7))?;
+    report(out, "long_40", &outcome, &long);
+    if let Ok(path) = std::env::var("CAIRN_WALL_OBJ") {
+        std::fs::write(path, &outcome.obj)?;
+    }
+    out.add(
+        "wall_planner/suite_time",
+        started.elapsed().as_secs_f64(),
+        "s",
+        "both builds",
+    );
+    Ok(())
+}
