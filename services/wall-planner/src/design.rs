@@ -292,10 +292,11 @@ mod tests {
                 assert!((back.along - along).abs() < 1e-9, "{radius}: {back:?}");
                 assert!((back.across - across).abs() < 1e-9, "{radius}: {back:?}");
             }
-            // The centre of curvature is on the left for a positive radius.
-            let centre = Point3::new(0.0, radius, 0.0);
-            let left_is_inner = wall.face_distance(Face::Left, &(centre + (Point3::origin() - centre) * 0.9)) < 0.0;
-            assert!(left_is_inner || radius < 0.0);
+            // The centre of curvature is on the left for a positive radius, on the right for a
+            // negative one: a point 0.2 m from the origin towards it is 0.2 m across that way.
+            let towards_centre = Point3::new(0.0, 0.2 * radius.signum(), 0.0);
+            let across = wall.coordinates(&towards_centre).across;
+            assert!((across - 0.2 * radius.signum()).abs() < 1e-9, "{radius}: {across}");
         }
         // A point at the arc's far end, 2 m along at radius 3, is inside; beyond it is not.
         let wall = arc(3.0);
