@@ -417,6 +417,8 @@ pub enum RpcMethod {
     PlanGrasp,
     /// grasp planner: the arm's trajectories and gripper commands for a planned grasp.
     PlanMotion,
+    /// wall planner: the next stone and its pose.
+    PlanNext,
 }
 
 impl RpcMethod {
@@ -428,6 +430,7 @@ impl RpcMethod {
             RpcMethod::BuildModel => "build_model",
             RpcMethod::PlanGrasp => "plan_grasp",
             RpcMethod::PlanMotion => "plan_motion",
+            RpcMethod::PlanNext => "plan_next",
         }
     }
 }

@@ -9,10 +9,12 @@ mod model;
 pub mod params;
 mod problems;
 mod validate;
+pub mod wall_planner;
 
 pub use params::{Check, ParamsError};
 pub use problems::Problems;
 pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
+pub use wall_planner::WallPlannerParams;
 
 use std::path::{Path, PathBuf};
 
