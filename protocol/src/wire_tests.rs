@@ -53,9 +53,9 @@ fn hostile<T: Message>(
 }
 
 macro_rules! wire_props {
-    ($($name:ident: $ty:ty),* $(,)?) => {
+    (cases: $cases:expr; $($name:ident: $ty:ty),* $(,)?) => {
         proptest! {
-            #![proptest_config(ProptestConfig::with_cases(64))]
+            #![proptest_config(ProptestConfig::with_cases($cases))]
             $(
             #[test]
             fn $name(body in any::<$ty>(), seq in any::<u64>(), stamp in any::<u64>(), frame in ".{0,12}",
@@ -72,6 +72,7 @@ macro_rules! wire_props {
 }
 
 wire_props! {
+    cases: 64;
     point_cloud: PointCloud,
     pose_estimate: PoseEstimate,
     gnss_fix: GnssFix,
@@ -103,6 +104,13 @@ wire_props! {
     scan_motion_request: ScanMotionRequest,
     scan_motion_plan: ScanMotionPlan,
     build_model_request: BuildModelRequest,
+}
+
+// The planners' requests and replies nest the messages above (models, clouds, designs, states),
+// which are covered at 64 cases each; a random one of these is large (dozens of models), so a
+// few cases check how they compose at a tenth of the time.
+wire_props! {
+    cases: 8;
     plan_grasp_request: crate::grasp_plan::PlanGraspRequest,
     plan_grasp_reply: crate::grasp_plan::PlanGraspReply,
     plan_motion_request: crate::grasp_plan::PlanMotionRequest,
