@@ -7,7 +7,6 @@ use cairn_site_config::SiteConfig;
 use cairn_wall_planner::design::straight_wall;
 
 #[test]
-#[ignore = "fails today (2026-12-17): a planned stone can still fall in the judging world, and runs differ; see the branch's notes"]
 fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
     let site = SiteConfig::embedded_default().unwrap();
     let design = straight_wall(3.0, 1.0, 1.2, 0.8);
@@ -31,7 +30,8 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
     let mut totals: Vec<f64> = outcome.timings.iter().map(|t| t.total_s).collect();
     totals.sort_by(f64::total_cmp);
     eprintln!("plan times (s): {totals:?}");
-    // Held to what it builds today (2026-12-17: 3 or 4 of 8), so that a regression fails.
+    // Held to what it builds today (2026-12-17: 3 of 8, the same every run since scanning's
+    // models are deterministic), so that a regression fails; the bounds are not met yet.
     assert!(placed >= 3, "only {placed} of 8 stones placed: {}", outcome.stopped);
     assert!(
         outcome.stopped.starts_with("no_candidate")

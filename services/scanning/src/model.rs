@@ -6,7 +6,9 @@ use cairn_geometry::grid::PointGrid;
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError};
 use cairn_geometry::registration::{Fpfh, fpfh_features};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
-use std::collections::HashMap;
+// Ordered maps: their iteration order, and so the faces, edges and descriptors built from them,
+// must not change from one run to the next (a HashMap iterates in a per-process random order).
+use std::collections::BTreeMap;
 
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
 pub use cairn_site_config::params::ModelParams;
@@ -89,7 +91,7 @@ pub struct StoneGeometry {
 
 /// Checks `mesh` is closed and manifold: every edge borders exactly two triangles, once each way.
 pub fn check_closed(mesh: &Mesh) -> Result<(), ModelError> {
-    let mut directed: HashMap<(u32, u32), usize> = HashMap::new();
+    let mut directed: BTreeMap<(u32, u32), usize> = BTreeMap::new();
     for t in &mesh.triangles {
         for k in 0..3 {
             *directed.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
@@ -224,7 +226,7 @@ fn triangle_normals(mesh: &Mesh) -> Vec<(Vector3<f64>, f64)> {
 
 /// Triangles sharing an edge, per triangle.
 fn triangle_neighbours(mesh: &Mesh) -> Vec<Vec<usize>> {
-    let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::new();
+    let mut by_edge: BTreeMap<(u32, u32), Vec<usize>> = BTreeMap::new();
     for (i, t) in mesh.triangles.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (t[k], t[(k + 1) % 3]);
@@ -359,7 +361,7 @@ fn face_edges(mesh: &Mesh, faces: &[Face]) -> Vec<Edge> {
             face_of[t as usize] = f as u32;
         }
     }
-    let mut by_edge: HashMap<(u32, u32), Vec<u32>> = HashMap::new();
+    let mut by_edge: BTreeMap<(u32, u32), Vec<u32>> = BTreeMap::new();
     for (i, t) in mesh.triangles.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (t[k], t[(k + 1) % 3]);
@@ -368,7 +370,7 @@ fn face_edges(mesh: &Mesh, faces: &[Face]) -> Vec<Edge> {
     }
     // The mesh edges between each pair of faces.
     type Segments = Vec<(Point3<f64>, Point3<f64>)>;
-    let mut boundaries: HashMap<[u32; 2], Segments> = HashMap::new();
+    let mut boundaries: BTreeMap<[u32; 2], Segments> = BTreeMap::new();
     for (&(a, b), fs) in &by_edge {
         if let [f, g] = fs[..]
             && f != g
@@ -518,6 +520,21 @@ mod tests {
         assert!((4..=40).contains(&model.faces.len()), "{} faces", model.faces.len());
         let area: f64 = model.faces.iter().map(|f| f.area).sum();
         assert!((area - std::f64::consts::PI).abs() < 0.05, "{area}");
+    }
+
+    /// The same mesh gives the same model, every time: the planners are stateless and must
+    /// answer a request the same way after a restart (faces once came out in a HashMap's
+    /// per-instance random order, and a wall plan with them).
+    #[test]
+    fn the_same_mesh_gives_the_same_faces_and_edges() {
+        let mut sphere = icosphere(3);
+        sphere.scale(0.5);
+        let first = build(&sphere, &RockDensity::exact(2700.0), &ModelParams::default()).unwrap();
+        for _ in 0..4 {
+            let again = build(&sphere, &RockDensity::exact(2700.0), &ModelParams::default()).unwrap();
+            assert_eq!(again.faces, first.faces);
+            assert_eq!(format!("{:?}", again.edges), format!("{:?}", first.edges));
+        }
     }
 
     #[test]
