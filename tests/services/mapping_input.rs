@@ -381,8 +381,11 @@ async fn a_machine_clock_that_restarts_restarts_the_estimate_instead_of_freezing
     }
     let pose = pose_in(&poses, new_epoch_ns..old_epoch_ns, &[]).await?;
     assert!(
-        // (A reading of another key stamped just before the one that restarted it may follow.)
-        pose.stamp_ns + 100_000_000 >= new_epoch_ns + (reset_after_s * 1e9) as u64,
+        // A reading of another key stamped just before the one that restarted it may follow:
+        // each key has its own subscription, and under load (this binary runs two tests at a
+        // time) one lagged another by over 100 ms. A restart taken too early would show at
+        // the jump's first reading, a whole `clock_reset_after_s` (1 s) before.
+        pose.stamp_ns + 300_000_000 >= new_epoch_ns + (reset_after_s * 1e9) as u64,
         "{} ns: the new clock was taken before the jump had held",
         pose.stamp_ns
     );
