@@ -11,7 +11,7 @@ use std::time::Instant;
 use cairn_geometry::convert::{isometry_from_parry, isometry_from_pose, parry_from_isometry, pose_from_isometry};
 use cairn_geometry::{MachineModel, Mesh};
 use cairn_protocol::messages::{Design, DesignShape, ModelProvenance, PointCloud, StoneModel};
-use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextRequest, StageTimings};
+use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextRequest, StageTimings};
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::{self, Rock};
 use cairn_site_config::{SiteConfig, StonePreset, WallPlannerParams};
@@ -39,6 +39,9 @@ pub struct WallBuildConfig {
     pub density: f64,
     pub density_std_dev: f64,
     pub max_payload_kg: f64,
+    /// Plan the first stone twice and compare (the planner is stateless: the same request must
+    /// give the same plan); the answer goes to `WallBuildOutcome::first_plan_repeats`.
+    pub repeat_first_plan: bool,
 }
 
 /// One placed stone as the judging world has it.
@@ -52,6 +55,9 @@ pub struct JudgedStone {
 /// What a build measured.
 #[derive(Debug, Clone, Default)]
 pub struct WallBuildOutcome {
+    /// With `repeat_first_plan`: whether the first request, planned again, gave the same
+    /// reply (apart from the timings).
+    pub first_plan_repeats: Option<bool>,
     pub available: usize,
     pub placed: Vec<JudgedStone>,
     /// Why the build stopped: `wall_complete`, `no_candidate: …`, `inventory_empty`.
@@ -273,6 +279,14 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             }
             Err(e) => return Err(e.into()),
         };
+        if config.repeat_first_plan && step == 1 {
+            let again = plan_next(&request, &config.params, &machine);
+            let untimed = |r: &PlanNextReply| PlanNextReply {
+                timings: Default::default(),
+                ..r.clone()
+            };
+            outcome.first_plan_repeats = Some(again.is_ok_and(|again| untimed(&again) == untimed(&reply)));
+        }
         outcome.timings.push(reply.timings.clone());
         outcome.refused.clear();
         let Some(at) = inventory.iter().position(|(m, _, _)| m.stone_id == reply.best.stone_id) else {
@@ -565,6 +579,7 @@ pub fn config(site: &SiteConfig, name: &str, design: Design, stones: u32, seed: 
         density: site.inventory.density(),
         density_std_dev: site.inventory.density_std_dev(),
         max_payload_kg: site.limits.max_payload,
+        repeat_first_plan: false,
     }
 }
 

@@ -2,7 +2,7 @@
 //! physics world (true meshes, their own decomposition, 20 % less friction): it must stand and
 //! keep the bounds the issue names.
 
-use cairn_bench::wall_planner::{build_wall, config};
+use cairn_bench::wall_planner::{WallBuildConfig, build_wall, config};
 use cairn_site_config::SiteConfig;
 use cairn_wall_planner::design::straight_wall;
 
@@ -10,7 +10,13 @@ use cairn_wall_planner::design::straight_wall;
 fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
     let site = SiteConfig::embedded_default().unwrap();
     let design = straight_wall(3.0, 1.0, 1.2, 0.8);
-    let outcome = build_wall(&config(&site, "short", design, 8, 11)).unwrap();
+    let outcome = build_wall(&WallBuildConfig {
+        repeat_first_plan: true,
+        ..config(&site, "short", design, 8, 11)
+    })
+    .unwrap();
+    // Stateless and deterministic: the same request, planned again, gives the same plan.
+    assert_eq!(outcome.first_plan_repeats, Some(true));
     let placed = outcome.placed.len();
     eprintln!(
         "placed {placed}/{} ({}); height {:.3} m; settle {:.4} m; shake {:.3} m, fallen {}; face mean {:.3} p95 {:.3} holes {:.3}; void {:.3}; on two {:.2}; refused {:?}",
