@@ -62,6 +62,44 @@ pub fn isometry_from_parry(pose: &parry3d::math::Pose) -> Isometry3<f64> {
     )
 }
 
+/// A z-up grid of heights as a parry heightfield, which is y-up, and the pose that stands it in
+/// the z-up frame: `heights` row-major with x fastest (`columns` along x, `rows` along y),
+/// samples `cell` apart, the grid's middle at `centre` (x, y). Internal edges are fixed: a body
+/// resting across two of the grid's triangles otherwise meets the edge between them as a ridge,
+/// and rocks on it for ever.
+pub fn z_up_heightfield(
+    heights: &[f64],
+    columns: usize,
+    rows: usize,
+    cell: f64,
+    centre: [f64; 2],
+) -> (parry3d::shape::HeightField, parry3d::math::Pose) {
+    use parry3d::math::{Pose as ParryPose, Rot3, Vec3};
+    use parry3d::shape::{HeightField, HeightFieldFlags};
+    // parry: rows advance along its local z, which the rotation about x maps to -y.
+    let mut data = Vec::with_capacity(columns * rows);
+    for ix in 0..columns {
+        for row in 0..rows {
+            let iy = rows - 1 - row;
+            data.push(heights[iy * columns + ix] as f32);
+        }
+    }
+    let grid = parry3d::utils::Array2::new(rows, columns, data);
+    let scale = Vec3::new(
+        (columns.saturating_sub(1) as f64 * cell) as f32,
+        1.0,
+        (rows.saturating_sub(1) as f64 * cell) as f32,
+    );
+    let pose = ParryPose::from_parts(
+        Vec3::new(centre[0] as f32, centre[1] as f32, 0.0),
+        Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2),
+    );
+    (
+        HeightField::with_flags(grid, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
+        pose,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use nalgebra::{Point3, Vector3};

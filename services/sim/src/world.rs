@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
+use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry, z_up_heightfield};
 use cairn_geometry::grip::{self, HeldStone, Pads};
 use cairn_geometry::machine_limits::{self, GroundObstacle};
 use cairn_geometry::{Joints, MachineModel};
@@ -13,8 +13,7 @@ use cairn_protocol::messages::{Contact, ContactReport};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::{Pose, Vec3};
-use parry3d::shape::{HeightField, HeightFieldFlags, TriMesh};
-use parry3d::utils::Array2;
+use parry3d::shape::{HeightField, TriMesh};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -148,33 +147,10 @@ pub struct SimWorld {
 }
 
 /// The heightfield of `terrain` for parry, whose heightfields are y-up: rotated so that its y
-/// is the world's z.
+/// is the world's z; the terrain is centred on the world's origin.
 fn heightfield(terrain: &Terrain) -> (HeightField, Pose) {
     let [nx, ny] = terrain.samples;
-    // parry: rows advance along its local z, which the rotation maps to world -y.
-    let mut data = Vec::with_capacity(nx * ny);
-    for ix in 0..nx {
-        for row in 0..ny {
-            let iy = ny - 1 - row;
-            data.push(terrain.heights[iy * nx + ix] as f32);
-        }
-    }
-    let heights = Array2::new(ny, nx, data);
-    let scale = Vec3::new(
-        ((nx - 1) as f64 * terrain.cell) as f32,
-        1.0,
-        ((ny - 1) as f64 * terrain.cell) as f32,
-    );
-    let pose = Pose::from_parts(
-        Vec3::ZERO,
-        parry3d::math::Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2),
-    );
-    // Internal edges fixed: a stone resting across two of the terrain's triangles otherwise meets
-    // the edge between them as a ridge, and rocks on it for ever.
-    (
-        HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
-        pose,
-    )
+    z_up_heightfield(&terrain.heights, nx, ny, terrain.cell, [0.0, 0.0])
 }
 
 fn to_vector(v: Vec3) -> Vector3<f64> {

@@ -3,12 +3,11 @@
 //! Stones near the candidate are dynamic, the rest fixed (a local world). Single-threaded and
 //! stepped in a fixed order, so the verdict does not depend on the machine's threads.
 
-use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry};
+use cairn_geometry::convert::{isometry_from_parry, parry_from_isometry, z_up_heightfield};
 use cairn_site_config::WallPlannerParams;
 use nalgebra::{Isometry3, Point3};
-use parry3d::math::{Pose, Rot3, Vec3};
-use parry3d::shape::{HeightField, HeightFieldFlags};
-use parry3d::utils::Array2;
+use parry3d::math::{Pose, Vec3};
+use parry3d::shape::HeightField;
 use rapier3d::prelude::*;
 
 use crate::input::{Placed, Stone};
@@ -37,29 +36,11 @@ impl Verdict {
 /// The ground grid as a parry heightfield (y-up) and the pose that stands it in the design frame.
 pub fn ground_heightfield(surface: &TopSurface) -> (HeightField, Pose) {
     let (nx, ny) = (surface.columns, surface.rows);
-    let mut data = Vec::with_capacity(nx * ny);
-    for ix in 0..nx {
-        for row in 0..ny {
-            let iy = ny - 1 - row;
-            data.push(surface.ground[iy * nx + ix] as f32);
-        }
-    }
-    let heights = Array2::new(ny, nx, data);
-    let scale = Vec3::new(
-        ((nx - 1) as f64 * surface.cell) as f32,
-        1.0,
-        ((ny - 1) as f64 * surface.cell) as f32,
-    );
-    let centre = Vec3::new(
-        (surface.origin[0] + (nx - 1) as f64 * surface.cell / 2.0) as f32,
-        (surface.origin[1] + (ny - 1) as f64 * surface.cell / 2.0) as f32,
-        0.0,
-    );
-    let pose = Pose::from_parts(centre, Rot3::from_rotation_x(std::f32::consts::FRAC_PI_2));
-    (
-        HeightField::with_flags(heights, scale, HeightFieldFlags::FIX_INTERNAL_EDGES),
-        pose,
-    )
+    let centre = [
+        surface.origin[0] + nx.saturating_sub(1) as f64 * surface.cell / 2.0,
+        surface.origin[1] + ny.saturating_sub(1) as f64 * surface.cell / 2.0,
+    ];
+    z_up_heightfield(&surface.ground, nx, ny, surface.cell, centre)
 }
 
 fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
