@@ -89,14 +89,8 @@ impl Bridge {
             return Logged::Skipped;
         };
         let joints = Joints::from_array(self.joints);
-        let g = &self.machine.geometry;
-        let cabin_from_chassis = (nalgebra::Isometry3::translation(
-            g.chassis_from_cabin[0],
-            g.chassis_from_cabin[1],
-            g.chassis_from_cabin[2],
-        ) * nalgebra::Isometry3::rotation(nalgebra::Vector3::z() * joints.cabin_yaw))
-        .inverse();
-        let poses = self.machine.forward(&(world_from_cabin * cabin_from_chassis), &joints);
+        let world_from_chassis = self.machine.world_from_chassis(&world_from_cabin, joints.cabin_yaw);
+        let poses = self.machine.forward(&world_from_chassis, &joints);
         let boxes = self.machine.link_boxes(&poses);
         let centres: Vec<[f32; 3]> = boxes
             .iter()

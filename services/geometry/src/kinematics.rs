@@ -139,6 +139,12 @@ impl MachineModel {
         }
     }
 
+    /// The chassis under a cabin pose: undo the cabin's yaw about its axis and its offset.
+    pub fn world_from_chassis(&self, world_from_cabin: &Isometry3<f64>, cabin_yaw: f64) -> Isometry3<f64> {
+        let c = self.geometry.chassis_from_cabin;
+        world_from_cabin * Isometry3::rotation(Vector3::z() * -cabin_yaw) * Isometry3::translation(-c[0], -c[1], -c[2])
+    }
+
     /// The links as boxes: (name, world_from_box_centre, half extents). Used for collision
     /// shapes, self-filtering and LiDAR returns off the machine.
     pub fn link_boxes(&self, poses: &MachinePoses) -> Vec<(&'static str, Isometry3<f64>, Vector3<f64>)> {
@@ -309,6 +315,20 @@ mod tests {
 
     fn model() -> MachineModel {
         MachineModel::new(MachineGeometry::default())
+    }
+
+    #[test]
+    fn the_chassis_under_a_cabin_pose_is_the_one_that_put_it_there() {
+        let m = model();
+        let world_from_chassis = Isometry3::from_parts(
+            Translation3::new(3.0, -2.0, 0.4),
+            UnitQuaternion::from_euler_angles(0.02, -0.01, 1.1),
+        );
+        let joints = Joints::from_array([0.7, 0.5, -1.2, -0.9, 0.0, 0.3]);
+        let cabin = m.forward(&world_from_chassis, &joints).world_from_cabin;
+        let back = m.world_from_chassis(&cabin, joints.cabin_yaw);
+        assert!((back.translation.vector - world_from_chassis.translation.vector).norm() < 1e-12);
+        assert!(back.rotation.angle_to(&world_from_chassis.rotation) < 1e-12);
     }
 
     #[test]

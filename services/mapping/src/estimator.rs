@@ -525,11 +525,8 @@ impl StateEstimator {
 
     /// The chassis under a cabin pose: undo the cabin's yaw about its axis.
     pub fn world_from_chassis(&self, state: &StateAt) -> Isometry3<f64> {
-        let g = &self.model.geometry;
-        let c = g.chassis_from_cabin;
-        state.world_from_cabin
-            * Isometry3::rotation(Vector3::z() * -state.joints.cabin_yaw)
-            * Isometry3::translation(-c[0], -c[1], -c[2])
+        self.model
+            .world_from_chassis(&state.world_from_cabin, state.joints.cabin_yaw)
     }
 
     /// Every frame of the machine at `state`.
