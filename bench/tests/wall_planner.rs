@@ -36,6 +36,12 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
     let mut totals: Vec<f64> = outcome.timings.iter().map(|t| t.total_s).collect();
     totals.sort_by(f64::total_cmp);
     eprintln!("plan times (s): {totals:?}");
+    for t in &outcome.timings {
+        eprintln!(
+            "  search space {:.2} candidates {:.2} heuristics {:.2} icp {:.2} physics {:.2} score {:.2}",
+            t.search_space_s, t.candidates_s, t.heuristics_s, t.icp_s, t.physics_s, t.score_s
+        );
+    }
     // Held to what it builds today (2026-12-17: 3 of 8, the same every run since scanning's
     // models are deterministic), so that a regression fails; the bounds are not met yet.
     assert!(placed >= 3, "only {placed} of 8 stones placed: {}", outcome.stopped);

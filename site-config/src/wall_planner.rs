@@ -18,7 +18,8 @@ pub struct WallPlannerParams {
     pub rim_spacing: f64,
     /// FPFH support radius on the top surface, m (default 0.12, as scanning's edge descriptors).
     pub descriptor_radius: f64,
-    /// Rim keypoints kept per stone edge by descriptor distance (default 10).
+    /// Stone edges kept per rim keypoint by descriptor distance, over the whole inventory; each
+    /// stone also keeps its best pair (default 20).
     pub nearest_edges: u32,
     /// Most keypoints per face (default 24): the lowest first, so that the wall rises evenly.
     pub max_keypoints_per_face: u32,
@@ -32,6 +33,9 @@ pub struct WallPlannerParams {
     pub face_tolerance: f64,
     /// ICP iterations refining each survivor (default 8; 0 turns refinement off).
     pub icp_iterations: u32,
+    /// Candidates, best by the score before refinement, that ICP refines, at most three per
+    /// stone (default 32; at least `physics_candidates`).
+    pub icp_candidates: u32,
     /// Candidates that go to the physics check, best by pre-physics score (default 8).
     pub physics_candidates: u32,
     /// Simulated time of each physics check, s (default 1.5).
@@ -46,6 +50,9 @@ pub struct WallPlannerParams {
     pub max_placed_displacement: f64,
     /// Friction the planner assumes between stones and on the ground (default 0.7).
     pub friction: f64,
+    /// Share of `friction` the physics check gives the stones, so that a placement also stands
+    /// on less grip than assumed: friction on site is known to a few tens of percent (default 0.7).
+    pub friction_margin: f64,
     /// Vertical joints closer than this along the face count as running, m (default 0.08).
     pub joint_tolerance: f64,
     /// Weight of the gap volume under the stone, per m³ (default 20).
@@ -75,13 +82,14 @@ impl Default for WallPlannerParams {
             surface_cell: 0.05,
             rim_spacing: 0.05,
             descriptor_radius: 0.12,
-            nearest_edges: 10,
+            nearest_edges: 20,
             max_keypoints_per_face: 24,
             min_depth_over_height: 0.5,
             min_top_normal_z: 0.7,
             penetration_tolerance: 0.03,
             face_tolerance: 0.05,
             icp_iterations: 8,
+            icp_candidates: 32,
             physics_candidates: 8,
             physics_time_s: 1.5,
             physics_hz: 60.0,
@@ -89,6 +97,7 @@ impl Default for WallPlannerParams {
             max_candidate_displacement: 0.03,
             max_placed_displacement: 0.01,
             friction: 0.7,
+            friction_margin: 0.7,
             joint_tolerance: 0.08,
             weight_gap_volume: 20.0,
             weight_face_gap: 4.0,
@@ -135,6 +144,14 @@ impl Check for WallPlannerParams {
         within(p, at, "penetration_tolerance", self.penetration_tolerance, 0.0, 0.5);
         within(p, at, "face_tolerance", self.face_tolerance, 0.0, 1.0);
         count(p, at, "icp_iterations", self.icp_iterations, 0, 200);
+        count(
+            p,
+            at,
+            "icp_candidates",
+            self.icp_candidates,
+            self.physics_candidates.max(1),
+            10_000,
+        );
         count(p, at, "physics_candidates", self.physics_candidates, 1, 1000);
         within(p, at, "physics_time_s", self.physics_time_s, 0.05, 30.0);
         within(p, at, "physics_hz", self.physics_hz, 10.0, 2000.0);
@@ -156,6 +173,7 @@ impl Check for WallPlannerParams {
             5.0,
         );
         within(p, at, "friction", self.friction, 0.0, 5.0);
+        within(p, at, "friction_margin", self.friction_margin, 0.1, 1.0);
         within(p, at, "joint_tolerance", self.joint_tolerance, 0.0, 2.0);
         for (name, weight) in [
             ("weight_gap_volume", self.weight_gap_volume),

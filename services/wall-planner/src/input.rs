@@ -48,21 +48,38 @@ pub struct Stone {
     /// Outward normals of the hull's facets the stone can rest on, on level ground: those the
     /// centre of mass (the origin) stands over.
     pub resting_normals: Vec<Vector3<f64>>,
+    /// The hull's vertices and every convex part's, stone frame: what bounds the stone in the
+    /// placement queries (a few hundred points, where the mesh has thousands).
+    pub outline: Vec<Point3<f64>>,
+    /// Each mesh triangle's centroid and area-weighted outward normal, stone frame: the exposed
+    /// top without the mesh's vertices.
+    pub facets: Vec<(Point3<f64>, Vector3<f64>)>,
 }
 
-/// The hull facets (coplanar hull triangles merged) over which the origin projects.
-pub fn resting_normals(vertices: &[Point3<f64>]) -> Vec<Vector3<f64>> {
+/// The convex hull of `vertices`: its vertices and triangles.
+fn convex_hull(vertices: &[Point3<f64>]) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
     let points: Vec<parry3d::math::Vec3> = vertices
         .iter()
         .map(|v| parry3d::math::Vec3::new(v.x as f32, v.y as f32, v.z as f32))
         .collect();
     let (hull, triangles) = parry3d::transformation::convex_hull(&points);
-    let p = |i: u32| {
-        let v = hull[i as usize];
-        Point3::new(v.x as f64, v.y as f64, v.z as f64)
-    };
+    let hull = hull
+        .iter()
+        .map(|v| Point3::new(v.x as f64, v.y as f64, v.z as f64))
+        .collect();
+    (hull, triangles)
+}
+
+/// The hull facets (coplanar hull triangles merged) over which the origin projects.
+pub fn resting_normals(vertices: &[Point3<f64>]) -> Vec<Vector3<f64>> {
+    let (hull, triangles) = convex_hull(vertices);
+    resting_normals_of_hull(&hull, &triangles)
+}
+
+fn resting_normals_of_hull(hull: &[Point3<f64>], triangles: &[[u32; 3]]) -> Vec<Vector3<f64>> {
+    let p = |i: u32| hull[i as usize];
     let mut facets: Vec<(Vector3<f64>, bool)> = Vec::new();
-    for t in &triangles {
+    for t in triangles {
         let (a, b, c) = (p(t[0]), p(t[1]), p(t[2]));
         let Some(winding) = (b - a).cross(&(c - a)).try_normalize(1e-12) else {
             continue;
@@ -229,9 +246,24 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
         }
     }
     let radius = mesh.radius();
-    let resting_normals = resting_normals(&mesh.vertices);
+    let (hull, hull_triangles) = convex_hull(&mesh.vertices);
+    let resting_normals = resting_normals_of_hull(&hull, &hull_triangles);
+    let outline = hull.into_iter().chain(convex_parts.iter().flatten().copied()).collect();
+    let facets = mesh
+        .triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
+            (
+                Point3::from((a.coords + b.coords + c.coords) / 3.0),
+                (b - a).cross(&(c - a)),
+            )
+        })
+        .collect();
     Ok(Stone {
         resting_normals,
+        outline,
+        facets,
         id: model.stone_id.clone(),
         mesh,
         mass,

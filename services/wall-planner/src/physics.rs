@@ -91,6 +91,11 @@ fn add_stone(
     body
 }
 
+/// The friction the check simulates: the assumed friction with its margin.
+fn checked_friction(params: &WallPlannerParams) -> f64 {
+    params.friction * params.friction_margin
+}
+
 fn new_world(params: &WallPlannerParams, ground: &(HeightField, Pose)) -> PhysicsWorld {
     let mut world = PhysicsWorld::new();
     world.gravity = Vec3::new(0.0, 0.0, -9.81);
@@ -98,7 +103,7 @@ fn new_world(params: &WallPlannerParams, ground: &(HeightField, Pose)) -> Physic
     world.integration_parameters.num_solver_iterations = 8;
     let ground_body = world.bodies.insert(RigidBodyBuilder::fixed().pose(ground.1));
     world.colliders.insert_with_parent(
-        ColliderBuilder::new(SharedShape::new(ground.0.clone())).friction(params.friction as f32),
+        ColliderBuilder::new(SharedShape::new(ground.0.clone())).friction(checked_friction(params) as f32),
         ground_body,
         &mut world.bodies,
     );
@@ -114,7 +119,15 @@ pub fn settle(params: &WallPlannerParams, ground: &(HeightField, Pose), placed: 
     let mut world = new_world(params, ground);
     let bodies: Vec<RigidBodyHandle> = placed
         .iter()
-        .map(|p| add_stone(&mut world, &p.stone, &p.design_from_stone, true, params.friction))
+        .map(|p| {
+            add_stone(
+                &mut world,
+                &p.stone,
+                &p.design_from_stone,
+                true,
+                checked_friction(params),
+            )
+        })
         .collect();
     let steps = (params.physics_time_s * params.physics_hz).ceil() as usize;
     for _ in 0..steps {
@@ -154,12 +167,18 @@ pub fn check(
             && phi.y >= lo.y - near
             && plo.z <= hi.z + near
             && phi.z >= lo.z - near;
-        let body = add_stone(&mut world, &p.stone, &p.design_from_stone, close, params.friction);
+        let body = add_stone(
+            &mut world,
+            &p.stone,
+            &p.design_from_stone,
+            close,
+            checked_friction(params),
+        );
         if close {
             dynamic.push((body, p));
         }
     }
-    let body = add_stone(&mut world, candidate, design_from_stone, true, params.friction);
+    let body = add_stone(&mut world, candidate, design_from_stone, true, checked_friction(params));
     let steps = (params.physics_time_s * params.physics_hz).ceil() as usize;
     for _ in 0..steps {
         world.step();

@@ -29,6 +29,8 @@ use crate::surface::{self, Keypoint, KeypointKind, Owner, PlacedShape, TopSurfac
 
 /// A rim point this close below the design height counts as built up, m.
 pub const COMPLETE_TOLERANCE: f64 = 0.05;
+/// Placements of one stone that ICP refines and physics tries, at most.
+const MAX_TRIES_PER_STONE: u32 = 3;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
@@ -56,22 +58,33 @@ pub struct MachineReach {
 /// A stone ready for contact and ray queries.
 struct Shapes {
     parts: Vec<ConvexPolyhedron>,
+    /// Each part's bounding sphere, stone frame: centre and radius, m.
+    spheres: Vec<(Point3<f64>, f64)>,
     trimesh: Option<TriMesh>,
 }
 
 impl Shapes {
     fn new(stone: &Stone) -> Shapes {
-        let parts = stone
+        let (parts, spheres) = stone
             .convex_parts
             .iter()
-            .filter_map(|part| ConvexPolyhedron::from_convex_hull(&part.iter().map(to_vec3).collect::<Vec<_>>()))
-            .collect();
+            .filter_map(|part| {
+                let hull = ConvexPolyhedron::from_convex_hull(&part.iter().map(to_vec3).collect::<Vec<_>>())?;
+                let centre = Point3::from(part.iter().map(|p| p.coords).sum::<Vector3<f64>>() / part.len() as f64);
+                let radius = part.iter().map(|p| (p - centre).norm()).fold(0.0, f64::max);
+                Some((hull, (centre, radius)))
+            })
+            .unzip();
         let trimesh = TriMesh::new(
             stone.mesh.vertices.iter().map(to_vec3).collect(),
             stone.mesh.triangles.clone(),
         )
         .ok();
-        Shapes { parts, trimesh }
+        Shapes {
+            parts,
+            spheres,
+            trimesh,
+        }
     }
 }
 
@@ -224,26 +237,33 @@ pub fn plan_next(
         .into());
     }
 
-    // Pairs by descriptor: each stone edge's nearest rim keypoints, so that every stone with a
-    // described edge is tried somewhere.
+    // Pairs by descriptor: each rim keypoint's k nearest stone edges over the whole inventory
+    // (so that the work grows with the rim, not the inventory), and each stone's best pair, so
+    // that every stone with a described edge is tried somewhere.
     let t = Instant::now();
-    let mut pairs: BTreeSet<(usize, usize, usize)> = BTreeSet::new();
+    let mut distances: Vec<(f32, usize, usize, usize)> = Vec::new();
     for (s, stone) in stones.iter().enumerate() {
         let Some(stone) = stone else { continue };
         for (e, edge) in stone.edges.iter().enumerate() {
             let Some(d) = &edge.descriptor else { continue };
-            let mut near: Vec<(f32, usize)> = keypoints
-                .iter()
-                .enumerate()
-                .filter_map(|(k, kp)| {
-                    let kd = kp.descriptor.as_ref()?;
-                    Some((d.iter().zip(kd.iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>(), k))
-                })
-                .collect();
-            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            for (_, k) in near.into_iter().take(params.nearest_edges as usize) {
-                pairs.insert((s, e, k));
+            for (k, kp) in keypoints.iter().enumerate() {
+                if let Some(kd) = &kp.descriptor {
+                    let distance = d.iter().zip(kd.iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+                    distances.push((distance, s, e, k));
+                }
             }
+        }
+    }
+    distances.sort_by(|a, b| a.0.total_cmp(&b.0).then((a.1, a.2, a.3).cmp(&(b.1, b.2, b.3))));
+    let mut pairs: BTreeSet<(usize, usize, usize)> = BTreeSet::new();
+    let mut per_keypoint = vec![0u32; keypoints.len()];
+    let mut stone_has_pair = vec![false; stones.len()];
+    for &(_, s, e, k) in &distances {
+        let first_of_stone = !stone_has_pair[s];
+        if per_keypoint[k] < params.nearest_edges || first_of_stone {
+            per_keypoint[k] += 1;
+            stone_has_pair[s] = true;
+            pairs.insert((s, e, k));
         }
     }
     let stone_shapes: Vec<Option<Shapes>> = stones.iter().map(|s| s.as_ref().map(Shapes::new)).collect();
@@ -286,18 +306,65 @@ pub fn plan_next(
         };
         c.pose = pose;
         match heuristics(&ctx, stone, shapes, c.face, &c.pose) {
-            Ok(()) => survivors.push(c),
+            // Keypoints near each other often fit a stone into the same place: one is enough.
+            Ok(())
+                if !survivors
+                    .iter()
+                    .any(|o: &Candidate| o.stone == c.stone && same_place(&o.pose, &c.pose)) =>
+            {
+                survivors.push(c)
+            }
+            Ok(()) => {}
             Err(why) => why(&mut drops[c.stone]),
         }
     }
     timings.heuristics_s = t.elapsed().as_secs_f64();
 
-    // ICP against the neighbours and the faces.
+    // Reach, then a first rank.
     let t = Instant::now();
-    if params.icp_iterations > 0 && !survivors.is_empty() {
+    let mut reachable = Vec::with_capacity(survivors.len());
+    let mut unreachable = vec![0u32; stones.len()];
+    for mut c in survivors {
+        let Some(stone) = &stones[c.stone] else { continue };
+        if !reach(&ctx, machine, &c.pose) {
+            unreachable[c.stone] += 1;
+            continue;
+        }
+        if let Some(shapes) = &stone_shapes[c.stone] {
+            c.score = score(&ctx, stone, shapes, c.face, &c.pose);
+        }
+        reachable.push(c);
+    }
+    let rank = |list: &mut Vec<Candidate>| {
+        list.sort_by(|a, b| {
+            a.score
+                .total
+                .total_cmp(&b.score.total)
+                .then((a.stone, a.keypoint, a.orientation).cmp(&(b.stone, b.keypoint, b.orientation)))
+        })
+    };
+    rank(&mut reachable);
+    timings.score_s = t.elapsed().as_secs_f64();
+    let after_heuristics = reachable.len();
+
+    // ICP against the neighbours and the faces, for the best few (three per stone at most, as
+    // many as physics may try), then ranked again.
+    let t = Instant::now();
+    let mut per_stone = vec![0u32; stones.len()];
+    let mut refined: Vec<Candidate> = Vec::new();
+    for c in &reachable {
+        if refined.len() >= params.icp_candidates as usize {
+            break;
+        }
+        if per_stone[c.stone] < MAX_TRIES_PER_STONE {
+            per_stone[c.stone] += 1;
+            refined.push(c.clone());
+        }
+    }
+    if params.icp_iterations > 0 && !refined.is_empty() {
         let target = icp_target(&ctx);
         let mut samples: BTreeMap<usize, Vec<Point3<f64>>> = BTreeMap::new();
-        for c in survivors.iter_mut() {
+        for c in refined.iter_mut() {
             let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
                 continue;
             };
@@ -320,39 +387,22 @@ pub fn plan_next(
                 prior_information: Some(prior),
                 ..IcpParams::default()
             };
-            let refined = icp(source.as_slice(), &target, &c.pose, &icp_params);
-            if let Some(pose) = fit(&ctx, stone, shapes, c.face, &refined.target_from_source)
+            let refined_pose = icp(source.as_slice(), &target, &c.pose, &icp_params);
+            if let Some(pose) = fit(&ctx, stone, shapes, c.face, &refined_pose.target_from_source)
                 && heuristics(&ctx, stone, shapes, c.face, &pose).is_ok()
+                && reach(&ctx, machine, &pose)
             {
-                c.pose = pose;
+                let score = score(&ctx, stone, shapes, c.face, &pose);
+                // Refinement keeps what it improves.
+                if score.total <= c.score.total {
+                    c.pose = pose;
+                    c.score = score;
+                }
             }
         }
+        rank(&mut refined);
     }
     timings.icp_s = t.elapsed().as_secs_f64();
-
-    // Reach, then rank before physics.
-    let t = Instant::now();
-    let mut reachable = Vec::with_capacity(survivors.len());
-    let mut unreachable = vec![0u32; stones.len()];
-    for mut c in survivors {
-        let Some(stone) = &stones[c.stone] else { continue };
-        if !reach(&ctx, machine, &c.pose) {
-            unreachable[c.stone] += 1;
-            continue;
-        }
-        if let Some(shapes) = &stone_shapes[c.stone] {
-            c.score = score(&ctx, stone, shapes, c.face, &c.pose);
-        }
-        reachable.push(c);
-    }
-    reachable.sort_by(|a, b| {
-        a.score
-            .total
-            .total_cmp(&b.score.total)
-            .then((a.stone, a.keypoint, a.orientation).cmp(&(b.stone, b.keypoint, b.orientation)))
-    });
-    timings.score_s = t.elapsed().as_secs_f64();
-    let after_heuristics = reachable.len();
 
     // Physics on the best, one placement kept per stone, two tries per stone at most.
     let t = Instant::now();
@@ -363,19 +413,26 @@ pub fn plan_next(
     let settled_placed = physics::settle(params, &ground_field, &ctx.placed);
     let mut tries = vec![0u32; stones.len()];
     let mut unstable = vec![0u32; stones.len()];
+    let mut failed: BTreeSet<(usize, usize)> = BTreeSet::new();
     let mut stable: Vec<Candidate> = Vec::new();
     let mut checked = 0;
-    for c in &reachable {
+    for c in &refined {
         if stable.len() >= want || checked >= 6 * want {
             break;
         }
-        if tries[c.stone] >= 3 || stable.iter().any(|s| s.stone == c.stone) {
+        // The same orientation of a stone a few centimetres along tips the same way: another
+        // orientation is a better try.
+        if tries[c.stone] >= MAX_TRIES_PER_STONE
+            || stable.iter().any(|s| s.stone == c.stone)
+            || failed.contains(&(c.stone, c.orientation))
+        {
             continue;
         }
         let Some(stone) = &stones[c.stone] else { continue };
         tries[c.stone] += 1;
         checked += 1;
-        let verdict = physics::check(params, &ground_field, &settled_placed, stone, &c.pose);
+        let Some(shapes) = &stone_shapes[c.stone] else { continue };
+        let verdict = settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
         if verdict.stable(params) {
             let mut kept = c.clone();
             kept.pose = verdict.design_from_stone;
@@ -383,6 +440,7 @@ pub fn plan_next(
             stable.push(kept);
         } else {
             unstable[c.stone] += 1;
+            failed.insert((c.stone, c.orientation));
         }
     }
     timings.physics_s = t.elapsed().as_secs_f64();
@@ -474,6 +532,53 @@ pub fn plan_next(
     })
 }
 
+/// Physics settles the stone from its fitted pose: dropped, it rocks onto its bed and may lean
+/// out of the face; fitted again where it came to rest and dropped again, until a drop moves it
+/// no further than the bound. The verdict is the last drop's, from the pose the plan gives.
+fn settle_in_place(
+    ctx: &Context,
+    ground: &(parry3d::shape::HeightField, parry3d::math::Pose),
+    placed: &[Placed],
+    stone: &Stone,
+    shapes: &Shapes,
+    face: Face,
+    pose: &Isometry3<f64>,
+) -> physics::Verdict {
+    const ROUNDS: usize = 3;
+    let params = ctx.params;
+    let mut pose = *pose;
+    let mut verdict = physics::check(params, ground, placed, stone, &pose);
+    for _ in 1..ROUNDS {
+        if !verdict.at_rest || verdict.placed_displacement > params.max_placed_displacement {
+            break;
+        }
+        let settled = verdict.design_from_stone;
+        let keeps_bounds = heuristics(ctx, stone, shapes, face, &settled).is_ok();
+        if keeps_bounds && verdict.candidate_displacement <= params.max_candidate_displacement {
+            break;
+        }
+        let Some(refitted) = fit(ctx, stone, shapes, face, &settled) else {
+            break;
+        };
+        if heuristics(ctx, stone, shapes, face, &refitted).is_err() {
+            break;
+        }
+        pose = refitted;
+        verdict = physics::check(params, ground, placed, stone, &pose);
+    }
+    // What it settled to must still keep the envelope and the rules.
+    let keeps_bounds = heuristics(ctx, stone, shapes, face, &verdict.design_from_stone).is_ok();
+    physics::Verdict {
+        at_rest: verdict.at_rest && keeps_bounds,
+        ..verdict
+    }
+}
+
+/// Poses within 2 cm and 3° of each other put a stone in the same place.
+fn same_place(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
+    (a.translation.vector - b.translation.vector).norm() < 0.02 && a.rotation.angle_to(&b.rotation) < 3f64.to_radians()
+}
+
 fn alternatives(request: &PlanNextRequest, params: &WallPlannerParams) -> usize {
     if request.alternatives == 0 {
         params.alternatives as usize
@@ -528,7 +633,7 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
     let half = wall.spec.length / 2.0;
     let mut pose = *pose;
     for _ in 0..6 {
-        let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
+        let vertices: Vec<Point3<f64>> = stone.outline.iter().map(|v| pose * v).collect();
         let centre_along = wall.coordinates(&Point3::from(pose.translation.vector)).along;
         let (_, tangent, _) = wall.frame_at(centre_along);
         let coords: Vec<WallCoordinates> = vertices.iter().map(|p| wall.coordinates(p)).collect();
@@ -551,12 +656,10 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
         let normal = wall.face_normal(face, centre_along);
         let normal_h = Vector3::new(normal.x, normal.y, 0.0).normalize();
         let mut shift = tangent * shift_along - normal_h * proud / wall.batter().cos();
-        // Down (or up) onto the top surface, as physics has the stone: its convex parts
-        // stand a little proud of the mesh.
-        let hull_points: Vec<Point3<f64>> = stone.convex_parts.iter().flatten().map(|v| pose * v).collect();
+        // Down (or up) onto the top surface, as physics has the stone: the outline holds its
+        // convex parts, which stand a little proud of the mesh.
         let clearance = vertices
             .iter()
-            .chain(&hull_points)
             .map(|p| {
                 let q = p + shift;
                 q.z - ctx.surface.top_at(q.x, q.y)
@@ -564,33 +667,73 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
             .fold(f64::MAX, f64::min);
         shift.z -= clearance;
         pose = Isometry3::from_parts(Translation3::from(pose.translation.vector + shift), pose.rotation);
-        // Off a neighbour it cuts into: along the rim, away from it.
+        // Off a neighbour it cuts into: along the rim, away from it, by the least shift that
+        // clears it (bisection up to the shift that clears the neighbour's whole extent).
         match deepest_contact(ctx, stone, shapes, &pose) {
-            Some((depth, other)) if depth > ctx.params.penetration_tolerance => {
+            // Cleared to a few millimetres, not to the tolerance: an overlap is a push in physics.
+            Some((depth, other)) if depth > CLEARANCE => {
                 let (olo, ohi) = ctx.placed_bounds[other];
-                let other_centre = wall.coordinates(&Point3::from((olo.coords + ohi.coords) / 2.0)).along;
-                let away = if centre_along >= other_centre { 1.0 } else { -1.0 };
-                let step = tangent * (away * (depth + 0.02));
-                pose = Isometry3::from_parts(Translation3::from(pose.translation.vector + step), pose.rotation);
+                let other_along = (0..8).map(|k| {
+                    let corner = Point3::new(
+                        if k & 1 == 0 { olo.x } else { ohi.x },
+                        if k & 2 == 0 { olo.y } else { ohi.y },
+                        if k & 4 == 0 { olo.z } else { ohi.z },
+                    );
+                    wall.coordinates(&corner).along
+                });
+                let (other_lo, other_hi) = other_along.fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+                let (lo, hi) = (lo + shift_along, hi + shift_along);
+                let away = centre_along + shift_along >= (other_lo + other_hi) / 2.0;
+                let full = if away {
+                    other_hi - lo + CLEARANCE
+                } else {
+                    other_lo - hi - CLEARANCE
+                };
+                let moved = |s: f64| {
+                    Isometry3::from_parts(Translation3::from(pose.translation.vector + tangent * s), pose.rotation)
+                };
+                let clears =
+                    |s: f64| deepest_contact(ctx, stone, shapes, &moved(s)).is_none_or(|(d, _)| d <= CLEARANCE);
+                let (mut blocked, mut free) = (0.0, full);
+                for _ in 0..6 {
+                    let middle = (blocked + free) / 2.0;
+                    if clears(middle) {
+                        free = middle;
+                    } else {
+                        blocked = middle;
+                    }
+                }
+                pose = moved(free);
             }
             _ => return Some(pose),
         }
     }
-    None
+    // Sliding off a neighbour and dropping onto the surface can trade a few millimetres back
+    // and forth: what the heuristics tolerate is a fit.
+    deepest_contact(ctx, stone, shapes, &pose)
+        .is_none_or(|(depth, _)| depth <= ctx.params.penetration_tolerance)
+        .then_some(pose)
 }
 
 /// The deepest penetration of the stone at `pose` into a placed stone, and which.
 fn deepest_contact(ctx: &Context, stone: &Stone, shapes: &Shapes, pose: &Isometry3<f64>) -> Option<(f64, usize)> {
-    let (lo, hi) = bounds(&stone.mesh.vertices, pose);
+    let (lo, hi) = bounds(&stone.outline, pose);
     let here = parry_from_isometry(pose);
     let mut deepest: Option<(f64, usize)> = None;
     for (i, (plo, phi)) in ctx.placed_bounds.iter().enumerate() {
         if plo.x > hi.x || phi.x < lo.x || plo.y > hi.y || phi.y < lo.y || plo.z > hi.z || phi.z < lo.z {
             continue;
         }
-        let there = parry_from_isometry(&ctx.placed[i].design_from_stone);
-        for a in &shapes.parts {
-            for b in &ctx.placed_shapes[i].parts {
+        let placed_pose = &ctx.placed[i].design_from_stone;
+        let there = parry_from_isometry(placed_pose);
+        let other = &ctx.placed_shapes[i];
+        for (a, (ca, ra)) in shapes.parts.iter().zip(&shapes.spheres) {
+            let ca = pose * ca;
+            for (b, (cb, rb)) in other.parts.iter().zip(&other.spheres) {
+                // Parts whose spheres do not meet cannot touch.
+                if (ca - placed_pose * cb).norm() > ra + rb {
+                    continue;
+                }
                 if let Ok(Some(contact)) = parry3d::query::contact(&here, a, &there, b, 0.0) {
                     let depth = -contact.dist as f64;
                     if deepest.is_none_or(|(d, _)| depth > d) {
@@ -607,6 +750,8 @@ type Drop = fn(&mut Drops);
 
 /// Hull points this close to the surface under them count as touching it, m.
 const SUPPORT_GAP: f64 = 0.04;
+/// How far fitting moves a stone off a neighbour it cuts into, beyond the cut, m.
+const CLEARANCE: f64 = 0.005;
 /// The centre of mass must stand this far inside its support's hull, m.
 const SUPPORT_MARGIN: f64 = 0.01;
 
@@ -650,7 +795,7 @@ fn inside_hull_2d(points: &[[f64; 2]], q: [f64; 2], margin: f64) -> bool {
 fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Drop> {
     let wall = &ctx.wall;
     let p = ctx.params;
-    let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
+    let vertices: Vec<Point3<f64>> = stone.outline.iter().map(|v| pose * v).collect();
     let centre_along = wall.coordinates(&Point3::from(pose.translation.vector)).along;
     let normal = wall.face_normal(face, centre_along);
     let into = -Vector3::new(normal.x, normal.y, 0.0).normalize();
@@ -665,10 +810,9 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
     // the batter, is not its top).
     let mut top = Vector3::zeros();
     let upper = zlo + (zhi - zlo) * 2.0 / 3.0;
-    for t in &stone.mesh.triangles {
-        let [a, b, c] = t.map(|i| vertices[i as usize]);
-        let n = (b - a).cross(&(c - a));
-        if n.z > 0.0 && (a.z + b.z + c.z) / 3.0 > upper {
+    for (centre, area_normal) in &stone.facets {
+        let n = pose.rotation * area_normal;
+        if n.z > 0.0 && (pose * centre).z > upper {
             top += n;
         }
     }
@@ -680,8 +824,6 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
     }
     let ground_depth = vertices
         .iter()
-        .copied()
-        .chain(stone.convex_parts.iter().flatten().map(|v| pose * v))
         .map(|v| ctx.surface.ground_at(v.x, v.y) - v.z)
         .fold(f64::MIN, f64::max);
     let stone_depth = deepest_contact(ctx, stone, shapes, pose).map_or(0.0, |(d, _)| d);
@@ -691,11 +833,8 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
     // Statics before dynamics: the centre of mass must stand over the hull of the points that
     // touch the surface under the stone, or it tips.
     let centre = pose.translation.vector;
-    let support: Vec<[f64; 2]> = stone
-        .convex_parts
+    let support: Vec<[f64; 2]> = vertices
         .iter()
-        .flatten()
-        .map(|v| pose * v)
         .filter(|q| q.z - ctx.surface.top_at(q.x, q.y) < SUPPORT_GAP)
         .map(|q| [q.x, q.y])
         .collect();
@@ -788,8 +927,8 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
     let p = ctx.params;
     let wall = &ctx.wall;
     let surface = &ctx.surface;
-    let vertices: Vec<Point3<f64>> = stone.mesh.vertices.iter().map(|v| pose * v).collect();
-    let (lo, hi) = bounds(&stone.mesh.vertices, pose);
+    let vertices: Vec<Point3<f64>> = stone.outline.iter().map(|v| pose * v).collect();
+    let (lo, hi) = bounds(&stone.outline, pose);
     let here = parry_from_isometry(pose);
     let cell = surface.cell;
     // Gap under the stone, column by column; and what it rests on.
