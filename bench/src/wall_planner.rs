@@ -179,8 +179,17 @@ fn percentile(values: &mut [f64], q: f64) -> f64 {
     values[((values.len() - 1) as f64 * q).round() as usize]
 }
 
-/// Builds the wall of `config` (see the module's doc).
-pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> {
+/// What a build starts from: the true stones, their models, the ground and the machine.
+struct Setup {
+    wall: Wall,
+    shapes: Vec<stones::StoneShape>,
+    /// Each stone's model, where the model's frame sits on the true mesh, and its index.
+    inventory: Vec<(StoneModel, Isometry3<f64>, usize)>,
+    ground: Ground,
+    machine: MachineReach,
+}
+
+fn setup(config: &WallBuildConfig) -> anyhow::Result<Setup> {
     let wall = Wall::new(&config.design)?;
     let spec = match &config.design.shape {
         DesignShape::Wall(spec) => spec.clone(),
@@ -236,6 +245,42 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
         model: MachineModel::new(Default::default()),
         limits: Vec::new(),
     };
+    Ok(Setup {
+        wall,
+        shapes,
+        inventory,
+        ground,
+        machine,
+    })
+}
+
+/// The first plan of `config`'s build alone: how plan time grows with the inventory and the
+/// wall's length.
+pub fn first_plan(config: &WallBuildConfig) -> anyhow::Result<StageTimings> {
+    let setup = setup(config)?;
+    let request = PlanNextRequest {
+        design: config.design.clone(),
+        ground: setup.ground,
+        as_built: Vec::new(),
+        candidates: setup.inventory.into_iter().map(|(m, _, _)| m).collect(),
+        seed: config.seed,
+        alternatives: 5,
+    };
+    match plan_next(&request, &config.params, &setup.machine) {
+        Ok(reply) => Ok(reply.timings),
+        Err(e) => anyhow::bail!("the first plan of {} was refused: {e}", config.name),
+    }
+}
+
+/// Builds the wall of `config` (see the module's doc).
+pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> {
+    let Setup {
+        wall,
+        shapes,
+        mut inventory,
+        ground,
+        machine,
+    } = setup(config)?;
     let judge_friction = 0.8 * config.params.friction;
     let mut judge = Judge::new();
     judge.add_ground(judge_friction);
@@ -700,7 +745,8 @@ fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &
 
 pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     let started = Instant::now();
-    let short = cairn_wall_planner::design::straight_wall(3.0, 1.0, 1.2, 0.8);
+    // As the test (`bench/tests/wall_planner.rs`), which says why this size.
+    let short = cairn_wall_planner::design::straight_wall(3.0, 1.5, 1.8, 1.0);
     let outcome = build_wall(&config(site, "short", short.clone(), 8, 11))?;
     report(out, "short_8", &outcome, &short);
     let long = cairn_wall_planner::design::straight_wall(5.0, 2.5, 1.6, 0.9);
@@ -709,11 +755,31 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     if let Ok(path) = std::env::var("CAIRN_WALL_OBJ") {
         std::fs::write(path, &outcome.obj)?;
     }
+    // How the first plan's time grows with the inventory and with the wall's length.
+    let series = [
+        ("first_plan_10_stones", 5.0, 10),
+        ("first_plan_40_stones", 5.0, 40),
+        ("first_plan_160_stones", 5.0, 160),
+        ("first_plan_20m_40_stones", 20.0, 40),
+    ];
+    for (name, length, stones) in series {
+        let design = cairn_wall_planner::design::straight_wall(length, 1.2, 1.4, 0.8);
+        let timings = first_plan(&config(site, name, design, stones, 5))?;
+        out.add(
+            format!("wall_planner/{name}"),
+            timings.total_s,
+            "s",
+            format!(
+                "{length} m wall, {stones} candidates, empty site; heuristics {:.2} s, physics {:.2} s",
+                timings.heuristics_s, timings.physics_s
+            ),
+        );
+    }
     out.add(
         "wall_planner/suite_time",
         started.elapsed().as_secs_f64(),
         "s",
-        "both builds",
+        "both builds and the first-plan series",
     );
     Ok(())
 }

@@ -9,7 +9,9 @@ use cairn_wall_planner::design::straight_wall;
 #[test]
 fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
     let site = SiteConfig::embedded_default().unwrap();
-    let design = straight_wall(3.0, 1.0, 1.2, 0.8);
+    // The paper's stones (230–1550 kg, up to 1.1 m tall) built a wall 3 m high: a 1 m high,
+    // 1.2 m wide design has no room for the largest of them, whichever way they turn.
+    let design = straight_wall(3.0, 1.5, 1.8, 1.0);
     let outcome = build_wall(&WallBuildConfig {
         repeat_first_plan: true,
         ..config(&site, "short", design, 8, 11)
@@ -42,9 +44,9 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
             t.search_space_s, t.candidates_s, t.heuristics_s, t.icp_s, t.physics_s, t.score_s
         );
     }
-    // Held to what it builds today (2026-12-17: 3 of 8, the same every run since scanning's
+    // Held to what it builds today (2026-12-17: 5 of 8, the same every run since scanning's
     // models are deterministic), so that a regression fails; the bounds are not met yet.
-    assert!(placed >= 3, "only {placed} of 8 stones placed: {}", outcome.stopped);
+    assert!(placed >= 5, "only {placed} of 8 stones placed: {}", outcome.stopped);
     assert!(
         outcome.stopped.starts_with("no_candidate")
             || outcome.stopped == "wall_complete"

@@ -16,3 +16,4 @@ mod mapping_input;
 mod scanning;
 mod scanning_input;
 mod sim;
+mod wall_planner;

@@ -437,7 +437,10 @@ fn describe_edges(mesh: &Mesh, edges: &mut [Edge], params: &ModelParams) -> Resu
     Ok(())
 }
 
-/// V-HACD convex parts of the closed mesh, each as its hull's vertices.
+/// V-HACD convex parts of the closed mesh, each as its hull's vertices. The hulls are of the
+/// mesh's own triangles within each part (as rapier's `convex_decomposition` builds them), not
+/// of the part's voxels: voxel hulls stood 3–4 cm proud of the surface, so a stone rested on
+/// them in the planner's physics and dropped that far in the world.
 fn convex_decomposition(mesh: &Mesh, params: &ModelParams) -> Vec<Vec<Point3<f64>>> {
     use parry3d::transformation::vhacd::{VHACD, VHACDParameters};
     let points: Vec<parry3d::math::Vector> = mesh
@@ -450,9 +453,9 @@ fn convex_decomposition(mesh: &Mesh, params: &ModelParams) -> Vec<Vec<Point3<f64
         max_convex_hulls: params.max_convex_parts,
         ..VHACDParameters::default()
     };
-    let decomposition = VHACD::decompose(&vhacd_params, &points, &mesh.triangles, false);
+    let decomposition = VHACD::decompose(&vhacd_params, &points, &mesh.triangles, true);
     decomposition
-        .compute_convex_hulls(4)
+        .compute_exact_convex_hulls(&points, &mesh.triangles)
         .into_iter()
         .map(|(vertices, _)| {
             vertices

@@ -31,6 +31,8 @@ use crate::surface::{self, Keypoint, KeypointKind, Owner, PlacedShape, TopSurfac
 pub const COMPLETE_TOLERANCE: f64 = 0.05;
 /// Placements of one stone that ICP refines and physics tries, at most.
 const MAX_TRIES_PER_STONE: u32 = 3;
+/// Unsupported poses of one stone that physics lets rock onto their bed, at most.
+const MAX_TIPS_PER_STONE: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
@@ -111,6 +113,18 @@ struct Candidate {
     settle: f64,
 }
 
+/// Why the heuristics refuse a pose, in the order they are checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Reject {
+    Thin,
+    SteepTop,
+    Outside,
+    Penetrates,
+    /// Everything else holds, but the centre of mass is not over the support: physics may
+    /// still find where it comes to rest.
+    Unsupported,
+}
+
 /// Why heuristics dropped a candidate, for the refusal's message.
 #[derive(Debug, Default, Clone, Copy)]
 struct Drops {
@@ -120,6 +134,18 @@ struct Drops {
     outside: u32,
     no_pose: u32,
     unsupported: u32,
+}
+
+impl Drops {
+    fn count(&mut self, why: Reject) {
+        match why {
+            Reject::Thin => self.thin += 1,
+            Reject::SteepTop => self.steep_top += 1,
+            Reject::Penetrates => self.penetrates += 1,
+            Reject::Outside => self.outside += 1,
+            Reject::Unsupported => self.unsupported += 1,
+        }
+    }
 }
 
 /// Plans the next stone of `request` (see the module's doc).
@@ -296,6 +322,8 @@ pub fn plan_next(
     let t = Instant::now();
     let mut drops: Vec<Drops> = vec![Drops::default(); stones.len()];
     let mut survivors = Vec::new();
+    // Poses that keep every rule but the support: a mason lets such a stone rock onto its bed.
+    let mut tippers: Vec<Candidate> = Vec::new();
     for mut c in poses {
         let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
             continue;
@@ -315,9 +343,20 @@ pub fn plan_next(
                 survivors.push(c)
             }
             Ok(()) => {}
-            Err(why) => why(&mut drops[c.stone]),
+            Err(why) => {
+                drops[c.stone].count(why);
+                if why == Reject::Unsupported
+                    && !tippers
+                        .iter()
+                        .any(|o: &Candidate| o.stone == c.stone && same_place(&o.pose, &c.pose))
+                {
+                    tippers.push(c);
+                }
+            }
         }
     }
+    // Only for stones that nothing else places: a settled pose is a guess until physics runs.
+    tippers.retain(|c| !survivors.iter().any(|o: &Candidate| o.stone == c.stone));
     timings.heuristics_s = t.elapsed().as_secs_f64();
 
     // Reach, then a first rank.
@@ -344,6 +383,22 @@ pub fn plan_next(
         })
     };
     rank(&mut reachable);
+    let mut tips = Vec::new();
+    let mut tips_per_stone = vec![0u32; stones.len()];
+    for mut c in tippers {
+        let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
+            continue;
+        };
+        if reach(&ctx, machine, &c.pose) {
+            c.score = score(&ctx, stone, shapes, c.face, &c.pose);
+            tips.push(c);
+        }
+    }
+    rank(&mut tips);
+    tips.retain(|c| {
+        tips_per_stone[c.stone] += 1;
+        tips_per_stone[c.stone] <= MAX_TIPS_PER_STONE
+    });
     timings.score_s = t.elapsed().as_secs_f64();
     let after_heuristics = reachable.len();
 
@@ -416,7 +471,9 @@ pub fn plan_next(
     let mut failed: BTreeSet<(usize, usize)> = BTreeSet::new();
     let mut stable: Vec<Candidate> = Vec::new();
     let mut checked = 0;
-    for c in &refined {
+    // The refined candidates first, then the tippers (each dropped from where it was fitted;
+    // settling finds its bed), within one budget.
+    for c in refined.iter().chain(&tips) {
         if stable.len() >= want || checked >= 6 * want {
             break;
         }
@@ -746,8 +803,6 @@ fn deepest_contact(ctx: &Context, stone: &Stone, shapes: &Shapes, pose: &Isometr
     deepest
 }
 
-type Drop = fn(&mut Drops);
-
 /// Hull points this close to the surface under them count as touching it, m.
 const SUPPORT_GAP: f64 = 0.04;
 /// How far fitting moves a stone off a neighbour it cuts into, beyond the cut, m.
@@ -791,8 +846,9 @@ fn inside_hull_2d(points: &[[f64; 2]], q: [f64; 2], margin: f64) -> bool {
     })
 }
 
-/// d/h, the top's normal, penetration and the envelope.
-fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Drop> {
+/// The masons' rules, cheapest first: d/h, the top's normal, the envelope, penetration, and
+/// the centre of mass over its support.
+fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Reject> {
     let wall = &ctx.wall;
     let p = ctx.params;
     let vertices: Vec<Point3<f64>> = stone.outline.iter().map(|v| pose * v).collect();
@@ -804,7 +860,7 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
         (a.0.min(d), a.1.max(d), a.2.min(v.z), a.3.max(v.z))
     });
     if !((dhi - dlo) / (zhi - zlo).max(1e-6) > p.min_depth_over_height) {
-        return Err(|d| d.thin += 1);
+        return Err(Reject::Thin);
     }
     // The exposed top: what faces up in the stone's upper third (the front face, tilted up by
     // the batter, is not its top).
@@ -820,26 +876,7 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
     // A level top counts as into the wall: its horizontal part within FLAT_TOP of zero.
     const FLAT_TOP: f64 = 0.05;
     if !(top.z >= p.min_top_normal_z && top.dot(&into) >= -FLAT_TOP) {
-        return Err(|d| d.steep_top += 1);
-    }
-    let ground_depth = vertices
-        .iter()
-        .map(|v| ctx.surface.ground_at(v.x, v.y) - v.z)
-        .fold(f64::MIN, f64::max);
-    let stone_depth = deepest_contact(ctx, stone, shapes, pose).map_or(0.0, |(d, _)| d);
-    if !(ground_depth.max(stone_depth) <= p.penetration_tolerance) {
-        return Err(|d| d.penetrates += 1);
-    }
-    // Statics before dynamics: the centre of mass must stand over the hull of the points that
-    // touch the surface under the stone, or it tips.
-    let centre = pose.translation.vector;
-    let support: Vec<[f64; 2]> = vertices
-        .iter()
-        .filter(|q| q.z - ctx.surface.top_at(q.x, q.y) < SUPPORT_GAP)
-        .map(|q| [q.x, q.y])
-        .collect();
-    if !inside_hull_2d(&support, [centre.x, centre.y], SUPPORT_MARGIN) {
-        return Err(|d| d.unsupported += 1);
+        return Err(Reject::SteepTop);
     }
     let height = zhi - zlo;
     let inside = vertices.iter().all(|v| {
@@ -850,7 +887,26 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
             && c.height <= wall.spec.height + 0.5 * height
     });
     if !inside {
-        return Err(|d| d.outside += 1);
+        return Err(Reject::Outside);
+    }
+    let ground_depth = vertices
+        .iter()
+        .map(|v| ctx.surface.ground_at(v.x, v.y) - v.z)
+        .fold(f64::MIN, f64::max);
+    let stone_depth = deepest_contact(ctx, stone, shapes, pose).map_or(0.0, |(d, _)| d);
+    if !(ground_depth.max(stone_depth) <= p.penetration_tolerance) {
+        return Err(Reject::Penetrates);
+    }
+    // Statics before dynamics: the centre of mass must stand over the hull of the points that
+    // touch the surface under the stone, or it tips.
+    let centre = pose.translation.vector;
+    let support: Vec<[f64; 2]> = vertices
+        .iter()
+        .filter(|q| q.z - ctx.surface.top_at(q.x, q.y) < SUPPORT_GAP)
+        .map(|q| [q.x, q.y])
+        .collect();
+    if !inside_hull_2d(&support, [centre.x, centre.y], SUPPORT_MARGIN) {
+        return Err(Reject::Unsupported);
     }
     Ok(())
 }
