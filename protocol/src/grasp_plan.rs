@@ -103,6 +103,10 @@ pub struct GraspEndpoint {
     pub station: ChassisStation,
     /// Whether the chassis must walk there first.
     pub walk: bool,
+    /// The chassis there, standing on the ground (none from an older planner: level at the
+    /// station, at the height of the chassis now).
+    #[serde(default)]
+    pub world_from_chassis: Option<Pose>,
 }
 
 /// A grasp's score and its parts, each in [0, 1].
@@ -124,6 +128,9 @@ pub struct PlannedGrasp {
     pub approach_opening: f64,
     /// N.
     pub grip_force: f64,
+    /// Where the pads' contacts centre, gripper frame, m (for the grip checks of a motion).
+    #[serde(default)]
+    pub gripper_contact_centre: [f64; 3],
     /// The peak share of the pads' friction it uses under the design accelerations.
     pub utilisation: f64,
     pub pick: GraspEndpoint,
@@ -361,11 +368,20 @@ impl PlanMotionRequest {
             return Err(problem("grasp", "widths and force must be finite and ≥ 0"));
         }
         finite_pose("grasp.gripper_from_stone", &g.gripper_from_stone)?;
+        if !g.gripper_contact_centre.iter().all(|v| v.is_finite()) {
+            return Err(problem("grasp.gripper_contact_centre", "must be finite"));
+        }
         for (name, end) in [("grasp.pick", Some(&g.pick)), ("grasp.place", g.place.as_ref())] {
             if let Some(end) = end {
                 finite_pose(&format!("{name}.world_from_gripper"), &end.world_from_gripper)?;
                 if end.joints.len() != 6 || !end.joints.iter().all(|v| v.is_finite()) {
                     return Err(problem(&format!("{name}.joints"), "six finite joints"));
+                }
+                if !(end.station.position.iter().all(|v| v.is_finite()) && end.station.yaw_deg.is_finite()) {
+                    return Err(problem(&format!("{name}.station"), "must be finite"));
+                }
+                if let Some(chassis) = &end.world_from_chassis {
+                    finite_pose(&format!("{name}.world_from_chassis"), chassis)?;
                 }
             }
         }

@@ -743,6 +743,9 @@ pub enum RpcCode {
     /// grasp-planner: grasps hold the stone where it lies but none fits at the place: put it
     /// down on another face and regrasp.
     NeedsFlip,
+    /// grasp-planner `plan_motion`: a segment of the arm's path (with the held stone) would
+    /// touch the map or a stone, or the stone would slip on it; the message names the phase.
+    NoCollisionFreePath,
     /// wall planner: no candidate stone fits anywhere on the wall now; wait for more stones.
     NoCandidate,
     /// wall planner: the wall has reached its design height along its whole length.
@@ -773,6 +776,7 @@ impl RpcCode {
             RpcCode::NoCollisionFreeGrasp => "no_collision_free_grasp",
             RpcCode::NoForceClosure => "no_force_closure",
             RpcCode::NeedsFlip => "needs_flip",
+            RpcCode::NoCollisionFreePath => "no_collision_free_path",
             RpcCode::NoCandidate => "no_candidate",
             RpcCode::WallComplete => "wall_complete",
             RpcCode::Unspecified => "unspecified",
@@ -781,7 +785,7 @@ impl RpcCode {
     }
 
     /// Every code this build knows, for the docs and the tests.
-    pub const KNOWN: [RpcCode; 19] = [
+    pub const KNOWN: [RpcCode; 20] = [
         RpcCode::BadRequest,
         RpcCode::Busy,
         RpcCode::NotReady,
@@ -798,6 +802,7 @@ impl RpcCode {
         RpcCode::NoCollisionFreeGrasp,
         RpcCode::NoForceClosure,
         RpcCode::NeedsFlip,
+        RpcCode::NoCollisionFreePath,
         RpcCode::NoCandidate,
         RpcCode::WallComplete,
         RpcCode::Unspecified,

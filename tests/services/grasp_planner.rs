@@ -11,7 +11,9 @@ use anyhow::Result;
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
-use cairn_protocol::grasp_plan::{GraspSubject, PlanGraspReply, PlanGraspRequest};
+use cairn_protocol::grasp_plan::{
+    GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
+};
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
 use cairn_site_config::StonePreset;
@@ -127,6 +129,104 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
         totals.windows(2).all(|w| w[0] >= w[1]) || totals.windows(2).all(|w| w[0] <= w[1]),
         "ranked: {totals:?}"
     );
+
+    // The best grasp's motion, to pick the stone up: its arm segments join end to end, stay
+    // within the joint limits, and the grasp segment ends at the grasp's joints, the jaws
+    // closing after it.
+    let motion_key = site.keys.rpc(ServiceName::GraspPlanner, RpcMethod::PlanMotion);
+    let best = reply.body.grasps[0].clone();
+    let motion = PlanMotionRequest {
+        grasp: best.clone(),
+        subject: request.subject.clone(),
+        phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
+        map: map.clone(),
+        obstacles: Vec::new(),
+        start: parked(),
+        world_from_chassis: Pose::IDENTITY,
+    };
+    let steps = rpc::<_, PlanMotionReply>(&session, motion_key.clone(), motion.clone(), PLAN_TIMEOUT)
+        .await?
+        .map_err(|e| anyhow::anyhow!("motion refused: {} {}", e.code, e.message))?
+        .body
+        .steps;
+    let arms: Vec<_> = steps
+        .iter()
+        .filter_map(|s| match s {
+            MotionStep::Arm { phase, trajectory } => Some((*phase, trajectory)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        arms.iter().map(|(p, _)| *p).collect::<Vec<_>>(),
+        [MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
+        "{steps:?}"
+    );
+    for (phase, trajectory) in &arms {
+        assert!(!trajectory.points.is_empty(), "{phase:?}");
+        for point in &trajectory.points {
+            for (name, value) in trajectory.joint_names.iter().zip(&point.positions) {
+                let limit = limits.iter().find(|l| &l.name == name).unwrap();
+                assert!((limit.min..=limit.max).contains(value), "{phase:?}: {name} at {value}");
+            }
+        }
+    }
+    let grasp_end = &arms[1].1.points.last().unwrap().positions;
+    for (k, (planned, reached)) in best.pick.joints.iter().zip(grasp_end).enumerate() {
+        assert!((planned - reached).abs() < 1e-6, "joint {k}: {planned} vs {reached}");
+    }
+    let close = steps
+        .iter()
+        .position(|s| {
+            matches!(
+                s,
+                MotionStep::Gripper {
+                    phase: MotionPhase::Grasp,
+                    ..
+                }
+            )
+        })
+        .expect("the jaws close");
+    let lift = steps
+        .iter()
+        .position(|s| {
+            matches!(
+                s,
+                MotionStep::Arm {
+                    phase: MotionPhase::Lift,
+                    ..
+                }
+            )
+        })
+        .unwrap();
+    assert!(close < lift, "{steps:?}");
+
+    // Placing phases for a grasp planned without a place are refused as bad_request.
+    let refused = rpc::<_, PlanMotionReply>(
+        &session,
+        motion_key.clone(),
+        PlanMotionRequest {
+            phases: vec![MotionPhase::Transfer, MotionPhase::PrePlace],
+            ..motion.clone()
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?;
+    let error = refused.expect_err("place phases without a place");
+    assert_eq!(error.code, RpcCode::BadRequest, "{}", error.message);
+    // And phases out of order too, naming the field.
+    let refused = rpc::<_, PlanMotionReply>(
+        &session,
+        motion_key,
+        PlanMotionRequest {
+            phases: vec![MotionPhase::Lift, MotionPhase::Grasp],
+            ..motion
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?;
+    let error = refused.expect_err("phases out of order");
+    assert_eq!(error.code, RpcCode::BadRequest, "{}", error.message);
+    assert!(error.message.contains("phases"), "{}", error.message);
 
     // A map beyond the request's bounds is refused as bad_request, naming the field.
     let huge = PointCloud::from_points(&vec![[1.0_f32, 2.0, 0.0]; 5_000_000]);

@@ -1,21 +1,26 @@
-//! The one entry point of `plan_grasp`, shared by the node, the tests and the benchmark: the
-//! request off the wire, checked and turned into the library's types, planned, and the reply.
+//! The entry points of `plan_grasp` and `plan_motion`, shared by the node, the tests and the
+//! benchmark: the request off the wire, checked and turned into the library's types, planned,
+//! and the reply.
 
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::kinematics::Joints;
+use cairn_geometry::machine_limits::ARM;
 use cairn_geometry::mesh::Mesh;
 use cairn_protocol::grasp_plan::{
-    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, PlanGraspReply, PlanGraspRequest, PlannedGrasp,
-    RequestProblem,
+    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionPhase, MotionStep, PlanGraspReply,
+    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlannedGrasp, RequestProblem,
 };
-use cairn_protocol::messages::{JointState, PointCloud, StoneModel};
+use cairn_protocol::messages::{
+    ChassisCommand, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, StoneModel, TrajectoryPoint,
+};
 use cairn_site_config::SiteConfig;
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
-use crate::grasp::{GraspEnd, GraspError, GraspProblem, MachineNow, StoneToMove, plan_grasps};
-use crate::scene::{LocalizedStone, Scene};
-use crate::station::KeepOut;
+use crate::grasp::{Grasp, GraspEnd, GraspError, GraspProblem, GraspScore, MachineNow, StoneToMove, plan_grasps};
+use crate::scene::{LocalizedStone, Scene, hull_of};
+use crate::station::{KeepOut, Station};
+use crate::trajectory::{MotionError, MotionStone, Phase, Step, knots, plan_motion as plan_steps};
 
 /// Why `plan_grasp` refused.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +31,8 @@ pub enum PlanError {
     Decode { what: String, problem: String },
     #[error(transparent)]
     Grasp(#[from] GraspError),
+    #[error(transparent)]
+    Motion(#[from] MotionError),
 }
 
 fn decode_error(what: impl Into<String>, problem: impl ToString) -> PlanError {
@@ -179,7 +186,171 @@ fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
             yaw_deg: end.station.yaw.to_degrees(),
         },
         walk: (there.x - here.x).hypot(there.y - here.y) > 1e-6,
+        world_from_chassis: Some(pose_from_isometry(&end.world_from_chassis)),
     }
+}
+
+/// A grasp end off the wire; `ground` is the chassis' height where the end has no chassis pose.
+fn grasp_end(what: &str, end: &GraspEndpoint, ground: f64) -> Result<GraspEnd, PlanError> {
+    let station = Station {
+        position: end.station.position,
+        yaw: end.station.yaw_deg.to_radians(),
+    };
+    let world_from_chassis = match &end.world_from_chassis {
+        Some(pose) => isometry_from_pose("world_from_chassis", pose)
+            .map_err(|e| decode_error(format!("{what}.world_from_chassis"), e))?,
+        None => station.world_from_chassis(ground),
+    };
+    let joints: [f64; 6] = end
+        .joints
+        .as_slice()
+        .try_into()
+        .map_err(|_| decode_error(format!("{what}.joints"), "six joints"))?;
+    Ok(GraspEnd {
+        world_from_gripper: isometry_from_pose("world_from_gripper", &end.world_from_gripper)
+            .map_err(|e| decode_error(format!("{what}.world_from_gripper"), e))?,
+        joints: Joints::from_array(joints),
+        station,
+        world_from_chassis,
+    })
+}
+
+fn phase_of(phase: MotionPhase) -> Phase {
+    match phase {
+        MotionPhase::PreGrasp => Phase::PreGrasp,
+        MotionPhase::Grasp => Phase::Grasp,
+        MotionPhase::Lift => Phase::Lift,
+        MotionPhase::Transfer => Phase::Transfer,
+        MotionPhase::PrePlace => Phase::PrePlace,
+        MotionPhase::Place => Phase::Place,
+        MotionPhase::Release => Phase::Release,
+        MotionPhase::Retreat => Phase::Retreat,
+    }
+}
+
+fn wire_phase(phase: Phase) -> MotionPhase {
+    match phase {
+        Phase::PreGrasp => MotionPhase::PreGrasp,
+        Phase::Grasp => MotionPhase::Grasp,
+        Phase::Lift => MotionPhase::Lift,
+        Phase::Transfer => MotionPhase::Transfer,
+        Phase::PrePlace => MotionPhase::PrePlace,
+        Phase::Place => MotionPhase::Place,
+        Phase::Release => MotionPhase::Release,
+        Phase::Retreat => MotionPhase::Retreat,
+    }
+}
+
+/// Plans `request` on `site`'s machine: the arm's trajectories, the gripper's commands and the
+/// walks from the joints now through the grasp's phases, each arm segment checked as
+/// `plan_grasp` checks its ends. Trajectory and command ids count from 1 in the reply's order;
+/// the sequencer gives them its own when it sends them.
+pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<PlanMotionReply, PlanError> {
+    request.check()?;
+    let stone = stone_of(&request.subject)?;
+    let obstacles = obstacles_of(&request.obstacles)?;
+    let map = map_of(&request.map)?;
+    let world_from_chassis = isometry_from_pose("world_from_chassis", &request.world_from_chassis)
+        .map_err(|e| decode_error("world_from_chassis", e))?;
+    let ground = world_from_chassis.translation.z;
+    let wire = &request.grasp;
+    let pick = grasp_end("grasp.pick", &wire.pick, ground)?;
+    let place = match &wire.place {
+        Some(end) => Some(grasp_end("grasp.place", end, ground)?),
+        None => None,
+    };
+    let gripper_from_stone = isometry_from_pose("grasp.gripper_from_stone", &wire.gripper_from_stone)
+        .map_err(|e| decode_error("grasp.gripper_from_stone", e))?;
+    let grasp = Grasp {
+        stone_from_gripper: gripper_from_stone.inverse(),
+        contact_width: wire.contact_width,
+        approach_opening: wire.approach_opening,
+        grip_force: wire.grip_force,
+        utilisation: wire.utilisation,
+        gripper_contact_centre: Point3::from(wire.gripper_contact_centre),
+        pick,
+        place,
+        score: GraspScore {
+            alignment: wire.score.alignment,
+            encompassment: wire.score.encompassment,
+            centre: wire.score.centre,
+            total: wire.score.total,
+        },
+    };
+    let hull = hull_of(&stone.mesh).ok_or_else(|| decode_error("subject", "the stone's mesh has no convex hull"))?;
+    let held = MotionStone {
+        id: &stone.id,
+        hull: &hull,
+        radius: stone.mesh.radius(),
+        mass: stone.mass,
+        mass_std_dev: stone.mass_std_dev,
+        inertia: stone.inertia,
+    };
+    let moved = LocalizedStone {
+        id: stone.id.clone(),
+        world_from_stone: stone.world_from_stone,
+        mesh: stone.mesh.clone(),
+    };
+    let params = &site.grasp_planner;
+    let mut scene = Scene::new(&map, &obstacles, Some(&moved), params.own_points_margin);
+    let model = MachineModel::new(site.machine.clone());
+    let phases: Vec<Phase> = request.phases.iter().map(|p| phase_of(*p)).collect();
+    let steps = plan_steps(
+        &model,
+        &site.limits,
+        site.sim.jaw_friction,
+        params,
+        &mut scene,
+        &grasp,
+        &held,
+        &joints_of(&request.start),
+        &phases,
+    )?;
+    let mut id = 0u64;
+    let mut next_id = || {
+        id += 1;
+        id
+    };
+    let steps = steps
+        .iter()
+        .map(|step| match step {
+            Step::Walk { station } => MotionStep::Walk {
+                command: ChassisCommand {
+                    command_id: next_id(),
+                    position: station.position,
+                    yaw_deg: station.yaw.to_degrees(),
+                },
+            },
+            Step::Arm { phase, segment, .. } => MotionStep::Arm {
+                phase: wire_phase(*phase),
+                trajectory: JointTrajectory {
+                    trajectory_id: next_id(),
+                    joint_names: ARM.iter().map(|s| s.to_string()).collect(),
+                    points: knots(segment, params.knot_step_s)
+                        .into_iter()
+                        .map(|(t, positions)| TrajectoryPoint {
+                            time_from_start: t,
+                            positions,
+                            velocities: Vec::new(),
+                        })
+                        .collect(),
+                },
+            },
+            Step::Gripper { phase, close, force } => MotionStep::Gripper {
+                phase: wire_phase(*phase),
+                command: GripperCommand {
+                    command_id: next_id(),
+                    action: if *close {
+                        GripperAction::Close
+                    } else {
+                        GripperAction::Open
+                    },
+                    max_force: *force,
+                },
+            },
+        })
+        .collect();
+    Ok(PlanMotionReply { steps })
 }
 
 /// Plans `request` on `site`'s machine: the best grasp and its ranked alternatives, or why
@@ -237,6 +408,7 @@ pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanG
                 contact_width: g.contact_width,
                 approach_opening: g.approach_opening,
                 grip_force: g.grip_force,
+                gripper_contact_centre: g.gripper_contact_centre.coords.into(),
                 utilisation: g.utilisation,
                 pick: endpoint(&g.pick, &world_from_chassis),
                 place: g.place.as_ref().map(|p| endpoint(p, &g.pick.world_from_chassis)),
