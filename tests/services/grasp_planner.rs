@@ -11,13 +11,16 @@ use anyhow::Result;
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
+use cairn_protocol::blob::F32x3Blob;
 use cairn_protocol::grasp_plan::{
     GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
+use cairn_protocol::messages::{
+    GraspHint, JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneDetection, StoneModel,
+};
 use cairn_site_config::StonePreset;
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Matrix2, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 
 use crate::harness::{TestSite, rpc};
 
@@ -27,6 +30,11 @@ const PLAN_TIMEOUT: Duration = Duration::from_secs(60);
 /// A generated boulder's model (from its true mesh) lying on flat ground at (x, y), and the map
 /// a LiDAR would give: the ground every 10 cm and the stone's surface every 5 cm.
 fn boulder_at(seed: u64, x: f64, y: f64) -> (StoneModel, Pose, PointCloud) {
+    boulder_turned(seed, x, y, 0.0)
+}
+
+/// As `boulder_at`, the stone turned by `yaw` rad about the vertical.
+fn boulder_turned(seed: u64, x: f64, y: f64, yaw: f64) -> (StoneModel, Pose, PointCloud) {
     let shape = cairn_sim::stones::generate(
         StonePreset::Boulders,
         1,
@@ -52,7 +60,10 @@ fn boulder_at(seed: u64, x: f64, y: f64) -> (StoneModel, Pose, PointCloud) {
         },
     );
     let lowest = shape.mesh.vertices.iter().map(|v| v.z).fold(f64::INFINITY, f64::min);
-    let world_from_true = Isometry3::from_parts(Translation3::new(x, y, -lowest), UnitQuaternion::identity());
+    let world_from_true = Isometry3::from_parts(
+        Translation3::new(x, y, -lowest),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    );
     let mut points = Vec::new();
     for i in -30..=30 {
         for j in -30..=30 {
@@ -227,6 +238,75 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
     let error = refused.expect_err("phases out of order");
     assert_eq!(error.code, RpcCode::BadRequest, "{}", error.message);
     assert!(error.message.contains("phases"), "{}", error.message);
+
+    // The same stone never scanned, turned so that its narrow axis is none of the world's:
+    // mapping's detection (the map's points on it) and its hint, a top-down grasp across the
+    // cluster's narrow axis. Grasps come back, the hint's axis among them.
+    let (_, _, turned_map) = boulder_turned(5, 5.5, 0.5, 0.7);
+    let cloud = turned_map.points.to_vec("map").unwrap();
+    let cluster: Vec<[f32; 3]> = cloud.iter().filter(|p| p[2] > 0.02).copied().collect();
+    let n = cluster.len() as f64;
+    let centroid = cluster.iter().fold([0.0; 3], |c, p| {
+        [c[0] + p[0] as f64 / n, c[1] + p[1] as f64 / n, c[2] + p[2] as f64 / n]
+    });
+    let mut cov = Matrix2::zeros();
+    for p in &cluster {
+        let d = Vector2::new(p[0] as f64 - centroid[0], p[1] as f64 - centroid[1]);
+        cov += d * d.transpose();
+    }
+    let eigen = cov.symmetric_eigen();
+    let minor = if eigen.eigenvalues[0] <= eigen.eigenvalues[1] {
+        0
+    } else {
+        1
+    };
+    let across = Vector3::new(eigen.eigenvectors[(0, minor)], eigen.eigenvectors[(1, minor)], 0.0).normalize();
+    let down = -Vector3::z();
+    let hint_rotation = Rotation3::from_basis_unchecked(&[down, across, down.cross(&across)]);
+    let detection = StoneDetection {
+        detection_id: "det-0".into(),
+        points: F32x3Blob::from_slice(&cluster),
+        centroid,
+        extent: [0.0; 3],
+        grasp_hint: Some(GraspHint {
+            world_from_grasp: pose_from_isometry(&Isometry3::from_parts(
+                Translation3::new(centroid[0], centroid[1], centroid[2]),
+                UnitQuaternion::from_rotation_matrix(&hint_rotation),
+            )),
+            jaw_opening: 1.0,
+        }),
+    };
+    let from_detection = rpc::<_, PlanGraspReply>(
+        &session,
+        key.clone(),
+        PlanGraspRequest {
+            subject: GraspSubject::Detection {
+                detection: Box::new(detection),
+                density: 2700.0,
+                density_std_dev: 100.0,
+            },
+            map: turned_map.clone(),
+            ..request.clone()
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?
+    .map_err(|e| anyhow::anyhow!("detection refused: {} {}", e.code, e.message))?
+    .body;
+    assert!(!from_detection.grasps.is_empty());
+    let jaw_axes: Vec<f64> = from_detection
+        .grasps
+        .iter()
+        .map(|g| {
+            let world_from_gripper =
+                cairn_geometry::convert::isometry_from_pose("pick", &g.pick.world_from_gripper).unwrap();
+            (world_from_gripper.rotation * Vector3::y()).dot(&across).abs()
+        })
+        .collect();
+    assert!(
+        jaw_axes.iter().any(|d| *d > 0.95),
+        "jaw axes against the hint's: {jaw_axes:?}"
+    );
 
     // A map beyond the request's bounds is refused as bad_request, naming the field.
     let huge = PointCloud::from_points(&vec![[1.0_f32, 2.0, 0.0]; 5_000_000]);

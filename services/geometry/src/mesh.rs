@@ -1,7 +1,7 @@
 //! Closed triangle meshes: exact mass properties by polyhedral integrals, and an icosphere to
 //! build shapes from.
 
-use nalgebra::{Matrix3, Point3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 
 /// An indexed triangle mesh, counter-clockwise seen from outside.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -26,6 +26,48 @@ pub struct MassProps {
 }
 
 impl MassProps {
+    /// The principal frame from the solid's second moments (the inertia's eigenvectors): x along
+    /// the direction of largest extent, z along the smallest, right-handed.
+    pub fn principal_frame(&self) -> Isometry3<f64> {
+        // The covariance of the solid, from inertia about the centre of mass: C = tr(I)/2 − I, / m.
+        let inertia = self.inertia;
+        let cov = (Matrix3::identity() * inertia.trace() / 2.0 - inertia) / self.mass.max(1e-12);
+        let eig = SymmetricEigen::new(cov);
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|a, b| eig.eigenvalues[*b].total_cmp(&eig.eigenvalues[*a]));
+        let x = eig.eigenvectors.column(order[0]).into_owned();
+        let y = eig.eigenvectors.column(order[1]).into_owned();
+        // Signs are arbitrary in an eigenbasis; fix them so the same stone gets the same frame.
+        let x = if x
+            .iter()
+            .map(|c| c.abs())
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .is_some_and(|(i, _)| x[i] < 0.0)
+        {
+            -x
+        } else {
+            x
+        };
+        let y = if y
+            .iter()
+            .map(|c| c.abs())
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .is_some_and(|(i, _)| y[i] < 0.0)
+        {
+            -y
+        } else {
+            y
+        };
+        let z = x.cross(&y);
+        let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+        Isometry3::from_parts(
+            Translation3::from(self.centre_of_mass.coords),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+
     /// For the wire: the inertia's six independent terms, the density recovered.
     pub fn to_wire(&self) -> cairn_protocol::messages::MassProperties {
         let i = &self.inertia;

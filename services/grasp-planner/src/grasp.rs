@@ -36,6 +36,8 @@ pub struct StoneToMove {
     /// Near-planar faces: (outward unit normal, centroid), stone frame. Empty: the principal
     /// axes stand in.
     pub faces: Vec<(Vector3<f64>, Point3<f64>)>,
+    /// A jaw axis to try first, stone frame: mapping's grasp hint for a stone never scanned.
+    pub hint_jaw: Option<Vector3<f64>>,
     pub world_from_stone: Isometry3<f64>,
 }
 
@@ -229,8 +231,9 @@ fn perpendiculars(axis: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
     (u, axis.cross(&u))
 }
 
-/// The jaw axes to try, stone frame: across each pair of near-opposite faces (larger faces
-/// first), or the principal axes (z, the thinnest, first) without faces.
+/// The jaw axes to try, stone frame: a detection's hint first, then across each pair of
+/// near-opposite faces (larger faces first), or the principal axes (z, the thinnest, first)
+/// without faces.
 fn jaw_axes(stone: &StoneToMove, max_opposition: f64) -> Vec<Vector3<f64>> {
     let mut axes = Vec::new();
     for (i, (a, _)) in stone.faces.iter().enumerate() {
@@ -244,6 +247,9 @@ fn jaw_axes(stone: &StoneToMove, max_opposition: f64) -> Vec<Vector3<f64>> {
     }
     if axes.is_empty() {
         axes = vec![Vector3::z(), Vector3::y(), Vector3::x()];
+    }
+    if let Some(hint) = stone.hint_jaw.and_then(|h| h.try_normalize(1e-9)) {
+        axes.insert(0, hint);
     }
     axes
 }

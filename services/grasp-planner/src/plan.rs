@@ -86,6 +86,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                         Some((n, Point3::from(f.centroid)))
                     })
                     .collect(),
+                hint_jaw: None,
                 world_from_stone,
             })
         }
@@ -94,8 +95,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
             density,
             density_std_dev,
         } => {
-            // A stone never scanned: the cluster's hull, in a frame at its centre of mass along
-            // the world's axes.
+            // A stone never scanned: the cluster's hull, in its principal frame.
             let points = detection
                 .points
                 .to_vec("subject.detection.points")
@@ -106,7 +106,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                 .collect();
             let (vertices, triangles) = parry3d::transformation::try_convex_hull(&hull_points)
                 .map_err(|e| decode_error("subject.detection.points", format!("no hull: {e:?}")))?;
-            let mut mesh = Mesh {
+            let mesh = Mesh {
                 vertices: vertices
                     .iter()
                     .map(|v| Point3::new(v.x as f64, v.y as f64, v.z as f64))
@@ -116,19 +116,35 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
             let mass = mesh
                 .mass_properties(*density)
                 .map_err(|e| decode_error("subject.detection.points", e))?;
-            mesh.translate(&-mass.centre_of_mass.coords);
+            // The stone frame is the hull's principal frame, as a model's is, so that the jaw
+            // axes tried without faces (the principal axes) are the stone's, not the world's.
+            let world_from_stone = mass.principal_frame();
+            let stone_from_world = world_from_stone.inverse();
+            let mesh = Mesh {
+                vertices: mesh.vertices.iter().map(|v| stone_from_world * v).collect(),
+                triangles: mesh.triangles,
+            };
+            let to_stone = stone_from_world.rotation.to_rotation_matrix();
+            let inertia = to_stone.matrix() * mass.inertia * to_stone.matrix().transpose();
+            // The hint's jaw axis (the gripper frame's y), in the stone frame.
+            let hint_jaw = match &detection.grasp_hint {
+                Some(hint) => {
+                    let world_from_grasp =
+                        isometry_from_pose("subject.detection.grasp_hint", &hint.world_from_grasp)
+                            .map_err(|e| decode_error("subject.detection.grasp_hint.world_from_grasp", e))?;
+                    Some(stone_from_world.rotation * (world_from_grasp.rotation * Vector3::y()))
+                }
+                None => None,
+            };
             Ok(StoneToMove {
+                hint_jaw,
                 id: detection.detection_id.clone(),
                 mass_std_dev: mass.mass * density_std_dev / density,
                 mass: mass.mass,
-                inertia: mass.inertia,
+                inertia,
                 faces: Vec::new(),
                 mesh,
-                world_from_stone: Isometry3::translation(
-                    mass.centre_of_mass.x,
-                    mass.centre_of_mass.y,
-                    mass.centre_of_mass.z,
-                ),
+                world_from_stone,
             })
         }
     }

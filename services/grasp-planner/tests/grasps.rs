@@ -99,6 +99,7 @@ fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f6
         mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
         inertia: shape.mass.inertia,
         faces: Vec::new(),
+        hint_jaw: None,
         world_from_stone,
     }
 }

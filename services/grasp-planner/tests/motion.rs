@@ -80,6 +80,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
             mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
             inertia: shape.mass.inertia,
             faces: Vec::new(),
+            hint_jaw: None,
             world_from_stone: pick,
         };
         let start = Joints {

@@ -5,7 +5,7 @@
 use cairn_geometry::grid::PointGrid;
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError};
 use cairn_geometry::registration::{Fpfh, fpfh_features};
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 // Ordered maps: their iteration order, and so the faces, edges and descriptors built from them,
 // must not change from one run to the next (a HashMap iterates in a per-process random order).
 use std::collections::BTreeMap;
@@ -147,7 +147,7 @@ pub fn build(mesh: &Mesh, density: &RockDensity, params: &ModelParams) -> Result
     let mesh = clean(mesh);
     check_closed(&mesh)?;
     let raw = mesh.mass_properties(density)?;
-    let input_from_stone = principal_frame(&raw);
+    let input_from_stone = raw.principal_frame();
     let stone_from_input = input_from_stone.inverse();
     let stone_mesh = Mesh {
         vertices: mesh.vertices.iter().map(|v| stone_from_input * v).collect(),
@@ -168,48 +168,6 @@ pub fn build(mesh: &Mesh, density: &RockDensity, params: &ModelParams) -> Result
         edges,
         convex_parts,
     })
-}
-
-/// The principal frame from the solid's second moments (the inertia's eigenvectors): x along
-/// the direction of largest extent, z along the smallest, right-handed.
-fn principal_frame(mass: &MassProps) -> Isometry3<f64> {
-    // The covariance of the solid, from inertia about the centre of mass: C = tr(I)/2 − I, / m.
-    let inertia = mass.inertia;
-    let cov = (Matrix3::identity() * inertia.trace() / 2.0 - inertia) / mass.mass.max(1e-12);
-    let eig = SymmetricEigen::new(cov);
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|a, b| eig.eigenvalues[*b].total_cmp(&eig.eigenvalues[*a]));
-    let x = eig.eigenvectors.column(order[0]).into_owned();
-    let y = eig.eigenvectors.column(order[1]).into_owned();
-    // Signs are arbitrary in an eigenbasis; fix them so the same stone gets the same frame.
-    let x = if x
-        .iter()
-        .map(|c| c.abs())
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(&b.1))
-        .is_some_and(|(i, _)| x[i] < 0.0)
-    {
-        -x
-    } else {
-        x
-    };
-    let y = if y
-        .iter()
-        .map(|c| c.abs())
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(&b.1))
-        .is_some_and(|(i, _)| y[i] < 0.0)
-    {
-        -y
-    } else {
-        y
-    };
-    let z = x.cross(&y);
-    let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
-    Isometry3::from_parts(
-        Translation3::from(mass.centre_of_mass.coords),
-        UnitQuaternion::from_rotation_matrix(&rotation),
-    )
 }
 
 fn triangle_normals(mesh: &Mesh) -> Vec<(Vector3<f64>, f64)> {
