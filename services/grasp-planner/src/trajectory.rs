@@ -259,6 +259,64 @@ pub struct MotionStone<'a> {
     pub inertia: nalgebra::Matrix3<f64>,
 }
 
+/// Tilts from the vertical at which the held stone's approach to its place is tried, rad.
+const APPROACH_TILTS: [f64; 2] = [0.35, 0.7];
+/// Azimuths tried at each tilt.
+const APPROACH_AZIMUTHS: usize = 8;
+/// Sweep step along an approach, m.
+const APPROACH_STEP: f64 = 0.05;
+
+/// The directions (world, unit, pointing away from the place) along which the held stone may
+/// come down to its place, clearest first: the vertical, and tilted ones at every azimuth. Each
+/// is swept back from the place pose, from one step off (where the stone touches its bed), to
+/// the lift height; its clearance is how far the stone's hull stays `clearance` from the map
+/// and the stones. Ties keep the vertical first, so an open site gets the paper's approach.
+pub fn place_approaches(
+    scene: &mut Scene,
+    held: &Held,
+    world_from_gripper_place: &Isometry3<f64>,
+    params: &GraspPlannerParams,
+    ignore: &[&str],
+) -> Vec<Vector3<f64>> {
+    let world_from_stone = world_from_gripper_place * held.gripper_from_stone;
+    let mut directions = vec![Vector3::z()];
+    for tilt in APPROACH_TILTS {
+        for k in 0..APPROACH_AZIMUTHS {
+            let azimuth = k as f64 * std::f64::consts::TAU / APPROACH_AZIMUTHS as f64;
+            directions.push(Vector3::new(
+                tilt.sin() * azimuth.cos(),
+                tilt.sin() * azimuth.sin(),
+                tilt.cos(),
+            ));
+        }
+    }
+    let steps = (params.lift_height / APPROACH_STEP).ceil().max(1.0) as usize;
+    let mut scored: Vec<(f64, usize, Vector3<f64>)> = directions
+        .into_iter()
+        .enumerate()
+        .map(|(i, direction)| {
+            let mut free = 0.0;
+            for k in 1..=steps {
+                let distance = (k as f64 * APPROACH_STEP).min(params.lift_height);
+                let pose =
+                    Isometry3::translation(direction.x * distance, direction.y * distance, direction.z * distance)
+                        * world_from_stone;
+                if scene
+                    .hull_hits(held.hull, held.radius, &pose, params.clearance, ignore)
+                    .is_some()
+                {
+                    break;
+                }
+                free = distance;
+            }
+            (free, i, direction)
+        })
+        .collect();
+    // Clearest first; among equals, the order above (the vertical, then the lesser tilts).
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    scored.into_iter().map(|(_, _, d)| d).collect()
+}
+
 /// Plans the `phases` of moving a stone with `grasp` from the joints `start`: each arm segment
 /// a checked quintic, the gripper's commands and the walks between them.
 #[allow(clippy::too_many_arguments)]
@@ -297,6 +355,13 @@ pub fn plan_motion(
         },
     };
     let moved = [stone.id];
+    // Swept before the arm's checks borrow the scene.
+    let approaches = match &grasp.place {
+        Some(place) if wants(Phase::PrePlace) => {
+            place_approaches(scene, &held, &place.world_from_gripper, params, &moved)
+        }
+        _ => Vec::new(),
+    };
     let mut go = |phase: Phase,
                   chassis: &Isometry3<f64>,
                   pose: &Isometry3<f64>,
@@ -400,18 +465,35 @@ pub fn plan_motion(
             chassis = place.world_from_chassis;
         }
         if wants(Phase::PrePlace) {
-            let pose = up(&place.world_from_gripper, params.lift_height);
-            go(
-                Phase::PrePlace,
-                &chassis,
-                &pose,
-                grasp.contact_width,
-                &mut joints,
-                true,
-                &always,
-                &moved,
-                &mut steps,
-            )?;
+            // From the clearest direction that the arm reaches and that checks clear.
+            let mut last = None;
+            for direction in &approaches {
+                let pose = Isometry3::translation(
+                    direction.x * params.lift_height,
+                    direction.y * params.lift_height,
+                    direction.z * params.lift_height,
+                ) * place.world_from_gripper;
+                match go(
+                    Phase::PrePlace,
+                    &chassis,
+                    &pose,
+                    grasp.contact_width,
+                    &mut joints,
+                    true,
+                    &always,
+                    &moved,
+                    &mut steps,
+                ) {
+                    Ok(()) => {
+                        last = None;
+                        break;
+                    }
+                    Err(e) => last = Some(e),
+                }
+            }
+            if let Some(e) = last {
+                return Err(e);
+            }
         }
         if wants(Phase::Place) {
             go(
@@ -451,4 +533,60 @@ pub fn plan_motion(
         }
     }
     Ok(steps)
+}
+
+#[cfg(test)]
+mod tests {
+    // Test code: an unwrap that fails is a failed test.
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+    use crate::scene::{LocalizedStone, hull_of};
+    use cairn_geometry::mesh::cuboid;
+    use nalgebra::Point3;
+
+    /// A 40 cm cube held at the gripper, set down at the origin (its base on the ground).
+    fn approaches_with(obstacles: &[LocalizedStone]) -> Vec<Vector3<f64>> {
+        let mesh = cuboid(Vector3::new(0.2, 0.2, 0.2));
+        let hull = hull_of(&mesh).unwrap();
+        let held = Held {
+            hull: &hull,
+            radius: mesh.radius(),
+            gripper_from_stone: Isometry3::identity(),
+            id: "held",
+            mass: 100.0,
+            inertia: nalgebra::Matrix3::identity(),
+            contact_centre: Point3::origin(),
+            pads: Pads {
+                grip_force: 1.0,
+                friction: 0.5,
+                patch_radius: grip::MIN_PATCH_RADIUS,
+            },
+        };
+        let ground: Vec<Point3<f64>> = (-20..=20)
+            .flat_map(|i| (-20..=20).map(move |j| Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0)))
+            .collect();
+        let mut scene = Scene::new(&ground, obstacles, None, 0.02);
+        let params = GraspPlannerParams::default();
+        let place = Isometry3::translation(0.0, 0.0, 0.21);
+        place_approaches(&mut scene, &held, &place, &params, &[])
+    }
+
+    #[test]
+    fn an_open_place_is_approached_from_above() {
+        assert_eq!(approaches_with(&[])[0], Vector3::z());
+    }
+
+    #[test]
+    fn a_place_under_an_overhang_is_approached_from_the_open_side() {
+        // A slab 25 cm over the held stone, reaching over its +x edge: straight down is blocked.
+        let slab = LocalizedStone {
+            id: "slab".into(),
+            world_from_stone: Isometry3::translation(0.7, 0.0, 0.75),
+            mesh: cuboid(Vector3::new(0.6, 0.6, 0.1)),
+        };
+        let best = approaches_with(&[slab])[0];
+        assert!(best.z < 0.99, "{best:?}");
+        assert!(best.x < 0.0, "away from the slab: {best:?}");
+    }
 }
