@@ -1,6 +1,7 @@
 //! The benchmarks behind `cairn bench`: each suite adds figures to a report, which prints one
 //! line per figure and writes the same figures as JSON. Later issues add suites to `SUITES`.
 
+mod grasp_planner;
 mod mapping;
 mod protocol;
 mod scanning;
@@ -59,6 +60,7 @@ pub const SUITES: &[Suite] = &[
     ("mapping", mapping::run),
     ("scanning", scanning::run),
     ("wall_planner", wall_planner::run),
+    ("grasp_planner", grasp_planner::run),
 ];
 
 /// Timing of a repeated operation.

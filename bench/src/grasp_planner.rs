@@ -1,0 +1,226 @@
+//! Grasp and motion planning time, through the rpcs' own entry points (`plan::plan_grasp` and
+//! `plan::plan_motion`, as the node calls them): 20 boulders of the generator's range lying in a
+//! ring 5.5–6.5 m round the machine, each to be picked (its neighbours and the full map as
+//! obstacles) and set down on open ground 5 m behind it, with the full pick-and-place motion.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use cairn_geometry::convert::pose_from_isometry;
+use cairn_geometry::kinematics::Joints;
+use cairn_geometry::mesh::Mesh;
+use cairn_grasp_planner::plan::{PlanError, plan_grasp, plan_motion};
+use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
+use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
+use cairn_scanning::RockDensity;
+use cairn_site_config::{SiteConfig, StonePreset};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use crate::Report;
+
+const STONES: u32 = 20;
+
+fn lying(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    let lowest = mesh
+        .vertices
+        .iter()
+        .map(|v| (rotation * v).z)
+        .fold(f64::INFINITY, f64::min);
+    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
+}
+
+fn percentile(values: &mut [f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    values[((values.len() - 1) as f64 * q).round() as usize]
+}
+
+fn code_of(error: &PlanError) -> String {
+    use cairn_fabric::RpcRefusal;
+    let code: RpcCode = error.code();
+    code.as_str().to_string()
+}
+
+pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
+    let shapes = cairn_sim::stones::generate(
+        StonePreset::Boulders,
+        STONES,
+        31,
+        cairn_sim::stones::Rock {
+            density: site.inventory.density(),
+            density_std_dev: site.inventory.density_std_dev(),
+        },
+    )?;
+    let density = RockDensity::exact(site.inventory.density());
+    // Models from the true meshes, placed where the true stones lie.
+    let mut models: Vec<StoneModel> = Vec::new();
+    let mut points: Vec<[f32; 3]> = Vec::new();
+    for i in -90..=90 {
+        for j in -90..=90 {
+            points.push([i as f32 * 0.1, j as f32 * 0.1, 0.0]);
+        }
+    }
+    for (k, shape) in shapes.iter().enumerate() {
+        let angle = k as f64 * std::f64::consts::TAU / STONES as f64;
+        let radius = 5.5 + (k % 3) as f64 * 0.5;
+        let world_from_true = lying(&shape.mesh, radius * angle.cos(), radius * angle.sin(), angle * 1.7);
+        let geometry = cairn_scanning::model::build(&shape.mesh, &density, &Default::default())?;
+        let mut model = cairn_scanning::wire::model_to_wire(
+            &shape.id,
+            &geometry,
+            ModelProvenance::Imported {
+                file: "true mesh".into(),
+            },
+        );
+        model.world_from_stone = Some(pose_from_isometry(&(world_from_true * geometry.input_from_stone)));
+        for (p, _) in shape.mesh.sample_surface(0.05)? {
+            let w = world_from_true * p;
+            points.push([w.x as f32, w.y as f32, w.z as f32]);
+        }
+        models.push(model);
+    }
+    let map = PointCloud::from_points(&points);
+    let start = Joints {
+        boom: 0.6,
+        stick: -1.6,
+        wrist_tilt: -0.5,
+        ..Joints::default()
+    };
+    let start = JointState {
+        names: Joints::NAMES.iter().map(|n| n.to_string()).collect(),
+        positions: start.to_array().to_vec(),
+        velocities: Vec::new(),
+        efforts: Vec::new(),
+    };
+    let phases = vec![
+        MotionPhase::PreGrasp,
+        MotionPhase::Grasp,
+        MotionPhase::Lift,
+        MotionPhase::Transfer,
+        MotionPhase::PrePlace,
+        MotionPhase::Place,
+        MotionPhase::Release,
+        MotionPhase::Retreat,
+    ];
+    let (mut grasp_s, mut motion_s, mut total_s) = (Vec::new(), Vec::new(), Vec::new());
+    let mut failures: BTreeMap<String, usize> = BTreeMap::new();
+    let started = Instant::now();
+    for (k, model) in models.iter().enumerate() {
+        let Some(world_from_stone) = model.world_from_stone else {
+            continue;
+        };
+        // Set down on open ground inside the ring, 5 m across from where it lies.
+        let angle = k as f64 * std::f64::consts::TAU / STONES as f64 + std::f64::consts::PI;
+        let mut place = world_from_stone;
+        place.translation = [2.0 * angle.cos(), 2.0 * angle.sin(), world_from_stone.translation[2]];
+        let obstacles: Vec<StoneModel> = models
+            .iter()
+            .filter(|m| m.stone_id != model.stone_id)
+            .cloned()
+            .collect();
+        let subject = GraspSubject::Model {
+            model: Box::new(model.clone()),
+            world_from_stone,
+        };
+        let request = PlanGraspRequest {
+            subject: subject.clone(),
+            world_from_stone_place: Some(place),
+            map: map.clone(),
+            obstacles: obstacles.clone(),
+            keep_out: Vec::new(),
+            start: start.clone(),
+            world_from_chassis: Pose::IDENTITY,
+        };
+        let t = Instant::now();
+        let grasps = match plan_grasp(&request, site) {
+            Ok(reply) => reply.grasps,
+            Err(e) => {
+                *failures.entry(format!("grasp_{}", code_of(&e))).or_default() += 1;
+                continue;
+            }
+        };
+        let grasp_time = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let mut last = None;
+        let mut planned = false;
+        for grasp in grasps {
+            let motion = PlanMotionRequest {
+                grasp,
+                subject: subject.clone(),
+                phases: phases.clone(),
+                map: map.clone(),
+                obstacles: obstacles.clone(),
+                start: start.clone(),
+                world_from_chassis: Pose::IDENTITY,
+            };
+            match plan_motion(&motion, site) {
+                Ok(_) => {
+                    planned = true;
+                    break;
+                }
+                Err(e) => last = Some(code_of(&e)),
+            }
+        }
+        let motion_time = t.elapsed().as_secs_f64();
+        if !planned {
+            *failures
+                .entry(format!("motion_{}", last.unwrap_or_else(|| "none".into())))
+                .or_default() += 1;
+            continue;
+        }
+        grasp_s.push(grasp_time);
+        motion_s.push(motion_time);
+        total_s.push(grasp_time + motion_time);
+    }
+    let planned = total_s.len();
+    out.add(
+        "grasp_planner/planned",
+        planned as f64,
+        "stones",
+        format!(
+            "of {STONES}: a grasp and the full pick-and-place motion, each stone's neighbours and the map as obstacles"
+        ),
+    );
+    for (reason, count) in &failures {
+        out.add(
+            format!("grasp_planner/failed_{reason}"),
+            *count as f64,
+            "stones",
+            "by the last refusal's code",
+        );
+    }
+    out.add(
+        "grasp_planner/plan_median",
+        percentile(&mut total_s.clone(), 0.5),
+        "s",
+        "grasp + full motion per stone, one thread (target ≤ 0.2)",
+    );
+    out.add(
+        "grasp_planner/plan_p95",
+        percentile(&mut total_s, 0.95),
+        "s",
+        "grasp + full motion",
+    );
+    out.add(
+        "grasp_planner/grasp_median",
+        percentile(&mut grasp_s, 0.5),
+        "s",
+        "plan_grasp alone",
+    );
+    out.add(
+        "grasp_planner/motion_median",
+        percentile(&mut motion_s, 0.5),
+        "s",
+        "plan_motion, the grasps in rank order until one plans",
+    );
+    out.add(
+        "grasp_planner/suite_time",
+        started.elapsed().as_secs_f64(),
+        "s",
+        "every stone",
+    );
+    Ok(())
+}
