@@ -755,6 +755,22 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     if let Ok(path) = std::env::var("CAIRN_WALL_OBJ") {
         std::fs::write(path, &outcome.obj)?;
     }
+    // The site's own design with its own inventory's size, and an arc.
+    if let Some(design) = site.design.wall_design("site") {
+        let count = match &site.inventory {
+            cairn_site_config::InventoryConfig::Simulated { count, .. } => *count,
+            _ => 24,
+        };
+        let outcome = build_wall(&config(site, "site", design.clone(), count, 7))?;
+        report(out, "site_design", &outcome, &design);
+    }
+    let mut arc = cairn_wall_planner::design::straight_wall(5.0, 2.5, 1.6, 0.9);
+    if let DesignShape::Wall(spec) = &mut arc.shape {
+        spec.plan = cairn_protocol::messages::PlanCurve::Arc { radius: 8.0 };
+    }
+    let outcome = build_wall(&config(site, "arc", arc.clone(), 40, 7))?;
+    report(out, "arc_40", &outcome, &arc);
+
     // How the first plan's time grows with the inventory and with the wall's length.
     let series = [
         ("first_plan_10_stones", 5.0, 10),
@@ -779,7 +795,7 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         "wall_planner/suite_time",
         started.elapsed().as_secs_f64(),
         "s",
-        "both builds and the first-plan series",
+        "every build and the first-plan series",
     );
     Ok(())
 }
