@@ -146,6 +146,11 @@ pub fn settle(params: &WallPlannerParams, ground: &(HeightField, Pose), placed: 
         .collect()
 }
 
+/// A candidate whose box has moved this far is rolling off, m: its check stops there.
+const GONE: f64 = 0.5;
+/// Steps between those checks.
+const GONE_CHECK_STEPS: usize = 6;
+
 /// Simulates `candidate` at `design_from_stone` on the as-built wall.
 pub fn check(
     params: &WallPlannerParams,
@@ -180,8 +185,18 @@ pub fn check(
     }
     let body = add_stone(&mut world, candidate, design_from_stone, true, checked_friction(params));
     let steps = (params.physics_time_s * params.physics_hz).ceil() as usize;
-    for _ in 0..steps {
+    for step in 0..steps {
         world.step();
+        // A stone that has rolled this far fails whatever the rest of the time holds: stop
+        // spending it (a rolling boulder is the dearest thing to simulate).
+        if step % GONE_CHECK_STEPS == 0
+            && world
+                .bodies
+                .get(body)
+                .is_some_and(|b| displacement(candidate, design_from_stone, &isometry_from_parry(b.position())) > GONE)
+        {
+            break;
+        }
     }
     let end = |h: RigidBodyHandle| world.bodies.get(h).map(|b| isometry_from_parry(b.position()));
     let settled = end(body).unwrap_or(*design_from_stone);
