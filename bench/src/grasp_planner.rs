@@ -106,6 +106,8 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         MotionPhase::Retreat,
     ];
     let (mut grasp_s, mut motion_s, mut total_s) = (Vec::new(), Vec::new(), Vec::new());
+    // Collision queries' time and all planning time, over the stones planned.
+    let (mut collision_sum, mut planning_sum) = (0.0, 0.0);
     let mut failures: BTreeMap<String, usize> = BTreeMap::new();
     let started = Instant::now();
     for (k, model) in models.iter().enumerate() {
@@ -135,8 +137,14 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
             world_from_chassis: Pose::IDENTITY,
         };
         let t = Instant::now();
+        // Collision time and planning time of the grasp plan and the motion plan that worked.
+        let (mut collision, mut planning) = (0.0, 0.0);
         let grasps = match plan_grasp(&request, site) {
-            Ok(reply) => reply.grasps,
+            Ok(reply) => {
+                collision += reply.timings.collision_s;
+                planning += reply.timings.total_s;
+                reply.grasps
+            }
             Err(e) => {
                 *failures.entry(format!("grasp_{}", code_of(&e))).or_default() += 1;
                 continue;
@@ -157,7 +165,9 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
                 world_from_chassis: Pose::IDENTITY,
             };
             match plan_motion(&motion, site) {
-                Ok(_) => {
+                Ok(reply) => {
+                    collision += reply.timings.collision_s;
+                    planning += reply.timings.total_s;
                     planned = true;
                     break;
                 }
@@ -171,6 +181,8 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
                 .or_default() += 1;
             continue;
         }
+        collision_sum += collision;
+        planning_sum += planning;
         grasp_s.push(grasp_time);
         motion_s.push(motion_time);
         total_s.push(grasp_time + motion_time);
@@ -215,6 +227,12 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         percentile(&mut motion_s, 0.5),
         "s",
         "plan_motion, the grasps in rank order until one plans",
+    );
+    out.add(
+        "grasp_planner/collision_share",
+        collision_sum / planning_sum.max(1e-12),
+        "share",
+        "of plan_grasp's and the successful plan_motion's time spent in collision queries",
     );
     out.add(
         "grasp_planner/suite_time",

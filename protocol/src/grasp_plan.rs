@@ -144,6 +144,17 @@ pub struct PlannedGrasp {
 pub struct PlanGraspReply {
     /// The best first.
     pub grasps: Vec<PlannedGrasp>,
+    /// Where the planner's time went.
+    #[serde(default)]
+    pub timings: PlanTimings,
+}
+
+/// A grasp or motion plan's time, and the part of it spent in collision queries, s.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct PlanTimings {
+    pub total_s: f64,
+    pub collision_s: f64,
 }
 
 /// A phase of the pick-and-place motion, in the order they run.
@@ -199,6 +210,8 @@ pub enum MotionStep {
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 pub struct PlanMotionReply {
     pub steps: Vec<MotionStep>,
+    #[serde(default)]
+    pub timings: PlanTimings,
 }
 
 /// What is out of bounds in a request, naming the field.

@@ -9,7 +9,7 @@ use cairn_geometry::machine_limits::ARM;
 use cairn_geometry::mesh::Mesh;
 use cairn_protocol::grasp_plan::{
     ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionPhase, MotionStep, PlanGraspReply,
-    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlannedGrasp, RequestProblem,
+    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlanTimings, PlannedGrasp, RequestProblem,
 };
 use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, StoneModel, TrajectoryPoint,
@@ -262,6 +262,7 @@ fn wire_phase(phase: Phase) -> MotionPhase {
 /// `plan_grasp` checks its ends. Trajectory and command ids count from 1 in the reply's order;
 /// the sequencer gives them its own when it sends them.
 pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<PlanMotionReply, PlanError> {
+    let started = std::time::Instant::now();
     request.check()?;
     let stone = stone_of(&request.subject)?;
     let obstacles = obstacles_of(&request.obstacles)?;
@@ -366,12 +367,19 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
             },
         })
         .collect();
-    Ok(PlanMotionReply { steps })
+    Ok(PlanMotionReply {
+        steps,
+        timings: PlanTimings {
+            total_s: started.elapsed().as_secs_f64(),
+            collision_s: scene.collision_time.as_secs_f64(),
+        },
+    })
 }
 
 /// Plans `request` on `site`'s machine: the best grasp and its ranked alternatives, or why
 /// there is none.
 pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanGraspReply, PlanError> {
+    let started = std::time::Instant::now();
     request.check()?;
     let stone = stone_of(&request.subject)?;
     let obstacles = obstacles_of(&request.obstacles)?;
@@ -416,7 +424,12 @@ pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanG
         params,
     };
     let (grasps, _) = plan_grasps(&problem, &mut scene)?;
+    let timings = PlanTimings {
+        total_s: started.elapsed().as_secs_f64(),
+        collision_s: scene.collision_time.as_secs_f64(),
+    };
     Ok(PlanGraspReply {
+        timings,
         grasps: grasps
             .iter()
             .map(|g| PlannedGrasp {
