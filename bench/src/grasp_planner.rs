@@ -8,27 +8,16 @@ use std::time::Instant;
 
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::kinematics::Joints;
-use cairn_geometry::mesh::Mesh;
 use cairn_grasp_planner::plan::{PlanError, plan_grasp, plan_motion};
 use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
 use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
 use cairn_scanning::RockDensity;
+use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::{SiteConfig, StonePreset};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::Report;
 
 const STONES: u32 = 20;
-
-fn lying(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
-    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-    let lowest = mesh
-        .vertices
-        .iter()
-        .map(|v| (rotation * v).z)
-        .fold(f64::INFINITY, f64::min);
-    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
-}
 
 fn percentile(values: &mut [f64], q: f64) -> f64 {
     if values.is_empty() {
@@ -66,7 +55,7 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     for (k, shape) in shapes.iter().enumerate() {
         let angle = k as f64 * std::f64::consts::TAU / STONES as f64;
         let radius = 5.5 + (k % 3) as f64 * 0.5;
-        let world_from_true = lying(&shape.mesh, radius * angle.cos(), radius * angle.sin(), angle * 1.7);
+        let world_from_true = lying_on_flat(&shape.mesh, radius * angle.cos(), radius * angle.sin(), angle * 1.7);
         let geometry = cairn_scanning::model::build(&shape.mesh, &density, &Default::default())?;
         let mut model = cairn_scanning::wire::model_to_wire(
             &shape.id,

@@ -756,7 +756,7 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         std::fs::write(path, &outcome.obj)?;
     }
     // The site's own design with its own inventory's size, and an arc.
-    if let Some(design) = site.design.wall_design("site") {
+    if let Ok(design) = cairn_wall_planner::design_from_site(&site.design, "site") {
         let count = match &site.inventory {
             cairn_site_config::InventoryConfig::Simulated { count, .. } => *count,
             _ => 24,

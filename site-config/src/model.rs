@@ -143,46 +143,6 @@ pub enum DesignConfig {
 }
 
 impl DesignConfig {
-    /// The parametric wall on the wire, placed on the site (`None` for a mesh design, which the
-    /// planner reads from its file).
-    pub fn wall_design(&self, design_id: &str) -> Option<cairn_protocol::messages::Design> {
-        use cairn_protocol::messages::{Design, DesignShape, PlanCurve, Pose, WallSpec};
-        let DesignConfig::Wall {
-            length,
-            height,
-            base_width,
-            top_width,
-            position,
-            heading_deg,
-            arc_radius,
-            finished_ends,
-            ..
-        } = self
-        else {
-            return None;
-        };
-        let half_yaw = heading_deg.to_radians() / 2.0;
-        Some(Design {
-            design_id: design_id.to_string(),
-            world_from_design: Pose {
-                translation: *position,
-                rotation_xyzw: [0.0, 0.0, half_yaw.sin(), half_yaw.cos()],
-            },
-            shape: DesignShape::Wall(WallSpec {
-                length: *length,
-                height: *height,
-                base_width: *base_width,
-                top_width: *top_width,
-                batter_deg: Self::derived_batter_deg(*base_width, *top_width, *height),
-                plan: match arc_radius {
-                    Some(radius) => PlanCurve::Arc { radius: *radius },
-                    None => PlanCurve::Straight,
-                },
-                finished_ends: *finished_ends,
-            }),
-        })
-    }
-
     /// The batter of a parametric wall, from its widths and height.
     pub fn derived_batter_deg(base_width: f64, top_width: f64, height: f64) -> f64 {
         (((base_width - top_width) / 2.0) / height).atan().to_degrees()

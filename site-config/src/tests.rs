@@ -267,33 +267,3 @@ fn lockstep_bounds_name_their_field_and_the_table_may_be_left_out() {
     let without = with(|t| t.replace("[sim.lockstep]\nlag_s = 0.2\ntimeout_s = 2.0\n", "")).unwrap();
     assert_eq!(without.sim.lockstep, crate::params::LockstepParams::default());
 }
-
-#[test]
-fn the_site_wall_goes_on_the_wire_placed_and_curved_as_the_file_says() {
-    use cairn_protocol::messages::{DesignShape, PlanCurve};
-    let mut site = SiteConfig::embedded_default().unwrap();
-    if let DesignConfig::Wall {
-        position,
-        heading_deg,
-        arc_radius,
-        ..
-    } = &mut site.design
-    {
-        *position = [1.0, 2.0, 0.5];
-        *heading_deg = 90.0;
-        *arc_radius = Some(12.0);
-    }
-    let design = site.design.wall_design("w").unwrap();
-    assert_eq!(design.world_from_design.translation, [1.0, 2.0, 0.5]);
-    let [x, y, z, w] = design.world_from_design.rotation_xyzw;
-    // A quarter turn about z.
-    assert!(x.abs() < 1e-12 && y.abs() < 1e-12 && (z - w).abs() < 1e-12 && (w - 0.5f64.sqrt()).abs() < 1e-12);
-    let DesignShape::Wall(spec) = design.shape else {
-        panic!("a wall")
-    };
-    assert_eq!(spec.plan, PlanCurve::Arc { radius: 12.0 });
-    assert!(
-        (spec.batter_deg - DesignConfig::derived_batter_deg(spec.base_width, spec.top_width, spec.height)).abs()
-            < 1e-12
-    );
-}

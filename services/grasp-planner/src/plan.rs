@@ -180,6 +180,24 @@ pub fn map_of(map: &PointCloud) -> Result<Vec<Point3<f64>>, PlanError> {
         .collect())
 }
 
+/// What both rpcs decode alike: the stone, the localized stones, the map and the chassis now.
+type DecodedScene = (StoneToMove, Vec<LocalizedStone>, Vec<Point3<f64>>, Isometry3<f64>);
+
+fn decode_scene(
+    subject: &GraspSubject,
+    obstacles: &[StoneModel],
+    map: &PointCloud,
+    world_from_chassis: &cairn_protocol::messages::Pose,
+) -> Result<DecodedScene, PlanError> {
+    Ok((
+        stone_of(subject)?,
+        obstacles_of(obstacles)?,
+        map_of(map)?,
+        isometry_from_pose("world_from_chassis", world_from_chassis)
+            .map_err(|e| decode_error("world_from_chassis", e))?,
+    ))
+}
+
 /// The machine's joints from a joint state (joints it does not name stay 0).
 pub fn joints_of(state: &JointState) -> Joints {
     let mut a = [0.0; 6];
@@ -264,11 +282,12 @@ fn wire_phase(phase: Phase) -> MotionPhase {
 pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<PlanMotionReply, PlanError> {
     let started = std::time::Instant::now();
     request.check()?;
-    let stone = stone_of(&request.subject)?;
-    let obstacles = obstacles_of(&request.obstacles)?;
-    let map = map_of(&request.map)?;
-    let world_from_chassis = isometry_from_pose("world_from_chassis", &request.world_from_chassis)
-        .map_err(|e| decode_error("world_from_chassis", e))?;
+    let (stone, obstacles, map, world_from_chassis) = decode_scene(
+        &request.subject,
+        &request.obstacles,
+        &request.map,
+        &request.world_from_chassis,
+    )?;
     let ground = world_from_chassis.translation.z;
     let wire = &request.grasp;
     let pick = grasp_end("grasp.pick", &wire.pick, ground)?;
@@ -381,11 +400,12 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
 pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanGraspReply, PlanError> {
     let started = std::time::Instant::now();
     request.check()?;
-    let stone = stone_of(&request.subject)?;
-    let obstacles = obstacles_of(&request.obstacles)?;
-    let map = map_of(&request.map)?;
-    let world_from_chassis = isometry_from_pose("world_from_chassis", &request.world_from_chassis)
-        .map_err(|e| decode_error("world_from_chassis", e))?;
+    let (stone, obstacles, map, world_from_chassis) = decode_scene(
+        &request.subject,
+        &request.obstacles,
+        &request.map,
+        &request.world_from_chassis,
+    )?;
     let place = match &request.world_from_stone_place {
         Some(p) => Some(
             isometry_from_pose("world_from_stone_place", p).map_err(|e| decode_error("world_from_stone_place", e))?,

@@ -7,12 +7,12 @@
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
 use cairn_geometry::kinematics::{Joints, check_limits};
-use cairn_geometry::mesh::Mesh;
 use cairn_grasp_planner::grasp::{GraspError, GraspProblem, MachineNow, StoneToMove, gripper_hits, plan_grasps};
 use cairn_grasp_planner::scene::{LocalizedStone, Scene};
+use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{SiteConfig, StonePreset};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 
 fn stones(count: u32, seed: u64) -> Vec<cairn_sim::stones::StoneShape> {
     cairn_sim::stones::generate(
@@ -25,17 +25,6 @@ fn stones(count: u32, seed: u64) -> Vec<cairn_sim::stones::StoneShape> {
         },
     )
     .unwrap()
-}
-
-/// A stone resting on z = 0 at (x, y), turned by `yaw`.
-fn lying(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
-    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-    let lowest = mesh
-        .vertices
-        .iter()
-        .map(|v| (rotation * v).z)
-        .fold(f64::INFINITY, f64::min);
-    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
 }
 
 /// The map: ground every 0.1 m over the area, and each stone's surface every 0.05 m.
@@ -118,7 +107,7 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
             let distance = 5.5 + (i % 3) as f64 * 0.5;
             LocalizedStone {
                 id: shape.id.clone(),
-                world_from_stone: lying(
+                world_from_stone: lying_on_flat(
                     &shape.mesh,
                     distance * bearing.cos(),
                     distance * bearing.sin(),
@@ -205,7 +194,7 @@ fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
     let centre = [6.5, 0.0];
     let target = LocalizedStone {
         id: target_shape.id.clone(),
-        world_from_stone: lying(&target_shape.mesh, centre[0], centre[1], 0.0),
+        world_from_stone: lying_on_flat(&target_shape.mesh, centre[0], centre[1], 0.0),
         mesh: target_shape.mesh.clone(),
     };
     // Neighbours pressed against it on every side, nearer than a jaw's thickness.
@@ -216,7 +205,7 @@ fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
         let d = r + shape.mesh.radius() * 0.6;
         placed.push(LocalizedStone {
             id: shape.id.clone(),
-            world_from_stone: lying(
+            world_from_stone: lying_on_flat(
                 &shape.mesh,
                 centre[0] + d * angle.cos(),
                 centre[1] + d * angle.sin(),
@@ -250,7 +239,7 @@ fn a_stone_too_heavy_for_the_pads_is_refused_as_no_force_closure() {
     let shape = &stones(1, 9)[0];
     let target = LocalizedStone {
         id: shape.id.clone(),
-        world_from_stone: lying(&shape.mesh, 6.5, 0.0, 0.0),
+        world_from_stone: lying_on_flat(&shape.mesh, 6.5, 0.0, 0.0),
         mesh: shape.mesh.clone(),
     };
     let cloud = map(std::slice::from_ref(&target), [6.5, 0.0], 4.0);
@@ -280,8 +269,8 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
     let shapes = stones(6, 33);
     let mut placed_ok = 0;
     for shape in &shapes {
-        let pick = lying(&shape.mesh, 7.0, 2.0, 0.3);
-        let place = lying(&shape.mesh, -5.0, 5.0, 1.2);
+        let pick = lying_on_flat(&shape.mesh, 7.0, 2.0, 0.3);
+        let place = lying_on_flat(&shape.mesh, -5.0, 5.0, 1.2);
         let target = LocalizedStone {
             id: shape.id.clone(),
             world_from_stone: pick,

@@ -12,19 +12,10 @@ use cairn_grasp_planner::scene::{LocalizedStone, Scene, hull_of};
 use cairn_grasp_planner::trajectory::{MotionStone, Phase, Step, knots, plan_motion};
 use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_sim::machine::Controller;
+use cairn_sim::stones::lying_on_flat;
 use cairn_sim::world::SimWorld;
 use cairn_site_config::{SiteConfig, StonePreset};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-
-fn lying(mesh: &cairn_geometry::mesh::Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
-    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-    let lowest = mesh
-        .vertices
-        .iter()
-        .map(|v| (rotation * v).z)
-        .fold(f64::INFINITY, f64::min);
-    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
-}
+use nalgebra::{Isometry3, Point3};
 
 #[test]
 fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
@@ -48,8 +39,8 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
     site.sim.terrain_relief = 0.0;
     let mut planned = 0;
     for shape in &shapes {
-        let pick = lying(&shape.mesh, 6.0, 1.0, 0.4);
-        let place = lying(&shape.mesh, 1.0, 6.0, 2.0);
+        let pick = lying_on_flat(&shape.mesh, 6.0, 1.0, 0.4);
+        let place = lying_on_flat(&shape.mesh, 1.0, 6.0, 2.0);
         let target = LocalizedStone {
             id: shape.id.clone(),
             world_from_stone: pick,

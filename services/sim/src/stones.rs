@@ -3,7 +3,7 @@
 
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError, icosphere};
 use cairn_site_config::StonePreset;
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -27,6 +27,18 @@ pub struct Rock {
 /// nominal density (so the shapes do not depend on the spread), then takes its own true density,
 /// drawn around the nominal one (normal, clipped at 3σ): its true mass is what a scan at the
 /// nominal density cannot know.
+/// Where a stone lies on level ground at z = 0: at (x, y), turned `yaw` rad about the vertical
+/// from its mesh's frame, its lowest point on the ground (for tests and benchmarks).
+pub fn lying_on_flat(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
+    let lowest = mesh
+        .vertices
+        .iter()
+        .map(|v| (rotation * v).z)
+        .fold(f64::INFINITY, f64::min);
+    Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
+}
+
 pub fn generate(preset: StonePreset, count: u32, seed: u64, rock: Rock) -> Result<Vec<StoneShape>, MeshError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     // A stream of its own, so that the shapes stay those of the seed whatever the spread.
