@@ -8,8 +8,8 @@ use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::ARM;
 use cairn_geometry::mesh::Mesh;
 use cairn_protocol::grasp_plan::{
-    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionPhase, MotionStep, PlanGraspReply,
-    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlanTimings, PlannedGrasp, RequestProblem,
+    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionStep, PlanGraspReply, PlanGraspRequest,
+    PlanMotionReply, PlanMotionRequest, PlanTimings, PlannedGrasp, RequestProblem,
 };
 use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, StoneModel, TrajectoryPoint,
@@ -20,7 +20,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 use crate::grasp::{Grasp, GraspEnd, GraspError, GraspProblem, GraspScore, MachineNow, StoneToMove, plan_grasps};
 use crate::scene::{LocalizedStone, Scene, hull_of};
 use crate::station::{KeepOut, Station};
-use crate::trajectory::{MotionError, MotionStone, Phase, Step, knots, plan_motion as plan_steps};
+use crate::trajectory::{MotionError, MotionStone, Step, knots, plan_motion as plan_steps};
 
 /// Why `plan_grasp` refused.
 #[derive(Debug, thiserror::Error)]
@@ -249,32 +249,6 @@ fn grasp_end(what: &str, end: &GraspEndpoint, ground: f64) -> Result<GraspEnd, P
     })
 }
 
-fn phase_of(phase: MotionPhase) -> Phase {
-    match phase {
-        MotionPhase::PreGrasp => Phase::PreGrasp,
-        MotionPhase::Grasp => Phase::Grasp,
-        MotionPhase::Lift => Phase::Lift,
-        MotionPhase::Transfer => Phase::Transfer,
-        MotionPhase::PrePlace => Phase::PrePlace,
-        MotionPhase::Place => Phase::Place,
-        MotionPhase::Release => Phase::Release,
-        MotionPhase::Retreat => Phase::Retreat,
-    }
-}
-
-fn wire_phase(phase: Phase) -> MotionPhase {
-    match phase {
-        Phase::PreGrasp => MotionPhase::PreGrasp,
-        Phase::Grasp => MotionPhase::Grasp,
-        Phase::Lift => MotionPhase::Lift,
-        Phase::Transfer => MotionPhase::Transfer,
-        Phase::PrePlace => MotionPhase::PrePlace,
-        Phase::Place => MotionPhase::Place,
-        Phase::Release => MotionPhase::Release,
-        Phase::Retreat => MotionPhase::Retreat,
-    }
-}
-
 /// Plans `request` on `site`'s machine: the arm's trajectories, the gripper's commands and the
 /// walks from the joints now through the grasp's phases, each arm segment checked as
 /// `plan_grasp` checks its ends. Trajectory and command ids count from 1 in the reply's order;
@@ -330,7 +304,6 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
     let params = &site.grasp_planner;
     let mut scene = Scene::new(&map, &obstacles, Some(&moved), params.own_points_margin);
     let model = MachineModel::new(site.machine.clone());
-    let phases: Vec<Phase> = request.phases.iter().map(|p| phase_of(*p)).collect();
     let steps = plan_steps(
         &model,
         &site.limits,
@@ -340,7 +313,7 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
         &grasp,
         &held,
         &joints_of(&request.start),
-        &phases,
+        &request.phases,
     )?;
     let mut id = 0u64;
     let mut next_id = || {
@@ -358,7 +331,7 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
                 },
             },
             Step::Arm { phase, segment, .. } => MotionStep::Arm {
-                phase: wire_phase(*phase),
+                phase: *phase,
                 trajectory: JointTrajectory {
                     trajectory_id: next_id(),
                     joint_names: ARM.iter().map(|s| s.to_string()).collect(),
@@ -373,7 +346,7 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
                 },
             },
             Step::Gripper { phase, close, force } => MotionStep::Gripper {
-                phase: wire_phase(*phase),
+                phase: *phase,
                 command: GripperCommand {
                     command_id: next_id(),
                     action: if *close {

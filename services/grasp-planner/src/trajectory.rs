@@ -14,7 +14,7 @@ use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::{self, ARM, TrajectoryProblem};
 use cairn_site_config::LimitsConfig;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Translation3, Vector3};
 use parry3d::shape::ConvexPolyhedron;
 
 use crate::grasp::gripper_hits;
@@ -224,18 +224,9 @@ pub enum Step {
     Walk { station: crate::station::Station },
 }
 
-/// The phases of a pick and place, in order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Phase {
-    PreGrasp,
-    Grasp,
-    Lift,
-    Transfer,
-    PrePlace,
-    Place,
-    Release,
-    Retreat,
-}
+/// The phases of a pick and place, in order: the wire's own enum, so that a request's phases
+/// and a reply's steps need no translation.
+pub use cairn_protocol::grasp_plan::MotionPhase as Phase;
 
 /// Why a motion could not be planned.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -298,9 +289,7 @@ pub fn place_approaches(
             let mut free = 0.0;
             for k in 1..=steps {
                 let distance = (k as f64 * APPROACH_STEP).min(params.lift_height);
-                let pose =
-                    Isometry3::translation(direction.x * distance, direction.y * distance, direction.z * distance)
-                        * world_from_stone;
+                let pose = Translation3::from(direction * distance) * world_from_stone;
                 if scene
                     .hull_hits(held.hull, held.radius, &pose, params.clearance, ignore)
                     .is_some()
@@ -468,11 +457,7 @@ pub fn plan_motion(
             // From the clearest direction that the arm reaches and that checks clear.
             let mut last = None;
             for direction in &approaches {
-                let pose = Isometry3::translation(
-                    direction.x * params.lift_height,
-                    direction.y * params.lift_height,
-                    direction.z * params.lift_height,
-                ) * place.world_from_gripper;
+                let pose = Translation3::from(direction * params.lift_height) * place.world_from_gripper;
                 match go(
                     Phase::PrePlace,
                     &chassis,

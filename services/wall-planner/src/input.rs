@@ -71,12 +71,7 @@ fn convex_hull(vertices: &[Point3<f64>]) -> (Vec<Point3<f64>>, Vec<[u32; 3]>) {
 }
 
 /// The hull facets (coplanar hull triangles merged) over which the origin projects.
-pub fn resting_normals(vertices: &[Point3<f64>]) -> Vec<Vector3<f64>> {
-    let (hull, triangles) = convex_hull(vertices);
-    resting_normals_of_hull(&hull, &triangles)
-}
-
-fn resting_normals_of_hull(hull: &[Point3<f64>], triangles: &[[u32; 3]]) -> Vec<Vector3<f64>> {
+fn resting_normals(hull: &[Point3<f64>], triangles: &[[u32; 3]]) -> Vec<Vector3<f64>> {
     let p = |i: u32| hull[i as usize];
     let mut facets: Vec<(Vector3<f64>, bool)> = Vec::new();
     for t in triangles {
@@ -247,7 +242,7 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
     }
     let radius = mesh.radius();
     let (hull, hull_triangles) = convex_hull(&mesh.vertices);
-    let resting_normals = resting_normals_of_hull(&hull, &hull_triangles);
+    let resting_normals = resting_normals(&hull, &hull_triangles);
     let outline = hull.into_iter().chain(convex_parts.iter().flatten().copied()).collect();
     let facets = mesh
         .triangles

@@ -56,11 +56,8 @@ fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
     out
 }
 
-fn displacement(stone: &Stone, from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
-    box_corners(stone)
-        .iter()
-        .map(|c| (from * c - to * c).norm())
-        .fold(0.0, f64::max)
+fn displacement(corners: &[Point3<f64>; 8], from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
+    corners.iter().map(|c| (from * c - to * c).norm()).fold(0.0, f64::max)
 }
 
 fn add_stone(
@@ -184,6 +181,7 @@ pub fn check(
         }
     }
     let body = add_stone(&mut world, candidate, design_from_stone, true, checked_friction(params));
+    let corners = box_corners(candidate);
     let steps = (params.physics_time_s * params.physics_hz).ceil() as usize;
     for step in 0..steps {
         world.step();
@@ -193,7 +191,7 @@ pub fn check(
             && world
                 .bodies
                 .get(body)
-                .is_some_and(|b| displacement(candidate, design_from_stone, &isometry_from_parry(b.position())) > GONE)
+                .is_some_and(|b| displacement(&corners, design_from_stone, &isometry_from_parry(b.position())) > GONE)
         {
             break;
         }
@@ -207,11 +205,15 @@ pub fn check(
         .unwrap_or((f64::INFINITY, f64::INFINITY));
     let placed_displacement = dynamic
         .iter()
-        .map(|(h, p)| end(*h).map_or(f64::INFINITY, |to| displacement(&p.stone, &p.design_from_stone, &to)))
+        .map(|(h, p)| {
+            end(*h).map_or(f64::INFINITY, |to| {
+                displacement(&box_corners(&p.stone), &p.design_from_stone, &to)
+            })
+        })
         .fold(0.0, f64::max);
     Verdict {
         design_from_stone: settled,
-        candidate_displacement: displacement(candidate, design_from_stone, &settled),
+        candidate_displacement: displacement(&corners, design_from_stone, &settled),
         placed_displacement,
         // NaN speeds fail this on purpose.
         at_rest: speed + spin * candidate.radius < params.rest_speed,

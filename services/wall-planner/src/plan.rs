@@ -335,21 +335,11 @@ pub fn plan_next(
         c.pose = pose;
         match heuristics(&ctx, stone, shapes, c.face, &c.pose) {
             // Keypoints near each other often fit a stone into the same place: one is enough.
-            Ok(())
-                if !survivors
-                    .iter()
-                    .any(|o: &Candidate| o.stone == c.stone && same_place(&o.pose, &c.pose)) =>
-            {
-                survivors.push(c)
-            }
+            Ok(()) if !has_place(&survivors, &c) => survivors.push(c),
             Ok(()) => {}
             Err(why) => {
                 drops[c.stone].count(why);
-                if why == Reject::Unsupported
-                    && !tippers
-                        .iter()
-                        .any(|o: &Candidate| o.stone == c.stone && same_place(&o.pose, &c.pose))
-                {
+                if why == Reject::Unsupported && !has_place(&tippers, &c) {
                     tippers.push(c);
                 }
             }
@@ -634,6 +624,11 @@ fn settle_in_place(
 /// Poses within 2 cm and 3° of each other put a stone in the same place.
 fn same_place(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
     (a.translation.vector - b.translation.vector).norm() < 0.02 && a.rotation.angle_to(&b.rotation) < 3f64.to_radians()
+}
+
+/// Whether `list` already puts `c`'s stone in `c`'s place.
+fn has_place(list: &[Candidate], c: &Candidate) -> bool {
+    list.iter().any(|o| o.stone == c.stone && same_place(&o.pose, &c.pose))
 }
 
 fn alternatives(request: &PlanNextRequest, params: &WallPlannerParams) -> usize {
