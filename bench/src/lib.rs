@@ -3,6 +3,7 @@
 
 mod grasp_planner;
 mod mapping;
+pub mod pick_place;
 mod protocol;
 mod scanning;
 mod sim;
@@ -61,6 +62,7 @@ pub const SUITES: &[Suite] = &[
     ("scanning", scanning::run),
     ("wall_planner", wall_planner::run),
     ("grasp_planner", grasp_planner::run),
+    ("pick_place", pick_place::run),
 ];
 
 /// Timing of a repeated operation.

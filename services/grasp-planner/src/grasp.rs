@@ -251,8 +251,28 @@ fn jaw_axes(stone: &StoneToMove, max_opposition: f64) -> Vec<Vector3<f64>> {
     if let Some(hint) = stone.hint_jaw.and_then(|h| h.try_normalize(1e-9)) {
         axes.insert(0, hint);
     }
-    axes
+    // An axis a little off level, levelled: with level jaws the approach can be vertical, and
+    // a vertical tool axis lets the arm come from any bearing, while one that leans even a
+    // degree fixes the arm's plane, and so the only stations, to two headings. The jaws
+    // close a few degrees off the faces' normals; the contact check judges whether that holds.
+    // After the faces' own axes, so that they keep their place in the hypothesis budget.
+    let stone_from_world = stone.world_from_stone.rotation.inverse();
+    let mut levelled = axes.clone();
+    for axis in axes {
+        let world = stone.world_from_stone.rotation * axis;
+        let tilt = world.z.clamp(-1.0, 1.0).asin().abs();
+        if tilt > 1e-6
+            && tilt <= LEVELLING_DEG.to_radians()
+            && let Some(level) = Vector3::new(world.x, world.y, 0.0).try_normalize(1e-9)
+        {
+            levelled.push(stone_from_world * level);
+        }
+    }
+    levelled
 }
+
+/// Jaw axes within this of level are also tried levelled, degrees.
+const LEVELLING_DEG: f64 = 15.0;
 
 /// Everything a hypothesis needs from the request.
 pub struct GraspProblem<'a> {
@@ -281,6 +301,7 @@ fn reach_end(
     opening: f64,
     from: &GraspEnd,
     ignore: &[&str],
+    may_turn: bool,
     counts: &mut StationCounts,
 ) -> Result<GraspEnd, EndFailure> {
     let m = &problem.machine;
@@ -313,14 +334,29 @@ fn reach_end(
             let fallback = from.world_from_chassis.translation.z;
             station.world_from_chassis(scene.ground_height(station.position[0], station.position[1], fallback))
         };
-        match solve_either_way(
-            m.model,
-            &world_from_chassis,
-            world_from_gripper,
-            opening,
-            limits(m),
-            &from.joints,
-        ) {
+        // At the pick the jaws may close either way round; at the place the grasp made fixes
+        // the gripper's pose, and turning it half would turn the stone with it.
+        let solved = if may_turn {
+            solve_either_way(
+                m.model,
+                &world_from_chassis,
+                world_from_gripper,
+                opening,
+                limits(m),
+                &from.joints,
+            )
+        } else {
+            cairn_geometry::inverse::solve(
+                m.model,
+                &world_from_chassis,
+                world_from_gripper,
+                opening,
+                limits(m),
+                &from.joints,
+            )
+            .map(|joints| (joints, *world_from_gripper))
+        };
+        match solved {
             Ok((joints, used)) => {
                 if let Some(hit) = gripper_hits(
                     m.model,
@@ -476,7 +512,12 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                 u * angle.cos() + v * angle.sin()
             })
             .collect();
-        // The approach the arm takes from where it stands, first.
+        // The most vertical approach across this axis (straight down for level jaws), first.
+        let down = world_from_stone.rotation.inverse() * -Vector3::z();
+        if let Some(steepest) = (down - jaw * jaw.dot(&down)).try_normalize(1e-6) {
+            approaches.insert(0, steepest);
+        }
+        // The approach the arm takes from where it stands, before it.
         let world_jaw = world_from_stone.rotation * jaw;
         if let Ok(Some(axis)) = approach_in_plane(
             m.model,
@@ -558,6 +599,7 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                     approach_opening,
                     &start,
                     &[],
+                    true,
                     &mut counts.stations,
                 ) {
                     Ok(end) => end,
@@ -604,6 +646,7 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                             c.width,
                             &pick,
                             &ignore_moved,
+                            false,
                             &mut counts.stations,
                         ) {
                             Ok(end) => Some(end),

@@ -313,6 +313,7 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
         &grasp,
         &held,
         &joints_of(&request.start),
+        &world_from_chassis,
         &request.phases,
     )?;
     let mut id = 0u64;

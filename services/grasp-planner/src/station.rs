@@ -115,6 +115,16 @@ pub fn candidates(
         ((params.station_max_distance - params.station_min_distance) / params.station_ring_step).floor() as usize;
     let footprint = chassis_footprint(geometry);
     let lateral = geometry.cabin_from_boom[1];
+    // The walk keeps the clearance too: the machine judges the walk by the stones as they
+    // truly are, and a model's bounding circle is only an estimate of them.
+    let padded: Vec<GroundObstacle> = ground
+        .stones
+        .iter()
+        .map(|s| GroundObstacle {
+            radius: s.radius + params.station_clearance,
+            ..s.clone()
+        })
+        .collect();
     let mut found: Vec<(f64, Station)> = Vec::new();
     for &yaw in &headings {
         let (h, n) = (
@@ -145,7 +155,7 @@ pub fn candidates(
                 counts.on_the_wall += 1;
                 continue;
             }
-            let blocked = walk_blocked(geometry, from, [x, y], ground.stones).is_some()
+            let blocked = walk_blocked(geometry, from, [x, y], &padded).is_some()
                 || ground.keep_out.iter().any(|k| {
                     k.walk_distance(from, [x, y]) < clear
                         && k.walk_distance(from, [x, y]) < k.distance(from[0], from[1])

@@ -19,6 +19,7 @@ use parry3d::shape::ConvexPolyhedron;
 
 use crate::grasp::gripper_hits;
 use crate::scene::Scene;
+use crate::station::Station;
 
 /// The minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and its first two derivatives' peaks.
 fn quintic(tau: f64) -> f64 {
@@ -306,8 +307,15 @@ pub fn place_approaches(
     scored.into_iter().map(|(_, _, d)| d).collect()
 }
 
-/// Plans the `phases` of moving a stone with `grasp` from the joints `start`: each arm segment
-/// a checked quintic, the gripper's commands and the walks between them.
+/// Whether two stations are the same within a centimetre and a tenth of a degree.
+fn same_station(a: &Station, b: &Station) -> bool {
+    let turn = (a.yaw - b.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    (a.position[0] - b.position[0]).hypot(a.position[1] - b.position[1]) < 0.01 && turn.abs() < 0.1f64.to_radians()
+}
+
+/// Plans the `phases` of moving a stone with `grasp` from the joints `start`, the chassis at
+/// `world_from_chassis_now`: each arm segment a checked quintic, the gripper's commands and
+/// the walks between them (first to the pick's station, when it is another).
 #[allow(clippy::too_many_arguments)]
 pub fn plan_motion(
     model: &MachineModel,
@@ -318,12 +326,18 @@ pub fn plan_motion(
     grasp: &crate::grasp::Grasp,
     stone: &MotionStone,
     start: &Joints,
+    world_from_chassis_now: &Isometry3<f64>,
     phases: &[Phase],
 ) -> Result<Vec<Step>, MotionError> {
     use cairn_geometry::inverse::solve;
     let wants = |p: Phase| phases.contains(&p);
     let pick = &grasp.pick;
     let mut steps = Vec::new();
+    // The pick may need another station than where the machine stands: walk there first.
+    let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
+    if picking && !same_station(&Station::of(world_from_chassis_now), &pick.station) {
+        steps.push(Step::Walk { station: pick.station });
+    }
     let mut joints = *start;
     let mut chassis = pick.world_from_chassis;
     let ground = pick.world_from_chassis.translation.z;
@@ -449,7 +463,7 @@ pub fn plan_motion(
     ];
     if place_phases.iter().any(|p| wants(*p)) {
         let place = grasp.place.as_ref().ok_or(MotionError::NoPlace)?;
-        if wants(Phase::Transfer) && place.station != pick.station {
+        if wants(Phase::Transfer) && !same_station(&place.station, &pick.station) {
             steps.push(Step::Walk { station: place.station });
             chassis = place.world_from_chassis;
         }

@@ -127,6 +127,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
                 g,
                 &held,
                 &start,
+                &Isometry3::identity(),
                 &phases,
             )
             .map_err(|e| why.push(e.to_string()))

@@ -1,7 +1,8 @@
 //! Scripted runs of the twin for tests, benchmarks and data export: what a sequencer would
 //! command, driven in-process and as fast as the machine can step.
 
-use cairn_protocol::messages::{Alert, JointTrajectory, TrajectoryPoint};
+use cairn_protocol::grasp_plan::{MotionPhase, MotionStep};
+use cairn_protocol::messages::{Alert, GripperAction, JointTrajectory, Severity, TrajectoryPoint};
 
 use crate::twin::{Command, Emitted, Twin};
 
@@ -68,6 +69,151 @@ pub fn execute_trajectory(
         on_step(twin, twin.elapsed_ns(), &out);
     }
     Ok(())
+}
+
+/// Alert codes after which a pick-and-place cannot go on: the stone is not (or no longer) held,
+/// or the machine stopped by itself.
+const MOTION_FAILURES: [&str; 5] = ["grasp_failed", "grasp_empty", "grasp_lost", "watchdog", "estop"];
+
+/// How long a walk to another station may take, simulated ns.
+const WALK_DEADLINE_NS: u64 = 180_000_000_000;
+/// How long the jaws may take to open or to close on a stone, simulated ns.
+const JAWS_DEADLINE_NS: u64 = 30_000_000_000;
+/// How often a sequencer re-sends the running command to feed the watchdog, ns.
+const FEED_NS: u64 = 100_000_000;
+
+/// Why a scripted motion stopped before its end: the phase it was in and what the machine
+/// said (a refusal, `grasp_failed`, `grasp_lost`, ...; `motion_timeout` for a step that did
+/// not finish within its deadline).
+#[derive(Debug, Clone)]
+pub struct MotionFailure {
+    pub phase: Option<MotionPhase>,
+    pub alert: Alert,
+}
+
+impl std::fmt::Display for MotionFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let phase = self.phase.map(|p| format!("{p:?}")).unwrap_or_else(|| "walk".into());
+        write!(f, "{phase}: {} ({})", self.alert.code, self.alert.message)
+    }
+}
+
+/// Runs a grasp planner's motion (walks, arm segments, gripper commands) step by step as a
+/// sequencer would, feeding the watchdog, and hands every step's output to `on_step` with the
+/// phase it belongs to (`None` while walking). Stops at the first refusal, at an alert that ends
+/// the pick-and-place (`MOTION_FAILURES`), or at a step that overruns its deadline.
+pub fn execute_motion(
+    twin: &mut Twin,
+    steps: &[MotionStep],
+    mut on_step: impl FnMut(&Twin, Option<MotionPhase>, &Emitted),
+) -> Result<(), MotionFailure> {
+    let failure = |phase, alert: Alert| MotionFailure { phase, alert };
+    // The sequencer owns the command ids: a planner numbers each plan from 1, and the machine
+    // takes a known id as a feed of what runs, so each step gets one never used before.
+    let base = 0x6d07_0000_0000_0000 | (twin.elapsed_ns() << 8);
+    let steps: Vec<MotionStep> = steps
+        .iter()
+        .enumerate()
+        .map(|(k, step)| {
+            let mut step = step.clone();
+            let id = base + k as u64;
+            match &mut step {
+                MotionStep::Walk { command } => command.command_id = id,
+                MotionStep::Arm { trajectory, .. } => trajectory.trajectory_id = id,
+                MotionStep::Gripper { command, .. } => command.command_id = id,
+            }
+            step
+        })
+        .collect();
+    let fatal = |out: &Emitted| {
+        out.alerts
+            .iter()
+            .find(|a| MOTION_FAILURES.contains(&a.code.as_str()))
+            .cloned()
+    };
+    for step in &steps {
+        match step {
+            MotionStep::Walk { command } => {
+                let deadline = twin.elapsed_ns() + WALK_DEADLINE_NS;
+                let mut next_feed = 0;
+                loop {
+                    let now = twin.elapsed_ns();
+                    if now >= deadline {
+                        return Err(failure(None, timeout_alert("the walk", WALK_DEADLINE_NS)));
+                    }
+                    if now >= next_feed {
+                        if let Some(refusal) = twin.command(Command::Chassis(command.clone())) {
+                            return Err(failure(None, refusal));
+                        }
+                        next_feed = now + FEED_NS;
+                    }
+                    let out = twin.step();
+                    on_step(twin, None, &out);
+                    if let Some(alert) = fatal(&out) {
+                        return Err(failure(None, alert));
+                    }
+                    if out.alerts.iter().any(|a| a.code == "station_reached") {
+                        break;
+                    }
+                }
+            }
+            MotionStep::Arm { phase, trajectory } => {
+                let mut stopped = None;
+                execute_trajectory(twin, trajectory, |twin, _, out| {
+                    if stopped.is_none() {
+                        stopped = fatal(out);
+                    }
+                    on_step(twin, Some(*phase), out);
+                })
+                .map_err(|refusal| failure(Some(*phase), refusal))?;
+                if let Some(alert) = stopped {
+                    return Err(failure(Some(*phase), alert));
+                }
+            }
+            MotionStep::Gripper { phase, command } => {
+                let deadline = twin.elapsed_ns() + JAWS_DEADLINE_NS;
+                let mut next_feed = 0;
+                let mut commanded = false;
+                loop {
+                    let now = twin.elapsed_ns();
+                    if now >= deadline {
+                        return Err(failure(Some(*phase), timeout_alert("the jaws", JAWS_DEADLINE_NS)));
+                    }
+                    // Re-sent only while the jaws move: a close sent again after the grasp
+                    // would start another.
+                    if now >= next_feed && (!commanded || twin.controller.needs_feeding(now)) {
+                        if let Some(refusal) = twin.command(Command::Gripper(command.clone())) {
+                            return Err(failure(Some(*phase), refusal));
+                        }
+                        commanded = true;
+                        next_feed = now + FEED_NS;
+                    }
+                    let out = twin.step();
+                    on_step(twin, Some(*phase), &out);
+                    if let Some(alert) = fatal(&out) {
+                        return Err(failure(Some(*phase), alert));
+                    }
+                    let done = match command.action {
+                        GripperAction::Close => out.alerts.iter().any(|a| a.code == "grasped"),
+                        GripperAction::Open => !twin.controller.needs_feeding(twin.elapsed_ns()),
+                    };
+                    if done {
+                        break;
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn timeout_alert(what: &str, deadline_ns: u64) -> Alert {
+    Alert {
+        severity: Severity::Warning,
+        code: "motion_timeout".into(),
+        message: format!("{what} did not finish within {} s", deadline_ns / 1_000_000_000),
+        subject: None,
+    }
 }
 
 /// The twin's true surfaces, to measure maps and poses against (tests and benchmarks only).
