@@ -431,10 +431,15 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
                 })
             })
             .collect();
+        // Each with where it lies, as the sequencer's inventory holds it.
         let candidates: Vec<StoneModel> = in_yard
             .iter()
             .filter(|i| !gone.contains(i))
-            .map(|&i| inventory.models[i].clone())
+            .map(|&i| {
+                let mut model = inventory.models[i].clone();
+                model.world_from_stone = world_from_model(&twin, &inventory, i).map(|p| pose_from_isometry(&p));
+                model
+            })
             .collect();
         if candidates.is_empty() {
             outcome.stopped = "inventory_empty".into();
@@ -682,7 +687,11 @@ pub fn report(out: &mut Report, outcome: &PickPlaceOutcome) {
     let executed: Vec<&Attempt> = attempts.iter().filter(|a| !a.outcome.starts_with("plan_")).collect();
     let held = executed
         .iter()
-        .filter(|a| !a.outcome.contains("grasp_failed") && !a.outcome.contains("grasp_lost"))
+        .filter(|a| {
+            !["grasp_failed", "grasp_lost", "grasp_empty"]
+                .iter()
+                .any(|c| a.outcome.ends_with(c))
+        })
         .count();
     out.add(
         "pick_place/in_yard",
@@ -708,7 +717,7 @@ pub fn report(out: &mut Report, outcome: &PickPlaceOutcome) {
         held as f64 / executed.len().max(1) as f64,
         "share",
         format!(
-            "of the {} executed motions (yard and wall), the grasp held from pick to release (target ≥ 0.95)",
+            "of the {} executed motions (yard and wall), the jaws closed on the stone and held it to the release (target ≥ 0.95)",
             executed.len()
         ),
     );

@@ -254,9 +254,9 @@ fn setup(config: &WallBuildConfig) -> anyhow::Result<Setup> {
     })
 }
 
-/// The first plan of `config`'s build alone: how plan time grows with the inventory and the
-/// wall's length.
-pub fn first_plan(config: &WallBuildConfig) -> anyhow::Result<StageTimings> {
+/// The first request of `config`'s build (nothing built yet, every stone a candidate), and the
+/// machine it is planned for.
+pub fn first_request(config: &WallBuildConfig) -> anyhow::Result<(PlanNextRequest, MachineReach)> {
     let setup = setup(config)?;
     let request = PlanNextRequest {
         design: config.design.clone(),
@@ -266,7 +266,14 @@ pub fn first_plan(config: &WallBuildConfig) -> anyhow::Result<StageTimings> {
         seed: config.seed,
         alternatives: 5,
     };
-    match plan_next(&request, &config.params, &setup.machine) {
+    Ok((request, setup.machine))
+}
+
+/// The first plan of `config`'s build alone: how plan time grows with the inventory and the
+/// wall's length.
+pub fn first_plan(config: &WallBuildConfig) -> anyhow::Result<StageTimings> {
+    let (request, machine) = first_request(config)?;
+    match plan_next(&request, &config.params, &machine) {
         Ok(reply) => Ok(reply.timings),
         Err(e) => anyhow::bail!("the first plan of {} was refused: {e}", config.name),
     }

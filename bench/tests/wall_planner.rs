@@ -70,3 +70,63 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
         assert!(outcome.obj.contains(&format!("o {}\n", stone.stone_id)));
     }
 }
+
+/// A stone that lies upside down to its best placement is not offered there: the arm cannot
+/// turn a held stone over (`max_turn_deg`), so every placement it gets keeps its up direction
+/// within the limit of how it lies, or it is refused `needs_flip`; lying as that placement
+/// wants, it is placed.
+#[test]
+fn placements_keep_within_the_turn_the_arm_can_make() {
+    use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+    use cairn_wall_planner::plan_next;
+    use nalgebra::{Isometry3, Vector3};
+
+    let site = SiteConfig::embedded_default().unwrap();
+    let config = config(&site, "turn", straight_wall(3.0, 1.5, 1.8, 1.0), 8, 11);
+    let (request, machine) = cairn_bench::wall_planner::first_request(&config).unwrap();
+    let best = plan_next(&request, &config.params, &machine).unwrap().best;
+    let planned = isometry_from_pose("best", &best.world_from_stone).unwrap();
+    let only = |world_from_stone: Isometry3<f64>| {
+        let mut model = request
+            .candidates
+            .iter()
+            .find(|m| m.stone_id == best.stone_id)
+            .unwrap()
+            .clone();
+        model.world_from_stone = Some(pose_from_isometry(&world_from_stone));
+        cairn_protocol::wall_plan::PlanNextRequest {
+            candidates: vec![model],
+            ..request.clone()
+        }
+    };
+    let up_turn = |from: &Isometry3<f64>, to: &Isometry3<f64>| {
+        let (a, b) = (
+            from.rotation.inverse() * Vector3::z(),
+            to.rotation.inverse() * Vector3::z(),
+        );
+        a.dot(&b).clamp(-1.0, 1.0).acos().to_degrees()
+    };
+    // Upside down, 8 m away.
+    let over = Isometry3::translation(8.0, 0.0, 0.5)
+        * Isometry3::rotation(Vector3::x() * std::f64::consts::PI)
+        * planned.rotation;
+    match plan_next(&only(over), &config.params, &machine) {
+        Ok(reply) => {
+            for p in std::iter::once(&reply.best).chain(&reply.alternatives) {
+                let pose = isometry_from_pose("placement", &p.world_from_stone).unwrap();
+                let turn = up_turn(&over, &pose);
+                assert!(turn <= config.params.max_turn_deg + 1e-6, "turned {turn:.1}°");
+            }
+        }
+        Err(cairn_wall_planner::PlanError::NoCandidate { refused, .. }) => {
+            assert_eq!(refused.len(), 1);
+            assert_eq!(refused[0].reason, "needs_flip", "{:?}", refused[0]);
+        }
+        Err(e) => panic!("{e}"),
+    }
+    // Lying the way the placement wants it, it still goes there (or as well).
+    let upright = Isometry3::translation(8.0, 0.0, 0.5) * planned.rotation;
+    let reply = plan_next(&only(upright), &config.params, &machine).unwrap();
+    let pose = isometry_from_pose("placement", &reply.best.world_from_stone).unwrap();
+    assert!(up_turn(&upright, &pose) <= config.params.max_turn_deg + 1e-6);
+}

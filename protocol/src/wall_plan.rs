@@ -121,7 +121,7 @@ pub struct Placement {
 pub struct StoneRefusal {
     pub stone_id: String,
     /// A stable code: `too_heavy`, `out_of_reach`, `no_match`, `heuristics`, `unstable`,
-    /// `outranked`, `bad_model`.
+    /// `outranked`, `bad_model`, `needs_flip`.
     pub reason: String,
     /// For people: counts of what each stage rejected.
     pub message: String,

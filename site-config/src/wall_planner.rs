@@ -74,6 +74,12 @@ pub struct WallPlannerParams {
     pub stations: Vec<[f64; 3]>,
     /// Alternatives returned after the best when the request asks for none (default 5).
     pub alternatives: u32,
+    /// Largest turn of a stone's up direction from how it lies (its model's
+    /// `world_from_stone`, when the request gives one) to its placement, degrees (default 60,
+    /// the tool axis' reach from vertical; 180 turns the check off): the arm turns a held
+    /// stone freely about the vertical but tilts it only with its tool, so a larger turn
+    /// needs the stone put down on another face and regrasped.
+    pub max_turn_deg: f64,
 }
 
 impl Default for WallPlannerParams {
@@ -108,6 +114,7 @@ impl Default for WallPlannerParams {
             weight_through_stone: 0.3,
             stations: Vec::new(),
             alternatives: 5,
+            max_turn_deg: 60.0,
         }
     }
 }
@@ -175,6 +182,7 @@ impl Check for WallPlannerParams {
         within(p, at, "friction", self.friction, 0.0, 5.0);
         within(p, at, "friction_margin", self.friction_margin, 0.1, 1.0);
         within(p, at, "joint_tolerance", self.joint_tolerance, 0.0, 2.0);
+        within(p, at, "max_turn_deg", self.max_turn_deg, 0.0, 180.0);
         for (name, weight) in [
             ("weight_gap_volume", self.weight_gap_volume),
             ("weight_face_gap", self.weight_face_gap),

@@ -54,6 +54,9 @@ pub struct Stone {
     /// Each mesh triangle's centroid and area-weighted outward normal, stone frame: the exposed
     /// top without the mesh's vertices.
     pub facets: Vec<(Point3<f64>, Vector3<f64>)>,
+    /// The stone frame's direction that points up where the stone lies now, when the model
+    /// says where that is (`world_from_stone`).
+    pub up_where_it_lies: Option<Vector3<f64>>,
 }
 
 /// The convex hull of `vertices`: its vertices and triangles.
@@ -255,7 +258,16 @@ pub fn decode_stone(at: &str, model: &StoneModel) -> Result<Stone, InputError> {
             )
         })
         .collect();
+    let up_where_it_lies = match &model.world_from_stone {
+        Some(pose) => {
+            let world_from_stone = isometry_from_pose("world_from_stone", pose)
+                .map_err(|e| bad(format!("{at}.world_from_stone"), e.to_string()))?;
+            Some(world_from_stone.rotation.inverse() * Vector3::z())
+        }
+        None => None,
+    };
     Ok(Stone {
+        up_where_it_lies,
         resting_normals,
         outline,
         facets,

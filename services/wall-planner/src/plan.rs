@@ -353,8 +353,13 @@ pub fn plan_next(
     let t = Instant::now();
     let mut reachable = Vec::with_capacity(survivors.len());
     let mut unreachable = vec![0u32; stones.len()];
+    let mut overturned = vec![0u32; stones.len()];
     for mut c in survivors {
         let Some(stone) = &stones[c.stone] else { continue };
+        if !within_turn(&ctx, stone, &c.pose) {
+            overturned[c.stone] += 1;
+            continue;
+        }
         if !reach(&ctx, machine, &c.pose) {
             unreachable[c.stone] += 1;
             continue;
@@ -379,7 +384,7 @@ pub fn plan_next(
         let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
             continue;
         };
-        if reach(&ctx, machine, &c.pose) {
+        if within_turn(&ctx, stone, &c.pose) && reach(&ctx, machine, &c.pose) {
             c.score = score(&ctx, stone, shapes, c.face, &c.pose);
             tips.push(c);
         }
@@ -523,6 +528,14 @@ pub fn plan_next(
             (
                 "unstable",
                 format!("{} placement(s) did not settle within the bounds", unstable[s]),
+            )
+        } else if overturned[s] > 0 && unreachable[s] == 0 && tries[s] == 0 && reachable.iter().all(|c| c.stone != s) {
+            (
+                "needs_flip",
+                format!(
+                    "{} placement(s) turn it more than {}° from how it lies: put it down on another face first",
+                    overturned[s], ctx.params.max_turn_deg
+                ),
             )
         } else if unreachable[s] > 0 && tries[s] == 0 && reachable.iter().all(|c| c.stone != s) {
             (
@@ -950,6 +963,17 @@ fn icp_target(ctx: &Context) -> SurfaceTarget {
 
 /// Whether the machine can lift the stone at `pose` from some station (payload is checked on
 /// the stone); with no stations in the site file, reach is not checked.
+/// Whether the placement `pose` (design frame) turns the stone's up direction no further from
+/// how it lies than `max_turn_deg` (true when the request does not say how it lies).
+fn within_turn(ctx: &Context, stone: &Stone, pose: &Isometry3<f64>) -> bool {
+    let Some(up_now) = stone.up_where_it_lies else {
+        return true;
+    };
+    let world_rotation = ctx.wall.world_from_design.rotation * pose.rotation;
+    let up_there = world_rotation.inverse() * Vector3::z();
+    up_now.dot(&up_there).clamp(-1.0, 1.0).acos() <= ctx.params.max_turn_deg.to_radians() + 1e-9
+}
+
 fn reach(ctx: &Context, machine: &MachineReach, pose: &Isometry3<f64>) -> bool {
     let stations = &ctx.params.stations;
     if stations.is_empty() {
