@@ -1,5 +1,6 @@
 //! Mission sequencer: drives map → scan → plan → grasp → place → refine, with a durable journal.
 //! The `cairn` command line that runs every process is the workspace's root package.
 
+pub mod execute;
 pub mod journal;
 pub mod node;

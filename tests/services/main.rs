@@ -13,6 +13,7 @@ mod faults;
 mod grasp_planner;
 mod mapping;
 mod mapping_input;
+mod mission;
 mod scanning;
 mod scanning_input;
 mod sim;
