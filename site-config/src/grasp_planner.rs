@@ -86,6 +86,11 @@ pub struct GraspPlannerParams {
     pub approach_distance: f64,
     /// Lift and pre-place: the stone this far above where it lies, m (default 0.5).
     pub lift_height: f64,
+    /// Before the chassis walks, the held stone's lowest point is raised this high above the
+    /// ground the chassis stands on, or as high as the arm reaches towards it, m (default 1.4:
+    /// over the generator's tallest boulders, 1.1 m, with room for the jaws' tips). The walk
+    /// is checked for the chassis alone; what hangs from the arm must pass over the stones.
+    pub carry_height: f64,
 }
 
 impl Default for GraspPlannerParams {
@@ -120,6 +125,7 @@ impl Default for GraspPlannerParams {
             knot_step_s: 0.1,
             approach_distance: 0.4,
             lift_height: 0.5,
+            carry_height: 1.4,
         }
     }
 }
@@ -198,6 +204,7 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("knot_step_s"), self.knot_step_s, 0.01, 2.0);
         p.in_range(&f("approach_distance"), self.approach_distance, 0.0, 3.0);
         p.in_range(&f("lift_height"), self.lift_height, 0.0, 5.0);
+        p.in_range(&f("carry_height"), self.carry_height, 0.0, 10.0);
     }
 }
 

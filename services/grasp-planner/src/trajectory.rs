@@ -307,6 +307,16 @@ pub fn place_approaches(
     scored.into_iter().map(|(_, _, d)| d).collect()
 }
 
+/// The height of the held stone's lowest hull point with the gripper at `world_from_gripper`.
+fn held_lowest(held: &Held, world_from_gripper: &Isometry3<f64>) -> f64 {
+    let world_from_stone = world_from_gripper * held.gripper_from_stone;
+    held.hull
+        .points()
+        .iter()
+        .map(|p| (world_from_stone * nalgebra::Point3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z))).z)
+        .fold(f64::INFINITY, f64::min)
+}
+
 /// Whether two stations are the same within a centimetre and a tenth of a degree.
 fn same_station(a: &Station, b: &Station) -> bool {
     let turn = (a.yaw - b.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
@@ -333,11 +343,6 @@ pub fn plan_motion(
     let wants = |p: Phase| phases.contains(&p);
     let pick = &grasp.pick;
     let mut steps = Vec::new();
-    // The pick may need another station than where the machine stands: walk there first.
-    let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
-    if picking && !same_station(&Station::of(world_from_chassis_now), &pick.station) {
-        steps.push(Step::Walk { station: pick.station });
-    }
     let mut joints = *start;
     let mut chassis = pick.world_from_chassis;
     let ground = pick.world_from_chassis.translation.z;
@@ -404,6 +409,40 @@ pub fn plan_motion(
         Ok(())
     };
     let always = |_: f64, _: f64| true;
+    // The pick may need another station than where the machine stands: walk there first, the
+    // jaws' tips raised to `carry_height` (the walk is checked for the chassis alone).
+    let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
+    if picking && !same_station(&Station::of(world_from_chassis_now), &pick.station) {
+        let gripper = model.forward(world_from_chassis_now, &joints).world_from_gripper;
+        let tips = gripper.translation.z - model.geometry.jaw_size[0];
+        let rise = world_from_chassis_now.translation.z + params.carry_height - tips;
+        if rise > 0.01 {
+            for share in [1.0, 0.75, 0.5, 0.25] {
+                let pose = up(&gripper, rise * share);
+                let mut trial = steps.clone();
+                let mut at = joints;
+                let opening = joints.gripper;
+                if go(
+                    Phase::PreGrasp,
+                    world_from_chassis_now,
+                    &pose,
+                    opening,
+                    &mut at,
+                    false,
+                    &always,
+                    &[],
+                    &mut trial,
+                )
+                .is_ok()
+                {
+                    steps = trial;
+                    joints = at;
+                    break;
+                }
+            }
+        }
+        steps.push(Step::Walk { station: pick.station });
+    }
     // Resting on its supports in the first half of the lift and the last of the place.
     let after_half = |t: f64, d: f64| t >= d / 2.0;
     let before_half = |t: f64, d: f64| t <= d / 2.0;
@@ -464,6 +503,46 @@ pub fn plan_motion(
     if place_phases.iter().any(|p| wants(*p)) {
         let place = grasp.place.as_ref().ok_or(MotionError::NoPlace)?;
         if wants(Phase::Transfer) && !same_station(&place.station, &pick.station) {
+            // The walk is checked for the chassis alone: first the stone goes up, clear of
+            // the stones it will pass over, as high towards `carry_height` as the arm reaches.
+            let lifted = up(&pick.world_from_gripper, params.lift_height);
+            let lowest = held_lowest(&held, &lifted);
+            let rise = ground + params.carry_height - lowest;
+            if rise > 0.01 {
+                let mut carried = false;
+                for share in [1.0, 0.75, 0.5, 0.25] {
+                    let pose = up(&lifted, rise * share);
+                    let mut trial = steps.clone();
+                    let mut at = joints;
+                    if go(
+                        Phase::Transfer,
+                        &chassis,
+                        &pose,
+                        grasp.contact_width,
+                        &mut at,
+                        true,
+                        &always,
+                        &moved,
+                        &mut trial,
+                    )
+                    .is_ok()
+                    {
+                        steps = trial;
+                        joints = at;
+                        carried = true;
+                        break;
+                    }
+                }
+                if !carried {
+                    return Err(MotionError::Unreachable {
+                        phase: Phase::Transfer,
+                        reason: format!(
+                            "the stone cannot be raised clear to walk ({:.2} m wanted above the ground)",
+                            params.carry_height
+                        ),
+                    });
+                }
+            }
             steps.push(Step::Walk { station: place.station });
             chassis = place.world_from_chassis;
         }

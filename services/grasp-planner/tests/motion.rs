@@ -138,7 +138,28 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
         };
         planned += 1;
         let arms: Vec<_> = steps.iter().filter(|s| matches!(s, Step::Arm { .. })).collect();
-        assert_eq!(arms.len(), 6, "{steps:?}");
+        // One segment per arm phase, in order, and one more before each walk that raises the
+        // jaws (and the stone) clear to walk.
+        let mut phases: Vec<Phase> = arms
+            .iter()
+            .filter_map(|s| match s {
+                Step::Arm { phase, .. } => Some(*phase),
+                _ => None,
+            })
+            .collect();
+        phases.dedup();
+        let walks = steps.iter().filter(|s| matches!(s, Step::Walk { .. })).count();
+        assert!(arms.len() >= 6 && arms.len() <= 6 + walks, "{steps:?}");
+        let wanted = [
+            Phase::PreGrasp,
+            Phase::Grasp,
+            Phase::Lift,
+            Phase::PrePlace,
+            Phase::Place,
+            Phase::Retreat,
+        ];
+        let found: Vec<Phase> = phases.iter().copied().filter(|p| wanted.contains(p)).collect();
+        assert_eq!(found, wanted, "{steps:?}");
         for (k, step) in arms.iter().enumerate() {
             let Step::Arm {
                 segment,
