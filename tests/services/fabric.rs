@@ -77,14 +77,27 @@ async fn a_killed_service_leaves_status_within_the_lease() -> Result<()> {
         "a frozen service took {took:?} to leave with a {lease:?} lease"
     );
 
-    let status = site.cairn(&["status", "--json"]).await?;
-    let rows: Vec<serde_json::Value> = serde_json::from_str(&status)?;
-    for gone in ["mapping", "scanning"] {
-        let row = rows.iter().find(|r| r["service"] == gone).context("row")?;
-        assert_eq!(row["alive"], false, "{row}");
+    // `cairn status` is another session: the router may answer it from its token table a
+    // moment before that catches up with the lease (seen once in several runs on 2 loaded
+    // cores), so status is asked again until it agrees, within another lease.
+    let t = Instant::now();
+    loop {
+        let status = site.cairn(&["status", "--json"]).await?;
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&status)?;
+        let alive = |service: &str| -> Result<bool> {
+            let row = rows.iter().find(|r| r["service"] == service).context("row")?;
+            Ok(row["alive"] == true)
+        };
+        assert!(alive("sim")?, "{status}");
+        if !alive("mapping")? && !alive("scanning")? {
+            break;
+        }
+        assert!(
+            t.elapsed() <= lease * 2,
+            "status still lists a gone service {:?} after its token left: {status}",
+            t.elapsed()
+        );
     }
-    let sim = rows.iter().find(|r| r["service"] == "sim").context("sim row")?;
-    assert_eq!(sim["alive"], true, "{sim}");
     Ok(())
 }
 
