@@ -86,8 +86,9 @@ pub struct Attempt {
     pub kind: &'static str,
     pub stone_id: String,
     /// `placed`, or why not: `plan_grasp_<code>`, `plan_motion_<code>` (no plan for any of the
-    /// placements offered), or the phase and the machine's alert (`lift_grasp_lost`,
-    /// `grasp_grasp_failed`, `walk_path_blocked`, ...).
+    /// placements offered), the phase and the machine's alert (`lift_grasp_lost`,
+    /// `grasp_grasp_failed`, `walk_path_blocked`, ...), or `settled_off` (a wall stone that
+    /// came to rest more than 10 cm from its plan).
     pub outcome: String,
     /// The last refusal's or alert's message, for a person.
     pub detail: String,
@@ -119,7 +120,8 @@ pub struct Collision {
 pub struct PickPlaceOutcome {
     pub available: usize,
     pub attempts: Vec<Attempt>,
-    /// Why the build stopped: `attempts`, `wall_complete`, `no_candidate: …`, `inventory_empty`.
+    /// Why the build stopped: `attempts`, `wall_complete`, `no_candidate: …`, `inventory_empty`,
+    /// `settled_off: …` (a stone came to rest more than `SETTLED_OFF` from its plan).
     pub stopped: String,
     /// Why the inventory phase stopped: `yard_full`, or `none_reachable` (and the last reason).
     pub yard_stopped: String,
@@ -226,6 +228,9 @@ fn ground_under(twin: &Twin, design: &Design) -> anyhow::Result<Ground> {
         elevation: None,
     })
 }
+
+/// A wall stone that comes to rest further than this from its plan has not been placed, m.
+const SETTLED_OFF: f64 = 0.1;
 
 /// How many of the nearest stones the inventory phase tries for each yard spot.
 const YARD_CHOICES: usize = 8;
@@ -486,11 +491,19 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
         let mut attempt = attempt;
         attempt.plan_next_s = plan_next_s;
         attempt.machine_s = (twin.elapsed_ns() - machine_start) as f64 / 1e9;
+        let fell = attempt.outcome == "settled_off";
         if let Some(i) = twin.world.stone_index(&attempt.stone_id) {
             gone.insert(i);
             if attempt.outcome == "placed" {
                 placed.push(i);
             }
+        }
+        if fell {
+            // It lies where the planner's ground does not know it: recovering it is the
+            // sequencer's work (issue #13), so the build stops here.
+            outcome.stopped = format!("settled_off: {} {}", attempt.stone_id, attempt.detail);
+            outcome.attempts.push(attempt);
+            break;
         }
         outcome.attempts.push(attempt);
     }
@@ -657,6 +670,14 @@ fn place_one(
                 .zip(rest)
                 .map(|(r, s)| (r.translation.vector - s.translation.vector).norm());
             attempt.rest_error = rest.map(|r| pose_error(&r, &world_from_planned));
+            // A stone that rolled off its place is not placed: the sequencer has to recover it.
+            if kind == "wall" && attempt.rest_error.is_some_and(|(m, _)| m > SETTLED_OFF) {
+                attempt.outcome = "settled_off".into();
+                attempt.detail = format!(
+                    "came to rest {:.2} m from its plan",
+                    attempt.rest_error.map_or(0.0, |e| e.0)
+                );
+            }
         }
         Err(MotionFailure { phase, alert }) => {
             attempt.outcome = format!("{}_{}", phase_name(phase), alert.code);

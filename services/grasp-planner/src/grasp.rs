@@ -301,7 +301,8 @@ fn reach_end(
     opening: f64,
     from: &GraspEnd,
     ignore: &[&str],
-    may_turn: bool,
+    // The pick: the jaws may close either way round, and the stone lies on the ground.
+    at_pick: bool,
     counts: &mut StationCounts,
 ) -> Result<GraspEnd, EndFailure> {
     let m = &problem.machine;
@@ -309,7 +310,17 @@ fn reach_end(
     let tool = world_from_gripper.rotation * Vector3::x();
     let horizontal = Vector3::new(tool.x, tool.y, 0.0);
     let heading = horizontal.try_normalize(1e-6);
-    let obstacles = scene.ground_obstacles();
+    let mut obstacles = scene.ground_obstacles();
+    // At the pick the stone still lies on the ground: the walk there must pass it as it would
+    // any other (the machine's walk check does). At the place it hangs in the jaws.
+    if at_pick {
+        let at = problem.stone.world_from_stone.translation.vector;
+        obstacles.push(cairn_geometry::machine_limits::GroundObstacle {
+            id: problem.stone.id.clone(),
+            centre: [at.x, at.y],
+            radius: problem.stone.mesh.radius(),
+        });
+    }
     let ground = Ground {
         terrain_size: m.terrain_size,
         stones: &obstacles,
@@ -336,7 +347,7 @@ fn reach_end(
         };
         // At the pick the jaws may close either way round; at the place the grasp made fixes
         // the gripper's pose, and turning it half would turn the stone with it.
-        let solved = if may_turn {
+        let solved = if at_pick {
             solve_either_way(
                 m.model,
                 &world_from_chassis,
