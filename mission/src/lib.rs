@@ -2,5 +2,7 @@
 //! The `cairn` command line that runs every process is the workspace's root package.
 
 pub mod execute;
+pub mod inventory;
 pub mod journal;
 pub mod node;
+pub mod rpc;

@@ -225,3 +225,172 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
     node.close().await;
     Ok(())
 }
+
+/// The inventory step for one stone, over zenoh with the sim, scanning and the grasp planner as
+/// processes: grasped from a detection (its cluster: the stone's upper surface as a sweep sees
+/// it, from the truth), scanned in the jaws into a model that matches the true stone (or
+/// refused `scan_not_closed`), and put back where it lay, the jaws open.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
+    use cairn_mission::inventory::{Scene, scan_detected};
+    use cairn_protocol::messages::StoneDetection;
+
+    let mut site = TestSite::new("inventory", |s| s.sim.speed = 4.0)?;
+    site.start(&[ServiceName::Sim, ServiceName::Scanning, ServiceName::GraspPlanner])
+        .await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+    let count = match &site.config.inventory {
+        cairn_site_config::InventoryConfig::Simulated { count, .. } => *count as usize,
+        cairn_site_config::InventoryConfig::Meshes { .. } => unreachable!(),
+    };
+    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
+    let mut stones: BTreeMap<String, StoneTruth> = BTreeMap::new();
+    let deadline = Instant::now() + EVENT_TIMEOUT;
+    while stones.len() < count {
+        let truth = tokio::time::timeout_at(deadline, next::<StoneTruth>(&truth_sub))
+            .await
+            .context("the stones' truth")??
+            .body;
+        stones.insert(truth.stone_id.clone(), truth);
+    }
+    drop(truth_sub);
+    let machine_sub = subscribe(&session, k.truth_machine()).await?;
+    let machine = next::<MachineTruth>(&machine_sub).await?.body;
+    drop(machine_sub);
+    let here = isometry_from_pose("chassis", &machine.world_from_chassis)?
+        .translation
+        .vector;
+    let stone = stones
+        .values()
+        .min_by(|a, b| {
+            let d = |t: &StoneTruth| {
+                (t.world_from_stone.translation[0] - here.x).hypot(t.world_from_stone.translation[1] - here.y)
+            };
+            d(a).total_cmp(&d(b))
+        })
+        .unwrap()
+        .clone();
+    let world_from_true = isometry_from_pose("truth", &stone.world_from_stone)?;
+    let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
+    // The cluster a sweep would give: the stone's surface that faces up or sideways.
+    let surface: Vec<[f32; 3]> = mesh_of(&stone)
+        .sample_surface(0.05)?
+        .into_iter()
+        .filter(|(_, normal)| (world_from_true.rotation * normal).z > -0.2)
+        .map(|(p, _)| {
+            let p = world_from_true * p;
+            [p.x as f32, p.y as f32, p.z as f32]
+        })
+        .filter(|p| f64::from(p[2]) > terrain.height_at(f64::from(p[0]), f64::from(p[1])) + 0.05)
+        .collect();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    let mut centroid = [0.0; 3];
+    for p in &surface {
+        for a in 0..3 {
+            lo[a] = lo[a].min(f64::from(p[a]));
+            hi[a] = hi[a].max(f64::from(p[a]));
+            centroid[a] += f64::from(p[a]) / surface.len() as f64;
+        }
+    }
+    let detection = StoneDetection {
+        detection_id: "detection-0".into(),
+        points: cairn_protocol::blob::F32x3Blob::from_slice(&surface),
+        centroid,
+        extent: [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
+        grasp_hint: None,
+    };
+    let mut points = Vec::new();
+    for i in -60..=140 {
+        for j in -80..=80 {
+            let (x, y) = (f64::from(i) * 0.1, f64::from(j) * 0.1);
+            points.push([x as f32, y as f32, terrain.height_at(x, y) as f32]);
+        }
+    }
+    points.extend(surface.iter().copied());
+    let map = PointCloud::from_points(&points);
+    let density = site.config.inventory.density();
+    // The other stones as the planner's obstacles: models from their true meshes.
+    let obstacles: Vec<_> = stones
+        .values()
+        .filter(|t| t.stone_id != stone.stone_id)
+        .map(|t| {
+            let geometry = cairn_scanning::model::build(
+                &mesh_of(t),
+                &cairn_scanning::model::RockDensity::exact(density),
+                &Default::default(),
+            )
+            .unwrap();
+            let mut model = cairn_scanning::wire::model_to_wire(
+                &t.stone_id,
+                &geometry,
+                ModelProvenance::Imported {
+                    file: "true mesh".into(),
+                },
+            );
+            let pose = isometry_from_pose("truth", &t.world_from_stone).unwrap() * geometry.input_from_stone;
+            model.world_from_stone = Some(pose_from_isometry(&pose));
+            model
+        })
+        .collect();
+
+    let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
+    let mut link = MachineLink::new(&node).await?;
+    let scene = Scene {
+        map: &map,
+        obstacles: &obstacles,
+        world_from_chassis: machine.world_from_chassis,
+        density,
+        density_std_dev: site.config.inventory.density_std_dev(),
+    };
+    let scanned = scan_detected(&node, &mut link, &stone.stone_id, &detection, &scene)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // Today's scans of a stone held by a planned grasp may not close (the jaws hide its far
+    // end: issue #12, item 7): then scanning refuses it with its code, and it is still put back.
+    match &scanned {
+        Ok(model) => {
+            let volume_error = (model.mass.volume - stone.mass.volume).abs() / stone.mass.volume;
+            eprintln!(
+                "{}: model {:.4} m³, true {:.4} m³",
+                stone.stone_id, model.mass.volume, stone.mass.volume
+            );
+            assert!(volume_error < 0.15, "volume off by {:.0} %", 100.0 * volume_error);
+        }
+        Err(refusal) => {
+            eprintln!("{}: {refusal}", stone.stone_id);
+            assert_eq!(
+                refusal.code(),
+                Some(&cairn_protocol::messages::RpcCode::ScanNotClosed),
+                "{refusal}"
+            );
+        }
+    }
+
+    // Back where it lay, within a few centimetres: its truth, freshly subscribed.
+    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
+    let mut seen = 0;
+    let rest = loop {
+        let truth = next::<StoneTruth>(&truth_sub).await?.body;
+        if truth.stone_id == stone.stone_id {
+            seen += 1;
+            if seen == 3 {
+                break truth;
+            }
+        }
+    };
+    let world_from_rest = isometry_from_pose("rest", &rest.world_from_stone)?;
+    let moved = (world_from_rest.translation.vector - world_from_true.translation.vector).norm();
+    eprintln!("{} put back {moved:.3} m from where it lay", stone.stone_id);
+    assert!(moved < 0.15, "put back {moved:.3} m away");
+    let joints = link.joints_now().await?;
+    let opening = joints
+        .names
+        .iter()
+        .position(|n| n == "gripper")
+        .map(|i| joints.positions[i])
+        .unwrap();
+    assert!(opening > 1.5, "the jaws stayed at {opening:.2} m");
+    node.close().await;
+    Ok(())
+}

@@ -1,0 +1,246 @@
+//! The inventory step for one stone: grasp it from mapping's detection, run scanning's motion
+//! with it in the jaws, build its model, and put it back down where it lay (the scan motion and
+//! the lift run backwards: the same joint paths, checked when they were planned, and a bed the
+//! stone already rested on). Its model comes back with where the grasp says it now lies; the
+//! caller refines that pose with `mapping/rpc/refine_pose` once mapping has seen it again.
+
+use std::time::Duration;
+
+use cairn_fabric::Node;
+use cairn_protocol::ServiceName;
+use cairn_protocol::grasp_plan::{
+    GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
+};
+use cairn_protocol::keys::RpcMethod;
+use cairn_protocol::messages::{
+    BuildModelRequest, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, Pose, ScanMotionPlan,
+    ScanMotionRequest, StoneDetection, StoneModel, TrajectoryPoint,
+};
+
+use crate::execute::{ExecuteError, MachineLink};
+use crate::rpc::{CallError, call};
+
+/// Planning is CPU-bound; a bound, not an expectation.
+const PLAN_TIMEOUT: Duration = Duration::from_secs(60);
+/// Building a model (reconstruction) takes seconds.
+const MODEL_TIMEOUT: Duration = Duration::from_secs(120);
+/// Grasps tried for their motion, best first.
+const GRASPS_TRIED: usize = 5;
+
+#[derive(Debug, thiserror::Error)]
+pub enum InventoryError {
+    #[error(transparent)]
+    Call(#[from] CallError),
+    #[error(transparent)]
+    Execute(#[from] ExecuteError),
+    #[error("no grasp of {stone} has a motion: {last}")]
+    NoMotion { stone: String, last: String },
+}
+
+/// What the scene around the stone is, as the sequencer knows it.
+pub struct Scene<'a> {
+    pub map: &'a PointCloud,
+    pub obstacles: &'a [StoneModel],
+    pub world_from_chassis: Pose,
+    /// The rock's density and its spread, kg/m³.
+    pub density: f64,
+    pub density_std_dev: f64,
+}
+
+/// `trajectory` run backwards, ending at `start` (where it began).
+pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory {
+    let end = trajectory.points.last().map_or(0.0, |p| p.time_from_start);
+    let mut points: Vec<TrajectoryPoint> = trajectory
+        .points
+        .iter()
+        .rev()
+        .skip(1)
+        .map(|p| TrajectoryPoint {
+            time_from_start: end - p.time_from_start,
+            positions: p.positions.clone(),
+            velocities: p.velocities.iter().map(|v| -v).collect(),
+        })
+        .collect();
+    points.push(TrajectoryPoint {
+        time_from_start: end,
+        positions: start.to_vec(),
+        velocities: Vec::new(),
+    });
+    JointTrajectory {
+        trajectory_id: trajectory.trajectory_id,
+        joint_names: trajectory.joint_names.clone(),
+        points,
+    }
+}
+
+/// `state`'s positions of `names`, in that order.
+fn positions_of(state: &JointState, names: &[String]) -> Vec<f64> {
+    names
+        .iter()
+        .map(|n| {
+            state
+                .names
+                .iter()
+                .position(|s| s == n)
+                .and_then(|i| state.positions.get(i).copied())
+                .unwrap_or(0.0)
+        })
+        .collect()
+}
+
+/// Grasps `detection`'s stone, scans it, puts it back (see the module's doc). The outer error:
+/// a plan or a motion failed, and the stone may be anywhere (in the jaws, dropped); the inner:
+/// the stone is back where it lay, and scanning refused its model (act on the code).
+pub async fn scan_detected(
+    node: &Node,
+    link: &mut MachineLink,
+    stone_id: &str,
+    detection: &StoneDetection,
+    scene: &Scene<'_>,
+) -> Result<Result<StoneModel, CallError>, InventoryError> {
+    let start = link.joints_now().await?;
+    let subject = GraspSubject::Detection {
+        detection: Box::new(detection.clone()),
+        density: scene.density,
+        density_std_dev: scene.density_std_dev,
+    };
+    let grasps: PlanGraspReply = call(
+        node,
+        ServiceName::GraspPlanner,
+        RpcMethod::PlanGrasp,
+        PlanGraspRequest {
+            subject: subject.clone(),
+            world_from_stone_place: None,
+            map: scene.map.clone(),
+            obstacles: scene.obstacles.to_vec(),
+            keep_out: Vec::new(),
+            start: start.clone(),
+            world_from_chassis: scene.world_from_chassis,
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?
+    .body;
+    let phases = vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift];
+    let mut last = String::from("no grasp");
+    let mut pick = None;
+    for grasp in grasps.grasps.into_iter().take(GRASPS_TRIED) {
+        let motion: Result<cairn_protocol::Stamped<PlanMotionReply>, CallError> = call(
+            node,
+            ServiceName::GraspPlanner,
+            RpcMethod::PlanMotion,
+            PlanMotionRequest {
+                grasp,
+                subject: subject.clone(),
+                phases: phases.clone(),
+                map: scene.map.clone(),
+                obstacles: scene.obstacles.to_vec(),
+                start: start.clone(),
+                world_from_chassis: scene.world_from_chassis,
+            },
+            PLAN_TIMEOUT,
+        )
+        .await;
+        match motion {
+            Ok(reply) => {
+                pick = Some(reply.body.steps);
+                break;
+            }
+            Err(e @ CallError::Refused { .. }) => last = e.to_string(),
+            Err(e) => return Err(e.into()),
+        }
+    }
+    let Some(pick) = pick else {
+        return Err(InventoryError::NoMotion {
+            stone: stone_id.to_string(),
+            last,
+        });
+    };
+    link.execute(&pick).await?;
+
+    // The scan, then back along the same path.
+    let lifted = link.joints_now().await?;
+    let scan: ScanMotionPlan = call(
+        node,
+        ServiceName::Scanning,
+        RpcMethod::ScanMotion,
+        ScanMotionRequest {
+            stone_id: stone_id.to_string(),
+            start: lifted.clone(),
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?
+    .body;
+    let scan_step = MotionStep::Arm {
+        phase: MotionPhase::Transfer,
+        trajectory: scan.trajectory.clone(),
+    };
+    link.execute(std::slice::from_ref(&scan_step)).await?;
+    // Whatever scanning makes of it, the stone goes back down: a refused model (a scan that
+    // does not close, too few points) is the caller's to retry, not a stone left hanging.
+    let model: Result<StoneModel, CallError> = call(
+        node,
+        ServiceName::Scanning,
+        RpcMethod::BuildModel,
+        BuildModelRequest {
+            scan_id: scan.scan_id,
+            stone_id: stone_id.to_string(),
+        },
+        MODEL_TIMEOUT,
+    )
+    .await
+    .map(|reply| reply.body);
+    if let Err(e @ (CallError::NoAnswer { .. } | CallError::Malformed { .. })) = &model {
+        tracing::warn!(stone = stone_id, "no model: {e}; putting the stone back");
+    }
+    let back = reversed(&scan.trajectory, &positions_of(&lifted, &scan.trajectory.joint_names));
+    link.execute(&[MotionStep::Arm {
+        phase: MotionPhase::Transfer,
+        trajectory: back,
+    }])
+    .await?;
+    // Down the lift, let go, and out along the approach.
+    let mut down = Vec::new();
+    let arms: Vec<&JointTrajectory> = pick
+        .iter()
+        .filter_map(|s| match s {
+            MotionStep::Arm { trajectory, .. } => Some(trajectory),
+            _ => None,
+        })
+        .collect();
+    let arm_at = |k: usize| -> Vec<f64> {
+        match k {
+            0 => positions_of(&start, &arms[0].joint_names),
+            k => arms[k - 1]
+                .points
+                .last()
+                .map(|p| p.positions.clone())
+                .unwrap_or_default(),
+        }
+    };
+    if let Some(k) = arms.len().checked_sub(1) {
+        down.push(MotionStep::Arm {
+            phase: MotionPhase::Place,
+            trajectory: reversed(arms[k], &arm_at(k)),
+        });
+    }
+    down.push(MotionStep::Gripper {
+        phase: MotionPhase::Release,
+        command: GripperCommand {
+            command_id: 0,
+            action: GripperAction::Open,
+            max_force: 0.0,
+        },
+    });
+    // The approach backwards: out of the grasp, up to the pre-grasp pose.
+    if arms.len() >= 2 {
+        let k = arms.len() - 2;
+        down.push(MotionStep::Arm {
+            phase: MotionPhase::Retreat,
+            trajectory: reversed(arms[k], &arm_at(k)),
+        });
+    }
+    link.execute(&down).await?;
+    Ok(model)
+}
