@@ -84,16 +84,7 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         velocities: Vec::new(),
         efforts: Vec::new(),
     };
-    let phases = vec![
-        MotionPhase::PreGrasp,
-        MotionPhase::Grasp,
-        MotionPhase::Lift,
-        MotionPhase::Transfer,
-        MotionPhase::PrePlace,
-        MotionPhase::Place,
-        MotionPhase::Release,
-        MotionPhase::Retreat,
-    ];
+    let phases = MotionPhase::ALL.to_vec();
     let (mut grasp_s, mut motion_s, mut total_s) = (Vec::new(), Vec::new(), Vec::new());
     // Collision queries' time and all planning time, over the stones planned.
     let (mut collision_sum, mut planning_sum) = (0.0, 0.0);

@@ -359,16 +359,7 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
     // Stones no longer offered: placed, or dropped by a failed attempt.
     let mut gone: BTreeSet<usize> = BTreeSet::new();
     let mut in_yard: Vec<usize> = Vec::new();
-    let phases = vec![
-        MotionPhase::PreGrasp,
-        MotionPhase::Grasp,
-        MotionPhase::Lift,
-        MotionPhase::Transfer,
-        MotionPhase::PrePlace,
-        MotionPhase::Place,
-        MotionPhase::Release,
-        MotionPhase::Retreat,
-    ];
+    let phases = MotionPhase::ALL.to_vec();
     // The inventory phase: the nearest stones that can be picked, one by one to the yard.
     outcome.yard_stopped = "yard_full".into();
     while in_yard.len() < config.to_yard.min(config.yard.len()) {

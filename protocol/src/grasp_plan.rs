@@ -172,6 +172,20 @@ pub enum MotionPhase {
     Retreat,
 }
 
+impl MotionPhase {
+    /// The whole pick and place, in order.
+    pub const ALL: [MotionPhase; 8] = [
+        MotionPhase::PreGrasp,
+        MotionPhase::Grasp,
+        MotionPhase::Lift,
+        MotionPhase::Transfer,
+        MotionPhase::PrePlace,
+        MotionPhase::Place,
+        MotionPhase::Release,
+        MotionPhase::Retreat,
+    ];
+}
+
 /// grasp-planner `plan_motion`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]

@@ -19,7 +19,7 @@ use cairn_protocol::grasp_plan::{
     GraspSubject, KeepOutArea, MotionPhase, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
-use cairn_protocol::messages::{MachineTruth, ModelProvenance, PointCloud, StoneTruth};
+use cairn_protocol::messages::{MachineTruth, ModelProvenance, PointCloud, StoneModel, StoneTruth};
 use nalgebra::{Isometry3, Point3, Translation3};
 use tokio::time::Instant;
 
@@ -38,19 +38,15 @@ fn mesh_of(truth: &StoneTruth) -> Mesh {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()> {
-    let mut site = TestSite::new("mission", |s| s.sim.speed = 4.0)?;
-    site.start(&[ServiceName::Sim, ServiceName::GraspPlanner]).await?;
-    let session = site.session().await?;
-    let k = site.keys.clone();
-
-    // Every stone's truth (published once a second each), and the machine's.
+/// Every stone's truth (each published once a second) and the machine's, read off fresh
+/// subscriptions that are dropped once read: a subscriber left unread fills up and stalls the
+/// whole session.
+async fn truth_now(site: &TestSite, session: &zenoh::Session) -> Result<(BTreeMap<String, StoneTruth>, MachineTruth)> {
     let count = match &site.config.inventory {
         cairn_site_config::InventoryConfig::Simulated { count, .. } => *count as usize,
         cairn_site_config::InventoryConfig::Meshes { .. } => unreachable!(),
     };
-    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
+    let truth_sub = subscribe(session, site.keys.truth_stones_all()).await?;
     let mut stones: BTreeMap<String, StoneTruth> = BTreeMap::new();
     let deadline = Instant::now() + EVENT_TIMEOUT;
     while stones.len() < count {
@@ -60,53 +56,67 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
             .body;
         stones.insert(truth.stone_id.clone(), truth);
     }
-    // A subscriber left unread fills up and stalls the session: each is dropped once read.
     drop(truth_sub);
-    let machine_sub = subscribe(&session, k.truth_machine()).await?;
+    let machine_sub = subscribe(session, site.keys.truth_machine()).await?;
     let machine = next::<MachineTruth>(&machine_sub).await?.body;
-    drop(machine_sub);
-    let world_from_chassis = isometry_from_pose("chassis", &machine.world_from_chassis)?;
+    Ok((stones, machine))
+}
 
-    // The stone nearest the machine, its model from its true mesh, where it truly lies.
-    let here = world_from_chassis.translation.vector;
-    let nearest = stones
+/// Where `stone_id` rests now: its third truth on a fresh subscription (past any in flight).
+async fn rest_of(site: &TestSite, session: &zenoh::Session, stone_id: &str) -> Result<Isometry3<f64>> {
+    let truth_sub = subscribe(session, site.keys.truth_stones_all()).await?;
+    let mut seen = 0;
+    loop {
+        let truth = next::<StoneTruth>(&truth_sub).await?.body;
+        if truth.stone_id == stone_id {
+            seen += 1;
+            if seen == 3 {
+                return Ok(isometry_from_pose("rest", &truth.world_from_stone)?);
+            }
+        }
+    }
+}
+
+/// The stone nearest the chassis.
+fn nearest(stones: &BTreeMap<String, StoneTruth>, machine: &MachineTruth) -> StoneTruth {
+    let here = machine.world_from_chassis.translation;
+    let distance = |t: &StoneTruth| {
+        (t.world_from_stone.translation[0] - here[0]).hypot(t.world_from_stone.translation[1] - here[1])
+    };
+    stones
         .values()
-        .min_by(|a, b| {
-            let d = |t: &StoneTruth| {
-                (t.world_from_stone.translation[0] - here.x).hypot(t.world_from_stone.translation[1] - here.y)
-            };
-            d(a).total_cmp(&d(b))
-        })
+        .min_by(|a, b| distance(a).total_cmp(&distance(b)))
         .unwrap()
-        .clone();
-    let density = site.config.inventory.density();
-    let models: BTreeMap<String, (cairn_protocol::messages::StoneModel, Isometry3<f64>)> = stones
-        .values()
-        .map(|t| {
-            let geometry = cairn_scanning::model::build(
-                &mesh_of(t),
-                &cairn_scanning::model::RockDensity::exact(density),
-                &Default::default(),
-            )
-            .unwrap();
-            let mut model = cairn_scanning::wire::model_to_wire(
-                &t.stone_id,
-                &geometry,
-                ModelProvenance::Imported {
-                    file: "true mesh".into(),
-                },
-            );
-            let world_from_model =
-                isometry_from_pose("truth", &t.world_from_stone).unwrap() * geometry.input_from_stone;
-            model.world_from_stone = Some(pose_from_isometry(&world_from_model));
-            (t.stone_id.clone(), (model, geometry.input_from_stone))
-        })
-        .collect();
-    let (model, true_from_model) = models[&nearest.stone_id].clone();
-    let world_from_model = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
+        .clone()
+}
 
-    // The map a sweep would give: the twin's terrain (the same site file builds the same
-    // terrain) every 10 cm, and every stone's surface every 5 cm.
+/// A stone's model from its true mesh, where it truly lies, and where the model's frame sits
+/// on the true mesh.
+fn model_of(truth: &StoneTruth, density: f64) -> (StoneModel, Isometry3<f64>) {
+    let geometry = cairn_scanning::model::build(
+        &mesh_of(truth),
+        &cairn_scanning::model::RockDensity::exact(density),
+        &Default::default(),
+    )
+    .unwrap();
+    let mut model = cairn_scanning::wire::model_to_wire(
+        &truth.stone_id,
+        &geometry,
+        ModelProvenance::Imported {
+            file: "true mesh".into(),
+        },
+    );
+    let world_from_model = isometry_from_pose("truth", &truth.world_from_stone).unwrap() * geometry.input_from_stone;
+    model.world_from_stone = Some(pose_from_isometry(&world_from_model));
+    (model, geometry.input_from_stone)
+}
+
+/// The map a sweep would give round the stock and the machine: the twin's terrain (the same
+/// site file builds the same terrain) every 10 cm, and `surfaces`.
+fn map_with(
+    site: &TestSite,
+    surfaces: impl IntoIterator<Item = [f32; 3]>,
+) -> Result<(PointCloud, cairn_sim::terrain::Terrain)> {
     let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
     let mut points = Vec::new();
     for i in -60..=140 {
@@ -115,14 +125,45 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
             points.push([x as f32, y as f32, terrain.height_at(x, y) as f32]);
         }
     }
-    for t in stones.values() {
-        let pose = isometry_from_pose("truth", &t.world_from_stone)?;
-        for (p, _) in mesh_of(t).sample_surface(0.05)? {
+    points.extend(surfaces);
+    Ok((PointCloud::from_points(&points), terrain))
+}
+
+/// A stone's true surface every 5 cm in the world, with its outward normals.
+fn surface_of(truth: &StoneTruth) -> Vec<([f32; 3], nalgebra::Vector3<f64>)> {
+    let pose = isometry_from_pose("truth", &truth.world_from_stone).unwrap();
+    mesh_of(truth)
+        .sample_surface(0.05)
+        .unwrap()
+        .into_iter()
+        .map(|(p, n)| {
             let p = pose * p;
-            points.push([p.x as f32, p.y as f32, p.z as f32]);
-        }
-    }
-    let map = PointCloud::from_points(&points);
+            ([p.x as f32, p.y as f32, p.z as f32], pose.rotation * n)
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()> {
+    let mut site = TestSite::new("mission", |s| s.sim.speed = 4.0)?;
+    site.start(&[ServiceName::Sim, ServiceName::GraspPlanner]).await?;
+    let session = site.session().await?;
+    let k = site.keys.clone();
+
+    let (stones, machine) = truth_now(&site, &session).await?;
+    // The stone nearest the machine, its model from its true mesh, where it truly lies.
+    let nearest = nearest(&stones, &machine);
+    let density = site.config.inventory.density();
+    let models: BTreeMap<String, (StoneModel, Isometry3<f64>)> = stones
+        .values()
+        .map(|t| (t.stone_id.clone(), model_of(t, density)))
+        .collect();
+    let (model, true_from_model) = models[&nearest.stone_id].clone();
+    let world_from_model = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
+    let (map, terrain) = map_with(
+        &site,
+        stones.values().flat_map(|t| surface_of(t).into_iter().map(|(p, _)| p)),
+    )?;
 
     // Set down 4 m west of where it lies, as it lies, its lowest point 2 cm above the terrain.
     let (x, y) = (world_from_model.translation.x - 4.0, world_from_model.translation.y);
@@ -166,16 +207,7 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
     .map_err(|e| anyhow::anyhow!("{}: {}", e.code.as_str(), e.message))?
     .body
     .grasps;
-    let phases = vec![
-        MotionPhase::PreGrasp,
-        MotionPhase::Grasp,
-        MotionPhase::Lift,
-        MotionPhase::Transfer,
-        MotionPhase::PrePlace,
-        MotionPhase::Place,
-        MotionPhase::Release,
-        MotionPhase::Retreat,
-    ];
+    let phases = MotionPhase::ALL.to_vec();
     let mut steps = None;
     for grasp in grasps.into_iter().take(5) {
         let reply = rpc::<_, PlanMotionReply>(
@@ -203,19 +235,8 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
         .await
         .map_err(|e| anyhow::anyhow!("{} ({})", e, e.code()))?;
 
-    // Where the stone came to rest: its truth, a few seconds on.
-    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
-    let mut seen = 0;
-    let rest = loop {
-        let truth = next::<StoneTruth>(&truth_sub).await?.body;
-        if truth.stone_id == nearest.stone_id {
-            seen += 1;
-            if seen == 3 {
-                break truth;
-            }
-        }
-    };
-    let world_from_rest = isometry_from_pose("rest", &rest.world_from_stone)? * true_from_model;
+    // Where the stone came to rest, a few seconds on.
+    let world_from_rest = rest_of(&site, &session, &nearest.stone_id).await? * true_from_model;
     let off = (world_from_rest.translation.vector - target.translation.vector).norm();
     let turned = (world_from_rest.rotation.inverse() * target.rotation)
         .angle()
@@ -239,50 +260,17 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
     site.start(&[ServiceName::Sim, ServiceName::Scanning, ServiceName::GraspPlanner])
         .await?;
     let session = site.session().await?;
-    let k = site.keys.clone();
-    let count = match &site.config.inventory {
-        cairn_site_config::InventoryConfig::Simulated { count, .. } => *count as usize,
-        cairn_site_config::InventoryConfig::Meshes { .. } => unreachable!(),
-    };
-    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
-    let mut stones: BTreeMap<String, StoneTruth> = BTreeMap::new();
-    let deadline = Instant::now() + EVENT_TIMEOUT;
-    while stones.len() < count {
-        let truth = tokio::time::timeout_at(deadline, next::<StoneTruth>(&truth_sub))
-            .await
-            .context("the stones' truth")??
-            .body;
-        stones.insert(truth.stone_id.clone(), truth);
-    }
-    drop(truth_sub);
-    let machine_sub = subscribe(&session, k.truth_machine()).await?;
-    let machine = next::<MachineTruth>(&machine_sub).await?.body;
-    drop(machine_sub);
-    let here = isometry_from_pose("chassis", &machine.world_from_chassis)?
-        .translation
-        .vector;
-    let stone = stones
-        .values()
-        .min_by(|a, b| {
-            let d = |t: &StoneTruth| {
-                (t.world_from_stone.translation[0] - here.x).hypot(t.world_from_stone.translation[1] - here.y)
-            };
-            d(a).total_cmp(&d(b))
-        })
-        .unwrap()
-        .clone();
+    let (stones, machine) = truth_now(&site, &session).await?;
+    let stone = nearest(&stones, &machine);
     let world_from_true = isometry_from_pose("truth", &stone.world_from_stone)?;
     let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
     // The cluster a sweep would give: the stone's surface that faces up or sideways.
-    let surface: Vec<[f32; 3]> = mesh_of(&stone)
-        .sample_surface(0.05)?
+    let surface: Vec<[f32; 3]> = surface_of(&stone)
         .into_iter()
-        .filter(|(_, normal)| (world_from_true.rotation * normal).z > -0.2)
-        .map(|(p, _)| {
-            let p = world_from_true * p;
-            [p.x as f32, p.y as f32, p.z as f32]
+        .filter(|(p, normal)| {
+            normal.z > -0.2 && f64::from(p[2]) > terrain.height_at(f64::from(p[0]), f64::from(p[1])) + 0.05
         })
-        .filter(|p| f64::from(p[2]) > terrain.height_at(f64::from(p[0]), f64::from(p[1])) + 0.05)
+        .map(|(p, _)| p)
         .collect();
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
     let mut centroid = [0.0; 3];
@@ -300,38 +288,13 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
         extent: [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
         grasp_hint: None,
     };
-    let mut points = Vec::new();
-    for i in -60..=140 {
-        for j in -80..=80 {
-            let (x, y) = (f64::from(i) * 0.1, f64::from(j) * 0.1);
-            points.push([x as f32, y as f32, terrain.height_at(x, y) as f32]);
-        }
-    }
-    points.extend(surface.iter().copied());
-    let map = PointCloud::from_points(&points);
+    let (map, _) = map_with(&site, surface.iter().copied())?;
     let density = site.config.inventory.density();
     // The other stones as the planner's obstacles: models from their true meshes.
-    let obstacles: Vec<_> = stones
+    let obstacles: Vec<StoneModel> = stones
         .values()
         .filter(|t| t.stone_id != stone.stone_id)
-        .map(|t| {
-            let geometry = cairn_scanning::model::build(
-                &mesh_of(t),
-                &cairn_scanning::model::RockDensity::exact(density),
-                &Default::default(),
-            )
-            .unwrap();
-            let mut model = cairn_scanning::wire::model_to_wire(
-                &t.stone_id,
-                &geometry,
-                ModelProvenance::Imported {
-                    file: "true mesh".into(),
-                },
-            );
-            let pose = isometry_from_pose("truth", &t.world_from_stone).unwrap() * geometry.input_from_stone;
-            model.world_from_stone = Some(pose_from_isometry(&pose));
-            model
-        })
+        .map(|t| model_of(t, density).0)
         .collect();
 
     let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
@@ -367,19 +330,8 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
         }
     }
 
-    // Back where it lay, within a few centimetres: its truth, freshly subscribed.
-    let truth_sub = subscribe(&session, k.truth_stones_all()).await?;
-    let mut seen = 0;
-    let rest = loop {
-        let truth = next::<StoneTruth>(&truth_sub).await?.body;
-        if truth.stone_id == stone.stone_id {
-            seen += 1;
-            if seen == 3 {
-                break truth;
-            }
-        }
-    };
-    let world_from_rest = isometry_from_pose("rest", &rest.world_from_stone)?;
+    // Back where it lay, within a few centimetres.
+    let world_from_rest = rest_of(&site, &session, &stone.stone_id).await?;
     let moved = (world_from_rest.translation.vector - world_from_true.translation.vector).norm();
     eprintln!("{} put back {moved:.3} m from where it lay", stone.stone_id);
     assert!(moved < 0.15, "put back {moved:.3} m away");

@@ -104,16 +104,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
             mass_std_dev: stone.mass_std_dev,
             inertia: stone.inertia,
         };
-        let phases = [
-            Phase::PreGrasp,
-            Phase::Grasp,
-            Phase::Lift,
-            Phase::Transfer,
-            Phase::PrePlace,
-            Phase::Place,
-            Phase::Release,
-            Phase::Retreat,
-        ];
+        let phases = Phase::ALL;
         // The best grasp whose whole motion plans (a grasp may hold and reach at both ends and
         // still have no free path between them).
         let mut why = Vec::new();
