@@ -160,7 +160,13 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
         .map_err(|e| anyhow::anyhow!("motion refused: {} {}", e.code, e.message))?
         .body
         .steps;
-    let arms: Vec<_> = steps
+    // When the pick needs a walk, the jaws are first raised clear to walk: the arm segments
+    // after the last walk are the pick's own.
+    let after_walk = steps
+        .iter()
+        .rposition(|s| matches!(s, MotionStep::Walk { .. }))
+        .map_or(0, |w| w + 1);
+    let arms: Vec<_> = steps[after_walk..]
         .iter()
         .filter_map(|s| match s {
             MotionStep::Arm { phase, trajectory } => Some((*phase, trajectory)),
@@ -172,14 +178,19 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
         [MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
         "{steps:?}"
     );
-    for (phase, trajectory) in &arms {
-        assert!(!trajectory.points.is_empty(), "{phase:?}");
-        for point in &trajectory.points {
-            for (name, value) in trajectory.joint_names.iter().zip(&point.positions) {
-                let limit = limits.iter().find(|l| &l.name == name).unwrap();
-                assert!((limit.min..=limit.max).contains(value), "{phase:?}: {name} at {value}");
+    // Every arm segment, the raise before a walk too, within the joint limits.
+    for step in &steps {
+        if let MotionStep::Arm { phase, trajectory } = step {
+            for point in &trajectory.points {
+                for (name, value) in trajectory.joint_names.iter().zip(&point.positions) {
+                    let limit = limits.iter().find(|l| &l.name == name).unwrap();
+                    assert!((limit.min..=limit.max).contains(value), "{phase:?}: {name} at {value}");
+                }
             }
         }
+    }
+    for (phase, trajectory) in &arms {
+        assert!(!trajectory.points.is_empty(), "{phase:?}");
     }
     let grasp_end = &arms[1].1.points.last().unwrap().positions;
     for (k, (planned, reached)) in best.pick.joints.iter().zip(grasp_end).enumerate() {

@@ -251,28 +251,8 @@ fn jaw_axes(stone: &StoneToMove, max_opposition: f64) -> Vec<Vector3<f64>> {
     if let Some(hint) = stone.hint_jaw.and_then(|h| h.try_normalize(1e-9)) {
         axes.insert(0, hint);
     }
-    // An axis a little off level, levelled: with level jaws the approach can be vertical, and
-    // a vertical tool axis lets the arm come from any bearing, while one that leans even a
-    // degree fixes the arm's plane, and so the only stations, to two headings. The jaws
-    // close a few degrees off the faces' normals; the contact check judges whether that holds.
-    // After the faces' own axes, so that they keep their place in the hypothesis budget.
-    let stone_from_world = stone.world_from_stone.rotation.inverse();
-    let mut levelled = axes.clone();
-    for axis in axes {
-        let world = stone.world_from_stone.rotation * axis;
-        let tilt = world.z.clamp(-1.0, 1.0).asin().abs();
-        if tilt > 1e-6
-            && tilt <= LEVELLING_DEG.to_radians()
-            && let Some(level) = Vector3::new(world.x, world.y, 0.0).try_normalize(1e-9)
-        {
-            levelled.push(stone_from_world * level);
-        }
-    }
-    levelled
+    axes
 }
-
-/// Jaw axes within this of level are also tried levelled, degrees.
-const LEVELLING_DEG: f64 = 15.0;
 
 /// Everything a hypothesis needs from the request.
 pub struct GraspProblem<'a> {
