@@ -15,19 +15,12 @@ use cairn_scanning::RockDensity;
 use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::{SiteConfig, StonePreset};
 
-use crate::Report;
+use crate::{Report, percentile};
 
 const STONES: u32 = 20;
 
-fn percentile(values: &mut [f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    values[((values.len() - 1) as f64 * q).round() as usize]
-}
-
-fn code_of(error: &PlanError) -> String {
+/// A grasp planner refusal's stable code, as the rpc would give it.
+pub(crate) fn code_of(error: &PlanError) -> String {
     use cairn_fabric::RpcRefusal;
     let code: RpcCode = error.code();
     code.as_str().to_string()

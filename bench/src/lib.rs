@@ -52,6 +52,15 @@ impl Report {
     }
 }
 
+/// The `q` quantile of `values` (sorted in place), the nearest rank; NaN when empty.
+pub fn percentile(values: &mut [f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    values[((values.len() - 1) as f64 * q).round() as usize]
+}
+
 /// A suite: its name and the function that measures it on a site.
 pub type Suite = (&'static str, fn(&SiteConfig, &mut Report) -> anyhow::Result<()>);
 

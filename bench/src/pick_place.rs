@@ -17,11 +17,10 @@ use std::time::Instant;
 use cairn_geometry::Joints;
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_grasp_planner::plan::{PlanError as GraspPlanError, plan_grasp, plan_motion};
+use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
 use cairn_protocol::grasp_plan::{GraspSubject, KeepOutArea, MotionPhase, PlanGraspRequest, PlanMotionRequest};
 use cairn_protocol::messages::{
-    Design, DesignShape, GripperAction, GripperCommand, JointState, ModelProvenance, PointCloud, Pose, RpcCode,
-    StoneModel,
+    Design, DesignShape, GripperAction, GripperCommand, JointState, ModelProvenance, PointCloud, Pose, StoneModel,
 };
 use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextRequest};
 use cairn_scanning::RockDensity;
@@ -32,7 +31,8 @@ use cairn_wall_planner::design::straight_wall;
 use cairn_wall_planner::{MachineReach, PlanError, plan_next};
 use nalgebra::{Isometry3, UnitQuaternion};
 
-use crate::Report;
+use crate::grasp_planner::code_of;
+use crate::{Report, percentile};
 
 /// What to build on the twin.
 #[derive(Debug, Clone)]
@@ -80,7 +80,7 @@ pub fn beside_the_machine(
 }
 
 /// One placement tried: the stone, how it went, and what it cost.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Attempt {
     /// `yard` (from the stock to the yard) or `wall`.
     pub kind: &'static str,
@@ -284,12 +284,6 @@ fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
         (a.translation.vector - b.translation.vector).norm(),
         (a.rotation.inverse() * b.rotation).angle().to_degrees(),
     )
-}
-
-fn grasp_code(e: &GraspPlanError) -> String {
-    use cairn_fabric::RpcRefusal;
-    let code: RpcCode = e.code();
-    code.as_str().to_string()
 }
 
 fn phase_name(phase: Option<MotionPhase>) -> String {
@@ -527,16 +521,7 @@ fn place_one(
 ) -> anyhow::Result<Attempt> {
     let mut attempt = Attempt {
         kind,
-        stone_id: String::new(),
-        outcome: String::new(),
-        detail: String::new(),
-        release_error: None,
-        settle: None,
-        rest_error: None,
-        plan_next_s: 0.0,
-        grasp_s: 0.0,
-        motion_s: 0.0,
-        machine_s: 0.0,
+        ..Attempt::default()
     };
     let mut chosen = None;
     for (stone_id, target) in placements {
@@ -576,7 +561,7 @@ fn place_one(
         let grasps = match grasps {
             Ok(reply) => reply.grasps,
             Err(e) => {
-                attempt.outcome = format!("plan_grasp_{}", grasp_code(&e));
+                attempt.outcome = format!("plan_grasp_{}", code_of(&e));
                 attempt.detail = format!("{stone_id}: {e}");
                 continue;
             }
@@ -598,7 +583,7 @@ fn place_one(
                     break;
                 }
                 Err(e) => {
-                    attempt.outcome = format!("plan_motion_{}", grasp_code(&e));
+                    attempt.outcome = format!("plan_motion_{}", code_of(&e));
                     attempt.detail = format!("{stone_id}: {e}");
                 }
             }
@@ -677,14 +662,6 @@ fn place_one(
         }
     }
     Ok(attempt)
-}
-
-fn percentile(values: &mut [f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    values[((values.len() - 1) as f64 * q).round() as usize]
 }
 
 pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {

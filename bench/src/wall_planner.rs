@@ -25,7 +25,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
 
-use crate::Report;
+use crate::{Report, percentile};
 
 /// What to build.
 #[derive(Debug, Clone)]
@@ -169,14 +169,6 @@ fn corner_displacement(mesh: &Mesh, from: &Isometry3<f64>, to: &Isometry3<f64>) 
             (from * c - to * c).norm()
         })
         .fold(0.0, f64::max)
-}
-
-fn percentile(values: &mut [f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    values[((values.len() - 1) as f64 * q).round() as usize]
 }
 
 /// What a build starts from: the true stones, their models, the ground and the machine.

@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use cairn_fabric::{Node, NodeError};
 use cairn_protocol::grasp_plan::{MotionPhase, MotionStep};
-use cairn_protocol::messages::{Alert, GripperAction, JointState};
+use cairn_protocol::messages::{Alert, GripperAction, JointState, MOTION_ENDING_ALERTS};
 use cairn_protocol::{Message, Stamped};
 use tokio::sync::mpsc;
 
@@ -32,9 +32,6 @@ const WALK_NS: u64 = 180_000_000_000;
 const SILENCE: Duration = Duration::from_secs(10);
 /// Alerts buffered between steps; more are dropped and counted.
 const ALERT_QUEUE: usize = 256;
-
-/// Alert codes after which a pick-and-place cannot go on.
-pub const MOTION_FAILURES: [&str; 5] = ["grasp_failed", "grasp_empty", "grasp_lost", "watchdog", "estop"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExecuteError {
@@ -140,7 +137,7 @@ impl MachineLink {
         }
         match seen
             .iter()
-            .find(|a| MOTION_FAILURES.contains(&a.code.as_str()) || refuses(a, id))
+            .find(|a| MOTION_ENDING_ALERTS.contains(&a.code.as_str()) || refuses(a, id))
         {
             Some(a) => Err(ExecuteError::Machine {
                 phase: phase_name(phase),
@@ -252,7 +249,8 @@ fn refuses(alert: &Alert, id: u64) -> bool {
     })
 }
 
-fn position(state: &JointState, name: &str) -> Option<f64> {
+/// Joint `name`'s position in `state`.
+pub(crate) fn position(state: &JointState, name: &str) -> Option<f64> {
     let i = state.names.iter().position(|n| n == name)?;
     state.positions.get(i).copied()
 }

@@ -77,14 +77,7 @@ pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory 
 fn positions_of(state: &JointState, names: &[String]) -> Vec<f64> {
     names
         .iter()
-        .map(|n| {
-            state
-                .names
-                .iter()
-                .position(|s| s == n)
-                .and_then(|i| state.positions.get(i).copied())
-                .unwrap_or(0.0)
-        })
+        .map(|n| crate::execute::position(state, n).unwrap_or(0.0))
         .collect()
 }
 

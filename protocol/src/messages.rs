@@ -617,6 +617,10 @@ pub struct Alert {
     pub subject: Option<String>,
 }
 
+/// The machine's alert codes after which a pick-and-place cannot go on: the stone is not (or no
+/// longer) held, or the machine stopped by itself. Whoever runs a motion stops on these.
+pub const MOTION_ENDING_ALERTS: [&str; 5] = ["grasp_failed", "grasp_empty", "grasp_lost", "watchdog", "estop"];
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[serde(rename_all = "snake_case")]

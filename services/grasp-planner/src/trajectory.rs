@@ -307,6 +307,9 @@ pub fn place_approaches(
     scored.into_iter().map(|(_, _, d)| d).collect()
 }
 
+/// Before a walk the arm tries the full rise to `carry_height`, then these shares of it.
+const RAISE_SHARES: [f64; 4] = [1.0, 0.75, 0.5, 0.25];
+
 /// The height of the held stone's lowest hull point with the gripper at `world_from_gripper`.
 fn held_lowest(held: &Held, world_from_gripper: &Isometry3<f64>) -> f64 {
     let world_from_stone = world_from_gripper * held.gripper_from_stone;
@@ -417,29 +420,23 @@ pub fn plan_motion(
         let tips = gripper.translation.z - model.geometry.jaw_size[0];
         let rise = world_from_chassis_now.translation.z + params.carry_height - tips;
         if rise > 0.01 {
-            for share in [1.0, 0.75, 0.5, 0.25] {
+            // `go` changes the joints and the steps only when the segment checks clear.
+            let opening = joints.gripper;
+            RAISE_SHARES.iter().any(|share| {
                 let pose = up(&gripper, rise * share);
-                let mut trial = steps.clone();
-                let mut at = joints;
-                let opening = joints.gripper;
-                if go(
+                go(
                     Phase::PreGrasp,
                     world_from_chassis_now,
                     &pose,
                     opening,
-                    &mut at,
+                    &mut joints,
                     false,
                     &always,
                     &[],
-                    &mut trial,
+                    &mut steps,
                 )
                 .is_ok()
-                {
-                    steps = trial;
-                    joints = at;
-                    break;
-                }
-            }
+            });
         }
         steps.push(Step::Walk { station: pick.station });
     }
@@ -509,30 +506,21 @@ pub fn plan_motion(
             let lowest = held_lowest(&held, &lifted);
             let rise = ground + params.carry_height - lowest;
             if rise > 0.01 {
-                let mut carried = false;
-                for share in [1.0, 0.75, 0.5, 0.25] {
+                let carried = RAISE_SHARES.iter().any(|share| {
                     let pose = up(&lifted, rise * share);
-                    let mut trial = steps.clone();
-                    let mut at = joints;
-                    if go(
+                    go(
                         Phase::Transfer,
                         &chassis,
                         &pose,
                         grasp.contact_width,
-                        &mut at,
+                        &mut joints,
                         true,
                         &always,
                         &moved,
-                        &mut trial,
+                        &mut steps,
                     )
                     .is_ok()
-                    {
-                        steps = trial;
-                        joints = at;
-                        carried = true;
-                        break;
-                    }
-                }
+                });
                 if !carried {
                     return Err(MotionError::Unreachable {
                         phase: Phase::Transfer,

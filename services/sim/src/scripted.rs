@@ -2,7 +2,9 @@
 //! command, driven in-process and as fast as the machine can step.
 
 use cairn_protocol::grasp_plan::{MotionPhase, MotionStep};
-use cairn_protocol::messages::{Alert, GripperAction, JointTrajectory, Severity, TrajectoryPoint};
+use cairn_protocol::messages::{
+    Alert, GripperAction, JointTrajectory, MOTION_ENDING_ALERTS, Severity, TrajectoryPoint,
+};
 
 use crate::twin::{Command, Emitted, Twin};
 
@@ -71,10 +73,6 @@ pub fn execute_trajectory(
     Ok(())
 }
 
-/// Alert codes after which a pick-and-place cannot go on: the stone is not (or no longer) held,
-/// or the machine stopped by itself.
-const MOTION_FAILURES: [&str; 5] = ["grasp_failed", "grasp_empty", "grasp_lost", "watchdog", "estop"];
-
 /// How long a walk to another station may take, simulated ns.
 const WALK_DEADLINE_NS: u64 = 180_000_000_000;
 /// How long the jaws may take to open or to close on a stone, simulated ns.
@@ -101,7 +99,7 @@ impl std::fmt::Display for MotionFailure {
 /// Runs a grasp planner's motion (walks, arm segments, gripper commands) step by step as a
 /// sequencer would, feeding the watchdog, and hands every step's output to `on_step` with the
 /// phase it belongs to (`None` while walking). Stops at the first refusal, at an alert that ends
-/// the pick-and-place (`MOTION_FAILURES`), or at a step that overruns its deadline.
+/// the pick-and-place (`MOTION_ENDING_ALERTS`), or at a step that overruns its deadline.
 pub fn execute_motion(
     twin: &mut Twin,
     steps: &[MotionStep],
@@ -128,7 +126,7 @@ pub fn execute_motion(
     let fatal = |out: &Emitted| {
         out.alerts
             .iter()
-            .find(|a| MOTION_FAILURES.contains(&a.code.as_str()))
+            .find(|a| MOTION_ENDING_ALERTS.contains(&a.code.as_str()))
             .cloned()
     };
     for step in &steps {
