@@ -5,7 +5,7 @@ mod grasp_planner;
 mod mapping;
 pub mod pick_place;
 mod protocol;
-mod scanning;
+pub mod scanning;
 mod sim;
 pub mod wall_planner;
 
@@ -69,6 +69,7 @@ pub const SUITES: &[Suite] = &[
     ("sim", sim::run),
     ("mapping", mapping::run),
     ("scanning", scanning::run),
+    ("scanning_picked", scanning::run_picked),
     ("wall_planner", wall_planner::run),
     ("grasp_planner", grasp_planner::run),
     ("pick_place", pick_place::run),

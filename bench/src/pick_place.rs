@@ -150,12 +150,12 @@ impl PickPlaceOutcome {
 
 /// The twin's stones as the planners see them: models from the true meshes, and where each
 /// model's frame sits on its true mesh.
-struct Inventory {
-    models: Vec<StoneModel>,
-    true_from_model: Vec<Isometry3<f64>>,
+pub(crate) struct Inventory {
+    pub(crate) models: Vec<StoneModel>,
+    pub(crate) true_from_model: Vec<Isometry3<f64>>,
 }
 
-fn inventory(twin: &Twin, density: f64) -> anyhow::Result<Inventory> {
+pub(crate) fn inventory(twin: &Twin, density: f64) -> anyhow::Result<Inventory> {
     let density = RockDensity::exact(density);
     let params = cairn_site_config::params::ModelParams::default();
     let (mut models, mut true_from_model) = (Vec::new(), Vec::new());
@@ -177,13 +177,13 @@ fn inventory(twin: &Twin, density: f64) -> anyhow::Result<Inventory> {
 }
 
 /// Stone `i`'s model frame in the world now (perfect localisation).
-fn world_from_model(twin: &Twin, inventory: &Inventory, i: usize) -> Option<Isometry3<f64>> {
+pub(crate) fn world_from_model(twin: &Twin, inventory: &Inventory, i: usize) -> Option<Isometry3<f64>> {
     Some(twin.world.stone_pose(i)? * inventory.true_from_model[i])
 }
 
 /// What mapping's dense map would hold: the terrain every 10 cm over `area` (x and y ranges)
 /// and every stone's surface every 5 cm, as they lie now.
-fn map_now(twin: &Twin, area: [[f64; 2]; 2]) -> anyhow::Result<PointCloud> {
+pub(crate) fn map_now(twin: &Twin, area: [[f64; 2]; 2]) -> anyhow::Result<PointCloud> {
     let w = &twin.world;
     let mut points = Vec::new();
     let mut x = area[0][0];
@@ -270,7 +270,7 @@ fn keep_out(design: &Design) -> Vec<KeepOutArea> {
     }]
 }
 
-fn joints_now(twin: &Twin) -> JointState {
+pub(crate) fn joints_now(twin: &Twin) -> JointState {
     JointState {
         names: Joints::NAMES.iter().map(|n| n.to_string()).collect(),
         positions: twin.world.joints.to_array().to_vec(),
@@ -304,6 +304,7 @@ fn open_jaws(twin: &mut Twin) {
             command_id: 0x0be0_0000 + twin.elapsed_ns(),
             action: GripperAction::Open,
             max_force: 0.0,
+            opening: None,
         },
     };
     let _ = execute_motion(twin, &[open], |_, _, _| {});

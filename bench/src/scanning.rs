@@ -2,20 +2,30 @@
 //! gripper, the planned scan motion runs through the twin's controller, and the model built
 //! from the accumulated returns is compared with the stone the twin simulates.
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
+use cairn_fabric::RpcRefusal;
 use cairn_geometry::MachineModel;
+use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
+use cairn_protocol::F32x3Blob;
+use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
+use cairn_protocol::messages::{GripperAction, GripperCommand, Plane, StoneDetection, StoneModel};
 use cairn_scanning::accumulate::to_joint_state;
 use cairn_scanning::evaluate::{Accuracy, compare};
 use cairn_scanning::motion::to_trajectory;
-use cairn_scanning::{RockDensity, ScannedStone, Scanner};
+use cairn_scanning::{HalfSpace, RockDensity, ScanError, ScannedStone, Scanner};
+use cairn_sim::scripted::execute_motion;
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
 
-use crate::Report;
+use crate::grasp_planner::code_of;
+use crate::pick_place::{Inventory, inventory, joints_now, map_now, world_from_model};
+use crate::{Report, percentile};
 
 const STONES: usize = 20;
 
@@ -36,6 +46,12 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
         alert.as_ref().is_some_and(|a| a.code == "scenario"),
         "{stone}: {alert:?}"
     );
+    let (mut scanner, motion_s) = run_scan_motion(site, &mut twin, stone)?;
+    Ok(judge(site, &twin, &mut scanner, stone, None, motion_s)?)
+}
+
+/// Runs scanning's motion with whatever the gripper holds, feeding the scanner.
+fn run_scan_motion(site: &SiteConfig, twin: &mut Twin, stone: &str) -> anyhow::Result<(Scanner, f64)> {
     let mut scanner = Scanner::new(
         MachineModel::new(site.machine.clone()),
         &site.limits.joints,
@@ -43,7 +59,7 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
     );
     let waypoints = scanner.plan(&to_joint_state(&twin.world.joints))?;
     let trajectory = to_trajectory(1, &waypoints);
-    execute_trajectory(&mut twin, &trajectory, |_, t, out| {
+    execute_trajectory(twin, &trajectory, |_, t, out| {
         // The twin's streams are well formed: a refusal here would show in the counters.
         if let Some(j) = &out.joint_states {
             let _ = scanner.joint_state(t, j);
@@ -60,28 +76,41 @@ fn scan(site: &SiteConfig, stone: &str) -> anyhow::Result<Run> {
         c.scans_refused == 0 && c.joint_states_refused == 0,
         "{stone}: the twin's input was refused: {c:?}"
     );
+    Ok((scanner, waypoints.last().map(|w| w.0).unwrap_or(0.0)))
+}
+
+/// The model from the scan (within the jaws and `bed`), against the stone the twin holds.
+fn judge(
+    site: &SiteConfig,
+    twin: &Twin,
+    scanner: &mut Scanner,
+    stone: &str,
+    bed: Option<HalfSpace>,
+    motion_s: f64,
+) -> Result<Run, JudgeError> {
     let started = Instant::now();
-    let scanned = scanner.finish(&RockDensity::of_inventory(&site.inventory))?;
+    let scanned = scanner.finish(&RockDensity::of_inventory(&site.inventory), bed)?;
     let processing_s = started.elapsed().as_secs_f64();
     let (index, gripper_from_stone) =
-        held_stone(&twin).ok_or_else(|| anyhow::anyhow!("{stone} fell out of the gripper"))?;
+        held_stone(twin).ok_or_else(|| anyhow::anyhow!("{stone} fell out of the gripper"))?;
     let truth = &twin.world.stones[index].shape;
-    let accuracy = compare(&scanned, &truth.mesh, &truth.mass, &gripper_from_stone)?;
+    let accuracy = compare(&scanned, &truth.mesh, &truth.mass, &gripper_from_stone).map_err(anyhow::Error::from)?;
     Ok(Run {
         accuracy,
         scanned,
         processing_s,
-        motion_s: waypoints.last().map(|w| w.0).unwrap_or(0.0),
+        motion_s,
         returns: scanner.counters().kept,
     })
 }
 
-fn percentile(values: &mut [f64], q: f64) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values
-        .get(((values.len() as f64 * q) as usize).min(values.len().saturating_sub(1)))
-        .copied()
-        .unwrap_or(f64::NAN)
+/// Why a scan gave no model: scanning refused it (its code is the figure), or the run broke.
+#[derive(Debug, thiserror::Error)]
+enum JudgeError {
+    #[error(transparent)]
+    Refused(#[from] ScanError),
+    #[error(transparent)]
+    Run(#[from] anyhow::Error),
 }
 
 pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
@@ -213,5 +242,333 @@ pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
         "s",
         format!("scan motion, machine time; models written to {}", export.display()),
     );
+    Ok(())
+}
+
+/// A stone scanned after a planned grasp picked it from where it lay, as the inventory does:
+/// the model with the ground it lay on as its bed, and without.
+pub struct PickedScan {
+    pub stone: String,
+    /// The stone's longest extent, m.
+    pub size: f64,
+    /// How the pick went: `held`, or the refusal's or failure's code.
+    pub pick: String,
+    /// Each model against the truth, or the refusal's code (`scan_not_closed`, ...).
+    pub with_bed: Result<Accuracy, String>,
+    pub without_bed: Result<Accuracy, String>,
+    /// Shares of the directions seen, against a jaw or the bed, and unseen, with the bed.
+    pub shares: [f64; 3],
+}
+
+/// The grasps tried for a pick, best first (as the inventory tries them).
+const GRASPS_TRIED: usize = 5;
+
+/// What mapping would detect of stone `i` as it lies: its upper surface (normals up or
+/// sideways) above the ground, and the ground's plane under its centroid.
+fn detection_of(twin: &Twin, i: usize) -> anyhow::Result<StoneDetection> {
+    let world = &twin.world;
+    let pose = world
+        .stone_pose(i)
+        .ok_or_else(|| anyhow::anyhow!("stone {i} has no pose"))?;
+    let points: Vec<[f32; 3]> = world.stones[i]
+        .shape
+        .mesh
+        .sample_surface(0.03)?
+        .into_iter()
+        .map(|(p, n)| (pose * p, pose.rotation * n))
+        .filter(|(p, n)| n.z > -0.2 && p.z > world.terrain.height_at(p.x, p.y) + 0.05)
+        .map(|(p, _)| [p.x as f32, p.y as f32, p.z as f32])
+        .collect();
+    anyhow::ensure!(!points.is_empty(), "stone {i} shows nothing above the ground");
+    let (mut lo, mut hi, mut sum) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3], [0.0; 3]);
+    for p in &points {
+        for a in 0..3 {
+            let v = f64::from(p[a]);
+            lo[a] = lo[a].min(v);
+            hi[a] = hi[a].max(v);
+            sum[a] += v;
+        }
+    }
+    let centroid = sum.map(|v| v / points.len() as f64);
+    let ground = world.terrain.tangent_plane(centroid[0], centroid[1]);
+    Ok(StoneDetection {
+        detection_id: format!("detection-{i}"),
+        points: F32x3Blob::from_slice(&points),
+        centroid,
+        extent: [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
+        grasp_hint: None,
+        ground: Some(Plane {
+            normal: ground.normal.into(),
+            offset: ground.offset,
+        }),
+    })
+}
+
+/// Picks stones from the stock one by one, as the inventory does, and judges each model with
+/// and without its bed: the nearest stone that a grasp planned on its detection can pick
+/// (pre-grasp, grasp and lift run in the twin), then scanning's motion, then the stone is let
+/// go and taken off the site (as if laid down in a yard), which frees its neighbours. Until
+/// `count` stones were scanned or none left can be picked. The inventory's own entry points
+/// (`plan_grasp` on a detection, `plan_motion`, scanning's motion, `Scanner::finish`), in
+/// one process.
+pub fn scan_picked(site: &SiteConfig, count: usize) -> anyhow::Result<Vec<PickedScan>> {
+    let (mut twin, _) = Twin::new(site, 20.0)?;
+    let inventory = inventory(&twin, site.inventory.density())?;
+    let mut gone: Vec<usize> = Vec::new();
+    let mut scans = Vec::new();
+    while scans.len() < count {
+        let here = twin.world.world_from_chassis.translation.vector;
+        let mut order: Vec<(f64, usize)> = (0..inventory.models.len())
+            .filter(|i| !gone.contains(i))
+            .filter_map(|i| {
+                let p = twin.world.stone_pose(i)?.translation.vector;
+                Some(((p.x - here.x).hypot(p.y - here.y), i))
+            })
+            .collect();
+        order.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut picked = None;
+        let mut refused: Vec<PickedScan> = Vec::new();
+        for &(_, i) in &order {
+            match pick(site, &mut twin, &inventory, &gone, i)? {
+                Ok(done) => {
+                    picked = Some((i, done));
+                    break;
+                }
+                Err(code) => refused.push(PickedScan {
+                    stone: inventory.models[i].stone_id.clone(),
+                    size: size_of(&twin, i),
+                    pick: code,
+                    with_bed: Err("not picked".into()),
+                    without_bed: Err("not picked".into()),
+                    shares: [0.0; 3],
+                }),
+            }
+        }
+        let Some((i, (bed, held))) = picked else {
+            // None left can be picked: those are the campaign's refusals.
+            scans.extend(refused);
+            break;
+        };
+        gone.push(i);
+        let stone = inventory.models[i].stone_id.clone();
+        let mut scan = PickedScan {
+            stone: stone.clone(),
+            size: size_of(&twin, i),
+            pick: held,
+            with_bed: Err("not held".into()),
+            without_bed: Err("not held".into()),
+            shares: [0.0; 3],
+        };
+        if scan.pick == "held" {
+            let (mut scanner, motion_s) = run_scan_motion(site, &mut twin, &stone)?;
+            let outcome = |r: Result<Run, JudgeError>| match r {
+                Ok(run) => Ok(run),
+                Err(JudgeError::Refused(e)) => Err(e.code().as_str().to_string()),
+                Err(JudgeError::Run(e)) => Err(e.to_string()),
+            };
+            let without = outcome(judge(site, &twin, &mut scanner, &stone, None, motion_s));
+            let with = outcome(judge(site, &twin, &mut scanner, &stone, Some(bed), motion_s));
+            if let Ok(run) = &with {
+                let s = &run.scanned.stats;
+                scan.shares = [s.seen_fraction, s.jaw_fraction, s.unseen_fraction];
+            }
+            scan.with_bed = with.map(|r| r.accuracy);
+            scan.without_bed = without.map(|r| r.accuracy);
+        }
+        set_aside(&mut twin, &stone);
+        scans.push(scan);
+    }
+    Ok(scans)
+}
+
+fn size_of(twin: &Twin, i: usize) -> f64 {
+    let (lo, hi) = twin.world.stones[i].shape.mesh.bounds();
+    (hi - lo).max()
+}
+
+/// Plans and runs the pick of stone `i` from its detection: `Ok(Ok((bed, outcome)))` once the
+/// motion ran (`held`, or the failure's code), `Ok(Err(code))` when no grasp has a motion.
+#[allow(clippy::type_complexity)]
+fn pick(
+    site: &SiteConfig,
+    twin: &mut Twin,
+    inventory: &Inventory,
+    gone: &[usize],
+    i: usize,
+) -> anyhow::Result<Result<(HalfSpace, String), String>> {
+    let detection = detection_of(twin, i)?;
+    let obstacles: Vec<StoneModel> = (0..inventory.models.len())
+        .filter(|&j| j != i && !gone.contains(&j))
+        .filter_map(|j| {
+            let mut m = inventory.models[j].clone();
+            m.world_from_stone = Some(pose_from_isometry(&world_from_model(twin, inventory, j)?));
+            Some(m)
+        })
+        .collect();
+    let (here, there) = (twin.world.world_from_chassis.translation.vector, detection.centroid);
+    let area = [
+        [here.x.min(there[0]) - 7.0, here.x.max(there[0]) + 7.0],
+        [here.y.min(there[1]) - 7.0, here.y.max(there[1]) + 7.0],
+    ];
+    let map = map_now(twin, area)?;
+    let subject = GraspSubject::Detection {
+        detection: Box::new(detection.clone()),
+        density: site.inventory.density(),
+        density_std_dev: site.inventory.density_std_dev(),
+    };
+    let request = PlanGraspRequest {
+        subject: subject.clone(),
+        world_from_stone_place: None,
+        map: map.clone(),
+        obstacles: obstacles.clone(),
+        keep_out: Vec::new(),
+        start: joints_now(twin),
+        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+    };
+    let grasps = match plan_grasp(&request, site) {
+        Ok(reply) => reply.grasps,
+        Err(e) => return Ok(Err(format!("plan_grasp_{}", code_of(&e)))),
+    };
+    let mut last = String::from("plan_grasp_none");
+    for grasp in grasps.into_iter().take(GRASPS_TRIED) {
+        let world_from_gripper = isometry_from_pose("grasp", &grasp.pick.world_from_gripper)?;
+        let motion = PlanMotionRequest {
+            grasp,
+            subject: subject.clone(),
+            phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
+            map: map.clone(),
+            obstacles: obstacles.clone(),
+            start: joints_now(twin),
+            world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+        };
+        let steps = match plan_motion(&motion, site) {
+            Ok(reply) => reply.steps,
+            Err(e) => {
+                last = format!("plan_motion_{}", code_of(&e));
+                continue;
+            }
+        };
+        // The bed as the inventory sends it: mapping's ground under the detection, in the
+        // gripper frame of the planned grasp.
+        let ground = twin
+            .world
+            .terrain
+            .tangent_plane(detection.centroid[0], detection.centroid[1]);
+        let bed = ground.in_frame(&world_from_gripper.inverse()).flipped();
+        let bed = HalfSpace {
+            normal: bed.normal,
+            offset: bed.offset,
+        };
+        let outcome = match execute_motion(twin, &steps, |_, _, _| {}) {
+            Err(failure) => failure.alert.code,
+            Ok(()) if held_stone(twin).map(|h| h.0) == Some(i) => "held".into(),
+            Ok(()) => "not_held".into(),
+        };
+        return Ok(Ok((bed, outcome)));
+    }
+    Ok(Err(last))
+}
+
+/// Lets go of the held stone (if any) and takes `stone` off the site before it lands: the
+/// benchmark's stand-in for laying it down in a yard.
+fn set_aside(twin: &mut Twin, stone: &str) {
+    let open = GripperCommand {
+        command_id: 0x5ca0_0000 + twin.elapsed_ns(),
+        action: GripperAction::Open,
+        max_force: 0.0,
+        opening: None,
+    };
+    let _ = twin.command(Command::Gripper(open));
+    // The jaws let go within a few steps; the stone is taken before it falls far.
+    for _ in 0..500 {
+        if held_stone(twin).is_none() {
+            break;
+        }
+        twin.step();
+    }
+    let _ = twin.command(Command::Scenario(SimScenario::LiftStoneAway { stone_id: stone.into() }));
+    // The jaws open the rest of the way.
+    for _ in 0..200 {
+        twin.step();
+    }
+}
+
+/// As many stones as the handover figures, picked from the stock in the order they can be.
+pub fn run_picked(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {
+    let scans = scan_picked(site, STONES)?;
+    for picked in &scans {
+        let show = |r: &Result<Accuracy, String>| match r {
+            Ok(a) => format!(
+                "volume {:+.1} %, surface p95 {:.1} cm",
+                a.volume_error_signed * 100.0,
+                a.surface_p95 * 100.0
+            ),
+            Err(code) => code.clone(),
+        };
+        println!(
+            "  {}: {:.2} m, {}; with its bed {} (seen {:.0} %, jaw or bed {:.0} %, unseen {:.0} %); without {}",
+            picked.stone,
+            picked.size,
+            picked.pick,
+            show(&picked.with_bed),
+            // + 0.0: no "-0 %" from a share that rounds to nothing below zero.
+            picked.shares[0] * 100.0 + 0.0,
+            picked.shares[1] * 100.0 + 0.0,
+            picked.shares[2] * 100.0 + 0.0,
+            show(&picked.without_bed)
+        );
+    }
+    let held = scans.iter().filter(|p| p.pick == "held").count();
+    let mut refusals: BTreeMap<String, usize> = BTreeMap::new();
+    for p in scans.iter().filter(|p| p.pick != "held") {
+        *refusals.entry(p.pick.clone()).or_default() += 1;
+    }
+    report.add(
+        "scanning_picked/held",
+        held as f64,
+        "stones",
+        format!(
+            "scanned of {STONES} sought, each the nearest a grasp planned on its detection could pick from the stock, then taken off the site; not picked: {refusals:?}"
+        ),
+    );
+    for (name, models) in [
+        ("with_bed", scans.iter().map(|p| &p.with_bed).collect::<Vec<_>>()),
+        ("without_bed", scans.iter().map(|p| &p.without_bed).collect()),
+    ] {
+        let built: Vec<&Accuracy> = models.iter().filter_map(|m| m.as_ref().ok()).collect();
+        report.add(
+            format!("scanning_picked/closed_{name}"),
+            built.len() as f64,
+            "stones",
+            format!("of {held} held, a closed model ({name}: the ground the stone lay on as a bound of its underside)"),
+        );
+        if built.is_empty() {
+            continue;
+        }
+        let mut volume: Vec<f64> = built.iter().map(|a| a.volume_error * 100.0).collect();
+        let mut p95: Vec<f64> = built.iter().map(|a| a.surface_p95 * 100.0 / a.size.max(1e-3)).collect();
+        report.add(
+            format!("scanning_picked/volume_error_median_{name}"),
+            percentile(&mut volume, 0.5),
+            "%",
+            format!(
+                "max {:.1} %; {} of {} under 5 % (target < 5 %)",
+                percentile(&mut volume, 1.0),
+                volume.iter().filter(|v| **v < 5.0).count(),
+                built.len()
+            ),
+        );
+        report.add(
+            format!("scanning_picked/surface_p95_per_metre_median_{name}"),
+            percentile(&mut p95, 0.5),
+            "cm",
+            format!(
+                "max {:.1}; {} of {} under 3 cm (target < 3 cm for a 1 m stone)",
+                percentile(&mut p95, 1.0),
+                p95.iter().filter(|v| **v < 3.0).count(),
+                built.len()
+            ),
+        );
+    }
     Ok(())
 }

@@ -209,7 +209,8 @@ impl MachineLink {
                     MotionStep::Gripper { command, .. } => match command.action {
                         GripperAction::Close => seen.iter().any(|a| a.code == "grasped"),
                         GripperAction::Open => {
-                            position(&state.body, "gripper").is_some_and(|opening| opening >= gripper_max - ARRIVED)
+                            let to = command.opening.unwrap_or(gripper_max);
+                            position(&state.body, "gripper").is_some_and(|opening| (opening - to).abs() <= ARRIVED)
                         }
                     },
                 };

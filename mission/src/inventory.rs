@@ -1,21 +1,29 @@
 //! The inventory step for one stone: grasp it from mapping's detection, run scanning's motion
 //! with it in the jaws, build its model, and put it back down where it lay (the scan motion and
 //! the lift run backwards: the same joint paths, checked when they were planned, and a bed the
-//! stone already rested on). Its model comes back with where the grasp says it now lies; the
-//! caller refines that pose with `mapping/rpc/refine_pose` once mapping has seen it again.
+//! stone already rested on). Its model comes back with where the grasp says it now lies (its
+//! `world_from_stone`); the caller refines that pose with `mapping/rpc/refine_pose` once
+//! mapping has seen it again.
+//!
+//! The ground under the detection goes to scanning as the stone's bed: held from above, the
+//! stone's underside faces away from the cabin's LiDARs at every pitch the arm can reach (the
+//! scan's gap is there), and it reaches down to the ground it lay on, not through it.
 
 use std::time::Duration;
 
 use cairn_fabric::Node;
+use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+use cairn_geometry::segment;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
     GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
-    BuildModelRequest, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, Pose, ScanMotionPlan,
-    ScanMotionRequest, StoneDetection, StoneModel, TrajectoryPoint,
+    BuildModelRequest, GripperAction, GripperCommand, JointState, JointTrajectory, Plane, PointCloud, Pose,
+    ScanMotionPlan, ScanMotionRequest, StoneDetection, StoneModel, TrajectoryPoint,
 };
+use nalgebra::{Isometry3, Vector3};
 
 use crate::execute::{ExecuteError, MachineLink};
 use crate::rpc::{CallError, call};
@@ -73,6 +81,29 @@ pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory 
     }
 }
 
+/// The ground plane `world_ground` (normal up, the stone above it) as the stone's bed in the
+/// gripper frame at `world_from_gripper`: its normal pointing away from the stone, so that the
+/// stone lies where `normal · p ≤ offset`.
+pub fn bed_in_gripper(world_ground: &Plane, world_from_gripper: &Isometry3<f64>) -> Plane {
+    let ground = segment::Plane {
+        normal: Vector3::from(world_ground.normal),
+        offset: world_ground.offset,
+    };
+    let bed = ground.in_frame(&world_from_gripper.inverse()).flipped();
+    Plane {
+        normal: bed.normal.into(),
+        offset: bed.offset,
+    }
+}
+
+/// The model's pose once put back where it was picked: the planned pick's gripper pose with the
+/// model's `gripper_from_stone`; none without either.
+fn put_back_pose(model: &StoneModel, world_from_gripper: &Pose) -> Option<Pose> {
+    let gripper_from_stone = isometry_from_pose("model", model.gripper_from_stone.as_ref()?).ok()?;
+    let world_from_gripper = isometry_from_pose("grasp pick", world_from_gripper).ok()?;
+    Some(pose_from_isometry(&(world_from_gripper * gripper_from_stone)))
+}
+
 /// `state`'s positions of `names`, in that order.
 fn positions_of(state: &JointState, names: &[String]) -> Vec<f64> {
     names
@@ -118,6 +149,17 @@ pub async fn scan_detected(
     let mut last = String::from("no grasp");
     let mut pick = None;
     for grasp in grasps.grasps.into_iter().take(GRASPS_TRIED) {
+        let grasp_opening = grasp.approach_opening;
+        let world_from_gripper_at_pick = grasp.pick.world_from_gripper;
+        // Where the jaws close, as planned: the arm tracks it within centimetres, and a bed
+        // that is off by that much only moves the filled underside as far.
+        let bed = match (
+            &detection.ground,
+            isometry_from_pose("grasp pick", &grasp.pick.world_from_gripper),
+        ) {
+            (Some(ground), Ok(world_from_gripper)) => Some(bed_in_gripper(ground, &world_from_gripper)),
+            _ => None,
+        };
         let motion: Result<cairn_protocol::Stamped<PlanMotionReply>, CallError> = call(
             node,
             ServiceName::GraspPlanner,
@@ -136,14 +178,14 @@ pub async fn scan_detected(
         .await;
         match motion {
             Ok(reply) => {
-                pick = Some(reply.body.steps);
+                pick = Some((reply.body.steps, bed, grasp_opening, world_from_gripper_at_pick));
                 break;
             }
             Err(e @ CallError::Refused { .. }) => last = e.to_string(),
             Err(e) => return Err(e.into()),
         }
     }
-    let Some(pick) = pick else {
+    let Some((pick, bed, approach_opening, world_from_gripper_at_pick)) = pick else {
         return Err(InventoryError::NoMotion {
             stone: stone_id.to_string(),
             last,
@@ -179,6 +221,7 @@ pub async fn scan_detected(
         BuildModelRequest {
             scan_id: scan.scan_id,
             stone_id: stone_id.to_string(),
+            bed,
         },
         MODEL_TIMEOUT,
     )
@@ -224,6 +267,8 @@ pub async fn scan_detected(
             command_id: 0,
             action: GripperAction::Open,
             max_force: 0.0,
+            // As wide as the jaws came in: the way out is the approach's, checked at it.
+            opening: Some(approach_opening),
         },
     });
     // The approach backwards: out of the grasp, up to the pre-grasp pose.
@@ -235,5 +280,33 @@ pub async fn scan_detected(
         });
     }
     link.execute(&down).await?;
-    Ok(model)
+    // Where it lies again: the jaws let it go where they took it, so the model's frame sits
+    // where the grasp held it, as the planned pick placed the gripper.
+    Ok(model.map(|mut model| {
+        model.world_from_stone = put_back_pose(&model, &world_from_gripper_at_pick);
+        model
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn the_ground_below_a_tool_pointing_down_is_a_bed_beyond_the_jaws_tips() {
+        // The tool 0.5 m above flat ground at z = 0.2, its x axis (towards the jaws' tips) down.
+        let down = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::FRAC_PI_2);
+        let world_from_gripper = Isometry3::from_parts(Translation3::new(3.0, -1.0, 0.7), down);
+        let ground = Plane {
+            normal: [0.0, 0.0, 1.0],
+            offset: 0.2,
+        };
+        let bed = bed_in_gripper(&ground, &world_from_gripper);
+        let normal = Vector3::from(bed.normal);
+        assert!((normal - Vector3::x()).norm() < 1e-9, "{normal:?}");
+        assert!((bed.offset - 0.5).abs() < 1e-9, "{}", bed.offset);
+        // A point 0.4 m down the tool axis is above the ground, inside the bed's half-space.
+        assert!(normal.dot(&Vector3::new(0.4, 0.1, 0.0)) <= bed.offset);
+    }
 }

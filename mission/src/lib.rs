@@ -6,3 +6,4 @@ pub mod inventory;
 pub mod journal;
 pub mod node;
 pub mod rpc;
+pub mod survey;

@@ -270,6 +270,10 @@ pub struct GripperCommand {
     pub action: GripperAction,
     /// Newtons of jaw force at most.
     pub max_force: f64,
+    /// For `Open`: the gap to move the jaws to, m (wider or narrower, within their stroke), so
+    /// that they clear what is beside the stone; none opens them fully. `Close` ignores it.
+    #[serde(default)]
+    pub opening: Option<f64>,
 }
 
 /// Move the chassis to another station on the site: to (x, y) in the site frame, facing
@@ -281,6 +285,34 @@ pub struct ChassisCommand {
     pub command_id: u64,
     pub position: [f64; 2],
     pub yaw_deg: f64,
+}
+
+/// A plane: the points x with `normal · x = offset` (normal unit, offset in m); its normal
+/// points to the side named where it is used.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct Plane {
+    pub normal: [f64; 3],
+    pub offset: f64,
+}
+
+impl Plane {
+    /// The plane with a unit normal, or what is wrong with it: a normal that is not finite or
+    /// not near unit length (0.9–1.1), an offset beyond `max_offset` (m).
+    pub fn checked(&self, max_offset: f64) -> Result<Plane, String> {
+        let [x, y, z] = self.normal;
+        let length = (x * x + y * y + z * z).sqrt();
+        if !length.is_finite() || !(0.9..=1.1).contains(&length) {
+            return Err(format!("normal {:?} is not a unit vector", self.normal));
+        }
+        if !self.offset.is_finite() || self.offset.abs() > max_offset {
+            return Err(format!("offset {} m is beyond ±{max_offset} m", self.offset));
+        }
+        Ok(Plane {
+            normal: [x / length, y / length, z / length],
+            offset: self.offset / length,
+        })
+    }
 }
 
 /// A low-resolution grasp suggestion from a detection's cluster.
@@ -302,6 +334,10 @@ pub struct StoneDetection {
     pub extent: [f64; 3],
     #[serde(default)]
     pub grasp_hint: Option<GraspHint>,
+    /// The ground the stone rests on, in the world frame, its normal up: mapping's ground
+    /// plane under the cluster's centroid (none where mapping found no ground there).
+    #[serde(default)]
+    pub ground: Option<Plane>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -471,6 +507,12 @@ pub struct ScanMotionPlan {
 pub struct BuildModelRequest {
     pub scan_id: u64,
     pub stone_id: String,
+    /// The ground the stone lay on before it was picked, in the gripper frame while it is
+    /// held, its normal pointing away from the stone: the stone lay on it, so the side the
+    /// scan could not see (its bed, beyond the jaws' tips) reaches down to it and not through
+    /// it. None for a stone handed over some other way.
+    #[serde(default)]
+    pub bed: Option<Plane>,
 }
 
 /// A parametric double-faced dry-stone wall, centred on the design frame's origin, running

@@ -5,6 +5,7 @@
 //! once: an operator fixing a site file in the field should not have to iterate.
 
 pub mod grasp_planner;
+pub mod mission;
 mod model;
 pub mod params;
 mod problems;

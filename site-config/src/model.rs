@@ -40,6 +40,9 @@ pub struct SiteConfig {
     /// The wall planner's parameters; every field defaults.
     #[serde(default)]
     pub wall_planner: crate::wall_planner::WallPlannerParams,
+    /// The mission sequencer's parameters; every field defaults.
+    #[serde(default)]
+    pub mission: crate::mission::MissionParams,
     /// The folder relative paths are resolved against; not part of the file.
     #[serde(skip)]
     pub base_dir: PathBuf,

@@ -71,6 +71,7 @@ pub(crate) fn check(site: &SiteConfig) -> Vec<Problem> {
     site.mapping.check("mapping", &mut p);
     site.scanning.check("scanning", &mut p);
     site.grasp_planner.check("grasp_planner", &mut p);
+    site.mission.check("mission", &mut p);
     site.wall_planner.check("wall_planner", &mut p);
     site.sim.lockstep.check("sim.lockstep", &mut p);
     site.viewer_streams.check("viewer_streams", &mut p);

@@ -286,6 +286,7 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
             )),
             jaw_opening: 1.0,
         }),
+        ground: None,
     };
     let from_detection = rpc::<_, PlanGraspReply>(
         &session,

@@ -249,8 +249,8 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
 
 /// The inventory step for one stone, over zenoh with the sim, scanning and the grasp planner as
 /// processes: grasped from a detection (its cluster: the stone's upper surface as a sweep sees
-/// it, from the truth), scanned in the jaws into a model that matches the true stone (or
-/// refused `scan_not_closed`), and put back where it lay, the jaws open.
+/// it, from the truth, and the ground under it), scanned in the jaws into a model whose volume
+/// is within 10 % of the true stone's, and put back where it lay, the jaws open.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
     use cairn_mission::inventory::{Scene, scan_detected};
@@ -287,6 +287,14 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
         centroid,
         extent: [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
         grasp_hint: None,
+        // Mapping's ground under the cluster: here the terrain's plane at the centroid.
+        ground: Some({
+            let plane = terrain.tangent_plane(centroid[0], centroid[1]);
+            cairn_protocol::messages::Plane {
+                normal: plane.normal.into(),
+                offset: plane.offset,
+            }
+        }),
     };
     let (map, _) = map_with(&site, surface.iter().copied())?;
     let density = site.config.inventory.density();
@@ -309,40 +317,84 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
     let scanned = scan_detected(&node, &mut link, &stone.stone_id, &detection, &scene)
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    // Today's scans of a stone held by a planned grasp may not close (the jaws hide its far
-    // end: issue #12, item 7): then scanning refuses it with its code, and it is still put back.
-    match &scanned {
-        Ok(model) => {
-            let volume_error = (model.mass.volume - stone.mass.volume).abs() / stone.mass.volume;
-            eprintln!(
-                "{}: model {:.4} m³, true {:.4} m³",
-                stone.stone_id, model.mass.volume, stone.mass.volume
-            );
-            assert!(volume_error < 0.15, "volume off by {:.0} %", 100.0 * volume_error);
-        }
-        Err(refusal) => {
-            eprintln!("{}: {refusal}", stone.stone_id);
-            assert_eq!(
-                refusal.code(),
-                Some(&cairn_protocol::messages::RpcCode::ScanNotClosed),
-                "{refusal}"
-            );
-        }
-    }
+    // The jaws hide the stone's underside from the LiDARs; the ground it lay on bounds it.
+    let model = scanned.map_err(|refusal| anyhow::anyhow!("{}: {refusal}", stone.stone_id))?;
+    let volume_error = (model.mass.volume - stone.mass.volume).abs() / stone.mass.volume;
+    eprintln!(
+        "{}: model {:.4} m³, true {:.4} m³",
+        stone.stone_id, model.mass.volume, stone.mass.volume
+    );
+    assert!(volume_error < 0.10, "volume off by {:.0} %", 100.0 * volume_error);
+    // It comes back with where it lies: the model's frame on its centre of mass, as the true
+    // stone's is, within the grasp's and the scan's centimetres.
+    let put_back = model
+        .world_from_stone
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("the model came back without its pose"))?;
+    let put_back = isometry_from_pose("model", put_back)?;
+    let off = (put_back.translation.vector - world_from_true.translation.vector).norm();
+    eprintln!("{}: the model says it lies {off:.3} m from the truth", stone.stone_id);
+    assert!(off < 0.05, "the model's pose is {off:.3} m off");
 
     // Back where it lay, within a few centimetres.
     let world_from_rest = rest_of(&site, &session, &stone.stone_id).await?;
     let moved = (world_from_rest.translation.vector - world_from_true.translation.vector).norm();
     eprintln!("{} put back {moved:.3} m from where it lay", stone.stone_id);
     assert!(moved < 0.15, "put back {moved:.3} m away");
-    let joints = link.joints_now().await?;
-    let opening = joints
-        .names
-        .iter()
-        .position(|n| n == "gripper")
-        .map(|i| joints.positions[i])
-        .unwrap();
-    assert!(opening > 1.5, "the jaws stayed at {opening:.2} m");
+    // Let go: the jaws opened (to the gap they came in with) and hold nothing.
+    let (_, machine) = truth_now(&site, &session).await?;
+    assert_eq!(machine.held_stone, None, "the jaws still hold a stone");
     node.close().await;
     Ok(())
 }
+
+/// The survey over zenoh, with the sim and mapping as processes (the twin in lockstep, so that
+/// mapping takes in every scan): the cabin turns to either end of its travel and back, and the
+/// map and detections that mapping publishes after it find every stone of the site (the
+/// truth's), each within half a metre of a detection, on a map that reaches them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_survey_maps_the_site_and_finds_every_stone() -> Result<()> {
+    use cairn_mission::survey::{MapFeed, survey};
+
+    let mut site = TestSite::new("survey", |s| s.sim.speed = 0.0)?;
+    site.start(&[ServiceName::Sim, ServiceName::Mapping]).await?;
+    let session = site.session().await?;
+    let (stones, _) = truth_now(&site, &session).await?;
+    drop(session);
+    let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
+    let mut link = MachineLink::new(&node).await?;
+    let mut feed = MapFeed::new(&node).await?;
+    let started = Instant::now();
+    let surveyed = survey(&node, &mut link, &mut feed, &site.config.mission.survey)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e} ({})", e.code()))?;
+    let map: Vec<[f32; 3]> = surveyed.map.body.points.to_vec("map points").context("the map")?;
+    let detections = &surveyed.detections.body.detections;
+    eprintln!(
+        "surveyed in {:.1} s: {} map points, {} detections of {} stones",
+        started.elapsed().as_secs_f64(),
+        map.len(),
+        detections.len(),
+        stones.len()
+    );
+    assert!(surveyed.map.stamp_ns >= surveyed.swept_ns && surveyed.detections.stamp_ns >= surveyed.swept_ns);
+    for stone in stones.values() {
+        let [x, y, _] = stone.world_from_stone.translation;
+        let nearest = detections
+            .iter()
+            .map(|d| (d.centroid[0] - x).hypot(d.centroid[1] - y))
+            .fold(f64::INFINITY, f64::min);
+        let mapped = map
+            .iter()
+            .filter(|p| (f64::from(p[0]) - x).hypot(f64::from(p[1]) - y) < 0.5)
+            .count();
+        assert!(
+            nearest < 0.5,
+            "{} at ({x:.1}, {y:.1}): the nearest detection is {nearest:.2} m away ({mapped} map points there)",
+            stone.stone_id
+        );
+    }
+    node.close().await;
+    Ok(())
+}
+

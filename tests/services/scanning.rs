@@ -85,6 +85,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         BuildModelRequest {
             scan_id: empty.scan_id,
             stone_id: stone.into(),
+            bed: None,
         },
         EVENT_TIMEOUT,
     )
@@ -147,6 +148,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         BuildModelRequest {
             scan_id: plan.scan_id,
             stone_id: stone.into(),
+            bed: None,
         },
         Duration::from_secs(60),
     )
@@ -198,6 +200,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
         BuildModelRequest {
             scan_id: plan.scan_id,
             stone_id: stone.into(),
+            bed: None,
         },
         EVENT_TIMEOUT,
     )

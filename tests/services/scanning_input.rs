@@ -75,6 +75,7 @@ impl Scanning {
         let request = BuildModelRequest {
             scan_id,
             stone_id: stone.into(),
+            bed: None,
         };
         let reply = rpc::<_, StoneModel>(&self.session, key, request, EVENT_TIMEOUT).await?;
         Ok(reply.err().context("build_model made a model of nothing")?.code)

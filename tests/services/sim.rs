@@ -72,6 +72,7 @@ async fn refused_commands_come_back_with_a_reason_and_estop_is_obeyed() -> Resul
         command_id: 43,
         action: cairn_protocol::messages::GripperAction::Close,
         max_force: 1.0e6,
+        opening: None,
     };
     put(&session, k.cmd_gripper(), squeeze).await?;
     let alert = next::<Alert>(&alerts).await?;
@@ -250,6 +251,7 @@ async fn joint_states_carry_velocities_and_the_jaws_effort() -> Result<()> {
         command_id: 3,
         action: GripperAction::Open,
         max_force: 0.0,
+        opening: None,
     };
     put(&session, k.cmd_gripper(), open).await?;
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(20);

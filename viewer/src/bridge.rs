@@ -587,6 +587,7 @@ mod tests {
             centroid: [8.0, 1.0, 0.4],
             extent: [0.8, 0.5, 0.5],
             grasp_hint: None,
+            ground: None,
         };
         let stones = encode(&Stamped::new(
             1,

@@ -2,7 +2,7 @@
 //! grid. A site is not one plane (its relief is tens of centimetres over tens of metres), so
 //! the ground is fitted tile by tile; each tile's plane is local enough to be flat.
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -35,6 +35,24 @@ impl Plane {
     /// Signed distance, positive above.
     pub fn distance(&self, p: &Point3<f64>) -> f64 {
         self.normal.dot(&p.coords) - self.offset
+    }
+
+    /// This plane (given in frame a) in frame b; its normal keeps its side.
+    pub fn in_frame(&self, b_from_a: &Isometry3<f64>) -> Plane {
+        let normal = b_from_a.rotation * self.normal;
+        let on_it = b_from_a * Point3::from(self.normal * self.offset);
+        Plane {
+            normal,
+            offset: normal.dot(&on_it.coords),
+        }
+    }
+
+    /// The same plane, its normal turned to the other side.
+    pub fn flipped(&self) -> Plane {
+        Plane {
+            normal: -self.normal,
+            offset: -self.offset,
+        }
     }
 }
 

@@ -346,7 +346,12 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
                         .collect(),
                 },
             },
-            Step::Gripper { phase, close, force } => MotionStep::Gripper {
+            Step::Gripper {
+                phase,
+                close,
+                force,
+                opening,
+            } => MotionStep::Gripper {
                 phase: *phase,
                 command: GripperCommand {
                     command_id: next_id(),
@@ -356,6 +361,7 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
                         GripperAction::Open
                     },
                     max_force: *force,
+                    opening: if *close { None } else { *opening },
                 },
             },
         })

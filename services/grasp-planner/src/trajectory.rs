@@ -219,11 +219,19 @@ pub enum Step {
         segment: Segment,
         world_from_chassis: Isometry3<f64>,
     },
-    /// The jaws close with `force` N, or open (`force` 0).
-    Gripper { phase: Phase, close: bool, force: f64 },
+    /// The jaws close with `force` N, or open (`force` 0) to `opening` m (fully without one).
+    Gripper {
+        phase: Phase,
+        close: bool,
+        force: f64,
+        opening: Option<f64>,
+    },
     /// The chassis walks to another station.
     Walk { station: crate::station::Station },
 }
+
+/// A gap the jaws are at already, m: no command to move them.
+const OPENING_TOLERANCE: f64 = 0.01;
 
 /// The phases of a pick and place, in order: the wire's own enum, so that a request's phases
 /// and a reply's steps need no translation.
@@ -373,15 +381,16 @@ pub fn plan_motion(
         }
         _ => Vec::new(),
     };
-    let mut go = |phase: Phase,
-                  chassis: &Isometry3<f64>,
-                  pose: &Isometry3<f64>,
-                  opening: f64,
-                  joints: &mut Joints,
-                  holding: bool,
-                  held_check: &dyn Fn(f64, f64) -> bool,
-                  ignore: &[&str],
-                  steps: &mut Vec<Step>|
+    let go = |scene: &mut Scene,
+              phase: Phase,
+              chassis: &Isometry3<f64>,
+              pose: &Isometry3<f64>,
+              opening: f64,
+              joints: &mut Joints,
+              holding: bool,
+              held_check: &dyn Fn(f64, f64) -> bool,
+              ignore: &[&str],
+              steps: &mut Vec<Step>|
      -> Result<(), MotionError> {
         let goal =
             solve(model, chassis, pose, opening, &limits.joints, joints).map_err(|e| MotionError::Unreachable {
@@ -425,6 +434,7 @@ pub fn plan_motion(
             RAISE_SHARES.iter().any(|share| {
                 let pose = up(&gripper, rise * share);
                 go(
+                    scene,
                     Phase::PreGrasp,
                     world_from_chassis_now,
                     &pose,
@@ -444,21 +454,44 @@ pub fn plan_motion(
     let after_half = |t: f64, d: f64| t >= d / 2.0;
     let before_half = |t: f64, d: f64| t <= d / 2.0;
     if wants(Phase::PreGrasp) {
+        // Above the stone with the jaws as they are, then opened (or narrowed) to the
+        // approach's gap there: the machine's jaws keep their gap until told.
         let pose = back(&pick.world_from_gripper, params.approach_distance);
+        let opening = joints.gripper;
         go(
+            scene,
             Phase::PreGrasp,
             &chassis,
             &pose,
-            grasp.approach_opening,
+            opening,
             &mut joints,
             false,
             &always,
             &[],
             &mut steps,
         )?;
+        if (joints.gripper - grasp.approach_opening).abs() > OPENING_TOLERANCE {
+            joints.gripper = grasp.approach_opening;
+            if let Some(hit) = gripper_hits(model, scene, &chassis, &joints, params.clearance, &[]) {
+                return Err(MotionError::Segment {
+                    phase: Phase::PreGrasp,
+                    problem: SegmentProblem::Collision {
+                        t: 0.0,
+                        what: format!("opening the jaws: {hit}"),
+                    },
+                });
+            }
+            steps.push(Step::Gripper {
+                phase: Phase::PreGrasp,
+                close: false,
+                force: 0.0,
+                opening: Some(grasp.approach_opening),
+            });
+        }
     }
     if wants(Phase::Grasp) {
         go(
+            scene,
             Phase::Grasp,
             &chassis,
             &pick.world_from_gripper,
@@ -473,12 +506,14 @@ pub fn plan_motion(
             phase: Phase::Grasp,
             close: true,
             force: grasp.grip_force,
+            opening: None,
         });
         joints.gripper = grasp.contact_width;
     }
     if wants(Phase::Lift) {
         let pose = up(&pick.world_from_gripper, params.lift_height);
         go(
+            scene,
             Phase::Lift,
             &chassis,
             &pose,
@@ -509,6 +544,7 @@ pub fn plan_motion(
                 let carried = RAISE_SHARES.iter().any(|share| {
                     let pose = up(&lifted, rise * share);
                     go(
+                        scene,
                         Phase::Transfer,
                         &chassis,
                         &pose,
@@ -540,6 +576,7 @@ pub fn plan_motion(
             for direction in &approaches {
                 let pose = Translation3::from(direction * params.lift_height) * place.world_from_gripper;
                 match go(
+                    scene,
                     Phase::PrePlace,
                     &chassis,
                     &pose,
@@ -563,6 +600,7 @@ pub fn plan_motion(
         }
         if wants(Phase::Place) {
             go(
+                scene,
                 Phase::Place,
                 &chassis,
                 &place.world_from_gripper,
@@ -575,21 +613,35 @@ pub fn plan_motion(
             )?;
         }
         if wants(Phase::Release) {
+            // A margin wider than the jaws came in with: the stone, let go, may lean on a jaw
+            // as it settles, and the retreat would drag it (at the approach's gap one turned
+            // 17° on the wall); fully open, they would reach the stones beside it.
+            let max = limits
+                .joints
+                .iter()
+                .find(|l| l.name == "gripper")
+                .map_or(grasp.approach_opening, |l| l.max);
+            let release = (grasp.approach_opening + params.opening_margin)
+                .min(max)
+                .max(grasp.approach_opening);
             steps.push(Step::Gripper {
                 phase: Phase::Release,
                 close: false,
                 force: 0.0,
+                opening: Some(release),
             });
-            joints.gripper = grasp.approach_opening;
+            joints.gripper = release;
         }
         if wants(Phase::Retreat) {
             let pose = back(&place.world_from_gripper, params.approach_distance);
             // The jaws start beside the stone they set down.
+            let opening = joints.gripper;
             go(
+                scene,
                 Phase::Retreat,
                 &chassis,
                 &pose,
-                grasp.approach_opening,
+                opening,
                 &mut joints,
                 false,
                 &always,

@@ -3,7 +3,7 @@
 //! keep their ids across map updates while they stay put.
 
 use cairn_geometry::grid::covariance;
-use cairn_geometry::segment::{euclidean_clusters, segment_ground};
+use cairn_geometry::segment::{Plane, euclidean_clusters, segment_ground};
 use nalgebra::{Isometry3, Matrix2, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3};
 
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
@@ -19,6 +19,8 @@ pub struct Detection {
     /// side, at mid-height.
     pub world_from_grasp: Isometry3<f64>,
     pub jaw_opening: f64,
+    /// The ground plane under the centroid (normal up), where the tile's RANSAC found one.
+    pub ground: Option<Plane>,
 }
 
 /// Stones among `points` (world frame, e.g. the dense map's cells); ground labels too.
@@ -46,8 +48,8 @@ pub fn detect_stones(points: &[Point3<f64>], params: &DetectParams) -> (Vec<Dete
         let Some((centroid, _)) = covariance(cluster.iter()) else {
             continue;
         };
-        let ground_z = planes
-            .get(&tile(&centroid))
+        let ground = planes.get(&tile(&centroid)).copied();
+        let ground_z = ground
             .map(|pl| (pl.offset - pl.normal.x * centroid.x - pl.normal.y * centroid.y) / pl.normal.z)
             .unwrap_or(min.z);
         if max.z - ground_z < params.min_height {
@@ -61,6 +63,7 @@ pub fn detect_stones(points: &[Point3<f64>], params: &DetectParams) -> (Vec<Dete
             extent,
             world_from_grasp,
             jaw_opening: width + params.jaw_clearance,
+            ground,
         });
     }
     (detections, ground)

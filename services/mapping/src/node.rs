@@ -14,8 +14,8 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::registration::GlobalError;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
-    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, PointCloud, PoseEstimate, RefinePoseRequest, RefinedPose,
-    RpcCode, StoneDetection, StoneDetections,
+    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, Plane, PointCloud, PoseEstimate, RefinePoseRequest,
+    RefinedPose, RpcCode, StoneDetection, StoneDetections,
 };
 use cairn_protocol::{F32Blob, F32x3Blob, Stamped};
 use nalgebra::Point3;
@@ -360,6 +360,10 @@ fn publish_maps(
                     grasp_hint: Some(GraspHint {
                         world_from_grasp: pose_from_isometry(&d.world_from_grasp),
                         jaw_opening: d.jaw_opening,
+                    }),
+                    ground: d.ground.map(|g| Plane {
+                        normal: g.normal.into(),
+                        offset: g.offset,
                     }),
                 })
                 .collect(),

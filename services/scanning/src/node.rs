@@ -19,13 +19,16 @@ use cairn_protocol::messages::{
     BuildModelRequest, JointState, ModelProvenance, PointCloud, PoseEstimate, RpcCode, ScanMotionPlan,
     ScanMotionRequest, StoneModel,
 };
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
 
 use crate::accumulate::AccumulateCounters;
 use crate::model::RockDensity;
 use crate::motion::{MotionError, to_trajectory};
-use crate::reconstruct::ReconstructError;
+use crate::reconstruct::{HalfSpace, ReconstructError};
 use crate::{ScanError, Scanner};
+
+/// A bed farther than this from the tool point is not the ground the jaws picked from, m.
+const MAX_BED_OFFSET: f64 = 5.0;
 
 struct Recording {
     scan_id: u64,
@@ -322,8 +325,20 @@ fn build(
     let Some(mut r) = recording else {
         return Err(Refusal::internal("the recording vanished"));
     };
+    let bed = match &request.bed {
+        Some(plane) => {
+            let plane = plane
+                .checked(MAX_BED_OFFSET)
+                .map_err(|problem| Refusal::new(RpcCode::BadRequest, format!("bed: {problem}")))?;
+            Some(HalfSpace {
+                normal: Vector3::from(plane.normal),
+                offset: plane.offset,
+            })
+        }
+        None => None,
+    };
     let started = Instant::now();
-    let scanned = tokio::task::block_in_place(|| r.scanner.finish(density));
+    let scanned = tokio::task::block_in_place(|| r.scanner.finish(density, bed));
     metrics.report(&mut r);
     let scanned = scanned?;
     let processing_s = started.elapsed().as_secs_f64();

@@ -24,7 +24,8 @@ use nalgebra::{Matrix3, Point3, Vector3};
 /// From the site file (`cairn_site_config::params`): one definition, validated when it loads.
 pub use cairn_site_config::params::{ReconstructParams, UnseenFill};
 
-/// A half-space `normal · p ≤ offset` the stone is known to lie in (a jaw's inner face).
+/// A half-space `normal · p ≤ offset` the stone is known to lie in (a jaw's inner face, the
+/// ground it lay on).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HalfSpace {
     pub normal: Vector3<f64>,

@@ -10,6 +10,7 @@ use cairn_site_config::JointLimit;
 use crate::accumulate::{AccumulateCounters, AccumulateError, Accumulator, holds_something, joints_from_state};
 use crate::model::RockDensity;
 use crate::motion::scan_motion;
+use crate::reconstruct::HalfSpace;
 use crate::{ScanError, ScannedStone, ScanningConfig, model_from_points};
 
 /// A scan session: the machine model, its joint limits and the `[scanning]` parameters.
@@ -57,10 +58,11 @@ impl Scanner {
         &self.accumulator.counters
     }
 
-    /// The model of what the scan saw, at the rock's `density`; refused when too few scans
+    /// The model of what the scan saw, at the rock's `density`, within the jaws and `bed` (the
+    /// ground the stone lay on, in the gripper frame, if known); refused when too few scans
     /// were placed, nothing lies between the jaws, the gripper is shut or wide open, or the
     /// returns do not make a closed stone.
-    pub fn finish(&mut self, density: &RockDensity) -> Result<ScannedStone, ScanError> {
+    pub fn finish(&mut self, density: &RockDensity, bed: Option<HalfSpace>) -> Result<ScannedStone, ScanError> {
         self.accumulator.process();
         let limits = &self.config.accumulate;
         let c = &self.accumulator.counters;
@@ -80,10 +82,12 @@ impl Scanner {
         if !holds_something(opening, &self.limits) {
             return Err(ScanError::ShutOrOpen { opening });
         }
+        let mut bounds = self.accumulator.jaw_bounds();
+        bounds.extend(bed);
         model_from_points(
             self.accumulator.points(),
             self.accumulator.rays(),
-            &self.accumulator.jaw_bounds(),
+            &bounds,
             density,
             &self.config.reconstruct,
             &self.config.model,

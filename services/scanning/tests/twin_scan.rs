@@ -49,7 +49,9 @@ fn scan_one(stone: &str) -> (Accuracy, ScannedStone) {
     })
     .unwrap();
     let started = std::time::Instant::now();
-    let scanned = scanner.finish(&RockDensity::of_inventory(&site.inventory)).unwrap();
+    let scanned = scanner
+        .finish(&RockDensity::of_inventory(&site.inventory), None)
+        .unwrap();
     let seconds = started.elapsed().as_secs_f64();
     let (index, gripper_from_stone) = held_stone(&twin).expect("the stone is still held");
     let truth = &twin.world.stones[index].shape;

@@ -44,7 +44,10 @@ struct Active {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Gripper {
     Idle,
-    Opening,
+    /// Moving to a gap, m (opening, or narrowing to it while holding nothing).
+    Opening {
+        to: f64,
+    },
     /// Closing until both jaws touch.
     Closing,
     /// Stopped on contact.
@@ -156,7 +159,7 @@ impl Controller {
     pub fn jaw_force(&self, world: &SimWorld) -> f64 {
         match self.gripper {
             Gripper::Gripping => world.grip_force,
-            Gripper::Idle | Gripper::Opening | Gripper::Closing => 0.0,
+            Gripper::Idle | Gripper::Opening { .. } | Gripper::Closing => 0.0,
         }
     }
 
@@ -168,7 +171,7 @@ impl Controller {
         self.active.is_some()
             || self.braking
             || self.station.is_some()
-            || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+            || matches!(self.gripper, Gripper::Opening { .. } | Gripper::Closing)
     }
 
     /// Whether something runs that the sequencer must keep feeding: a trajectory before its end,
@@ -178,7 +181,7 @@ impl Controller {
             let end = a.points.last().map(|(t, _)| *t).unwrap_or(0.0);
             (now_ns.saturating_sub(a.started_ns) as f64 / 1e9) < end
         });
-        running || self.station.is_some() || matches!(self.gripper, Gripper::Opening | Gripper::Closing)
+        running || self.station.is_some() || matches!(self.gripper, Gripper::Opening { .. } | Gripper::Closing)
     }
 
     /// Each arm joint's actuator velocity now, rad/s, in `ARM` order.
@@ -199,7 +202,7 @@ impl Controller {
         self.braking = self.velocity.iter().any(|v| *v != 0.0);
         self.station = None;
         self.jaw_speed = 0.0;
-        if matches!(self.gripper, Gripper::Opening | Gripper::Closing) {
+        if matches!(self.gripper, Gripper::Opening { .. } | Gripper::Closing) {
             self.gripper = Gripper::Idle;
         }
     }
@@ -386,10 +389,23 @@ impl Controller {
                 ),
             );
         }
+        let gripper = Joints::NAMES.len() - 1;
+        let (min, max) = self.limit(gripper).map(|l| (l.min, l.max)).unwrap_or((0.0, 1.0));
+        let to = match c.opening {
+            None => max,
+            Some(to) if c.action == GripperAction::Close || (to.is_finite() && (min..=max).contains(&to)) => to,
+            Some(to) => {
+                return Self::refuse(
+                    "malformed_gripper",
+                    subject,
+                    format!("opening {to} m is outside the jaws' stroke [{min}, {max}] m"),
+                );
+            }
+        };
         match c.action {
             GripperAction::Open => {
                 world.release();
-                self.gripper = Gripper::Opening;
+                self.gripper = Gripper::Opening { to };
             }
             GripperAction::Close => {
                 world.grip_force = c.max_force;
@@ -554,9 +570,15 @@ impl Controller {
         };
         let (min, max) = self.limit(gripper).map(|l| (l.min, l.max)).unwrap_or((0.0, 1.0));
         match self.gripper {
-            Gripper::Opening => {
-                world.joints.gripper = (world.joints.gripper + ramp(&mut self.jaw_speed, 1.0)).min(max);
-                if world.joints.gripper >= max {
+            Gripper::Opening { to } => {
+                let to = to.clamp(min, max);
+                // Towards the gap, slowing to land on it: at most the distance left per step.
+                let left = to - world.joints.gripper;
+                let direction = if left >= 0.0 { 1.0 } else { -1.0 };
+                let step = ramp(&mut self.jaw_speed, direction).min(left.abs());
+                world.joints.gripper += direction * step;
+                if (to - world.joints.gripper).abs() <= 1e-9 {
+                    world.joints.gripper = to;
                     self.gripper = Gripper::Idle;
                     self.jaw_speed = 0.0;
                 }

@@ -1,5 +1,7 @@
 //! A gently uneven terrain: a heightfield from a seed, a few long waves summed.
 
+use cairn_geometry::segment::Plane;
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -78,11 +80,38 @@ impl Terrain {
         let h11 = self.sample(ix + 1, iy + 1);
         (h00 * (1.0 - tx) + h10 * tx) * (1.0 - ty) + (h01 * (1.0 - tx) + h11 * tx) * ty
     }
+
+    /// The ground's plane at (x, y), normal up: the height there, the slope by central
+    /// differences over one cell (what a ground fit over a patch of returns would give).
+    pub fn tangent_plane(&self, x: f64, y: f64) -> Plane {
+        let h = self.cell;
+        let dz_dx = (self.height_at(x + h, y) - self.height_at(x - h, y)) / (2.0 * h);
+        let dz_dy = (self.height_at(x, y + h) - self.height_at(x, y - h)) / (2.0 * h);
+        let normal = Vector3::new(-dz_dx, -dz_dy, 1.0).normalize();
+        Plane {
+            normal,
+            offset: normal.dot(&Vector3::new(x, y, self.height_at(x, y))),
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tangent_plane_passes_through_the_ground_and_follows_its_slope() {
+        let t = Terrain::generate(3, [40.0, 30.0], 0.4);
+        let (x, y) = (2.3, -4.1);
+        let plane = t.tangent_plane(x, y);
+        assert!(plane.normal.z > 0.9, "{:?}", plane.normal);
+        let on = |dx: f64, dy: f64| plane.distance(&nalgebra::Point3::new(x + dx, y + dy, t.height_at(x + dx, y + dy)));
+        assert!(on(0.0, 0.0).abs() < 1e-9);
+        // A few centimetres away the plane stays within a millimetre of the gentle ground.
+        for (dx, dy) in [(0.1, 0.0), (-0.1, 0.05), (0.0, -0.1)] {
+            assert!(on(dx, dy).abs() < 1e-3, "{} at ({dx}, {dy})", on(dx, dy));
+        }
+    }
 
     #[test]
     fn the_terrain_is_gently_uneven_and_repeatable() {

@@ -120,6 +120,7 @@ fn close(world: &mut SimWorld, controller: &mut Controller, force: f64) {
         command_id: 1,
         action: GripperAction::Close,
         max_force: force,
+        opening: None,
     };
     let now = world.time_ns;
     controller.command_gripper(world, &cmd, now).unwrap();
@@ -187,6 +188,7 @@ fn a_firmly_grasped_stone_moves_with_the_gripper() {
                 command_id: 2,
                 action: GripperAction::Open,
                 max_force: 0.0,
+                opening: None,
             },
             now,
         )
@@ -782,6 +784,7 @@ fn the_machines_contacts_are_reported_and_the_grasp_is_marked() {
         command_id: 5,
         action: GripperAction::Open,
         max_force: 0.0,
+        opening: None,
     }));
     let chassis = twin.world.world_from_chassis;
     let beside = {
@@ -900,4 +903,45 @@ fn with_a_lag_the_arm_trails_its_setpoints_within_its_limits_and_settles_on_the_
         world.joints.cabin_yaw
     );
     assert!(c.tracking_error().is_none(), "the trajectory never ended");
+}
+
+/// Jaws told to open to a gap go to it, wider or narrower, and stop there; a gap outside their
+/// stroke is refused with the reason, and the jaws keep theirs.
+#[test]
+fn the_jaws_open_to_the_gap_asked_for() {
+    let site = site(1, 21);
+    let mut world = SimWorld::new(&site).unwrap();
+    let mut controller = Controller::new(site.limits.clone());
+    let mut open_to = |world: &mut SimWorld, id: u64, opening: Option<f64>| {
+        let cmd = GripperCommand {
+            command_id: id,
+            action: GripperAction::Open,
+            max_force: 0.0,
+            opening,
+        };
+        let now = world.time_ns;
+        controller.command_gripper(world, &cmd, now)?;
+        for _ in 0..6000 {
+            let now = world.time_ns;
+            controller.command_gripper(world, &cmd, now).ok();
+            controller.update(world, now);
+            world.step();
+            if !controller.is_moving() {
+                break;
+            }
+        }
+        Ok::<f64, cairn_sim::machine::Refusal>(world.joints.gripper)
+    };
+    let start = world.joints.gripper;
+    let wider = open_to(&mut world, 1, Some(start + 0.3)).unwrap();
+    assert!((wider - (start + 0.3)).abs() < 1e-6, "{wider}");
+    let narrower = open_to(&mut world, 2, Some(0.5)).unwrap();
+    assert!((narrower - 0.5).abs() < 1e-6, "{narrower}");
+    let refused = open_to(&mut world, 3, Some(2.5)).unwrap_err();
+    assert_eq!(refused.code, "malformed_gripper", "{refused:?}");
+    assert!(refused.message.contains("stroke"), "{}", refused.message);
+    assert_eq!(world.joints.gripper, narrower);
+    let max = site.limits.joints.iter().find(|l| l.name == "gripper").unwrap().max;
+    let full = open_to(&mut world, 4, None).unwrap();
+    assert!((full - max).abs() < 1e-9, "{full}");
 }

@@ -1,0 +1,70 @@
+//! The mission sequencer's parameters, from the site file's `[mission]` table (every field may
+//! be left out: it then takes the default in its doc), checked by `check()` naming the field.
+
+use serde::{Deserialize, Serialize};
+
+use crate::params::Check;
+use crate::problems::Problems;
+
+/// The sequencer's stages.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MissionParams {
+    /// Mapping the site from where the machine stands.
+    pub survey: SurveyParams,
+}
+
+/// The survey: the cabin turned to either end of its travel and back while mapping maps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurveyParams {
+    /// How far the cabin turns each way from straight ahead, rad (default 3.0: short of the
+    /// joint's ±3.1 by the tracking error, so the sweep covers all but a sliver behind).
+    pub sweep_yaw: f64,
+    /// The cabin's speed through the sweep, rad/s (default 0.5: 0.05 rad between the LiDARs'
+    /// 10 Hz scans, far more overlap than the registration needs).
+    pub sweep_speed: f64,
+    /// How long mapping may take after the sweep to publish a map and detections that include
+    /// it, s of wall clock (default 60: it publishes every 2 s, but may lag on a loaded machine).
+    pub map_deadline_s: f64,
+}
+
+impl Default for SurveyParams {
+    fn default() -> Self {
+        Self {
+            sweep_yaw: 3.0,
+            sweep_speed: 0.5,
+            map_deadline_s: 60.0,
+        }
+    }
+}
+
+impl Check for MissionParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        let at = if at.is_empty() {
+            "survey".to_string()
+        } else {
+            format!("{at}.survey")
+        };
+        let s = &self.survey;
+        p.in_range(&format!("{at}.sweep_yaw"), s.sweep_yaw, 0.1, std::f64::consts::PI);
+        p.in_range(&format!("{at}.sweep_speed"), s.sweep_speed, 0.01, 2.0);
+        p.in_range(&format!("{at}.map_deadline_s"), s.map_deadline_s, 1.0, 3600.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_survey_parameter_is_named() {
+        let mut params = MissionParams::default();
+        let mut p = Problems::default();
+        params.check("mission", &mut p);
+        assert!(p.0.is_empty(), "{:?}", p.0);
+        params.survey.sweep_speed = f64::NAN;
+        params.check("mission", &mut p);
+        assert!(format!("{:?}", p.0).contains("mission.survey.sweep_speed"), "{:?}", p.0);
+    }
+}
