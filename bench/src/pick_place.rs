@@ -195,7 +195,8 @@ pub(crate) fn map_now(twin: &Twin, area: [[f64; 2]; 2]) -> anyhow::Result<PointC
         }
         x += 0.1;
     }
-    for (i, stone) in w.stones.iter().enumerate() {
+    // A stone taken off the site (a benchmark's stand-in for a yard) is nowhere to be seen.
+    for (i, stone) in w.stones.iter().enumerate().filter(|(_, s)| !s.lifted_away) {
         let Some(pose) = w.stone_pose(i) else { continue };
         for (p, _) in stone.shape.mesh.sample_surface(0.05)? {
             let p = pose * p;

@@ -122,6 +122,15 @@ impl MachineLink {
         }
     }
 
+    /// Waits `seconds` of site time (by the joint states' stamps), commanding nothing: the
+    /// machine stands (a stone let go settles).
+    pub async fn wait_site(&mut self, seconds: f64) -> Result<(), ExecuteError> {
+        let start = self.next_state(None).await?.stamp_ns;
+        let end = start.saturating_add((seconds.max(0.0) * 1e9) as u64);
+        while self.next_state(None).await?.stamp_ns < end {}
+        Ok(())
+    }
+
     /// The joints now.
     pub async fn joints_now(&mut self) -> Result<JointState, ExecuteError> {
         // Drop what queued up, so the answer is fresh.

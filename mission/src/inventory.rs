@@ -41,8 +41,17 @@ pub enum InventoryError {
     Call(#[from] CallError),
     #[error(transparent)]
     Execute(#[from] ExecuteError),
+    /// Nothing moved: no grasp, or no grasp with a motion.
     #[error("no grasp of {stone} has a motion: {last}")]
     NoMotion { stone: String, last: String },
+    /// The jaws closed but did not hold it (`grasp_failed`, `grasp_empty`); they opened again
+    /// and backed out along the approach.
+    #[error("{stone} was not held ({code}): {message}; the jaws backed out")]
+    NotGrasped {
+        stone: String,
+        code: String,
+        message: String,
+    },
 }
 
 /// What the scene around the stone is, as the sequencer knows it.
@@ -79,6 +88,41 @@ pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory 
         joint_names: trajectory.joint_names.clone(),
         points,
     }
+}
+
+/// After a pick whose jaws closed on nothing they hold: the jaws open to `opening` and the arm
+/// runs the grasp segment backwards to the pre-grasp pose (checked when it was planned).
+async fn back_out(link: &mut MachineLink, pick: &[MotionStep], opening: f64) -> Result<(), ExecuteError> {
+    let grasp = pick.iter().find_map(|s| match s {
+        MotionStep::Arm {
+            phase: MotionPhase::Grasp,
+            trajectory,
+        } => Some(trajectory),
+        _ => None,
+    });
+    let before = pick.iter().rev().find_map(|s| match s {
+        MotionStep::Arm {
+            phase: MotionPhase::PreGrasp,
+            trajectory,
+        } => trajectory.points.last().map(|p| p.positions.clone()),
+        _ => None,
+    });
+    let mut steps = vec![MotionStep::Gripper {
+        phase: MotionPhase::Release,
+        command: GripperCommand {
+            command_id: 0,
+            action: GripperAction::Open,
+            max_force: 0.0,
+            opening: Some(opening),
+        },
+    }];
+    if let (Some(grasp), Some(before)) = (grasp, before) {
+        steps.push(MotionStep::Arm {
+            phase: MotionPhase::Retreat,
+            trajectory: reversed(grasp, &before),
+        });
+    }
+    link.execute(&steps).await
 }
 
 /// The ground plane `world_ground` (normal up, the stone above it) as the stone's bed in the
@@ -128,7 +172,7 @@ pub async fn scan_detected(
         density: scene.density,
         density_std_dev: scene.density_std_dev,
     };
-    let grasps: PlanGraspReply = call(
+    let grasps: PlanGraspReply = match call(
         node,
         ServiceName::GraspPlanner,
         RpcMethod::PlanGrasp,
@@ -143,8 +187,18 @@ pub async fn scan_detected(
         },
         PLAN_TIMEOUT,
     )
-    .await?
-    .body;
+    .await
+    {
+        Ok(reply) => reply.body,
+        // Nothing has moved: the stone lies where it did, for a later try.
+        Err(e @ CallError::Refused { .. }) => {
+            return Err(InventoryError::NoMotion {
+                stone: stone_id.to_string(),
+                last: e.to_string(),
+            });
+        }
+        Err(e) => return Err(e.into()),
+    };
     let phases = vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift];
     let mut last = String::from("no grasp");
     let mut pick = None;
@@ -191,7 +245,19 @@ pub async fn scan_detected(
             last,
         });
     };
-    link.execute(&pick).await?;
+    if let Err(e) = link.execute(&pick).await {
+        if !matches!(e.code(), "grasp_failed" | "grasp_empty") {
+            return Err(e.into());
+        }
+        // The jaws closed on nothing they can hold: open them again and back out along the
+        // approach, the stone left where it is (perhaps nudged), for a later look.
+        back_out(link, &pick, approach_opening).await?;
+        return Err(InventoryError::NotGrasped {
+            stone: stone_id.to_string(),
+            code: e.code().to_string(),
+            message: e.to_string(),
+        });
+    }
 
     // The scan, then back along the same path.
     let lifted = link.joints_now().await?;

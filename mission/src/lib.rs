@@ -6,4 +6,5 @@ pub mod inventory;
 pub mod journal;
 pub mod node;
 pub mod rpc;
+pub mod sequencer;
 pub mod survey;

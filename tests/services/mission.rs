@@ -398,3 +398,124 @@ async fn the_survey_maps_the_site_and_finds_every_stone() -> Result<()> {
     Ok(())
 }
 
+/// The wall planner's test wall (3 m × 1.5 m, 1.8 m wide at the base, 1.0 m at the top) 5 m
+/// south of the machine, clear of the stock.
+fn wall_south_of_the_machine() -> cairn_site_config::DesignConfig {
+    cairn_site_config::DesignConfig::Wall {
+        length: 3.0,
+        height: 1.5,
+        base_width: 1.8,
+        top_width: 1.0,
+        batter_deg: None,
+        position: [0.0, -5.0, 0.0],
+        heading_deg: 0.0,
+        arc_radius: None,
+        finished_ends: false,
+    }
+}
+
+/// The sequencer end to end over zenoh, every service it talks to a process (the sim, mapping,
+/// scanning, both planners): it surveys the site, scans the stock's stones into the journal
+/// (each model within 10 % of its stone's volume, at most 10 cm from where it lies), builds on
+/// the test wall 5 m south of the machine, and stops saying why with a stable code. Every stone
+/// it placed rests within 10 cm of its journalled pose (from the truth); the journal holds the
+/// same counts as the report.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
+    use cairn_mission::journal::Journal;
+    use cairn_mission::sequencer::Sequencer;
+
+    let mut site = TestSite::new("sequencer", |s| {
+        s.sim.speed = 4.0;
+        s.design = wall_south_of_the_machine();
+    })?;
+    site.start(&[
+        ServiceName::Sim,
+        ServiceName::Mapping,
+        ServiceName::Scanning,
+        ServiceName::GraspPlanner,
+        ServiceName::WallPlanner,
+    ])
+    .await?;
+    let session = site.session().await?;
+    let (stones, _) = truth_now(&site, &session).await?;
+    let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
+    let mut design = cairn_wall_planner::design::design_from_site(&site.config.design, "test-wall")?;
+    design.world_from_design.translation[2] = terrain.height_at(0.0, -5.0);
+
+    let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
+    let journal = Journal::open(&site.path("journal.sqlite"))?;
+    let started = Instant::now();
+    let sequencer = Sequencer::new(&node, journal, design, site.config.mission.clone()).await?;
+    let report = sequencer.run().await?;
+    eprintln!(
+        "stopped {}: {} after {:.0} s; {} scanned, {} placed; {:?}",
+        report.stopped.code,
+        report.stopped.message,
+        started.elapsed().as_secs_f64(),
+        report.stones_scanned,
+        report.stones_placed,
+        report.counts
+    );
+    assert!(
+        ["wall_complete", "no_candidate", "inventory_empty"].contains(&report.stopped.code.as_str()),
+        "stopped on a failure: {} ({})",
+        report.stopped.code,
+        report.stopped.message
+    );
+    let journal = Journal::open(&site.path("journal.sqlite"))?;
+    let models = journal.models()?;
+    assert_eq!(models.len() as u32, report.stones_scanned);
+    assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
+    for model in &models {
+        // Mapping's ids are its own: the stone is the true one nearest the model.
+        let pose = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
+        let (truth, off) = stones
+            .values()
+            .map(|t| {
+                let p = Isometry3::from(Translation3::from(nalgebra::Vector3::from(
+                    t.world_from_stone.translation,
+                )));
+                (t, (p.translation.vector - pose.translation.vector).norm())
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let volume_error = (model.mass.volume - truth.mass.volume).abs() / truth.mass.volume;
+        eprintln!(
+            "{} is {}: {off:.3} m from it, volume {:+.1} %",
+            model.stone_id,
+            truth.stone_id,
+            100.0 * (model.mass.volume - truth.mass.volume) / truth.mass.volume
+        );
+        assert!(
+            volume_error < 0.10 && off < 0.10,
+            "{}: {off:.3} m, volume {volume_error:.3}",
+            model.stone_id
+        );
+    }
+    let placements = journal.placements()?;
+    assert_eq!(placements.len() as u32, report.stones_placed);
+    let (now, _) = truth_now(&site, &session).await?;
+    for p in &placements {
+        let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
+        let off = now
+            .values()
+            .map(|t| {
+                let [x, y, z] = t.world_from_stone.translation;
+                (nalgebra::Vector3::new(x, y, z) - journalled.translation.vector).norm()
+            })
+            .fold(f64::INFINITY, f64::min);
+        eprintln!(
+            "{} placed, refined {}: a stone rests {off:.3} m from its journalled pose",
+            p.placed.stone_id, p.placed.refined
+        );
+        assert!(
+            off < 0.10,
+            "{}: nothing rests within 10 cm of it ({off:.3} m)",
+            p.placed.stone_id
+        );
+    }
+    node.close().await;
+    Ok(())
+}
+

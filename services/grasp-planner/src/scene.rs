@@ -54,6 +54,10 @@ struct SceneStone {
 pub struct Scene {
     map: PointGrid,
     stones: Vec<SceneStone>,
+    /// Where the map stands proud of the ground and no localized stone explains it (stones
+    /// never scanned, the wall as mapped), as circles the chassis must walk round: one per
+    /// `GROUND_CELL` cell.
+    standing: Vec<cairn_geometry::machine_limits::GroundObstacle>,
     /// Lowest map point per ground cell (`GROUND_CELL`), for the ground's height.
     ground: HashMap<(i64, i64), f64>,
     /// Time spent in collision queries so far: what the benchmark reports as its share.
@@ -65,11 +69,63 @@ pub struct Scene {
 /// The map's cells for the ground's height, m.
 const GROUND_CELL: f64 = 0.5;
 
+/// A map point this far above the lowest return within `STANDING_REACH` cells is something
+/// standing on the ground, m: well above the terrain's relief over a few metres, below the
+/// smallest stone worth a walk round.
+const STANDS_PROUD: f64 = 0.2;
+/// The ground under a cell is the lowest return within this many cells of it: a boulder
+/// covers a cell or two.
+const STANDING_REACH: i64 = 2;
+
 /// Map cells for point queries, m: about a jaw plate's thickness.
 const MAP_CELL: f64 = 0.1;
 
 fn to_vec3(p: &Point3<f64>) -> Vec3 {
     Vec3::new(p.x as f32, p.y as f32, p.z as f32)
+}
+
+/// The `GROUND_CELL` cells where a map point stands `STANDS_PROUD` above the lowest return
+/// within `STANDING_REACH` cells, each as a circle through the cell's corners.
+fn standing_cells(
+    points: &[Point3<f64>],
+    lowest: &HashMap<(i64, i64), f64>,
+) -> Vec<cairn_geometry::machine_limits::GroundObstacle> {
+    let ground_near = |(cx, cy): (i64, i64)| {
+        let mut low = f64::INFINITY;
+        for dx in -STANDING_REACH..=STANDING_REACH {
+            for dy in -STANDING_REACH..=STANDING_REACH {
+                if let Some(z) = lowest.get(&(cx + dx, cy + dy)) {
+                    low = low.min(*z);
+                }
+            }
+        }
+        low
+    };
+    // The highest point per cell, then one comparison per cell.
+    let mut highest: HashMap<(i64, i64), f64> = HashMap::new();
+    for p in points {
+        let key = ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64);
+        let high = highest.entry(key).or_insert(p.z);
+        *high = high.max(p.z);
+    }
+    let mut cells: Vec<(i64, i64)> = highest
+        .into_iter()
+        .filter(|(key, z)| z - ground_near(*key) > STANDS_PROUD)
+        .map(|(key, _)| key)
+        .collect();
+    // In order: the same scene gives the same obstacles, whatever the hash.
+    cells.sort_unstable();
+    cells
+        .into_iter()
+        .map(|(cx, cy)| {
+            let centre = [(cx as f64 + 0.5) * GROUND_CELL, (cy as f64 + 0.5) * GROUND_CELL];
+            cairn_geometry::machine_limits::GroundObstacle {
+                id: format!("the map at ({:.1}, {:.1})", centre[0], centre[1]),
+                centre,
+                radius: GROUND_CELL * std::f64::consts::FRAC_1_SQRT_2,
+            }
+        })
+        .collect()
 }
 
 /// A mesh's convex hull in its own frame; `None` for a degenerate mesh.
@@ -103,7 +159,7 @@ impl Scene {
                 kept.push(*p);
             }
         }
-        let stones = stones
+        let stones: Vec<SceneStone> = stones
             .iter()
             .filter(|s| moved.is_none_or(|m| m.id != s.id))
             .filter_map(|s| {
@@ -117,9 +173,26 @@ impl Scene {
                 })
             })
             .collect();
+        // What stands in the map and is not a localized stone: those are walked round by
+        // their own hulls' circles, which fit them closer than map cells do.
+        let unknown: Vec<Point3<f64>> = kept
+            .iter()
+            .filter(|p| {
+                !stones.iter().any(|s| {
+                    (*p - s.centre).norm() <= s.radius + own_margin && {
+                        let local = s.world_from_stone.inverse() * *p;
+                        let pose = parry3d::math::Pose::IDENTITY;
+                        query::PointQuery::distance_to_point(&s.hull, &pose, to_vec3(&local), true) <= own_margin as f32
+                    }
+                })
+            })
+            .copied()
+            .collect();
+        let standing = standing_cells(&unknown, &ground);
         Self {
             map: PointGrid::new(kept, MAP_CELL),
             stones,
+            standing,
             ground,
             collision_time: Duration::ZERO,
             queries: 0,
@@ -231,7 +304,9 @@ impl Scene {
         found
     }
 
-    /// The localized stones as ground obstacles for the chassis (`machine_limits::walk_blocked`).
+    /// The localized stones, and what stands proud of the ground in the map, as ground
+    /// obstacles for the chassis (`machine_limits::walk_blocked`): a stone not yet scanned is
+    /// in the way of a walk as much as one that was.
     pub fn ground_obstacles(&self) -> Vec<cairn_geometry::machine_limits::GroundObstacle> {
         self.stones
             .iter()
@@ -240,6 +315,38 @@ impl Scene {
                 centre: [s.centre.x, s.centre.y],
                 radius: s.radius,
             })
+            .chain(self.standing.iter().cloned())
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn what_stands_on_the_mapped_ground_is_in_the_way_of_a_walk() {
+        // Gently sloping ground every 10 cm, and a 60 cm mound of returns round (3, 1).
+        let mut map: Vec<Point3<f64>> = (-50..=50)
+            .flat_map(|i| (-50..=50).map(move |j| Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.02 * i as f64 * 0.1)))
+            .collect();
+        for i in -3..=3 {
+            for j in -3..=3 {
+                map.push(Point3::new(3.0 + i as f64 * 0.1, 1.0 + j as f64 * 0.1, 0.06 + 0.6));
+            }
+        }
+        let scene = Scene::new(&map, &[], None, 0.05);
+        let obstacles = scene.ground_obstacles();
+        assert!(!obstacles.is_empty());
+        for o in &obstacles {
+            let off = (o.centre[0] - 3.0).hypot(o.centre[1] - 1.0);
+            assert!(off < 0.7, "{} at {:?} is not the mound", o.id, o.centre);
+        }
+        // The walk past the mound is blocked by it; one across the open slope is not.
+        let geometry = cairn_site_config::MachineGeometry::default();
+        let blocked = cairn_geometry::machine_limits::walk_blocked(&geometry, [0.0, 1.0], [4.5, 1.0], &obstacles);
+        assert!(blocked.is_some());
+        let clear = cairn_geometry::machine_limits::walk_blocked(&geometry, [0.0, -3.0], [-4.0, -3.0], &obstacles);
+        assert!(clear.is_none(), "{clear:?}");
     }
 }
