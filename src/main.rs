@@ -1,6 +1,7 @@
 //! `cairn`: run a router, a service, the whole site on this machine, or look at who is alive.
 
 mod bench;
+mod demo;
 mod op;
 mod status;
 mod up;
@@ -29,6 +30,25 @@ struct SiteArgs {
     /// Site file (TOML); without it, the embedded localhost default.
     #[arg(long, global = true)]
     site: Option<PathBuf>,
+}
+
+/// The site on this machine's loopback, as `up` and `demo` run it.
+#[derive(clap::Args, Clone)]
+struct LoopbackArgs {
+    #[command(flatten)]
+    site: SiteArgs,
+    /// The router's port on 127.0.0.1 (default: the site's first listen port).
+    #[arg(long)]
+    port: Option<u16>,
+    /// The simulator's speed: N× real time, 0 for as fast as it can (overrides sim.speed).
+    #[arg(long)]
+    speed: Option<f64>,
+}
+
+impl LoopbackArgs {
+    fn load(&self) -> Result<SiteConfig> {
+        with_speed(self.site.load()?, self.speed)
+    }
 }
 
 impl SiteArgs {
@@ -66,13 +86,17 @@ enum Command {
     /// Run the router and every service of the site as child processes on loopback.
     Up {
         #[command(flatten)]
-        site: SiteArgs,
-        /// The router's port on 127.0.0.1 (default: the site's first listen port).
+        loopback: LoopbackArgs,
+    },
+    /// The main job: every service as under `up`, and the mission sequencer in this process,
+    /// run to its stop (survey, inventory, build); then everything stops.
+    Demo {
+        #[command(flatten)]
+        loopback: LoopbackArgs,
+        /// The mission's journal (SQLite); an existing one is resumed (default: a new one
+        /// under cairn-demo/, named by the start time).
         #[arg(long)]
-        port: Option<u16>,
-        /// The simulator's speed: N× real time, 0 for as fast as it can (overrides sim.speed).
-        #[arg(long)]
-        speed: Option<f64>,
+        journal: Option<PathBuf>,
     },
     /// Who is alive, from liveliness tokens, with machine and protocol version.
     Status {
@@ -199,7 +223,16 @@ async fn run(cli: Cli) -> Result<()> {
             let site = with_speed(site.load()?, speed)?;
             serve(site, service, machine.as_deref()).await
         }
-        Command::Up { site, port, speed } => up::run(with_speed(site.load()?, speed)?, port).await,
+        Command::Up { loopback } => up::run(loopback.load()?, loopback.port).await,
+        Command::Demo { loopback, journal } => {
+            let journal = journal.unwrap_or_else(|| {
+                let started = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                PathBuf::from(format!("cairn-demo/journal-{started}.sqlite"))
+            });
+            demo::run(loopback.load()?, loopback.port, journal).await
+        }
         Command::Status {
             site,
             machine,

@@ -99,8 +99,31 @@ async fn stop(name: &str, child: &mut Child) {
     }
 }
 
-pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
-    let local = loopback_site(&site, port)?;
+/// The site running on loopback: the router and the services as child processes.
+pub struct Running {
+    /// The site as the children see it (one router on 127.0.0.1).
+    pub local: SiteConfig,
+    session: zenoh::Session,
+    children: Vec<(ServiceName, Child)>,
+    router: Child,
+    // The site file the children read lives here; kept until they stop.
+    _dir: tempfile::TempDir,
+}
+
+impl Running {
+    /// Stops the services, then the router (SIGTERM, SIGKILL after the grace period).
+    pub async fn shutdown(self) {
+        if let Err(e) = self.session.close().await {
+            tracing::warn!("cannot close the session: {e}");
+        }
+        shutdown(self.children, self.router).await;
+    }
+}
+
+/// Starts the router and every service of the site but `except`, and waits on liveliness
+/// until they are all alive; `None` if a signal came first (everything stopped again).
+pub async fn start(site: &SiteConfig, port: Option<u16>, except: &[ServiceName]) -> Result<Option<Running>> {
+    let local = loopback_site(site, port)?;
     let dir = tempfile::Builder::new()
         .prefix("cairn-up-")
         .tempdir()
@@ -133,7 +156,12 @@ pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
     }
     let session = probe::open_observer(&local, &machine).await?;
 
-    let services: Vec<ServiceName> = local.placements().into_iter().map(|p| p.service).collect();
+    let services: Vec<ServiceName> = local
+        .placements()
+        .into_iter()
+        .map(|p| p.service)
+        .filter(|s| !except.contains(s))
+        .collect();
     let mut children: Vec<(ServiceName, Child)> = Vec::new();
     for &service in &services {
         children.push((service, spawn(&exe, &["serve", service.as_str()], &site_file)?));
@@ -149,15 +177,26 @@ pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
         reason = &mut stop_signal => {
             tracing::info!("stopping on {} during start-up", reason?);
             shutdown(children, router).await;
-            return Ok(());
+            return Ok(None);
         }
     }
+    Ok(Some(Running {
+        local,
+        session,
+        children,
+        router,
+        _dir: dir,
+    }))
+}
 
-    let outcome = supervise(&mut children, &mut router, &mut stop_signal).await;
-    if let Err(e) = session.close().await {
-        tracing::warn!("cannot close the session: {e}");
-    }
-    shutdown(children, router).await;
+pub async fn run(site: SiteConfig, port: Option<u16>) -> Result<()> {
+    let Some(mut running) = start(&site, port, &[]).await? else {
+        return Ok(());
+    };
+    let stop_signal = shutdown_signal();
+    tokio::pin!(stop_signal);
+    let outcome = supervise(&mut running.children, &mut running.router, &mut stop_signal).await;
+    running.shutdown().await;
     outcome
 }
 

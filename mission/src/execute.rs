@@ -202,6 +202,9 @@ impl MachineLink {
                 }
             };
             let mut seen: Vec<Alert> = Vec::new();
+            // Joint states queued while nothing ran (planning takes seconds) are stale: their
+            // stamps would start the step's clock in the past and cut its deadline short.
+            while self.joints.try_recv().is_ok() {}
             self.send(&step).await?;
             let first = self.next_state(phase).await?;
             let (start_ns, mut fed_ns) = (first.stamp_ns, first.stamp_ns);

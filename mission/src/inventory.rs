@@ -41,7 +41,7 @@ pub enum InventoryError {
     Call(#[from] CallError),
     #[error(transparent)]
     Execute(#[from] ExecuteError),
-    /// Nothing moved: no grasp, or no grasp with a motion.
+    /// Nothing held: no grasp, no grasp with a motion, or the walk to the pick refused.
     #[error("no grasp of {stone} has a motion: {last}")]
     NoMotion { stone: String, last: String },
     /// The jaws closed but did not hold it (`grasp_failed`, `grasp_empty`); they opened again
@@ -92,7 +92,7 @@ pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory 
 
 /// After a pick whose jaws closed on nothing they hold: the jaws open to `opening` and the arm
 /// runs the grasp segment backwards to the pre-grasp pose (checked when it was planned).
-async fn back_out(link: &mut MachineLink, pick: &[MotionStep], opening: f64) -> Result<(), ExecuteError> {
+pub async fn back_out(link: &mut MachineLink, pick: &[MotionStep], opening: f64) -> Result<(), ExecuteError> {
     let grasp = pick.iter().find_map(|s| match s {
         MotionStep::Arm {
             phase: MotionPhase::Grasp,
@@ -246,6 +246,14 @@ pub async fn scan_detected(
         });
     };
     if let Err(e) = link.execute(&pick).await {
+        if e.code() == "path_blocked" {
+            // The machine refused the walk to the pick: nothing is held, the arm stands clear
+            // (at most raised), and the stone lies where it did.
+            return Err(InventoryError::NoMotion {
+                stone: stone_id.to_string(),
+                last: e.to_string(),
+            });
+        }
         if !matches!(e.code(), "grasp_failed" | "grasp_empty") {
             return Err(e.into());
         }

@@ -12,7 +12,8 @@
 //! - **Build**: `plan_next` on the journal's as-built and inventory; for the best placement (and
 //!   the ranked alternatives when one cannot be grasped) `plan_grasp` and `plan_motion`; the
 //!   motion run; the stone let settle; its pose refined from the map mapping publishes after
-//!   it; the placement journalled. Repeat.
+//!   it; the placement journalled. Repeat. A stone whose grasp does not hold (the jaws open
+//!   and back out) is set aside for the rest of the run.
 //! - **Stopped**, saying why: `wall_complete`, `no_candidate` (nothing fits), `inventory_empty`,
 //!   or a failure's code (the machine's alert, `mapping_silent`, a service's refusal...). The
 //!   recoveries of issue #13's second item (relocalise, rescan, replan) are not yet here: a
@@ -40,7 +41,7 @@ use cairn_site_config::mission::MissionParams;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::execute::{ExecuteError, MachineLink, position};
-use crate::inventory::{InventoryError, Scene, scan_detected};
+use crate::inventory::{InventoryError, Scene, back_out, scan_detected};
 use crate::journal::{Journal, JournalError};
 use crate::rpc::{CallError, call};
 use crate::survey::{MapFeed, SurveyError, survey};
@@ -100,6 +101,8 @@ pub struct Sequencer<'a> {
     params: MissionParams,
     counts: BTreeMap<String, u64>,
     state: MissionState,
+    /// Stones the build gave up on in this run (a grasp that did not hold).
+    set_aside: Vec<String>,
 }
 
 /// Turns a stage's failure into the stop it causes.
@@ -181,6 +184,7 @@ impl<'a> Sequencer<'a> {
             design,
             params,
             counts: BTreeMap::new(),
+            set_aside: Vec::new(),
             state: MissionState {
                 step: MissionStep::Idle,
                 stones_scanned: scanned,
@@ -437,6 +441,7 @@ impl<'a> Sequencer<'a> {
             let candidates: Vec<StoneModel> = models
                 .iter()
                 .filter(|m| !placed.contains(&m.stone_id.as_str()) && m.world_from_stone.is_some())
+                .filter(|m| !self.set_aside.contains(&m.stone_id))
                 .cloned()
                 .collect();
             if candidates.is_empty() {
@@ -505,8 +510,8 @@ impl<'a> Sequencer<'a> {
                     .motion_for(model, placement.world_from_stone, &map, &obstacles, chassis)
                     .await
                 {
-                    Ok(Some(steps)) => {
-                        placement_made = Some((model.stone_id.clone(), placement.world_from_stone, steps));
+                    Ok(Some((steps, opening))) => {
+                        placement_made = Some((model.stone_id.clone(), placement.world_from_stone, steps, opening));
                         break;
                     }
                     Ok(None) => {
@@ -515,7 +520,7 @@ impl<'a> Sequencer<'a> {
                     Err(stop) => return Ok(Err(stop)),
                 }
             }
-            let Some((stone, planned, steps)) = placement_made else {
+            let Some((stone, planned, steps, approach_opening)) = placement_made else {
                 return Ok(Ok(Stopped::new(
                     "no_candidate",
                     "no placement the wall planner offered can be grasped and moved",
@@ -526,7 +531,16 @@ impl<'a> Sequencer<'a> {
             if let Err(e) = self.link.execute(&steps).await {
                 self.count(&format!("motion_{}", e.code()));
                 self.event("motion_failed", Some(&stone), &e.to_string())?;
-                return Ok(Err(e.stop()));
+                if !matches!(e.code(), "grasp_failed" | "grasp_empty") {
+                    return Ok(Err(e.stop()));
+                }
+                // The jaws closed on the stone but cannot hold it as planned (its model or
+                // pose is off there): they open and back out, and the build goes on without it.
+                if let Err(e) = back_out(&mut self.link, &steps, approach_opening).await {
+                    return Ok(Err(e.stop()));
+                }
+                self.set_aside.push(stone);
+                continue;
             }
             if let Err(e) = self.link.wait_site(SETTLE_S).await {
                 return Ok(Err(e.stop()));
@@ -562,7 +576,8 @@ impl<'a> Sequencer<'a> {
     }
 
     /// The steps of a grasp and motion that move `model` to `place`, the first of the ranked
-    /// grasps whose motion plans; none when no grasp has one.
+    /// grasps whose motion plans, with the gap its jaws approach with; none when no grasp has
+    /// one.
     async fn motion_for(
         &mut self,
         model: &StoneModel,
@@ -570,7 +585,7 @@ impl<'a> Sequencer<'a> {
         map: &PointCloud,
         obstacles: &[StoneModel],
         world_from_chassis: Pose,
-    ) -> Result<Option<Vec<MotionStep>>, Stopped> {
+    ) -> Result<Option<(Vec<MotionStep>, f64)>, Stopped> {
         let Some(world_from_stone) = model.world_from_stone else {
             return Ok(None);
         };
@@ -604,6 +619,7 @@ impl<'a> Sequencer<'a> {
             Err(e) => return Err(e.stop()),
         };
         for grasp in grasps.grasps.into_iter().take(GRASPS_TRIED) {
+            let opening = grasp.approach_opening;
             let motion: Result<cairn_protocol::Stamped<PlanMotionReply>, CallError> = call(
                 self.node,
                 ServiceName::GraspPlanner,
@@ -621,7 +637,7 @@ impl<'a> Sequencer<'a> {
             )
             .await;
             match motion {
-                Ok(reply) => return Ok(Some(reply.body.steps)),
+                Ok(reply) => return Ok(Some((reply.body.steps, opening))),
                 Err(e @ CallError::Refused { .. }) => tracing::info!(stone = %model.stone_id, "no motion: {e}"),
                 Err(e) => return Err(e.stop()),
             }

@@ -519,3 +519,33 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     Ok(())
 }
 
+/// `cairn demo` on the test site: the router and every service but the mission as processes,
+/// the sequencer in the demo's own, run to a stop that says why; the demo exits cleanly and
+/// the journal it leaves holds the survey and the stop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Result<()> {
+    use cairn_mission::journal::Journal;
+
+    let site = TestSite::new("demo", |s| {
+        s.sim.speed = 4.0;
+        s.design = wall_south_of_the_machine();
+    })?;
+    let journal = site.path("journal.sqlite");
+    let journal_arg = journal.display().to_string();
+    let mut demo =
+        crate::harness::Proc::spawn("demo", &["demo", "--site", &site.site_arg(), "--journal", &journal_arg])?;
+    let stopped = demo.wait_for_line("mission stopped:", Duration::from_secs(600)).await?;
+    let status = demo.wait_exit(Duration::from_secs(60)).await?;
+    assert!(status.success(), "cairn demo exited with {status}");
+    assert!(
+        ["wall_complete", "no_candidate", "inventory_empty"]
+            .iter()
+            .any(|code| stopped.contains(&format!("mission stopped: {code}"))),
+        "{stopped}"
+    );
+    let journal = Journal::open(&journal)?;
+    let kinds: Vec<String> = journal.events(0, 10_000)?.into_iter().map(|e| e.kind).collect();
+    assert!(kinds.iter().any(|k| k == "surveyed"), "{kinds:?}");
+    assert_eq!(kinds.last().map(String::as_str), Some("stopped"), "{kinds:?}");
+    Ok(())
+}

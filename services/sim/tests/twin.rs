@@ -122,18 +122,28 @@ fn close(world: &mut SimWorld, controller: &mut Controller, force: f64) {
         max_force: force,
         opening: None,
     };
+    run_gripper(world, controller, &cmd, 2400).unwrap();
+}
+
+/// Sends `cmd` and feeds it as a sequencer would until the jaws stop (at most `steps`).
+fn run_gripper(
+    world: &mut SimWorld,
+    controller: &mut Controller,
+    cmd: &GripperCommand,
+    steps: usize,
+) -> Result<(), cairn_sim::machine::Refusal> {
     let now = world.time_ns;
-    controller.command_gripper(world, &cmd, now).unwrap();
-    for _ in 0..2400 {
+    controller.command_gripper(world, cmd, now)?;
+    for _ in 0..steps {
         let now = world.time_ns;
-        // Feed the watchdog as a sequencer would.
-        controller.command_gripper(world, &cmd, now).ok();
+        controller.command_gripper(world, cmd, now).ok();
         controller.update(world, now);
         world.step();
         if !controller.is_moving() {
             break;
         }
     }
+    Ok(())
 }
 
 fn lift(world: &mut SimWorld, from: Joints, by: f64) {
@@ -919,17 +929,7 @@ fn the_jaws_open_to_the_gap_asked_for() {
             max_force: 0.0,
             opening,
         };
-        let now = world.time_ns;
-        controller.command_gripper(world, &cmd, now)?;
-        for _ in 0..6000 {
-            let now = world.time_ns;
-            controller.command_gripper(world, &cmd, now).ok();
-            controller.update(world, now);
-            world.step();
-            if !controller.is_moving() {
-                break;
-            }
-        }
+        run_gripper(world, &mut controller, &cmd, 6000)?;
         Ok::<f64, cairn_sim::machine::Refusal>(world.joints.gripper)
     };
     let start = world.joints.gripper;
