@@ -173,14 +173,7 @@ impl MachineLink {
 
     /// Runs `steps` in order (see the module's doc).
     pub async fn execute(&mut self, steps: &[MotionStep]) -> Result<(), ExecuteError> {
-        let gripper_max = self
-            .node
-            .site()
-            .limits
-            .joints
-            .iter()
-            .find(|l| l.name == "gripper")
-            .map_or(1.0, |l| l.max);
+        let gripper_max = self.node.site().limits.joint("gripper").map_or(1.0, |l| l.max);
         // Alerts from before this run are not about it.
         while self.alerts.try_recv().is_ok() {}
         for step in steps {

@@ -303,6 +303,13 @@ pub struct LimitsConfig {
     pub joints: Vec<JointLimit>,
 }
 
+impl LimitsConfig {
+    /// Joint `name`'s limits, if the site file gives them.
+    pub fn joint(&self, name: &str) -> Option<&JointLimit> {
+        self.joints.iter().find(|l| l.name == name)
+    }
+}
+
 fn default_halt_braking() -> f64 {
     4.0
 }

@@ -474,13 +474,7 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
         )));
     }
     let g = &m.model.geometry;
-    let stroke = m
-        .limits
-        .joints
-        .iter()
-        .find(|l| l.name == "gripper")
-        .map(|l| (l.min, l.max))
-        .unwrap_or((0.0, 0.0));
+    let stroke = m.limits.joint("gripper").map_or((0.0, 0.0), |l| (l.min, l.max));
     let radius = stone.mesh.radius().max(1e-3);
     let world_from_stone = stone.world_from_stone;
     let start = GraspEnd {

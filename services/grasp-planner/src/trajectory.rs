@@ -616,11 +616,7 @@ pub fn plan_motion(
             // A margin wider than the jaws came in with: the stone, let go, may lean on a jaw
             // as it settles, and the retreat would drag it (at the approach's gap one turned
             // 17° on the wall); fully open, they would reach the stones beside it.
-            let max = limits
-                .joints
-                .iter()
-                .find(|l| l.name == "gripper")
-                .map_or(grasp.approach_opening, |l| l.max);
+            let max = limits.joint("gripper").map_or(grasp.approach_opening, |l| l.max);
             let release = (grasp.approach_opening + params.opening_margin)
                 .min(max)
                 .max(grasp.approach_opening);

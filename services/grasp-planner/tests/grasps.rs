@@ -154,7 +154,7 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
                 < 1e-6
         );
         check_limits(&best.pick.joints, &s.site.limits.joints).unwrap();
-        let stroke = s.site.limits.joints.iter().find(|l| l.name == "gripper").unwrap();
+        let stroke = s.site.limits.joint("gripper").unwrap();
         assert!(best.approach_opening <= stroke.max && best.contact_width > 0.0);
         // The twin's rule at rest with the planned force, the mass's 2σ included, holds.
         let held = HeldStone {

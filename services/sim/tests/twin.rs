@@ -941,7 +941,7 @@ fn the_jaws_open_to_the_gap_asked_for() {
     assert_eq!(refused.code, "malformed_gripper", "{refused:?}");
     assert!(refused.message.contains("stroke"), "{}", refused.message);
     assert_eq!(world.joints.gripper, narrower);
-    let max = site.limits.joints.iter().find(|l| l.name == "gripper").unwrap().max;
+    let max = site.limits.joint("gripper").unwrap().max;
     let full = open_to(&mut world, 4, None).unwrap();
     assert!((full - max).abs() < 1e-9, "{full}");
 }
