@@ -54,6 +54,12 @@ pub enum ExecuteError {
 }
 
 impl ExecuteError {
+    /// Whether the jaws closed on the stone but do not hold it (`grasp_failed`, `grasp_empty`):
+    /// nothing is in the jaws, and backing out along the approach is the recovery.
+    pub fn not_held(&self) -> bool {
+        matches!(self.code(), "grasp_failed" | "grasp_empty")
+    }
+
     /// The stable code the sequencer acts on: the machine's alert code, `motion_timeout`,
     /// `machine_silent` or `fabric`.
     pub fn code(&self) -> &str {

@@ -142,10 +142,9 @@ pub fn bed_in_gripper(world_ground: &Plane, world_from_gripper: &Isometry3<f64>)
 
 /// The model's pose once put back where it was picked: the planned pick's gripper pose with the
 /// model's `gripper_from_stone`; none without either.
-fn put_back_pose(model: &StoneModel, world_from_gripper: &Pose) -> Option<Pose> {
+fn put_back_pose(model: &StoneModel, world_from_gripper: Option<&Isometry3<f64>>) -> Option<Pose> {
     let gripper_from_stone = isometry_from_pose("model", model.gripper_from_stone.as_ref()?).ok()?;
-    let world_from_gripper = isometry_from_pose("grasp pick", world_from_gripper).ok()?;
-    Some(pose_from_isometry(&(world_from_gripper * gripper_from_stone)))
+    Some(pose_from_isometry(&(world_from_gripper? * gripper_from_stone)))
 }
 
 /// `state`'s positions of `names`, in that order.
@@ -204,16 +203,14 @@ pub async fn scan_detected(
     let mut pick = None;
     for grasp in grasps.grasps.into_iter().take(GRASPS_TRIED) {
         let grasp_opening = grasp.approach_opening;
-        let world_from_gripper_at_pick = grasp.pick.world_from_gripper;
         // Where the jaws close, as planned: the arm tracks it within centimetres, and a bed
         // that is off by that much only moves the filled underside as far.
-        let bed = match (
-            &detection.ground,
-            isometry_from_pose("grasp pick", &grasp.pick.world_from_gripper),
-        ) {
-            (Some(ground), Ok(world_from_gripper)) => Some(bed_in_gripper(ground, &world_from_gripper)),
-            _ => None,
-        };
+        let world_from_gripper_at_pick = isometry_from_pose("grasp pick", &grasp.pick.world_from_gripper).ok();
+        let bed = detection
+            .ground
+            .as_ref()
+            .zip(world_from_gripper_at_pick.as_ref())
+            .map(|(ground, world_from_gripper)| bed_in_gripper(ground, world_from_gripper));
         let motion: Result<cairn_protocol::Stamped<PlanMotionReply>, CallError> = call(
             node,
             ServiceName::GraspPlanner,
@@ -254,7 +251,7 @@ pub async fn scan_detected(
                 last: e.to_string(),
             });
         }
-        if !matches!(e.code(), "grasp_failed" | "grasp_empty") {
+        if !e.not_held() {
             return Err(e.into());
         }
         // The jaws closed on nothing they can hold: open them again and back out along the
@@ -357,7 +354,7 @@ pub async fn scan_detected(
     // Where it lies again: the jaws let it go where they took it, so the model's frame sits
     // where the grasp held it, as the planned pick placed the gripper.
     Ok(model.map(|mut model| {
-        model.world_from_stone = put_back_pose(&model, &world_from_gripper_at_pick);
+        model.world_from_stone = put_back_pose(&model, world_from_gripper_at_pick.as_ref());
         model
     }))
 }

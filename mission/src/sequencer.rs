@@ -195,11 +195,6 @@ impl<'a> Sequencer<'a> {
         })
     }
 
-    /// The journal, for the report and for tests.
-    pub fn journal(&self) -> &Journal {
-        &self.journal
-    }
-
     async fn publish(&mut self, step: MissionStep, stone: Option<&str>, message: impl Into<String>) {
         self.state.step = step;
         self.state.current_stone = stone.map(str::to_string);
@@ -531,7 +526,7 @@ impl<'a> Sequencer<'a> {
             if let Err(e) = self.link.execute(&steps).await {
                 self.count(&format!("motion_{}", e.code()));
                 self.event("motion_failed", Some(&stone), &e.to_string())?;
-                if !matches!(e.code(), "grasp_failed" | "grasp_empty") {
+                if !e.not_held() {
                     return Ok(Err(e.stop()));
                 }
                 // The jaws closed on the stone but cannot hold it as planned (its model or

@@ -92,16 +92,11 @@ impl MapFeed {
             deadline,
             rx.wait_for(|m| m.as_ref().is_some_and(|m| m.stamp_ns >= after_ns)),
         );
-        match waited.await {
-            Ok(Ok(message)) => message.clone().ok_or(SurveyError::NoMap {
-                what,
-                seconds: deadline.as_secs_f64(),
-            }),
-            _ => Err(SurveyError::NoMap {
-                what,
-                seconds: deadline.as_secs_f64(),
-            }),
-        }
+        let message = waited.await.ok().and_then(|found| found.ok().and_then(|m| m.clone()));
+        message.ok_or(SurveyError::NoMap {
+            what,
+            seconds: deadline.as_secs_f64(),
+        })
     }
 
     /// Mapping's map, detections and cabin pose, each stamped at or after `after_ns`.
