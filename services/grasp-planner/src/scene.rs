@@ -128,6 +128,14 @@ fn standing_cells(
         .collect()
 }
 
+/// Whether world point `p` lies within `margin` of `hull`, the hull's frame at
+/// `stone_from_world` (inside counts as within).
+fn within_hull(hull: &ConvexPolyhedron, stone_from_world: &Isometry3<f64>, p: &Point3<f64>, margin: f64) -> bool {
+    let local = stone_from_world * p;
+    let identity = parry3d::math::Pose::IDENTITY;
+    query::PointQuery::distance_to_point(hull, &identity, to_vec3(&local), true) <= margin as f32
+}
+
 /// A mesh's convex hull in its own frame; `None` for a degenerate mesh.
 pub fn hull_of(mesh: &Mesh) -> Option<ConvexPolyhedron> {
     let points: Vec<Vec3> = mesh.vertices.iter().map(to_vec3).collect();
@@ -143,18 +151,16 @@ impl Scene {
         moved: Option<&LocalizedStone>,
         own_margin: f64,
     ) -> Self {
-        let moved_hull = moved.and_then(|m| hull_of(&m.mesh).map(|h| (h, m.world_from_stone)));
+        let moved_hull = moved.and_then(|m| hull_of(&m.mesh).map(|h| (h, m.world_from_stone.inverse())));
         let mut ground: HashMap<(i64, i64), f64> = HashMap::new();
         let mut kept = Vec::with_capacity(map.len());
         for p in map {
             let key = ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64);
             let low = ground.entry(key).or_insert(p.z);
             *low = low.min(p.z);
-            let own = moved_hull.as_ref().is_some_and(|(hull, world_from_stone)| {
-                let local = world_from_stone.inverse() * p;
-                let pose = parry3d::math::Pose::IDENTITY;
-                query::PointQuery::distance_to_point(hull, &pose, to_vec3(&local), true) <= own_margin as f32
-            });
+            let own = moved_hull
+                .as_ref()
+                .is_some_and(|(hull, stone_from_world)| within_hull(hull, stone_from_world, p, own_margin));
             if !own {
                 kept.push(*p);
             }
@@ -175,15 +181,13 @@ impl Scene {
             .collect();
         // What stands in the map and is not a localized stone: those are walked round by
         // their own hulls' circles, which fit them closer than map cells do.
+        let stones_from_world: Vec<Isometry3<f64>> = stones.iter().map(|s| s.world_from_stone.inverse()).collect();
         let unknown: Vec<Point3<f64>> = kept
             .iter()
             .filter(|p| {
-                !stones.iter().any(|s| {
-                    (*p - s.centre).norm() <= s.radius + own_margin && {
-                        let local = s.world_from_stone.inverse() * *p;
-                        let pose = parry3d::math::Pose::IDENTITY;
-                        query::PointQuery::distance_to_point(&s.hull, &pose, to_vec3(&local), true) <= own_margin as f32
-                    }
+                !stones.iter().zip(&stones_from_world).any(|(s, stone_from_world)| {
+                    (*p - s.centre).norm() <= s.radius + own_margin
+                        && within_hull(&s.hull, stone_from_world, p, own_margin)
                 })
             })
             .copied()
@@ -278,14 +282,10 @@ impl Scene {
         self.map.within(&centre, radius + clearance, &mut near);
         near.sort_unstable();
         let stone_from_world = world_from_stone.inverse();
-        let identity = parry3d::math::Pose::IDENTITY;
         let found = near
             .iter()
             .map(|&i| self.map.points()[i])
-            .find(|p| {
-                let local = stone_from_world * p;
-                query::PointQuery::distance_to_point(hull, &identity, to_vec3(&local), true) <= clearance as f32
-            })
+            .find(|p| within_hull(hull, &stone_from_world, p, clearance))
             .map(Obstacle::MapPoint)
             .or_else(|| {
                 let pose = parry_from_isometry(world_from_stone);
