@@ -108,6 +108,8 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
             keep_out: Vec::new(),
             start: start.clone(),
             world_from_chassis: Pose::IDENTITY,
+            held: false,
+            stations: Vec::new(),
         };
         let t = Instant::now();
         // Collision time and planning time of the grasp plan and the motion plan that worked.

@@ -556,6 +556,8 @@ fn place_one(
             keep_out: keep_out.to_vec(),
             start: joints_now(twin),
             world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+            held: false,
+            stations: Vec::new(),
         };
         let t = Instant::now();
         let grasps = plan_grasp(&request, site);

@@ -424,6 +424,8 @@ fn pick(
         keep_out: Vec::new(),
         start: joints_now(twin),
         world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+        held: false,
+        stations: Vec::new(),
     };
     let grasps = match plan_grasp(&request, site) {
         Ok(reply) => reply.grasps,

@@ -414,7 +414,7 @@ impl Node {
         if !due {
             return;
         }
-        tracing::warn!(service = %self.inner.service, %key, rejected_total = total, "dropped a malformed message: {error}");
+        tracing::warn!(service = %self.inner.service, %key, rejected_total = total, "dropped an input: {error}");
         let report = Rejected {
             key: key.to_string(),
             error: error.to_string(),

@@ -146,14 +146,23 @@ impl MachineLink {
 
     /// The alerts that arrived since the last look: the first that ends the motion (or refuses
     /// command `id`), if any.
-    fn failure(&mut self, phase: Option<MotionPhase>, id: u64, seen: &mut Vec<Alert>) -> Result<(), ExecuteError> {
+    /// `closed`: whether this run has told the jaws to close; until then a failed or empty
+    /// grasp is a late word on an earlier run's (a close fed twice reports twice).
+    fn failure(
+        &mut self,
+        phase: Option<MotionPhase>,
+        id: u64,
+        closed: bool,
+        seen: &mut Vec<Alert>,
+    ) -> Result<(), ExecuteError> {
         while let Ok(alert) = self.alerts.try_recv() {
             seen.push(alert);
         }
-        match seen
-            .iter()
-            .find(|a| MOTION_ENDING_ALERTS.contains(&a.code.as_str()) || refuses(a, id))
-        {
+        let ends = |a: &Alert| {
+            let grasp_outcome = matches!(a.code.as_str(), "grasp_failed" | "grasp_empty");
+            (MOTION_ENDING_ALERTS.contains(&a.code.as_str()) && (closed || !grasp_outcome)) || refuses(a, id)
+        };
+        match seen.iter().find(|a| ends(a)) {
             Some(a) => Err(ExecuteError::Machine {
                 phase: phase_name(phase),
                 code: a.code.clone(),
@@ -182,6 +191,7 @@ impl MachineLink {
         let gripper_max = self.node.site().limits.joint("gripper").map_or(1.0, |l| l.max);
         // Alerts from before this run are not about it.
         while self.alerts.try_recv().is_ok() {}
+        let mut closed = false;
         for step in steps {
             let mut step = step.clone();
             let id = self.fresh_id();
@@ -204,13 +214,16 @@ impl MachineLink {
             // Joint states queued while nothing ran (planning takes seconds) are stale: their
             // stamps would start the step's clock in the past and cut its deadline short.
             while self.joints.try_recv().is_ok() {}
+            if let MotionStep::Gripper { command, .. } = &step {
+                closed |= command.action == GripperAction::Close;
+            }
             self.send(&step).await?;
             let first = self.next_state(phase).await?;
             let (start_ns, mut fed_ns) = (first.stamp_ns, first.stamp_ns);
             loop {
                 let state = self.next_state(phase).await?;
                 let now = state.stamp_ns;
-                self.failure(phase, id, &mut seen)?;
+                self.failure(phase, id, closed, &mut seen)?;
                 let done = match &step {
                     MotionStep::Walk { .. } => seen.iter().any(|a| a.code == "station_reached"),
                     MotionStep::Arm { trajectory, .. } => {

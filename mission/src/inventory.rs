@@ -16,7 +16,8 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::segment;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
-    GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
+    ChassisStation, GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest,
+    PlanMotionReply, PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -59,6 +60,10 @@ pub struct Scene<'a> {
     pub map: &'a PointCloud,
     pub obstacles: &'a [StoneModel],
     pub world_from_chassis: Pose,
+    /// Ground the chassis keeps off (the wall's footprint).
+    pub keep_out: &'a [KeepOutArea],
+    /// Stations the machine stood at, clear then (the survey's, earlier picks').
+    pub stations: &'a [ChassisStation],
     /// The rock's density and its spread, kg/m³.
     pub density: f64,
     pub density_std_dev: f64,
@@ -140,19 +145,35 @@ pub fn bed_in_gripper(world_ground: &Plane, world_from_gripper: &Isometry3<f64>)
     }
 }
 
-/// The model's pose once put back where it was picked: the planned pick's gripper pose with the
-/// model's `gripper_from_stone`; none without either.
-fn put_back_pose(model: &StoneModel, world_from_gripper: Option<&Isometry3<f64>>) -> Option<Pose> {
-    let gripper_from_stone = isometry_from_pose("model", model.gripper_from_stone.as_ref()?).ok()?;
-    Some(pose_from_isometry(&(world_from_gripper? * gripper_from_stone)))
-}
-
 /// `state`'s positions of `names`, in that order.
 fn positions_of(state: &JointState, names: &[String]) -> Vec<f64> {
     names
         .iter()
         .map(|n| crate::execute::position(state, n).unwrap_or(0.0))
         .collect()
+}
+
+/// A stone in the jaws after its scan, the arm back where the lift left it: what putting it
+/// back down needs, and scanning's answer.
+pub struct InHand {
+    pub stone_id: String,
+    /// The model, or scanning's refusal (act on the code): the stone is in the jaws either way.
+    pub model: Result<StoneModel, CallError>,
+    /// The joints before the pick, and the pick's steps (walk, pre-grasp, grasp, lift).
+    start: JointState,
+    pick: Vec<MotionStep>,
+    approach_opening: f64,
+    world_from_gripper_at_pick: Option<Isometry3<f64>>,
+}
+
+impl InHand {
+    /// Where the stone lay before the pick (the planned pick's gripper pose with the model's
+    /// `gripper_from_stone`); none without a model.
+    pub fn world_from_stone_as_it_lay(&self) -> Option<Isometry3<f64>> {
+        let model = self.model.as_ref().ok()?;
+        let gripper_from_stone = isometry_from_pose("model", model.gripper_from_stone.as_ref()?).ok()?;
+        Some(self.world_from_gripper_at_pick? * gripper_from_stone)
+    }
 }
 
 /// Grasps `detection`'s stone, scans it, puts it back (see the module's doc). The outer error:
@@ -165,6 +186,20 @@ pub async fn scan_detected(
     detection: &StoneDetection,
     scene: &Scene<'_>,
 ) -> Result<Result<StoneModel, CallError>, InventoryError> {
+    let in_hand = pick_and_scan(node, link, stone_id, detection, scene).await?;
+    put_back(link, in_hand).await
+}
+
+/// Grasps `detection`'s stone and scans it: it ends in the jaws, the arm where the lift left
+/// it, the model built (or refused). An error: nothing is held (`NoMotion`, `NotGrasped`), or
+/// a plan or motion failed and the stone may be anywhere.
+pub async fn pick_and_scan(
+    node: &Node,
+    link: &mut MachineLink,
+    stone_id: &str,
+    detection: &StoneDetection,
+    scene: &Scene<'_>,
+) -> Result<InHand, InventoryError> {
     let start = link.joints_now().await?;
     let subject = GraspSubject::Detection {
         detection: Box::new(detection.clone()),
@@ -180,9 +215,11 @@ pub async fn scan_detected(
             world_from_stone_place: None,
             map: scene.map.clone(),
             obstacles: scene.obstacles.to_vec(),
-            keep_out: Vec::new(),
+            keep_out: scene.keep_out.to_vec(),
             start: start.clone(),
             world_from_chassis: scene.world_from_chassis,
+            held: false,
+            stations: scene.stations.to_vec(),
         },
         PLAN_TIMEOUT,
     )
@@ -307,6 +344,30 @@ pub async fn scan_detected(
         trajectory: back,
     }])
     .await?;
+    Ok(InHand {
+        stone_id: stone_id.to_string(),
+        model,
+        start,
+        pick,
+        approach_opening,
+        world_from_gripper_at_pick,
+    })
+}
+
+/// Puts the stone in the jaws back where it was picked: down the lift, the jaws open, out
+/// along the approach. Returns scanning's answer, the model's pose where it now lies.
+pub async fn put_back(
+    link: &mut MachineLink,
+    in_hand: InHand,
+) -> Result<Result<StoneModel, CallError>, InventoryError> {
+    let as_it_lay = in_hand.world_from_stone_as_it_lay().map(|p| pose_from_isometry(&p));
+    let InHand {
+        model,
+        start,
+        pick,
+        approach_opening,
+        ..
+    } = in_hand;
     // Down the lift, let go, and out along the approach.
     let mut down = Vec::new();
     let arms: Vec<&JointTrajectory> = pick
@@ -354,7 +415,7 @@ pub async fn scan_detected(
     // Where it lies again: the jaws let it go where they took it, so the model's frame sits
     // where the grasp held it, as the planned pick placed the gripper.
     Ok(model.map(|mut model| {
-        model.world_from_stone = put_back_pose(&model, world_from_gripper_at_pick.as_ref());
+        model.world_from_stone = as_it_lay;
         model
     }))
 }

@@ -7,4 +7,5 @@ pub mod journal;
 pub mod node;
 pub mod rpc;
 pub mod sequencer;
+pub mod staging;
 pub mod survey;

@@ -26,34 +26,64 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use cairn_fabric::Node;
+use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
-    GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
+    ChassisStation, GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply,
+    PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
-    Design, DesignShape, MissionState, MissionStep, PlacedStone, PointCloud, Pose, RefineMode, RefinePoseRequest,
+    Design, JointState, MissionState, MissionStep, PlacedStone, PointCloud, Pose, RefineMode, RefinePoseRequest,
     RefinedPose, RpcCode, StoneDetection, StoneModel,
 };
 use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextRequest};
 use cairn_site_config::mission::MissionParams;
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 use crate::execute::{ExecuteError, MachineLink, position};
-use crate::inventory::{InventoryError, Scene, back_out, scan_detected};
-use crate::journal::{Journal, JournalError};
+use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back};
+use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::rpc::{CallError, call};
+use crate::staging::{Occupied, footprint_keep_out, free_spots, on_footprint};
 use crate::survey::{MapFeed, SurveyError, survey};
 
 /// Planning is CPU-bound; a bound, not an expectation.
 const PLAN_TIMEOUT: Duration = Duration::from_secs(120);
+/// Maps waited for to refine a stone in, at most (one per mapping's publication).
+const REFINE_MAPS: usize = 4;
 /// Refinement is one ICP; a bound.
 const REFINE_TIMEOUT: Duration = Duration::from_secs(60);
 /// Grasps tried for their motion, best first, per placement.
 const GRASPS_TRIED: usize = 5;
 /// A stone let go settles for this long before it is looked at again, s of site time.
 const SETTLE_S: f64 = 3.0;
+/// Placements asked of the wall planner for a stone in the jaws: its grasp is fixed, and
+/// many of a stone's poses on the wall are out of that grasp's reach.
+const FROM_JAWS_ALTERNATIVES: u32 = 8;
+/// A stone already in the jaws: from where it hangs to the retreat.
+const HELD_PHASES: [MotionPhase; 5] = [
+    MotionPhase::Transfer,
+    MotionPhase::PrePlace,
+    MotionPhase::Place,
+    MotionPhase::Release,
+    MotionPhase::Retreat,
+];
+/// Free spots tried for a stone put down off the stock, nearest the wall first.
+const SPOTS_TRIED: usize = 6;
+/// A stone put down is let go this far above where it lay on the ground, m, the lowest that
+/// keeps the jaws' tips clear of the ground there: it is uneven, and the map's ground a few
+/// centimetres off; a short drop is better than jaws pressed into the soil.
+const PUT_DOWN_DROPS: [f64; 3] = [0.03, 0.08, 0.15];
+/// Stations remembered at most, and how near two are to be one, m.
+const STATIONS_KEPT: usize = 32;
+const SAME_STATION: f64 = 0.5;
+/// Inventory rounds at most (each over every stone not yet scanned).
+const INVENTORY_ROUNDS: usize = 6;
+/// A detection this close to a scanned stone (in plan, m) is that stone, whatever its id.
+const SAME_STONE: f64 = 0.3;
 /// Detections this close to the design's footprint are the wall's, not the stock's, m.
 const FOOTPRINT_MARGIN: f64 = 0.5;
 
@@ -103,6 +133,9 @@ pub struct Sequencer<'a> {
     state: MissionState,
     /// Stones the build gave up on in this run (a grasp that did not hold).
     set_aside: Vec<String>,
+    /// Where the machine stood clear in this run (the survey, each pick), newest last: the
+    /// grasp planner tries them beside the stations it searches.
+    stations: Vec<ChassisStation>,
 }
 
 /// Turns a stage's failure into the stop it causes.
@@ -150,18 +183,46 @@ fn world_from_chassis(world_from_cabin: &Pose, cabin_yaw: f64, chassis_from_cabi
     Some(pose_from_isometry(&(world_from_cabin * chassis_from_cabin.inverse())))
 }
 
-/// Whether (x, y) lies on the design's footprint, grown by `margin` (a parametric wall's base,
-/// in the design frame; an arc's as its straight development along the chord is close enough
-/// for telling stock from wall).
-fn on_footprint(design: &Design, x: f64, y: f64, margin: f64) -> bool {
-    let DesignShape::Wall(spec) = &design.shape else {
-        return false;
-    };
-    let Ok(world_from_design) = isometry_from_pose("design", &design.world_from_design) else {
-        return false;
-    };
-    let local = world_from_design.inverse() * nalgebra::Point3::new(x, y, 0.0);
-    local.x.abs() <= spec.length / 2.0 + margin && local.y.abs() <= spec.base_width / 2.0 + margin
+/// The ground's height under a disc of `radius` at (x, y), from the map: the 90th percentile
+/// of its points' heights there (the highest of clear ground, less the odd outlier); none
+/// without points there.
+fn ground_height(map: &[[f32; 3]], at: [f64; 2], radius: f64) -> Option<f64> {
+    let mut heights: Vec<f64> = map
+        .iter()
+        .filter(|p| (p[0] as f64 - at[0]).hypot(p[1] as f64 - at[1]) <= radius)
+        .map(|p| p[2] as f64)
+        .filter(|z| z.is_finite())
+        .collect();
+    if heights.is_empty() {
+        return None;
+    }
+    heights.sort_by(f64::total_cmp);
+    Some(heights[heights.len() * 9 / 10])
+}
+
+/// A stone in the jaws: its model where it hangs, the newest map, the chassis, the joints.
+type Hanging = (StoneModel, PointCloud, Pose, JointState);
+
+/// The wall as the journal holds it: each placed stone that has not fallen, with its model.
+fn as_built_of(models: &[StoneModel], placements: &[JournalPlacement]) -> Vec<BuiltStone> {
+    placements
+        .iter()
+        .filter(|p| p.fallen_stamp_ns.is_none())
+        .filter_map(|p| {
+            let model = models.iter().find(|m| m.stone_id == p.placed.stone_id)?;
+            Some(BuiltStone {
+                model: model.clone(),
+                world_from_stone: p.placed.world_from_stone,
+            })
+        })
+        .collect()
+}
+
+/// A model as an obstacle where it stands on the wall.
+fn built_obstacle(b: &BuiltStone) -> StoneModel {
+    let mut m = b.model.clone();
+    m.world_from_stone = Some(b.world_from_stone);
+    m
 }
 
 impl<'a> Sequencer<'a> {
@@ -185,6 +246,7 @@ impl<'a> Sequencer<'a> {
             params,
             counts: BTreeMap::new(),
             set_aside: Vec::new(),
+            stations: Vec::new(),
             state: MissionState {
                 step: MissionStep::Idle,
                 stones_scanned: scanned,
@@ -203,6 +265,26 @@ impl<'a> Sequencer<'a> {
         let key = self.node.keys().mission_state();
         if let Err(e) = self.node.put(&key, "", self.state.clone()).await {
             tracing::warn!("mission state not published: {e}");
+        }
+    }
+
+    /// Remembers where the chassis stands now (`world_from_chassis`), unless already known.
+    fn remember_station(&mut self, world_from_chassis: &Pose) {
+        let Ok(chassis) = isometry_from_pose("chassis", world_from_chassis) else {
+            return;
+        };
+        let station = ChassisStation {
+            position: [chassis.translation.x, chassis.translation.y],
+            yaw_deg: chassis.rotation.euler_angles().2.to_degrees(),
+        };
+        let known = |s: &ChassisStation| {
+            (s.position[0] - station.position[0]).hypot(s.position[1] - station.position[1]) < SAME_STATION
+        };
+        if !self.stations.iter().any(known) {
+            if self.stations.len() >= STATIONS_KEPT {
+                self.stations.remove(0);
+            }
+            self.stations.push(station);
         }
     }
 
@@ -248,26 +330,37 @@ impl<'a> Sequencer<'a> {
             None,
             &format!("{} detections", surveyed.detections.body.detections.len()),
         )?;
-        let not_held = match self
-            .inventory(
-                &surveyed.detections.body.detections,
-                &surveyed.cabin.body.world_from_frame,
-                None,
-            )
-            .await?
-        {
-            Ok(not_held) => not_held,
+        // Round after round: each stone taken off the stock (onto the wall) may open a
+        // station to the stones behind it. A round that scans nothing ends it, but for one
+        // more try of the stones the jaws closed on and did not hold (they may have been
+        // nudged): from where mapping sees them then.
+        let (mut detections, mut cabin) = (
+            surveyed.detections.body.detections,
+            surveyed.cabin.body.world_from_frame,
+        );
+        match self.chassis_now(&cabin).await {
+            Ok(chassis) => self.remember_station(&chassis),
             Err(stop) => return Ok(Err(stop)),
-        };
-        // A stone the jaws closed on but did not hold may have been nudged: once more, from
-        // where mapping sees it now.
-        if !not_held.is_empty() {
-            let (detections, cabin) = match self.feed.snapshot(self.node.now_ns(), self.map_deadline()).await {
-                Ok(s) => (s.detections.body.detections, s.cabin.body.world_from_frame),
-                Err(e) => return Ok(Err(e.stop())),
+        }
+        let mut only: Option<Vec<String>> = None;
+        let mut retried = false;
+        for _ in 0..INVENTORY_ROUNDS {
+            let before = self.state.stones_scanned;
+            let not_held = match self.inventory(&detections, &cabin, only.as_deref()).await? {
+                Ok(not_held) => not_held,
+                Err(stop) => return Ok(Err(stop)),
             };
-            if let Err(stop) = self.inventory(&detections, &cabin, Some(&not_held)).await? {
-                return Ok(Err(stop));
+            if self.state.stones_scanned > before {
+                only = None;
+            } else if not_held.is_empty() || retried {
+                break;
+            } else {
+                retried = true;
+                only = Some(not_held);
+            }
+            match self.feed.snapshot(self.node.now_ns(), self.map_deadline()).await {
+                Ok(s) => (detections, cabin) = (s.detections.body.detections, s.cabin.body.world_from_frame),
+                Err(e) => return Ok(Err(e.stop())),
             }
         }
         self.build().await
@@ -305,13 +398,25 @@ impl<'a> Sequencer<'a> {
         only: Option<&[String]>,
     ) -> Result<Result<Vec<String>, Stopped>, SequencerError> {
         let mut not_held = Vec::new();
-        let known: Vec<String> = self.journal.models()?.into_iter().map(|m| m.stone_id).collect();
+        let models = self.journal.models()?;
+        let known: Vec<String> = models.iter().map(|m| m.stone_id.clone()).collect();
+        // Where the scanned stones lie: mapping may give one a new id once it moved.
+        let scanned_at: Vec<[f64; 2]> = models
+            .iter()
+            .filter_map(|m| isometry_from_pose("model", m.world_from_stone.as_ref()?).ok())
+            .map(|p| [p.translation.x, p.translation.y])
+            .collect();
         let here = isometry_from_pose("cabin", world_from_cabin)
             .map(|c| c.translation.vector)
             .unwrap_or_else(|_| Vector3::zeros());
         let mut stock: Vec<&StoneDetection> = detections
             .iter()
             .filter(|d| !known.contains(&d.detection_id))
+            .filter(|d| {
+                !scanned_at
+                    .iter()
+                    .any(|p| (p[0] - d.centroid[0]).hypot(p[1] - d.centroid[1]) < SAME_STONE)
+            })
             .filter(|d| only.is_none_or(|only| only.contains(&d.detection_id)))
             .filter(|d| !on_footprint(&self.design, d.centroid[0], d.centroid[1], FOOTPRINT_MARGIN))
             .collect();
@@ -333,21 +438,19 @@ impl<'a> Sequencer<'a> {
                 Err(stop) => return Ok(Err(stop)),
             };
             let obstacles: Vec<StoneModel> = self.journal.models()?;
+            let stations = self.stations.clone();
+            let keep_out: Vec<_> = footprint_keep_out(&self.design).into_iter().collect();
             let scene = Scene {
                 map: &map,
                 obstacles: &obstacles,
                 world_from_chassis: chassis,
+                stations: &stations,
+                keep_out: &keep_out,
                 density: site.inventory.density(),
                 density_std_dev: site.inventory.density_std_dev(),
             };
-            let model = match scan_detected(self.node, &mut self.link, &stone, detection, &scene).await {
-                Ok(Ok(model)) => model,
-                Ok(Err(refused)) => {
-                    let code = refused.code().map_or("no_answer", |c| c.as_str()).to_string();
-                    self.count(&format!("scan_{code}"));
-                    self.event("scan_refused", Some(&stone), &refused.to_string())?;
-                    continue;
-                }
+            let in_hand = match pick_and_scan(self.node, &mut self.link, &stone, detection, &scene).await {
+                Ok(in_hand) => in_hand,
                 Err(InventoryError::NoMotion { last, .. }) => {
                     // Nothing moved: the stone lies where it did, for a later look.
                     self.count("scan_no_motion");
@@ -362,6 +465,33 @@ impl<'a> Sequencer<'a> {
                     continue;
                 }
                 Err(e) => return Ok(Err(e.stop())),
+            };
+            // Scanned and in the jaws: straight onto the wall if a placement fits the grasp
+            // that holds it, else down on a free spot off the stock, else back where it lay.
+            let mut put_down = None;
+            if let Ok(model) = &in_hand.model {
+                match self.place_from_jaws(model).await? {
+                    Ok(true) => continue,
+                    Ok(false) => {}
+                    Err(stop) => return Ok(Err(stop)),
+                }
+                match self.put_down_free(model, detections).await? {
+                    Ok(down) => put_down = down,
+                    Err(stop) => return Ok(Err(stop)),
+                }
+            }
+            let model = match put_down {
+                Some(model) => model,
+                None => match put_back(&mut self.link, in_hand).await {
+                    Ok(Ok(model)) => model,
+                    Ok(Err(refused)) => {
+                        let code = refused.code().map_or("no_answer", |c| c.as_str()).to_string();
+                        self.count(&format!("scan_{code}"));
+                        self.event("scan_refused", Some(&stone), &refused.to_string())?;
+                        continue;
+                    }
+                    Err(e) => return Ok(Err(e.stop())),
+                },
             };
             self.publish(
                 MissionStep::Refining,
@@ -387,31 +517,40 @@ impl<'a> Sequencer<'a> {
         let Some(initial) = model.world_from_stone else {
             return model;
         };
-        if let Err(stop) = self.map_now().await {
-            tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
-            return model;
-        }
-        let request = RefinePoseRequest {
-            mesh: model.mesh.clone(),
-            initial,
-            mode: RefineMode::Local,
-        };
-        match call::<_, RefinedPose>(
-            self.node,
-            ServiceName::Mapping,
-            RpcMethod::RefinePose,
-            request,
-            REFINE_TIMEOUT,
-        )
-        .await
-        {
-            Ok(refined) => {
-                model.world_from_stone = Some(refined.body.world_from_stone);
-                self.count("refined");
+        for attempt in 1..=REFINE_MAPS {
+            if let Err(stop) = self.map_now().await {
+                tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
+                return model;
             }
-            Err(e) => {
-                tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
-                self.count("refine_refused");
+            let request = RefinePoseRequest {
+                mesh: model.mesh.clone(),
+                initial,
+                mode: RefineMode::Local,
+            };
+            match call::<_, RefinedPose>(
+                self.node,
+                ServiceName::Mapping,
+                RpcMethod::RefinePose,
+                request,
+                REFINE_TIMEOUT,
+            )
+            .await
+            {
+                Ok(refined) => {
+                    model.world_from_stone = Some(refined.body.world_from_stone);
+                    self.count("refined");
+                    return model;
+                }
+                // A stone just set down is not in the map until the LiDARs have swept it a
+                // few times: a later map may hold it.
+                Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
+                    tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
+                }
+                Err(e) => {
+                    tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
+                    self.count("refine_refused");
+                    return model;
+                }
             }
         }
         model
@@ -422,17 +561,7 @@ impl<'a> Sequencer<'a> {
             let models = self.journal.models()?;
             let placements = self.journal.placements()?;
             let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
-            let as_built: Vec<BuiltStone> = placements
-                .iter()
-                .filter(|p| p.fallen_stamp_ns.is_none())
-                .filter_map(|p| {
-                    let model = models.iter().find(|m| m.stone_id == p.placed.stone_id)?;
-                    Some(BuiltStone {
-                        model: model.clone(),
-                        world_from_stone: p.placed.world_from_stone,
-                    })
-                })
-                .collect();
+            let as_built = as_built_of(&models, &placements);
             let candidates: Vec<StoneModel> = models
                 .iter()
                 .filter(|m| !placed.contains(&m.stone_id.as_str()) && m.world_from_stone.is_some())
@@ -452,27 +581,11 @@ impl<'a> Sequencer<'a> {
                 Ok(m) => m,
                 Err(stop) => return Ok(Err(stop)),
             };
-            let request = PlanNextRequest {
-                design: self.design.clone(),
-                ground: Ground {
-                    map: Some(map.clone()),
-                    elevation: None,
-                },
-                as_built: as_built.clone(),
-                candidates: candidates.clone(),
-                seed: placements.len() as u64,
-                alternatives: 5,
-            };
-            let plan = match call::<_, PlanNextReply>(
-                self.node,
-                ServiceName::WallPlanner,
-                RpcMethod::PlanNext,
-                request,
-                PLAN_TIMEOUT,
-            )
-            .await
+            let plan = match self
+                .plan_next(&map, as_built.clone(), candidates.clone(), placements.len(), 5)
+                .await
             {
-                Ok(reply) => reply.body,
+                Ok(plan) => plan,
                 Err(e) => {
                     return Ok(match e.code() {
                         Some(RpcCode::WallComplete) => Ok(Stopped::new("wall_complete", e.to_string())),
@@ -495,14 +608,10 @@ impl<'a> Sequencer<'a> {
                     .iter()
                     .filter(|m| m.stone_id != model.stone_id)
                     .cloned()
-                    .chain(as_built.iter().map(|b| {
-                        let mut m = b.model.clone();
-                        m.world_from_stone = Some(b.world_from_stone);
-                        m
-                    }))
+                    .chain(as_built.iter().map(built_obstacle))
                     .collect();
                 match self
-                    .motion_for(model, placement.world_from_stone, &map, &obstacles, chassis)
+                    .motion_for(model, placement.world_from_stone, &map, &obstacles, chassis, false)
                     .await
                 {
                     Ok(Some((steps, opening))) => {
@@ -537,37 +646,360 @@ impl<'a> Sequencer<'a> {
                 self.set_aside.push(stone);
                 continue;
             }
-            if let Err(e) = self.link.wait_site(SETTLE_S).await {
-                return Ok(Err(e.stop()));
-            }
-            self.publish(
-                MissionStep::Refining,
-                Some(&stone),
-                format!("refining {stone} on the wall"),
-            )
-            .await;
             let Some(model) = candidates.iter().find(|m| m.stone_id == stone) else {
                 return Ok(Err(Stopped::new("internal", "the placed stone left the inventory")));
             };
-            let mut at_plan = model.clone();
-            at_plan.world_from_stone = Some(planned);
-            let refined_model = self.refined(at_plan).await;
-            let refined = refined_model.world_from_stone != Some(planned);
-            let placed = PlacedStone {
-                stone_id: stone.clone(),
-                world_from_stone: refined_model.world_from_stone.unwrap_or(planned),
-                placed_stamp_ns: self.node.now_ns(),
-                refined,
-            };
-            let now = self.node.now_ns();
-            self.journal.commit(|c| {
-                c.put_placement(&placed)?;
-                c.event(now, "placed", Some(&stone), "")?;
-                Ok(())
-            })?;
-            self.count("placed");
-            self.state.stones_placed += 1;
+            if let Err(stop) = self.settle_and_record(model, planned, false).await? {
+                return Ok(Err(stop));
+            }
         }
+    }
+
+    /// After `model`'s stone was let go at `planned`: it settles, its pose is refined in the
+    /// map mapping publishes after, and the placement is journalled (with the model, its pose
+    /// the placed one, when `new_model`: a stone placed straight from its scan).
+    async fn settle_and_record(
+        &mut self,
+        model: &StoneModel,
+        planned: Pose,
+        new_model: bool,
+    ) -> Result<Result<(), Stopped>, SequencerError> {
+        let stone = model.stone_id.clone();
+        if let Err(e) = self.link.wait_site(SETTLE_S).await {
+            return Ok(Err(e.stop()));
+        }
+        self.publish(
+            MissionStep::Refining,
+            Some(&stone),
+            format!("refining {stone} on the wall"),
+        )
+        .await;
+        let mut at_plan = model.clone();
+        at_plan.world_from_stone = Some(planned);
+        let refined_model = self.refined(at_plan).await;
+        let refined = refined_model.world_from_stone != Some(planned);
+        let placed = PlacedStone {
+            stone_id: stone.clone(),
+            world_from_stone: refined_model.world_from_stone.unwrap_or(planned),
+            placed_stamp_ns: self.node.now_ns(),
+            refined,
+        };
+        let now = self.node.now_ns();
+        self.journal.commit(|c| {
+            if new_model {
+                c.put_model(now, &refined_model)?;
+                c.event(now, "scanned", Some(&stone), "placed straight from its scan")?;
+            }
+            c.put_placement(&placed)?;
+            c.event(now, "placed", Some(&stone), "")?;
+            Ok(())
+        })?;
+        if new_model {
+            self.count("scanned");
+            self.count("placed_from_scan");
+            self.state.stones_scanned += 1;
+        }
+        self.count("placed");
+        self.state.stones_placed += 1;
+        Ok(Ok(()))
+    }
+
+    /// The wall planner's next placement of one of `candidates` on `as_built`, in `map`, with
+    /// `alternatives` more; its seed the number of stones placed, so that a restart plans the
+    /// same.
+    async fn plan_next(
+        &self,
+        map: &PointCloud,
+        as_built: Vec<BuiltStone>,
+        candidates: Vec<StoneModel>,
+        placed: usize,
+        alternatives: u32,
+    ) -> Result<PlanNextReply, CallError> {
+        let request = PlanNextRequest {
+            design: self.design.clone(),
+            ground: Ground {
+                map: Some(map.clone()),
+                elevation: None,
+            },
+            as_built,
+            candidates,
+            seed: placed as u64,
+            alternatives,
+        };
+        call::<_, PlanNextReply>(
+            self.node,
+            ServiceName::WallPlanner,
+            RpcMethod::PlanNext,
+            request,
+            PLAN_TIMEOUT,
+        )
+        .await
+        .map(|reply| reply.body)
+    }
+
+    /// `model` where it hangs in the jaws now (from the joints, with the same kinematics as the
+    /// grasp planner's, so that the grasp it finds from the joints is the model's own), the
+    /// newest map, the chassis and the joints; none without the model's `gripper_from_stone`.
+    async fn hanging(&mut self, model: &StoneModel) -> Result<Option<Hanging>, Stopped> {
+        let Some(gripper_from_stone) = model
+            .gripper_from_stone
+            .as_ref()
+            .and_then(|p| isometry_from_pose("gripper_from_stone", p).ok())
+        else {
+            return Ok(None);
+        };
+        let (map, cabin) = self.map_now().await?;
+        let chassis = self.chassis_now(&cabin).await?;
+        let joints = self.link.joints_now().await.map_err(|e| e.stop())?;
+        let Ok(world_from_chassis) = isometry_from_pose("chassis", &chassis) else {
+            return Ok(None);
+        };
+        let machine = MachineModel::new(self.node.site().machine.clone());
+        let world_from_gripper = machine
+            .forward(
+                &world_from_chassis,
+                &Joints::from_named(&joints.names, &joints.positions),
+            )
+            .world_from_gripper;
+        let mut hanging = model.clone();
+        hanging.world_from_stone = Some(pose_from_isometry(&(world_from_gripper * gripper_from_stone)));
+        // It stands where it picked the stone: clear, and within reach of the stock.
+        self.remember_station(&chassis);
+        Ok(Some((hanging, map, chassis, joints)))
+    }
+
+    /// The localized stones other than `stone`: the scanned ones where they lie, and the wall.
+    fn obstacles_besides(&self, stone: &str) -> Result<Vec<StoneModel>, JournalError> {
+        let models = self.journal.models()?;
+        let placements = self.journal.placements()?;
+        let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
+        Ok(models
+            .iter()
+            .filter(|m| m.stone_id != stone && m.world_from_stone.is_some() && !placed.contains(&m.stone_id.as_str()))
+            .cloned()
+            .chain(as_built_of(&models, &placements).iter().map(built_obstacle))
+            .collect())
+    }
+
+    /// Puts the stone in the jaws, scanned as `model`, down on a free spot off the stock
+    /// (`staging`): turned as it hangs (as it lay), resting on the ground there, at the first
+    /// spot that its grasp and a motion from here reach. The model where it now lies; none when
+    /// no spot is reached (the stone still in the jaws, the arm where it was).
+    async fn put_down_free(
+        &mut self,
+        model: &StoneModel,
+        detections: &[StoneDetection],
+    ) -> Result<Result<Option<StoneModel>, Stopped>, SequencerError> {
+        let stone = model.stone_id.clone();
+        let (hanging, map, chassis, joints_now) = match self.hanging(model).await {
+            Ok(Some(h)) => h,
+            Ok(None) => return Ok(Ok(None)),
+            Err(stop) => return Ok(Err(stop)),
+        };
+        let Ok(map_points) = map.points.to_vec("map") else {
+            return Ok(Ok(None));
+        };
+        let obstacles = self.obstacles_besides(&stone)?;
+        let radius_of = |m: &StoneModel| -> Option<f64> {
+            let (vertices, _) = m.mesh.decode().ok()?;
+            vertices
+                .iter()
+                .map(|v| (v[0] as f64).hypot(v[1] as f64).hypot(v[2] as f64))
+                .reduce(f64::max)
+        };
+        let known: Vec<&str> = obstacles.iter().map(|m| m.stone_id.as_str()).collect();
+        let mut occupied: Vec<Occupied> = obstacles
+            .iter()
+            .filter_map(|m| {
+                let at = isometry_from_pose("model", m.world_from_stone.as_ref()?).ok()?;
+                Some(Occupied {
+                    centre: [at.translation.x, at.translation.y],
+                    radius: radius_of(m)?,
+                })
+            })
+            .collect();
+        occupied.extend(
+            detections
+                .iter()
+                .filter(|d| d.detection_id != stone && !known.contains(&d.detection_id.as_str()))
+                .map(|d| Occupied {
+                    centre: [d.centroid[0], d.centroid[1]],
+                    radius: d.extent[0].hypot(d.extent[1]) / 2.0,
+                }),
+        );
+        let Some(radius) = radius_of(model) else {
+            return Ok(Ok(None));
+        };
+        let Ok(world_from_chassis) = isometry_from_pose("chassis", &chassis) else {
+            return Ok(Ok(None));
+        };
+        // The cabin's axis and the arm's heading: the joints have not turned since the pick.
+        let from_cabin = self.node.site().machine.chassis_from_cabin;
+        let cabin_axis = world_from_chassis * Point3::new(from_cabin[0], from_cabin[1], 0.0);
+        let cabin_yaw = position(&joints_now, "cabin_yaw").unwrap_or(0.0);
+        let yaw = world_from_chassis.rotation.euler_angles().2 + cabin_yaw;
+        // Where it hangs now, turned as it lay (the lift and the scan's way back keep that): the
+        // joints hold it there exactly, where the pick's plan was a centimetre off.
+        let Some(hung) = hanging
+            .world_from_stone
+            .as_ref()
+            .and_then(|p| isometry_from_pose("hanging", p).ok())
+        else {
+            return Ok(Ok(None));
+        };
+        let lay = hung.translation.vector;
+        let Ok((vertices, _)) = model.mesh.decode() else {
+            return Ok(Ok(None));
+        };
+        let vertices: Vec<Vector3<f64>> = vertices
+            .iter()
+            .map(|v| Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            .collect();
+        let spots = free_spots(
+            &self.design,
+            [cabin_axis.x, cabin_axis.y],
+            [lay.x, lay.y],
+            yaw,
+            radius,
+            &occupied,
+        );
+        // The moves are the chassis frame's, where the arm's plane is vertical and the inverse
+        // kinematics holds the tool axis in it (to 1e-6 rad): the ground is not level.
+        let chassis_from_hung = world_from_chassis.inverse() * hung;
+        let up = world_from_chassis.rotation * Vector3::z();
+        for spot in spots.into_iter().take(SPOTS_TRIED) {
+            // A spot is clear ground: its highest under the stone is where the stone meets it.
+            let Some(ground) = ground_height(&map_points, spot.centre, radius) else {
+                continue;
+            };
+            // The stone and the gripper holding it moved as one: along the arm, then round
+            // the cabin's axis, then along the cabin's axis down (or up) onto the ground.
+            let moved = world_from_chassis
+                * Isometry3::from_parts(
+                    Translation3::new(from_cabin[0], from_cabin[1], 0.0),
+                    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), spot.turn),
+                )
+                * Isometry3::translation(cabin_yaw.cos() * spot.shift, cabin_yaw.sin() * spot.shift, 0.0)
+                * Isometry3::translation(-from_cabin[0], -from_cabin[1], 0.0)
+                * chassis_from_hung;
+            let lowest = vertices
+                .iter()
+                .map(|v| (moved * Point3::from(*v)).z)
+                .fold(f64::INFINITY, f64::min);
+            if !(lowest.is_finite() && up.z > 0.5) {
+                continue;
+            }
+            let mut motion = None;
+            for drop in PUT_DOWN_DROPS {
+                let rise = (ground + drop - lowest) / up.z;
+                let at_spot = Translation3::from(up * rise) * moved;
+                let place = pose_from_isometry(&at_spot);
+                match self.motion_for(&hanging, place, &map, &obstacles, chassis, true).await {
+                    Ok(Some((steps, _))) => {
+                        motion = Some((steps, place));
+                        break;
+                    }
+                    Ok(None) => {}
+                    Err(stop) => return Ok(Err(stop)),
+                }
+            }
+            match motion {
+                Some((steps, place)) => {
+                    self.publish(
+                        MissionStep::Placing,
+                        Some(&stone),
+                        format!("putting {stone} down off the stock"),
+                    )
+                    .await;
+                    if let Err(e) = self.link.execute(&steps).await {
+                        self.count(&format!("motion_{}", e.code()));
+                        self.event("motion_failed", Some(&stone), &e.to_string())?;
+                        return Ok(Err(e.stop()));
+                    }
+                    self.count("put_down_free");
+                    let mut down = model.clone();
+                    down.world_from_stone = Some(place);
+                    return Ok(Ok(Some(down)));
+                }
+                None => self.count("free_spot_no_motion"),
+            }
+        }
+        Ok(Ok(None))
+    }
+
+    /// Places the stone in the jaws, just scanned as `model`, on the wall: the wall planner's
+    /// placements of it, best first, each tried with the grasp that holds it and a motion from
+    /// where the arm is (transfer to retreat). True once placed and journalled; false when no
+    /// placement fits that grasp (the stone still in the jaws, the arm where it was).
+    async fn place_from_jaws(&mut self, model: &StoneModel) -> Result<Result<bool, Stopped>, SequencerError> {
+        let stone = model.stone_id.clone();
+        self.publish(
+            MissionStep::Planning,
+            Some(&stone),
+            format!("planning {stone} from the jaws"),
+        )
+        .await;
+        let (hanging, map, chassis, _) = match self.hanging(model).await {
+            Ok(Some(h)) => h,
+            Ok(None) => return Ok(Ok(false)),
+            Err(stop) => return Ok(Err(stop)),
+        };
+        let models = self.journal.models()?;
+        let placements = self.journal.placements()?;
+        let as_built = as_built_of(&models, &placements);
+        let plan = match self
+            .plan_next(
+                &map,
+                as_built,
+                vec![hanging.clone()],
+                placements.len(),
+                FROM_JAWS_ALTERNATIVES,
+            )
+            .await
+        {
+            Ok(plan) => plan,
+            // Nothing fits it now (or the planner is not there): it goes back down, for the
+            // build to try again later.
+            Err(e) => {
+                let code = e.code().map_or("no_answer", |c| c.as_str()).to_string();
+                self.count(&format!("from_jaws_{code}"));
+                tracing::info!(stone = %stone, "not placed from the jaws: {e}");
+                return Ok(Ok(false));
+            }
+        };
+        let obstacles = self.obstacles_besides(&stone)?;
+        let mut found = None;
+        for placement in std::iter::once(&plan.best).chain(&plan.alternatives) {
+            if placement.stone_id != stone {
+                continue;
+            }
+            match self
+                .motion_for(&hanging, placement.world_from_stone, &map, &obstacles, chassis, true)
+                .await
+            {
+                Ok(Some((steps, _))) => {
+                    found = Some((placement.world_from_stone, steps));
+                    break;
+                }
+                Ok(None) => self.count("from_jaws_no_grasp"),
+                Err(stop) => return Ok(Err(stop)),
+            }
+        }
+        let Some((planned, steps)) = found else {
+            return Ok(Ok(false));
+        };
+        self.publish(
+            MissionStep::Placing,
+            Some(&stone),
+            format!("placing {stone} straight from its scan"),
+        )
+        .await;
+        if let Err(e) = self.link.execute(&steps).await {
+            self.count(&format!("motion_{}", e.code()));
+            self.event("motion_failed", Some(&stone), &e.to_string())?;
+            return Ok(Err(e.stop()));
+        }
+        Ok(self.settle_and_record(model, planned, true).await?.map(|()| true))
     }
 
     /// The steps of a grasp and motion that move `model` to `place`, the first of the ranked
@@ -580,6 +1012,7 @@ impl<'a> Sequencer<'a> {
         map: &PointCloud,
         obstacles: &[StoneModel],
         world_from_chassis: Pose,
+        held: bool,
     ) -> Result<Option<(Vec<MotionStep>, f64)>, Stopped> {
         let Some(world_from_stone) = model.world_from_stone else {
             return Ok(None);
@@ -598,9 +1031,11 @@ impl<'a> Sequencer<'a> {
                 world_from_stone_place: Some(place),
                 map: map.clone(),
                 obstacles: obstacles.to_vec(),
-                keep_out: Vec::new(),
+                keep_out: footprint_keep_out(&self.design).into_iter().collect(),
                 start: start.clone(),
                 world_from_chassis,
+                held,
+                stations: self.stations.clone(),
             },
             PLAN_TIMEOUT,
         )
@@ -622,7 +1057,11 @@ impl<'a> Sequencer<'a> {
                 PlanMotionRequest {
                     grasp,
                     subject: subject.clone(),
-                    phases: MotionPhase::ALL.to_vec(),
+                    phases: if held {
+                        HELD_PHASES.to_vec()
+                    } else {
+                        MotionPhase::ALL.to_vec()
+                    },
                     map: map.clone(),
                     obstacles: obstacles.to_vec(),
                     start: start.clone(),
@@ -661,26 +1100,5 @@ mod tests {
         .unwrap_or_else(Isometry3::identity);
         assert!((chassis.translation.vector - Vector3::new(2.0, 3.0, 0.0)).norm() < 1e-9);
         assert!(chassis.rotation.angle() < 1e-9, "{}", chassis.rotation.angle());
-    }
-
-    #[test]
-    fn stones_on_the_design_footprint_are_the_walls() {
-        let design = Design {
-            design_id: "d".into(),
-            world_from_design: pose_from_isometry(&Isometry3::translation(0.0, -5.0, 0.0)),
-            shape: DesignShape::Wall(cairn_protocol::messages::WallSpec {
-                length: 3.0,
-                height: 1.5,
-                base_width: 1.8,
-                top_width: 1.0,
-                batter_deg: 15.0,
-                plan: Default::default(),
-                finished_ends: false,
-            }),
-        };
-        assert!(on_footprint(&design, 1.0, -5.5, 0.5));
-        assert!(on_footprint(&design, 1.9, -4.0, 0.5));
-        assert!(!on_footprint(&design, 0.0, -2.0, 0.5));
-        assert!(!on_footprint(&design, 3.0, -5.0, 0.5));
     }
 }

@@ -38,6 +38,8 @@ pub const MAX_KEEP_OUT: usize = 64;
 pub const MAX_GRASPS: usize = 65;
 /// The most phases of a motion.
 pub const MAX_PHASES: usize = 16;
+/// The most known stations a request may carry.
+pub const MAX_STATIONS: usize = 64;
 
 /// The stone to grasp: a scanned model where it lies, or mapping's detection of a stone never
 /// scanned (its cluster and hint), with the rock's density for its mass.
@@ -83,6 +85,14 @@ pub struct PlanGraspRequest {
     /// The machine's joints now.
     pub start: JointState,
     pub world_from_chassis: Pose,
+    /// The stone is in the jaws now (a `Model` subject where it hangs): plan its place with
+    /// the grasp that holds it, the gripper where `start` puts it. Needs a place.
+    #[serde(default)]
+    pub held: bool,
+    /// Stations the caller has stood at (the survey's, earlier picks'): tried beside those
+    /// searched round the target, and checked as they are.
+    #[serde(default)]
+    pub stations: Vec<ChassisStation>,
 }
 
 /// Where the chassis stands: (x, y) in the world and its heading.
@@ -368,6 +378,19 @@ impl PlanGraspRequest {
                 .chain(std::iter::once(&k.yaw_deg));
             if !values.clone().all(|v| v.is_finite()) || k.half_extents.iter().any(|h| *h < 0.0) {
                 return Err(problem(&format!("keep_out[{i}]"), "must be finite, half extents ≥ 0"));
+            }
+        }
+        if self.stations.len() > MAX_STATIONS {
+            return Err(problem("stations", format!("more than {MAX_STATIONS} stations")));
+        }
+        for (i, station) in self.stations.iter().enumerate() {
+            if !station
+                .position
+                .iter()
+                .chain(std::iter::once(&station.yaw_deg))
+                .all(|v| v.is_finite())
+            {
+                return Err(problem(&format!("stations[{i}]"), "must be finite"));
             }
         }
         check_scene(&self.map, &self.obstacles, &self.start, &self.world_from_chassis)

@@ -279,8 +279,19 @@ fn grasp_plan_requests_name_the_field_out_of_bounds() {
             efforts: Vec::new(),
         },
         world_from_chassis: Pose::IDENTITY,
+        held: false,
+        stations: vec![ChassisStation {
+            position: [1.0, 2.0],
+            yaw_deg: 30.0,
+        }],
     };
     request.check().unwrap();
+    let mut bad = request.clone();
+    bad.stations[0].position[1] = f64::INFINITY;
+    assert_eq!(bad.check().unwrap_err().field, "stations[0]");
+    let mut bad = request.clone();
+    bad.stations = vec![request.stations[0]; MAX_STATIONS + 1];
+    assert_eq!(bad.check().unwrap_err().field, "stations");
     let mut bad = request.clone();
     bad.world_from_stone_place = Some(Pose {
         translation: [f64::NAN, 0.0, 0.0],

@@ -46,6 +46,10 @@ pub struct GraspPlannerParams {
     pub opening_margin: f64,
     /// A contact patch: the stone's surface within this of the jaw plate, m (default 0.015).
     pub contact_depth: f64,
+    /// On a stone never scanned (its detection's hull: the sides the LiDARs saw, the rest a
+    /// guess), the contacts' closure must be this much inside the friction cone, degrees
+    /// (default 5).
+    pub detection_cone_margin_deg: f64,
     /// The peak load may use at most this share of the pads' friction (default 0.6): margin
     /// for the actuators' lag and the mass's uncertainty beyond `mass_sigmas`.
     pub max_grip_utilisation: f64,
@@ -82,8 +86,13 @@ pub struct GraspPlannerParams {
     pub check_step_rad: f64,
     /// Knots of a sent trajectory are this far apart, s (default 0.1).
     pub knot_step_s: f64,
-    /// Pre-grasp and retreat: the gripper this far back along its tool axis, m (default 0.4).
+    /// Pre-grasp, and the retreat's first leg: the gripper this far back along its tool axis,
+    /// m (default 0.4).
     pub approach_distance: f64,
+    /// After the release the jaws rise on from the first leg until this far from the place in
+    /// all, m (default 1.0): past their own length over the stone, so that the LiDARs see the
+    /// stone set down (the machine's links hide what is within their boxes from the map).
+    pub retreat_distance: f64,
     /// Lift and pre-place: the stone this far above where it lies, m (default 0.5).
     pub lift_height: f64,
     /// Before the chassis walks, the held stone's lowest point is raised this high above the
@@ -107,6 +116,7 @@ impl Default for GraspPlannerParams {
             own_points_margin: 0.06,
             opening_margin: 0.1,
             contact_depth: 0.015,
+            detection_cone_margin_deg: 5.0,
             max_grip_utilisation: 0.6,
             mass_sigmas: 2.0,
             design_acceleration: 1.5,
@@ -124,6 +134,7 @@ impl Default for GraspPlannerParams {
             check_step_rad: 0.02,
             knot_step_s: 0.1,
             approach_distance: 0.4,
+            retreat_distance: 1.0,
             lift_height: 0.5,
             carry_height: 1.4,
         }
@@ -164,6 +175,12 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("own_points_margin"), self.own_points_margin, 0.0, 0.5);
         p.in_range(&f("opening_margin"), self.opening_margin, 0.0, 1.0);
         p.in_range(&f("contact_depth"), self.contact_depth, 0.001, 0.2);
+        p.in_range(
+            &f("detection_cone_margin_deg"),
+            self.detection_cone_margin_deg,
+            0.0,
+            30.0,
+        );
         p.in_range(&f("max_grip_utilisation"), self.max_grip_utilisation, 0.05, 1.0);
         p.in_range(&f("mass_sigmas"), self.mass_sigmas, 0.0, 6.0);
         p.in_range(&f("design_acceleration"), self.design_acceleration, 0.0, 50.0);
@@ -203,6 +220,7 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("check_step_rad"), self.check_step_rad, 0.001, 0.5);
         p.in_range(&f("knot_step_s"), self.knot_step_s, 0.01, 2.0);
         p.in_range(&f("approach_distance"), self.approach_distance, 0.0, 3.0);
+        p.in_range(&f("retreat_distance"), self.retreat_distance, 0.0, 3.0);
         p.in_range(&f("lift_height"), self.lift_height, 0.0, 5.0);
         p.in_range(&f("carry_height"), self.carry_height, 0.0, 10.0);
     }

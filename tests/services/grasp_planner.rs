@@ -119,6 +119,8 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
         keep_out: Vec::new(),
         start: parked(),
         world_from_chassis: Pose::IDENTITY,
+        held: false,
+        stations: Vec::new(),
     };
     let reply = rpc::<_, PlanGraspReply>(&session, key.clone(), request.clone(), PLAN_TIMEOUT).await?;
     let reply = reply.map_err(|e| anyhow::anyhow!("refused: {} {}", e.code, e.message))?;

@@ -200,6 +200,8 @@ async fn a_planned_pick_and_place_runs_on_the_machine_over_zenoh() -> Result<()>
             keep_out: Vec::<KeepOutArea>::new(),
             start: start.clone(),
             world_from_chassis: machine.world_from_chassis,
+            held: false,
+            stations: Vec::new(),
         },
         PLAN_TIMEOUT,
     )
@@ -311,6 +313,8 @@ async fn a_detected_stone_is_grasped_scanned_and_put_back() -> Result<()> {
         map: &map,
         obstacles: &obstacles,
         world_from_chassis: machine.world_from_chassis,
+        stations: &[],
+        keep_out: &[],
         density,
         density_std_dev: site.config.inventory.density_std_dev(),
     };

@@ -35,9 +35,24 @@ async fn sensor_streams_and_the_clock_arrive_and_decode() -> Result<()> {
     let a = next::<Clock>(&clock).await?;
     let b = next::<Clock>(&clock).await?;
     assert!(b.body.time_ns > a.body.time_ns, "the clock does not advance");
-    // Everything is stamped on the site clock.
-    let later = next::<JointState>(&joints).await?;
-    assert!(later.stamp_ns >= a.body.time_ns);
+    // Everything is stamped on the site clock: the states that follow the clock's tick (those
+    // queued before it passed over) are stamped after it, and within seconds of it.
+    let mut later = next::<JointState>(&joints).await?;
+    for _ in 0..1000 {
+        if later.stamp_ns >= a.body.time_ns {
+            break;
+        }
+        later = next::<JointState>(&joints).await?;
+    }
+    assert!(
+        later.stamp_ns >= a.body.time_ns,
+        "no state stamped after the clock's tick"
+    );
+    assert!(
+        later.stamp_ns - a.body.time_ns < 10_000_000_000,
+        "a state stamped {} ns after the clock's tick: not the site clock",
+        later.stamp_ns - a.body.time_ns
+    );
     Ok(())
 }
 

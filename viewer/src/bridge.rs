@@ -150,7 +150,7 @@ impl Bridge {
                 let m = self.decode_at::<Rejected>(bytes)?;
                 let b = m.body;
                 let text = format!(
-                    "{} dropped a malformed message on {} ({} so far): {}",
+                    "{} dropped an input on {} ({} so far): {}",
                     m.source, b.key, b.rejected_total, b.error
                 );
                 self.text(LOG, text, rerun::TextLogLevel::WARN.into())

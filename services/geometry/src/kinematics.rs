@@ -46,6 +46,18 @@ impl Joints {
     pub fn index(name: &str) -> Option<usize> {
         Self::NAMES.iter().position(|n| *n == name)
     }
+
+    /// The joints from (name, position) pairs, as a joint state carries them; joints not
+    /// named stay 0, names not the machine's are passed over.
+    pub fn from_named(names: &[String], positions: &[f64]) -> Self {
+        let mut a = [0.0; 6];
+        for (name, value) in names.iter().zip(positions) {
+            if let Some(i) = Self::index(name) {
+                a[i] = *value;
+            }
+        }
+        Self::from_array(a)
+    }
 }
 
 /// Every frame of the machine in the world, for one configuration.

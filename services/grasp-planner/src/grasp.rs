@@ -38,6 +38,8 @@ pub struct StoneToMove {
     pub faces: Vec<(Vector3<f64>, Point3<f64>)>,
     /// A jaw axis to try first, stone frame: mapping's grasp hint for a stone never scanned.
     pub hint_jaw: Option<Vector3<f64>>,
+    /// The mesh is a detection's hull (the sides the LiDARs saw, the rest a guess).
+    pub from_detection: bool,
     pub world_from_stone: Isometry3<f64>,
 }
 
@@ -263,6 +265,11 @@ pub struct GraspProblem<'a> {
     /// The wall's footprint and anything else the chassis must keep off.
     pub keep_out: &'a [station::KeepOut],
     pub params: &'a GraspPlannerParams,
+    /// The stone is in the jaws now, held as the joints now put the gripper: the grasp is
+    /// that one, checked at the place alone (the pick is done).
+    pub held: bool,
+    /// Stations known to stand clear, tried beside those searched round the target.
+    pub stations: &'a [Station],
 }
 
 /// The joints' limits, by name.
@@ -314,6 +321,7 @@ fn reach_end(
         heading,
         from.station.position,
         &ground,
+        problem.stations,
         counts,
     ));
     let mut failure = EndFailure::Unreachable("no station".into());
@@ -454,6 +462,136 @@ fn design_utilisation(
     worst
 }
 
+/// A grasp's score at `end` (the place, else the pick): the jaws level and the approach
+/// vertical there, the share `covered` of the plates' length over stone, and the centre of
+/// mass's distance off the contacts' `line` through `contact_centre` (stone frame) over the
+/// stone's `radius`.
+fn score_of(
+    params: &GraspPlannerParams,
+    end: &GraspEnd,
+    covered: f64,
+    contact_centre: &Point3<f64>,
+    line: &Vector3<f64>,
+    radius: f64,
+) -> GraspScore {
+    let end_tool = end.world_from_gripper.rotation * Vector3::x();
+    let end_jaw = end.world_from_gripper.rotation * Vector3::y();
+    let alignment = ((1.0 - end_jaw.z.abs()) + (-end_tool.z).max(0.0)) / 2.0;
+    let encompassment = covered.clamp(0.0, 1.0);
+    let off_line = {
+        let d = -contact_centre.coords;
+        (d - line * d.dot(line)).norm()
+    };
+    let centre = (1.0 - off_line / radius).clamp(0.0, 1.0);
+    let weights = params.weight_alignment + params.weight_encompassment + params.weight_centre;
+    let total = if weights > 0.0 {
+        (params.weight_alignment * alignment
+            + params.weight_encompassment * encompassment
+            + params.weight_centre * centre)
+            / weights
+    } else {
+        0.0
+    };
+    GraspScore {
+        alignment,
+        encompassment,
+        centre,
+        total,
+    }
+}
+
+/// The grasp the jaws hold the stone by now (`GraspProblem::held`): the gripper where the
+/// joints now put it, its contacts on the model there, checked at the place alone; none when
+/// the place is out of reach or collides (counted).
+fn held_grasp(
+    problem: &GraspProblem,
+    scene: &mut Scene,
+    start: &GraspEnd,
+    world_from_place: &Isometry3<f64>,
+    counts: &mut GraspCounts,
+) -> Option<Grasp> {
+    let stone = problem.stone;
+    let params = problem.params;
+    let m = &problem.machine;
+    let g = &m.model.geometry;
+    counts.hypotheses += 1;
+    let stone_from_gripper = stone.world_from_stone.inverse() * start.world_from_gripper;
+    let tool = stone_from_gripper.rotation * Vector3::x();
+    let jaw = stone_from_gripper.rotation * Vector3::y();
+    let centre = Point3::from(stone_from_gripper.translation.vector);
+    // The model was clipped at the plates that held it for its scan: its contacts are there.
+    // Were they not found, the jaws' gap now and the tool point stand in for them.
+    let (width, contact_centre, line, covered) =
+        match contacts(&stone.mesh, &centre, &tool, &jaw, g.jaw_size, params.contact_depth) {
+            Some(c) => (
+                c.width,
+                Point3::from((c.left.coords + c.right.coords) / 2.0),
+                (c.right - c.left).try_normalize(1e-9).unwrap_or(-jaw),
+                c.covered / g.jaw_size[0],
+            ),
+            None => {
+                counts.no_contact += 1;
+                (start.joints.gripper, centre, -jaw, 0.0)
+            }
+        };
+    let stroke_max = m.limits.joint("gripper").map_or(width, |l| l.max);
+    let approach_opening = (width + params.opening_margin).min(stroke_max).max(width);
+    let grip_force = m.limits.max_grip_force;
+    let utilisation = design_utilisation(
+        stone,
+        params,
+        m.jaw_friction,
+        grip_force,
+        &stone.world_from_stone,
+        &(stone.world_from_stone * contact_centre),
+        &(stone.world_from_stone.rotation * line),
+    );
+    let at_place = world_from_place * stone_from_gripper;
+    let ignore_moved = [stone.id.as_str()];
+    let place = match reach_end(
+        problem,
+        scene,
+        &at_place,
+        width,
+        start,
+        &ignore_moved,
+        false,
+        &mut counts.stations,
+    ) {
+        Ok(end) => end,
+        Err(EndFailure::Unreachable(why)) => {
+            counts.place_unreachable += 1;
+            counts.last_unreachable = Some(why);
+            return None;
+        }
+        Err(EndFailure::Collides(hit)) => {
+            counts.place_collides += 1;
+            counts.last_collision = Some(hit);
+            return None;
+        }
+    };
+    counts.valid += 1;
+    let score = score_of(
+        params,
+        &place,
+        covered,
+        &contact_centre,
+        &line,
+        stone.mesh.radius().max(1e-3),
+    );
+    Some(Grasp {
+        stone_from_gripper,
+        contact_width: width,
+        approach_opening,
+        grip_force,
+        utilisation,
+        gripper_contact_centre: stone_from_gripper.inverse() * contact_centre,
+        pick: start.clone(),
+        place: Some(place),
+        score,
+    })
+}
+
 /// Plans the grasps of one request: the best first, then up to `alternatives` more.
 pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Grasp>, GraspCounts), GraspError> {
     let stone = problem.stone;
@@ -485,10 +623,29 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
     };
     let mut counts = GraspCounts::default();
     let mut found = Vec::new();
-    let cone = grip::friction_cone(m.jaw_friction);
+    // A detection's hull guesses the sides the LiDARs did not see: closure with a margin.
+    let cone = if stone.from_detection {
+        (grip::friction_cone(m.jaw_friction) - params.detection_cone_margin_deg.to_radians()).max(0.0)
+    } else {
+        grip::friction_cone(m.jaw_friction)
+    };
     let max_from_vertical = params.max_approach_from_vertical_deg.to_radians();
     let ignore_moved = [stone.id.as_str()];
-    'axes: for jaw in jaw_axes(stone, params.max_face_opposition_deg.to_radians()) {
+    if problem.held {
+        let Some(world_from_place) = problem.world_from_stone_place else {
+            return Err(GraspError::BadRequest(format!(
+                "stone {}: held, it needs a place to plan for",
+                stone.id
+            )));
+        };
+        found.extend(held_grasp(problem, scene, &start, &world_from_place, &mut counts));
+    }
+    let axes = if problem.held {
+        Vec::new()
+    } else {
+        jaw_axes(stone, params.max_face_opposition_deg.to_radians())
+    };
+    'axes: for jaw in axes {
         let (u, v) = perpendiculars(&jaw);
         let steps = (360.0 / params.approach_step_deg).round().max(1.0) as usize;
         let mut approaches: Vec<Vector3<f64>> = (0..steps)
@@ -649,25 +806,14 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                     }
                 };
                 counts.valid += 1;
-                let scored_end = place.as_ref().unwrap_or(&pick);
-                let end_tool = scored_end.world_from_gripper.rotation * Vector3::x();
-                let end_jaw = scored_end.world_from_gripper.rotation * Vector3::y();
-                let alignment = ((1.0 - end_jaw.z.abs()) + (-end_tool.z).max(0.0)) / 2.0;
-                let encompassment = (c.covered / g.jaw_size[0]).clamp(0.0, 1.0);
-                let off_line = {
-                    let d = -contact_centre.coords;
-                    (d - line * d.dot(&line)).norm()
-                };
-                let centre_score = (1.0 - off_line / radius).clamp(0.0, 1.0);
-                let weights = params.weight_alignment + params.weight_encompassment + params.weight_centre;
-                let total = if weights > 0.0 {
-                    (params.weight_alignment * alignment
-                        + params.weight_encompassment * encompassment
-                        + params.weight_centre * centre_score)
-                        / weights
-                } else {
-                    0.0
-                };
+                let score = score_of(
+                    params,
+                    place.as_ref().unwrap_or(&pick),
+                    c.covered / g.jaw_size[0],
+                    &contact_centre,
+                    &line,
+                    radius,
+                );
                 let gripper_from_stone = stone_from_gripper.inverse();
                 found.push(Grasp {
                     stone_from_gripper,
@@ -678,12 +824,7 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                     gripper_contact_centre: gripper_from_stone * contact_centre,
                     pick,
                     place,
-                    score: GraspScore {
-                        alignment,
-                        encompassment,
-                        centre: centre_score,
-                        total,
-                    },
+                    score,
                 });
             }
         }

@@ -87,6 +87,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                     })
                     .collect(),
                 hint_jaw: None,
+                from_detection: false,
                 world_from_stone,
             })
         }
@@ -138,6 +139,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
             };
             Ok(StoneToMove {
                 hint_jaw,
+                from_detection: true,
                 id: detection.detection_id.clone(),
                 mass_std_dev: mass.mass * density_std_dev / density,
                 mass: mass.mass,
@@ -200,13 +202,7 @@ fn decode_scene(
 
 /// The machine's joints from a joint state (joints it does not name stay 0).
 pub fn joints_of(state: &JointState) -> Joints {
-    let mut a = [0.0; 6];
-    for (name, value) in state.names.iter().zip(&state.positions) {
-        if let Some(i) = Joints::index(name) {
-            a[i] = *value;
-        }
-    }
-    Joints::from_array(a)
+    Joints::from_named(&state.names, &state.positions)
 }
 
 fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
@@ -401,6 +397,14 @@ pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanG
             yaw: k.yaw_deg.to_radians(),
         })
         .collect();
+    let stations: Vec<Station> = request
+        .stations
+        .iter()
+        .map(|s| Station {
+            position: s.position,
+            yaw: s.yaw_deg.to_radians(),
+        })
+        .collect();
     let model = MachineModel::new(site.machine.clone());
     let moved = LocalizedStone {
         id: stone.id.clone(),
@@ -421,6 +425,8 @@ pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanG
             terrain_size: site.sim.terrain_size,
         },
         keep_out: &keep_out,
+        held: request.held,
+        stations: &stations,
         params,
     };
     let (grasps, _) = plan_grasps(&problem, &mut scene)?;

@@ -88,7 +88,10 @@ pub struct Ground<'a> {
 /// `station_bearing_step_deg`. The cabin's axis stands `station_min_distance` to
 /// `station_max_distance` from the target. Each station's footprint keeps `station_clearance`
 /// off the stones and the keep-outs, and the straight walk from `from` passes the twin's walk
-/// check and keeps the same clearance off the keep-outs.
+/// check and keeps the same clearance off the keep-outs. The `known` stations (where the
+/// machine stood before) within the arm's reach of the target are checked alike and tried
+/// with them: the search's are on a grid, and a dense stock leaves few of them clear.
+#[allow(clippy::too_many_arguments)]
 pub fn candidates(
     geometry: &MachineGeometry,
     params: &GraspPlannerParams,
@@ -96,6 +99,7 @@ pub fn candidates(
     heading: Option<Vector3<f64>>,
     from: [f64; 2],
     ground: &Ground,
+    known: &[Station],
     counts: &mut StationCounts,
 ) -> Vec<Station> {
     let mut headings = Vec::new();
@@ -125,7 +129,49 @@ pub fn candidates(
             ..s.clone()
         })
         .collect();
+    let clear = footprint + params.station_clearance;
+    // The station's walk length, or why it was left out (counted).
+    let check = |x: f64, y: f64, counts: &mut StationCounts| -> Option<f64> {
+        if !(x.is_finite() && y.is_finite()) || station_off_terrain(geometry, ground.terrain_size, x, y).is_some() {
+            counts.off_terrain += 1;
+            return None;
+        }
+        if ground
+            .stones
+            .iter()
+            .any(|s| (s.centre[0] - x).hypot(s.centre[1] - y) - s.radius < clear)
+        {
+            counts.on_a_stone += 1;
+            return None;
+        }
+        if ground.keep_out.iter().any(|k| k.distance(x, y) < clear) {
+            counts.on_the_wall += 1;
+            return None;
+        }
+        let blocked = walk_blocked(geometry, from, [x, y], &padded).is_some()
+            || ground.keep_out.iter().any(|k| {
+                k.walk_distance(from, [x, y]) < clear && k.walk_distance(from, [x, y]) < k.distance(from[0], from[1])
+            });
+        if blocked {
+            counts.walk_blocked += 1;
+            return None;
+        }
+        Some((x - from[0]).hypot(y - from[1]))
+    };
     let mut found: Vec<(f64, Station)> = Vec::new();
+    for station in known {
+        let [x, y] = station.position;
+        let reach = (target.x - x).hypot(target.y - y);
+        if !(params.station_min_distance - params.station_ring_step
+            ..=params.station_max_distance + params.station_ring_step)
+            .contains(&reach)
+        {
+            continue;
+        }
+        if let Some(walk) = check(x, y, counts) {
+            found.push((walk, *station));
+        }
+    }
     for &yaw in &headings {
         let (h, n) = (
             Vector3::new(yaw.cos(), yaw.sin(), 0.0),
@@ -138,34 +184,9 @@ pub fn candidates(
             let offset =
                 UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * Vector3::from(geometry.chassis_from_cabin);
             let (x, y) = (cabin.x - offset.x, cabin.y - offset.y);
-            if !(x.is_finite() && y.is_finite()) || station_off_terrain(geometry, ground.terrain_size, x, y).is_some() {
-                counts.off_terrain += 1;
-                continue;
+            if let Some(walk) = check(x, y, counts) {
+                found.push((walk, Station { position: [x, y], yaw }));
             }
-            let clear = footprint + params.station_clearance;
-            if ground
-                .stones
-                .iter()
-                .any(|s| (s.centre[0] - x).hypot(s.centre[1] - y) - s.radius < clear)
-            {
-                counts.on_a_stone += 1;
-                continue;
-            }
-            if ground.keep_out.iter().any(|k| k.distance(x, y) < clear) {
-                counts.on_the_wall += 1;
-                continue;
-            }
-            let blocked = walk_blocked(geometry, from, [x, y], &padded).is_some()
-                || ground.keep_out.iter().any(|k| {
-                    k.walk_distance(from, [x, y]) < clear
-                        && k.walk_distance(from, [x, y]) < k.distance(from[0], from[1])
-                });
-            if blocked {
-                counts.walk_blocked += 1;
-                continue;
-            }
-            let walk = (x - from[0]).hypot(y - from[1]);
-            found.push((walk, Station { position: [x, y], yaw }));
         }
     }
     found.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -215,6 +236,7 @@ mod tests {
             None,
             [0.0, 0.0],
             &ground,
+            &[],
             &mut counts,
         );
         assert!(found.len() >= 3, "{found:?} {counts:?}");

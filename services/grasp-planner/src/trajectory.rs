@@ -537,7 +537,8 @@ pub fn plan_motion(
         if wants(Phase::Transfer) && !same_station(&place.station, &pick.station) {
             // The walk is checked for the chassis alone: first the stone goes up, clear of
             // the stones it will pass over, as high towards `carry_height` as the arm reaches.
-            let lifted = up(&pick.world_from_gripper, params.lift_height);
+            // From where the gripper is: after the lift, or where a stone held already hangs.
+            let lifted = model.forward(&chassis, &joints).world_from_gripper;
             let lowest = held_lowest(&held, &lifted);
             let rise = ground + params.carry_height - lowest;
             if rise > 0.01 {
@@ -629,14 +630,18 @@ pub fn plan_motion(
             joints.gripper = release;
         }
         if wants(Phase::Retreat) {
-            let pose = back(&place.world_from_gripper, params.approach_distance);
-            // The jaws start beside the stone they set down.
+            // The jaws start beside the stone they set down: out along the tool axis as they
+            // came in (a short segment, near straight in space too), then straight up to
+            // `retreat_distance` in all, so that the LiDARs see the stone past the plates. The
+            // rise is checked against the stone set down too; where it does not check clear,
+            // the jaws stay where the first leg left them.
             let opening = joints.gripper;
+            let out = back(&place.world_from_gripper, params.approach_distance);
             go(
                 scene,
                 Phase::Retreat,
                 &chassis,
-                &pose,
+                &out,
                 opening,
                 &mut joints,
                 false,
@@ -644,6 +649,25 @@ pub fn plan_motion(
                 &moved,
                 &mut steps,
             )?;
+            let rise = params.retreat_distance - params.approach_distance;
+            if rise > 0.01 {
+                // `go` changes the joints and the steps only when the segment checks clear.
+                let _ = RAISE_SHARES.iter().any(|share| {
+                    go(
+                        scene,
+                        Phase::Retreat,
+                        &chassis,
+                        &up(&out, rise * share),
+                        opening,
+                        &mut joints,
+                        false,
+                        &always,
+                        &[],
+                        &mut steps,
+                    )
+                    .is_ok()
+                });
+            }
         }
     }
     Ok(steps)

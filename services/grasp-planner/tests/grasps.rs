@@ -89,6 +89,7 @@ fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f6
         inertia: shape.mass.inertia,
         faces: Vec::new(),
         hint_jaw: None,
+        from_detection: false,
         world_from_stone,
     }
 }
@@ -130,6 +131,8 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
             world_from_stone_place: None,
             machine: machine(&s),
             keep_out: &[],
+            held: false,
+            stations: &[],
             params: &s.params,
         };
         let (grasps, counts) = match plan_grasps(&problem, &mut scene) {
@@ -222,6 +225,8 @@ fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
         world_from_stone_place: None,
         machine: machine(&s),
         keep_out: &[],
+        held: false,
+        stations: &[],
         params: &s.params,
     };
     let err = plan_grasps(&problem, &mut scene).unwrap_err();
@@ -257,6 +262,8 @@ fn a_stone_too_heavy_for_the_pads_is_refused_as_no_force_closure() {
         world_from_stone_place: None,
         machine: machine(&s),
         keep_out: &[],
+        held: false,
+        stations: &[],
         params: &s.params,
     };
     let err = plan_grasps(&problem, &mut scene).unwrap_err();
@@ -290,6 +297,8 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
             world_from_stone_place: Some(place),
             machine: machine(&s),
             keep_out: &[],
+            held: false,
+            stations: &[],
             params: &s.params,
         };
         let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
@@ -304,6 +313,98 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
         assert!(world_from_stone.rotation.angle_to(&place.rotation) < 1e-6);
         let at_pick = best.pick.world_from_gripper * best.stone_from_gripper.inverse();
         assert!((at_pick.translation.vector - pick.translation.vector).norm() < 1e-6);
+        placed_ok += 1;
+    }
+    assert!(placed_ok >= 5, "{placed_ok} of {}", shapes.len());
+}
+
+#[test]
+fn a_stone_in_the_jaws_is_placed_with_the_grasp_that_holds_it() {
+    let s = setup();
+    let shapes = stones(6, 41);
+    let mut placed_ok = 0;
+    for shape in &shapes {
+        let pick = lying_on_flat(&shape.mesh, 6.5, -1.0, 0.9);
+        let target = LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: pick,
+            mesh: shape.mesh.clone(),
+        };
+        let mut cloud = map(std::slice::from_ref(&target), [6.5, -1.0], 3.0);
+        cloud.extend(map(&[], [-4.0, 5.0], 3.0));
+        // First the pick, as the inventory makes it.
+        let stone = to_move(shape, pick);
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: None,
+            machine: machine(&s),
+            keep_out: &[],
+            held: false,
+            stations: &[],
+            params: &s.params,
+        };
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            s.params.own_points_margin,
+        );
+        let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
+            continue;
+        };
+        let hold = &grasps[0];
+        // Then, the jaws closed on it at the pick, its place with that hold and no other.
+        let place = lying_on_flat(&shape.mesh, -4.0, 5.0, 2.0);
+        let mut now = machine(&s);
+        now.world_from_chassis = hold.pick.world_from_chassis;
+        now.joints = hold.pick.joints;
+        now.joints.gripper = hold.contact_width;
+        let joints_now = now.joints;
+        let in_jaws = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: Some(place),
+            machine: now,
+            keep_out: &[],
+            held: true,
+            stations: &[],
+            params: &s.params,
+        };
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            s.params.own_points_margin,
+        );
+        let (held, counts) = plan_grasps(&in_jaws, &mut scene).unwrap();
+        assert_eq!((held.len(), counts.hypotheses), (1, 1), "{counts:?}");
+        let grasp = &held[0];
+        let hold_error = grasp.stone_from_gripper.inverse() * hold.stone_from_gripper;
+        assert!(hold_error.translation.vector.norm() < 1e-6 && hold_error.rotation.angle() < 1e-6);
+        assert!((grasp.contact_width - hold.contact_width).abs() < 1e-6);
+        assert_eq!(grasp.pick.joints, joints_now);
+        let end = grasp.place.as_ref().unwrap();
+        check_limits(&end.joints, &s.site.limits.joints).unwrap();
+        let at_place = s.model.forward(&end.world_from_chassis, &end.joints).world_from_gripper
+            * grasp.stone_from_gripper.inverse();
+        assert!((at_place.translation.vector - place.translation.vector).norm() < 1e-6);
+        assert!(at_place.rotation.angle_to(&place.rotation) < 1e-6);
+        // Turned upside down on its place, no station reaches it with that hold: refused.
+        let flipped = place * Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
+        let upside_down = GraspProblem {
+            world_from_stone_place: Some(flipped),
+            ..in_jaws
+        };
+        let err = plan_grasps(&upside_down, &mut scene).unwrap_err();
+        assert!(matches!(err, GraspError::NeedsFlip { .. }), "{err}");
+        // Held, with nowhere to go, there is nothing to plan.
+        let nowhere = GraspProblem {
+            world_from_stone_place: None,
+            ..upside_down
+        };
+        assert!(matches!(
+            plan_grasps(&nowhere, &mut scene).unwrap_err(),
+            GraspError::BadRequest(_)
+        ));
         placed_ok += 1;
     }
     assert!(placed_ok >= 5, "{placed_ok} of {}", shapes.len());

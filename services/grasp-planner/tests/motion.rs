@@ -72,6 +72,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
             inertia: shape.mass.inertia,
             faces: Vec::new(),
             hint_jaw: None,
+            from_detection: false,
             world_from_stone: pick,
         };
         let start = Joints {
@@ -92,6 +93,8 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
                 terrain_size: site.sim.terrain_size,
             },
             keep_out: &[],
+            held: false,
+            stations: &[],
             params: &params,
         };
         let (grasps, _) = plan_grasps(&problem, &mut scene).unwrap();

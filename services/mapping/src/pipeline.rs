@@ -252,8 +252,13 @@ pub struct Pipeline {
     producer: MapProducer,
     /// Gripper openings strictly between these may hold a stone.
     gripper_range: (f64, f64),
+    /// The jaws' squeeze in the newest joint state that reports efforts, N.
+    jaw_force: Option<f64>,
     pub counters: Counters,
 }
+
+/// Jaws squeezing harder than this hold something, N: the jaws told to a gap squeeze nothing.
+const HOLDING_FORCE: f64 = 100.0;
 
 impl Pipeline {
     /// The site's pipeline: its machine model and its `[mapping]` parameters.
@@ -276,6 +281,7 @@ impl Pipeline {
             mapper: Mapper::new(params.mapper.clone()),
             producer: MapProducer::new(params),
             gripper_range,
+            jaw_force: None,
             counters: Counters::default(),
         }
     }
@@ -294,10 +300,20 @@ impl Pipeline {
                 Err(e) => Err(e.into()),
             },
             Input::Gnss { stamp_ns, fix } => self.estimator.gnss(stamp_ns, &fix).map_err(PipelineError::from),
-            Input::Joints { stamp_ns, state } => self
-                .estimator
-                .joint_states(stamp_ns, &state)
-                .map_err(PipelineError::from),
+            Input::Joints { stamp_ns, state } => {
+                let accepted = self.estimator.joint_states(stamp_ns, &state);
+                if accepted.is_ok()
+                    && let Some(force) = state
+                        .names
+                        .iter()
+                        .position(|n| n == "gripper")
+                        .and_then(|i| state.efforts.get(i))
+                        .filter(|f| f.is_finite())
+                {
+                    self.jaw_force = Some(*force);
+                }
+                accepted.map_err(PipelineError::from)
+            }
             Input::Scan { side, stamp_ns, cloud } => match self.queue_scan(side, stamp_ns, cloud) {
                 Ok(dropped) => {
                     fed.scans.extend(dropped);
@@ -343,7 +359,13 @@ impl Pipeline {
     }
 
     fn holding(&self, joints: &Joints) -> bool {
-        // Closed on nothing the jaws reach their minimum; parked open, their maximum.
+        // The machine says how hard its jaws squeeze: open to any gap, they hold nothing (a
+        // stone just set down and the jaws beside it must be mapped, not dropped as held).
+        if let Some(force) = self.jaw_force {
+            return force > HOLDING_FORCE;
+        }
+        // Without efforts, by the gap: closed on nothing the jaws reach their minimum; parked
+        // open, their maximum.
         let (min, max) = self.gripper_range;
         joints.gripper > min + 0.03 && joints.gripper < max - 0.03
     }
