@@ -475,9 +475,11 @@ impl<'a> Sequencer<'a> {
                     Ok(false) => {}
                     Err(stop) => return Ok(Err(stop)),
                 }
-                match self.put_down_free(model, detections).await? {
-                    Ok(down) => put_down = down,
-                    Err(stop) => return Ok(Err(stop)),
+                if self.params.free_spots {
+                    match self.put_down_free(model, detections).await? {
+                        Ok(down) => put_down = down,
+                        Err(stop) => return Ok(Err(stop)),
+                    }
                 }
             }
             let model = match put_down {

@@ -12,6 +12,11 @@ use crate::problems::Problems;
 pub struct MissionParams {
     /// Mapping the site from where the machine stands.
     pub survey: SurveyParams,
+    /// A scanned stone that does not go onto the wall from the jaws is put down on a free spot
+    /// off the stock (`mission::staging`) instead of back where it lay (default false: in the
+    /// multi-process test one such stone lay 0.87 m from the pose the journal gave it; off
+    /// until that is understood, since a stone the journal misplaces is lost to the build).
+    pub free_spots: bool,
 }
 
 /// The survey: the cabin turned to either end of its travel and back while mapping maps.

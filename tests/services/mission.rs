@@ -442,7 +442,6 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     ])
     .await?;
     let session = site.session().await?;
-    let (stones, _) = truth_now(&site, &session).await?;
     let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
     let mut design = cairn_wall_planner::design::design_from_site(&site.config.design, "test-wall")?;
     design.world_from_design.translation[2] = terrain.height_at(0.0, -5.0);
@@ -471,6 +470,8 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     let models = journal.models()?;
     assert_eq!(models.len() as u32, report.stones_scanned);
     assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
+    // Where the stones are now: put back, put down on a free spot, or on the wall.
+    let (stones, _) = truth_now(&site, &session).await?;
     for model in &models {
         // Mapping's ids are its own: the stone is the true one nearest the model.
         let pose = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
@@ -499,7 +500,7 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     }
     let placements = journal.placements()?;
     assert_eq!(placements.len() as u32, report.stones_placed);
-    let (now, _) = truth_now(&site, &session).await?;
+    let now = stones;
     for p in &placements {
         let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
         let off = now
