@@ -350,7 +350,7 @@ impl<'a> Sequencer<'a> {
                 Ok(not_held) => not_held,
                 Err(stop) => return Ok(Err(stop)),
             };
-            if self.state.stones_scanned > before {
+            if self.state.stones_scanned > before && self.params.free_spots {
                 only = None;
             } else if not_held.is_empty() || retried {
                 break;

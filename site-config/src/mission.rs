@@ -16,6 +16,9 @@ pub struct MissionParams {
     /// off the stock (`mission::staging`) instead of back where it lay (default false: in the
     /// multi-process test one such stone lay 0.87 m from the pose the journal gave it; off
     /// until that is understood, since a stone the journal misplaces is lost to the build).
+    /// With it the inventory goes round the stock again while a round scans something (each
+    /// stone taken off it may open a station to those behind); without, one round and one
+    /// retry of the stones whose grasp did not hold, as before.
     pub free_spots: bool,
 }
 
