@@ -143,7 +143,8 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
             .collect();
         phases.dedup();
         let walks = steps.iter().filter(|s| matches!(s, Step::Walk { .. })).count();
-        assert!(arms.len() >= 6 && arms.len() <= 6 + walks, "{steps:?}");
+        // Six segments, and the retreat's rise past the plates and any raise before a walk besides.
+        assert!(arms.len() >= 6 && arms.len() <= 7 + walks, "{steps:?}");
         let wanted = [
             Phase::PreGrasp,
             Phase::Grasp,
