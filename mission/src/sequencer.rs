@@ -907,16 +907,9 @@ impl<'a> Sequencer<'a> {
             }
             match motion {
                 Some((steps, place)) => {
-                    self.publish(
-                        MissionStep::Placing,
-                        Some(&stone),
-                        format!("putting {stone} down off the stock"),
-                    )
-                    .await;
-                    if let Err(e) = self.link.execute(&steps).await {
-                        self.count(&format!("motion_{}", e.code()));
-                        self.event("motion_failed", Some(&stone), &e.to_string())?;
-                        return Ok(Err(e.stop()));
+                    let doing = format!("putting {stone} down off the stock");
+                    if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
+                        return Ok(Err(stop));
                     }
                     self.count("put_down_free");
                     let mut down = model.clone();
@@ -990,18 +983,28 @@ impl<'a> Sequencer<'a> {
         let Some((planned, steps)) = found else {
             return Ok(Ok(false));
         };
-        self.publish(
-            MissionStep::Placing,
-            Some(&stone),
-            format!("placing {stone} straight from its scan"),
-        )
-        .await;
-        if let Err(e) = self.link.execute(&steps).await {
-            self.count(&format!("motion_{}", e.code()));
-            self.event("motion_failed", Some(&stone), &e.to_string())?;
-            return Ok(Err(e.stop()));
+        let doing = format!("placing {stone} straight from its scan");
+        if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
+            return Ok(Err(stop));
         }
         Ok(self.settle_and_record(model, planned, true).await?.map(|()| true))
+    }
+
+    /// Runs the motion that carries `stone` from the jaws to where it goes, `doing` on
+    /// `mission/state`; a failure counted (`motion_<code>`), journalled, and the stop it causes.
+    async fn run_placing(
+        &mut self,
+        stone: &str,
+        doing: String,
+        steps: &[MotionStep],
+    ) -> Result<Result<(), Stopped>, SequencerError> {
+        self.publish(MissionStep::Placing, Some(stone), doing).await;
+        if let Err(e) = self.link.execute(steps).await {
+            self.count(&format!("motion_{}", e.code()));
+            self.event("motion_failed", Some(stone), &e.to_string())?;
+            return Ok(Err(e.stop()));
+        }
+        Ok(Ok(()))
     }
 
     /// The steps of a grasp and motion that move `model` to `place`, the first of the ranked
