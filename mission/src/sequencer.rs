@@ -54,6 +54,10 @@ use crate::survey::{MapFeed, SurveyError, survey};
 const PLAN_TIMEOUT: Duration = Duration::from_secs(120);
 /// Maps waited for to refine a stone in, at most (one per mapping's publication).
 const REFINE_MAPS: usize = 4;
+/// A stone the jaws put back where they took it lies within centimetres of where they left
+/// it: a refinement that moves it farther than this, m, fitted something else (cells left
+/// from where a nudge had moved it before the grasp, a partial view) and is not taken.
+const PUT_BACK_MAX_SHIFT: f64 = 0.10;
 /// Refinement is one ICP; a bound.
 const REFINE_TIMEOUT: Duration = Duration::from_secs(60);
 /// Grasps tried for their motion, best first, per placement.
@@ -501,7 +505,7 @@ impl<'a> Sequencer<'a> {
                 format!("refining {stone} where it lies"),
             )
             .await;
-            let model = self.refined(model).await;
+            let model = self.refined(model, PUT_BACK_MAX_SHIFT).await;
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;
@@ -514,8 +518,9 @@ impl<'a> Sequencer<'a> {
         Ok(Ok(not_held))
     }
 
-    /// `model` with its pose refined in the newest map, or as it was if refinement refused.
-    async fn refined(&mut self, mut model: StoneModel) -> StoneModel {
+    /// `model` with its pose refined in the newest map, or as it was if refinement refused or
+    /// would move it more than `max_shift`, m.
+    async fn refined(&mut self, mut model: StoneModel, max_shift: f64) -> StoneModel {
         let Some(initial) = model.world_from_stone else {
             return model;
         };
@@ -539,6 +544,14 @@ impl<'a> Sequencer<'a> {
             .await
             {
                 Ok(refined) => {
+                    let shift = (Vector3::from(refined.body.world_from_stone.translation)
+                        - Vector3::from(initial.translation))
+                    .norm();
+                    if shift > max_shift {
+                        tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
+                        self.count("refine_disagrees");
+                        return model;
+                    }
                     model.world_from_stone = Some(refined.body.world_from_stone);
                     self.count("refined");
                     return model;
@@ -678,7 +691,7 @@ impl<'a> Sequencer<'a> {
         .await;
         let mut at_plan = model.clone();
         at_plan.world_from_stone = Some(planned);
-        let refined_model = self.refined(at_plan).await;
+        let refined_model = self.refined(at_plan, f64::INFINITY).await;
         let refined = refined_model.world_from_stone != Some(planned);
         let placed = PlacedStone {
             stone_id: stone.clone(),
