@@ -486,6 +486,12 @@ impl<'a> Sequencer<'a> {
                     }
                 }
             }
+            // Put back, the stone lies where the jaws took it; dropped on a spot, it may roll.
+            let max_shift = if put_down.is_some() {
+                f64::INFINITY
+            } else {
+                PUT_BACK_MAX_SHIFT
+            };
             let model = match put_down {
                 Some(model) => model,
                 None => match put_back(&mut self.link, in_hand).await {
@@ -505,7 +511,7 @@ impl<'a> Sequencer<'a> {
                 format!("refining {stone} where it lies"),
             )
             .await;
-            let model = self.refined(model, PUT_BACK_MAX_SHIFT).await;
+            let model = self.refined(model, max_shift).await;
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;

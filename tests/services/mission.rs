@@ -476,9 +476,10 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
     // Where the stones are now: put back, put down on a free spot, or on the wall.
     let (stones, _) = truth_now(&site, &session).await?;
-    let placed: Vec<String> = journal.placements()?.into_iter().map(|p| p.placed.stone_id).collect();
+    let placements = journal.placements()?;
+    let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
     // A placed stone's pose is its placement's (checked below); its model keeps where it lay.
-    for model in models.iter().filter(|m| !placed.contains(&m.stone_id)) {
+    for model in models.iter().filter(|m| !placed.contains(&m.stone_id.as_str())) {
         // Mapping's ids are its own: the stone is the true one nearest the model.
         let pose = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
         let (truth, off) = stones
@@ -504,7 +505,6 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
             model.stone_id
         );
     }
-    let placements = journal.placements()?;
     assert_eq!(placements.len() as u32, report.stones_placed);
     let now = stones;
     for p in &placements {
