@@ -200,8 +200,20 @@ impl DenseMap {
         report
     }
 
+    /// Drops the cells farther than `max_distance` from `centre`.
     pub fn remove_far(&mut self, centre: &Point3<f64>, max_distance: f64) {
         let max2 = max_distance * max_distance;
+        self.remove_where(|mean| (mean - centre.coords).norm_squared() > max2);
+    }
+
+    /// Drops the cells within `radius` of `centre`; returns how many.
+    pub fn remove_within(&mut self, centre: &Point3<f64>, radius: f64) -> usize {
+        let radius2 = radius * radius;
+        self.remove_where(|mean| (mean - centre.coords).norm_squared() <= radius2)
+    }
+
+    /// Drops the cells whose mean (world frame) `doomed` says so; returns how many.
+    fn remove_where(&mut self, doomed: impl Fn(&Vector3<f64>) -> bool) -> usize {
         let edge = self.voxel * EDGE as f64;
         let mut removed = 0;
         self.blocks.retain(|key, block| {
@@ -209,7 +221,7 @@ impl DenseMap {
             let mut i = 0;
             while i < block.cells.len() {
                 let mean = corner + block.sums[i].unscale(block.cells[i].hits as f64);
-                if (mean - centre.coords).norm_squared() > max2 {
+                if doomed(&mean) {
                     block.remove(i);
                     removed += 1;
                 } else {
@@ -219,6 +231,7 @@ impl DenseMap {
             !block.cells.is_empty()
         });
         self.len -= removed;
+        removed
     }
 
     pub fn len(&self) -> usize {

@@ -53,6 +53,7 @@ struct Metrics {
     points_invalid: Arc<AtomicU64>,
     points_out_of_range: Arc<AtomicU64>,
     points_self: Arc<AtomicU64>,
+    cells_taken: Arc<AtomicU64>,
     inputs_refused: Arc<AtomicU64>,
     clock_restarts: Arc<AtomicU64>,
     registration_us: Arc<AtomicU64>,
@@ -67,6 +68,7 @@ impl Metrics {
         self.points_invalid.store(c.points_invalid, Ordering::Relaxed);
         self.points_out_of_range.store(c.points_out_of_range, Ordering::Relaxed);
         self.points_self.store(c.points_self, Ordering::Relaxed);
+        self.cells_taken.store(c.cells_taken, Ordering::Relaxed);
         self.inputs_refused.store(c.inputs_refused, Ordering::Relaxed);
         self.clock_restarts.store(c.clock_restarts, Ordering::Relaxed);
     }
@@ -159,6 +161,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         points_invalid: node.metric("points_invalid"),
         points_out_of_range: node.metric("points_out_of_range"),
         points_self: node.metric("points_self_filtered"),
+        cells_taken: node.metric("map_cells_taken_with_a_stone"),
         inputs_refused: node.metric("inputs_refused"),
         clock_restarts: node.metric("clock_restarts"),
         registration_us: node.metric("last_registration_us"),

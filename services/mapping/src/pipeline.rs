@@ -57,6 +57,8 @@ pub struct Counters {
     pub points_invalid: u64,
     pub points_out_of_range: u64,
     pub points_self: u64,
+    /// Dense-map cells forgotten where the jaws took a stone from.
+    pub cells_taken: u64,
     /// Readings refused whole (not finite, out of range, a jump in time, out of order).
     pub inputs_refused: u64,
     /// Jumps in time that held and restarted the estimate's timeline.
@@ -254,6 +256,8 @@ pub struct Pipeline {
     gripper_range: (f64, f64),
     /// The jaws' squeeze in the newest joint state that reports efforts, N.
     jaw_force: Option<f64>,
+    /// Whether the last scan registered was taken while the jaws held a stone.
+    held: bool,
     pub counters: Counters,
 }
 
@@ -282,6 +286,7 @@ impl Pipeline {
             producer: MapProducer::new(params),
             gripper_range,
             jaw_force: None,
+            held: false,
             counters: Counters::default(),
         }
     }
@@ -420,6 +425,17 @@ impl Pipeline {
             self.counters.scans_dropped += 1;
             return Err(PipelineError::NoState { side: label, stamp_ns });
         };
+        // The jaws have just taken a stone: where the map saw it (and where a nudge left
+        // traces of it) is empty now, yet hidden under the arm, which carving cannot see past.
+        // Left, those cells stay a ghost stone: detected, in the way of plans, and pulling the
+        // stone's refinement back to where it lay before.
+        if let Some(tool) = context.held_at
+            && !self.held
+        {
+            let radius = self.mapper.params().held_stone_radius;
+            self.counters.cells_taken += self.mapper.forget_around(&tool, radius) as u64;
+        }
+        self.held = context.held_at.is_some();
         match self.mapper.add_scan(&points, &context) {
             Ok(report) => {
                 self.counters.scans += 1;
@@ -539,6 +555,7 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use cairn_protocol::messages::GnssFixQuality;
+    use nalgebra::Vector3;
 
     use super::*;
 
@@ -697,5 +714,83 @@ mod tests {
         assert_eq!(dropped, max);
         assert!(refused > 200, "{refused} readings refused before the restart");
         assert_eq!(last_pose, Some(5_000_000_000 + (steps - 1) * 5_000_000));
+    }
+
+    #[test]
+    fn a_stone_the_jaws_take_leaves_the_map_where_it_lay() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let mut pipeline = Pipeline::new(&site);
+        let epoch_ns = 1_000_000_000_000;
+        // The jaws, open to a gap, squeeze nothing.
+        for mut input in readings(epoch_ns, 0, 1200) {
+            if let Input::Joints { state, .. } = &mut input {
+                state.efforts = vec![0.0; 6];
+            }
+            assert_eq!(pipeline.feed(input).refused, None);
+        }
+        let now_ns = epoch_ns + 1199 * 5_000_000;
+        let state = pipeline.estimator.at(now_ns).unwrap();
+        let tool = Point3::from(pipeline.estimator.poses(&state).world_from_gripper.translation.vector);
+        let (context, _) = pipeline.scan_context(LidarSide::Left, now_ns).unwrap();
+        let sensor_from_world = context.world_from_sensor.inverse();
+        let in_sensor = |w: Point3<f64>| {
+            let p = sensor_from_world * w;
+            [p.x as f32, p.y as f32, p.z as f32]
+        };
+        // A stone's top round the tool point (outside the jaws' boxes), and a patch of ground
+        // 3 m off.
+        let stone: Vec<[f32; 3]> = (0..36)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 36.0;
+                in_sensor(tool + Vector3::new(0.7 * a.cos(), 0.7 * a.sin(), -0.2))
+            })
+            .collect();
+        let ground: Vec<[f32; 3]> = (0..36)
+            .map(|k| in_sensor(tool + Vector3::new(3.0 + 0.1 * (k % 6) as f64, 0.1 * (k / 6) as f64, -0.8)))
+            .collect();
+        let both: Vec<[f32; 3]> = stone.iter().chain(&ground).copied().collect();
+        let fed = pipeline.feed(scan(now_ns, &both));
+        assert!(
+            matches!(fed.scans.as_slice(), [ScanOutcome { result: Ok(_), .. }]),
+            "{fed:?}"
+        );
+        let near = |p: &Pipeline| {
+            p.mapper
+                .dense()
+                .points(1)
+                .iter()
+                .filter(|c| (*c - tool).norm() < 1.0)
+                .count()
+        };
+        assert!(near(&pipeline) > 10, "the stone is not in the map: {fed:?}");
+        let cells = pipeline.mapper.dense().len();
+        // The jaws squeeze (500 N): the next scan, which sees only the ground, finds the stone's
+        // cells gone and the ground's kept.
+        let squeeze = now_ns + 5_000_000;
+        pipeline.feed(Input::Joints {
+            stamp_ns: squeeze,
+            state: JointState {
+                names: Joints::NAMES.iter().map(|s| s.to_string()).collect(),
+                positions: vec![0.0, 0.0, -1.0, 0.0, 0.0, 0.5],
+                efforts: vec![0.0, 0.0, 0.0, 0.0, 0.0, 500.0],
+                ..JointState::default()
+            },
+        });
+        for input in readings(epoch_ns, 1201, 1203) {
+            pipeline.feed(input);
+        }
+        let fed = pipeline.feed(scan(squeeze, &ground));
+        assert!(
+            matches!(fed.scans.as_slice(), [ScanOutcome { result: Ok(_), .. }]),
+            "{fed:?}"
+        );
+        assert_eq!(near(&pipeline), 0);
+        assert!(pipeline.counters.cells_taken > 10);
+        assert!(pipeline.mapper.dense().len() >= cells - pipeline.counters.cells_taken as usize);
+        // Still holding: nothing more is forgotten.
+        let taken = pipeline.counters.cells_taken;
+        let fed = pipeline.feed(scan(squeeze + 1, &ground));
+        assert!(fed.refused.is_none());
+        assert_eq!(pipeline.counters.cells_taken, taken);
     }
 }

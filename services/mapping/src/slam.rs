@@ -134,6 +134,12 @@ impl Mapper {
         &self.dense
     }
 
+    /// Forgets the dense map's cells within `radius` of `centre` (a stone the jaws just took
+    /// from there is no longer where the map saw it); returns how many.
+    pub fn forget_around(&mut self, centre: &Point3<f64>, radius: f64) -> usize {
+        self.dense.remove_within(centre, radius)
+    }
+
     pub fn scans(&self) -> usize {
         self.scans
     }
