@@ -4,6 +4,7 @@
 pub mod execute;
 pub mod inventory;
 pub mod journal;
+pub mod look;
 pub mod node;
 pub mod rpc;
 pub mod sequencer;

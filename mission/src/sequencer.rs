@@ -46,6 +46,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use crate::execute::{ExecuteError, MachineLink, position};
 use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back};
 use crate::journal::{Journal, JournalError, JournalPlacement};
+use crate::look::plan_look;
 use crate::rpc::{CallError, call};
 use crate::staging::{Occupied, footprint_keep_out, free_spots, on_footprint};
 use crate::survey::{MapFeed, SurveyError, survey};
@@ -544,9 +545,13 @@ impl<'a> Sequencer<'a> {
                     return model;
                 }
                 // A stone just set down is not in the map until the LiDARs have swept it a
-                // few times: a later map may hold it.
+                // few times, and not at all where the arm's plane lies between their bands:
+                // the cabin turns for a look, and a later map may hold it.
                 Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
                     tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
+                    if attempt == 1 && self.params.look.enabled {
+                        self.look(&model.stone_id).await;
+                    }
                 }
                 Err(e) => {
                     tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
@@ -556,6 +561,54 @@ impl<'a> Sequencer<'a> {
             }
         }
         model
+    }
+
+    /// Turns the cabin for a look at `stone`, just let go (`look`): the boom raised first
+    /// if the swing needs it. A look that cannot be planned or run is counted and left out: the
+    /// pose stays as the jaws left it.
+    async fn look(&mut self, stone: &str) {
+        let planned = async {
+            let (map, cabin) = self.map_now().await.map_err(|s| s.code)?;
+            let chassis = self.chassis_now(&cabin).await.map_err(|s| s.code)?;
+            let joints = self.link.joints_now().await.map_err(|e| e.code().to_string())?;
+            let world_from_chassis = isometry_from_pose("chassis", &chassis).map_err(|_| "bad_pose".to_string())?;
+            let points: Vec<Point3<f64>> = map
+                .points
+                .to_vec("map")
+                .map_err(|_| "bad_map".to_string())?
+                .iter()
+                .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+                .collect();
+            let site = self.node.site();
+            plan_look(
+                &MachineModel::new(site.machine.clone()),
+                &site.limits,
+                &self.params.look,
+                &world_from_chassis,
+                &Joints::from_named(&joints.names, &joints.positions),
+                &points,
+            )
+            .map_err(|refused| {
+                tracing::warn!(stone, "no look: {refused}");
+                refused.code().to_string()
+            })
+        };
+        let steps = match planned.await {
+            Ok(steps) => steps,
+            Err(code) => {
+                self.count(&format!("look_{}", code.trim_start_matches("look_")));
+                return;
+            }
+        };
+        self.publish(MissionStep::Refining, Some(stone), format!("looking at {stone}"))
+            .await;
+        match self.link.execute(&steps).await {
+            Ok(()) => self.count("look"),
+            Err(e) => {
+                tracing::warn!(stone, "the look stopped: {e}");
+                self.count(&format!("look_{}", e.code()));
+            }
+        }
     }
 
     async fn build(&mut self) -> Result<Result<Stopped, Stopped>, SequencerError> {

@@ -20,6 +20,40 @@ pub struct MissionParams {
     /// stone taken off it may open a station to those behind); without, one round and one
     /// retry of the stones whose grasp did not hold, as before.
     pub free_spots: bool,
+    /// The look at a stone just let go, when the map does not hold it yet.
+    pub look: LookParams,
+}
+
+/// The look (`mission::look`): the boom raised until the arm clears the map under the swing,
+/// then the cabin turned to one side, so that a roof LiDAR's band crosses the stone let go.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LookParams {
+    /// Whether a stone just let go and not yet in the map gets a look (default true).
+    pub enabled: bool,
+    /// How far the cabin turns, rad (default 0.6: the roof LiDARs, tilted 45° either way, see
+    /// the ground 4 to 7 m out between about 24° and 44° off the arm's plane, and none of it
+    /// in the plane itself).
+    pub turn: f64,
+    /// The cabin's speed through the turn, rad/s (default 0.3).
+    pub speed: f64,
+    /// The moving links keep this far from every map point through the raise and the turn, m
+    /// (default 0.4).
+    pub clearance: f64,
+    /// The boom is raised in steps of this until the swing is clear, rad (default 0.05).
+    pub raise_step: f64,
+}
+
+impl Default for LookParams {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            turn: 0.6,
+            speed: 0.3,
+            clearance: 0.4,
+            raise_step: 0.05,
+        }
+    }
 }
 
 /// The survey: the cabin turned to either end of its travel and back while mapping maps.
@@ -49,15 +83,22 @@ impl Default for SurveyParams {
 
 impl Check for MissionParams {
     fn check(&self, at: &str, p: &mut Problems) {
-        let at = if at.is_empty() {
-            "survey".to_string()
-        } else {
-            format!("{at}.survey")
+        let within = |table: &str| {
+            if at.is_empty() {
+                table.to_string()
+            } else {
+                format!("{at}.{table}")
+            }
         };
-        let s = &self.survey;
+        let (at, s) = (within("survey"), &self.survey);
         p.in_range(&format!("{at}.sweep_yaw"), s.sweep_yaw, 0.1, std::f64::consts::PI);
         p.in_range(&format!("{at}.sweep_speed"), s.sweep_speed, 0.01, 2.0);
         p.in_range(&format!("{at}.map_deadline_s"), s.map_deadline_s, 1.0, 3600.0);
+        let (at, l) = (within("look"), &self.look);
+        p.in_range(&format!("{at}.turn"), l.turn, 0.05, std::f64::consts::PI);
+        p.in_range(&format!("{at}.speed"), l.speed, 0.01, 2.0);
+        p.in_range(&format!("{at}.clearance"), l.clearance, 0.0, 3.0);
+        p.in_range(&format!("{at}.raise_step"), l.raise_step, 0.005, 0.5);
     }
 }
 
@@ -74,5 +115,8 @@ mod tests {
         params.survey.sweep_speed = f64::NAN;
         params.check("mission", &mut p);
         assert!(format!("{:?}", p.0).contains("mission.survey.sweep_speed"), "{:?}", p.0);
+        params.look.turn = 5.0;
+        params.check("mission", &mut p);
+        assert!(format!("{:?}", p.0).contains("mission.look.turn"), "{:?}", p.0);
     }
 }

@@ -90,6 +90,13 @@ fn translation(v: [f64; 3]) -> Isometry3<f64> {
 }
 
 /// A mount as an isometry (roll about x, then pitch about y, then yaw about z).
+/// Whether `p` lies in the box `half` (half extents) at `world_from_box`, grown by `margin`
+/// on every side (as `MachineModel::link_boxes` gives the links).
+pub fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f64>, margin: f64) -> bool {
+    let local = world_from_box.inverse_transform_point(p);
+    (0..3).all(|i| local[i].abs() <= half[i] + margin)
+}
+
 pub fn mount_pose(mount: &Mount) -> Isometry3<f64> {
     let [r, p, y] = mount.rpy_deg.map(f64::to_radians);
     Isometry3::from_parts(

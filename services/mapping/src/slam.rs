@@ -14,6 +14,7 @@
 
 use cairn_geometry::grid::voxel_downsample;
 use cairn_geometry::icp::{IcpParams, IcpTarget, icp};
+use cairn_geometry::kinematics::in_box;
 use cairn_geometry::voxel_map::{Correspondence, VoxelMap};
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, Vector3, Vector6};
 
@@ -101,12 +102,6 @@ pub struct Mapper {
     scans: usize,
     /// Each sensor's scans carved so far: which share of the dense map its next scan tests.
     carve_turns: Vec<usize>,
-}
-
-/// Whether `p` is inside the box (with margin).
-fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f64>, margin: f64) -> bool {
-    let local = world_from_box.inverse_transform_point(p);
-    (0..3).all(|i| local[i].abs() <= half[i] + margin)
 }
 
 impl Mapper {
