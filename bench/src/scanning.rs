@@ -22,6 +22,7 @@ use cairn_sim::scripted::execute_motion;
 use cairn_sim::scripted::{execute_trajectory, held_stone};
 use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
+use nalgebra::{Point3, Vector3};
 
 use crate::grasp_planner::code_of;
 use crate::pick_place::{Inventory, inventory, joints_now, map_now, world_from_model};
@@ -263,20 +264,24 @@ pub struct PickedScan {
 /// The grasps tried for a pick, best first (as the inventory tries them).
 const GRASPS_TRIED: usize = 5;
 
-/// What mapping would detect of stone `i` as it lies: its upper surface (normals up or
-/// sideways) above the ground, and the ground's plane under its centroid.
+/// What mapping would detect of stone `i` as it lies, mapped from where the machine stands:
+/// its surface above the ground that faces the roof LiDARs (the far side stays unseen, as a
+/// survey from one station leaves it), and the ground's plane under its centroid.
 fn detection_of(twin: &Twin, i: usize) -> anyhow::Result<StoneDetection> {
     let world = &twin.world;
     let pose = world
         .stone_pose(i)
         .ok_or_else(|| anyhow::anyhow!("stone {i} has no pose"))?;
+    let poses = world.model.forward(&world.world_from_chassis, &world.joints);
+    let lidars = [poses.world_from_lidar_left, poses.world_from_lidar_right].map(|l| l.translation.vector);
+    let faces_a_lidar = |p: &Point3<f64>, n: &Vector3<f64>| lidars.iter().any(|l| n.dot(&(l - p.coords)) > 0.0);
     let points: Vec<[f32; 3]> = world.stones[i]
         .shape
         .mesh
         .sample_surface(0.03)?
         .into_iter()
         .map(|(p, n)| (pose * p, pose.rotation * n))
-        .filter(|(p, n)| n.z > -0.2 && p.z > world.terrain.height_at(p.x, p.y) + 0.05)
+        .filter(|(p, n)| faces_a_lidar(p, n) && p.z > world.terrain.height_at(p.x, p.y) + 0.05)
         .map(|(p, _)| [p.x as f32, p.y as f32, p.z as f32])
         .collect();
     anyhow::ensure!(!points.is_empty(), "stone {i} shows nothing above the ground");
