@@ -7,21 +7,32 @@ use crate::params::Check;
 use crate::problems::Problems;
 
 /// The sequencer's stages.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MissionParams {
     /// Mapping the site from where the machine stands.
     pub survey: SurveyParams,
     /// A scanned stone that does not go onto the wall from the jaws is put down on a free spot
-    /// off the stock (`mission::staging`) instead of back where it lay (default false: in the
-    /// multi-process test one such stone lay 0.87 m from the pose the journal gave it; off
-    /// until that is understood, since a stone the journal misplaces is lost to the build).
-    /// With it the inventory goes round the stock again while a round scans something (each
-    /// stone taken off it may open a station to those behind); without, one round and one
-    /// retry of the stones whose grasp did not hold, as before.
+    /// off the stock (`mission::staging`) instead of back where it lay (default false). With it
+    /// the inventory goes round the stock again while a round scans something (each stone
+    /// taken off it may open a station to those behind); without, one round and one retry of
+    /// the stones whose grasp did not hold. Off because the rounds reach stones that scan
+    /// poorly from the grasps they get: in the multi-process test one stone's model came out
+    /// 13 % and 22 % short of its volume in two runs (0.3 % in a third), which the build
+    /// would trust. Stones put down are found again since the look (`look`).
     pub free_spots: bool,
     /// The look at a stone just let go, when the map does not hold it yet.
     pub look: LookParams,
+}
+
+impl Default for MissionParams {
+    fn default() -> Self {
+        Self {
+            survey: SurveyParams::default(),
+            free_spots: false,
+            look: LookParams::default(),
+        }
+    }
 }
 
 /// The look (`mission::look`): the boom raised until the arm clears the map under the swing,

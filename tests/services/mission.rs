@@ -467,6 +467,10 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
         report.stopped.message
     );
     let journal = Journal::open(&site.path("journal.sqlite"))?;
+    // The story, for a failure below.
+    for e in journal.events(0, 10_000)? {
+        eprintln!("{} {:?}: {}", e.kind, e.stone_id, e.detail);
+    }
     let models = journal.models()?;
     assert_eq!(models.len() as u32, report.stones_scanned);
     assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
