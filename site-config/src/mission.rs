@@ -7,7 +7,7 @@ use crate::params::Check;
 use crate::problems::Problems;
 
 /// The sequencer's stages.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MissionParams {
     /// Mapping the site from where the machine stands.
@@ -23,16 +23,6 @@ pub struct MissionParams {
     pub free_spots: bool,
     /// The look at a stone just let go, when the map does not hold it yet.
     pub look: LookParams,
-}
-
-impl Default for MissionParams {
-    fn default() -> Self {
-        Self {
-            survey: SurveyParams::default(),
-            free_spots: false,
-            look: LookParams::default(),
-        }
-    }
 }
 
 /// The look (`mission::look`): the boom raised until the arm clears the map under the swing,

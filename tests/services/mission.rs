@@ -491,10 +491,11 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
             .unwrap();
         let volume_error = (model.mass.volume - truth.mass.volume).abs() / truth.mass.volume;
         eprintln!(
-            "{} is {}: {off:.3} m from it, volume {:+.1} %",
+            "{} is {}: {off:.3} m from it, volume {:+.1} % ({:?})",
             model.stone_id,
             truth.stone_id,
-            100.0 * (model.mass.volume - truth.mass.volume) / truth.mass.volume
+            100.0 * (model.mass.volume - truth.mass.volume) / truth.mass.volume,
+            model.provenance
         );
         assert!(
             volume_error < 0.10 && off < 0.10,
