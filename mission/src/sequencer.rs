@@ -175,6 +175,22 @@ impl Stops for InventoryError {
 
 /// The chassis from mapping's cabin pose and the cabin's yaw: the cabin turns on the chassis
 /// about its vertical axis at `chassis_from_cabin`.
+/// `model`'s mesh vertices in the world, where its pose puts them (none without a pose or a
+/// mesh that decodes).
+fn world_vertices(model: &StoneModel) -> Vec<Point3<f64>> {
+    let pose = model
+        .world_from_stone
+        .as_ref()
+        .and_then(|p| isometry_from_pose("model", p).ok());
+    match (pose, model.mesh.decode()) {
+        (Some(pose), Ok((vertices, _))) => vertices
+            .iter()
+            .map(|v| pose * Point3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])))
+            .collect(),
+        _ => Vec::new(),
+    }
+}
+
 fn world_from_chassis(world_from_cabin: &Pose, cabin_yaw: f64, chassis_from_cabin: [f64; 3]) -> Option<Pose> {
     let world_from_cabin = isometry_from_pose("cabin", world_from_cabin).ok()?;
     let chassis_from_cabin = Isometry3::from_parts(
@@ -550,7 +566,7 @@ impl<'a> Sequencer<'a> {
                 Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
                     tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
                     if attempt == 1 && self.params.look.enabled {
-                        self.look(&model.stone_id).await;
+                        self.look(&model).await;
                     }
                 }
                 Err(e) => {
@@ -563,10 +579,21 @@ impl<'a> Sequencer<'a> {
         model
     }
 
-    /// Turns the cabin for a look at `stone`, just let go (`look`): the boom raised first
-    /// if the swing needs it. A look that cannot be planned or run is counted and left out: the
-    /// pose stays as the jaws left it.
-    async fn look(&mut self, stone: &str) {
+    /// Turns the cabin for a look at `model`'s stone, just let go where its pose says
+    /// (`look`): the boom raised first if the swing needs it. The swing keeps clear of the map
+    /// and of every stone the journal knows, this one included: the stones let go where the
+    /// LiDARs do not see are not in the map. A look that cannot be planned or run is counted
+    /// and left out: the pose stays as the jaws left it.
+    async fn look(&mut self, model: &StoneModel) {
+        let stone = model.stone_id.as_str();
+        let known = match self.obstacles_besides(stone) {
+            Ok(known) => known,
+            Err(e) => {
+                tracing::warn!(stone, "no look: the journal: {e}");
+                self.count("look_journal");
+                return;
+            }
+        };
         let planned = async {
             let (map, cabin) = self.map_now().await.map_err(|s| s.code)?;
             let chassis = self.chassis_now(&cabin).await.map_err(|s| s.code)?;
@@ -578,6 +605,7 @@ impl<'a> Sequencer<'a> {
                 .map_err(|_| "bad_map".to_string())?
                 .iter()
                 .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+                .chain(known.iter().chain(std::iter::once(model)).flat_map(world_vertices))
                 .collect();
             let site = self.node.site();
             plan_look(
