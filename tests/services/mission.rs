@@ -431,6 +431,10 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
 
     let mut site = TestSite::new("sequencer", |s| {
         s.sim.speed = 4.0;
+        // The watchdog counts site time: at 4× its 500 ms are 125 ms of wall clock, which a
+        // loaded 2-core CI machine can stall the sequencer's feed for (one cold run halted a
+        // walk so). 2 s of site time keeps the real machine's 500 ms of wall clock.
+        s.limits.watchdog_ms = 2000;
         s.design = wall_south_of_the_machine();
     })?;
     site.start(&[
@@ -538,6 +542,8 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
 
     let site = TestSite::new("demo", |s| {
         s.sim.speed = 4.0;
+        // As in the sequencer's test: 500 ms of wall clock at 4×.
+        s.limits.watchdog_ms = 2000;
         s.design = wall_south_of_the_machine();
     })?;
     let journal = site.path("journal.sqlite");
