@@ -471,6 +471,10 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
         report.stopped.message
     );
     let journal = Journal::open(&site.path("journal.sqlite"))?;
+    // The story, for a failure below.
+    for e in journal.events(0, 10_000)? {
+        eprintln!("{} {:?}: {}", e.kind, e.stone_id, e.detail);
+    }
     let models = journal.models()?;
     assert_eq!(models.len() as u32, report.stones_scanned);
     assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
@@ -494,10 +498,11 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
             .unwrap();
         let volume_error = (model.mass.volume - truth.mass.volume).abs() / truth.mass.volume;
         eprintln!(
-            "{} is {}: {off:.3} m from it, volume {:+.1} %",
+            "{} is {}: {off:.3} m from it, volume {:+.1} % ({:?})",
             model.stone_id,
             truth.stone_id,
-            100.0 * (model.mass.volume - truth.mass.volume) / truth.mass.volume
+            100.0 * (model.mass.volume - truth.mass.volume) / truth.mass.volume,
+            model.provenance
         );
         assert!(
             volume_error < 0.10 && off < 0.10,

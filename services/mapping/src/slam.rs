@@ -14,6 +14,7 @@
 
 use cairn_geometry::grid::voxel_downsample;
 use cairn_geometry::icp::{IcpParams, IcpTarget, icp};
+use cairn_geometry::kinematics::in_box;
 use cairn_geometry::voxel_map::{Correspondence, VoxelMap};
 use nalgebra::{Isometry3, Matrix6, Point3, Translation3, Vector3, Vector6};
 
@@ -103,12 +104,6 @@ pub struct Mapper {
     carve_turns: Vec<usize>,
 }
 
-/// Whether `p` is inside the box (with margin).
-fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f64>, margin: f64) -> bool {
-    let local = world_from_box.inverse_transform_point(p);
-    (0..3).all(|i| local[i].abs() <= half[i] + margin)
-}
-
 impl Mapper {
     pub fn new(params: MapperParams) -> Self {
         Self {
@@ -132,6 +127,12 @@ impl Mapper {
 
     pub fn dense(&self) -> &DenseMap {
         &self.dense
+    }
+
+    /// Forgets the dense map's cells within `radius` of `centre` (a stone the jaws just took
+    /// from there is no longer where the map saw it); returns how many.
+    pub fn forget_around(&mut self, centre: &Point3<f64>, radius: f64) -> usize {
+        self.dense.remove_within(centre, radius)
     }
 
     pub fn scans(&self) -> usize {
