@@ -528,11 +528,11 @@ impl<'a> Sequencer<'a> {
                 format!("refining {stone} where it lies"),
             )
             .await;
-            let model = self.refined(model, max_shift).await;
+            let (model, refinement) = self.refined(model, max_shift, "where it was let go").await;
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;
-                c.event(now, "scanned", Some(&model.stone_id), "")?;
+                c.event(now, "scanned", Some(&model.stone_id), &refinement)?;
                 Ok(())
             })?;
             self.count("scanned");
@@ -542,15 +542,16 @@ impl<'a> Sequencer<'a> {
     }
 
     /// `model` with its pose refined in the newest map, or as it was if refinement refused or
-    /// would move it more than `max_shift`, m.
-    async fn refined(&mut self, mut model: StoneModel, max_shift: f64) -> StoneModel {
+    /// would move it more than `max_shift`, m; with what came of it, for the journal (`from`
+    /// names the pose it started from).
+    async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String) {
         let Some(initial) = model.world_from_stone else {
-            return model;
+            return (model, "not refined: no pose".to_string());
         };
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
-                return model;
+                return (model, format!("not refined: no fresh map: {}", stop.message));
             }
             let request = RefinePoseRequest {
                 mesh: model.mesh.clone(),
@@ -567,17 +568,25 @@ impl<'a> Sequencer<'a> {
             .await
             {
                 Ok(refined) => {
-                    let shift = (Vector3::from(refined.body.world_from_stone.translation)
+                    let refined = refined.body;
+                    let shift = (Vector3::from(refined.world_from_stone.translation)
                         - Vector3::from(initial.translation))
                     .norm();
+                    let fit = format!(
+                        "{:.1} cm from {from} (fitness {:.2}, rmse {:.1} cm, {} map points)",
+                        100.0 * shift,
+                        refined.fitness,
+                        100.0 * refined.rmse,
+                        refined.scene_points
+                    );
                     if shift > max_shift {
                         tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
                         self.count("refine_disagrees");
-                        return model;
+                        return (model, format!("not refined: the fit lay {fit}"));
                     }
-                    model.world_from_stone = Some(refined.body.world_from_stone);
+                    model.world_from_stone = Some(refined.world_from_stone);
                     self.count("refined");
-                    return model;
+                    return (model, format!("refined {fit}"));
                 }
                 // A stone just set down is not in the map until the LiDARs have swept it a
                 // few times, and not at all where the arm's plane lies between their bands:
@@ -591,11 +600,11 @@ impl<'a> Sequencer<'a> {
                 Err(e) => {
                     tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
                     self.count("refine_refused");
-                    return model;
+                    return (model, format!("not refined: {e}"));
                 }
             }
         }
-        model
+        (model, "not refined: never in the map".to_string())
     }
 
     /// Turns the cabin for a look at `model`'s stone, just let go where its pose says
@@ -778,7 +787,7 @@ impl<'a> Sequencer<'a> {
         .await;
         let mut at_plan = model.clone();
         at_plan.world_from_stone = Some(planned);
-        let refined_model = self.refined(at_plan, f64::INFINITY).await;
+        let (refined_model, refinement) = self.refined(at_plan, f64::INFINITY, "its plan").await;
         let refined = refined_model.world_from_stone != Some(planned);
         let placed = PlacedStone {
             stone_id: stone.clone(),
@@ -793,7 +802,7 @@ impl<'a> Sequencer<'a> {
                 c.event(now, "scanned", Some(&stone), "placed straight from its scan")?;
             }
             c.put_placement(&placed)?;
-            c.event(now, "placed", Some(&stone), "")?;
+            c.event(now, "placed", Some(&stone), &refinement)?;
             Ok(())
         })?;
         if new_model {
