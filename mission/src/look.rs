@@ -35,8 +35,18 @@ const SPEED_SHARE: f64 = 0.7;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LookRefused {
-    #[error("no boom raise up to its limit ({boom_max:.2} rad) clears the swing either way by {clearance:.2} m")]
-    Blocked { boom_max: f64, clearance: f64 },
+    #[error(
+        "no boom raise up to its limit ({boom_max:.2} rad) clears the swing either way by {clearance:.2} m; in the way last: {link} near ({:.2}, {:.2}, {:.2}){}",
+        near[0], near[1], near[2], if *raising { " in the raise" } else { " in the turn" }
+    )]
+    Blocked {
+        boom_max: f64,
+        clearance: f64,
+        /// The link and the point of the last check that failed.
+        link: &'static str,
+        near: [f64; 3],
+        raising: bool,
+    },
     #[error("the site gives no limits for joint {0}")]
     NoLimits(&'static str),
 }
@@ -67,12 +77,17 @@ pub fn plan_look(
     // Only map points the arm could come near: within its reach round the cabin's axis.
     let poses = model.forward(world_from_chassis, start);
     let axis = poses.world_from_cabin.translation.vector;
-    let moving = |joints: &Joints| {
+    let moving_named = |joints: &Joints| {
         let poses = model.forward(world_from_chassis, joints);
         model
             .link_boxes(&poses)
             .into_iter()
             .filter(|(name, _, _)| !FIXED_LINKS.contains(name))
+            .collect::<Vec<_>>()
+    };
+    let moving = |joints: &Joints| {
+        moving_named(joints)
+            .into_iter()
             .map(|(_, pose, half)| (pose, half))
             .collect::<Vec<_>>()
     };
@@ -94,16 +109,26 @@ pub fn plan_look(
             .iter()
             .any(|(pose, half)| p.z < pose.translation.z && in_box(p, pose, half, params.clearance))
     });
-    let clear = |joints: &Joints, points: &[&[Point3<f64>]]| {
-        moving(joints).iter().all(|(pose, half)| {
-            !points
+    // The last check that failed, for the refusal.
+    let in_the_way = std::cell::Cell::new(("", Point3::origin(), false));
+    let clear = |joints: &Joints, points: &[&[Point3<f64>]], raising: bool| {
+        moving_named(joints).iter().all(|(name, pose, half)| {
+            match points
                 .iter()
-                .any(|set| set.iter().any(|p| in_box(p, pose, half, params.clearance)))
+                .flat_map(|set| set.iter())
+                .find(|p| in_box(p, pose, half, params.clearance))
+            {
+                Some(p) => {
+                    in_the_way.set((name, *p, raising));
+                    false
+                }
+                None => true,
+            }
         })
     };
-    let path_clear = |from: f64, to: f64, at: &dyn Fn(f64) -> Joints, points: &[&[Point3<f64>]]| {
+    let path_clear = |from: f64, to: f64, at: &dyn Fn(f64) -> Joints, points: &[&[Point3<f64>]], raising: bool| {
         let steps = ((to - from).abs() / CHECK_STEP).ceil().max(1.0) as usize;
-        (0..=steps).all(|k| clear(&at(from + (to - from) * k as f64 / steps as f64), points))
+        (0..=steps).all(|k| clear(&at(from + (to - from) * k as f64 / steps as f64), points, raising))
     };
     let sides: Vec<f64> = [params.turn, -params.turn]
         .into_iter()
@@ -115,7 +140,7 @@ pub fn plan_look(
         let lifted = Joints { boom: raised, ..*start };
         for &yaw in &sides {
             let turned = |y: f64| Joints { cabin_yaw: y, ..lifted };
-            if path_clear(start.cabin_yaw, yaw, &turned, &[&under, &others]) {
+            if path_clear(start.cabin_yaw, yaw, &turned, &[&under, &others], false) {
                 return Ok(steps(limits, start, raised, yaw, params.speed));
             }
         }
@@ -124,12 +149,16 @@ pub fn plan_look(
             break;
         }
         let raise = |b: f64| Joints { boom: b, ..*start };
-        raise_clear = path_clear(raised, next, &raise, &[&others]);
+        raise_clear = path_clear(raised, next, &raise, &[&others], true);
         raised = next;
     }
+    let (link, near, raising) = in_the_way.get();
     Err(LookRefused::Blocked {
         boom_max: boom.max,
         clearance: params.clearance,
+        link,
+        near: near.coords.into(),
+        raising,
     })
 }
 

@@ -623,14 +623,16 @@ impl<'a> Sequencer<'a> {
             }
         };
         let planned = async {
-            let (map, cabin) = self.map_now().await.map_err(|s| s.code)?;
-            let chassis = self.chassis_now(&cabin).await.map_err(|s| s.code)?;
-            let joints = self.link.joints_now().await.map_err(|e| e.code().to_string())?;
-            let world_from_chassis = isometry_from_pose("chassis", &chassis).map_err(|_| "bad_pose".to_string())?;
+            // Err: the code to count by, and for a refused plan why (what was in the way).
+            let (map, cabin) = self.map_now().await.map_err(|s| (s.code, None))?;
+            let chassis = self.chassis_now(&cabin).await.map_err(|s| (s.code, None))?;
+            let joints = self.link.joints_now().await.map_err(|e| (e.code().to_string(), None))?;
+            let world_from_chassis =
+                isometry_from_pose("chassis", &chassis).map_err(|_| ("bad_pose".to_string(), None))?;
             let points: Vec<Point3<f64>> = map
                 .points
                 .to_vec("map")
-                .map_err(|_| "bad_map".to_string())?
+                .map_err(|_| ("bad_map".to_string(), None))?
                 .iter()
                 .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
                 .chain(known.iter().chain(std::iter::once(model)).flat_map(world_vertices))
@@ -646,13 +648,18 @@ impl<'a> Sequencer<'a> {
             )
             .map_err(|refused| {
                 tracing::warn!(stone, "no look: {refused}");
-                refused.code().to_string()
+                (refused.code().to_string(), Some(refused.to_string()))
             })
         };
         let steps = match planned.await {
             Ok(steps) => steps,
-            Err(code) => {
+            Err((code, why)) => {
                 self.count(&format!("look_{}", code.trim_start_matches("look_")));
+                if let Some(why) = why
+                    && let Err(e) = self.event("look_refused", Some(stone), &why)
+                {
+                    tracing::warn!(stone, "the journal: {e}");
+                }
                 return;
             }
         };

@@ -62,6 +62,58 @@ async fn truth_now(site: &TestSite, session: &zenoh::Session) -> Result<(BTreeMa
     Ok((stones, machine))
 }
 
+/// What happens to the stones while a mission runs, from the truth, for a failure's story: each
+/// move of a stone by more than 5 cm from where it was last seen resting, and each touch of the
+/// machine on a stone that is not its grasp, with the site time. Reads until `stop` fires.
+fn watch_truth(
+    session: zenoh::Session,
+    site_keys: cairn_protocol::SiteKeys,
+    stop: tokio::sync::oneshot::Receiver<()>,
+) -> tokio::task::JoinHandle<Result<Vec<String>>> {
+    tokio::spawn(async move {
+        let stones = subscribe(&session, site_keys.truth_stones_all()).await?;
+        let contacts = subscribe(&session, site_keys.truth_contacts()).await?;
+        let mut story = Vec::new();
+        let mut last: BTreeMap<String, nalgebra::Vector3<f64>> = BTreeMap::new();
+        let mut touched: BTreeMap<(String, String), u64> = BTreeMap::new();
+        let mut stop = stop;
+        loop {
+            tokio::select! {
+                _ = &mut stop => return Ok(story),
+                sample = stones.recv_async() => {
+                    let Ok(sample) = sample else { return Ok(story) };
+                    let Ok(truth) = cairn_protocol::decode::<StoneTruth>(&sample.payload().to_bytes()) else { continue };
+                    let at = nalgebra::Vector3::from(truth.body.world_from_stone.translation);
+                    let seen = last.entry(truth.body.stone_id.clone()).or_insert(at);
+                    if (at - *seen).norm() > 0.05 {
+                        story.push(format!(
+                            "{:.1} s: {} moved {:.2} m to ({:.2}, {:.2}, {:.2})",
+                            truth.stamp_ns as f64 * 1e-9, truth.body.stone_id, (at - *seen).norm(), at.x, at.y, at.z
+                        ));
+                        *seen = at;
+                    }
+                }
+                sample = contacts.recv_async() => {
+                    let Ok(sample) = sample else { return Ok(story) };
+                    let Ok(report) = cairn_protocol::decode::<cairn_protocol::messages::ContactReport>(&sample.payload().to_bytes()) else { continue };
+                    for c in report.body.contacts.iter().filter(|c| !c.grasp && c.other.starts_with("stone")) {
+                        // One line per touch, not per report.
+                        let pair = (c.body.clone(), c.other.clone());
+                        let before = touched.insert(pair, report.stamp_ns).unwrap_or(0);
+                        if report.stamp_ns.saturating_sub(before) < 2_000_000_000 {
+                            continue;
+                        }
+                        story.push(format!(
+                            "{:.1} s: {} touched {} at ({:.2}, {:.2}, {:.2}), {:.0} N·s",
+                            report.stamp_ns as f64 * 1e-9, c.body, c.other, c.point[0], c.point[1], c.point[2], c.impulse
+                        ));
+                    }
+                }
+            }
+        }
+    })
+}
+
 /// Where `stone_id` rests now: its third truth on a fresh subscription (past any in flight).
 async fn rest_of(site: &TestSite, session: &zenoh::Session, stone_id: &str) -> Result<Isometry3<f64>> {
     let truth_sub = subscribe(session, site.keys.truth_stones_all()).await?;
@@ -453,8 +505,14 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
     let journal = Journal::open(&site.path("journal.sqlite"))?;
     let started = Instant::now();
+    let (stop_watching, watching) = tokio::sync::oneshot::channel();
+    let watcher = watch_truth(session.clone(), site.keys.clone(), watching);
     let sequencer = Sequencer::new(&node, journal, design, site.config.mission.clone()).await?;
     let report = sequencer.run().await?;
+    let _ = stop_watching.send(());
+    for line in watcher.await?? {
+        eprintln!("truth {line}");
+    }
     eprintln!(
         "stopped {}: {} after {:.0} s; {} scanned, {} placed; {:?}",
         report.stopped.code,
@@ -473,7 +531,13 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     let journal = Journal::open(&site.path("journal.sqlite"))?;
     // The story, for a failure below.
     for e in journal.events(0, 10_000)? {
-        eprintln!("{} {:?}: {}", e.kind, e.stone_id, e.detail);
+        eprintln!(
+            "{:.1} s: {} {:?}: {}",
+            e.stamp_ns as f64 * 1e-9,
+            e.kind,
+            e.stone_id,
+            e.detail
+        );
     }
     let models = journal.models()?;
     assert_eq!(models.len() as u32, report.stones_scanned);

@@ -177,6 +177,9 @@ fn cube_rotations() -> Vec<UnitQuaternion<f64>> {
     out
 }
 
+/// The fine stages, which finish the guess alone, reach at most this many inlier distances.
+const FINE_STAGE_FACTOR: f64 = 2.0;
+
 /// Refines the pose of `mesh` (in the stone's frame) among `map` points (world frame) from
 /// `initial` (world_from_stone).
 pub fn refine_pose(
@@ -299,7 +302,22 @@ pub fn refine_pose(
             (p, s)
         }
     });
-    let best = finished.max_by(|a, b| a.1.0.total_cmp(&b.1.0).then(b.1.1.total_cmp(&a.1.1)));
+    // The guess itself, finished by the fine stages alone: a coarse stage reaches far enough to
+    // be pulled onto a stone above or below this one (on the wall, or a ghost of it left in
+    // the map), which then explains the scene worse than the guess does.
+    let fine: Vec<f64> = params
+        .stages
+        .iter()
+        .copied()
+        .filter(|d| *d <= FINE_STAGE_FACTOR * params.inlier_distance)
+        .collect();
+    let guess_finished = (mode != RefineMode::Global && !fine.is_empty()).then(|| {
+        let p = run(initial, &fine);
+        (p, score(&p))
+    });
+    let best = finished
+        .chain(guess_finished)
+        .max_by(|a, b| a.1.0.total_cmp(&b.1.0).then(b.1.1.total_cmp(&a.1.1)));
     let Some((world_from_stone, _)) = best else {
         return Err(RefineError::NoScene {
             found: scene.len(),
@@ -458,6 +476,32 @@ mod tests {
         // The initial position off the site.
         let e = refuse(&ball(), &Isometry3::translation(1e9, 0.0, 0.0), &map, &params);
         assert!(matches!(e, RefineError::InitialOutOfRange { .. }) && code(&e) == RpcCode::BadRequest);
+    }
+
+    #[test]
+    fn a_stone_with_another_above_it_is_refined_where_it_lies_and_so_is_the_other() {
+        // On a wall a stone rests on another; a ghost of a stone can hang over it in the map.
+        // Each is refined from a guess 5 and 10 cm off, never onto the other (a coarse stage
+        // reaches both and once took the upper one, 0.5 m off).
+        let params = RefineParams::default();
+        let lower = Point3::new(1.0, 0.5, 0.31);
+        let upper = Point3::new(1.0, 0.5, 0.81);
+        let mut map = scene(&lower);
+        let surface = ball().sample_surface(0.02).unwrap();
+        map.extend(
+            surface
+                .iter()
+                .map(|(p, _)| upper + p.coords)
+                .filter(|p| p.z - upper.z > -0.1),
+        );
+        for at in [lower, upper] {
+            for off in [0.05, 0.1] {
+                let guess = Isometry3::translation(at.x + off, at.y - off / 2.0, at.z + off / 2.0);
+                let refined = refine_pose(&ball(), &guess, &map, RefineMode::Local, &params).unwrap();
+                let error = (refined.world_from_stone.translation.vector - at.coords).norm();
+                assert!(error < 0.02, "the ball at z {:.2}, {off} m off: {error:.3} m", at.z);
+            }
+        }
     }
 
     #[test]
