@@ -55,10 +55,13 @@ use crate::survey::{MapFeed, SurveyError, survey};
 const PLAN_TIMEOUT: Duration = Duration::from_secs(120);
 /// Maps waited for to refine a stone in, at most (one per mapping's publication).
 const REFINE_MAPS: usize = 4;
-/// A stone the jaws put back where they took it lies within centimetres of where they left
-/// it: a refinement that moves it farther than this, m, fitted something else (cells left
-/// from where a nudge had moved it before the grasp, a partial view) and is not taken.
-const PUT_BACK_MAX_SHIFT: f64 = 0.10;
+/// A stone the jaws set down (put back where they took it, or on the wall) lies within
+/// centimetres of where they left it: a refinement that moves it farther than this, m, may
+/// have fitted something else (cells left from where a nudge had moved it before the grasp,
+/// a partial view) and is taken only once a look confirms it (`SAME_FIT`).
+const SET_DOWN_MAX_SHIFT: f64 = 0.10;
+/// Two fits in maps either side of a look agree within this, m: the stone did settle there.
+const SAME_FIT: f64 = 0.03;
 /// Refinement is one ICP; a bound.
 const REFINE_TIMEOUT: Duration = Duration::from_secs(60);
 /// Grasps tried for their motion, best first, per placement.
@@ -507,7 +510,7 @@ impl<'a> Sequencer<'a> {
             let max_shift = if put_down.is_some() {
                 f64::INFINITY
             } else {
-                PUT_BACK_MAX_SHIFT
+                SET_DOWN_MAX_SHIFT
             };
             let model = match put_down {
                 Some(model) => model,
@@ -541,13 +544,17 @@ impl<'a> Sequencer<'a> {
         Ok(Ok(not_held))
     }
 
-    /// `model` with its pose refined in the newest map, or as it was if refinement refused or
-    /// would move it more than `max_shift`, m; with what came of it, for the journal (`from`
-    /// names the pose it started from).
+    /// `model` with its pose refined in the newest map, or as it was if refinement refused; with
+    /// what came of it, for the journal (`from` names the pose it started from). A fit more
+    /// than `max_shift`, m, from the start is taken only if a fit in a map after a look agrees
+    /// with it (`SAME_FIT`); the second fit starts from the same pose as the first.
     async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String) {
         let Some(initial) = model.world_from_stone else {
             return (model, "not refined: no pose".to_string());
         };
+        // A far fit waiting for a second view: its position and what the journal says of it.
+        let mut far: Option<(Vector3<f64>, String)> = None;
+        let mut looked = false;
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
@@ -579,12 +586,25 @@ impl<'a> Sequencer<'a> {
                         100.0 * refined.rmse,
                         refined.scene_points
                     );
-                    if shift > max_shift {
+                    let at = Vector3::from(refined.world_from_stone.translation);
+                    let confirmed = far.as_ref().is_some_and(|(first, _)| (at - first).norm() <= SAME_FIT);
+                    if shift > max_shift && !confirmed {
+                        if far.is_none() && !looked && self.params.look.enabled && attempt < REFINE_MAPS {
+                            tracing::info!(stone = %model.stone_id, "the fit lies {shift:.2} m off: a look to confirm it");
+                            far = Some((at, fit));
+                            looked = true;
+                            self.look(&model).await;
+                            continue;
+                        }
                         tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
                         self.count("refine_disagrees");
-                        return (model, format!("not refined: the fit lay {fit}"));
+                        let first = far.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
+                        return (model, format!("not refined: the fit lay {fit}{first}"));
                     }
                     model.world_from_stone = Some(refined.world_from_stone);
+                    if confirmed {
+                        self.count("refined_far");
+                    }
                     self.count("refined");
                     return (model, format!("refined {fit}"));
                 }
@@ -593,7 +613,8 @@ impl<'a> Sequencer<'a> {
                 // the cabin turns for a look, and a later map may hold it.
                 Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
                     tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
-                    if attempt == 1 && self.params.look.enabled {
+                    if !looked && self.params.look.enabled {
+                        looked = true;
                         self.look(&model).await;
                     }
                 }
@@ -794,7 +815,7 @@ impl<'a> Sequencer<'a> {
         .await;
         let mut at_plan = model.clone();
         at_plan.world_from_stone = Some(planned);
-        let (refined_model, refinement) = self.refined(at_plan, f64::INFINITY, "its plan").await;
+        let (refined_model, refinement) = self.refined(at_plan, SET_DOWN_MAX_SHIFT, "its plan").await;
         let refined = refined_model.world_from_stone != Some(planned);
         let placed = PlacedStone {
             stone_id: stone.clone(),

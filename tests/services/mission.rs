@@ -481,6 +481,12 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     use cairn_mission::journal::Journal;
     use cairn_mission::sequencer::Sequencer;
 
+    // The sequencer runs in this process: its log, for a failure's story.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter("cairn_mission=info")
+        .with_test_writer()
+        .try_init();
+
     let mut site = TestSite::new("sequencer", |s| {
         s.sim.speed = 4.0;
         // The watchdog counts site time: at 4× its 500 ms are 125 ms of wall clock, which a
