@@ -30,6 +30,9 @@ const FIXED_LINKS: [&str; 5] = [
 /// The poses are checked at most this far apart in each joint, rad.
 const CHECK_STEP: f64 = 0.02;
 
+/// Through the raise, the links keep this clear of the stone just let go beside the jaws, m.
+const LET_GO_CLEARANCE: f64 = 0.05;
+
 /// Each trajectory uses this share of a joint's speed and acceleration limits.
 const SPEED_SHARE: f64 = 0.7;
 
@@ -62,8 +65,9 @@ impl LookRefused {
 }
 
 /// The look from `start` (the arm at rest), the chassis at `world_from_chassis`, among `map`'s
-/// points: a boom raise (if one is needed) and a cabin turn, the turn to whichever side needs
-/// the smaller raise (the left first). The joints' limits are `limits`'.
+/// points and those of the stone just `let_go`: a boom raise (if one is needed) and a cabin
+/// turn, the turn to whichever side needs the smaller raise (the left first). The joints'
+/// limits are `limits`'.
 pub fn plan_look(
     model: &MachineModel,
     limits: &LimitsConfig,
@@ -71,6 +75,7 @@ pub fn plan_look(
     world_from_chassis: &Isometry3<f64>,
     start: &Joints,
     map: &[Point3<f64>],
+    let_go: &[Point3<f64>],
 ) -> Result<Vec<MotionStep>, LookRefused> {
     let boom = limits.joint("boom").ok_or(LookRefused::NoLimits("boom"))?;
     let cabin = limits.joint("cabin_yaw").ok_or(LookRefused::NoLimits("cabin_yaw"))?;
@@ -96,27 +101,42 @@ pub fn plan_look(
         .map(|(pose, half)| (pose.translation.vector - axis).xy().norm() + half.norm())
         .fold(0.0, f64::max)
         + params.clearance;
-    let near: Vec<Point3<f64>> = map
-        .iter()
-        .filter(|p| (p.coords - axis).xy().norm() <= reach)
-        .copied()
-        .collect();
+    let within_reach = |points: &[Point3<f64>]| -> Vec<Point3<f64>> {
+        points
+            .iter()
+            .filter(|p| (p.coords - axis).xy().norm() <= reach)
+            .copied()
+            .collect()
+    };
+    let near = within_reach(map);
+    let let_go = within_reach(let_go);
     // What lies under the links and within the clearance already (the stone just let go,
     // under the jaws) the raise lifts them away from; the turn must clear it too.
     let boxes = moving(start);
-    let (under, others): (Vec<Point3<f64>>, Vec<Point3<f64>>) = near.iter().partition(|p| {
+    let is_under = |p: &Point3<f64>| {
         boxes
             .iter()
             .any(|(pose, half)| p.z < pose.translation.z && in_box(p, pose, half, params.clearance))
-    });
+    };
+    let (under, others): (Vec<Point3<f64>>, Vec<Point3<f64>>) = near.iter().partition(|p| is_under(p));
+    // The stone just let go lies beside the open jaws too, nearer than the clearance: the
+    // raise only may not touch it (a boom raise swings the jaws a little towards it).
+    let (let_go_under, let_go_beside): (Vec<Point3<f64>>, Vec<Point3<f64>>) = let_go.iter().partition(|p| is_under(p));
     // The last check that failed, for the refusal.
     let in_the_way = std::cell::Cell::new(("", Point3::origin(), false));
     let clear = |joints: &Joints, points: &[&[Point3<f64>]], raising: bool| {
         moving_named(joints).iter().all(|(name, pose, half)| {
+            let touching = || {
+                let_go_beside
+                    .iter()
+                    .filter(|_| raising)
+                    .find(|p| in_box(p, pose, half, LET_GO_CLEARANCE))
+            };
             match points
                 .iter()
                 .flat_map(|set| set.iter())
                 .find(|p| in_box(p, pose, half, params.clearance))
+                .or_else(touching)
             {
                 Some(p) => {
                     in_the_way.set((name, *p, raising));
@@ -140,7 +160,13 @@ pub fn plan_look(
         let lifted = Joints { boom: raised, ..*start };
         for &yaw in &sides {
             let turned = |y: f64| Joints { cabin_yaw: y, ..lifted };
-            if path_clear(start.cabin_yaw, yaw, &turned, &[&under, &others], false) {
+            if path_clear(
+                start.cabin_yaw,
+                yaw,
+                &turned,
+                &[&under, &others, &let_go_under, &let_go_beside],
+                false,
+            ) {
                 return Ok(steps(limits, start, raised, yaw, params.speed));
             }
         }
@@ -243,7 +269,7 @@ mod tests {
             .flat_map(|i| (-80..80).map(move |j| Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0)))
             .collect();
         let params = LookParams::default();
-        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &ground).unwrap();
+        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &ground, &[]).unwrap();
         assert_eq!(steps.len(), 1, "{steps:?}");
         let end = arm_of(&steps, &start);
         assert!((end.cabin_yaw - start.cabin_yaw - params.turn).abs() < 1e-9);
@@ -259,7 +285,7 @@ mod tests {
         let block: Vec<Point3<f64>> = (0..20)
             .flat_map(|i| (0..20).map(move |k| Point3::new(5.0 + i as f64 * 0.05, 1.6, k as f64 * 0.08)))
             .collect();
-        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &block).unwrap();
+        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &block, &[]).unwrap();
         let end = arm_of(&steps, &start);
         assert!(
             end.cabin_yaw < start.cabin_yaw || end.boom > start.boom,
@@ -272,7 +298,7 @@ mod tests {
                 (0..60).flat_map(move |i| (0..80).map(move |k| Point3::new(3.0 + i as f64 * 0.1, y, k as f64 * 0.1)))
             })
             .collect();
-        let refused = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &walls);
+        let refused = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &walls, &[]);
         assert!(matches!(refused, Err(LookRefused::Blocked { .. })), "{refused:?}");
     }
 
@@ -285,10 +311,48 @@ mod tests {
         let stone: Vec<Point3<f64>> = (-5..=5)
             .flat_map(|i| (-5..=5).map(move |j| Point3::new(5.5 + i as f64 * 0.06, 0.3 + j as f64 * 0.06, 0.8)))
             .collect();
-        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &stone).unwrap();
+        let steps = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &stone, &[]).unwrap();
         assert_eq!(steps.len(), 2, "the turn needs a raise first: {steps:?}");
         let end = arm_of(&steps, &start);
         assert!(end.boom > start.boom);
+    }
+
+    #[test]
+    fn the_stone_just_let_go_beside_the_open_jaws_is_only_not_touched_by_the_raise() {
+        let (model, limits) = machine();
+        let start = retreated(&model);
+        let params = LookParams::default();
+        // A stone's flank 0.15 m beside a jaw plate, from the ground to above the plate.
+        let poses = model.forward(&Isometry3::identity(), &start);
+        let (_, jaw, half) = model
+            .link_boxes(&poses)
+            .into_iter()
+            .find(|(name, _, _)| *name == "jaw_left")
+            .unwrap();
+        let side = jaw.rotation * nalgebra::Vector3::y() * (half.y + 0.15);
+        let flank: Vec<Point3<f64>> = (-4..=4)
+            .flat_map(|i| {
+                (0..20).map(move |k| {
+                    let along = jaw.rotation * nalgebra::Vector3::x() * (i as f64 * 0.05);
+                    Point3::new(0.0, 0.0, k as f64 * 0.1) + (jaw.translation.vector + side + along).xy().push(0.0)
+                })
+            })
+            .filter(|p| p.z <= jaw.translation.z + half.z + 0.1)
+            .collect();
+        let planned = plan_look(&model, &limits, &params, &Isometry3::identity(), &start, &[], &flank);
+        let steps = planned.unwrap();
+        let end = arm_of(&steps, &start);
+        assert!(end.cabin_yaw != start.cabin_yaw);
+        // Turned, every moving link keeps the full clearance from it.
+        let poses = model.forward(&Isometry3::identity(), &end);
+        for (name, pose, half) in model.link_boxes(&poses) {
+            if !FIXED_LINKS.contains(&name) {
+                assert!(
+                    !flank.iter().any(|p| in_box(p, &pose, &half, params.clearance)),
+                    "{name}"
+                );
+            }
+        }
     }
 
     #[test]
@@ -307,6 +371,7 @@ mod tests {
             &Isometry3::identity(),
             &start,
             &obstacles,
+            &[],
         )
         .unwrap();
         assert_eq!(steps.len(), 2, "no raise: {steps:?}");

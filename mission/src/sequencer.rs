@@ -56,10 +56,11 @@ const PLAN_TIMEOUT: Duration = Duration::from_secs(120);
 /// Maps waited for to refine a stone in, at most (one per mapping's publication).
 const REFINE_MAPS: usize = 4;
 /// A stone the jaws set down (put back where they took it, or on the wall) lies within
-/// centimetres of where they left it: a refinement that moves it farther than this, m, may
+/// centimetres of where they left it (in the sequencer's test the wall stones rested 2–4 cm
+/// from their plans): a refinement that moves it farther than this, m, may
 /// have fitted something else (cells left from where a nudge had moved it before the grasp,
 /// a partial view) and is taken only once a look confirms it (`SAME_FIT`).
-const SET_DOWN_MAX_SHIFT: f64 = 0.10;
+const SET_DOWN_MAX_SHIFT: f64 = 0.06;
 /// Two fits in maps either side of a look agree within this, m: the stone did settle there.
 const SAME_FIT: f64 = 0.03;
 /// Refinement is one ICP; a bound.
@@ -554,7 +555,8 @@ impl<'a> Sequencer<'a> {
         };
         // A far fit waiting for a second view: its position and what the journal says of it.
         let mut far: Option<(Vector3<f64>, String)> = None;
-        let mut looked = false;
+        // At most one look to find the stone in the map and one to confirm a far fit.
+        let mut looks = 0;
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
@@ -589,10 +591,10 @@ impl<'a> Sequencer<'a> {
                     let at = Vector3::from(refined.world_from_stone.translation);
                     let confirmed = far.as_ref().is_some_and(|(first, _)| (at - first).norm() <= SAME_FIT);
                     if shift > max_shift && !confirmed {
-                        if far.is_none() && !looked && self.params.look.enabled && attempt < REFINE_MAPS {
+                        if far.is_none() && looks < 2 && self.params.look.enabled && attempt < REFINE_MAPS {
                             tracing::info!(stone = %model.stone_id, "the fit lies {shift:.2} m off: a look to confirm it");
                             far = Some((at, fit));
-                            looked = true;
+                            looks += 1;
                             self.look(&model).await;
                             continue;
                         }
@@ -613,8 +615,8 @@ impl<'a> Sequencer<'a> {
                 // the cabin turns for a look, and a later map may hold it.
                 Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
                     tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
-                    if !looked && self.params.look.enabled {
-                        looked = true;
+                    if looks == 0 && self.params.look.enabled {
+                        looks += 1;
                         self.look(&model).await;
                     }
                 }
@@ -656,7 +658,7 @@ impl<'a> Sequencer<'a> {
                 .map_err(|_| ("bad_map".to_string(), None))?
                 .iter()
                 .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
-                .chain(known.iter().chain(std::iter::once(model)).flat_map(world_vertices))
+                .chain(known.iter().flat_map(world_vertices))
                 .collect();
             let site = self.node.site();
             plan_look(
@@ -666,6 +668,7 @@ impl<'a> Sequencer<'a> {
                 &world_from_chassis,
                 &Joints::from_named(&joints.names, &joints.positions),
                 &points,
+                &world_vertices(model),
             )
             .map_err(|refused| {
                 tracing::warn!(stone, "no look: {refused}");
