@@ -39,19 +39,27 @@ const SPEED_SHARE: f64 = 0.7;
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LookRefused {
     #[error(
-        "no boom raise up to its limit ({boom_max:.2} rad) clears the swing either way by {clearance:.2} m; in the way last: {link} near ({:.2}, {:.2}, {:.2}){}",
-        near[0], near[1], near[2], if *raising { " in the raise" } else { " in the turn" }
+        "no boom raise up to its limit ({boom_max:.2} rad) clears the swing either way by {clearance:.2} m{}",
+        in_the_way.as_ref().map_or(String::new(), |w| format!("; in the way last: {w}"))
     )]
     Blocked {
         boom_max: f64,
         clearance: f64,
-        /// The link and the point of the last check that failed.
-        link: &'static str,
-        near: [f64; 3],
-        raising: bool,
+        /// The last check that failed, if any ran (none when neither turn is within the
+        /// cabin's limits).
+        in_the_way: Option<InTheWay>,
     },
     #[error("the site gives no limits for joint {0}")]
     NoLimits(&'static str),
+}
+
+/// A link of the arm and the point it came too near, in the raise or in the turn.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{link} near ({:.2}, {:.2}, {:.2}) in the {}", near[0], near[1], near[2], if *raising { "raise" } else { "turn" })]
+pub struct InTheWay {
+    pub link: &'static str,
+    pub near: [f64; 3],
+    pub raising: bool,
 }
 
 impl LookRefused {
@@ -82,7 +90,7 @@ pub fn plan_look(
     // Only map points the arm could come near: within its reach round the cabin's axis.
     let poses = model.forward(world_from_chassis, start);
     let axis = poses.world_from_cabin.translation.vector;
-    let moving_named = |joints: &Joints| {
+    let moving = |joints: &Joints| {
         let poses = model.forward(world_from_chassis, joints);
         model
             .link_boxes(&poses)
@@ -90,15 +98,9 @@ pub fn plan_look(
             .filter(|(name, _, _)| !FIXED_LINKS.contains(name))
             .collect::<Vec<_>>()
     };
-    let moving = |joints: &Joints| {
-        moving_named(joints)
-            .into_iter()
-            .map(|(_, pose, half)| (pose, half))
-            .collect::<Vec<_>>()
-    };
     let reach = moving(start)
         .iter()
-        .map(|(pose, half)| (pose.translation.vector - axis).xy().norm() + half.norm())
+        .map(|(_, pose, half)| (pose.translation.vector - axis).xy().norm() + half.norm())
         .fold(0.0, f64::max)
         + params.clearance;
     let within_reach = |points: &[Point3<f64>]| -> Vec<Point3<f64>> {
@@ -116,21 +118,20 @@ pub fn plan_look(
     let is_under = |p: &Point3<f64>| {
         boxes
             .iter()
-            .any(|(pose, half)| p.z < pose.translation.z && in_box(p, pose, half, params.clearance))
+            .any(|(_, pose, half)| p.z < pose.translation.z && in_box(p, pose, half, params.clearance))
     };
     let (under, others): (Vec<Point3<f64>>, Vec<Point3<f64>>) = near.iter().partition(|p| is_under(p));
     // The stone just let go lies beside the open jaws too, nearer than the clearance: the
     // raise only may not touch it (a boom raise swings the jaws a little towards it).
     let (let_go_under, let_go_beside): (Vec<Point3<f64>>, Vec<Point3<f64>>) = let_go.iter().partition(|p| is_under(p));
     // The last check that failed, for the refusal.
-    let in_the_way = std::cell::Cell::new(("", Point3::origin(), false));
+    let in_the_way = std::cell::Cell::new(None);
     let clear = |joints: &Joints, points: &[&[Point3<f64>]], raising: bool| {
-        moving_named(joints).iter().all(|(name, pose, half)| {
+        moving(joints).iter().all(|(name, pose, half)| {
             let touching = || {
-                let_go_beside
-                    .iter()
-                    .filter(|_| raising)
-                    .find(|p| in_box(p, pose, half, LET_GO_CLEARANCE))
+                raising
+                    .then(|| let_go_beside.iter().find(|p| in_box(p, pose, half, LET_GO_CLEARANCE)))
+                    .flatten()
             };
             match points
                 .iter()
@@ -139,7 +140,11 @@ pub fn plan_look(
                 .or_else(touching)
             {
                 Some(p) => {
-                    in_the_way.set((name, *p, raising));
+                    in_the_way.set(Some(InTheWay {
+                        link: name,
+                        near: p.coords.into(),
+                        raising,
+                    }));
                     false
                 }
                 None => true,
@@ -178,13 +183,10 @@ pub fn plan_look(
         raise_clear = path_clear(raised, next, &raise, &[&others], true);
         raised = next;
     }
-    let (link, near, raising) = in_the_way.get();
     Err(LookRefused::Blocked {
         boom_max: boom.max,
         clearance: params.clearance,
-        link,
-        near: near.coords.into(),
-        raising,
+        in_the_way: in_the_way.take(),
     })
 }
 

@@ -181,8 +181,6 @@ impl Stops for InventoryError {
     }
 }
 
-/// The chassis from mapping's cabin pose and the cabin's yaw: the cabin turns on the chassis
-/// about its vertical axis at `chassis_from_cabin`.
 /// `model`'s mesh vertices in the world, where its pose puts them (none without a pose or a
 /// mesh that decodes).
 fn world_vertices(model: &StoneModel) -> Vec<Point3<f64>> {
@@ -199,6 +197,8 @@ fn world_vertices(model: &StoneModel) -> Vec<Point3<f64>> {
     }
 }
 
+/// The chassis from mapping's cabin pose and the cabin's yaw: the cabin turns on the chassis
+/// about its vertical axis at `chassis_from_cabin`.
 fn world_from_chassis(world_from_cabin: &Pose, cabin_yaw: f64, chassis_from_cabin: [f64; 3]) -> Option<Pose> {
     let world_from_cabin = isometry_from_pose("cabin", world_from_cabin).ok()?;
     let chassis_from_cabin = Isometry3::from_parts(
@@ -578,9 +578,8 @@ impl<'a> Sequencer<'a> {
             {
                 Ok(refined) => {
                     let refined = refined.body;
-                    let shift = (Vector3::from(refined.world_from_stone.translation)
-                        - Vector3::from(initial.translation))
-                    .norm();
+                    let at = Vector3::from(refined.world_from_stone.translation);
+                    let shift = (at - Vector3::from(initial.translation)).norm();
                     let fit = format!(
                         "{:.1} cm from {from} (fitness {:.2}, rmse {:.1} cm, {} map points)",
                         100.0 * shift,
@@ -588,7 +587,6 @@ impl<'a> Sequencer<'a> {
                         100.0 * refined.rmse,
                         refined.scene_points
                     );
-                    let at = Vector3::from(refined.world_from_stone.translation);
                     let confirmed = far.as_ref().is_some_and(|(first, _)| (at - first).norm() <= SAME_FIT);
                     if shift > max_shift && !confirmed {
                         if far.is_none() && looks < 2 && self.params.look.enabled && attempt < REFINE_MAPS {
