@@ -18,7 +18,9 @@ use cairn_geometry::Joints;
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
-use cairn_protocol::grasp_plan::{GraspSubject, KeepOutArea, MotionPhase, PlanGraspRequest, PlanMotionRequest};
+use cairn_protocol::grasp_plan::{
+    GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspRequest, PlanMotionRequest,
+};
 use cairn_protocol::messages::{
     Design, DesignShape, GripperAction, GripperCommand, JointState, ModelProvenance, PointCloud, Pose, StoneModel,
 };
@@ -95,6 +97,12 @@ pub struct Attempt {
     /// The stone's pose when the jaws opened against the planned pose: m and degrees, taken
     /// about the stone's centre.
     pub release_error: Option<(f64, f64)>,
+    /// The stone in the jaws after the lift against the grasp planned, m and degrees: what the
+    /// grasp made moved it by.
+    pub hold_error: Option<(f64, f64)>,
+    /// The place was planned again from the jaws with the hold made; else it ran as planned
+    /// before the pick.
+    pub replanned: bool,
     /// How far the stone's centre moved from the release until it came to rest, m.
     pub settle: Option<f64>,
     /// The placed stone at rest against the planned pose, m and degrees.
@@ -572,6 +580,7 @@ fn place_one(
         };
         let t = Instant::now();
         for grasp in grasps {
+            let planned_hold = grasp.gripper_from_stone.clone();
             let motion = PlanMotionRequest {
                 grasp,
                 subject: subject.clone(),
@@ -583,7 +592,7 @@ fn place_one(
             };
             match plan_motion(&motion, site) {
                 Ok(reply) => {
-                    chosen = Some((i, target, reply.steps));
+                    chosen = Some((i, target, reply.steps, planned_hold));
                     break;
                 }
                 Err(e) => {
@@ -598,14 +607,15 @@ fn place_one(
             break;
         }
     }
-    let Some((i, target, steps)) = chosen else {
+    let Some((i, target, steps, planned_hold)) = chosen else {
         return Ok(attempt);
     };
+    let planned_hold = isometry_from_pose("gripper_from_stone", &planned_hold)?;
     let world_from_planned = isometry_from_pose("placement", &target)?;
     let pick = world_from_model(twin, inventory, i);
     let mut release = None;
     let stone_id = attempt.stone_id.clone();
-    let result = execute_motion(twin, &steps, |twin, phase, out| {
+    let mut on_step = |twin: &Twin, phase: Option<MotionPhase>, out: &cairn_sim::twin::Emitted| {
         if phase == Some(MotionPhase::Release) && release.is_none() {
             release = world_from_model(twin, inventory, i);
         }
@@ -638,7 +648,38 @@ fn place_one(
                 });
             }
         }
-    });
+    };
+    // Up to the lift as planned; then the place as the stone is truly held, as the sequencer
+    // plans it from the jaws (scanning's model gives it the hold), so that the release error
+    // is the arm's and the planner's, and the grasp made is measured on its own.
+    let lifted = steps
+        .iter()
+        .rposition(|s| {
+            matches!(
+                s,
+                MotionStep::Arm {
+                    phase: MotionPhase::Lift,
+                    ..
+                }
+            )
+        })
+        .map_or(steps.len(), |k| k + 1);
+    let (to_lift, after_lift) = steps.split_at(lifted);
+    let mut result = execute_motion(twin, to_lift, &mut on_step);
+    if result.is_ok() && !after_lift.is_empty() {
+        let held = held_stone(twin).filter(|(held, _)| *held == i);
+        let replanned = match held {
+            Some((_, gripper_from_true)) => {
+                let gripper_from_stone = gripper_from_true * inventory.true_from_model[i];
+                attempt.hold_error = Some(pose_error(&gripper_from_stone, &planned_hold));
+                replan_from_jaws(twin, inventory, i, &target, map, keep_out, site)
+            }
+            None => None,
+        };
+        attempt.replanned = replanned.is_some();
+        let rest_of_motion = replanned.unwrap_or_else(|| after_lift.to_vec());
+        result = execute_motion(twin, &rest_of_motion, &mut on_step);
+    }
     match result {
         Ok(()) => {
             idle(twin, 3.0);
@@ -666,6 +707,58 @@ fn place_one(
         }
     }
     Ok(attempt)
+}
+
+/// The rest of a motion (transfer to retreat) for the stone `i` in the jaws, planned with the
+/// grasp it is truly held by (`held`), as the sequencer plans a stone it has just scanned; none
+/// when no grasp or motion fits.
+fn replan_from_jaws(
+    twin: &Twin,
+    inventory: &Inventory,
+    i: usize,
+    target: &Pose,
+    map: &PointCloud,
+    keep_out: &[KeepOutArea],
+    site: &SiteConfig,
+) -> Option<Vec<MotionStep>> {
+    let subject = GraspSubject::Model {
+        model: Box::new(inventory.models[i].clone()),
+        world_from_stone: pose_from_isometry(&world_from_model(twin, inventory, i)?),
+    };
+    let obstacles: Vec<StoneModel> = (0..inventory.models.len())
+        .filter(|&j| j != i)
+        .filter_map(|j| {
+            let mut m = inventory.models[j].clone();
+            m.world_from_stone = Some(pose_from_isometry(&world_from_model(twin, inventory, j)?));
+            Some(m)
+        })
+        .collect();
+    let request = PlanGraspRequest {
+        subject: subject.clone(),
+        world_from_stone_place: Some(target.clone()),
+        map: map.clone(),
+        obstacles: obstacles.clone(),
+        keep_out: keep_out.to_vec(),
+        start: joints_now(twin),
+        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+        held: true,
+        stations: Vec::new(),
+    };
+    let grasp = plan_grasp(&request, site).ok()?.grasps.into_iter().next()?;
+    let motion = PlanMotionRequest {
+        grasp,
+        subject,
+        phases: MotionPhase::ALL
+            .iter()
+            .copied()
+            .skip_while(|p| *p != MotionPhase::Transfer)
+            .collect(),
+        map: map.clone(),
+        obstacles,
+        start: joints_now(twin),
+        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+    };
+    Some(plan_motion(&motion, site).ok()?.steps)
 }
 
 pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
@@ -759,6 +852,30 @@ pub fn report(out: &mut Report, outcome: &PickPlaceOutcome) {
         percentile(&mut release_deg, 0.95),
         "deg",
         "",
+    );
+    let mut hold_m: Vec<f64> = attempts.iter().filter_map(|a| a.hold_error.map(|e| e.0)).collect();
+    let mut hold_deg: Vec<f64> = attempts.iter().filter_map(|a| a.hold_error.map(|e| e.1)).collect();
+    out.add(
+        "pick_place/hold_error_median",
+        percentile(&mut hold_m, 0.5),
+        "m",
+        format!(
+            "the stone in the jaws after the lift against the grasp planned (p95 {:.3} m), over {} lifts: what the grasp made moves it by",
+            percentile(&mut hold_m, 0.95),
+            hold_m.len()
+        ),
+    );
+    out.add(
+        "pick_place/hold_angle_median",
+        percentile(&mut hold_deg, 0.5),
+        "deg",
+        format!("(p95 {:.1}°)", percentile(&mut hold_deg, 0.95)),
+    );
+    out.add(
+        "pick_place/replanned_share",
+        executed.iter().filter(|a| a.replanned).count() as f64 / executed.len().max(1) as f64,
+        "share",
+        "of the executed motions, the place planned again from the jaws with the hold made (else as planned before the pick)",
     );
     out.add(
         "pick_place/settle_after_release_median",

@@ -12,11 +12,13 @@ fn planned_picks_and_placements_run_on_the_twin() {
     let outcome = build_on_twin(&beside_the_machine(&site, 4, 4, 5).unwrap()).unwrap();
     for a in &outcome.attempts {
         eprintln!(
-            "{} {}: {} {} | release {:?} settle {:?} rest {:?} | plan {:.2}+{:.2}+{:.2} s, machine {:.1} s",
+            "{} {}: {} {} | hold {:?} replanned {} release {:?} settle {:?} rest {:?} | plan {:.2}+{:.2}+{:.2} s, machine {:.1} s",
             a.kind,
             a.stone_id,
             a.outcome,
             a.detail.chars().take(160).collect::<String>(),
+            a.hold_error,
+            a.replanned,
             a.release_error,
             a.settle,
             a.rest_error,
@@ -69,6 +71,17 @@ fn planned_picks_and_placements_run_on_the_twin() {
             median_m <= 0.03 && median_deg <= 3.0,
             "median {median_m:.3} m, {median_deg:.1}°"
         );
+    }
+    // Placed with the hold the jaws made (planned again from the jaws after the lift), a wall
+    // stone is let go where it was planned: what is left is the arm's tracking.
+    for a in outcome.of("wall").filter(|a| a.replanned) {
+        if let Some((metres, degrees)) = a.release_error {
+            assert!(
+                metres <= 0.03 && degrees <= 1.0,
+                "{}: let go {metres:.3} m, {degrees:.2}° from its plan",
+                a.stone_id
+            );
+        }
     }
     // The machine walks with the jaws and the stone raised over the stones it passes.
     let walking: Vec<_> = outcome.collisions.iter().filter(|c| c.phase == "walk").collect();

@@ -112,6 +112,9 @@ pub enum GraspCheck {
     },
 }
 
+/// The jaws' collision group: a stone locked in them leaves it out of its filter.
+const JAWS: Group = Group::GROUP_1;
+
 struct MachineBody {
     name: &'static str,
     body: RigidBodyHandle,
@@ -130,6 +133,9 @@ pub struct SimWorld {
     pub joints: Joints,
     machine: Vec<MachineBody>,
     pub grasp: Option<Grasp>,
+    /// A stone just let go whose contacts with the jaws stay off until it clears them: the
+    /// joint sags under a heavy stone, and a jaw found inside it would fling it away.
+    leaving_jaws: Option<usize>,
     /// The jaw force of the latest close command, newtons.
     pub grip_force: f64,
     /// Friction of the jaws' pads on a stone (`sim.jaw_friction`): the grasp check's μ.
@@ -269,6 +275,7 @@ impl SimWorld {
             joints,
             machine: Vec::new(),
             grasp: None,
+            leaving_jaws: None,
             grip_force: 0.0,
             jaw_friction: sim.jaw_friction,
             max_grip_force: site.limits.max_grip_force,
@@ -302,7 +309,8 @@ impl SimWorld {
                 // it, a stone between the jaws must slip, so the jaws are frictionless.
                 collider = collider
                     .friction(0.0)
-                    .friction_combine_rule(CoefficientCombineRule::Min);
+                    .friction_combine_rule(CoefficientCombineRule::Min)
+                    .collision_groups(InteractionGroups::new(JAWS, Group::ALL, InteractionTestMode::And));
             }
             let collider = self
                 .physics
@@ -332,6 +340,7 @@ impl SimWorld {
             }
         }
         let lost = self.recheck_grasp(&poses.world_from_rotator);
+        self.touch_jaws_once_clear();
         self.physics.step();
         self.time_ns += (self.dt * 1e9).round() as u64;
         self.gather_contacts();
@@ -409,6 +418,32 @@ impl SimWorld {
             }
             entry.impulse += impulse as f64;
             entry.grasp |= grasp;
+        }
+        // A locked stone no longer collides with the jaws (`attach_at`): the grasp is reported
+        // from the hold, each jaw pressing with the grip force at the contacts' centre.
+        if let Some(grasp) = &self.grasp
+            && let Some(stone) = self.stones.get(grasp.stone)
+        {
+            let world_from_rotator = self
+                .model
+                .forward(&self.world_from_chassis, &self.joints)
+                .world_from_rotator;
+            let centre = world_from_rotator * grasp.hold.contact_centre;
+            for jaw in self.machine.iter().filter(|m| m.name.starts_with("jaw")) {
+                let entry = self
+                    .contacts
+                    .entry((jaw.name.to_string(), stone.shape.id.clone()))
+                    .or_insert(Contact {
+                        body: jaw.name.to_string(),
+                        other: stone.shape.id.clone(),
+                        point: [centre.x, centre.y, centre.z],
+                        depth: 0.0,
+                        impulse: 0.0,
+                        grasp: true,
+                    });
+                entry.impulse += self.grip_force * self.dt;
+                entry.grasp = true;
+            }
         }
     }
 
@@ -647,6 +682,24 @@ impl SimWorld {
             .world_from_rotator;
         let rotator_from_stone = world_from_rotator.inverse() * isometry_from_parry(sb.position());
         let handle = self.physics.impulse_joints.insert(rotator, s.body, joint, true);
+        if let Some(other) = self.leaving_jaws.take().filter(|o| *o != stone)
+            && let Some(c) = self
+                .stones
+                .get(other)
+                .and_then(|o| self.physics.colliders.get_mut(o.collider))
+        {
+            c.set_collision_groups(InteractionGroups::all());
+        }
+        // Locked, the stone no longer touches the jaws: their kinematic push against the joint
+        // only shook it in the hold (several degrees while carried). The grip is the joint and
+        // the load check; the contacts come back when it is let go.
+        if let Some(c) = self.physics.colliders.get_mut(s.collider) {
+            c.set_collision_groups(InteractionGroups::new(
+                Group::ALL,
+                Group::ALL ^ JAWS,
+                InteractionTestMode::And,
+            ));
+        }
         self.grasp = Some(Grasp {
             stone,
             joint: handle,
@@ -790,6 +843,35 @@ impl SimWorld {
     pub fn release(&mut self) {
         if let Some(grasp) = self.grasp.take() {
             self.physics.impulse_joints.remove(grasp.joint, true);
+            self.leaving_jaws = Some(grasp.stone);
+        }
+    }
+
+    /// Gives the stone let go its contacts with the jaws back once it overlaps neither.
+    fn touch_jaws_once_clear(&mut self) {
+        let Some(stone) = self.leaving_jaws else {
+            return;
+        };
+        let Some(collider) = self.stones.get(stone).map(|s| s.collider) else {
+            self.leaving_jaws = None;
+            return;
+        };
+        let colliders = &self.physics.colliders;
+        let overlaps = colliders.get(collider).is_some_and(|c| {
+            self.machine
+                .iter()
+                .filter(|m| m.name.starts_with("jaw"))
+                .filter_map(|m| colliders.get(m.collider))
+                .any(|jaw| {
+                    rapier3d::parry::query::intersection_test(c.position(), c.shape(), jaw.position(), jaw.shape())
+                        .map_or(true, |i| i.intersecting)
+                })
+        });
+        if !overlaps {
+            if let Some(c) = self.physics.colliders.get_mut(collider) {
+                c.set_collision_groups(InteractionGroups::all());
+            }
+            self.leaving_jaws = None;
         }
     }
 
