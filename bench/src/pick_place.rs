@@ -19,7 +19,7 @@ use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
 use cairn_protocol::grasp_plan::{
-    GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspRequest, PlanMotionRequest,
+    GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspRequest, PlanMotionRequest, back_out,
 };
 use cairn_protocol::messages::{
     Design, DesignShape, GripperAction, GripperCommand, JointState, ModelProvenance, PointCloud, Pose, StoneModel,
@@ -580,7 +580,7 @@ fn place_one(
         };
         let t = Instant::now();
         for grasp in grasps {
-            let planned_hold = grasp.gripper_from_stone.clone();
+            let (planned_hold, opening) = (grasp.gripper_from_stone, grasp.approach_opening);
             let motion = PlanMotionRequest {
                 grasp,
                 subject: subject.clone(),
@@ -592,7 +592,7 @@ fn place_one(
             };
             match plan_motion(&motion, site) {
                 Ok(reply) => {
-                    chosen = Some((i, target, reply.steps, planned_hold));
+                    chosen = Some((i, target, reply.steps, planned_hold, opening));
                     break;
                 }
                 Err(e) => {
@@ -607,7 +607,7 @@ fn place_one(
             break;
         }
     }
-    let Some((i, target, steps, planned_hold)) = chosen else {
+    let Some((i, target, steps, planned_hold, opening)) = chosen else {
         return Ok(attempt);
     };
     let planned_hold = isometry_from_pose("gripper_from_stone", &planned_hold)?;
@@ -703,7 +703,13 @@ fn place_one(
         Err(MotionFailure { phase, alert }) => {
             attempt.outcome = format!("{}_{}", phase_name(phase), alert.code);
             attempt.detail = alert.message;
-            open_jaws(twin);
+            if phase == Some(MotionPhase::Grasp) {
+                // Closed on nothing it holds: open and back out to the pre-grasp, as the
+                // sequencer does, so the next plan starts clear of the stone.
+                let _ = execute_motion(twin, &back_out(&steps, opening), |_, _, _| {});
+            } else {
+                open_jaws(twin);
+            }
         }
     }
     Ok(attempt)
@@ -735,7 +741,7 @@ fn replan_from_jaws(
         .collect();
     let request = PlanGraspRequest {
         subject: subject.clone(),
-        world_from_stone_place: Some(target.clone()),
+        world_from_stone_place: Some(*target),
         map: map.clone(),
         obstacles: obstacles.clone(),
         keep_out: keep_out.to_vec(),

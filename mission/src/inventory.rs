@@ -22,7 +22,7 @@ use cairn_protocol::grasp_plan::{
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
     BuildModelRequest, GripperAction, GripperCommand, JointState, JointTrajectory, Plane, PointCloud, Pose,
-    ScanMotionPlan, ScanMotionRequest, StoneDetection, StoneModel, TrajectoryPoint,
+    ScanMotionPlan, ScanMotionRequest, StoneDetection, StoneModel,
 };
 use nalgebra::{Isometry3, Vector3};
 
@@ -69,65 +69,10 @@ pub struct Scene<'a> {
     pub density_std_dev: f64,
 }
 
-/// `trajectory` run backwards, ending at `start` (where it began).
-pub fn reversed(trajectory: &JointTrajectory, start: &[f64]) -> JointTrajectory {
-    let end = trajectory.points.last().map_or(0.0, |p| p.time_from_start);
-    let mut points: Vec<TrajectoryPoint> = trajectory
-        .points
-        .iter()
-        .rev()
-        .skip(1)
-        .map(|p| TrajectoryPoint {
-            time_from_start: end - p.time_from_start,
-            positions: p.positions.clone(),
-            velocities: p.velocities.iter().map(|v| -v).collect(),
-        })
-        .collect();
-    points.push(TrajectoryPoint {
-        time_from_start: end,
-        positions: start.to_vec(),
-        velocities: Vec::new(),
-    });
-    JointTrajectory {
-        trajectory_id: trajectory.trajectory_id,
-        joint_names: trajectory.joint_names.clone(),
-        points,
-    }
-}
-
 /// After a pick whose jaws closed on nothing they hold: the jaws open to `opening` and the arm
-/// runs the grasp segment backwards to the pre-grasp pose (checked when it was planned).
+/// runs the grasp segment backwards to the pre-grasp pose (`grasp_plan::back_out`).
 pub async fn back_out(link: &mut MachineLink, pick: &[MotionStep], opening: f64) -> Result<(), ExecuteError> {
-    let grasp = pick.iter().find_map(|s| match s {
-        MotionStep::Arm {
-            phase: MotionPhase::Grasp,
-            trajectory,
-        } => Some(trajectory),
-        _ => None,
-    });
-    let before = pick.iter().rev().find_map(|s| match s {
-        MotionStep::Arm {
-            phase: MotionPhase::PreGrasp,
-            trajectory,
-        } => trajectory.points.last().map(|p| p.positions.clone()),
-        _ => None,
-    });
-    let mut steps = vec![MotionStep::Gripper {
-        phase: MotionPhase::Release,
-        command: GripperCommand {
-            command_id: 0,
-            action: GripperAction::Open,
-            max_force: 0.0,
-            opening: Some(opening),
-        },
-    }];
-    if let (Some(grasp), Some(before)) = (grasp, before) {
-        steps.push(MotionStep::Arm {
-            phase: MotionPhase::Retreat,
-            trajectory: reversed(grasp, &before),
-        });
-    }
-    link.execute(&steps).await
+    link.execute(&cairn_protocol::grasp_plan::back_out(pick, opening)).await
 }
 
 /// The ground plane `world_ground` (normal up, the stone above it) as the stone's bed in the
@@ -338,7 +283,9 @@ pub async fn pick_and_scan(
     if let Err(e @ (CallError::NoAnswer { .. } | CallError::Malformed { .. })) = &model {
         tracing::warn!(stone = stone_id, "no model: {e}; putting the stone back");
     }
-    let back = reversed(&scan.trajectory, &positions_of(&lifted, &scan.trajectory.joint_names));
+    let back = scan
+        .trajectory
+        .reversed(&positions_of(&lifted, &scan.trajectory.joint_names));
     link.execute(&[MotionStep::Arm {
         phase: MotionPhase::Transfer,
         trajectory: back,
@@ -390,7 +337,7 @@ pub async fn put_back(
     if let Some(k) = arms.len().checked_sub(1) {
         down.push(MotionStep::Arm {
             phase: MotionPhase::Place,
-            trajectory: reversed(arms[k], &arm_at(k)),
+            trajectory: arms[k].reversed(&arm_at(k)),
         });
     }
     down.push(MotionStep::Gripper {
@@ -408,7 +355,7 @@ pub async fn put_back(
         let k = arms.len() - 2;
         down.push(MotionStep::Arm {
             phase: MotionPhase::Retreat,
-            trajectory: reversed(arms[k], &arm_at(k)),
+            trajectory: arms[k].reversed(&arm_at(k)),
         });
     }
     link.execute(&down).await?;

@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::blob::F32x3Blob;
 use crate::codec::Message;
 use crate::messages::{
-    ChassisCommand, GripperCommand, JointState, JointTrajectory, PointCloud, Pose, StoneDetection, StoneModel,
+    ChassisCommand, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, Pose, StoneDetection,
+    StoneModel,
 };
 
 impl Message for PlanGraspRequest {
@@ -236,6 +237,42 @@ pub struct PlanMotionReply {
     pub steps: Vec<MotionStep>,
     #[serde(default)]
     pub timings: PlanTimings,
+}
+
+/// After a pick whose jaws closed on nothing they hold (the steps of `pick` as planned): the
+/// jaws open to `opening` and the arm runs the grasp segment backwards to the pre-grasp pose,
+/// which was checked when it was planned. Ids are 0, the sender's to replace.
+pub fn back_out(pick: &[MotionStep], opening: f64) -> Vec<MotionStep> {
+    let grasp = pick.iter().find_map(|s| match s {
+        MotionStep::Arm {
+            phase: MotionPhase::Grasp,
+            trajectory,
+        } => Some(trajectory),
+        _ => None,
+    });
+    let before = pick.iter().rev().find_map(|s| match s {
+        MotionStep::Arm {
+            phase: MotionPhase::PreGrasp,
+            trajectory,
+        } => trajectory.points.last().map(|p| p.positions.clone()),
+        _ => None,
+    });
+    let mut steps = vec![MotionStep::Gripper {
+        phase: MotionPhase::Release,
+        command: GripperCommand {
+            command_id: 0,
+            action: GripperAction::Open,
+            max_force: 0.0,
+            opening: Some(opening),
+        },
+    }];
+    if let (Some(grasp), Some(before)) = (grasp, before) {
+        steps.push(MotionStep::Arm {
+            phase: MotionPhase::Retreat,
+            trajectory: grasp.reversed(&before),
+        });
+    }
+    steps
 }
 
 /// What is out of bounds in a request, naming the field.

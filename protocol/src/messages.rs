@@ -255,6 +255,34 @@ pub struct JointTrajectory {
     pub points: Vec<TrajectoryPoint>,
 }
 
+impl JointTrajectory {
+    /// This path run backwards, ending at `start` (where it began).
+    pub fn reversed(&self, start: &[f64]) -> JointTrajectory {
+        let end = self.points.last().map_or(0.0, |p| p.time_from_start);
+        let mut points: Vec<TrajectoryPoint> = self
+            .points
+            .iter()
+            .rev()
+            .skip(1)
+            .map(|p| TrajectoryPoint {
+                time_from_start: end - p.time_from_start,
+                positions: p.positions.clone(),
+                velocities: p.velocities.iter().map(|v| -v).collect(),
+            })
+            .collect();
+        points.push(TrajectoryPoint {
+            time_from_start: end,
+            positions: start.to_vec(),
+            velocities: Vec::new(),
+        });
+        JointTrajectory {
+            trajectory_id: self.trajectory_id,
+            joint_names: self.joint_names.clone(),
+            points,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 #[serde(rename_all = "snake_case")]

@@ -89,7 +89,9 @@ fn translation(v: [f64; 3]) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), UnitQuaternion::identity())
 }
 
-/// A mount as an isometry (roll about x, then pitch about y, then yaw about z).
+/// Half the side of each leg's pad (and its box), m.
+pub const LEG_PAD_HALF: f64 = 0.2;
+
 /// Whether `p` lies in the box `half` (half extents) at `world_from_box`, grown by `margin`
 /// on every side (as `MachineModel::link_boxes` gives the links).
 pub fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f64>, margin: f64) -> bool {
@@ -97,6 +99,7 @@ pub fn in_box(p: &Point3<f64>, world_from_box: &Isometry3<f64>, half: &Vector3<f
     (0..3).all(|i| local[i].abs() <= half[i] + margin)
 }
 
+/// A mount as an isometry (roll about x, then pitch about y, then yaw about z).
 pub fn mount_pose(mount: &Mount) -> Isometry3<f64> {
     let [r, p, y] = mount.rpy_deg.map(f64::to_radians);
     Isometry3::from_parts(
@@ -198,7 +201,7 @@ impl MachineModel {
             boxes.push((
                 name,
                 poses.world_from_chassis * leg,
-                Vector3::new(0.2, 0.2, leg_height / 2.0),
+                Vector3::new(LEG_PAD_HALF, LEG_PAD_HALF, leg_height / 2.0),
             ));
         }
         let (pose, half) = along(&poses.world_from_boom, g.boom_length, g.link_section);

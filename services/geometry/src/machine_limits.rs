@@ -6,7 +6,7 @@
 use cairn_site_config::{JointLimit, LimitsConfig, MachineGeometry};
 use nalgebra::{Isometry3, Point3};
 
-use crate::kinematics::{Joints, LimitError, MachineModel, check_limits};
+use crate::kinematics::{Joints, LEG_PAD_HALF, LimitError, MachineModel, check_limits};
 
 /// Arm joints a trajectory may drive (the first five of `Joints::NAMES`); the gripper has its
 /// own command.
@@ -228,6 +228,40 @@ pub fn check_trajectory(
     }
 }
 
+/// How fast the chassis walks, m/s.
+pub const CHASSIS_SPEED: f64 = 0.5;
+/// How fast it turns as it walks, rad/s.
+pub const CHASSIS_YAW_RATE: f64 = 0.2;
+
+/// One step of `dt` s of a walk from `pose` towards `target` (x, y, yaw): straight at
+/// `CHASSIS_SPEED` and turning at `CHASSIS_YAW_RATE` at once, level, standing on `height_at`.
+/// Returns the pose after it, and whether `pose` was there already. The twin walks by it, and
+/// the planner follows a walk by it to check what the arm sweeps.
+pub fn walk_step(
+    pose: &Isometry3<f64>,
+    target: [f64; 3],
+    dt: f64,
+    height_at: impl Fn(f64, f64) -> f64,
+) -> (Isometry3<f64>, bool) {
+    let (x, y) = (pose.translation.x, pose.translation.y);
+    let yaw = pose.rotation.euler_angles().2;
+    let (dx, dy) = (target[0] - x, target[1] - y);
+    let distance = (dx * dx + dy * dy).sqrt();
+    let step = (CHASSIS_SPEED * dt).min(distance);
+    let (nx, ny) = if distance > 0.0 {
+        (x + dx / distance * step, y + dy / distance * step)
+    } else {
+        (x, y)
+    };
+    let dyaw = (target[2] - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    let nyaw = yaw + dyaw.clamp(-CHASSIS_YAW_RATE * dt, CHASSIS_YAW_RATE * dt);
+    let next = Isometry3::from_parts(
+        nalgebra::Translation3::new(nx, ny, height_at(nx, ny)),
+        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), nyaw),
+    );
+    (next, distance < 1e-6 && dyaw.abs() < 1e-6)
+}
+
 /// A stone on the ground as the chassis sees it: its centre in the world's x-y plane and the
 /// radius of its bounding sphere.
 #[derive(Debug, Clone, PartialEq)]
@@ -237,11 +271,14 @@ pub struct GroundObstacle {
     pub radius: f64,
 }
 
-/// The radius of the circle round the chassis' legs, m: what a walk sweeps (it yaws as it
-/// walks).
+/// The radius of the circle round the chassis, its body and its legs' pads, m: what a walk
+/// sweeps (it yaws as it walks). The legs stand at ± half their spread (as `link_boxes` has
+/// them); the spread's own diagonal, which this once was, is the circle's diameter.
 pub fn chassis_footprint(geometry: &MachineGeometry) -> f64 {
     let [lx, ly] = geometry.leg_spread;
-    lx.hypot(ly)
+    let legs = (lx / 2.0 + LEG_PAD_HALF).hypot(ly / 2.0 + LEG_PAD_HALF);
+    let [bx, by, _] = geometry.chassis_size;
+    legs.max((bx / 2.0).hypot(by / 2.0))
 }
 
 /// The first obstacle that a straight walk of the chassis from `from` to `to` (x, y in the

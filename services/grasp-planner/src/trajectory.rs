@@ -206,6 +206,54 @@ pub fn check_segment(
     Ok(())
 }
 
+/// Checks a walk from `from` to `station` with the arm still at `joints`: the chassis moves
+/// as the twin walks it (`machine_limits::walk_step`), and the gripper's links and a held stone
+/// are checked clear of the scene every `check_step_s` of it. The station search checks the
+/// chassis alone; the arm held out 4–6 m sweeps its own path beside it, and turns with it.
+#[allow(clippy::too_many_arguments)]
+pub fn check_walk(
+    model: &MachineModel,
+    params: &GraspPlannerParams,
+    scene: &mut Scene,
+    from: &Isometry3<f64>,
+    station: &Station,
+    joints: &Joints,
+    held: Option<&Held>,
+    ignore: &[&str],
+    ground_fallback: f64,
+) -> Result<(), SegmentProblem> {
+    let target = [station.position[0], station.position[1], station.yaw];
+    let dt = params.check_step_s;
+    // Walks are short (a few metres at 0.5 m/s, a turn at 0.2 rad/s): a bound, not a guess.
+    let most = (120.0 / dt).ceil() as usize;
+    let mut pose = *from;
+    for k in 0..=most {
+        let t = k as f64 * dt;
+        if let Some(hit) = gripper_hits(model, scene, &pose, joints, params.clearance, ignore) {
+            return Err(SegmentProblem::Collision {
+                t,
+                what: format!("{hit} (walking)"),
+            });
+        }
+        if let Some(h) = held {
+            let stone = model.forward(&pose, joints).world_from_gripper * h.gripper_from_stone;
+            if let Some(hit) = scene.hull_hits(h.hull, h.radius, &stone, params.clearance, ignore) {
+                return Err(SegmentProblem::Collision {
+                    t,
+                    what: format!("held stone: {hit} (walking)"),
+                });
+            }
+        }
+        let (next, arrived) =
+            machine_limits::walk_step(&pose, target, dt, |x, y| scene_ground(scene, x, y, ground_fallback));
+        if arrived {
+            return Ok(());
+        }
+        pose = next;
+    }
+    Ok(())
+}
+
 fn scene_ground(scene: &Scene, x: f64, y: f64, fallback: f64) -> f64 {
     scene.ground_height(x, y, fallback)
 }
@@ -448,6 +496,21 @@ pub fn plan_motion(
                 .is_ok()
             });
         }
+        check_walk(
+            model,
+            params,
+            scene,
+            world_from_chassis_now,
+            &pick.station,
+            &joints,
+            None,
+            &[],
+            ground,
+        )
+        .map_err(|problem| MotionError::Segment {
+            phase: Phase::PreGrasp,
+            problem,
+        })?;
         steps.push(Step::Walk { station: pick.station });
     }
     // Resting on its supports in the first half of the lift and the last of the place.
@@ -568,6 +631,21 @@ pub fn plan_motion(
                     });
                 }
             }
+            check_walk(
+                model,
+                params,
+                scene,
+                &chassis,
+                &place.station,
+                &joints,
+                Some(&held),
+                &moved,
+                ground,
+            )
+            .map_err(|problem| MotionError::Segment {
+                phase: Phase::Transfer,
+                problem,
+            })?;
             steps.push(Step::Walk { station: place.station });
             chassis = place.world_from_chassis;
         }
@@ -726,5 +804,52 @@ mod tests {
         let best = approaches_with(&[slab])[0];
         assert!(best.z < 0.99, "{best:?}");
         assert!(best.x < 0.0, "away from the slab: {best:?}");
+    }
+    #[test]
+    fn a_walk_is_refused_where_the_arm_held_out_would_sweep_into_a_stone() {
+        let site = cairn_site_config::SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        let params = GraspPlannerParams::default();
+        let ground: Vec<Point3<f64>> = (-40..=120)
+            .flat_map(|i| (-60..=60).map(move |j| Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0)))
+            .collect();
+        // The arm out ahead, the jaws 1.5 m up, pointing down; the walk 4 m along the world's
+        // x, turning 0.4 rad as it goes.
+        let from = Isometry3::identity();
+        let target = Point3::new(5.0, 0.3, 1.5);
+        let (_, normal) = cairn_geometry::inverse::arm_plane_at(&model, &from, &target).unwrap();
+        let pose = Isometry3::from_parts(
+            target.coords.into(),
+            cairn_geometry::inverse::gripper_rotation(&-Vector3::z(), &normal),
+        );
+        let joints =
+            cairn_geometry::inverse::solve(&model, &from, &pose, 0.5, &site.limits.joints, &Joints::default()).unwrap();
+        let station = Station {
+            position: [4.0, 0.0],
+            yaw: 0.4,
+        };
+        // Where the jaws pass halfway along (the chassis 2 m on, turned 0.2 rad), a block
+        // reaching 2 m up.
+        let halfway = Isometry3::from_parts(
+            nalgebra::Translation3::new(2.0, 0.0, 0.0),
+            nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.2),
+        );
+        let jaws = model.forward(&halfway, &joints).world_from_gripper.translation.vector;
+        let block = |at: Vector3<f64>| LocalizedStone {
+            id: "block".into(),
+            world_from_stone: Isometry3::translation(at.x, at.y, 1.0),
+            mesh: cuboid(Vector3::new(0.5, 0.5, 1.0)),
+        };
+        let walk = |stones: &[LocalizedStone]| {
+            let mut scene = Scene::new(&ground, stones, None, 0.02);
+            check_walk(&model, &params, &mut scene, &from, &station, &joints, None, &[], 0.0)
+        };
+        let err = walk(&[block(jaws)]).unwrap_err();
+        assert!(
+            matches!(&err, SegmentProblem::Collision { what, .. } if what.contains("block") && what.contains("walking")),
+            "{err}"
+        );
+        // The same block 3 m to the side of the jaws' path is passed.
+        walk(&[block(jaws + Vector3::new(0.0, -3.0, 0.0))]).unwrap();
     }
 }

@@ -8,7 +8,6 @@ use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointTrajectory, OperatorAction, OperatorCommand,
 };
 use cairn_site_config::{JointLimit, LimitsConfig};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 use crate::world::{GraspCheck, SimWorld};
 
@@ -54,9 +53,8 @@ enum Gripper {
     Gripping,
 }
 
-/// How fast the chassis walks between stations.
-pub const CHASSIS_SPEED: f64 = 0.5;
-pub const CHASSIS_YAW_RATE: f64 = 0.2;
+/// How fast the chassis walks between stations, and turns as it walks (the planner's too).
+pub use machine_limits::{CHASSIS_SPEED, CHASSIS_YAW_RATE};
 
 /// Where the chassis is walking to: (x, y, yaw).
 #[derive(Debug, Clone, Copy)]
@@ -636,25 +634,11 @@ impl Controller {
 /// One step of walking towards `target` (x, y, yaw), level on the ground under the chassis;
 /// true on arrival.
 fn walk(world: &mut SimWorld, target: [f64; 3], dt: f64) -> bool {
-    let pose = world.world_from_chassis;
-    let (x, y) = (pose.translation.x, pose.translation.y);
-    let yaw = pose.rotation.euler_angles().2;
-    let (dx, dy) = (target[0] - x, target[1] - y);
-    let distance = (dx * dx + dy * dy).sqrt();
-    let step = (CHASSIS_SPEED * dt).min(distance);
-    let (nx, ny) = if distance > 0.0 {
-        (x + dx / distance * step, y + dy / distance * step)
-    } else {
-        (x, y)
-    };
-    let dyaw = (target[2] - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-    let nyaw = yaw + dyaw.clamp(-CHASSIS_YAW_RATE * dt, CHASSIS_YAW_RATE * dt);
-    let z = world.terrain.height_at(nx, ny);
-    world.world_from_chassis = Isometry3::from_parts(
-        Translation3::new(nx, ny, z),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), nyaw),
-    );
-    distance < 1e-6 && dyaw.abs() < 1e-6
+    let terrain = &world.terrain;
+    let (next, arrived) =
+        machine_limits::walk_step(&world.world_from_chassis, target, dt, |x, y| terrain.height_at(x, y));
+    world.world_from_chassis = next;
+    arrived
 }
 
 /// Per column, the next knot after `t` where the setpoint's slope slows or turns, and the slope

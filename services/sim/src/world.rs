@@ -114,6 +114,8 @@ pub enum GraspCheck {
 
 /// The jaws' collision group: a stone locked in them leaves it out of its filter.
 const JAWS: Group = Group::GROUP_1;
+/// A stone let go touches the jaws again once neither is deeper in it than this, m.
+const RELEASE_DEPTH: f32 = 0.01;
 
 struct MachineBody {
     name: &'static str,
@@ -847,7 +849,9 @@ impl SimWorld {
         }
     }
 
-    /// Gives the stone let go its contacts with the jaws back once it overlaps neither.
+    /// Gives the stone let go its contacts with the jaws back once neither is deeper in it
+    /// than `RELEASE_DEPTH`: the plates keep a stone from tipping through them as they open,
+    /// but one found deep inside it would fling it away.
     fn touch_jaws_once_clear(&mut self) {
         let Some(stone) = self.leaving_jaws else {
             return;
@@ -857,17 +861,17 @@ impl SimWorld {
             return;
         };
         let colliders = &self.physics.colliders;
-        let overlaps = colliders.get(collider).is_some_and(|c| {
+        let deep = colliders.get(collider).is_some_and(|c| {
             self.machine
                 .iter()
                 .filter(|m| m.name.starts_with("jaw"))
                 .filter_map(|m| colliders.get(m.collider))
                 .any(|jaw| {
-                    rapier3d::parry::query::intersection_test(c.position(), c.shape(), jaw.position(), jaw.shape())
-                        .map_or(true, |i| i.intersecting)
+                    rapier3d::parry::query::contact(c.position(), c.shape(), jaw.position(), jaw.shape(), 0.0)
+                        .map_or(true, |hit| hit.is_some_and(|h| h.dist < -RELEASE_DEPTH))
                 })
         });
-        if !overlaps {
+        if !deep {
             if let Some(c) = self.physics.colliders.get_mut(collider) {
                 c.set_collision_groups(InteractionGroups::all());
             }
