@@ -548,14 +548,7 @@ fn place_one(
             model: Box::new(inventory.models[i].clone()),
             world_from_stone: pose_from_isometry(&world_from_stone),
         };
-        let obstacles: Vec<StoneModel> = (0..inventory.models.len())
-            .filter(|&j| j != i)
-            .filter_map(|j| {
-                let mut m = inventory.models[j].clone();
-                m.world_from_stone = Some(pose_from_isometry(&world_from_model(twin, inventory, j)?));
-                Some(m)
-            })
-            .collect();
+        let obstacles = obstacles_but(twin, inventory, i);
         let request = PlanGraspRequest {
             subject: subject.clone(),
             world_from_stone_place: Some(target),
@@ -715,6 +708,18 @@ fn place_one(
     Ok(attempt)
 }
 
+/// Every stone but `i`, each model where the stone truly lies: the grasp planner's obstacles.
+fn obstacles_but(twin: &Twin, inventory: &Inventory, i: usize) -> Vec<StoneModel> {
+    (0..inventory.models.len())
+        .filter(|&j| j != i)
+        .filter_map(|j| {
+            let mut m = inventory.models[j].clone();
+            m.world_from_stone = Some(pose_from_isometry(&world_from_model(twin, inventory, j)?));
+            Some(m)
+        })
+        .collect()
+}
+
 /// The rest of a motion (transfer to retreat) for the stone `i` in the jaws, planned with the
 /// grasp it is truly held by (`held`), as the sequencer plans a stone it has just scanned; none
 /// when no grasp or motion fits.
@@ -731,14 +736,7 @@ fn replan_from_jaws(
         model: Box::new(inventory.models[i].clone()),
         world_from_stone: pose_from_isometry(&world_from_model(twin, inventory, i)?),
     };
-    let obstacles: Vec<StoneModel> = (0..inventory.models.len())
-        .filter(|&j| j != i)
-        .filter_map(|j| {
-            let mut m = inventory.models[j].clone();
-            m.world_from_stone = Some(pose_from_isometry(&world_from_model(twin, inventory, j)?));
-            Some(m)
-        })
-        .collect();
+    let obstacles = obstacles_but(twin, inventory, i);
     let request = PlanGraspRequest {
         subject: subject.clone(),
         world_from_stone_place: Some(*target),
