@@ -53,9 +53,6 @@ enum Gripper {
     Gripping,
 }
 
-/// How fast the chassis walks between stations, and turns as it walks (the planner's too).
-pub use machine_limits::{CHASSIS_SPEED, CHASSIS_YAW_RATE};
-
 /// Where the chassis is walking to: (x, y, yaw).
 #[derive(Debug, Clone, Copy)]
 struct Station {

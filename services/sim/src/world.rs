@@ -135,8 +135,9 @@ pub struct SimWorld {
     pub joints: Joints,
     machine: Vec<MachineBody>,
     pub grasp: Option<Grasp>,
-    /// A stone just let go whose contacts with the jaws stay off until it clears them: the
-    /// joint sags under a heavy stone, and a jaw found inside it would fling it away.
+    /// A stone just let go whose contacts with the jaws stay off until neither is more than
+    /// `RELEASE_DEPTH` inside it: the joint sags under a heavy stone, and a jaw found deep
+    /// inside it would fling it away.
     leaving_jaws: Option<usize>,
     /// The jaw force of the latest close command, newtons.
     pub grip_force: f64,
@@ -345,7 +346,7 @@ impl SimWorld {
         self.touch_jaws_once_clear();
         self.physics.step();
         self.time_ns += (self.dt * 1e9).round() as u64;
-        self.gather_contacts();
+        self.gather_contacts(&poses.world_from_rotator);
         lost
     }
 
@@ -363,7 +364,7 @@ impl SimWorld {
 
     /// Adds this step's touching pairs of the machine and the held stone to the report being
     /// gathered: the deepest point and depth of each pair, its impulse summed.
-    fn gather_contacts(&mut self) {
+    fn gather_contacts(&mut self, world_from_rotator: &Isometry3<f64>) {
         self.contact_steps += 1;
         let held = self.grasp.and_then(|g| self.stones.get(g.stone)).map(|s| s.collider);
         let machine_side = |c: ColliderHandle| Some(c) == held || self.machine.iter().any(|m| m.collider == c);
@@ -426,10 +427,6 @@ impl SimWorld {
         if let Some(grasp) = &self.grasp
             && let Some(stone) = self.stones.get(grasp.stone)
         {
-            let world_from_rotator = self
-                .model
-                .forward(&self.world_from_chassis, &self.joints)
-                .world_from_rotator;
             let centre = world_from_rotator * grasp.hold.contact_centre;
             for jaw in self.machine.iter().filter(|m| m.name.starts_with("jaw")) {
                 let entry = self
@@ -684,24 +681,13 @@ impl SimWorld {
             .world_from_rotator;
         let rotator_from_stone = world_from_rotator.inverse() * isometry_from_parry(sb.position());
         let handle = self.physics.impulse_joints.insert(rotator, s.body, joint, true);
-        if let Some(other) = self.leaving_jaws.take().filter(|o| *o != stone)
-            && let Some(c) = self
-                .stones
-                .get(other)
-                .and_then(|o| self.physics.colliders.get_mut(o.collider))
-        {
-            c.set_collision_groups(InteractionGroups::all());
+        if let Some(other) = self.leaving_jaws.take().filter(|o| *o != stone) {
+            self.set_jaw_contacts(other, true);
         }
         // Locked, the stone no longer touches the jaws: their kinematic push against the joint
         // only shook it in the hold (several degrees while carried). The grip is the joint and
         // the load check; the contacts come back when it is let go.
-        if let Some(c) = self.physics.colliders.get_mut(s.collider) {
-            c.set_collision_groups(InteractionGroups::new(
-                Group::ALL,
-                Group::ALL ^ JAWS,
-                InteractionTestMode::And,
-            ));
-        }
+        self.set_jaw_contacts(stone, false);
         self.grasp = Some(Grasp {
             stone,
             joint: handle,
@@ -872,10 +858,20 @@ impl SimWorld {
                 })
         });
         if !deep {
-            if let Some(c) = self.physics.colliders.get_mut(collider) {
-                c.set_collision_groups(InteractionGroups::all());
-            }
+            self.set_jaw_contacts(stone, true);
             self.leaving_jaws = None;
+        }
+    }
+
+    /// Whether `stone` collides with the jaws (everything else it always collides with).
+    fn set_jaw_contacts(&mut self, stone: usize, on: bool) {
+        let filter = if on { Group::ALL } else { Group::ALL ^ JAWS };
+        if let Some(c) = self
+            .stones
+            .get(stone)
+            .and_then(|s| self.physics.colliders.get_mut(s.collider))
+        {
+            c.set_collision_groups(InteractionGroups::new(Group::ALL, filter, InteractionTestMode::And));
         }
     }
 
