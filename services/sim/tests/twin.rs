@@ -789,6 +789,14 @@ fn the_machines_contacts_are_reported_and_the_grasp_is_marked() {
         "no grasp contact in {reports:?}"
     );
     assert!(reports.iter().all(|r| r.steps > 0));
+    // Held, the stone still touches everything but the jaws: it rests on its bed.
+    assert!(
+        reports
+            .iter()
+            .flat_map(|r| &r.contacts)
+            .any(|c| c.body == "stone-000" && c.other == "ground" && !c.grasp),
+        "the held stone does not touch the ground it lies on: {reports:?}"
+    );
     // Open, and push the jaws into the ground beside the stone.
     twin.command(Command::Gripper(GripperCommand {
         command_id: 5,
