@@ -265,9 +265,11 @@ pub struct PickedScan {
 const GRASPS_TRIED: usize = 5;
 
 /// What mapping would detect of stone `i` as it lies, mapped from where the machine stands:
-/// its surface above the ground that faces the roof LiDARs (the far side stays unseen, as a
-/// survey from one station leaves it), and the ground's plane under its centroid.
-fn detection_of(twin: &Twin, i: usize) -> anyhow::Result<StoneDetection> {
+/// its surface that faces the roof LiDARs (the far side stays unseen, as a survey from one
+/// station leaves it) above the band that mapping's ground segmentation takes for ground, and
+/// the ground's plane under its centroid.
+fn detection_of(site: &SiteConfig, twin: &Twin, i: usize) -> anyhow::Result<StoneDetection> {
+    let ground_band = site.mapping.detect.ground.distance_threshold;
     let world = &twin.world;
     let pose = world
         .stone_pose(i)
@@ -281,7 +283,7 @@ fn detection_of(twin: &Twin, i: usize) -> anyhow::Result<StoneDetection> {
         .sample_surface(0.03)?
         .into_iter()
         .map(|(p, n)| (pose * p, pose.rotation * n))
-        .filter(|(p, n)| faces_a_lidar(p, n) && p.z > world.terrain.height_at(p.x, p.y) + 0.05)
+        .filter(|(p, n)| faces_a_lidar(p, n) && p.z > world.terrain.height_at(p.x, p.y) + ground_band)
         .map(|(p, _)| [p.x as f32, p.y as f32, p.z as f32])
         .collect();
     anyhow::ensure!(!points.is_empty(), "stone {i} shows nothing above the ground");
@@ -401,7 +403,7 @@ fn pick(
     gone: &[usize],
     i: usize,
 ) -> anyhow::Result<Result<(HalfSpace, String), String>> {
-    let detection = detection_of(twin, i)?;
+    let detection = detection_of(site, twin, i)?;
     let obstacles: Vec<StoneModel> = (0..inventory.models.len())
         .filter(|&j| j != i && !gone.contains(&j))
         .filter_map(|j| {

@@ -709,7 +709,15 @@ impl<'a> Sequencer<'a> {
                 .cloned()
                 .collect();
             if candidates.is_empty() {
-                return Ok(Ok(Stopped::new("inventory_empty", "every scanned stone is placed")));
+                let message = if self.set_aside.is_empty() {
+                    "every scanned stone is placed".to_string()
+                } else {
+                    format!(
+                        "every scanned stone is placed or set aside ({} set aside: the jaws could not hold them as planned)",
+                        self.set_aside.len()
+                    )
+                };
+                return Ok(Ok(Stopped::new("inventory_empty", message)));
             }
             self.publish(
                 MissionStep::Planning,

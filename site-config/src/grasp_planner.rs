@@ -73,6 +73,10 @@ pub struct GraspPlannerParams {
     pub station_max_distance: f64,
     /// m (default 1).
     pub station_ring_step: f64,
+    /// Where the arm's plane is fixed (a held stone's tool axis leans sideways), stations lie
+    /// on one line through the target, this far apart, m (default 0.25): two headings leave
+    /// few stations, and a dense stock covers most of them.
+    pub station_heading_ring_step: f64,
     /// Directions round the target tried for stations, degrees apart (default 15).
     pub station_bearing_step_deg: f64,
     /// A station's footprint keeps this clear of stones and the wall, m (default 0.3).
@@ -127,6 +131,7 @@ impl Default for GraspPlannerParams {
             station_min_distance: 4.0,
             station_max_distance: 6.0,
             station_ring_step: 1.0,
+            station_heading_ring_step: 0.25,
             station_bearing_step_deg: 15.0,
             station_clearance: 0.3,
             speed_fraction: 0.7,
@@ -208,6 +213,12 @@ impl Check for GraspPlannerParams {
             );
         }
         p.in_range(&f("station_ring_step"), self.station_ring_step, 0.1, 50.0);
+        p.in_range(
+            &f("station_heading_ring_step"),
+            self.station_heading_ring_step,
+            0.05,
+            50.0,
+        );
         p.in_range(
             &f("station_bearing_step_deg"),
             self.station_bearing_step_deg,

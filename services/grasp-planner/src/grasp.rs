@@ -16,7 +16,7 @@ use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{JointLimit, LimitsConfig};
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, Vector3};
 
-use crate::scene::Scene;
+use crate::scene::{Obstacle, Scene};
 use crate::station::{self, Ground, Station, StationCounts};
 
 /// The machine links the grasp checks: the jaw plates, the rotator, the wrist and the stick.
@@ -415,6 +415,32 @@ pub fn gripper_hits(
         }
     }
     None
+}
+
+/// The localized stones that the gripper's links touch at `joints` (each once).
+pub fn stones_touched(
+    model: &MachineModel,
+    scene: &mut Scene,
+    world_from_chassis: &Isometry3<f64>,
+    joints: &Joints,
+    clearance: f64,
+) -> Vec<String> {
+    let poses = model.forward(world_from_chassis, joints);
+    let mut touched: Vec<String> = Vec::new();
+    for (name, pose, half) in model.link_boxes(&poses) {
+        if !GRIPPER_LINKS.contains(&name) {
+            continue;
+        }
+        // A link may touch several: ask again with those found left out.
+        loop {
+            let ignore: Vec<&str> = touched.iter().map(String::as_str).collect();
+            match scene.box_stones_hit(&pose, &half, clearance, &ignore) {
+                Some(Obstacle::Stone(id)) => touched.push(id),
+                _ => break,
+            }
+        }
+    }
+    touched
 }
 
 /// The worst share of the pads' friction over the design accelerations (each axis both ways,

@@ -34,6 +34,7 @@ impl RpcRefusal for MotionError {
                 SegmentProblem::Limits(_) => RpcCode::Unreachable,
                 SegmentProblem::Collision { .. } => RpcCode::NoCollisionFreePath,
                 SegmentProblem::Slips { .. } => RpcCode::NoForceClosure,
+                SegmentProblem::WalkTooLong { .. } => RpcCode::Unreachable,
             },
         }
     }

@@ -101,10 +101,26 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                 .points
                 .to_vec("subject.detection.points")
                 .map_err(|e| decode_error("subject.detection.points", e))?;
-            let hull_points: Vec<parry3d::math::Vector> = points
+            let mut hull_points: Vec<parry3d::math::Vector> = points
                 .iter()
                 .map(|p| parry3d::math::Vector::new(p[0], p[1], p[2]))
                 .collect();
+            // Mapping cuts the ground's band (8 cm) off the cluster, and with it the stone's
+            // foot, often its widest part: the hull goes down to the ground it lies on, the
+            // seen outline extruded, so that the jaws reach down over the foot.
+            if let Some(ground) = &detection.ground {
+                let plane = ground
+                    .checked(1e6)
+                    .map_err(|e| decode_error("subject.detection.ground", e))?;
+                let n = Vector3::from(plane.normal);
+                if n.z > 0.5 {
+                    hull_points.extend(points.iter().map(|p| {
+                        let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                        let foot = p - n * (n.dot(&p) - plane.offset);
+                        parry3d::math::Vector::new(foot.x as f32, foot.y as f32, foot.z as f32)
+                    }));
+                }
+            }
             let (vertices, triangles) = parry3d::transformation::try_convex_hull(&hull_points)
                 .map_err(|e| decode_error("subject.detection.points", format!("no hull: {e:?}")))?;
             let mesh = Mesh {

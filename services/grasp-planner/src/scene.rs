@@ -247,22 +247,54 @@ impl Scene {
             let local = box_from_world * p;
             local.x.abs() <= grown.x && local.y.abs() <= grown.y && local.z.abs() <= grown.z
         });
-        let found = hit.take().map(Obstacle::MapPoint).or_else(|| {
-            let cuboid = Cuboid::new(Vec3::new(grown.x as f32, grown.y as f32, grown.z as f32));
-            let box_pose = parry_from_isometry(world_from_box);
-            self.stones
-                .iter()
-                .filter(|s| !ignore.contains(&s.id.as_str()))
-                .filter(|s| (s.centre - centre).norm() <= s.radius + grown.norm())
-                .find(|s| {
-                    query::intersection_test(&box_pose, &cuboid, &parry_from_isometry(&s.world_from_stone), &s.hull)
-                        .map(|i| i.intersecting)
-                        .unwrap_or(true)
-                })
-                .map(|s| Obstacle::Stone(s.id.clone()))
-        });
+        let found = hit
+            .take()
+            .map(Obstacle::MapPoint)
+            .or_else(|| self.stone_in_box(world_from_box, &grown, ignore));
         self.collision_time += start.elapsed();
         found
+    }
+
+    /// The height of the highest point of the localized stone `id`, if the scene has it.
+    pub fn stone_top(&self, id: &str) -> Option<f64> {
+        let s = self.stones.iter().find(|s| s.id == id)?;
+        s.hull
+            .points()
+            .iter()
+            .map(|p| (s.world_from_stone * Point3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z))).z)
+            .reduce(f64::max)
+    }
+
+    /// The first localized stone (not in `ignore`) that a box grown by `clearance` touches;
+    /// the map left out.
+    pub fn box_stones_hit(
+        &mut self,
+        world_from_box: &Isometry3<f64>,
+        half: &Vector3<f64>,
+        clearance: f64,
+        ignore: &[&str],
+    ) -> Option<Obstacle> {
+        let start = Instant::now();
+        self.queries += 1;
+        let found = self.stone_in_box(world_from_box, &half.add_scalar(clearance), ignore);
+        self.collision_time += start.elapsed();
+        found
+    }
+
+    fn stone_in_box(&self, world_from_box: &Isometry3<f64>, grown: &Vector3<f64>, ignore: &[&str]) -> Option<Obstacle> {
+        let centre = Point3::from(world_from_box.translation.vector);
+        let cuboid = Cuboid::new(Vec3::new(grown.x as f32, grown.y as f32, grown.z as f32));
+        let box_pose = parry_from_isometry(world_from_box);
+        self.stones
+            .iter()
+            .filter(|s| !ignore.contains(&s.id.as_str()))
+            .filter(|s| (s.centre - centre).norm() <= s.radius + grown.norm())
+            .find(|s| {
+                query::intersection_test(&box_pose, &cuboid, &parry_from_isometry(&s.world_from_stone), &s.hull)
+                    .map(|i| i.intersecting)
+                    .unwrap_or(true)
+            })
+            .map(|s| Obstacle::Stone(s.id.clone()))
     }
 
     /// The first obstacle that a held stone's hull (at `world_from_stone`, bounding radius

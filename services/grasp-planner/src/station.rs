@@ -115,8 +115,12 @@ pub fn candidates(
             headings.extend((0..count).map(|k| k as f64 * std::f64::consts::TAU / count as f64));
         }
     }
-    let rings =
-        ((params.station_max_distance - params.station_min_distance) / params.station_ring_step).floor() as usize;
+    let ring_step = if heading.is_some() {
+        params.station_heading_ring_step
+    } else {
+        params.station_ring_step
+    };
+    let rings = ((params.station_max_distance - params.station_min_distance) / ring_step).floor() as usize;
     let footprint = chassis_footprint(geometry);
     let lateral = geometry.cabin_from_boom[1];
     // The walk keeps the clearance too: the machine judges the walk by the stones as they
@@ -178,7 +182,7 @@ pub fn candidates(
             Vector3::new(-yaw.sin(), yaw.cos(), 0.0),
         );
         for ring in 0..=rings {
-            let along = params.station_min_distance + ring as f64 * params.station_ring_step;
+            let along = params.station_min_distance + ring as f64 * ring_step;
             // The tool point lies in the arm's plane, `lateral` to the side of the cabin's axis.
             let cabin = target.coords - h * along - n * lateral;
             let offset =
@@ -266,5 +270,68 @@ mod tests {
         // Nearest walk first.
         let walks: Vec<f64> = found.iter().map(|s| s.position[0].hypot(s.position[1])).collect();
         assert!(walks.windows(2).all(|w| w[0] <= w[1] + 1e-9));
+    }
+
+    #[test]
+    fn a_fixed_heading_finds_the_gaps_between_stones_along_its_line() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        let params = GraspPlannerParams::default();
+        let target = Point3::new(12.0, 4.0, 0.4);
+        let from = [12.0, -16.0];
+        let coarse = GraspPlannerParams {
+            station_heading_ring_step: params.station_ring_step,
+            ..params.clone()
+        };
+        let search = |params: &GraspPlannerParams, stones: &[GroundObstacle]| {
+            let ground = Ground {
+                terrain_size: [60.0, 60.0],
+                stones,
+                keep_out: &[],
+            };
+            let mut counts = StationCounts::default();
+            let found = candidates(
+                &model.geometry,
+                params,
+                &target,
+                Some(Vector3::x()),
+                from,
+                &ground,
+                &[],
+                &mut counts,
+            );
+            (found, counts)
+        };
+        // A small stone beside each station the 1 m rings give (on the side away from the
+        // walk), near enough to rule that station out, not those half a metre along.
+        let radius = 0.1;
+        let clear = chassis_footprint(&model.geometry) + params.station_clearance + radius;
+        let beside = (clear + (clear * clear - 0.25).sqrt()) / 2.0;
+        let (rings, _) = search(&coarse, &[]);
+        assert!(rings.len() >= 4, "{rings:?}");
+        let stones: Vec<GroundObstacle> = rings
+            .iter()
+            .enumerate()
+            .map(|(k, s)| GroundObstacle {
+                id: format!("beside-{k}"),
+                centre: [s.position[0], s.position[1] + beside],
+                radius,
+            })
+            .collect();
+        let (none, counts) = search(&coarse, &stones);
+        assert!(none.is_empty(), "{none:?} {counts:?}");
+        let (found, counts) = search(&params, &stones);
+        assert!(found.len() >= 2, "{found:?} {counts:?}");
+        for station in &found {
+            assert!(station.yaw.sin().abs() < 1e-9, "off the heading: {station:?}");
+            let [x, y] = station.position;
+            let on_line = rings
+                .iter()
+                .any(|r| (r.yaw - station.yaw).abs() < 1e-9 && (r.position[1] - y).abs() < 1e-9);
+            assert!(on_line, "off the line: {station:?}");
+            for s in &stones {
+                assert!((s.centre[0] - x).hypot(s.centre[1] - y) - s.radius >= clear - radius);
+            }
+        }
     }
 }

@@ -17,7 +17,7 @@ use cairn_site_config::grasp_planner::GraspPlannerParams;
 use nalgebra::{Isometry3, Translation3, Vector3};
 use parry3d::shape::ConvexPolyhedron;
 
-use crate::grasp::gripper_hits;
+use crate::grasp::{gripper_hits, stones_touched};
 use crate::scene::Scene;
 use crate::station::Station;
 
@@ -114,7 +114,13 @@ pub enum SegmentProblem {
     Collision { t: f64, what: String },
     #[error("at {t:.2} s the held stone would slip: the load uses {utilisation:.2} of the pads' friction")]
     Slips { t: f64, utilisation: f64 },
+    #[error("the walk would take over {seconds:.0} s: the station is too far to walk to in one go")]
+    WalkTooLong { seconds: f64 },
 }
+
+/// The longest walk planned in one go, s: stations lie a few metres off (at 0.5 m/s and
+/// 0.2 rad/s a walk takes seconds); a longer one is a station chosen wrong, not a plan.
+pub const MAX_WALK_S: f64 = 120.0;
 
 /// Checks a segment: the twin's limit checks on its knots from rest; the gripper (and a held
 /// stone, at the samples `held_check` of the time says) clear of the scene at every
@@ -224,8 +230,7 @@ pub fn check_walk(
 ) -> Result<(), SegmentProblem> {
     let target = [station.position[0], station.position[1], station.yaw];
     let dt = params.check_step_s;
-    // Walks are short (a few metres at 0.5 m/s, a turn at 0.2 rad/s): a bound, not a guess.
-    let most = (120.0 / dt).ceil() as usize;
+    let most = (MAX_WALK_S / dt).ceil() as usize;
     let mut pose = *from;
     for k in 0..=most {
         let t = k as f64 * dt;
@@ -251,7 +256,7 @@ pub fn check_walk(
         }
         pose = next;
     }
-    Ok(())
+    Err(SegmentProblem::WalkTooLong { seconds: MAX_WALK_S })
 }
 
 fn scene_ground(scene: &Scene, x: f64, y: f64, fallback: f64) -> f64 {
@@ -363,6 +368,29 @@ pub fn place_approaches(
     scored.into_iter().map(|(_, _, d)| d).collect()
 }
 
+/// Jaws that start touching a stone rise straight up over its top, then by the first of these
+/// more that frees them, m.
+const FREEING_RISES: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 1.5];
+
+/// The height of the lowest corner of the gripper's links at `joints`.
+fn gripper_lowest(model: &MachineModel, world_from_chassis: &Isometry3<f64>, joints: &Joints) -> f64 {
+    let poses = model.forward(world_from_chassis, joints);
+    model
+        .link_boxes(&poses)
+        .into_iter()
+        .filter(|(name, _, _)| crate::grasp::GRIPPER_LINKS.contains(name))
+        .flat_map(|(_, pose, half)| {
+            [-1.0, 1.0].into_iter().flat_map(move |x| {
+                [-1.0, 1.0].into_iter().flat_map(move |y| {
+                    [-1.0, 1.0]
+                        .into_iter()
+                        .map(move |z| (pose * nalgebra::Point3::new(x * half.x, y * half.y, z * half.z)).z)
+                })
+            })
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 /// Before a walk the arm tries the full rise to `carry_height`, then these shares of it.
 const RAISE_SHARES: [f64; 4] = [1.0, 0.75, 0.5, 0.25];
 
@@ -469,9 +497,72 @@ pub fn plan_motion(
         Ok(())
     };
     let always = |_: f64, _: f64| true;
+    // Jaws left touching a localized stone (one just put back, whose model lies a little off
+    // where the jaws let it go; a look that could not rise): first straight up until the
+    // gripper's lowest corner clears the stones' tops, those stones left out of that rise
+    // alone, for the machine is in them already. The pose risen to must be clear of all.
+    let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
+    let stuck = stones_touched(model, scene, world_from_chassis_now, &joints, params.clearance);
+    if picking && !stuck.is_empty() {
+        let gripper = model.forward(world_from_chassis_now, &joints).world_from_gripper;
+        let ignore: Vec<&str> = stuck.iter().map(String::as_str).collect();
+        let top = stuck
+            .iter()
+            .filter_map(|id| scene.stone_top(id))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let over_tops =
+            (top + 2.0 * params.clearance - gripper_lowest(model, world_from_chassis_now, &joints)).max(0.0);
+        let mut last_why = String::new();
+        let freed = FREEING_RISES.iter().any(|extra| {
+            let pose = up(&gripper, over_tops + extra);
+            let clear = match solve(
+                model,
+                world_from_chassis_now,
+                &pose,
+                joints.gripper,
+                &limits.joints,
+                &joints,
+            ) {
+                Ok(goal) => gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[])
+                    .map(|hit| last_why = format!("risen, the {hit}"))
+                    .is_none(),
+                Err(e) => {
+                    last_why = format!("risen, out of reach: {e}");
+                    false
+                }
+            };
+            clear
+                && go(
+                    scene,
+                    Phase::PreGrasp,
+                    world_from_chassis_now,
+                    &pose,
+                    joints.gripper,
+                    &mut joints,
+                    false,
+                    &always,
+                    &ignore,
+                    &mut steps,
+                )
+                .map_err(|e| last_why = format!("on the way up: {e}"))
+                .is_ok()
+        });
+        if !freed {
+            return Err(MotionError::Segment {
+                phase: Phase::PreGrasp,
+                problem: SegmentProblem::Collision {
+                    t: 0.0,
+                    what: format!(
+                        "gripper starts touching {} and no rise of {over_tops:.2} to {:.2} m frees it (last: {last_why})",
+                        stuck.join(", "),
+                        over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max)
+                    ),
+                },
+            });
+        }
+    }
     // The pick may need another station than where the machine stands: walk there first, the
     // jaws' tips raised to `carry_height` (the walk is checked for the chassis alone).
-    let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
     if picking && !same_station(&Station::of(world_from_chassis_now), &pick.station) {
         let gripper = model.forward(world_from_chassis_now, &joints).world_from_gripper;
         let tips = gripper.translation.z - model.geometry.jaw_size[0];
@@ -851,5 +942,13 @@ mod tests {
         );
         // The same block 3 m to the side of the jaws' path is passed.
         walk(&[block(jaws + Vector3::new(0.0, -3.0, 0.0))]).unwrap();
+        // A station beyond the longest walk is refused, not passed unchecked.
+        let far = Station {
+            position: [MAX_WALK_S * machine_limits::CHASSIS_SPEED + 10.0, 0.0],
+            yaw: 0.0,
+        };
+        let mut scene = Scene::new(&ground, &[], None, 0.02);
+        let err = check_walk(&model, &params, &mut scene, &from, &far, &joints, None, &[], 0.0).unwrap_err();
+        assert!(matches!(err, SegmentProblem::WalkTooLong { .. }), "{err}");
     }
 }

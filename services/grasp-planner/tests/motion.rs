@@ -17,6 +17,47 @@ use cairn_sim::world::SimWorld;
 use cairn_site_config::{SiteConfig, StonePreset};
 use nalgebra::{Isometry3, Point3};
 
+/// The arm's pose at the start of each motion: the jaws out ahead, off the ground.
+const START: Joints = Joints {
+    cabin_yaw: 0.0,
+    boom: 0.6,
+    stick: -1.6,
+    wrist_tilt: -0.5,
+    wrist_rotate: 0.0,
+    gripper: 0.0,
+};
+
+/// The map: flat ground beyond 3 m of the machine, and the stone's surface where it lies.
+fn ground_and(shape: &cairn_sim::stones::StoneShape, world_from_stone: &Isometry3<f64>) -> Vec<Point3<f64>> {
+    let mut cloud = Vec::new();
+    for i in -80..=80 {
+        for j in -80..=80 {
+            let p = Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0);
+            if p.coords.xy().norm() > 3.0 {
+                cloud.push(p);
+            }
+        }
+    }
+    for sample in shape.mesh.sample_surface(0.05).unwrap() {
+        cloud.push(world_from_stone * sample.0);
+    }
+    cloud
+}
+
+fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f64>) -> StoneToMove {
+    StoneToMove {
+        id: shape.id.clone(),
+        mesh: shape.mesh.clone(),
+        mass: shape.mass.mass,
+        mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
+        inertia: shape.mass.inertia,
+        faces: Vec::new(),
+        hint_jaw: None,
+        from_detection: false,
+        world_from_stone,
+    }
+}
+
 #[test]
 fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
     let mut site = SiteConfig::embedded_default().unwrap();
@@ -46,41 +87,15 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
             world_from_stone: pick,
             mesh: shape.mesh.clone(),
         };
-        let mut cloud = Vec::new();
-        for i in -80..=80 {
-            for j in -80..=80 {
-                let p = Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0);
-                if p.coords.xy().norm() > 3.0 {
-                    cloud.push(p);
-                }
-            }
-        }
-        for sample in shape.mesh.sample_surface(0.05).unwrap() {
-            cloud.push(pick * sample.0);
-        }
+        let cloud = ground_and(shape, &pick);
         let mut scene = Scene::new(
             &cloud,
             std::slice::from_ref(&target),
             Some(&target),
             params.own_points_margin,
         );
-        let stone = StoneToMove {
-            id: shape.id.clone(),
-            mesh: shape.mesh.clone(),
-            mass: shape.mass.mass,
-            mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
-            inertia: shape.mass.inertia,
-            faces: Vec::new(),
-            hint_jaw: None,
-            from_detection: false,
-            world_from_stone: pick,
-        };
-        let start = Joints {
-            boom: 0.6,
-            stick: -1.6,
-            wrist_tilt: -0.5,
-            ..Joints::default()
-        };
+        let stone = to_move(shape, pick);
+        let start = START;
         let problem = GraspProblem {
             stone: &stone,
             world_from_stone_place: Some(place),
@@ -186,4 +201,121 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
         }
     }
     assert!(planned >= 5, "{planned} of {}", shapes.len());
+}
+
+/// Jaws left touching a localized stone (one just put back, its model a little off where the
+/// jaws let it go) rise straight out of it before the next pick; jaws that no rise frees are
+/// refused with the stones named, not planned through.
+#[test]
+fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
+    let site = SiteConfig::embedded_default().unwrap();
+    let model = MachineModel::new(site.machine.clone());
+    let params = site.grasp_planner.clone();
+    let rock = cairn_sim::stones::Rock {
+        density: 2700.0,
+        density_std_dev: 100.0,
+    };
+    let shapes = cairn_sim::stones::generate(StonePreset::Boulders, 6, 44, rock).unwrap();
+    // The jaws swung off to the side, where the last stone was put back.
+    let start = Joints {
+        cabin_yaw: -1.2,
+        ..START
+    };
+    let jaws_at = model
+        .forward(&Isometry3::identity(), &start)
+        .world_from_gripper
+        .translation
+        .vector;
+    // A block round the jaws' plates as they start, 0.6 m across, its top 0.2 m over the tool
+    // point; and a column whose top no rise of the arm reaches.
+    let block = |top_over_tool: f64| {
+        let bottom = jaws_at.z - 0.8;
+        let half_height = (jaws_at.z + top_over_tool - bottom) / 2.0;
+        LocalizedStone {
+            id: "put-back".into(),
+            world_from_stone: Isometry3::translation(jaws_at.x, jaws_at.y, bottom + half_height),
+            mesh: cairn_geometry::mesh::cuboid(nalgebra::Vector3::new(0.3, 0.3, half_height)),
+        }
+    };
+    let mut planned = 0;
+    for shape in &shapes {
+        let pick = lying_on_flat(&shape.mesh, 6.0, 1.0, 0.4);
+        let target = LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: pick,
+            mesh: shape.mesh.clone(),
+        };
+        let cloud = ground_and(shape, &pick);
+        let stone = to_move(shape, pick);
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: None,
+            machine: MachineNow {
+                model: &model,
+                limits: &site.limits,
+                jaw_friction: site.sim.jaw_friction,
+                world_from_chassis: Isometry3::identity(),
+                joints: start,
+                terrain_size: site.sim.terrain_size,
+            },
+            keep_out: &[],
+            held: false,
+            stations: &[],
+            params: &params,
+        };
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            params.own_points_margin,
+        );
+        let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
+            continue;
+        };
+        let hull = hull_of(&shape.mesh).unwrap();
+        let moved = MotionStone {
+            id: &shape.id,
+            hull: &hull,
+            radius: shape.mesh.radius(),
+            mass: stone.mass,
+            mass_std_dev: stone.mass_std_dev,
+            inertia: stone.inertia,
+        };
+        let phases = [Phase::PreGrasp, Phase::Grasp, Phase::Lift];
+        let motion = |stones: &[LocalizedStone], grasp| {
+            let mut scene = Scene::new(&cloud, stones, Some(&target), params.own_points_margin);
+            plan_motion(
+                &model,
+                &site.limits,
+                site.sim.jaw_friction,
+                &params,
+                &mut scene,
+                grasp,
+                &moved,
+                &start,
+                &Isometry3::identity(),
+                &phases,
+            )
+        };
+        // The best grasp whose motion plans with the jaws free.
+        let Some(grasp) = grasps.iter().find(|g| motion(std::slice::from_ref(&target), g).is_ok()) else {
+            continue;
+        };
+        planned += 1;
+        let steps = motion(&[target.clone(), block(0.2)], grasp).unwrap_or_else(|e| panic!("{}: {e}", shape.id));
+        let Some(Step::Arm { phase, segment, .. }) = steps.first() else {
+            panic!("{}: the motion starts with {:?}", shape.id, steps.first());
+        };
+        assert_eq!(*phase, Phase::PreGrasp);
+        let risen = model.forward(&Isometry3::identity(), &segment.to).world_from_gripper;
+        assert!(
+            risen.translation.z > jaws_at.z + 0.2 && (risen.translation.vector - jaws_at).xy().norm() < 0.01,
+            "{}: the first segment goes to {:?}, from {jaws_at:?}",
+            shape.id,
+            risen.translation.vector
+        );
+        let refused = motion(&[target.clone(), block(8.0)], grasp).unwrap_err().to_string();
+        assert!(refused.contains("put-back"), "{}: {refused}", shape.id);
+    }
+    assert!(planned >= 3, "{planned} of {}", shapes.len());
 }
