@@ -372,6 +372,10 @@ pub fn place_approaches(
 /// more that frees them, m.
 const FREEING_RISES: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 1.5];
 
+/// Where no straight rise is within reach, the boom alone is raised by the first of these
+/// that frees the jaws, rad (up to its limit).
+const FREEING_BOOM_RAISES: [f64; 5] = [0.1, 0.2, 0.3, 0.45, 0.6];
+
 /// The height of the lowest corner of the gripper's links at `joints`.
 fn gripper_lowest(model: &MachineModel, world_from_chassis: &Isometry3<f64>, joints: &Joints) -> f64 {
     let poses = model.forward(world_from_chassis, joints);
@@ -513,39 +517,69 @@ pub fn plan_motion(
         let over_tops =
             (top + 2.0 * params.clearance - gripper_lowest(model, world_from_chassis_now, &joints)).max(0.0);
         let mut last_why = String::new();
-        let freed = FREEING_RISES.iter().any(|extra| {
+        // Straight up (the tool's pose kept), then, where that leaves the arm's reach (a stone
+        // put back close to the machine), the boom raised, the stick and cabin kept.
+        let straight = FREEING_RISES.iter().filter_map(|extra| {
             let pose = up(&gripper, over_tops + extra);
-            let clear = match solve(
+            solve(
                 model,
                 world_from_chassis_now,
                 &pose,
                 joints.gripper,
                 &limits.joints,
                 &joints,
-            ) {
-                Ok(goal) => gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[])
-                    .map(|hit| last_why = format!("risen, the {hit}"))
-                    .is_none(),
+            )
+            .map_err(|e| last_why = format!("risen {:.2} m, out of reach: {e}", over_tops + extra))
+            .ok()
+        });
+        let boom_max = limits.joint("boom").map_or(joints.boom, |l| l.max);
+        let (tilt_min, tilt_max) = limits
+            .joint("wrist_tilt")
+            .map_or((joints.wrist_tilt, joints.wrist_tilt), |l| (l.min, l.max));
+        let from = joints;
+        // The wrist kept as it is, or turned back by what the boom turns (the jaws' tilt kept).
+        let boom_raises = FREEING_BOOM_RAISES.iter().flat_map(move |raise| {
+            let boom = (from.boom + raise).min(boom_max);
+            [0.0, 1.0, -1.0].map(|sign| Joints {
+                boom,
+                wrist_tilt: (from.wrist_tilt + sign * (boom - from.boom)).clamp(tilt_min, tilt_max),
+                ..from
+            })
+        });
+        let goals: Vec<Joints> = straight.collect::<Vec<_>>().into_iter().chain(boom_raises).collect();
+        let freed = goals.into_iter().any(|goal| {
+            if let Some(hit) = gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[]) {
+                last_why = format!("risen, the {hit}");
+                return false;
+            }
+            let segment = Segment::new(joints, goal, limits, params.speed_fraction, params.knot_step_s);
+            let checked = check_segment(
+                model,
+                world_from_chassis_now,
+                limits,
+                params,
+                scene,
+                &segment,
+                None,
+                &ignore,
+                |_| true,
+                ground,
+            );
+            match checked {
+                Ok(()) => {
+                    joints = goal;
+                    steps.push(Step::Arm {
+                        phase: Phase::PreGrasp,
+                        segment,
+                        world_from_chassis: *world_from_chassis_now,
+                    });
+                    true
+                }
                 Err(e) => {
-                    last_why = format!("risen, out of reach: {e}");
+                    last_why = format!("on the way up: {e}");
                     false
                 }
-            };
-            clear
-                && go(
-                    scene,
-                    Phase::PreGrasp,
-                    world_from_chassis_now,
-                    &pose,
-                    joints.gripper,
-                    &mut joints,
-                    false,
-                    &always,
-                    &ignore,
-                    &mut steps,
-                )
-                .map_err(|e| last_why = format!("on the way up: {e}"))
-                .is_ok()
+            }
         });
         if !freed {
             return Err(MotionError::Segment {
@@ -553,9 +587,10 @@ pub fn plan_motion(
                 problem: SegmentProblem::Collision {
                     t: 0.0,
                     what: format!(
-                        "gripper starts touching {} and no rise of {over_tops:.2} to {:.2} m frees it (last: {last_why})",
+                        "gripper starts touching {} and no rise of {over_tops:.2} to {:.2} m, nor of the boom by up to {:.2} rad, frees it (last: {last_why})",
                         stuck.join(", "),
-                        over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max)
+                        over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max),
+                        FREEING_BOOM_RAISES.iter().copied().fold(0.0, f64::max)
                     ),
                 },
             });

@@ -4,10 +4,13 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::to_move;
+
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
 use cairn_geometry::kinematics::{Joints, check_limits};
-use cairn_grasp_planner::grasp::{GraspError, GraspProblem, MachineNow, StoneToMove, gripper_hits, plan_grasps};
+use cairn_grasp_planner::grasp::{GraspError, GraspProblem, MachineNow, gripper_hits, plan_grasps};
 use cairn_grasp_planner::scene::{LocalizedStone, Scene};
 use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
@@ -77,20 +80,6 @@ fn machine<'a>(s: &'a Setup) -> MachineNow<'a> {
             ..Joints::default()
         },
         terrain_size: s.site.sim.terrain_size,
-    }
-}
-
-fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f64>) -> StoneToMove {
-    StoneToMove {
-        id: shape.id.clone(),
-        mesh: shape.mesh.clone(),
-        mass: shape.mass.mass,
-        mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
-        inertia: shape.mass.inertia,
-        faces: Vec::new(),
-        hint_jaw: None,
-        from_detection: false,
-        world_from_stone,
     }
 }
 

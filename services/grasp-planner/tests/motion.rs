@@ -4,6 +4,9 @@
 // Test code: an unwrap that fails is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+use common::to_move;
+
 use cairn_geometry::MachineModel;
 use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::ARM;
@@ -14,6 +17,7 @@ use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_sim::machine::Controller;
 use cairn_sim::stones::lying_on_flat;
 use cairn_sim::world::SimWorld;
+use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{SiteConfig, StonePreset};
 use nalgebra::{Isometry3, Point3};
 
@@ -44,17 +48,30 @@ fn ground_and(shape: &cairn_sim::stones::StoneShape, world_from_stone: &Isometry
     cloud
 }
 
-fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry3<f64>) -> StoneToMove {
-    StoneToMove {
-        id: shape.id.clone(),
-        mesh: shape.mesh.clone(),
-        mass: shape.mass.mass,
-        mass_std_dev: shape.mass.mass * 100.0 / 2700.0,
-        inertia: shape.mass.inertia,
-        faces: Vec::new(),
-        hint_jaw: None,
-        from_detection: false,
-        world_from_stone,
+/// The grasp problem of moving `stone` (to `place`, or up to scan), the chassis at the origin.
+fn problem_from_origin<'a>(
+    stone: &'a StoneToMove,
+    place: Option<Isometry3<f64>>,
+    model: &'a MachineModel,
+    site: &'a SiteConfig,
+    params: &'a GraspPlannerParams,
+    joints: Joints,
+) -> GraspProblem<'a> {
+    GraspProblem {
+        stone,
+        world_from_stone_place: place,
+        machine: MachineNow {
+            model,
+            limits: &site.limits,
+            jaw_friction: site.sim.jaw_friction,
+            world_from_chassis: Isometry3::identity(),
+            joints,
+            terrain_size: site.sim.terrain_size,
+        },
+        keep_out: &[],
+        held: false,
+        stations: &[],
+        params,
     }
 }
 
@@ -96,22 +113,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
         );
         let stone = to_move(shape, pick);
         let start = START;
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: Some(place),
-            machine: MachineNow {
-                model: &model,
-                limits: &site.limits,
-                jaw_friction: site.sim.jaw_friction,
-                world_from_chassis: Isometry3::identity(),
-                joints: start,
-                terrain_size: site.sim.terrain_size,
-            },
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &params,
-        };
+        let problem = problem_from_origin(&stone, Some(place), &model, &site, &params, start);
         let (grasps, _) = plan_grasps(&problem, &mut scene).unwrap();
         let hull = hull_of(&shape.mesh).unwrap();
         let held = MotionStone {
@@ -204,23 +206,42 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
 }
 
 /// Jaws left touching a localized stone (one just put back, its model a little off where the
-/// jaws let it go) rise straight out of it before the next pick; jaws that no rise frees are
-/// refused with the stones named, not planned through.
+/// jaws let it go) rise out of it before the next pick: straight up where the arm reaches, the
+/// boom raised where it does not (a stone put back close to the machine); jaws that no
+/// rise frees are refused with the stones named, not planned through.
 #[test]
 fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
     let site = SiteConfig::embedded_default().unwrap();
     let model = MachineModel::new(site.machine.clone());
+    // The jaws swung off to the side, where the last stone was put back.
+    let aside = Joints {
+        cabin_yaw: -1.2,
+        ..START
+    };
+    assert!(rise_out_of_a_put_back_stone(&site, &model, aside, false) >= 3);
+    // Close to the machine (3.2 m out, the tool point 0.7 m up, pointing down): a vertical tool
+    // cannot rise 0.7 m there.
+    let chassis = Isometry3::identity();
+    let near = Point3::new(3.2 * (-1.2f64).cos(), 3.2 * (-1.2f64).sin(), 0.7);
+    let (_, normal) = cairn_geometry::inverse::arm_plane_at(&model, &chassis, &near).unwrap();
+    let pose = Isometry3::from_parts(
+        near.coords.into(),
+        cairn_geometry::inverse::gripper_rotation(&-nalgebra::Vector3::z(), &normal),
+    );
+    let close = cairn_geometry::inverse::solve(&model, &chassis, &pose, 0.0, &site.limits.joints, &aside).unwrap();
+    assert!(rise_out_of_a_put_back_stone(&site, &model, close, true) >= 3);
+}
+
+/// For each generated stone whose pick plans from `start`: with a block round the jaws the
+/// motion starts by rising out of it (straight up, or by the boom where `by_the_boom`), and
+/// with a column no rise leaves it is refused. How many stones planned.
+fn rise_out_of_a_put_back_stone(site: &SiteConfig, model: &MachineModel, start: Joints, by_the_boom: bool) -> usize {
     let params = site.grasp_planner.clone();
     let rock = cairn_sim::stones::Rock {
         density: 2700.0,
         density_std_dev: 100.0,
     };
     let shapes = cairn_sim::stones::generate(StonePreset::Boulders, 6, 44, rock).unwrap();
-    // The jaws swung off to the side, where the last stone was put back.
-    let start = Joints {
-        cabin_yaw: -1.2,
-        ..START
-    };
     let jaws_at = model
         .forward(&Isometry3::identity(), &start)
         .world_from_gripper
@@ -247,22 +268,7 @@ fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
         };
         let cloud = ground_and(shape, &pick);
         let stone = to_move(shape, pick);
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: None,
-            machine: MachineNow {
-                model: &model,
-                limits: &site.limits,
-                jaw_friction: site.sim.jaw_friction,
-                world_from_chassis: Isometry3::identity(),
-                joints: start,
-                terrain_size: site.sim.terrain_size,
-            },
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &params,
-        };
+        let problem = problem_from_origin(&stone, None, model, site, &params, start);
         let mut scene = Scene::new(
             &cloud,
             std::slice::from_ref(&target),
@@ -285,7 +291,7 @@ fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
         let motion = |stones: &[LocalizedStone], grasp| {
             let mut scene = Scene::new(&cloud, stones, Some(&target), params.own_points_margin);
             plan_motion(
-                &model,
+                model,
                 &site.limits,
                 site.sim.jaw_friction,
                 &params,
@@ -308,14 +314,22 @@ fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
         };
         assert_eq!(*phase, Phase::PreGrasp);
         let risen = model.forward(&Isometry3::identity(), &segment.to).world_from_gripper;
+        let straight_up = (risen.translation.vector - jaws_at).xy().norm() < 0.01;
+        let boom_alone = segment.to.boom > start.boom
+            && Joints {
+                boom: start.boom,
+                wrist_tilt: start.wrist_tilt,
+                ..segment.to
+            } == start;
         assert!(
-            risen.translation.z > jaws_at.z + 0.2 && (risen.translation.vector - jaws_at).xy().norm() < 0.01,
-            "{}: the first segment goes to {:?}, from {jaws_at:?}",
+            risen.translation.z > jaws_at.z + 0.2 && if by_the_boom { boom_alone } else { straight_up },
+            "{}: the first segment goes to {:?} ({:?}), from {jaws_at:?} ({start:?})",
             shape.id,
-            risen.translation.vector
+            risen.translation.vector,
+            segment.to
         );
         let refused = motion(&[target.clone(), block(8.0)], grasp).unwrap_err().to_string();
         assert!(refused.contains("put-back"), "{}: {refused}", shape.id);
     }
-    assert!(planned >= 3, "{planned} of {}", shapes.len());
+    planned
 }
