@@ -210,8 +210,12 @@ async fn bad_input_is_refused_counted_and_survived() -> Result<()> {
     // and a scan older than the new history is refused.
     put_at(session, &joint_key, 100_000 * MS, start()).await?;
     put_at(session, &joint_key, 100_010 * MS, start()).await?;
+    // Both states counted as well: the restart's metric may be seen before the input's count.
     let info = scanning
-        .wait_until("the restart", |i| metric(i, "joint_restarts") >= 1)
+        .wait_until("the restart", |i| {
+            let (a, r) = input(i, &joint_key);
+            metric(i, "joint_restarts") >= 1 && a + r >= 8
+        })
         .await?;
     assert_eq!(input(&info, &joint_key), (3, 5), "{info:?}");
     assert_eq!(metric(&info, "scans_without_joints"), 4, "{info:?}");
