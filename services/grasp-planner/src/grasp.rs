@@ -16,7 +16,7 @@ use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{JointLimit, LimitsConfig};
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, Vector3};
 
-use crate::scene::{Obstacle, Scene};
+use crate::scene::Scene;
 use crate::station::{self, Ground, Station, StationCounts};
 
 /// The machine links the grasp checks: the jaw plates, the rotator, the wrist and the stick.
@@ -431,12 +431,9 @@ pub fn stones_touched(
         if !GRIPPER_LINKS.contains(&name) {
             continue;
         }
-        // A link may touch several: ask again with those found left out.
-        loop {
-            let ignore: Vec<&str> = touched.iter().map(String::as_str).collect();
-            match scene.box_stones_hit(&pose, &half, clearance, &ignore) {
-                Some(Obstacle::Stone(id)) => touched.push(id),
-                _ => break,
+        for id in scene.stones_in_box(&pose, &half, clearance) {
+            if !touched.contains(&id) {
+                touched.push(id);
             }
         }
     }

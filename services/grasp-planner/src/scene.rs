@@ -265,36 +265,49 @@ impl Scene {
             .reduce(f64::max)
     }
 
-    /// The first localized stone (not in `ignore`) that a box grown by `clearance` touches;
-    /// the map left out.
-    pub fn box_stones_hit(
+    /// Every localized stone that a box grown by `clearance` touches; the map left out.
+    pub fn stones_in_box(
         &mut self,
         world_from_box: &Isometry3<f64>,
         half: &Vector3<f64>,
         clearance: f64,
-        ignore: &[&str],
-    ) -> Option<Obstacle> {
+    ) -> Vec<String> {
         let start = Instant::now();
         self.queries += 1;
-        let found = self.stone_in_box(world_from_box, &half.add_scalar(clearance), ignore);
+        let found = self
+            .touching_box(world_from_box, &half.add_scalar(clearance), &[])
+            .map(|s| s.id.clone())
+            .collect();
         self.collision_time += start.elapsed();
         found
     }
 
     fn stone_in_box(&self, world_from_box: &Isometry3<f64>, grown: &Vector3<f64>, ignore: &[&str]) -> Option<Obstacle> {
+        self.touching_box(world_from_box, grown, ignore)
+            .next()
+            .map(|s| Obstacle::Stone(s.id.clone()))
+    }
+
+    /// The localized stones (not in `ignore`) that the box `grown` touches.
+    fn touching_box<'a>(
+        &'a self,
+        world_from_box: &Isometry3<f64>,
+        grown: &Vector3<f64>,
+        ignore: &'a [&str],
+    ) -> impl Iterator<Item = &'a SceneStone> + 'a {
         let centre = Point3::from(world_from_box.translation.vector);
         let cuboid = Cuboid::new(Vec3::new(grown.x as f32, grown.y as f32, grown.z as f32));
         let box_pose = parry_from_isometry(world_from_box);
+        let reach = grown.norm();
         self.stones
             .iter()
-            .filter(|s| !ignore.contains(&s.id.as_str()))
-            .filter(|s| (s.centre - centre).norm() <= s.radius + grown.norm())
-            .find(|s| {
+            .filter(move |s| !ignore.contains(&s.id.as_str()))
+            .filter(move |s| (s.centre - centre).norm() <= s.radius + reach)
+            .filter(move |s| {
                 query::intersection_test(&box_pose, &cuboid, &parry_from_isometry(&s.world_from_stone), &s.hull)
                     .map(|i| i.intersecting)
                     .unwrap_or(true)
             })
-            .map(|s| Obstacle::Stone(s.id.clone()))
     }
 
     /// The first obstacle that a held stone's hull (at `world_from_stone`, bounding radius

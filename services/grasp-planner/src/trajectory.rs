@@ -372,8 +372,8 @@ pub fn place_approaches(
 /// more that frees them, m.
 const FREEING_RISES: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 1.5];
 
-/// Where no straight rise is within reach, the boom alone is raised by the first of these
-/// that frees the jaws, rad (up to its limit).
+/// Where no straight rise is within reach, the boom is raised by the first of these that
+/// frees the jaws, rad (up to its limit), the wrist kept or turned back by as much.
 const FREEING_BOOM_RAISES: [f64; 5] = [0.1, 0.2, 0.3, 0.45, 0.6];
 
 /// The height of the lowest corner of the gripper's links at `joints`.
@@ -383,14 +383,11 @@ fn gripper_lowest(model: &MachineModel, world_from_chassis: &Isometry3<f64>, joi
         .link_boxes(&poses)
         .into_iter()
         .filter(|(name, _, _)| crate::grasp::GRIPPER_LINKS.contains(name))
-        .flat_map(|(_, pose, half)| {
-            [-1.0, 1.0].into_iter().flat_map(move |x| {
-                [-1.0, 1.0].into_iter().flat_map(move |y| {
-                    [-1.0, 1.0]
-                        .into_iter()
-                        .map(move |z| (pose * nalgebra::Point3::new(x * half.x, y * half.y, z * half.z)).z)
-                })
-            })
+        .map(|(_, pose, half)| {
+            // A box's lowest corner: each half extent along its axis' share of the vertical.
+            let r = pose.rotation.to_rotation_matrix();
+            let m = r.matrix();
+            pose.translation.z - (m[(2, 0)].abs() * half.x + m[(2, 1)].abs() * half.y + m[(2, 2)].abs() * half.z)
         })
         .fold(f64::INFINITY, f64::min)
 }
@@ -461,22 +458,17 @@ pub fn plan_motion(
         }
         _ => Vec::new(),
     };
-    let go = |scene: &mut Scene,
-              phase: Phase,
-              chassis: &Isometry3<f64>,
-              pose: &Isometry3<f64>,
-              opening: f64,
-              joints: &mut Joints,
-              holding: bool,
-              held_check: &dyn Fn(f64, f64) -> bool,
-              ignore: &[&str],
-              steps: &mut Vec<Step>|
+    // The arm from `joints` to `goal`, checked, as the next step.
+    let go_to = |scene: &mut Scene,
+                 phase: Phase,
+                 chassis: &Isometry3<f64>,
+                 goal: Joints,
+                 joints: &mut Joints,
+                 holding: bool,
+                 held_check: &dyn Fn(f64, f64) -> bool,
+                 ignore: &[&str],
+                 steps: &mut Vec<Step>|
      -> Result<(), MotionError> {
-        let goal =
-            solve(model, chassis, pose, opening, &limits.joints, joints).map_err(|e| MotionError::Unreachable {
-                phase,
-                reason: e.to_string(),
-            })?;
         let segment = Segment::new(*joints, goal, limits, params.speed_fraction, params.knot_step_s);
         let duration = segment.duration;
         check_segment(
@@ -500,14 +492,36 @@ pub fn plan_motion(
         });
         Ok(())
     };
+    let go = |scene: &mut Scene,
+              phase: Phase,
+              chassis: &Isometry3<f64>,
+              pose: &Isometry3<f64>,
+              opening: f64,
+              joints: &mut Joints,
+              holding: bool,
+              held_check: &dyn Fn(f64, f64) -> bool,
+              ignore: &[&str],
+              steps: &mut Vec<Step>|
+     -> Result<(), MotionError> {
+        let goal =
+            solve(model, chassis, pose, opening, &limits.joints, joints).map_err(|e| MotionError::Unreachable {
+                phase,
+                reason: e.to_string(),
+            })?;
+        go_to(scene, phase, chassis, goal, joints, holding, held_check, ignore, steps)
+    };
     let always = |_: f64, _: f64| true;
     // Jaws left touching a localized stone (one just put back, whose model lies a little off
     // where the jaws let it go; a look that could not rise): first straight up until the
     // gripper's lowest corner clears the stones' tops, those stones left out of that rise
     // alone, for the machine is in them already. The pose risen to must be clear of all.
     let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
-    let stuck = stones_touched(model, scene, world_from_chassis_now, &joints, params.clearance);
-    if picking && !stuck.is_empty() {
+    let stuck = if picking {
+        stones_touched(model, scene, world_from_chassis_now, &joints, params.clearance)
+    } else {
+        Vec::new()
+    };
+    if !stuck.is_empty() {
         let gripper = model.forward(world_from_chassis_now, &joints).world_from_gripper;
         let ignore: Vec<&str> = stuck.iter().map(String::as_str).collect();
         let top = stuck
@@ -546,40 +560,26 @@ pub fn plan_motion(
                 ..from
             })
         });
-        let goals: Vec<Joints> = straight.collect::<Vec<_>>().into_iter().chain(boom_raises).collect();
+        let mut goals: Vec<Joints> = straight.collect();
+        goals.extend(boom_raises);
         let freed = goals.into_iter().any(|goal| {
             if let Some(hit) = gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[]) {
                 last_why = format!("risen, the {hit}");
                 return false;
             }
-            let segment = Segment::new(joints, goal, limits, params.speed_fraction, params.knot_step_s);
-            let checked = check_segment(
-                model,
-                world_from_chassis_now,
-                limits,
-                params,
+            go_to(
                 scene,
-                &segment,
-                None,
+                Phase::PreGrasp,
+                world_from_chassis_now,
+                goal,
+                &mut joints,
+                false,
+                &always,
                 &ignore,
-                |_| true,
-                ground,
-            );
-            match checked {
-                Ok(()) => {
-                    joints = goal;
-                    steps.push(Step::Arm {
-                        phase: Phase::PreGrasp,
-                        segment,
-                        world_from_chassis: *world_from_chassis_now,
-                    });
-                    true
-                }
-                Err(e) => {
-                    last_why = format!("on the way up: {e}");
-                    false
-                }
-            }
+                &mut steps,
+            )
+            .map_err(|e| last_why = format!("on the way up: {e}"))
+            .is_ok()
         });
         if !freed {
             return Err(MotionError::Segment {

@@ -20,6 +20,7 @@ use cairn_sim::world::SimWorld;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{SiteConfig, StonePreset};
 use nalgebra::{Isometry3, Point3};
+use parry3d::shape::ConvexPolyhedron;
 
 /// The arm's pose at the start of each motion: the jaws out ahead, off the ground.
 const START: Joints = Joints {
@@ -46,6 +47,18 @@ fn ground_and(shape: &cairn_sim::stones::StoneShape, world_from_stone: &Isometry
         cloud.push(world_from_stone * sample.0);
     }
     cloud
+}
+
+/// The stone to move as the motion planner sees it, its hull `hull`.
+fn motion_stone<'a>(stone: &'a StoneToMove, hull: &'a ConvexPolyhedron) -> MotionStone<'a> {
+    MotionStone {
+        id: &stone.id,
+        hull,
+        radius: stone.mesh.radius(),
+        mass: stone.mass,
+        mass_std_dev: stone.mass_std_dev,
+        inertia: stone.inertia,
+    }
 }
 
 /// The grasp problem of moving `stone` (to `place`, or up to scan), the chassis at the origin.
@@ -116,14 +129,7 @@ fn a_pick_and_place_plans_into_segments_the_twin_accepts() {
         let problem = problem_from_origin(&stone, Some(place), &model, &site, &params, start);
         let (grasps, _) = plan_grasps(&problem, &mut scene).unwrap();
         let hull = hull_of(&shape.mesh).unwrap();
-        let held = MotionStone {
-            id: &shape.id,
-            hull: &hull,
-            radius: shape.mesh.radius(),
-            mass: stone.mass,
-            mass_std_dev: stone.mass_std_dev,
-            inertia: stone.inertia,
-        };
+        let held = motion_stone(&stone, &hull);
         let phases = Phase::ALL;
         // The best grasp whose whole motion plans (a grasp may hold and reach at both ends and
         // still have no free path between them).
@@ -279,14 +285,7 @@ fn rise_out_of_a_put_back_stone(site: &SiteConfig, model: &MachineModel, start: 
             continue;
         };
         let hull = hull_of(&shape.mesh).unwrap();
-        let moved = MotionStone {
-            id: &shape.id,
-            hull: &hull,
-            radius: shape.mesh.radius(),
-            mass: stone.mass,
-            mass_std_dev: stone.mass_std_dev,
-            inertia: stone.inertia,
-        };
+        let moved = motion_stone(&stone, &hull);
         let phases = [Phase::PreGrasp, Phase::Grasp, Phase::Lift];
         let motion = |stones: &[LocalizedStone], grasp| {
             let mut scene = Scene::new(&cloud, stones, Some(&target), params.own_points_margin);
