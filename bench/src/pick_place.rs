@@ -17,7 +17,7 @@ use std::time::Instant;
 use cairn_geometry::Joints;
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
+use cairn_grasp_planner::plan::{plan_flip, plan_grasp, plan_motion};
 use cairn_protocol::grasp_plan::{
     GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspRequest, PlanMotionRequest, back_out,
 };
@@ -247,19 +247,31 @@ const YARD_CHOICES: usize = 8;
 /// Stone `i` as it lies now, moved to `spot`: the same orientation (it lay stable so), its
 /// lowest point 2 cm above the terrain there.
 fn laid_down_at(twin: &Twin, inventory: &Inventory, i: usize, spot: [f64; 2]) -> Option<Isometry3<f64>> {
-    let world_from_stone = world_from_model(twin, inventory, i)?;
+    let rotation = world_from_model(twin, inventory, i)?.rotation;
+    resting_at(twin, inventory, i, spot, rotation)
+}
+
+/// Stone `i` turned to `rotation` (model frame in the world) at `spot`, its lowest point 2 cm
+/// above the terrain there.
+fn resting_at(
+    twin: &Twin,
+    inventory: &Inventory,
+    i: usize,
+    spot: [f64; 2],
+    rotation: UnitQuaternion<f64>,
+) -> Option<Isometry3<f64>> {
     let model_from_true = inventory.true_from_model[i].inverse();
     let lowest = twin.world.stones[i]
         .shape
         .mesh
         .vertices
         .iter()
-        .map(|v| (world_from_stone.rotation * (model_from_true * v)).z)
+        .map(|v| (rotation * (model_from_true * v)).z)
         .fold(f64::INFINITY, f64::min);
     let z = twin.world.terrain.height_at(spot[0], spot[1]) + 0.02 - lowest;
     Some(Isometry3::from_parts(
         nalgebra::Translation3::new(spot[0], spot[1], z),
-        world_from_stone.rotation,
+        rotation,
     ))
 }
 
@@ -341,20 +353,7 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
         model: MachineModel::new(site.machine.clone()),
         limits: site.limits.joints.clone(),
     };
-    // The map covers the stock, the wall and the machine between them.
-    let stock = site.sim.stock_area_centre;
-    let radius = site.sim.stock_area_radius + 1.0;
-    let wall = config.design.world_from_design.translation;
-    let area = [
-        [
-            (stock[0] - radius).min(wall[0] - 4.0),
-            (stock[0] + radius).max(wall[0] + 4.0),
-        ],
-        [
-            (stock[1] - radius).min(wall[1] - 4.0),
-            (stock[1] + radius).max(wall[1] + 4.0),
-        ],
-    ];
+    let area = mapped_area(site, &config.design);
     let mut outcome = PickPlaceOutcome {
         available: inventory.models.len(),
         ..Default::default()
@@ -513,6 +512,151 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
         .fold(0.0, f64::max);
     outcome.wall_s = started.elapsed().as_secs_f64();
     Ok(outcome)
+}
+
+/// The map covers the stock, the wall and the machine between them: x and y ranges.
+fn mapped_area(site: &SiteConfig, design: &Design) -> [[f64; 2]; 2] {
+    let stock = site.sim.stock_area_centre;
+    let radius = site.sim.stock_area_radius + 1.0;
+    let wall = design.world_from_design.translation;
+    [
+        [
+            (stock[0] - radius).min(wall[0] - 4.0),
+            (stock[0] + radius).max(wall[0] + 4.0),
+        ],
+        [
+            (stock[1] - radius).min(wall[1] - 4.0),
+            (stock[1] + radius).max(wall[1] + 4.0),
+        ],
+    ]
+}
+
+/// A flip run on the twin: the stone, how it went, how far it tipped, and where it came to
+/// rest each time.
+#[derive(Debug, Clone, Default)]
+pub struct FlipAttempt {
+    pub stone_id: String,
+    /// `flipped` (tipped, then placed turned over), or why not: `plan_flip_<code>`, `tip_<…>`
+    /// or `place_<…>` (the outcome of that leg as `Attempt::outcome` says it).
+    pub outcome: String,
+    pub detail: String,
+    /// How far the tip was planned to tilt it, degrees.
+    pub tilt_deg: f64,
+    /// The stone at rest after the tip against the rest pose planned, m and degrees.
+    pub tip_rest_error: Option<(f64, f64)>,
+    /// The stone at rest on its place against the place, m and degrees.
+    pub place_rest_error: Option<(f64, f64)>,
+    /// Rest poses `plan_flip` tried, and its time, s.
+    pub tried: u32,
+    pub plan_flip_s: f64,
+}
+
+/// Flips on the twin: each of the `count` stones nearest the machine has its place turned
+/// upside down in the yard (`beside_the_machine`'s spots), which no grasp reaches as it lies;
+/// `plan_flip` says where to tip it, the tip runs (as `place_one` runs a placement), and the
+/// stone is then placed from where it came to rest. The twin's truth is the perception.
+pub fn flip_on_twin(site: &SiteConfig, count: usize) -> anyhow::Result<(Vec<FlipAttempt>, BTreeSet<Collision>)> {
+    let config = beside_the_machine(site, count, 0, 0)?;
+    let (mut twin, _) = Twin::new(site, 20.0)?;
+    let inventory = inventory(&twin, site.inventory.density())?;
+    let keep_out = keep_out(&config.design);
+    let area = mapped_area(site, &config.design);
+    let phases = MotionPhase::ALL.to_vec();
+    let mut collisions = BTreeSet::new();
+    let here = twin.world.world_from_chassis.translation.vector;
+    let mut order: Vec<(f64, usize)> = (0..inventory.models.len())
+        .filter_map(|i| {
+            let p = twin.world.stone_pose(i)?.translation.vector;
+            Some(((p.x - here.x).hypot(p.y - here.y), i))
+        })
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let over = UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), std::f64::consts::PI);
+    let mut attempts = Vec::new();
+    for (&(_, i), spot) in order.iter().zip(&config.yard).take(count) {
+        let stone_id = inventory.models[i].stone_id.clone();
+        let mut attempt = FlipAttempt {
+            stone_id: stone_id.clone(),
+            ..FlipAttempt::default()
+        };
+        let (Some(lying), Some(target)) = (
+            world_from_model(&twin, &inventory, i),
+            world_from_model(&twin, &inventory, i)
+                .and_then(|now| resting_at(&twin, &inventory, i, *spot, over * now.rotation)),
+        ) else {
+            continue;
+        };
+        let map = map_now(&twin, area)?;
+        let request = PlanGraspRequest {
+            subject: GraspSubject::Model {
+                model: Box::new(inventory.models[i].clone()),
+                world_from_stone: pose_from_isometry(&lying),
+            },
+            world_from_stone_place: Some(pose_from_isometry(&target)),
+            map: map.clone(),
+            obstacles: obstacles_but(&twin, &inventory, i),
+            keep_out: keep_out.clone(),
+            start: joints_now(&twin),
+            world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+            held: false,
+            stations: Vec::new(),
+        };
+        let t = Instant::now();
+        let flip = plan_flip(&request, site);
+        attempt.plan_flip_s = t.elapsed().as_secs_f64();
+        let flip = match flip {
+            Ok(flip) => flip,
+            Err(e) => {
+                attempt.outcome = format!("plan_flip_{}", code_of(&e));
+                attempt.detail = e.to_string();
+                attempts.push(attempt);
+                continue;
+            }
+        };
+        attempt.tilt_deg = flip.tilt_deg;
+        attempt.tried = flip.tried;
+        let rest = isometry_from_pose("world_from_stone_rest", &flip.world_from_stone_rest)?;
+        let tip = place_one(
+            &mut twin,
+            &inventory,
+            "tip",
+            std::iter::once((stone_id.clone(), flip.world_from_stone_rest)),
+            &map,
+            &keep_out,
+            &phases,
+            site,
+            &mut collisions,
+        )?;
+        attempt.tip_rest_error = world_from_model(&twin, &inventory, i).map(|now| pose_error(&now, &rest));
+        if tip.outcome != "placed" {
+            attempt.outcome = format!("tip_{}", tip.outcome);
+            attempt.detail = tip.detail;
+            attempts.push(attempt);
+            continue;
+        }
+        // Regrasped from where it came to rest, as the sequencer refines it there.
+        let map = map_now(&twin, area)?;
+        let placed = place_one(
+            &mut twin,
+            &inventory,
+            "turned",
+            std::iter::once((stone_id.clone(), pose_from_isometry(&target))),
+            &map,
+            &keep_out,
+            &phases,
+            site,
+            &mut collisions,
+        )?;
+        attempt.place_rest_error = placed.rest_error;
+        attempt.outcome = if placed.outcome == "placed" {
+            "flipped".into()
+        } else {
+            format!("place_{}", placed.outcome)
+        };
+        attempt.detail = placed.detail;
+        attempts.push(attempt);
+    }
+    Ok((attempts, collisions))
 }
 
 /// Tries the ranked placements in order until one has a grasp and a motion, then runs it on

@@ -13,7 +13,10 @@
 //!   the ranked alternatives when one cannot be grasped) `plan_grasp` and `plan_motion`; the
 //!   motion run; the stone let settle; its pose refined from the map mapping publishes after
 //!   it; the placement journalled. Repeat. A stone whose grasp does not hold (the jaws open
-//!   and back out) is set aside for the rest of the run.
+//!   and back out) is set aside for the rest of the run. When no placement offered can be
+//!   grasped and one was refused `needs_flip`, its stone is tipped onto another face beside
+//!   where it lies (`grasp-planner/rpc/plan_flip`, at most `FLIPS_PER_STONE` times), its pose
+//!   refined there, and the build plans again.
 //! - **Stopped**, saying why: `wall_complete`, `no_candidate` (nothing fits), `inventory_empty`,
 //!   or a failure's code (the machine's alert, `mapping_silent`, a service's refusal...). The
 //!   recoveries of issue #13's second item (relocalise, rescan, replan) are not yet here: a
@@ -31,8 +34,8 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
-    ChassisStation, GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply,
-    PlanMotionRequest,
+    ChassisStation, GraspSubject, MotionPhase, MotionStep, PlanFlipReply, PlanGraspReply, PlanGraspRequest,
+    PlanMotionReply, PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -80,6 +83,9 @@ const HELD_PHASES: [MotionPhase; 5] = [
     MotionPhase::Release,
     MotionPhase::Retreat,
 ];
+/// A stone is tipped onto another face at most this often in a run: each flip is a pick and a
+/// put-down, and a stone that still fits nowhere after two is left where it lies.
+const FLIPS_PER_STONE: u32 = 2;
 /// Free spots tried for a stone put down off the stock, nearest the wall first.
 const SPOTS_TRIED: usize = 6;
 /// A stone put down is let go this far above where it lay on the ground, m, the lowest that
@@ -142,6 +148,8 @@ pub struct Sequencer<'a> {
     state: MissionState,
     /// Stones the build gave up on in this run (a grasp that did not hold).
     set_aside: Vec<String>,
+    /// Flips tried per stone this run (at most `FLIPS_PER_STONE`).
+    flips: BTreeMap<String, u32>,
     /// Where the machine stood clear in this run (the survey, each pick), newest last: the
     /// grasp planner tries them beside the stations it searches.
     stations: Vec<ChassisStation>,
@@ -225,6 +233,10 @@ fn ground_height(map: &[[f32; 3]], at: [f64; 2], radius: f64) -> Option<f64> {
     Some(heights[heights.len() * 9 / 10])
 }
 
+/// Why a grasp and motion were not found: `plan_grasp`'s refusal code, or none when grasps
+/// were found and no motion for any.
+type NoMotion = Option<RpcCode>;
+
 /// A stone in the jaws: its model where it hangs, the newest map, the chassis, the joints.
 type Hanging = (StoneModel, PointCloud, Pose, JointState);
 
@@ -271,6 +283,7 @@ impl<'a> Sequencer<'a> {
             params,
             counts: BTreeMap::new(),
             set_aside: Vec::new(),
+            flips: BTreeMap::new(),
             stations: Vec::new(),
             state: MissionState {
                 step: MissionStep::Idle,
@@ -748,6 +761,8 @@ impl<'a> Sequencer<'a> {
             };
             // Every other stone whose pose is known is an obstacle: the stock and the wall.
             let mut placement_made = None;
+            // Placements no grasp reaches with the stone as it lies: a flip may fix them.
+            let mut to_flip = Vec::new();
             for placement in std::iter::once(&plan.best).chain(&plan.alternatives) {
                 let Some(model) = candidates.iter().find(|m| m.stone_id == placement.stone_id) else {
                     continue;
@@ -762,17 +777,39 @@ impl<'a> Sequencer<'a> {
                     .motion_for(model, placement.world_from_stone, &map, &obstacles, chassis, false)
                     .await
                 {
-                    Ok(Some((steps, opening))) => {
+                    Ok(Ok((steps, opening))) => {
                         placement_made = Some((model.stone_id.clone(), placement.world_from_stone, steps, opening));
                         break;
                     }
-                    Ok(None) => {
+                    Ok(Err(code)) => {
                         self.count("no_grasp");
+                        if code == Some(RpcCode::NeedsFlip) {
+                            to_flip.push((model.clone(), placement.world_from_stone, obstacles));
+                        }
                     }
                     Err(stop) => return Ok(Err(stop)),
                 }
             }
             let Some((stone, planned, steps, approach_opening)) = placement_made else {
+                // The best placement that needs its stone turned over: tip it onto another
+                // face beside where it lies, and plan again from there.
+                let mut flipped = false;
+                for (model, place, obstacles) in &to_flip {
+                    if self.flips.get(&model.stone_id).copied().unwrap_or(0) >= FLIPS_PER_STONE {
+                        continue;
+                    }
+                    match self.flip(model, *place, &map, obstacles, chassis).await? {
+                        Ok(true) => {
+                            flipped = true;
+                            break;
+                        }
+                        Ok(false) => {}
+                        Err(stop) => return Ok(Err(stop)),
+                    }
+                }
+                if flipped {
+                    continue;
+                }
                 return Ok(Ok(Stopped::new(
                     "no_candidate",
                     "no placement the wall planner offered can be grasped and moved",
@@ -801,6 +838,123 @@ impl<'a> Sequencer<'a> {
                 return Ok(Err(stop));
             }
         }
+    }
+
+    /// Tips `model`'s stone onto another face beside where it lies, for its placement at
+    /// `place` that no grasp reaches with the stone as it lies (`needs_flip`): `plan_flip` says
+    /// where, a grasp and motion put it down there, it settles, its pose is refined where it
+    /// came to rest and its model journalled there. True once it lies on its new face; false
+    /// when no flip was planned or moved (counted, `flip_<code>`, `flip_no_motion`).
+    async fn flip(
+        &mut self,
+        model: &StoneModel,
+        place: Pose,
+        map: &PointCloud,
+        obstacles: &[StoneModel],
+        chassis: Pose,
+    ) -> Result<Result<bool, Stopped>, SequencerError> {
+        let stone = model.stone_id.clone();
+        *self.flips.entry(stone.clone()).or_insert(0) += 1;
+        let Some(world_from_stone) = model.world_from_stone else {
+            return Ok(Ok(false));
+        };
+        self.publish(
+            MissionStep::Planning,
+            Some(&stone),
+            format!("planning a flip of {stone}"),
+        )
+        .await;
+        let start = match self.link.joints_now().await {
+            Ok(start) => start,
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        let request = PlanGraspRequest {
+            subject: GraspSubject::Model {
+                model: Box::new(model.clone()),
+                world_from_stone,
+            },
+            world_from_stone_place: Some(place),
+            map: map.clone(),
+            obstacles: obstacles.to_vec(),
+            keep_out: footprint_keep_out(&self.design).into_iter().collect(),
+            start,
+            world_from_chassis: chassis,
+            held: false,
+            stations: self.stations.clone(),
+        };
+        let flip: PlanFlipReply = match call(
+            self.node,
+            ServiceName::GraspPlanner,
+            RpcMethod::PlanFlip,
+            request,
+            PLAN_TIMEOUT,
+        )
+        .await
+        {
+            Ok(reply) => reply.body,
+            Err(e @ CallError::Refused { .. }) => {
+                let code = e.code().map_or("no_answer", |c| c.as_str()).to_string();
+                self.count(&format!("flip_{code}"));
+                self.event("flip_refused", Some(&stone), &e.to_string())?;
+                return Ok(Ok(false));
+            }
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        let rest = flip.world_from_stone_rest;
+        let (steps, opening) = match self.motion_for(model, rest, map, obstacles, chassis, false).await {
+            Ok(Ok(motion)) => motion,
+            Ok(Err(_)) => {
+                self.count("flip_no_motion");
+                return Ok(Ok(false));
+            }
+            Err(stop) => return Ok(Err(stop)),
+        };
+        self.publish(
+            MissionStep::Placing,
+            Some(&stone),
+            format!(
+                "tipping {stone} {:.0}° onto another face ({:.0}° left to its place)",
+                flip.tilt_deg, flip.tilt_left_deg
+            ),
+        )
+        .await;
+        if let Err(e) = self.link.execute(&steps).await {
+            self.count(&format!("motion_{}", e.code()));
+            self.event("motion_failed", Some(&stone), &e.to_string())?;
+            if !e.not_held() {
+                return Ok(Err(e.stop()));
+            }
+            if let Err(e) = back_out(&mut self.link, &steps, opening).await {
+                return Ok(Err(e.stop()));
+            }
+            self.set_aside.push(stone);
+            return Ok(Ok(false));
+        }
+        if let Err(e) = self.link.wait_site(SETTLE_S).await {
+            return Ok(Err(e.stop()));
+        }
+        self.publish(
+            MissionStep::Refining,
+            Some(&stone),
+            format!("refining {stone} on its new face"),
+        )
+        .await;
+        let mut at_rest = model.clone();
+        at_rest.world_from_stone = Some(rest);
+        // Dropped onto a new face it may rock or roll: any fit the map confirms is taken.
+        let (at_rest, refinement) = self.refined(at_rest, f64::INFINITY, "its flip").await;
+        let now = self.node.now_ns();
+        let detail = format!(
+            "tipped {:.0}° ({:.0}° left to its place, {} rest poses tried): {refinement}",
+            flip.tilt_deg, flip.tilt_left_deg, flip.tried
+        );
+        self.journal.commit(|c| {
+            c.put_model(now, &at_rest)?;
+            c.event(now, "flipped", Some(&stone), &detail)?;
+            Ok(())
+        })?;
+        self.count("flipped");
+        Ok(Ok(true))
     }
 
     /// After `model`'s stone was let go at `planned`: it settles, its pose is refined in the
@@ -1043,11 +1197,11 @@ impl<'a> Sequencer<'a> {
                 let at_spot = Translation3::from(up * rise) * moved;
                 let place = pose_from_isometry(&at_spot);
                 match self.motion_for(&hanging, place, &map, &obstacles, chassis, true).await {
-                    Ok(Some((steps, _))) => {
+                    Ok(Ok((steps, _))) => {
                         motion = Some((steps, place));
                         break;
                     }
-                    Ok(None) => {}
+                    Ok(Err(_)) => {}
                     Err(stop) => return Ok(Err(stop)),
                 }
             }
@@ -1118,11 +1272,11 @@ impl<'a> Sequencer<'a> {
                 .motion_for(&hanging, placement.world_from_stone, &map, &obstacles, chassis, true)
                 .await
             {
-                Ok(Some((steps, _))) => {
+                Ok(Ok((steps, _))) => {
                     found = Some((placement.world_from_stone, steps));
                     break;
                 }
-                Ok(None) => self.count("from_jaws_no_grasp"),
+                Ok(Err(_)) => self.count("from_jaws_no_grasp"),
                 Err(stop) => return Ok(Err(stop)),
             }
         }
@@ -1154,8 +1308,8 @@ impl<'a> Sequencer<'a> {
     }
 
     /// The steps of a grasp and motion that move `model` to `place`, the first of the ranked
-    /// grasps whose motion plans, with the gap its jaws approach with; none when no grasp has
-    /// one.
+    /// grasps whose motion plans, with the gap its jaws approach with; when no grasp has one,
+    /// `plan_grasp`'s refusal code (none: grasps, but no motion for any).
     async fn motion_for(
         &mut self,
         model: &StoneModel,
@@ -1164,9 +1318,9 @@ impl<'a> Sequencer<'a> {
         obstacles: &[StoneModel],
         world_from_chassis: Pose,
         held: bool,
-    ) -> Result<Option<(Vec<MotionStep>, f64)>, Stopped> {
+    ) -> Result<Result<(Vec<MotionStep>, f64), NoMotion>, Stopped> {
         let Some(world_from_stone) = model.world_from_stone else {
-            return Ok(None);
+            return Ok(Err(None));
         };
         let start = self.link.joints_now().await.map_err(|e| e.stop())?;
         let subject = GraspSubject::Model {
@@ -1195,7 +1349,7 @@ impl<'a> Sequencer<'a> {
             Ok(reply) => reply.body,
             Err(e @ CallError::Refused { .. }) => {
                 tracing::info!(stone = %model.stone_id, "no grasp: {e}");
-                return Ok(None);
+                return Ok(Err(e.code().cloned()));
             }
             Err(e) => return Err(e.stop()),
         };
@@ -1222,12 +1376,12 @@ impl<'a> Sequencer<'a> {
             )
             .await;
             match motion {
-                Ok(reply) => return Ok(Some((reply.body.steps, opening))),
+                Ok(reply) => return Ok(Ok((reply.body.steps, opening))),
                 Err(e @ CallError::Refused { .. }) => tracing::info!(stone = %model.stone_id, "no motion: {e}"),
                 Err(e) => return Err(e.stop()),
             }
         }
-        Ok(None)
+        Ok(Err(None))
     }
 }
 

@@ -1,7 +1,9 @@
 //! The grasp planner's rpcs: `grasp-planner/rpc/plan_grasp` (the best grasp of a stone and
 //! ranked alternatives, valid at the pick and at the place) and `grasp-planner/rpc/plan_motion`
 //! (the arm's trajectories and the gripper's commands from the joints now through a grasp's
-//! phases). Both are stateless: everything the planner needs comes in the request.
+//! phases), and `grasp-planner/rpc/plan_flip` (for a stone `plan_grasp` refused `needs_flip`:
+//! where to tip it first, and the grasps of both legs). All are stateless: everything the
+//! planner needs comes in the request.
 //!
 //! Every size is bounded (`MAX_*`), checked by `check()` with the field's name, before any work.
 
@@ -19,6 +21,9 @@ impl Message for PlanGraspRequest {
 }
 impl Message for PlanGraspReply {
     const SCHEMA: &'static str = "cairn.PlanGraspReply/1";
+}
+impl Message for PlanFlipReply {
+    const SCHEMA: &'static str = "cairn.PlanFlipReply/1";
 }
 impl Message for PlanMotionRequest {
     const SCHEMA: &'static str = "cairn.PlanMotionRequest/1";
@@ -156,6 +161,27 @@ pub struct PlanGraspReply {
     /// The best first.
     pub grasps: Vec<PlannedGrasp>,
     /// Where the planner's time went.
+    #[serde(default)]
+    pub timings: PlanTimings,
+}
+
+/// `plan_flip`'s reply (its request is `plan_grasp`'s, for a stone lying, with its place):
+/// the stone is first tipped onto another face beside where it lies, then regrasped there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct PlanFlipReply {
+    /// Where the stone is to rest after the tip.
+    pub world_from_stone_rest: Pose,
+    /// How far the tip tilts it, and how far its place still tilts it from there, degrees.
+    pub tilt_deg: f64,
+    pub tilt_left_deg: f64,
+    /// The grasps that put it down there from where it lies, the best first …
+    pub put_down: Vec<PlannedGrasp>,
+    /// … and those that then take it from there to its place, the machine where the best of
+    /// `put_down` leaves it.
+    pub then: Vec<PlannedGrasp>,
+    /// Rest poses tried (a face at a spot).
+    pub tried: u32,
     #[serde(default)]
     pub timings: PlanTimings,
 }

@@ -417,6 +417,9 @@ pub enum RpcMethod {
     PlanGrasp,
     /// grasp planner: the arm's trajectories and gripper commands for a planned grasp.
     PlanMotion,
+    /// grasp planner: for a stone no grasp takes to its place as it lies, where to tip it
+    /// first and the grasps of both legs.
+    PlanFlip,
     /// wall planner: the next stone and its pose.
     PlanNext,
 }
@@ -430,6 +433,7 @@ impl RpcMethod {
             RpcMethod::BuildModel => "build_model",
             RpcMethod::PlanGrasp => "plan_grasp",
             RpcMethod::PlanMotion => "plan_motion",
+            RpcMethod::PlanFlip => "plan_flip",
             RpcMethod::PlanNext => "plan_next",
         }
     }

@@ -817,6 +817,9 @@ pub enum RpcCode {
     /// grasp-planner: grasps hold the stone where it lies but none fits at the place: put it
     /// down on another face and regrasp.
     NeedsFlip,
+    /// grasp-planner `plan_flip`: no face of the stone, at no spot beside it, has a grasp
+    /// that tips it there and another that then takes it to its place.
+    NoFlip,
     /// grasp-planner `plan_motion`: a segment of the arm's path (with the held stone) would
     /// touch the map or a stone, or the stone would slip on it; the message names the phase.
     NoCollisionFreePath,
@@ -850,6 +853,7 @@ impl RpcCode {
             RpcCode::NoCollisionFreeGrasp => "no_collision_free_grasp",
             RpcCode::NoForceClosure => "no_force_closure",
             RpcCode::NeedsFlip => "needs_flip",
+            RpcCode::NoFlip => "no_flip",
             RpcCode::NoCollisionFreePath => "no_collision_free_path",
             RpcCode::NoCandidate => "no_candidate",
             RpcCode::WallComplete => "wall_complete",
@@ -859,7 +863,7 @@ impl RpcCode {
     }
 
     /// Every code this build knows, for the docs and the tests.
-    pub const KNOWN: [RpcCode; 20] = [
+    pub const KNOWN: [RpcCode; 21] = [
         RpcCode::BadRequest,
         RpcCode::Busy,
         RpcCode::NotReady,
@@ -876,6 +880,7 @@ impl RpcCode {
         RpcCode::NoCollisionFreeGrasp,
         RpcCode::NoForceClosure,
         RpcCode::NeedsFlip,
+        RpcCode::NoFlip,
         RpcCode::NoCollisionFreePath,
         RpcCode::NoCandidate,
         RpcCode::WallComplete,

@@ -113,6 +113,7 @@ wire_props! {
     cases: 8;
     plan_grasp_request: crate::grasp_plan::PlanGraspRequest,
     plan_grasp_reply: crate::grasp_plan::PlanGraspReply,
+    plan_flip_reply: crate::grasp_plan::PlanFlipReply,
     plan_motion_request: crate::grasp_plan::PlanMotionRequest,
     plan_motion_reply: crate::grasp_plan::PlanMotionReply,
     plan_next_request: PlanNextRequest,

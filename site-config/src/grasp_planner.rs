@@ -104,6 +104,23 @@ pub struct GraspPlannerParams {
     /// over the generator's tallest boulders, 1.1 m, with room for the jaws' tips). The walk
     /// is checked for the chassis alone; what hangs from the arm must pass over the stones.
     pub carry_height: f64,
+    /// A flip tips the stone onto one of its faces: those whose support (the hull within this
+    /// of the face's plane, m, default 0.01) …
+    pub flip_support_depth: f64,
+    /// … holds the centre of mass at least this far inside, m (default 0.03).
+    pub flip_support_margin: f64,
+    /// Faces that tilt the stone less than this from how it lies are not a flip, degrees
+    /// (default 20).
+    pub flip_min_tilt_deg: f64,
+    /// The tipped stone is let go with its lowest point this high over the ground, m
+    /// (default 0.05: over the map's ground noise).
+    pub flip_drop: f64,
+    /// Each face is tried where the stone lies, then this far off and twice as far, in eight
+    /// directions, m (default 1.0).
+    pub flip_spot_offset: f64,
+    /// The most rest poses (a face at a spot) a flip tries, each up to two grasp plans
+    /// (default 48): a bound on its planning time.
+    pub flip_max_tries: usize,
 }
 
 impl Default for GraspPlannerParams {
@@ -142,6 +159,12 @@ impl Default for GraspPlannerParams {
             retreat_distance: 1.0,
             lift_height: 0.5,
             carry_height: 1.4,
+            flip_support_depth: 0.01,
+            flip_support_margin: 0.03,
+            flip_min_tilt_deg: 20.0,
+            flip_drop: 0.05,
+            flip_spot_offset: 1.0,
+            flip_max_tries: 48,
         }
     }
 }
@@ -234,6 +257,17 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("retreat_distance"), self.retreat_distance, 0.0, 3.0);
         p.in_range(&f("lift_height"), self.lift_height, 0.0, 5.0);
         p.in_range(&f("carry_height"), self.carry_height, 0.0, 10.0);
+        p.in_range(&f("flip_support_depth"), self.flip_support_depth, 0.0, 0.2);
+        p.in_range(&f("flip_support_margin"), self.flip_support_margin, 0.0, 0.5);
+        p.in_range(&f("flip_min_tilt_deg"), self.flip_min_tilt_deg, 0.0, 180.0);
+        p.in_range(&f("flip_drop"), self.flip_drop, 0.0, 0.5);
+        p.in_range(&f("flip_spot_offset"), self.flip_spot_offset, 0.0, 10.0);
+        if !(1..=1000).contains(&self.flip_max_tries) {
+            p.add(
+                f("flip_max_tries"),
+                format!("must lie in 1..=1000, found {}", self.flip_max_tries),
+            );
+        }
     }
 }
 

@@ -154,12 +154,14 @@ async fn malformed_input_is_rejected_counted_and_the_service_goes_on() -> Result
         .find(|i| i.key == input)
         .context("no stats for the trajectory key")?;
     assert_eq!((stats.accepted, stats.rejected), (1, 2), "{stats:?}");
-    assert!(
-        probe::alive_now(&session, &keys, EVENT_TIMEOUT)
-            .await?
-            .iter()
-            .any(|(s, _)| *s == ServiceName::Sim)
-    );
+    // Still alive, as `cairn status` sees it: from a session of its own. (Asked on this
+    // session, which held a liveliness subscriber on the same keys while the test waited for
+    // the sim, the query once came back without the sim's token, in a cold CI run, while the
+    // sim answered pings and had not withdrawn it.)
+    let observer = probe::open_observer(&site.config, &site.machine()).await?;
+    let alive = probe::alive_now(&observer, &keys, EVENT_TIMEOUT).await?;
+    observer.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    assert!(alive.iter().any(|(s, _)| *s == ServiceName::Sim), "{alive:?}");
 
     // A malformed rpc request is an error reply, not silence or a crash.
     let reply = session

@@ -14,6 +14,7 @@ pub mod kinematics;
 pub mod machine_limits;
 pub mod mesh;
 pub mod mesh_io;
+pub mod polygon;
 pub mod registration;
 pub mod segment;
 pub mod voxel_map;

@@ -135,6 +135,8 @@ pub enum GraspError {
         "grasps hold the stone at the pick but none fits at the place: put it down on another face and regrasp ({counts:?})"
     )]
     NeedsFlip { counts: Box<GraspCounts> },
+    #[error("no flip: {detail}")]
+    NoFlip { detail: String },
 }
 
 /// The contacts of two jaw plates closing along `jaw` on a stone, tool point near `centre` with

@@ -2,6 +2,7 @@
 //!
 //! The library holds the algorithms, the node (`cairn serve grasp-planner`) is a thin shell around it.
 
+pub mod flip;
 pub mod grasp;
 pub mod node;
 pub mod plan;

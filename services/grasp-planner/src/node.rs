@@ -1,14 +1,15 @@
 //! The `grasp-planner` node: subscribes to its inputs and serves its rpcs.
 //!
-//! It serves `plan_grasp` and `plan_motion` (stateless: everything a plan needs is in the
+//! It serves `plan_grasp`, `plan_flip` and `plan_motion` (stateless: everything a plan needs is in the
 //! request) and maps the planner's errors to rpc codes.
 
 use std::sync::atomic::Ordering;
 
 use cairn_fabric::{Node, RpcRefusal, ShutdownReason};
-use cairn_protocol::grasp_plan::{PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest};
+use cairn_protocol::codec::Message;
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{PointCloud, RpcCode, StoneModel};
+use cairn_site_config::SiteConfig;
 
 use crate::grasp::GraspError;
 use crate::plan::PlanError;
@@ -48,6 +49,7 @@ impl RpcRefusal for GraspError {
             GraspError::NoCollisionFreeGrasp { .. } => RpcCode::NoCollisionFreeGrasp,
             GraspError::NoForceClosure { .. } => RpcCode::NoForceClosure,
             GraspError::NeedsFlip { .. } => RpcCode::NeedsFlip,
+            GraspError::NoFlip { .. } => RpcCode::NoFlip,
         }
     }
 }
@@ -57,13 +59,34 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     node.subscribe::<PointCloud, _>(&keys.map(), |_| {}).await?;
     node.subscribe::<StoneModel, _>(&keys.stone_models_all(), |_| {})
         .await?;
+    serve_planner(&node, RpcMethod::PlanGrasp, "grasps", crate::plan::plan_grasp).await?;
+    serve_planner(&node, RpcMethod::PlanFlip, "flips", crate::plan::plan_flip).await?;
+    serve_planner(&node, RpcMethod::PlanMotion, "motions", crate::plan::plan_motion).await?;
+    Ok(node.run_until_shutdown().await?)
+}
+
+/// Serves `method` with `plan`, counting `<what>_planned` and `<what>_refused` and timing the
+/// last plan (`last_<what>_ms`).
+async fn serve_planner<Q, R>(
+    node: &Node,
+    method: RpcMethod,
+    what: &str,
+    plan: fn(&Q, &SiteConfig) -> Result<R, PlanError>,
+) -> anyhow::Result<()>
+where
+    Q: Message + Send + 'static,
+    R: Message + Send + 'static,
+{
     let site = node.site().clone();
-    let (planned, refused) = (node.metric("grasps_planned"), node.metric("grasps_refused"));
-    let last_ms = node.metric("last_plan_ms");
-    node.serve_rpc::<PlanGraspRequest, PlanGraspReply, _>(RpcMethod::PlanGrasp, move |_, request| {
+    let (planned, refused) = (
+        node.metric(&format!("{what}_planned")),
+        node.metric(&format!("{what}_refused")),
+    );
+    let last_ms = node.metric(&format!("last_{what}_ms"));
+    node.serve_rpc::<Q, R, _>(method, move |_, request| {
         let started = std::time::Instant::now();
         // The plan takes a while: let the runtime's other tasks (ping, liveliness) go on.
-        let reply = tokio::task::block_in_place(|| crate::plan::plan_grasp(&request.body, &site));
+        let reply = tokio::task::block_in_place(|| plan(&request.body, &site));
         last_ms.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
         match &reply {
             Ok(_) => planned.fetch_add(1, Ordering::Relaxed),
@@ -72,21 +95,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         Ok(reply?)
     })
     .await?;
-    let site = node.site().clone();
-    let (planned, refused) = (node.metric("motions_planned"), node.metric("motions_refused"));
-    let last_ms = node.metric("last_motion_ms");
-    node.serve_rpc::<PlanMotionRequest, PlanMotionReply, _>(RpcMethod::PlanMotion, move |_, request| {
-        let started = std::time::Instant::now();
-        let reply = tokio::task::block_in_place(|| crate::plan::plan_motion(&request.body, &site));
-        last_ms.store(started.elapsed().as_millis() as u64, Ordering::Relaxed);
-        match &reply {
-            Ok(_) => planned.fetch_add(1, Ordering::Relaxed),
-            Err(_) => refused.fetch_add(1, Ordering::Relaxed),
-        };
-        Ok(reply?)
-    })
-    .await?;
-    Ok(node.run_until_shutdown().await?)
+    Ok(())
 }
 
 #[cfg(test)]
@@ -103,6 +112,7 @@ mod tests {
             GraspError::NoCollisionFreeGrasp { counts: counts() }.code(),
             GraspError::NoForceClosure { counts: counts() }.code(),
             GraspError::NeedsFlip { counts: counts() }.code(),
+            GraspError::NoFlip { detail: "x".into() }.code(),
         ];
         assert_eq!(
             codes.iter().map(|c| c.as_str()).collect::<Vec<_>>(),
@@ -111,7 +121,8 @@ mod tests {
                 "unreachable",
                 "no_collision_free_grasp",
                 "no_force_closure",
-                "needs_flip"
+                "needs_flip",
+                "no_flip"
             ]
         );
     }

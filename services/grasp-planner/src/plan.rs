@@ -1,4 +1,4 @@
-//! The entry points of `plan_grasp` and `plan_motion`, shared by the node, the tests and the
+//! The entry points of `plan_grasp`, `plan_flip` and `plan_motion`, shared by the node, the tests and the
 //! benchmark: the request off the wire, checked and turned into the library's types, planned,
 //! and the reply.
 
@@ -8,8 +8,8 @@ use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::ARM;
 use cairn_geometry::mesh::Mesh;
 use cairn_protocol::grasp_plan::{
-    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionStep, PlanGraspReply, PlanGraspRequest,
-    PlanMotionReply, PlanMotionRequest, PlanTimings, PlannedGrasp, RequestProblem,
+    ChassisStation, GraspEndpoint, GraspScoreParts, GraspSubject, MotionStep, PlanFlipReply, PlanGraspReply,
+    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlanTimings, PlannedGrasp, RequestProblem,
 };
 use cairn_protocol::messages::{
     ChassisCommand, GripperAction, GripperCommand, JointState, JointTrajectory, PointCloud, StoneModel, TrajectoryPoint,
@@ -387,9 +387,13 @@ pub fn plan_motion(request: &PlanMotionRequest, site: &SiteConfig) -> Result<Pla
     })
 }
 
-/// Plans `request` on `site`'s machine: the best grasp and its ranked alternatives, or why
-/// there is none.
-pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanGraspReply, PlanError> {
+/// Decodes `request` into the planner's problem on `site`'s machine and runs `plan` on it with
+/// its scene; returns what `plan` made, the chassis pose now and the time spent.
+fn with_problem<T>(
+    request: &PlanGraspRequest,
+    site: &SiteConfig,
+    plan: impl FnOnce(&GraspProblem, &mut Scene) -> Result<T, GraspError>,
+) -> Result<(T, Isometry3<f64>, PlanTimings), PlanError> {
     let started = std::time::Instant::now();
     request.check()?;
     let (stone, obstacles, map, world_from_chassis) = decode_scene(
@@ -445,31 +449,65 @@ pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanG
         stations: &stations,
         params,
     };
-    let (grasps, _) = plan_grasps(&problem, &mut scene)?;
+    let planned = plan(&problem, &mut scene)?;
     let timings = PlanTimings {
         total_s: started.elapsed().as_secs_f64(),
         collision_s: scene.collision_time.as_secs_f64(),
     };
+    Ok((planned, world_from_chassis, timings))
+}
+
+/// A grasp on the wire; its ends' walks counted from the chassis at `world_from_chassis`.
+fn planned_grasp(g: &Grasp, world_from_chassis: &Isometry3<f64>) -> PlannedGrasp {
+    PlannedGrasp {
+        gripper_from_stone: pose_from_isometry(&g.stone_from_gripper.inverse()),
+        contact_width: g.contact_width,
+        approach_opening: g.approach_opening,
+        grip_force: g.grip_force,
+        gripper_contact_centre: g.gripper_contact_centre.coords.into(),
+        utilisation: g.utilisation,
+        pick: endpoint(&g.pick, world_from_chassis),
+        place: g.place.as_ref().map(|p| endpoint(p, &g.pick.world_from_chassis)),
+        score: GraspScoreParts {
+            alignment: g.score.alignment,
+            encompassment: g.score.encompassment,
+            centre: g.score.centre,
+            total: g.score.total,
+        },
+    }
+}
+
+/// Plans `request` on `site`'s machine: the best grasp and its ranked alternatives, or why
+/// there is none.
+pub fn plan_grasp(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanGraspReply, PlanError> {
+    let (grasps, world_from_chassis, timings) =
+        with_problem(request, site, |problem, scene| Ok(plan_grasps(problem, scene)?.0))?;
     Ok(PlanGraspReply {
         timings,
-        grasps: grasps
+        grasps: grasps.iter().map(|g| planned_grasp(g, &world_from_chassis)).collect(),
+    })
+}
+
+/// Plans a flip for `request` (a stone lying, and its place) on `site`'s machine: where to tip
+/// it first, and the grasps of both legs, or why there is none (`no_flip`).
+pub fn plan_flip(request: &PlanGraspRequest, site: &SiteConfig) -> Result<PlanFlipReply, PlanError> {
+    let (flip, world_from_chassis, timings) = with_problem(request, site, crate::flip::plan_flip)?;
+    let then_from = flip
+        .put_down
+        .first()
+        .and_then(|g| g.place.as_ref())
+        .map_or(world_from_chassis, |end| end.world_from_chassis);
+    Ok(PlanFlipReply {
+        world_from_stone_rest: pose_from_isometry(&flip.rest.world_from_stone),
+        tilt_deg: flip.rest.tilt.to_degrees(),
+        tilt_left_deg: flip.rest.tilt_left.to_degrees(),
+        put_down: flip
+            .put_down
             .iter()
-            .map(|g| PlannedGrasp {
-                gripper_from_stone: pose_from_isometry(&g.stone_from_gripper.inverse()),
-                contact_width: g.contact_width,
-                approach_opening: g.approach_opening,
-                grip_force: g.grip_force,
-                gripper_contact_centre: g.gripper_contact_centre.coords.into(),
-                utilisation: g.utilisation,
-                pick: endpoint(&g.pick, &world_from_chassis),
-                place: g.place.as_ref().map(|p| endpoint(p, &g.pick.world_from_chassis)),
-                score: GraspScoreParts {
-                    alignment: g.score.alignment,
-                    encompassment: g.score.encompassment,
-                    centre: g.score.centre,
-                    total: g.score.total,
-                },
-            })
+            .map(|g| planned_grasp(g, &world_from_chassis))
             .collect(),
+        then: flip.then.iter().map(|g| planned_grasp(g, &then_from)).collect(),
+        tried: u32::try_from(flip.tried).unwrap_or(u32::MAX),
+        timings,
     })
 }

@@ -645,20 +645,33 @@ pub fn plan_motion(
     if wants(Phase::PreGrasp) {
         // Above the stone with the jaws as they are, then opened (or narrowed) to the
         // approach's gap there: the machine's jaws keep their gap until told.
-        let pose = back(&pick.world_from_gripper, params.approach_distance);
+        // Back along the tool axis; a tool leaning far (a stone lying tipped over) may have
+        // no room for its wrist there: then half as far along it, else from straight above.
         let opening = joints.gripper;
-        go(
-            scene,
-            Phase::PreGrasp,
-            &chassis,
-            &pose,
-            opening,
-            &mut joints,
-            false,
-            &always,
-            &[],
-            &mut steps,
-        )?;
+        let d = params.approach_distance;
+        let mut reached: Result<(), MotionError> = Err(MotionError::NoPlace);
+        for pose in [
+            back(&pick.world_from_gripper, d),
+            back(&pick.world_from_gripper, d / 2.0),
+            up(&pick.world_from_gripper, d),
+        ] {
+            reached = go(
+                scene,
+                Phase::PreGrasp,
+                &chassis,
+                &pose,
+                opening,
+                &mut joints,
+                false,
+                &always,
+                &[],
+                &mut steps,
+            );
+            if reached.is_ok() {
+                break;
+            }
+        }
+        reached?;
         if (joints.gripper - grasp.approach_opening).abs() > OPENING_TOLERANCE {
             joints.gripper = grasp.approach_opening;
             if let Some(hit) = gripper_hits(model, scene, &chassis, &joints, params.clearance, &[]) {
@@ -821,10 +834,21 @@ pub fn plan_motion(
             // A margin wider than the jaws came in with: the stone, let go, may lean on a jaw
             // as it settles, and the retreat would drag it (at the approach's gap one turned
             // 17° on the wall); fully open, they would reach the stones beside it.
+            // A jaw that would open into the ground or a stone beside (the tool leaning, on a
+            // stone tipped over) opens only to the approach's gap.
             let max = limits.joint("gripper").map_or(grasp.approach_opening, |l| l.max);
-            let release = (grasp.approach_opening + params.opening_margin)
+            let wide = (grasp.approach_opening + params.opening_margin)
                 .min(max)
                 .max(grasp.approach_opening);
+            let opened = Joints {
+                gripper: wide,
+                ..joints
+            };
+            let release = if gripper_hits(model, scene, &chassis, &opened, 0.0, &moved).is_some() {
+                grasp.approach_opening
+            } else {
+                wide
+            };
             steps.push(Step::Gripper {
                 phase: Phase::Release,
                 close: false,
@@ -838,21 +862,38 @@ pub fn plan_motion(
             // came in (a short segment, near straight in space too), then straight up to
             // `retreat_distance` in all, so that the LiDARs see the stone past the plates. The
             // rise is checked against the stone set down too; where it does not check clear,
-            // the jaws stay where the first leg left them.
+            // the jaws stay where the first leg left them. A tool leaning far (a stone tipped
+            // over) may have no room for its wrist to back out along its axis: then half or a
+            // quarter as far along it, else straight up.
             let opening = joints.gripper;
-            let out = back(&place.world_from_gripper, params.approach_distance);
-            go(
-                scene,
-                Phase::Retreat,
-                &chassis,
-                &out,
-                opening,
-                &mut joints,
-                false,
-                &always,
-                &moved,
-                &mut steps,
-            )?;
+            let d = params.approach_distance;
+            let outs = [
+                back(&place.world_from_gripper, d),
+                back(&place.world_from_gripper, d / 2.0),
+                back(&place.world_from_gripper, d / 4.0),
+                up(&place.world_from_gripper, d),
+            ];
+            // Each candidate's error replaces the last: the one returned is the last tried.
+            let mut backed_out: Result<Isometry3<f64>, MotionError> = Err(MotionError::NoPlace);
+            for candidate in outs {
+                backed_out = go(
+                    scene,
+                    Phase::Retreat,
+                    &chassis,
+                    &candidate,
+                    opening,
+                    &mut joints,
+                    false,
+                    &always,
+                    &moved,
+                    &mut steps,
+                )
+                .map(|()| candidate);
+                if backed_out.is_ok() {
+                    break;
+                }
+            }
+            let out = backed_out?;
             let rise = params.retreat_distance - params.approach_distance;
             if rise > 0.01 {
                 // `go` changes the joints and the steps only when the segment checks clear.

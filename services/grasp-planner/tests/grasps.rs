@@ -10,6 +10,7 @@ use common::to_move;
 use cairn_geometry::MachineModel;
 use cairn_geometry::grip::{self, HeldStone, MIN_PATCH_RADIUS, Pads};
 use cairn_geometry::kinematics::{Joints, check_limits};
+use cairn_grasp_planner::flip::plan_flip;
 use cairn_grasp_planner::grasp::{GraspError, GraspProblem, MachineNow, gripper_hits, plan_grasps};
 use cairn_grasp_planner::scene::{LocalizedStone, Scene};
 use cairn_sim::stones::lying_on_flat;
@@ -305,6 +306,109 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
         placed_ok += 1;
     }
     assert!(placed_ok >= 5, "{placed_ok} of {}", shapes.len());
+}
+
+#[test]
+fn a_stone_its_place_turns_over_is_tipped_beside_where_it_lies_then_regrasped_for_it() {
+    let s = setup();
+    let shapes = stones(8, 47);
+    let (mut needs_flip, mut flipped) = (0, 0);
+    for shape in &shapes {
+        let pick = lying_on_flat(&shape.mesh, 6.0, 1.0, 0.4);
+        // Its place: on the ground over there, upside down.
+        let upright = lying_on_flat(&shape.mesh, -4.0, 5.0, 1.0);
+        let over = Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
+        let lowest = shape
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| (upright.rotation * over * v).z)
+            .fold(f64::INFINITY, f64::min);
+        let place = Isometry3::from_parts(
+            nalgebra::Translation3::new(-4.0, 5.0, -lowest),
+            upright.rotation * nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
+        );
+        let target = LocalizedStone {
+            id: shape.id.clone(),
+            world_from_stone: pick,
+            mesh: shape.mesh.clone(),
+        };
+        let mut cloud = map(std::slice::from_ref(&target), [6.0, 1.0], 3.0);
+        cloud.extend(map(&[], [-4.0, 5.0], 3.0));
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            s.params.own_points_margin,
+        );
+        let stone = to_move(shape, pick);
+        let problem = GraspProblem {
+            stone: &stone,
+            world_from_stone_place: Some(place),
+            machine: machine(&s),
+            keep_out: &[],
+            held: false,
+            stations: &[],
+            params: &s.params,
+        };
+        match plan_grasps(&problem, &mut scene) {
+            Err(GraspError::NeedsFlip { .. }) => needs_flip += 1,
+            other => {
+                eprintln!("{}: not a flip: {:?}", shape.id, other.map(|g| g.0.len()));
+                continue;
+            }
+        }
+        let flip = match plan_flip(&problem, &mut scene) {
+            Ok(flip) => flip,
+            Err(e) => {
+                eprintln!("{}: {e}", shape.id);
+                continue;
+            }
+        };
+        let rest = flip.rest.world_from_stone;
+        eprintln!(
+            "{}: tipped {:.0}°, {:.0}° left, {} tried",
+            shape.id,
+            flip.rest.tilt.to_degrees(),
+            flip.rest.tilt_left.to_degrees(),
+            flip.tried
+        );
+        // Tipped onto another face, on the ground beside where it lay, let go just over it.
+        assert!(flip.rest.tilt >= s.params.flip_min_tilt_deg.to_radians());
+        assert!(
+            (rest.translation.vector.xy() - pick.translation.vector.xy()).norm()
+                <= 2.0 * s.params.flip_spot_offset + 1e-9
+        );
+        let bottom = shape
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| (rest * v).z)
+            .fold(f64::INFINITY, f64::min);
+        assert!((bottom - s.params.flip_drop).abs() < 0.02, "{bottom}");
+        // The first leg holds it where it lies and lets it go at the rest pose ...
+        let down = &flip.put_down[0];
+        let at_pick = down.pick.world_from_gripper * down.stone_from_gripper.inverse();
+        assert!((at_pick.translation.vector - pick.translation.vector).norm() < 1e-6);
+        let end = down.place.as_ref().unwrap();
+        check_limits(&end.joints, &s.site.limits.joints).unwrap();
+        let at_rest = end.world_from_gripper * down.stone_from_gripper.inverse();
+        assert!((at_rest.translation.vector - rest.translation.vector).norm() < 1e-6);
+        assert!(at_rest.rotation.angle_to(&rest.rotation) < 1e-6);
+        // ... and the second takes it from there to its place, upside down from how it lay.
+        let then = &flip.then[0];
+        let from_rest = then.pick.world_from_gripper * then.stone_from_gripper.inverse();
+        assert!((from_rest.translation.vector - rest.translation.vector).norm() < 1e-6);
+        let end = then.place.as_ref().unwrap();
+        check_limits(&end.joints, &s.site.limits.joints).unwrap();
+        let at_place = end.world_from_gripper * then.stone_from_gripper.inverse();
+        assert!((at_place.translation.vector - place.translation.vector).norm() < 1e-6);
+        assert!(at_place.rotation.angle_to(&place.rotation) < 1e-6);
+        flipped += 1;
+    }
+    eprintln!("{flipped} of {needs_flip} that needed a flip were flipped");
+    assert!(needs_flip >= 6, "{needs_flip} of {} needed a flip", shapes.len());
+    assert!(flipped * 4 >= needs_flip * 3, "{flipped} of {needs_flip} flipped");
 }
 
 #[test]

@@ -818,42 +818,6 @@ const CLEARANCE: f64 = 0.005;
 /// The centre of mass must stand this far inside its support's hull, m.
 const SUPPORT_MARGIN: f64 = 0.01;
 
-/// Whether `q` lies inside the convex hull of `points` by at least `margin` (monotone chain).
-fn inside_hull_2d(points: &[[f64; 2]], q: [f64; 2], margin: f64) -> bool {
-    let mut p: Vec<[f64; 2]> = points.to_vec();
-    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    p.dedup();
-    if p.len() < 3 {
-        return false;
-    }
-    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
-    let mut hull: Vec<[f64; 2]> = Vec::new();
-    for pass in 0..2 {
-        let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
-            Box::new(p.iter())
-        } else {
-            Box::new(p.iter().rev())
-        };
-        for &pt in iter {
-            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], pt) <= 0.0 {
-                hull.pop();
-            }
-            hull.push(pt);
-        }
-        hull.pop();
-    }
-    if hull.len() < 3 {
-        return false;
-    }
-    (0..hull.len()).all(|i| {
-        let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
-        let length = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
-        // Counter-clockwise hull: q is left of every edge by the margin.
-        length > 0.0 && cross(a, b, q) / length >= margin
-    })
-}
-
 /// The masons' rules, cheapest first: d/h, the top's normal, the envelope, penetration, and
 /// the centre of mass over its support.
 fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Reject> {
@@ -913,7 +877,7 @@ fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &
         .filter(|q| q.z - ctx.surface.top_at(q.x, q.y) < SUPPORT_GAP)
         .map(|q| [q.x, q.y])
         .collect();
-    if !inside_hull_2d(&support, [centre.x, centre.y], SUPPORT_MARGIN) {
+    if !cairn_geometry::polygon::inside_hull_2d(&support, [centre.x, centre.y], SUPPORT_MARGIN) {
         return Err(Reject::Unsupported);
     }
     Ok(())
