@@ -913,6 +913,30 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     let config = beside_the_machine(site, 10, 10, 5)?;
     let outcome = build_on_twin(&config)?;
     report(out, &outcome);
+    let (flips, collisions) = flip_on_twin(site, 5)?;
+    let flipped: Vec<&FlipAttempt> = flips.iter().filter(|a| a.outcome == "flipped").collect();
+    let mut why: BTreeMap<&str, usize> = BTreeMap::new();
+    for a in &flips {
+        *why.entry(a.outcome.as_str()).or_default() += 1;
+    }
+    let errors: Vec<String> = flipped
+        .iter()
+        .filter_map(|a| a.place_rest_error)
+        .map(|(m, d)| format!("{:.1} cm / {d:.1}°", 100.0 * m))
+        .collect();
+    out.add(
+        "pick_place/flipped",
+        flipped.len() as f64,
+        "stones",
+        format!(
+            "of the {} nearest the machine, each placed upside down in the yard: tipped onto another face, regrasped and placed ({}); at rest from the place {}; {} contact pairs; plan_flip {:.1} s median",
+            flips.len(),
+            why.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "),
+            if errors.is_empty() { "-".to_string() } else { errors.join(", ") },
+            collisions.len(),
+            percentile(&mut flips.iter().map(|a| a.plan_flip_s).collect::<Vec<_>>(), 0.5),
+        ),
+    );
     Ok(())
 }
 

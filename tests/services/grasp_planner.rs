@@ -13,7 +13,8 @@ use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
 use cairn_protocol::blob::F32x3Blob;
 use cairn_protocol::grasp_plan::{
-    GraspSubject, MotionPhase, MotionStep, PlanGraspReply, PlanGraspRequest, PlanMotionReply, PlanMotionRequest,
+    GraspSubject, MotionPhase, MotionStep, PlanFlipReply, PlanGraspReply, PlanGraspRequest, PlanMotionReply,
+    PlanMotionRequest,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -251,6 +252,66 @@ async fn plan_grasp_answers_with_grasps_within_the_limits_or_with_a_code() -> Re
     let error = refused.expect_err("phases out of order");
     assert_eq!(error.code, RpcCode::BadRequest, "{}", error.message);
     assert!(error.message.contains("phases"), "{}", error.message);
+
+    // Its place upside down 1.5 m over: no grasp reaches it as it lies (`needs_flip`), and
+    // `plan_flip` answers; asked for a stone in the jaws, it refuses `bad_request`.
+    let lying = cairn_geometry::convert::isometry_from_pose("stone", &world_from_stone)?;
+    let over = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI) * lying.rotation;
+    let (vertices, _) = model.mesh.decode()?;
+    let lowest = |rotation: &UnitQuaternion<f64>| {
+        vertices
+            .iter()
+            .map(|v| (rotation * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)).z)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let place = Isometry3::from_parts(
+        Translation3::new(lying.translation.x, lying.translation.y + 1.5, 0.02 - lowest(&over)),
+        over,
+    );
+    let turned_over = PlanGraspRequest {
+        world_from_stone_place: Some(pose_from_isometry(&place)),
+        ..request.clone()
+    };
+    let refused = rpc::<_, PlanGraspReply>(&session, key.clone(), turned_over.clone(), PLAN_TIMEOUT).await?;
+    let error = refused.expect_err("a place upside down as it lies");
+    assert_eq!(error.code, RpcCode::NeedsFlip, "{}", error.message);
+    let flip_key = site.keys.rpc(ServiceName::GraspPlanner, RpcMethod::PlanFlip);
+    // Whether this stone has a face to tip it onto is the flip's own tests' matter (most lone
+    // boulders do; this one's leaning grasps mostly put a jaw in the ground): here, the
+    // answer is a flip whose parts agree, or `no_flip` saying what it tried.
+    match rpc::<_, PlanFlipReply>(&session, flip_key.clone(), turned_over.clone(), PLAN_TIMEOUT).await? {
+        Ok(flip) => {
+            let flip = flip.body;
+            assert!(
+                flip.tilt_deg >= 20.0 && !flip.put_down.is_empty() && !flip.then.is_empty(),
+                "{flip:?}"
+            );
+            let rest = cairn_geometry::convert::isometry_from_pose("rest", &flip.world_from_stone_rest)?;
+            assert!((rest.translation.vector.xy() - lying.translation.vector.xy()).norm() <= 2.0 + 1e-6);
+            // The tilt: how far the world's vertical turned in the stone.
+            let tilted = (rest.rotation.inverse() * Vector3::z()).angle(&(lying.rotation.inverse() * Vector3::z()));
+            assert!(
+                (tilted.to_degrees() - flip.tilt_deg).abs() < 1.0,
+                "{tilted} vs {}",
+                flip.tilt_deg
+            );
+        }
+        Err(e) => {
+            assert_eq!(e.code, RpcCode::NoFlip, "{}", e.message);
+            assert!(e.message.contains("rest poses tried"), "{}", e.message);
+        }
+    }
+    let held = rpc::<_, PlanFlipReply>(
+        &session,
+        flip_key,
+        PlanGraspRequest {
+            held: true,
+            ..turned_over
+        },
+        PLAN_TIMEOUT,
+    )
+    .await?;
+    assert_eq!(held.expect_err("a flip of a held stone").code, RpcCode::BadRequest);
 
     // The same stone never scanned, turned so that its narrow axis is none of the world's:
     // mapping's detection (the map's points on it) and its hint, a top-down grasp across the
