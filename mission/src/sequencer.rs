@@ -817,19 +817,10 @@ impl<'a> Sequencer<'a> {
             };
             self.publish(MissionStep::Placing, Some(&stone), format!("placing {stone}"))
                 .await;
-            if let Err(e) = self.link.execute(&steps).await {
-                self.count(&format!("motion_{}", e.code()));
-                self.event("motion_failed", Some(&stone), &e.to_string())?;
-                if !e.not_held() {
-                    return Ok(Err(e.stop()));
-                }
-                // The jaws closed on the stone but cannot hold it as planned (its model or
-                // pose is off there): they open and back out, and the build goes on without it.
-                if let Err(e) = back_out(&mut self.link, &steps, approach_opening).await {
-                    return Ok(Err(e.stop()));
-                }
-                self.set_aside.push(stone);
-                continue;
+            match self.run_pick(&stone, &steps, approach_opening).await? {
+                Ok(true) => {}
+                Ok(false) => continue,
+                Err(stop) => return Ok(Err(stop)),
             }
             let Some(model) = candidates.iter().find(|m| m.stone_id == stone) else {
                 return Ok(Err(Stopped::new("internal", "the placed stone left the inventory")));
@@ -838,6 +829,31 @@ impl<'a> Sequencer<'a> {
                 return Ok(Err(stop));
             }
         }
+    }
+
+    /// Runs `steps`, a pick and place of `stone` that approaches with the jaws `opening`
+    /// apart: true once run; false when the jaws closed on it but cannot hold it as planned
+    /// (its model or pose is off there): they open and back out, and the stone is set aside
+    /// for the run. A failure is counted (`motion_<code>`) and journalled; any other stops.
+    async fn run_pick(
+        &mut self,
+        stone: &str,
+        steps: &[MotionStep],
+        opening: f64,
+    ) -> Result<Result<bool, Stopped>, SequencerError> {
+        let Err(e) = self.link.execute(steps).await else {
+            return Ok(Ok(true));
+        };
+        self.count(&format!("motion_{}", e.code()));
+        self.event("motion_failed", Some(stone), &e.to_string())?;
+        if !e.not_held() {
+            return Ok(Err(e.stop()));
+        }
+        if let Err(e) = back_out(&mut self.link, steps, opening).await {
+            return Ok(Err(e.stop()));
+        }
+        self.set_aside.push(stone.to_string());
+        Ok(Ok(false))
     }
 
     /// Tips `model`'s stone onto another face beside where it lies, for its placement at
@@ -918,17 +934,10 @@ impl<'a> Sequencer<'a> {
             ),
         )
         .await;
-        if let Err(e) = self.link.execute(&steps).await {
-            self.count(&format!("motion_{}", e.code()));
-            self.event("motion_failed", Some(&stone), &e.to_string())?;
-            if !e.not_held() {
-                return Ok(Err(e.stop()));
-            }
-            if let Err(e) = back_out(&mut self.link, &steps, opening).await {
-                return Ok(Err(e.stop()));
-            }
-            self.set_aside.push(stone);
-            return Ok(Ok(false));
+        match self.run_pick(&stone, &steps, opening).await? {
+            Ok(true) => {}
+            Ok(false) => return Ok(Ok(false)),
+            Err(stop) => return Ok(Err(stop)),
         }
         if let Err(e) = self.link.wait_site(SETTLE_S).await {
             return Ok(Err(e.stop()));
