@@ -442,6 +442,23 @@ pub fn stones_touched(
     touched
 }
 
+/// The gripper's link boxes (`GRIPPER_LINKS`) at `joints`, each grown by `grow`: world pose
+/// and half extents.
+pub fn gripper_boxes(
+    model: &MachineModel,
+    world_from_chassis: &Isometry3<f64>,
+    joints: &Joints,
+    grow: f64,
+) -> Vec<(Isometry3<f64>, Vector3<f64>)> {
+    let poses = model.forward(world_from_chassis, joints);
+    model
+        .link_boxes(&poses)
+        .into_iter()
+        .filter(|(name, _, _)| GRIPPER_LINKS.contains(name))
+        .map(|(_, pose, half)| (pose, half.add_scalar(grow)))
+        .collect()
+}
+
 /// The worst share of the pads' friction over the design accelerations (each axis both ways,
 /// turning about the jaw axis and across it), with `force`, for a stone held at
 /// `world_from_stone` with contacts centred at `contact_centre` across `jaw_axis` (world).

@@ -60,6 +60,9 @@ pub struct Scene {
     standing: Vec<cairn_geometry::machine_limits::GroundObstacle>,
     /// Lowest map point per ground cell (`GROUND_CELL`), for the ground's height.
     ground: HashMap<(i64, i64), f64>,
+    /// Boxes (world pose, half extents) whose map points the queries leave out, while set
+    /// (`exempt_map_in`): the jaws are in them already.
+    exempt: Vec<(Isometry3<f64>, Vector3<f64>)>,
     /// Time spent in collision queries so far: what the benchmark reports as its share.
     pub collision_time: Duration,
     /// Queries made so far.
@@ -198,6 +201,7 @@ impl Scene {
             stones,
             standing,
             ground,
+            exempt: Vec::new(),
             collision_time: Duration::ZERO,
             queries: 0,
         }
@@ -243,16 +247,43 @@ impl Scene {
         self.map.within(&centre, grown.norm(), &mut near);
         near.sort_unstable();
         let box_from_world = world_from_box.inverse();
-        let mut hit = near.iter().map(|&i| self.map.points()[i]).find(|p| {
-            let local = box_from_world * p;
-            local.x.abs() <= grown.x && local.y.abs() <= grown.y && local.z.abs() <= grown.z
-        });
+        let mut hit = near
+            .iter()
+            .map(|&i| self.map.points()[i])
+            .filter(|p| !self.exempted(p))
+            .find(|p| {
+                let local = box_from_world * p;
+                local.x.abs() <= grown.x && local.y.abs() <= grown.y && local.z.abs() <= grown.z
+            });
         let found = hit
             .take()
             .map(Obstacle::MapPoint)
             .or_else(|| self.stone_in_box(world_from_box, &grown, ignore));
         self.collision_time += start.elapsed();
         found
+    }
+
+    /// Leaves the map points inside `boxes` (world pose, half extents) out of every query until
+    /// `clear_exempt`: for jaws left in a stone that is only in the map (never scanned), which
+    /// may rise out of it but nowhere through anything else.
+    pub fn exempt_map_in(&mut self, boxes: Vec<(Isometry3<f64>, Vector3<f64>)>) {
+        self.exempt = boxes;
+    }
+
+    pub fn clear_exempt(&mut self) {
+        self.exempt.clear();
+    }
+
+    /// The boxes `exempt_map_in` set, none left set.
+    pub fn take_exempt(&mut self) -> Vec<(Isometry3<f64>, Vector3<f64>)> {
+        std::mem::take(&mut self.exempt)
+    }
+
+    fn exempted(&self, p: &Point3<f64>) -> bool {
+        self.exempt.iter().any(|(pose, half)| {
+            let local = pose.inverse_transform_point(p);
+            local.x.abs() <= half.x && local.y.abs() <= half.y && local.z.abs() <= half.z
+        })
     }
 
     /// The height of the highest point of the localized stone `id`, if the scene has it.
@@ -330,6 +361,7 @@ impl Scene {
         let found = near
             .iter()
             .map(|&i| self.map.points()[i])
+            .filter(|p| !self.exempted(p))
             .find(|p| within_hull(hull, &stone_from_world, p, clearance))
             .map(Obstacle::MapPoint)
             .or_else(|| {

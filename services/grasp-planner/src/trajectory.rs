@@ -14,10 +14,10 @@ use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::{self, ARM, TrajectoryProblem};
 use cairn_site_config::LimitsConfig;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
-use nalgebra::{Isometry3, Translation3, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use parry3d::shape::ConvexPolyhedron;
 
-use crate::grasp::{gripper_hits, stones_touched};
+use crate::grasp::{gripper_boxes, gripper_hits, stones_touched};
 use crate::scene::Scene;
 use crate::station::Station;
 
@@ -521,7 +521,22 @@ pub fn plan_motion(
     } else {
         Vec::new()
     };
-    if !stuck.is_empty() {
+    // Or left in map points no localized stone explains (a stone never scanned, whose grasp
+    // did not hold and which the back-out left them in): those points are left out of the
+    // rise alone, as the stones are.
+    let in_map = picking && {
+        let stuck_ids: Vec<&str> = stuck.iter().map(String::as_str).collect();
+        gripper_hits(
+            model,
+            scene,
+            world_from_chassis_now,
+            &joints,
+            params.clearance,
+            &stuck_ids,
+        )
+        .is_some()
+    };
+    if !stuck.is_empty() || in_map {
         let gripper = model.forward(world_from_chassis_now, &joints).world_from_gripper;
         let ignore: Vec<&str> = stuck.iter().map(String::as_str).collect();
         let top = stuck
@@ -530,6 +545,31 @@ pub fn plan_motion(
             .fold(f64::NEG_INFINITY, f64::max);
         let over_tops =
             (top + 2.0 * params.clearance - gripper_lowest(model, world_from_chassis_now, &joints)).max(0.0);
+        if in_map {
+            // What the gripper's boxes sweep rising straight up as far as the freeing goes: the
+            // stone they are in is in that column, as a localized stone's whole hull is left out.
+            let reach = over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max) + 2.0 * params.clearance;
+            let columns = gripper_boxes(model, world_from_chassis_now, &joints, params.clearance)
+                .into_iter()
+                .map(|(pose, half)| {
+                    let corners = [-1.0, 1.0].iter().flat_map(|&x| {
+                        [-1.0, 1.0].iter().flat_map(move |&y| {
+                            [-1.0, 1.0].map(move |z| pose * Point3::new(x * half.x, y * half.y, z * half.z))
+                        })
+                    });
+                    let (lo, hi) = corners
+                        .fold((Vector3::repeat(f64::MAX), Vector3::repeat(f64::MIN)), |(lo, hi), c| {
+                            (lo.inf(&c.coords), hi.sup(&c.coords))
+                        });
+                    let hi = hi + Vector3::z() * reach;
+                    (
+                        Isometry3::translation((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, (lo.z + hi.z) / 2.0),
+                        (hi - lo) / 2.0,
+                    )
+                })
+                .collect();
+            scene.exempt_map_in(columns);
+        }
         let mut last_why = String::new();
         // Straight up (the tool's pose kept), then, where that leaves the arm's reach (a stone
         // put back close to the machine), the boom raised, the stick and cabin kept.
@@ -563,7 +603,11 @@ pub fn plan_motion(
         let mut goals: Vec<Joints> = straight.collect();
         goals.extend(boom_raises);
         let freed = goals.into_iter().any(|goal| {
-            if let Some(hit) = gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[]) {
+            // The pose risen to must be clear of everything, the map points left out included.
+            let exempt = scene.take_exempt();
+            let hit = gripper_hits(model, scene, world_from_chassis_now, &goal, params.clearance, &[]);
+            scene.exempt_map_in(exempt);
+            if let Some(hit) = hit {
                 last_why = format!("risen, the {hit}");
                 return false;
             }
@@ -581,14 +625,24 @@ pub fn plan_motion(
             .map_err(|e| last_why = format!("on the way up: {e}"))
             .is_ok()
         });
+        scene.clear_exempt();
         if !freed {
+            let touching = if in_map {
+                stuck
+                    .iter()
+                    .map(String::as_str)
+                    .chain(["the map"])
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            } else {
+                stuck.join(", ")
+            };
             return Err(MotionError::Segment {
                 phase: Phase::PreGrasp,
                 problem: SegmentProblem::Collision {
                     t: 0.0,
                     what: format!(
-                        "gripper starts touching {} and no rise of {over_tops:.2} to {:.2} m, nor of the boom by up to {:.2} rad, frees it (last: {last_why})",
-                        stuck.join(", "),
+                        "gripper starts touching {touching} and no rise of {over_tops:.2} to {:.2} m, nor of the boom by up to {:.2} rad, frees it (last: {last_why})",
                         over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max),
                         FREEING_BOOM_RAISES.iter().copied().fold(0.0, f64::max)
                     ),

@@ -224,7 +224,10 @@ fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
         cabin_yaw: -1.2,
         ..START
     };
-    assert!(rise_out_of_a_put_back_stone(&site, &model, aside, false) >= 3);
+    assert!(rise_out_of_a_put_back_stone(&site, &model, aside, false, false) >= 3);
+    // The same where the stone is only in the map (never scanned: a grasp on its detection
+    // did not hold, and the jaws backed out into what the map then held of it).
+    assert!(rise_out_of_a_put_back_stone(&site, &model, aside, false, true) >= 3);
     // Close to the machine (3.2 m out, the tool point 0.7 m up, pointing down): a vertical tool
     // cannot rise 0.7 m there.
     let chassis = Isometry3::identity();
@@ -235,13 +238,20 @@ fn jaws_left_touching_a_stone_rise_out_of_it_before_the_next_pick() {
         cairn_geometry::inverse::gripper_rotation(&-nalgebra::Vector3::z(), &normal),
     );
     let close = cairn_geometry::inverse::solve(&model, &chassis, &pose, 0.0, &site.limits.joints, &aside).unwrap();
-    assert!(rise_out_of_a_put_back_stone(&site, &model, close, true) >= 3);
+    assert!(rise_out_of_a_put_back_stone(&site, &model, close, true, false) >= 3);
 }
 
-/// For each generated stone whose pick plans from `start`: with a block round the jaws the
-/// motion starts by rising out of it (straight up, or by the boom where `by_the_boom`), and
-/// with a column no rise leaves it is refused. How many stones planned.
-fn rise_out_of_a_put_back_stone(site: &SiteConfig, model: &MachineModel, start: Joints, by_the_boom: bool) -> usize {
+/// For each generated stone whose pick plans from `start`: with a block round the jaws (a
+/// localized stone, or map points alone where `in_map`) the motion starts by rising out of it
+/// (straight up, or by the boom where `by_the_boom`), and with a column no rise leaves it is
+/// refused. How many stones planned.
+fn rise_out_of_a_put_back_stone(
+    site: &SiteConfig,
+    model: &MachineModel,
+    start: Joints,
+    by_the_boom: bool,
+    in_map: bool,
+) -> usize {
     let params = site.grasp_planner.clone();
     let rock = cairn_sim::stones::Rock {
         density: 2700.0,
@@ -287,8 +297,23 @@ fn rise_out_of_a_put_back_stone(site: &SiteConfig, model: &MachineModel, start: 
         let hull = hull_of(&shape.mesh).unwrap();
         let moved = motion_stone(&stone, &hull);
         let phases = [Phase::PreGrasp, Phase::Grasp, Phase::Lift];
+        // The block as a localized stone, or as the map's points on its surface.
         let motion = |stones: &[LocalizedStone], grasp| {
-            let mut scene = Scene::new(&cloud, stones, Some(&target), params.own_points_margin);
+            let (mut points, mut known) = (cloud.clone(), Vec::new());
+            for s in stones {
+                if in_map && s.id == "put-back" {
+                    points.extend(
+                        s.mesh
+                            .sample_surface(0.05)
+                            .unwrap()
+                            .into_iter()
+                            .map(|(p, _)| s.world_from_stone * p),
+                    );
+                } else {
+                    known.push(s.clone());
+                }
+            }
+            let mut scene = Scene::new(&points, &known, Some(&target), params.own_points_margin);
             plan_motion(
                 model,
                 &site.limits,
@@ -328,7 +353,8 @@ fn rise_out_of_a_put_back_stone(site: &SiteConfig, model: &MachineModel, start: 
             segment.to
         );
         let refused = motion(&[target.clone(), block(8.0)], grasp).unwrap_err().to_string();
-        assert!(refused.contains("put-back"), "{}: {refused}", shape.id);
+        let named = if in_map { "the map" } else { "put-back" };
+        assert!(refused.contains(named), "{}: {refused}", shape.id);
     }
     planned
 }
