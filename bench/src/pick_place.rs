@@ -579,27 +579,22 @@ pub fn flip_on_twin(site: &SiteConfig, count: usize) -> anyhow::Result<(Vec<Flip
             stone_id: stone_id.clone(),
             ..FlipAttempt::default()
         };
-        let (Some(lying), Some(target)) = (
-            world_from_model(&twin, &inventory, i),
-            world_from_model(&twin, &inventory, i)
-                .and_then(|now| resting_at(&twin, &inventory, i, *spot, over * now.rotation)),
-        ) else {
+        let Some(target) = world_from_model(&twin, &inventory, i)
+            .and_then(|now| resting_at(&twin, &inventory, i, *spot, over * now.rotation))
+        else {
             continue;
         };
         let map = map_now(&twin, area)?;
-        let request = PlanGraspRequest {
-            subject: GraspSubject::Model {
-                model: Box::new(inventory.models[i].clone()),
-                world_from_stone: pose_from_isometry(&lying),
-            },
-            world_from_stone_place: Some(pose_from_isometry(&target)),
-            map: map.clone(),
-            obstacles: obstacles_but(&twin, &inventory, i),
-            keep_out: keep_out.clone(),
-            start: joints_now(&twin),
-            world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
-            held: false,
-            stations: Vec::new(),
+        let Some(request) = grasp_request(
+            &twin,
+            &inventory,
+            i,
+            pose_from_isometry(&target),
+            &map,
+            &keep_out,
+            false,
+        ) else {
+            continue;
         };
         let t = Instant::now();
         let flip = plan_flip(&request, site);
@@ -682,28 +677,13 @@ fn place_one(
         let Some(i) = twin.world.stone_index(&stone_id) else {
             continue;
         };
-        let Some(world_from_stone) = world_from_model(twin, inventory, i) else {
+        let Some(request) = grasp_request(twin, inventory, i, target, map, keep_out, false) else {
             continue;
         };
         if attempt.stone_id.is_empty() {
             attempt.stone_id = stone_id.clone();
         }
-        let subject = GraspSubject::Model {
-            model: Box::new(inventory.models[i].clone()),
-            world_from_stone: pose_from_isometry(&world_from_stone),
-        };
-        let obstacles = obstacles_but(twin, inventory, i);
-        let request = PlanGraspRequest {
-            subject: subject.clone(),
-            world_from_stone_place: Some(target),
-            map: map.clone(),
-            obstacles: obstacles.clone(),
-            keep_out: keep_out.to_vec(),
-            start: joints_now(twin),
-            world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
-            held: false,
-            stations: Vec::new(),
-        };
+        let (subject, obstacles) = (request.subject.clone(), request.obstacles.clone());
         let t = Instant::now();
         let grasps = plan_grasp(&request, site);
         attempt.grasp_s += t.elapsed().as_secs_f64();
@@ -852,6 +832,33 @@ fn place_one(
     Ok(attempt)
 }
 
+/// `plan_grasp`'s request for stone `i` where it truly lies to `target` (`held`: from the
+/// jaws), from the machine as it stands, every other stone an obstacle; none for a stone gone.
+fn grasp_request(
+    twin: &Twin,
+    inventory: &Inventory,
+    i: usize,
+    target: Pose,
+    map: &PointCloud,
+    keep_out: &[KeepOutArea],
+    held: bool,
+) -> Option<PlanGraspRequest> {
+    Some(PlanGraspRequest {
+        subject: GraspSubject::Model {
+            model: Box::new(inventory.models[i].clone()),
+            world_from_stone: pose_from_isometry(&world_from_model(twin, inventory, i)?),
+        },
+        world_from_stone_place: Some(target),
+        map: map.clone(),
+        obstacles: obstacles_but(twin, inventory, i),
+        keep_out: keep_out.to_vec(),
+        start: joints_now(twin),
+        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
+        held,
+        stations: Vec::new(),
+    })
+}
+
 /// Every stone but `i`, each model where the stone truly lies: the grasp planner's obstacles.
 fn obstacles_but(twin: &Twin, inventory: &Inventory, i: usize) -> Vec<StoneModel> {
     (0..inventory.models.len())
@@ -876,22 +883,8 @@ fn replan_from_jaws(
     keep_out: &[KeepOutArea],
     site: &SiteConfig,
 ) -> Option<Vec<MotionStep>> {
-    let subject = GraspSubject::Model {
-        model: Box::new(inventory.models[i].clone()),
-        world_from_stone: pose_from_isometry(&world_from_model(twin, inventory, i)?),
-    };
-    let obstacles = obstacles_but(twin, inventory, i);
-    let request = PlanGraspRequest {
-        subject: subject.clone(),
-        world_from_stone_place: Some(*target),
-        map: map.clone(),
-        obstacles: obstacles.clone(),
-        keep_out: keep_out.to_vec(),
-        start: joints_now(twin),
-        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
-        held: true,
-        stations: Vec::new(),
-    };
+    let request = grasp_request(twin, inventory, i, *target, map, keep_out, true)?;
+    let (subject, obstacles) = (request.subject.clone(), request.obstacles.clone());
     let grasp = plan_grasp(&request, site).ok()?.grasps.into_iter().next()?;
     let motion = PlanMotionRequest {
         grasp,

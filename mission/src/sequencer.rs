@@ -35,7 +35,7 @@ use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
     ChassisStation, GraspSubject, MotionPhase, MotionStep, PlanFlipReply, PlanGraspReply, PlanGraspRequest,
-    PlanMotionReply, PlanMotionRequest,
+    PlanMotionReply, PlanMotionRequest, PlannedGrasp,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -884,25 +884,12 @@ impl<'a> Sequencer<'a> {
             Ok(start) => start,
             Err(e) => return Ok(Err(e.stop())),
         };
-        let request = PlanGraspRequest {
-            subject: GraspSubject::Model {
-                model: Box::new(model.clone()),
-                world_from_stone,
-            },
-            world_from_stone_place: Some(place),
-            map: map.clone(),
-            obstacles: obstacles.to_vec(),
-            keep_out: footprint_keep_out(&self.design).into_iter().collect(),
-            start,
-            world_from_chassis: chassis,
-            held: false,
-            stations: self.stations.clone(),
-        };
+        let request = self.grasp_request(model, world_from_stone, place, map, obstacles, start, chassis, false);
         let flip: PlanFlipReply = match call(
             self.node,
             ServiceName::GraspPlanner,
             RpcMethod::PlanFlip,
-            request,
+            request.clone(),
             PLAN_TIMEOUT,
         )
         .await
@@ -917,9 +904,15 @@ impl<'a> Sequencer<'a> {
             Err(e) => return Ok(Err(e.stop())),
         };
         let rest = flip.world_from_stone_rest;
-        let (steps, opening) = match self.motion_for(model, rest, map, obstacles, chassis, false).await {
-            Ok(Ok(motion)) => motion,
-            Ok(Err(_)) => {
+        // The put-down's grasps are `plan_grasp`'s for the rest pose: the same request with it
+        // for the place.
+        let put_down = PlanGraspRequest {
+            world_from_stone_place: Some(rest),
+            ..request
+        };
+        let (steps, opening) = match self.motion_of(&stone, &put_down, flip.put_down).await {
+            Ok(Some(motion)) => motion,
+            Ok(None) => {
                 self.count("flip_no_motion");
                 return Ok(Ok(false));
             }
@@ -1332,25 +1325,21 @@ impl<'a> Sequencer<'a> {
             return Ok(Err(None));
         };
         let start = self.link.joints_now().await.map_err(|e| e.stop())?;
-        let subject = GraspSubject::Model {
-            model: Box::new(model.clone()),
+        let request = self.grasp_request(
+            model,
             world_from_stone,
-        };
+            place,
+            map,
+            obstacles,
+            start,
+            world_from_chassis,
+            held,
+        );
         let grasps: PlanGraspReply = match call(
             self.node,
             ServiceName::GraspPlanner,
             RpcMethod::PlanGrasp,
-            PlanGraspRequest {
-                subject: subject.clone(),
-                world_from_stone_place: Some(place),
-                map: map.clone(),
-                obstacles: obstacles.to_vec(),
-                keep_out: footprint_keep_out(&self.design).into_iter().collect(),
-                start: start.clone(),
-                world_from_chassis,
-                held,
-                stations: self.stations.clone(),
-            },
+            request.clone(),
             PLAN_TIMEOUT,
         )
         .await
@@ -1362,7 +1351,53 @@ impl<'a> Sequencer<'a> {
             }
             Err(e) => return Err(e.stop()),
         };
-        for grasp in grasps.grasps.into_iter().take(GRASPS_TRIED) {
+        Ok(self
+            .motion_of(&model.stone_id, &request, grasps.grasps)
+            .await?
+            .ok_or(None))
+    }
+
+    /// `plan_grasp`'s request for `model` at `world_from_stone` to `place`, from the joints
+    /// `start` and the chassis at `world_from_chassis`, the wall's footprint kept off and the
+    /// stations of this run offered.
+    #[allow(clippy::too_many_arguments)]
+    fn grasp_request(
+        &self,
+        model: &StoneModel,
+        world_from_stone: Pose,
+        place: Pose,
+        map: &PointCloud,
+        obstacles: &[StoneModel],
+        start: JointState,
+        world_from_chassis: Pose,
+        held: bool,
+    ) -> PlanGraspRequest {
+        PlanGraspRequest {
+            subject: GraspSubject::Model {
+                model: Box::new(model.clone()),
+                world_from_stone,
+            },
+            world_from_stone_place: Some(place),
+            map: map.clone(),
+            obstacles: obstacles.to_vec(),
+            keep_out: footprint_keep_out(&self.design).into_iter().collect(),
+            start,
+            world_from_chassis,
+            held,
+            stations: self.stations.clone(),
+        }
+    }
+
+    /// The motion of the first of `grasps` of `stone` (planned for `request`, at most
+    /// `GRASPS_TRIED`) whose motion plans, with the gap its jaws approach with; none when none
+    /// has one.
+    async fn motion_of(
+        &mut self,
+        stone: &str,
+        request: &PlanGraspRequest,
+        grasps: Vec<PlannedGrasp>,
+    ) -> Result<Option<(Vec<MotionStep>, f64)>, Stopped> {
+        for grasp in grasps.into_iter().take(GRASPS_TRIED) {
             let opening = grasp.approach_opening;
             let motion: Result<cairn_protocol::Stamped<PlanMotionReply>, CallError> = call(
                 self.node,
@@ -1370,27 +1405,29 @@ impl<'a> Sequencer<'a> {
                 RpcMethod::PlanMotion,
                 PlanMotionRequest {
                     grasp,
-                    subject: subject.clone(),
-                    phases: if held {
+                    subject: request.subject.clone(),
+                    phases: if request.held {
                         HELD_PHASES.to_vec()
                     } else {
                         MotionPhase::ALL.to_vec()
                     },
-                    map: map.clone(),
-                    obstacles: obstacles.to_vec(),
-                    start: start.clone(),
-                    world_from_chassis,
+                    map: request.map.clone(),
+                    obstacles: request.obstacles.clone(),
+                    start: request.start.clone(),
+                    world_from_chassis: request.world_from_chassis,
                 },
                 PLAN_TIMEOUT,
             )
             .await;
             match motion {
-                Ok(reply) => return Ok(Ok((reply.body.steps, opening))),
-                Err(e @ CallError::Refused { .. }) => tracing::info!(stone = %model.stone_id, "no motion: {e}"),
+                Ok(reply) => return Ok(Some((reply.body.steps, opening))),
+                Err(e @ CallError::Refused { .. }) => {
+                    tracing::info!(stone, "no motion: {e}")
+                }
                 Err(e) => return Err(e.stop()),
             }
         }
-        Ok(Err(None))
+        Ok(None)
     }
 }
 

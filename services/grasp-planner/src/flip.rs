@@ -7,10 +7,10 @@
 //! Comparisons are written `!(x <= limit)` on purpose: NaN fails them.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use cairn_geometry::mesh::Mesh;
 use cairn_geometry::polygon::inside_hull_2d;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use parry3d::shape::ConvexPolyhedron;
 
 use crate::grasp::{Grasp, GraspError, GraspProblem, MachineNow, StoneToMove, plan_grasps};
 use crate::scene::{Scene, hull_of};
@@ -18,13 +18,11 @@ use crate::scene::{Scene, hull_of};
 /// Two resting faces whose normals are closer than this are the same face, rad (10°).
 const SAME_FACE: f64 = 0.1745;
 
-/// The faces `mesh` can rest on, as outward unit normals in its frame (origin at the centre of
-/// mass): those of its convex hull whose support (the hull's points within `support_depth` of
-/// the plane) holds the centre of mass at least `margin` inside, widest support first.
-pub fn resting_faces(mesh: &Mesh, support_depth: f64, margin: f64) -> Vec<Vector3<f64>> {
-    let Some(hull) = hull_of(mesh) else {
-        return Vec::new();
-    };
+/// The faces a stone can rest on, as outward unit normals in its frame (origin at the centre
+/// of mass): those of its convex `hull` whose support (the hull's points within
+/// `support_depth` of the plane) holds the centre of mass at least `margin` inside, the
+/// firmest first.
+pub fn resting_faces(hull: &ConvexPolyhedron, support_depth: f64, margin: f64) -> Vec<Vector3<f64>> {
     let points: Vec<Vector3<f64>> = hull
         .points()
         .iter()
@@ -90,9 +88,10 @@ fn down_in_stone(world_from_stone: &Isometry3<f64>) -> Vector3<f64> {
 /// The stone's orientations resting on each of its faces, tipped about a level axis from how
 /// it lies now, smallest largest tilt first (the tip, and what is left to its place); those
 /// that tip it less than `flip_min_tilt_deg` left out. Each stands where the stone lies, its
-/// lowest point `flip_drop` over the ground it lies on.
+/// lowest point `flip_drop` over the ground it lies on. `hull` is the stone's mesh's.
 pub fn rest_poses(
     stone: &StoneToMove,
+    hull: &ConvexPolyhedron,
     world_from_stone_place: &Isometry3<f64>,
     params: &GraspPlannerParams,
 ) -> Vec<RestPose> {
@@ -106,7 +105,7 @@ pub fn rest_poses(
         .map(|v| (now * v).z)
         .fold(f64::INFINITY, f64::min);
     let min_tilt = params.flip_min_tilt_deg.to_radians();
-    let mut poses: Vec<RestPose> = resting_faces(&stone.mesh, params.flip_support_depth, params.flip_support_margin)
+    let mut poses: Vec<RestPose> = resting_faces(hull, params.flip_support_depth, params.flip_support_margin)
         .into_iter()
         .filter_map(|face| {
             let tilt = face.angle(&down_now);
@@ -195,7 +194,7 @@ pub fn plan_flip(problem: &GraspProblem, scene: &mut Scene) -> Result<Flip, Gras
     let mut tried = 0;
     let mut blocked = 0;
     let mut last: Option<String> = None;
-    let rests = rest_poses(stone, &place, params);
+    let rests = rest_poses(stone, &hull, &place, params);
     let faces = rests.len();
     for rest in rests {
         for at in spots(&rest, scene, params) {
@@ -274,13 +273,16 @@ fn no_flip(stone: &StoneToMove, faces: usize, tried: usize, blocked: usize, last
 
 #[cfg(test)]
 mod tests {
+    // Test code: an unwrap that fails is a failed test.
+    #![allow(clippy::unwrap_used)]
+
     use super::*;
     use cairn_geometry::mesh::cuboid;
 
     #[test]
     fn a_box_rests_on_each_of_its_six_faces_the_firmest_first() {
         let block = cuboid(Vector3::new(0.4, 0.3, 0.2));
-        let faces = resting_faces(&block, 0.01, 0.02);
+        let faces = resting_faces(&hull_of(&block).unwrap(), 0.01, 0.02);
         assert_eq!(faces.len(), 6, "{faces:?}");
         // The 0.8 × 0.6 m faces (normal ±z) hold the centre 0.3 m inside, the others 0.2 m.
         assert!(faces[0].z.abs() > 0.99 && faces[1].z.abs() > 0.99, "{faces:?}");
@@ -292,8 +294,9 @@ mod tests {
         // centre stands 5 cm inside the support, on its ends 10 cm.
         let mut bar = cuboid(Vector3::new(0.5, 0.1, 0.1));
         bar.translate(&Vector3::new(-0.45, 0.0, 0.0));
-        assert_eq!(resting_faces(&bar, 0.01, 0.02).len(), 6);
-        let firm = resting_faces(&bar, 0.01, 0.08);
+        let hull = hull_of(&bar).unwrap();
+        assert_eq!(resting_faces(&hull, 0.01, 0.02).len(), 6);
+        let firm = resting_faces(&hull, 0.01, 0.08);
         assert_eq!(firm.len(), 2, "{firm:?}");
         assert!(firm.iter().all(|n| n.x.abs() > 0.99), "{firm:?}");
     }
@@ -319,7 +322,7 @@ mod tests {
         // Its place: upside down.
         let place = lying * Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
         let params = GraspPlannerParams::default();
-        let poses = rest_poses(&stone, &place, &params);
+        let poses = rest_poses(&stone, &hull_of(&block).unwrap(), &place, &params);
         // Its top is not a tip (no grasp can turn it 180° at once): the four sides, 90° each way.
         assert_eq!(poses.len(), 5, "{poses:?}");
         let sides: Vec<&RestPose> = poses

@@ -427,12 +427,8 @@ pub fn stones_touched(
     joints: &Joints,
     clearance: f64,
 ) -> Vec<String> {
-    let poses = model.forward(world_from_chassis, joints);
     let mut touched: Vec<String> = Vec::new();
-    for (name, pose, half) in model.link_boxes(&poses) {
-        if !GRIPPER_LINKS.contains(&name) {
-            continue;
-        }
+    for (pose, half) in gripper_boxes(model, world_from_chassis, joints, 0.0) {
         for id in scene.stones_in_box(&pose, &half, clearance) {
             if !touched.contains(&id) {
                 touched.push(id);

@@ -14,7 +14,7 @@ use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::{self, ARM, TrajectoryProblem};
 use cairn_site_config::LimitsConfig;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
-use nalgebra::{Isometry3, Point3, Translation3, Vector3};
+use nalgebra::{Isometry3, Translation3, Vector3};
 use parry3d::shape::ConvexPolyhedron;
 
 use crate::grasp::{gripper_boxes, gripper_hits, stones_touched};
@@ -378,18 +378,16 @@ const FREEING_BOOM_RAISES: [f64; 5] = [0.1, 0.2, 0.3, 0.45, 0.6];
 
 /// The height of the lowest corner of the gripper's links at `joints`.
 fn gripper_lowest(model: &MachineModel, world_from_chassis: &Isometry3<f64>, joints: &Joints) -> f64 {
-    let poses = model.forward(world_from_chassis, joints);
-    model
-        .link_boxes(&poses)
-        .into_iter()
-        .filter(|(name, _, _)| crate::grasp::GRIPPER_LINKS.contains(name))
-        .map(|(_, pose, half)| {
-            // A box's lowest corner: each half extent along its axis' share of the vertical.
-            let r = pose.rotation.to_rotation_matrix();
-            let m = r.matrix();
-            pose.translation.z - (m[(2, 0)].abs() * half.x + m[(2, 1)].abs() * half.y + m[(2, 2)].abs() * half.z)
-        })
+    gripper_boxes(model, world_from_chassis, joints, 0.0)
+        .iter()
+        .map(|(pose, half)| pose.translation.z - world_half_extents(pose, half).z)
         .fold(f64::INFINITY, f64::min)
+}
+
+/// A box's half extents along the world's axes: each of its own half extents times its axis'
+/// share of that world axis (the bounds of its corners about its centre).
+fn world_half_extents(pose: &Isometry3<f64>, half: &Vector3<f64>) -> Vector3<f64> {
+    pose.rotation.to_rotation_matrix().matrix().abs() * half
 }
 
 /// Before a walk the arm tries the full rise to `carry_height`, then these shares of it.
@@ -510,6 +508,31 @@ pub fn plan_motion(
             })?;
         go_to(scene, phase, chassis, goal, joints, holding, held_check, ignore, steps)
     };
+    // The first of `poses` that `go` reaches, gone to; else the last one's error. (`go`
+    // changes the joints and the steps only when the segment checks clear.)
+    let go_first = |scene: &mut Scene,
+                    phase: Phase,
+                    chassis: &Isometry3<f64>,
+                    poses: &[Isometry3<f64>],
+                    opening: f64,
+                    joints: &mut Joints,
+                    holding: bool,
+                    held_check: &dyn Fn(f64, f64) -> bool,
+                    ignore: &[&str],
+                    steps: &mut Vec<Step>|
+     -> Result<Isometry3<f64>, MotionError> {
+        let mut reached = Err(MotionError::NoPlace);
+        for pose in poses {
+            reached = go(
+                scene, phase, chassis, pose, opening, joints, holding, held_check, ignore, steps,
+            )
+            .map(|()| *pose);
+            if reached.is_ok() {
+                break;
+            }
+        }
+        reached
+    };
     let always = |_: f64, _: f64| true;
     // Jaws left touching a localized stone (one just put back, whose model lies a little off
     // where the jaws let it go; a look that could not rise): first straight up until the
@@ -550,21 +573,13 @@ pub fn plan_motion(
             // stone they are in is in that column, as a localized stone's whole hull is left out.
             let reach = over_tops + FREEING_RISES.iter().copied().fold(0.0, f64::max) + 2.0 * params.clearance;
             let columns = gripper_boxes(model, world_from_chassis_now, &joints, params.clearance)
-                .into_iter()
+                .iter()
                 .map(|(pose, half)| {
-                    let corners = [-1.0, 1.0].iter().flat_map(|&x| {
-                        [-1.0, 1.0].iter().flat_map(move |&y| {
-                            [-1.0, 1.0].map(move |z| pose * Point3::new(x * half.x, y * half.y, z * half.z))
-                        })
-                    });
-                    let (lo, hi) = corners
-                        .fold((Vector3::repeat(f64::MAX), Vector3::repeat(f64::MIN)), |(lo, hi), c| {
-                            (lo.inf(&c.coords), hi.sup(&c.coords))
-                        });
-                    let hi = hi + Vector3::z() * reach;
+                    let e = world_half_extents(pose, half);
+                    let centre = pose.translation.vector + Vector3::z() * (reach / 2.0);
                     (
-                        Isometry3::translation((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, (lo.z + hi.z) / 2.0),
-                        (hi - lo) / 2.0,
+                        Isometry3::translation(centre.x, centre.y, centre.z),
+                        e + Vector3::z() * (reach / 2.0),
                     )
                 })
                 .collect();
@@ -657,24 +672,21 @@ pub fn plan_motion(
         let tips = gripper.translation.z - model.geometry.jaw_size[0];
         let rise = world_from_chassis_now.translation.z + params.carry_height - tips;
         if rise > 0.01 {
-            // `go` changes the joints and the steps only when the segment checks clear.
+            // As high as it goes; the walk's own check says whether that is enough.
             let opening = joints.gripper;
-            RAISE_SHARES.iter().any(|share| {
-                let pose = up(&gripper, rise * share);
-                go(
-                    scene,
-                    Phase::PreGrasp,
-                    world_from_chassis_now,
-                    &pose,
-                    opening,
-                    &mut joints,
-                    false,
-                    &always,
-                    &[],
-                    &mut steps,
-                )
-                .is_ok()
-            });
+            let raised = RAISE_SHARES.map(|share| up(&gripper, rise * share));
+            let _ = go_first(
+                scene,
+                Phase::PreGrasp,
+                world_from_chassis_now,
+                &raised,
+                opening,
+                &mut joints,
+                false,
+                &always,
+                &[],
+                &mut steps,
+            );
         }
         check_walk(
             model,
@@ -703,29 +715,22 @@ pub fn plan_motion(
         // no room for its wrist there: then half as far along it, else from straight above.
         let opening = joints.gripper;
         let d = params.approach_distance;
-        let mut reached: Result<(), MotionError> = Err(MotionError::NoPlace);
-        for pose in [
-            back(&pick.world_from_gripper, d),
-            back(&pick.world_from_gripper, d / 2.0),
-            up(&pick.world_from_gripper, d),
-        ] {
-            reached = go(
-                scene,
-                Phase::PreGrasp,
-                &chassis,
-                &pose,
-                opening,
-                &mut joints,
-                false,
-                &always,
-                &[],
-                &mut steps,
-            );
-            if reached.is_ok() {
-                break;
-            }
-        }
-        reached?;
+        go_first(
+            scene,
+            Phase::PreGrasp,
+            &chassis,
+            &[
+                back(&pick.world_from_gripper, d),
+                back(&pick.world_from_gripper, d / 2.0),
+                up(&pick.world_from_gripper, d),
+            ],
+            opening,
+            &mut joints,
+            false,
+            &always,
+            &[],
+            &mut steps,
+        )?;
         if (joints.gripper - grasp.approach_opening).abs() > OPENING_TOLERANCE {
             joints.gripper = grasp.approach_opening;
             if let Some(hit) = gripper_hits(model, scene, &chassis, &joints, params.clearance, &[]) {
@@ -798,23 +803,20 @@ pub fn plan_motion(
             let lowest = held_lowest(&held, &lifted);
             let rise = ground + params.carry_height - lowest;
             if rise > 0.01 {
-                let carried = RAISE_SHARES.iter().any(|share| {
-                    let pose = up(&lifted, rise * share);
-                    go(
-                        scene,
-                        Phase::Transfer,
-                        &chassis,
-                        &pose,
-                        grasp.contact_width,
-                        &mut joints,
-                        true,
-                        &always,
-                        &moved,
-                        &mut steps,
-                    )
-                    .is_ok()
-                });
-                if !carried {
+                let raised = RAISE_SHARES.map(|share| up(&lifted, rise * share));
+                let carried = go_first(
+                    scene,
+                    Phase::Transfer,
+                    &chassis,
+                    &raised,
+                    grasp.contact_width,
+                    &mut joints,
+                    true,
+                    &always,
+                    &moved,
+                    &mut steps,
+                );
+                if carried.is_err() {
                     return Err(MotionError::Unreachable {
                         phase: Phase::Transfer,
                         reason: format!(
@@ -844,30 +846,24 @@ pub fn plan_motion(
         }
         if wants(Phase::PrePlace) {
             // From the clearest direction that the arm reaches and that checks clear.
-            let mut last = None;
-            for direction in &approaches {
-                let pose = Translation3::from(direction * params.lift_height) * place.world_from_gripper;
-                match go(
+            let poses: Vec<Isometry3<f64>> = approaches
+                .iter()
+                .map(|direction| Translation3::from(direction * params.lift_height) * place.world_from_gripper)
+                .collect();
+            // None to try: the place is gone to from where the arm is.
+            if !poses.is_empty() {
+                go_first(
                     scene,
                     Phase::PrePlace,
                     &chassis,
-                    &pose,
+                    &poses,
                     grasp.contact_width,
                     &mut joints,
                     true,
                     &always,
                     &moved,
                     &mut steps,
-                ) {
-                    Ok(()) => {
-                        last = None;
-                        break;
-                    }
-                    Err(e) => last = Some(e),
-                }
-            }
-            if let Some(e) = last {
-                return Err(e);
+                )?;
             }
         }
         if wants(Phase::Place) {
@@ -921,51 +917,39 @@ pub fn plan_motion(
             // quarter as far along it, else straight up.
             let opening = joints.gripper;
             let d = params.approach_distance;
-            let outs = [
-                back(&place.world_from_gripper, d),
-                back(&place.world_from_gripper, d / 2.0),
-                back(&place.world_from_gripper, d / 4.0),
-                up(&place.world_from_gripper, d),
-            ];
-            // Each candidate's error replaces the last: the one returned is the last tried.
-            let mut backed_out: Result<Isometry3<f64>, MotionError> = Err(MotionError::NoPlace);
-            for candidate in outs {
-                backed_out = go(
+            let out = go_first(
+                scene,
+                Phase::Retreat,
+                &chassis,
+                &[
+                    back(&place.world_from_gripper, d),
+                    back(&place.world_from_gripper, d / 2.0),
+                    back(&place.world_from_gripper, d / 4.0),
+                    up(&place.world_from_gripper, d),
+                ],
+                opening,
+                &mut joints,
+                false,
+                &always,
+                &moved,
+                &mut steps,
+            )?;
+            let rise = params.retreat_distance - params.approach_distance;
+            if rise > 0.01 {
+                // As high as it checks clear; where no rise does, the jaws stay where they are.
+                let raised = RAISE_SHARES.map(|share| up(&out, rise * share));
+                let _ = go_first(
                     scene,
                     Phase::Retreat,
                     &chassis,
-                    &candidate,
+                    &raised,
                     opening,
                     &mut joints,
                     false,
                     &always,
-                    &moved,
+                    &[],
                     &mut steps,
-                )
-                .map(|()| candidate);
-                if backed_out.is_ok() {
-                    break;
-                }
-            }
-            let out = backed_out?;
-            let rise = params.retreat_distance - params.approach_distance;
-            if rise > 0.01 {
-                // `go` changes the joints and the steps only when the segment checks clear.
-                let _ = RAISE_SHARES.iter().any(|share| {
-                    go(
-                        scene,
-                        Phase::Retreat,
-                        &chassis,
-                        &up(&out, rise * share),
-                        opening,
-                        &mut joints,
-                        false,
-                        &always,
-                        &[],
-                        &mut steps,
-                    )
-                    .is_ok()
-                });
+                );
             }
         }
     }

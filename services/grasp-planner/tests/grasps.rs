@@ -52,6 +52,27 @@ fn map(stones: &[LocalizedStone], centre: [f64; 2], half: f64) -> Vec<Point3<f64
     points
 }
 
+/// `shape` alone on flat ground at `pick`, as a localized stone, and the map: 3 m round it and
+/// round `place_at`, where it is to go.
+fn alone_at(
+    shape: &cairn_sim::stones::StoneShape,
+    pick: Isometry3<f64>,
+    place_at: [f64; 2],
+) -> (LocalizedStone, Vec<Point3<f64>>) {
+    let target = LocalizedStone {
+        id: shape.id.clone(),
+        world_from_stone: pick,
+        mesh: shape.mesh.clone(),
+    };
+    let mut cloud = map(
+        std::slice::from_ref(&target),
+        [pick.translation.x, pick.translation.y],
+        3.0,
+    );
+    cloud.extend(map(&[], place_at, 3.0));
+    (target, cloud)
+}
+
 struct Setup {
     site: SiteConfig,
     model: MachineModel,
@@ -268,13 +289,7 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
     for shape in &shapes {
         let pick = lying_on_flat(&shape.mesh, 7.0, 2.0, 0.3);
         let place = lying_on_flat(&shape.mesh, -5.0, 5.0, 1.2);
-        let target = LocalizedStone {
-            id: shape.id.clone(),
-            world_from_stone: pick,
-            mesh: shape.mesh.clone(),
-        };
-        let mut cloud = map(std::slice::from_ref(&target), [7.0, 2.0], 3.0);
-        cloud.extend(map(&[], [-5.0, 5.0], 3.0));
+        let (target, cloud) = alone_at(shape, pick, [-5.0, 5.0]);
         let mut scene = Scene::new(
             &cloud,
             std::slice::from_ref(&target),
@@ -317,24 +332,16 @@ fn a_stone_its_place_turns_over_is_tipped_beside_where_it_lies_then_regrasped_fo
         let pick = lying_on_flat(&shape.mesh, 6.0, 1.0, 0.4);
         // Its place: on the ground over there, upside down.
         let upright = lying_on_flat(&shape.mesh, -4.0, 5.0, 1.0);
-        let over = Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
+        let turned =
+            upright.rotation * nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
         let lowest = shape
             .mesh
             .vertices
             .iter()
-            .map(|v| (upright.rotation * over * v).z)
+            .map(|v| (turned * v).z)
             .fold(f64::INFINITY, f64::min);
-        let place = Isometry3::from_parts(
-            nalgebra::Translation3::new(-4.0, 5.0, -lowest),
-            upright.rotation * nalgebra::UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI),
-        );
-        let target = LocalizedStone {
-            id: shape.id.clone(),
-            world_from_stone: pick,
-            mesh: shape.mesh.clone(),
-        };
-        let mut cloud = map(std::slice::from_ref(&target), [6.0, 1.0], 3.0);
-        cloud.extend(map(&[], [-4.0, 5.0], 3.0));
+        let place = Isometry3::from_parts(nalgebra::Translation3::new(-4.0, 5.0, -lowest), turned);
+        let (target, cloud) = alone_at(shape, pick, [-4.0, 5.0]);
         let mut scene = Scene::new(
             &cloud,
             std::slice::from_ref(&target),
