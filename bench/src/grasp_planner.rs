@@ -8,23 +8,16 @@ use std::time::Instant;
 
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::kinematics::Joints;
-use cairn_grasp_planner::plan::{PlanError, plan_grasp, plan_motion};
+use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
 use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
-use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, RpcCode, StoneModel};
+use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, StoneModel};
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::{SiteConfig, StonePreset};
 
-use crate::{Report, percentile};
+use crate::{Report, code_of, percentile};
 
 const STONES: u32 = 20;
-
-/// A grasp planner refusal's stable code, as the rpc would give it.
-pub(crate) fn code_of(error: &PlanError) -> String {
-    use cairn_fabric::RpcRefusal;
-    let code: RpcCode = error.code();
-    code.as_str().to_string()
-}
 
 pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     let shapes = cairn_sim::stones::generate(
@@ -215,5 +208,127 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         "s",
         "every stone",
     );
+    let survey = survey_picks(site)?;
+    out.add(
+        "grasp_planner/survey_pickable",
+        survey.pickable as f64,
+        "stones",
+        format!(
+            "of {} detections after the survey's cabin sweep (mapping's own map and detections): a grasp and the pick motion from where the machine stands",
+            survey.detections
+        ),
+    );
+    for (code, (count, _)) in &survey.failures {
+        out.add(
+            format!("grasp_planner/survey_failed_{code}"),
+            *count as f64,
+            "stones",
+            "by the last refusal's code",
+        );
+    }
+    out.add(
+        "grasp_planner/survey_plan_median",
+        percentile(&mut survey.plan_s.clone(), 0.5),
+        "s",
+        "plan_grasp and the pick motions tried, per detection picked",
+    );
     Ok(())
+}
+
+/// What the survey's detections came to: for each, a pick-to-scan plan from where the machine
+/// stands after the survey, or the refusal's code.
+#[derive(Debug, Clone, Default)]
+pub struct SurveyPicks {
+    pub detections: usize,
+    /// Detections with a grasp and a pick motion (pre-grasp, grasp, lift).
+    pub pickable: usize,
+    /// The rest, by `grasp_<code>` or `motion_<code>`, with the last message.
+    pub failures: BTreeMap<String, (usize, String)>,
+    /// Per detection planned: plan_grasp plus the pick motions tried, s.
+    pub plan_s: Vec<f64>,
+}
+
+/// How many grasps of a detection the sequencer tries a pick motion for (as
+/// `mission::inventory`).
+const SURVEY_GRASPS_TRIED: usize = 5;
+
+/// The inventory phase's first step as the sequencer meets it: the twin's stock after one cabin
+/// sweep, mapping's own detections and map of it, and for each detection `plan_grasp` (pick to
+/// scan, no localized stones yet) and `plan_motion` of the pick for its grasps in rank order,
+/// from where the machine stands, with the site's wall footprint kept out.
+pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
+    let run = crate::mapping::sweep(site, true)?;
+    let mut pipeline = run.pipeline;
+    let twin = run.twin;
+    let points = pipeline.map_points();
+    let map = cairn_geometry::grid::voxel_downsample(&points, site.mapping.outputs.map_voxel);
+    let map_f32: Vec<[f32; 3]> = map.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
+    let map = PointCloud::from_points(&map_f32);
+    let detections = pipeline.detect();
+    let design = cairn_wall_planner::design_from_site(&site.design, "site")?;
+    let keep_out = crate::pick_place::keep_out(&design);
+    let start = crate::pick_place::joints_now(&twin);
+    let world_from_chassis = pose_from_isometry(&twin.world.world_from_chassis);
+    let mut out = SurveyPicks {
+        detections: detections.len(),
+        ..Default::default()
+    };
+    let fail = |out: &mut SurveyPicks, code: String, message: String| {
+        let entry = out.failures.entry(code).or_default();
+        entry.0 += 1;
+        entry.1 = message;
+    };
+    for detection in &detections {
+        let subject = GraspSubject::Detection {
+            detection: Box::new(detection.to_wire()),
+            density: site.inventory.density(),
+            density_std_dev: site.inventory.density_std_dev(),
+        };
+        let request = PlanGraspRequest {
+            subject: subject.clone(),
+            world_from_stone_place: None,
+            map: map.clone(),
+            obstacles: Vec::new(),
+            keep_out: keep_out.clone(),
+            start: start.clone(),
+            world_from_chassis,
+            held: false,
+            stations: Vec::new(),
+        };
+        let t = Instant::now();
+        let grasps = match plan_grasp(&request, site) {
+            Ok(reply) => reply.grasps,
+            Err(e) => {
+                fail(&mut out, format!("grasp_{}", code_of(&e)), e.to_string());
+                continue;
+            }
+        };
+        let mut last = None;
+        for grasp in grasps.into_iter().take(SURVEY_GRASPS_TRIED) {
+            let motion = PlanMotionRequest {
+                grasp,
+                subject: subject.clone(),
+                phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
+                map: map.clone(),
+                obstacles: Vec::new(),
+                start: start.clone(),
+                world_from_chassis,
+            };
+            match plan_motion(&motion, site) {
+                Ok(_) => {
+                    last = None;
+                    break;
+                }
+                Err(e) => last = Some((format!("motion_{}", code_of(&e)), e.to_string())),
+            }
+        }
+        match last {
+            None => {
+                out.pickable += 1;
+                out.plan_s.push(t.elapsed().as_secs_f64());
+            }
+            Some((code, message)) => fail(&mut out, code, message),
+        }
+    }
+    Ok(out)
 }

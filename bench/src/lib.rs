@@ -1,7 +1,7 @@
 //! The benchmarks behind `cairn bench`: each suite adds figures to a report, which prints one
 //! line per figure and writes the same figures as JSON. Later issues add suites to `SUITES`.
 
-mod grasp_planner;
+pub mod grasp_planner;
 mod mapping;
 pub mod pick_place;
 mod protocol;
@@ -53,6 +53,13 @@ impl Report {
 }
 
 /// The `q` quantile of `values` (sorted in place), the nearest rank; NaN when empty.
+/// A grasp planner refusal's stable code, as the rpc would give it.
+pub(crate) fn code_of(error: &cairn_grasp_planner::plan::PlanError) -> String {
+    use cairn_fabric::RpcRefusal;
+    let code: cairn_protocol::messages::RpcCode = error.code();
+    code.as_str().to_string()
+}
+
 pub fn percentile(values: &mut [f64], q: f64) -> f64 {
     if values.is_empty() {
         return f64::NAN;

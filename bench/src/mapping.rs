@@ -28,9 +28,9 @@ struct ScanRun {
     sensor: usize,
 }
 
-struct SweepRun {
-    twin: Twin,
-    pipeline: Pipeline,
+pub(crate) struct SweepRun {
+    pub(crate) twin: Twin,
+    pub(crate) pipeline: Pipeline,
     /// Per registered scan: wall time of its registration, returns, |registered − truth| (m),
     /// sensor.
     scans: Vec<ScanRun>,
@@ -52,7 +52,7 @@ fn inputs(stamp_ns: u64, out: &Emitted) -> Vec<Input> {
     .inputs(stamp_ns)
 }
 
-fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {
+pub(crate) fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepRun> {
     let (mut twin, _) = Twin::new(site, 10.0)?;
     twin.world.joints.cabin_yaw = -3.05;
     let mut site = site.clone();

@@ -33,8 +33,7 @@ use cairn_wall_planner::design::straight_wall;
 use cairn_wall_planner::{MachineReach, PlanError, plan_next};
 use nalgebra::{Isometry3, UnitQuaternion};
 
-use crate::grasp_planner::code_of;
-use crate::{Report, percentile};
+use crate::{Report, code_of, percentile};
 
 /// What to build on the twin.
 #[derive(Debug, Clone)]
@@ -275,7 +274,7 @@ fn resting_at(
     ))
 }
 
-fn keep_out(design: &Design) -> Vec<KeepOutArea> {
+pub(crate) fn keep_out(design: &Design) -> Vec<KeepOutArea> {
     let DesignShape::Wall(spec) = &design.shape else {
         return Vec::new();
     };

@@ -24,9 +24,8 @@ use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
 use nalgebra::{Point3, Vector3};
 
-use crate::grasp_planner::code_of;
 use crate::pick_place::{Inventory, inventory, joints_now, map_now, world_from_model};
-use crate::{Report, percentile};
+use crate::{Report, code_of, percentile};
 
 const STONES: usize = 20;
 

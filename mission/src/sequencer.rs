@@ -710,18 +710,23 @@ impl<'a> Sequencer<'a> {
     }
 
     async fn build(&mut self) -> Result<Result<Stopped, Stopped>, SequencerError> {
+        // Stones none of whose placements in a round could be grasped and moved as they lie:
+        // left out of the plans until a stone is placed or flipped (the site changed), so that
+        // the planner offers the others. And the placements refused `needs_flip` meanwhile.
+        let mut out_of_reach: Vec<String> = Vec::new();
+        let mut to_flip: Vec<(StoneModel, Pose, Vec<StoneModel>)> = Vec::new();
         loop {
             let models = self.journal.models()?;
             let placements = self.journal.placements()?;
             let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
             let as_built = as_built_of(&models, &placements);
-            let candidates: Vec<StoneModel> = models
+            let left: Vec<StoneModel> = models
                 .iter()
                 .filter(|m| !placed.contains(&m.stone_id.as_str()) && m.world_from_stone.is_some())
                 .filter(|m| !self.set_aside.contains(&m.stone_id))
                 .cloned()
                 .collect();
-            if candidates.is_empty() {
+            if left.is_empty() {
                 let message = if self.set_aside.is_empty() {
                     "every scanned stone is placed".to_string()
                 } else {
@@ -732,6 +737,11 @@ impl<'a> Sequencer<'a> {
                 };
                 return Ok(Ok(Stopped::new("inventory_empty", message)));
             }
+            let candidates: Vec<StoneModel> = left
+                .iter()
+                .filter(|m| !out_of_reach.contains(&m.stone_id))
+                .cloned()
+                .collect();
             self.publish(
                 MissionStep::Planning,
                 None,
@@ -742,32 +752,38 @@ impl<'a> Sequencer<'a> {
                 Ok(m) => m,
                 Err(stop) => return Ok(Err(stop)),
             };
-            let plan = match self
-                .plan_next(&map, as_built.clone(), candidates.clone(), placements.len(), 5)
-                .await
-            {
-                Ok(plan) => plan,
-                Err(e) => {
-                    return Ok(match e.code() {
-                        Some(RpcCode::WallComplete) => Ok(Stopped::new("wall_complete", e.to_string())),
-                        Some(RpcCode::NoCandidate) => Ok(Stopped::new("no_candidate", e.to_string())),
-                        _ => Err(e.stop()),
-                    });
+            let plan = if candidates.is_empty() {
+                None
+            } else {
+                match self
+                    .plan_next(&map, as_built.clone(), candidates.clone(), placements.len(), 5)
+                    .await
+                {
+                    Ok(plan) => Some(plan),
+                    Err(e) => match e.code() {
+                        Some(RpcCode::WallComplete) => return Ok(Ok(Stopped::new("wall_complete", e.to_string()))),
+                        // What is left fits nowhere, but stones out of reach may after a flip.
+                        Some(RpcCode::NoCandidate) if !out_of_reach.is_empty() => None,
+                        Some(RpcCode::NoCandidate) => return Ok(Ok(Stopped::new("no_candidate", e.to_string()))),
+                        _ => return Ok(Err(e.stop())),
+                    },
                 }
             };
             let chassis = match self.chassis_now(&cabin).await {
                 Ok(c) => c,
                 Err(stop) => return Ok(Err(stop)),
             };
-            // Every other stone whose pose is known is an obstacle: the stock and the wall.
             let mut placement_made = None;
-            // Placements no grasp reaches with the stone as it lies: a flip may fix them.
-            let mut to_flip = Vec::new();
-            for placement in std::iter::once(&plan.best).chain(&plan.alternatives) {
+            let known_out_of_reach = out_of_reach.len();
+            for placement in plan
+                .iter()
+                .flat_map(|plan| std::iter::once(&plan.best).chain(&plan.alternatives))
+            {
                 let Some(model) = candidates.iter().find(|m| m.stone_id == placement.stone_id) else {
                     continue;
                 };
-                let obstacles: Vec<StoneModel> = candidates
+                // Every other stone whose pose is known is an obstacle: the stock and the wall.
+                let obstacles: Vec<StoneModel> = left
                     .iter()
                     .filter(|m| m.stone_id != model.stone_id)
                     .cloned()
@@ -783,6 +799,9 @@ impl<'a> Sequencer<'a> {
                     }
                     Ok(Err(code)) => {
                         self.count("no_grasp");
+                        if !out_of_reach.contains(&model.stone_id) {
+                            out_of_reach.push(model.stone_id.clone());
+                        }
                         if code == Some(RpcCode::NeedsFlip) {
                             to_flip.push((model.clone(), placement.world_from_stone, obstacles));
                         }
@@ -791,8 +810,14 @@ impl<'a> Sequencer<'a> {
                 }
             }
             let Some((stone, planned, steps, approach_opening)) = placement_made else {
-                // The best placement that needs its stone turned over: tip it onto another
-                // face beside where it lies, and plan again from there.
+                if out_of_reach.len() > known_out_of_reach && left.iter().any(|m| !out_of_reach.contains(&m.stone_id)) {
+                    // Others are left that the planner has not offered yet.
+                    self.count("replanned_without");
+                    continue;
+                }
+                // Every stone left is out of reach as it lies: tip the best of those whose
+                // placement needs it turned over onto another face beside where it lies, and
+                // plan again from there.
                 let mut flipped = false;
                 for (model, place, obstacles) in &to_flip {
                     if self.flips.get(&model.stone_id).copied().unwrap_or(0) >= FLIPS_PER_STONE {
@@ -808,6 +833,8 @@ impl<'a> Sequencer<'a> {
                     }
                 }
                 if flipped {
+                    out_of_reach.clear();
+                    to_flip.clear();
                     continue;
                 }
                 return Ok(Ok(Stopped::new(
@@ -817,6 +844,9 @@ impl<'a> Sequencer<'a> {
             };
             self.publish(MissionStep::Placing, Some(&stone), format!("placing {stone}"))
                 .await;
+            // Whatever comes of it, the site changes: every stone is worth a plan again.
+            out_of_reach.clear();
+            to_flip.clear();
             match self.run_pick(&stone, &steps, approach_opening).await? {
                 Ok(true) => {}
                 Ok(false) => continue,

@@ -796,7 +796,9 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
                 };
                 // The pre-grasp and the lift must be reachable from the same station.
                 let pre_grasp = pick.world_from_gripper * Isometry3::translation(-params.approach_distance, 0.0, 0.0);
-                let lift = Isometry3::translation(0.0, 0.0, params.lift_height) * pick.world_from_gripper;
+                // Along the chassis' up, as the motion lifts (it stays in the arm's plane).
+                let lift = Translation3::from(pick.world_from_chassis.rotation * Vector3::z() * params.lift_height)
+                    * pick.world_from_gripper;
                 let approach_problem = [pre_grasp, lift].iter().find_map(|pose| {
                     cairn_geometry::inverse::solve(
                         m.model,

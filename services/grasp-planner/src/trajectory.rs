@@ -320,27 +320,47 @@ const APPROACH_AZIMUTHS: usize = 8;
 const APPROACH_STEP: f64 = 0.05;
 
 /// The directions (world, unit, pointing away from the place) along which the held stone may
-/// come down to its place, clearest first: the vertical, and tilted ones at every azimuth. Each
-/// is swept back from the place pose, from one step off (where the stone touches its bed), to
-/// the lift height; its clearance is how far the stone's hull stays `clearance` from the map
-/// and the stones. Ties keep the vertical first, so an open site gets the paper's approach.
+/// come down to its place, clearest first: the chassis' vertical, and tilted ones at every
+/// azimuth about it. Each is swept back from the place pose, from one step off (where the
+/// stone touches its bed), to the lift height; its clearance is how far the stone's hull stays
+/// `clearance` from the map and the stones. Ties keep the vertical first, so an open site gets
+/// the paper's approach. A tool axis that leans in the arm's plane stays in it only where the
+/// tool point does: then each direction loses its part across the plane (the arm has no joint
+/// that would follow it), and those that come to the same are one.
 pub fn place_approaches(
     scene: &mut Scene,
     held: &Held,
     world_from_gripper_place: &Isometry3<f64>,
+    (model, world_from_chassis): (&MachineModel, &Isometry3<f64>),
     params: &GraspPlannerParams,
     ignore: &[&str],
 ) -> Vec<Vector3<f64>> {
     let world_from_stone = world_from_gripper_place * held.gripper_from_stone;
-    let mut directions = vec![Vector3::z()];
+    let up = world_from_chassis.rotation * Vector3::z();
+    let tool = world_from_gripper_place.rotation * Vector3::x();
+    let across = if tool.cross(&up).norm() > 1e-9 {
+        let target = nalgebra::Point3::from(world_from_gripper_place.translation.vector);
+        cairn_geometry::inverse::arm_plane_at(model, world_from_chassis, &target)
+            .ok()
+            .map(|(_, normal)| normal)
+    } else {
+        None
+    };
+    let mut directions = vec![up];
     for tilt in APPROACH_TILTS {
         for k in 0..APPROACH_AZIMUTHS {
             let azimuth = k as f64 * std::f64::consts::TAU / APPROACH_AZIMUTHS as f64;
-            directions.push(Vector3::new(
-                tilt.sin() * azimuth.cos(),
-                tilt.sin() * azimuth.sin(),
-                tilt.cos(),
-            ));
+            let local = Vector3::new(tilt.sin() * azimuth.cos(), tilt.sin() * azimuth.sin(), tilt.cos());
+            let mut direction = world_from_chassis.rotation * local;
+            if let Some(normal) = across {
+                direction -= normal * normal.dot(&direction);
+            }
+            let Some(direction) = direction.try_normalize(1e-9) else {
+                continue;
+            };
+            if directions.iter().all(|d| d.dot(&direction) < 1.0 - 1e-9) {
+                directions.push(direction);
+            }
         }
     }
     let steps = (params.lift_height / APPROACH_STEP).ceil().max(1.0) as usize;
@@ -393,6 +413,10 @@ fn world_half_extents(pose: &Isometry3<f64>, half: &Vector3<f64>) -> Vector3<f64
 /// Before a walk the arm tries the full rise to `carry_height`, then these shares of it.
 const RAISE_SHARES: [f64; 4] = [1.0, 0.75, 0.5, 0.25];
 
+/// Where the held stone cannot swing straight to its pre-place, the route over the top tries
+/// the clearest of the pre-place poses, this many.
+const OVER_THE_TOP_APPROACHES: usize = 3;
+
 /// The height of the held stone's lowest hull point with the gripper at `world_from_gripper`.
 fn held_lowest(held: &Held, world_from_gripper: &Isometry3<f64>) -> f64 {
     let world_from_stone = world_from_gripper * held.gripper_from_stone;
@@ -433,7 +457,12 @@ pub fn plan_motion(
     let mut chassis = pick.world_from_chassis;
     let ground = pick.world_from_chassis.translation.z;
     let back = |pose: &Isometry3<f64>, distance: f64| pose * Isometry3::translation(-distance, 0.0, 0.0);
-    let up = |pose: &Isometry3<f64>, height: f64| Isometry3::translation(0.0, 0.0, height) * pose;
+    // Up is the chassis' up: the arm's plane is vertical in the chassis frame, and a tool
+    // point moved along it stays in that plane (on a slope the world's up leaves it, and a
+    // leaning tool axis with it).
+    let up = |chassis: &Isometry3<f64>, pose: &Isometry3<f64>, height: f64| {
+        Translation3::from(chassis.rotation * Vector3::z() * height) * pose
+    };
     let held = Held {
         hull: stone.hull,
         radius: stone.radius,
@@ -451,9 +480,14 @@ pub fn plan_motion(
     let moved = [stone.id];
     // Swept before the arm's checks borrow the scene.
     let approaches = match &grasp.place {
-        Some(place) if wants(Phase::PrePlace) => {
-            place_approaches(scene, &held, &place.world_from_gripper, params, &moved)
-        }
+        Some(place) if wants(Phase::PrePlace) => place_approaches(
+            scene,
+            &held,
+            &place.world_from_gripper,
+            (model, &place.world_from_chassis),
+            params,
+            &moved,
+        ),
         _ => Vec::new(),
     };
     // The arm from `joints` to `goal`, checked, as the next step.
@@ -589,7 +623,7 @@ pub fn plan_motion(
         // Straight up (the tool's pose kept), then, where that leaves the arm's reach (a stone
         // put back close to the machine), the boom raised, the stick and cabin kept.
         let straight = FREEING_RISES.iter().filter_map(|extra| {
-            let pose = up(&gripper, over_tops + extra);
+            let pose = up(world_from_chassis_now, &gripper, over_tops + extra);
             solve(
                 model,
                 world_from_chassis_now,
@@ -674,7 +708,7 @@ pub fn plan_motion(
         if rise > 0.01 {
             // As high as it goes; the walk's own check says whether that is enough.
             let opening = joints.gripper;
-            let raised = RAISE_SHARES.map(|share| up(&gripper, rise * share));
+            let raised = RAISE_SHARES.map(|share| up(world_from_chassis_now, &gripper, rise * share));
             let _ = go_first(
                 scene,
                 Phase::PreGrasp,
@@ -722,7 +756,7 @@ pub fn plan_motion(
             &[
                 back(&pick.world_from_gripper, d),
                 back(&pick.world_from_gripper, d / 2.0),
-                up(&pick.world_from_gripper, d),
+                up(&chassis, &pick.world_from_gripper, d),
             ],
             opening,
             &mut joints,
@@ -772,7 +806,7 @@ pub fn plan_motion(
         joints.gripper = grasp.contact_width;
     }
     if wants(Phase::Lift) {
-        let pose = up(&pick.world_from_gripper, params.lift_height);
+        let pose = up(&chassis, &pick.world_from_gripper, params.lift_height);
         go(
             scene,
             Phase::Lift,
@@ -803,7 +837,7 @@ pub fn plan_motion(
             let lowest = held_lowest(&held, &lifted);
             let rise = ground + params.carry_height - lowest;
             if rise > 0.01 {
-                let raised = RAISE_SHARES.map(|share| up(&lifted, rise * share));
+                let raised = RAISE_SHARES.map(|share| up(&chassis, &lifted, rise * share));
                 let carried = go_first(
                     scene,
                     Phase::Transfer,
@@ -851,8 +885,8 @@ pub fn plan_motion(
                 .map(|direction| Translation3::from(direction * params.lift_height) * place.world_from_gripper)
                 .collect();
             // None to try: the place is gone to from where the arm is.
-            if !poses.is_empty() {
-                go_first(
+            if !poses.is_empty()
+                && let Err(direct) = go_first(
                     scene,
                     Phase::PrePlace,
                     &chassis,
@@ -863,7 +897,56 @@ pub fn plan_motion(
                     &always,
                     &moved,
                     &mut steps,
-                )?;
+                )
+            {
+                // Swung across low from where it hangs, the stone may sweep through the stones
+                // between: over them instead, up from here towards `carry_height`, across at
+                // that height and down onto the pre-place (each leg checked).
+                let from = model.forward(&chassis, &joints).world_from_gripper;
+                let lowest = held_lowest(&held, &from);
+                let rise = ground + params.carry_height - lowest;
+                let mut over = Err(direct);
+                'over: for share in RAISE_SHARES {
+                    let height = lowest + (rise * share).max(0.0);
+                    for pose in poses.iter().take(OVER_THE_TOP_APPROACHES) {
+                        let (joints_before, steps_before) = (joints, steps.len());
+                        let route = [
+                            up(&chassis, &from, height - lowest),
+                            up(&chassis, pose, height - held_lowest(&held, pose)),
+                            *pose,
+                        ];
+                        let mut made = Ok(());
+                        for leg in &route {
+                            made = go(
+                                scene,
+                                Phase::PrePlace,
+                                &chassis,
+                                leg,
+                                grasp.contact_width,
+                                &mut joints,
+                                true,
+                                &always,
+                                &moved,
+                                &mut steps,
+                            );
+                            if made.is_err() {
+                                break;
+                            }
+                        }
+                        match made {
+                            Ok(()) => {
+                                over = Ok(());
+                                break 'over;
+                            }
+                            // The direct swing's problem is the one to report.
+                            Err(_) => {
+                                joints = joints_before;
+                                steps.truncate(steps_before);
+                            }
+                        }
+                    }
+                }
+                over?;
             }
         }
         if wants(Phase::Place) {
@@ -925,7 +1008,7 @@ pub fn plan_motion(
                     back(&place.world_from_gripper, d),
                     back(&place.world_from_gripper, d / 2.0),
                     back(&place.world_from_gripper, d / 4.0),
-                    up(&place.world_from_gripper, d),
+                    up(&chassis, &place.world_from_gripper, d),
                 ],
                 opening,
                 &mut joints,
@@ -937,7 +1020,7 @@ pub fn plan_motion(
             let rise = params.retreat_distance - params.approach_distance;
             if rise > 0.01 {
                 // As high as it checks clear; where no rise does, the jaws stay where they are.
-                let raised = RAISE_SHARES.map(|share| up(&out, rise * share));
+                let raised = RAISE_SHARES.map(|share| up(&chassis, &out, rise * share));
                 let _ = go_first(
                     scene,
                     Phase::Retreat,
@@ -966,14 +1049,12 @@ mod tests {
     use cairn_geometry::mesh::cuboid;
     use nalgebra::Point3;
 
-    /// A 40 cm cube held at the gripper, set down at the origin (its base on the ground).
-    fn approaches_with(obstacles: &[LocalizedStone]) -> Vec<Vector3<f64>> {
-        let mesh = cuboid(Vector3::new(0.2, 0.2, 0.2));
-        let hull = hull_of(&mesh).unwrap();
-        let held = Held {
-            hull: &hull,
-            radius: mesh.radius(),
-            gripper_from_stone: Isometry3::identity(),
+    /// A 100 kg stone of `hull` (radius `radius`) held at `gripper_from_stone`.
+    fn held<'a>(hull: &'a ConvexPolyhedron, radius: f64, gripper_from_stone: Isometry3<f64>) -> Held<'a> {
+        Held {
+            hull,
+            radius,
+            gripper_from_stone,
             id: "held",
             mass: 100.0,
             inertia: nalgebra::Matrix3::identity(),
@@ -983,14 +1064,30 @@ mod tests {
                 friction: 0.5,
                 patch_radius: grip::MIN_PATCH_RADIUS,
             },
-        };
+        }
+    }
+
+    /// A 40 cm cube held at the gripper, set down at the origin (its base on the ground).
+    fn approaches_with(obstacles: &[LocalizedStone]) -> Vec<Vector3<f64>> {
+        let mesh = cuboid(Vector3::new(0.2, 0.2, 0.2));
+        let hull = hull_of(&mesh).unwrap();
+        let held = held(&hull, mesh.radius(), Isometry3::identity());
         let ground: Vec<Point3<f64>> = (-20..=20)
             .flat_map(|i| (-20..=20).map(move |j| Point3::new(i as f64 * 0.1, j as f64 * 0.1, 0.0)))
             .collect();
         let mut scene = Scene::new(&ground, obstacles, None, 0.02);
         let params = GraspPlannerParams::default();
         let place = Isometry3::translation(0.0, 0.0, 0.21);
-        place_approaches(&mut scene, &held, &place, &params, &[])
+        let site = cairn_site_config::SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        place_approaches(
+            &mut scene,
+            &held,
+            &place,
+            (&model, &Isometry3::translation(-5.0, 0.0, 0.0)),
+            &params,
+            &[],
+        )
     }
 
     #[test]
@@ -1010,6 +1107,41 @@ mod tests {
         assert!(best.z < 0.99, "{best:?}");
         assert!(best.x < 0.0, "away from the slab: {best:?}");
     }
+    #[test]
+    fn on_a_slope_a_leaning_tool_comes_down_to_its_place_along_directions_the_arm_reaches() {
+        let site = cairn_site_config::SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        let params = GraspPlannerParams::default();
+        // The chassis rolled 3° and pitched 2° on the slope; the place 5 m out, the tool axis
+        // leaning 25° back towards the cabin in the arm's plane.
+        let chassis = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 0.0),
+            nalgebra::UnitQuaternion::from_euler_angles(3f64.to_radians(), 2f64.to_radians(), 0.4),
+        );
+        let target = chassis * Point3::new(5.0, 0.4, 0.3);
+        let (heading, normal) = cairn_geometry::inverse::arm_plane_at(&model, &chassis, &target).unwrap();
+        let down = -(chassis.rotation * Vector3::z());
+        let lean = 25f64.to_radians();
+        let tool = down * lean.cos() - heading * lean.sin();
+        let place = Isometry3::from_parts(
+            target.coords.into(),
+            cairn_geometry::inverse::gripper_rotation(&tool, &normal),
+        );
+        let mesh = cuboid(Vector3::new(0.2, 0.2, 0.2));
+        let hull = hull_of(&mesh).unwrap();
+        let held = held(&hull, mesh.radius(), Isometry3::translation(0.5, 0.0, 0.0));
+        let ground: Vec<Point3<f64>> = Vec::new();
+        let mut scene = Scene::new(&ground, &[], None, 0.02);
+        let directions = place_approaches(&mut scene, &held, &place, (&model, &chassis), &params, &[]);
+        assert!(directions.len() >= 3, "{directions:?}");
+        let start = Joints::default();
+        for direction in &directions {
+            let pre_place = Translation3::from(direction * params.lift_height) * place;
+            let solved = cairn_geometry::inverse::solve(&model, &chassis, &pre_place, 0.3, &site.limits.joints, &start);
+            assert!(solved.is_ok(), "{direction:?}: {solved:?}");
+        }
+    }
+
     #[test]
     fn a_walk_is_refused_where_the_arm_held_out_would_sweep_into_a_stone() {
         let site = cairn_site_config::SiteConfig::embedded_default().unwrap();

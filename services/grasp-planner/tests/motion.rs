@@ -358,3 +358,109 @@ fn rise_out_of_a_put_back_stone(
     }
     planned
 }
+
+/// A stone carried from its pick to a place on the same station, with a stone taller than the
+/// lift between them on the arm's swing: the direct swing would sweep the held stone through
+/// it, so the pre-place goes over the top (up, across, down: three checked segments), and the
+/// whole motion plans. With the way over blocked too (a block taller than the arm lifts), the
+/// motion is refused at the pre-place, not planned through.
+#[test]
+fn a_held_stone_goes_over_a_stone_in_its_way_to_the_place() {
+    let site = SiteConfig::embedded_default().unwrap();
+    let model = MachineModel::new(site.machine.clone());
+    let params = site.grasp_planner.clone();
+    let rock = cairn_sim::stones::Rock {
+        density: 2700.0,
+        density_std_dev: 100.0,
+    };
+    let shapes = cairn_sim::stones::generate(StonePreset::Boulders, 6, 44, rock).unwrap();
+    // Both ends 5.5 m from the cabin, 70° apart; the ridge across the arc between them.
+    let at = |bearing_deg: f64| {
+        let b = bearing_deg.to_radians();
+        (5.5 * b.cos(), 5.5 * b.sin())
+    };
+    let (pick_x, pick_y) = at(10.0);
+    let (place_x, place_y) = at(80.0);
+    let (block_x, block_y) = at(45.0);
+    let mut over = 0;
+    for shape in &shapes {
+        let pick = lying_on_flat(&shape.mesh, pick_x, pick_y, 0.4);
+        let place = lying_on_flat(&shape.mesh, place_x, place_y, 2.0);
+        let plan = |height: f64| {
+            let target = LocalizedStone {
+                id: shape.id.clone(),
+                world_from_stone: pick,
+                mesh: shape.mesh.clone(),
+            };
+            // A ridge across the swing, from 3.5 to 7.5 m out.
+            let block = LocalizedStone {
+                id: "block".into(),
+                world_from_stone: Isometry3::new(
+                    nalgebra::Vector3::new(block_x, block_y, height / 2.0),
+                    nalgebra::Vector3::z() * 45f64.to_radians(),
+                ),
+                mesh: cairn_geometry::mesh::cuboid(nalgebra::Vector3::new(2.0, 0.3, height / 2.0)),
+            };
+            let cloud = ground_and(shape, &pick);
+            let stones = [target.clone(), block];
+            let mut scene = Scene::new(&cloud, &stones, Some(&target), params.own_points_margin);
+            let stone = to_move(shape, pick);
+            let problem = problem_from_origin(&stone, Some(place), &model, &site, &params, START);
+            let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
+                return None;
+            };
+            let hull = hull_of(&shape.mesh).unwrap();
+            let held = motion_stone(&stone, &hull);
+            // The best grasp's motion: its pre-place segments, or why it failed.
+            let grasp = grasps.first()?;
+            Some(
+                plan_motion(
+                    &model,
+                    &site.limits,
+                    site.sim.jaw_friction,
+                    &params,
+                    &mut scene,
+                    grasp,
+                    &held,
+                    &START,
+                    &Isometry3::identity(),
+                    &Phase::ALL,
+                )
+                .map(|steps| {
+                    steps
+                        .iter()
+                        .filter(|s| {
+                            matches!(
+                                s,
+                                Step::Arm {
+                                    phase: Phase::PrePlace,
+                                    ..
+                                }
+                            )
+                        })
+                        .count()
+                })
+                .map_err(|e| e.to_string()),
+            )
+        };
+        // 1.2 m tall: over the lift (0.5 m over where the stone lay), under the carry height.
+        match plan(1.2) {
+            Some(Ok(segments)) => {
+                assert_eq!(segments, 3, "{}: up, across and down, found {segments}", shape.id);
+                over += 1;
+            }
+            Some(Err(why)) => eprintln!("{}: {why}", shape.id),
+            None => eprintln!("{}: no grasp", shape.id),
+        }
+        // 6 m tall: nothing goes over it.
+        if let Some(result) = plan(6.0) {
+            let why = result.expect_err("planned through a 6 m block");
+            assert!(
+                why.contains("PrePlace") || why.contains("Transfer"),
+                "{}: {why}",
+                shape.id
+            );
+        }
+    }
+    assert!(over >= 3, "{over} of {} went over the block", shapes.len());
+}

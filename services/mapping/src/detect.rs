@@ -23,6 +23,32 @@ pub struct Detection {
     pub ground: Option<Plane>,
 }
 
+impl Detection {
+    /// As `mapping/stones` carries it.
+    pub fn to_wire(&self) -> cairn_protocol::messages::StoneDetection {
+        use cairn_protocol::messages::{GraspHint, Plane as WirePlane, StoneDetection};
+        let points: Vec<[f32; 3]> = self
+            .points
+            .iter()
+            .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+            .collect();
+        StoneDetection {
+            detection_id: self.id.clone(),
+            points: cairn_protocol::F32x3Blob::from_slice(&points),
+            centroid: self.centroid.coords.into(),
+            extent: self.extent.into(),
+            grasp_hint: Some(GraspHint {
+                world_from_grasp: cairn_geometry::convert::pose_from_isometry(&self.world_from_grasp),
+                jaw_opening: self.jaw_opening,
+            }),
+            ground: self.ground.map(|g| WirePlane {
+                normal: g.normal.into(),
+                offset: g.offset,
+            }),
+        }
+    }
+}
+
 /// Stones among `points` (world frame, e.g. the dense map's cells); ground labels too.
 pub fn detect_stones(points: &[Point3<f64>], params: &DetectParams) -> (Vec<Detection>, Vec<bool>) {
     let (ground, planes) = segment_ground(points, &params.ground);

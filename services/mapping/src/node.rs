@@ -14,10 +14,10 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::registration::GlobalError;
 use cairn_protocol::keys::{LidarSide, RpcMethod};
 use cairn_protocol::messages::{
-    ElevationGrid, GnssFix, GraspHint, ImuSample, JointState, Plane, PointCloud, PoseEstimate, RefinePoseRequest,
-    RefinedPose, RpcCode, StoneDetection, StoneDetections,
+    ElevationGrid, GnssFix, ImuSample, JointState, PointCloud, PoseEstimate, RefinePoseRequest, RefinedPose, RpcCode,
+    StoneDetections,
 };
-use cairn_protocol::{F32Blob, F32x3Blob, Stamped};
+use cairn_protocol::{F32Blob, Stamped};
 use nalgebra::Point3;
 
 use crate::estimator::{InputError, check_gnss, check_imu, check_joint_state};
@@ -353,23 +353,7 @@ fn publish_maps(
             },
         )));
         let wire = StoneDetections {
-            detections: detections
-                .iter()
-                .map(|d| StoneDetection {
-                    detection_id: d.id.clone(),
-                    points: F32x3Blob::from_slice(&d.points.iter().map(to_f32).collect::<Vec<_>>()),
-                    centroid: d.centroid.coords.into(),
-                    extent: d.extent.into(),
-                    grasp_hint: Some(GraspHint {
-                        world_from_grasp: pose_from_isometry(&d.world_from_grasp),
-                        jaw_opening: d.jaw_opening,
-                    }),
-                    ground: d.ground.map(|g| Plane {
-                        normal: g.normal.into(),
-                        offset: g.offset,
-                    }),
-                })
-                .collect(),
+            detections: detections.iter().map(|d| d.to_wire()).collect(),
         };
         warn_on_error(rt.block_on(out.stones.put_stamped(stamp_ns, "world", wire)));
         if let Ok(mut map) = rpc_map.lock() {
