@@ -346,6 +346,10 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
         s.sim.speed = 0.0;
         // About 0.4 s of sensor messages: a twin that ran ahead would overflow it in a moment.
         s.mapping.outputs.input_queue = 128;
+        // The wait for a consumer that is there but slow: on a loaded 2-core CI machine
+        // mapping once took more than the default 2 s to take its first scans in, and the
+        // twin went on without it (a consumer gone is let go at once, by its token).
+        s.sim.lockstep.timeout_s = 10.0;
     })?;
     site.start_router().await?;
     site.spawn_service(ServiceName::Sim)?;
