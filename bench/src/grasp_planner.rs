@@ -8,9 +8,11 @@ use std::time::Instant;
 
 use cairn_geometry::convert::pose_from_isometry;
 use cairn_geometry::kinematics::Joints;
-use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
-use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
-use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, StoneModel};
+use cairn_grasp_planner::plan::{PlanError, plan_grasp, plan_motion};
+use cairn_protocol::grasp_plan::{
+    GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanGraspRequest, PlanMotionRequest, PlannedGrasp,
+};
+use cairn_protocol::messages::{JointState, ModelProvenance, PointCloud, Pose, StoneDetection, StoneModel};
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::lying_on_flat;
 use cairn_site_config::{SiteConfig, StonePreset};
@@ -250,7 +252,74 @@ pub struct SurveyPicks {
 
 /// How many grasps of a detection the sequencer tries a pick motion for (as
 /// `mission::inventory`).
-const SURVEY_GRASPS_TRIED: usize = 5;
+pub(crate) const PICK_GRASPS_TRIED: usize = 5;
+
+/// Which plan refused a detection's pick, its code, and its message.
+pub(crate) struct PickRefused {
+    /// `grasp` or `motion`.
+    pub stage: &'static str,
+    pub code: String,
+    pub message: String,
+}
+
+/// The pick of `detection` to scan, as the inventory plans it: `plan_grasp` (no place), then
+/// `plan_motion` of the pick (pre-grasp, grasp, lift) for its grasps in rank order, up to
+/// `PICK_GRASPS_TRIED`. The first grasp that has a motion, with its steps; else the last
+/// refusal.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn plan_detection_pick(
+    site: &SiteConfig,
+    detection: &StoneDetection,
+    map: &PointCloud,
+    obstacles: &[StoneModel],
+    keep_out: &[KeepOutArea],
+    start: &JointState,
+    world_from_chassis: Pose,
+) -> Result<(PlannedGrasp, Vec<MotionStep>), PickRefused> {
+    let subject = GraspSubject::Detection {
+        detection: Box::new(detection.clone()),
+        density: site.inventory.density(),
+        density_std_dev: site.inventory.density_std_dev(),
+    };
+    let request = PlanGraspRequest {
+        subject: subject.clone(),
+        world_from_stone_place: None,
+        map: map.clone(),
+        obstacles: obstacles.to_vec(),
+        keep_out: keep_out.to_vec(),
+        start: start.clone(),
+        world_from_chassis,
+        held: false,
+        stations: Vec::new(),
+    };
+    let refused = |stage, e: PlanError| PickRefused {
+        stage,
+        code: code_of(&e),
+        message: e.to_string(),
+    };
+    let grasps = plan_grasp(&request, site).map_err(|e| refused("grasp", e))?.grasps;
+    let mut last = PickRefused {
+        stage: "grasp",
+        code: "none".into(),
+        message: "no grasp".into(),
+    };
+    for grasp in grasps.into_iter().take(PICK_GRASPS_TRIED) {
+        let motion = PlanMotionRequest {
+            grasp: grasp.clone(),
+            subject: subject.clone(),
+            phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
+            map: map.clone(),
+            obstacles: obstacles.to_vec(),
+            start: start.clone(),
+            world_from_chassis,
+        };
+        match plan_motion(&motion, site) {
+            Ok(reply) => return Ok((grasp, reply.steps)),
+            Err(e) => last = refused("motion", e),
+        }
+    }
+    Err(last)
+}
 
 /// The inventory phase's first step as the sequencer meets it: the twin's stock after one cabin
 /// sweep, mapping's own detections and map of it, and for each detection `plan_grasp` (pick to
@@ -279,55 +348,21 @@ pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
         entry.1 = message;
     };
     for detection in &detections {
-        let subject = GraspSubject::Detection {
-            detection: Box::new(detection.to_wire()),
-            density: site.inventory.density(),
-            density_std_dev: site.inventory.density_std_dev(),
-        };
-        let request = PlanGraspRequest {
-            subject: subject.clone(),
-            world_from_stone_place: None,
-            map: map.clone(),
-            obstacles: Vec::new(),
-            keep_out: keep_out.clone(),
-            start: start.clone(),
-            world_from_chassis,
-            held: false,
-            stations: Vec::new(),
-        };
         let t = Instant::now();
-        let grasps = match plan_grasp(&request, site) {
-            Ok(reply) => reply.grasps,
-            Err(e) => {
-                fail(&mut out, format!("grasp_{}", code_of(&e)), e.to_string());
-                continue;
-            }
-        };
-        let mut last = None;
-        for grasp in grasps.into_iter().take(SURVEY_GRASPS_TRIED) {
-            let motion = PlanMotionRequest {
-                grasp,
-                subject: subject.clone(),
-                phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
-                map: map.clone(),
-                obstacles: Vec::new(),
-                start: start.clone(),
-                world_from_chassis,
-            };
-            match plan_motion(&motion, site) {
-                Ok(_) => {
-                    last = None;
-                    break;
-                }
-                Err(e) => last = Some((format!("motion_{}", code_of(&e)), e.to_string())),
-            }
-        }
-        match last {
-            None => {
+        match plan_detection_pick(
+            site,
+            &detection.to_wire(),
+            &map,
+            &[],
+            &keep_out,
+            &start,
+            world_from_chassis,
+        ) {
+            Ok(_) => {
                 out.pickable += 1;
                 out.plan_s.push(t.elapsed().as_secs_f64());
             }
-            Some((code, message)) => fail(&mut out, code, message),
+            Err(refused) => fail(&mut out, format!("{}_{}", refused.stage, refused.code), refused.message),
         }
     }
     Ok(out)

@@ -8,9 +8,7 @@ use std::time::Instant;
 use cairn_fabric::RpcRefusal;
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
-use cairn_grasp_planner::plan::{plan_grasp, plan_motion};
 use cairn_protocol::F32x3Blob;
-use cairn_protocol::grasp_plan::{GraspSubject, MotionPhase, PlanGraspRequest, PlanMotionRequest};
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
 use cairn_protocol::messages::{GripperAction, GripperCommand, Plane, StoneDetection, StoneModel};
@@ -24,8 +22,9 @@ use cairn_sim::twin::{Command, Twin};
 use cairn_site_config::SiteConfig;
 use nalgebra::{Point3, Vector3};
 
+use crate::grasp_planner::plan_detection_pick;
 use crate::pick_place::{Inventory, inventory, joints_now, map_now, world_from_model};
-use crate::{Report, code_of, percentile};
+use crate::{Report, percentile};
 
 const STONES: usize = 20;
 
@@ -260,9 +259,6 @@ pub struct PickedScan {
     pub shares: [f64; 3],
 }
 
-/// The grasps tried for a pick, best first (as the inventory tries them).
-const GRASPS_TRIED: usize = 5;
-
 /// What mapping would detect of stone `i` as it lies, mapped from where the machine stands:
 /// its surface that faces the roof LiDARs (the far side stays unseen, as a survey from one
 /// station leaves it) above the band that mapping's ground segmentation takes for ground, and
@@ -417,64 +413,36 @@ fn pick(
         [here.y.min(there[1]) - 7.0, here.y.max(there[1]) + 7.0],
     ];
     let map = map_now(twin, area)?;
-    let subject = GraspSubject::Detection {
-        detection: Box::new(detection.clone()),
-        density: site.inventory.density(),
-        density_std_dev: site.inventory.density_std_dev(),
+    let (grasp, steps) = match plan_detection_pick(
+        site,
+        &detection,
+        &map,
+        &obstacles,
+        &[],
+        &joints_now(twin),
+        pose_from_isometry(&twin.world.world_from_chassis),
+    ) {
+        Ok(planned) => planned,
+        Err(refused) => return Ok(Err(format!("plan_{}_{}", refused.stage, refused.code))),
     };
-    let request = PlanGraspRequest {
-        subject: subject.clone(),
-        world_from_stone_place: None,
-        map: map.clone(),
-        obstacles: obstacles.clone(),
-        keep_out: Vec::new(),
-        start: joints_now(twin),
-        world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
-        held: false,
-        stations: Vec::new(),
+    let world_from_gripper = isometry_from_pose("grasp", &grasp.pick.world_from_gripper)?;
+    // The bed as the inventory sends it: mapping's ground under the detection, in the
+    // gripper frame of the planned grasp.
+    let ground = twin
+        .world
+        .terrain
+        .tangent_plane(detection.centroid[0], detection.centroid[1]);
+    let bed = ground.in_frame(&world_from_gripper.inverse()).flipped();
+    let bed = HalfSpace {
+        normal: bed.normal,
+        offset: bed.offset,
     };
-    let grasps = match plan_grasp(&request, site) {
-        Ok(reply) => reply.grasps,
-        Err(e) => return Ok(Err(format!("plan_grasp_{}", code_of(&e)))),
+    let outcome = match execute_motion(twin, &steps, |_, _, _| {}) {
+        Err(failure) => failure.alert.code,
+        Ok(()) if held_stone(twin).map(|h| h.0) == Some(i) => "held".into(),
+        Ok(()) => "not_held".into(),
     };
-    let mut last = String::from("plan_grasp_none");
-    for grasp in grasps.into_iter().take(GRASPS_TRIED) {
-        let world_from_gripper = isometry_from_pose("grasp", &grasp.pick.world_from_gripper)?;
-        let motion = PlanMotionRequest {
-            grasp,
-            subject: subject.clone(),
-            phases: vec![MotionPhase::PreGrasp, MotionPhase::Grasp, MotionPhase::Lift],
-            map: map.clone(),
-            obstacles: obstacles.clone(),
-            start: joints_now(twin),
-            world_from_chassis: pose_from_isometry(&twin.world.world_from_chassis),
-        };
-        let steps = match plan_motion(&motion, site) {
-            Ok(reply) => reply.steps,
-            Err(e) => {
-                last = format!("plan_motion_{}", code_of(&e));
-                continue;
-            }
-        };
-        // The bed as the inventory sends it: mapping's ground under the detection, in the
-        // gripper frame of the planned grasp.
-        let ground = twin
-            .world
-            .terrain
-            .tangent_plane(detection.centroid[0], detection.centroid[1]);
-        let bed = ground.in_frame(&world_from_gripper.inverse()).flipped();
-        let bed = HalfSpace {
-            normal: bed.normal,
-            offset: bed.offset,
-        };
-        let outcome = match execute_motion(twin, &steps, |_, _, _| {}) {
-            Err(failure) => failure.alert.code,
-            Ok(()) if held_stone(twin).map(|h| h.0) == Some(i) => "held".into(),
-            Ok(()) => "not_held".into(),
-        };
-        return Ok(Ok((bed, outcome)));
-    }
-    Ok(Err(last))
+    Ok(Ok((bed, outcome)))
 }
 
 /// Lets go of the held stone (if any) and takes `stone` off the site before it lands: the
