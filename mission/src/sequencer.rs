@@ -51,7 +51,7 @@ use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back}
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
 use crate::rpc::{CallError, call};
-use crate::staging::{Occupied, footprint_keep_out, free_spots, on_footprint};
+use crate::staging::{Occupied, footprint_keep_out, free_spots, on_footprint, turns_onto, yard_across, yard_spots};
 use crate::survey::{MapFeed, SurveyError, survey};
 
 /// Planning is CPU-bound; a bound, not an expectation.
@@ -88,6 +88,9 @@ const HELD_PHASES: [MotionPhase; 5] = [
 const FLIPS_PER_STONE: u32 = 2;
 /// Free spots tried for a stone put down off the stock, nearest the wall first.
 const SPOTS_TRIED: usize = 6;
+/// At most this many grasp plans for one stone's put-down in the yard (spots × turns ×
+/// drops): each is a `plan_grasp` with its station search.
+const YARD_TRIES: usize = 8;
 /// A stone put down is let go this far above where it lay on the ground, m, the lowest that
 /// keeps the jaws' tips clear of the ground there: it is uneven, and the map's ground a few
 /// centimetres off; a short drop is better than jaws pressed into the soil.
@@ -231,6 +234,41 @@ fn ground_height(map: &[[f32; 3]], at: [f64; 2], radius: f64) -> Option<f64> {
     }
     heights.sort_by(f64::total_cmp);
     Some(heights[heights.len() * 9 / 10])
+}
+
+/// The radius of the sphere about `model`'s origin that holds it, m (its plan circle's, for
+/// keeping stones apart on the ground); none if its mesh does not decode.
+fn plan_radius(model: &StoneModel) -> Option<f64> {
+    let (vertices, _) = model.mesh.decode().ok()?;
+    vertices
+        .iter()
+        .map(|v| (v[0] as f64).hypot(v[1] as f64).hypot(v[2] as f64))
+        .reduce(f64::max)
+}
+
+/// The ground taken, in plan, by every stone other than `stone`: the localized ones
+/// (`obstacles`) where they lie, and mapping's detections of those not localized.
+fn occupied_besides(stone: &str, obstacles: &[StoneModel], detections: &[StoneDetection]) -> Vec<Occupied> {
+    let known: Vec<&str> = obstacles.iter().map(|m| m.stone_id.as_str()).collect();
+    obstacles
+        .iter()
+        .filter_map(|m| {
+            let at = isometry_from_pose("model", m.world_from_stone.as_ref()?).ok()?;
+            Some(Occupied {
+                centre: [at.translation.x, at.translation.y],
+                radius: plan_radius(m)?,
+            })
+        })
+        .chain(
+            detections
+                .iter()
+                .filter(|d| d.detection_id != stone && !known.contains(&d.detection_id.as_str()))
+                .map(|d| Occupied {
+                    centre: [d.centroid[0], d.centroid[1]],
+                    radius: d.extent[0].hypot(d.extent[1]) / 2.0,
+                }),
+        )
+        .collect()
 }
 
 /// Why a grasp and motion were not found: `plan_grasp`'s refusal code, or none when grasps
@@ -388,7 +426,7 @@ impl<'a> Sequencer<'a> {
                 Ok(not_held) => not_held,
                 Err(stop) => return Ok(Err(stop)),
             };
-            if self.state.stones_scanned > before && self.params.free_spots {
+            if self.state.stones_scanned > before && (self.params.free_spots || self.params.yard.is_some()) {
                 only = None;
             } else if not_held.is_empty() || retried {
                 break;
@@ -513,7 +551,11 @@ impl<'a> Sequencer<'a> {
                     Ok(false) => {}
                     Err(stop) => return Ok(Err(stop)),
                 }
-                if self.params.free_spots {
+                match self.put_down_in_yard(model, detections).await? {
+                    Ok(down) => put_down = down,
+                    Err(stop) => return Ok(Err(stop)),
+                }
+                if put_down.is_none() && self.params.free_spots {
                     match self.put_down_free(model, detections).await? {
                         Ok(down) => put_down = down,
                         Err(stop) => return Ok(Err(stop)),
@@ -1115,6 +1157,106 @@ impl<'a> Sequencer<'a> {
             .collect())
     }
 
+    /// Carries the stone in the jaws, scanned as `model`, to the yard (`[mission.yard]`,
+    /// `staging::yard_spots`) and puts it down there, walking as the grasp planner plans:
+    /// turned about the vertical so that its grasp's tool axis lies across the row (the
+    /// stations on that line have the row's stones beside them), resting on the ground, at
+    /// the first free spot that its grasp and a motion reach. The model where it now lies;
+    /// none without a yard or when no spot is reached (the stone still in the jaws, the arm
+    /// where it was).
+    async fn put_down_in_yard(
+        &mut self,
+        model: &StoneModel,
+        detections: &[StoneDetection],
+    ) -> Result<Result<Option<StoneModel>, Stopped>, SequencerError> {
+        let Some(yard) = self.params.yard.clone() else {
+            return Ok(Ok(None));
+        };
+        let stone = model.stone_id.clone();
+        let (hanging, map, chassis, _) = match self.hanging(model).await {
+            Ok(Some(h)) => h,
+            Ok(None) => return Ok(Ok(None)),
+            Err(stop) => return Ok(Err(stop)),
+        };
+        let (Ok(map_points), Some(radius), Ok(Some(hung)), Some(gripper_from_stone)) = (
+            map.points.to_vec("map"),
+            plan_radius(model),
+            hanging
+                .world_from_stone
+                .as_ref()
+                .map(|p| isometry_from_pose("hanging", p))
+                .transpose(),
+            model
+                .gripper_from_stone
+                .as_ref()
+                .and_then(|p| isometry_from_pose("gripper_from_stone", p).ok()),
+        ) else {
+            return Ok(Ok(None));
+        };
+        let Ok((vertices, _)) = model.mesh.decode() else {
+            return Ok(Ok(None));
+        };
+        let obstacles = self.obstacles_besides(&stone)?;
+        let occupied = occupied_besides(&stone, &obstacles, detections);
+        let spots = yard_spots(&yard, &self.design, radius, &occupied);
+        if spots.is_empty() {
+            self.count("yard_full");
+            return Ok(Ok(None));
+        }
+        // The tool axis (gripper x) as it hangs: turned with the stone about the vertical.
+        let tool_axis = (hung * gripper_from_stone.inverse()).rotation * Vector3::x();
+        let turns: Vec<f64> = if tool_axis.x.hypot(tool_axis.y) < 1e-6 {
+            vec![0.0]
+        } else {
+            turns_onto(tool_axis.y.atan2(tool_axis.x), yard_across(&yard)).to_vec()
+        };
+        let mut tries = 0;
+        for spot in spots.into_iter().take(SPOTS_TRIED) {
+            let Some(ground) = ground_height(&map_points, spot, radius) else {
+                continue;
+            };
+            for &turn in &turns {
+                let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn) * hung.rotation;
+                let lowest = vertices
+                    .iter()
+                    .map(|v| (rotation * Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)).z)
+                    .fold(f64::INFINITY, f64::min);
+                if !lowest.is_finite() {
+                    return Ok(Ok(None));
+                }
+                for drop in PUT_DOWN_DROPS {
+                    if tries >= YARD_TRIES {
+                        self.count("yard_no_motion");
+                        return Ok(Ok(None));
+                    }
+                    tries += 1;
+                    let at_spot =
+                        Isometry3::from_parts(Translation3::new(spot[0], spot[1], ground + drop - lowest), rotation);
+                    let place = pose_from_isometry(&at_spot);
+                    match self.motion_for(&hanging, place, &map, &obstacles, chassis, true).await {
+                        Ok(Ok((steps, _))) => {
+                            let doing = format!("putting {stone} down in the yard");
+                            if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
+                                return Ok(Err(stop));
+                            }
+                            self.count("put_down_yard");
+                            let mut down = model.clone();
+                            down.world_from_stone = Some(place);
+                            return Ok(Ok(Some(down)));
+                        }
+                        // No station reaches it: no other drop helps (one that touches the
+                        // ground may, higher).
+                        Ok(Err(Some(RpcCode::Unreachable))) => break,
+                        Ok(Err(_)) => {}
+                        Err(stop) => return Ok(Err(stop)),
+                    }
+                }
+            }
+        }
+        self.count("yard_no_motion");
+        Ok(Ok(None))
+    }
+
     /// Puts the stone in the jaws, scanned as `model`, down on a free spot off the stock
     /// (`staging`): turned as it hangs (as it lay), resting on the ground there, at the first
     /// spot that its grasp and a motion from here reach. The model where it now lies; none when
@@ -1134,34 +1276,8 @@ impl<'a> Sequencer<'a> {
             return Ok(Ok(None));
         };
         let obstacles = self.obstacles_besides(&stone)?;
-        let radius_of = |m: &StoneModel| -> Option<f64> {
-            let (vertices, _) = m.mesh.decode().ok()?;
-            vertices
-                .iter()
-                .map(|v| (v[0] as f64).hypot(v[1] as f64).hypot(v[2] as f64))
-                .reduce(f64::max)
-        };
-        let known: Vec<&str> = obstacles.iter().map(|m| m.stone_id.as_str()).collect();
-        let mut occupied: Vec<Occupied> = obstacles
-            .iter()
-            .filter_map(|m| {
-                let at = isometry_from_pose("model", m.world_from_stone.as_ref()?).ok()?;
-                Some(Occupied {
-                    centre: [at.translation.x, at.translation.y],
-                    radius: radius_of(m)?,
-                })
-            })
-            .collect();
-        occupied.extend(
-            detections
-                .iter()
-                .filter(|d| d.detection_id != stone && !known.contains(&d.detection_id.as_str()))
-                .map(|d| Occupied {
-                    centre: [d.centroid[0], d.centroid[1]],
-                    radius: d.extent[0].hypot(d.extent[1]) / 2.0,
-                }),
-        );
-        let Some(radius) = radius_of(model) else {
+        let occupied = occupied_besides(&stone, &obstacles, detections);
+        let Some(radius) = plan_radius(model) else {
             return Ok(Ok(None));
         };
         let Ok(world_from_chassis) = isometry_from_pose("chassis", &chassis) else {

@@ -12,6 +12,7 @@
 use cairn_geometry::convert::isometry_from_pose;
 use cairn_protocol::grasp_plan::KeepOutArea;
 use cairn_protocol::messages::{Design, DesignShape, PlanCurve};
+use cairn_site_config::mission::YardParams;
 use nalgebra::Point3;
 
 /// Between a spot's stone and any other, edge to edge, m: room for the jaws on either side.
@@ -127,6 +128,55 @@ pub fn free_spots(
     spots.into_iter().map(|(_, spot)| spot).collect()
 }
 
+/// A yard spot's stone keeps this far off the design's footprint, m (the yard is the site
+/// engineer's; a spot laid on the wall's footprint is left out, not the whole yard).
+pub const YARD_WALL_MARGIN: f64 = 1.0;
+
+/// The yard's spot centres (x, y) in the row's order.
+pub fn yard_row(yard: &YardParams) -> Vec<[f64; 2]> {
+    let heading = yard.heading_deg.to_radians();
+    (0..yard.count)
+        .map(|k| {
+            let along = k as f64 * yard.spacing;
+            [
+                yard.first[0] + along * heading.cos(),
+                yard.first[1] + along * heading.sin(),
+            ]
+        })
+        .collect()
+}
+
+/// The way across the yard's row (rad from east): a station on this line through a spot has
+/// the row's other stones beside it, not under it.
+pub fn yard_across(yard: &YardParams) -> f64 {
+    (yard.heading_deg + 90.0).to_radians()
+}
+
+/// The yard's spots free for a stone of plan `radius`, in the row's order: clear of every
+/// `occupied` stone by `STONE_GAP` edge to edge, and off the design's footprint by
+/// `YARD_WALL_MARGIN`.
+pub fn yard_spots(yard: &YardParams, design: &Design, radius: f64, occupied: &[Occupied]) -> Vec<[f64; 2]> {
+    yard_row(yard)
+        .into_iter()
+        .filter(|c| !on_footprint(design, c[0], c[1], YARD_WALL_MARGIN + radius))
+        .filter(|c| {
+            occupied
+                .iter()
+                .all(|o| (o.centre[0] - c[0]).hypot(o.centre[1] - c[1]) >= o.radius + radius + STONE_GAP)
+        })
+        .collect()
+}
+
+/// The turns about the vertical (rad) that bring a tool axis heading `axis_heading` (rad from
+/// east, of its horizontal part) onto the line `across` (rad), both ways along it: the arm's
+/// plane must hold the tool axis, so these are the turns that let the chassis stand across
+/// the row from the spot rather than along it.
+pub fn turns_onto(axis_heading: f64, across: f64) -> [f64; 2] {
+    let turn = across - axis_heading;
+    let wrapped = |a: f64| (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    [wrapped(turn), wrapped(turn + std::f64::consts::PI)]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -148,6 +198,42 @@ mod tests {
                 finished_ends: false,
             }),
         }
+    }
+
+    #[test]
+    fn the_yard_leaves_out_taken_spots_and_those_on_the_wall() {
+        let design = wall_at(-5.0);
+        // A row running south from (-2, 0), 2 m apart: its third and fourth spots (y = -4,
+        // -6) lie beside the wall's west end (x = -1.5, y from -5.9 to -4.1), within the
+        // margin; a stone lies on its second.
+        let yard = YardParams {
+            first: [-2.0, 0.0],
+            heading_deg: -90.0,
+            spacing: 2.0,
+            count: 5,
+        };
+        let row = yard_row(&yard);
+        assert_eq!(row.len(), 5);
+        assert!(
+            (row[4][0] + 2.0).abs() < 1e-9 && (row[4][1] + 8.0).abs() < 1e-9,
+            "{row:?}"
+        );
+        let taken = [Occupied {
+            centre: [-2.1, -2.2],
+            radius: 0.5,
+        }];
+        let free = yard_spots(&yard, &design, 0.4, &taken);
+        let near = |a: &[f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]) < 1e-9;
+        assert_eq!(free.len(), 2, "{free:?}");
+        assert!(near(&free[0], [-2.0, 0.0]) && near(&free[1], [-2.0, -8.0]), "{free:?}");
+        // Across a row running south is east-west: a tool axis heading north-east turns by
+        // -45° or 135° onto it.
+        let across = yard_across(&yard);
+        let [a, b] = turns_onto(45f64.to_radians(), across);
+        assert!(
+            (a.to_degrees() + 45.0).abs() < 1e-9 && (b.to_degrees() - 135.0).abs() < 1e-9,
+            "{a} {b}"
+        );
     }
 
     #[test]

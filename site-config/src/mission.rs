@@ -21,8 +21,41 @@ pub struct MissionParams {
     /// 13 % and 22 % short of its volume in two runs (0.3 % in a third), which the build
     /// would trust. Stones put down are found again since the look (`look`).
     pub free_spots: bool,
+    /// The laydown yard: a row of spots on open ground where a scanned stone that does not go
+    /// onto the wall from the jaws is carried (walking) and put down, before the free spots
+    /// and putting it back (none without the table).
+    pub yard: Option<YardParams>,
     /// The look at a stone just let go, when the map does not hold it yet.
     pub look: LookParams,
+}
+
+/// The laydown yard (`mission::staging::yard_spots`): `count` spots in a row, `spacing` apart
+/// from `first` the way `heading_deg` says. A row on open ground has a clear station on
+/// either side of each spot, so that the build's pick from it finds one on the line its
+/// grasp's tool axis fixes; spots near the stock or the wall do not (the free spots).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct YardParams {
+    /// The first spot's centre (x, y), m in the site frame (default [0, 0]).
+    pub first: [f64; 2],
+    /// The way the row runs from the first spot, degrees from east (default 0).
+    pub heading_deg: f64,
+    /// Between neighbouring spots' centres, m (default 2.0: room for the jaws between
+    /// boulders up to about 1 m across).
+    pub spacing: f64,
+    /// How many spots the row has (default 8).
+    pub count: usize,
+}
+
+impl Default for YardParams {
+    fn default() -> Self {
+        Self {
+            first: [0.0, 0.0],
+            heading_deg: 0.0,
+            spacing: 2.0,
+            count: 8,
+        }
+    }
 }
 
 /// The look (`mission::look`): the boom raised until the arm clears the map under the swing,
@@ -100,6 +133,14 @@ impl Check for MissionParams {
         p.in_range(&format!("{at}.speed"), l.speed, 0.01, 2.0);
         p.in_range(&format!("{at}.clearance"), l.clearance, 0.0, 3.0);
         p.in_range(&format!("{at}.raise_step"), l.raise_step, 0.005, 0.5);
+        if let Some(y) = &self.yard {
+            let at = within("yard");
+            p.in_range(&format!("{at}.first[0]"), y.first[0], -1e4, 1e4);
+            p.in_range(&format!("{at}.first[1]"), y.first[1], -1e4, 1e4);
+            p.in_range(&format!("{at}.heading_deg"), y.heading_deg, -360.0, 360.0);
+            p.in_range(&format!("{at}.spacing"), y.spacing, 0.5, 20.0);
+            p.in_range(&format!("{at}.count"), y.count as f64, 1.0, 200.0);
+        }
     }
 }
 
@@ -119,5 +160,11 @@ mod tests {
         params.look.turn = 5.0;
         params.check("mission", &mut p);
         assert!(format!("{:?}", p.0).contains("mission.look.turn"), "{:?}", p.0);
+        params.yard = Some(YardParams {
+            spacing: 0.0,
+            ..Default::default()
+        });
+        params.check("mission", &mut p);
+        assert!(format!("{:?}", p.0).contains("mission.yard.spacing"), "{:?}", p.0);
     }
 }
