@@ -34,8 +34,8 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::kinematics::Joints;
 use cairn_protocol::ServiceName;
 use cairn_protocol::grasp_plan::{
-    ChassisStation, GraspSubject, MotionPhase, MotionStep, PlanFlipReply, PlanGraspReply, PlanGraspRequest,
-    PlanMotionReply, PlanMotionRequest, PlannedGrasp,
+    ChassisStation, GraspSubject, KeepOutArea, MotionPhase, MotionStep, PlanFlipReply, PlanGraspReply,
+    PlanGraspRequest, PlanMotionReply, PlanMotionRequest, PlannedGrasp,
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
@@ -51,7 +51,9 @@ use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back}
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
 use crate::rpc::{CallError, call};
-use crate::staging::{Occupied, footprint_keep_out, free_spots, on_footprint, turns_onto, yard_across, yard_spots};
+use crate::staging::{
+    Occupied, footprint_keep_out, free_spots, on_footprint, turns_onto, yard_across, yard_keep_out, yard_spots,
+};
 use crate::survey::{MapFeed, SurveyError, survey};
 
 /// Planning is CPU-bound; a bound, not an expectation.
@@ -515,7 +517,7 @@ impl<'a> Sequencer<'a> {
             };
             let obstacles: Vec<StoneModel> = self.journal.models()?;
             let stations = self.stations.clone();
-            let keep_out: Vec<_> = footprint_keep_out(&self.design).into_iter().collect();
+            let keep_out = self.keep_out();
             let scene = Scene {
                 map: &map,
                 obstacles: &obstacles,
@@ -1144,6 +1146,14 @@ impl<'a> Sequencer<'a> {
         Ok(Some((hanging, map, chassis, joints)))
     }
 
+    /// The ground the chassis keeps off, walks included: the wall's footprint and the yard's row.
+    fn keep_out(&self) -> Vec<KeepOutArea> {
+        footprint_keep_out(&self.design)
+            .into_iter()
+            .chain(self.params.yard.as_ref().map(yard_keep_out))
+            .collect()
+    }
+
     /// The localized stones other than `stone`: the scanned ones where they lie, and the wall.
     fn obstacles_besides(&self, stone: &str) -> Result<Vec<StoneModel>, JournalError> {
         let models = self.journal.models()?;
@@ -1526,7 +1536,7 @@ impl<'a> Sequencer<'a> {
             world_from_stone_place: Some(place),
             map: map.clone(),
             obstacles: obstacles.to_vec(),
-            keep_out: footprint_keep_out(&self.design).into_iter().collect(),
+            keep_out: self.keep_out(),
             start,
             world_from_chassis,
             held,

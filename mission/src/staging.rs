@@ -131,6 +131,9 @@ pub fn free_spots(
 /// A yard spot's stone keeps this far off the design's footprint, m (the yard is the site
 /// engineer's; a spot laid on the wall's footprint is left out, not the whole yard).
 pub const YARD_WALL_MARGIN: f64 = 1.0;
+/// Half the width of the strip along the yard's spots that the chassis keeps off, m (the
+/// chassis' own footprint and clearance are kept off it besides).
+const YARD_HALF_WIDTH: f64 = 0.5;
 
 /// The yard's spot centres (x, y) in the row's order.
 pub fn yard_row(yard: &YardParams) -> Vec<[f64; 2]> {
@@ -144,6 +147,26 @@ pub fn yard_row(yard: &YardParams) -> Vec<[f64; 2]> {
             ]
         })
         .collect()
+}
+
+/// The yard's row as ground the chassis keeps off, walks included: a half-filled row is a
+/// fence with gaps, and a machine that walked through one to a station on the far side found
+/// every walk back to the stock blocked by the stones it had put down (a `cairn demo` run,
+/// 2026-12-18). Its stations stand on the side it is first reached from.
+pub fn yard_keep_out(yard: &YardParams) -> KeepOutArea {
+    let row = yard_row(yard);
+    let (first, last) = (
+        row.first().copied().unwrap_or(yard.first),
+        row.last().copied().unwrap_or(yard.first),
+    );
+    KeepOutArea {
+        centre: [(first[0] + last[0]) / 2.0, (first[1] + last[1]) / 2.0],
+        half_extents: [
+            (last[0] - first[0]).hypot(last[1] - first[1]) / 2.0 + yard.spacing / 2.0,
+            YARD_HALF_WIDTH,
+        ],
+        yaw_deg: yard.heading_deg,
+    }
 }
 
 /// The way across the yard's row (rad from east): a station on this line through a spot has
@@ -228,6 +251,15 @@ mod tests {
         assert!(near(&free[0], [-2.0, 0.0]) && near(&free[1], [-2.0, -8.0]), "{free:?}");
         // Across a row running south is east-west: a tool axis heading north-east turns by
         // -45° or 135° onto it.
+        let fence = yard_keep_out(&yard);
+        assert!(
+            (fence.centre[0] + 2.0).abs() < 1e-9 && (fence.centre[1] + 4.0).abs() < 1e-9,
+            "{fence:?}"
+        );
+        assert!(
+            (fence.half_extents[0] - 5.0).abs() < 1e-9 && fence.yaw_deg == -90.0,
+            "{fence:?}"
+        );
         let across = yard_across(&yard);
         let [a, b] = turns_onto(45f64.to_radians(), across);
         assert!(

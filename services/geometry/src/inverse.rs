@@ -12,9 +12,13 @@ use nalgebra::{Isometry3, Point3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::kinematics::{Joints, LimitError, MachineModel, check_limits};
 
-/// How far, rad, a tool axis may lie out of the arm's plane and still count as in it: the
-/// rounding of poses sent over the wire, far below what the jaws notice.
-pub const IN_PLANE_TOLERANCE: f64 = 1e-6;
+/// How far, rad, a tool axis may lie out of the arm's plane and still count as in it (0.2°):
+/// the joints then put it in the plane, 3.5 mm off at a metre from the jaws, below what a
+/// stone's pose is known to. Stations are laid out along a leaning tool's heading on level
+/// ground, but the chassis stands on the slope there, which turns its arm's plane by a
+/// hundredth of a degree or two: held to the wire's rounding (1e-6 rad), those stations were
+/// refused.
+pub const IN_PLANE_TOLERANCE: f64 = 0.2 * std::f64::consts::PI / 180.0;
 
 /// Why no configuration puts the gripper at a pose.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -329,6 +333,31 @@ mod tests {
             solved += 1;
         }
         assert_eq!(solved, 2000);
+    }
+
+    #[test]
+    fn a_pose_a_tenth_of_a_degree_out_of_the_plane_is_reached_in_it() {
+        let (model, limits) = setup();
+        let joints = Joints {
+            boom: 0.3,
+            stick: -1.5,
+            wrist_tilt: -0.3,
+            ..Joints::default()
+        };
+        let pose = model.forward(&Isometry3::identity(), &joints).world_from_gripper;
+        let tilted = pose * Isometry3::rotation(Vector3::z() * 0.1f64.to_radians());
+        let solved = solve(
+            &model,
+            &Isometry3::identity(),
+            &tilted,
+            0.5,
+            &limits,
+            &Joints::default(),
+        )
+        .unwrap();
+        let reached = model.forward(&Isometry3::identity(), &solved).world_from_gripper;
+        assert!((reached.translation.vector - tilted.translation.vector).norm() < 1e-6);
+        assert!(reached.rotation.angle_to(&tilted.rotation) <= IN_PLANE_TOLERANCE + 1e-9);
     }
 
     #[test]

@@ -19,7 +19,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use crate::grasp::{Grasp, GraspEnd, GraspError, GraspProblem, GraspScore, MachineNow, StoneToMove, plan_grasps};
 use crate::scene::{LocalizedStone, Scene, hull_of};
-use crate::station::{KeepOut, Station};
+use crate::station::{KeepOut, Station, Via};
 use crate::trajectory::{MotionError, MotionStone, Step, knots, plan_motion as plan_steps};
 
 /// Why `plan_grasp` refused.
@@ -231,6 +231,10 @@ fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
             position: end.station.position,
             yaw_deg: end.station.yaw.to_degrees(),
         },
+        via: end.station.via.map(|v| ChassisStation {
+            position: v.position,
+            yaw_deg: v.yaw.to_degrees(),
+        }),
         walk: (there.x - here.x).hypot(there.y - here.y) > 1e-6,
         world_from_chassis: Some(pose_from_isometry(&end.world_from_chassis)),
     }
@@ -241,6 +245,10 @@ fn grasp_end(what: &str, end: &GraspEndpoint, ground: f64) -> Result<GraspEnd, P
     let station = Station {
         position: end.station.position,
         yaw: end.station.yaw_deg.to_radians(),
+        via: end.via.as_ref().map(|v| Via {
+            position: v.position,
+            yaw: v.yaw_deg.to_radians(),
+        }),
     };
     let world_from_chassis = match &end.world_from_chassis {
         Some(pose) => isometry_from_pose("world_from_chassis", pose)
@@ -420,10 +428,7 @@ fn with_problem<T>(
     let stations: Vec<Station> = request
         .stations
         .iter()
-        .map(|s| Station {
-            position: s.position,
-            yaw: s.yaw_deg.to_radians(),
-        })
+        .map(|s| Station::at(s.position, s.yaw_deg.to_radians()))
         .collect();
     let model = MachineModel::new(site.machine.clone());
     let moved = LocalizedStone {

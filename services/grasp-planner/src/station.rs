@@ -1,20 +1,49 @@
 //! Where the chassis stands for a gripper pose it cannot reach from where it is: candidate
 //! stations round the target whose footprint keeps clear of the stones and the wall, on the
-//! terrain, reached by a straight walk the twin would not refuse (`machine_limits`).
+//! terrain, reached by a straight walk the twin would not refuse (`machine_limits`), or by two
+//! through a station the machine stood at before.
 
 use cairn_geometry::machine_limits::{GroundObstacle, chassis_footprint, station_off_terrain, walk_blocked};
 use cairn_site_config::MachineGeometry;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
-/// A chassis station: where its origin stands on the ground (x, y) and its heading, rad.
+/// A chassis station: where its origin stands on the ground (x, y) and its heading, rad; and
+/// where the walk there stops on the way, when a straight one is blocked.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Station {
     pub position: [f64; 2],
     pub yaw: f64,
+    pub via: Option<Via>,
 }
 
+/// A stop on the way to a station: a station the machine stood at before (clear of the stones
+/// then, and checked again), reached and left by straight walks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Via {
+    pub position: [f64; 2],
+    pub yaw: f64,
+}
+
+/// At most this many of the stations stood at before are tried as stops on the way, nearest
+/// the walk's start first.
+const VIAS_TRIED: usize = 6;
+
 impl Station {
+    /// A station with a straight walk to it.
+    pub fn at(position: [f64; 2], yaw: f64) -> Self {
+        Self {
+            position,
+            yaw,
+            via: None,
+        }
+    }
+
+    /// The stop on the way, as a station.
+    pub fn via_station(&self) -> Option<Station> {
+        self.via.map(|v| Station::at(v.position, v.yaw))
+    }
+
     /// The chassis' pose at this station with its origin at `ground` height, level.
     pub fn world_from_chassis(&self, ground: f64) -> Isometry3<f64> {
         Isometry3::from_parts(
@@ -25,10 +54,10 @@ impl Station {
 
     /// The station a pose of the chassis stands at.
     pub fn of(world_from_chassis: &Isometry3<f64>) -> Self {
-        Self {
-            position: [world_from_chassis.translation.x, world_from_chassis.translation.y],
-            yaw: world_from_chassis.rotation.euler_angles().2,
-        }
+        Self::at(
+            [world_from_chassis.translation.x, world_from_chassis.translation.y],
+            world_from_chassis.rotation.euler_angles().2,
+        )
     }
 }
 
@@ -66,6 +95,9 @@ impl KeepOut {
     }
 }
 
+/// Stations closer than this are one place, m: a stop there is no stop.
+const SAME_PLACE: f64 = 0.3;
+
 /// Why a candidate station was left out (for the refusal's message).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct StationCounts {
@@ -88,9 +120,11 @@ pub struct Ground<'a> {
 /// `station_bearing_step_deg`. The cabin's axis stands `station_min_distance` to
 /// `station_max_distance` from the target. Each station's footprint keeps `station_clearance`
 /// off the stones and the keep-outs, and the straight walk from `from` passes the twin's walk
-/// check and keeps the same clearance off the keep-outs. The `known` stations (where the
-/// machine stood before) within the arm's reach of the target are checked alike and tried
-/// with them: the search's are on a grid, and a dense stock leaves few of them clear.
+/// check and keeps the same clearance off the keep-outs; where it does not, the walk may stop
+/// on the way at one of the `known` stations (where the machine stood before, the nearest
+/// `VIAS_TRIED` that it may stand at and walk to straight), both legs checked alike. The
+/// `known` stations within the arm's reach of the target are checked alike and tried with
+/// them: the search's are on a grid, and a dense stock leaves few of them clear.
 #[allow(clippy::too_many_arguments)]
 pub fn candidates(
     geometry: &MachineGeometry,
@@ -134,11 +168,11 @@ pub fn candidates(
         })
         .collect();
     let clear = footprint + params.station_clearance;
-    // The station's walk length, or why it was left out (counted).
-    let check = |x: f64, y: f64, counts: &mut StationCounts| -> Option<f64> {
+    // Whether the chassis may stand at (x, y), or why not (counted).
+    let stands = |x: f64, y: f64, counts: &mut StationCounts| -> bool {
         if !(x.is_finite() && y.is_finite()) || station_off_terrain(geometry, ground.terrain_size, x, y).is_some() {
             counts.off_terrain += 1;
-            return None;
+            return false;
         }
         if ground
             .stones
@@ -146,21 +180,60 @@ pub fn candidates(
             .any(|s| (s.centre[0] - x).hypot(s.centre[1] - y) - s.radius < clear)
         {
             counts.on_a_stone += 1;
-            return None;
+            return false;
         }
         if ground.keep_out.iter().any(|k| k.distance(x, y) < clear) {
             counts.on_the_wall += 1;
+            return false;
+        }
+        true
+    };
+    let walks = |a: [f64; 2], b: [f64; 2]| -> bool {
+        walk_blocked(geometry, a, b, &padded).is_none()
+            && !ground
+                .keep_out
+                .iter()
+                .any(|k| k.walk_distance(a, b) < clear && k.walk_distance(a, b) < k.distance(a[0], a[1]))
+    };
+    // The stations stood at before that the chassis may stand at now and walk to straight
+    // from `from`: the stops a blocked walk may go through.
+    let mut vias: Vec<(f64, Via)> = known
+        .iter()
+        .filter(|v| (v.position[0] - from[0]).hypot(v.position[1] - from[1]) > SAME_PLACE)
+        .filter(|v| stands(v.position[0], v.position[1], &mut StationCounts::default()))
+        .filter(|v| walks(from, v.position))
+        .map(|v| {
+            (
+                (v.position[0] - from[0]).hypot(v.position[1] - from[1]),
+                Via {
+                    position: v.position,
+                    yaw: v.yaw,
+                },
+            )
+        })
+        .collect();
+    vias.sort_by(|a, b| a.0.total_cmp(&b.0));
+    vias.truncate(VIAS_TRIED);
+    // The station's walk length and its stop, or why it was left out (counted).
+    let check = |x: f64, y: f64, counts: &mut StationCounts| -> Option<(f64, Option<Via>)> {
+        if !stands(x, y, counts) {
             return None;
         }
-        let blocked = walk_blocked(geometry, from, [x, y], &padded).is_some()
-            || ground.keep_out.iter().any(|k| {
-                k.walk_distance(from, [x, y]) < clear && k.walk_distance(from, [x, y]) < k.distance(from[0], from[1])
-            });
-        if blocked {
-            counts.walk_blocked += 1;
-            return None;
+        if walks(from, [x, y]) {
+            return Some(((x - from[0]).hypot(y - from[1]), None));
         }
-        Some((x - from[0]).hypot(y - from[1]))
+        let through = vias
+            .iter()
+            .filter(|(_, v)| walks(v.position, [x, y]))
+            .map(|(to_via, v)| (to_via + (x - v.position[0]).hypot(y - v.position[1]), *v))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        match through {
+            Some((walk, via)) => Some((walk, Some(via))),
+            None => {
+                counts.walk_blocked += 1;
+                None
+            }
+        }
     };
     let mut found: Vec<(f64, Station)> = Vec::new();
     for station in known {
@@ -172,8 +245,8 @@ pub fn candidates(
         {
             continue;
         }
-        if let Some(walk) = check(x, y, counts) {
-            found.push((walk, *station));
+        if let Some((walk, via)) = check(x, y, counts) {
+            found.push((walk, Station { via, ..*station }));
         }
     }
     for &yaw in &headings {
@@ -188,8 +261,15 @@ pub fn candidates(
             let offset =
                 UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * Vector3::from(geometry.chassis_from_cabin);
             let (x, y) = (cabin.x - offset.x, cabin.y - offset.y);
-            if let Some(walk) = check(x, y, counts) {
-                found.push((walk, Station { position: [x, y], yaw }));
+            if let Some((walk, via)) = check(x, y, counts) {
+                found.push((
+                    walk,
+                    Station {
+                        position: [x, y],
+                        yaw,
+                        via,
+                    },
+                ));
             }
         }
     }
@@ -270,6 +350,60 @@ mod tests {
         // Nearest walk first.
         let walks: Vec<f64> = found.iter().map(|s| s.position[0].hypot(s.position[1])).collect();
         assert!(walks.windows(2).all(|w| w[0] <= w[1] + 1e-9));
+    }
+
+    #[test]
+    fn a_blocked_walk_goes_through_a_station_stood_at_before() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        let params = GraspPlannerParams::default();
+        let clear = chassis_footprint(&model.geometry) + params.station_clearance;
+        // A wall running north-south between the machine and the target: every straight walk
+        // to a station round the target crosses it. A station stood at before lies well
+        // past its north end.
+        let target = Point3::new(14.0, 0.0, 0.4);
+        let wall = [KeepOut {
+            centre: [6.0, 0.0],
+            half_extents: [0.5, 8.0],
+            yaw: 0.0,
+        }];
+        let ground = Ground {
+            terrain_size: [60.0, 60.0],
+            stones: &[],
+            keep_out: &wall,
+        };
+        let before = Station::at([0.0, 8.0 + 3.0 * clear], 0.0);
+        let search = |known: &[Station]| {
+            let mut counts = StationCounts::default();
+            let found = candidates(
+                &model.geometry,
+                &params,
+                &target,
+                None,
+                [0.0, 0.0],
+                &ground,
+                known,
+                &mut counts,
+            );
+            (found, counts)
+        };
+        let (straight, counts) = search(&[]);
+        assert!(
+            straight.is_empty() && counts.walk_blocked > 0,
+            "{straight:?} {counts:?}"
+        );
+        let (found, _) = search(&[before]);
+        let through: Vec<&Station> = found.iter().filter(|s| s.via.is_some()).collect();
+        assert!(through.len() >= 3, "{found:?}");
+        let leg_clear = |a: [f64; 2], b: [f64; 2]| {
+            walk_blocked(&model.geometry, a, b, &[]).is_none() && wall[0].walk_distance(a, b) >= clear
+        };
+        for station in through {
+            let via = station.via_station().unwrap();
+            assert_eq!(via.position, before.position);
+            assert!(leg_clear([0.0, 0.0], via.position), "{station:?}");
+            assert!(leg_clear(via.position, station.position), "{station:?}");
+        }
     }
 
     #[test]

@@ -259,6 +259,34 @@ pub fn check_walk(
     Err(SegmentProblem::WalkTooLong { seconds: MAX_WALK_S })
 }
 
+/// The walk to `station`, through its stop on the way if it has one, each leg checked as
+/// `check_walk` checks it: its steps, in order.
+#[allow(clippy::too_many_arguments)]
+fn walk_to(
+    model: &MachineModel,
+    params: &GraspPlannerParams,
+    scene: &mut Scene,
+    from: &Isometry3<f64>,
+    station: &Station,
+    joints: &Joints,
+    held: Option<&Held>,
+    ignore: &[&str],
+    ground_fallback: f64,
+) -> Result<Vec<Step>, SegmentProblem> {
+    let mut steps = Vec::new();
+    let mut at = *from;
+    if let Some(via) = station.via_station() {
+        check_walk(model, params, scene, &at, &via, joints, held, ignore, ground_fallback)?;
+        steps.push(Step::Walk { station: via });
+        let ground = scene_ground(scene, via.position[0], via.position[1], ground_fallback);
+        at = via.world_from_chassis(ground);
+    }
+    let last = Station { via: None, ..*station };
+    check_walk(model, params, scene, &at, &last, joints, held, ignore, ground_fallback)?;
+    steps.push(Step::Walk { station: last });
+    Ok(steps)
+}
+
 fn scene_ground(scene: &Scene, x: f64, y: f64, fallback: f64) -> f64 {
     scene.ground_height(x, y, fallback)
 }
@@ -722,7 +750,7 @@ pub fn plan_motion(
                 &mut steps,
             );
         }
-        check_walk(
+        let walk = walk_to(
             model,
             params,
             scene,
@@ -737,7 +765,7 @@ pub fn plan_motion(
             phase: Phase::PreGrasp,
             problem,
         })?;
-        steps.push(Step::Walk { station: pick.station });
+        steps.extend(walk);
     }
     // Resting on its supports in the first half of the lift and the last of the place.
     let after_half = |t: f64, d: f64| t >= d / 2.0;
@@ -860,7 +888,7 @@ pub fn plan_motion(
                     });
                 }
             }
-            check_walk(
+            let walk = walk_to(
                 model,
                 params,
                 scene,
@@ -875,7 +903,7 @@ pub fn plan_motion(
                 phase: Phase::Transfer,
                 problem,
             })?;
-            steps.push(Step::Walk { station: place.station });
+            steps.extend(walk);
             chassis = place.world_from_chassis;
         }
         if wants(Phase::PrePlace) {
@@ -1161,10 +1189,7 @@ mod tests {
         );
         let joints =
             cairn_geometry::inverse::solve(&model, &from, &pose, 0.5, &site.limits.joints, &Joints::default()).unwrap();
-        let station = Station {
-            position: [4.0, 0.0],
-            yaw: 0.4,
-        };
+        let station = Station::at([4.0, 0.0], 0.4);
         // Where the jaws pass halfway along (the chassis 2 m on, turned 0.2 rad), a block
         // reaching 2 m up.
         let halfway = Isometry3::from_parts(
@@ -1189,10 +1214,7 @@ mod tests {
         // The same block 3 m to the side of the jaws' path is passed.
         walk(&[block(jaws + Vector3::new(0.0, -3.0, 0.0))]).unwrap();
         // A station beyond the longest walk is refused, not passed unchecked.
-        let far = Station {
-            position: [MAX_WALK_S * machine_limits::CHASSIS_SPEED + 10.0, 0.0],
-            yaw: 0.0,
-        };
+        let far = Station::at([MAX_WALK_S * machine_limits::CHASSIS_SPEED + 10.0, 0.0], 0.0);
         let mut scene = Scene::new(&ground, &[], None, 0.02);
         let err = check_walk(&model, &params, &mut scene, &from, &far, &joints, None, &[], 0.0).unwrap_err();
         assert!(matches!(err, SegmentProblem::WalkTooLong { .. }), "{err}");
