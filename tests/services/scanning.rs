@@ -48,7 +48,13 @@ fn opening(state: &JointState) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result<()> {
-    let mut site = TestSite::new("scanning", |s| s.sim.speed = 3.0)?;
+    let mut site = TestSite::new("scanning", |s| {
+        s.sim.speed = 3.0;
+        // The watchdog counts site time: at 3× its 500 ms are 167 ms of wall clock, which a
+        // loaded 2-core CI machine (the mission tests' services beside it) stalled the scan's
+        // stream for once. 1.5 s of site time keeps the real machine's 500 ms of wall clock.
+        s.limits.watchdog_ms = 1500;
+    })?;
     site.start(&[ServiceName::Sim, ServiceName::Scanning]).await?;
     let session = site.session().await?;
     let k = site.keys.clone();
