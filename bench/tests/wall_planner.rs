@@ -44,9 +44,10 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
             t.search_space_s, t.candidates_s, t.heuristics_s, t.icp_s, t.physics_s, t.score_s
         );
     }
-    // Held to what it builds today (2026-12-17: 5 of 8, the same every run since scanning's
-    // models are deterministic), so that a regression fails; the bounds are not met yet.
-    assert!(placed >= 5, "only {placed} of 8 stones placed: {}", outcome.stopped);
+    // Held to what it builds today (2026-12-21: 6 of 8, one of them on the first course's
+    // seats; the same every run since scanning's models are deterministic), so that a
+    // regression fails; the bounds are not met yet.
+    assert!(placed >= 6, "only {placed} of 8 stones placed: {}", outcome.stopped);
     assert!(
         outcome.stopped.starts_with("no_candidate")
             || outcome.stopped == "wall_complete"
@@ -65,6 +66,13 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
         outcome.final_settle
     );
     assert_eq!(outcome.fallen, 0, "stones fell in the shakes");
+    // It rises above the first course, and what stands above it bridges a joint (the issue's
+    // 70 %; NaN, nothing above the first course, fails).
+    assert!(
+        outcome.on_two_share >= 0.7,
+        "stones above the first course on two: {}",
+        outcome.on_two_share
+    );
     // Every placed stone is in the OBJ, by name.
     for stone in &outcome.placed {
         assert!(outcome.obj.contains(&format!("o {}\n", stone.stone_id)));

@@ -9,6 +9,7 @@ pub mod input;
 pub mod node;
 pub mod physics;
 pub mod plan;
+pub mod seats;
 pub mod surface;
 
 pub use design::{Face, Wall, design_from_site};

@@ -25,6 +25,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::design::{DesignError, Face, Wall, WallCoordinates};
 use crate::input::{InputError, Placed, Stone, check_ground, decode, decode_stone};
 use crate::physics;
+use crate::seats::{self, Seat};
 use crate::surface::{self, Keypoint, KeypointKind, Owner, PlacedShape, TopSurface, bounds, to_vec3};
 
 /// A rim point this close below the design height counts as built up, m.
@@ -33,6 +34,16 @@ pub const COMPLETE_TOLERANCE: f64 = 0.05;
 const MAX_TRIES_PER_STONE: u32 = 3;
 /// Unsupported poses of one stone that physics lets rock onto their bed, at most.
 const MAX_TIPS_PER_STONE: u32 = 2;
+/// Seats tried per stone, lowest first.
+const SEATS_PER_STONE: usize = 6;
+/// Seat footprints are binned to this, m: stones of about one size share their seats.
+const SEAT_RADIUS_BIN: f64 = 0.05;
+/// Orientation numbers from here on are seat poses (below, edge-pair poses: edge × 4 + variant).
+const SEAT_ORIENTATIONS: usize = 1 << 20;
+/// A seat pose's stone, dropped again from where it came to rest, moves at most this far, m.
+const SEAT_SETTLED: f64 = 0.01;
+/// Resting facets a seat pose tries, lowest centre of mass first.
+const SEAT_FACETS: usize = 2;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
@@ -111,6 +122,17 @@ struct Candidate {
     pose: Isometry3<f64>,
     score: ScoreParts,
     settle: f64,
+}
+
+impl Candidate {
+    fn is_seat(&self) -> bool {
+        self.orientation >= SEAT_ORIENTATIONS
+    }
+
+    /// A seat keeps the stone where it nestles; an edge pair brings its front to the face.
+    fn flush(&self) -> Flush {
+        if self.is_seat() { Flush::NotProud } else { Flush::ToFace }
+    }
 }
 
 /// Why the heuristics refuse a pose, in the order they are checked.
@@ -315,6 +337,47 @@ pub fn plan_next(
             }
         }
     }
+    // Seats on the placed stones, for every stone: the next course's beds (see `seats`).
+    if !ctx.placed.is_empty() {
+        let mut by_radius: BTreeMap<u32, Vec<Seat>> = BTreeMap::new();
+        let mut seat_id = keypoints.len();
+        for (s, stone) in stones.iter().enumerate() {
+            let Some(stone) = stone else { continue };
+            for (variant, rotation) in seat_rotations(stone, &ctx.wall).into_iter().enumerate() {
+                let (lo, hi) = bounds(
+                    &stone.outline,
+                    &Isometry3::from_parts(Translation3::identity(), rotation),
+                );
+                let footprint = (hi.x - lo.x).min(hi.y - lo.y);
+                // A rounded underside bears on less than its outline: 0.4 of the narrower side.
+                let bin = (0.4 * footprint / SEAT_RADIUS_BIN).round().max(1.0) as u32;
+                let found = by_radius.entry(bin).or_insert_with(|| {
+                    seats::seats(
+                        &ctx.wall,
+                        &ctx.surface,
+                        f64::from(bin) * SEAT_RADIUS_BIN,
+                        SEATS_PER_STONE,
+                    )
+                });
+                for (n, seat) in found.iter().enumerate() {
+                    let centre = Point3::new((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, lo.z);
+                    let translation = seat.point.coords - centre.coords + Vector3::new(0.0, 0.0, CLEARANCE);
+                    let pose = Isometry3::from_parts(Translation3::from(translation), rotation);
+                    paired[s] = true;
+                    poses.push(Candidate {
+                        stone: s,
+                        keypoint: seat_id + n,
+                        orientation: SEAT_ORIENTATIONS + variant,
+                        face: ctx.wall.nearest_face(&seat.point).0,
+                        pose,
+                        score: ScoreParts::default(),
+                        settle: 0.0,
+                    });
+                }
+            }
+            seat_id += SEATS_PER_STONE;
+        }
+    }
     timings.candidates_s = t.elapsed().as_secs_f64();
     let generated = poses.len();
 
@@ -324,16 +387,25 @@ pub fn plan_next(
     let mut survivors = Vec::new();
     // Poses that keep every rule but the support: a mason lets such a stone rock onto its bed.
     let mut tippers: Vec<Candidate> = Vec::new();
-    for mut c in poses {
+    // Fitting and the rules are each pose's own: spread over the cores, kept in order, so the
+    // plan is the same however many there are.
+    let fitted = in_parallel(&poses, |c| {
         let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
-            continue;
+            return None;
         };
-        let Some(pose) = fit(&ctx, stone, shapes, c.face, &c.pose) else {
+        Some(
+            fit(&ctx, stone, shapes, c.face, &c.pose, c.flush())
+                .map(|pose| (pose, heuristics(&ctx, stone, shapes, c.face, &pose))),
+        )
+    });
+    for (mut c, fitted) in poses.into_iter().zip(fitted) {
+        let Some(fitted) = fitted else { continue };
+        let Some((pose, verdict)) = fitted else {
             drops[c.stone].no_pose += 1;
             continue;
         };
         c.pose = pose;
-        match heuristics(&ctx, stone, shapes, c.face, &c.pose) {
+        match verdict {
             // Keypoints near each other often fit a stone into the same place: one is enough.
             Ok(()) if !has_place(&survivors, &c) => survivors.push(c),
             Ok(()) => {}
@@ -438,7 +510,7 @@ pub fn plan_next(
                 ..IcpParams::default()
             };
             let refined_pose = icp(source.as_slice(), &target, &c.pose, &icp_params);
-            if let Some(pose) = fit(&ctx, stone, shapes, c.face, &refined_pose.target_from_source)
+            if let Some(pose) = fit(&ctx, stone, shapes, c.face, &refined_pose.target_from_source, c.flush())
                 && heuristics(&ctx, stone, shapes, c.face, &pose).is_ok()
                 && reach(&ctx, machine, &pose)
             {
@@ -484,7 +556,21 @@ pub fn plan_next(
         tries[c.stone] += 1;
         checked += 1;
         let Some(shapes) = &stone_shapes[c.stone] else { continue };
-        let verdict = settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
+        let mut verdict = settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
+        // A seat that rocked its stone into place is checked once more from where it came to
+        // rest: one that keeps moving, or keeps pushing its neighbours, is creeping.
+        if c.is_seat() && verdict.stable(params) && verdict.candidate_displacement > SEAT_SETTLED {
+            let again = physics::check(
+                params,
+                &ground_field,
+                &settled_placed,
+                stone,
+                &verdict.design_from_stone,
+            );
+            if !(again.stable(params) && again.candidate_displacement <= SEAT_SETTLED) {
+                verdict.at_rest = false;
+            }
+        }
         if verdict.stable(params) {
             let mut kept = c.clone();
             kept.pose = verdict.design_from_stone;
@@ -617,7 +703,7 @@ fn settle_in_place(
         if keeps_bounds && verdict.candidate_displacement <= params.max_candidate_displacement {
             break;
         }
-        let Some(refitted) = fit(ctx, stone, shapes, face, &settled) else {
+        let Some(refitted) = fit(ctx, stone, shapes, face, &settled, Flush::NotProud) else {
             break;
         };
         if heuristics(ctx, stone, shapes, face, &refitted).is_err() {
@@ -632,6 +718,44 @@ fn settle_in_place(
         at_rest: verdict.at_rest && keeps_bounds,
         ..verdict
     }
+}
+
+/// The rotations a stone goes into a seat with: on each of its `SEAT_FACETS` lowest resting
+/// facets, its longest horizontal side along the wall and across it (a through-stone).
+fn seat_rotations(stone: &Stone, wall: &Wall) -> Vec<UnitQuaternion<f64>> {
+    let height_on = |n: &Vector3<f64>| stone.outline.iter().map(|v| v.coords.dot(n)).fold(f64::MIN, f64::max);
+    let mut facets: Vec<(f64, Vector3<f64>)> = stone.resting_normals.iter().map(|n| (height_on(n), *n)).collect();
+    facets.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // The wall's tangent at its middle: seats are spread along it, and the yaw is a first
+    // guess that fitting and physics correct.
+    let (_, tangent, _) = wall.frame_at(0.0);
+    let along = tangent.xy().try_normalize(1e-9).unwrap_or(nalgebra::Vector2::x());
+    let mut out = Vec::new();
+    for (_, n) in facets.into_iter().take(SEAT_FACETS) {
+        let Some(down) = UnitQuaternion::rotation_between(&n, &-Vector3::z()) else {
+            continue;
+        };
+        // The longest horizontal direction of the outline once it rests on `n`.
+        let flat: Vec<nalgebra::Vector2<f64>> = stone.outline.iter().map(|v| (down * v).coords.xy()).collect();
+        let mean = flat.iter().sum::<nalgebra::Vector2<f64>>() / flat.len().max(1) as f64;
+        let mut covariance = nalgebra::Matrix2::zeros();
+        for p in &flat {
+            let d = p - mean;
+            covariance += d * d.transpose();
+        }
+        let eigen = covariance.symmetric_eigen();
+        let major = if eigen.eigenvalues[0] >= eigen.eigenvalues[1] {
+            eigen.eigenvectors.column(0).into_owned()
+        } else {
+            eigen.eigenvectors.column(1).into_owned()
+        };
+        let major_angle = major.y.atan2(major.x);
+        for target in [along, nalgebra::Vector2::new(-along.y, along.x)] {
+            let yaw = target.y.atan2(target.x) - major_angle;
+            out.push(UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * down);
+        }
+    }
+    out
 }
 
 /// Poses within 2 cm and 3° of each other put a stone in the same place.
@@ -693,7 +817,50 @@ fn initial_pose(stone: &Stone, edge: &crate::input::Edge, front: usize, kp: &Key
 
 /// Moves a pose into place: inside the ends, its proudest point on the face, down onto the top
 /// surface, and sideways off a placed stone it cuts into. `None` if it cannot be freed.
-fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Option<Isometry3<f64>> {
+/// `f` of every item, in order, on up to as many threads as the machine has cores.
+fn in_parallel<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if threads < 2 || items.len() < 2 {
+        return items.iter().map(&f).collect();
+    }
+    // Every `threads`-th item to each worker: poses of one kind (the seats come last) cost
+    // alike, so contiguous chunks would leave one worker with the dear ones.
+    let threads = threads.min(items.len());
+    let mut striped: Vec<Vec<R>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads)
+            .map(|w| {
+                let f = &f;
+                scope.spawn(move || items.iter().skip(w).step_by(threads).map(f).collect::<Vec<R>>())
+            })
+            .collect();
+        // A worker that panicked re-raises here, as the serial loop would have.
+        workers
+            .into_iter()
+            .map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    let mut iters: Vec<_> = striped.iter_mut().map(|v| std::mem::take(v).into_iter()).collect();
+    (0..items.len()).filter_map(|k| iters[k % threads].next()).collect()
+}
+
+/// How `fit` treats the stone's front.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Flush {
+    /// Its proudest point onto the face, out or in: a fresh pose.
+    ToFace,
+    /// In only where it stands proud of either face: a pose physics settled, or a seat, which
+    /// pulling out to the face would put back on a rounded top to roll off.
+    NotProud,
+}
+
+fn fit(
+    ctx: &Context,
+    stone: &Stone,
+    shapes: &Shapes,
+    face: Face,
+    pose: &Isometry3<f64>,
+    flush: Flush,
+) -> Option<Isometry3<f64>> {
     let wall = &ctx.wall;
     let half = wall.spec.length / 2.0;
     let mut pose = *pose;
@@ -714,13 +881,26 @@ fn fit(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometr
         } else {
             0.0
         };
-        let proud = coords
-            .iter()
-            .map(|c| wall.face_distance_at(face, c))
-            .fold(f64::MIN, f64::max);
-        let normal = wall.face_normal(face, centre_along);
-        let normal_h = Vector3::new(normal.x, normal.y, 0.0).normalize();
-        let mut shift = tangent * shift_along - normal_h * proud / wall.batter().cos();
+        // How far the stone stands out of a face, and the face's outward normal, level.
+        let proud_of = |face: Face| {
+            let proud = coords
+                .iter()
+                .map(|c| wall.face_distance_at(face, c))
+                .fold(f64::MIN, f64::max);
+            let normal = wall.face_normal(face, centre_along);
+            (proud, Vector3::new(normal.x, normal.y, 0.0).normalize())
+        };
+        let (proud, normal_h) = proud_of(face);
+        let mut shift = tangent * shift_along;
+        match flush {
+            Flush::ToFace => shift -= normal_h * proud / wall.batter().cos(),
+            Flush::NotProud => {
+                // In from whichever face it stands proud of (both: it does not fit, and the
+                // heuristics say so).
+                let (proud_other, other_h) = proud_of(face.other());
+                shift -= (normal_h * proud.max(0.0) + other_h * proud_other.max(0.0)) / wall.batter().cos();
+            }
+        }
         // Down (or up) onto the top surface, as physics has the stone: the outline holds its
         // convex parts, which stand a little proud of the mesh.
         let clearance = vertices
