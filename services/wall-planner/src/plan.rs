@@ -359,8 +359,9 @@ pub fn plan_next(
                         SEATS_PER_STONE,
                     )
                 });
+                // The middle of the footprint, at the outline's lowest height, goes on the seat.
+                let centre = Point3::new((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, lo.z);
                 for (n, seat) in found.iter().enumerate() {
-                    let centre = Point3::new((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0, lo.z);
                     let translation = seat.point.coords - centre.coords + Vector3::new(0.0, 0.0, CLEARANCE);
                     let pose = Isometry3::from_parts(Translation3::from(translation), rotation);
                     paired[s] = true;
@@ -815,8 +816,6 @@ fn initial_pose(stone: &Stone, edge: &crate::input::Edge, front: usize, kp: &Key
     Isometry3::from_parts(Translation3::from(translation), rotation)
 }
 
-/// Moves a pose into place: inside the ends, its proudest point on the face, down onto the top
-/// surface, and sideways off a placed stone it cuts into. `None` if it cannot be freed.
 /// `f` of every item, in order, on up to as many threads as the machine has cores.
 fn in_parallel<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -853,6 +852,8 @@ enum Flush {
     NotProud,
 }
 
+/// Moves a pose into place: inside the ends, its front as `flush` says, down onto the top
+/// surface, and sideways off a placed stone it cuts into. `None` if it cannot be freed.
 fn fit(
     ctx: &Context,
     stone: &Stone,
