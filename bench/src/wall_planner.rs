@@ -316,7 +316,9 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             }
             Err(PlanError::NoCandidate { summary, refused }) => {
                 outcome.stopped = format!("no_candidate: {summary}");
+                eprintln!("wall_planner/{}: stopped, no_candidate: {summary}", config.name);
                 for r in refused {
+                    eprintln!("  {} {}: {}", r.stone_id, r.reason, r.message);
                     outcome.refused.insert(r.stone_id, (r.reason, r.message));
                 }
                 break;
@@ -371,6 +373,16 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             model,
             world_from_stone: pose_from_isometry(&noisy),
         });
+        // A long build takes minutes: say how it goes.
+        eprintln!(
+            "wall_planner/{}: {} placed ({} at z {:.2} m, planned in {:.2} s), {} left",
+            config.name,
+            as_built.len(),
+            reply.best.stone_id,
+            settled_true.translation.z,
+            reply.timings.total_s,
+            inventory.len()
+        );
     }
     let _ = rng.random::<u8>();
 
@@ -378,11 +390,20 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
     let before = judge.poses();
     judge.run(2.0);
     let after = judge.poses();
-    outcome.final_settle = judged_index
-        .iter()
-        .zip(before.iter().zip(&after))
-        .map(|(k, (a, b))| corner_displacement(&shapes[*k].mesh, a, b))
-        .fold(0.0, f64::max);
+    outcome.final_settle = 0.0;
+    for (n, (k, (a, b))) in judged_index.iter().zip(before.iter().zip(&after)).enumerate() {
+        let moved = corner_displacement(&shapes[*k].mesh, a, b);
+        if moved > 0.01 {
+            eprintln!(
+                "wall_planner/{}: {} (placed {}th) moved {:.3} m in the final settle",
+                config.name,
+                shapes[*k].id,
+                n + 1,
+                moved
+            );
+        }
+        outcome.final_settle = outcome.final_settle.max(moved);
+    }
     let rested = judge.poses();
     let mut shake_max: f64 = 0.0;
     let mut fallen = BTreeSet::new();

@@ -158,6 +158,42 @@ struct Drops {
     unsupported: u32,
 }
 
+/// Why physics refused a stone's placements, for the refusal's message.
+#[derive(Debug, Default, Clone, Copy)]
+struct Unsettled {
+    /// Moved further than the bound from where it was put (rolled or slid off).
+    rolled: u32,
+    /// Within the bound, but still moving at the end of the simulated time.
+    moving: u32,
+    /// Stayed, but moved a placed stone beyond its bound.
+    pushed: u32,
+    /// Came to rest where it breaks a rule (out of the envelope, through a face, a steep top).
+    broke_rules: u32,
+    /// A seat's stone that kept creeping when dropped again from where it came to rest.
+    crept: u32,
+}
+
+impl Unsettled {
+    fn total(&self) -> u32 {
+        self.moving + self.rolled + self.pushed + self.broke_rules + self.crept
+    }
+
+    /// The first bound the verdict breaks, counted.
+    fn count(&mut self, verdict: &physics::Verdict, settled_breaks_rules: bool, params: &WallPlannerParams) {
+        if !(verdict.candidate_displacement <= params.max_candidate_displacement) {
+            self.rolled += 1;
+        } else if !verdict.at_rest {
+            self.moving += 1;
+        } else if !(verdict.placed_displacement <= params.max_placed_displacement) {
+            self.pushed += 1;
+        } else if settled_breaks_rules {
+            self.broke_rules += 1;
+        } else {
+            self.crept += 1;
+        }
+    }
+}
+
 impl Drops {
     fn count(&mut self, why: Reject) {
         match why {
@@ -535,7 +571,7 @@ pub fn plan_next(
     // so that a check measures what the candidate moves, not that error settling out.
     let settled_placed = physics::settle(params, &ground_field, &ctx.placed);
     let mut tries = vec![0u32; stones.len()];
-    let mut unstable = vec![0u32; stones.len()];
+    let mut unstable = vec![Unsettled::default(); stones.len()];
     let mut failed: BTreeSet<(usize, usize)> = BTreeSet::new();
     let mut stable: Vec<Candidate> = Vec::new();
     let mut checked = 0;
@@ -557,10 +593,12 @@ pub fn plan_next(
         tries[c.stone] += 1;
         checked += 1;
         let Some(shapes) = &stone_shapes[c.stone] else { continue };
-        let mut verdict = settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
+        let (verdict, breaks_rules) =
+            settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
+        let mut crept = false;
         // A seat that rocked its stone into place is checked once more from where it came to
         // rest: one that keeps moving, or keeps pushing its neighbours, is creeping.
-        if c.is_seat() && verdict.stable(params) && verdict.candidate_displacement > SEAT_SETTLED {
+        if c.is_seat() && verdict.stable(params) && !breaks_rules && verdict.candidate_displacement > SEAT_SETTLED {
             let again = physics::check(
                 params,
                 &ground_field,
@@ -568,17 +606,15 @@ pub fn plan_next(
                 stone,
                 &verdict.design_from_stone,
             );
-            if !(again.stable(params) && again.candidate_displacement <= SEAT_SETTLED) {
-                verdict.at_rest = false;
-            }
+            crept = !(again.stable(params) && again.candidate_displacement <= SEAT_SETTLED);
         }
-        if verdict.stable(params) {
+        if verdict.stable(params) && !breaks_rules && !crept {
             let mut kept = c.clone();
             kept.pose = verdict.design_from_stone;
             kept.settle = verdict.candidate_displacement;
             stable.push(kept);
         } else {
-            unstable[c.stone] += 1;
+            unstable[c.stone].count(&verdict, breaks_rules, params);
             failed.insert((c.stone, c.orientation));
         }
     }
@@ -611,10 +647,19 @@ pub fn plan_next(
                 "no_match",
                 "no edge among any keypoint's nearest descriptors".to_string(),
             )
-        } else if unstable[s] > 0 {
+        } else if unstable[s].total() > 0 {
+            let u = unstable[s];
             (
                 "unstable",
-                format!("{} placement(s) did not settle within the bounds", unstable[s]),
+                format!(
+                    "{} placement(s) did not settle within the bounds: rolled off {}, still moving {}, pushed a placed stone {}, came to rest breaking a rule {}, crept when dropped again {}",
+                    u.total(),
+                    u.rolled,
+                    u.moving,
+                    u.pushed,
+                    u.broke_rules,
+                    u.crept
+                ),
             )
         } else if overturned[s] > 0 && unreachable[s] == 0 && tries[s] == 0 && reachable.iter().all(|c| c.stone != s) {
             (
@@ -681,7 +726,8 @@ pub fn plan_next(
 
 /// Physics settles the stone from its fitted pose: dropped, it rocks onto its bed and may lean
 /// out of the face; fitted again where it came to rest and dropped again, until a drop moves it
-/// no further than the bound. The verdict is the last drop's, from the pose the plan gives.
+/// no further than the bound. The verdict is the last drop's, from the pose the plan gives, with
+/// whether the pose it came to rest in breaks the heuristics' rules.
 fn settle_in_place(
     ctx: &Context,
     ground: &(parry3d::shape::HeightField, parry3d::math::Pose),
@@ -690,7 +736,7 @@ fn settle_in_place(
     shapes: &Shapes,
     face: Face,
     pose: &Isometry3<f64>,
-) -> physics::Verdict {
+) -> (physics::Verdict, bool) {
     const ROUNDS: usize = 3;
     let params = ctx.params;
     let mut pose = *pose;
@@ -715,10 +761,7 @@ fn settle_in_place(
     }
     // What it settled to must still keep the envelope and the rules.
     let keeps_bounds = heuristics(ctx, stone, shapes, face, &verdict.design_from_stone).is_ok();
-    physics::Verdict {
-        at_rest: verdict.at_rest && keeps_bounds,
-        ..verdict
-    }
+    (verdict, !keeps_bounds)
 }
 
 /// The rotations a stone goes into a seat with: on each of its `SEAT_FACETS` lowest resting
