@@ -70,6 +70,10 @@ pub struct WallBuildOutcome {
     pub share_at_height: f64,
     /// Largest move of any stone over a final 2 s settle, m.
     pub final_settle: f64,
+    /// Largest move of any stone (the new one included, from its planned pose) in the judging
+    /// world's 3 s after a placement, m: where the planner's physics, which had each at rest,
+    /// and the true stones disagree.
+    pub placement_drift: f64,
     /// Largest move of any stone over the four 0.1 g shakes, m; and stones fallen.
     pub shake_displacement: f64,
     pub fallen: usize,
@@ -349,7 +353,28 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             judge_friction,
         );
         judged_index.push(k);
+        let judged_before = judge.poses();
         judge.run(3.0);
+        // The planner's physics had every stone at rest: what the true stones do instead.
+        let judged_after = judge.poses();
+        for (n, (kk, (a, b))) in judged_index
+            .iter()
+            .zip(judged_before.iter().zip(&judged_after))
+            .enumerate()
+        {
+            let moved = corner_displacement(&shapes[*kk].mesh, a, b);
+            if moved > 0.01 {
+                eprintln!(
+                    "wall_planner/{}: {} (placed {}) moved {:.3} m in the judging world while stone {} went in",
+                    config.name,
+                    shapes[*kk].id,
+                    n + 1,
+                    moved,
+                    judged_index.len()
+                );
+            }
+            outcome.placement_drift = outcome.placement_drift.max(moved);
+        }
         let settled_true = judge.poses().last().copied().unwrap_or(world_from_true);
         let settled_model = settled_true * true_from_model;
         let noise = Isometry3::from_parts(
@@ -675,6 +700,12 @@ fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &
         outcome.final_settle,
         "m",
         "largest move over a final 2 s settle (target ≤ 0.01)",
+    );
+    report.add(
+        at("placement_drift"),
+        outcome.placement_drift,
+        "m",
+        "largest move of any stone in the judging world's 3 s after each placement (the planner had each at rest)",
     );
     report.add(
         at("shake_displacement"),
