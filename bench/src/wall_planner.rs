@@ -356,25 +356,14 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
         let judged_before = judge.poses();
         judge.run(3.0);
         // The planner's physics had every stone at rest: what the true stones do instead.
-        let judged_after = judge.poses();
-        for (n, (kk, (a, b))) in judged_index
-            .iter()
-            .zip(judged_before.iter().zip(&judged_after))
-            .enumerate()
-        {
-            let moved = corner_displacement(&shapes[*kk].mesh, a, b);
-            if moved > 0.01 {
-                eprintln!(
-                    "wall_planner/{}: {} (placed {}) moved {:.3} m in the judging world while stone {} went in",
-                    config.name,
-                    shapes[*kk].id,
-                    n + 1,
-                    moved,
-                    judged_index.len()
-                );
-            }
-            outcome.placement_drift = outcome.placement_drift.max(moved);
-        }
+        let moved = largest_move(
+            config,
+            &shapes,
+            &judged_index,
+            (&judged_before, &judge.poses()),
+            &format!("in the judging world while stone {} went in", judged_index.len()),
+        );
+        outcome.placement_drift = outcome.placement_drift.max(moved);
         let settled_true = judge.poses().last().copied().unwrap_or(world_from_true);
         let settled_model = settled_true * true_from_model;
         let noise = Isometry3::from_parts(
@@ -415,20 +404,7 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
     let before = judge.poses();
     judge.run(2.0);
     let after = judge.poses();
-    outcome.final_settle = 0.0;
-    for (n, (k, (a, b))) in judged_index.iter().zip(before.iter().zip(&after)).enumerate() {
-        let moved = corner_displacement(&shapes[*k].mesh, a, b);
-        if moved > 0.01 {
-            eprintln!(
-                "wall_planner/{}: {} (placed {}th) moved {:.3} m in the final settle",
-                config.name,
-                shapes[*k].id,
-                n + 1,
-                moved
-            );
-        }
-        outcome.final_settle = outcome.final_settle.max(moved);
-    }
+    outcome.final_settle = largest_move(config, &shapes, &judged_index, (&before, &after), "in the final settle");
     let rested = judge.poses();
     let mut shake_max: f64 = 0.0;
     let mut fallen = BTreeSet::new();
@@ -463,6 +439,31 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
     outcome.obj = to_obj(&placed);
     outcome.placed = placed;
     Ok(outcome)
+}
+
+/// The largest move of a judged stone between two snapshots of the judging world, m; each
+/// stone that moved more than 1 cm is printed, with `when`.
+fn largest_move(
+    config: &WallBuildConfig,
+    shapes: &[stones::StoneShape],
+    judged_index: &[usize],
+    (before, after): (&[Isometry3<f64>], &[Isometry3<f64>]),
+    when: &str,
+) -> f64 {
+    let mut largest: f64 = 0.0;
+    for (n, (k, (a, b))) in judged_index.iter().zip(before.iter().zip(after)).enumerate() {
+        let moved = corner_displacement(&shapes[*k].mesh, a, b);
+        if moved > 0.01 {
+            eprintln!(
+                "wall_planner/{}: {} (placed {}) moved {moved:.3} m {when}",
+                config.name,
+                shapes[*k].id,
+                n + 1
+            );
+        }
+        largest = largest.max(moved);
+    }
+    largest
 }
 
 /// A ground point of the flat site under design coordinates (x, y), design frame.

@@ -96,7 +96,9 @@ pub struct ScoreParts {
     pub one_over_two: f64,
     /// 1 where one of its vertical joints lines up with a joint below within the tolerance (raw).
     pub running_joint: f64,
-    /// The share of the local wall width the stone does not reach into (raw, 0..1).
+    /// How far the stone's depth is from half the local wall width, as a share of that half
+    /// (raw, 0..1): a face stone reaches to the middle, leaving the rest to the other face;
+    /// 0 for a through-stone (90 % of the width or more).
     pub length_into_wall: f64,
     /// −1 where the stone spans both faces (a through-stone), else 0 (raw).
     pub through_stone: f64,

@@ -65,7 +65,7 @@ pub struct WallPlannerParams {
     pub weight_one_over_two: f64,
     /// Weight of a running joint (default 0.3).
     pub weight_running_joint: f64,
-    /// Weight of the share of the wall's width the stone leaves (default 0.4).
+    /// Weight of how far a face stone's depth is from half the wall's width (default 0.4).
     pub weight_length_into_wall: f64,
     /// Weight (a bonus) of a through-stone (default 0.3).
     pub weight_through_stone: f64,

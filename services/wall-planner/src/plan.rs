@@ -1274,7 +1274,15 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
         height_m: lo.z.max(0.0),
         one_over_two,
         running_joint: if running { 1.0 } else { 0.0 },
-        length_into_wall: 1.0 - depth_share,
+        // A face stone best reaches to the wall's middle: deeper, it takes the other face's
+        // room (a double-faced wall has two); a through-stone ties both faces.
+        length_into_wall: if depth_share >= 0.9 {
+            0.0
+        } else if depth_share <= 0.5 {
+            1.0 - depth_share / 0.5
+        } else {
+            ((depth_share - 0.5) / 0.4).min(1.0)
+        },
         through_stone: through,
         total: 0.0,
     };
