@@ -356,15 +356,16 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
         let judged_before = judge.poses();
         judge.run(3.0);
         // The planner's physics had every stone at rest: what the true stones do instead.
+        let judged_after = judge.poses();
         let moved = largest_move(
             config,
             &shapes,
             &judged_index,
-            (&judged_before, &judge.poses()),
+            (&judged_before, &judged_after),
             &format!("in the judging world while stone {} went in", judged_index.len()),
         );
         outcome.placement_drift = outcome.placement_drift.max(moved);
-        let settled_true = judge.poses().last().copied().unwrap_or(world_from_true);
+        let settled_true = judged_after.last().copied().unwrap_or(world_from_true);
         let settled_model = settled_true * true_from_model;
         let noise = Isometry3::from_parts(
             Translation3::new(

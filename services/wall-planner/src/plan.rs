@@ -595,10 +595,11 @@ pub fn plan_next(
         let Some(shapes) = &stone_shapes[c.stone] else { continue };
         let (verdict, breaks_rules) =
             settle_in_place(&ctx, &ground_field, &settled_placed, stone, shapes, c.face, &c.pose);
+        let settled = verdict.stable(params) && !breaks_rules;
         let mut crept = false;
         // A seat that rocked its stone into place is checked once more from where it came to
         // rest: one that keeps moving, or keeps pushing its neighbours, is creeping.
-        if c.is_seat() && verdict.stable(params) && !breaks_rules && verdict.candidate_displacement > SEAT_SETTLED {
+        if c.is_seat() && settled && verdict.candidate_displacement > SEAT_SETTLED {
             let again = physics::check(
                 params,
                 &ground_field,
@@ -608,7 +609,7 @@ pub fn plan_next(
             );
             crept = !(again.stable(params) && again.candidate_displacement <= SEAT_SETTLED);
         }
-        if verdict.stable(params) && !breaks_rules && !crept {
+        if settled && !crept {
             let mut kept = c.clone();
             kept.pose = verdict.design_from_stone;
             kept.settle = verdict.candidate_displacement;
@@ -1042,6 +1043,11 @@ const CLEARANCE: f64 = 0.005;
 /// The centre of mass must stand this far inside its support's hull, m.
 const SUPPORT_MARGIN: f64 = 0.01;
 
+/// A stone reaching this share of the wall's width or more is a through-stone.
+const THROUGH_STONE_SHARE: f64 = 0.9;
+/// The share of the wall's width a face stone best reaches: to the middle.
+const FACE_STONE_SHARE: f64 = 0.5;
+
 /// The masons' rules, cheapest first: d/h, the top's normal, the envelope, penetration, and
 /// the centre of mass over its support.
 fn heuristics(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isometry3<f64>) -> Result<(), Reject> {
@@ -1267,7 +1273,7 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
     });
     let width = 2.0 * wall.half_width((lo.z + hi.z) / 2.0);
     let depth_share = ((dhi - dlo) / width).clamp(0.0, 1.0);
-    let through = if depth_share >= 0.9 { -1.0 } else { 0.0 };
+    let is_through = depth_share >= THROUGH_STONE_SHARE;
     let mut parts = ScoreParts {
         gap_volume_m3: gap_volume,
         face_gap_m: face_gap,
@@ -1276,14 +1282,14 @@ fn score(ctx: &Context, stone: &Stone, shapes: &Shapes, face: Face, pose: &Isome
         running_joint: if running { 1.0 } else { 0.0 },
         // A face stone best reaches to the wall's middle: deeper, it takes the other face's
         // room (a double-faced wall has two); a through-stone ties both faces.
-        length_into_wall: if depth_share >= 0.9 {
+        length_into_wall: if is_through {
             0.0
-        } else if depth_share <= 0.5 {
-            1.0 - depth_share / 0.5
+        } else if depth_share <= FACE_STONE_SHARE {
+            1.0 - depth_share / FACE_STONE_SHARE
         } else {
-            ((depth_share - 0.5) / 0.4).min(1.0)
+            (depth_share - FACE_STONE_SHARE) / (THROUGH_STONE_SHARE - FACE_STONE_SHARE)
         },
-        through_stone: through,
+        through_stone: if is_through { -1.0 } else { 0.0 },
         total: 0.0,
     };
     parts.total = p.weight_gap_volume * parts.gap_volume_m3
