@@ -43,6 +43,23 @@ impl OpAction {
     }
 }
 
+/// Resolves true once a subscriber matches `publisher` (false if its status cannot be had).
+async fn matched(publisher: &zenoh::pubsub::Publisher<'_>) -> bool {
+    // The listener first, so that a match between the look and the listening is not missed.
+    let Ok(listener) = publisher.matching_listener().await else {
+        return false;
+    };
+    if publisher.matching_status().await.is_ok_and(|s| s.matching()) {
+        return true;
+    }
+    while let Ok(status) = listener.recv_async().await {
+        if status.matching() {
+            return true;
+        }
+    }
+    false
+}
+
 /// Who is at the console: `$USER@host`, or `operator`.
 fn default_operator() -> String {
     let user = std::env::var("USER").unwrap_or_else(|_| "operator".into());
@@ -79,8 +96,25 @@ pub async fn run(
         .map(|d| d.as_nanos() as u64)
         .unwrap_or(0);
     let bytes = encode(&Stamped::new(0, stamp_ns, "", "operator", command.clone()))?;
-    session
-        .put(keys.operator_command(), bytes)
+    let publisher = session
+        .declare_publisher(keys.operator_command())
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot publish on {}: {e}", keys.operator_command()))?;
+    // A session just opened may not yet know who listens, and zenoh drops a put that matches
+    // no subscriber it knows of: wait until the machine or the sequencer is matched.
+    if !tokio::time::timeout(timeout, matched(&publisher))
+        .await
+        .unwrap_or(false)
+    {
+        session.close().await.ok();
+        bail!(
+            "nothing listens on {} (no machine, no sequencer) within {} ms: the command was not sent",
+            keys.operator_command(),
+            timeout.as_millis()
+        );
+    }
+    publisher
+        .put(bytes)
         .await
         .map_err(|e| anyhow::anyhow!("cannot send the command: {e}"))?;
     let confirmed = match command.action {

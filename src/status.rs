@@ -1,10 +1,13 @@
-//! `cairn status`: who is alive, from liveliness tokens, and what each says to `ping`.
+//! `cairn status`: who is alive, from liveliness tokens, and what each says to `ping`; and the
+//! mission's state (its step, the stone in hand, its counts) when a sequencer runs.
 
 use std::time::Duration;
 
 use anyhow::Result;
 use cairn_fabric::probe;
-use cairn_protocol::{Id, PROTOCOL_VERSION, SiteKeys};
+use cairn_protocol::keys::RpcMethod;
+use cairn_protocol::messages::MissionState;
+use cairn_protocol::{Id, PROTOCOL_VERSION, ServiceName, SiteKeys};
 use cairn_site_config::SiteConfig;
 use serde::Serialize;
 
@@ -24,6 +27,9 @@ struct Row {
     metrics: std::collections::BTreeMap<String, u64>,
     /// Why ping failed, for a live node that did not answer.
     error: Option<String>,
+    /// The sequencer's state, on the mission's row when a sequencer runs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mission: Option<MissionState>,
 }
 
 pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration) -> Result<()> {
@@ -50,6 +56,7 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
                 rejected: Some(info.inputs.iter().map(|i| i.rejected).sum()),
                 metrics: info.metrics.iter().map(|m| (m.name.clone(), m.value)).collect(),
                 error: None,
+                mission: None,
             },
             Err(e) => Row {
                 service: service.to_string(),
@@ -68,10 +75,24 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
             });
         }
     }
+    // The sequencer's state, when one runs (the mission node of `cairn up` only counts).
+    let mission = if alive.iter().any(|(s, _)| *s == ServiceName::Mission) {
+        probe::ask::<MissionState>(&session, &keys, ServiceName::Mission, RpcMethod::State, timeout)
+            .await
+            .ok()
+    } else {
+        None
+    };
     if let Err(e) = session.close().await {
         tracing::warn!("cannot close the session: {e}");
     }
     if json {
+        if let Some(row) = rows
+            .iter_mut()
+            .find(|r| r.alive && r.service == ServiceName::Mission.to_string())
+        {
+            row.mission = mission;
+        }
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
@@ -115,6 +136,26 @@ pub async fn run(site: &SiteConfig, machine: &Id, json: bool, timeout: Duration)
                 r.metrics
                     .iter()
                     .map(|(k, v)| format!("{k}={v}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+        }
+    }
+    if let Some(m) = &mission {
+        println!(
+            "mission: {:?}, {} stones scanned, {} placed; in hand: {}",
+            m.step,
+            m.stones_scanned,
+            m.stones_placed,
+            m.current_stone.as_deref().unwrap_or("none")
+        );
+        println!("    {}", m.message);
+        if !m.counts.is_empty() {
+            println!(
+                "    {}",
+                m.counts
+                    .iter()
+                    .map(|c| format!("{}={}", c.name, c.value))
                     .collect::<Vec<_>>()
                     .join(" ")
             );

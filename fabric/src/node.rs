@@ -713,17 +713,11 @@ impl Node {
         outcome
     }
 
-    /// As `run_until_shutdown`, but leaves the session open, for a service that must stop its
-    /// own work (and its last publications) before `close`. A fault (`fail`) ends it as a
-    /// signal does, with `NodeError::Failed`; the token is withdrawn either way.
-    pub async fn alive_until_shutdown(&self) -> Result<ShutdownReason, NodeError> {
-        let service = self.inner.service;
-        let alive = self.inner.keys.alive(service, &self.inner.machine);
-        let mut faults = self.inner.fault.subscribe();
-        // A fault before the token would be declared: never alive at all.
-        if let Some(reason) = faults.borrow().clone() {
-            return Err(NodeError::Failed { service, reason });
-        }
+    /// Declares the node alive for as long as the token is held: for a node that runs its own
+    /// work to an end (the sequencer) rather than until a signal. Declare it after the node's
+    /// subscriptions and rpcs, so that whoever sees the token can use them.
+    pub async fn declare_alive(&self) -> Result<zenoh::liveliness::LivelinessToken, NodeError> {
+        let alive = self.inner.keys.alive(self.inner.service, &self.inner.machine);
         let token = self
             .inner
             .session
@@ -731,7 +725,21 @@ impl Node {
             .declare_token(alive.clone())
             .await
             .map_err(|e| self.zenoh_error("declare liveliness", &alive, e))?;
-        tracing::info!(%service, machine = %self.inner.machine, "alive");
+        tracing::info!(service = %self.inner.service, machine = %self.inner.machine, "alive");
+        Ok(token)
+    }
+
+    /// As `run_until_shutdown`, but leaves the session open, for a service that must stop its
+    /// own work (and its last publications) before `close`. A fault (`fail`) ends it as a
+    /// signal does, with `NodeError::Failed`; the token is withdrawn either way.
+    pub async fn alive_until_shutdown(&self) -> Result<ShutdownReason, NodeError> {
+        let service = self.inner.service;
+        let mut faults = self.inner.fault.subscribe();
+        // A fault before the token would be declared: never alive at all.
+        if let Some(reason) = faults.borrow().clone() {
+            return Err(NodeError::Failed { service, reason });
+        }
+        let token = self.declare_alive().await?;
         let outcome = tokio::select! {
             reason = shutdown_signal() => reason.map_err(|e| NodeError::Signals { service, detail: e.to_string() }),
             fault = faults.wait_for(Option::is_some) => {

@@ -25,16 +25,25 @@ pub enum ProbeError {
     },
     #[error("{what}: {detail}")]
     Zenoh { what: String, detail: String },
-    #[error("{service} did not answer ping within {timeout_ms} ms")]
-    NoAnswer { service: ServiceName, timeout_ms: u128 },
-    #[error("{service} answered ping with an error ({code}): {message}")]
+    #[error("{service} did not answer {method} within {timeout_ms} ms")]
+    NoAnswer {
+        service: ServiceName,
+        method: &'static str,
+        timeout_ms: u128,
+    },
+    #[error("{service} answered {method} with an error ({code}): {message}")]
     RpcFailed {
         service: ServiceName,
+        method: &'static str,
         code: cairn_protocol::messages::RpcCode,
         message: String,
     },
-    #[error("{service} answered ping with a malformed reply: {detail}")]
-    BadReply { service: ServiceName, detail: String },
+    #[error("{service} answered {method} with a malformed reply: {detail}")]
+    BadReply {
+        service: ServiceName,
+        method: &'static str,
+        detail: String,
+    },
     #[error("timed out after {timeout_ms} ms waiting for {missing:?}")]
     Timeout { timeout_ms: u128, missing: Vec<String> },
 }
@@ -166,39 +175,54 @@ pub async fn ping(
     service: ServiceName,
     timeout: Duration,
 ) -> Result<ServiceInfo, ProbeError> {
+    ask::<ServiceInfo>(session, keys, service, RpcMethod::Ping, timeout).await
+}
+
+/// Asks `service`'s rpc `method`, which takes no arguments (a `Ping`), for its `R`.
+pub async fn ask<R: cairn_protocol::Message>(
+    session: &Session,
+    keys: &SiteKeys,
+    service: ServiceName,
+    method: RpcMethod,
+    timeout: Duration,
+) -> Result<R, ProbeError> {
     let request = encode(&Stamped::new(0, 0, "", "cairn-probe", Ping {})).map_err(|e| ProbeError::Zenoh {
-        what: "encode ping".into(),
+        what: format!("encode {}", method.as_str()),
         detail: e.to_string(),
     })?;
     let replies = session
-        .get(keys.rpc(service, RpcMethod::Ping))
+        .get(keys.rpc(service, method))
         .payload(request)
         .timeout(timeout)
         .await
         .map_err(|e| ProbeError::Zenoh {
-            what: format!("ping {service}"),
+            what: format!("{} {service}", method.as_str()),
             detail: e.to_string(),
         })?;
     match replies.recv_async().await {
         Err(_) => Err(ProbeError::NoAnswer {
             service,
+            method: method.as_str(),
             timeout_ms: timeout.as_millis(),
         }),
         Ok(reply) => match reply.result() {
-            Ok(sample) => decode::<ServiceInfo>(&sample.payload().to_bytes())
+            Ok(sample) => decode::<R>(&sample.payload().to_bytes())
                 .map(|m| m.body)
                 .map_err(|e| ProbeError::BadReply {
                     service,
+                    method: method.as_str(),
                     detail: e.to_string(),
                 }),
             Err(err) => Err(match decode::<RpcError>(&err.payload().to_bytes()) {
                 Ok(m) => ProbeError::RpcFailed {
                     service,
+                    method: method.as_str(),
                     code: m.body.code,
                     message: m.body.message,
                 },
                 Err(e) => ProbeError::BadReply {
                     service,
+                    method: method.as_str(),
                     detail: e.to_string(),
                 },
             }),

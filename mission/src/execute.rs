@@ -7,7 +7,9 @@
 //! segment when the joint states have reached its last point after its duration, a close when
 //! the machine reports the grasp, an open when the jaws are fully open, a walk when the machine
 //! reports the station reached. A refusal, an alert that ends the pick-and-place, or a step
-//! that overruns its deadline ends the run with the reason. Time is the site's: the joint
+//! that overruns its deadline ends the run with the reason. The operator's pause holds the run
+//! before its next step (nothing streamed, the machine stands); an abort ends it at once.
+//! Time is the site's: the joint
 //! states' stamps, so that the same plan runs the same way at any simulation speed; every wait
 //! also has a wall-clock deadline.
 
@@ -18,6 +20,8 @@ use cairn_protocol::grasp_plan::{MotionPhase, MotionStep};
 use cairn_protocol::messages::{Alert, GripperAction, JointState, MOTION_ENDING_ALERTS};
 use cairn_protocol::{Message, Stamped};
 use tokio::sync::mpsc;
+
+use crate::operator::{self, Console, Waited};
 
 /// How often a running command is re-sent, site ns: well inside any watchdog worth having.
 pub const FEED_PERIOD_NS: u64 = 100_000_000;
@@ -49,6 +53,10 @@ pub enum ExecuteError {
     },
     #[error("{phase}: no joint state from the machine for {seconds:.0} s")]
     Silent { phase: String, seconds: f64 },
+    #[error("{phase}: aborted by {by}: the machine was halted")]
+    Aborted { phase: String, by: String },
+    #[error("{phase}: paused for longer than {seconds:.0} s (by {by}): the mission stops")]
+    PausedTooLong { phase: String, by: String, seconds: f64 },
     #[error(transparent)]
     Fabric(#[from] NodeError),
 }
@@ -61,12 +69,14 @@ impl ExecuteError {
     }
 
     /// The stable code the sequencer acts on: the machine's alert code, `motion_timeout`,
-    /// `machine_silent` or `fabric`.
+    /// `machine_silent`, `aborted`, `pause_timeout` or `fabric`.
     pub fn code(&self) -> &str {
         match self {
             ExecuteError::Machine { code, .. } => code,
             ExecuteError::Overran { .. } => "motion_timeout",
             ExecuteError::Silent { .. } => "machine_silent",
+            ExecuteError::Aborted { .. } => "aborted",
+            ExecuteError::PausedTooLong { .. } => "pause_timeout",
             ExecuteError::Fabric(_) => "fabric",
         }
     }
@@ -76,9 +86,11 @@ fn phase_name(phase: Option<MotionPhase>) -> String {
     phase.map_or_else(|| "walk".to_string(), |p| format!("{p:?}"))
 }
 
-/// The machine as the sequencer sees it: its joint states and alerts, and its command keys.
+/// The machine as the sequencer sees it: its joint states and alerts, and its command keys;
+/// and the operator's desk, which it obeys between steps (a pause) and at once (an abort).
 pub struct MachineLink {
     node: Node,
+    console: Console,
     joints: mpsc::Receiver<Stamped<JointState>>,
     alerts: mpsc::Receiver<Alert>,
     /// The next command id: the sequencer owns them, each used once.
@@ -86,9 +98,10 @@ pub struct MachineLink {
 }
 
 impl MachineLink {
-    /// Subscribes to the machine's joint states and alerts.
+    /// Subscribes to the machine's joint states and alerts, and to the operator's commands.
     pub async fn new(node: &Node) -> Result<MachineLink, NodeError> {
         let keys = node.keys().clone();
+        let console = Console::subscribe(node).await?;
         // The newest few joint states: a reader that falls behind skips, it never blocks.
         let (joint_tx, joints) = mpsc::channel(64);
         node.subscribe::<JointState, _>(&keys.joint_states(), move |state| {
@@ -106,10 +119,49 @@ impl MachineLink {
         let next_id = node.now_ns();
         Ok(MachineLink {
             node: node.clone(),
+            console,
             joints,
             alerts,
             next_id,
         })
+    }
+
+    /// The operator's desk this link obeys.
+    pub fn console(&self) -> &Console {
+        &self.console
+    }
+
+    /// Before a step: held while the operator's pause stands (nothing is streamed, so the
+    /// machine stands halted, a stone in the jaws held), at most the site's `max_pause_s`.
+    async fn hold_while_paused(&self, phase: Option<MotionPhase>) -> Result<(), ExecuteError> {
+        let limit = self.node.site().mission.operator.max_pause_s;
+        let Some(pause) = self.console.now().paused else {
+            return self.unless_aborted(phase);
+        };
+        tracing::info!(phase = %phase_name(phase), "paused by {}: holding before the step", operator::by(&pause));
+        match self.console.while_paused(Duration::from_secs_f64(limit)).await {
+            Waited::Done => Ok(()),
+            Waited::Aborted(by) => Err(ExecuteError::Aborted {
+                phase: phase_name(phase),
+                by,
+            }),
+            Waited::TimedOut => Err(ExecuteError::PausedTooLong {
+                phase: phase_name(phase),
+                by: operator::by(&pause),
+                seconds: limit,
+            }),
+        }
+    }
+
+    /// `Aborted` once the operator has aborted.
+    fn unless_aborted(&self, phase: Option<MotionPhase>) -> Result<(), ExecuteError> {
+        match &self.console.now().aborted {
+            Some(command) => Err(ExecuteError::Aborted {
+                phase: phase_name(phase),
+                by: operator::by(command),
+            }),
+            None => Ok(()),
+        }
     }
 
     fn fresh_id(&mut self) -> u64 {
@@ -210,6 +262,7 @@ impl MachineLink {
                     (Some(*phase), JAWS_NS)
                 }
             };
+            self.hold_while_paused(phase).await?;
             let mut seen: Vec<Alert> = Vec::new();
             // Joint states queued while nothing ran (planning takes seconds) are stale: their
             // stamps would start the step's clock in the past and cut its deadline short.
@@ -223,6 +276,8 @@ impl MachineLink {
             loop {
                 let state = self.next_state(phase).await?;
                 let now = state.stamp_ns;
+                // An abort stops the feed here and now: the machine halts within its watchdog.
+                self.unless_aborted(phase)?;
                 self.failure(phase, id, closed, &mut seen)?;
                 let done = match &step {
                     MotionStep::Walk { .. } => seen.iter().any(|a| a.code == "station_reached"),

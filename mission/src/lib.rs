@@ -6,6 +6,7 @@ pub mod inventory;
 pub mod journal;
 pub mod look;
 pub mod node;
+pub mod operator;
 pub mod rpc;
 pub mod sequencer;
 pub mod staging;

@@ -17,15 +17,21 @@
 //!   grasped and one was refused `needs_flip`, its stone is tipped onto another face beside
 //!   where it lies (`grasp-planner/rpc/plan_flip`, at most `FLIPS_PER_STONE` times), its pose
 //!   refined there, and the build plans again.
+//! - **Paused** by the operator (`mission::operator`): held at the next step of a motion or
+//!   before the next stone or plan, until resumed; an abort ends the run wherever it is
+//!   (`run`); `choose N` puts the planner's N-th placement first for the next plan; with
+//!   `confirm_flips`, a flip waits for `confirm-flip`.
 //! - **Stopped**, saying why: `wall_complete`, `no_candidate` (nothing fits), `inventory_empty`,
-//!   or a failure's code (the machine's alert, `mapping_silent`, a service's refusal...). The
-//!   recoveries of issue #13's second item (relocalise, rescan, replan) are not yet here: a
-//!   failure stops the mission with its code, the machine halted (nothing is streamed).
+//!   `aborted`, `pause_timeout`, or a failure's code (the machine's alert, `mapping_silent`, a
+//!   service's refusal...). The recoveries of issue #13's second item (relocalise, rescan,
+//!   replan) are not yet here: a failure stops the mission with its code, the machine halted
+//!   (nothing is streamed).
 //!
 //! A sequencer restarted on the same journal skips what it holds: stones scanned are not
 //! scanned again, stones placed are part of the as-built.
 
 use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use cairn_fabric::Node;
@@ -39,10 +45,10 @@ use cairn_protocol::grasp_plan::{
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
-    Design, JointState, MissionState, MissionStep, PlacedStone, PointCloud, Pose, RefineMode, RefinePoseRequest,
-    RefinedPose, RpcCode, StoneDetection, StoneModel,
+    Design, JointState, Metric, MissionState, MissionStep, Ping, PlacedStone, PointCloud, Pose, RefineMode,
+    RefinePoseRequest, RefinedPose, RpcCode, StoneDetection, StoneModel,
 };
-use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextRequest};
+use cairn_protocol::wall_plan::{BuiltStone, Ground, Placement, PlanNextReply, PlanNextRequest};
 use cairn_site_config::mission::MissionParams;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
@@ -50,6 +56,7 @@ use crate::execute::{ExecuteError, MachineLink, position};
 use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back};
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
+use crate::operator::{self, Console, Waited};
 use crate::rpc::{CallError, call};
 use crate::staging::{
     Occupied, footprint_keep_out, free_spots, on_footprint, turns_onto, yard_across, yard_keep_out, yard_spots,
@@ -68,6 +75,11 @@ const REFINE_MAPS: usize = 4;
 const SET_DOWN_MAX_SHIFT: f64 = 0.06;
 /// Two fits in maps either side of a look agree within this, m: the stone did settle there.
 const SAME_FIT: f64 = 0.03;
+/// A fit that matches less of the scene round the stone than this share may have been drawn
+/// to a neighbour or the ground from a partial view (in the sequencer's test a put-back stone
+/// fitted at 0.73 lay 12 cm from the true stone): it gets a look and a second fit, which is
+/// taken instead when there is one.
+const POOR_FITNESS: f64 = 0.8;
 /// Refinement is one ICP; a bound.
 const REFINE_TIMEOUT: Duration = Duration::from_secs(60);
 /// Grasps tried for their motion, best first, per placement.
@@ -151,6 +163,10 @@ pub struct Sequencer<'a> {
     params: MissionParams,
     counts: BTreeMap<String, u64>,
     state: MissionState,
+    /// The state as `mission/rpc/state` answers it.
+    shared_state: Arc<Mutex<MissionState>>,
+    /// The operator's desk (the machine link's).
+    console: Console,
     /// Stones the build gave up on in this run (a grasp that did not hold).
     set_aside: Vec<String>,
     /// Flips tried per stone this run (at most `FLIPS_PER_STONE`).
@@ -295,6 +311,19 @@ fn as_built_of(models: &[StoneModel], placements: &[JournalPlacement]) -> Vec<Bu
         .collect()
 }
 
+/// The placements in the order they are tried: the operator's `chosen` one (an index into
+/// `offered`, the best first) ahead of the others, which keep the planner's order; the
+/// planner's order when nothing, or nothing offered, was chosen.
+fn chosen_first(mut offered: Vec<&Placement>, chosen: Option<u32>) -> Vec<&Placement> {
+    if let Some(n) = chosen.map(|n| n as usize)
+        && n < offered.len()
+    {
+        let first = offered.remove(n);
+        offered.insert(0, first);
+    }
+    offered
+}
+
 /// A model as an obstacle where it stands on the wall.
 fn built_obstacle(b: &BuiltStone) -> StoneModel {
     let mut m = b.model.clone();
@@ -314,6 +343,34 @@ impl<'a> Sequencer<'a> {
         let feed = MapFeed::new(node).await?;
         let placed = journal.placements()?.len() as u32;
         let scanned = journal.models()?.len() as u32;
+        let state = MissionState {
+            step: MissionStep::Idle,
+            stones_scanned: scanned,
+            stones_placed: placed,
+            current_stone: None,
+            message: String::new(),
+            counts: Vec::new(),
+        };
+        let shared_state = Arc::new(Mutex::new(state.clone()));
+        let console = link.console().clone();
+        let (answer, desk) = (shared_state.clone(), console.clone());
+        node.serve_rpc::<Ping, MissionState, _>(RpcMethod::State, move |_, _| {
+            let mut state = answer.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            // A pause taken between two steps of a motion is not a transition of its own.
+            if let Some(pause) = desk.now().paused
+                && !matches!(state.step, MissionStep::Done | MissionStep::Failed)
+            {
+                state.message = format!(
+                    "paused by {} ({:?}: {})",
+                    operator::by(&pause),
+                    state.step,
+                    state.message
+                );
+                state.step = MissionStep::Paused;
+            }
+            Ok(state)
+        })
+        .await?;
         Ok(Sequencer {
             node,
             link,
@@ -325,13 +382,9 @@ impl<'a> Sequencer<'a> {
             set_aside: Vec::new(),
             flips: BTreeMap::new(),
             stations: Vec::new(),
-            state: MissionState {
-                step: MissionStep::Idle,
-                stones_scanned: scanned,
-                stones_placed: placed,
-                current_stone: None,
-                message: String::new(),
-            },
+            state,
+            shared_state,
+            console,
         })
     }
 
@@ -339,6 +392,15 @@ impl<'a> Sequencer<'a> {
         self.state.step = step;
         self.state.current_stone = stone.map(str::to_string);
         self.state.message = message.into();
+        self.state.counts = self
+            .counts
+            .iter()
+            .map(|(name, value)| Metric {
+                name: name.clone(),
+                value: *value,
+            })
+            .collect();
+        *self.shared_state.lock().unwrap_or_else(|p| p.into_inner()) = self.state.clone();
         tracing::info!(step = ?step, stone, "{}", self.state.message);
         let key = self.node.keys().mission_state();
         if let Err(e) = self.node.put(&key, "", self.state.clone()).await {
@@ -375,18 +437,31 @@ impl<'a> Sequencer<'a> {
         self.journal.commit(|c| c.event(now, kind, stone, detail).map(|_| ()))
     }
 
-    /// Runs the mission to its stop (see the module's doc).
+    /// Runs the mission to its stop (see the module's doc). The operator's abort ends it at
+    /// once, wherever it is: a motion stops being streamed (the machine halts within its
+    /// watchdog), an rpc is not waited for, and what the journal holds stays (each record is
+    /// one transaction), so that a sequencer started again resumes from there.
     pub async fn run(mut self) -> Result<MissionReport, SequencerError> {
-        let stopped = match self.stages().await? {
-            Ok(stopped) | Err(stopped) => stopped,
+        // Alive while it runs, so that `cairn status` finds it and asks its state.
+        let alive = self.node.declare_alive().await?;
+        let console = self.console.clone();
+        let stopped = tokio::select! {
+            staged = self.stages() => match staged? {
+                Ok(stopped) | Err(stopped) => stopped,
+            },
+            by = console.aborted() => Stopped::new("aborted", format!("aborted by {by}")),
         };
+        self.journal_operator()?;
         self.event("stopped", None, &format!("{}: {}", stopped.code, stopped.message))?;
         let step = match stopped.code.as_str() {
-            "wall_complete" | "no_candidate" | "inventory_empty" => MissionStep::Done,
+            "wall_complete" | "no_candidate" | "inventory_empty" | "aborted" => MissionStep::Done,
             _ => MissionStep::Failed,
         };
         self.publish(step, None, format!("{}: {}", stopped.code, stopped.message))
             .await;
+        if let Err(e) = alive.undeclare().await {
+            tracing::warn!("cannot withdraw the mission's liveliness: {e}");
+        }
         Ok(MissionReport {
             stopped,
             stones_scanned: self.state.stones_scanned,
@@ -395,9 +470,87 @@ impl<'a> Sequencer<'a> {
         })
     }
 
+    /// The operator's commands since the last look, into the journal (`operator` events).
+    fn journal_operator(&mut self) -> Result<(), JournalError> {
+        let (commands, dropped) = self.console.drain_log();
+        if commands.is_empty() && dropped == 0 {
+            return Ok(());
+        }
+        let now = self.node.now_ns();
+        self.journal.commit(|c| {
+            for command in &commands {
+                c.event(
+                    now,
+                    "operator",
+                    None,
+                    &format!("{:?} by {}", command.action, operator::by(command)),
+                )?;
+            }
+            if dropped > 0 {
+                c.event(now, "operator", None, &format!("{dropped} more commands not kept"))?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Between two stages' steps: the operator's commands journalled; held while paused (the
+    /// machine stands: nothing is streamed), at most `max_pause_s`, then `pause_timeout`.
+    async fn checkpoint(&mut self) -> Result<Result<(), Stopped>, SequencerError> {
+        self.journal_operator()?;
+        let Some(pause) = self.console.now().paused else {
+            return Ok(Ok(()));
+        };
+        let (step, stone, message) = (
+            self.state.step,
+            self.state.current_stone.clone(),
+            self.state.message.clone(),
+        );
+        let by = operator::by(&pause);
+        self.publish(
+            MissionStep::Paused,
+            stone.as_deref(),
+            format!("paused by {by} before: {message}"),
+        )
+        .await;
+        let limit = self.params.operator.max_pause_s;
+        let waited = self.console.while_paused(Duration::from_secs_f64(limit)).await;
+        self.journal_operator()?;
+        match waited {
+            Waited::Done => {
+                self.publish(step, stone.as_deref(), message).await;
+                Ok(Ok(()))
+            }
+            Waited::Aborted(by) => Ok(Err(Stopped::new("aborted", format!("aborted by {by}")))),
+            Waited::TimedOut => Ok(Err(Stopped::new(
+                "pause_timeout",
+                format!("paused by {by} for longer than {limit:.0} s"),
+            ))),
+        }
+    }
+
+    /// The placements `offered` (the best first) in the order they are tried: the operator's
+    /// choice for this plan, if one stands, first (`chosen_first`), journalled.
+    fn in_chosen_order<'p>(&mut self, offered: Vec<&'p Placement>) -> Result<Vec<&'p Placement>, JournalError> {
+        let chosen = self.console.take_choice();
+        if let Some(n) = chosen {
+            let detail = match offered.get(n as usize) {
+                Some(p) => format!("alternative {n} ({}) first, as the operator chose", p.stone_id),
+                None => format!(
+                    "alternative {n} chosen, but {} were offered: the planner's order",
+                    offered.len()
+                ),
+            };
+            self.event("operator_choice", None, &detail)?;
+        }
+        Ok(chosen_first(offered, chosen))
+    }
+
     /// The stages in order: `Ok(stop)` when one ends the mission as it should, `Err(stop)` on a
     /// failure; the outer error is the journal's or the fabric's.
     async fn stages(&mut self) -> Result<Result<Stopped, Stopped>, SequencerError> {
+        if let Err(stop) = self.checkpoint().await? {
+            return Ok(Err(stop));
+        }
         self.publish(MissionStep::Mapping, None, "surveying the site").await;
         let surveyed = match survey(self.node, &mut self.link, &mut self.feed, &self.params.survey).await {
             Ok(s) => s,
@@ -505,6 +658,9 @@ impl<'a> Sequencer<'a> {
         let site = self.node.site().clone();
         for detection in stock {
             let stone = detection.detection_id.clone();
+            if let Err(stop) = self.checkpoint().await? {
+                return Ok(Err(stop));
+            }
             self.publish(MissionStep::Scanning, Some(&stone), format!("scanning {stone}"))
                 .await;
             let (map, cabin) = match self.map_now().await {
@@ -612,6 +768,8 @@ impl<'a> Sequencer<'a> {
         };
         // A far fit waiting for a second view: its position and what the journal says of it.
         let mut far: Option<(Vector3<f64>, String)> = None;
+        // A poor fit within bounds waiting for a second view: taken if no second fit comes.
+        let mut poor: Option<(Pose, String)> = None;
         // At most one look to find the stone in the map and one to confirm a far fit.
         let mut looks = 0;
         for attempt in 1..=REFINE_MAPS {
@@ -645,7 +803,29 @@ impl<'a> Sequencer<'a> {
                         refined.scene_points
                     );
                     let confirmed = far.as_ref().is_some_and(|(first, _)| (at - first).norm() <= SAME_FIT);
+                    if refined.fitness < POOR_FITNESS
+                        && shift <= max_shift
+                        && poor.is_none()
+                        && far.is_none()
+                        && looks < 2
+                        && self.params.look.enabled
+                        && attempt < REFINE_MAPS
+                    {
+                        tracing::info!(stone = %model.stone_id, "the fit matches {:.0} % of the scene: a look for a second fit", 100.0 * refined.fitness);
+                        poor = Some((refined.world_from_stone, fit));
+                        looks += 1;
+                        self.look(&model).await;
+                        continue;
+                    }
                     if shift > max_shift && !confirmed {
+                        if let Some((pose, first)) = poor {
+                            // The second fit lies far: the first, poor but near, stands.
+                            return self.poor_fit_taken(
+                                model,
+                                pose,
+                                format!("{first}; after a look the fit lay {fit}"),
+                            );
+                        }
                         if far.is_none() && looks < 2 && self.params.look.enabled && attempt < REFINE_MAPS {
                             tracing::info!(stone = %model.stone_id, "the fit lies {shift:.2} m off: a look to confirm it");
                             far = Some((at, fit));
@@ -663,7 +843,8 @@ impl<'a> Sequencer<'a> {
                         self.count("refined_far");
                     }
                     self.count("refined");
-                    return (model, format!("refined {fit}"));
+                    let before = poor.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
+                    return (model, format!("refined {fit}{before}"));
                 }
                 // A stone just set down is not in the map until the LiDARs have swept it a
                 // few times, and not at all where the arm's plane lies between their bands:
@@ -676,13 +857,28 @@ impl<'a> Sequencer<'a> {
                     }
                 }
                 Err(e) => {
+                    if let Some((pose, first)) = poor {
+                        return self.poor_fit_taken(model, pose, format!("{first}; after a look: {e}"));
+                    }
                     tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
                     self.count("refine_refused");
                     return (model, format!("not refined: {e}"));
                 }
             }
         }
+        if let Some((pose, first)) = poor {
+            return self.poor_fit_taken(model, pose, format!("{first}; no second fit"));
+        }
         (model, "not refined: never in the map".to_string())
+    }
+
+    /// A poor fit taken when a look brought no better one: `model` at `pose`, and what the
+    /// journal says of it.
+    fn poor_fit_taken(&mut self, mut model: StoneModel, pose: Pose, detail: String) -> (StoneModel, String) {
+        model.world_from_stone = Some(pose);
+        self.count("refined_poor");
+        self.count("refined");
+        (model, format!("refined {detail}"))
     }
 
     /// Turns the cabin for a look at `model`'s stone, just let go where its pose says
@@ -760,6 +956,9 @@ impl<'a> Sequencer<'a> {
         let mut out_of_reach: Vec<String> = Vec::new();
         let mut to_flip: Vec<(StoneModel, Pose, Vec<StoneModel>)> = Vec::new();
         loop {
+            if let Err(stop) = self.checkpoint().await? {
+                return Ok(Err(stop));
+            }
             let models = self.journal.models()?;
             let placements = self.journal.placements()?;
             let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
@@ -819,10 +1018,11 @@ impl<'a> Sequencer<'a> {
             };
             let mut placement_made = None;
             let known_out_of_reach = out_of_reach.len();
-            for placement in plan
+            let offered: Vec<&Placement> = plan
                 .iter()
                 .flat_map(|plan| std::iter::once(&plan.best).chain(&plan.alternatives))
-            {
+                .collect();
+            for placement in self.in_chosen_order(offered)? {
                 let Some(model) = candidates.iter().find(|m| m.stone_id == placement.stone_id) else {
                     continue;
                 };
@@ -992,6 +1192,37 @@ impl<'a> Sequencer<'a> {
             }
             Err(stop) => return Ok(Err(stop)),
         };
+        if self.params.operator.confirm_flips {
+            let proposed = self.console.flips_confirmed();
+            let limit = self.params.operator.flip_confirm_s;
+            self.publish(
+                MissionStep::Paused,
+                Some(&stone),
+                format!(
+                    "waiting for confirm-flip: tip {stone} {:.0}° onto another face beside where it lies",
+                    flip.tilt_deg
+                ),
+            )
+            .await;
+            let waited = self
+                .console
+                .flip_confirmation(proposed, Duration::from_secs_f64(limit))
+                .await;
+            self.journal_operator()?;
+            match waited {
+                Waited::Done => self.event("flip_confirmed", Some(&stone), "by the operator")?,
+                Waited::Aborted(by) => return Ok(Err(Stopped::new("aborted", format!("aborted by {by}")))),
+                Waited::TimedOut => {
+                    self.count("flip_unconfirmed");
+                    self.event(
+                        "flip_unconfirmed",
+                        Some(&stone),
+                        &format!("no confirm-flip within {limit:.0} s: left as it lies"),
+                    )?;
+                    return Ok(Ok(false));
+                }
+            }
+        }
         self.publish(
             MissionStep::Placing,
             Some(&stone),
@@ -1422,7 +1653,8 @@ impl<'a> Sequencer<'a> {
         };
         let obstacles = self.obstacles_besides(&stone)?;
         let mut found = None;
-        for placement in std::iter::once(&plan.best).chain(&plan.alternatives) {
+        let offered: Vec<&Placement> = std::iter::once(&plan.best).chain(&plan.alternatives).collect();
+        for placement in self.in_chosen_order(offered)? {
             if placement.stone_id != stone {
                 continue;
             }
@@ -1590,6 +1822,28 @@ impl<'a> Sequencer<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_operators_choice_goes_first_and_the_rest_keep_the_planners_order() {
+        let placement = |id: &str| Placement {
+            stone_id: id.to_string(),
+            world_from_stone: Pose::IDENTITY,
+            score: Default::default(),
+            settle_displacement: 0.0,
+        };
+        let offered = [placement("a"), placement("b"), placement("c")];
+        let order = |chosen| -> Vec<String> {
+            chosen_first(offered.iter().collect(), chosen)
+                .iter()
+                .map(|p| p.stone_id.clone())
+                .collect()
+        };
+        assert_eq!(order(None), ["a", "b", "c"]);
+        assert_eq!(order(Some(0)), ["a", "b", "c"]);
+        assert_eq!(order(Some(2)), ["c", "a", "b"]);
+        // More than was offered: the planner's order.
+        assert_eq!(order(Some(7)), ["a", "b", "c"]);
+    }
 
     #[test]
     fn the_chassis_is_the_cabin_turned_back_and_lowered() {

@@ -422,6 +422,8 @@ pub enum RpcMethod {
     PlanFlip,
     /// wall planner: the next stone and its pose.
     PlanNext,
+    /// mission: the sequencer's state now (`MissionState`), for `cairn status`.
+    State,
 }
 
 impl RpcMethod {
@@ -435,6 +437,7 @@ impl RpcMethod {
             RpcMethod::PlanMotion => "plan_motion",
             RpcMethod::PlanFlip => "plan_flip",
             RpcMethod::PlanNext => "plan_next",
+            RpcMethod::State => "state",
         }
     }
 }

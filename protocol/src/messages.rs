@@ -635,6 +635,9 @@ pub struct MissionState {
     #[serde(default)]
     pub current_stone: Option<String>,
     pub message: String,
+    /// The outcomes so far by code (`scanned`, `placed`, `no_grasp`, ...), as in the report.
+    #[serde(default)]
+    pub counts: Vec<Metric>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

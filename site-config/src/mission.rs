@@ -27,6 +27,35 @@ pub struct MissionParams {
     pub yard: Option<YardParams>,
     /// The look at a stone just let go, when the map does not hold it yet.
     pub look: LookParams,
+    /// What the sequencer does with the operator's commands (`operator/command`).
+    pub operator: OperatorParams,
+}
+
+/// The operator's part (`mission::operator`): pauses and the flips that wait for a person.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OperatorParams {
+    /// Longest pause, s of wall clock (default 3600): a pause held longer stops the mission
+    /// (`pause_timeout`), the machine halted, so that a forgotten pause does not hold a
+    /// sequencer forever; the journal resumes it.
+    pub max_pause_s: f64,
+    /// Whether a flip (a stone tipped onto another face) waits for `cairn op confirm-flip`
+    /// (default false): tipping a tonne-class stone is what a site may want a person to see
+    /// first.
+    pub confirm_flips: bool,
+    /// How long a proposed flip waits for its confirmation, s of wall clock (default 600);
+    /// unconfirmed, it is left out (`flip_unconfirmed`) and the build goes on without it.
+    pub flip_confirm_s: f64,
+}
+
+impl Default for OperatorParams {
+    fn default() -> Self {
+        Self {
+            max_pause_s: 3600.0,
+            confirm_flips: false,
+            flip_confirm_s: 600.0,
+        }
+    }
 }
 
 /// The laydown yard (`mission::staging::yard_spots`): `count` spots in a row, `spacing` apart
@@ -133,6 +162,9 @@ impl Check for MissionParams {
         p.in_range(&format!("{at}.speed"), l.speed, 0.01, 2.0);
         p.in_range(&format!("{at}.clearance"), l.clearance, 0.0, 3.0);
         p.in_range(&format!("{at}.raise_step"), l.raise_step, 0.005, 0.5);
+        let (at, o) = (within("operator"), &self.operator);
+        p.in_range(&format!("{at}.max_pause_s"), o.max_pause_s, 1.0, 7.0 * 24.0 * 3600.0);
+        p.in_range(&format!("{at}.flip_confirm_s"), o.flip_confirm_s, 1.0, 24.0 * 3600.0);
         if let Some(y) = &self.yard {
             let at = within("yard");
             p.in_range(&format!("{at}.first[0]"), y.first[0], -1e4, 1e4);
@@ -160,6 +192,13 @@ mod tests {
         params.look.turn = 5.0;
         params.check("mission", &mut p);
         assert!(format!("{:?}", p.0).contains("mission.look.turn"), "{:?}", p.0);
+        params.operator.max_pause_s = 0.0;
+        params.check("mission", &mut p);
+        assert!(
+            format!("{:?}", p.0).contains("mission.operator.max_pause_s"),
+            "{:?}",
+            p.0
+        );
         params.yard = Some(YardParams {
             spacing: 0.0,
             ..Default::default()

@@ -470,6 +470,35 @@ fn wall_south_of_the_machine() -> cairn_site_config::DesignConfig {
     }
 }
 
+/// The test site a sequencer runs on in this process (its log to the test's output, for a
+/// failure's story), with `services` started as processes, and its design: the test wall 5 m
+/// south of the machine, on the terrain there.
+async fn sequencer_site(name: &str, services: &[ServiceName]) -> Result<(TestSite, cairn_protocol::messages::Design)> {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter("cairn_mission=info")
+        .with_test_writer()
+        .try_init();
+    let mut site = TestSite::new(name, |s| {
+        s.sim.speed = 4.0;
+        // The watchdog counts site time: at 4× its 500 ms are 125 ms of wall clock, which a
+        // loaded 2-core CI machine can stall the sequencer's feed for (one cold run halted a
+        // walk so). 2 s of site time keeps the real machine's 500 ms of wall clock.
+        s.limits.watchdog_ms = 2000;
+        s.design = wall_south_of_the_machine();
+        // Without the yard: with it the inventory goes round the stock again, and the rounds
+        // reach a stone (stone-002) whose scans from the grasps it gets come out short (one
+        // of three runs with the yard journalled a model outside the sequencer test's bounds,
+        // as the free spots' rounds did). The bounds hold the scan to what the build trusts;
+        // the yard runs in `cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal`.
+        s.mission.yard = None;
+    })?;
+    site.start(services).await?;
+    let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
+    let mut design = cairn_wall_planner::design::design_from_site(&site.config.design, "test-wall")?;
+    design.world_from_design.translation[2] = terrain.height_at(0.0, -5.0);
+    Ok((site, design))
+}
+
 /// The sequencer end to end over zenoh, every service it talks to a process (the sim, mapping,
 /// scanning, both planners): it surveys the site, scans the stock's stones into the journal
 /// (each model within 10 % of its stone's volume, at most 10 cm from where it lies), builds on
@@ -481,38 +510,18 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     use cairn_mission::journal::Journal;
     use cairn_mission::sequencer::Sequencer;
 
-    // The sequencer runs in this process: its log, for a failure's story.
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter("cairn_mission=info")
-        .with_test_writer()
-        .try_init();
-
-    let mut site = TestSite::new("sequencer", |s| {
-        s.sim.speed = 4.0;
-        // The watchdog counts site time: at 4× its 500 ms are 125 ms of wall clock, which a
-        // loaded 2-core CI machine can stall the sequencer's feed for (one cold run halted a
-        // walk so). 2 s of site time keeps the real machine's 500 ms of wall clock.
-        s.limits.watchdog_ms = 2000;
-        s.design = wall_south_of_the_machine();
-        // Without the yard: with it the inventory goes round the stock again, and the rounds
-        // reach a stone (stone-002) whose scans from the grasps it gets come out short (one
-        // of three runs with the yard journalled a model outside the bounds below, as the
-        // free spots' rounds did). The bounds hold the scan to what the build trusts; the
-        // yard runs in `cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal`.
-        s.mission.yard = None;
-    })?;
-    site.start(&[
-        ServiceName::Sim,
-        ServiceName::Mapping,
-        ServiceName::Scanning,
-        ServiceName::GraspPlanner,
-        ServiceName::WallPlanner,
-    ])
+    let (mut site, design) = sequencer_site(
+        "sequencer",
+        &[
+            ServiceName::Sim,
+            ServiceName::Mapping,
+            ServiceName::Scanning,
+            ServiceName::GraspPlanner,
+            ServiceName::WallPlanner,
+        ],
+    )
     .await?;
     let session = site.session().await?;
-    let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
-    let mut design = cairn_wall_planner::design::design_from_site(&site.config.design, "test-wall")?;
-    design.world_from_design.translation[2] = terrain.height_at(0.0, -5.0);
 
     let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
     let journal = Journal::open(&site.path("journal.sqlite"))?;
@@ -628,7 +637,9 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     let journal_arg = journal.display().to_string();
     let mut demo =
         crate::harness::Proc::spawn("demo", &["demo", "--site", &site.site_arg(), "--journal", &journal_arg])?;
-    let stopped = demo.wait_for_line("mission stopped:", Duration::from_secs(600)).await?;
+    // A bound, not an expectation: 447 s alone (2026-12-22), past 600 s beside the sequencer's
+    // test on 2 cores (every stone put down in the yard gets a look, a poor fit another).
+    let stopped = demo.wait_for_line("mission stopped:", Duration::from_secs(900)).await?;
     let status = demo.wait_exit(Duration::from_secs(60)).await?;
     assert!(status.success(), "cairn demo exited with {status}");
     assert!(
@@ -641,5 +652,168 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     let kinds: Vec<String> = journal.events(0, 10_000)?.into_iter().map(|e| e.kind).collect();
     assert!(kinds.iter().any(|k| k == "surveyed"), "{kinds:?}");
     assert_eq!(kinds.last().map(String::as_str), Some("stopped"), "{kinds:?}");
+    Ok(())
+}
+
+/// Reads joint states off a fresh subscription until the machine has stood still (every joint
+/// within 1 mrad of where it was) for `window_s` of site time, by the states' stamps; fails
+/// if it has not within `deadline` of wall clock. The site time it stood still from.
+async fn stands_still(site: &TestSite, session: &zenoh::Session, window_s: f64, deadline: Duration) -> Result<u64> {
+    use cairn_protocol::messages::JointState;
+    let joints = subscribe(session, site.keys.joint_states()).await?;
+    let give_up = Instant::now() + deadline;
+    let mut still_from: Option<(u64, Vec<f64>)> = None;
+    let mut largest_move = 0.0_f64;
+    loop {
+        let state = tokio::time::timeout_at(give_up, next::<JointState>(&joints))
+            .await
+            .with_context(|| {
+                format!("the machine did not stand still for {window_s} s (last move {largest_move:.4})")
+            })??;
+        match &still_from {
+            Some((from, positions))
+                if positions
+                    .iter()
+                    .zip(&state.body.positions)
+                    .all(|(a, b)| (a - b).abs() < 1e-3) =>
+            {
+                if state.stamp_ns.saturating_sub(*from) as f64 * 1e-9 >= window_s {
+                    return Ok(*from);
+                }
+            }
+            _ => {
+                if let Some((_, positions)) = &still_from {
+                    largest_move = positions
+                        .iter()
+                        .zip(&state.body.positions)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0, f64::max);
+                }
+                still_from = Some((state.stamp_ns, state.body.positions.clone()));
+            }
+        }
+    }
+}
+
+/// The next mission state on `states` for which `wanted` holds, within `deadline`.
+async fn mission_state_where(
+    states: &crate::harness::Sub,
+    deadline: Duration,
+    wanted: impl Fn(&cairn_protocol::messages::MissionState) -> bool,
+) -> Result<cairn_protocol::messages::MissionState> {
+    let give_up = Instant::now() + deadline;
+    loop {
+        let sample = tokio::time::timeout_at(give_up, states.recv_async())
+            .await
+            .context("no such mission state")?
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let state =
+            cairn_protocol::decode::<cairn_protocol::messages::MissionState>(&sample.payload().to_bytes())?.body;
+        if wanted(&state) {
+            return Ok(state);
+        }
+    }
+}
+
+/// The operator's commands through `cairn op`, while the sequencer runs over zenoh (the sim,
+/// mapping, scanning and the grasp planner as processes): a pause holds the mission and the machine
+/// stands (and `cairn status` says paused); a resume lets it go on to the stock; an abort while
+/// it works a stone ends the mission at once with `aborted`, the machine halted within its
+/// watchdog; the journal records each command.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
+    use cairn_mission::journal::Journal;
+    use cairn_mission::sequencer::Sequencer;
+    use cairn_protocol::messages::MissionStep;
+
+    let (mut site, design) = sequencer_site(
+        "operator",
+        &[
+            ServiceName::Sim,
+            ServiceName::Mapping,
+            ServiceName::Scanning,
+            ServiceName::GraspPlanner,
+        ],
+    )
+    .await?;
+    let session = site.session().await?;
+    let node = cairn_fabric::Node::connect(site.config.clone(), ServiceName::Mission).await?;
+    let journal = Journal::open(&site.path("journal.sqlite"))?;
+    let states = subscribe(&session, site.keys.mission_state()).await?;
+    let sequencer = Sequencer::new(&node, journal, design, site.config.mission.clone()).await?;
+    const STAGE: Duration = Duration::from_secs(180);
+
+    let operator = async {
+        mission_state_where(&states, STAGE, |s| s.step == MissionStep::Mapping).await?;
+        site.cairn(&["op", "pause", "--reason", "a person in the swing"])
+            .await?;
+        // Held at the sweep's next step or before the inventory's first stone: the machine
+        // stands, and the mission does not go on to the stock (no state past the survey).
+        stands_still(&site, &session, 20.0, STAGE).await?;
+        while let Ok(Some(sample)) = states.try_recv() {
+            let state =
+                cairn_protocol::decode::<cairn_protocol::messages::MissionState>(&sample.payload().to_bytes())?.body;
+            assert!(
+                matches!(state.step, MissionStep::Mapping | MissionStep::Paused),
+                "went on while paused: {state:?}"
+            );
+        }
+        let status = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&status).context("status --json")?;
+        let mission = rows
+            .iter()
+            .find(|r| r["service"] == "mission")
+            .and_then(|r| r.get("mission"))
+            .with_context(|| format!("no mission state in {status}"))?;
+        assert_eq!(mission["step"], "paused", "{mission}");
+        site.cairn(&["op", "resume"]).await?;
+        // On to the stock: a stone's grasp planned and its pick under way.
+        let scanning = mission_state_where(&states, STAGE, |s| s.step == MissionStep::Scanning).await?;
+        eprintln!("resumed: {}", scanning.message);
+        site.cairn(&["op", "abort", "--reason", "end of shift"]).await?;
+        anyhow::Ok(())
+    };
+    // The operator's side failing aborts the mission too (it would wait out its pause).
+    let operator = async {
+        let driven = operator.await;
+        if driven.is_err() {
+            site.cairn(&["op", "abort", "--reason", "the test failed"]).await.ok();
+        }
+        driven
+    };
+    let (report, driven) = tokio::time::timeout(4 * STAGE, async { tokio::join!(sequencer.run(), operator) })
+        .await
+        .context("the mission did not stop")?;
+    driven?;
+    let report = report?;
+    eprintln!(
+        "stopped {}: {}; {:?}",
+        report.stopped.code, report.stopped.message, report.counts
+    );
+    assert_eq!(report.stopped.code, "aborted", "{}", report.stopped.message);
+    assert!(
+        report.stopped.message.contains("end of shift"),
+        "{}",
+        report.stopped.message
+    );
+    // Nothing streams after the abort: the machine halts within its watchdog (2 s) and stands.
+    stands_still(&site, &session, 2.0, Duration::from_secs(60)).await?;
+    let journal = Journal::open(&site.path("journal.sqlite"))?;
+    let events = journal.events(0, 10_000)?;
+    let operator: Vec<&str> = events
+        .iter()
+        .filter(|e| e.kind == "operator")
+        .map(|e| e.detail.as_str())
+        .collect();
+    for action in ["Pause", "Resume", "Abort"] {
+        assert!(
+            operator.iter().any(|d| d.starts_with(action)),
+            "{action} not journalled: {operator:?}"
+        );
+    }
+    let last = events.last().context("no events")?;
+    assert_eq!(last.kind, "stopped");
+    assert!(last.detail.starts_with("aborted"), "{}", last.detail);
+    node.close().await;
     Ok(())
 }

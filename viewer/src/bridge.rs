@@ -679,6 +679,7 @@ mod tests {
                 stones_placed: 0,
                 current_stone: None,
                 message: "waiting".into(),
+                counts: Vec::new(),
             },
         ))
         .unwrap();
