@@ -73,7 +73,6 @@ pub enum Waited {
 /// The operator's desk, shared by whoever acts on it (the sequencer, its machine link).
 #[derive(Clone)]
 pub struct Console {
-    desk: watch::Receiver<Desk>,
     tx: watch::Sender<Desk>,
 }
 
@@ -92,8 +91,9 @@ impl Console {
 
     /// A console no command reaches but `take` (for tests and tools).
     pub fn detached() -> Console {
-        let (tx, desk) = watch::channel(Desk::default());
-        Console { desk, tx }
+        Console {
+            tx: watch::Sender::new(Desk::default()),
+        }
     }
 
     /// Takes `command` as if it had come over the network.
@@ -103,7 +103,7 @@ impl Console {
 
     /// The desk now.
     pub fn now(&self) -> Desk {
-        self.desk.borrow().clone()
+        self.tx.borrow().clone()
     }
 
     /// The commands received since the last call, oldest first, with how many were dropped.
@@ -129,7 +129,7 @@ impl Console {
 
     /// The flip confirmations received so far: a proposal made now waits for one more.
     pub fn flips_confirmed(&self) -> u64 {
-        self.desk.borrow().flips_confirmed
+        self.tx.borrow().flips_confirmed
     }
 
     /// Waits, at most `limit`, for a flip confirmation after the `seen`-th (`flips_confirmed`
@@ -140,7 +140,7 @@ impl Console {
 
     /// Resolves once the operator aborts, with by whom.
     pub async fn aborted(&self) -> String {
-        let mut desk = self.desk.clone();
+        let mut desk = self.tx.subscribe();
         loop {
             if let Some(command) = &desk.borrow_and_update().aborted {
                 return by(command);
@@ -153,7 +153,7 @@ impl Console {
     }
 
     async fn wait_for(&self, limit: Duration, done: impl Fn(&Desk) -> bool) -> Waited {
-        let mut desk = self.desk.clone();
+        let mut desk = self.tx.subscribe();
         let waiting = async {
             loop {
                 {

@@ -141,6 +141,11 @@ impl Stopped {
             message: message.into(),
         }
     }
+
+    /// The operator's abort, `by` whom and why.
+    fn aborted(by: &str) -> Stopped {
+        Stopped::new("aborted", format!("aborted by {by}"))
+    }
 }
 
 /// What the mission did.
@@ -449,7 +454,7 @@ impl<'a> Sequencer<'a> {
             staged = self.stages() => match staged? {
                 Ok(stopped) | Err(stopped) => stopped,
             },
-            by = console.aborted() => Stopped::new("aborted", format!("aborted by {by}")),
+            by = console.aborted() => Stopped::aborted(&by),
         };
         self.journal_operator()?;
         self.event("stopped", None, &format!("{}: {}", stopped.code, stopped.message))?;
@@ -520,7 +525,7 @@ impl<'a> Sequencer<'a> {
                 self.publish(step, stone.as_deref(), message).await;
                 Ok(Ok(()))
             }
-            Waited::Aborted(by) => Ok(Err(Stopped::new("aborted", format!("aborted by {by}")))),
+            Waited::Aborted(by) => Ok(Err(Stopped::aborted(&by))),
             Waited::TimedOut => Ok(Err(Stopped::new(
                 "pause_timeout",
                 format!("paused by {by} for longer than {limit:.0} s"),
@@ -1211,7 +1216,7 @@ impl<'a> Sequencer<'a> {
             self.journal_operator()?;
             match waited {
                 Waited::Done => self.event("flip_confirmed", Some(&stone), "by the operator")?,
-                Waited::Aborted(by) => return Ok(Err(Stopped::new("aborted", format!("aborted by {by}")))),
+                Waited::Aborted(by) => return Ok(Err(Stopped::aborted(&by))),
                 Waited::TimedOut => {
                     self.count("flip_unconfirmed");
                     self.event(
