@@ -133,7 +133,8 @@ async fn lockstep_run(site: &SiteConfig, stones: u32) -> Result<LockstepRun> {
     SiteConfig::load(&site_file).context("the bench's site")?;
     let log = std::fs::File::create(dir.path().join("up.log"))?;
     let exe = std::env::current_exe().context("cannot find the cairn executable")?;
-    let child = tokio::process::Command::new(exe)
+    let mut command = tokio::process::Command::new(exe);
+    let child = cairn_fabric::child::ends_with_parent(&mut command)
         .args(["up", "--port", &port.to_string(), "--site"])
         .arg(&site_file)
         .env("RUST_LOG", "warn")

@@ -1,54 +1,81 @@
 //! `cairn demo`: the main job on one machine. The router and every service but the mission
 //! start as child processes on loopback (as under `cairn up`); this process is the mission
 //! node and runs the sequencer to its stop: survey, inventory, build. Then it prints what the
-//! mission did and stops everything. The journal is kept (`--journal`): a demo stopped midway
-//! and started again on it skips what it did.
+//! mission did, writes its report, the as-built wall and the recording into `--out`, and stops
+//! everything. The journal is kept (`--journal`): a demo stopped midway and started again on
+//! it skips what it did.
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
 use cairn_fabric::{Node, shutdown_signal};
 use cairn_mission::journal::Journal;
 use cairn_mission::sequencer::{MissionReport, Sequencer};
 use cairn_protocol::ServiceName;
-use cairn_site_config::SiteConfig;
+use cairn_protocol::messages::Design;
+use cairn_site_config::{SiteConfig, ViewerConfig};
 
+use crate::report::{self, RunTimes};
 use crate::up;
 
-pub async fn run(site: SiteConfig, port: Option<u16>, journal: PathBuf) -> Result<()> {
+pub async fn run(site: SiteConfig, port: Option<u16>, out: &Path, journal: PathBuf) -> Result<()> {
+    let started = Instant::now();
+    std::fs::create_dir_all(out).with_context(|| format!("cannot make {}", out.display()))?;
+    let out = std::path::absolute(out).with_context(|| format!("cannot find {}", out.display()))?;
+    let mut site = site;
+    // The viewer, if the site runs one, records the run into the report's folder.
+    site.viewer = ViewerConfig::Save {
+        path: out.join("run.rrd"),
+    };
+    let design =
+        cairn_wall_planner::design_from_site(&site.design, "site").context("the site's design cannot be built")?;
     let Some(running) = up::start(&site, port, &[ServiceName::Mission]).await? else {
         return Ok(());
     };
-    let outcome = mission(&running.local, &journal).await;
+    let outcome = mission(&running.local, &design, &journal).await;
+    // The viewer flushes its recording as it stops.
     running.shutdown().await;
-    let report = outcome?;
-    let Some(report) = report else {
+    let Some((mission, machine_s)) = outcome? else {
         return Ok(());
     };
     println!(
         "mission stopped: {} ({}); {} stones scanned, {} placed",
-        report.stopped.code, report.stopped.message, report.stones_scanned, report.stones_placed
+        mission.stopped.code, mission.stopped.message, mission.stones_scanned, mission.stones_placed
     );
-    for (what, count) in &report.counts {
+    for (what, count) in &mission.counts {
         println!("  {what}: {count}");
+    }
+    let times = RunTimes {
+        machine_s,
+        wall_clock_s: started.elapsed().as_secs_f64(),
+    };
+    let report = report::write(&out, &site, &design, &journal, &mission, times)?;
+    println!(
+        "machine time {:.0} s, wall clock {:.0} s",
+        times.machine_s, times.wall_clock_s
+    );
+    println!("report: {}", out.join("report.md").display());
+    for file in &report.files {
+        println!("  {}", out.join(file).display());
     }
     println!("journal: {}", journal.display());
     Ok(())
 }
 
-/// The sequencer as the mission node, until it stops or a signal comes (then `None`).
-async fn mission(local: &SiteConfig, journal: &Path) -> Result<Option<MissionReport>> {
+/// The sequencer as the mission node, until it stops (its report and the site time it ran,
+/// s) or a signal comes (then `None`).
+async fn mission(local: &SiteConfig, design: &Design, journal: &Path) -> Result<Option<(MissionReport, f64)>> {
     if let Some(dir) = journal.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot make {}", dir.display()))?;
     }
-    let design =
-        cairn_wall_planner::design_from_site(&local.design, "site").context("the site's design cannot be built")?;
     let node = Node::connect(local.clone(), ServiceName::Mission).await?;
     let journal = Journal::open(journal)?;
-    let sequencer = Sequencer::new(&node, journal, design, local.mission.clone()).await?;
+    let sequencer = Sequencer::new(&node, journal, design.clone(), local.mission.clone()).await?;
+    let site_started_ns = node.now_ns();
     let stop_signal = shutdown_signal();
     let report = tokio::select! {
-        report = sequencer.run() => Some(report?),
+        report = sequencer.run() => Some((report?, node.now_ns().saturating_sub(site_started_ns) as f64 * 1e-9)),
         reason = stop_signal => {
             tracing::info!("stopping the mission on {}", reason?);
             None

@@ -3,6 +3,7 @@
 mod bench;
 mod demo;
 mod op;
+mod report;
 mod status;
 mod up;
 
@@ -93,8 +94,12 @@ enum Command {
     Demo {
         #[command(flatten)]
         loopback: LoopbackArgs,
-        /// The mission's journal (SQLite); an existing one is resumed (default: a new one
+        /// Where the run's files go: the recording (run.rrd), report.json and report.md, the
+        /// as-built wall (as_built.obj, as_built.ply) and the journal (default: a new folder
         /// under cairn-demo/, named by the start time).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The mission's journal (SQLite); an existing one is resumed (default: OUT/journal.sqlite).
         #[arg(long)]
         journal: Option<PathBuf>,
     },
@@ -224,14 +229,15 @@ async fn run(cli: Cli) -> Result<()> {
             serve(site, service, machine.as_deref()).await
         }
         Command::Up { loopback } => up::run(loopback.load()?, loopback.port).await,
-        Command::Demo { loopback, journal } => {
-            let journal = journal.unwrap_or_else(|| {
+        Command::Demo { loopback, out, journal } => {
+            let out = out.unwrap_or_else(|| {
                 let started = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
                     .map_or(0, |d| d.as_secs());
-                PathBuf::from(format!("cairn-demo/journal-{started}.sqlite"))
+                PathBuf::from(format!("cairn-demo/run-{started}"))
             });
-            demo::run(loopback.load()?, loopback.port, journal).await
+            let journal = journal.unwrap_or_else(|| out.join("journal.sqlite"));
+            demo::run(loopback.load()?, loopback.port, &out, journal).await
         }
         Command::Status {
             site,
@@ -341,7 +347,11 @@ async fn serve(site: SiteConfig, service: ServiceName, machine: Option<&str>) ->
         ServiceName::Scanning => cairn_scanning::node::serve(node).await?,
         ServiceName::WallPlanner => cairn_wall_planner::node::serve(node).await?,
         ServiceName::GraspPlanner => cairn_grasp_planner::node::serve(node).await?,
-        ServiceName::Mission => cairn_mission::node::serve(node).await?,
+        ServiceName::Mission => {
+            let design = cairn_wall_planner::design_from_site(&node.site().design, "site")
+                .context("the site's design cannot be built")?;
+            cairn_mission::node::serve(node, design).await?
+        }
         ServiceName::Viewer => cairn_viewer::node::serve(node).await?,
     };
     Ok(())

@@ -27,6 +27,8 @@ pub enum OpAction {
     Choose { alternative: u32 },
     /// Go ahead with the proposed flip and regrasp.
     ConfirmFlip,
+    /// Start the mission (`cairn serve mission` waits for it unless `[mission] autostart`).
+    Start,
 }
 
 impl OpAction {
@@ -39,6 +41,7 @@ impl OpAction {
             OpAction::Abort => OperatorAction::Abort,
             OpAction::Choose { alternative } => OperatorAction::Choose { alternative },
             OpAction::ConfirmFlip => OperatorAction::ConfirmFlip,
+            OpAction::Start => OperatorAction::Start,
         }
     }
 }

@@ -56,6 +56,8 @@ pub fn loopback_site(site: &SiteConfig, port: Option<u16>) -> Result<SiteConfig>
 
 fn absolutize(site: &mut SiteConfig) {
     use cairn_site_config::{DesignConfig, InventoryConfig};
+    // Beside the site file the user gave, not the children's temporary one.
+    site.mission.journal = Some(site.mission_journal());
     if let DesignConfig::Mesh { path } = &mut site.design {
         *path = site.base_dir.join(&*path);
     }
@@ -65,7 +67,8 @@ fn absolutize(site: &mut SiteConfig) {
 }
 
 fn spawn(exe: &Path, args: &[&str], site_file: &Path) -> Result<Child> {
-    Command::new(exe)
+    let mut command = Command::new(exe);
+    cairn_fabric::child::ends_with_parent(&mut command)
         .args(args)
         .arg("--site")
         .arg(site_file)

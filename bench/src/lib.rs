@@ -52,7 +52,6 @@ impl Report {
     }
 }
 
-/// The `q` quantile of `values` (sorted in place), the nearest rank; NaN when empty.
 /// A grasp planner refusal's stable code, as the rpc would give it.
 pub(crate) fn code_of(error: &cairn_grasp_planner::plan::PlanError) -> String {
     use cairn_fabric::RpcRefusal;
@@ -60,13 +59,7 @@ pub(crate) fn code_of(error: &cairn_grasp_planner::plan::PlanError) -> String {
     code.as_str().to_string()
 }
 
-pub fn percentile(values: &mut [f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    values[((values.len() - 1) as f64 * q).round() as usize]
-}
+pub use cairn_geometry::stats::percentile;
 
 /// A suite: its name and the function that measures it on a site.
 pub type Suite = (&'static str, fn(&SiteConfig, &mut Report) -> anyhow::Result<()>);

@@ -124,10 +124,7 @@ pub(crate) fn sweep(site: &SiteConfig, use_prior: bool) -> anyhow::Result<SweepR
 }
 
 fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(((v.len() as f64 - 1.0) * p).round() as usize)
-        .copied()
-        .unwrap_or(f64::NAN)
+    crate::percentile(&mut v, p)
 }
 
 pub fn run(site: &SiteConfig, report: &mut Report) -> anyhow::Result<()> {

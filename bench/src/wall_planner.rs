@@ -15,11 +15,9 @@ use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextReque
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::{self, Rock};
 use cairn_site_config::{SiteConfig, StonePreset, WallPlannerParams};
-use cairn_wall_planner::{Face, MachineReach, PlanError, Wall, plan_next};
+use cairn_wall_planner::{MachineReach, PlanError, Wall, as_built, plan_next};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::Vec3;
-use parry3d::query::{PointQuery, Ray, RayCast};
-use parry3d::shape::{TriMesh, TriMeshFlags};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -45,12 +43,7 @@ pub struct WallBuildConfig {
 }
 
 /// One placed stone as the judging world has it.
-#[derive(Debug, Clone)]
-pub struct JudgedStone {
-    pub stone_id: String,
-    pub mesh: Mesh,
-    pub world_from_stone: Isometry3<f64>,
-}
+pub use cairn_wall_planner::as_built::AsBuiltStone as JudgedStone;
 
 /// What a build measured.
 #[derive(Debug, Clone, Default)]
@@ -435,9 +428,15 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             world_from_stone: *pose,
         })
         .collect();
-    measure_wall(&wall, &placed, &mut outcome);
-    outcome.on_two_share = on_two_share(&placed);
-    outcome.obj = to_obj(&placed);
+    let measured = as_built::measure(&wall, &placed);
+    outcome.mean_height = measured.mean_height;
+    outcome.share_at_height = measured.share_at_height;
+    outcome.face_deviation_mean = measured.face_deviation_mean;
+    outcome.face_deviation_p95 = measured.face_deviation_p95;
+    outcome.hole_share = measured.hole_share;
+    outcome.void_ratio = measured.void_ratio;
+    outcome.on_two_share = measured.on_two_share;
+    outcome.obj = as_built::to_obj(&placed);
     outcome.placed = placed;
     Ok(outcome)
 }
@@ -470,193 +469,6 @@ fn largest_move(
 /// A ground point of the flat site under design coordinates (x, y), design frame.
 fn planar_point(_wall: &Wall, x: f64, y: f64) -> Option<Point3<f64>> {
     Some(Point3::new(x, y, 0.0))
-}
-
-struct Solid {
-    trimesh: TriMesh,
-    pose: parry3d::math::Pose,
-}
-
-fn solids(placed: &[JudgedStone], design_from_world: &Isometry3<f64>) -> Vec<Solid> {
-    placed
-        .iter()
-        .filter_map(|s| {
-            let trimesh = TriMesh::with_flags(
-                s.mesh.vertices.iter().map(to_vec3).collect(),
-                s.mesh.triangles.clone(),
-                TriMeshFlags::ORIENTED,
-            )
-            .ok()?;
-            Some(Solid {
-                trimesh,
-                pose: parry_from_isometry(&(design_from_world * s.world_from_stone)),
-            })
-        })
-        .collect()
-}
-
-fn cast(solids: &[Solid], origin: &Point3<f64>, direction: &Vector3<f64>, max: f64) -> Option<f64> {
-    let ray = Ray::new(to_vec3(origin), to_vec3(&Point3::from(*direction)));
-    solids
-        .iter()
-        .filter_map(|s| s.trimesh.cast_ray(&s.pose, &ray, max as f32, true))
-        .map(|t| t as f64)
-        .min_by(f64::total_cmp)
-}
-
-/// Height along the centre line, face deviation and holes, and the void ratio.
-fn measure_wall(wall: &Wall, placed: &[JudgedStone], outcome: &mut WallBuildOutcome) {
-    use cairn_wall_planner::design::WallCoordinates;
-    let spec = &wall.spec;
-    let design_from_world = wall.world_from_design.inverse();
-    let solids = solids(placed, &design_from_world);
-    let step = 0.05;
-    let mut heights = Vec::new();
-    let mut along = -spec.length / 2.0 + step / 2.0;
-    while along < spec.length / 2.0 {
-        let top = wall.point(&WallCoordinates {
-            along,
-            across: 0.0,
-            height: spec.height + 3.0,
-        });
-        let h = cast(&solids, &top, &-Vector3::z(), spec.height + 3.0).map_or(0.0, |t| spec.height + 3.0 - t);
-        heights.push((along, h));
-        along += step;
-    }
-    outcome.mean_height = heights.iter().map(|(_, h)| h).sum::<f64>() / heights.len().max(1) as f64;
-    outcome.share_at_height =
-        heights.iter().filter(|(_, h)| *h >= spec.height - 0.05).count() as f64 / heights.len().max(1) as f64;
-    let mut deviations = Vec::new();
-    let mut holes = 0usize;
-    for face in Face::BOTH {
-        for (along, built) in &heights {
-            let normal = wall.face_normal(face, *along);
-            let mut height = step / 2.0;
-            while height < built.min(spec.height) {
-                let on_face = wall.point(&WallCoordinates {
-                    along: *along,
-                    across: face.side() * wall.half_width(height),
-                    height,
-                });
-                let from = on_face + normal * 0.3;
-                let deviation = match cast(&solids, &from, &-normal, 0.6) {
-                    Some(t) => (t - 0.3).abs().min(0.3),
-                    None => {
-                        holes += 1;
-                        0.3
-                    }
-                };
-                deviations.push(deviation);
-                height += step;
-            }
-        }
-    }
-    outcome.hole_share = holes as f64 / deviations.len().max(1) as f64;
-    outcome.face_deviation_mean = deviations.iter().sum::<f64>() / deviations.len().max(1) as f64;
-    outcome.face_deviation_p95 = percentile(&mut deviations, 0.95);
-    // Void ratio: lattice points inside the envelope, up to the local built height.
-    let (mut inside, mut solid) = (0usize, 0usize);
-    for (along, built) in &heights {
-        let mut height = step / 2.0;
-        while height < built.min(spec.height) {
-            let half = wall.half_width(height);
-            let mut across = -half + step / 2.0;
-            while across < half {
-                let p = wall.point(&WallCoordinates {
-                    along: *along,
-                    across,
-                    height,
-                });
-                inside += 1;
-                let q = to_vec3(&p);
-                if solids.iter().any(|s| s.trimesh.contains_point(&s.pose, q)) {
-                    solid += 1;
-                }
-                across += step;
-            }
-            height += step;
-        }
-    }
-    outcome.void_ratio = if inside == 0 {
-        f64::NAN
-    } else {
-        1.0 - solid as f64 / inside as f64
-    };
-}
-
-/// Share of stones above the first course resting on two or more stones: a stone rests on
-/// another where they are within 2 cm of each other below its centre.
-fn on_two_share(placed: &[JudgedStone]) -> f64 {
-    let world: Vec<Vec<Point3<f64>>> = placed
-        .iter()
-        .map(|s| s.mesh.vertices.iter().map(|v| s.world_from_stone * v).collect())
-        .collect();
-    let trimeshes: Vec<Option<TriMesh>> = placed
-        .iter()
-        .map(|s| {
-            TriMesh::with_flags(
-                s.mesh.vertices.iter().map(to_vec3).collect(),
-                s.mesh.triangles.clone(),
-                TriMeshFlags::ORIENTED,
-            )
-            .ok()
-        })
-        .collect();
-    let (mut upper, mut on_two) = (0, 0);
-    for (i, vertices) in world.iter().enumerate() {
-        let lowest = vertices.iter().map(|v| v.z).fold(f64::MAX, f64::min);
-        if lowest < 0.05 {
-            continue;
-        }
-        upper += 1;
-        let centre = placed[i].world_from_stone.translation.vector.z;
-        let mut under = 0;
-        for (j, trimesh) in trimeshes.iter().enumerate() {
-            let Some(trimesh) = trimesh else { continue };
-            if i == j {
-                continue;
-            }
-            let pose = parry_from_isometry(&placed[j].world_from_stone);
-            let touches = vertices
-                .iter()
-                .filter(|v| v.z < centre)
-                .any(|v| trimesh.distance_to_point(&pose, to_vec3(v), true) < 0.02);
-            if touches {
-                under += 1;
-            }
-        }
-        if under >= 2 {
-            on_two += 1;
-        }
-    }
-    if upper == 0 {
-        f64::NAN
-    } else {
-        on_two as f64 / upper as f64
-    }
-}
-
-/// The as-built wall as OBJ: one object per stone, site frame, metres.
-pub fn to_obj(placed: &[JudgedStone]) -> String {
-    let mut out = String::from("# cairn as-built wall, site frame, metres\n");
-    let mut base = 1;
-    for s in placed {
-        out.push_str(&format!("o {}\n", s.stone_id));
-        for v in &s.mesh.vertices {
-            let p = s.world_from_stone * v;
-            out.push_str(&format!("v {:.5} {:.5} {:.5}\n", p.x, p.y, p.z));
-        }
-        for t in &s.mesh.triangles {
-            out.push_str(&format!(
-                "f {} {} {}\n",
-                t[0] as usize + base,
-                t[1] as usize + base,
-                t[2] as usize + base
-            ));
-        }
-        base += s.mesh.vertices.len();
-    }
-    out
 }
 
 /// The build of `site`'s parameters for a design of the given size.

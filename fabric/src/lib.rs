@@ -3,6 +3,7 @@
 //! its router answers, typed subscriptions that count and report what they reject, typed
 //! publishers, rpcs, a liveliness token, and a clean stop on SIGINT and SIGTERM.
 
+pub mod child;
 mod config;
 mod node;
 pub mod probe;

@@ -246,7 +246,26 @@ pub async fn pick_and_scan(
         });
     }
 
-    // The scan, then back along the same path.
+    let model = scan_in_jaws(node, link, stone_id, bed).await?;
+    Ok(InHand {
+        stone_id: stone_id.to_string(),
+        model,
+        start,
+        pick,
+        approach_opening,
+        world_from_gripper_at_pick,
+    })
+}
+
+/// Scans the stone in the jaws: scanning's scan motion from where the arm is, the model built
+/// (with `bed`, the ground it lay on, in the gripper's frame, if known), and back along the
+/// same path. The model, or scanning's refusal: the stone is in the jaws either way.
+pub async fn scan_in_jaws(
+    node: &Node,
+    link: &mut MachineLink,
+    stone_id: &str,
+    bed: Option<Plane>,
+) -> Result<Result<StoneModel, CallError>, InventoryError> {
     let lifted = link.joints_now().await?;
     let scan: ScanMotionPlan = call(
         node,
@@ -291,14 +310,7 @@ pub async fn pick_and_scan(
         trajectory: back,
     }])
     .await?;
-    Ok(InHand {
-        stone_id: stone_id.to_string(),
-        model,
-        start,
-        pick,
-        approach_opening,
-        world_from_gripper_at_pick,
-    })
+    Ok(model)
 }
 
 /// Puts the stone in the jaws back where it was picked: down the lift, the jaws open, out

@@ -1,7 +1,9 @@
 //! Mission sequencer: drives map → scan → plan → grasp → place → refine, with a durable journal.
 //! The `cairn` command line that runs every process is the workspace's root package.
 
+pub mod cycle;
 pub mod execute;
+pub mod intent;
 pub mod inventory;
 pub mod journal;
 pub mod look;

@@ -1,17 +1,63 @@
-//! The `mission` node: subscribes to its inputs and serves its rpcs.
-//!
-//! So far it only declares its inputs: each message is decoded and counted (malformed ones are
-//! rejected and reported); the sequencer's work comes with its own issue.
+//! The `mission` node: the sequencer as a service. It comes up idle (alive, answering
+//! `mission/rpc/state`), waits for the operator's `start` (`cairn op start`; at once with
+//! `[mission] autostart`), runs the mission on the site's journal to its stop, and then stays
+//! up, saying how it stopped, until it is told to stop. Started again, it resumes from the
+//! journal: one run per process.
 
-use cairn_fabric::{Node, ShutdownReason};
-use cairn_protocol::messages::{Alert, OperatorCommand, StoneDetections};
+use anyhow::Context;
+use cairn_fabric::{Node, ShutdownReason, shutdown_signal};
+use cairn_protocol::messages::Design;
 
-pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
-    let keys = node.keys().clone();
-    node.subscribe::<OperatorCommand, _>(&keys.operator_command(), |_| {})
-        .await?;
-    node.subscribe::<StoneDetections, _>(&keys.stone_detections(), |_| {})
-        .await?;
-    node.subscribe::<Alert, _>(&keys.machine_alert(), |_| {}).await?;
-    Ok(node.run_until_shutdown().await?)
+use crate::journal::Journal;
+use crate::sequencer::Sequencer;
+
+pub async fn serve(node: Node, design: Design) -> anyhow::Result<ShutdownReason> {
+    let site = node.site().clone();
+    let path = site.mission_journal();
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot make {}", dir.display()))?;
+    }
+    let journal = Journal::open(&path)?;
+    let mut sequencer = Sequencer::new(&node, journal, design, site.mission.clone()).await?;
+    let _alive = node.declare_alive().await?;
+    let console = sequencer.console().clone();
+    let shutdown = shutdown_signal();
+    tokio::pin!(shutdown);
+    let start = async {
+        if site.mission.autostart {
+            return Ok(());
+        }
+        sequencer.idle("waiting for `cairn op start`").await;
+        console.started().await
+    };
+    let started = tokio::select! {
+        started = start => started,
+        reason = &mut shutdown => {
+            node.close().await;
+            return Ok(reason?);
+        }
+    };
+    match started {
+        Ok(()) => {
+            tracing::info!(journal = %path.display(), "the mission starts");
+            tokio::select! {
+                report = sequencer.run_alive() => {
+                    let report = report?;
+                    tracing::info!(
+                        "mission stopped: {} ({}); {} stones scanned, {} placed",
+                        report.stopped.code, report.stopped.message, report.stones_scanned, report.stones_placed
+                    );
+                }
+                reason = &mut shutdown => {
+                    // The journal's records are whole transactions: a restart resumes from here.
+                    node.close().await;
+                    return Ok(reason?);
+                }
+            }
+        }
+        Err(by) => sequencer.idle(format!("aborted by {by} before it started")).await,
+    }
+    let reason = shutdown.await;
+    node.close().await;
+    Ok(reason?)
 }

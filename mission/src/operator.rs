@@ -27,6 +27,8 @@ pub struct Desk {
     pub chosen: Option<u32>,
     /// Flip confirmations received so far: a proposal counts those after it.
     pub flips_confirmed: u64,
+    /// The start, once sent.
+    pub started: Option<OperatorCommand>,
     /// The commands received and not yet journalled, oldest first.
     pub log: VecDeque<OperatorCommand>,
     /// Commands dropped from a full log.
@@ -41,6 +43,7 @@ impl Desk {
             OperatorAction::Abort => self.aborted = Some(command.clone()),
             OperatorAction::Choose { alternative } => self.chosen = Some(alternative),
             OperatorAction::ConfirmFlip => self.flips_confirmed += 1,
+            OperatorAction::Start => self.started = Some(command.clone()),
             OperatorAction::EStop | OperatorAction::ClearEStop => {}
         }
         if self.log.len() >= LOG_KEPT {
@@ -136,6 +139,27 @@ impl Console {
     /// when the flip was proposed): one sent before the proposal does not confirm it.
     pub async fn flip_confirmation(&self, seen: u64, limit: Duration) -> Waited {
         self.wait_for(limit, |desk| desk.flips_confirmed > seen).await
+    }
+
+    /// Resolves once the operator starts the mission (at once if the start came already);
+    /// an abort before it says not to start: by whom. No deadline: the operator's to give.
+    pub async fn started(&self) -> Result<(), String> {
+        let mut desk = self.tx.subscribe();
+        loop {
+            {
+                let now = desk.borrow_and_update();
+                if let Some(command) = &now.aborted {
+                    return Err(by(command));
+                }
+                if now.started.is_some() {
+                    return Ok(());
+                }
+            }
+            // The sender lives in `self`: `changed` cannot fail while this waits.
+            if desk.changed().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        }
     }
 
     /// Resolves once the operator aborts, with by whom.

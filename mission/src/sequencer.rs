@@ -52,8 +52,10 @@ use cairn_protocol::wall_plan::{BuiltStone, Ground, Placement, PlanNextReply, Pl
 use cairn_site_config::mission::MissionParams;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
+use crate::cycle::{CYCLE_EVENT, CycleClock};
 use crate::execute::{ExecuteError, MachineLink, position};
-use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back};
+use crate::intent::{MissionIntent, jaws_hold};
+use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back, scan_in_jaws};
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
 use crate::operator::{self, Console, Waited};
@@ -179,6 +181,8 @@ pub struct Sequencer<'a> {
     /// Where the machine stood clear in this run (the survey, each pick), newest last: the
     /// grasp planner tries them beside the stations it searches.
     stations: Vec<ChassisStation>,
+    /// The placement under way: its planning times and when it began.
+    cycle: CycleClock,
 }
 
 /// Turns a stage's failure into the stop it causes.
@@ -387,10 +391,21 @@ impl<'a> Sequencer<'a> {
             set_aside: Vec::new(),
             flips: BTreeMap::new(),
             stations: Vec::new(),
+            cycle: CycleClock::start(node.now_ns()),
             state,
             shared_state,
             console,
         })
+    }
+
+    /// The operator's desk the sequencer obeys.
+    pub fn console(&self) -> &Console {
+        &self.console
+    }
+
+    /// Says on `mission/state` (and `mission/rpc/state`) that it is idle, and why.
+    pub async fn idle(&mut self, message: impl Into<String>) {
+        self.publish(MissionStep::Idle, None, message).await;
     }
 
     async fn publish(&mut self, step: MissionStep, stone: Option<&str>, message: impl Into<String>) {
@@ -437,6 +452,12 @@ impl<'a> Sequencer<'a> {
         *self.counts.entry(what.to_string()).or_default() += 1;
     }
 
+    /// Journals what the sequencer is about to do to a stone (or that nothing is under way).
+    fn intend(&mut self, intent: MissionIntent) -> Result<(), JournalError> {
+        let now = self.node.now_ns();
+        self.journal.commit(|c| c.set_intent(now, &intent))
+    }
+
     fn event(&mut self, kind: &str, stone: Option<&str>, detail: &str) -> Result<(), JournalError> {
         let now = self.node.now_ns();
         self.journal.commit(|c| c.event(now, kind, stone, detail).map(|_| ()))
@@ -446,9 +467,18 @@ impl<'a> Sequencer<'a> {
     /// once, wherever it is: a motion stops being streamed (the machine halts within its
     /// watchdog), an rpc is not waited for, and what the journal holds stays (each record is
     /// one transaction), so that a sequencer started again resumes from there.
-    pub async fn run(mut self) -> Result<MissionReport, SequencerError> {
+    pub async fn run(self) -> Result<MissionReport, SequencerError> {
         // Alive while it runs, so that `cairn status` finds it and asks its state.
         let alive = self.node.declare_alive().await?;
+        let report = self.run_alive().await;
+        if let Err(e) = alive.undeclare().await {
+            tracing::warn!("cannot withdraw the mission's liveliness: {e}");
+        }
+        report
+    }
+
+    /// As `run`, for a node that declared itself alive already (`mission::node`).
+    pub async fn run_alive(mut self) -> Result<MissionReport, SequencerError> {
         let console = self.console.clone();
         let stopped = tokio::select! {
             staged = self.stages() => match staged? {
@@ -464,9 +494,6 @@ impl<'a> Sequencer<'a> {
         };
         self.publish(step, None, format!("{}: {}", stopped.code, stopped.message))
             .await;
-        if let Err(e) = alive.undeclare().await {
-            tracing::warn!("cannot withdraw the mission's liveliness: {e}");
-        }
         Ok(MissionReport {
             stopped,
             stones_scanned: self.state.stones_scanned,
@@ -556,6 +583,9 @@ impl<'a> Sequencer<'a> {
         if let Err(stop) = self.checkpoint().await? {
             return Ok(Err(stop));
         }
+        if let Err(stop) = self.reconcile().await? {
+            return Ok(Err(stop));
+        }
         self.publish(MissionStep::Mapping, None, "surveying the site").await;
         let surveyed = match survey(self.node, &mut self.link, &mut self.feed, &self.params.survey).await {
             Ok(s) => s,
@@ -600,6 +630,214 @@ impl<'a> Sequencer<'a> {
             }
         }
         self.build().await
+    }
+
+    /// What a sequencer stopped midway (killed, or halted by a failure) left: the journal's
+    /// intent against what perception says now, before anything else moves. A stone in the
+    /// jaws (their force says so) is scanned again where it hangs and goes where a scanned
+    /// stone goes: onto the wall, else down in the yard or on a free spot. With the jaws empty,
+    /// the stone the intent was moving is looked for with `refine_pose` where it was going,
+    /// then where the journal has it: found on the wall it is recorded as placed, found
+    /// elsewhere its pose is updated, found nowhere it is forgotten where it lay (its pose
+    /// cleared: the survey detects it again as a new stone).
+    async fn reconcile(&mut self) -> Result<Result<(), Stopped>, SequencerError> {
+        let intent = self.journal.intent::<MissionIntent>()?.unwrap_or(MissionIntent::Idle);
+        let joints = match self.link.joints_now().await {
+            Ok(joints) => joints,
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        let holding = jaws_hold(&joints);
+        if intent == MissionIntent::Idle && !holding {
+            return Ok(Ok(()));
+        }
+        let jaws = if holding { "hold a stone" } else { "are empty" };
+        self.event("reconciling", intent.stone(), &format!("{intent:?}; the jaws {jaws}"))?;
+        self.count("reconciled");
+        if holding {
+            return self.recover_in_jaws(intent.stone().map(str::to_string)).await;
+        }
+        let MissionIntent::Moving {
+            stone_id,
+            to,
+            onto_wall,
+        } = intent
+        else {
+            return Ok(Ok(()));
+        };
+        let Some(model) = self.journal.models()?.into_iter().find(|m| m.stone_id == stone_id) else {
+            // A detection being picked to scan: it lies on the stock, for the survey to find.
+            self.intend(MissionIntent::Idle)?;
+            return Ok(Ok(()));
+        };
+        self.publish(
+            MissionStep::Refining,
+            Some(&stone_id),
+            format!("looking for {stone_id}, which was moving when the sequencer stopped"),
+        )
+        .await;
+        let now = self.node.now_ns();
+        if let Some(to) = to
+            && let Some(found) = self.found_at(&model, to).await
+        {
+            if onto_wall {
+                let placed = PlacedStone {
+                    stone_id: stone_id.clone(),
+                    world_from_stone: found,
+                    placed_stamp_ns: now,
+                    refined: true,
+                };
+                self.journal.commit(|c| {
+                    c.put_placement(&placed)?;
+                    c.set_intent(now, &MissionIntent::Idle)?;
+                    c.event(
+                        now,
+                        "placed",
+                        Some(&stone_id),
+                        "found on the wall where it was going, after a restart",
+                    )?;
+                    Ok(())
+                })?;
+                self.count("placed");
+                self.count("reconciled_placed");
+                self.state.stones_placed += 1;
+                return Ok(Ok(()));
+            }
+            let found = Some(found);
+            self.model_settled(
+                model,
+                found,
+                "reconciled_moved",
+                "found where it was going, after a restart",
+            )?;
+            return Ok(Ok(()));
+        }
+        if let Some(here) = model.world_from_stone
+            && let Some(found) = self.found_at(&model, here).await
+        {
+            let found = Some(found);
+            self.model_settled(
+                model,
+                found,
+                "reconciled_unmoved",
+                "found where it lay, after a restart",
+            )?;
+            return Ok(Ok(()));
+        }
+        self.model_settled(
+            model,
+            None,
+            "reconciled_lost",
+            "found neither where it was going nor where it lay, after a restart: forgotten there",
+        )?;
+        self.count("reconciled_lost");
+        Ok(Ok(()))
+    }
+
+    /// Journals `model` at `pose` (none: where it lies is not known), the intent done, and the
+    /// event, in one transaction.
+    fn model_settled(
+        &mut self,
+        mut model: StoneModel,
+        pose: Option<Pose>,
+        kind: &str,
+        detail: &str,
+    ) -> Result<(), JournalError> {
+        model.world_from_stone = pose;
+        let now = self.node.now_ns();
+        self.journal.commit(|c| {
+            c.put_model(now, &model)?;
+            c.set_intent(now, &MissionIntent::Idle)?;
+            c.event(now, kind, Some(&model.stone_id), detail)?;
+            Ok(())
+        })
+    }
+
+    /// The stone of `model` in the newest map near `at`: one fit, taken only if it explains
+    /// most of the scene there (`POOR_FITNESS`) within `SET_DOWN_MAX_SHIFT` of `at`.
+    async fn found_at(&mut self, model: &StoneModel, at: Pose) -> Option<Pose> {
+        self.map_now().await.ok()?;
+        let request = RefinePoseRequest {
+            mesh: model.mesh.clone(),
+            initial: at,
+            mode: RefineMode::Local,
+        };
+        let refined = call::<_, RefinedPose>(
+            self.node,
+            ServiceName::Mapping,
+            RpcMethod::RefinePose,
+            request,
+            REFINE_TIMEOUT,
+        )
+        .await
+        .ok()?
+        .body;
+        let shift = (Vector3::from(refined.world_from_stone.translation) - Vector3::from(at.translation)).norm();
+        tracing::info!(stone = %model.stone_id, "after a restart: a fit {:.1} cm from where it was expected, fitness {:.2}", shift * 100.0, refined.fitness);
+        (refined.fitness >= POOR_FITNESS && shift <= SET_DOWN_MAX_SHIFT).then_some(refined.world_from_stone)
+    }
+
+    /// A stone found in the jaws after a restart (`stone`, the intent's, if it named one):
+    /// scanned where it hangs, then onto the wall if a placement fits its grasp, else put
+    /// down in the yard or on a free spot. Where none of that can be done, the mission stops
+    /// `stone_in_jaws`, the machine standing with the stone held, for a person to set down.
+    async fn recover_in_jaws(&mut self, stone: Option<String>) -> Result<Result<(), Stopped>, SequencerError> {
+        let stone = stone.unwrap_or_else(|| format!("recovered-{}", self.node.now_ns()));
+        let known = self.journal.models()?.iter().any(|m| m.stone_id == stone);
+        self.publish(
+            MissionStep::Scanning,
+            Some(&stone),
+            format!("scanning {stone}, found in the jaws after a restart"),
+        )
+        .await;
+        self.intend(MissionIntent::Moving {
+            stone_id: stone.clone(),
+            to: None,
+            onto_wall: false,
+        })?;
+        let in_jaws = |why: String| {
+            Stopped::new(
+                "stone_in_jaws",
+                format!("the jaws hold {stone}, and {why}: set it down by hand, then start again"),
+            )
+        };
+        let model = match scan_in_jaws(self.node, &mut self.link, &stone, None).await {
+            Ok(Ok(model)) => model,
+            Ok(Err(refused)) => return Ok(Err(in_jaws(format!("scanning refused it ({refused})")))),
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        match self.place_from_jaws(&model).await? {
+            Ok(true) => return Ok(Ok(())),
+            Ok(false) => {}
+            Err(stop) => return Ok(Err(stop)),
+        }
+        let detections = match self.feed.snapshot(self.node.now_ns(), self.map_deadline()).await {
+            Ok(snapshot) => snapshot.detections.body.detections,
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        let mut down = match self.put_down_in_yard(&model, &detections).await? {
+            Ok(down) => down,
+            Err(stop) => return Ok(Err(stop)),
+        };
+        if down.is_none() {
+            // Whatever `free_spots` says: the stone must go down somewhere.
+            down = match self.put_down_free(&model, &detections).await? {
+                Ok(down) => down,
+                Err(stop) => return Ok(Err(stop)),
+            };
+        }
+        let Some(down) = down else {
+            return Ok(Err(in_jaws(
+                "no placement fits its grasp and no spot is free to put it down".into(),
+            )));
+        };
+        let (model, refinement) = self.refined(down, f64::INFINITY, "where it was let go").await;
+        let pose = model.world_from_stone;
+        self.model_settled(model, pose, "scanned", &format!("after a restart: {refinement}"))?;
+        if !known {
+            self.count("scanned");
+            self.state.stones_scanned += 1;
+        }
+        Ok(Ok(()))
     }
 
     /// The chassis now, from mapping's newest cabin pose and the cabin's yaw.
@@ -668,6 +906,8 @@ impl<'a> Sequencer<'a> {
             }
             self.publish(MissionStep::Scanning, Some(&stone), format!("scanning {stone}"))
                 .await;
+            // A stone placed straight from its scan: its cycle begins with its pick.
+            self.cycle = CycleClock::start(self.node.now_ns());
             let (map, cabin) = match self.map_now().await {
                 Ok(m) => m,
                 Err(stop) => return Ok(Err(stop)),
@@ -688,17 +928,24 @@ impl<'a> Sequencer<'a> {
                 density: site.inventory.density(),
                 density_std_dev: site.inventory.density_std_dev(),
             };
+            self.intend(MissionIntent::Moving {
+                stone_id: stone.clone(),
+                to: None,
+                onto_wall: false,
+            })?;
             let in_hand = match pick_and_scan(self.node, &mut self.link, &stone, detection, &scene).await {
                 Ok(in_hand) => in_hand,
                 Err(InventoryError::NoMotion { last, .. }) => {
                     // Nothing moved: the stone lies where it did, for a later look.
                     self.count("scan_no_motion");
+                    self.intend(MissionIntent::Idle)?;
                     self.event("scan_no_motion", Some(&stone), &last)?;
                     continue;
                 }
                 Err(InventoryError::NotGrasped { code, message, .. }) => {
                     // The recovery ran (the jaws backed out): on to the next stone.
                     self.count(&format!("scan_{code}"));
+                    self.intend(MissionIntent::Idle)?;
                     self.event("scan_not_grasped", Some(&stone), &message)?;
                     not_held.push(stone);
                     continue;
@@ -738,6 +985,7 @@ impl<'a> Sequencer<'a> {
                     Ok(Err(refused)) => {
                         let code = refused.code().map_or("no_answer", |c| c.as_str()).to_string();
                         self.count(&format!("scan_{code}"));
+                        self.intend(MissionIntent::Idle)?;
                         self.event("scan_refused", Some(&stone), &refused.to_string())?;
                         continue;
                     }
@@ -754,6 +1002,7 @@ impl<'a> Sequencer<'a> {
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;
+                c.set_intent(now, &MissionIntent::Idle)?;
                 c.event(now, "scanned", Some(&model.stone_id), &refinement)?;
                 Ok(())
             })?;
@@ -960,6 +1209,7 @@ impl<'a> Sequencer<'a> {
         // the planner offers the others. And the placements refused `needs_flip` meanwhile.
         let mut out_of_reach: Vec<String> = Vec::new();
         let mut to_flip: Vec<(StoneModel, Pose, Vec<StoneModel>)> = Vec::new();
+        self.cycle = CycleClock::start(self.node.now_ns());
         loop {
             if let Err(stop) = self.checkpoint().await? {
                 return Ok(Err(stop));
@@ -1096,6 +1346,11 @@ impl<'a> Sequencer<'a> {
             // Whatever comes of it, the site changes: every stone is worth a plan again.
             out_of_reach.clear();
             to_flip.clear();
+            self.intend(MissionIntent::Moving {
+                stone_id: stone.clone(),
+                to: Some(planned),
+                onto_wall: true,
+            })?;
             match self.run_pick(&stone, &steps, approach_opening).await? {
                 Ok(true) => {}
                 Ok(false) => continue,
@@ -1131,6 +1386,8 @@ impl<'a> Sequencer<'a> {
         if let Err(e) = back_out(&mut self.link, steps, opening).await {
             return Ok(Err(e.stop()));
         }
+        // Backed out: the stone lies where it lay (perhaps nudged).
+        self.intend(MissionIntent::Idle)?;
         self.set_aside.push(stone.to_string());
         Ok(Ok(false))
     }
@@ -1237,6 +1494,11 @@ impl<'a> Sequencer<'a> {
             ),
         )
         .await;
+        self.intend(MissionIntent::Moving {
+            stone_id: stone.clone(),
+            to: Some(rest),
+            onto_wall: false,
+        })?;
         match self.run_pick(&stone, &steps, opening).await? {
             Ok(true) => {}
             Ok(false) => return Ok(Ok(false)),
@@ -1262,6 +1524,7 @@ impl<'a> Sequencer<'a> {
         );
         self.journal.commit(|c| {
             c.put_model(now, &at_rest)?;
+            c.set_intent(now, &MissionIntent::Idle)?;
             c.event(now, "flipped", Some(&stone), &detail)?;
             Ok(())
         })?;
@@ -1299,15 +1562,21 @@ impl<'a> Sequencer<'a> {
             refined,
         };
         let now = self.node.now_ns();
+        let cycle = self
+            .cycle
+            .finish(&stone, &planned, &placed.world_from_stone, refined, now);
         self.journal.commit(|c| {
             if new_model {
                 c.put_model(now, &refined_model)?;
                 c.event(now, "scanned", Some(&stone), "placed straight from its scan")?;
             }
             c.put_placement(&placed)?;
+            c.set_intent(now, &MissionIntent::Idle)?;
             c.event(now, "placed", Some(&stone), &refinement)?;
+            c.event(now, CYCLE_EVENT, Some(&stone), &cycle.to_detail())?;
             Ok(())
         })?;
+        self.cycle = CycleClock::start(now);
         if new_model {
             self.count("scanned");
             self.count("placed_from_scan");
@@ -1322,7 +1591,7 @@ impl<'a> Sequencer<'a> {
     /// `alternatives` more; its seed the number of stones placed, so that a restart plans the
     /// same.
     async fn plan_next(
-        &self,
+        &mut self,
         map: &PointCloud,
         as_built: Vec<BuiltStone>,
         candidates: Vec<StoneModel>,
@@ -1340,15 +1609,17 @@ impl<'a> Sequencer<'a> {
             seed: placed as u64,
             alternatives,
         };
-        call::<_, PlanNextReply>(
+        let started = std::time::Instant::now();
+        let reply = call::<_, PlanNextReply>(
             self.node,
             ServiceName::WallPlanner,
             RpcMethod::PlanNext,
             request,
             PLAN_TIMEOUT,
         )
-        .await
-        .map(|reply| reply.body)
+        .await;
+        self.cycle.planned(started.elapsed());
+        reply.map(|reply| reply.body)
     }
 
     /// `model` where it hangs in the jaws now (from the joints, with the same kinematics as the
@@ -1706,6 +1977,24 @@ impl<'a> Sequencer<'a> {
     /// grasps whose motion plans, with the gap its jaws approach with; when no grasp has one,
     /// `plan_grasp`'s refusal code (none: grasps, but no motion for any).
     async fn motion_for(
+        &mut self,
+        model: &StoneModel,
+        place: Pose,
+        map: &PointCloud,
+        obstacles: &[StoneModel],
+        world_from_chassis: Pose,
+        held: bool,
+    ) -> Result<Result<(Vec<MotionStep>, f64), NoMotion>, Stopped> {
+        let started = std::time::Instant::now();
+        let motion = self
+            .plan_grasp_and_motion(model, place, map, obstacles, world_from_chassis, held)
+            .await;
+        self.cycle.grasp_planned(started.elapsed());
+        motion
+    }
+
+    /// `motion_for`, untimed.
+    async fn plan_grasp_and_motion(
         &mut self,
         model: &StoneModel,
         place: Pose,

@@ -657,6 +657,8 @@ pub enum OperatorAction {
     },
     /// Go ahead with the flip and regrasp the sequencer proposed for the stone in hand.
     ConfirmFlip,
+    /// Start the mission (the sequencer waits for it unless the site says `autostart`).
+    Start,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -110,6 +110,15 @@ impl SiteConfig {
     }
 
     /// Resolves a path from the site file against the file's folder.
+    /// The mission's journal: `[mission] journal`, or `mission-journal-<site id>.sqlite`
+    /// beside the site file.
+    pub fn mission_journal(&self) -> PathBuf {
+        match &self.mission.journal {
+            Some(path) => self.resolve(path),
+            None => self.base_dir.join(format!("mission-journal-{}.sqlite", self.site_id())),
+        }
+    }
+
     pub fn resolve(&self, path: &Path) -> PathBuf {
         if path.is_absolute() {
             path.to_path_buf()

@@ -10,6 +10,12 @@ use crate::problems::Problems;
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MissionParams {
+    /// The mission's journal (SQLite), relative to the site file (default
+    /// `mission-journal-<site id>.sqlite` beside it): a sequencer started on it resumes.
+    pub journal: Option<std::path::PathBuf>,
+    /// Whether `cairn serve mission` starts the mission as soon as it is up (default false:
+    /// it waits for `cairn op start`, so that bringing a site up never moves the machine).
+    pub autostart: bool,
     /// Mapping the site from where the machine stands.
     pub survey: SurveyParams,
     /// A scanned stone that does not go onto the wall from the jaws is put down on a free spot
@@ -153,6 +159,14 @@ impl Check for MissionParams {
                 format!("{at}.{table}")
             }
         };
+        if let Some(journal) = &self.journal
+            && journal.as_os_str().is_empty()
+        {
+            p.add(
+                within("journal"),
+                "is empty; leave it out for the default beside the site file",
+            );
+        }
         let (at, s) = (within("survey"), &self.survey);
         p.in_range(&format!("{at}.sweep_yaw"), s.sweep_yaw, 0.1, std::f64::consts::PI);
         p.in_range(&format!("{at}.sweep_speed"), s.sweep_speed, 0.01, 2.0);

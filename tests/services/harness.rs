@@ -107,7 +107,8 @@ impl Proc {
 
     /// As `spawn`, with extra environment variables (e.g. `CAIRN_FAULT` in debug builds).
     pub fn spawn_with_env(name: &str, args: &[&str], env: &[(&str, &str)]) -> Result<Proc> {
-        let mut child = Command::new(cairn_exe())
+        let mut command = Command::new(cairn_exe());
+        let mut child = cairn_fabric::child::ends_with_parent(&mut command)
             .args(args)
             .envs(env.iter().copied())
             .env("RUST_LOG", "info,zenoh=warn")

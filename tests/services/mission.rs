@@ -621,8 +621,9 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
 }
 
 /// `cairn demo` on the test site: the router and every service but the mission as processes,
-/// the sequencer in the demo's own, run to a stop that says why; the demo exits cleanly and
-/// the journal it leaves holds the survey and the stop.
+/// the sequencer in the demo's own, run to a stop that says why; the demo exits cleanly, the
+/// journal it leaves holds the survey and the stop, and its folder the recording, a report that
+/// agrees with the journal stone for stone, and the as-built wall as meshes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Result<()> {
     use cairn_mission::journal::Journal;
@@ -633,10 +634,10 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
         s.limits.watchdog_ms = 2000;
         s.design = wall_south_of_the_machine();
     })?;
-    let journal = site.path("journal.sqlite");
-    let journal_arg = journal.display().to_string();
-    let mut demo =
-        crate::harness::Proc::spawn("demo", &["demo", "--site", &site.site_arg(), "--journal", &journal_arg])?;
+    let out = site.path("run");
+    let journal = out.join("journal.sqlite");
+    let out_arg = out.display().to_string();
+    let mut demo = crate::harness::Proc::spawn("demo", &["demo", "--site", &site.site_arg(), "--out", &out_arg])?;
     // A bound, not an expectation: 447 s alone (2026-12-22), past 600 s beside the sequencer's
     // test on 2 cores (every stone put down in the yard gets a look, a poor fit another).
     let stopped = demo.wait_for_line("mission stopped:", Duration::from_secs(900)).await?;
@@ -652,6 +653,62 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     let kinds: Vec<String> = journal.events(0, 10_000)?.into_iter().map(|e| e.kind).collect();
     assert!(kinds.iter().any(|k| k == "surveyed"), "{kinds:?}");
     assert_eq!(kinds.last().map(String::as_str), Some("stopped"), "{kinds:?}");
+
+    // The report says what the journal holds.
+    let placed: Vec<String> = journal
+        .placements()?
+        .into_iter()
+        .filter(|p| p.fallen_stamp_ns.is_none())
+        .map(|p| p.placed.stone_id)
+        .collect();
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json"))?)?;
+    assert_eq!(report["stones_placed"], placed.len(), "{report:#}");
+    assert!(
+        stopped.contains(report["stopped_code"].as_str().unwrap_or("?")),
+        "{report:#}"
+    );
+    let stones = report["stones"].as_array().context("report.json has no stones")?;
+    let reported: Vec<&str> = stones.iter().filter_map(|s| s["stone_id"].as_str()).collect();
+    assert_eq!(
+        reported, placed,
+        "the report's stones are the journal's placements, in order"
+    );
+    for stone in stones {
+        for figure in ["plan_ms", "grasp_ms", "cycle_site_s", "cycle_wall_s"] {
+            let value = stone[figure].as_f64().unwrap_or(-1.0);
+            assert!(
+                value > 0.0,
+                "{figure} of {stone}: every placement was planned and took time"
+            );
+        }
+    }
+    assert!(report["times"]["machine_s"].as_f64().unwrap_or(0.0) > 0.0, "{report:#}");
+    if !placed.is_empty() {
+        let height = report["wall"]["mean_height_m"].as_f64().unwrap_or(0.0);
+        assert!(
+            height > 0.0,
+            "stones were placed, yet the wall has no height: {report:#}"
+        );
+    }
+    let markdown = std::fs::read_to_string(out.join("report.md"))?;
+    assert!(markdown.contains(&format!("{} of", placed.len())), "{markdown}");
+    // One named object per placed stone.
+    let obj = std::fs::read_to_string(out.join("as_built.obj"))?;
+    let objects: Vec<&str> = obj.lines().filter_map(|l| l.strip_prefix("o ")).collect();
+    assert_eq!(objects, placed);
+    let ply = std::fs::read_to_string(out.join("as_built.ply"))?;
+    assert!(ply.starts_with("ply\n"), "as_built.ply is not a PLY file");
+    for picture in ["front.png", "top.png", "faces.png"] {
+        let bytes = std::fs::read(out.join(picture)).with_context(|| format!("no {picture}"))?;
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{picture} is not a PNG");
+        assert!(
+            markdown.contains(&format!("]({picture})")),
+            "report.md does not show {picture}"
+        );
+    }
+    // The viewer recorded the run and flushed it as it stopped.
+    let recording = std::fs::metadata(out.join("run.rrd")).context("no run.rrd")?;
+    assert!(recording.len() > 100_000, "run.rrd holds {} bytes", recording.len());
     Ok(())
 }
 
@@ -815,5 +872,173 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
     assert_eq!(last.kind, "stopped");
     assert!(last.detail.starts_with("aborted"), "{}", last.detail);
     node.close().await;
+    Ok(())
+}
+
+/// The mission as its own service (`cairn serve mission`): it comes up idle, saying it waits
+/// for `cairn op start`; started, it builds; killed with SIGKILL at random moments and started
+/// again each time, it resumes from its journal, reconciling what it was doing with what
+/// perception says, and stops saying why. Nothing is placed twice, every placement the
+/// journal holds rests where it says (the truth, within 10 cm), and no stone stands on the
+/// wall's footprint that the journal does not hold.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Result<()> {
+    use cairn_mission::intent::MissionIntent;
+    use cairn_mission::journal::Journal;
+    use cairn_protocol::messages::{MissionState, MissionStep};
+    use rand::Rng;
+
+    let (mut site, design) = sequencer_site(
+        "resume",
+        &[
+            ServiceName::Sim,
+            ServiceName::Mapping,
+            ServiceName::Scanning,
+            ServiceName::GraspPlanner,
+            ServiceName::WallPlanner,
+        ],
+    )
+    .await?;
+    let session = site.session().await?;
+    let states = subscribe(&session, site.keys.mission_state()).await?;
+    let status = async |site: &TestSite| -> Result<serde_json::Value> {
+        let status = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&status).context("status --json")?;
+        rows.iter()
+            .find(|r| r["service"] == "mission")
+            .and_then(|r| r.get("mission"))
+            .cloned()
+            .with_context(|| format!("no mission state in {status}"))
+    };
+    let start = async |site: &mut TestSite| -> Result<()> {
+        site.spawn_service(ServiceName::Mission)?;
+        let session = site.session().await?;
+        cairn_fabric::probe::wait_alive(&session, &site.keys, &[ServiceName::Mission], Duration::from_secs(60)).await?;
+        site.cairn(&["op", "start", "--reason", "the test"]).await?;
+        Ok(())
+    };
+
+    // Up, and idle until started.
+    site.spawn_service(ServiceName::Mission)?;
+    cairn_fabric::probe::wait_alive(&session, &site.keys, &[ServiceName::Mission], Duration::from_secs(60)).await?;
+    let idle = status(&site).await?;
+    assert_eq!(idle["step"], "idle", "{idle}");
+    assert!(
+        idle["message"].as_str().unwrap_or("").contains("cairn op start"),
+        "{idle}"
+    );
+    site.cairn(&["op", "start", "--reason", "the test"]).await?;
+
+    // Killed at random moments of its run (a moment drawn anew each run, and printed).
+    let seed: u64 = rand::rng().random();
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+    const KILLS: usize = 3;
+    let mut killed = 0;
+    let mission_stopped = |s: &MissionState| matches!(s.step, MissionStep::Done | MissionStep::Failed);
+    let mut last: Option<MissionState> = None;
+    while killed < KILLS {
+        let after = Duration::from_secs_f64(rng.random_range(15.0..120.0));
+        match mission_state_where(&states, after, mission_stopped).await {
+            Ok(state) => {
+                last = Some(state);
+                break;
+            }
+            Err(_) => {
+                let pid = site.service(ServiceName::Mission)?.pid()?;
+                eprintln!(
+                    "seed {seed}: killing the mission (pid {pid}) after {:.0} s of its run {}",
+                    after.as_secs_f64(),
+                    killed + 1
+                );
+                site.service(ServiceName::Mission)?.signal(libc::SIGKILL)?;
+                site.service(ServiceName::Mission)?
+                    .wait_exit(Duration::from_secs(10))
+                    .await?;
+                killed += 1;
+                start(&mut site).await?;
+            }
+        }
+    }
+    let last = match last {
+        Some(state) => state,
+        None => mission_state_where(&states, Duration::from_secs(900), mission_stopped).await?,
+    };
+    eprintln!(
+        "seed {seed}: {killed} kills; stopped: {} ({:?})",
+        last.message, last.step
+    );
+
+    let journal = Journal::open(&site.config.mission_journal())?;
+    let events = journal.events(0, 10_000)?;
+    for e in &events {
+        eprintln!(
+            "{:.1} s: {} {:?}: {}",
+            e.stamp_ns as f64 * 1e-9,
+            e.kind,
+            e.stone_id,
+            e.detail
+        );
+    }
+    let stop = events
+        .iter()
+        .rev()
+        .find(|e| e.kind == "stopped")
+        .context("no stop journalled")?;
+    assert!(
+        ["wall_complete", "no_candidate", "inventory_empty"]
+            .iter()
+            .any(|code| stop.detail.starts_with(code)),
+        "stopped on a failure: {}",
+        stop.detail
+    );
+    assert_eq!(
+        journal.intent::<MissionIntent>()?,
+        Some(MissionIntent::Idle),
+        "an intent left open"
+    );
+    // Nothing placed twice.
+    let mut placed_events: Vec<&str> = events
+        .iter()
+        .filter(|e| e.kind == "placed")
+        .filter_map(|e| e.stone_id.as_deref())
+        .collect();
+    let all = placed_events.len();
+    placed_events.sort_unstable();
+    placed_events.dedup();
+    assert_eq!(placed_events.len(), all, "a stone was placed twice");
+    // The journal's as-built is the wall that stands, and the wall is the journal's.
+    let (stones, _) = truth_now(&site, &session).await?;
+    let placements = journal.placements()?;
+    for p in &placements {
+        let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
+        let off = stones
+            .values()
+            .map(|t| (nalgebra::Vector3::from(t.world_from_stone.translation) - journalled.translation.vector).norm())
+            .fold(f64::INFINITY, f64::min);
+        eprintln!(
+            "{} placed: a stone rests {off:.3} m from its journalled pose",
+            p.placed.stone_id
+        );
+        assert!(
+            off < 0.10,
+            "{}: nothing rests within 10 cm of it ({off:.3} m)",
+            p.placed.stone_id
+        );
+    }
+    for truth in stones.values() {
+        let [x, y, _] = truth.world_from_stone.translation;
+        if !cairn_mission::staging::on_footprint(&design, x, y, 0.0) {
+            continue;
+        }
+        let known = placements.iter().any(|p| {
+            let [px, py, _] = p.placed.world_from_stone.translation;
+            (px - x).hypot(py - y) < 0.10
+        });
+        assert!(
+            known,
+            "{} stands on the wall at ({x:.2}, {y:.2}) and the journal does not hold it",
+            truth.stone_id
+        );
+    }
     Ok(())
 }

@@ -15,8 +15,10 @@ pub mod machine_limits;
 pub mod mesh;
 pub mod mesh_io;
 pub mod polygon;
+pub mod raster;
 pub mod registration;
 pub mod segment;
+pub mod stats;
 pub mod voxel_map;
 
 pub use convert::GeometryError;

@@ -237,6 +237,18 @@ impl Mesh {
         Ok(out)
     }
 
+    /// The mesh off the wire, its indices checked.
+    pub fn from_wire(mesh: &cairn_protocol::messages::TriangleMesh) -> Result<Mesh, cairn_protocol::BlobError> {
+        let (vertices, triangles) = mesh.decode()?;
+        Ok(Mesh {
+            vertices: vertices
+                .iter()
+                .map(|v| Point3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+                .collect(),
+            triangles,
+        })
+    }
+
     /// The mesh for the wire (f32 vertices).
     pub fn to_wire(&self) -> cairn_protocol::messages::TriangleMesh {
         let vertices: Vec<[f32; 3]> = self

@@ -4,6 +4,7 @@
 //! The library holds the algorithm behind one entry point, [`plan_next`], shared by the node
 //! (`cairn serve wall-planner`), the tests and the benchmark.
 
+pub mod as_built;
 pub mod design;
 pub mod input;
 pub mod node;
