@@ -71,6 +71,18 @@ pub async fn rpc<Q: cairn_protocol::Message, R: cairn_protocol::Message>(
 pub const START_TIMEOUT: Duration = Duration::from_secs(60);
 pub const EVENT_TIMEOUT: Duration = Duration::from_secs(20);
 
+/// A test that runs a whole mission (the twin at 4×, mapping, scanning and both planners, a
+/// sequencer) takes this machine's two cores: two at once starve mapping, which then drops
+/// its streams, and stretch each other past their deadlines (a cold CI run had the demo's
+/// test time out beside the restart test). They take the site in turn; lighter tests run
+/// beside. Waiting is bounded too: by the longest of them, many times over.
+pub async fn whole_site() -> Result<tokio::sync::MutexGuard<'static, ()>> {
+    static WHOLE_SITE: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+    tokio::time::timeout(Duration::from_secs(3600), WHOLE_SITE.lock())
+        .await
+        .context("another whole-site test held the site for an hour")
+}
+
 /// The value of `service`'s metric `name`, from its `ping` answer (0 while it has none).
 pub async fn metric(session: &zenoh::Session, keys: &SiteKeys, service: ServiceName, name: &str) -> Result<u64> {
     Ok(probe::metric(session, keys, service, name, EVENT_TIMEOUT).await?)

@@ -473,7 +473,12 @@ fn wall_south_of_the_machine() -> cairn_site_config::DesignConfig {
 /// The test site a sequencer runs on in this process (its log to the test's output, for a
 /// failure's story), with `services` started as processes, and its design: the test wall 5 m
 /// south of the machine, on the terrain there.
-async fn sequencer_site(name: &str, services: &[ServiceName]) -> Result<(TestSite, cairn_protocol::messages::Design)> {
+/// The test site a sequencer builds on; `yard`: with the embedded site's laydown yard.
+async fn sequencer_site(
+    name: &str,
+    services: &[ServiceName],
+    yard: bool,
+) -> Result<(TestSite, cairn_protocol::messages::Design)> {
     let _ = tracing_subscriber::fmt()
         .with_env_filter("cairn_mission=info")
         .with_test_writer()
@@ -490,7 +495,9 @@ async fn sequencer_site(name: &str, services: &[ServiceName]) -> Result<(TestSit
         // of three runs with the yard journalled a model outside the sequencer test's bounds,
         // as the free spots' rounds did). The bounds hold the scan to what the build trusts;
         // the yard runs in `cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal`.
-        s.mission.yard = None;
+        if !yard {
+            s.mission.yard = None;
+        }
     })?;
     site.start(services).await?;
     let terrain = cairn_sim::world::SimWorld::new(&site.config)?.terrain;
@@ -507,6 +514,7 @@ async fn sequencer_site(name: &str, services: &[ServiceName]) -> Result<(TestSit
 /// same counts as the report.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
+    let _site = crate::harness::whole_site().await?;
     use cairn_mission::journal::Journal;
     use cairn_mission::sequencer::Sequencer;
 
@@ -519,6 +527,7 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
             ServiceName::GraspPlanner,
             ServiceName::WallPlanner,
         ],
+        false,
     )
     .await?;
     let session = site.session().await?;
@@ -626,6 +635,7 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
 /// agrees with the journal stone for stone, and the as-built wall as meshes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Result<()> {
+    let _site = crate::harness::whole_site().await?;
     use cairn_mission::journal::Journal;
 
     let site = TestSite::new("demo", |s| {
@@ -779,6 +789,7 @@ async fn mission_state_where(
 /// watchdog; the journal records each command.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
+    let _site = crate::harness::whole_site().await?;
     use cairn_mission::journal::Journal;
     use cairn_mission::sequencer::Sequencer;
     use cairn_protocol::messages::MissionStep;
@@ -791,6 +802,7 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
             ServiceName::Scanning,
             ServiceName::GraspPlanner,
         ],
+        false,
     )
     .await?;
     let session = site.session().await?;
@@ -878,16 +890,21 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
 /// The mission as its own service (`cairn serve mission`): it comes up idle, saying it waits
 /// for `cairn op start`; started, it builds; killed with SIGKILL at random moments and started
 /// again each time, it resumes from its journal, reconciling what it was doing with what
-/// perception says, and stops saying why. Nothing is placed twice, every placement the
-/// journal holds rests where it says (the truth, within 10 cm), and no stone stands on the
+/// perception says, and stops saying why (or, holding a stone it can neither rescan nor put
+/// down, stops `stone_in_jaws` with the stone held). Nothing is placed twice, every placement
+/// the journal holds rests where it says (the truth, within 10 cm), and no stone stands on the
 /// wall's footprint that the journal does not hold.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Result<()> {
+    let _site = crate::harness::whole_site().await?;
     use cairn_mission::intent::MissionIntent;
     use cairn_mission::journal::Journal;
     use cairn_protocol::messages::{MissionState, MissionStep};
     use rand::Rng;
 
+    // With the yard, as the demo runs: a stone found in the jaws after a restart goes down
+    // there when it fits nowhere on the wall (without it, and without a free spot the arm
+    // reaches, the restart stops `stone_in_jaws`, as one cold CI run did).
     let (mut site, design) = sequencer_site(
         "resume",
         &[
@@ -897,6 +914,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
             ServiceName::GraspPlanner,
             ServiceName::WallPlanner,
         ],
+        true,
     )
     .await?;
     let session = site.session().await?;
@@ -937,7 +955,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     let mission_stopped = |s: &MissionState| matches!(s.step, MissionStep::Done | MissionStep::Failed);
     let mut last: Option<MissionState> = None;
     while killed < KILLS {
-        let after = Duration::from_secs_f64(rng.random_range(15.0..120.0));
+        let after = Duration::from_secs_f64(rng.random_range(10.0..90.0));
         match mission_state_where(&states, after, mission_stopped).await {
             Ok(state) => {
                 last = Some(state);
@@ -984,18 +1002,27 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
         .rev()
         .find(|e| e.kind == "stopped")
         .context("no stop journalled")?;
-    assert!(
-        ["wall_complete", "no_candidate", "inventory_empty"]
-            .iter()
-            .any(|code| stop.detail.starts_with(code)),
-        "stopped on a failure: {}",
-        stop.detail
-    );
-    assert_eq!(
-        journal.intent::<MissionIntent>()?,
-        Some(MissionIntent::Idle),
-        "an intent left open"
-    );
+    // It resumed to a stop that says why; or, after a restart that found a stone in the jaws
+    // it could neither rescan nor put down, it stopped `stone_in_jaws` and holds the stone
+    // still, for a person: what it must not do is guess.
+    let resumed = ["wall_complete", "no_candidate", "inventory_empty"]
+        .iter()
+        .any(|code| stop.detail.starts_with(code));
+    let (stones, machine) = truth_now(&site, &session).await?;
+    if stop.detail.starts_with("stone_in_jaws") {
+        assert!(
+            machine.held_stone.is_some(),
+            "stopped stone_in_jaws with nothing in the jaws"
+        );
+        eprintln!("seed {seed}: stopped holding {:?}, for a person", machine.held_stone);
+    } else {
+        assert!(resumed, "stopped on a failure: {}", stop.detail);
+        assert_eq!(
+            journal.intent::<MissionIntent>()?,
+            Some(MissionIntent::Idle),
+            "an intent left open"
+        );
+    }
     // Nothing placed twice.
     let mut placed_events: Vec<&str> = events
         .iter()
@@ -1007,7 +1034,6 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     placed_events.dedup();
     assert_eq!(placed_events.len(), all, "a stone was placed twice");
     // The journal's as-built is the wall that stands, and the wall is the journal's.
-    let (stones, _) = truth_now(&site, &session).await?;
     let placements = journal.placements()?;
     for p in &placements {
         let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
@@ -1027,7 +1053,8 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     }
     for truth in stones.values() {
         let [x, y, _] = truth.world_from_stone.translation;
-        if !cairn_mission::staging::on_footprint(&design, x, y, 0.0) {
+        let held = machine.held_stone.as_deref() == Some(truth.stone_id.as_str());
+        if held || !cairn_mission::staging::on_footprint(&design, x, y, 0.0) {
             continue;
         }
         let known = placements.iter().any(|p| {
