@@ -752,16 +752,14 @@ impl<'a> Sequencer<'a> {
         })
     }
 
-    /// The stone of `model` in the newest map near `at`: one fit, taken only if it explains
-    /// most of the scene there (`POOR_FITNESS`) within `SET_DOWN_MAX_SHIFT` of `at`.
-    async fn found_at(&mut self, model: &StoneModel, at: Pose) -> Option<Pose> {
-        self.map_now().await.ok()?;
+    /// One local `refine_pose` of `model`'s mesh from `initial`, in mapping's newest map.
+    async fn refine_once(&self, model: &StoneModel, initial: Pose) -> Result<RefinedPose, CallError> {
         let request = RefinePoseRequest {
             mesh: model.mesh.clone(),
-            initial: at,
+            initial,
             mode: RefineMode::Local,
         };
-        let refined = call::<_, RefinedPose>(
+        call::<_, RefinedPose>(
             self.node,
             ServiceName::Mapping,
             RpcMethod::RefinePose,
@@ -769,8 +767,14 @@ impl<'a> Sequencer<'a> {
             REFINE_TIMEOUT,
         )
         .await
-        .ok()?
-        .body;
+        .map(|reply| reply.body)
+    }
+
+    /// The stone of `model` in the newest map near `at`: one fit, taken only if it explains
+    /// most of the scene there (`POOR_FITNESS`) within `SET_DOWN_MAX_SHIFT` of `at`.
+    async fn found_at(&mut self, model: &StoneModel, at: Pose) -> Option<Pose> {
+        self.map_now().await.ok()?;
+        let refined = self.refine_once(model, at).await.ok()?;
         let shift = (Vector3::from(refined.world_from_stone.translation) - Vector3::from(at.translation)).norm();
         tracing::info!(stone = %model.stone_id, "after a restart: a fit {:.1} cm from where it was expected, fitness {:.2}", shift * 100.0, refined.fitness);
         (refined.fitness >= POOR_FITNESS && shift <= SET_DOWN_MAX_SHIFT).then_some(refined.world_from_stone)
@@ -1031,22 +1035,8 @@ impl<'a> Sequencer<'a> {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
                 return (model, format!("not refined: no fresh map: {}", stop.message));
             }
-            let request = RefinePoseRequest {
-                mesh: model.mesh.clone(),
-                initial,
-                mode: RefineMode::Local,
-            };
-            match call::<_, RefinedPose>(
-                self.node,
-                ServiceName::Mapping,
-                RpcMethod::RefinePose,
-                request,
-                REFINE_TIMEOUT,
-            )
-            .await
-            {
+            match self.refine_once(&model, initial).await {
                 Ok(refined) => {
-                    let refined = refined.body;
                     let at = Vector3::from(refined.world_from_stone.translation);
                     let shift = (at - Vector3::from(initial.translation)).norm();
                     let fit = format!(
