@@ -12,8 +12,9 @@ use anyhow::{Context, Result};
 use cairn_fabric::{Node, shutdown_signal};
 use cairn_mission::journal::Journal;
 use cairn_mission::sequencer::{MissionReport, Sequencer};
+use cairn_mission::survey::MapFeed;
 use cairn_protocol::ServiceName;
-use cairn_protocol::messages::Design;
+use cairn_protocol::messages::{Design, PointCloud};
 use cairn_site_config::{SiteConfig, ViewerConfig};
 
 use crate::report::{self, RunTimes};
@@ -36,7 +37,7 @@ pub async fn run(site: SiteConfig, port: Option<u16>, out: &Path, journal: PathB
     let outcome = mission(&running.local, &design, &journal).await;
     // The viewer flushes its recording as it stops.
     running.shutdown().await;
-    let Some((mission, machine_s)) = outcome? else {
+    let Some((mission, machine_s, ground)) = outcome? else {
         return Ok(());
     };
     println!(
@@ -50,7 +51,7 @@ pub async fn run(site: SiteConfig, port: Option<u16>, out: &Path, journal: PathB
         machine_s,
         wall_clock_s: started.elapsed().as_secs_f64(),
     };
-    let report = report::write(&out, &site, &design, &journal, &mission, times)?;
+    let report = report::write(&out, &site, &design, &journal, &mission, times, ground)?;
     println!(
         "machine time {:.0} s, wall clock {:.0} s",
         times.machine_s, times.wall_clock_s
@@ -63,19 +64,35 @@ pub async fn run(site: SiteConfig, port: Option<u16>, out: &Path, journal: PathB
     Ok(())
 }
 
-/// The sequencer as the mission node, until it stops (its report and the site time it ran,
-/// s) or a signal comes (then `None`).
-async fn mission(local: &SiteConfig, design: &Design, journal: &Path) -> Result<Option<(MissionReport, f64)>> {
+/// What the mission did: its report, the site time it ran (s) and mapping's map at its stop
+/// (none if mapping published none in time).
+type Ran = (MissionReport, f64, Option<PointCloud>);
+
+/// The sequencer as the mission node, until it stops or a signal comes (then `None`).
+async fn mission(local: &SiteConfig, design: &Design, journal: &Path) -> Result<Option<Ran>> {
     if let Some(dir) = journal.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot make {}", dir.display()))?;
     }
     let node = Node::connect(local.clone(), ServiceName::Mission).await?;
     let journal = Journal::open(journal)?;
     let sequencer = Sequencer::new(&node, journal, design.clone(), local.mission.clone()).await?;
+    // Mapping's map at the end, for the report's stability judge.
+    let mut feed = MapFeed::new(&node).await?;
     let site_started_ns = node.now_ns();
     let stop_signal = shutdown_signal();
     let report = tokio::select! {
-        report = sequencer.run() => Some((report?, node.now_ns().saturating_sub(site_started_ns) as f64 * 1e-9)),
+        report = sequencer.run() => {
+            let ran_s = node.now_ns().saturating_sub(site_started_ns) as f64 * 1e-9;
+            let deadline = std::time::Duration::from_secs_f64(local.mission.survey.map_deadline_s);
+            let map = match feed.snapshot(0, deadline).await {
+                Ok(survey) => Some(survey.map.body),
+                Err(e) => {
+                    tracing::warn!("no map for the report's stability judge: {e}");
+                    None
+                }
+            };
+            Some((report?, ran_s, map))
+        }
         reason = stop_signal => {
             tracing::info!("stopping the mission on {}", reason?);
             None

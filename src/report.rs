@@ -18,10 +18,12 @@ use cairn_geometry::stats::percentile;
 use cairn_mission::cycle::{CYCLE_EVENT, StoneCycle};
 use cairn_mission::journal::Journal;
 use cairn_mission::sequencer::MissionReport;
-use cairn_protocol::messages::Design;
+use cairn_protocol::messages::{Design, PointCloud};
+use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextRequest};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use cairn_wall_planner::as_built::{self, AsBuiltStone, FaceCell, FaceMap, WallMeasures};
 use cairn_wall_planner::design::WallCoordinates;
+use cairn_wall_planner::stability::{self, Stability};
 use cairn_wall_planner::{Face, Wall};
 use nalgebra::{Unit, Vector3};
 use serde::Serialize;
@@ -76,6 +78,39 @@ impl From<&WallMeasures> for WallFigures {
     }
 }
 
+/// Does the wall stand, as the mission knows it (models at refined poses, on mapping's last
+/// map, every stone free): the largest moves in a settle and in pushes of `shake_g` along and
+/// across the wall, m, and the stones that fell in them.
+#[derive(Debug, Clone, Serialize)]
+pub struct StabilityFigures {
+    /// The settle's simulated time, s; a fall is a move over `fallen_m` or a turn over `fallen_deg`.
+    pub settle_s: f64,
+    pub fallen_m: f64,
+    pub fallen_deg: f64,
+    pub settle_m: f64,
+    pub settle_worst: Option<String>,
+    pub shake_m: f64,
+    pub shake_worst: Option<String>,
+    pub shake_g: f64,
+    pub fallen: Vec<String>,
+}
+
+impl StabilityFigures {
+    fn new(s: Stability, params: &cairn_site_config::StabilityParams) -> Self {
+        StabilityFigures {
+            settle_s: params.settle_s,
+            fallen_m: params.fallen_m,
+            fallen_deg: params.fallen_deg,
+            settle_m: s.settle_m,
+            settle_worst: s.settle_worst,
+            shake_m: s.shake_m,
+            shake_worst: s.shake_worst,
+            shake_g: s.shake_g,
+            fallen: s.fallen,
+        }
+    }
+}
+
 /// `report.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct DemoReport {
@@ -96,6 +131,8 @@ pub struct DemoReport {
     pub cycle: Option<CycleSummary>,
     /// As the mission knows the wall (models at refined poses); none for a mesh design.
     pub wall: Option<WallFigures>,
+    /// None when nothing was placed or there was no map to judge it on.
+    pub stability: Option<StabilityFigures>,
     pub times: RunTimes,
     /// What the report does not measure yet, so that nobody reads an absence as a zero.
     pub not_measured: Vec<String>,
@@ -104,7 +141,8 @@ pub struct DemoReport {
 }
 
 /// Reads the journal at `journal_path` and writes the report and the meshes into `out`; the
-/// viewer's `run.rrd` there is listed when it exists.
+/// viewer's `run.rrd` there is listed when it exists. `ground` is mapping's map at the end,
+/// for the stability judge.
 pub fn write(
     out: &Path,
     site: &SiteConfig,
@@ -112,10 +150,12 @@ pub fn write(
     journal_path: &Path,
     mission: &MissionReport,
     times: RunTimes,
+    ground: Option<PointCloud>,
 ) -> Result<DemoReport> {
     let journal = Journal::open(journal_path)?;
     let models = journal.models()?;
     let mut stones = Vec::new();
+    let mut built = Vec::new();
     for placement in journal.placements()? {
         if placement.fallen_stamp_ns.is_some() {
             continue;
@@ -133,7 +173,39 @@ pub fn write(
             mesh,
             world_from_stone,
         });
+        built.push(BuiltStone {
+            model: model.clone(),
+            world_from_stone: placement.placed.world_from_stone,
+        });
     }
+    let mut not_measured = vec!["cycle time with and without pipelining (no pipelining yet)".to_string()];
+    let stability = match (ground, built.is_empty()) {
+        (Some(map), false) => {
+            let request = PlanNextRequest {
+                design: design.clone(),
+                ground: Ground {
+                    map: Some(map),
+                    elevation: None,
+                },
+                as_built: built,
+                candidates: Vec::new(),
+                seed: 0,
+                alternatives: 0,
+            };
+            match stability::judge(&request, &site.wall_planner) {
+                Ok(judged) => Some(StabilityFigures::new(judged, &site.wall_planner.stability)),
+                Err(e) => {
+                    not_measured.push(format!("stability: the judge refused the as-built ({e})"));
+                    None
+                }
+            }
+        }
+        (None, false) => {
+            not_measured.push("stability: no map from mapping at the end to judge the wall on".into());
+            None
+        }
+        (_, true) => None,
+    };
     let cycles = cycles(&journal)?;
     let mut files = Vec::new();
     let wall = match Wall::new(design) {
@@ -169,11 +241,9 @@ pub fn write(
         cycle: summary(&cycles),
         stones: cycles,
         wall,
+        stability,
         times,
-        not_measured: vec![
-            "stability (the largest move after a final settle and after a 0.1 g shake)".into(),
-            "cycle time with and without pipelining (no pipelining yet)".into(),
-        ],
+        not_measured,
         files: {
             files.extend(["report.json".to_string(), "report.md".to_string()]);
             files
@@ -272,6 +342,29 @@ pub fn markdown(r: &DemoReport) -> String {
             let _ = writeln!(md, "| {what} | {value} |");
         }
         md.push('\n');
+    }
+    if let Some(st) = &r.stability {
+        let name = |s: &Option<String>| s.as_deref().map_or(String::new(), |s| format!(" ({s})"));
+        let _ = writeln!(
+            md,
+            "## Does it stand\n\nJudged in physics on the models at their refined poses and mapping's \
+             last map, every stone free: the largest move in a {} s settle was {} m{}; in pushes \
+             of {} g along and across the wall, {} m{}. Fallen in the pushes (moved over {} m or \
+             turned over {}°): {}.\n",
+            fig(st.settle_s, 0),
+            fig(st.settle_m, 3),
+            name(&st.settle_worst),
+            fig(st.shake_g, 2),
+            fig(st.shake_m, 3),
+            name(&st.shake_worst),
+            fig(st.fallen_m, 2),
+            fig(st.fallen_deg, 0),
+            if st.fallen.is_empty() {
+                "none".to_string()
+            } else {
+                st.fallen.join(", ")
+            }
+        );
     }
     if let Some(c) = &r.cycle {
         let _ = writeln!(md, "## Per stone\n");

@@ -5,7 +5,7 @@
 //! pose, with refinement's noise (1.5 cm, 2°), is fed back as the as-built. The test in
 //! `bench/tests/wall_planner.rs` and the `wall_planner/...` figures share [`build_wall`].
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use cairn_geometry::convert::{isometry_from_parry, isometry_from_pose, parry_from_isometry, pose_from_isometry};
@@ -15,7 +15,8 @@ use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextReque
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::{self, Rock};
 use cairn_site_config::{SiteConfig, StonePreset, WallPlannerParams};
-use cairn_wall_planner::{MachineReach, PlanError, Wall, as_built, plan_next};
+use cairn_wall_planner::physics::{box_of, displacement};
+use cairn_wall_planner::{MachineReach, PlanError, Wall, as_built, plan_next, stability};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::Vec3;
 use rand::{Rng, SeedableRng};
@@ -156,16 +157,7 @@ impl Judge {
 
 fn corner_displacement(mesh: &Mesh, from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
     let (lo, hi) = mesh.bounds();
-    (0..8)
-        .map(|k| {
-            let c = Point3::new(
-                if k & 1 == 0 { lo.x } else { hi.x },
-                if k & 2 == 0 { lo.y } else { hi.y },
-                if k & 4 == 0 { lo.z } else { hi.z },
-            );
-            (from * c - to * c).norm()
-        })
-        .fold(0.0, f64::max)
+    displacement(&box_of(&lo, &hi), from, to)
 }
 
 /// What a build starts from: the true stones, their models, the ground and the machine.
@@ -400,23 +392,22 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
     let after = judge.poses();
     outcome.final_settle = largest_move(config, &shapes, &judged_index, (&before, &after), "in the final settle");
     let rested = judge.poses();
-    let mut shake_max: f64 = 0.0;
-    let mut fallen = BTreeSet::new();
-    for (gx, gy) in [(1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)] {
-        judge.world.gravity = Vec3::new(0.981 * gx, 0.981 * gy, -9.81);
-        judge.run(2.0);
-        judge.world.gravity = Vec3::new(0.0, 0.0, -9.81);
-        judge.run(1.0);
-        for (i, (k, pose)) in judged_index.iter().zip(judge.poses()).enumerate() {
-            let moved = corner_displacement(&shapes[*k].mesh, &rested[i], &pose);
-            let turned = (rested[i].rotation.inverse() * pose.rotation).angle();
-            shake_max = shake_max.max(moved);
-            if moved > 0.10 || turned > 15f64.to_radians() {
-                fallen.insert(i);
-            }
-        }
-    }
-    outcome.shake_displacement = shake_max;
+    let corners: Vec<_> = judged_index
+        .iter()
+        .map(|k| {
+            let (lo, hi) = shapes[*k].mesh.bounds();
+            box_of(&lo, &hi)
+        })
+        .collect();
+    let shaken = stability::shake(
+        &mut judge.world,
+        &judge.bodies,
+        &corners,
+        &config.params.stability,
+        JUDGE_HZ,
+    );
+    outcome.shake_displacement = shaken.moved_m;
+    let fallen = shaken.fallen;
     outcome.fallen = fallen.len();
     // Measured on the wall as it stood before the shakes.
     let placed: Vec<JudgedStone> = judged_index

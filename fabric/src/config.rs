@@ -43,7 +43,7 @@ fn common(site: &SiteConfig, mode: &str) -> Result<zenoh::Config, ConfigError> {
     )?;
     // Four keep-alives per lease, zenoh's own ratio.
     set(&mut config, "transport/link/tx/keep_alive", "4")?;
-    // No zenoh admin space or timestamps needed; keep the router lean.
+    // No timestamps needed; keep the sessions lean.
     set(&mut config, "timestamping/enabled", "false")?;
     Ok(config)
 }
@@ -61,6 +61,12 @@ pub fn router_config(site: &SiteConfig, machine: &Id) -> Result<zenoh::Config, C
     let mut config = common(site, "router")?;
     set(&mut config, "listen/endpoints", &json_list(&m.listen))?;
     set(&mut config, "connect/endpoints", &json_list(&m.connect))?;
+    // The admin space, read-only, says which keys each client declares (`@/*/router/subscriber/**`
+    // and the like): the honest answer to "does anything listen to the twin's truth", for a test
+    // or an operator with any zenoh tool. Writes stay off: config is the site file's.
+    set(&mut config, "adminspace/enabled", "true")?;
+    set(&mut config, "adminspace/permissions/read", "true")?;
+    set(&mut config, "adminspace/permissions/write", "false")?;
     Ok(config)
 }
 

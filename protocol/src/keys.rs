@@ -205,9 +205,26 @@ impl SiteKeys {
         key
     }
 
-    /// Everything of this site: what the viewer subscribes to.
+    /// Everything of this site.
     pub fn all(&self) -> String {
         self.key(&["**"])
+    }
+
+    /// Everything of this site that a service may read: all but the twin's truth and scenario.
+    /// Zenoh has no "all but", so each area is listed: the machine's, the operator's, every
+    /// service's, and of the twin's only what its node reports as every node does (rejected
+    /// input, metrics). What the viewer subscribes to.
+    pub fn all_but_the_twins_truth(&self) -> Vec<String> {
+        let mut keys = vec![self.key(&[MACHINE, "**"]), self.key(&["operator", "**"])];
+        for service in ServiceName::ALL {
+            if service == ServiceName::Sim {
+                keys.push(self.rejected(service));
+                keys.push(self.key(&[service.as_str(), "metrics", "**"]));
+            } else {
+                keys.push(self.key(&[service.as_str(), "**"]));
+            }
+        }
+        keys
     }
 
     // --- presence -------------------------------------------------------------------------

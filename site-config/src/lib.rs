@@ -15,7 +15,7 @@ pub mod wall_planner;
 pub use params::{Check, ParamsError};
 pub use problems::Problems;
 pub use validate::{Endpoint, JOINT_NAMES, TRANSPORTS, parse_endpoint};
-pub use wall_planner::WallPlannerParams;
+pub use wall_planner::{StabilityParams, WallPlannerParams};
 
 use std::path::{Path, PathBuf};
 

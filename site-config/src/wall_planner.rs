@@ -80,6 +80,53 @@ pub struct WallPlannerParams {
     /// stone freely about the vertical but tilts it only with its tool, so a larger turn
     /// needs the stone put down on another face and regrasped.
     pub max_turn_deg: f64,
+    /// How the as-built wall is judged for stability (`[wall_planner.stability]`).
+    pub stability: StabilityParams,
+}
+
+/// The stability judge of an as-built wall (the demo's report, the planner-only bench): every
+/// stone free in a physics world, settled, then pushed by a steady lateral acceleration (gravity
+/// tilted) along each of the design's four horizontal directions in turn, each push followed by
+/// a rest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StabilityParams {
+    /// Simulated time the wall settles before it is shaken, s (default 2).
+    pub settle_s: f64,
+    /// The lateral acceleration of each push, in g (default 0.1).
+    pub shake_g: f64,
+    /// Duration of each push, s (default 2).
+    pub shake_s: f64,
+    /// Simulated time the wall rests after each push before it is measured, s (default 1).
+    pub rest_s: f64,
+    /// A stone that moved more than this in the shakes has fallen, m (default 0.10).
+    pub fallen_m: f64,
+    /// A stone that turned more than this in the shakes has fallen, degrees (default 15).
+    pub fallen_deg: f64,
+}
+
+impl Default for StabilityParams {
+    fn default() -> Self {
+        Self {
+            settle_s: 2.0,
+            shake_g: 0.1,
+            shake_s: 2.0,
+            rest_s: 1.0,
+            fallen_m: 0.10,
+            fallen_deg: 15.0,
+        }
+    }
+}
+
+impl Check for StabilityParams {
+    fn check(&self, at: &str, p: &mut Problems) {
+        within(p, at, "settle_s", self.settle_s, 0.0, 60.0);
+        within(p, at, "shake_g", self.shake_g, 0.0, 2.0);
+        within(p, at, "shake_s", self.shake_s, 0.0, 60.0);
+        within(p, at, "rest_s", self.rest_s, 0.0, 60.0);
+        within(p, at, "fallen_m", self.fallen_m, 1e-4, 10.0);
+        within(p, at, "fallen_deg", self.fallen_deg, 0.01, 180.0);
+    }
 }
 
 impl Default for WallPlannerParams {
@@ -115,6 +162,7 @@ impl Default for WallPlannerParams {
             stations: Vec::new(),
             alternatives: 5,
             max_turn_deg: 60.0,
+            stability: StabilityParams::default(),
         }
     }
 }
@@ -203,6 +251,7 @@ impl Check for WallPlannerParams {
             }
         }
         count(p, at, "alternatives", self.alternatives, 0, 50);
+        self.stability.check(&field(at, "stability"), p);
     }
 }
 
@@ -217,10 +266,14 @@ mod tests {
             physics_time_s: f64::NAN,
             nearest_edges: 0,
             stations: vec![[0.0, f64::INFINITY, 0.0]],
+            stability: StabilityParams {
+                shake_s: -1.0,
+                ..StabilityParams::default()
+            },
             ..WallPlannerParams::default()
         };
         let text = bad.validate().unwrap_err().to_string();
-        for field in ["physics_time_s", "nearest_edges", "stations[0]"] {
+        for field in ["physics_time_s", "nearest_edges", "stations[0]", "stability.shake_s"] {
             assert!(text.contains(field), "{field} not named in {text}");
         }
     }

@@ -23,6 +23,9 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
         "localhost.toml runs every service"
     );
     site.start(&services).await?;
+    let session = site.session().await?;
+    let (stop_watching, watching) = tokio::sync::oneshot::channel();
+    let declarations = crate::harness::watch_declarations(session.clone(), site.keys.clone(), watching);
 
     // A generous ping timeout: on a loaded machine a node may answer slowly, and a slow answer
     // is not what this test is about.
@@ -44,6 +47,33 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
         table.contains(&format!("{} of {} services alive", services.len(), services.len())),
         "{table}"
     );
+
+    // No service but the twin listens to the twin's truth, none publishes its scenario, as the
+    // router's admin space tells (the twin's own declarations show that it can tell).
+    let _ = stop_watching.send(());
+    let declared = declarations.await??;
+    assert_eq!(
+        declared.touching_the_twins_truth(&site.keys),
+        Vec::<String>::new(),
+        "{declared:#?}"
+    );
+    assert!(
+        declared
+            .published
+            .get(&ServiceName::Sim)
+            .is_some_and(|k| k.contains(&site.keys.truth_machine()))
+            && declared
+                .subscribed
+                .get(&ServiceName::Sim)
+                .is_some_and(|k| k.contains(&site.keys.sim_scenario())),
+        "the admin space did not show the twin's truth and scenario keys: {declared:#?}"
+    );
+    for service in &services {
+        assert!(
+            declared.seen.contains(service),
+            "the admin space missed {service}: {declared:#?}"
+        );
+    }
     Ok(())
 }
 

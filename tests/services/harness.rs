@@ -358,3 +358,120 @@ pub fn pid_alive(pid: u32) -> bool {
     // SAFETY: kill(2) with signal 0 only checks for existence.
     unsafe { libc::kill(pid as i32, 0) == 0 }
 }
+
+/// What the site's services declared on their router while a test ran, read from zenoh's admin
+/// space (the router's own tables, not what a node says of itself): for each service, the key
+/// expressions it subscribed to and declared publishers on.
+#[derive(Debug, Default)]
+pub struct Declarations {
+    /// The services whose liveliness tokens the router held.
+    pub seen: std::collections::BTreeSet<ServiceName>,
+    pub subscribed: BTreeMap<ServiceName, std::collections::BTreeSet<String>>,
+    pub published: BTreeMap<ServiceName, std::collections::BTreeSet<String>>,
+}
+
+impl Declarations {
+    /// The services (the twin excepted, which serves them) that subscribed to a key of the
+    /// twin's truth or published on its scenario key, with the key: none on an honest site.
+    pub fn touching_the_twins_truth(&self, keys: &SiteKeys) -> Vec<String> {
+        let intersects = |a: &str, b: &str| match (
+            zenoh::key_expr::KeyExpr::try_from(a),
+            zenoh::key_expr::KeyExpr::try_from(b),
+        ) {
+            (Ok(a), Ok(b)) => a.intersects(&b),
+            _ => false,
+        };
+        let truth = keys.truth_stones_all().replace("/stones/*", "/**");
+        let scenario = keys.sim_scenario();
+        let mut found = Vec::new();
+        for (service, subscribed) in &self.subscribed {
+            for key in subscribed.iter().filter(|k| intersects(k, &truth)) {
+                if *service != ServiceName::Sim {
+                    found.push(format!("{service} subscribes to {key}"));
+                }
+            }
+        }
+        for (service, published) in &self.published {
+            for key in published.iter().filter(|k| intersects(k, &scenario)) {
+                found.push(format!("{service} publishes on {key}"));
+            }
+        }
+        found
+    }
+}
+
+/// Reads the router's admin space every second until `stop`, gathering what each service
+/// declares (services known by their liveliness tokens, a restarted one under each of its
+/// sessions).
+pub fn watch_declarations(
+    session: zenoh::Session,
+    keys: SiteKeys,
+    mut stop: tokio::sync::oneshot::Receiver<()>,
+) -> tokio::task::JoinHandle<Result<Declarations>> {
+    tokio::spawn(async move {
+        type ByZid = BTreeMap<String, std::collections::BTreeSet<String>>;
+        // `@/<router zid>/router/<kind>/<key expr>` → the key expr and the clients declaring it.
+        async fn read(session: &zenoh::Session, kind: &str, into: &mut ByZid) -> Result<()> {
+            let replies = session
+                .get(format!("@/*/router/{kind}/**"))
+                .timeout(EVENT_TIMEOUT)
+                .await
+                .map_err(|e| anyhow::anyhow!("admin space {kind}: {e}"))?;
+            let marker = format!("/router/{kind}/");
+            while let Ok(reply) = replies.recv_async().await {
+                let Ok(sample) = reply.result() else { continue };
+                let admin_key = sample.key_expr().as_str();
+                let Some((_, key)) = admin_key.split_once(&marker) else {
+                    continue;
+                };
+                let sources: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes())
+                    .with_context(|| format!("admin space {admin_key}"))?;
+                for zid in sources["clients"].as_array().into_iter().flatten() {
+                    if let Some(zid) = zid.as_str() {
+                        into.entry(zid.to_string()).or_default().insert(key.to_string());
+                    }
+                }
+            }
+            Ok(())
+        }
+        let (mut tokens, mut subscribed, mut published) = (ByZid::new(), ByZid::new(), ByZid::new());
+        let mut every = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            // One last read after `stop`, so that what stood at the end is in.
+            let stopping = tokio::select! {
+                _ = &mut stop => true,
+                _ = every.tick() => false,
+            };
+            read(&session, "token", &mut tokens).await?;
+            read(&session, "subscriber", &mut subscribed).await?;
+            read(&session, "publisher", &mut published).await?;
+            if stopping {
+                break;
+            }
+        }
+        let service_of: BTreeMap<&String, ServiceName> = tokens
+            .iter()
+            .filter_map(|(zid, keys_of)| {
+                keys_of
+                    .iter()
+                    .find_map(|k| keys.parse_alive(k).ok())
+                    .map(|(service, _)| (zid, service))
+            })
+            .collect();
+        let mut declared = Declarations {
+            seen: service_of.values().copied().collect(),
+            ..Declarations::default()
+        };
+        for (from, into) in [
+            (&subscribed, &mut declared.subscribed),
+            (&published, &mut declared.published),
+        ] {
+            for (zid, keys_of) in from {
+                if let Some(service) = service_of.get(zid) {
+                    into.entry(*service).or_default().extend(keys_of.iter().cloned());
+                }
+            }
+        }
+        Ok(declared)
+    })
+}

@@ -699,6 +699,10 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
             height > 0.0,
             "stones were placed, yet the wall has no height: {report:#}"
         );
+        // Judged for stability on mapping's map: a wall just placed and refined has settled.
+        let settle = report["stability"]["settle_m"].as_f64().unwrap_or(f64::NAN);
+        assert!(settle < 0.5, "no stability figures, or the wall fell apart: {report:#}");
+        assert!(!report["not_measured"].to_string().contains("stability"), "{report:#}");
     }
     let markdown = std::fs::read_to_string(out.join("report.md"))?;
     assert!(markdown.contains(&format!("{} of", placed.len())), "{markdown}");
@@ -919,6 +923,11 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     .await?;
     let session = site.session().await?;
     let states = subscribe(&session, site.keys.mission_state()).await?;
+    // What the services declare through the whole run, restarts included, from the router's
+    // admin space; and any one-off put on the twin's scenario key (declared or not).
+    let (stop_watching, watching) = tokio::sync::oneshot::channel();
+    let declarations = crate::harness::watch_declarations(session.clone(), site.keys.clone(), watching);
+    let scenario_puts = subscribe(&session, site.keys.sim_scenario()).await?;
     let status = async |site: &TestSite| -> Result<serde_json::Value> {
         let status = site.cairn(&["status", "--json", "--timeout-ms", "10000"]).await?;
         let rows: Vec<serde_json::Value> = serde_json::from_str(&status).context("status --json")?;
@@ -1067,5 +1076,24 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
             truth.stone_id
         );
     }
+    // The mission, like every service but the twin, kept off the twin's truth and scenario.
+    let _ = stop_watching.send(());
+    let declared = declarations.await??;
+    assert_eq!(
+        declared.touching_the_twins_truth(&site.keys),
+        Vec::<String>::new(),
+        "{declared:#?}"
+    );
+    assert!(
+        declared
+            .subscribed
+            .get(&ServiceName::Mission)
+            .is_some_and(|k| !k.is_empty()),
+        "the admin space showed no subscription of the mission: {declared:#?}"
+    );
+    assert!(
+        scenario_puts.try_recv().ok().flatten().is_none(),
+        "something put on the twin's scenario key"
+    );
     Ok(())
 }

@@ -56,18 +56,21 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         machine,
     )));
     let decimated = node.metric("messages_decimated");
-    let all = node.keys().all();
-    node.subscribe_any(&all, move |key, schema, bytes| {
-        let mut bridge = bridge.lock().map_err(|_| DecodeError::Malformed {
-            schema: "viewer",
-            detail: "the bridge's lock is poisoned".into(),
-        })?;
-        if bridge.log(key, schema, bytes)? == Logged::Decimated {
-            decimated.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        }
-        Ok(())
-    })
-    .await?;
+    // Not the twin's truth: the viewer shows what the site knows, as on a real machine.
+    for key in node.keys().all_but_the_twins_truth() {
+        let (bridge, decimated) = (bridge.clone(), decimated.clone());
+        node.subscribe_any(&key, move |key, schema, bytes| {
+            let mut bridge = bridge.lock().map_err(|_| DecodeError::Malformed {
+                schema: "viewer",
+                detail: "the bridge's lock is poisoned".into(),
+            })?;
+            if bridge.log(key, schema, bytes)? == Logged::Decimated {
+                decimated.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+            Ok(())
+        })
+        .await?;
+    }
     let reason = node.alive_until_shutdown().await?;
     node.close().await;
     if let Err(e) = rec.flush_blocking() {

@@ -11,6 +11,7 @@ pub mod node;
 pub mod physics;
 pub mod plan;
 pub mod seats;
+pub mod stability;
 pub mod surface;
 
 pub use design::{Face, Wall, design_from_site};

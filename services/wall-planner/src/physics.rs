@@ -43,8 +43,13 @@ pub fn ground_heightfield(surface: &TopSurface) -> (HeightField, Pose) {
     z_up_heightfield(&surface.ground, nx, ny, surface.cell, centre)
 }
 
-fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
+pub(crate) fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
     let (lo, hi) = bounds(&stone.mesh.vertices, &Isometry3::identity());
+    box_of(&lo, &hi)
+}
+
+/// The eight corners of the box from `lo` to `hi`.
+pub fn box_of(lo: &Point3<f64>, hi: &Point3<f64>) -> [Point3<f64>; 8] {
     let mut out = [Point3::origin(); 8];
     for (k, c) in out.iter_mut().enumerate() {
         *c = Point3::new(
@@ -56,11 +61,12 @@ fn box_corners(stone: &Stone) -> [Point3<f64>; 8] {
     out
 }
 
-fn displacement(corners: &[Point3<f64>; 8], from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
+/// The largest move of `corners` (stone frame) from pose `from` to pose `to`.
+pub fn displacement(corners: &[Point3<f64>; 8], from: &Isometry3<f64>, to: &Isometry3<f64>) -> f64 {
     corners.iter().map(|c| (from * c - to * c).norm()).fold(0.0, f64::max)
 }
 
-fn add_stone(
+pub(crate) fn add_stone(
     world: &mut PhysicsWorld,
     stone: &Stone,
     pose: &Isometry3<f64>,
@@ -93,14 +99,15 @@ fn checked_friction(params: &WallPlannerParams) -> f64 {
     params.friction * params.friction_margin
 }
 
-fn new_world(params: &WallPlannerParams, ground: &(HeightField, Pose)) -> PhysicsWorld {
+/// A world of `ground` under gravity, at the check's step, the ground's friction `friction`.
+pub(crate) fn new_world(params: &WallPlannerParams, ground: &(HeightField, Pose), friction: f64) -> PhysicsWorld {
     let mut world = PhysicsWorld::new();
     world.gravity = Vec3::new(0.0, 0.0, -9.81);
     world.integration_parameters.dt = (1.0 / params.physics_hz) as f32;
     world.integration_parameters.num_solver_iterations = 8;
     let ground_body = world.bodies.insert(RigidBodyBuilder::fixed().pose(ground.1));
     world.colliders.insert_with_parent(
-        ColliderBuilder::new(SharedShape::new(ground.0.clone())).friction(checked_friction(params) as f32),
+        ColliderBuilder::new(SharedShape::new(ground.0.clone())).friction(friction as f32),
         ground_body,
         &mut world.bodies,
     );
@@ -113,7 +120,7 @@ pub fn settle(params: &WallPlannerParams, ground: &(HeightField, Pose), placed: 
     if placed.is_empty() {
         return Vec::new();
     }
-    let mut world = new_world(params, ground);
+    let mut world = new_world(params, ground, checked_friction(params));
     let bodies: Vec<RigidBodyHandle> = placed
         .iter()
         .map(|p| {
@@ -156,7 +163,7 @@ pub fn check(
     candidate: &Stone,
     design_from_stone: &Isometry3<f64>,
 ) -> Verdict {
-    let mut world = new_world(params, ground);
+    let mut world = new_world(params, ground, checked_friction(params));
     let (lo, hi) = bounds(&candidate.mesh.vertices, design_from_stone);
     // Stones within this of the candidate's box move; the rest hold them up, fixed.
     let near = 0.25;
