@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use cairn_fabric::{Node, router_config, shutdown_signal};
 use cairn_protocol::{Id, ServiceName};
-use cairn_site_config::SiteConfig;
+use cairn_site_config::{SiteConfig, ViewerConfig};
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -102,6 +102,27 @@ enum Command {
         /// The mission's journal (SQLite); an existing one is resumed (default: OUT/journal.sqlite).
         #[arg(long)]
         journal: Option<PathBuf>,
+    },
+    /// The viewer service with its sink from the command line (else the site's `[viewer]`):
+    /// logs the site to rerun. `--list FILE.rrd` reads a recording back instead: its entities.
+    View {
+        #[command(flatten)]
+        site: SiteArgs,
+        /// Run on this machine instead of the one the site file places the viewer on.
+        #[arg(long)]
+        machine: Option<String>,
+        /// Write the recording to this `.rrd` file.
+        #[arg(long, conflicts_with_all = ["spawn", "connect", "list"])]
+        save: Option<PathBuf>,
+        /// Start a local rerun viewer (`pip install rerun-sdk==0.36.3`) and stream to it.
+        #[arg(long, conflicts_with_all = ["connect", "list"])]
+        spawn: bool,
+        /// Stream to a rerun viewer listening at this URL (`rerun+http://laptop:9876/proxy`).
+        #[arg(long, conflicts_with = "list")]
+        connect: Option<String>,
+        /// Print the entities of this recording and how many chunks each holds, then exit.
+        #[arg(long)]
+        list: Option<PathBuf>,
     },
     /// Who is alive, from liveliness tokens, with machine and protocol version.
     Status {
@@ -238,6 +259,33 @@ async fn run(cli: Cli) -> Result<()> {
             });
             let journal = journal.unwrap_or_else(|| out.join("journal.sqlite"));
             demo::run(loopback.load()?, loopback.port, &out, journal).await
+        }
+        Command::View {
+            site,
+            machine,
+            save,
+            spawn,
+            connect,
+            list,
+        } => {
+            if let Some(file) = list {
+                let entities = cairn_viewer::recording::entities(&file)?;
+                for (entity, chunks) in &entities {
+                    println!("{entity}\t{chunks}");
+                }
+                println!("{} entities in {}", entities.len(), file.display());
+                return Ok(());
+            }
+            let mut site = site.load()?;
+            if let Some(path) = save {
+                let path = std::path::absolute(&path).with_context(|| format!("cannot find {}", path.display()))?;
+                site.viewer = ViewerConfig::Save { path };
+            } else if spawn {
+                site.viewer = ViewerConfig::Spawn;
+            } else if let Some(url) = connect {
+                site.viewer = ViewerConfig::Connect { url };
+            }
+            serve(site, ServiceName::Viewer, machine.as_deref()).await
         }
         Command::Status {
             site,

@@ -13,7 +13,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use cairn_geometry::Mesh;
 use cairn_geometry::convert::isometry_from_pose;
-use cairn_geometry::raster::{Image, OrthoView, Segment, Shape, render};
+use cairn_geometry::raster::{Image, OrthoView, Shape, render};
 use cairn_geometry::stats::percentile;
 use cairn_mission::cycle::{CYCLE_EVENT, StoneCycle};
 use cairn_mission::journal::Journal;
@@ -22,7 +22,6 @@ use cairn_protocol::messages::{Design, PointCloud};
 use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextRequest};
 use cairn_site_config::{InventoryConfig, SiteConfig};
 use cairn_wall_planner::as_built::{self, AsBuiltStone, FaceCell, FaceMap, WallMeasures};
-use cairn_wall_planner::design::WallCoordinates;
 use cairn_wall_planner::stability::{self, Stability};
 use cairn_wall_planner::{Face, Wall};
 use nalgebra::{Unit, Vector3};
@@ -465,7 +464,7 @@ fn pictures(out: &Path, wall: &Wall, stones: &[AsBuiltStone], measures: &WallMea
         towards_viewer: Vector3::z_axis(),
         up: rotation * Vector3::y(),
     };
-    let outline = envelope(wall);
+    let outline = wall.edges();
     let mut names = Vec::new();
     for (name, view, height) in [
         ("front.png", front, PICTURE_WIDTH / 3),
@@ -480,39 +479,6 @@ fn pictures(out: &Path, wall: &Wall, stones: &[AsBuiltStone], measures: &WallMea
     write_png(&out.join("faces.png"), &face_picture(&measures.face_maps))?;
     names.push("faces.png".into());
     Ok(names)
-}
-
-/// The design's edges (its four long edges and both ends), site frame, for context.
-fn envelope(wall: &Wall) -> Vec<Segment> {
-    let spec = &wall.spec;
-    let steps = (spec.length / 0.25).ceil().max(1.0) as usize;
-    let corner = |along: f64, side: f64, height: f64| {
-        wall.world_from_design
-            * wall.point(&WallCoordinates {
-                along,
-                across: side * wall.half_width(height),
-                height,
-            })
-    };
-    let corners = [(1.0, 0.0), (-1.0, 0.0), (1.0, spec.height), (-1.0, spec.height)];
-    let mut lines = Vec::new();
-    for (side, height) in corners {
-        for k in 0..steps {
-            let along = |k: usize| -spec.length / 2.0 + spec.length * k as f64 / steps as f64;
-            lines.push([corner(along(k), side, height), corner(along(k + 1), side, height)]);
-        }
-    }
-    for along in [-spec.length / 2.0, spec.length / 2.0] {
-        for [(s0, h0), (s1, h1)] in [
-            [corners[0], corners[1]],
-            [corners[1], corners[3]],
-            [corners[3], corners[2]],
-            [corners[2], corners[0]],
-        ] {
-            lines.push([corner(along, s0, h0), corner(along, s1, h1)]);
-        }
-    }
-    lines
 }
 
 /// Muted, distinct colours for the stones, in placement order.

@@ -45,7 +45,7 @@ use cairn_protocol::grasp_plan::{
 };
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::{
-    Design, JointState, Metric, MissionState, MissionStep, Ping, PlacedStone, PointCloud, Pose, RefineMode,
+    AsBuilt, Design, JointState, Metric, MissionState, MissionStep, Ping, PlacedStone, PointCloud, Pose, RefineMode,
     RefinePoseRequest, RefinedPose, RpcCode, StoneDetection, StoneModel,
 };
 use cairn_protocol::wall_plan::{BuiltStone, Ground, Placement, PlanNextReply, PlanNextRequest};
@@ -183,6 +183,8 @@ pub struct Sequencer<'a> {
     stations: Vec<ChassisStation>,
     /// The placement under way: its planning times and when it began.
     cycle: CycleClock,
+    /// The placed stones published on `mission/placed` in this run, at the pose published.
+    shown: BTreeMap<String, Pose>,
 }
 
 /// Turns a stage's failure into the stop it causes.
@@ -392,6 +394,7 @@ impl<'a> Sequencer<'a> {
             flips: BTreeMap::new(),
             stations: Vec::new(),
             cycle: CycleClock::start(node.now_ns()),
+            shown: BTreeMap::new(),
             state,
             shared_state,
             console,
@@ -426,6 +429,51 @@ impl<'a> Sequencer<'a> {
         if let Err(e) = self.node.put(&key, "", self.state.clone()).await {
             tracing::warn!("mission state not published: {e}");
         }
+    }
+
+    /// Tells the site what is built: the design and the as-built (`mission/design`,
+    /// `mission/as_built`), and each placed stone's model at its journalled pose
+    /// (`mission/placed`) that this run has not shown there yet. For the viewer and any
+    /// other watcher; nothing acts on it.
+    async fn publish_as_built(&mut self) -> Result<(), SequencerError> {
+        let keys = self.node.keys().clone();
+        let placements: Vec<PlacedStone> = self
+            .journal
+            .placements()?
+            .into_iter()
+            .filter(|p| p.fallen_stamp_ns.is_none())
+            .map(|p| p.placed)
+            .collect();
+        let new: Vec<&PlacedStone> = placements
+            .iter()
+            .filter(|p| self.shown.get(&p.stone_id) != Some(&p.world_from_stone))
+            .collect();
+        if !new.is_empty() {
+            let models = self.journal.models()?;
+            for placed in new {
+                let Some(model) = models.iter().find(|m| m.stone_id == placed.stone_id) else {
+                    continue;
+                };
+                let mut at = model.clone();
+                at.world_from_stone = Some(placed.world_from_stone);
+                if let Err(e) = self.node.put(&keys.placed_stone(), "world", at).await {
+                    tracing::warn!("placed stone not published: {e}");
+                    continue;
+                }
+                self.shown.insert(placed.stone_id.clone(), placed.world_from_stone);
+            }
+        }
+        for result in [
+            self.node.put(&keys.design(), "world", self.design.clone()).await,
+            self.node
+                .put(&keys.as_built(), "world", AsBuilt { placed: placements })
+                .await,
+        ] {
+            if let Err(e) = result {
+                tracing::warn!("the as-built not published: {e}");
+            }
+        }
+        Ok(())
     }
 
     /// Remembers where the chassis stands now (`world_from_chassis`), unless already known.
@@ -586,6 +634,7 @@ impl<'a> Sequencer<'a> {
         if let Err(stop) = self.reconcile().await? {
             return Ok(Err(stop));
         }
+        self.publish_as_built().await?;
         self.publish(MissionStep::Mapping, None, "surveying the site").await;
         let surveyed = match survey(self.node, &mut self.link, &mut self.feed, &self.params.survey).await {
             Ok(s) => s,
@@ -1574,6 +1623,7 @@ impl<'a> Sequencer<'a> {
         }
         self.count("placed");
         self.state.stones_placed += 1;
+        self.publish_as_built().await?;
         Ok(Ok(()))
     }
 

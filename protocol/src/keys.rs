@@ -395,6 +395,11 @@ impl SiteKeys {
     pub fn as_built(&self) -> String {
         self.key(&[ServiceName::Mission.as_str(), "as_built"])
     }
+    /// Each stone the mission placed, once a run (and again when its pose changes): its model
+    /// at its journalled pose, from which the viewer draws the wall.
+    pub fn placed_stone(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "placed"])
+    }
 
     // --- simulator ground truth and scenario setup: tests and evaluation only -------------
 

@@ -723,6 +723,15 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     // The viewer recorded the run and flushed it as it stopped.
     let recording = std::fs::metadata(out.join("run.rrd")).context("no run.rrd")?;
     assert!(recording.len() > 100_000, "run.rrd holds {} bytes", recording.len());
+    // Read back: the map, the machine, the design and every placed stone are in it.
+    let entities = cairn_viewer::recording::entities(&out.join("run.rrd"))?;
+    let mut expected: Vec<String> = ["world/map/points", "world/excavator/links", "world/wall/design"]
+        .map(String::from)
+        .to_vec();
+    expected.extend(placed.iter().map(|stone| format!("world/wall/placed/{stone}")));
+    for entity in &expected {
+        assert!(entities.contains_key(entity), "run.rrd has no {entity}: {entities:?}");
+    }
     Ok(())
 }
 

@@ -3,10 +3,11 @@
 use cairn_geometry::convert::isometry_from_pose;
 use cairn_geometry::joint_history::check_joint_state;
 use cairn_geometry::kinematics::{Joints, MachineModel};
+use cairn_geometry::wall::Wall;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, ElevationGrid, JointState, MissionState, OperatorCommand, PointCloud, PoseEstimate, Rejected, Severity,
-    StoneDetections, StoneModel,
+    Alert, AsBuilt, Design, ElevationGrid, JointState, MissionState, OperatorCommand, PointCloud, PoseEstimate,
+    Rejected, Severity, StoneDetections, StoneModel,
 };
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use cairn_site_config::params::ViewerStreamParams;
@@ -35,6 +36,8 @@ pub struct Bridge {
     machine: MachineModel,
     joints: [f64; 6],
     world_from_cabin: Option<nalgebra::Isometry3<f64>>,
+    /// The mission's design as last drawn: placed stones are coloured by their offset from it.
+    design: Option<(Design, Wall)>,
 }
 
 /// Keeps at most one message per period on each entity path, by the messages' site time.
@@ -77,7 +80,83 @@ impl Bridge {
             machine,
             joints: [f64::NAN; 6],
             world_from_cabin: None,
+            design: None,
         }
+    }
+
+    /// The design's envelope as lines (`world/wall/design`), when it is new or changed.
+    fn log_design(&mut self, design: Design) -> Result<Logged, DecodeError> {
+        const PATH: &str = "world/wall/design";
+        if self.design.as_ref().is_some_and(|(d, _)| *d == design) {
+            return Ok(Logged::Skipped);
+        }
+        // A mesh design has no envelope to draw yet; an invalid one is the mission's to refuse.
+        let Ok(wall) = Wall::new(&design) else {
+            return Ok(Logged::Skipped);
+        };
+        let strips: Vec<Vec<[f32; 3]>> = wall
+            .edges()
+            .iter()
+            .map(|[a, b]| vec![a.coords.map(|v| v as f32).into(), b.coords.map(|v| v as f32).into()])
+            .collect();
+        if let Err(e) = self.rec.log(
+            PATH,
+            &rerun::LineStrips3D::new(strips)
+                .with_radii([0.01])
+                .with_colors([rerun::Color::from_rgb(80, 160, 230)]),
+        ) {
+            tracing::warn!(path = PATH, "rerun refused lines: {e}");
+        }
+        self.design = Some((design, wall));
+        Ok(Logged::At(PATH.to_string()))
+    }
+
+    /// A stone on the wall (`world/wall/placed/<stone>`): its mesh at its journalled pose,
+    /// each vertex coloured by its offset from the design's nearer face (green on it, towards
+    /// red where it stands proud, full at 15 cm; stone grey inside); off the inventory.
+    fn log_placed(&mut self, model: &StoneModel) -> Result<Logged, DecodeError> {
+        let invalid = |detail: String| DecodeError::Invalid {
+            schema: StoneModel::SCHEMA,
+            detail,
+        };
+        let pose = model
+            .world_from_stone
+            .ok_or_else(|| invalid(format!("placed stone {} has no pose", model.stone_id)))?;
+        let world_from_stone = isometry_from_pose("world_from_stone", &pose).map_err(|e| invalid(e.to_string()))?;
+        let (vertices, triangles) = model.mesh.decode().map_err(|e| invalid(e.to_string()))?;
+        let colours: Vec<rerun::Color> = vertices
+            .iter()
+            .map(|v| {
+                let Some((_, wall)) = &self.design else {
+                    return rerun::Color::from_rgb(190, 170, 140);
+                };
+                let world = world_from_stone * nalgebra::Point3::new(v[0] as f64, v[1] as f64, v[2] as f64);
+                let design = wall.world_from_design.inverse() * world;
+                let (_, outside) = wall.nearest_face(&design);
+                deviation_colour(outside)
+            })
+            .collect();
+        let path = format!("world/wall/placed/{}", model.stone_id);
+        let mesh = rerun::Mesh3D::new(vertices)
+            .with_triangle_indices(triangles)
+            .with_vertex_colors(colours);
+        let transform = rerun::Transform3D::from_translation_rotation(
+            pose.translation.map(|v| v as f32),
+            rerun::Quaternion::from_xyzw(pose.rotation_xyzw.map(|v| v as f32)),
+        );
+        for result in [
+            self.rec.log(path.as_str(), &mesh),
+            self.rec.log(path.as_str(), &transform),
+            self.rec.log(
+                format!("world/inventory/{}", model.stone_id),
+                &rerun::Clear::recursive(),
+            ),
+        ] {
+            if let Err(e) = result {
+                tracing::warn!(%path, "rerun refused a placed stone: {e}");
+            }
+        }
+        Ok(Logged::At(path))
     }
 
     /// Draws the machine's links as boxes (`world/excavator/links`): the chassis from mapping's
@@ -276,6 +355,22 @@ impl Bridge {
                 }
                 Logged::At(PATH.to_string())
             }
+            s if s == Design::SCHEMA => {
+                let m = self.decode_at::<Design>(bytes)?;
+                self.log_design(m.body)?
+            }
+            s if s == AsBuilt::SCHEMA => {
+                let m = self.decode_at::<AsBuilt>(bytes)?;
+                let placed = m.body.placed.len() as f64;
+                if let Err(e) = self.rec.log("mission/stones_placed", &rerun::Scalars::new([placed])) {
+                    tracing::warn!("rerun refused a scalar: {e}");
+                }
+                Logged::At("mission/stones_placed".into())
+            }
+            s if s == StoneModel::SCHEMA && key == self.keys.placed_stone() => {
+                let m = self.decode_at::<StoneModel>(bytes)?;
+                self.log_placed(&m.body)?
+            }
             s if s == StoneModel::SCHEMA => {
                 let m = self.decode_at::<StoneModel>(bytes)?;
                 let path = format!("world/inventory/{}", m.body.stone_id);
@@ -308,6 +403,16 @@ impl Bridge {
             _ => Logged::Skipped,
         })
     }
+}
+
+/// A placed stone's surface colour for its offset outside the design's face, m: stone grey
+/// more than 2 cm inside, green within 2 cm, towards red further out (full at 15 cm).
+fn deviation_colour(outside_m: f64) -> rerun::Color {
+    if outside_m.is_nan() || outside_m < -0.02 {
+        return rerun::Color::from_rgb(170, 160, 150);
+    }
+    let t = ((outside_m - 0.02) / 0.13).clamp(0.0, 1.0);
+    rerun::Color::from_rgb((60.0 + 195.0 * t) as u8, (190.0 - 130.0 * t) as u8, 70)
 }
 
 /// The grid as a surface through its cells' centres: two triangles for each square of four
@@ -362,7 +467,7 @@ fn elevation_mesh(grid: &ElevationGrid) -> Result<cairn_protocol::messages::Deco
 mod tests {
     use std::collections::BTreeMap;
 
-    use cairn_protocol::messages::{MissionStep, Ping};
+    use cairn_protocol::messages::{MissionStep, Ping, Pose};
     use cairn_protocol::{Id, encode};
 
     use super::*;
@@ -633,6 +738,63 @@ mod tests {
         );
         b.recording().flush_blocking().unwrap();
         assert!(!storage.take().is_empty(), "nothing reached the rerun sink");
+    }
+
+    /// The mission's wall: the design drawn once (again only when it changes), each placed
+    /// stone on `world/wall/placed/<stone>`; a placed stone without a pose is refused.
+    #[test]
+    fn the_design_and_the_placed_stones_are_drawn() {
+        let (mut b, _storage) = bridge();
+        let keys = b.keys.clone();
+        let design = cairn_geometry::wall::straight_wall(6.0, 1.0, 1.2, 0.8);
+        let at = |body: Design| encode(&Stamped::new(1, 5, "world", "mission@local", body)).unwrap();
+        assert_eq!(
+            b.log(&keys.design(), Design::SCHEMA, &at(design.clone())).unwrap(),
+            Logged::At("world/wall/design".into())
+        );
+        assert_eq!(
+            b.log(&keys.design(), Design::SCHEMA, &at(design.clone())).unwrap(),
+            Logged::Skipped
+        );
+        let placed = |pose: Option<Pose>| {
+            let mesh = cairn_geometry::mesh::cuboid(nalgebra::Vector3::new(0.3, 0.2, 0.15));
+            let model = StoneModel {
+                stone_id: "stone-7".into(),
+                mesh: mesh.to_wire(),
+                mass: cairn_protocol::messages::MassProperties {
+                    volume: 0.072,
+                    mass: 194.0,
+                    density: 2700.0,
+                    centre_of_mass: [0.0; 3],
+                    inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+                    mass_std_dev: 0.0,
+                },
+                world_from_stone: pose,
+                gripper_from_stone: None,
+                faces: vec![],
+                edges: vec![],
+                convex_parts: vec![],
+                provenance: None,
+            };
+            encode(&Stamped::new(2, 6, "world", "mission@local", model)).unwrap()
+        };
+        let on_the_wall = Pose {
+            translation: [0.0, 0.45, 0.15],
+            ..Pose::IDENTITY
+        };
+        assert_eq!(
+            b.log(&keys.placed_stone(), StoneModel::SCHEMA, &placed(Some(on_the_wall)))
+                .unwrap(),
+            Logged::At("world/wall/placed/stone-7".into())
+        );
+        let error = b
+            .log(&keys.placed_stone(), StoneModel::SCHEMA, &placed(None))
+            .unwrap_err();
+        assert!(error.to_string().contains("stone-7"), "{error}");
+        // Out of the face is proud (red at 15 cm), on it green, inside stone grey.
+        assert_eq!(deviation_colour(0.15), rerun::Color::from_rgb(255, 60, 70));
+        assert_eq!(deviation_colour(0.0), rerun::Color::from_rgb(60, 190, 70));
+        assert_eq!(deviation_colour(-0.3), rerun::Color::from_rgb(170, 160, 150));
     }
 
     #[test]

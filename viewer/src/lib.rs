@@ -7,3 +7,4 @@
 
 pub mod bridge;
 pub mod node;
+pub mod recording;

@@ -20,6 +20,7 @@ pub mod registration;
 pub mod segment;
 pub mod stats;
 pub mod voxel_map;
+pub mod wall;
 
 pub use convert::GeometryError;
 pub use kinematics::{Joints, MachineModel, MachinePoses};

@@ -1,0 +1,92 @@
+//! Reading a recording back: which entities a `.rrd` file holds, and how many chunks of each.
+//! For `cairn view --list FILE.rrd` and for the tests that check what a run recorded.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use rerun::external::re_log_encoding::DecoderApp;
+use rerun::log::{Chunk, LogMsg};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("cannot open the recording {path}: {source}")]
+    Open { path: String, source: std::io::Error },
+    #[error("the recording {path} does not decode after {decoded} messages: {detail}")]
+    Decode {
+        path: String,
+        decoded: usize,
+        detail: String,
+    },
+}
+
+/// Every entity path of the recording at `path` (the data, not the blueprint; without the
+/// leading `/`) with the number of chunks logged to it.
+pub fn entities(path: &Path) -> Result<BTreeMap<String, usize>, RecordingError> {
+    let name = path.display().to_string();
+    let file = std::fs::File::open(path).map_err(|source| RecordingError::Open {
+        path: name.clone(),
+        source,
+    })?;
+    let mut out = BTreeMap::new();
+    let mut decoded = 0;
+    for message in DecoderApp::decode_lazy(std::io::BufReader::new(file)) {
+        let message = message.map_err(|e| RecordingError::Decode {
+            path: name.clone(),
+            decoded,
+            detail: e.to_string(),
+        })?;
+        decoded += 1;
+        let LogMsg::ArrowMsg(store, arrow) = message else {
+            continue;
+        };
+        if store.kind() != rerun::StoreKind::Recording {
+            continue;
+        }
+        let chunk = Chunk::from_arrow_msg(&arrow).map_err(|e| RecordingError::Decode {
+            path: name.clone(),
+            decoded,
+            detail: e.to_string(),
+        })?;
+        let entity = chunk.entity_path().to_string();
+        *out.entry(entity.trim_start_matches('/').to_string()).or_insert(0) += 1;
+    }
+    if decoded == 0 {
+        return Err(RecordingError::Decode {
+            path: name,
+            decoded,
+            detail: "no messages: not a rerun recording, or an empty one".into(),
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_saved_recording_reads_back_its_entities_and_garbage_is_refused() {
+        let dir = std::env::temp_dir().join(format!("cairn-recording-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("t.rrd");
+        {
+            let rec = rerun::RecordingStreamBuilder::new("cairn-test").save(&path).unwrap();
+            rec.log("world/map/points", &rerun::Points3D::new([[0.0, 0.0, 0.0]]))
+                .unwrap();
+            rec.log("world/map/points", &rerun::Points3D::new([[1.0, 0.0, 0.0]]))
+                .unwrap();
+            rec.log("mission/log", &rerun::TextLog::new("hello")).unwrap();
+            rec.flush_blocking().unwrap();
+        }
+        let found = entities(&path).unwrap();
+        assert!(found.get("world/map/points").is_some_and(|&n| n >= 1), "{found:?}");
+        assert!(found.contains_key("mission/log"), "{found:?}");
+        std::fs::write(&path, b"not a recording").unwrap();
+        assert!(matches!(entities(&path), Err(RecordingError::Decode { .. })));
+        assert!(matches!(
+            entities(&dir.join("none.rrd")),
+            Err(RecordingError::Open { .. })
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
