@@ -15,7 +15,7 @@ use cairn_geometry::Mesh;
 use cairn_geometry::convert::isometry_from_pose;
 use cairn_geometry::raster::{Image, OrthoView, Shape, render};
 use cairn_geometry::stats::percentile;
-use cairn_mission::cycle::{CYCLE_EVENT, StoneCycle};
+use cairn_mission::cycle::{self, CYCLE_EVENT, StoneCycle};
 use cairn_mission::journal::Journal;
 use cairn_mission::sequencer::MissionReport;
 use cairn_protocol::messages::{Design, PointCloud};
@@ -268,7 +268,7 @@ fn cycles(journal: &Journal) -> Result<Vec<StoneCycle>> {
         cycles.extend(
             page.iter()
                 .filter(|e| e.kind == CYCLE_EVENT)
-                .filter_map(|e| StoneCycle::from_detail(&e.detail)),
+                .filter_map(|e| cycle::from_detail(&e.detail)),
         );
         if page.len() < PAGE {
             break;

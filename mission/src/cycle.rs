@@ -6,44 +6,20 @@
 use std::time::{Duration, Instant};
 
 use cairn_protocol::messages::Pose;
-use serde::{Deserialize, Serialize};
 
 /// The journal's event kind for a [`StoneCycle`].
 pub const CYCLE_EVENT: &str = "cycle";
 
-/// One placement's figures.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct StoneCycle {
-    pub stone_id: String,
-    /// Every `plan_next` of this cycle (replans after refusals included), wall ms.
-    pub plan_ms: f64,
-    /// How many plans that was.
-    pub plans: u32,
-    /// Every `plan_grasp` and `plan_motion` of this cycle (alternatives tried included), wall ms.
-    pub grasp_ms: f64,
-    /// From the previous placement (or the build's start, or this stone's pick for one placed
-    /// straight from its scan) to this one journalled, site s.
-    pub cycle_site_s: f64,
-    /// The same on the wall clock, s.
-    pub cycle_wall_s: f64,
-    /// How far the refined pose lies from the planned one, m and degrees (0 when the
-    /// refinement was not taken).
-    pub settled_shift_m: f64,
-    pub settled_turn_deg: f64,
-    /// Whether the pose journalled is mapping's refinement (else the plan's).
-    pub refined: bool,
+pub use cairn_protocol::messages::StoneCycle;
+
+/// As journalled (JSON; a failure cannot happen for these fields, but is not hidden).
+pub fn to_detail(cycle: &StoneCycle) -> String {
+    serde_json::to_string(cycle).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
 }
 
-impl StoneCycle {
-    /// As journalled (JSON; a failure cannot happen for these fields, but is not hidden).
-    pub fn to_detail(&self) -> String {
-        serde_json::to_string(self).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"))
-    }
-
-    /// From a journalled detail; `None` for one that does not parse (another build's).
-    pub fn from_detail(detail: &str) -> Option<StoneCycle> {
-        serde_json::from_str(detail).ok()
-    }
+/// From a journalled detail; `None` for one that does not parse (another build's).
+pub fn from_detail(detail: &str) -> Option<StoneCycle> {
+    serde_json::from_str(detail).ok()
 }
 
 /// The running cycle's clocks and sums.
@@ -128,7 +104,7 @@ mod tests {
         assert!((cycle.cycle_site_s - 60.0).abs() < 1e-9);
         assert!((cycle.settled_shift_m - 0.03).abs() < 1e-9);
         assert!((cycle.settled_turn_deg - 10.0).abs() < 1e-6);
-        assert_eq!(StoneCycle::from_detail(&cycle.to_detail()), Some(cycle));
-        assert_eq!(StoneCycle::from_detail("refined 2 cm"), None);
+        assert_eq!(from_detail(&to_detail(&cycle)), Some(cycle));
+        assert_eq!(from_detail("refined 2 cm"), None);
     }
 }

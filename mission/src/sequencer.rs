@@ -1612,7 +1612,7 @@ impl<'a> Sequencer<'a> {
             c.put_placement(&placed)?;
             c.set_intent(now, &MissionIntent::Idle)?;
             c.event(now, "placed", Some(&stone), &refinement)?;
-            c.event(now, CYCLE_EVENT, Some(&stone), &cycle.to_detail())?;
+            c.event(now, CYCLE_EVENT, Some(&stone), &crate::cycle::to_detail(&cycle))?;
             Ok(())
         })?;
         self.cycle = CycleClock::start(now);
@@ -1623,6 +1623,10 @@ impl<'a> Sequencer<'a> {
         }
         self.count("placed");
         self.state.stones_placed += 1;
+        let key = self.node.keys().stone_cycle();
+        if let Err(e) = self.node.put(&key, "", cycle).await {
+            tracing::warn!("the placement's cycle not published: {e}");
+        }
         self.publish_as_built().await?;
         Ok(Ok(()))
     }

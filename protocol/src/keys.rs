@@ -400,6 +400,10 @@ impl SiteKeys {
     pub fn placed_stone(&self) -> String {
         self.key(&[ServiceName::Mission.as_str(), "placed"])
     }
+    /// What each placement took (`StoneCycle`), as it is journalled.
+    pub fn stone_cycle(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "cycle"])
+    }
 
     // --- simulator ground truth and scenario setup: tests and evaluation only -------------
 

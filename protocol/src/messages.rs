@@ -31,6 +31,7 @@ message! {
     StoneModel => "cairn.StoneModel/1",
     Design => "cairn.Design/1",
     AsBuilt => "cairn.AsBuilt/1",
+    StoneCycle => "cairn.StoneCycle/1",
     MissionState => "cairn.MissionState/1",
     OperatorCommand => "cairn.OperatorCommand/1",
     Alert => "cairn.Alert/1",
@@ -606,6 +607,32 @@ pub struct PlacedStone {
 #[cfg_attr(test, derive(proptest_derive::Arbitrary))]
 pub struct AsBuilt {
     pub placed: Vec<PlacedStone>,
+}
+
+/// What one placement took (`mission/cycle`, and journalled with it): the planning, the grasp
+/// and motion planning, the whole cycle in site time and on the wall clock, and how far the
+/// stone settled from its plan.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct StoneCycle {
+    pub stone_id: String,
+    /// Every `plan_next` of this cycle (replans after refusals included), wall ms.
+    pub plan_ms: f64,
+    /// How many plans that was.
+    pub plans: u32,
+    /// Every `plan_grasp` and `plan_motion` of this cycle (alternatives tried included), wall ms.
+    pub grasp_ms: f64,
+    /// From the previous placement (or the build's start, or this stone's pick for one placed
+    /// straight from its scan) to this one journalled, site s.
+    pub cycle_site_s: f64,
+    /// The same on the wall clock, s.
+    pub cycle_wall_s: f64,
+    /// How far the refined pose lies from the planned one, m and degrees (0 when the
+    /// refinement was not taken).
+    pub settled_shift_m: f64,
+    pub settled_turn_deg: f64,
+    /// Whether the pose journalled is mapping's refinement (else the plan's).
+    pub refined: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -84,6 +84,7 @@ wire_props! {
     stone_model: StoneModel,
     design: Design,
     as_built: AsBuilt,
+    stone_cycle: StoneCycle,
     mission_state: MissionState,
     operator_command: OperatorCommand,
     alert: Alert,

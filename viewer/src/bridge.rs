@@ -7,7 +7,7 @@ use cairn_geometry::wall::Wall;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
     Alert, AsBuilt, Design, ElevationGrid, JointState, MissionState, OperatorCommand, PointCloud, PoseEstimate,
-    Rejected, Severity, StoneDetections, StoneModel,
+    Rejected, Severity, StoneCycle, StoneDetections, StoneModel,
 };
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use cairn_site_config::params::ViewerStreamParams;
@@ -366,6 +366,23 @@ impl Bridge {
                     tracing::warn!("rerun refused a scalar: {e}");
                 }
                 Logged::At("mission/stones_placed".into())
+            }
+            s if s == StoneCycle::SCHEMA => {
+                // Time series, one point per placement at its time.
+                let m = self.decode_at::<StoneCycle>(bytes)?;
+                let c = m.body;
+                for (path, value) in [
+                    ("mission/cycle/plan_ms", c.plan_ms),
+                    ("mission/cycle/grasp_ms", c.grasp_ms),
+                    ("mission/cycle/cycle_site_s", c.cycle_site_s),
+                    ("mission/cycle/cycle_wall_s", c.cycle_wall_s),
+                    ("mission/cycle/placement_error_m", c.settled_shift_m),
+                ] {
+                    if let Err(e) = self.rec.log(path, &rerun::Scalars::new([value])) {
+                        tracing::warn!(%path, "rerun refused a scalar: {e}");
+                    }
+                }
+                Logged::At("mission/cycle".into())
             }
             s if s == StoneModel::SCHEMA && key == self.keys.placed_stone() => {
                 let m = self.decode_at::<StoneModel>(bytes)?;
