@@ -1663,7 +1663,16 @@ impl<'a> Sequencer<'a> {
         )
         .await;
         self.cycle.planned(started.elapsed());
-        reply.map(|reply| reply.body)
+        let reply = reply.map(|reply| reply.body)?;
+        // For watchers (the viewer draws it); the journal keeps what was done, not each plan.
+        if let Err(e) = self
+            .node
+            .put(&self.node.keys().mission_plan(), "world", reply.clone())
+            .await
+        {
+            tracing::warn!("the plan not published: {e}");
+        }
+        Ok(reply)
     }
 
     /// `model` where it hangs in the jaws now (from the joints, with the same kinematics as the

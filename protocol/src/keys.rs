@@ -400,6 +400,10 @@ impl SiteKeys {
     pub fn placed_stone(&self) -> String {
         self.key(&[ServiceName::Mission.as_str(), "placed"])
     }
+    /// The wall planner's plan the mission is acting on (`PlanNextReply`), for watchers.
+    pub fn mission_plan(&self) -> String {
+        self.key(&[ServiceName::Mission.as_str(), "plan"])
+    }
     /// What each placement took (`StoneCycle`), as it is journalled.
     pub fn stone_cycle(&self) -> String {
         self.key(&[ServiceName::Mission.as_str(), "cycle"])

@@ -725,10 +725,19 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     assert!(recording.len() > 100_000, "run.rrd holds {} bytes", recording.len());
     // Read back: the map, the machine, the design and every placed stone are in it.
     let entities = cairn_viewer::recording::entities(&out.join("run.rrd"))?;
-    let mut expected: Vec<String> = ["world/map/points", "world/excavator/links", "world/wall/design"]
-        .map(String::from)
-        .to_vec();
+    let mut expected: Vec<String> = [
+        "world/map/points",
+        "world/excavator/links",
+        "world/excavator/gripper_path",
+        "world/plan/trajectory",
+        "world/wall/design",
+    ]
+    .map(String::from)
+    .to_vec();
     expected.extend(placed.iter().map(|stone| format!("world/wall/placed/{stone}")));
+    if !placed.is_empty() {
+        expected.extend(["world/plan/best".to_string(), "mission/cycle/plan_ms".to_string()]);
+    }
     for entity in &expected {
         assert!(entities.contains_key(entity), "run.rrd has no {entity}: {entities:?}");
     }

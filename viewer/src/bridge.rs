@@ -6,9 +6,10 @@ use cairn_geometry::kinematics::{Joints, MachineModel};
 use cairn_geometry::wall::Wall;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::{
-    Alert, AsBuilt, Design, ElevationGrid, JointState, MissionState, OperatorCommand, PointCloud, PoseEstimate,
-    Rejected, Severity, StoneCycle, StoneDetections, StoneModel,
+    Alert, AsBuilt, Design, ElevationGrid, JointState, JointTrajectory, MissionState, OperatorCommand, PointCloud,
+    PoseEstimate, Rejected, Severity, StoneCycle, StoneDetections, StoneModel,
 };
+use cairn_protocol::wall_plan::PlanNextReply;
 use cairn_protocol::{DecodeError, Message, SiteKeys, Stamped, decode};
 use cairn_site_config::params::ViewerStreamParams;
 use rerun::RecordingStream;
@@ -38,7 +39,20 @@ pub struct Bridge {
     world_from_cabin: Option<nalgebra::Isometry3<f64>>,
     /// The mission's design as last drawn: placed stones are coloured by their offset from it.
     design: Option<(Design, Wall)>,
+    /// Each stone's mesh from the models seen (at most `MAX_MESHES`), to draw plans with.
+    meshes: std::collections::HashMap<String, cairn_protocol::messages::DecodedMesh>,
+    /// The trajectory last drawn: the sequencer streams the running one again and again.
+    last_trajectory: Option<u64>,
+    /// The gripper's path as executed, newest last (at most `TRACE_POINTS`).
+    trace: std::collections::VecDeque<[f32; 3]>,
 }
+
+/// Stone meshes kept for drawing plans: a site's inventory, with room to spare.
+const MAX_MESHES: usize = 2_000;
+/// Points of the gripper's executed path kept and drawn (at the pose period, 10 Hz: 30 s).
+const TRACE_POINTS: usize = 300;
+/// How often the executed path is drawn again, site s (it is the same path, one more point).
+const TRACE_PERIOD_S: f64 = 1.0;
 
 /// Keeps at most one message per period on each entity path, by the messages' site time.
 #[derive(Debug, Default)]
@@ -81,7 +95,121 @@ impl Bridge {
             joints: [f64::NAN; 6],
             world_from_cabin: None,
             design: None,
+            meshes: std::collections::HashMap::new(),
+            last_trajectory: None,
+            trace: std::collections::VecDeque::new(),
         }
+    }
+
+    fn remember_mesh(&mut self, stone_id: &str, mesh: &cairn_protocol::messages::DecodedMesh) {
+        if self.meshes.len() < MAX_MESHES || self.meshes.contains_key(stone_id) {
+            self.meshes.insert(stone_id.to_string(), mesh.clone());
+        }
+    }
+
+    /// The wall planner's plan as the mission took it (`world/plan/best`: the stone's mesh at
+    /// its planned pose, when the viewer has seen its model; `world/plan/alternatives`: where
+    /// each alternative would go, ranked and labelled).
+    fn log_plan(&mut self, plan: &PlanNextReply) -> Logged {
+        const BEST: &str = "world/plan/best";
+        const ALTERNATIVES: &str = "world/plan/alternatives";
+        let pose = plan.best.world_from_stone;
+        let transform = rerun::Transform3D::from_translation_rotation(
+            pose.translation.map(|v| v as f32),
+            rerun::Quaternion::from_xyzw(pose.rotation_xyzw.map(|v| v as f32)),
+        );
+        let best = match self.meshes.get(&plan.best.stone_id) {
+            Some((vertices, triangles)) => self.rec.log(
+                BEST,
+                &rerun::Mesh3D::new(vertices.clone())
+                    .with_triangle_indices(triangles.clone())
+                    .with_albedo_factor(rerun::Rgba32::from_unmultiplied_rgba(120, 200, 255, 140)),
+            ),
+            None => self.rec.log(BEST, &rerun::Clear::flat()),
+        };
+        let centres: Vec<[f32; 3]> = plan
+            .alternatives
+            .iter()
+            .map(|a| a.world_from_stone.translation.map(|v| v as f32))
+            .collect();
+        let labels: Vec<String> = plan
+            .alternatives
+            .iter()
+            .enumerate()
+            .map(|(k, a)| format!("{}: {} ({:.2})", k + 1, a.stone_id, a.score.total))
+            .collect();
+        for result in [
+            best,
+            self.rec.log(BEST, &transform),
+            self.rec.log(
+                ALTERNATIVES,
+                &rerun::Points3D::new(centres).with_labels(labels).with_radii([0.05]),
+            ),
+        ] {
+            if let Err(e) = result {
+                tracing::warn!("rerun refused the plan: {e}");
+            }
+        }
+        let text = format!(
+            "plan: {} (score {:.2}), {} alternatives, {} stones refused",
+            plan.best.stone_id,
+            plan.best.score.total,
+            plan.alternatives.len(),
+            plan.refused.len()
+        );
+        self.text("mission/log", text, rerun::TextLogLevel::INFO.into());
+        Logged::At(BEST.to_string())
+    }
+
+    /// The gripper's path of a commanded trajectory (`world/plan/trajectory`), once per
+    /// trajectory, by forward kinematics from the joints as they are (for any joint it leaves
+    /// out) and mapping's cabin pose.
+    fn log_trajectory(&mut self, trajectory: &JointTrajectory) -> Result<Logged, DecodeError> {
+        const PATH: &str = "world/plan/trajectory";
+        if self.last_trajectory == Some(trajectory.trajectory_id) {
+            return Ok(Logged::Decimated);
+        }
+        let (Some(world_from_cabin), true) = (self.world_from_cabin, self.joints.iter().all(|v| v.is_finite())) else {
+            return Ok(Logged::Skipped);
+        };
+        let mut joints = self.joints;
+        let mut path: Vec<[f32; 3]> = Vec::with_capacity(trajectory.points.len() + 1);
+        let chassis = self
+            .machine
+            .world_from_chassis(&world_from_cabin, Joints::from_array(joints).cabin_yaw);
+        let gripper_at = |joints: &[f64; 6]| -> [f32; 3] {
+            let poses = self.machine.forward(&chassis, &Joints::from_array(*joints));
+            poses.world_from_gripper.translation.vector.cast::<f32>().into()
+        };
+        path.push(gripper_at(&joints));
+        for point in &trajectory.points {
+            if point.positions.len() != trajectory.joint_names.len() {
+                return Err(DecodeError::Invalid {
+                    schema: JointTrajectory::SCHEMA,
+                    detail: format!(
+                        "a point has {} positions for {} joints",
+                        point.positions.len(),
+                        trajectory.joint_names.len()
+                    ),
+                });
+            }
+            for (name, &value) in trajectory.joint_names.iter().zip(&point.positions) {
+                if let Some(i) = Joints::index(name) {
+                    joints[i] = value;
+                }
+            }
+            path.push(gripper_at(&joints));
+        }
+        if let Err(e) = self.rec.log(
+            PATH,
+            &rerun::LineStrips3D::new([path])
+                .with_radii([0.02])
+                .with_colors([rerun::Color::from_rgb(255, 200, 60)]),
+        ) {
+            tracing::warn!(path = PATH, "rerun refused lines: {e}");
+        }
+        self.last_trajectory = Some(trajectory.trajectory_id);
+        Ok(Logged::At(PATH.to_string()))
     }
 
     /// The design's envelope as lines (`world/wall/design`), when it is new or changed.
@@ -294,6 +422,25 @@ impl Bridge {
                 }
                 let p = m.body.world_from_frame;
                 let t = p.translation.map(|v| v as f32);
+                if path == "world/excavator/gripper" {
+                    // The path as executed, beside the planned one.
+                    if self.trace.len() == TRACE_POINTS {
+                        self.trace.pop_front();
+                    }
+                    self.trace.push_back(t);
+                    let strip: Vec<[f32; 3]> = self.trace.iter().copied().collect();
+                    let due = self
+                        .decimator
+                        .due("world/excavator/gripper_path", m.stamp_ns, TRACE_PERIOD_S);
+                    if due
+                        && let Err(e) = self.rec.log(
+                            "world/excavator/gripper_path",
+                            &rerun::LineStrips3D::new([strip]).with_radii([0.01]),
+                        )
+                    {
+                        tracing::warn!("rerun refused the gripper's path: {e}");
+                    }
+                }
                 let q = p.rotation_xyzw.map(|v| v as f32);
                 let transform = rerun::Transform3D::from_translation_rotation(t, rerun::Quaternion::from_xyzw(q));
                 if let Err(e) = self.rec.log(path, &transform) {
@@ -367,6 +514,20 @@ impl Bridge {
                 }
                 Logged::At("mission/stones_placed".into())
             }
+            s if s == PlanNextReply::SCHEMA => {
+                if key != self.keys.mission_plan() {
+                    return Ok(Logged::Skipped);
+                }
+                let m = self.decode_at::<PlanNextReply>(bytes)?;
+                self.log_plan(&m.body)
+            }
+            s if s == JointTrajectory::SCHEMA => {
+                if key != self.keys.cmd_trajectory() {
+                    return Ok(Logged::Skipped);
+                }
+                let m = self.decode_at::<JointTrajectory>(bytes)?;
+                self.log_trajectory(&m.body)?
+            }
             s if s == StoneCycle::SCHEMA => {
                 // Time series, one point per placement at its time.
                 let m = self.decode_at::<StoneCycle>(bytes)?;
@@ -395,6 +556,7 @@ impl Bridge {
                     schema: StoneModel::SCHEMA,
                     detail: e.to_string(),
                 })?;
+                self.remember_mesh(&m.body.stone_id, &(vertices.clone(), triangles.clone()));
                 let mesh = rerun::Mesh3D::new(vertices).with_triangle_indices(triangles);
                 if let Err(e) = self.rec.log(path.as_str(), &mesh) {
                     tracing::warn!(%path, "rerun refused a mesh: {e}");
@@ -611,6 +773,89 @@ mod tests {
         let bytes = encode(&Stamped::new(0, 30_000_000_000, "world", "mapping@t", ragged)).unwrap();
         let error = b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap_err();
         assert!(error.to_string().contains("3 × 3 cells but 6 heights"), "{error}");
+    }
+
+    /// The plan the mission took, drawn with the stone's mesh once its model was seen; each
+    /// commanded trajectory's gripper path drawn once, after the machine is known; a
+    /// trajectory whose points do not match its joints is refused.
+    #[test]
+    fn plans_and_trajectories_are_drawn() {
+        use cairn_protocol::messages::TrajectoryPoint;
+        use cairn_protocol::wall_plan::{Placement, ScoreParts, StageTimings};
+        let (mut b, _storage) = bridge();
+        let keys = b.keys.clone();
+        let placement = |stone: &str| Placement {
+            stone_id: stone.into(),
+            world_from_stone: Pose::IDENTITY,
+            score: ScoreParts::default(),
+            settle_displacement: 0.0,
+        };
+        let plan = PlanNextReply {
+            best: placement("stone-2"),
+            alternatives: vec![placement("stone-3"), placement("stone-4")],
+            refused: vec![],
+            timings: StageTimings::default(),
+            counts: [10, 5, 2],
+        };
+        let plan = encode(&Stamped::new(1, 5, "world", "mission@local", plan)).unwrap();
+        assert_eq!(
+            b.log(&keys.mission_plan(), PlanNextReply::SCHEMA, &plan).unwrap(),
+            Logged::At("world/plan/best".into())
+        );
+        // Only the mission's plan is drawn.
+        assert_eq!(
+            b.log(&keys.all(), PlanNextReply::SCHEMA, &plan).unwrap(),
+            Logged::Skipped
+        );
+
+        let trajectory = |id: u64, positions: Vec<f64>| {
+            let t = JointTrajectory {
+                trajectory_id: id,
+                joint_names: vec!["boom".into(), "stick".into()],
+                points: vec![TrajectoryPoint {
+                    time_from_start: 2.0,
+                    positions,
+                    velocities: vec![],
+                }],
+            };
+            encode(&Stamped::new(id, 6, "", "mission@local", t)).unwrap()
+        };
+        let key = keys.cmd_trajectory();
+        assert_eq!(
+            b.log(&key, JointTrajectory::SCHEMA, &trajectory(1, vec![0.5, -1.0]))
+                .unwrap(),
+            Logged::Skipped,
+            "no machine yet"
+        );
+        let pose = PoseEstimate {
+            world_from_frame: Pose::IDENTITY,
+            std_dev: [0.01; 6],
+        };
+        let pose = encode(&Stamped::new(0, 1, "cabin", "mapping@t", pose)).unwrap();
+        b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &pose).unwrap();
+        let state = JointState {
+            names: Joints::NAMES.iter().map(|n| n.to_string()).collect(),
+            positions: vec![0.0, 0.4, -1.2, -0.9, 0.0, 0.3],
+            velocities: vec![],
+            efforts: vec![],
+        };
+        let state = encode(&Stamped::new(0, 2, "", "sim@t", state)).unwrap();
+        b.log(&keys.joint_states(), JointState::SCHEMA, &state).unwrap();
+        assert_eq!(
+            b.log(&key, JointTrajectory::SCHEMA, &trajectory(1, vec![0.5, -1.0]))
+                .unwrap(),
+            Logged::At("world/plan/trajectory".into())
+        );
+        assert_eq!(
+            b.log(&key, JointTrajectory::SCHEMA, &trajectory(1, vec![0.5, -1.0]))
+                .unwrap(),
+            Logged::Decimated,
+            "streamed again, drawn once"
+        );
+        let error = b
+            .log(&key, JointTrajectory::SCHEMA, &trajectory(2, vec![0.5]))
+            .unwrap_err();
+        assert!(error.to_string().contains("1 positions for 2 joints"), "{error}");
     }
 
     #[test]
