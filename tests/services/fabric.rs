@@ -52,22 +52,7 @@ async fn every_service_of_localhost_comes_up_and_status_lists_it() -> Result<()>
     // router's admin space tells (the twin's own declarations show that it can tell).
     let _ = stop_watching.send(());
     let declared = declarations.await??;
-    assert_eq!(
-        declared.touching_the_twins_truth(&site.keys),
-        Vec::<String>::new(),
-        "{declared:#?}"
-    );
-    assert!(
-        declared
-            .published
-            .get(&ServiceName::Sim)
-            .is_some_and(|k| k.contains(&site.keys.truth_machine()))
-            && declared
-                .subscribed
-                .get(&ServiceName::Sim)
-                .is_some_and(|k| k.contains(&site.keys.sim_scenario())),
-        "the admin space did not show the twin's truth and scenario keys: {declared:#?}"
-    );
+    crate::harness::assert_keep_off_the_twins_truth(&declared, &site.keys);
     for service in &services {
         assert!(
             declared.seen.contains(service),

@@ -400,6 +400,28 @@ impl Declarations {
     }
 }
 
+/// Fails unless the services kept off the twin's truth and scenario while the admin space
+/// showed the twin's own declarations of them (so that an empty admin space fails too).
+pub fn assert_keep_off_the_twins_truth(declared: &Declarations, keys: &SiteKeys) {
+    assert_eq!(
+        declared.touching_the_twins_truth(keys),
+        Vec::<String>::new(),
+        "{declared:#?}"
+    );
+    let sim = ServiceName::Sim;
+    assert!(
+        declared
+            .published
+            .get(&sim)
+            .is_some_and(|k| k.contains(&keys.truth_machine()))
+            && declared
+                .subscribed
+                .get(&sim)
+                .is_some_and(|k| k.contains(&keys.sim_scenario())),
+        "the admin space did not show the twin's truth and scenario keys: {declared:#?}"
+    );
+}
+
 /// Reads the router's admin space every second until `stop`, gathering what each service
 /// declares (services known by their liveliness tokens, a restarted one under each of its
 /// sessions).

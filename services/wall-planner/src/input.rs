@@ -395,21 +395,25 @@ pub fn decode(
     Ok((placed, candidates))
 }
 
+/// Models for the crate's tests.
 #[cfg(test)]
-mod tests {
-    use super::*;
+pub(crate) mod fixtures {
     use cairn_geometry::mesh::cuboid;
     use cairn_protocol::F32x3Blob;
-    use cairn_protocol::messages::{MassProperties, StoneEdge, StoneFace, TriangleMesh};
+    use cairn_protocol::messages::{MassProperties, StoneEdge, StoneFace, StoneModel};
+    use nalgebra::Vector3;
 
-    fn boulder(id: &str) -> StoneModel {
-        let mesh = cuboid(Vector3::new(0.4, 0.3, 0.2));
+    /// A box of `half` extents, 2700 kg/m³, with its +x face, its underside and the edge
+    /// between them, one convex part.
+    pub(crate) fn block(id: &str, half: [f64; 3]) -> StoneModel {
+        let mesh = cuboid(Vector3::from(half));
+        let volume = 8.0 * half[0] * half[1] * half[2];
         StoneModel {
             stone_id: id.into(),
             mesh: mesh.to_wire(),
             mass: MassProperties {
-                volume: 0.192,
-                mass: 518.0,
+                volume,
+                mass: 2700.0 * volume,
                 density: 2700.0,
                 centre_of_mass: [0.0; 3],
                 inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
@@ -420,21 +424,21 @@ mod tests {
             faces: vec![
                 StoneFace {
                     normal: [1.0, 0.0, 0.0],
-                    centroid: [0.4, 0.0, 0.0],
-                    area: 0.24,
+                    centroid: [half[0], 0.0, 0.0],
+                    area: 4.0 * half[1] * half[2],
                     triangles: vec![],
                 },
                 StoneFace {
                     normal: [0.0, 0.0, -1.0],
-                    centroid: [0.0, 0.0, -0.2],
-                    area: 0.48,
+                    centroid: [0.0, 0.0, -half[2]],
+                    area: 4.0 * half[0] * half[1],
                     triangles: vec![],
                 },
             ],
             edges: vec![StoneEdge {
                 faces: [0, 1],
-                midpoint: [0.4, 0.0, -0.2],
-                length: 0.6,
+                midpoint: [half[0], 0.0, -half[2]],
+                length: 2.0 * half[1],
                 bend: std::f64::consts::FRAC_PI_2,
                 descriptor: vec![1.0; 33],
             }],
@@ -447,6 +451,16 @@ mod tests {
             )],
             provenance: None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cairn_protocol::messages::TriangleMesh;
+
+    fn boulder(id: &str) -> StoneModel {
+        fixtures::block(id, [0.4, 0.3, 0.2])
     }
 
     #[test]

@@ -170,53 +170,14 @@ mod tests {
     use super::*;
     use crate::design::straight_wall;
     use cairn_geometry::convert::pose_from_isometry;
-    use cairn_geometry::mesh::cuboid;
-    use cairn_protocol::F32x3Blob;
-    use cairn_protocol::messages::{MassProperties, PointCloud, StoneEdge, StoneFace, StoneModel};
+    use cairn_protocol::messages::PointCloud;
     use cairn_protocol::wall_plan::{BuiltStone, Ground};
     use nalgebra::{Translation3, Vector3};
 
-    /// A box of `half` extents, 2700 kg/m³, resting at `at` (its centre).
+    /// A box of `half` extents resting at `at` (its centre).
     fn block(id: &str, half: [f64; 3], at: [f64; 3]) -> BuiltStone {
-        let mesh = cuboid(Vector3::from(half));
-        let volume = 8.0 * half[0] * half[1] * half[2];
-        let model = StoneModel {
-            stone_id: id.into(),
-            mesh: mesh.to_wire(),
-            mass: MassProperties {
-                volume,
-                mass: 2700.0 * volume,
-                density: 2700.0,
-                centre_of_mass: [0.0; 3],
-                inertia: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
-                mass_std_dev: 0.0,
-            },
-            world_from_stone: None,
-            gripper_from_stone: None,
-            faces: vec![StoneFace {
-                normal: [0.0, 0.0, -1.0],
-                centroid: [0.0, 0.0, -half[2]],
-                area: 4.0 * half[0] * half[1],
-                triangles: vec![],
-            }],
-            edges: vec![StoneEdge {
-                faces: [0, 0],
-                midpoint: [half[0], 0.0, -half[2]],
-                length: 2.0 * half[1],
-                bend: std::f64::consts::FRAC_PI_2,
-                descriptor: vec![1.0; 33],
-            }],
-            convex_parts: vec![F32x3Blob::from_slice(
-                &mesh
-                    .vertices
-                    .iter()
-                    .map(|v| [v.x as f32, v.y as f32, v.z as f32])
-                    .collect::<Vec<_>>(),
-            )],
-            provenance: None,
-        };
         BuiltStone {
-            model,
+            model: crate::input::fixtures::block(id, half),
             world_from_stone: pose_from_isometry(&Isometry3::from(Translation3::from(Vector3::from(at)))),
         }
     }
