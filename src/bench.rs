@@ -118,7 +118,7 @@ async fn lockstep_run(site: &SiteConfig, stones: u32) -> Result<LockstepRun> {
     site.sim.speed = 0.0;
     match &mut site.inventory {
         InventoryConfig::Simulated { count, .. } => *count = stones,
-        InventoryConfig::Meshes { .. } => bail!("the up suite needs a site with simulated stones"),
+        _ => bail!("the up suite needs a site with generated stones (inventory.source = \"simulated\")"),
     }
     site.viewer = ViewerConfig::Serve {
         bind: "127.0.0.1".into(),

@@ -15,10 +15,77 @@ use cairn_mission::sequencer::{MissionReport, Sequencer};
 use cairn_mission::survey::MapFeed;
 use cairn_protocol::ServiceName;
 use cairn_protocol::messages::{Design, PointCloud};
-use cairn_site_config::{SiteConfig, ViewerConfig};
+use cairn_site_config::{InventoryConfig, MeshUnits, SiteConfig, ViewerConfig};
 
 use crate::report::{self, RunTimes};
 use crate::up;
+
+/// The demo's stones, from the command line, over the site's `[inventory]`.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct StoneArgs {
+    /// How many stones the twin generates (overrides inventory.count).
+    #[arg(long, conflicts_with = "stones_from")]
+    pub stones: Option<u32>,
+    /// The seed the twin's stones, where they lie and the terrain follow from (overrides
+    /// inventory.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// A folder of stone meshes (OBJ/PLY, one closed stone each, named by its file) that the
+    /// twin lays out in its stock area as its stones, instead of generating them.
+    #[arg(long, value_name = "DIR")]
+    pub stones_from: Option<PathBuf>,
+    /// The length unit of the --stones-from files: m, cm or mm (default m).
+    #[arg(long, requires = "stones_from")]
+    pub units: Option<MeshUnits>,
+}
+
+impl StoneArgs {
+    /// The site with these stones, validated again; a folder's files are read here, so that
+    /// every file that is not a stone is named with its reason before anything starts.
+    pub fn apply(&self, site: SiteConfig) -> Result<SiteConfig> {
+        let mut site = site;
+        if let Some(folder) = &self.stones_from {
+            let folder = std::path::absolute(folder).with_context(|| format!("cannot find {}", folder.display()))?;
+            let seed = match &site.inventory {
+                InventoryConfig::Simulated { seed, .. } | InventoryConfig::SimulatedMeshes { seed, .. } => *seed,
+                InventoryConfig::Meshes { .. } => 0,
+            };
+            site.inventory = InventoryConfig::SimulatedMeshes {
+                folder,
+                units: self.units.unwrap_or_default(),
+                seed,
+                density: site.inventory.density(),
+                density_std_dev: site.inventory.density_std_dev(),
+            };
+        }
+        match &mut site.inventory {
+            InventoryConfig::Simulated { count, seed, .. } => {
+                *count = self.stones.unwrap_or(*count);
+                *seed = self.seed.unwrap_or(*seed);
+            }
+            InventoryConfig::SimulatedMeshes { seed, .. } => *seed = self.seed.unwrap_or(*seed),
+            InventoryConfig::Meshes { .. } => {
+                anyhow::ensure!(
+                    self.stones.is_none() && self.seed.is_none(),
+                    "--stones and --seed need a twin's inventory; this site's is a real scanner's (inventory.source = \"meshes\")"
+                );
+            }
+        }
+        let site = site.validated("the site with the command line's stones")?;
+        if let InventoryConfig::SimulatedMeshes {
+            folder, units, seed, ..
+        } = &site.inventory
+        {
+            let rock = cairn_sim::stones::Rock {
+                density: site.inventory.density(),
+                density_std_dev: site.inventory.density_std_dev(),
+            };
+            let stones = cairn_sim::stones::from_files(&site.resolve(folder), *units, *seed, rock)?;
+            println!("{} stones from {}", stones.len(), site.resolve(folder).display());
+        }
+        Ok(site)
+    }
+}
 
 pub async fn run(site: SiteConfig, port: Option<u16>, out: &Path, journal: PathBuf) -> Result<()> {
     let started = Instant::now();

@@ -102,6 +102,8 @@ enum Command {
         /// The mission's journal (SQLite); an existing one is resumed (default: OUT/journal.sqlite).
         #[arg(long)]
         journal: Option<PathBuf>,
+        #[command(flatten)]
+        stones: demo::StoneArgs,
     },
     /// The viewer service with its sink from the command line (else the site's `[viewer]`):
     /// logs the site to rerun. `--list FILE.rrd` reads a recording back instead: its entities.
@@ -250,7 +252,12 @@ async fn run(cli: Cli) -> Result<()> {
             serve(site, service, machine.as_deref()).await
         }
         Command::Up { loopback } => up::run(loopback.load()?, loopback.port).await,
-        Command::Demo { loopback, out, journal } => {
+        Command::Demo {
+            loopback,
+            out,
+            journal,
+            stones,
+        } => {
             let out = out.unwrap_or_else(|| {
                 let started = std::time::SystemTime::now()
                     .duration_since(std::time::UNIX_EPOCH)
@@ -258,7 +265,8 @@ async fn run(cli: Cli) -> Result<()> {
                 PathBuf::from(format!("cairn-demo/run-{started}"))
             });
             let journal = journal.unwrap_or_else(|| out.join("journal.sqlite"));
-            demo::run(loopback.load()?, loopback.port, &out, journal).await
+            let site = stones.apply(loopback.load()?)?;
+            demo::run(site, loopback.port, &out, journal).await
         }
         Command::View {
             site,

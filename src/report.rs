@@ -231,7 +231,12 @@ pub fn write(
         stopped_message: mission.stopped.message.clone(),
         stones_available: match &site.inventory {
             InventoryConfig::Simulated { count, .. } => Some(*count),
-            _ => None,
+            InventoryConfig::SimulatedMeshes { folder, .. } => {
+                cairn_geometry::mesh_io::mesh_files(&site.resolve(folder))
+                    .ok()
+                    .map(|files| files.len() as u32)
+            }
+            InventoryConfig::Meshes { .. } => None,
         },
         stones_scanned: mission.stones_scanned,
         stones_placed: mission.stones_placed,

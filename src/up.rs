@@ -61,7 +61,9 @@ fn absolutize(site: &mut SiteConfig) {
     if let DesignConfig::Mesh { path } = &mut site.design {
         *path = site.base_dir.join(&*path);
     }
-    if let InventoryConfig::Meshes { folder, .. } = &mut site.inventory {
+    if let InventoryConfig::Meshes { folder, .. } | InventoryConfig::SimulatedMeshes { folder, .. } =
+        &mut site.inventory
+    {
         *folder = site.base_dir.join(&*folder);
     }
 }

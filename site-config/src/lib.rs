@@ -93,12 +93,18 @@ impl SiteConfig {
             message: e.to_string(),
         })?;
         site.base_dir = base_dir.to_path_buf();
-        let problems = validate::check(&site);
+        site.validated(file)
+    }
+
+    /// The site checked again after a change (the command line's overrides); `what` names it
+    /// in errors.
+    pub fn validated(self, what: &str) -> Result<Self, SiteError> {
+        let problems = validate::check(&self);
         if problems.is_empty() {
-            Ok(site)
+            Ok(self)
         } else {
             Err(SiteError::Invalid {
-                file: file.to_string(),
+                file: what.to_string(),
                 problems,
             })
         }

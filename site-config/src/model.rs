@@ -207,9 +207,32 @@ pub enum InventoryConfig {
         #[serde(default = "default_density_std_dev")]
         density_std_dev: f64,
     },
+    /// Stone meshes (OBJ or PLY files, one stone each) that the simulator spreads over its
+    /// stock area as its stones, to try one's own scanned stones in the twin; the mission scans
+    /// them as any other. Each stone is named after its file.
+    SimulatedMeshes {
+        /// The folder, relative to the site file.
+        folder: PathBuf,
+        /// The files' length unit: "m" (default), "cm" or "mm".
+        #[serde(default)]
+        units: MeshUnits,
+        /// Where the stones lie, their drawn densities and the terrain follow from it (default 0).
+        #[serde(default)]
+        seed: u64,
+        /// The rock's density, kg/m³ (default 2700): scanning's masses follow from it, and the
+        /// simulator draws each stone's true density around it.
+        #[serde(default = "default_density")]
+        density: f64,
+        /// Its 1-σ spread from stone to stone, kg/m³ (default 100).
+        #[serde(default = "default_density_std_dev")]
+        density_std_dev: f64,
+    },
     /// Stone meshes (OBJ or PLY) from a real scanner, in a folder relative to the site file.
     Meshes {
         folder: PathBuf,
+        /// The files' length unit: "m" (default), "cm" or "mm".
+        #[serde(default)]
+        units: MeshUnits,
         /// The rock's density, kg/m³ (default 2700).
         #[serde(default = "default_density")]
         density: f64,
@@ -217,6 +240,59 @@ pub enum InventoryConfig {
         #[serde(default = "default_density_std_dev")]
         density_std_dev: f64,
     },
+}
+
+/// The length unit of a mesh file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum MeshUnits {
+    #[default]
+    #[serde(rename = "m")]
+    Metres,
+    #[serde(rename = "cm")]
+    Centimetres,
+    #[serde(rename = "mm")]
+    Millimetres,
+}
+
+impl MeshUnits {
+    pub const ALL: [MeshUnits; 3] = [MeshUnits::Metres, MeshUnits::Centimetres, MeshUnits::Millimetres];
+
+    /// Metres per unit.
+    pub fn metres(self) -> f64 {
+        match self {
+            MeshUnits::Metres => 1.0,
+            MeshUnits::Centimetres => 0.01,
+            MeshUnits::Millimetres => 0.001,
+        }
+    }
+
+    /// As the site file and the command line spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            MeshUnits::Metres => "m",
+            MeshUnits::Centimetres => "cm",
+            MeshUnits::Millimetres => "mm",
+        }
+    }
+
+    pub fn long_name(self) -> &'static str {
+        match self {
+            MeshUnits::Metres => "metres",
+            MeshUnits::Centimetres => "centimetres",
+            MeshUnits::Millimetres => "millimetres",
+        }
+    }
+}
+
+impl std::str::FromStr for MeshUnits {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<MeshUnits, String> {
+        MeshUnits::ALL
+            .into_iter()
+            .find(|u| u.name() == s)
+            .ok_or_else(|| format!("unknown units {s:?}: m, cm or mm"))
+    }
 }
 
 fn default_density() -> f64 {
@@ -231,16 +307,18 @@ impl InventoryConfig {
     /// The rock's nominal density, kg/m³.
     pub fn density(&self) -> f64 {
         match self {
-            InventoryConfig::Simulated { density, .. } | InventoryConfig::Meshes { density, .. } => *density,
+            InventoryConfig::Simulated { density, .. }
+            | InventoryConfig::SimulatedMeshes { density, .. }
+            | InventoryConfig::Meshes { density, .. } => *density,
         }
     }
 
     /// The 1-σ spread of the density from stone to stone, kg/m³.
     pub fn density_std_dev(&self) -> f64 {
         match self {
-            InventoryConfig::Simulated { density_std_dev, .. } | InventoryConfig::Meshes { density_std_dev, .. } => {
-                *density_std_dev
-            }
+            InventoryConfig::Simulated { density_std_dev, .. }
+            | InventoryConfig::SimulatedMeshes { density_std_dev, .. }
+            | InventoryConfig::Meshes { density_std_dev, .. } => *density_std_dev,
         }
     }
 }

@@ -35,7 +35,7 @@ fn the_example_inventories_fit_their_stock_areas() {
         let site = SiteConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("sites").join(file)).unwrap();
         match site.inventory {
             crate::InventoryConfig::Simulated { count: c, .. } => assert_eq!(c, count, "{file}"),
-            crate::InventoryConfig::Meshes { .. } => panic!("{file} is not simulated"),
+            other => panic!("{file} is not generated: {other:?}"),
         }
     }
 }

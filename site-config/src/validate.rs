@@ -244,7 +244,7 @@ fn check_inventory(site: &SiteConfig, p: &mut Problems) {
                 p.add("inventory.count", format!("must be 1..=10000 stones, found {count}"));
             }
         }
-        InventoryConfig::Meshes { folder, .. } => {
+        InventoryConfig::Meshes { folder, .. } | InventoryConfig::SimulatedMeshes { folder, .. } => {
             let full = site.resolve(folder);
             if !full.is_dir() {
                 p.add("inventory.folder", format!("folder {} does not exist", full.display()));

@@ -44,7 +44,7 @@ fn mesh_of(truth: &StoneTruth) -> Mesh {
 async fn truth_now(site: &TestSite, session: &zenoh::Session) -> Result<(BTreeMap<String, StoneTruth>, MachineTruth)> {
     let count = match &site.config.inventory {
         cairn_site_config::InventoryConfig::Simulated { count, .. } => *count as usize,
-        cairn_site_config::InventoryConfig::Meshes { .. } => unreachable!(),
+        _ => unreachable!("the tests' sites generate their stones"),
     };
     let truth_sub = subscribe(session, site.keys.truth_stones_all()).await?;
     let mut stones: BTreeMap<String, StoneTruth> = BTreeMap::new();
@@ -1097,11 +1097,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     // The mission, like every service but the twin, kept off the twin's truth and scenario.
     let _ = stop_watching.send(());
     let declared = declarations.await??;
-    assert_eq!(
-        declared.touching_the_twins_truth(&site.keys),
-        Vec::<String>::new(),
-        "{declared:#?}"
-    );
+    crate::harness::assert_keep_off_the_twins_truth(&declared, &site.keys);
     assert!(
         declared
             .subscribed

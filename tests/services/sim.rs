@@ -408,3 +408,78 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
     );
     Ok(())
 }
+
+/// Stones from a folder of meshes (millimetres, as a scanner writes them), given to the twin as
+/// its inventory: the simulator process lays out every file as a stone named after it, of the
+/// file's size in metres; and `cairn demo --stones-from` refuses a folder with a file that is
+/// not a stone before it starts anything, naming the file and the reason.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_twin_lays_out_a_folder_of_stone_meshes_and_refuses_what_is_not_a_stone() -> Result<()> {
+    use cairn_protocol::messages::StoneTruth;
+    let folder = tempfile::Builder::new().prefix("cairn-stones-").tempdir()?;
+    let mut slab = cairn_geometry::mesh::cuboid(nalgebra::Vector3::new(500.0, 350.0, 150.0));
+    let mut ball = cairn_geometry::mesh::icosphere(2);
+    ball.scale(400.0);
+    slab.translate(&nalgebra::Vector3::new(2000.0, 0.0, 100.0));
+    cairn_geometry::mesh_io::write_obj(&folder.path().join("slab-a.obj"), &slab)?;
+    cairn_geometry::mesh_io::write_ply(&folder.path().join("ball-b.ply"), &ball)?;
+    let mut site = TestSite::new("sim-meshes", |s| {
+        s.inventory = cairn_site_config::InventoryConfig::SimulatedMeshes {
+            folder: folder.path().to_path_buf(),
+            units: cairn_site_config::MeshUnits::Millimetres,
+            seed: 2,
+            density: 2700.0,
+            density_std_dev: 0.0,
+        };
+    })?;
+    site.start(&[ServiceName::Sim]).await?;
+    let session = site.session().await?;
+    let truth = subscribe(&session, site.keys.truth_stones_all()).await?;
+    let mut seen = std::collections::BTreeMap::new();
+    while seen.len() < 2 {
+        let stone = next::<StoneTruth>(&truth).await?;
+        seen.insert(stone.body.stone_id.clone(), stone.body.mass.volume);
+    }
+    let volumes: Vec<(String, f64)> = seen.into_iter().collect();
+    assert_eq!(volumes[0].0, "ball-b");
+    assert_eq!(volumes[1].0, "slab-a");
+    // The slab is 1.0 × 0.7 × 0.3 m; the ball (an icosphere) a little under 4/3 π 0.4³.
+    assert!((volumes[1].1 - 0.21).abs() < 1e-6, "{volumes:?}");
+    assert!(volumes[0].1 > 0.9 * 0.268 && volumes[0].1 < 0.268, "{volumes:?}");
+
+    // The same folder with an open mesh: the demo says which file and why, and starts nothing.
+    let mut open = cairn_geometry::mesh::cuboid(nalgebra::Vector3::new(300.0, 300.0, 300.0));
+    open.triangles.pop();
+    cairn_geometry::mesh_io::write_obj(&folder.path().join("open-c.obj"), &open)?;
+    let folder_arg = folder.path().display().to_string();
+    let out = site.path("demo");
+    let out_arg = out.display().to_string();
+    let refusal = |units: &'static [&'static str], file: &'static str| {
+        let (site_arg, folder_arg, out_arg) = (site.site_arg(), folder_arg.clone(), out_arg.clone());
+        async move {
+            let mut args = vec![
+                "demo",
+                "--site",
+                &site_arg,
+                "--stones-from",
+                &folder_arg,
+                "--out",
+                &out_arg,
+            ];
+            args.extend(units);
+            let mut demo = crate::harness::Proc::spawn("demo", &args)?;
+            let refused = demo.wait_for_line(file, std::time::Duration::from_secs(30)).await?;
+            let status = demo.wait_exit(std::time::Duration::from_secs(30)).await?;
+            anyhow::ensure!(!status.success(), "the demo ran on a folder with a bad {file}");
+            Ok::<String, anyhow::Error>(refused)
+        }
+    };
+    let refused = refusal(&["--units", "mm"], "open-c.obj").await?;
+    assert!(refused.contains("not closed"), "{refused}");
+    assert!(!out.join("journal.sqlite").exists(), "the demo started its mission");
+    // In metres the files are hundreds of metres across: each is named, with the units that fit.
+    std::fs::remove_file(folder.path().join("open-c.obj"))?;
+    let refused = refusal(&[], "slab-a.obj").await?;
+    assert!(refused.contains("--units mm"), "{refused}");
+    Ok(())
+}

@@ -96,6 +96,8 @@ pub enum MeshError {
     Invalid(String),
     #[error("sampling the surface every {spacing} m would take {samples:e} points, more than the {limit} allowed")]
     TooManySamples { spacing: f64, samples: f64, limit: usize },
+    #[error("the mesh is not closed: edge ({a}, {b}) borders {faces} triangles, not 2")]
+    NotClosed { a: u32, b: u32, faces: usize },
 }
 
 /// The most points `Mesh::sample_surface` gives (about 240 MB): a huge or non-finite surface is
@@ -145,6 +147,61 @@ impl Mesh {
             centre_of_mass: Point3::from(com),
             inertia: about_origin - shift,
         })
+    }
+
+    /// Checks the mesh is closed and manifold: every edge borders exactly two triangles, once
+    /// each way.
+    pub fn check_closed(&self) -> Result<(), MeshError> {
+        // Ordered, so that the edge a refusal names is the same on every run.
+        let mut directed: std::collections::BTreeMap<(u32, u32), usize> = std::collections::BTreeMap::new();
+        for t in &self.triangles {
+            for k in 0..3 {
+                *directed.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
+            }
+        }
+        for (&(a, b), &n) in &directed {
+            let back = directed.get(&(b, a)).copied().unwrap_or(0);
+            if n != 1 || back != 1 {
+                return Err(MeshError::NotClosed { a, b, faces: n + back });
+            }
+        }
+        Ok(())
+    }
+
+    /// The mesh without degenerate triangles (zero area or repeated vertices) and without the
+    /// vertices nothing uses; triangles naming a vertex that does not exist are dropped too.
+    pub fn cleaned(&self) -> Mesh {
+        let keep: Vec<[u32; 3]> = self
+            .triangles
+            .iter()
+            .filter(|t| {
+                let Some([a, b, c]) = t
+                    .iter()
+                    .map(|&i| self.vertices.get(i as usize))
+                    .collect::<Option<Vec<_>>>()
+                    .map(|v| [*v[0], *v[1], *v[2]])
+                else {
+                    return false;
+                };
+                t[0] != t[1] && t[1] != t[2] && t[0] != t[2] && (b - a).cross(&(c - a)).norm() > 1e-12
+            })
+            .copied()
+            .collect();
+        let mut remap = vec![u32::MAX; self.vertices.len()];
+        let mut vertices = Vec::new();
+        let triangles = keep
+            .iter()
+            .map(|t| {
+                t.map(|i| {
+                    if remap[i as usize] == u32::MAX {
+                        remap[i as usize] = vertices.len() as u32;
+                        vertices.push(self.vertices[i as usize]);
+                    }
+                    remap[i as usize]
+                })
+            })
+            .collect();
+        Mesh { vertices, triangles }
     }
 
     pub fn translate(&mut self, by: &Vector3<f64>) {

@@ -6,6 +6,8 @@ use std::path::Path;
 
 use nalgebra::Point3;
 
+use cairn_site_config::MeshUnits;
+
 use crate::mesh::Mesh;
 
 #[derive(Debug, thiserror::Error)]
@@ -18,6 +20,73 @@ pub enum MeshIoError {
     Format { file: String, detail: String },
     #[error("{file}: not a mesh format I read (.obj or .ply)")]
     UnknownFormat { file: String },
+    #[error("{file}: {detail}")]
+    NotAStone { file: String, detail: String },
+}
+
+/// The sizes a stone can have, m across (its bounding box's longest side): a mesh outside
+/// them is in other units than the ones it was read in (a 400 m stone is in millimetres).
+pub const STONE_ACROSS_M: std::ops::RangeInclusive<f64> = 0.02..=8.0;
+
+/// The OBJ and PLY files in `folder`, sorted by name; files of other kinds are left out.
+pub fn mesh_files(folder: &Path) -> Result<Vec<std::path::PathBuf>, MeshIoError> {
+    let entries = std::fs::read_dir(folder).map_err(io(folder))?;
+    let mut files: Vec<std::path::PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| e.eq_ignore_ascii_case("obj") || e.eq_ignore_ascii_case("ply"))
+        })
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+/// A stone's mesh from an OBJ or PLY file in `units`, in metres: cleaned of degenerate
+/// triangles, closed, enclosing a volume, and of a stone's size ([`STONE_ACROSS_M`]); a file
+/// that is none of these is refused with the reason (and, for the size, the units that would
+/// fit).
+pub fn read_stone_mesh(path: &Path, units: MeshUnits) -> Result<Mesh, MeshIoError> {
+    let not_a_stone = |detail: String| MeshIoError::NotAStone {
+        file: path.display().to_string(),
+        detail,
+    };
+    let mut mesh = read_mesh(path)?.cleaned();
+    mesh.scale(units.metres());
+    mesh.check_closed().map_err(|e| not_a_stone(e.to_string()))?;
+    let (lo, hi) = mesh.bounds();
+    let across_m = (hi - lo).max();
+    if !STONE_ACROSS_M.contains(&across_m) {
+        // Of the units that give a stone's size, the one nearest a typical stone (0.5 m, on a
+        // log scale): 800 read as metres is 0.8 m in millimetres rather than 8 m in centimetres.
+        let across_in = |u: MeshUnits| across_m / units.metres() * u.metres();
+        let fits = MeshUnits::ALL
+            .into_iter()
+            .filter(|&u| STONE_ACROSS_M.contains(&across_in(u)))
+            .min_by(|&a, &b| {
+                let off = |u| (across_in(u) / 0.5).ln().abs();
+                off(a).total_cmp(&off(b))
+            });
+        let hint = match fits {
+            Some(u) => format!(
+                "if it is in {}, say so (units = \"{}\", or --units {})",
+                u.long_name(),
+                u.name(),
+                u.name()
+            ),
+            None => "no units make it a stone".to_string(),
+        };
+        return Err(not_a_stone(format!(
+            "{across_m:.4} m across read in {}, not a stone's size ({} to {} m): {hint}",
+            units.long_name(),
+            STONE_ACROSS_M.start(),
+            STONE_ACROSS_M.end()
+        )));
+    }
+    // A closed mesh inside out has a negative volume: refused, not simulated as an anti-stone.
+    mesh.mass_properties(1.0).map_err(|e| not_a_stone(e.to_string()))?;
+    Ok(mesh)
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> MeshIoError + '_ {
@@ -324,6 +393,59 @@ mod tests {
         assert!(e.contains("face 0 names vertex"), "{e}");
         let e = read_mesh(&dir.join("x.stl")).unwrap_err().to_string();
         assert!(e.contains("not a mesh format"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_stone_file_must_be_closed_and_of_a_stones_size_in_its_units() {
+        let dir = std::env::temp_dir().join(format!("cairn-mesh-io-stone-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut stone = icosphere(2);
+        stone.scale(0.4);
+        let metres = dir.join("metres.obj");
+        write_obj(&metres, &stone).unwrap();
+        let read = read_stone_mesh(&metres, MeshUnits::Metres).unwrap();
+        assert!((read.radius() - 0.4).abs() < 1e-5);
+
+        // The same stone in millimetres: 800 m across as metres, refused with the units that fit.
+        let mut in_mm = stone.clone();
+        in_mm.scale(1000.0);
+        let mm = dir.join("mm.ply");
+        write_ply(&mm, &in_mm).unwrap();
+        let e = read_stone_mesh(&mm, MeshUnits::Metres).unwrap_err().to_string();
+        assert!(
+            e.contains("mm.ply") && e.contains("800") && e.contains("--units mm"),
+            "{e}"
+        );
+        let read = read_stone_mesh(&mm, MeshUnits::Millimetres).unwrap();
+        assert!((read.radius() - 0.4).abs() < 1e-4);
+        // A pebble read as centimetres is too small, and says metres would fit.
+        let e = read_stone_mesh(&metres, MeshUnits::Centimetres)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--units m)"), "{e}");
+
+        // Open: one triangle gone.
+        let mut open = stone.clone();
+        open.triangles.pop();
+        let holed = dir.join("holed.obj");
+        write_obj(&holed, &open).unwrap();
+        let e = read_stone_mesh(&holed, MeshUnits::Metres).unwrap_err().to_string();
+        assert!(e.contains("holed.obj") && e.contains("not closed"), "{e}");
+        // Inside out: every triangle turned.
+        let mut inverted = stone.clone();
+        for t in &mut inverted.triangles {
+            t.swap(1, 2);
+        }
+        let inside_out = dir.join("inside_out.obj");
+        write_obj(&inside_out, &inverted).unwrap();
+        let e = read_stone_mesh(&inside_out, MeshUnits::Metres).unwrap_err().to_string();
+        assert!(e.contains("inside_out.obj") && e.contains("inside out"), "{e}");
+
+        std::fs::write(dir.join("notes.txt"), "not a mesh").unwrap();
+        let files = mesh_files(&dir).unwrap();
+        let names: Vec<_> = files.iter().filter_map(|f| f.file_name()?.to_str()).collect();
+        assert_eq!(names, ["holed.obj", "inside_out.obj", "metres.obj", "mm.ply"]);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

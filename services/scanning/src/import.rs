@@ -3,14 +3,13 @@
 
 use std::path::{Path, PathBuf};
 
-use cairn_geometry::mesh_io::{MeshIoError, read_mesh};
+use cairn_geometry::mesh_io::{MeshIoError, mesh_files, read_stone_mesh};
+use cairn_site_config::MeshUnits;
 
 use crate::model::{ModelError, ModelParams, RockDensity, StoneGeometry, build};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
-    #[error("{folder}: {source}")]
-    Folder { folder: String, source: std::io::Error },
     #[error(transparent)]
     Read(#[from] MeshIoError),
     #[error("{file}: {source}")]
@@ -27,33 +26,26 @@ pub struct Imported {
     pub geometry: StoneGeometry,
 }
 
-/// Every mesh file in `folder` (sorted by name), each imported or refused with its reason;
-/// files of other kinds are skipped.
+/// Every mesh file in `folder` (sorted by name), in `units`, each imported or refused with its
+/// reason; files of other kinds are skipped.
 pub fn import_folder(
     folder: &Path,
+    units: MeshUnits,
     density: &RockDensity,
     params: &ModelParams,
 ) -> Result<Vec<Result<Imported, ImportError>>, ImportError> {
-    let entries = std::fs::read_dir(folder).map_err(|source| ImportError::Folder {
-        folder: folder.display().to_string(),
-        source,
-    })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| e.eq_ignore_ascii_case("obj") || e.eq_ignore_ascii_case("ply"))
-        })
-        .collect();
-    files.sort();
-    Ok(files
+    Ok(mesh_files(folder)?
         .into_iter()
-        .map(|file| import_file(&file, density, params))
+        .map(|file| import_file(&file, units, density, params))
         .collect())
 }
 
-pub fn import_file(file: &Path, density: &RockDensity, params: &ModelParams) -> Result<Imported, ImportError> {
+pub fn import_file(
+    file: &Path,
+    units: MeshUnits,
+    density: &RockDensity,
+    params: &ModelParams,
+) -> Result<Imported, ImportError> {
     let name = file.display().to_string();
     let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
     let stone_id = cairn_protocol::Id::parse("stone id", stem)
@@ -62,7 +54,7 @@ pub fn import_file(file: &Path, density: &RockDensity, params: &ModelParams) -> 
             detail: e.to_string(),
         })?
         .to_string();
-    let mesh = read_mesh(file)?;
+    let mesh = read_stone_mesh(file, units)?;
     let geometry = build(&mesh, density, params).map_err(|source| ImportError::Model { file: name, source })?;
     Ok(Imported {
         stone_id,
@@ -90,7 +82,13 @@ mod tests {
         open.triangles.pop();
         write_obj(&dir.join("open.obj"), &open).unwrap();
         std::fs::write(dir.join("notes.txt"), "not a mesh").unwrap();
-        let results = import_folder(&dir, &RockDensity::exact(2700.0), &ModelParams::default()).unwrap();
+        let results = import_folder(
+            &dir,
+            MeshUnits::Metres,
+            &RockDensity::exact(2700.0),
+            &ModelParams::default(),
+        )
+        .unwrap();
         assert_eq!(results.len(), 3, "the text file is skipped");
         let block = results[0].as_ref().unwrap();
         assert_eq!(block.stone_id, "block-1");

@@ -17,8 +17,6 @@ pub use cairn_site_config::params::ModelParams;
 pub enum ModelError {
     #[error("the stone mesh: {0}")]
     Mesh(#[from] MeshError),
-    #[error("the stone mesh is not closed: edge ({a}, {b}) borders {faces} triangles, not 2")]
-    NotManifold { a: u32, b: u32, faces: usize },
 }
 
 /// A near-planar region of the surface.
@@ -89,62 +87,15 @@ pub struct StoneGeometry {
     pub convex_parts: Vec<Vec<Point3<f64>>>,
 }
 
-/// Checks `mesh` is closed and manifold: every edge borders exactly two triangles, once each way.
+/// Checks `mesh` is closed and manifold (`Mesh::check_closed`).
 pub fn check_closed(mesh: &Mesh) -> Result<(), ModelError> {
-    let mut directed: BTreeMap<(u32, u32), usize> = BTreeMap::new();
-    for t in &mesh.triangles {
-        for k in 0..3 {
-            *directed.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
-        }
-    }
-    for (&(a, b), &n) in &directed {
-        let back = directed.get(&(b, a)).copied().unwrap_or(0);
-        if n != 1 || back != 1 {
-            return Err(ModelError::NotManifold { a, b, faces: n + back });
-        }
-    }
-    Ok(())
-}
-
-/// Drops degenerate triangles (zero area or repeated vertices) and vertices nothing uses.
-pub fn clean(mesh: &Mesh) -> Mesh {
-    let keep: Vec<[u32; 3]> = mesh
-        .triangles
-        .iter()
-        .filter(|t| {
-            let Some([a, b, c]) = t
-                .iter()
-                .map(|&i| mesh.vertices.get(i as usize))
-                .collect::<Option<Vec<_>>>()
-                .map(|v| [*v[0], *v[1], *v[2]])
-            else {
-                return false;
-            };
-            t[0] != t[1] && t[1] != t[2] && t[0] != t[2] && (b - a).cross(&(c - a)).norm() > 1e-12
-        })
-        .copied()
-        .collect();
-    let mut remap = vec![u32::MAX; mesh.vertices.len()];
-    let mut vertices = Vec::new();
-    let triangles = keep
-        .iter()
-        .map(|t| {
-            t.map(|i| {
-                if remap[i as usize] == u32::MAX {
-                    remap[i as usize] = vertices.len() as u32;
-                    vertices.push(mesh.vertices[i as usize]);
-                }
-                remap[i as usize]
-            })
-        })
-        .collect();
-    Mesh { vertices, triangles }
+    Ok(mesh.check_closed()?)
 }
 
 /// The stone model of a closed `mesh` (any frame) of uniform `density`.
 pub fn build(mesh: &Mesh, density: &RockDensity, params: &ModelParams) -> Result<StoneGeometry, ModelError> {
     let (density, density_std_dev) = (density.kg_per_m3, density.std_dev_kg_per_m3);
-    let mesh = clean(mesh);
+    let mesh = mesh.cleaned();
     check_closed(&mesh)?;
     let raw = mesh.mass_properties(density)?;
     let input_from_stone = raw.principal_frame();
@@ -504,7 +455,7 @@ mod tests {
         mesh.triangles.pop();
         assert!(matches!(
             build(&mesh, &RockDensity::exact(2700.0), &ModelParams::default()),
-            Err(ModelError::NotManifold { faces: 1, .. })
+            Err(ModelError::Mesh(MeshError::NotClosed { faces: 1, .. }))
         ));
     }
 
@@ -513,7 +464,7 @@ mod tests {
         let mut mesh = rotated_box();
         mesh.triangles.push([0, 0, 1]);
         mesh.vertices.push(Point3::new(9.0, 9.0, 9.0));
-        let cleaned = clean(&mesh);
+        let cleaned = mesh.cleaned();
         assert_eq!(cleaned.triangles.len(), 12);
         assert_eq!(cleaned.vertices.len(), 8);
         assert!(build(&mesh, &RockDensity::exact(2700.0), &ModelParams::default()).is_ok());

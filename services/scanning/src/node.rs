@@ -170,10 +170,11 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         .await?;
     }
 
-    if let cairn_site_config::InventoryConfig::Meshes { folder, .. } = &site.inventory {
+    if let cairn_site_config::InventoryConfig::Meshes { folder, units, .. } = &site.inventory {
         import_inventory(
             &node,
             &site.resolve(folder),
+            *units,
             &RockDensity::of_inventory(&site.inventory),
             &metrics,
         )
@@ -187,11 +188,13 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
 async fn import_inventory(
     node: &Node,
     folder: &std::path::Path,
+    units: cairn_site_config::MeshUnits,
     density: &RockDensity,
     metrics: &Metrics,
 ) -> anyhow::Result<()> {
-    let results =
-        tokio::task::block_in_place(|| crate::import::import_folder(folder, density, &node.site().scanning.model))?;
+    let results = tokio::task::block_in_place(|| {
+        crate::import::import_folder(folder, units, density, &node.site().scanning.model)
+    })?;
     for result in results {
         match result {
             Ok(imported) => {
@@ -431,7 +434,9 @@ mod tests {
                 RpcCode::ScanNotClosed,
             ),
             (
-                ScanError::Model(crate::model::ModelError::NotManifold { a: 0, b: 1, faces: 1 }),
+                ScanError::Model(crate::model::ModelError::Mesh(
+                    cairn_geometry::mesh::MeshError::NotClosed { a: 0, b: 1, faces: 1 },
+                )),
                 RpcCode::Internal,
             ),
         ];

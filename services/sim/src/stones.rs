@@ -1,5 +1,11 @@
 //! Irregular stones from a seed: flattened, faceted, noisy and some mildly concave; never
-//! spheres or boxes. Each is a closed mesh in its own frame, centred on its centre of mass.
+//! spheres or boxes. Or a folder of mesh files, one stone each. Each is a closed mesh in its
+//! own frame, centred on its centre of mass.
+
+use std::path::Path;
+
+use cairn_geometry::mesh_io::{MeshIoError, mesh_files, read_stone_mesh};
+use cairn_site_config::MeshUnits;
 
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError, icosphere};
 use cairn_site_config::StonePreset;
@@ -27,6 +33,77 @@ pub struct Rock {
 /// nominal density (so the shapes do not depend on the spread), then takes its own true density,
 /// drawn around the nominal one (normal, clipped at 3σ): its true mass is what a scan at the
 /// nominal density cannot know.
+/// The most stone files a folder may hold (as `inventory.count` for generated stones).
+pub const MAX_STONE_FILES: usize = 10_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoneFilesError {
+    #[error(transparent)]
+    Folder(#[from] MeshIoError),
+    #[error("{folder}: no OBJ or PLY files")]
+    Empty { folder: String },
+    #[error("{folder}: {count} stone files, more than the {MAX_STONE_FILES} a twin holds")]
+    TooMany { folder: String, count: usize },
+    #[error("{} of {total} stone files refused:\n  {}", .refused.len(), .refused.join("\n  "))]
+    Refused { total: usize, refused: Vec<String> },
+}
+
+/// The stones of a folder of OBJ or PLY files in `units` (sorted by name, each named after
+/// its file), each at its own true density drawn around the rock's from `seed` as generated
+/// stones are. Every file that is not a stone (open, inside out, of no stone's size in those
+/// units, a name that cannot be an id) is refused with its reason, all of them at once.
+pub fn from_files(folder: &Path, units: MeshUnits, seed: u64, rock: Rock) -> Result<Vec<StoneShape>, StoneFilesError> {
+    let files = mesh_files(folder)?;
+    let folder_name = || folder.display().to_string();
+    if files.is_empty() {
+        return Err(StoneFilesError::Empty { folder: folder_name() });
+    }
+    if files.len() > MAX_STONE_FILES {
+        return Err(StoneFilesError::TooMany {
+            folder: folder_name(),
+            count: files.len(),
+        });
+    }
+    let mut density_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517);
+    let mut stones = Vec::with_capacity(files.len());
+    let mut refused = Vec::new();
+    for file in &files {
+        let z: f64 = density_rng.sample(rand_distr::StandardNormal);
+        let density = rock.density + rock.density_std_dev * z.clamp(-3.0, 3.0);
+        match one_from_file(file, units, density) {
+            Ok(stone) => stones.push(stone),
+            Err(reason) => refused.push(reason),
+        }
+    }
+    if !refused.is_empty() {
+        return Err(StoneFilesError::Refused {
+            total: files.len(),
+            refused,
+        });
+    }
+    Ok(stones)
+}
+
+/// One stone file as a stone, or why not (naming the file).
+fn one_from_file(file: &Path, units: MeshUnits, density: f64) -> Result<StoneShape, String> {
+    let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
+    let id = cairn_protocol::Id::parse("stone id", stem)
+        .map_err(|e| format!("{}: the file name is not a usable stone id ({e})", file.display()))?;
+    let mut mesh = read_stone_mesh(file, units).map_err(|e| e.to_string())?;
+    let raw = mesh
+        .mass_properties(density)
+        .map_err(|e| format!("{}: {e}", file.display()))?;
+    mesh.translate(&-raw.centre_of_mass.coords);
+    let mass = mesh
+        .mass_properties(density)
+        .map_err(|e| format!("{}: {e}", file.display()))?;
+    Ok(StoneShape {
+        id: id.to_string(),
+        mesh,
+        mass,
+    })
+}
+
 /// Where a stone lies on level ground at z = 0: at (x, y), turned `yaw` rad about the vertical
 /// from its mesh's frame, its lowest point on the ground (for tests and benchmarks).
 pub fn lying_on_flat(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
@@ -182,6 +259,54 @@ mod tests {
             (mean - ROCK.density).abs() < 80.0 && spread > 30.0,
             "mean {mean}, spread {spread}"
         );
+    }
+
+    #[test]
+    fn a_folder_of_meshes_becomes_stones_and_every_bad_file_is_named() {
+        use cairn_geometry::mesh_io::{write_obj, write_ply};
+        let dir = std::env::temp_dir().join(format!("cairn-sim-stone-files-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Two generated stones, off their centre of mass and in millimetres, as a scanner
+        // might write them.
+        let generated = generate(StonePreset::Boulders, 2, 9, ROCK).unwrap();
+        for (stone, name) in generated.iter().zip(["b-boulder.obj", "a-boulder.ply"]) {
+            let mut mesh = stone.mesh.clone();
+            mesh.translate(&Vector3::new(1.0, -2.0, 0.5));
+            mesh.scale(1000.0);
+            if name.ends_with("obj") {
+                write_obj(&dir.join(name), &mesh).unwrap();
+            } else {
+                write_ply(&dir.join(name), &mesh).unwrap();
+            }
+        }
+        let stones = from_files(&dir, MeshUnits::Millimetres, 3, ROCK).unwrap();
+        let ids: Vec<&str> = stones.iter().map(|s| s.id.as_str()).collect();
+        assert_eq!(ids, ["a-boulder", "b-boulder"]);
+        for (stone, truth) in stones.iter().zip([&generated[1], &generated[0]]) {
+            assert!(stone.mass.centre_of_mass.coords.norm() < 1e-6, "{}", stone.id);
+            assert!((stone.mass.volume - truth.mass.volume).abs() < 1e-4 * truth.mass.volume);
+            let density = stone.mass.mass / stone.mass.volume;
+            assert!((density - ROCK.density).abs() <= 3.0 * ROCK.density_std_dev + 1e-6);
+        }
+        // Read as metres they are hundreds of metres across: both refused, with the units
+        // that fit; an open one too, each by name.
+        let mut open = generated[0].mesh.clone();
+        open.triangles.truncate(open.triangles.len() - 3);
+        write_obj(&dir.join("open.obj"), &open).unwrap();
+        let e = from_files(&dir, MeshUnits::Metres, 3, ROCK).unwrap_err().to_string();
+        assert!(e.starts_with("3 of 3 stone files refused"), "{e}");
+        for needle in ["a-boulder.ply", "b-boulder.obj", "--units mm", "open.obj", "not closed"] {
+            assert!(e.contains(needle), "{needle}: {e}");
+        }
+        let empty = dir.join("empty");
+        std::fs::create_dir_all(&empty).unwrap();
+        let e = from_files(&empty, MeshUnits::Metres, 3, ROCK).unwrap_err().to_string();
+        assert!(e.contains("no OBJ or PLY files"), "{e}");
+        let e = from_files(&dir.join("missing"), MeshUnits::Metres, 3, ROCK)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

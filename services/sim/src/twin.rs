@@ -120,7 +120,7 @@ impl Twin {
         let mut world = SimWorld::new(site)?;
         let settled = world.settle(settle_seconds);
         let seed = match &site.inventory {
-            InventoryConfig::Simulated { seed, .. } => *seed,
+            InventoryConfig::Simulated { seed, .. } | InventoryConfig::SimulatedMeshes { seed, .. } => *seed,
             InventoryConfig::Meshes { .. } => 0,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5e_5011);

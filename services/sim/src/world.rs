@@ -32,8 +32,12 @@ pub enum SimError {
         "the stock area (radius {radius} m) cannot hold {count} stones loosely; {placed} fit: widen sim.stock_area_radius or lower inventory.count"
     )]
     StockAreaTooSmall { radius: f64, count: usize, placed: usize },
-    #[error("inventory from a mesh folder is not simulated yet; use source = \"simulated\"")]
+    #[error(
+        "inventory.source = \"meshes\" is a real scanner's inventory, which the twin does not hold; for the twin to lay a folder of meshes out as its stones, use source = \"simulated_meshes\""
+    )]
     MeshInventory,
+    #[error("the inventory's stone files: {0}")]
+    StoneFiles(#[from] stones::StoneFilesError),
 }
 
 /// A stone in the world.
@@ -174,10 +178,27 @@ impl SimWorld {
     /// Builds the world of a site: terrain, stones spread loosely in the stock area, and the
     /// machine at the site origin with its arm folded up. Stones are not yet settled.
     pub fn new(site: &SiteConfig) -> Result<SimWorld, SimError> {
-        let (preset, seed, count) = match &site.inventory {
+        let rock = stones::Rock {
+            density: site.inventory.density(),
+            density_std_dev: site.inventory.density_std_dev(),
+        };
+        let (shapes, seed, clearance) = match &site.inventory {
             InventoryConfig::Simulated {
                 preset, seed, count, ..
-            } => (*preset, *seed, *count),
+            } => (
+                stones::generate(*preset, *count, *seed, rock)?,
+                *seed,
+                preset.clearance(),
+            ),
+            InventoryConfig::SimulatedMeshes {
+                folder, units, seed, ..
+            } => {
+                let shapes = stones::from_files(&site.resolve(folder), *units, *seed, rock)?;
+                // The presets' gaps: half a metre between boulders, 10 cm between hand-sized
+                // stones; in between, the stones' mean radius.
+                let mean_radius = shapes.iter().map(|s| s.mesh.radius()).sum::<f64>() / shapes.len().max(1) as f64;
+                (shapes, *seed, mean_radius.clamp(0.1, 0.5))
+            }
             InventoryConfig::Meshes { .. } => return Err(SimError::MeshInventory),
         };
         let sim = &site.sim;
@@ -199,21 +220,12 @@ impl SimWorld {
             &mut physics.bodies,
         );
 
-        let shapes = stones::generate(
-            preset,
-            count,
-            seed,
-            stones::Rock {
-                density: site.inventory.density(),
-                density_std_dev: site.inventory.density_std_dev(),
-            },
-        )?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x51_7043);
         let centres = spread(
             &shapes,
             sim.stock_area_centre,
             sim.stock_area_radius,
-            preset.clearance(),
+            clearance,
             &mut rng,
         )?;
         let mut stone_bodies = Vec::with_capacity(shapes.len());

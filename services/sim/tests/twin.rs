@@ -29,21 +29,26 @@ fn site(count: u32, seed: u64) -> SiteConfig {
     site
 }
 
+/// Stone `i`'s lowest vertex in the world, where it lies now.
+fn lowest_point(world: &SimWorld, i: usize) -> Point3<f64> {
+    let pose = world.stone_pose(i).unwrap();
+    world.stones[i]
+        .shape
+        .mesh
+        .vertices
+        .iter()
+        .map(|v| pose * v)
+        .min_by(|a, b| a.z.total_cmp(&b.z))
+        .unwrap()
+}
+
 #[test]
 fn dropped_stones_come_to_rest_on_the_terrain() {
     let mut world = SimWorld::new(&site(4, 11)).unwrap();
     assert!(world.settle(30.0), "stones still moving after 30 s");
     for i in 0..world.stones.len() {
-        let pose = world.stone_pose(i).unwrap();
         // Resting on the ground: its lowest vertex is at the terrain, neither floating nor sunk.
-        let lowest = world.stones[i]
-            .shape
-            .mesh
-            .vertices
-            .iter()
-            .map(|v| pose * v)
-            .min_by(|a, b| a.z.total_cmp(&b.z))
-            .unwrap();
+        let lowest = lowest_point(&world, i);
         let ground = world.terrain.height_at(lowest.x, lowest.y);
         assert!(
             (lowest.z - ground).abs() < 0.05,
@@ -52,6 +57,72 @@ fn dropped_stones_come_to_rest_on_the_terrain() {
         );
         assert!(world.stone_speed(i) < 0.02);
     }
+}
+
+#[test]
+fn a_folder_of_stone_meshes_lies_in_the_stock_area_as_the_twins_stones() {
+    let dir = std::env::temp_dir().join(format!("cairn-twin-meshes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // Three stones of different kinds, in centimetres: a block, a slab and a generated boulder.
+    let boulder = cairn_sim::stones::generate(
+        StonePreset::Boulders,
+        1,
+        4,
+        cairn_sim::stones::Rock {
+            density: 2700.0,
+            density_std_dev: 0.0,
+        },
+    )
+    .unwrap()
+    .remove(0);
+    let mut block = cairn_geometry::mesh::cuboid(Vector3::new(0.45, 0.3, 0.25));
+    let mut slab = cairn_geometry::mesh::cuboid(Vector3::new(0.6, 0.4, 0.12));
+    let mut boulder_mesh = boulder.mesh.clone();
+    for (name, mesh) in [
+        ("block", &mut block),
+        ("slab", &mut slab),
+        ("boulder", &mut boulder_mesh),
+    ] {
+        mesh.scale(100.0);
+        cairn_geometry::mesh_io::write_obj(&dir.join(format!("{name}.obj")), mesh).unwrap();
+    }
+    let mut site = site(1, 3);
+    site.inventory = InventoryConfig::SimulatedMeshes {
+        folder: dir.clone(),
+        units: cairn_site_config::MeshUnits::Centimetres,
+        seed: 3,
+        density: 2700.0,
+        density_std_dev: 100.0,
+    };
+    let mut world = SimWorld::new(&site).unwrap();
+    let ids: Vec<&str> = world.stones.iter().map(|s| s.shape.id.as_str()).collect();
+    assert_eq!(ids, ["block", "boulder", "slab"]);
+    assert!((world.stones[0].shape.mass.volume - 0.9 * 0.6 * 0.5).abs() < 1e-6);
+    assert!((world.stones[1].shape.mass.volume - boulder.mass.volume).abs() < 1e-6 * boulder.mass.volume);
+    assert!(world.settle(30.0), "stones still moving after 30 s");
+    let [cx, cy] = site.sim.stock_area_centre;
+    for (i, stone) in world.stones.iter().enumerate() {
+        let pose = world.stone_pose(i).unwrap();
+        let off = ((pose.translation.x - cx).powi(2) + (pose.translation.y - cy).powi(2)).sqrt();
+        assert!(
+            off <= site.sim.stock_area_radius + stone.shape.mesh.radius(),
+            "{} lies {off:.2} m from the stock's centre",
+            stone.shape.id
+        );
+        let lowest = lowest_point(&world, i);
+        assert!(
+            (lowest.z - world.terrain.height_at(lowest.x, lowest.y)).abs() < 0.05,
+            "{}",
+            stone.shape.id
+        );
+    }
+    // A file the twin cannot take stops it with the file and the reason.
+    let mut open = cairn_geometry::mesh::cuboid(Vector3::new(30.0, 30.0, 30.0));
+    open.triangles.pop();
+    cairn_geometry::mesh_io::write_obj(&dir.join("open.obj"), &open).unwrap();
+    let e = SimWorld::new(&site).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(e.contains("open.obj") && e.contains("not closed"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
