@@ -278,10 +278,17 @@ async fn run(cli: Cli) -> Result<()> {
         } => {
             if let Some(file) = list {
                 let entities = cairn_viewer::recording::entities(&file)?;
-                for (entity, chunks) in &entities {
-                    println!("{entity}\t{chunks}");
+                println!("entity\tchunks\tMB (decoded)");
+                for (entity, record) in &entities {
+                    println!("{entity}\t{}\t{:.2}", record.chunks, record.bytes as f64 / 1e6);
                 }
-                println!("{} entities in {}", entities.len(), file.display());
+                let bytes: usize = entities.values().map(|r| r.bytes).sum();
+                println!(
+                    "{} entities in {}, {:.1} MB decoded",
+                    entities.len(),
+                    file.display(),
+                    bytes as f64 / 1e6
+                );
                 return Ok(());
             }
             let mut site = site.load()?;

@@ -1133,29 +1133,33 @@ mod tests {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ViewerStreamParams {
-    /// One LiDAR scan per sensor per this period, s (default 1; 0 records every scan).
+    /// One LiDAR scan per sensor per this period, s (default 10; 0 records every scan).
     pub lidar_period_s: f64,
-    /// Every n-th point of a recorded LiDAR scan (default 4; 1 keeps them all).
+    /// Every n-th point of a recorded LiDAR scan (default 8; 1 keeps them all).
     pub lidar_point_stride: usize,
-    /// One pose per frame (cabin, gripper) per this period, s (default 0.1).
+    /// One pose per frame (cabin, gripper, the machine's links) per this period, s (default 0.2).
     pub pose_period_s: f64,
-    /// One dense map per this period, s (default 20): the map is the largest message.
+    /// One dense map per this period, s (default 60): the map is the largest message.
     pub map_period_s: f64,
+    /// The recorded map thinned to one point (the centroid) per cube of this edge, m (default
+    /// 0.2; 0 keeps mapping's every point, 5 cm apart).
+    pub map_voxel_m: f64,
     /// One set of stone detections per this period, s (default 2).
     pub detections_period_s: f64,
-    /// One elevation grid per this period, s (default 20).
+    /// One elevation grid per this period, s (default 120).
     pub elevation_period_s: f64,
 }
 
 impl Default for ViewerStreamParams {
     fn default() -> Self {
         Self {
-            lidar_period_s: 1.0,
-            lidar_point_stride: 4,
-            pose_period_s: 0.1,
-            map_period_s: 20.0,
+            lidar_period_s: 10.0,
+            lidar_point_stride: 8,
+            pose_period_s: 0.2,
+            map_period_s: 60.0,
+            map_voxel_m: 0.2,
             detections_period_s: 2.0,
-            elevation_period_s: 20.0,
+            elevation_period_s: 120.0,
         }
     }
 }
@@ -1166,6 +1170,7 @@ impl Check for ViewerStreamParams {
         p.count(at, "lidar_point_stride", self.lidar_point_stride, 1, 1000);
         p.length(at, "pose_period_s", self.pose_period_s, 0.0, 3600.0);
         p.length(at, "map_period_s", self.map_period_s, 0.0, 3600.0);
+        p.length(at, "map_voxel_m", self.map_voxel_m, 0.0, 10.0);
         p.length(at, "detections_period_s", self.detections_period_s, 0.0, 3600.0);
         p.length(at, "elevation_period_s", self.elevation_period_s, 0.0, 3600.0);
     }

@@ -49,10 +49,10 @@ pub struct Bridge {
 
 /// Stone meshes kept for drawing plans: a site's inventory, with room to spare.
 const MAX_MESHES: usize = 2_000;
-/// Points of the gripper's executed path kept and drawn (at the pose period, 10 Hz: 30 s).
-const TRACE_POINTS: usize = 300;
+/// Points of the gripper's executed path kept and drawn (at the default pose period, 5 Hz: 30 s).
+const TRACE_POINTS: usize = 150;
 /// How often the executed path is drawn again, site s (it is the same path, one more point).
-const TRACE_PERIOD_S: f64 = 1.0;
+const TRACE_PERIOD_S: f64 = 2.0;
 
 /// Keeps at most one message per period on each entity path, by the messages' site time.
 #[derive(Debug, Default)]
@@ -379,13 +379,19 @@ impl Bridge {
             }
             s if s == PointCloud::SCHEMA => {
                 let side = LidarSide::BOTH.into_iter().find(|&side| self.keys.lidar(side) == key);
-                let (path, period_s, stride) = match side {
+                let (path, period_s, stride, voxel_m) = match side {
                     Some(side) => (
                         format!("world/excavator/lidar/{}", side.as_str()),
                         self.streams.lidar_period_s,
                         self.streams.lidar_point_stride.max(1),
+                        0.0,
                     ),
-                    None if key == self.keys.map() => ("world/map/points".to_string(), self.streams.map_period_s, 1),
+                    None if key == self.keys.map() => (
+                        "world/map/points".to_string(),
+                        self.streams.map_period_s,
+                        1,
+                        self.streams.map_voxel_m,
+                    ),
                     None => return Ok(Logged::Skipped),
                 };
                 let m = self.decode_at::<PointCloud>(bytes)?;
@@ -396,7 +402,10 @@ impl Bridge {
                     schema: PointCloud::SCHEMA,
                     detail: e.to_string(),
                 })?;
-                let points: Vec<[f32; 3]> = points.into_iter().step_by(stride).collect();
+                let mut points: Vec<[f32; 3]> = points.into_iter().step_by(stride).collect();
+                if voxel_m > 0.0 {
+                    points = thinned(&points, voxel_m);
+                }
                 if let Err(e) = self
                     .rec
                     .log(path.as_str(), &rerun::Points3D::new(points).with_radii([0.02]))
@@ -596,6 +605,19 @@ fn deviation_colour(outside_m: f64) -> rerun::Color {
 
 /// The grid as a surface through its cells' centres: two triangles for each square of four
 /// seen cells; unseen (NaN) cells leave holes.
+/// The points thinned to one per cube of `voxel_m` (the centroid of those in it): the map as
+/// dense as a viewer needs, a small share of mapping's 5 cm one.
+fn thinned(points: &[[f32; 3]], voxel_m: f64) -> Vec<[f32; 3]> {
+    let points: Vec<nalgebra::Point3<f64>> = points
+        .iter()
+        .map(|p| nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    cairn_geometry::grid::voxel_downsample(&points, voxel_m)
+        .into_iter()
+        .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+        .collect()
+}
+
 fn elevation_mesh(grid: &ElevationGrid) -> Result<cairn_protocol::messages::DecodedMesh, DecodeError> {
     let invalid = |detail: String| DecodeError::Invalid {
         schema: ElevationGrid::SCHEMA,
@@ -666,12 +688,38 @@ mod tests {
 
     /// Messages at the machine's and mapping's real rates for `seconds` of site time; returns the
     /// recording's size in bytes and how many messages were recorded on each path.
+    /// A pseudo-random offset in [-0.5, 0.5) for point `i`: real clouds do not compress like a
+    /// straight line of points.
+    fn jitter(i: u32) -> f32 {
+        (i.wrapping_mul(2_654_435_761) >> 8) as f32 / 16_777_216.0 - 0.5
+    }
+
+    /// The streams of the embedded default's site, at their real rates and sizes, for
+    /// `seconds` of site time: the cabin's and the gripper's poses and the joints at 100 Hz,
+    /// both LiDARs at 10 Hz (a VLP-16's 28 800 returns a turn), mapping's dense map (5 cm, a
+    /// 30 × 30 m ground: 360 000 points) every 2 s and its elevation grid (the 40 m terrain
+    /// at 25 cm) every second. Returns the recording's bytes and the logs of each entity.
     fn record_streams(streams: ViewerStreamParams, seconds: u64) -> (usize, BTreeMap<String, usize>) {
         let (rec, storage) = rerun::RecordingStreamBuilder::new("cairn-test").memory().unwrap();
         let keys = SiteKeys::new(Id::parse("site", "t").unwrap());
         let mut b = Bridge::new(rec, keys.clone(), streams, MachineModel::new(Default::default()));
-        let scan: Vec<[f32; 3]> = (0..7_800).map(|i| [i as f32 * 1e-3, 2.0, 0.1]).collect();
-        let map: Vec<[f32; 3]> = (0..100_000).map(|i| [i as f32 * 1e-4, 3.0, 0.0]).collect();
+        let scan: Vec<[f32; 3]> = (0..28_800u32)
+            .map(|i| {
+                let azimuth = i as f32 * 0.2f32.to_radians() / 16.0;
+                let range = 8.0 + 4.0 * jitter(i);
+                [range * azimuth.cos(), range * azimuth.sin(), 0.3 * jitter(i + 7)]
+            })
+            .collect();
+        let map: Vec<[f32; 3]> = (0..360_000u32)
+            .map(|i| [(i % 600) as f32 * 0.05, (i / 600) as f32 * 0.05, 0.2 * jitter(i)])
+            .collect();
+        let grid = ElevationGrid {
+            origin: [-20.0, -20.0],
+            cell_size: 0.25,
+            columns: 160,
+            rows: 160,
+            heights: cairn_protocol::F32Blob::from_slice(&(0..25_600u32).map(|i| 0.3 * jitter(i)).collect::<Vec<_>>()),
+        };
         let mut recorded = BTreeMap::new();
         let mut count = |logged: Logged| {
             if let Logged::At(path) = logged {
@@ -679,20 +727,38 @@ mod tests {
             }
         };
         const MS: u64 = 1_000_000;
-        for ms in (0..seconds * 1000).step_by(5) {
+        for ms in (0..seconds * 1000).step_by(10) {
             let stamp_ns = 1_000 * MS + ms * MS;
+            let turn = ms as f64 * 1e-4;
             let pose = PoseEstimate {
-                world_from_frame: cairn_protocol::messages::Pose::IDENTITY,
+                world_from_frame: Pose {
+                    translation: [turn.cos(), turn.sin(), 0.5],
+                    rotation_xyzw: [0.0, 0.0, (turn / 2.0).sin(), (turn / 2.0).cos()],
+                },
                 std_dev: [0.01; 6],
             };
-            let bytes = encode(&Stamped::new(0, stamp_ns, "cabin", "mapping@t", pose)).unwrap();
-            count(b.log(&keys.machine_pose(), PoseEstimate::SCHEMA, &bytes).unwrap());
+            for (key, frame) in [(keys.machine_pose(), "cabin"), (keys.gripper_pose(), "gripper")] {
+                let bytes = encode(&Stamped::new(0, stamp_ns, frame, "mapping@t", pose.clone())).unwrap();
+                count(b.log(&key, PoseEstimate::SCHEMA, &bytes).unwrap());
+            }
+            let joints = JointState {
+                names: Joints::NAMES.iter().map(|n| n.to_string()).collect(),
+                positions: vec![turn, -0.5, -1.5, 0.3, turn, 0.4],
+                velocities: vec![0.0; 6],
+                efforts: vec![0.0; 6],
+            };
+            let bytes = encode(&Stamped::new(0, stamp_ns, "machine", "sim@t", joints)).unwrap();
+            count(b.log(&keys.joint_states(), JointState::SCHEMA, &bytes).unwrap());
             if ms % 100 == 0 {
                 for side in LidarSide::BOTH {
                     let cloud = PointCloud::from_points(&scan);
                     let bytes = encode(&Stamped::new(0, stamp_ns, "world", "sim@t", cloud)).unwrap();
                     count(b.log(&keys.lidar(side), PointCloud::SCHEMA, &bytes).unwrap());
                 }
+            }
+            if ms % 1000 == 0 {
+                let bytes = encode(&Stamped::new(0, stamp_ns, "world", "mapping@t", grid.clone())).unwrap();
+                count(b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap());
             }
             if ms % 2000 == 0 {
                 let bytes = encode(&Stamped::new(
@@ -711,39 +777,65 @@ mod tests {
         (bytes.len(), recorded)
     }
 
-    /// A 15-minute demo must record under 300 MB (issue #13): the default periods keep the
-    /// recording to a small share of that, while every stream still shows at its period.
+    /// A 40-stone demo must record under 300 MB (issue #13). On this machine a stone's cycle
+    /// takes about 170 s of site time (2026-12-24), so that demo runs about 7500 s of site
+    /// time with its survey: the default periods keep that under 300 MB, while every stream
+    /// still shows at its period. (Before the map was thinned and the periods lengthened, a
+    /// 52-minute run recorded 749 MB.)
     #[test]
-    fn the_default_stream_periods_keep_a_demo_recording_small() {
-        let seconds = 20;
+    fn the_default_stream_periods_keep_a_40_stone_demo_recording_under_300_mb() {
+        let seconds = 120;
         let (bytes, recorded) = record_streams(ViewerStreamParams::default(), seconds);
-        let per_demo = bytes as f64 / seconds as f64 * 15.0 * 60.0;
-        assert!(
-            per_demo < 150.0e6,
-            "{bytes} bytes in {seconds} s: {:.0} MB per 15 minutes",
+        let per_demo = bytes as f64 / seconds as f64 * 7_500.0;
+        eprintln!(
+            "the default periods record {:.0} MB per 7500 s of site time",
             per_demo / 1e6
         );
-        assert_eq!(recorded["world/excavator/lidar/left"], 20, "{recorded:?}");
-        assert_eq!(recorded["world/excavator/lidar/right"], 20, "{recorded:?}");
-        assert_eq!(recorded["world/excavator/cabin"], 200, "{recorded:?}");
-        assert_eq!(recorded["world/map/points"], 1, "{recorded:?}");
+        assert!(
+            per_demo < 300.0e6,
+            "{bytes} bytes in {seconds} s: {:.0} MB per 7500 s",
+            per_demo / 1e6
+        );
+        assert_eq!(recorded["world/excavator/lidar/left"], 12, "{recorded:?}");
+        assert_eq!(recorded["world/excavator/lidar/right"], 12, "{recorded:?}");
+        assert_eq!(recorded["world/excavator/cabin"], 600, "{recorded:?}");
+        assert_eq!(recorded["world/excavator/links"], 600, "{recorded:?}");
+        assert_eq!(recorded["world/map/points"], 2, "{recorded:?}");
+        assert_eq!(recorded["world/map/elevation"], 1, "{recorded:?}");
 
-        // Recorded whole, the same streams are several times the size: the periods are what
-        // keep it small.
+        // Recorded whole, the same streams are many times the size: the periods and the
+        // thinning are what keep it small.
         let everything = ViewerStreamParams {
             lidar_period_s: 0.0,
             lidar_point_stride: 1,
             pose_period_s: 0.0,
             map_period_s: 0.0,
+            map_voxel_m: 0.0,
             detections_period_s: 0.0,
             elevation_period_s: 0.0,
         };
         let (all_bytes, all) = record_streams(everything, 4);
         assert_eq!(all["world/excavator/lidar/left"], 40, "{all:?}");
         assert!(
-            all_bytes as f64 / 4.0 > 5.0 * bytes as f64 / seconds as f64,
+            all_bytes as f64 / 4.0 > 20.0 * bytes as f64 / seconds as f64,
             "{all_bytes} vs {bytes}"
         );
+    }
+
+    #[test]
+    fn the_recorded_map_is_thinned_to_its_voxel_and_keeps_its_extent() {
+        let map: Vec<[f32; 3]> = (0..360_000u32)
+            .map(|i| [(i % 600) as f32 * 0.05, (i / 600) as f32 * 0.05, 0.2 * jitter(i)])
+            .collect();
+        let thin = thinned(&map, 0.2);
+        // 30 × 30 m in 20 cm cubes, the 20 cm of relief in two layers at most.
+        assert!(thin.len() >= 150 * 150 && thin.len() <= 2 * 151 * 151, "{}", thin.len());
+        let extent = |axis: usize| {
+            thin.iter().map(|p| p[axis]).fold(f32::INFINITY, f32::min)
+                ..=thin.iter().map(|p| p[axis]).fold(f32::NEG_INFINITY, f32::max)
+        };
+        assert!(*extent(0).start() < 0.1 && *extent(0).end() > 29.8, "{:?}", extent(0));
+        assert!(*extent(1).start() < 0.1 && *extent(1).end() > 29.8, "{:?}", extent(1));
     }
 
     #[test]
@@ -770,7 +862,7 @@ mod tests {
             Logged::At("world/map/elevation".into())
         );
         let ragged = ElevationGrid { rows: 3, ..grid };
-        let bytes = encode(&Stamped::new(0, 30_000_000_000, "world", "mapping@t", ragged)).unwrap();
+        let bytes = encode(&Stamped::new(0, 200_000_000_000, "world", "mapping@t", ragged)).unwrap();
         let error = b.log(&keys.elevation(), ElevationGrid::SCHEMA, &bytes).unwrap_err();
         assert!(error.to_string().contains("3 × 3 cells but 6 heights"), "{error}");
     }

@@ -1,5 +1,6 @@
-//! Reading a recording back: which entities a `.rrd` file holds, and how many chunks of each.
-//! For `cairn view --list FILE.rrd` and for the tests that check what a run recorded.
+//! Reading a recording back: which entities a `.rrd` file holds, how many chunks of each and
+//! how many bytes they take. For `cairn view --list FILE.rrd` (what makes a recording large)
+//! and for the tests that check what a run recorded.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -19,9 +20,18 @@ pub enum RecordingError {
     },
 }
 
+/// What one entity of a recording holds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EntityRecord {
+    /// The chunks logged to it.
+    pub chunks: usize,
+    /// Their size decoded (Arrow buffers), bytes: the file is this or less, compressed.
+    pub bytes: usize,
+}
+
 /// Every entity path of the recording at `path` (the data, not the blueprint; without the
-/// leading `/`) with the number of chunks logged to it.
-pub fn entities(path: &Path) -> Result<BTreeMap<String, usize>, RecordingError> {
+/// leading `/`) with the chunks logged to it and their size.
+pub fn entities(path: &Path) -> Result<BTreeMap<String, EntityRecord>, RecordingError> {
     let name = path.display().to_string();
     let file = std::fs::File::open(path).map_err(|source| RecordingError::Open {
         path: name.clone(),
@@ -48,7 +58,9 @@ pub fn entities(path: &Path) -> Result<BTreeMap<String, usize>, RecordingError> 
             detail: e.to_string(),
         })?;
         let entity = chunk.entity_path().to_string();
-        *out.entry(entity.trim_start_matches('/').to_string()).or_insert(0) += 1;
+        let record: &mut EntityRecord = out.entry(entity.trim_start_matches('/').to_string()).or_default();
+        record.chunks += 1;
+        record.bytes += arrow.batch.get_array_memory_size();
     }
     if decoded == 0 {
         return Err(RecordingError::Decode {
@@ -79,7 +91,9 @@ mod tests {
             rec.flush_blocking().unwrap();
         }
         let found = entities(&path).unwrap();
-        assert!(found.get("world/map/points").is_some_and(|&n| n >= 1), "{found:?}");
+        let map = found.get("world/map/points").copied().unwrap_or_default();
+        // Two points of three f32 at least, and a little more for the chunk's own columns.
+        assert!(map.chunks >= 1 && map.bytes >= 24, "{found:?}");
         assert!(found.contains_key("mission/log"), "{found:?}");
         std::fs::write(&path, b"not a recording").unwrap();
         assert!(matches!(entities(&path), Err(RecordingError::Decode { .. })));
