@@ -80,8 +80,9 @@ impl StoneArgs {
                 density: site.inventory.density(),
                 density_std_dev: site.inventory.density_std_dev(),
             };
-            let stones = cairn_sim::stones::from_files(&site.resolve(folder), *units, *seed, rock)?;
-            println!("{} stones from {}", stones.len(), site.resolve(folder).display());
+            let folder = site.resolve(folder);
+            let stones = cairn_sim::stones::from_files(&folder, *units, *seed, rock)?;
+            println!("{} stones from {}", stones.len(), folder.display());
         }
         Ok(site)
     }

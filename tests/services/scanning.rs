@@ -191,7 +191,7 @@ async fn a_held_stone_is_scanned_into_a_model_that_matches_the_truth() -> Result
     assert!(model.edges.iter().any(|e| e.descriptor.len() == 33));
     // The mesh on the wire is closed and is the solid whose mass properties came with it.
     let mesh = cairn_scanning::wire::mesh_from_wire(&model)?;
-    cairn_scanning::model::check_closed(&mesh)?;
+    mesh.check_closed()?;
     let volume = mesh.mass_properties(1.0)?.volume;
     assert!(
         (volume - model.mass.volume).abs() < 1e-3 * model.mass.volume,

@@ -603,8 +603,6 @@ fn deviation_colour(outside_m: f64) -> rerun::Color {
     rerun::Color::from_rgb((60.0 + 195.0 * t) as u8, (190.0 - 130.0 * t) as u8, 70)
 }
 
-/// The grid as a surface through its cells' centres: two triangles for each square of four
-/// seen cells; unseen (NaN) cells leave holes.
 /// The points thinned to one per cube of `voxel_m` (the centroid of those in it): the map as
 /// dense as a viewer needs, a small share of mapping's 5 cm one.
 fn thinned(points: &[[f32; 3]], voxel_m: f64) -> Vec<[f32; 3]> {
@@ -618,6 +616,8 @@ fn thinned(points: &[[f32; 3]], voxel_m: f64) -> Vec<[f32; 3]> {
         .collect()
 }
 
+/// The grid as a surface through its cells' centres: two triangles for each square of four
+/// seen cells; unseen (NaN) cells leave holes.
 fn elevation_mesh(grid: &ElevationGrid) -> Result<cairn_protocol::messages::DecodedMesh, DecodeError> {
     let invalid = |detail: String| DecodeError::Invalid {
         schema: ElevationGrid::SCHEMA,
@@ -686,8 +686,6 @@ mod tests {
         )
     }
 
-    /// Messages at the machine's and mapping's real rates for `seconds` of site time; returns the
-    /// recording's size in bytes and how many messages were recorded on each path.
     /// A pseudo-random offset in [-0.5, 0.5) for point `i`: real clouds do not compress like a
     /// straight line of points.
     fn jitter(i: u32) -> f32 {

@@ -87,16 +87,11 @@ pub struct StoneGeometry {
     pub convex_parts: Vec<Vec<Point3<f64>>>,
 }
 
-/// Checks `mesh` is closed and manifold (`Mesh::check_closed`).
-pub fn check_closed(mesh: &Mesh) -> Result<(), ModelError> {
-    Ok(mesh.check_closed()?)
-}
-
 /// The stone model of a closed `mesh` (any frame) of uniform `density`.
 pub fn build(mesh: &Mesh, density: &RockDensity, params: &ModelParams) -> Result<StoneGeometry, ModelError> {
     let (density, density_std_dev) = (density.kg_per_m3, density.std_dev_kg_per_m3);
     let mesh = mesh.cleaned();
-    check_closed(&mesh)?;
+    mesh.check_closed()?;
     let raw = mesh.mass_properties(density)?;
     let input_from_stone = raw.principal_frame();
     let stone_from_input = input_from_stone.inverse();

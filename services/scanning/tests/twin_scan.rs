@@ -15,7 +15,6 @@ use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
 use cairn_scanning::accumulate::to_joint_state;
 use cairn_scanning::evaluate::{Accuracy, compare};
-use cairn_scanning::model::check_closed;
 use cairn_scanning::motion::to_trajectory;
 use cairn_scanning::{RockDensity, ScannedStone, Scanner};
 use cairn_sim::scripted::{execute_trajectory, held_stone};
@@ -98,7 +97,7 @@ fn check(stone: &str, bounds: Bounds) {
     let g = &scanned.geometry;
     assert!(g.mass_std_dev > 0.0 && a.mass_error_in_std_devs.is_finite(), "{a:?}");
     // The model a planner gets: closed, with faces and edges between them.
-    check_closed(&g.mesh).unwrap();
+    g.mesh.check_closed().unwrap();
     assert!(
         g.faces.len() >= 4 && g.edges.len() >= 4,
         "{} faces, {} edges",

@@ -4,16 +4,14 @@
 
 use std::path::Path;
 
-use cairn_geometry::mesh_io::{MeshIoError, mesh_files, read_stone_mesh};
-use cairn_site_config::MeshUnits;
-
 use cairn_geometry::mesh::{MassProps, Mesh, MeshError, icosphere};
-use cairn_site_config::StonePreset;
+use cairn_geometry::mesh_io::{MeshIoError, mesh_files, read_stone_mesh};
+use cairn_site_config::{MeshUnits, StonePreset};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// One generated stone: its closed mesh (centred on its centre of mass) and mass properties.
+/// One stone, generated or from a file: its closed mesh (centred on its centre of mass) and mass properties.
 #[derive(Debug, Clone)]
 pub struct StoneShape {
     pub id: String,
@@ -29,10 +27,6 @@ pub struct Rock {
     pub density_std_dev: f64,
 }
 
-/// Generates `count` stones of `preset` from `seed`. Each is shaped and sized at the rock's
-/// nominal density (so the shapes do not depend on the spread), then takes its own true density,
-/// drawn around the nominal one (normal, clipped at 3σ): its true mass is what a scan at the
-/// nominal density cannot know.
 /// The most stone files a folder may hold (as `inventory.count` for generated stones).
 pub const MAX_STONE_FILES: usize = 10_000;
 
@@ -64,12 +58,11 @@ pub fn from_files(folder: &Path, units: MeshUnits, seed: u64, rock: Rock) -> Res
             count: files.len(),
         });
     }
-    let mut density_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517);
+    let mut density_rng = density_stream(seed);
     let mut stones = Vec::with_capacity(files.len());
     let mut refused = Vec::new();
     for file in &files {
-        let z: f64 = density_rng.sample(rand_distr::StandardNormal);
-        let density = rock.density + rock.density_std_dev * z.clamp(-3.0, 3.0);
+        let density = true_density(&mut density_rng, rock);
         match one_from_file(file, units, density) {
             Ok(stone) => stones.push(stone),
             Err(reason) => refused.push(reason),
@@ -89,19 +82,29 @@ fn one_from_file(file: &Path, units: MeshUnits, density: f64) -> Result<StoneSha
     let stem = file.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
     let id = cairn_protocol::Id::parse("stone id", stem)
         .map_err(|e| format!("{}: the file name is not a usable stone id ({e})", file.display()))?;
-    let mut mesh = read_stone_mesh(file, units).map_err(|e| e.to_string())?;
-    let raw = mesh
-        .mass_properties(density)
-        .map_err(|e| format!("{}: {e}", file.display()))?;
-    mesh.translate(&-raw.centre_of_mass.coords);
-    let mass = mesh
-        .mass_properties(density)
-        .map_err(|e| format!("{}: {e}", file.display()))?;
-    Ok(StoneShape {
-        id: id.to_string(),
-        mesh,
-        mass,
-    })
+    let mesh = read_stone_mesh(file, units).map_err(|e| e.to_string())?;
+    centred_on_its_mass(id.to_string(), mesh, density).map_err(|e| format!("{}: {e}", file.display()))
+}
+
+/// The densities' stream: one of its own, so that the shapes and places stay those of the
+/// seed whatever the spread.
+fn density_stream(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517)
+}
+
+/// A stone's true density, drawn around the rock's (normal, clipped at 3σ).
+fn true_density(density_rng: &mut ChaCha8Rng, rock: Rock) -> f64 {
+    let z: f64 = density_rng.sample(rand_distr::StandardNormal);
+    rock.density + rock.density_std_dev * z.clamp(-3.0, 3.0)
+}
+
+/// The stone of `mesh` at `density`, its mesh moved so that its frame's origin is its centre
+/// of mass.
+fn centred_on_its_mass(id: String, mut mesh: Mesh, density: f64) -> Result<StoneShape, MeshError> {
+    let off = mesh.mass_properties(density)?;
+    mesh.translate(&-off.centre_of_mass.coords);
+    let mass = mesh.mass_properties(density)?;
+    Ok(StoneShape { id, mesh, mass })
 }
 
 /// Where a stone lies on level ground at z = 0: at (x, y), turned `yaw` rad about the vertical
@@ -116,17 +119,19 @@ pub fn lying_on_flat(mesh: &Mesh, x: f64, y: f64, yaw: f64) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(x, y, -lowest), rotation)
 }
 
+/// Generates `count` stones of `preset` from `seed`. Each is shaped and sized at the rock's
+/// nominal density (so the shapes do not depend on the spread), then takes its own true density,
+/// drawn around the nominal one (normal, clipped at 3σ): its true mass is what a scan at the
+/// nominal density cannot know.
 pub fn generate(preset: StonePreset, count: u32, seed: u64, rock: Rock) -> Result<Vec<StoneShape>, MeshError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    // A stream of its own, so that the shapes stay those of the seed whatever the spread.
-    let mut density_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xde_4517);
+    let mut density_rng = density_stream(seed);
     let (lo, hi) = preset.mass_range();
     (0..count)
         .map(|i| {
             let target_mass = rng.random_range(lo..hi);
             let mut stone_rng = ChaCha8Rng::seed_from_u64(rng.random());
-            let z: f64 = density_rng.sample(rand_distr::StandardNormal);
-            let density = rock.density + rock.density_std_dev * z.clamp(-3.0, 3.0);
+            let density = true_density(&mut density_rng, rock);
             one(
                 &mut stone_rng,
                 format!("stone-{i:03}"),
@@ -207,10 +212,7 @@ fn one(
     // Scale to the target mass at the nominal density, then centre on the centre of mass.
     let raw = mesh.mass_properties(nominal_density)?;
     mesh.scale((target_mass / raw.mass).cbrt());
-    let scaled = mesh.mass_properties(density)?;
-    mesh.translate(&-scaled.centre_of_mass.coords);
-    let mass = mesh.mass_properties(density)?;
-    Ok(StoneShape { id, mesh, mass })
+    centred_on_its_mass(id, mesh, density)
 }
 
 #[cfg(test)]
