@@ -933,6 +933,20 @@ impl<'a> Sequencer<'a> {
             .filter_map(|m| isometry_from_pose("model", m.world_from_stone.as_ref()?).ok())
             .map(|p| [p.translation.x, p.translation.y])
             .collect();
+        // Where the wall's stones stand: a detection on the footprint near none of them is a
+        // stray (dropped there, or knocked off), to be cleared like the stock's stones.
+        let placed_at: Vec<[f64; 2]> = self
+            .journal
+            .placements()?
+            .iter()
+            .filter(|p| p.fallen_stamp_ns.is_none())
+            .map(|p| {
+                [
+                    p.placed.world_from_stone.translation[0],
+                    p.placed.world_from_stone.translation[1],
+                ]
+            })
+            .collect();
         let here = isometry_from_pose("cabin", world_from_cabin)
             .map(|c| c.translation.vector)
             .unwrap_or_else(|_| Vector3::zeros());
@@ -945,7 +959,10 @@ impl<'a> Sequencer<'a> {
                     .any(|p| (p[0] - d.centroid[0]).hypot(p[1] - d.centroid[1]) < SAME_STONE)
             })
             .filter(|d| only.is_none_or(|only| only.contains(&d.detection_id)))
-            .filter(|d| !on_footprint(&self.design, d.centroid[0], d.centroid[1], FOOTPRINT_MARGIN))
+            .filter(|d| {
+                !on_footprint(&self.design, d.centroid[0], d.centroid[1], FOOTPRINT_MARGIN)
+                    || stray_on_the_footprint(d, &placed_at)
+            })
             .collect();
         stock.sort_by(|a, b| {
             let distance = |d: &StoneDetection| (d.centroid[0] - here.x).hypot(d.centroid[1] - here.y);
@@ -2166,6 +2183,17 @@ impl<'a> Sequencer<'a> {
     }
 }
 
+/// A detection on the wall's footprint that no placed stone (`placed_at`, in plan) explains:
+/// none stands inside its extent grown by `SAME_STONE`. Wall stones lumped into one cluster
+/// stand inside it; a stray touching the wall may be lumped in with them and is left alone.
+fn stray_on_the_footprint(detection: &StoneDetection, placed_at: &[[f64; 2]]) -> bool {
+    let [x, y, _] = detection.centroid;
+    let [dx, dy, _] = detection.extent;
+    !placed_at
+        .iter()
+        .any(|p| (p[0] - x).abs() < dx / 2.0 + SAME_STONE && (p[1] - y).abs() < dy / 2.0 + SAME_STONE)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2190,6 +2218,27 @@ mod tests {
         assert_eq!(order(Some(2)), ["c", "a", "b"]);
         // More than was offered: the planner's order.
         assert_eq!(order(Some(7)), ["a", "b", "c"]);
+    }
+
+    #[test]
+    fn a_cluster_on_the_footprint_is_a_stray_only_where_no_placed_stone_stands_in_it() {
+        let detection = |x: f64, y: f64, across: f64| StoneDetection {
+            detection_id: "d".into(),
+            points: cairn_protocol::blob::F32x3Blob::from_slice(&[]),
+            centroid: [x, y, 0.3],
+            extent: [across, across, 0.6],
+            grasp_hint: None,
+            ground: None,
+        };
+        let placed = [[0.0, 0.0], [1.0, 0.0]];
+        // A stone lying 1.5 m along from the last placed one: a stray.
+        assert!(stray_on_the_footprint(&detection(2.5, 0.0, 0.8), &placed));
+        // The two placed stones lumped into one cluster between them: the wall's.
+        assert!(!stray_on_the_footprint(&detection(0.5, 0.0, 2.0), &placed));
+        // A placed stone's own cluster, its centroid a little off its pose: the wall's.
+        assert!(!stray_on_the_footprint(&detection(1.2, 0.1, 0.8), &placed));
+        // Nothing placed yet: whatever lies on the footprint is a stray.
+        assert!(stray_on_the_footprint(&detection(0.0, 0.0, 0.8), &[]));
     }
 
     #[test]

@@ -974,8 +974,14 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     );
     site.cairn(&["op", "start", "--reason", "the test"]).await?;
 
-    // Killed at random moments of its run (a moment drawn anew each run, and printed).
-    let seed: u64 = rand::rng().random();
+    // Killed at random moments of its run (a moment drawn anew each run, and printed; the
+    // same delays again with CAIRN_KILL_SEED=<seed>, though the run's timing varies).
+    let seed: u64 = match std::env::var("CAIRN_KILL_SEED") {
+        Ok(given) => given
+            .parse()
+            .map_err(|e| anyhow::anyhow!("CAIRN_KILL_SEED={given} is not a u64: {e}"))?,
+        Err(_) => rand::rng().random(),
+    };
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
     const KILLS: usize = 3;
     let mut killed = 0;

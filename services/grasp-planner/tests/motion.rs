@@ -411,8 +411,11 @@ fn a_held_stone_goes_over_a_stone_in_its_way_to_the_place() {
             };
             let hull = hull_of(&shape.mesh).unwrap();
             let held = motion_stone(&stone, &hull);
-            // The best grasp's motion: its pre-place segments, or why it failed.
-            let grasp = grasps.first()?;
+            // The best grasp that places from the station it picks at (another would walk
+            // round the ridge): its motion's pre-place segments, or why it failed.
+            let grasp = grasps
+                .iter()
+                .find(|g| g.place.as_ref().is_some_and(|place| place.station == g.pick.station))?;
             Some(
                 plan_motion(
                     &model,
