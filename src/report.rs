@@ -190,6 +190,7 @@ pub fn write(
                 candidates: Vec::new(),
                 seed: 0,
                 alternatives: 0,
+                turned_over: false,
             };
             match stability::judge(&request, &site.wall_planner) {
                 Ok(judged) => Some(StabilityFigures::new(judged, &site.wall_planner.stability)),

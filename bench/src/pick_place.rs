@@ -450,6 +450,7 @@ pub fn build_on_twin(config: &PickPlaceConfig) -> anyhow::Result<PickPlaceOutcom
             candidates,
             seed: config.seed.wrapping_add(step),
             alternatives: 5,
+            turned_over: false,
         };
         step += 1;
         let t = Instant::now();

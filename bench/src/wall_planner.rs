@@ -246,6 +246,7 @@ pub fn first_request(config: &WallBuildConfig) -> anyhow::Result<(PlanNextReques
         candidates: setup.inventory.into_iter().map(|(m, _, _)| m).collect(),
         seed: config.seed,
         alternatives: 5,
+        turned_over: false,
     };
     Ok((request, setup.machine))
 }
@@ -295,6 +296,7 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             candidates: inventory.iter().map(|(m, _, _)| m.clone()).collect(),
             seed: config.seed.wrapping_add(step),
             alternatives: 5,
+            turned_over: false,
         };
         step += 1;
         let reply = match plan_next(&request, &config.params, &machine) {

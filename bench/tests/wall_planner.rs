@@ -82,7 +82,7 @@ fn an_eight_stone_wall_stands_and_keeps_its_bounds() {
 /// A stone that lies upside down to its best placement is not offered there: the arm cannot
 /// turn a held stone over (`max_turn_deg`), so every placement it gets keeps its up direction
 /// within the limit of how it lies, or it is refused `needs_flip`; lying as that placement
-/// wants, it is placed.
+/// wants, it is placed; asked for placements that turn it over, it is offered one.
 #[test]
 fn placements_keep_within_the_turn_the_arm_can_make() {
     use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
@@ -118,19 +118,35 @@ fn placements_keep_within_the_turn_the_arm_can_make() {
     let over = Isometry3::translation(8.0, 0.0, 0.5)
         * Isometry3::rotation(Vector3::x() * std::f64::consts::PI)
         * planned.rotation;
-    match plan_next(&only(over), &config.params, &machine) {
+    let refused_as_it_lies = match plan_next(&only(over), &config.params, &machine) {
         Ok(reply) => {
             for p in std::iter::once(&reply.best).chain(&reply.alternatives) {
                 let pose = isometry_from_pose("placement", &p.world_from_stone).unwrap();
                 let turn = up_turn(&over, &pose);
                 assert!(turn <= config.params.max_turn_deg + 1e-6, "turned {turn:.1}°");
             }
+            false
         }
         Err(cairn_wall_planner::PlanError::NoCandidate { refused, .. }) => {
             assert_eq!(refused.len(), 1);
             assert_eq!(refused[0].reason, "needs_flip", "{:?}", refused[0]);
+            true
         }
         Err(e) => panic!("{e}"),
+    };
+    // Refused as it lies, and asked for placements that turn it over (nothing else fits): it
+    // is offered one, for the mission to put it down on another face first.
+    let turned = cairn_protocol::wall_plan::PlanNextRequest {
+        turned_over: true,
+        ..only(over)
+    };
+    if refused_as_it_lies {
+        let reply = plan_next(&turned, &config.params, &machine).unwrap_or_else(|e| panic!("turned over: {e}"));
+        let pose = isometry_from_pose("placement", &reply.best.world_from_stone).unwrap();
+        assert!(
+            up_turn(&over, &pose) > config.params.max_turn_deg,
+            "offered a placement within the turn it was refused"
+        );
     }
     // Lying the way the placement wants it, it still goes there (or as well).
     let upright = Isometry3::translation(8.0, 0.0, 0.5) * planned.rotation;

@@ -1,7 +1,8 @@
 //! The inventory step for one stone: grasp it from mapping's detection, run scanning's motion
 //! with it in the jaws, build its model, and put it back down where it lay (the scan motion and
 //! the lift run backwards: the same joint paths, checked when they were planned, and a bed the
-//! stone already rested on). Its model comes back with where the grasp says it now lies (its
+//! stone already rested on). A stone that goes onto the wall or elsewhere goes from where the
+//! scan left the arm: the way back is run only to put it back. Its model comes back with where the grasp says it now lies (its
 //! `world_from_stone`); the caller refines that pose with `mapping/rpc/refine_pose` once
 //! mapping has seen it again.
 //!
@@ -106,6 +107,9 @@ pub struct InHand {
     pub model: Result<StoneModel, CallError>,
     /// The joints before the pick, and the pick's steps (walk, pre-grasp, grasp, lift).
     start: JointState,
+    /// The scan's path backwards, from where it left the arm to where the lift did: run before
+    /// the lift is, to put the stone back.
+    back_to_lift: MotionStep,
     pick: Vec<MotionStep>,
     approach_opening: f64,
     world_from_gripper_at_pick: Option<Isometry3<f64>>,
@@ -135,7 +139,7 @@ pub async fn scan_detected(
     put_back(link, in_hand).await
 }
 
-/// Grasps `detection`'s stone and scans it: it ends in the jaws, the arm where the lift left
+/// Grasps `detection`'s stone and scans it: it ends in the jaws, the arm where the scan left
 /// it, the model built (or refused). An error: nothing is held (`NoMotion`, `NotGrasped`), or
 /// a plan or motion failed and the stone may be anywhere.
 pub async fn pick_and_scan(
@@ -246,26 +250,34 @@ pub async fn pick_and_scan(
         });
     }
 
-    let model = scan_in_jaws(node, link, stone_id, bed).await?;
+    let Scanned { model, back } = scan_in_jaws(node, link, stone_id, bed).await?;
     Ok(InHand {
         stone_id: stone_id.to_string(),
         model,
         start,
+        back_to_lift: back,
         pick,
         approach_opening,
         world_from_gripper_at_pick,
     })
 }
 
-/// Scans the stone in the jaws: scanning's scan motion from where the arm is, the model built
-/// (with `bed`, the ground it lay on, in the gripper's frame, if known), and back along the
-/// same path. The model, or scanning's refusal: the stone is in the jaws either way.
+/// A stone scanned in the jaws: its model, or scanning's refusal (the stone is in the jaws
+/// either way), and the scan's path backwards, not run, to where the scan began.
+pub struct Scanned {
+    pub model: Result<StoneModel, CallError>,
+    pub back: MotionStep,
+}
+
+/// Scans the stone in the jaws: scanning's scan motion from where the arm is and the model
+/// built (with `bed`, the ground it lay on, in the gripper's frame, if known); the arm stays
+/// where the scan ends (the next motion is planned from there), and the way back comes with it.
 pub async fn scan_in_jaws(
     node: &Node,
     link: &mut MachineLink,
     stone_id: &str,
     bed: Option<Plane>,
-) -> Result<Result<StoneModel, CallError>, InventoryError> {
+) -> Result<Scanned, InventoryError> {
     let lifted = link.joints_now().await?;
     let scan: ScanMotionPlan = call(
         node,
@@ -284,8 +296,8 @@ pub async fn scan_in_jaws(
         trajectory: scan.trajectory.clone(),
     };
     link.execute(std::slice::from_ref(&scan_step)).await?;
-    // Whatever scanning makes of it, the stone goes back down: a refused model (a scan that
-    // does not close, too few points) is the caller's to retry, not a stone left hanging.
+    // Whatever scanning makes of it, the caller puts the stone down: a refused model (a scan
+    // that does not close, too few points) is the caller's to retry, not a stone left hanging.
     let model: Result<StoneModel, CallError> = call(
         node,
         ServiceName::Scanning,
@@ -305,12 +317,13 @@ pub async fn scan_in_jaws(
     let back = scan
         .trajectory
         .reversed(&positions_of(&lifted, &scan.trajectory.joint_names));
-    link.execute(&[MotionStep::Arm {
-        phase: MotionPhase::Transfer,
-        trajectory: back,
-    }])
-    .await?;
-    Ok(model)
+    Ok(Scanned {
+        model,
+        back: MotionStep::Arm {
+            phase: MotionPhase::Transfer,
+            trajectory: back,
+        },
+    })
 }
 
 /// Puts the stone in the jaws back where it was picked: down the lift, the jaws open, out
@@ -323,12 +336,13 @@ pub async fn put_back(
     let InHand {
         model,
         start,
+        back_to_lift,
         pick,
         approach_opening,
         ..
     } = in_hand;
-    // Down the lift, let go, and out along the approach.
-    let mut down = Vec::new();
+    // Back along the scan's path, down the lift, let go, and out along the approach.
+    let mut down = vec![back_to_lift];
     let arms: Vec<&JointTrajectory> = pick
         .iter()
         .filter_map(|s| match s {

@@ -853,10 +853,17 @@ impl<'a> Sequencer<'a> {
                 format!("the jaws hold {stone}, and {why}: set it down by hand, then start again"),
             )
         };
-        let model = match scan_in_jaws(self.node, &mut self.link, &stone, None).await {
-            Ok(Ok(model)) => model,
-            Ok(Err(refused)) => return Ok(Err(in_jaws(format!("scanning refused it ({refused})")))),
+        // Scanned, and back to where it was found: nothing else is known clear round it.
+        let scanned = match scan_in_jaws(self.node, &mut self.link, &stone, None).await {
+            Ok(scanned) => scanned,
             Err(e) => return Ok(Err(e.stop())),
+        };
+        if let Err(e) = self.link.execute(std::slice::from_ref(&scanned.back)).await {
+            return Ok(Err(e.stop()));
+        }
+        let model = match scanned.model {
+            Ok(model) => model,
+            Err(refused) => return Ok(Err(in_jaws(format!("scanning refused it ({refused})")))),
         };
         match self.place_from_jaws(&model).await? {
             Ok(true) => return Ok(Ok(())),
@@ -1265,6 +1272,9 @@ impl<'a> Sequencer<'a> {
         // the planner offers the others. And the placements refused `needs_flip` meanwhile.
         let mut out_of_reach: Vec<String> = Vec::new();
         let mut to_flip: Vec<(StoneModel, Pose, Vec<StoneModel>)> = Vec::new();
+        // Once nothing fits as the stones lie: the placements that turn one over are asked
+        // for too, and those no grasp reaches are flipped (until a stone is placed or flipped).
+        let mut turned_over = false;
         self.cycle = CycleClock::start(self.node.now_ns());
         loop {
             if let Err(stop) = self.checkpoint().await? {
@@ -1310,12 +1320,24 @@ impl<'a> Sequencer<'a> {
                 None
             } else {
                 match self
-                    .plan_next(&map, as_built.clone(), candidates.clone(), placements.len(), 5)
+                    .plan_next(
+                        &map,
+                        as_built.clone(),
+                        candidates.clone(),
+                        placements.len(),
+                        5,
+                        turned_over,
+                    )
                     .await
                 {
                     Ok(plan) => Some(plan),
                     Err(e) => match e.code() {
                         Some(RpcCode::WallComplete) => return Ok(Ok(Stopped::new("wall_complete", e.to_string()))),
+                        Some(RpcCode::NoCandidate) if !turned_over => {
+                            self.count("replanned_turned_over");
+                            turned_over = true;
+                            continue;
+                        }
                         // What is left fits nowhere, but stones out of reach may after a flip.
                         Some(RpcCode::NoCandidate) if !out_of_reach.is_empty() => None,
                         Some(RpcCode::NoCandidate) => return Ok(Ok(Stopped::new("no_candidate", e.to_string()))),
@@ -1390,6 +1412,7 @@ impl<'a> Sequencer<'a> {
                 if flipped {
                     out_of_reach.clear();
                     to_flip.clear();
+                    turned_over = false;
                     continue;
                 }
                 return Ok(Ok(Stopped::new(
@@ -1402,6 +1425,7 @@ impl<'a> Sequencer<'a> {
             // Whatever comes of it, the site changes: every stone is worth a plan again.
             out_of_reach.clear();
             to_flip.clear();
+            turned_over = false;
             self.intend(MissionIntent::Moving {
                 stone_id: stone.clone(),
                 to: Some(planned),
@@ -1649,8 +1673,8 @@ impl<'a> Sequencer<'a> {
     }
 
     /// The wall planner's next placement of one of `candidates` on `as_built`, in `map`, with
-    /// `alternatives` more; its seed the number of stones placed, so that a restart plans the
-    /// same.
+    /// `alternatives` more (and, `turned_over`, those that turn a stone over); its seed the
+    /// number of stones placed, so that a restart plans the same.
     async fn plan_next(
         &mut self,
         map: &PointCloud,
@@ -1658,6 +1682,7 @@ impl<'a> Sequencer<'a> {
         candidates: Vec<StoneModel>,
         placed: usize,
         alternatives: u32,
+        turned_over: bool,
     ) -> Result<PlanNextReply, CallError> {
         let request = PlanNextRequest {
             design: self.design.clone(),
@@ -1669,6 +1694,7 @@ impl<'a> Sequencer<'a> {
             candidates,
             seed: placed as u64,
             alternatives,
+            turned_over,
         };
         let started = std::time::Instant::now();
         let reply = call::<_, PlanNextReply>(
@@ -1984,6 +2010,8 @@ impl<'a> Sequencer<'a> {
                 vec![hanging.clone()],
                 placements.len(),
                 FROM_JAWS_ALTERNATIVES,
+                // Held, it cannot be put down on another face on the way.
+                false,
             )
             .await
         {

@@ -79,6 +79,11 @@ pub struct PlanNextRequest {
     /// that many exist; 0 means the planner's default).
     #[serde(default)]
     pub alternatives: u32,
+    /// Offer placements that turn a stone further from how it lies than the planner's
+    /// `max_turn_deg` (false: refuse them `needs_flip`): asked when nothing else fits, for
+    /// the grasp planner to say which need the stone put down on another face first.
+    #[serde(default)]
+    pub turned_over: bool,
 }
 
 /// The parts of a placement's score; lower totals are better. Each part is the raw measure

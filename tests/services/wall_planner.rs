@@ -76,6 +76,7 @@ async fn plan_next_places_a_stone_the_same_after_a_restart_and_refuses_bad_reque
         candidates: boulders(4, 11),
         seed: 3,
         alternatives: 5,
+        turned_over: false,
     };
     let reply = rpc::<_, PlanNextReply>(&session, key.clone(), request.clone(), PLAN_TIMEOUT).await?;
     let reply = reply

@@ -46,6 +46,12 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
             Err(e) => {
                 refused.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!("no plan: {e}");
+                // Why each stone has none, for whoever reads the log after the run.
+                if let PlanError::NoCandidate { refused, .. } = &e {
+                    for r in refused {
+                        tracing::info!(stone = %r.stone_id, reason = %r.reason, "refused: {}", r.message);
+                    }
+                }
                 Err(e.into())
             }
         }

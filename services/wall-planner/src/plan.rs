@@ -465,7 +465,7 @@ pub fn plan_next(
     let mut overturned = vec![0u32; stones.len()];
     for mut c in survivors {
         let Some(stone) = &stones[c.stone] else { continue };
-        if !within_turn(&ctx, stone, &c.pose) {
+        if !request.turned_over && !within_turn(&ctx, stone, &c.pose) {
             overturned[c.stone] += 1;
             continue;
         }
@@ -493,7 +493,7 @@ pub fn plan_next(
         let (Some(stone), Some(shapes)) = (&stones[c.stone], &stone_shapes[c.stone]) else {
             continue;
         };
-        if within_turn(&ctx, stone, &c.pose) && reach(&ctx, machine, &c.pose) {
+        if (request.turned_over || within_turn(&ctx, stone, &c.pose)) && reach(&ctx, machine, &c.pose) {
             c.score = score(&ctx, stone, shapes, c.face, &c.pose);
             tips.push(c);
         }

@@ -200,6 +200,7 @@ mod tests {
             candidates: Vec::new(),
             seed: 0,
             alternatives: 0,
+            turned_over: false,
         }
     }
 
