@@ -30,7 +30,8 @@ use crate::surface::{self, Keypoint, KeypointKind, Owner, PlacedShape, TopSurfac
 
 /// A rim point this close below the design height counts as built up, m.
 pub const COMPLETE_TOLERANCE: f64 = 0.05;
-/// Placements of one stone that ICP refines and physics tries, at most.
+/// Placements of one stone that ICP refines and physics tries, at most, where the request
+/// has many stones; with fewer, each gets its share of `icp_candidates` (see `tries_per_stone`).
 const MAX_TRIES_PER_STONE: u32 = 3;
 /// Unsupported poses of one stone that physics lets rock onto their bed, at most.
 const MAX_TIPS_PER_STONE: u32 = 2;
@@ -511,11 +512,12 @@ pub fn plan_next(
     let t = Instant::now();
     let mut per_stone = vec![0u32; stones.len()];
     let mut refined: Vec<Candidate> = Vec::new();
+    let per_stone_cap = tries_per_stone(params, stones.iter().filter(|s| s.is_some()).count());
     for c in &reachable {
         if refined.len() >= params.icp_candidates as usize {
             break;
         }
-        if per_stone[c.stone] < MAX_TRIES_PER_STONE {
+        if per_stone[c.stone] < per_stone_cap {
             per_stone[c.stone] += 1;
             refined.push(c.clone());
         }
@@ -583,7 +585,7 @@ pub fn plan_next(
         }
         // The same orientation of a stone a few centimetres along tips the same way: another
         // orientation is a better try.
-        if tries[c.stone] >= MAX_TRIES_PER_STONE
+        if tries[c.stone] >= per_stone_cap
             || stable.iter().any(|s| s.stone == c.stone)
             || failed.contains(&(c.stone, c.orientation))
         {
@@ -811,6 +813,14 @@ fn same_place(a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
 /// Whether `list` already puts `c`'s stone in `c`'s place.
 fn has_place(list: &[Candidate], c: &Candidate) -> bool {
     list.iter().any(|o| o.stone == c.stone && same_place(&o.pose, &c.pose))
+}
+
+/// Placements of one stone that ICP refines and physics tries, at most, among `stones`: three,
+/// or each stone's share of `icp_candidates` where that is more. A stone in the jaws is
+/// planned alone, and three tries (often of one orientation, the others then skipped) had
+/// refused it `unstable` after a single physics check.
+fn tries_per_stone(params: &WallPlannerParams, stones: usize) -> u32 {
+    MAX_TRIES_PER_STONE.max(params.icp_candidates / stones.max(1) as u32)
 }
 
 fn alternatives(request: &PlanNextRequest, params: &WallPlannerParams) -> usize {
