@@ -21,6 +21,10 @@ use crate::grasp::{gripper_boxes, gripper_hits, stones_touched};
 use crate::scene::Scene;
 use crate::station::Station;
 
+/// A stone this close to the jaws (beyond the clearance), m, is risen out of before a pick,
+/// as one they touch is.
+const NEAR_JAWS: f64 = 0.10;
+
 /// The minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ and its first two derivatives' peaks.
 fn quintic(tau: f64) -> f64 {
     let t = tau.clamp(0.0, 1.0);
@@ -600,9 +604,17 @@ pub fn plan_motion(
     // where the jaws let it go; a look that could not rise): first straight up until the
     // gripper's lowest corner clears the stones' tops, those stones left out of that rise
     // alone, for the machine is in them already. The pose risen to must be clear of all.
+    // Jaws a few centimetres from one count too: the pre-grasp opens them, into it (after a
+    // put-down in the yard every later pick was refused on the stone just let go).
     let picking = [Phase::PreGrasp, Phase::Grasp, Phase::Lift].iter().any(|p| wants(*p));
     let stuck = if picking {
-        stones_touched(model, scene, world_from_chassis_now, &joints, params.clearance)
+        stones_touched(
+            model,
+            scene,
+            world_from_chassis_now,
+            &joints,
+            params.clearance + NEAR_JAWS,
+        )
     } else {
         Vec::new()
     };
