@@ -495,7 +495,12 @@ fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &
             outcome.available, outcome.stopped
         ),
     );
-    report.add(at("mean_height"), outcome.mean_height, "m", "along the centre line");
+    report.add(
+        at("mean_height"),
+        outcome.mean_height,
+        "m",
+        "of the top along the length, the highest stone across the base",
+    );
     report.add(
         at("share_at_height"),
         outcome.share_at_height,

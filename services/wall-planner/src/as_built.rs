@@ -53,10 +53,14 @@ impl FaceMap {
     }
 }
 
+/// Between the rays that find the wall's top across its width, m.
+const ACROSS_STEP: f64 = 0.1;
+
 /// What [`measure`] finds; lengths in m. NaN where there is nothing to measure.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct WallMeasures {
-    /// Mean height of the wall's top along its centre line (5 cm steps).
+    /// Mean height of the wall's top along its length (5 cm steps): at each, the highest stone
+    /// across the base width (10 cm steps).
     pub mean_height: f64,
     /// Share of the length whose top reaches the design height (within 5 cm).
     pub share_at_height: f64,
@@ -123,13 +127,22 @@ pub fn measure(wall: &Wall, placed: &[AsBuiltStone]) -> WallMeasures {
     let step = 0.05;
     let mut heights = Vec::new();
     let mut along = -spec.length / 2.0 + step / 2.0;
+    // The top at each station is the highest stone across the base: a course of two face
+    // stones with the hearting between them still open stands as high as its stones (along
+    // the centre line alone, a wall of one face stone had no height).
+    let half_base = wall.half_width(0.0);
+    let across_steps = (2.0 * half_base / ACROSS_STEP).ceil().max(1.0) as usize;
     while along < spec.length / 2.0 {
-        let top = wall.point(&WallCoordinates {
-            along,
-            across: 0.0,
-            height: spec.height + 3.0,
-        });
-        let h = cast(&solids, &top, &-Vector3::z(), spec.height + 3.0).map_or(0.0, |t| spec.height + 3.0 - t);
+        let h = (0..=across_steps)
+            .map(|k| {
+                let top = wall.point(&WallCoordinates {
+                    along,
+                    across: -half_base + 2.0 * half_base * k as f64 / across_steps as f64,
+                    height: spec.height + 3.0,
+                });
+                cast(&solids, &top, &-Vector3::z(), spec.height + 3.0).map_or(0.0, |t| spec.height + 3.0 - t)
+            })
+            .fold(0.0, f64::max);
         heights.push((along, h));
         along += step;
     }
