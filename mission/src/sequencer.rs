@@ -76,7 +76,9 @@ const REFINE_MAPS: usize = 4;
 /// a partial view) and is taken only once a look confirms it (`SAME_FIT`).
 const SET_DOWN_MAX_SHIFT: f64 = 0.06;
 /// Two fits in maps either side of a look agree within this, m: the stone did settle there.
-const SAME_FIT: f64 = 0.03;
+/// Each scatters by about its rmse (2 cm): in one run two right fits of a stone that had
+/// rolled 21 cm on its put-back lay 3.0 cm apart, and 3 cm kept the wrong pose.
+const SAME_FIT: f64 = 0.05;
 /// A fit that matches less of the scene round the stone than this share may have been drawn
 /// to a neighbour or the ground from a partial view (in the sequencer's test a put-back stone
 /// fitted at 0.73 lay 12 cm from the true stone): it gets a look and a second fit, which is
