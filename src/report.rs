@@ -92,6 +92,9 @@ pub struct StabilityFigures {
     pub shake_worst: Option<String>,
     pub shake_g: f64,
     pub fallen: Vec<String>,
+    /// Placed stones left out of the judge: not refined, their journalled poses the plan's,
+    /// not where they lie (a model where the stone is not falls through its neighbours).
+    pub unrefined: Vec<String>,
 }
 
 impl StabilityFigures {
@@ -106,6 +109,7 @@ impl StabilityFigures {
             shake_worst: s.shake_worst,
             shake_g: s.shake_g,
             fallen: s.fallen,
+            unrefined: Vec::new(),
         }
     }
 }
@@ -155,6 +159,7 @@ pub fn write(
     let models = journal.models()?;
     let mut stones = Vec::new();
     let mut built = Vec::new();
+    let mut unrefined = Vec::new();
     for placement in journal.placements()? {
         if placement.fallen_stamp_ns.is_some() {
             continue;
@@ -172,6 +177,10 @@ pub fn write(
             mesh,
             world_from_stone,
         });
+        if !placement.placed.refined {
+            unrefined.push(id.clone());
+            continue;
+        }
         built.push(BuiltStone {
             model: model.clone(),
             world_from_stone: placement.placed.world_from_stone,
@@ -193,7 +202,10 @@ pub fn write(
                 turned_over: false,
             };
             match stability::judge(&request, &site.wall_planner) {
-                Ok(judged) => Some(StabilityFigures::new(judged, &site.wall_planner.stability)),
+                Ok(judged) => Some(StabilityFigures {
+                    unrefined: unrefined.clone(),
+                    ..StabilityFigures::new(judged, &site.wall_planner.stability)
+                }),
                 Err(e) => {
                     not_measured.push(format!("stability: the judge refused the as-built ({e})"));
                     None
@@ -370,6 +382,13 @@ pub fn markdown(r: &DemoReport) -> String {
                 st.fallen.join(", ")
             }
         );
+        if !st.unrefined.is_empty() {
+            let _ = writeln!(
+                md,
+                "Left out of the judge, not refined (their poses are the plan's, not where they lie): {}.\n",
+                st.unrefined.join(", ")
+            );
+        }
     }
     if let Some(c) = &r.cycle {
         let _ = writeln!(md, "## Per stone\n");
