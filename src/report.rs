@@ -203,7 +203,7 @@ pub fn write(
             };
             match stability::judge(&request, &site.wall_planner) {
                 Ok(judged) => Some(StabilityFigures {
-                    unrefined: unrefined.clone(),
+                    unrefined,
                     ..StabilityFigures::new(judged, &site.wall_planner.stability)
                 }),
                 Err(e) => {

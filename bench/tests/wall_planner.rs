@@ -136,11 +136,11 @@ fn placements_keep_within_the_turn_the_arm_can_make() {
     };
     // Refused as it lies, and asked for placements that turn it over (nothing else fits): it
     // is offered one, for the mission to put it down on another face first.
-    let turned = cairn_protocol::wall_plan::PlanNextRequest {
-        turned_over: true,
-        ..only(over)
-    };
     if refused_as_it_lies {
+        let turned = cairn_protocol::wall_plan::PlanNextRequest {
+            turned_over: true,
+            ..only(over)
+        };
         let reply = plan_next(&turned, &config.params, &machine).unwrap_or_else(|e| panic!("turned over: {e}"));
         let pose = isometry_from_pose("placement", &reply.best.world_from_stone).unwrap();
         assert!(

@@ -2,9 +2,9 @@
 //! with it in the jaws, build its model, and put it back down where it lay (the scan motion and
 //! the lift run backwards: the same joint paths, checked when they were planned, and a bed the
 //! stone already rested on). A stone that goes onto the wall or elsewhere goes from where the
-//! scan left the arm: the way back is run only to put it back. Its model comes back with where the grasp says it now lies (its
-//! `world_from_stone`); the caller refines that pose with `mapping/rpc/refine_pose` once
-//! mapping has seen it again.
+//! scan left the arm: the way back is run only to put it back. Its model comes back with where
+//! the grasp says it now lies (its `world_from_stone`); the caller refines that pose with
+//! `mapping/rpc/refine_pose` once mapping has seen it again.
 //!
 //! The ground under the detection goes to scanning as the stone's bed: held from above, the
 //! stone's underside faces away from the cabin's LiDARs at every pitch the arm can reach (the
