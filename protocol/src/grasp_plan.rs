@@ -117,10 +117,11 @@ pub struct GraspEndpoint {
     /// In `Joints::NAMES` order (cabin_yaw, boom, stick, wrist_tilt, wrist_rotate, gripper).
     pub joints: Vec<f64>,
     pub station: ChassisStation,
-    /// Where the walk to `station` stops on the way, when a straight walk is blocked (a
-    /// station the machine stood at before); none: straight there.
+    /// Where the walk to `station` stops on the way, in order, when a straight walk is
+    /// blocked (a station the machine stood at before, or the turns of a walk round the
+    /// stones); none: straight there.
     #[serde(default)]
-    pub via: Option<ChassisStation>,
+    pub vias: Vec<ChassisStation>,
     /// Whether the chassis must walk there first.
     pub walk: bool,
     /// The chassis there, standing on the ground (none from an older planner: level at the

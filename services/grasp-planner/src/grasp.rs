@@ -314,6 +314,7 @@ fn reach_end(
         terrain_size: m.terrain_size,
         stones: &obstacles,
         keep_out: problem.keep_out,
+        roadmaps: &scene.roadmaps,
     };
     let mut stations = vec![from.station];
     stations.extend(station::candidates(

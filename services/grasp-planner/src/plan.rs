@@ -19,7 +19,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use crate::grasp::{Grasp, GraspEnd, GraspError, GraspProblem, GraspScore, MachineNow, StoneToMove, plan_grasps};
 use crate::scene::{LocalizedStone, Scene, hull_of};
-use crate::station::{KeepOut, Station, Via};
+use crate::station::{KeepOut, MAX_STOPS, Station, Stops, Via};
 use crate::trajectory::{MotionError, MotionStone, Step, knots, plan_motion as plan_steps};
 
 /// Why `plan_grasp` refused.
@@ -231,10 +231,16 @@ fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
             position: end.station.position,
             yaw_deg: end.station.yaw.to_degrees(),
         },
-        via: end.station.via.map(|v| ChassisStation {
-            position: v.position,
-            yaw_deg: v.yaw.to_degrees(),
-        }),
+        vias: end
+            .station
+            .via
+            .as_slice()
+            .iter()
+            .map(|v| ChassisStation {
+                position: v.position,
+                yaw_deg: v.yaw.to_degrees(),
+            })
+            .collect(),
         walk: (there.x - here.x).hypot(there.y - here.y) > 1e-6,
         world_from_chassis: Some(pose_from_isometry(&end.world_from_chassis)),
     }
@@ -242,13 +248,23 @@ fn endpoint(end: &GraspEnd, start: &Isometry3<f64>) -> GraspEndpoint {
 
 /// A grasp end off the wire; `ground` is the chassis' height where the end has no chassis pose.
 fn grasp_end(what: &str, end: &GraspEndpoint, ground: f64) -> Result<GraspEnd, PlanError> {
+    let vias: Vec<Via> = end
+        .vias
+        .iter()
+        .map(|v| Via {
+            position: v.position,
+            yaw: v.yaw_deg.to_radians(),
+        })
+        .collect();
     let station = Station {
         position: end.station.position,
         yaw: end.station.yaw_deg.to_radians(),
-        via: end.via.as_ref().map(|v| Via {
-            position: v.position,
-            yaw: v.yaw_deg.to_radians(),
-        }),
+        via: Stops::of(&vias).ok_or_else(|| {
+            decode_error(
+                format!("{what}.vias"),
+                format!("{} stops, more than {MAX_STOPS}", vias.len()),
+            )
+        })?,
     };
     let world_from_chassis = match &end.world_from_chassis {
         Some(pose) => isometry_from_pose("world_from_chassis", pose)

@@ -63,6 +63,8 @@ pub struct Scene {
     /// Boxes (world pose, half extents) whose map points the queries leave out, while set
     /// (`exempt_map_in`): the jaws are in them already.
     exempt: Vec<(Isometry3<f64>, Vector3<f64>)>,
+    /// The walks round the stones found for this request's stations (`station::Roadmap`).
+    pub roadmaps: crate::station::Roadmaps,
     /// Time spent in collision queries so far: what the benchmark reports as its share.
     pub collision_time: Duration,
     /// Queries made so far.
@@ -202,6 +204,7 @@ impl Scene {
             standing,
             ground,
             exempt: Vec::new(),
+            roadmaps: Default::default(),
             collision_time: Duration::ZERO,
             queries: 0,
         }

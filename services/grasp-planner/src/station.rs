@@ -1,7 +1,10 @@
 //! Where the chassis stands for a gripper pose it cannot reach from where it is: candidate
 //! stations round the target whose footprint keeps clear of the stones and the wall, on the
-//! terrain, reached by a straight walk the twin would not refuse (`machine_limits`), or by two
-//! through a station the machine stood at before.
+//! terrain, reached by a straight walk the twin would not refuse (`machine_limits`), by two
+//! through a station the machine stood at before, or else by a few straight legs round what
+//! is in the way, found on a grid of the ground the chassis may stand on (`Roadmap`).
+
+use std::cell::RefCell;
 
 use cairn_geometry::machine_limits::{GroundObstacle, chassis_footprint, station_off_terrain, walk_blocked};
 use cairn_site_config::MachineGeometry;
@@ -14,15 +17,72 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 pub struct Station {
     pub position: [f64; 2],
     pub yaw: f64,
-    pub via: Option<Via>,
+    pub via: Stops,
 }
 
-/// A stop on the way to a station: a station the machine stood at before (clear of the stones
-/// then, and checked again), reached and left by straight walks.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// A stop on the way to a station (a station the machine stood at before, or a point of the
+/// `Roadmap`; clear of the stones and checked), reached and left by straight walks.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Via {
     pub position: [f64; 2],
     pub yaw: f64,
+}
+
+/// A walk has at most this many stops on the way: round a stock pile takes two or three.
+pub const MAX_STOPS: usize = 4;
+
+/// The stops of a walk on the way to its station, in order (none: straight there).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Stops {
+    len: usize,
+    at: [Via; MAX_STOPS],
+}
+
+impl Stops {
+    /// No stop: straight there.
+    pub const NONE: Stops = Stops {
+        len: 0,
+        at: [Via {
+            position: [0.0, 0.0],
+            yaw: 0.0,
+        }; MAX_STOPS],
+    };
+
+    /// One stop.
+    pub fn one(via: Via) -> Self {
+        let mut stops = Self::NONE;
+        stops.at[0] = via;
+        stops.len = 1;
+        stops
+    }
+
+    /// The stops `vias`, in order, or none if there are more than `MAX_STOPS`.
+    pub fn of(vias: &[Via]) -> Option<Self> {
+        if vias.len() > MAX_STOPS {
+            return None;
+        }
+        let mut stops = Self::NONE;
+        stops.at[..vias.len()].copy_from_slice(vias);
+        stops.len = vias.len();
+        Some(stops)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn as_slice(&self) -> &[Via] {
+        &self.at[..self.len]
+    }
+
+    /// The stops as stations, in order.
+    pub fn stations(&self) -> impl Iterator<Item = Station> + '_ {
+        self.as_slice().iter().map(|v| Station::at(v.position, v.yaw))
+    }
 }
 
 /// At most this many of the stations stood at before are tried as stops on the way, nearest
@@ -35,13 +95,8 @@ impl Station {
         Self {
             position,
             yaw,
-            via: None,
+            via: Stops::NONE,
         }
-    }
-
-    /// The stop on the way, as a station.
-    pub fn via_station(&self) -> Option<Station> {
-        self.via.map(|v| Station::at(v.position, v.yaw))
     }
 
     /// The chassis' pose at this station with its origin at `ground` height, level.
@@ -112,6 +167,288 @@ pub struct Ground<'a> {
     pub terrain_size: [f64; 2],
     pub stones: &'a [GroundObstacle],
     pub keep_out: &'a [KeepOut],
+    /// The walks round what is in the way found so far for this request.
+    pub roadmaps: &'a Roadmaps,
+}
+
+/// The roadmap's grid step, m: half the chassis' footprint radius or so, fine enough to
+/// find the gaps a walk takes between stones.
+const ROADMAP_STEP: f64 = 0.75;
+/// The roadmap covers the box round the walk's start and the target, this much wider on each
+/// side, m: room to walk round a stock pile.
+const ROADMAP_MARGIN: f64 = 9.0;
+/// At most this many roadmaps are kept for a request (each for its own start).
+const ROADMAPS_KEPT: usize = 32;
+
+/// The roadmaps built for one request, each for where its walks start and what they keep
+/// off: a request asks for stations hundreds of times from the same few places, and a
+/// roadmap costs milliseconds to build.
+#[derive(Debug, Default)]
+pub struct Roadmaps(RefCell<Vec<Roadmap>>);
+
+/// The ground the chassis may stand on, on a grid `ROADMAP_STEP` apart round the start and
+/// the target, with the shortest walk from `from` to each point along legs between
+/// neighbours (up to two steps apart) that pass the walk check.
+#[derive(Debug)]
+pub struct Roadmap {
+    from: [f64; 2],
+    /// What it was built for: each obstacle's centre and radius, then each keep-out's centre,
+    /// half extents and yaw.
+    key: Vec<f64>,
+    origin: [f64; 2],
+    size: [usize; 2],
+    /// The walk from `from` to each point, m (infinite where none was found).
+    length: Vec<f64>,
+    /// The point before each on its walk (`None`: `from`, or not reached).
+    previous: Vec<Option<usize>>,
+    /// The walk to a point with its legs drawn straight where they may be (its stops), once
+    /// asked for.
+    pulled: std::collections::HashMap<usize, Vec<[f64; 2]>>,
+}
+
+impl Roadmap {
+    fn point(&self, k: usize) -> [f64; 2] {
+        let (i, j) = (k % self.size[0], k / self.size[0]);
+        [
+            self.origin[0] + i as f64 * ROADMAP_STEP,
+            self.origin[1] + j as f64 * ROADMAP_STEP,
+        ]
+    }
+
+    /// Builds the roadmap of the box round `from` and `target` (within the terrain): the
+    /// points the chassis `stands` on, and the shortest walks from `from` over legs that
+    /// `walks` passes.
+    fn build(
+        from: [f64; 2],
+        target: [f64; 2],
+        key: Vec<f64>,
+        terrain_size: [f64; 2],
+        stands: &dyn Fn(f64, f64) -> bool,
+        walks: &dyn Fn([f64; 2], [f64; 2]) -> bool,
+    ) -> Self {
+        let half = [terrain_size[0] / 2.0, terrain_size[1] / 2.0];
+        let low = [
+            (from[0].min(target[0]) - ROADMAP_MARGIN).max(-half[0]),
+            (from[1].min(target[1]) - ROADMAP_MARGIN).max(-half[1]),
+        ];
+        let high = [
+            (from[0].max(target[0]) + ROADMAP_MARGIN).min(half[0]),
+            (from[1].max(target[1]) + ROADMAP_MARGIN).min(half[1]),
+        ];
+        let count = |a: f64, b: f64| (((b - a) / ROADMAP_STEP).floor().max(0.0) as usize) + 1;
+        let size = [count(low[0], high[0]), count(low[1], high[1])];
+        let n = size[0] * size[1];
+        let mut map = Self {
+            from,
+            key,
+            origin: low,
+            size,
+            length: vec![f64::INFINITY; n],
+            previous: vec![None; n],
+            pulled: Default::default(),
+        };
+        let free: Vec<bool> = (0..n)
+            .map(|k| {
+                let [x, y] = map.point(k);
+                stands(x, y)
+            })
+            .collect();
+        // Dijkstra from the points within two steps of `from` that it walks to straight.
+        let mut queue = std::collections::BinaryHeap::new();
+        let at = |p: [f64; 2]| -> (i64, i64) {
+            (
+                ((p[0] - low[0]) / ROADMAP_STEP).round() as i64,
+                ((p[1] - low[1]) / ROADMAP_STEP).round() as i64,
+            )
+        };
+        let index = |i: i64, j: i64| -> Option<usize> {
+            (i >= 0 && j >= 0 && (i as usize) < size[0] && (j as usize) < size[1])
+                .then(|| j as usize * size[0] + i as usize)
+        };
+        let (fi, fj) = at(from);
+        for dj in -2..=2 {
+            for di in -2..=2 {
+                let Some(k) = index(fi + di, fj + dj) else { continue };
+                let p = map.point(k);
+                if free[k] && walks(from, p) {
+                    let length = (p[0] - from[0]).hypot(p[1] - from[1]);
+                    if length < map.length[k] {
+                        map.length[k] = length;
+                        queue.push(Queued(length, k));
+                    }
+                }
+            }
+        }
+        // Neighbours up to two steps away in directions 26.6° apart.
+        const MOVES: [(i64, i64); 16] = [
+            (1, 0),
+            (-1, 0),
+            (0, 1),
+            (0, -1),
+            (1, 1),
+            (1, -1),
+            (-1, 1),
+            (-1, -1),
+            (2, 1),
+            (2, -1),
+            (-2, 1),
+            (-2, -1),
+            (1, 2),
+            (1, -2),
+            (-1, 2),
+            (-1, -2),
+        ];
+        while let Some(Queued(length, k)) = queue.pop() {
+            if length > map.length[k] {
+                continue;
+            }
+            let (i, j) = ((k % size[0]) as i64, (k / size[0]) as i64);
+            let p = map.point(k);
+            for (di, dj) in MOVES {
+                let Some(next) = index(i + di, j + dj) else { continue };
+                if !free[next] {
+                    continue;
+                }
+                let step = ROADMAP_STEP * ((di * di + dj * dj) as f64).sqrt();
+                if length + step >= map.length[next] {
+                    continue;
+                }
+                let q = map.point(next);
+                if walks(p, q) {
+                    map.length[next] = length + step;
+                    map.previous[next] = Some(k);
+                    queue.push(Queued(length + step, next));
+                }
+            }
+        }
+        map
+    }
+
+    /// A walk from `from` to (x, y): its length, m, and its stops, at most `MAX_STOPS`; the
+    /// roadmap's walk to a point near (x, y) that walks there straight, its legs drawn
+    /// straight wherever `walks` passes them.
+    fn walk_to(&mut self, to: [f64; 2], walks: &dyn Fn([f64; 2], [f64; 2]) -> bool) -> Option<(f64, Vec<[f64; 2]>)> {
+        let (ci, cj) = (
+            ((to[0] - self.origin[0]) / ROADMAP_STEP).round() as i64,
+            ((to[1] - self.origin[1]) / ROADMAP_STEP).round() as i64,
+        );
+        let mut near: Vec<(f64, usize)> = Vec::new();
+        for dj in -2..=2i64 {
+            for di in -2..=2i64 {
+                let (i, j) = (ci + di, cj + dj);
+                if i < 0 || j < 0 || i as usize >= self.size[0] || j as usize >= self.size[1] {
+                    continue;
+                }
+                let k = j as usize * self.size[0] + i as usize;
+                if self.length[k].is_finite() {
+                    let p = self.point(k);
+                    near.push((self.length[k] + (to[0] - p[0]).hypot(to[1] - p[1]), k));
+                }
+            }
+        }
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (_, k) = near.into_iter().find(|&(_, k)| walks(self.point(k), to))?;
+        let mut stops = self.pulled_to(k, walks).clone();
+        // The last stop may be passed by where the walk stands before it.
+        let before = if stops.len() >= 2 {
+            stops[stops.len() - 2]
+        } else {
+            self.from
+        };
+        if walks(before, to) {
+            stops.pop();
+        }
+        if stops.len() > MAX_STOPS {
+            return None;
+        }
+        let mut at = self.from;
+        let mut length = 0.0;
+        for p in stops.iter().chain(std::iter::once(&to)) {
+            length += (p[0] - at[0]).hypot(p[1] - at[1]);
+            at = *p;
+        }
+        Some((length, stops))
+    }
+
+    /// The stops of the walk to point `k` (`k` the last), its legs drawn straight: from each
+    /// stop to the furthest point along the walk that `walks` passes.
+    fn pulled_to(&mut self, k: usize, walks: &dyn Fn([f64; 2], [f64; 2]) -> bool) -> &Vec<[f64; 2]> {
+        if !self.pulled.contains_key(&k) {
+            let mut path = vec![self.point(k)];
+            let mut at = k;
+            while let Some(before) = self.previous[at] {
+                path.push(self.point(before));
+                at = before;
+            }
+            path.reverse();
+            let mut stops = Vec::new();
+            let mut here = self.from;
+            let mut next = 0;
+            while next < path.len() {
+                // The furthest point along the walk that a straight leg from here reaches; the
+                // next point always does (the roadmap's own leg).
+                let mut furthest = next;
+                for (m, p) in path.iter().enumerate().skip(next + 1) {
+                    if walks(here, *p) {
+                        furthest = m;
+                    }
+                }
+                here = path[furthest];
+                stops.push(here);
+                next = furthest + 1;
+            }
+            self.pulled.insert(k, stops);
+        }
+        &self.pulled[&k]
+    }
+}
+
+/// A point on Dijkstra's queue: its walk's length and its index, the shortest first.
+#[derive(Debug, PartialEq)]
+struct Queued(f64, usize);
+
+impl Eq for Queued {}
+
+impl PartialOrd for Queued {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Queued {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        other.0.total_cmp(&self.0).then_with(|| other.1.cmp(&self.1))
+    }
+}
+
+impl Roadmaps {
+    /// A walk from `from` to `to` on the roadmap for `from` and `key` (built now if there is
+    /// none yet, round `from` and `target`): its length and stops.
+    #[allow(clippy::too_many_arguments)]
+    fn walk(
+        &self,
+        from: [f64; 2],
+        target: [f64; 2],
+        key: &[f64],
+        terrain_size: [f64; 2],
+        to: [f64; 2],
+        stands: &dyn Fn(f64, f64) -> bool,
+        walks: &dyn Fn([f64; 2], [f64; 2]) -> bool,
+    ) -> Option<(f64, Vec<[f64; 2]>)> {
+        let mut maps = self.0.borrow_mut();
+        let found = maps.iter().position(|m| m.from == from && m.key == key);
+        let k = match found {
+            Some(k) => k,
+            None => {
+                if maps.len() >= ROADMAPS_KEPT {
+                    maps.remove(0);
+                }
+                maps.push(Roadmap::build(from, target, key.to_vec(), terrain_size, stands, walks));
+                maps.len() - 1
+            }
+        };
+        maps[k].walk_to(to, walks)
+    }
 }
 
 /// Stations from which the tool point can be at `target`, nearest walk first. With
@@ -214,21 +551,60 @@ pub fn candidates(
         .collect();
     vias.sort_by(|a, b| a.0.total_cmp(&b.0));
     vias.truncate(VIAS_TRIED);
+    // What a roadmap for this start is built for.
+    let key: Vec<f64> = ground
+        .stones
+        .iter()
+        .flat_map(|s| [s.centre[0], s.centre[1], s.radius])
+        .chain(
+            ground
+                .keep_out
+                .iter()
+                .flat_map(|k| [k.centre[0], k.centre[1], k.half_extents[0], k.half_extents[1], k.yaw]),
+        )
+        .chain([params.station_clearance])
+        .collect();
     // The station's walk length and its stop, or why it was left out (counted).
-    let check = |x: f64, y: f64, counts: &mut StationCounts| -> Option<(f64, Option<Via>)> {
+    let check = |x: f64, y: f64, counts: &mut StationCounts| -> Option<(f64, Stops)> {
         if !stands(x, y, counts) {
             return None;
         }
         if walks(from, [x, y]) {
-            return Some(((x - from[0]).hypot(y - from[1]), None));
+            return Some(((x - from[0]).hypot(y - from[1]), Stops::NONE));
         }
         let through = vias
             .iter()
             .filter(|(_, v)| walks(v.position, [x, y]))
             .map(|(to_via, v)| (to_via + (x - v.position[0]).hypot(y - v.position[1]), *v))
             .min_by(|a, b| a.0.total_cmp(&b.0));
-        match through {
-            Some((walk, via)) => Some((walk, Some(via))),
+        if let Some((walk, via)) = through {
+            return Some((walk, Stops::one(via)));
+        }
+        let stands_quietly = |x: f64, y: f64| stands(x, y, &mut StationCounts::default());
+        let round = ground.roadmaps.walk(
+            from,
+            [target.x, target.y],
+            &key,
+            ground.terrain_size,
+            [x, y],
+            &stands_quietly,
+            &walks,
+        );
+        let Some((walk, points)) = round else {
+            counts.walk_blocked += 1;
+            return None;
+        };
+        // Each stop faces along the leg that leaves it.
+        let mut stops = Vec::with_capacity(points.len());
+        for (k, p) in points.iter().enumerate() {
+            let next = points.get(k + 1).copied().unwrap_or([x, y]);
+            stops.push(Via {
+                position: *p,
+                yaw: (next[1] - p[1]).atan2(next[0] - p[0]),
+            });
+        }
+        match Stops::of(&stops) {
+            Some(stops) => Some((walk, stops)),
             None => {
                 counts.walk_blocked += 1;
                 None
@@ -311,6 +687,7 @@ mod tests {
             terrain_size: [40.0, 40.0],
             stones: &stones,
             keep_out: &wall,
+            roadmaps: &Roadmaps::default(),
         };
         let mut counts = StationCounts::default();
         let found = candidates(
@@ -324,19 +701,27 @@ mod tests {
             &mut counts,
         );
         assert!(found.len() >= 3, "{found:?} {counts:?}");
-        assert!(
-            counts.on_a_stone > 0 && counts.on_the_wall > 0 && counts.walk_blocked > 0,
-            "{counts:?}"
-        );
+        assert!(counts.on_a_stone > 0 && counts.on_the_wall > 0, "{counts:?}");
+        // The stone in the way blocks the straight walks to the stations behind it: those
+        // walk round it.
+        assert!(found.iter().any(|s| !s.via.is_empty()), "{found:?}");
         let footprint = chassis_footprint(&model.geometry);
         let mut reached = 0;
+        let mut lengths = Vec::new();
         for station in &found {
             let [x, y] = station.position;
             for s in &stones {
                 assert!((s.centre[0] - x).hypot(s.centre[1] - y) - s.radius >= footprint);
             }
             assert!(wall[0].distance(x, y) >= footprint);
-            assert!(walk_blocked(&model.geometry, [0.0, 0.0], [x, y], &stones).is_none());
+            let mut at = [0.0, 0.0];
+            let mut length = 0.0;
+            for leg in station.via.as_slice().iter().map(|v| v.position).chain([[x, y]]) {
+                assert!(walk_blocked(&model.geometry, at, leg, &stones).is_none(), "{station:?}");
+                length += (leg[0] - at[0]).hypot(leg[1] - at[1]);
+                at = leg;
+            }
+            lengths.push(length);
             let chassis = station.world_from_chassis(0.0);
             // Straight down, jaws any way round the tool axis: a stone on the ground.
             let (_, normal) = cairn_geometry::inverse::arm_plane_at(&model, &chassis, &target).unwrap();
@@ -347,9 +732,8 @@ mod tests {
         }
         // Every ring lies within the arm's reach straight down.
         assert_eq!(reached, found.len());
-        // Nearest walk first.
-        let walks: Vec<f64> = found.iter().map(|s| s.position[0].hypot(s.position[1])).collect();
-        assert!(walks.windows(2).all(|w| w[0] <= w[1] + 1e-9));
+        // Shortest walk first.
+        assert!(lengths.windows(2).all(|w| w[0] <= w[1] + 1e-9), "{lengths:?}");
     }
 
     #[test]
@@ -371,6 +755,7 @@ mod tests {
             terrain_size: [60.0, 60.0],
             stones: &[],
             keep_out: &wall,
+            roadmaps: &Roadmaps::default(),
         };
         let before = Station::at([0.0, 8.0 + 3.0 * clear], 0.0);
         let search = |known: &[Station]| {
@@ -393,16 +778,85 @@ mod tests {
             "{straight:?} {counts:?}"
         );
         let (found, _) = search(&[before]);
-        let through: Vec<&Station> = found.iter().filter(|s| s.via.is_some()).collect();
+        let through: Vec<&Station> = found.iter().filter(|s| !s.via.is_empty()).collect();
         assert!(through.len() >= 3, "{found:?}");
         let leg_clear = |a: [f64; 2], b: [f64; 2]| {
             walk_blocked(&model.geometry, a, b, &[]).is_none() && wall[0].walk_distance(a, b) >= clear
         };
         for station in through {
-            let via = station.via_station().unwrap();
+            assert_eq!(station.via.len(), 1, "{station:?}");
+            let via = station.via.as_slice()[0];
             assert_eq!(via.position, before.position);
             assert!(leg_clear([0.0, 0.0], via.position), "{station:?}");
             assert!(leg_clear(via.position, station.position), "{station:?}");
+        }
+    }
+
+    #[test]
+    fn a_blocked_walk_with_no_station_stood_at_before_goes_round_in_straight_legs() {
+        let site = SiteConfig::embedded_default().unwrap();
+        let model = MachineModel::new(site.machine.clone());
+        let params = GraspPlannerParams::default();
+        let clear = chassis_footprint(&model.geometry) + params.station_clearance;
+        // A wall across the way, and a row of stones from its north end on east: the way
+        // round goes south of the wall and back north, past the stones' end.
+        let target = Point3::new(14.0, 2.0, 0.4);
+        let wall = [KeepOut {
+            centre: [6.0, 0.0],
+            half_extents: [0.5, 5.0],
+            yaw: 0.0,
+        }];
+        let stones: Vec<GroundObstacle> = (0..6)
+            .map(|k| GroundObstacle {
+                id: format!("row-{k}"),
+                centre: [6.0 + k as f64 * 0.8, 5.5],
+                radius: 0.4,
+            })
+            .collect();
+        let ground = Ground {
+            terrain_size: [60.0, 60.0],
+            stones: &stones,
+            keep_out: &wall,
+            roadmaps: &Roadmaps::default(),
+        };
+        let mut counts = StationCounts::default();
+        let found = candidates(
+            &model.geometry,
+            &params,
+            &target,
+            None,
+            [0.0, 0.0],
+            &ground,
+            &[],
+            &mut counts,
+        );
+        assert!(found.len() >= 3, "{found:?} {counts:?}");
+        let leg_clear = |a: [f64; 2], b: [f64; 2]| {
+            walk_blocked(&model.geometry, a, b, &stones).is_none() && wall[0].walk_distance(a, b) >= clear
+        };
+        for station in &found {
+            assert!(
+                !station.via.is_empty(),
+                "no straight walk crosses the wall: {station:?}"
+            );
+            let mut at = [0.0, 0.0];
+            for leg in station
+                .via
+                .as_slice()
+                .iter()
+                .map(|v| v.position)
+                .chain([station.position])
+            {
+                assert!(leg_clear(at, leg), "{at:?} to {leg:?} of {station:?}");
+                at = leg;
+            }
+            // Each stop faces along the leg that leaves it.
+            let stops = station.via.as_slice();
+            for (k, stop) in stops.iter().enumerate() {
+                let next = stops.get(k + 1).map_or(station.position, |v| v.position);
+                let heading = (next[1] - stop.position[1]).atan2(next[0] - stop.position[0]);
+                assert!((heading - stop.yaw).abs() < 1e-9, "{station:?}");
+            }
         }
     }
 
@@ -422,6 +876,7 @@ mod tests {
                 terrain_size: [60.0, 60.0],
                 stones,
                 keep_out: &[],
+                roadmaps: &Roadmaps::default(),
             };
             let mut counts = StationCounts::default();
             let found = candidates(

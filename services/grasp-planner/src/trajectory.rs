@@ -263,7 +263,7 @@ pub fn check_walk(
     Err(SegmentProblem::WalkTooLong { seconds: MAX_WALK_S })
 }
 
-/// The walk to `station`, through its stop on the way if it has one, each leg checked as
+/// The walk to `station`, through its stops on the way, each leg checked as
 /// `check_walk` checks it: its steps, in order.
 #[allow(clippy::too_many_arguments)]
 fn walk_to(
@@ -279,13 +279,13 @@ fn walk_to(
 ) -> Result<Vec<Step>, SegmentProblem> {
     let mut steps = Vec::new();
     let mut at = *from;
-    if let Some(via) = station.via_station() {
+    for via in station.via.stations() {
         check_walk(model, params, scene, &at, &via, joints, held, ignore, ground_fallback)?;
         steps.push(Step::Walk { station: via });
         let ground = scene_ground(scene, via.position[0], via.position[1], ground_fallback);
         at = via.world_from_chassis(ground);
     }
-    let last = Station { via: None, ..*station };
+    let last = Station::at(station.position, station.yaw);
     check_walk(model, params, scene, &at, &last, joints, held, ignore, ground_fallback)?;
     steps.push(Step::Walk { station: last });
     Ok(steps)
