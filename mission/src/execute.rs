@@ -68,6 +68,12 @@ impl ExecuteError {
         matches!(self.code(), "grasp_failed" | "grasp_empty")
     }
 
+    /// Whether the machine refused a walk before it began (`path_blocked`: the chassis would
+    /// run into a stone the plan did not know of): it stands where the steps before left it.
+    pub fn walk_refused(&self) -> bool {
+        self.code() == "path_blocked"
+    }
+
     /// The stable code the sequencer acts on: the machine's alert code, `motion_timeout`,
     /// `machine_silent`, `aborted`, `pause_timeout` or `fabric`.
     pub fn code(&self) -> &str {

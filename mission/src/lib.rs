@@ -13,3 +13,4 @@ pub mod rpc;
 pub mod sequencer;
 pub mod staging;
 pub mod survey;
+pub mod wall_check;

@@ -75,6 +75,23 @@ const REFINE_MAPS: usize = 4;
 /// have fitted something else (cells left from where a nudge had moved it before the grasp,
 /// a partial view) and is taken only once a look confirms it (`SAME_FIT`).
 const SET_DOWN_MAX_SHIFT: f64 = 0.06;
+
+/// What came of a pick and place's run (`run_pick`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Picked {
+    /// Run to its end.
+    Ran,
+    /// The jaws closed on the stone but cannot hold it as planned (its model or pose is off
+    /// there): they opened and backed out, and the stone is set aside for the run.
+    SetAside,
+    /// The machine refused a walk before the grasp (into a stone the plan did not know of):
+    /// nothing is held, and the machine stands where the steps before left it.
+    WalkRefused,
+    /// The machine refused a walk with the stone in the jaws: it was scanned again there and
+    /// went where a scanned stone goes.
+    Recovered,
+}
+
 /// Two fits in maps either side of a look agree within this, m: the stone did settle there.
 /// Each scatters by about its rmse (2 cm): in one run two right fits of a stone that had
 /// rolled 21 cm on its put-back lay 3.0 cm apart, and 3 cm kept the wrong pose.
@@ -354,7 +371,11 @@ impl<'a> Sequencer<'a> {
     ) -> Result<Sequencer<'a>, SequencerError> {
         let link = MachineLink::new(node).await?;
         let feed = MapFeed::new(node).await?;
-        let placed = journal.placements()?.len() as u32;
+        let placed = journal
+            .placements()?
+            .iter()
+            .filter(|p| p.fallen_stamp_ns.is_none())
+            .count() as u32;
         let scanned = journal.models()?.len() as u32;
         let state = MissionState {
             step: MissionStep::Idle,
@@ -1284,7 +1305,12 @@ impl<'a> Sequencer<'a> {
             }
             let models = self.journal.models()?;
             let placements = self.journal.placements()?;
-            let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
+            // A stone fallen from the wall is placed again (where it lies is known).
+            let placed: Vec<&str> = placements
+                .iter()
+                .filter(|p| p.fallen_stamp_ns.is_none())
+                .map(|p| p.placed.stone_id.as_str())
+                .collect();
             let as_built = as_built_of(&models, &placements);
             let left: Vec<StoneModel> = models
                 .iter()
@@ -1434,8 +1460,14 @@ impl<'a> Sequencer<'a> {
                 onto_wall: true,
             })?;
             match self.run_pick(&stone, &steps, approach_opening).await? {
-                Ok(true) => {}
-                Ok(false) => continue,
+                Ok(Picked::Ran) => {}
+                Ok(Picked::SetAside | Picked::Recovered) => continue,
+                // The plan's walk runs into a stone it did not know of: another stone, from
+                // where the machine stands now, until the site changes.
+                Ok(Picked::WalkRefused) => {
+                    out_of_reach.push(stone.clone());
+                    continue;
+                }
                 Err(stop) => return Ok(Err(stop)),
             }
             let Some(model) = candidates.iter().find(|m| m.stone_id == stone) else {
@@ -1448,20 +1480,35 @@ impl<'a> Sequencer<'a> {
     }
 
     /// Runs `steps`, a pick and place of `stone` that approaches with the jaws `opening`
-    /// apart: true once run; false when the jaws closed on it but cannot hold it as planned
-    /// (its model or pose is off there): they open and back out, and the stone is set aside
-    /// for the run. A failure is counted (`motion_<code>`) and journalled; any other stops.
+    /// apart (see `Picked`). A failure is counted (`motion_<code>`) and journalled; one
+    /// without a recovery stops.
     async fn run_pick(
         &mut self,
         stone: &str,
         steps: &[MotionStep],
         opening: f64,
-    ) -> Result<Result<bool, Stopped>, SequencerError> {
+    ) -> Result<Result<Picked, Stopped>, SequencerError> {
         let Err(e) = self.link.execute(steps).await else {
-            return Ok(Ok(true));
+            return Ok(Ok(Picked::Ran));
         };
         self.count(&format!("motion_{}", e.code()));
         self.event("motion_failed", Some(stone), &e.to_string())?;
+        if e.walk_refused() {
+            // Before the grasp nothing is held; after it, the stone hangs in the jaws: it is
+            // scanned again there and goes where a scanned stone goes.
+            let joints = match self.link.joints_now().await {
+                Ok(joints) => joints,
+                Err(e) => return Ok(Err(e.stop())),
+            };
+            if jaws_hold(&joints) {
+                return Ok(self
+                    .recover_in_jaws(Some(stone.to_string()))
+                    .await?
+                    .map(|()| Picked::Recovered));
+            }
+            self.intend(MissionIntent::Idle)?;
+            return Ok(Ok(Picked::WalkRefused));
+        }
         if !e.not_held() {
             return Ok(Err(e.stop()));
         }
@@ -1471,7 +1518,7 @@ impl<'a> Sequencer<'a> {
         // Backed out: the stone lies where it lay (perhaps nudged).
         self.intend(MissionIntent::Idle)?;
         self.set_aside.push(stone.to_string());
-        Ok(Ok(false))
+        Ok(Ok(Picked::SetAside))
     }
 
     /// Tips `model`'s stone onto another face beside where it lies, for its placement at
@@ -1582,8 +1629,8 @@ impl<'a> Sequencer<'a> {
             onto_wall: false,
         })?;
         match self.run_pick(&stone, &steps, opening).await? {
-            Ok(true) => {}
-            Ok(false) => return Ok(Ok(false)),
+            Ok(Picked::Ran) => {}
+            Ok(_) => return Ok(Ok(false)),
             Err(stop) => return Ok(Err(stop)),
         }
         if let Err(e) = self.link.wait_site(SETTLE_S).await {
@@ -1670,7 +1717,124 @@ impl<'a> Sequencer<'a> {
         if let Err(e) = self.node.put(&key, "", cycle).await {
             tracing::warn!("the placement's cycle not published: {e}");
         }
+        if let Err(stop) = self.check_the_wall(&placed).await? {
+            return Ok(Err(stop));
+        }
         self.publish_as_built().await?;
+        Ok(Ok(()))
+    }
+
+    /// After `new` went onto the wall: the stones placed before that it may have pushed (those
+    /// within `wall_check::CHECK_REACH` of it, the nearest `CHECKED_AT_MOST`) are looked for
+    /// where the journal has them, and each judged (`wall_check::Judge`): one that moved is
+    /// journalled where it lies (`wall_moved`); one knocked off leaves the as-built (`fell`),
+    /// back among the stones to place where both fits found it, else forgotten there
+    /// (`fell_lost`, as a restart forgets a stone it cannot find).
+    async fn check_the_wall(&mut self, new: &PlacedStone) -> Result<Result<(), Stopped>, SequencerError> {
+        use crate::wall_check::{CHECK_REACH, CHECKED_AT_MOST, Judge, Seen, Verdict};
+        let models = self.journal.models()?;
+        let radius_of = |id: &str| {
+            models
+                .iter()
+                .find(|m| m.stone_id == id)
+                .and_then(plan_radius)
+                .unwrap_or(0.0)
+        };
+        let new_radius = radius_of(&new.stone_id);
+        let at = |p: &PlacedStone| Vector3::from(p.world_from_stone.translation);
+        let mut near: Vec<(f64, PlacedStone)> = self
+            .journal
+            .placements()?
+            .into_iter()
+            .filter(|p| p.fallen_stamp_ns.is_none() && p.placed.stone_id != new.stone_id)
+            .map(|p| {
+                let gap = (at(&p.placed) - at(new)).norm() - radius_of(&p.placed.stone_id) - new_radius;
+                (gap, p.placed)
+            })
+            .filter(|(gap, _)| *gap <= CHECK_REACH)
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(CHECKED_AT_MOST);
+        let judge = Judge {
+            in_place_shift: SET_DOWN_MAX_SHIFT,
+            good_fitness: POOR_FITNESS,
+            same_fit: SAME_FIT,
+        };
+        for (_, placed) in near {
+            let Some(mut model) = models.iter().find(|m| m.stone_id == placed.stone_id).cloned() else {
+                continue;
+            };
+            model.world_from_stone = Some(placed.world_from_stone);
+            let journalled = Vector3::from(placed.world_from_stone.translation);
+            let seen = |found: Result<RefinedPose, CallError>| match found {
+                Ok(fit) => Seen::Fit {
+                    at: fit.world_from_stone,
+                    shift: (Vector3::from(fit.world_from_stone.translation) - journalled).norm(),
+                    fitness: fit.fitness,
+                },
+                Err(e) if e.code() == Some(&RpcCode::TooFewPoints) => Seen::Empty,
+                Err(_) => Seen::Unsure,
+            };
+            let first = seen(self.refine_once(&model, placed.world_from_stone).await);
+            let second = if judge.plain(&first) || !self.params.look.enabled {
+                None
+            } else {
+                self.look(&model).await;
+                match self.map_now().await {
+                    Ok(_) => Some(seen(self.refine_once(&model, placed.world_from_stone).await)),
+                    Err(stop) => return Ok(Err(stop)),
+                }
+            };
+            let verdict = judge.verdict(&first, second.as_ref());
+            let stone = placed.stone_id.clone();
+            let now = self.node.now_ns();
+            let found = format!("first {first:?}; after a look {second:?}");
+            match verdict {
+                Verdict::InPlace => {}
+                Verdict::Unsure => {
+                    self.count("wall_check_unsure");
+                    self.event("wall_check_unsure", Some(&stone), &found)?;
+                }
+                Verdict::Moved(pose) => {
+                    let moved = PlacedStone {
+                        world_from_stone: pose,
+                        refined: true,
+                        ..placed.clone()
+                    };
+                    let detail = format!("moved on the wall after {} went on: {found}", new.stone_id);
+                    self.journal.commit(|c| {
+                        c.put_placement(&moved)?;
+                        c.event(now, "wall_moved", Some(&stone), &detail)?;
+                        Ok(())
+                    })?;
+                    self.count("wall_moved");
+                }
+                Verdict::Fell(pose) => {
+                    model.world_from_stone = pose;
+                    let detail = format!(
+                        "off the wall after {} went on ({}): {found}",
+                        new.stone_id,
+                        if pose.is_some() {
+                            "found where it lies, to be placed again"
+                        } else {
+                            "found nowhere near: forgotten there"
+                        }
+                    );
+                    self.journal.commit(|c| {
+                        c.mark_fallen(&stone, now)?;
+                        c.put_model(now, &model)?;
+                        c.event(now, "fell", Some(&stone), &detail)?;
+                        Ok(())
+                    })?;
+                    tracing::warn!(stone, "{detail}");
+                    self.count("fell");
+                    if pose.is_none() {
+                        self.count("fell_lost");
+                    }
+                    self.state.stones_placed = self.state.stones_placed.saturating_sub(1);
+                }
+            }
+        }
         Ok(Ok(()))
     }
 
@@ -1851,8 +2015,11 @@ impl<'a> Sequencer<'a> {
                     match self.motion_for(&hanging, place, &map, &obstacles, chassis, true).await {
                         Ok(Ok((steps, _))) => {
                             let doing = format!("putting {stone} down in the yard");
-                            if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
-                                return Ok(Err(stop));
+                            match self.run_placing(&stone, doing, &steps).await? {
+                                Ok(true) => {}
+                                // Another spot, from where the machine stands now.
+                                Ok(false) => break,
+                                Err(stop) => return Ok(Err(stop)),
                             }
                             self.count("put_down_yard");
                             let mut down = model.clone();
@@ -1971,8 +2138,11 @@ impl<'a> Sequencer<'a> {
             match motion {
                 Some((steps, place)) => {
                     let doing = format!("putting {stone} down off the stock");
-                    if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
-                        return Ok(Err(stop));
+                    match self.run_placing(&stone, doing, &steps).await? {
+                        Ok(true) => {}
+                        // Another spot, from where the machine stands now.
+                        Ok(false) => continue,
+                        Err(stop) => return Ok(Err(stop)),
                     }
                     self.count("put_down_free");
                     let mut down = model.clone();
@@ -2050,27 +2220,35 @@ impl<'a> Sequencer<'a> {
             return Ok(Ok(false));
         };
         let doing = format!("placing {stone} straight from its scan");
-        if let Err(stop) = self.run_placing(&stone, doing, &steps).await? {
-            return Ok(Err(stop));
+        match self.run_placing(&stone, doing, &steps).await? {
+            Ok(true) => {}
+            // Still in the jaws: down in the yard, from where the machine stands now.
+            Ok(false) => return Ok(Ok(false)),
+            Err(stop) => return Ok(Err(stop)),
         }
         Ok(self.settle_and_record(model, planned, true).await?.map(|()| true))
     }
 
     /// Runs the motion that carries `stone` from the jaws to where it goes, `doing` on
-    /// `mission/state`; a failure counted (`motion_<code>`), journalled, and the stop it causes.
+    /// `mission/state`: true once run; false when the machine refused one of its walks (the
+    /// stone still in the jaws, the machine where the steps before left it). A failure is
+    /// counted (`motion_<code>`) and journalled; any other stops.
     async fn run_placing(
         &mut self,
         stone: &str,
         doing: String,
         steps: &[MotionStep],
-    ) -> Result<Result<(), Stopped>, SequencerError> {
+    ) -> Result<Result<bool, Stopped>, SequencerError> {
         self.publish(MissionStep::Placing, Some(stone), doing).await;
         if let Err(e) = self.link.execute(steps).await {
             self.count(&format!("motion_{}", e.code()));
             self.event("motion_failed", Some(stone), &e.to_string())?;
+            if e.walk_refused() {
+                return Ok(Ok(false));
+            }
             return Ok(Err(e.stop()));
         }
-        Ok(Ok(()))
+        Ok(Ok(true))
     }
 
     /// The steps of a grasp and motion that move `model` to `place`, the first of the ranked

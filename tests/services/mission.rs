@@ -574,12 +574,22 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     assert!(report.stones_scanned >= 1, "{} stones scanned", report.stones_scanned);
     // Where the stones are now: put back, put down on a free spot, or on the wall.
     let (stones, _) = truth_now(&site, &session).await?;
-    let placements = journal.placements()?;
+    // A stone the wall check found off the wall has left the as-built: its model holds where
+    // it lies (checked like the stock's), or no pose where it was not found.
+    let placements: Vec<_> = journal
+        .placements()?
+        .into_iter()
+        .filter(|p| p.fallen_stamp_ns.is_none())
+        .collect();
     let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
     // A placed stone's pose is its placement's (checked below); its model keeps where it lay.
     for model in models.iter().filter(|m| !placed.contains(&m.stone_id.as_str())) {
+        let Some(pose) = model.world_from_stone.as_ref() else {
+            eprintln!("{} is where the mission does not know", model.stone_id);
+            continue;
+        };
         // Mapping's ids are its own: the stone is the true one nearest the model.
-        let pose = isometry_from_pose("model", model.world_from_stone.as_ref().unwrap())?;
+        let pose = isometry_from_pose("model", pose)?;
         let (truth, off) = stones
             .values()
             .map(|t| {
@@ -1056,18 +1066,28 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
             "an intent left open"
         );
     }
-    // Nothing placed twice.
+    // Nothing placed twice (but for a stone that fell off the wall in between).
+    let fell: Vec<&str> = events
+        .iter()
+        .filter(|e| e.kind == "fell")
+        .filter_map(|e| e.stone_id.as_deref())
+        .collect();
     let mut placed_events: Vec<&str> = events
         .iter()
         .filter(|e| e.kind == "placed")
         .filter_map(|e| e.stone_id.as_deref())
+        .filter(|id| !fell.contains(id))
         .collect();
     let all = placed_events.len();
     placed_events.sort_unstable();
     placed_events.dedup();
     assert_eq!(placed_events.len(), all, "a stone was placed twice");
     // The journal's as-built is the wall that stands, and the wall is the journal's.
-    let placements = journal.placements()?;
+    let placements: Vec<_> = journal
+        .placements()?
+        .into_iter()
+        .filter(|p| p.fallen_stamp_ns.is_none())
+        .collect();
     for p in &placements {
         let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
         let off = stones
