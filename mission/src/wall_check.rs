@@ -44,18 +44,20 @@ pub enum Verdict {
 /// Limits of the judgement.
 #[derive(Debug, Clone, Copy)]
 pub struct Judge {
-    /// A fit within this of the journalled pose, m, is the stone in place.
+    /// A fit within this of the journalled pose, m, is the stone in place: from there a fit
+    /// that barely moves found it (however little of it the map shows; a stone on the wall
+    /// is half hidden by its neighbours).
     pub in_place_shift: f64,
-    /// … when it explains at least this share of the scene.
+    /// A fit that moves a stone must explain at least this share of the scene.
     pub good_fitness: f64,
     /// Two fits either side of a look agree within this, m.
     pub same_fit: f64,
 }
 
 impl Judge {
-    /// Whether one look is worth taking after `first`: anything but a plain fit in place.
-    pub fn plain(&self, first: &Seen) -> bool {
-        matches!(first, Seen::Fit { shift, fitness, .. } if *shift <= self.in_place_shift && *fitness >= self.good_fitness)
+    /// Whether `seen` plainly finds the stone in place (else a look is worth taking).
+    pub fn plain(&self, seen: &Seen) -> bool {
+        matches!(seen, Seen::Fit { shift, .. } if *shift <= self.in_place_shift)
     }
 
     /// The verdict on `first` and, when it was not plain, on `second` (after a look; none when
@@ -124,11 +126,12 @@ mod tests {
 
     #[test]
     fn a_stone_is_in_place_moved_or_fallen_only_on_plain_or_agreeing_evidence() {
-        // A good fit near the journalled pose needs no look.
-        assert!(JUDGE.plain(&fit(0.03, 0.9)));
-        assert_eq!(JUDGE.verdict(&fit(0.03, 0.9), None), Verdict::InPlace);
-        // A partial view before the look, a plain fit after it.
-        assert_eq!(JUDGE.verdict(&fit(0.03, 0.5), Some(&fit(0.02, 0.9))), Verdict::InPlace);
+        // A fit near the journalled pose needs no look, however much of the stone is hidden.
+        assert!(JUDGE.plain(&fit(0.03, 0.9)) && JUDGE.plain(&fit(0.05, 0.3)));
+        assert!(!JUDGE.plain(&fit(0.08, 0.9)) && !JUDGE.plain(&Seen::Empty));
+        assert_eq!(JUDGE.verdict(&fit(0.03, 0.4), None), Verdict::InPlace);
+        // A far fit before the look, a plain one after it.
+        assert_eq!(JUDGE.verdict(&fit(0.20, 0.5), Some(&fit(0.02, 0.9))), Verdict::InPlace);
         assert_eq!(JUDGE.verdict(&Seen::Empty, Some(&fit(0.01, 0.95))), Verdict::InPlace);
         // Two good fits that agree: moved on the wall, or off it.
         assert_eq!(
