@@ -883,8 +883,11 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
             GraspError::NoForceClosure { counts: boxed }
         });
     }
-    // Best first; ties keep the order they were found in (stable sort): deterministic.
-    found.sort_by(|a, b| b.score.total.total_cmp(&a.score.total));
+    // Best first, those whose walks go round what is in the way after the rest (they reach
+    // the far side of stones seen from this side only); ties keep the order they were found
+    // in (stable sort): deterministic.
+    let round = |g: &Grasp| g.pick.station.via.round || g.place.as_ref().is_some_and(|p| p.station.via.round);
+    found.sort_by(|a, b| round(a).cmp(&round(b)).then(b.score.total.total_cmp(&a.score.total)));
     found.truncate(params.alternatives + 1);
     Ok((found, counts))
 }

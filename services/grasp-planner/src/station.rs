@@ -36,6 +36,10 @@ pub const MAX_STOPS: usize = 4;
 pub struct Stops {
     len: usize,
     at: [Via; MAX_STOPS],
+    /// Whether the walk goes round what is in the way (`Roadmap`): it reaches the far side of
+    /// stones the survey saw from this side only, so such stations and the grasps that need
+    /// them come after those reached straight or through a station stood at before.
+    pub round: bool,
 }
 
 impl Stops {
@@ -46,6 +50,7 @@ impl Stops {
             position: [0.0, 0.0],
             yaw: 0.0,
         }; MAX_STOPS],
+        round: false,
     };
 
     /// One stop.
@@ -604,7 +609,7 @@ pub fn candidates(
             });
         }
         match Stops::of(&stops) {
-            Some(stops) => Some((walk, stops)),
+            Some(stops) => Some((walk, Stops { round: true, ..stops })),
             None => {
                 counts.walk_blocked += 1;
                 None
@@ -649,7 +654,9 @@ pub fn candidates(
             }
         }
     }
-    found.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Straight walks and those through a station stood at before first, then those round
+    // what is in the way; nearest walk first within each.
+    found.sort_by(|a, b| a.1.via.round.cmp(&b.1.via.round).then(a.0.total_cmp(&b.0)));
     found.into_iter().map(|(_, s)| s).collect()
 }
 
@@ -732,8 +739,15 @@ mod tests {
         }
         // Every ring lies within the arm's reach straight down.
         assert_eq!(reached, found.len());
-        // Shortest walk first.
-        assert!(lengths.windows(2).all(|w| w[0] <= w[1] + 1e-9), "{lengths:?}");
+        // Straight walks first, then those round the stone; the shortest first within each.
+        let round: Vec<bool> = found.iter().map(|s| s.via.round).collect();
+        assert!(round.windows(2).all(|w| w[0] <= w[1]), "{round:?}");
+        assert!(
+            (0..lengths.len().saturating_sub(1))
+                .filter(|&k| round[k] == round[k + 1])
+                .all(|k| lengths[k] <= lengths[k + 1] + 1e-9),
+            "{lengths:?}"
+        );
     }
 
     #[test]
