@@ -7,7 +7,7 @@ use cairn_bench::grasp_planner::survey_picks;
 use cairn_site_config::SiteConfig;
 
 #[test]
-fn two_thirds_of_the_stock_can_be_picked_from_where_the_survey_left_the_machine_and_the_rest_say_why_not() {
+fn the_stones_at_the_edge_of_the_stock_can_be_picked_and_the_rest_say_why_not() {
     let site = SiteConfig::embedded_default().unwrap();
     let picks = survey_picks(&site).unwrap();
     eprintln!("{} of {} detections pickable", picks.pickable, picks.detections);
@@ -16,11 +16,11 @@ fn two_thirds_of_the_stock_can_be_picked_from_where_the_survey_left_the_machine_
     }
     // Mapping finds the stock's stones (24 on the embedded site, some merged or split).
     assert!(picks.detections >= 18, "{} detections", picks.detections);
-    // Held near what it does today (2026-12-24: 18 of 24, since walks go round the stock;
-    // 8 before; those deeper in it have no clear station 4–6 m from them until the stones
-    // round them are gone), so that a regression fails.
+    // Held to what it does today (2026-12-18: 8 of 24; those deeper in the stock have no
+    // clear station 4–6 m from them until the stones round them are gone; 18 with
+    // `walk_round`, which is off by default), so that a regression fails.
     assert!(
-        picks.pickable * 3 >= picks.detections * 2,
+        picks.pickable * 4 >= picks.detections,
         "{} of {} pickable",
         picks.pickable,
         picks.detections

@@ -81,6 +81,10 @@ pub struct GraspPlannerParams {
     pub station_bearing_step_deg: f64,
     /// A station's footprint keeps this clear of stones and the wall, m (default 0.3).
     pub station_clearance: f64,
+    /// Walk round what is in the way to a station no straight walk (nor one through a
+    /// station stood at before) reaches, in up to 4 legs (`station::Roadmap`; default false:
+    /// the picks it opens on the stock's far side do not all hold yet, 2026-12-24).
+    pub walk_round: bool,
     /// Trajectories use this share of each joint's `max_speed` and `max_accel` (default 0.7):
     /// the margin for the actuators' lag, whose correction adds to the setpoint's speed.
     pub speed_fraction: f64,
@@ -151,6 +155,7 @@ impl Default for GraspPlannerParams {
             station_heading_ring_step: 0.25,
             station_bearing_step_deg: 15.0,
             station_clearance: 0.3,
+            walk_round: false,
             speed_fraction: 0.7,
             check_step_s: 0.05,
             check_step_rad: 0.02,

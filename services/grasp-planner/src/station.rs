@@ -585,6 +585,10 @@ pub fn candidates(
         if let Some((walk, via)) = through {
             return Some((walk, Stops::one(via)));
         }
+        if !params.walk_round {
+            counts.walk_blocked += 1;
+            return None;
+        }
         let stands_quietly = |x: f64, y: f64| stands(x, y, &mut StationCounts::default());
         let round = ground.roadmaps.walk(
             from,
@@ -671,7 +675,10 @@ mod tests {
     fn stations_reach_the_target_and_keep_off_stones_and_the_wall() {
         let site = SiteConfig::embedded_default().unwrap();
         let model = MachineModel::new(site.machine.clone());
-        let params = GraspPlannerParams::default();
+        let params = GraspPlannerParams {
+            walk_round: true,
+            ..GraspPlannerParams::default()
+        };
         let target = Point3::new(12.0, 4.0, 0.4);
         let stones = vec![
             GroundObstacle {
@@ -810,7 +817,10 @@ mod tests {
     fn a_blocked_walk_with_no_station_stood_at_before_goes_round_in_straight_legs() {
         let site = SiteConfig::embedded_default().unwrap();
         let model = MachineModel::new(site.machine.clone());
-        let params = GraspPlannerParams::default();
+        let params = GraspPlannerParams {
+            walk_round: true,
+            ..GraspPlannerParams::default()
+        };
         let clear = chassis_footprint(&model.geometry) + params.station_clearance;
         // A wall across the way, and a row of stones from its north end on east: the way
         // round goes south of the wall and back north, past the stones' end.
