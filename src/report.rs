@@ -216,7 +216,17 @@ pub fn write(
             not_measured.push("stability: no map from mapping at the end to judge the wall on".into());
             None
         }
-        (_, true) => None,
+        (_, true) => {
+            if !stones.is_empty() {
+                // Unrefined poses are the plan's, not where the stones lie (see above).
+                not_measured.push(format!(
+                    "stability: none of the {} placed stones was refined ({})",
+                    stones.len(),
+                    unrefined.join(", ")
+                ));
+            }
+            None
+        }
     };
     let cycles = cycles(&journal)?;
     let mut files = Vec::new();

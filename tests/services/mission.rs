@@ -710,9 +710,18 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
             "stones were placed, yet the wall has no height: {report:#}"
         );
         // Judged for stability on mapping's map: a wall just placed and refined has settled.
-        let settle = report["stability"]["settle_m"].as_f64().unwrap_or(f64::NAN);
-        assert!(settle < 0.5, "no stability figures, or the wall fell apart: {report:#}");
-        assert!(!report["not_measured"].to_string().contains("stability"), "{report:#}");
+        // Its unrefined stones are left out (their poses are the plan's): with none refined,
+        // and only then, the report says it could not judge.
+        if report["stability"].is_null() {
+            assert!(
+                report["not_measured"].to_string().contains("stability: none of the"),
+                "no stability figures: {report:#}"
+            );
+        } else {
+            let settle = report["stability"]["settle_m"].as_f64().unwrap_or(f64::NAN);
+            assert!(settle < 0.5, "the wall fell apart: {report:#}");
+            assert!(!report["not_measured"].to_string().contains("stability"), "{report:#}");
+        }
     }
     let markdown = std::fs::read_to_string(out.join("report.md"))?;
     assert!(markdown.contains(&format!("{} of", placed.len())), "{markdown}");
