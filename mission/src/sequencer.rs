@@ -2017,7 +2017,7 @@ impl<'a> Sequencer<'a> {
                             let doing = format!("putting {stone} down in the yard");
                             match self.run_placing(&stone, doing, &steps).await? {
                                 Ok(true) => {}
-                                // Another spot, from where the machine stands now.
+                                // The next turn or spot, from where the machine stands now.
                                 Ok(false) => break,
                                 Err(stop) => return Ok(Err(stop)),
                             }

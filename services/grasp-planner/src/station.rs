@@ -22,7 +22,7 @@ pub struct Station {
 
 /// A stop on the way to a station (a station the machine stood at before, or a point of the
 /// `Roadmap`; clear of the stones and checked), reached and left by straight walks.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Via {
     pub position: [f64; 2],
     pub yaw: f64,
@@ -32,7 +32,7 @@ pub struct Via {
 pub const MAX_STOPS: usize = 4;
 
 /// The stops of a walk on the way to its station, in order (none: straight there).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stops {
     len: usize,
     at: [Via; MAX_STOPS],
@@ -671,6 +671,28 @@ mod tests {
     use cairn_geometry::inverse::{gripper_rotation, solve};
     use cairn_site_config::SiteConfig;
 
+    /// The stations for a tool pointing straight down at `target`, walked to from the origin,
+    /// with no station stood at before.
+    fn from_the_origin(
+        model: &MachineModel,
+        params: &GraspPlannerParams,
+        target: &Point3<f64>,
+        ground: &Ground,
+    ) -> (Vec<Station>, StationCounts) {
+        let mut counts = StationCounts::default();
+        let found = candidates(
+            &model.geometry,
+            params,
+            target,
+            None,
+            [0.0, 0.0],
+            ground,
+            &[],
+            &mut counts,
+        );
+        (found, counts)
+    }
+
     #[test]
     fn stations_reach_the_target_and_keep_off_stones_and_the_wall() {
         let site = SiteConfig::embedded_default().unwrap();
@@ -703,17 +725,7 @@ mod tests {
             keep_out: &wall,
             roadmaps: &Roadmaps::default(),
         };
-        let mut counts = StationCounts::default();
-        let found = candidates(
-            &model.geometry,
-            &params,
-            &target,
-            None,
-            [0.0, 0.0],
-            &ground,
-            &[],
-            &mut counts,
-        );
+        let (found, counts) = from_the_origin(&model, &params, &target, &ground);
         assert!(found.len() >= 3, "{found:?} {counts:?}");
         assert!(counts.on_a_stone > 0 && counts.on_the_wall > 0, "{counts:?}");
         // The stone in the way blocks the straight walks to the stations behind it: those
@@ -843,17 +855,7 @@ mod tests {
             keep_out: &wall,
             roadmaps: &Roadmaps::default(),
         };
-        let mut counts = StationCounts::default();
-        let found = candidates(
-            &model.geometry,
-            &params,
-            &target,
-            None,
-            [0.0, 0.0],
-            &ground,
-            &[],
-            &mut counts,
-        );
+        let (found, counts) = from_the_origin(&model, &params, &target, &ground);
         assert!(found.len() >= 3, "{found:?} {counts:?}");
         let leg_clear = |a: [f64; 2], b: [f64; 2]| {
             walk_blocked(&model.geometry, a, b, &stones).is_none() && wall[0].walk_distance(a, b) >= clear
