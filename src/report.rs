@@ -160,10 +160,7 @@ pub fn write(
     let mut stones = Vec::new();
     let mut built = Vec::new();
     let mut unrefined = Vec::new();
-    for placement in journal.placements()? {
-        if placement.fallen_stamp_ns.is_some() {
-            continue;
-        }
+    for placement in journal.standing()? {
         let id = &placement.placed.stone_id;
         let model = models
             .iter()

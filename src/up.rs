@@ -13,8 +13,10 @@ use cairn_protocol::{Id, ServiceName, SiteKeys};
 use cairn_site_config::{MachineConfig, MachineRole, SiteConfig};
 use tokio::process::{Child, Command};
 
-/// How long a child may take to stop after SIGTERM before it is killed.
-const GRACE: Duration = Duration::from_secs(10);
+/// How long a child may take to stop after SIGTERM before it is killed: the viewer flushes
+/// its recording as it stops, and a kill would cut the demo's `run.rrd` short on a machine
+/// busy with other work.
+const GRACE: Duration = Duration::from_secs(30);
 /// How long the services may take to come up.
 const STARTUP: Duration = Duration::from_secs(120);
 

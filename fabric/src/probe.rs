@@ -120,6 +120,9 @@ pub async fn wait_gone(
     .await
 }
 
+/// How often a wait on liveliness asks for the tokens again rather than trust its subscriber.
+const RESEED: Duration = Duration::from_secs(2);
+
 async fn wait_liveliness(
     session: &Session,
     keys: &SiteKeys,
@@ -127,6 +130,7 @@ async fn wait_liveliness(
     done: impl Fn(&BTreeSet<Alive>) -> bool,
     missing: impl Fn() -> Vec<String>,
 ) -> Result<BTreeSet<Alive>, ProbeError> {
+    let deadline = tokio::time::Instant::now() + timeout;
     // Subscribe first, then seed with the current tokens: changes between the two are queued on
     // the subscriber and applied after the seed, so no order of events leaves a stale set.
     let subscriber = session
@@ -137,13 +141,15 @@ async fn wait_liveliness(
             what: "liveliness subscription".into(),
             detail: e.to_string(),
         })?;
-    let mut alive = alive_now(session, keys, timeout).await?;
-    let deadline = tokio::time::Instant::now() + timeout;
+    let mut alive = alive_now(session, keys, timeout.min(RESEED)).await?;
     loop {
         if done(&alive) {
             return Ok(alive);
         }
-        match tokio::time::timeout_at(deadline, subscriber.recv_async()).await {
+        // Asked again now and then: a cold CI run's test waited its whole minute for a token the
+        // service had declared at once and the subscriber never delivered.
+        let ask_again = (tokio::time::Instant::now() + RESEED).min(deadline);
+        match tokio::time::timeout_at(ask_again, subscriber.recv_async()).await {
             Ok(Ok(sample)) => {
                 if let Ok(entry) = keys.parse_alive(sample.key_expr().as_str()) {
                     match sample.kind() {
@@ -151,6 +157,10 @@ async fn wait_liveliness(
                         SampleKind::Delete => alive.remove(&entry),
                     };
                 }
+            }
+            Err(_) if ask_again < deadline => {
+                let remaining = deadline.saturating_duration_since(tokio::time::Instant::now());
+                alive = alive_now(session, keys, remaining.min(RESEED)).await?;
             }
             Ok(Err(e)) => {
                 return Err(ProbeError::Zenoh {

@@ -218,6 +218,13 @@ impl Journal {
         Ok(models)
     }
 
+    /// The stones standing on the wall, in placement order: `placements` without the fallen.
+    pub fn standing(&self) -> Result<Vec<JournalPlacement>, JournalError> {
+        let mut placements = self.placements()?;
+        placements.retain(|p| p.fallen_stamp_ns.is_none());
+        Ok(placements)
+    }
+
     /// The wall as built, in placement order, fallen stones included (see `fallen_stamp_ns`).
     pub fn placements(&self) -> Result<Vec<JournalPlacement>, JournalError> {
         let mut statement = self
@@ -564,16 +571,24 @@ mod tests {
     }
 
     #[test]
-    fn a_fallen_stone_stays_in_the_record_and_a_wrong_intent_type_is_refused() {
+    fn a_fallen_stone_stays_in_the_record_but_leaves_the_wall_and_a_wrong_intent_type_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         let mut journal = Journal::open(&dir.path().join("j.sqlite")).unwrap();
         journal
             .commit(|change| {
                 change.put_placement(&placed("a", 0.0, true))?;
+                change.put_placement(&placed("b", 1.0, true))?;
                 change.set_intent(1, &AsBuilt::default())
             })
             .unwrap();
         assert!(journal.commit(|change| change.mark_fallen("a", 9)).unwrap());
+        let standing: Vec<String> = journal
+            .standing()
+            .unwrap()
+            .into_iter()
+            .map(|p| p.placed.stone_id)
+            .collect();
+        assert_eq!(standing, ["b"], "the wall that stands leaves the fallen stone out");
         assert!(!journal.commit(|change| change.mark_fallen("a", 10)).unwrap());
         assert!(!journal.commit(|change| change.mark_fallen("nope", 10)).unwrap());
         assert_eq!(journal.placements().unwrap()[0].fallen_stamp_ns, Some(9));

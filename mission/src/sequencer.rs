@@ -327,10 +327,9 @@ type NoMotion = Option<RpcCode>;
 type Hanging = (StoneModel, PointCloud, Pose, JointState);
 
 /// The wall as the journal holds it: each placed stone that has not fallen, with its model.
-fn as_built_of(models: &[StoneModel], placements: &[JournalPlacement]) -> Vec<BuiltStone> {
-    placements
+fn as_built_of(models: &[StoneModel], standing: &[JournalPlacement]) -> Vec<BuiltStone> {
+    standing
         .iter()
-        .filter(|p| p.fallen_stamp_ns.is_none())
         .filter_map(|p| {
             let model = models.iter().find(|m| m.stone_id == p.placed.stone_id)?;
             Some(BuiltStone {
@@ -371,11 +370,7 @@ impl<'a> Sequencer<'a> {
     ) -> Result<Sequencer<'a>, SequencerError> {
         let link = MachineLink::new(node).await?;
         let feed = MapFeed::new(node).await?;
-        let placed = journal
-            .placements()?
-            .iter()
-            .filter(|p| p.fallen_stamp_ns.is_none())
-            .count() as u32;
+        let placed = journal.standing()?.len() as u32;
         let scanned = journal.models()?.len() as u32;
         let state = MissionState {
             step: MissionStep::Idle,
@@ -460,13 +455,7 @@ impl<'a> Sequencer<'a> {
     /// other watcher; nothing acts on it.
     async fn publish_as_built(&mut self) -> Result<(), SequencerError> {
         let keys = self.node.keys().clone();
-        let placements: Vec<PlacedStone> = self
-            .journal
-            .placements()?
-            .into_iter()
-            .filter(|p| p.fallen_stamp_ns.is_none())
-            .map(|p| p.placed)
-            .collect();
+        let placements: Vec<PlacedStone> = self.journal.standing()?.into_iter().map(|p| p.placed).collect();
         let new: Vec<&PlacedStone> = placements
             .iter()
             .filter(|p| self.shown.get(&p.stone_id) != Some(&p.world_from_stone))
@@ -967,9 +956,8 @@ impl<'a> Sequencer<'a> {
         // stray (dropped there, or knocked off), to be cleared like the stock's stones.
         let placed_at: Vec<[f64; 2]> = self
             .journal
-            .placements()?
+            .standing()?
             .iter()
-            .filter(|p| p.fallen_stamp_ns.is_none())
             .map(|p| {
                 [
                     p.placed.world_from_stone.translation[0],
@@ -1304,13 +1292,9 @@ impl<'a> Sequencer<'a> {
                 return Ok(Err(stop));
             }
             let models = self.journal.models()?;
-            let placements = self.journal.placements()?;
             // A stone fallen from the wall is placed again (where it lies is known).
-            let placed: Vec<&str> = placements
-                .iter()
-                .filter(|p| p.fallen_stamp_ns.is_none())
-                .map(|p| p.placed.stone_id.as_str())
-                .collect();
+            let placements = self.journal.standing()?;
+            let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
             let as_built = as_built_of(&models, &placements);
             let left: Vec<StoneModel> = models
                 .iter()
@@ -1744,9 +1728,9 @@ impl<'a> Sequencer<'a> {
         let at = |p: &PlacedStone| Vector3::from(p.world_from_stone.translation);
         let mut near: Vec<(f64, PlacedStone)> = self
             .journal
-            .placements()?
+            .standing()?
             .into_iter()
-            .filter(|p| p.fallen_stamp_ns.is_none() && p.placed.stone_id != new.stone_id)
+            .filter(|p| p.placed.stone_id != new.stone_id)
             .map(|p| {
                 let gap = (at(&p.placed) - at(new)).norm() - radius_of(&p.placed.stone_id) - new_radius;
                 (gap, p.placed)
@@ -1926,7 +1910,8 @@ impl<'a> Sequencer<'a> {
     /// The localized stones other than `stone`: the scanned ones where they lie, and the wall.
     fn obstacles_besides(&self, stone: &str) -> Result<Vec<StoneModel>, JournalError> {
         let models = self.journal.models()?;
-        let placements = self.journal.placements()?;
+        // A stone fallen from the wall is an obstacle where it lies, with the loose ones.
+        let placements = self.journal.standing()?;
         let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
         Ok(models
             .iter()
@@ -2173,7 +2158,7 @@ impl<'a> Sequencer<'a> {
             Err(stop) => return Ok(Err(stop)),
         };
         let models = self.journal.models()?;
-        let placements = self.journal.placements()?;
+        let placements = self.journal.standing()?;
         let as_built = as_built_of(&models, &placements);
         let plan = match self
             .plan_next(

@@ -708,6 +708,11 @@ pub struct MappingOutputParams {
     /// Sensor messages waiting for the worker; beyond it they are refused and counted
     /// (default 4096, 20 s of IMU).
     pub input_queue: usize,
+    /// LiDAR scans waiting for the worker; a scan beyond it is skipped and counted
+    /// (`scans_skipped_behind`), so that a worker slower than the LiDARs keeps the state
+    /// estimate current and lets the scans go, not the IMU and GNSS (default 8: above the
+    /// twin's lockstep lag of 2 scans a LiDAR, so that at `speed = 0` nothing is skipped).
+    pub scans_queued_at_most: usize,
 }
 
 impl Default for MappingOutputParams {
@@ -718,6 +723,7 @@ impl Default for MappingOutputParams {
             elevation_half_size: 30.0,
             elevation_cell: 0.25,
             input_queue: 4096,
+            scans_queued_at_most: 8,
         }
     }
 }
@@ -737,6 +743,13 @@ impl Check for MappingOutputParams {
             );
         }
         p.count(at, "input_queue", self.input_queue, 16, 1_000_000);
+        p.count(
+            at,
+            "scans_queued_at_most",
+            self.scans_queued_at_most,
+            1,
+            self.input_queue,
+        );
     }
 }
 

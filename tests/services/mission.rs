@@ -576,11 +576,7 @@ async fn the_sequencer_surveys_scans_the_stock_and_builds() -> Result<()> {
     let (stones, _) = truth_now(&site, &session).await?;
     // A stone the wall check found off the wall has left the as-built: its model holds where
     // it lies (checked like the stock's), or no pose where it was not found.
-    let placements: Vec<_> = journal
-        .placements()?
-        .into_iter()
-        .filter(|p| p.fallen_stamp_ns.is_none())
-        .collect();
+    let placements = journal.standing()?;
     let placed: Vec<&str> = placements.iter().map(|p| p.placed.stone_id.as_str()).collect();
     // A placed stone's pose is its placement's (checked below); its model keeps where it lay.
     for model in models.iter().filter(|m| !placed.contains(&m.stone_id.as_str())) {
@@ -675,12 +671,7 @@ async fn cairn_demo_runs_the_mission_to_its_stop_and_keeps_the_journal() -> Resu
     assert_eq!(kinds.last().map(String::as_str), Some("stopped"), "{kinds:?}");
 
     // The report says what the journal holds.
-    let placed: Vec<String> = journal
-        .placements()?
-        .into_iter()
-        .filter(|p| p.fallen_stamp_ns.is_none())
-        .map(|p| p.placed.stone_id)
-        .collect();
+    let placed: Vec<String> = journal.standing()?.into_iter().map(|p| p.placed.stone_id).collect();
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json"))?)?;
     assert_eq!(report["stones_placed"], placed.len(), "{report:#}");
     assert!(
@@ -1092,11 +1083,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     placed_events.dedup();
     assert_eq!(placed_events.len(), all, "a stone was placed twice");
     // The journal's as-built is the wall that stands, and the wall is the journal's.
-    let placements: Vec<_> = journal
-        .placements()?
-        .into_iter()
-        .filter(|p| p.fallen_stamp_ns.is_none())
-        .collect();
+    let placements = journal.standing()?;
     for p in &placements {
         let journalled = isometry_from_pose("placed", &p.placed.world_from_stone)?;
         let off = stones

@@ -5,7 +5,7 @@
 //! `Pipeline` (registration is CPU work that must not stall the network tasks) and feeds it;
 //! another builds and publishes the map products.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
@@ -88,6 +88,65 @@ fn queue<T>(
     }
 }
 
+/// The LiDAR scans in the worker's queue, against their bound: a worker slower than the
+/// LiDARs (a twin run faster than real time on a small machine) would otherwise fill the
+/// queue with scans, lag the state estimate by seconds and refuse the IMU and GNSS with them.
+struct ScanBacklog {
+    queued: AtomicUsize,
+    at_most: usize,
+    skipped: Arc<AtomicU64>,
+}
+
+impl ScanBacklog {
+    /// Takes a place for one more scan, or counts it skipped.
+    fn admit(&self) -> bool {
+        let admitted = self
+            .queued
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < self.at_most).then_some(n + 1)
+            })
+            .is_ok();
+        if !admitted && self.skipped.fetch_add(1, Ordering::Relaxed).is_multiple_of(1000) {
+            tracing::info!(
+                skipped = self.skipped.load(Ordering::Relaxed),
+                "mapping is behind the LiDARs: scans are skipped (`scans_skipped_behind`)"
+            );
+        }
+        admitted
+    }
+
+    /// Gives a scan's place back as the worker takes it.
+    fn taken(&self) {
+        let _ = self
+            .queued
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1));
+    }
+}
+
+/// A subscription handler that checks a scan and queues it for the worker, unless the worker
+/// already has `ScanBacklog::at_most` scans waiting.
+fn queue_scan(
+    tx: mpsc::SyncSender<Input>,
+    side: LidarSide,
+    backlog: Arc<ScanBacklog>,
+) -> impl FnMut(Stamped<PointCloud>) -> Result<(), Refused> {
+    move |m: Stamped<PointCloud>| {
+        check_scan(side, &m.body)?;
+        if !backlog.admit() {
+            return Ok(());
+        }
+        let input = Input::Scan {
+            side,
+            stamp_ns: m.stamp_ns,
+            cloud: m.body,
+        };
+        tx.try_send(input).map_err(|_| {
+            backlog.taken();
+            Refused::QueueFull { what: side.as_str() }
+        })
+    }
+}
+
 pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
     let site = node.site().clone();
     let keys = node.keys().clone();
@@ -126,24 +185,14 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         ),
     )
     .await?;
+    let backlog = Arc::new(ScanBacklog {
+        queued: AtomicUsize::new(0),
+        at_most: params.outputs.scans_queued_at_most,
+        skipped: node.metric("scans_skipped_behind"),
+    });
     for side in LidarSide::BOTH {
-        let wrap = match side {
-            LidarSide::Left => |stamp_ns, cloud| Input::Scan {
-                side: LidarSide::Left,
-                stamp_ns,
-                cloud,
-            },
-            LidarSide::Right => |stamp_ns, cloud| Input::Scan {
-                side: LidarSide::Right,
-                stamp_ns,
-                cloud,
-            },
-        };
-        node.subscribe_checked::<PointCloud, _, _>(
-            &keys.lidar(side),
-            queue(tx.clone(), side.as_str(), move |m| Ok(check_scan(side, m)?), wrap),
-        )
-        .await?;
+        node.subscribe_checked::<PointCloud, _, _>(&keys.lidar(side), queue_scan(tx.clone(), side, backlog.clone()))
+            .await?;
     }
     let outputs = Outputs {
         cabin: node.publisher(&keys.machine_pose()).await?,
@@ -194,6 +243,7 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
         progress: consumer.reporter(),
         pipeline,
         inputs: rx,
+        backlog,
         outputs,
         metrics,
         maps: maps_tx,
@@ -233,6 +283,7 @@ struct Worker {
     pipeline: Pipeline,
     progress: ProgressReporter,
     inputs: mpsc::Receiver<Input>,
+    backlog: Arc<ScanBacklog>,
     outputs: Outputs,
     metrics: Metrics,
     maps: mpsc::SyncSender<MapSnapshot>,
@@ -277,6 +328,7 @@ impl Worker {
             _ => None,
         };
         if scan_ns.is_some() {
+            self.backlog.taken();
             cairn_fabric::fault::delay("mapping.scan");
         }
         let fed = self.pipeline.feed(input);
