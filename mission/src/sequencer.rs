@@ -902,7 +902,7 @@ impl<'a> Sequencer<'a> {
                 "no placement fits its grasp and no spot is free to put it down".into(),
             )));
         };
-        let (model, refinement) = self.refined(down, f64::INFINITY, "where it was let go").await;
+        let (model, refinement, _) = self.refined(down, f64::INFINITY, "where it was let go").await;
         let pose = model.world_from_stone;
         self.model_settled(model, pose, "scanned", &format!("after a restart: {refinement}"))?;
         if !known {
@@ -1086,7 +1086,7 @@ impl<'a> Sequencer<'a> {
                 format!("refining {stone} where it lies"),
             )
             .await;
-            let (model, refinement) = self.refined(model, max_shift, "where it was let go").await;
+            let (model, refinement, _) = self.refined(model, max_shift, "where it was let go").await;
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;
@@ -1103,10 +1103,12 @@ impl<'a> Sequencer<'a> {
     /// `model` with its pose refined in the newest map, or as it was if refinement refused; with
     /// what came of it, for the journal (`from` names the pose it started from). A fit more
     /// than `max_shift`, m, from the start is taken only if a fit in a map after a look agrees
-    /// with it (`SAME_FIT`); the second fit starts from the same pose as the first.
-    async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String) {
+    /// with it (`SAME_FIT`); the second fit starts from the same pose as the first. The flag:
+    /// both fits lay far and apart, so the stone is not where it started, and where it lies
+    /// is unknown (the model is returned as it came).
+    async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String, bool) {
         let Some(initial) = model.world_from_stone else {
-            return (model, "not refined: no pose".to_string());
+            return (model, "not refined: no pose".to_string(), false);
         };
         // A far fit waiting for a second view: its position and what the journal says of it.
         let mut far: Option<(Vector3<f64>, String)> = None;
@@ -1117,7 +1119,7 @@ impl<'a> Sequencer<'a> {
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
-                return (model, format!("not refined: no fresh map: {}", stop.message));
+                return (model, format!("not refined: no fresh map: {}", stop.message), false);
             }
             match self.refine_once(&model, initial).await {
                 Ok(refined) => {
@@ -1163,8 +1165,9 @@ impl<'a> Sequencer<'a> {
                         }
                         tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
                         self.count("refine_disagrees");
+                        let far_twice = far.is_some();
                         let first = far.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
-                        return (model, format!("not refined: the fit lay {fit}{first}"));
+                        return (model, format!("not refined: the fit lay {fit}{first}"), far_twice);
                     }
                     model.world_from_stone = Some(refined.world_from_stone);
                     if confirmed {
@@ -1172,7 +1175,7 @@ impl<'a> Sequencer<'a> {
                     }
                     self.count("refined");
                     let before = poor.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
-                    return (model, format!("refined {fit}{before}"));
+                    return (model, format!("refined {fit}{before}"), false);
                 }
                 // A stone just set down is not in the map until the LiDARs have swept it a
                 // few times, and not at all where the arm's plane lies between their bands:
@@ -1190,23 +1193,23 @@ impl<'a> Sequencer<'a> {
                     }
                     tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
                     self.count("refine_refused");
-                    return (model, format!("not refined: {e}"));
+                    return (model, format!("not refined: {e}"), false);
                 }
             }
         }
         if let Some((pose, first)) = poor {
             return self.poor_fit_taken(model, pose, format!("{first}; no second fit"));
         }
-        (model, "not refined: never in the map".to_string())
+        (model, "not refined: never in the map".to_string(), false)
     }
 
     /// A poor fit taken when a look brought no better one: `model` at `pose`, and what the
     /// journal says of it.
-    fn poor_fit_taken(&mut self, mut model: StoneModel, pose: Pose, detail: String) -> (StoneModel, String) {
+    fn poor_fit_taken(&mut self, mut model: StoneModel, pose: Pose, detail: String) -> (StoneModel, String, bool) {
         model.world_from_stone = Some(pose);
         self.count("refined_poor");
         self.count("refined");
-        (model, format!("refined {detail}"))
+        (model, format!("refined {detail}"), false)
     }
 
     /// Turns the cabin for a look at `model`'s stone, just let go where its pose says
@@ -1629,7 +1632,7 @@ impl<'a> Sequencer<'a> {
         let mut at_rest = model.clone();
         at_rest.world_from_stone = Some(rest);
         // Dropped onto a new face it may rock or roll: any fit the map confirms is taken.
-        let (at_rest, refinement) = self.refined(at_rest, f64::INFINITY, "its flip").await;
+        let (at_rest, refinement, _) = self.refined(at_rest, f64::INFINITY, "its flip").await;
         let now = self.node.now_ns();
         let detail = format!(
             "tipped {:.0}° ({:.0}° left to its place, {} rest poses tried): {refinement}",
@@ -1666,7 +1669,35 @@ impl<'a> Sequencer<'a> {
         .await;
         let mut at_plan = model.clone();
         at_plan.world_from_stone = Some(planned);
-        let (refined_model, refinement) = self.refined(at_plan, SET_DOWN_MAX_SHIFT, "its plan").await;
+        let (refined_model, refinement, far_twice) = self.refined(at_plan, SET_DOWN_MAX_SHIFT, "its plan").await;
+        if far_twice {
+            // Both fits found it far from its plan (the stone rolled off as it was let go, as
+            // one test run's did by 0.8 m), and not in the same place: it is not on the wall,
+            // and where it lies is unknown. Journalled at its plan it would be a stone the
+            // wall is built on that is not there; it is forgotten instead, as a restart
+            // forgets a stone it cannot find.
+            let mut lost = model.clone();
+            lost.world_from_stone = None;
+            let now = self.node.now_ns();
+            let detail = format!("not where it was placed, and not found: {refinement}");
+            self.journal.commit(|c| {
+                c.put_model(now, &lost)?;
+                if new_model {
+                    c.event(now, "scanned", Some(&stone), "placed straight from its scan")?;
+                }
+                c.set_intent(now, &MissionIntent::Idle)?;
+                c.event(now, "settled_far", Some(&stone), &detail)?;
+                Ok(())
+            })?;
+            tracing::warn!(stone, "{detail}");
+            if new_model {
+                self.count("scanned");
+                self.state.stones_scanned += 1;
+            }
+            self.count("settled_far_lost");
+            self.publish_as_built().await?;
+            return Ok(Ok(()));
+        }
         let refined = refined_model.world_from_stone != Some(planned);
         let placed = PlacedStone {
             stone_id: stone.clone(),
