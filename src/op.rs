@@ -83,6 +83,18 @@ pub async fn run(
 ) -> Result<()> {
     let keys = SiteKeys::new(site.site_id().clone());
     let session = probe::open_observer(site, machine).await?;
+    // Only the sequencer acts on all but the e-stop's two, and the machine listens too: a
+    // publisher matched by the machine alone would send a start that no mission hears.
+    if !matches!(action, OpAction::Estop | OpAction::ClearEstop) {
+        let alive = probe::alive_now(&session, &keys, timeout).await?;
+        if !alive.iter().any(|(service, _)| *service == cairn_protocol::ServiceName::Mission) {
+            session.close().await.ok();
+            bail!(
+                "no mission is up on site {} (`cairn serve mission`, or `cairn up`): the command was not sent",
+                keys.site()
+            );
+        }
+    }
     let command = OperatorCommand {
         action: action.action(),
         operator: operator.unwrap_or_else(default_operator),

@@ -96,6 +96,12 @@ enum Picked {
 /// Each scatters by about its rmse (2 cm): in one run two right fits of a stone that had
 /// rolled 21 cm on its put-back lay 3.0 cm apart, and 3 cm kept the wrong pose.
 const SAME_FIT: f64 = 0.05;
+/// A stone whose fits either side of a look both lie farther than this from where it was
+/// let go, m, and apart, rolled off: where it lies is unknown. A fit nearer than this, if
+/// unconfirmed, still says the stone lies about where it was let go (in a cold CI run a stone
+/// fitted 50 cm off in a map that held 368 of its points fitted 6.1 cm off after the look, in
+/// 1163 points), and the stone is kept there.
+const ROLLED_OFF: f64 = 0.15;
 /// A fit that matches less of the scene round the stone than this share may have been drawn
 /// to a neighbour or the ground from a partial view (in the sequencer's test a put-back stone
 /// fitted at 0.73 lay 12 cm from the true stone): it gets a look and a second fit, which is
@@ -1104,8 +1110,8 @@ impl<'a> Sequencer<'a> {
     /// what came of it, for the journal (`from` names the pose it started from). A fit more
     /// than `max_shift`, m, from the start is taken only if a fit in a map after a look agrees
     /// with it (`SAME_FIT`); the second fit starts from the same pose as the first. The flag:
-    /// both fits lay far and apart, so the stone is not where it started, and where it lies
-    /// is unknown (the model is returned as it came).
+    /// both fits lay farther than `ROLLED_OFF` and apart, so the stone is not where it
+    /// started, and where it lies is unknown (the model is returned as it came).
     async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String, bool) {
         let Some(initial) = model.world_from_stone else {
             return (model, "not refined: no pose".to_string(), false);
@@ -1165,7 +1171,10 @@ impl<'a> Sequencer<'a> {
                         }
                         tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
                         self.count("refine_disagrees");
-                        let far_twice = far.is_some();
+                        let rolled_off = |at: Vector3<f64>| {
+                            (at - Vector3::from(initial.translation)).norm() > ROLLED_OFF.max(max_shift)
+                        };
+                        let far_twice = rolled_off(at) && far.as_ref().is_some_and(|(first, _)| rolled_off(*first));
                         let first = far.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
                         return (model, format!("not refined: the fit lay {fit}{first}"), far_twice);
                     }

@@ -1015,6 +1015,16 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
                 site.service(ServiceName::Mission)?
                     .wait_exit(Duration::from_secs(10))
                     .await?;
+                // Until the router has seen the process go, its token still stands: a wait for
+                // the mission to come back would see it, and the start would reach no mission
+                // (one run's third restart waited 900 s, idle, for a start sent too soon).
+                cairn_fabric::probe::wait_gone(
+                    &session,
+                    &site.keys,
+                    ServiceName::Mission,
+                    crate::harness::EVENT_TIMEOUT,
+                )
+                .await?;
                 killed += 1;
                 start(&mut site).await?;
             }
@@ -1100,22 +1110,40 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
             p.placed.stone_id
         );
     }
+    // A stone on the footprint is one the journal holds there: on the wall, or loose where it
+    // lies (fallen off, to be placed again); or one of those the journal says it lost there
+    // (rolled off as it was let go, `settled_far`; fallen and found nowhere, forgotten), which
+    // mapping still sees as terrain. A restart forgets no stone it let go on the wall.
+    let loose: Vec<[f64; 3]> = journal
+        .models()?
+        .iter()
+        .filter(|m| !placements.iter().any(|p| p.placed.stone_id == m.stone_id))
+        .filter_map(|m| m.world_from_stone.map(|pose| pose.translation))
+        .collect();
+    let said_lost = events
+        .iter()
+        .filter(|e| e.kind == "settled_far" || (e.kind == "fell" && e.detail.contains("forgotten there")))
+        .count();
+    let mut unknown = Vec::new();
     for truth in stones.values() {
         let [x, y, _] = truth.world_from_stone.translation;
         let held = machine.held_stone.as_deref() == Some(truth.stone_id.as_str());
         if held || !cairn_mission::staging::on_footprint(&design, x, y, 0.0) {
             continue;
         }
-        let known = placements.iter().any(|p| {
-            let [px, py, _] = p.placed.world_from_stone.translation;
-            (px - x).hypot(py - y) < 0.10
-        });
-        assert!(
-            known,
-            "{} stands on the wall at ({x:.2}, {y:.2}) and the journal does not hold it",
-            truth.stone_id
-        );
+        let near = |[px, py, _]: [f64; 3]| (px - x).hypot(py - y) < 0.10;
+        let known =
+            placements.iter().any(|p| near(p.placed.world_from_stone.translation)) || loose.iter().any(|&at| near(at));
+        if !known {
+            unknown.push(format!("{} at ({x:.2}, {y:.2})", truth.stone_id));
+        }
     }
+    assert!(
+        unknown.len() <= said_lost,
+        "{} stand on the wall and the journal does not hold them, and says it lost {said_lost}: {}",
+        unknown.len(),
+        unknown.join(", ")
+    );
     // The mission, like every service but the twin, kept off the twin's truth and scenario.
     let _ = stop_watching.send(());
     let declared = declarations.await??;
