@@ -87,7 +87,10 @@ pub async fn run(
     // publisher matched by the machine alone would send a start that no mission hears.
     if !matches!(action, OpAction::Estop | OpAction::ClearEstop) {
         let alive = probe::alive_now(&session, &keys, timeout).await?;
-        if !alive.iter().any(|(service, _)| *service == cairn_protocol::ServiceName::Mission) {
+        if !alive
+            .iter()
+            .any(|(service, _)| *service == cairn_protocol::ServiceName::Mission)
+        {
             session.close().await.ok();
             bail!(
                 "no mission is up on site {} (`cairn serve mission`, or `cairn up`): the command was not sent",
