@@ -9,6 +9,7 @@ pub mod journal;
 pub mod look;
 pub mod node;
 pub mod operator;
+pub mod refining;
 pub mod rpc;
 pub mod sequencer;
 pub mod staging;

@@ -59,6 +59,7 @@ use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back,
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
 use crate::operator::{self, Console, Waited};
+use crate::refining::{Answer, Fit, Limits, Next, Refining};
 use crate::rpc::{CallError, call};
 use crate::staging::{
     Occupied, footprint_keep_out, free_spots, on_footprint, turns_onto, yard_across, yard_keep_out, yard_spots,
@@ -75,6 +76,14 @@ const REFINE_MAPS: usize = 4;
 /// have fitted something else (cells left from where a nudge had moved it before the grasp,
 /// a partial view) and is taken only once a look confirms it (`SAME_FIT`).
 const SET_DOWN_MAX_SHIFT: f64 = 0.06;
+
+/// A stone's model after `Sequencer::refined`: its pose refined, or as it came; what came of
+/// it, for the journal; and whether the stone is not where it was let go (`refining::Outcome`).
+struct Refined {
+    model: StoneModel,
+    detail: String,
+    lost: bool,
+}
 
 /// What came of a pick and place's run (`run_pick`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -96,12 +105,6 @@ enum Picked {
 /// Each scatters by about its rmse (2 cm): in one run two right fits of a stone that had
 /// rolled 21 cm on its put-back lay 3.0 cm apart, and 3 cm kept the wrong pose.
 const SAME_FIT: f64 = 0.05;
-/// A stone whose fits either side of a look both lie farther than this from where it was
-/// let go, m, and apart, rolled off: where it lies is unknown. A fit nearer than this, if
-/// unconfirmed, still says the stone lies about where it was let go (in a cold CI run a stone
-/// fitted 50 cm off in a map that held 368 of its points fitted 6.1 cm off after the look, in
-/// 1163 points), and the stone is kept there.
-const ROLLED_OFF: f64 = 0.15;
 /// A fit that matches less of the scene round the stone than this share may have been drawn
 /// to a neighbour or the ground from a partial view (in the sequencer's test a put-back stone
 /// fitted at 0.73 lay 12 cm from the true stone): it gets a look and a second fit, which is
@@ -908,7 +911,11 @@ impl<'a> Sequencer<'a> {
                 "no placement fits its grasp and no spot is free to put it down".into(),
             )));
         };
-        let (model, refinement, _) = self.refined(down, f64::INFINITY, "where it was let go").await;
+        let Refined {
+            model,
+            detail: refinement,
+            ..
+        } = self.refined(down, f64::INFINITY, "where it was let go").await;
         let pose = model.world_from_stone;
         self.model_settled(model, pose, "scanned", &format!("after a restart: {refinement}"))?;
         if !known {
@@ -1092,7 +1099,11 @@ impl<'a> Sequencer<'a> {
                 format!("refining {stone} where it lies"),
             )
             .await;
-            let (model, refinement, _) = self.refined(model, max_shift, "where it was let go").await;
+            let Refined {
+                model,
+                detail: refinement,
+                ..
+            } = self.refined(model, max_shift, "where it was let go").await;
             let now = self.node.now_ns();
             self.journal.commit(|c| {
                 c.put_model(now, &model)?;
@@ -1107,118 +1118,78 @@ impl<'a> Sequencer<'a> {
     }
 
     /// `model` with its pose refined in the newest map, or as it was if refinement refused; with
-    /// what came of it, for the journal (`from` names the pose it started from). A fit more
+    /// what came of it, for the journal (`from` names the pose it started from). What fit is
+    /// taken, and when a look is worth its swing, `refining::Refining` decides: a fit more
     /// than `max_shift`, m, from the start is taken only if a fit in a map after a look agrees
-    /// with it (`SAME_FIT`); the second fit starts from the same pose as the first. The flag:
-    /// both fits lay farther than `ROLLED_OFF` and apart, so the stone is not where it
-    /// started, and where it lies is unknown (the model is returned as it came).
-    async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> (StoneModel, String, bool) {
+    /// with it (`SAME_FIT`; the second fit starts from the same pose as the first), and both
+    /// lying farther than `wall_check::FELL_SHIFT` and apart, the stone is `lost`.
+    async fn refined(&mut self, mut model: StoneModel, max_shift: f64, from: &str) -> Refined {
         let Some(initial) = model.world_from_stone else {
-            return (model, "not refined: no pose".to_string(), false);
+            return Refined {
+                model,
+                detail: "not refined: no pose".to_string(),
+                lost: false,
+            };
         };
-        // A far fit waiting for a second view: its position and what the journal says of it.
-        let mut far: Option<(Vector3<f64>, String)> = None;
-        // A poor fit within bounds waiting for a second view: taken if no second fit comes.
-        let mut poor: Option<(Pose, String)> = None;
-        // At most one look to find the stone in the map and one to confirm a far fit.
-        let mut looks = 0;
+        let mut refining = Refining::new(Limits {
+            max_shift,
+            same_fit: SAME_FIT,
+            poor_fitness: POOR_FITNESS,
+            rolled_off: crate::wall_check::FELL_SHIFT,
+            looks: self.params.look.enabled,
+        });
+        let mut outcome = None;
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
                 tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
-                return (model, format!("not refined: no fresh map: {}", stop.message), false);
+                outcome = Some(refining.no_map(&stop.message));
+                break;
             }
-            match self.refine_once(&model, initial).await {
+            let answer = match self.refine_once(&model, initial).await {
                 Ok(refined) => {
                     let at = Vector3::from(refined.world_from_stone.translation);
                     let shift = (at - Vector3::from(initial.translation)).norm();
-                    let fit = format!(
-                        "{:.1} cm from {from} (fitness {:.2}, rmse {:.1} cm, {} map points)",
-                        100.0 * shift,
-                        refined.fitness,
-                        100.0 * refined.rmse,
-                        refined.scene_points
-                    );
-                    let confirmed = far.as_ref().is_some_and(|(first, _)| (at - first).norm() <= SAME_FIT);
-                    if refined.fitness < POOR_FITNESS
-                        && shift <= max_shift
-                        && poor.is_none()
-                        && far.is_none()
-                        && looks < 2
-                        && self.params.look.enabled
-                        && attempt < REFINE_MAPS
-                    {
-                        tracing::info!(stone = %model.stone_id, "the fit matches {:.0} % of the scene: a look for a second fit", 100.0 * refined.fitness);
-                        poor = Some((refined.world_from_stone, fit));
-                        looks += 1;
-                        self.look(&model).await;
-                        continue;
-                    }
-                    if shift > max_shift && !confirmed {
-                        if let Some((pose, first)) = poor {
-                            // The second fit lies far: the first, poor but near, stands.
-                            return self.poor_fit_taken(
-                                model,
-                                pose,
-                                format!("{first}; after a look the fit lay {fit}"),
-                            );
-                        }
-                        if far.is_none() && looks < 2 && self.params.look.enabled && attempt < REFINE_MAPS {
-                            tracing::info!(stone = %model.stone_id, "the fit lies {shift:.2} m off: a look to confirm it");
-                            far = Some((at, fit));
-                            looks += 1;
-                            self.look(&model).await;
-                            continue;
-                        }
-                        tracing::warn!(stone = %model.stone_id, "refinement moved it {shift:.2} m: kept as the jaws left it");
-                        self.count("refine_disagrees");
-                        let rolled_off = |at: Vector3<f64>| {
-                            (at - Vector3::from(initial.translation)).norm() > ROLLED_OFF.max(max_shift)
-                        };
-                        let far_twice = rolled_off(at) && far.as_ref().is_some_and(|(first, _)| rolled_off(*first));
-                        let first = far.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
-                        return (model, format!("not refined: the fit lay {fit}{first}"), far_twice);
-                    }
-                    model.world_from_stone = Some(refined.world_from_stone);
-                    if confirmed {
-                        self.count("refined_far");
-                    }
-                    self.count("refined");
-                    let before = poor.map_or(String::new(), |(_, first)| format!("; before the look {first}"));
-                    return (model, format!("refined {fit}{before}"), false);
+                    Answer::Fit(Fit {
+                        pose: refined.world_from_stone,
+                        shift,
+                        fitness: refined.fitness,
+                        detail: format!(
+                            "{:.1} cm from {from} (fitness {:.2}, rmse {:.1} cm, {} map points)",
+                            100.0 * shift,
+                            refined.fitness,
+                            100.0 * refined.rmse,
+                            refined.scene_points
+                        ),
+                    })
                 }
-                // A stone just set down is not in the map until the LiDARs have swept it a
-                // few times, and not at all where the arm's plane lies between their bands:
-                // the cabin turns for a look, and a later map may hold it.
-                Err(e) if e.code() == Some(&RpcCode::TooFewPoints) && attempt < REFINE_MAPS => {
-                    tracing::info!(stone = %model.stone_id, attempt, "not in the map yet: {e}");
-                    if looks == 0 && self.params.look.enabled {
-                        looks += 1;
-                        self.look(&model).await;
-                    }
+                Err(e) if e.code() == Some(&RpcCode::TooFewPoints) => Answer::NotInMap(e.to_string()),
+                Err(e) => Answer::Refused(e.to_string()),
+            };
+            match refining.answer(answer, attempt == REFINE_MAPS) {
+                Next::Look(why) => {
+                    tracing::info!(stone = %model.stone_id, attempt, "{why}");
+                    self.look(&model).await;
                 }
-                Err(e) => {
-                    if let Some((pose, first)) = poor {
-                        return self.poor_fit_taken(model, pose, format!("{first}; after a look: {e}"));
-                    }
-                    tracing::warn!(stone = %model.stone_id, "pose kept as the grasp left it: {e}");
-                    self.count("refine_refused");
-                    return (model, format!("not refined: {e}"), false);
+                Next::NextMap(why) => tracing::info!(stone = %model.stone_id, attempt, "{why}"),
+                Next::Done(done) => {
+                    outcome = Some(done);
+                    break;
                 }
             }
         }
-        if let Some((pose, first)) = poor {
-            return self.poor_fit_taken(model, pose, format!("{first}; no second fit"));
+        let outcome = outcome.unwrap_or_else(|| refining.maps_ran_out());
+        for count in &outcome.counts {
+            self.count(count);
         }
-        (model, "not refined: never in the map".to_string(), false)
-    }
-
-    /// A poor fit taken when a look brought no better one: `model` at `pose`, and what the
-    /// journal says of it.
-    fn poor_fit_taken(&mut self, mut model: StoneModel, pose: Pose, detail: String) -> (StoneModel, String, bool) {
-        model.world_from_stone = Some(pose);
-        self.count("refined_poor");
-        self.count("refined");
-        (model, format!("refined {detail}"), false)
+        match outcome.pose {
+            Some(pose) => model.world_from_stone = Some(pose),
+            None => tracing::warn!(stone = %model.stone_id, "pose kept as the jaws left it: {}", outcome.detail),
+        }
+        Refined {
+            model,
+            detail: outcome.detail,
+            lost: outcome.lost,
+        }
     }
 
     /// Turns the cabin for a look at `model`'s stone, just let go where its pose says
@@ -1641,7 +1612,11 @@ impl<'a> Sequencer<'a> {
         let mut at_rest = model.clone();
         at_rest.world_from_stone = Some(rest);
         // Dropped onto a new face it may rock or roll: any fit the map confirms is taken.
-        let (at_rest, refinement, _) = self.refined(at_rest, f64::INFINITY, "its flip").await;
+        let Refined {
+            model: at_rest,
+            detail: refinement,
+            ..
+        } = self.refined(at_rest, f64::INFINITY, "its flip").await;
         let now = self.node.now_ns();
         let detail = format!(
             "tipped {:.0}° ({:.0}° left to its place, {} rest poses tried): {refinement}",
@@ -1678,19 +1653,23 @@ impl<'a> Sequencer<'a> {
         .await;
         let mut at_plan = model.clone();
         at_plan.world_from_stone = Some(planned);
-        let (refined_model, refinement, far_twice) = self.refined(at_plan, SET_DOWN_MAX_SHIFT, "its plan").await;
-        if far_twice {
+        let Refined {
+            model: refined_model,
+            detail: refinement,
+            lost,
+        } = self.refined(at_plan, SET_DOWN_MAX_SHIFT, "its plan").await;
+        if lost {
             // Both fits found it far from its plan (the stone rolled off as it was let go, as
             // one test run's did by 0.8 m), and not in the same place: it is not on the wall,
             // and where it lies is unknown. Journalled at its plan it would be a stone the
             // wall is built on that is not there; it is forgotten instead, as a restart
             // forgets a stone it cannot find.
-            let mut lost = model.clone();
-            lost.world_from_stone = None;
+            let mut forgotten = model.clone();
+            forgotten.world_from_stone = None;
             let now = self.node.now_ns();
             let detail = format!("not where it was placed, and not found: {refinement}");
             self.journal.commit(|c| {
-                c.put_model(now, &lost)?;
+                c.put_model(now, &forgotten)?;
                 if new_model {
                     c.event(now, "scanned", Some(&stone), "placed straight from its scan")?;
                 }
