@@ -5,6 +5,8 @@
 
 use cairn_protocol::messages::Pose;
 
+use crate::wall_check::distance;
+
 /// The limits of the judgement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
@@ -212,11 +214,6 @@ fn poor_taken(poor: Fit, after: String) -> Outcome {
         lost: false,
         counts: vec!["refined_poor", "refined"],
     }
-}
-
-fn distance(a: &Pose, b: &Pose) -> f64 {
-    let d: f64 = (0..3).map(|k| (a.translation[k] - b.translation[k]).powi(2)).sum();
-    d.sqrt()
 }
 
 #[cfg(test)]

@@ -527,6 +527,12 @@ impl<'a> Sequencer<'a> {
         self.journal.commit(|c| c.set_intent(now, &intent))
     }
 
+    /// One more stone in the inventory, for the report and `mission/state`.
+    fn scanned_one(&mut self) {
+        self.count("scanned");
+        self.state.stones_scanned += 1;
+    }
+
     fn event(&mut self, kind: &str, stone: Option<&str>, detail: &str) -> Result<(), JournalError> {
         let now = self.node.now_ns();
         self.journal.commit(|c| c.event(now, kind, stone, detail).map(|_| ()))
@@ -919,8 +925,7 @@ impl<'a> Sequencer<'a> {
         let pose = model.world_from_stone;
         self.model_settled(model, pose, "scanned", &format!("after a restart: {refinement}"))?;
         if !known {
-            self.count("scanned");
-            self.state.stones_scanned += 1;
+            self.scanned_one();
         }
         Ok(Ok(()))
     }
@@ -1111,8 +1116,7 @@ impl<'a> Sequencer<'a> {
                 c.event(now, "scanned", Some(&model.stone_id), &refinement)?;
                 Ok(())
             })?;
-            self.count("scanned");
-            self.state.stones_scanned += 1;
+            self.scanned_one();
         }
         Ok(Ok(not_held))
     }
@@ -1141,7 +1145,6 @@ impl<'a> Sequencer<'a> {
         let mut outcome = None;
         for attempt in 1..=REFINE_MAPS {
             if let Err(stop) = self.map_now().await {
-                tracing::warn!(stone = %model.stone_id, "no fresh map to refine in: {}", stop.message);
                 outcome = Some(refining.no_map(&stop.message));
                 break;
             }
@@ -1679,8 +1682,7 @@ impl<'a> Sequencer<'a> {
             })?;
             tracing::warn!(stone, "{detail}");
             if new_model {
-                self.count("scanned");
-                self.state.stones_scanned += 1;
+                self.scanned_one();
             }
             self.count("settled_far_lost");
             self.publish_as_built().await?;
@@ -1710,9 +1712,8 @@ impl<'a> Sequencer<'a> {
         })?;
         self.cycle = CycleClock::start(now);
         if new_model {
-            self.count("scanned");
+            self.scanned_one();
             self.count("placed_from_scan");
-            self.state.stones_scanned += 1;
         }
         self.count("placed");
         self.state.stones_placed += 1;

@@ -94,7 +94,8 @@ impl Judge {
     }
 }
 
-fn distance(a: &Pose, b: &Pose) -> f64 {
+/// How far apart two poses' origins lie, m.
+pub(crate) fn distance(a: &Pose, b: &Pose) -> f64 {
     let d: f64 = (0..3).map(|k| (a.translation[k] - b.translation[k]).powi(2)).sum();
     d.sqrt()
 }
