@@ -49,6 +49,14 @@ pub struct CycleSummary {
     pub settled_shift_m_max: f64,
     /// Share of the placements whose journalled pose is mapping's refinement.
     pub refined_share: f64,
+    /// Placements whose plan was made ahead, while the stone before was carried (`pipelined`),
+    /// and the cycles of those and of the others (planned after the stone before was
+    /// refined), mean s of machine time and of wall clock (NaN where there are none).
+    pub pipelined: usize,
+    pub cycle_site_s_mean_pipelined: f64,
+    pub cycle_wall_s_mean_pipelined: f64,
+    pub cycle_site_s_mean_not_pipelined: f64,
+    pub cycle_wall_s_mean_not_pipelined: f64,
 }
 
 /// The wall's figures against the design (lengths m, NaN as null where nothing was built).
@@ -183,7 +191,7 @@ pub fn write(
             world_from_stone: placement.placed.world_from_stone,
         });
     }
-    let mut not_measured = vec!["cycle time with and without pipelining (no pipelining yet)".to_string()];
+    let mut not_measured = Vec::new();
     let stability = match (ground, built.is_empty()) {
         (Some(map), false) => {
             let request = PlanNextRequest {
@@ -320,7 +328,18 @@ fn summary(cycles: &[StoneCycle]) -> Option<CycleSummary> {
         settled_shift_m_mean: shifts.iter().sum::<f64>() / n,
         settled_shift_m_max: shifts.iter().copied().fold(0.0, f64::max),
         refined_share: cycles.iter().filter(|c| c.refined).count() as f64 / n,
+        pipelined: cycles.iter().filter(|c| c.pipelined).count(),
+        cycle_site_s_mean_pipelined: mean_of(cycles, true, |c| c.cycle_site_s),
+        cycle_wall_s_mean_pipelined: mean_of(cycles, true, |c| c.cycle_wall_s),
+        cycle_site_s_mean_not_pipelined: mean_of(cycles, false, |c| c.cycle_site_s),
+        cycle_wall_s_mean_not_pipelined: mean_of(cycles, false, |c| c.cycle_wall_s),
     })
+}
+
+/// The mean of `f` over the cycles whose `pipelined` is `pipelined`; NaN for none.
+fn mean_of(cycles: &[StoneCycle], pipelined: bool, f: fn(&StoneCycle) -> f64) -> f64 {
+    let values: Vec<f64> = cycles.iter().filter(|c| c.pipelined == pipelined).map(f).collect();
+    values.iter().sum::<f64>() / values.len() as f64
 }
 
 /// A figure for people: NaN as a dash.
@@ -416,12 +435,22 @@ pub fn markdown(r: &DemoReport) -> String {
         );
         let _ = writeln!(
             md,
-            "| # | stone | plans | plan ms | grasp ms | cycle s (machine) | cycle s (wall) | settled m | turned ° | refined |\n|---|---|---|---|---|---|---|---|---|---|"
+            "{} of {} stones planned ahead, while the stone before was carried (pipelining):              their cycle {} s of machine time, {} s of wall clock on average; the others' {} s and {} s.\n",
+            c.pipelined,
+            r.stones.len(),
+            fig(c.cycle_site_s_mean_pipelined, 1),
+            fig(c.cycle_wall_s_mean_pipelined, 1),
+            fig(c.cycle_site_s_mean_not_pipelined, 1),
+            fig(c.cycle_wall_s_mean_not_pipelined, 1)
+        );
+        let _ = writeln!(
+            md,
+            "| # | stone | plans | plan ms | grasp ms | cycle s (machine) | cycle s (wall) | settled m | turned ° | refined | ahead |\n|---|---|---|---|---|---|---|---|---|---|---|"
         );
         for (i, s) in r.stones.iter().enumerate() {
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 i + 1,
                 s.stone_id,
                 s.plans,
@@ -431,7 +460,8 @@ pub fn markdown(r: &DemoReport) -> String {
                 fig(s.cycle_wall_s, 1),
                 fig(s.settled_shift_m, 3),
                 fig(s.settled_turn_deg, 1),
-                if s.refined { "yes" } else { "no" }
+                if s.refined { "yes" } else { "no" },
+                if s.pipelined { "yes" } else { "no" }
             );
         }
         md.push('\n');

@@ -154,3 +154,57 @@ fn placements_keep_within_the_turn_the_arm_can_make() {
     let pose = isometry_from_pose("placement", &reply.best.world_from_stone).unwrap();
     assert!(up_turn(&upright, &pose) <= config.params.max_turn_deg + 1e-6);
 }
+
+/// A placement planned on one as-built is checked again on another (`check_placement`, the
+/// pipelined sequencer's re-validation): it stands where it was planned; lifted 0.3 m it
+/// drops and is refused; with another stone already at its place it is refused too.
+#[test]
+fn a_placement_planned_earlier_is_checked_again_on_the_wall_as_it_is() {
+    use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
+    use cairn_protocol::wall_plan::{BuiltStone, CheckPlacementRequest};
+    use cairn_wall_planner::{check_placement, plan_next};
+    use nalgebra::Translation3;
+
+    let site = SiteConfig::embedded_default().unwrap();
+    let config = config(&site, "check", straight_wall(3.0, 1.5, 1.8, 1.0), 8, 11);
+    let (request, machine) = cairn_bench::wall_planner::first_request(&config).unwrap();
+    let reply = plan_next(&request, &config.params, &machine).unwrap();
+    let model = |id: &str| request.candidates.iter().find(|m| m.stone_id == id).unwrap().clone();
+    let check = |as_built: Vec<BuiltStone>, placement: &cairn_protocol::wall_plan::Placement, lift: f64| {
+        let pose =
+            Translation3::new(0.0, 0.0, lift) * isometry_from_pose("placement", &placement.world_from_stone).unwrap();
+        check_placement(
+            &CheckPlacementRequest {
+                design: request.design.clone(),
+                ground: request.ground.clone(),
+                as_built,
+                stone: model(&placement.stone_id),
+                world_from_stone: pose_from_isometry(&pose),
+            },
+            &config.params,
+        )
+        .unwrap()
+    };
+    let best = &reply.best;
+    let here = check(request.as_built.clone(), best, 0.0);
+    assert!(here.stable, "the plan's own placement: {here:?}");
+    let dropped = check(request.as_built.clone(), best, 0.3);
+    assert!(
+        !dropped.stable && dropped.candidate_displacement > 0.2,
+        "lifted 0.3 m: {dropped:?}"
+    );
+    // Another stone set where the best goes (as a pipelined plan's stone k that settled on
+    // the place planned for k + 1).
+    let other = reply
+        .alternatives
+        .iter()
+        .find(|a| a.stone_id != best.stone_id)
+        .expect("an alternative of another stone");
+    let mut occupied = request.as_built.clone();
+    occupied.push(BuiltStone {
+        model: model(&other.stone_id),
+        world_from_stone: best.world_from_stone,
+    });
+    let taken = check(occupied, best, 0.0);
+    assert!(!taken.stable, "its place taken: {taken:?}");
+}

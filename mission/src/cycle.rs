@@ -30,6 +30,7 @@ pub struct CycleClock {
     plans: u32,
     plan: Duration,
     grasp: Duration,
+    pipelined: bool,
 }
 
 impl CycleClock {
@@ -40,12 +41,19 @@ impl CycleClock {
             plans: 0,
             plan: Duration::ZERO,
             grasp: Duration::ZERO,
+            pipelined: false,
         }
     }
 
     pub fn planned(&mut self, took: Duration) {
         self.plans += 1;
         self.plan += took;
+    }
+
+    /// The plan was made ahead, while the stone before was carried; `took` is its check.
+    pub fn planned_ahead(&mut self, took: Duration) {
+        self.planned(took);
+        self.pipelined = true;
     }
 
     pub fn grasp_planned(&mut self, took: Duration) {
@@ -73,6 +81,7 @@ impl CycleClock {
             settled_shift_m: shift,
             settled_turn_deg: (2.0 * dot.acos()).to_degrees(),
             refined,
+            pipelined: self.pipelined,
         }
     }
 }

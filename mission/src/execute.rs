@@ -16,6 +16,7 @@
 use std::time::Duration;
 
 use cairn_fabric::{Node, NodeError};
+use cairn_geometry::machine_limits::ARM;
 use cairn_protocol::grasp_plan::{MotionPhase, MotionStep};
 use cairn_protocol::messages::{Alert, GripperAction, JointState, MOTION_ENDING_ALERTS};
 use cairn_protocol::{Message, Stamped};
@@ -29,6 +30,11 @@ pub const FEED_PERIOD_NS: u64 = 100_000_000;
 const SETTLE_NS: u64 = 10_000_000_000;
 /// A joint is on its last point within this, rad (or m for the jaws).
 const ARRIVED: f64 = 2e-3;
+/// An arm joint slower than this stands still, rad/s: the machine's own halt ends at 0.
+const STILL: f64 = 1e-4;
+/// The arm may take this long to come to rest before a plan starts from it, site ns: a halt
+/// brakes from full speed within a few seconds.
+const REST_NS: u64 = 20_000_000_000;
 /// Jaws and walks may take this long, site ns.
 const JAWS_NS: u64 = 30_000_000_000;
 const WALK_NS: u64 = 180_000_000_000;
@@ -195,11 +201,26 @@ impl MachineLink {
         Ok(())
     }
 
-    /// The joints now.
+    /// The joints now, once the arm stands still: a plan starts from them, and the machine
+    /// refuses a trajectory that starts from rest while it still moves (after a restart the
+    /// arm may still brake from the killed run's motion). `Overran` if it does not come to
+    /// rest within `REST_NS` of site time.
     pub async fn joints_now(&mut self) -> Result<JointState, ExecuteError> {
         // Drop what queued up, so the answer is fresh.
         while self.joints.try_recv().is_ok() {}
-        Ok(self.next_state(None).await?.body)
+        let first = self.next_state(None).await?;
+        let mut state = first.clone();
+        while !arm_still(&state.body) {
+            if state.stamp_ns.saturating_sub(first.stamp_ns) > REST_NS {
+                return Err(ExecuteError::Overran {
+                    phase: "before a plan".to_string(),
+                    what: "the arm coming to rest",
+                    seconds: REST_NS as f64 / 1e9,
+                });
+            }
+            state = self.next_state(None).await?;
+        }
+        Ok(state.body)
     }
 
     /// The alerts that arrived since the last look: the first that ends the motion (or refuses
@@ -333,6 +354,16 @@ fn refuses(alert: &Alert, id: u64) -> bool {
             .iter()
             .any(|kind| s.strip_prefix(kind) == Some(id.as_str()))
     })
+}
+
+/// Whether every arm joint in `state` moves slower than `STILL`; a joint whose velocity the
+/// state does not give is taken as still.
+fn arm_still(state: &JointState) -> bool {
+    state
+        .names
+        .iter()
+        .zip(&state.velocities)
+        .all(|(name, v)| !ARM.contains(&name.as_str()) || v.abs() < STILL)
 }
 
 /// Joint `name`'s position in `state`.

@@ -23,9 +23,11 @@
 //!   `confirm_flips`, a flip waits for `confirm-flip`.
 //! - **Stopped**, saying why: `wall_complete`, `no_candidate` (nothing fits), `inventory_empty`,
 //!   `aborted`, `pause_timeout`, or a failure's code (the machine's alert, `mapping_silent`, a
-//!   service's refusal...). The recoveries of issue #13's second item (relocalise, rescan,
-//!   replan) are not yet here: a failure stops the mission with its code, the machine halted
-//!   (nothing is streamed).
+//!   service's refusal...), the machine halted (nothing is streamed).
+//! - **Recovering** from a failure in `RECOVERABLE` (a refused trajectory, a motion that did
+//!   not arrive, an rpc not answered): journalled, then the stages again as after a restart
+//!   (reconciled, surveyed, on with the inventory and the build), at most
+//!   `[mission.recovery] max_per_run` times.
 //!
 //! A sequencer restarted on the same journal skips what it holds: stones scanned are not
 //! scanned again, stones placed are part of the as-built.
@@ -35,6 +37,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use cairn_fabric::Node;
+use cairn_fabric::probe;
 use cairn_geometry::MachineModel;
 use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_geometry::kinematics::Joints;
@@ -48,7 +51,9 @@ use cairn_protocol::messages::{
     AsBuilt, Design, JointState, Metric, MissionState, MissionStep, Ping, PlacedStone, PointCloud, Pose, RefineMode,
     RefinePoseRequest, RefinedPose, RpcCode, StoneDetection, StoneModel,
 };
-use cairn_protocol::wall_plan::{BuiltStone, Ground, Placement, PlanNextReply, PlanNextRequest};
+use cairn_protocol::wall_plan::{
+    BuiltStone, CheckPlacementReply, CheckPlacementRequest, Ground, Placement, PlanNextReply, PlanNextRequest,
+};
 use cairn_site_config::mission::MissionParams;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
@@ -139,6 +144,22 @@ const YARD_TRIES: usize = 8;
 /// keeps the jaws' tips clear of the ground there: it is uneven, and the map's ground a few
 /// centimetres off; a short drop is better than jaws pressed into the soil.
 const PUT_DOWN_DROPS: [f64; 3] = [0.03, 0.08, 0.15];
+/// Failures that the machine's state, not the site, may explain, which the sequencer
+/// recovers from by starting its stages again from where the machine stands (`recover`): a
+/// trajectory the machine refused against its limits (planned from joints it had left, or
+/// with the arm still moving), an arm segment that did not arrive, an rpc not answered, a
+/// stone that slipped from the jaws (`grasp_lost`: looked for where it was going and where it
+/// lay, else forgotten there for the survey to find again as a new stone).
+/// An e-stop, an abort, a silent machine or a stone left in the jaws are a person's.
+pub const RECOVERABLE: [&str; 7] = [
+    "grasp_lost",
+    "accel_limit",
+    "speed_limit",
+    "joint_limit",
+    "workspace",
+    "motion_timeout",
+    "no_answer",
+];
 /// Stations remembered at most, and how near two are to be one, m.
 const STATIONS_KEPT: usize = 32;
 const SAME_STATION: f64 = 0.5;
@@ -162,6 +183,8 @@ pub enum SequencerError {
 pub struct Stopped {
     pub code: String,
     pub message: String,
+    /// The service that did not answer, for a `no_answer`.
+    pub silent: Option<ServiceName>,
 }
 
 impl Stopped {
@@ -169,6 +192,7 @@ impl Stopped {
         Stopped {
             code: code.into(),
             message: message.into(),
+            silent: None,
         }
     }
 
@@ -234,7 +258,11 @@ impl Stops for SurveyError {
 
 impl Stops for CallError {
     fn stop(&self) -> Stopped {
-        Stopped::new(self.code().map_or("no_answer", |c| c.as_str()), self.to_string())
+        let mut stop = Stopped::new(self.code().map_or("no_answer", |c| c.as_str()), self.to_string());
+        if let CallError::NoAnswer { service, .. } | CallError::Malformed { service, .. } = self {
+            stop.silent = Some(*service);
+        }
+        stop
     }
 }
 
@@ -326,6 +354,27 @@ fn occupied_besides(stone: &str, obstacles: &[StoneModel], detections: &[StoneDe
                 }),
         )
         .collect()
+}
+
+/// A plan made for the next stone while this one was carried and placed, and the stones it
+/// was made with (ids, sorted): the wall's, this one at its plan among them, and the
+/// candidates'.
+struct Ahead {
+    built: Vec<String>,
+    candidates: Vec<String>,
+    reply: PlanNextReply,
+}
+
+fn ids_of(models: &[StoneModel]) -> Vec<String> {
+    let mut ids: Vec<String> = models.iter().map(|m| m.stone_id.clone()).collect();
+    ids.sort();
+    ids
+}
+
+fn ids_of_built(built: &[BuiltStone]) -> Vec<String> {
+    let mut ids: Vec<String> = built.iter().map(|b| b.model.stone_id.clone()).collect();
+    ids.sort();
+    ids
 }
 
 /// Why a grasp and motion were not found: `plan_grasp`'s refusal code, or none when grasps
@@ -555,11 +604,24 @@ impl<'a> Sequencer<'a> {
     /// As `run`, for a node that declared itself alive already (`mission::node`).
     pub async fn run_alive(mut self) -> Result<MissionReport, SequencerError> {
         let console = self.console.clone();
-        let stopped = tokio::select! {
-            staged = self.stages() => match staged? {
-                Ok(stopped) | Err(stopped) => stopped,
-            },
-            by = console.aborted() => Stopped::aborted(&by),
+        let mut recoveries = 0;
+        let stopped = loop {
+            let failed = tokio::select! {
+                staged = self.stages() => staged?,
+                by = console.aborted() => Ok(Stopped::aborted(&by)),
+            };
+            match failed {
+                Err(failure) if RECOVERABLE.contains(&failure.code.as_str()) => {
+                    if recoveries >= self.params.recovery.max_per_run {
+                        break failure;
+                    }
+                    recoveries += 1;
+                    if let Err(stop) = self.recover(&failure, recoveries).await? {
+                        break stop;
+                    }
+                }
+                Ok(stopped) | Err(stopped) => break stopped,
+            }
         };
         self.journal_operator()?;
         self.event("stopped", None, &format!("{}: {}", stopped.code, stopped.message))?;
@@ -575,6 +637,72 @@ impl<'a> Sequencer<'a> {
             stones_placed: self.state.stones_placed,
             counts: self.counts,
         })
+    }
+
+    /// After a `RECOVERABLE` failure (the machine halted, nothing streamed): counted
+    /// (`recovered_<code>`) and journalled; the machine, mapping and the service that did not
+    /// answer waited for (`waiting_for`); the stages then start again as after a restart, from
+    /// the journal's intent and what perception says, the arm at rest where it stands.
+    async fn recover(&mut self, failure: &Stopped, recovery: u32) -> Result<Result<(), Stopped>, SequencerError> {
+        let stone = self.state.current_stone.clone();
+        let detail = format!(
+            "{}: {}; replanning from where the machine stands (recovery {recovery} of {} this run)",
+            failure.code, failure.message, self.params.recovery.max_per_run
+        );
+        tracing::warn!(stone = stone.as_deref().unwrap_or(""), "{detail}");
+        self.count(&format!("recovered_{}", failure.code));
+        self.event("recovering", stone.as_deref(), &detail)?;
+        self.publish(MissionStep::Mapping, stone.as_deref(), detail).await;
+        let mut needed = vec![ServiceName::Sim, ServiceName::Mapping];
+        needed.extend(failure.silent.filter(|s| !needed.contains(s)));
+        Ok(self.waiting_for(&needed).await)
+    }
+
+    /// Until every one of `services` is alive (its liveliness token), saying on
+    /// `mission/state` which it waits for; the machine stands meanwhile (nothing is
+    /// streamed). `service_absent` after `[mission.recovery] service_wait_s`.
+    async fn waiting_for(&mut self, services: &[ServiceName]) -> Result<(), Stopped> {
+        let limit = Duration::from_secs_f64(self.params.recovery.service_wait_s);
+        let start = std::time::Instant::now();
+        let mut said = false;
+        loop {
+            // The operator's abort ends the wait (the stages' own select is not running).
+            if let Some(command) = &self.console.now().aborted {
+                return Err(Stopped::aborted(&operator::by(command)));
+            }
+            let left = limit.saturating_sub(start.elapsed());
+            let wait = left.min(Duration::from_secs(2));
+            match probe::wait_alive(self.node.session(), self.node.keys(), services, wait).await {
+                Ok(_) => return Ok(()),
+                Err(e) => {
+                    // The timeout names every service asked for: the ones absent, by their tokens.
+                    let missing =
+                        match probe::alive_now(self.node.session(), self.node.keys(), Duration::from_secs(1)).await {
+                            Ok(alive) => services
+                                .iter()
+                                .filter(|s| !alive.iter().any(|(a, _)| a == *s))
+                                .map(|s| s.to_string())
+                                .collect::<Vec<_>>()
+                                .join(", "),
+                            Err(_) => e.to_string(),
+                        };
+                    if left <= wait {
+                        return Err(Stopped::new(
+                            "service_absent",
+                            format!("waited {:.0} s for {missing}", limit.as_secs_f64()),
+                        ));
+                    }
+                    if !said {
+                        said = true;
+                        self.count("service_absent");
+                        let stone = self.state.current_stone.clone();
+                        let message = format!("the machine stands: waiting for {missing}");
+                        tracing::warn!("{message}");
+                        self.publish(self.state.step, stone.as_deref(), message).await;
+                    }
+                }
+            }
+        }
     }
 
     /// The operator's commands since the last look, into the journal (`operator` events).
@@ -1272,6 +1400,8 @@ impl<'a> Sequencer<'a> {
         // Once nothing fits as the stones lie: the placements that turn one over are asked
         // for too, and those no grasp reaches are flipped (until a stone is placed or flipped).
         let mut turned_over = false;
+        // The next stone's plan made while this one was carried (`[mission] pipelining`).
+        let mut ahead: Option<Ahead> = None;
         self.cycle = CycleClock::start(self.node.now_ns());
         loop {
             if let Err(stop) = self.checkpoint().await? {
@@ -1314,8 +1444,15 @@ impl<'a> Sequencer<'a> {
                 Ok(m) => m,
                 Err(stop) => return Ok(Err(stop)),
             };
+            let made_ahead = match ahead.take() {
+                Some(a) if !candidates.is_empty() => self.checked_ahead(a, &map, &as_built, &candidates).await,
+                _ => None,
+            };
+            let from_ahead = made_ahead.is_some();
             let plan = if candidates.is_empty() {
                 None
+            } else if made_ahead.is_some() {
+                made_ahead
             } else {
                 match self
                     .plan_next(
@@ -1348,7 +1485,7 @@ impl<'a> Sequencer<'a> {
                 Err(stop) => return Ok(Err(stop)),
             };
             let mut placement_made = None;
-            let known_out_of_reach = out_of_reach.len();
+            let (known_out_of_reach, known_to_flip) = (out_of_reach.len(), to_flip.len());
             let offered: Vec<&Placement> = plan
                 .iter()
                 .flat_map(|plan| std::iter::once(&plan.best).chain(&plan.alternatives))
@@ -1385,6 +1522,14 @@ impl<'a> Sequencer<'a> {
                 }
             }
             let Some((stone, planned, steps, approach_opening)) = placement_made else {
+                if from_ahead {
+                    // The plan made ahead cannot be grasped: planned again, as without
+                    // pipelining, its stone not yet left out.
+                    out_of_reach.truncate(known_out_of_reach);
+                    to_flip.truncate(known_to_flip);
+                    self.count("pipelined_no_grasp");
+                    continue;
+                }
                 if out_of_reach.len() > known_out_of_reach && left.iter().any(|m| !out_of_reach.contains(&m.stone_id)) {
                     // Others are left that the planner has not offered yet.
                     self.count("replanned_without");
@@ -1429,7 +1574,58 @@ impl<'a> Sequencer<'a> {
                 to: Some(planned),
                 onto_wall: true,
             })?;
-            match self.run_pick(&stone, &steps, approach_opening).await? {
+            let Some(model) = candidates.iter().find(|m| m.stone_id == stone) else {
+                return Ok(Err(Stopped::new("internal", "the placed stone left the inventory")));
+            };
+            // The next stone planned while this one is carried and placed, against the wall
+            // with it at its plan.
+            let next: Vec<StoneModel> = left.iter().filter(|m| m.stone_id != stone).cloned().collect();
+            let mut built = as_built.clone();
+            built.push(BuiltStone {
+                model: model.clone(),
+                world_from_stone: planned,
+            });
+            let request = (self.params.pipelining && !next.is_empty()).then(|| PlanNextRequest {
+                design: self.design.clone(),
+                ground: Ground {
+                    map: Some(map.clone()),
+                    elevation: None,
+                },
+                as_built: built,
+                candidates: next,
+                seed: placements.len() as u64 + 1,
+                alternatives: 5,
+                turned_over: false,
+            });
+            let node = self.node;
+            let plan_ahead = async move {
+                let request = request?;
+                let (built, candidates) = (ids_of_built(&request.as_built), ids_of(&request.candidates));
+                let reply = call::<_, PlanNextReply>(
+                    node,
+                    ServiceName::WallPlanner,
+                    RpcMethod::PlanNext,
+                    request,
+                    PLAN_TIMEOUT,
+                )
+                .await;
+                Some((reply, built, candidates))
+            };
+            let (picked, planned_ahead) = tokio::join!(self.run_pick(&stone, &steps, approach_opening), plan_ahead);
+            match planned_ahead {
+                Some((Ok(reply), built, candidates)) => {
+                    self.count("pipelined_planned");
+                    ahead = Some(Ahead {
+                        built,
+                        candidates,
+                        reply: reply.body,
+                    });
+                }
+                // Planned again once this stone is refined, and the refusal acted on then.
+                Some((Err(e), ..)) => tracing::info!("no plan ahead: {e}"),
+                None => {}
+            }
+            match picked? {
                 Ok(Picked::Ran) => {}
                 Ok(Picked::SetAside | Picked::Recovered) => continue,
                 // The plan's walk runs into a stone it did not know of: another stone, from
@@ -1440,9 +1636,6 @@ impl<'a> Sequencer<'a> {
                 }
                 Err(stop) => return Ok(Err(stop)),
             }
-            let Some(model) = candidates.iter().find(|m| m.stone_id == stone) else {
-                return Ok(Err(Stopped::new("internal", "the placed stone left the inventory")));
-            };
             if let Err(stop) = self.settle_and_record(model, planned, false).await? {
                 return Ok(Err(stop));
             }
@@ -1886,6 +2079,81 @@ impl<'a> Sequencer<'a> {
             tracing::warn!("the plan not published: {e}");
         }
         Ok(reply)
+    }
+
+    /// The plan made `ahead` for this stone, if it still holds: made against the same
+    /// stones (the wall's and the candidates', by id) and its best placement still standing
+    /// on the wall as refined since (`check_placement`), offered alone (its alternatives
+    /// were not checked). None: plan again (`pipelined_stale`, `pipelined_unstable`,
+    /// `pipelined_check_failed`); else `pipelined_kept`, published as a plan is.
+    async fn checked_ahead(
+        &mut self,
+        ahead: Ahead,
+        map: &PointCloud,
+        as_built: &[BuiltStone],
+        candidates: &[StoneModel],
+    ) -> Option<PlanNextReply> {
+        if ahead.built != ids_of_built(as_built) || ahead.candidates != ids_of(candidates) {
+            self.count("pipelined_stale");
+            return None;
+        }
+        let best = ahead.reply.best;
+        let stone = candidates.iter().find(|m| m.stone_id == best.stone_id)?.clone();
+        let request = CheckPlacementRequest {
+            design: self.design.clone(),
+            ground: Ground {
+                map: Some(map.clone()),
+                elevation: None,
+            },
+            as_built: as_built.to_vec(),
+            stone,
+            world_from_stone: best.world_from_stone,
+        };
+        let started = std::time::Instant::now();
+        let checked = call::<_, CheckPlacementReply>(
+            self.node,
+            ServiceName::WallPlanner,
+            RpcMethod::CheckPlacement,
+            request,
+            PLAN_TIMEOUT,
+        )
+        .await;
+        match checked {
+            Ok(reply) if reply.body.stable => {
+                self.cycle.planned_ahead(started.elapsed());
+                self.count("pipelined_kept");
+                let reply = PlanNextReply {
+                    best,
+                    alternatives: Vec::new(),
+                    ..ahead.reply
+                };
+                if let Err(e) = self
+                    .node
+                    .put(&self.node.keys().mission_plan(), "world", reply.clone())
+                    .await
+                {
+                    tracing::warn!("the plan not published: {e}");
+                }
+                Some(reply)
+            }
+            Ok(reply) => {
+                let r = reply.body;
+                tracing::info!(
+                    stone = %best.stone_id,
+                    "the plan made ahead no longer stands (moved {:.3} m, the wall {:.3} m, at rest {}): planning again",
+                    r.candidate_displacement,
+                    r.placed_displacement,
+                    r.at_rest
+                );
+                self.count("pipelined_unstable");
+                None
+            }
+            Err(e) => {
+                tracing::warn!("the plan made ahead not checked: {e}; planning again");
+                self.count("pipelined_check_failed");
+                None
+            }
+        }
     }
 
     /// `model` where it hangs in the jaws now (from the joints, with the same kinematics as the

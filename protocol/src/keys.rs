@@ -452,6 +452,8 @@ pub enum RpcMethod {
     PlanFlip,
     /// wall planner: the next stone and its pose.
     PlanNext,
+    /// wall planner: whether a placement planned earlier still stands on the wall as it is.
+    CheckPlacement,
     /// mission: the sequencer's state now (`MissionState`), for `cairn status`.
     State,
 }
@@ -467,6 +469,7 @@ impl RpcMethod {
             RpcMethod::PlanMotion => "plan_motion",
             RpcMethod::PlanFlip => "plan_flip",
             RpcMethod::PlanNext => "plan_next",
+            RpcMethod::CheckPlacement => "check_placement",
             RpcMethod::State => "state",
         }
     }

@@ -633,6 +633,10 @@ pub struct StoneCycle {
     pub settled_turn_deg: f64,
     /// Whether the pose journalled is mapping's refinement (else the plan's).
     pub refined: bool,
+    /// Whether the stone's plan was made while the stone before it was carried and placed,
+    /// and only checked again after (its `plan_ms` is that check's).
+    #[serde(default)]
+    pub pipelined: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

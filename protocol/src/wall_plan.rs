@@ -14,9 +14,20 @@ impl Message for PlanNextRequest {
 impl Message for PlanNextReply {
     const SCHEMA: &'static str = "cairn.PlanNextReply/1";
 }
+impl Message for CheckPlacementRequest {
+    const SCHEMA: &'static str = "cairn.CheckPlacementRequest/1";
+}
+impl Message for CheckPlacementReply {
+    const SCHEMA: &'static str = "cairn.CheckPlacementReply/1";
+}
 
 /// The schemas of this module, for generic consumers.
-pub const WALL_PLAN_SCHEMAS: &[&str] = &[PlanNextRequest::SCHEMA, PlanNextReply::SCHEMA];
+pub const WALL_PLAN_SCHEMAS: &[&str] = &[
+    PlanNextRequest::SCHEMA,
+    PlanNextReply::SCHEMA,
+    CheckPlacementRequest::SCHEMA,
+    CheckPlacementReply::SCHEMA,
+];
 
 /// Bounds on a request: what the planner refuses as `bad_request` beyond them.
 pub mod bounds {
@@ -84,6 +95,38 @@ pub struct PlanNextRequest {
     /// the grasp planner to say which need the stone put down on another face first.
     #[serde(default)]
     pub turned_over: bool,
+}
+
+/// `wall-planner/rpc/check_placement`: whether one placement planned earlier (against an
+/// as-built that has changed since: a stone placed and refined) still stands, by the same
+/// physics check `plan_next` makes of its candidates, and nothing else: the cheap
+/// re-validation of a plan made ahead.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct CheckPlacementRequest {
+    pub design: Design,
+    pub ground: Ground,
+    pub as_built: Vec<BuiltStone>,
+    /// The stone placed, not in the as-built.
+    pub stone: StoneModel,
+    pub world_from_stone: Pose,
+}
+
+/// The physics check's verdict on a [`CheckPlacementRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(test, derive(proptest_derive::Arbitrary))]
+pub struct CheckPlacementReply {
+    /// Within every bound: at rest, moved no further than the planner's
+    /// `max_candidate_displacement`, the placed stones no further than
+    /// `max_placed_displacement`.
+    pub stable: bool,
+    /// Largest move of a corner of the stone's bounding box, m.
+    pub candidate_displacement: f64,
+    /// Largest move of a corner of a placed stone's box, m.
+    pub placed_displacement: f64,
+    pub at_rest: bool,
+    /// The check's wall time, s.
+    pub check_s: f64,
 }
 
 /// The parts of a placement's score; lower totals are better. Each part is the raw measure

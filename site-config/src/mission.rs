@@ -7,7 +7,7 @@ use crate::params::Check;
 use crate::problems::Problems;
 
 /// The sequencer's stages.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MissionParams {
     /// The mission's journal (SQLite), relative to the site file (default
@@ -35,6 +35,53 @@ pub struct MissionParams {
     pub look: LookParams,
     /// What the sequencer does with the operator's commands (`operator/command`).
     pub operator: OperatorParams,
+    /// What the sequencer does after a failure that replanning may get past.
+    pub recovery: RecoveryParams,
+    /// Whether the next stone is planned while the arm carries and places this one, against
+    /// the wall with this one at its plan (default true); once this one is refined, that plan
+    /// is checked again in the planner's physics (`check_placement`) and made again only if
+    /// it fails. Off, each stone is planned after the one before is refined.
+    pub pipelining: bool,
+}
+
+impl Default for MissionParams {
+    fn default() -> Self {
+        Self {
+            journal: None,
+            autostart: false,
+            survey: SurveyParams::default(),
+            free_spots: false,
+            yard: None,
+            look: LookParams::default(),
+            operator: OperatorParams::default(),
+            recovery: RecoveryParams::default(),
+            pipelining: true,
+        }
+    }
+}
+
+/// Recovering from a failure the machine's state explains rather than the site's
+/// (`mission::sequencer::RECOVERABLE`: a trajectory the machine refused, a motion that did
+/// not arrive, a service that did not answer): the sequencer does what a restart on its
+/// journal does (the stone in the jaws or on the move reconciled with perception, the site
+/// surveyed again) and goes on from there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoveryParams {
+    /// Recoveries at most per run (default 3); the next such failure stops the mission.
+    pub max_per_run: u32,
+    /// How long a recovery waits for the machine, mapping and a service that did not answer
+    /// to be up, s of wall clock (default 600), the machine standing; then `service_absent`.
+    pub service_wait_s: f64,
+}
+
+impl Default for RecoveryParams {
+    fn default() -> Self {
+        Self {
+            max_per_run: 3,
+            service_wait_s: 600.0,
+        }
+    }
 }
 
 /// The operator's part (`mission::operator`): pauses and the flips that wait for a person.
@@ -179,6 +226,18 @@ impl Check for MissionParams {
         let (at, o) = (within("operator"), &self.operator);
         p.in_range(&format!("{at}.max_pause_s"), o.max_pause_s, 1.0, 7.0 * 24.0 * 3600.0);
         p.in_range(&format!("{at}.flip_confirm_s"), o.flip_confirm_s, 1.0, 24.0 * 3600.0);
+        p.in_range(
+            &within("recovery.max_per_run"),
+            self.recovery.max_per_run as f64,
+            0.0,
+            100.0,
+        );
+        p.in_range(
+            &within("recovery.service_wait_s"),
+            self.recovery.service_wait_s,
+            1.0,
+            24.0 * 3600.0,
+        );
         if let Some(y) = &self.yard {
             let at = within("yard");
             p.in_range(&format!("{at}.first[0]"), y.first[0], -1e4, 1e4);

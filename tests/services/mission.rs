@@ -843,6 +843,11 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
     let states = subscribe(&session, site.keys.mission_state()).await?;
     let sequencer = Sequencer::new(&node, journal, design, site.config.mission.clone()).await?;
     const STAGE: Duration = Duration::from_secs(180);
+    let planner = site
+        .services
+        .remove(&ServiceName::GraspPlanner)
+        .context("no grasp planner")?;
+    let site_arg = site.site_arg();
 
     let operator = async {
         mission_state_where(&states, STAGE, |s| s.step == MissionStep::Mapping).await?;
@@ -867,12 +872,21 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
             .and_then(|r| r.get("mission"))
             .with_context(|| format!("no mission state in {status}"))?;
         assert_eq!(mission["step"], "paused", "{mission}");
+        // The grasp planner goes away while the mission is paused: resumed, its first pick
+        // gets no answer, and the mission waits for it, the machine standing, saying so.
+        planner.signal(libc::SIGKILL)?;
+        cairn_fabric::probe::wait_gone(&session, &site.keys, ServiceName::GraspPlanner, STAGE).await?;
         site.cairn(&["op", "resume"]).await?;
-        // On to the stock: a stone's grasp planned and its pick under way.
+        let waiting = mission_state_where(&states, STAGE, |s| s.message.contains("waiting for grasp-planner")).await?;
+        eprintln!("waiting: {}", waiting.message);
+        stands_still(&site, &session, 5.0, STAGE).await?;
+        // Back, and the mission goes on from where the machine stands: surveyed again, then
+        // on to the stock (a stone's grasp planned and its pick under way).
+        let planner = crate::harness::Proc::spawn("grasp-planner", &["serve", "grasp-planner", "--site", &site_arg])?;
         let scanning = mission_state_where(&states, STAGE, |s| s.step == MissionStep::Scanning).await?;
         eprintln!("resumed: {}", scanning.message);
         site.cairn(&["op", "abort", "--reason", "end of shift"]).await?;
-        anyhow::Ok(())
+        anyhow::Ok(planner)
     };
     // The operator's side failing aborts the mission too (it would wait out its pause).
     let operator = async {
@@ -885,13 +899,19 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
     let (report, driven) = tokio::time::timeout(4 * STAGE, async { tokio::join!(sequencer.run(), operator) })
         .await
         .context("the mission did not stop")?;
-    driven?;
+    let _planner = driven?;
     let report = report?;
     eprintln!(
         "stopped {}: {}; {:?}",
         report.stopped.code, report.stopped.message, report.counts
     );
     assert_eq!(report.stopped.code, "aborted", "{}", report.stopped.message);
+    assert_eq!(
+        report.counts.get("recovered_no_answer"),
+        Some(&1),
+        "{:?}",
+        report.counts
+    );
     assert!(
         report.stopped.message.contains("end of shift"),
         "{}",
@@ -906,6 +926,12 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
         .filter(|e| e.kind == "operator")
         .map(|e| e.detail.as_str())
         .collect();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == "recovering" && e.detail.starts_with("no_answer")),
+        "no recovery journalled"
+    );
     for action in ["Pause", "Resume", "Abort"] {
         assert!(
             operator.iter().any(|d| d.starts_with(action)),

@@ -5,6 +5,7 @@
 //! (`cairn serve wall-planner`), the tests and the benchmark.
 
 pub mod as_built;
+pub mod check;
 pub mod design;
 pub mod input;
 pub mod node;
@@ -14,5 +15,6 @@ pub mod seats;
 pub mod stability;
 pub mod surface;
 
+pub use check::check_placement;
 pub use design::{Face, Wall, design_from_site};
 pub use plan::{MachineReach, PlanError, plan_next};

@@ -1,6 +1,6 @@
-//! The `wall-planner` node: serves `plan_next`. It keeps nothing between requests: the request
-//! carries the design, the ground, the as-built wall and the inventory, so a restarted planner
-//! answers the same request with the same plan.
+//! The `wall-planner` node: serves `plan_next` and `check_placement`. It keeps nothing between
+//! requests: the request carries the design, the ground, the as-built wall and the inventory,
+//! so a restarted planner answers the same request with the same plan.
 
 use std::sync::atomic::Ordering;
 
@@ -8,8 +8,9 @@ use cairn_fabric::{Node, RpcRefusal, ShutdownReason};
 use cairn_geometry::MachineModel;
 use cairn_protocol::keys::RpcMethod;
 use cairn_protocol::messages::RpcCode;
-use cairn_protocol::wall_plan::{PlanNextReply, PlanNextRequest};
+use cairn_protocol::wall_plan::{CheckPlacementReply, CheckPlacementRequest, PlanNextReply, PlanNextRequest};
 
+use crate::check::check_placement;
 use crate::plan::{MachineReach, PlanError, plan_next};
 
 impl RpcRefusal for PlanError {
@@ -52,6 +53,23 @@ pub async fn serve(node: Node) -> anyhow::Result<ShutdownReason> {
                         tracing::info!(stone = %r.stone_id, reason = %r.reason, "refused: {}", r.message);
                     }
                 }
+                Err(e.into())
+            }
+        }
+    })
+    .await?;
+    let params = site.wall_planner.clone();
+    let checked = node.metric("checks");
+    node.serve_rpc::<CheckPlacementRequest, CheckPlacementReply, _>(RpcMethod::CheckPlacement, move |_, request| {
+        let reply = tokio::task::block_in_place(|| check_placement(&request.body, &params));
+        checked.fetch_add(1, Ordering::Relaxed);
+        match reply {
+            Ok(reply) => {
+                tracing::info!(stone = %request.body.stone.stone_id, stable = reply.stable, moved_m = reply.candidate_displacement, "checked");
+                Ok(reply)
+            }
+            Err(e) => {
+                tracing::warn!("no check: {e}");
                 Err(e.into())
             }
         }
