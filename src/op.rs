@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use cairn_fabric::probe;
+use cairn_mission::operator::{ACK_CODE, ack_subject};
 use cairn_protocol::messages::{Alert, OperatorAction, OperatorCommand};
 use cairn_protocol::{Id, SiteKeys, Stamped, decode, encode};
 use cairn_site_config::SiteConfig;
@@ -103,12 +104,19 @@ pub async fn run(
         operator: operator.unwrap_or_else(default_operator),
         reason,
     };
-    // Listen for the machine's answer before asking, so that a fast answer is not missed
-    // (zenoh's default handler is a bounded queue).
+    // Listen for the machine's answer (an e-stop's) or the mission's acknowledgement (the
+    // rest) before asking, so that a fast answer is not missed (zenoh's default handler is a
+    // bounded queue).
+    let for_mission = !matches!(action, OpAction::Estop | OpAction::ClearEstop);
+    let answering = if for_mission {
+        keys.mission_alert()
+    } else {
+        keys.machine_alert()
+    };
     let alerts = session
-        .declare_subscriber(keys.machine_alert())
+        .declare_subscriber(&answering)
         .await
-        .map_err(|e| anyhow::anyhow!("cannot subscribe to the machine's alerts: {e}"))?;
+        .map_err(|e| anyhow::anyhow!("cannot subscribe to {answering}: {e}"))?;
     let stamp_ns = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_nanos() as u64)
@@ -141,8 +149,31 @@ pub async fn run(
         _ => None,
     };
     let Some(code) = confirmed else {
-        println!("sent {:?} as {}", command.action, command.operator);
+        // The mission acknowledges what it took: a token left by a mission just killed
+        // passes the liveliness check above, but takes nothing.
+        let subject = ack_subject(stamp_ns);
+        let acknowledged = tokio::time::timeout(timeout, async {
+            while let Ok(sample) = alerts.recv_async().await {
+                if let Ok(alert) = decode::<Alert>(&sample.payload().to_bytes())
+                    && alert.body.code == ACK_CODE
+                    && alert.body.subject.as_deref() == Some(subject.as_str())
+                {
+                    return true;
+                }
+            }
+            false
+        })
+        .await
+        .unwrap_or(false);
         session.close().await.ok();
+        if !acknowledged {
+            bail!(
+                "{:?} was sent, but no mission acknowledged it within {} ms: it may not have been taken (`cairn status` says whether a mission is up)",
+                command.action,
+                timeout.as_millis()
+            );
+        }
+        println!("mission took {:?} from {}", command.action, command.operator);
         return Ok(());
     };
     let answer = tokio::time::timeout(timeout, async {

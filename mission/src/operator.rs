@@ -10,7 +10,7 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use cairn_fabric::{Node, NodeError};
-use cairn_protocol::messages::{OperatorAction, OperatorCommand};
+use cairn_protocol::messages::{Alert, OperatorAction, OperatorCommand, Severity};
 use tokio::sync::watch;
 
 /// Commands kept for the journal between two looks by the sequencer.
@@ -62,6 +62,27 @@ pub fn by(command: &OperatorCommand) -> String {
     }
 }
 
+/// Acknowledgements waiting to be published, at most.
+const ACKS_QUEUED: usize = 64;
+
+/// The alert code of a command's acknowledgement on `mission/alert`.
+pub const ACK_CODE: &str = "operator_command";
+
+/// The subject that names a command by its stamp, in its acknowledgement.
+pub fn ack_subject(stamp_ns: u64) -> String {
+    format!("operator command {stamp_ns}")
+}
+
+/// The acknowledgement of `command`, sent at `stamp_ns`.
+fn acknowledgement(stamp_ns: u64, command: &OperatorCommand) -> Alert {
+    Alert {
+        severity: Severity::Info,
+        code: ACK_CODE.to_string(),
+        message: format!("{:?} by {}: taken", command.action, by(command)),
+        subject: Some(ack_subject(stamp_ns)),
+    }
+}
+
 /// How a wait on the operator ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Waited {
@@ -81,12 +102,27 @@ pub struct Console {
 
 impl Console {
     /// Subscribes to `operator/command`; a malformed command is counted and dropped by the node.
+    /// Each command taken is acknowledged on `mission/alert` (`operator_command`, its subject
+    /// `operator command <stamp_ns>`), so that `cairn op` knows a mission, not a stale token,
+    /// took it.
     pub async fn subscribe(node: &Node) -> Result<Console, NodeError> {
         let console = Console::detached();
         let tx = console.tx.clone();
+        let (ack_tx, mut acks) = tokio::sync::mpsc::channel::<Alert>(ACKS_QUEUED);
+        let publisher = node.clone();
+        tokio::spawn(async move {
+            while let Some(ack) = acks.recv().await {
+                if let Err(e) = publisher.put(&publisher.keys().mission_alert(), "", ack).await {
+                    tracing::warn!("an operator command not acknowledged: {e}");
+                }
+            }
+        });
         node.subscribe::<OperatorCommand, _>(&node.keys().operator_command(), move |command| {
             tracing::info!(action = ?command.body.action, "operator: {}", by(&command.body));
+            let ack = acknowledgement(command.stamp_ns, &command.body);
             tx.send_modify(|desk| desk.take(command.body));
+            // A full queue loses the acknowledgement, not the command.
+            let _ = ack_tx.try_send(ack);
         })
         .await?;
         Ok(console)

@@ -1444,8 +1444,12 @@ impl<'a> Sequencer<'a> {
                 Ok(m) => m,
                 Err(stop) => return Ok(Err(stop)),
             };
+            // An operator's choice is of the planner's alternatives, which only a fresh plan
+            // offers.
             let made_ahead = match ahead.take() {
-                Some(a) if !candidates.is_empty() => self.checked_ahead(a, &map, &as_built, &candidates).await,
+                Some(a) if !candidates.is_empty() && self.console.now().chosen.is_none() => {
+                    self.checked_ahead(a, &map, &as_built, &candidates).await
+                }
                 _ => None,
             };
             let from_ahead = made_ahead.is_some();
@@ -2020,7 +2024,12 @@ impl<'a> Sequencer<'a> {
                     self.journal.commit(|c| {
                         c.mark_fallen(&stone, now)?;
                         c.put_model(now, &model)?;
-                        c.event(now, "fell", Some(&stone), &detail)?;
+                        c.event(
+                            now,
+                            if pose.is_some() { "fell" } else { "fell_lost" },
+                            Some(&stone),
+                            &detail,
+                        )?;
                         Ok(())
                     })?;
                     tracing::warn!(stone, "{detail}");

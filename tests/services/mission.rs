@@ -1105,7 +1105,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     // Nothing placed twice (but for a stone that fell off the wall in between).
     let fell: Vec<&str> = events
         .iter()
-        .filter(|e| e.kind == "fell")
+        .filter(|e| e.kind == "fell" || e.kind == "fell_lost")
         .filter_map(|e| e.stone_id.as_deref())
         .collect();
     let mut placed_events: Vec<&str> = events
@@ -1137,9 +1137,10 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
         );
     }
     // A stone on the footprint is one the journal holds there: on the wall, or loose where it
-    // lies (fallen off, to be placed again); or one of those the journal says it lost there
-    // (rolled off as it was let go, `settled_far`; fallen and found nowhere, forgotten), which
-    // mapping still sees as terrain. A restart forgets no stone it let go on the wall.
+    // lies (fallen off, to be placed again); or one of those the journal says it lost (rolled
+    // off as it was let go, `settled_far`; fallen and found nowhere, `fell_lost`; found
+    // nowhere after a restart, `reconciled_lost`), which mapping still sees as terrain. A
+    // restart forgets no stone it let go on the wall without saying so.
     let loose: Vec<[f64; 3]> = journal
         .models()?
         .iter()
@@ -1148,7 +1149,7 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
         .collect();
     let said_lost = events
         .iter()
-        .filter(|e| e.kind == "settled_far" || (e.kind == "fell" && e.detail.contains("forgotten there")))
+        .filter(|e| ["settled_far", "fell_lost", "reconciled_lost"].contains(&e.kind.as_str()))
         .count();
     let mut unknown = Vec::new();
     for truth in stones.values() {
