@@ -435,7 +435,8 @@ pub fn markdown(r: &DemoReport) -> String {
         );
         let _ = writeln!(
             md,
-            "{} of {} stones planned ahead, while the stone before was carried (pipelining):              their cycle {} s of machine time, {} s of wall clock on average; the others' {} s and {} s.\n",
+            "{} of {} stones planned ahead, while the stone before was carried (pipelining): \
+             their cycle {} s of machine time, {} s of wall clock on average; the others' {} s and {} s.\n",
             c.pipelined,
             r.stones.len(),
             fig(c.cycle_site_s_mean_pipelined, 1),

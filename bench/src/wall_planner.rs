@@ -8,15 +8,18 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use anyhow::Context;
 use cairn_geometry::convert::{isometry_from_parry, isometry_from_pose, parry_from_isometry, pose_from_isometry};
 use cairn_geometry::{MachineModel, Mesh};
 use cairn_protocol::messages::{Design, DesignShape, ModelProvenance, PointCloud, StoneModel};
-use cairn_protocol::wall_plan::{BuiltStone, Ground, PlanNextReply, PlanNextRequest, StageTimings};
+use cairn_protocol::wall_plan::{
+    BuiltStone, CheckPlacementRequest, Ground, PlanNextReply, PlanNextRequest, StageTimings,
+};
 use cairn_scanning::RockDensity;
 use cairn_sim::stones::{self, Rock};
 use cairn_site_config::{SiteConfig, StonePreset, WallPlannerParams};
 use cairn_wall_planner::physics::{box_of, displacement};
-use cairn_wall_planner::{MachineReach, PlanError, Wall, as_built, plan_next, stability};
+use cairn_wall_planner::{MachineReach, PlanError, Wall, as_built, check_placement, plan_next, stability};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::math::Vec3;
 use rand::{Rng, SeedableRng};
@@ -41,6 +44,21 @@ pub struct WallBuildConfig {
     /// Plan the first stone twice and compare (the planner is stateless: the same request must
     /// give the same plan); the answer goes to `WallBuildOutcome::first_plan_repeats`.
     pub repeat_first_plan: bool,
+    /// Also plan each next stone as the pipelined sequencer does, while this one is placed
+    /// (against the wall with it at its plan), and check that plan again on the wall as it
+    /// then stands (this one at its noisy settled pose, `check_placement`); the answers go to
+    /// `WallBuildOutcome::ahead`.
+    pub pipelined: bool,
+}
+
+/// One plan made ahead (`WallBuildConfig::pipelined`): whether it still stood once the stone
+/// before it was placed and refined, what its check took, and what it would have cost to
+/// plan again, s of wall clock.
+#[derive(Debug, Clone, Copy)]
+pub struct PlannedAhead {
+    pub kept: bool,
+    pub check_s: f64,
+    pub plan_s: f64,
 }
 
 /// One placed stone as the judging world has it.
@@ -78,6 +96,8 @@ pub struct WallBuildOutcome {
     /// Share of the stones above the first course that rest on two or more stones.
     pub on_two_share: f64,
     pub timings: Vec<StageTimings>,
+    /// With `pipelined`: each plan made ahead.
+    pub ahead: Vec<PlannedAhead>,
     /// The as-built wall as OBJ, one named object per stone, site frame, metres.
     pub obj: String,
 }
@@ -330,6 +350,27 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             anyhow::bail!("the plan chose {}, which is not in the inventory", reply.best.stone_id);
         };
         let (model, true_from_model, k) = inventory.remove(at);
+        // The pipelined sequencer's plan for the next stone, made while this one is carried.
+        let ahead = if config.pipelined && !inventory.is_empty() {
+            let mut built = as_built.clone();
+            built.push(BuiltStone {
+                model: model.clone(),
+                world_from_stone: reply.best.world_from_stone,
+            });
+            plan_next(
+                &PlanNextRequest {
+                    as_built: built,
+                    candidates: inventory.iter().map(|(m, _, _)| m.clone()).collect(),
+                    seed: config.seed.wrapping_add(step),
+                    ..request.clone()
+                },
+                &config.params,
+                &machine,
+            )
+            .ok()
+        } else {
+            None
+        };
         let world_from_model = isometry_from_pose("plan", &reply.best.world_from_stone)?;
         let world_from_true = world_from_model * true_from_model.inverse();
         let shape = &shapes[k];
@@ -375,6 +416,28 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
             model,
             world_from_stone: pose_from_isometry(&noisy),
         });
+        if let Some(ahead) = ahead {
+            let stone = inventory
+                .iter()
+                .find(|(m, _, _)| m.stone_id == ahead.best.stone_id)
+                .map(|(m, _, _)| m.clone())
+                .context("the plan made ahead chose a stone not in the inventory")?;
+            let checked = check_placement(
+                &CheckPlacementRequest {
+                    design: config.design.clone(),
+                    ground: ground.clone(),
+                    as_built: as_built.clone(),
+                    stone,
+                    world_from_stone: ahead.best.world_from_stone,
+                },
+                &config.params,
+            )?;
+            outcome.ahead.push(PlannedAhead {
+                kept: checked.stable,
+                check_s: checked.check_s,
+                plan_s: ahead.timings.total_s,
+            });
+        }
         // A long build takes minutes: say how it goes.
         eprintln!(
             "wall_planner/{}: {} placed ({} at z {:.2} m, planned in {:.2} s), {} left",
@@ -477,6 +540,7 @@ pub fn config(site: &SiteConfig, name: &str, design: Design, stones: u32, seed: 
         density_std_dev: site.inventory.density_std_dev(),
         max_payload_kg: site.limits.max_payload,
         repeat_first_plan: false,
+        pipelined: false,
     }
 }
 
@@ -573,6 +637,39 @@ fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &
         ),
     );
     report.add(at("plan_p95"), percentile(&mut totals, 0.95), "s", "per stone");
+    if !outcome.ahead.is_empty() {
+        let n = outcome.ahead.len();
+        let kept = outcome.ahead.iter().filter(|a| a.kept).count();
+        report.add(
+            at("pipelined_kept"),
+            kept as f64 / n as f64,
+            "share",
+            format!(
+                "of {n} plans made ahead (against the stone before at its plan) that still stood on the wall with it settled and refined (1.5 cm, 2° RMS): kept, not planned again"
+            ),
+        );
+        let mut checks: Vec<f64> = outcome.ahead.iter().map(|a| a.check_s * 1e3).collect();
+        report.add(
+            at("pipelined_check_median"),
+            percentile(&mut checks, 0.5),
+            "ms",
+            "the re-validation on the critical path (`check_placement`), in place of a plan",
+        );
+        // Per stone: a kept plan's time leaves the cycle, its check joins it; a plan that
+        // failed its check is made again, so its check is added.
+        let saved: f64 = outcome
+            .ahead
+            .iter()
+            .map(|a| if a.kept { a.plan_s - a.check_s } else { -a.check_s })
+            .sum::<f64>()
+            / n as f64;
+        report.add(
+            at("pipelined_saved_per_stone"),
+            saved,
+            "s",
+            "of planning off each cycle's critical path with pipelining, on average (the plan made ahead runs while the arm works)",
+        );
+    }
     type Stage = fn(&StageTimings) -> f64;
     let stages: [(&str, Stage); 6] = [
         ("search_space", |t| t.search_space_s),
@@ -610,7 +707,10 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
     let started = Instant::now();
     // As the test (`bench/tests/wall_planner.rs`), which says why this size.
     let short = cairn_wall_planner::design::straight_wall(3.0, 1.5, 1.8, 1.0);
-    let outcome = build_wall(&config(site, "short", short.clone(), 8, 11))?;
+    let outcome = build_wall(&WallBuildConfig {
+        pipelined: true,
+        ..config(site, "short", short.clone(), 8, 11)
+    })?;
     report(out, "short_8", &outcome, &short);
     let long = cairn_wall_planner::design::straight_wall(5.0, 2.5, 1.6, 0.9);
     let outcome = build_wall(&config(site, "long", long.clone(), 40, 7))?;
@@ -624,7 +724,10 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
             cairn_site_config::InventoryConfig::Simulated { count, .. } => *count,
             _ => 24,
         };
-        let outcome = build_wall(&config(site, "site", design.clone(), count, 7))?;
+        let outcome = build_wall(&WallBuildConfig {
+            pipelined: true,
+            ..config(site, "site", design.clone(), count, 7)
+        })?;
         report(out, "site_design", &outcome, &design);
     }
     let mut arc = cairn_wall_planner::design::straight_wall(5.0, 2.5, 1.6, 0.9);
