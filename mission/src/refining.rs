@@ -3,7 +3,7 @@
 //! when a look for another view is worth its swing, and when the stone is not where it was let
 //! go and where it lies is unknown. The sequencer runs the fits and the looks; this decides.
 
-use cairn_protocol::messages::Pose;
+use cairn_protocol::messages::{Pose, RefineMode};
 
 use crate::wall_check::distance;
 
@@ -95,15 +95,31 @@ impl Refining {
         }
     }
 
+    /// How the next fit is asked for: locally from where the stone was let go, until a fit
+    /// has come out far or poor; then from every orientation there (`MultiStart`, the guess
+    /// finished too): a stone let go may tip onto another face, which a local fit from the
+    /// pose it had in the jaws only half explains (demos' put-downs fitted 34–42 cm off at
+    /// 0.44–0.68 of the scene, twice alike, and the pick from there closed on nothing).
+    pub fn mode(&self) -> RefineMode {
+        if self.far.is_some() || self.poor.is_some() {
+            RefineMode::MultiStart
+        } else {
+            RefineMode::Local
+        }
+    }
+
     /// Takes mapping's `answer` in one more map; `last_map`: no map will follow.
     pub fn answer(&mut self, answer: Answer, last_map: bool) -> Next {
         let may_look = self.limits.looks && self.looks < MAX_LOOKS && !last_map;
         match answer {
             Answer::Fit(fit) => {
-                let confirmed = self
-                    .far
-                    .as_ref()
-                    .is_some_and(|first| distance(&first.pose, &fit.pose) <= self.limits.same_fit);
+                // A far fit is confirmed by one after a look that agrees with it, or replaced
+                // by one that explains the scene well where the first did not.
+                let poor_first = |first: &Fit| first.fitness < self.limits.poor_fitness;
+                let confirmed = self.far.as_ref().is_some_and(|first| {
+                    distance(&first.pose, &fit.pose) <= self.limits.same_fit
+                        || (poor_first(first) && fit.fitness >= self.limits.poor_fitness)
+                });
                 let near = fit.shift <= self.limits.max_shift;
                 if fit.fitness < self.limits.poor_fitness
                     && near
@@ -274,6 +290,32 @@ mod tests {
         // After the look it lies near: that fit is taken.
         let (out, _) = outcome(ON_THE_WALL, &[fit(0.20, 0.9), fit(0.02, 0.9)]);
         assert_eq!(out.pose, Some(at(0.02)));
+    }
+
+    #[test]
+    fn a_poor_far_fit_is_replaced_by_a_good_one_after_the_look_and_asked_from_every_orientation() {
+        let mut refining = Refining::new(ON_THE_WALL);
+        assert_eq!(refining.mode(), RefineMode::Local);
+        // A stone that tipped as it was let go: the local fit explains half the scene.
+        assert!(matches!(refining.answer(fit(0.34, 0.45), false), Next::Look(_)));
+        assert_eq!(refining.mode(), RefineMode::MultiStart);
+        match refining.answer(fit(0.25, 0.92), false) {
+            Next::Done(out) => {
+                assert_eq!((out.pose, out.lost), (Some(at(0.25)), false));
+                assert_eq!(out.counts, vec!["refined", "refined_far"]);
+            }
+            other => panic!("{other:?}"),
+        }
+        // A poor second fit neither confirms nor replaces a poor first one 9 cm from it.
+        let (out, _) = outcome(ON_THE_WALL, &[fit(0.34, 0.45), fit(0.25, 0.6)]);
+        assert_eq!((out.pose, out.lost), (None, true));
+        // Nor does a good one replace a good first one it disagrees with.
+        let (out, _) = outcome(ON_THE_WALL, &[fit(0.34, 0.9), fit(0.25, 0.95)]);
+        assert_eq!(out.pose, None);
+        // A poor near fit also gets its second fit from every orientation.
+        let mut refining = Refining::new(ON_THE_WALL);
+        assert!(matches!(refining.answer(fit(0.03, 0.6), false), Next::Look(_)));
+        assert_eq!(refining.mode(), RefineMode::MultiStart);
     }
 
     #[test]

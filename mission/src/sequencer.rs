@@ -956,12 +956,12 @@ impl<'a> Sequencer<'a> {
         })
     }
 
-    /// One local `refine_pose` of `model`'s mesh from `initial`, in mapping's newest map.
-    async fn refine_once(&self, model: &StoneModel, initial: Pose) -> Result<RefinedPose, CallError> {
+    /// One `refine_pose` of `model`'s mesh from `initial` in `mode`, in mapping's newest map.
+    async fn refine_once(&self, model: &StoneModel, initial: Pose, mode: RefineMode) -> Result<RefinedPose, CallError> {
         let request = RefinePoseRequest {
             mesh: model.mesh.clone(),
             initial,
-            mode: RefineMode::Local,
+            mode,
         };
         call::<_, RefinedPose>(
             self.node,
@@ -978,7 +978,7 @@ impl<'a> Sequencer<'a> {
     /// most of the scene there (`POOR_FITNESS`) within `SET_DOWN_MAX_SHIFT` of `at`.
     async fn found_at(&mut self, model: &StoneModel, at: Pose) -> Option<Pose> {
         self.map_now().await.ok()?;
-        let refined = self.refine_once(model, at).await.ok()?;
+        let refined = self.refine_once(model, at, RefineMode::Local).await.ok()?;
         let shift = (Vector3::from(refined.world_from_stone.translation) - Vector3::from(at.translation)).norm();
         tracing::info!(stone = %model.stone_id, "after a restart: a fit {:.1} cm from where it was expected, fitness {:.2}", shift * 100.0, refined.fitness);
         (refined.fitness >= POOR_FITNESS && shift <= SET_DOWN_MAX_SHIFT).then_some(refined.world_from_stone)
@@ -1276,7 +1276,7 @@ impl<'a> Sequencer<'a> {
                 outcome = Some(refining.no_map(&stop.message));
                 break;
             }
-            let answer = match self.refine_once(&model, initial).await {
+            let answer = match self.refine_once(&model, initial, refining.mode()).await {
                 Ok(refined) => {
                     let at = Vector3::from(refined.world_from_stone.translation);
                     let shift = (at - Vector3::from(initial.translation)).norm();
@@ -1976,13 +1976,19 @@ impl<'a> Sequencer<'a> {
                 Err(e) if e.code() == Some(&RpcCode::TooFewPoints) => Seen::Empty,
                 Err(_) => Seen::Unsure,
             };
-            let first = seen(self.refine_once(&model, placed.world_from_stone).await);
+            let first = seen(
+                self.refine_once(&model, placed.world_from_stone, RefineMode::Local)
+                    .await,
+            );
             let second = if judge.plain(&first) || !self.params.look.enabled {
                 None
             } else {
                 self.look(&model).await;
                 match self.map_now().await {
-                    Ok(_) => Some(seen(self.refine_once(&model, placed.world_from_stone).await)),
+                    Ok(_) => Some(seen(
+                        self.refine_once(&model, placed.world_from_stone, RefineMode::Local)
+                            .await,
+                    )),
                     Err(stop) => return Ok(Err(stop)),
                 }
             };
