@@ -2085,7 +2085,13 @@ impl<'a> Sequencer<'a> {
         .await;
         self.cycle.planned(started.elapsed());
         let reply = reply.map(|reply| reply.body)?;
-        // For watchers (the viewer draws it); the journal keeps what was done, not each plan.
+        self.publish_plan(&reply).await;
+        Ok(reply)
+    }
+
+    /// The plan acted on, for watchers (the viewer draws it); the journal keeps what was
+    /// done, not each plan.
+    async fn publish_plan(&self, reply: &PlanNextReply) {
         if let Err(e) = self
             .node
             .put(&self.node.keys().mission_plan(), "world", reply.clone())
@@ -2093,7 +2099,6 @@ impl<'a> Sequencer<'a> {
         {
             tracing::warn!("the plan not published: {e}");
         }
-        Ok(reply)
     }
 
     /// The plan made `ahead` for this stone, if it still holds: made against the same
@@ -2142,13 +2147,7 @@ impl<'a> Sequencer<'a> {
                     alternatives: Vec::new(),
                     ..ahead.reply
                 };
-                if let Err(e) = self
-                    .node
-                    .put(&self.node.keys().mission_plan(), "world", reply.clone())
-                    .await
-                {
-                    tracing::warn!("the plan not published: {e}");
-                }
+                self.publish_plan(&reply).await;
                 Some(reply)
             }
             Ok(reply) => {
