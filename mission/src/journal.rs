@@ -377,6 +377,16 @@ impl Change<'_> {
         Ok(())
     }
 
+    /// Takes a stone's model out of the inventory (one journalled ahead of a move that did
+    /// not happen); false if it had none.
+    pub fn forget_model(&mut self, stone_id: &str) -> Result<bool, JournalError> {
+        let changed = self
+            .transaction
+            .execute("DELETE FROM inventory WHERE stone_id = ?1", params![stone_id])
+            .map_err(self.sqlite())?;
+        Ok(changed > 0)
+    }
+
     /// Records a stone on the wall: a new one goes after the last placed; one already there
     /// (a refined pose after a rescan, a stone put back) keeps its place in the order.
     pub fn put_placement(&mut self, placed: &PlacedStone) -> Result<(), JournalError> {

@@ -2506,11 +2506,39 @@ impl<'a> Sequencer<'a> {
         let Some((planned, steps)) = found else {
             return Ok(Ok(false));
         };
+        // Journalled before it moves, at its plan, with the intent: a restart that finds the
+        // jaws empty looks for it on the wall. Without its model, a stone set on the wall
+        // by a run killed before its refinement stood there unjournalled (a restart test's
+        // seed 6560209298649338566), and the survey takes no stones from the wall.
+        let before = self.journal.models()?.into_iter().find(|m| m.stone_id == stone);
+        let mut going = model.clone();
+        going.world_from_stone = Some(planned);
+        let now = self.node.now_ns();
+        self.journal.commit(|c| {
+            c.put_model(now, &going)?;
+            c.set_intent(
+                now,
+                &MissionIntent::Moving {
+                    stone_id: stone.clone(),
+                    to: Some(planned),
+                    onto_wall: true,
+                },
+            )?;
+            Ok(())
+        })?;
         let doing = format!("placing {stone} straight from its scan");
         match self.run_placing(&stone, doing, &steps).await? {
             Ok(true) => {}
-            // Still in the jaws: down in the yard, from where the machine stands now.
-            Ok(false) => return Ok(Ok(false)),
+            // Still in the jaws: down in the yard, from where the machine stands now; its
+            // model is journalled where that leaves it.
+            Ok(false) => {
+                let now = self.node.now_ns();
+                self.journal.commit(|c| match &before {
+                    Some(model) => c.put_model(now, model),
+                    None => c.forget_model(&stone).map(|_| ()),
+                })?;
+                return Ok(Ok(false));
+            }
             Err(stop) => return Ok(Err(stop)),
         }
         Ok(self.settle_and_record(model, planned, true).await?.map(|()| true))
