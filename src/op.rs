@@ -74,6 +74,28 @@ fn default_operator() -> String {
     }
 }
 
+/// The first alert on `alerts` that `wanted` picks within `timeout`; undecodable ones are
+/// skipped.
+async fn first_alert(
+    alerts: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    timeout: Duration,
+    wanted: impl Fn(&Alert) -> bool,
+) -> Option<Alert> {
+    tokio::time::timeout(timeout, async {
+        while let Ok(sample) = alerts.recv_async().await {
+            if let Ok(alert) = decode::<Alert>(&sample.payload().to_bytes())
+                && wanted(&alert.body)
+            {
+                return Some(alert.body);
+            }
+        }
+        None
+    })
+    .await
+    .ok()
+    .flatten()
+}
+
 pub async fn run(
     site: &SiteConfig,
     machine: &Id,
@@ -86,7 +108,8 @@ pub async fn run(
     let session = probe::open_observer(site, machine).await?;
     // Only the sequencer acts on all but the e-stop's two, and the machine listens too: a
     // publisher matched by the machine alone would send a start that no mission hears.
-    if !matches!(action, OpAction::Estop | OpAction::ClearEstop) {
+    let for_mission = !matches!(action, OpAction::Estop | OpAction::ClearEstop);
+    if for_mission {
         let alive = probe::alive_now(&session, &keys, timeout).await?;
         if !alive
             .iter()
@@ -107,7 +130,6 @@ pub async fn run(
     // Listen for the machine's answer (an e-stop's) or the mission's acknowledgement (the
     // rest) before asking, so that a fast answer is not missed (zenoh's default handler is a
     // bounded queue).
-    let for_mission = !matches!(action, OpAction::Estop | OpAction::ClearEstop);
     let answering = if for_mission {
         keys.mission_alert()
     } else {
@@ -152,19 +174,11 @@ pub async fn run(
         // The mission acknowledges what it took: a token left by a mission just killed
         // passes the liveliness check above, but takes nothing.
         let subject = ack_subject(stamp_ns);
-        let acknowledged = tokio::time::timeout(timeout, async {
-            while let Ok(sample) = alerts.recv_async().await {
-                if let Ok(alert) = decode::<Alert>(&sample.payload().to_bytes())
-                    && alert.body.code == ACK_CODE
-                    && alert.body.subject.as_deref() == Some(subject.as_str())
-                {
-                    return true;
-                }
-            }
-            false
+        let acknowledged = first_alert(&alerts, timeout, |a| {
+            a.code == ACK_CODE && a.subject.as_deref() == Some(subject.as_str())
         })
         .await
-        .unwrap_or(false);
+        .is_some();
         session.close().await.ok();
         if !acknowledged {
             bail!(
@@ -176,20 +190,10 @@ pub async fn run(
         println!("mission took {:?} from {}", command.action, command.operator);
         return Ok(());
     };
-    let answer = tokio::time::timeout(timeout, async {
-        while let Ok(sample) = alerts.recv_async().await {
-            if let Ok(alert) = decode::<Alert>(&sample.payload().to_bytes())
-                && alert.body.code == code
-            {
-                return Some(alert.body);
-            }
-        }
-        None
-    })
-    .await;
+    let answer = first_alert(&alerts, timeout, |a| a.code == code).await;
     session.close().await.ok();
     let outcome: Result<()> = match answer {
-        Ok(Some(alert)) => {
+        Some(alert) => {
             println!("machine confirmed: {}", alert.message);
             Ok(())
         }

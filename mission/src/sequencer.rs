@@ -365,16 +365,19 @@ struct Ahead {
     reply: PlanNextReply,
 }
 
-fn ids_of(models: &[StoneModel]) -> Vec<String> {
-    let mut ids: Vec<String> = models.iter().map(|m| m.stone_id.clone()).collect();
+/// The models' stone ids, sorted.
+fn ids_of<'m>(models: impl IntoIterator<Item = &'m StoneModel>) -> Vec<String> {
+    let mut ids: Vec<String> = models.into_iter().map(|m| m.stone_id.clone()).collect();
     ids.sort();
     ids
 }
 
-fn ids_of_built(built: &[BuiltStone]) -> Vec<String> {
-    let mut ids: Vec<String> = built.iter().map(|b| b.model.stone_id.clone()).collect();
-    ids.sort();
-    ids
+/// The map as a plan's ground.
+fn ground_of(map: &PointCloud) -> Ground {
+    Ground {
+        map: Some(map.clone()),
+        elevation: None,
+    }
 }
 
 /// Why a grasp and motion were not found: `plan_grasp`'s refusal code, or none when grasps
@@ -674,6 +677,7 @@ impl<'a> Sequencer<'a> {
             let wait = left.min(Duration::from_secs(2));
             match probe::wait_alive(self.node.session(), self.node.keys(), services, wait).await {
                 Ok(_) => return Ok(()),
+                Err(_) if said && left > wait => {}
                 Err(e) => {
                     // The timeout names every service asked for: the ones absent, by their tokens.
                     let missing =
@@ -692,14 +696,12 @@ impl<'a> Sequencer<'a> {
                             format!("waited {:.0} s for {missing}", limit.as_secs_f64()),
                         ));
                     }
-                    if !said {
-                        said = true;
-                        self.count("service_absent");
-                        let stone = self.state.current_stone.clone();
-                        let message = format!("the machine stands: waiting for {missing}");
-                        tracing::warn!("{message}");
-                        self.publish(self.state.step, stone.as_deref(), message).await;
-                    }
+                    said = true;
+                    self.count("service_absent");
+                    let stone = self.state.current_stone.clone();
+                    let message = format!("the machine stands: waiting for {missing}");
+                    tracing::warn!("{message}");
+                    self.publish(self.state.step, stone.as_deref(), message).await;
                 }
             }
         }
@@ -1589,22 +1591,13 @@ impl<'a> Sequencer<'a> {
                 model: model.clone(),
                 world_from_stone: planned,
             });
-            let request = (self.params.pipelining && !next.is_empty()).then(|| PlanNextRequest {
-                design: self.design.clone(),
-                ground: Ground {
-                    map: Some(map.clone()),
-                    elevation: None,
-                },
-                as_built: built,
-                candidates: next,
-                seed: placements.len() as u64 + 1,
-                alternatives: 5,
-                turned_over: false,
-            });
+            let request = (self.params.pipelining && !next.is_empty())
+                .then(|| self.plan_request(&map, built, next, placements.len() + 1, 5, false));
             let node = self.node;
             let plan_ahead = async move {
                 let request = request?;
-                let (built, candidates) = (ids_of_built(&request.as_built), ids_of(&request.candidates));
+                let built = ids_of(request.as_built.iter().map(|b| &b.model));
+                let candidates = ids_of(&request.candidates);
                 let reply = call::<_, PlanNextReply>(
                     node,
                     ServiceName::WallPlanner,
@@ -2050,6 +2043,28 @@ impl<'a> Sequencer<'a> {
         Ok(Ok(()))
     }
 
+    /// `plan_next`'s request: the design, `map` as the ground, the seed the number of stones
+    /// `placed` (see `plan_next`).
+    fn plan_request(
+        &self,
+        map: &PointCloud,
+        as_built: Vec<BuiltStone>,
+        candidates: Vec<StoneModel>,
+        placed: usize,
+        alternatives: u32,
+        turned_over: bool,
+    ) -> PlanNextRequest {
+        PlanNextRequest {
+            design: self.design.clone(),
+            ground: ground_of(map),
+            as_built,
+            candidates,
+            seed: placed as u64,
+            alternatives,
+            turned_over,
+        }
+    }
+
     /// The wall planner's next placement of one of `candidates` on `as_built`, in `map`, with
     /// `alternatives` more (and, `turned_over`, those that turn a stone over); its seed the
     /// number of stones placed, so that a restart plans the same.
@@ -2062,18 +2077,7 @@ impl<'a> Sequencer<'a> {
         alternatives: u32,
         turned_over: bool,
     ) -> Result<PlanNextReply, CallError> {
-        let request = PlanNextRequest {
-            design: self.design.clone(),
-            ground: Ground {
-                map: Some(map.clone()),
-                elevation: None,
-            },
-            as_built,
-            candidates,
-            seed: placed as u64,
-            alternatives,
-            turned_over,
-        };
+        let request = self.plan_request(map, as_built, candidates, placed, alternatives, turned_over);
         let started = std::time::Instant::now();
         let reply = call::<_, PlanNextReply>(
             self.node,
@@ -2113,7 +2117,7 @@ impl<'a> Sequencer<'a> {
         as_built: &[BuiltStone],
         candidates: &[StoneModel],
     ) -> Option<PlanNextReply> {
-        if ahead.built != ids_of_built(as_built) || ahead.candidates != ids_of(candidates) {
+        if ahead.built != ids_of(as_built.iter().map(|b| &b.model)) || ahead.candidates != ids_of(candidates) {
             self.count("pipelined_stale");
             return None;
         }
@@ -2121,10 +2125,7 @@ impl<'a> Sequencer<'a> {
         let stone = candidates.iter().find(|m| m.stone_id == best.stone_id)?.clone();
         let request = CheckPlacementRequest {
             design: self.design.clone(),
-            ground: Ground {
-                map: Some(map.clone()),
-                elevation: None,
-            },
+            ground: ground_of(map),
             as_built: as_built.to_vec(),
             stone,
             world_from_stone: best.world_from_stone,
@@ -2510,7 +2511,7 @@ impl<'a> Sequencer<'a> {
         // jaws empty looks for it on the wall. Without its model, a stone set on the wall
         // by a run killed before its refinement stood there unjournalled (a restart test's
         // seed 6560209298649338566), and the survey takes no stones from the wall.
-        let before = self.journal.models()?.into_iter().find(|m| m.stone_id == stone);
+        let before = models.iter().find(|m| m.stone_id == stone).cloned();
         let mut going = model.clone();
         going.world_from_stone = Some(planned);
         let now = self.node.now_ns();
