@@ -210,7 +210,7 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
         "s",
         "every stone",
     );
-    let survey = survey_picks(site)?;
+    let survey = survey_picks(site, true)?;
     out.add(
         "grasp_planner/survey_pickable",
         survey.pickable as f64,
@@ -220,6 +220,23 @@ pub fn run(site: &SiteConfig, out: &mut Report) -> anyhow::Result<()> {
             survey.detections
         ),
     );
+    out.add(
+        "grasp_planner/survey_held",
+        survey.held as f64,
+        "stones",
+        format!(
+            "of the {} pickable: the pick run on the twin, the stone in the jaws after the lift (each then taken off the site; the map not updated)",
+            survey.pickable
+        ),
+    );
+    for (code, count) in &survey.not_held {
+        out.add(
+            format!("grasp_planner/survey_not_held_{code}"),
+            *count as f64,
+            "stones",
+            "the machine's code, or not_held",
+        );
+    }
     for (code, (count, _)) in &survey.failures {
         out.add(
             format!("grasp_planner/survey_failed_{code}"),
@@ -248,6 +265,11 @@ pub struct SurveyPicks {
     pub failures: BTreeMap<String, (usize, String)>,
     /// Per detection planned: plan_grasp plus the pick motions tried, s.
     pub plan_s: Vec<f64>,
+    /// Run on the twin (`survey_picks(_, true)`): picks that held the stone after the lift.
+    pub held: usize,
+    /// … and those that did not, by the machine's code (`not_held`: the motion ran, the jaws
+    /// hold another stone or none).
+    pub not_held: BTreeMap<String, usize>,
 }
 
 /// How many grasps of a detection the sequencer tries a pick motion for (as
@@ -324,11 +346,13 @@ pub(crate) fn plan_detection_pick(
 /// The inventory phase's first step as the sequencer meets it: the twin's stock after one cabin
 /// sweep, mapping's own detections and map of it, and for each detection `plan_grasp` (pick to
 /// scan, no localized stones yet) and `plan_motion` of the pick for its grasps in rank order,
-/// from where the machine stands, with the site's wall footprint kept out.
-pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
-    let run = crate::mapping::sweep(site, true)?;
-    let mut pipeline = run.pipeline;
-    let twin = run.twin;
+/// from where the machine stands, with the site's wall footprint kept out. With `run`, each
+/// pick planned also runs on the twin, in the detections' order, from where the one before
+/// left the machine: whether it held, and the stone is then taken off the site.
+pub fn survey_picks(site: &SiteConfig, run: bool) -> anyhow::Result<SurveyPicks> {
+    let sweep = crate::mapping::sweep(site, true)?;
+    let mut pipeline = sweep.pipeline;
+    let mut twin = sweep.twin;
     let points = pipeline.map_points();
     let map = cairn_geometry::grid::voxel_downsample(&points, site.mapping.outputs.map_voxel);
     let map_f32: Vec<[f32; 3]> = map.iter().map(|p| [p.x as f32, p.y as f32, p.z as f32]).collect();
@@ -336,8 +360,6 @@ pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
     let detections = pipeline.detect();
     let design = cairn_wall_planner::design_from_site(&site.design, "site")?;
     let keep_out = crate::pick_place::keep_out(&design);
-    let start = crate::pick_place::joints_now(&twin);
-    let world_from_chassis = pose_from_isometry(&twin.world.world_from_chassis);
     let mut out = SurveyPicks {
         detections: detections.len(),
         ..Default::default()
@@ -349,6 +371,8 @@ pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
     };
     for detection in &detections {
         let t = Instant::now();
+        let start = crate::pick_place::joints_now(&twin);
+        let world_from_chassis = pose_from_isometry(&twin.world.world_from_chassis);
         match plan_detection_pick(
             site,
             &detection.to_wire(),
@@ -358,9 +382,29 @@ pub fn survey_picks(site: &SiteConfig) -> anyhow::Result<SurveyPicks> {
             &start,
             world_from_chassis,
         ) {
-            Ok(_) => {
+            Ok((_, steps)) => {
                 out.pickable += 1;
                 out.plan_s.push(t.elapsed().as_secs_f64());
+                if run {
+                    let outcome = match cairn_sim::scripted::execute_motion(&mut twin, &steps, |_, _, _| {}) {
+                        Err(failure) => failure.alert.code,
+                        Ok(()) => match cairn_sim::scripted::held_stone(&twin) {
+                            Some((i, _)) => {
+                                // Whichever stone it holds, off the site: its detection is
+                                // the next picks' obstacle no more (the map keeps its points).
+                                let held = twin.world.stones[i].shape.id.clone();
+                                crate::scanning::set_aside(&mut twin, &held);
+                                "held".to_string()
+                            }
+                            None => "not_held".into(),
+                        },
+                    };
+                    if outcome == "held" {
+                        out.held += 1;
+                    } else {
+                        *out.not_held.entry(outcome).or_default() += 1;
+                    }
+                }
             }
             Err(refused) => fail(&mut out, format!("{}_{}", refused.stage, refused.code), refused.message),
         }

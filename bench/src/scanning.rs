@@ -447,7 +447,7 @@ fn pick(
 
 /// Lets go of the held stone (if any) and takes `stone` off the site before it lands: the
 /// benchmark's stand-in for laying it down in a yard.
-fn set_aside(twin: &mut Twin, stone: &str) {
+pub(crate) fn set_aside(twin: &mut Twin, stone: &str) {
     let open = GripperCommand {
         command_id: 0x5ca0_0000 + twin.elapsed_ns(),
         action: GripperAction::Open,

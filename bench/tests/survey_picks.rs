@@ -9,7 +9,7 @@ use cairn_site_config::SiteConfig;
 #[test]
 fn the_stones_at_the_edge_of_the_stock_can_be_picked_and_the_rest_say_why_not() {
     let site = SiteConfig::embedded_default().unwrap();
-    let picks = survey_picks(&site).unwrap();
+    let picks = survey_picks(&site, false).unwrap();
     eprintln!("{} of {} detections pickable", picks.pickable, picks.detections);
     for (code, (count, message)) in &picks.failures {
         eprintln!("{count} {code}: last {message}");

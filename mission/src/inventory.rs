@@ -149,6 +149,42 @@ pub async fn pick_and_scan(
     detection: &StoneDetection,
     scene: &Scene<'_>,
 ) -> Result<InHand, InventoryError> {
+    let planned = plan_pick(node, link, stone_id, detection, scene).await?;
+    run_pick_and_scan(node, link, stone_id, planned).await
+}
+
+/// A pick planned for a detection, not yet run.
+pub struct PlannedPick {
+    /// The joints it was planned from.
+    start: JointState,
+    /// Walk (if any), pre-grasp, grasp, lift.
+    steps: Vec<MotionStep>,
+    bed: Option<Plane>,
+    approach_opening: f64,
+    world_from_gripper_at_pick: Option<Isometry3<f64>>,
+}
+
+impl PlannedPick {
+    /// The walk the pick begins with (its leading walk steps), empty if it picks from here.
+    pub fn walk(&self) -> Vec<MotionStep> {
+        self.steps
+            .iter()
+            .take_while(|s| matches!(s, MotionStep::Walk { .. }))
+            .cloned()
+            .collect()
+    }
+}
+
+/// Plans the pick of `detection`'s stone from where the arm stands now: `plan_grasp`, then
+/// `plan_motion` of the pick for its grasps in rank order until one has a motion. Nothing moves;
+/// `NoMotion` when no grasp has one.
+pub async fn plan_pick(
+    node: &Node,
+    link: &mut MachineLink,
+    stone_id: &str,
+    detection: &StoneDetection,
+    scene: &Scene<'_>,
+) -> Result<PlannedPick, InventoryError> {
     let start = link.joints_now().await?;
     let subject = GraspSubject::Detection {
         detection: Box::new(detection.clone()),
@@ -222,12 +258,35 @@ pub async fn pick_and_scan(
             Err(e) => return Err(e.into()),
         }
     }
-    let Some((pick, bed, approach_opening, world_from_gripper_at_pick)) = pick else {
+    let Some((steps, bed, approach_opening, world_from_gripper_at_pick)) = pick else {
         return Err(InventoryError::NoMotion {
             stone: stone_id.to_string(),
             last,
         });
     };
+    Ok(PlannedPick {
+        start,
+        steps,
+        bed,
+        approach_opening,
+        world_from_gripper_at_pick,
+    })
+}
+
+/// Runs a planned pick and scans the stone in the jaws (see `pick_and_scan`).
+pub async fn run_pick_and_scan(
+    node: &Node,
+    link: &mut MachineLink,
+    stone_id: &str,
+    planned: PlannedPick,
+) -> Result<InHand, InventoryError> {
+    let PlannedPick {
+        start,
+        steps: pick,
+        bed,
+        approach_opening,
+        world_from_gripper_at_pick,
+    } = planned;
     if let Err(e) = link.execute(&pick).await {
         if e.code() == "path_blocked" {
             // The machine refused the walk to the pick: nothing is held, the arm stands clear

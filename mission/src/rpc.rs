@@ -83,7 +83,14 @@ pub async fn call<Q: Message, R: Message>(
                 method: method.clone(),
                 refusal: refusal.body,
             }),
-            Err(decode_error) => Err(no_answer(format!("an error that is not an RpcError: {decode_error}"))),
+            // zenoh's own (its query timed out: "Timeout"), in text, or a reply we cannot read.
+            Err(decode_error) => {
+                let bytes = e.payload().to_bytes();
+                Err(no_answer(match std::str::from_utf8(&bytes) {
+                    Ok(text) if !text.is_empty() && text.len() <= 200 => format!("zenoh replied {text:?}"),
+                    _ => format!("an error that is not an RpcError: {decode_error}"),
+                }))
+            }
         },
     }
 }

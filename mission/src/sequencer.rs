@@ -60,7 +60,9 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use crate::cycle::{CYCLE_EVENT, CycleClock};
 use crate::execute::{ExecuteError, MachineLink, position};
 use crate::intent::{MissionIntent, jaws_hold};
-use crate::inventory::{InventoryError, Scene, back_out, pick_and_scan, put_back, scan_in_jaws};
+use crate::inventory::{
+    InventoryError, PlannedPick, Scene, back_out, plan_pick, put_back, run_pick_and_scan, scan_in_jaws,
+};
 use crate::journal::{Journal, JournalError, JournalPlacement};
 use crate::look::plan_look;
 use crate::operator::{self, Console, Waited};
@@ -167,6 +169,9 @@ const SAME_STATION: f64 = 0.5;
 const INVENTORY_ROUNDS: usize = 6;
 /// A detection this close to a scanned stone (in plan, m) is that stone, whatever its id.
 const SAME_STONE: f64 = 0.3;
+/// After a walk to a stone, the detection this close (in plan, m) to where it was seen before
+/// is that stone: its centroid moves as its far side comes into view.
+const LOOK_SAME_STONE: f64 = 0.6;
 /// Detections this close to the design's footprint are the wall's, not the stock's, m.
 const FOOTPRINT_MARGIN: f64 = 0.5;
 
@@ -1169,7 +1174,20 @@ impl<'a> Sequencer<'a> {
                 to: None,
                 onto_wall: false,
             })?;
-            let in_hand = match pick_and_scan(self.node, &mut self.link, &stone, detection, &scene).await {
+            let planned = match plan_pick(self.node, &mut self.link, &stone, detection, &scene).await {
+                Ok(planned) if self.params.look_after_walk && !planned.walk().is_empty() => {
+                    match self.walk_and_look(&stone, detection, planned, &obstacles).await? {
+                        Ok(planned) => planned,
+                        Err(stop) => return Ok(Err(stop)),
+                    }
+                }
+                planned => planned,
+            };
+            let in_hand = match planned {
+                Ok(planned) => run_pick_and_scan(self.node, &mut self.link, &stone, planned).await,
+                Err(e) => Err(e),
+            };
+            let in_hand = match in_hand {
                 Ok(in_hand) => in_hand,
                 Err(InventoryError::NoMotion { last, .. }) => {
                     // Nothing moved: the stone lies where it did, for a later look.
@@ -1249,6 +1267,84 @@ impl<'a> Sequencer<'a> {
             self.scanned_one();
         }
         Ok(Ok(not_held))
+    }
+
+    /// The walk `planned` begins with, then a look from there, then the pick of `stone` planned
+    /// again from the new station with the detection nearest the old one (by id, else within
+    /// `LOOK_SAME_STONE`): the stone is then grasped as seen from where the arm reaches it. Its
+    /// inner error is `pick_and_scan`'s (`NoMotion` when the machine refuses the walk, or the
+    /// stone is not seen again); the middle, a stop (no map came after the look); the outer, the
+    /// journal's.
+    async fn walk_and_look(
+        &mut self,
+        stone: &str,
+        detection: &StoneDetection,
+        planned: PlannedPick,
+        obstacles: &[StoneModel],
+    ) -> Result<Result<Result<PlannedPick, InventoryError>, Stopped>, SequencerError> {
+        let no_motion = |last: String| InventoryError::NoMotion {
+            stone: stone.to_string(),
+            last,
+        };
+        if let Err(e) = self.link.execute(&planned.walk()).await {
+            return Ok(Ok(if e.code() == "path_blocked" {
+                Err(no_motion(e.to_string()))
+            } else {
+                Err(e.into())
+            }));
+        }
+        // The LiDARs scanned all the way; the look turns a band across the stone from here (the
+        // arm raised clear of what the map holds round it), and mapping's picture after it
+        // holds the side the walk came round to.
+        let seen_points: Vec<Point3<f64>> = detection
+            .points
+            .to_vec("detection")
+            .unwrap_or_default()
+            .iter()
+            .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+            .collect();
+        self.look_at(stone, &seen_points, MissionStep::Scanning).await;
+        let looked = match self.feed.snapshot(self.node.now_ns(), self.map_deadline()).await {
+            Ok(s) => s,
+            Err(e) => return Ok(Err(e.stop())),
+        };
+        let cabin = looked.cabin.body.world_from_frame;
+        let chassis = match self.chassis_now(&cabin).await {
+            Ok(chassis) => chassis,
+            Err(stop) => return Ok(Err(stop)),
+        };
+        self.remember_station(&chassis);
+        self.count("looked_after_walk");
+        let distance =
+            |d: &StoneDetection| (d.centroid[0] - detection.centroid[0]).hypot(d.centroid[1] - detection.centroid[1]);
+        let seen = looked.detections.body.detections;
+        let again = seen
+            .iter()
+            .find(|d| d.detection_id == detection.detection_id && distance(d) < LOOK_SAME_STONE)
+            .or_else(|| {
+                seen.iter()
+                    .filter(|d| distance(d) < LOOK_SAME_STONE)
+                    .min_by(|a, b| distance(a).total_cmp(&distance(b)))
+            });
+        let Some(again) = again else {
+            return Ok(Ok(Err(no_motion(format!(
+                "not seen again within {LOOK_SAME_STONE} m of where it was after the walk"
+            )))));
+        };
+        let site = self.node.site().clone();
+        let stations = self.stations.clone();
+        let keep_out = self.keep_out();
+        let map = looked.map.body;
+        let scene = Scene {
+            map: &map,
+            obstacles,
+            world_from_chassis: chassis,
+            stations: &stations,
+            keep_out: &keep_out,
+            density: site.inventory.density(),
+            density_std_dev: site.inventory.density_std_dev(),
+        };
+        Ok(Ok(plan_pick(self.node, &mut self.link, stone, again, &scene).await))
     }
 
     /// `model` with its pose refined in the newest map, or as it was if refinement refused; with
@@ -1331,7 +1427,13 @@ impl<'a> Sequencer<'a> {
     /// LiDARs do not see are not in the map. A look that cannot be planned or run is counted
     /// and left out: the pose stays as the jaws left it.
     async fn look(&mut self, model: &StoneModel) {
-        let stone = model.stone_id.as_str();
+        self.look_at(&model.stone_id, &world_vertices(model), MissionStep::Refining)
+            .await;
+    }
+
+    /// A look (`look::plan_look`) at the stone `stone`, whose points `let_go` are (in the
+    /// world), published as `step`; counted `look` or `look_<code>`.
+    async fn look_at(&mut self, stone: &str, let_go: &[Point3<f64>], step: MissionStep) {
         let known = match self.obstacles_besides(stone) {
             Ok(known) => known,
             Err(e) => {
@@ -1363,7 +1465,7 @@ impl<'a> Sequencer<'a> {
                 &world_from_chassis,
                 &Joints::from_named(&joints.names, &joints.positions),
                 &points,
-                &world_vertices(model),
+                let_go,
             )
             .map_err(|refused| {
                 tracing::warn!(stone, "no look: {refused}");
@@ -1382,8 +1484,7 @@ impl<'a> Sequencer<'a> {
                 return;
             }
         };
-        self.publish(MissionStep::Refining, Some(stone), format!("looking at {stone}"))
-            .await;
+        self.publish(step, Some(stone), format!("looking at {stone}")).await;
         match self.link.execute(&steps).await {
             Ok(()) => self.count("look"),
             Err(e) => {

@@ -50,6 +50,10 @@ pub struct GraspPlannerParams {
     /// guess), the contacts' closure must be this much inside the friction cone, degrees
     /// (default 5).
     pub detection_cone_margin_deg: f64,
+    /// On a stone never scanned, each jaw's contact must lie this near a point the LiDARs saw
+    /// of it, m (default 0.15, well inside a 0.9 × 0.5 m pad): the hull's other sides (the
+    /// foot extruded to the ground, the side turned away from the LiDARs) are a guess.
+    pub detection_seen_contact: f64,
     /// The peak load may use at most this share of the pads' friction (default 0.6): margin
     /// for the actuators' lag and the mass's uncertainty beyond `mass_sigmas`.
     pub max_grip_utilisation: f64,
@@ -82,8 +86,9 @@ pub struct GraspPlannerParams {
     /// A station's footprint keeps this clear of stones and the wall, m (default 0.3).
     pub station_clearance: f64,
     /// Walk round what is in the way to a station no straight walk (nor one through a
-    /// station stood at before) reaches, in up to 4 legs (`station::Roadmap`; default false:
-    /// the picks it opens on the stock's far side do not all hold yet, 2026-12-24).
+    /// station stood at before) reaches, in up to 4 legs (`station::Roadmap`; default true).
+    /// A pick from a detection seen from this side only is planned again after such a walk
+    /// (`[mission] look_after_walk`): its far side was a guess.
     pub walk_round: bool,
     /// Trajectories use this share of each joint's `max_speed` and `max_accel` (default 0.7):
     /// the margin for the actuators' lag, whose correction adds to the setpoint's speed.
@@ -142,6 +147,7 @@ impl Default for GraspPlannerParams {
             opening_margin: 0.1,
             contact_depth: 0.015,
             detection_cone_margin_deg: 5.0,
+            detection_seen_contact: 0.15,
             max_grip_utilisation: 0.6,
             mass_sigmas: 2.0,
             design_acceleration: 1.5,
@@ -155,7 +161,7 @@ impl Default for GraspPlannerParams {
             station_heading_ring_step: 0.25,
             station_bearing_step_deg: 15.0,
             station_clearance: 0.3,
-            walk_round: false,
+            walk_round: true,
             speed_fraction: 0.7,
             check_step_s: 0.05,
             check_step_rad: 0.02,
@@ -208,6 +214,7 @@ impl Check for GraspPlannerParams {
         p.in_range(&f("own_points_margin"), self.own_points_margin, 0.0, 0.5);
         p.in_range(&f("opening_margin"), self.opening_margin, 0.0, 1.0);
         p.in_range(&f("contact_depth"), self.contact_depth, 0.001, 0.2);
+        p.in_range(&f("detection_seen_contact"), self.detection_seen_contact, 0.01, 1.0);
         p.in_range(
             &f("detection_cone_margin_deg"),
             self.detection_cone_margin_deg,

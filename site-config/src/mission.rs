@@ -42,6 +42,11 @@ pub struct MissionParams {
     /// is checked again in the planner's physics (`check_placement`) and made again only if
     /// it fails. Off, each stone is planned after the one before is refined.
     pub pipelining: bool,
+    /// Whether a pick that begins with a walk stops after the walk to sweep the site and plan
+    /// the pick again from there (default true): seen from the stock's other side, a
+    /// detection's far side is a guess, and the stone is picked as seen from where the arm
+    /// will reach it.
+    pub look_after_walk: bool,
 }
 
 impl Default for MissionParams {
@@ -56,6 +61,7 @@ impl Default for MissionParams {
             operator: OperatorParams::default(),
             recovery: RecoveryParams::default(),
             pipelining: true,
+            look_after_walk: true,
         }
     }
 }

@@ -317,6 +317,7 @@ mod tests {
             faces: Vec::new(),
             hint_jaw: None,
             from_detection: false,
+            seen: Vec::new(),
             world_from_stone: lying,
         };
         // Its place: upside down.

@@ -40,6 +40,9 @@ pub struct StoneToMove {
     pub hint_jaw: Option<Vector3<f64>>,
     /// The mesh is a detection's hull (the sides the LiDARs saw, the rest a guess).
     pub from_detection: bool,
+    /// A detection's points, stone frame: the surface the LiDARs saw. Empty for a model
+    /// (its whole mesh is seen).
+    pub seen: Vec<Point3<f64>>,
     pub world_from_stone: Isometry3<f64>,
 }
 
@@ -107,6 +110,8 @@ pub struct GraspCounts {
     pub no_contact: usize,
     pub beyond_stroke: usize,
     pub no_closure: usize,
+    /// A jaw's contact on a detection's hull lay where the LiDARs saw none of it.
+    pub unseen_contact: usize,
     pub too_heavy: usize,
     pub pick_unreachable: usize,
     pub pick_collides: usize,
@@ -256,6 +261,17 @@ fn jaw_axes(stone: &StoneToMove, max_opposition: f64) -> Vec<Vector3<f64>> {
         axes.insert(0, hint);
     }
     axes
+}
+
+/// The order approaches are tried in, across all jaw axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum ApproachRank {
+    /// In the arm's plane from where the machine stands: no walk needed.
+    InPlane,
+    /// The most vertical across the jaw axis.
+    Steepest,
+    /// The ring of approaches about the jaw axis.
+    Other,
 }
 
 /// Everything a hypothesis needs from the request.
@@ -684,21 +700,14 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
     } else {
         jaw_axes(stone, params.max_face_opposition_deg.to_radians())
     };
-    'axes: for jaw in axes {
+    // Every axis' promising approaches before any axis' others: the hypothesis budget would
+    // otherwise go on the first axes' rings of approaches (about 300 per axis), most of them
+    // out of the arm's plane, before later axes (other face pairs) were tried at all.
+    let mut tries: Vec<(ApproachRank, Vector3<f64>, Vector3<f64>)> = Vec::new();
+    for jaw in axes {
         let (u, v) = perpendiculars(&jaw);
         let steps = (360.0 / params.approach_step_deg).round().max(1.0) as usize;
-        let mut approaches: Vec<Vector3<f64>> = (0..steps)
-            .map(|k| {
-                let angle = k as f64 * std::f64::consts::TAU / steps as f64;
-                u * angle.cos() + v * angle.sin()
-            })
-            .collect();
-        // The most vertical approach across this axis (straight down for level jaws), first.
-        let down = world_from_stone.rotation.inverse() * -Vector3::z();
-        if let Some(steepest) = (down - jaw * jaw.dot(&down)).try_normalize(1e-6) {
-            approaches.insert(0, steepest);
-        }
-        // The approach the arm takes from where it stands, before it.
+        // The approach the arm takes from where it stands, first.
         let world_jaw = world_from_stone.rotation * jaw;
         if let Ok(Some(axis)) = approach_in_plane(
             m.model,
@@ -706,168 +715,190 @@ pub fn plan_grasps(problem: &GraspProblem, scene: &mut Scene) -> Result<(Vec<Gra
             &(world_from_stone * Point3::origin()),
             &world_jaw,
         ) {
-            approaches.insert(0, world_from_stone.rotation.inverse() * axis);
+            tries.push((ApproachRank::InPlane, jaw, world_from_stone.rotation.inverse() * axis));
         }
-        for tool in approaches {
-            let world_tool = world_from_stone.rotation * tool;
-            if world_tool.dot(&-Vector3::z()).clamp(-1.0, 1.0).acos() > max_from_vertical + 1e-9 {
+        // The most vertical approach across this axis (straight down for level jaws), next.
+        let down = world_from_stone.rotation.inverse() * -Vector3::z();
+        if let Some(steepest) = (down - jaw * jaw.dot(&down)).try_normalize(1e-6) {
+            tries.push((ApproachRank::Steepest, jaw, steepest));
+        }
+        tries.extend((0..steps).map(|k| {
+            let angle = k as f64 * std::f64::consts::TAU / steps as f64;
+            (ApproachRank::Other, jaw, u * angle.cos() + v * angle.sin())
+        }));
+    }
+    // Stable: within a rank, the axes keep their order (hint and larger faces first).
+    tries.sort_by_key(|(rank, _, _)| *rank);
+    'tries: for (_, jaw, tool) in tries {
+        let world_tool = world_from_stone.rotation * tool;
+        if world_tool.dot(&-Vector3::z()).clamp(-1.0, 1.0).acos() > max_from_vertical + 1e-9 {
+            continue;
+        }
+        let side = tool.cross(&jaw);
+        let n = params.centre_steps as i64;
+        // The jaws' tips no deeper than the stone's far side along the approach (less a
+        // clearance): beyond it they would dig into what the stone lies on.
+        let far = stone
+            .mesh
+            .vertices
+            .iter()
+            .map(|v| v.coords.dot(&tool))
+            .fold(f64::NEG_INFINITY, f64::max);
+        // Twice the clearance: the grown box must stay clear of the ground under the stone.
+        let deepest = (far - g.jaw_size[0] / 2.0 - 2.0 * params.clearance).min(0.0);
+        // The centre's offsets: backing out along the approach, and to either side; nearest
+        // the centre of mass first.
+        let mut offsets: Vec<(i64, i64)> = (0..=n).flat_map(|a| (-n..=n).map(move |b| (-a, b))).collect();
+        offsets.sort_by_key(|(a, b)| (a * a + b * b, *a, *b));
+        for (along, across) in offsets {
+            if counts.hypotheses >= params.max_hypotheses {
+                break 'tries;
+            }
+            counts.hypotheses += 1;
+            let centre = Point3::origin()
+                + tool * (deepest + along as f64 * params.centre_step)
+                + side * (across as f64 * params.centre_step);
+            let Some(c) = contacts(&stone.mesh, &centre, &tool, &jaw, g.jaw_size, params.contact_depth) else {
+                counts.no_contact += 1;
+                continue;
+            };
+            let approach_opening = c.width + params.opening_margin;
+            if !(c.width >= stroke.0 && approach_opening <= stroke.1) {
+                counts.beyond_stroke += 1;
                 continue;
             }
-            let side = tool.cross(&jaw);
-            let n = params.centre_steps as i64;
-            // The jaws' tips no deeper than the stone's far side along the approach (less a
-            // clearance): beyond it they would dig into what the stone lies on.
-            let far = stone
-                .mesh
-                .vertices
-                .iter()
-                .map(|v| v.coords.dot(&tool))
-                .fold(f64::NEG_INFINITY, f64::max);
-            // Twice the clearance: the grown box must stay clear of the ground under the stone.
-            let deepest = (far - g.jaw_size[0] / 2.0 - 2.0 * params.clearance).min(0.0);
-            // The centre's offsets: backing out along the approach, and to either side; nearest
-            // the centre of mass first.
-            let mut offsets: Vec<(i64, i64)> = (0..=n).flat_map(|a| (-n..=n).map(move |b| (-a, b))).collect();
-            offsets.sort_by_key(|(a, b)| (a * a + b * b, *a, *b));
-            for (along, across) in offsets {
-                if counts.hypotheses >= params.max_hypotheses {
-                    break 'axes;
-                }
-                counts.hypotheses += 1;
-                let centre = Point3::origin()
-                    + tool * (deepest + along as f64 * params.centre_step)
-                    + side * (across as f64 * params.centre_step);
-                let Some(c) = contacts(&stone.mesh, &centre, &tool, &jaw, g.jaw_size, params.contact_depth) else {
-                    counts.no_contact += 1;
-                    continue;
-                };
-                let approach_opening = c.width + params.opening_margin;
-                if !(c.width >= stroke.0 && approach_opening <= stroke.1) {
-                    counts.beyond_stroke += 1;
-                    continue;
-                }
-                let line = (c.right - c.left).try_normalize(1e-9).unwrap_or(-jaw);
-                if grip::closure_angle(&c.left_normal, &c.right_normal, &line) > cone {
-                    counts.no_closure += 1;
-                    continue;
-                }
-                let contact_centre = Point3::from((c.left.coords + c.right.coords) / 2.0);
-                let world_contact = world_from_stone * contact_centre;
-                let world_line = world_from_stone.rotation * line;
-                let at_max = design_utilisation(
-                    stone,
-                    params,
-                    m.jaw_friction,
-                    m.limits.max_grip_force,
-                    &world_from_stone,
-                    &world_contact,
-                    &world_line,
-                );
-                if !(at_max <= params.max_grip_utilisation) {
-                    counts.too_heavy += 1;
-                    continue;
-                }
-                // The jaws squeeze as hard as they can (as the twin's scan hold does): the
-                // margin is then what the trajectory's own accelerations may use.
-                let grip_force = m.limits.max_grip_force;
-                let stone_from_gripper =
-                    Isometry3::from_parts(Translation3::from(c.tool_point.coords), gripper_rotation(&tool, &jaw));
-                let world_from_gripper = world_from_stone * stone_from_gripper;
-                let pick = match reach_end(
-                    problem,
-                    scene,
-                    &world_from_gripper,
-                    approach_opening,
-                    &start,
-                    &[],
-                    true,
-                    &mut counts.stations,
-                ) {
-                    Ok(end) => end,
-                    Err(EndFailure::Unreachable(why)) => {
-                        counts.pick_unreachable += 1;
-                        counts.last_unreachable = Some(why);
-                        continue;
-                    }
-                    Err(EndFailure::Collides(hit)) => {
-                        counts.pick_collides += 1;
-                        counts.last_collision = Some(hit);
-                        continue;
-                    }
-                };
-                // The pre-grasp and the lift must be reachable from the same station.
-                let pre_grasp = pick.world_from_gripper * Isometry3::translation(-params.approach_distance, 0.0, 0.0);
-                // Along the chassis' up, as the motion lifts (it stays in the arm's plane).
-                let lift = Translation3::from(pick.world_from_chassis.rotation * Vector3::z() * params.lift_height)
-                    * pick.world_from_gripper;
-                let approach_problem = [pre_grasp, lift].iter().find_map(|pose| {
-                    cairn_geometry::inverse::solve(
-                        m.model,
-                        &pick.world_from_chassis,
-                        pose,
-                        approach_opening,
-                        limits(m),
-                        &pick.joints,
-                    )
-                    .err()
-                });
-                if let Some(why) = approach_problem {
+            // On a detection, each jaw must bear where the stone was seen: the hull's guessed
+            // sides (its extruded foot, the side turned away) may lie beside the stone.
+            let seen_near = |p: &Point3<f64>| {
+                let within = params.detection_seen_contact * params.detection_seen_contact;
+                stone.seen.iter().any(|q| (q - p).norm_squared() <= within)
+            };
+            let both_seen = stone.seen.is_empty() || (seen_near(&c.left) && seen_near(&c.right));
+            if !both_seen {
+                counts.unseen_contact += 1;
+                continue;
+            }
+            let line = (c.right - c.left).try_normalize(1e-9).unwrap_or(-jaw);
+            if grip::closure_angle(&c.left_normal, &c.right_normal, &line) > cone {
+                counts.no_closure += 1;
+                continue;
+            }
+            let contact_centre = Point3::from((c.left.coords + c.right.coords) / 2.0);
+            let world_contact = world_from_stone * contact_centre;
+            let world_line = world_from_stone.rotation * line;
+            let at_max = design_utilisation(
+                stone,
+                params,
+                m.jaw_friction,
+                m.limits.max_grip_force,
+                &world_from_stone,
+                &world_contact,
+                &world_line,
+            );
+            if !(at_max <= params.max_grip_utilisation) {
+                counts.too_heavy += 1;
+                continue;
+            }
+            // The jaws squeeze as hard as they can (as the twin's scan hold does): the
+            // margin is then what the trajectory's own accelerations may use.
+            let grip_force = m.limits.max_grip_force;
+            let stone_from_gripper =
+                Isometry3::from_parts(Translation3::from(c.tool_point.coords), gripper_rotation(&tool, &jaw));
+            let world_from_gripper = world_from_stone * stone_from_gripper;
+            let pick = match reach_end(
+                problem,
+                scene,
+                &world_from_gripper,
+                approach_opening,
+                &start,
+                &[],
+                true,
+                &mut counts.stations,
+            ) {
+                Ok(end) => end,
+                Err(EndFailure::Unreachable(why)) => {
                     counts.pick_unreachable += 1;
-                    counts.last_unreachable = Some(format!("pre-grasp or lift: {why}"));
+                    counts.last_unreachable = Some(why);
                     continue;
                 }
-                // The gripper may have turned half about its axis: keep the grasp it made.
-                let stone_from_gripper = world_from_stone.inverse() * pick.world_from_gripper;
-                let place = match problem.world_from_stone_place {
-                    None => None,
-                    Some(world_from_place) => {
-                        let at_place = world_from_place * stone_from_gripper;
-                        match reach_end(
-                            problem,
-                            scene,
-                            &at_place,
-                            c.width,
-                            &pick,
-                            &ignore_moved,
-                            false,
-                            &mut counts.stations,
-                        ) {
-                            Ok(end) => Some(end),
-                            Err(EndFailure::Unreachable(why)) => {
-                                counts.place_unreachable += 1;
-                                counts.last_unreachable = Some(why);
-                                continue;
-                            }
-                            Err(EndFailure::Collides(hit)) => {
-                                counts.place_collides += 1;
-                                counts.last_collision = Some(hit);
-                                continue;
-                            }
+                Err(EndFailure::Collides(hit)) => {
+                    counts.pick_collides += 1;
+                    counts.last_collision = Some(hit);
+                    continue;
+                }
+            };
+            // The pre-grasp and the lift must be reachable from the same station.
+            let pre_grasp = pick.world_from_gripper * Isometry3::translation(-params.approach_distance, 0.0, 0.0);
+            // Along the chassis' up, as the motion lifts (it stays in the arm's plane).
+            let lift = Translation3::from(pick.world_from_chassis.rotation * Vector3::z() * params.lift_height)
+                * pick.world_from_gripper;
+            let approach_problem = [pre_grasp, lift].iter().find_map(|pose| {
+                cairn_geometry::inverse::solve(
+                    m.model,
+                    &pick.world_from_chassis,
+                    pose,
+                    approach_opening,
+                    limits(m),
+                    &pick.joints,
+                )
+                .err()
+            });
+            if let Some(why) = approach_problem {
+                counts.pick_unreachable += 1;
+                counts.last_unreachable = Some(format!("pre-grasp or lift: {why}"));
+                continue;
+            }
+            // The gripper may have turned half about its axis: keep the grasp it made.
+            let stone_from_gripper = world_from_stone.inverse() * pick.world_from_gripper;
+            let place = match problem.world_from_stone_place {
+                None => None,
+                Some(world_from_place) => {
+                    let at_place = world_from_place * stone_from_gripper;
+                    match reach_end(
+                        problem,
+                        scene,
+                        &at_place,
+                        c.width,
+                        &pick,
+                        &ignore_moved,
+                        false,
+                        &mut counts.stations,
+                    ) {
+                        Ok(end) => Some(end),
+                        Err(EndFailure::Unreachable(why)) => {
+                            counts.place_unreachable += 1;
+                            counts.last_unreachable = Some(why);
+                            continue;
+                        }
+                        Err(EndFailure::Collides(hit)) => {
+                            counts.place_collides += 1;
+                            counts.last_collision = Some(hit);
+                            continue;
                         }
                     }
-                };
-                counts.valid += 1;
-                let score = score_of(
-                    params,
-                    place.as_ref().unwrap_or(&pick),
-                    c.covered / g.jaw_size[0],
-                    &contact_centre,
-                    &line,
-                    radius,
-                );
-                let gripper_from_stone = stone_from_gripper.inverse();
-                found.push(Grasp {
-                    stone_from_gripper,
-                    contact_width: c.width,
-                    approach_opening,
-                    grip_force,
-                    utilisation: at_max * m.limits.max_grip_force / grip_force,
-                    gripper_contact_centre: gripper_from_stone * contact_centre,
-                    pick,
-                    place,
-                    score,
-                });
-            }
+                }
+            };
+            counts.valid += 1;
+            let score = score_of(
+                params,
+                place.as_ref().unwrap_or(&pick),
+                c.covered / g.jaw_size[0],
+                &contact_centre,
+                &line,
+                radius,
+            );
+            let gripper_from_stone = stone_from_gripper.inverse();
+            found.push(Grasp {
+                stone_from_gripper,
+                contact_width: c.width,
+                approach_opening,
+                grip_force,
+                utilisation: at_max * m.limits.max_grip_force / grip_force,
+                gripper_contact_centre: gripper_from_stone * contact_centre,
+                pick,
+                place,
+                score,
+            });
         }
     }
     if found.is_empty() {

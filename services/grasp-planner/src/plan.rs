@@ -88,6 +88,7 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                     .collect(),
                 hint_jaw: None,
                 from_detection: false,
+                seen: Vec::new(),
                 world_from_stone,
             })
         }
@@ -153,9 +154,14 @@ pub fn stone_of(subject: &GraspSubject) -> Result<StoneToMove, PlanError> {
                 }
                 None => None,
             };
+            let seen = points
+                .iter()
+                .map(|p| stone_from_world * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+                .collect();
             Ok(StoneToMove {
                 hint_jaw,
                 from_detection: true,
+                seen,
                 id: detection.detection_id.clone(),
                 mass_std_dev: mass.mass * density_std_dev / density,
                 mass: mass.mass,

@@ -516,3 +516,61 @@ fn a_stone_in_the_jaws_is_placed_with_the_grasp_that_holds_it() {
     }
     assert!(placed_ok >= 5, "{placed_ok} of {}", shapes.len());
 }
+
+/// A stone never scanned is held only where the LiDARs saw it: a boulder seen all round is
+/// grasped, and no hypothesis is refused for an unseen contact; seen from the machine's side
+/// alone (the stock's far side hidden), no jaw pair bears on both sides of it where it was
+/// seen, and it is refused rather than grasped on the hull's guess, the refusal counting the
+/// unseen contacts.
+#[test]
+fn a_detection_is_held_only_where_it_was_seen() {
+    let s = setup();
+    let shape = &stones(1, 9)[0];
+    let target = LocalizedStone {
+        id: shape.id.clone(),
+        world_from_stone: lying_on_flat(&shape.mesh, 6.5, 0.0, 0.0),
+        mesh: shape.mesh.clone(),
+    };
+    let cloud = map(std::slice::from_ref(&target), [6.5, 0.0], 4.0);
+    let surface = shape.mesh.sample_surface(0.05).unwrap();
+    let to_world = target.world_from_stone.rotation;
+    // Seen (stone frame): the surface whose outward normal passes `seen`, in the world.
+    let detected = |seen: &dyn Fn(&Vector3<f64>) -> bool| {
+        let mut stone = to_move(shape, target.world_from_stone);
+        stone.from_detection = true;
+        stone.seen = surface
+            .iter()
+            .filter(|(_, n)| seen(&(to_world * n)))
+            .map(|(p, _)| *p)
+            .collect();
+        stone
+    };
+    let plan = |stone: &cairn_grasp_planner::grasp::StoneToMove| {
+        let mut scene = Scene::new(
+            &cloud,
+            std::slice::from_ref(&target),
+            Some(&target),
+            s.params.own_points_margin,
+        );
+        let problem = GraspProblem {
+            stone,
+            world_from_stone_place: None,
+            machine: machine(&s),
+            keep_out: &[],
+            held: false,
+            stations: &[],
+            params: &s.params,
+        };
+        plan_grasps(&problem, &mut scene)
+    };
+    let (grasps, counts) = plan(&detected(&|_| true)).unwrap();
+    assert!(!grasps.is_empty());
+    assert_eq!(counts.unseen_contact, 0, "{counts:?}");
+    // The machine stands at the origin: the stone's -x side faces it.
+    match plan(&detected(&|n| n.x < -0.5)) {
+        Err(GraspError::NoForceClosure { counts }) => {
+            assert!(counts.unseen_contact > 0, "{counts:?}");
+        }
+        other => panic!("seen from one side only: {other:?}"),
+    }
+}

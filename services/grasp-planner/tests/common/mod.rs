@@ -15,6 +15,7 @@ pub fn to_move(shape: &cairn_sim::stones::StoneShape, world_from_stone: Isometry
         faces: Vec::new(),
         hint_jaw: None,
         from_detection: false,
+        seen: Vec::new(),
         world_from_stone,
     }
 }
