@@ -393,7 +393,7 @@ pub fn survey_picks(site: &SiteConfig, run: bool) -> anyhow::Result<SurveyPicks>
                                 // Whichever stone it holds, off the site: its detection is
                                 // the next picks' obstacle no more (the map keeps its points).
                                 let held = twin.world.stones[i].shape.id.clone();
-                                crate::scanning::set_aside(&mut twin, &held);
+                                crate::pick_place::set_aside(&mut twin, &held);
                                 "held".to_string()
                             }
                             None => "not_held".into(),

@@ -274,6 +274,32 @@ fn resting_at(
     ))
 }
 
+/// Lets go of the held stone (if any) and takes `stone` off the site before it lands: the
+/// benchmark's stand-in for laying it down in a yard.
+pub(crate) fn set_aside(twin: &mut Twin, stone: &str) {
+    let open = GripperCommand {
+        command_id: 0x5ca0_0000 + twin.elapsed_ns(),
+        action: GripperAction::Open,
+        max_force: 0.0,
+        opening: None,
+    };
+    let _ = twin.command(cairn_sim::twin::Command::Gripper(open));
+    // The jaws let go within a few steps; the stone is taken before it falls far.
+    for _ in 0..500 {
+        if held_stone(twin).is_none() {
+            break;
+        }
+        twin.step();
+    }
+    let _ = twin.command(cairn_sim::twin::Command::Scenario(
+        cairn_protocol::messages::SimScenario::LiftStoneAway { stone_id: stone.into() },
+    ));
+    // The jaws open the rest of the way.
+    for _ in 0..200 {
+        twin.step();
+    }
+}
+
 pub(crate) fn keep_out(design: &Design) -> Vec<KeepOutArea> {
     let DesignShape::Wall(spec) = &design.shape else {
         return Vec::new();

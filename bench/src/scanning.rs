@@ -11,7 +11,7 @@ use cairn_geometry::convert::{isometry_from_pose, pose_from_isometry};
 use cairn_protocol::F32x3Blob;
 use cairn_protocol::keys::LidarSide;
 use cairn_protocol::messages::SimScenario;
-use cairn_protocol::messages::{GripperAction, GripperCommand, Plane, StoneDetection, StoneModel};
+use cairn_protocol::messages::{Plane, StoneDetection, StoneModel};
 use cairn_scanning::accumulate::to_joint_state;
 use cairn_scanning::evaluate::{Accuracy, compare};
 use cairn_scanning::motion::to_trajectory;
@@ -23,7 +23,7 @@ use cairn_site_config::SiteConfig;
 use nalgebra::{Point3, Vector3};
 
 use crate::grasp_planner::plan_detection_pick;
-use crate::pick_place::{Inventory, inventory, joints_now, map_now, world_from_model};
+use crate::pick_place::{Inventory, inventory, joints_now, map_now, set_aside, world_from_model};
 use crate::{Report, percentile};
 
 const STONES: usize = 20;
@@ -443,30 +443,6 @@ fn pick(
         Ok(()) => "not_held".into(),
     };
     Ok(Ok((bed, outcome)))
-}
-
-/// Lets go of the held stone (if any) and takes `stone` off the site before it lands: the
-/// benchmark's stand-in for laying it down in a yard.
-pub(crate) fn set_aside(twin: &mut Twin, stone: &str) {
-    let open = GripperCommand {
-        command_id: 0x5ca0_0000 + twin.elapsed_ns(),
-        action: GripperAction::Open,
-        max_force: 0.0,
-        opening: None,
-    };
-    let _ = twin.command(Command::Gripper(open));
-    // The jaws let go within a few steps; the stone is taken before it falls far.
-    for _ in 0..500 {
-        if held_stone(twin).is_none() {
-            break;
-        }
-        twin.step();
-    }
-    let _ = twin.command(Command::Scenario(SimScenario::LiftStoneAway { stone_id: stone.into() }));
-    // The jaws open the rest of the way.
-    for _ in 0..200 {
-        twin.step();
-    }
 }
 
 /// As many stones as the handover figures, picked from the stock in the order they can be.

@@ -105,6 +105,24 @@ fn machine<'a>(s: &'a Setup) -> MachineNow<'a> {
     }
 }
 
+/// The pick of `stone` (to `place`, or to scan with none) by the machine as `machine` puts it,
+/// nothing kept out, no stations known.
+fn pick_of<'a>(
+    s: &'a Setup,
+    stone: &'a cairn_grasp_planner::grasp::StoneToMove,
+    place: Option<Isometry3<f64>>,
+) -> GraspProblem<'a> {
+    GraspProblem {
+        stone,
+        world_from_stone_place: place,
+        machine: machine(s),
+        keep_out: &[],
+        held: false,
+        stations: &[],
+        params: &s.params,
+    }
+}
+
 #[test]
 fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds() {
     let s = setup();
@@ -137,15 +155,7 @@ fn every_boulder_of_the_generators_range_gets_a_grasp_that_the_twins_rule_holds(
     for (shape, target) in shapes.iter().zip(&placed) {
         let stone = to_move(shape, target.world_from_stone);
         let mut scene = Scene::new(&cloud, &placed, Some(target), s.params.own_points_margin);
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: None,
-            machine: machine(&s),
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &s.params,
-        };
+        let problem = pick_of(&s, &stone, None);
         let (grasps, counts) = match plan_grasps(&problem, &mut scene) {
             Ok(found) => found,
             Err(e) => {
@@ -231,15 +241,7 @@ fn a_stone_boxed_in_by_others_is_refused_as_having_no_collision_free_grasp() {
     let cloud = map(&placed, centre, 5.0);
     let mut scene = Scene::new(&cloud, &placed, Some(&target), s.params.own_points_margin);
     let stone = to_move(target_shape, target.world_from_stone);
-    let problem = GraspProblem {
-        stone: &stone,
-        world_from_stone_place: None,
-        machine: machine(&s),
-        keep_out: &[],
-        held: false,
-        stations: &[],
-        params: &s.params,
-    };
+    let problem = pick_of(&s, &stone, None);
     let err = plan_grasps(&problem, &mut scene).unwrap_err();
     assert!(matches!(err, GraspError::NoCollisionFreeGrasp { .. }), "{err}");
     // Alone, the same stone is grasped.
@@ -268,15 +270,7 @@ fn a_stone_too_heavy_for_the_pads_is_refused_as_no_force_closure() {
     let mut stone = to_move(shape, target.world_from_stone);
     // 2 μ F at the jaws' limit carries 112 kN; ten tonnes do not fit within the margin.
     stone.mass = 10_000.0;
-    let problem = GraspProblem {
-        stone: &stone,
-        world_from_stone_place: None,
-        machine: machine(&s),
-        keep_out: &[],
-        held: false,
-        stations: &[],
-        params: &s.params,
-    };
+    let problem = pick_of(&s, &stone, None);
     let err = plan_grasps(&problem, &mut scene).unwrap_err();
     assert!(matches!(err, GraspError::NoForceClosure { .. }), "{err}");
 }
@@ -297,15 +291,7 @@ fn a_grasp_for_a_placement_reaches_both_ends_with_the_same_hold() {
             s.params.own_points_margin,
         );
         let stone = to_move(shape, pick);
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: Some(place),
-            machine: machine(&s),
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &s.params,
-        };
+        let problem = pick_of(&s, &stone, Some(place));
         let Ok((grasps, _)) = plan_grasps(&problem, &mut scene) else {
             continue;
         };
@@ -349,15 +335,7 @@ fn a_stone_its_place_turns_over_is_tipped_beside_where_it_lies_then_regrasped_fo
             s.params.own_points_margin,
         );
         let stone = to_move(shape, pick);
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: Some(place),
-            machine: machine(&s),
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &s.params,
-        };
+        let problem = pick_of(&s, &stone, Some(place));
         match plan_grasps(&problem, &mut scene) {
             Err(GraspError::NeedsFlip { .. }) => needs_flip += 1,
             other => {
@@ -434,15 +412,7 @@ fn a_stone_in_the_jaws_is_placed_with_the_grasp_that_holds_it() {
         cloud.extend(map(&[], [-4.0, 5.0], 3.0));
         // First the pick, as the inventory makes it.
         let stone = to_move(shape, pick);
-        let problem = GraspProblem {
-            stone: &stone,
-            world_from_stone_place: None,
-            machine: machine(&s),
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &s.params,
-        };
+        let problem = pick_of(&s, &stone, None);
         let mut scene = Scene::new(
             &cloud,
             std::slice::from_ref(&target),
@@ -552,15 +522,7 @@ fn a_detection_is_held_only_where_it_was_seen() {
             Some(&target),
             s.params.own_points_margin,
         );
-        let problem = GraspProblem {
-            stone,
-            world_from_stone_place: None,
-            machine: machine(&s),
-            keep_out: &[],
-            held: false,
-            stations: &[],
-            params: &s.params,
-        };
+        let problem = pick_of(&s, stone, None);
         plan_grasps(&problem, &mut scene)
     };
     let (grasps, counts) = plan(&detected(&|_| true)).unwrap();
