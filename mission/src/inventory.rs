@@ -166,12 +166,13 @@ pub struct PlannedPick {
 
 impl PlannedPick {
     /// The walk the pick begins with (its leading walk steps), empty if it picks from here.
-    pub fn walk(&self) -> Vec<MotionStep> {
-        self.steps
+    pub fn walk(&self) -> &[MotionStep] {
+        let walks = self
+            .steps
             .iter()
             .take_while(|s| matches!(s, MotionStep::Walk { .. }))
-            .cloned()
-            .collect()
+            .count();
+        &self.steps[..walks]
     }
 }
 

@@ -1176,7 +1176,7 @@ impl<'a> Sequencer<'a> {
             })?;
             let planned = match plan_pick(self.node, &mut self.link, &stone, detection, &scene).await {
                 Ok(planned) if self.params.look_after_walk && !planned.walk().is_empty() => {
-                    match self.walk_and_look(&stone, detection, planned, &obstacles).await? {
+                    match self.walk_and_look(&stone, detection, planned, &scene).await? {
                         Ok(planned) => planned,
                         Err(stop) => return Ok(Err(stop)),
                     }
@@ -1270,7 +1270,7 @@ impl<'a> Sequencer<'a> {
     }
 
     /// The walk `planned` begins with, then a look from there, then the pick of `stone` planned
-    /// again from the new station with the detection nearest the old one (by id, else within
+    /// again in `scene` from the new station with the detection nearest the old one (by id, else within
     /// `LOOK_SAME_STONE`): the stone is then grasped as seen from where the arm reaches it. Its
     /// inner error is `pick_and_scan`'s (`NoMotion` when the machine refuses the walk, or the
     /// stone is not seen again); the middle, a stop (no map came after the look); the outer, the
@@ -1280,13 +1280,13 @@ impl<'a> Sequencer<'a> {
         stone: &str,
         detection: &StoneDetection,
         planned: PlannedPick,
-        obstacles: &[StoneModel],
+        scene: &Scene<'_>,
     ) -> Result<Result<Result<PlannedPick, InventoryError>, Stopped>, SequencerError> {
         let no_motion = |last: String| InventoryError::NoMotion {
             stone: stone.to_string(),
             last,
         };
-        if let Err(e) = self.link.execute(&planned.walk()).await {
+        if let Err(e) = self.link.execute(planned.walk()).await {
             return Ok(Ok(if e.code() == "path_blocked" {
                 Err(no_motion(e.to_string()))
             } else {
@@ -1331,18 +1331,14 @@ impl<'a> Sequencer<'a> {
                 "not seen again within {LOOK_SAME_STONE} m of where it was after the walk"
             )))));
         };
-        let site = self.node.site().clone();
+        // The scene as before the walk, but for the new map, chassis and station.
         let stations = self.stations.clone();
-        let keep_out = self.keep_out();
         let map = looked.map.body;
         let scene = Scene {
             map: &map,
-            obstacles,
             world_from_chassis: chassis,
             stations: &stations,
-            keep_out: &keep_out,
-            density: site.inventory.density(),
-            density_std_dev: site.inventory.density_std_dev(),
+            ..*scene
         };
         Ok(Ok(plan_pick(self.node, &mut self.link, stone, again, &scene).await))
     }
