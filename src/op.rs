@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use cairn_fabric::probe;
-use cairn_mission::operator::{ACK_CODE, ack_subject};
+use cairn_mission::operator::{ACK_CODE, REFUSED_CODE, ack_subject};
 use cairn_protocol::messages::{Alert, OperatorAction, OperatorCommand};
 use cairn_protocol::{Id, SiteKeys, Stamped, decode, encode};
 use cairn_site_config::SiteConfig;
@@ -174,13 +174,15 @@ pub async fn run(
         // The mission acknowledges what it took: a token left by a mission just killed
         // passes the liveliness check above, but takes nothing.
         let subject = ack_subject(stamp_ns);
-        let acknowledged = first_alert(&alerts, timeout, |a| {
-            a.code == ACK_CODE && a.subject.as_deref() == Some(subject.as_str())
+        let answer = first_alert(&alerts, timeout, |a| {
+            (a.code == ACK_CODE || a.code == REFUSED_CODE) && a.subject.as_deref() == Some(subject.as_str())
         })
-        .await
-        .is_some();
+        .await;
         session.close().await.ok();
-        if !acknowledged {
+        if let Some(refused) = answer.as_ref().filter(|a| a.code == REFUSED_CODE) {
+            bail!("the mission did not take it: {}", refused.message);
+        }
+        if answer.is_none() {
             bail!(
                 "{:?} was sent, but no mission acknowledged it within {} ms: it may not have been taken (`cairn status` says whether a mission is up)",
                 command.action,

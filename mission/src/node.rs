@@ -55,7 +55,10 @@ pub async fn serve(node: Node, design: Design) -> anyhow::Result<ShutdownReason>
                 }
             }
         }
-        Err(by) => sequencer.idle(format!("aborted by {by} before it started")).await,
+        Err(by) => {
+            console.close(format!("the mission was aborted by {by} before it started"));
+            sequencer.idle(format!("aborted by {by} before it started")).await
+        }
     }
     let reason = shutdown.await;
     node.close().await;

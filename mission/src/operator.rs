@@ -33,6 +33,9 @@ pub struct Desk {
     pub log: VecDeque<OperatorCommand>,
     /// Commands dropped from a full log.
     pub log_dropped: u64,
+    /// Set once the mission has stopped, saying how: a command after that is refused (there is
+    /// nothing left to pause or abort), not acknowledged as taken.
+    pub closed: Option<String>,
 }
 
 impl Desk {
@@ -73,6 +76,20 @@ pub fn ack_subject(stamp_ns: u64) -> String {
     format!("operator command {stamp_ns}")
 }
 
+/// The alert code of a command's refusal on `mission/alert`, its subject as the
+/// acknowledgement's: the mission has stopped and takes no more commands.
+pub const REFUSED_CODE: &str = "operator_command_refused";
+
+/// The refusal of `command`, sent at `stamp_ns`, by a mission that `why` (has stopped).
+fn refusal(stamp_ns: u64, command: &OperatorCommand, why: &str) -> Alert {
+    Alert {
+        severity: Severity::Warning,
+        code: REFUSED_CODE.to_string(),
+        message: format!("{:?} by {}: not taken, {why}", command.action, by(command)),
+        subject: Some(ack_subject(stamp_ns)),
+    }
+}
+
 /// The acknowledgement of `command`, sent at `stamp_ns`.
 fn acknowledgement(stamp_ns: u64, command: &OperatorCommand) -> Alert {
     Alert {
@@ -104,7 +121,7 @@ impl Console {
     /// Subscribes to `operator/command`; a malformed command is counted and dropped by the node.
     /// Each command taken is acknowledged on `mission/alert` (`operator_command`, its subject
     /// `operator command <stamp_ns>`), so that `cairn op` knows a mission, not a stale token,
-    /// took it.
+    /// took it; once `close`d, each is refused there instead (`operator_command_refused`).
     pub async fn subscribe(node: &Node) -> Result<Console, NodeError> {
         let console = Console::detached();
         let tx = console.tx.clone();
@@ -119,8 +136,15 @@ impl Console {
         });
         node.subscribe::<OperatorCommand, _>(&node.keys().operator_command(), move |command| {
             tracing::info!(action = ?command.body.action, "operator: {}", by(&command.body));
-            let ack = acknowledgement(command.stamp_ns, &command.body);
-            tx.send_modify(|desk| desk.take(command.body));
+            let closed = tx.borrow().closed.clone();
+            let ack = match closed {
+                Some(why) => refusal(command.stamp_ns, &command.body, &why),
+                None => {
+                    let ack = acknowledgement(command.stamp_ns, &command.body);
+                    tx.send_modify(|desk| desk.take(command.body));
+                    ack
+                }
+            };
             // A full queue loses the acknowledgement, not the command.
             let _ = ack_tx.try_send(ack);
         })
@@ -138,6 +162,12 @@ impl Console {
     /// Takes `command` as if it had come over the network.
     pub fn take(&self, command: OperatorCommand) {
         self.tx.send_modify(|desk| desk.take(command));
+    }
+
+    /// Takes no more commands: the mission has stopped (`why` says how, for the refusals).
+    pub fn close(&self, why: impl Into<String>) {
+        let why = why.into();
+        self.tx.send_modify(|desk| desk.closed = Some(why));
     }
 
     /// The desk now.

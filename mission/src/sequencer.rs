@@ -631,6 +631,11 @@ impl<'a> Sequencer<'a> {
                 Ok(stopped) | Err(stopped) => break stopped,
             }
         };
+        // Nothing acts on a command from here on: `cairn op` hears so instead of "taken".
+        console.close(format!(
+            "the mission has stopped ({}: {})",
+            stopped.code, stopped.message
+        ));
         self.journal_operator()?;
         self.event("stopped", None, &format!("{}: {}", stopped.code, stopped.message))?;
         let step = match stopped.code.as_str() {

@@ -818,7 +818,7 @@ async fn mission_state_where(
 /// mapping, scanning and the grasp planner as processes): a pause holds the mission and the machine
 /// stands (and `cairn status` says paused); a resume lets it go on to the stock; an abort while
 /// it works a stone ends the mission at once with `aborted`, the machine halted within its
-/// watchdog; the journal records each command.
+/// watchdog; the journal records each command; after the stop, a command finds no mission.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
     let _site = crate::harness::whole_site().await?;
@@ -919,6 +919,13 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
     );
     // Nothing streams after the abort: the machine halts within its watchdog (2 s) and stands.
     stands_still(&site, &session, 2.0, Duration::from_secs(60)).await?;
+    // Its run over, the sequencer is no longer up: `cairn op` says so and sends nothing.
+    let after = site.cairn(&["op", "pause", "--reason", "after the stop"]).await;
+    let refused = after.err().map(|e| format!("{e:#}")).unwrap_or_default();
+    assert!(
+        refused.contains("no mission is up"),
+        "a command after the stop: {refused:?}"
+    );
     let journal = Journal::open(&site.path("journal.sqlite"))?;
     let events = journal.events(0, 10_000)?;
     let operator: Vec<&str> = events
@@ -949,9 +956,9 @@ async fn the_operator_pauses_resumes_and_aborts_the_mission() -> Result<()> {
 /// for `cairn op start`; started, it builds; killed with SIGKILL at random moments and started
 /// again each time, it resumes from its journal, reconciling what it was doing with what
 /// perception says, and stops saying why (or, holding a stone it can neither rescan nor put
-/// down, stops `stone_in_jaws` with the stone held). Nothing is placed twice, every placement
-/// the journal holds rests where it says (the truth, within 10 cm), and no stone stands on the
-/// wall's footprint that the journal does not hold.
+/// down, stops `stone_in_jaws` with the stone held), refusing commands from then on. Nothing
+/// is placed twice, every placement the journal holds rests where it says (the truth, within
+/// 10 cm), and no stone stands on the wall's footprint that the journal does not hold.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Result<()> {
     let _site = crate::harness::whole_site().await?;
@@ -1063,6 +1070,14 @@ async fn the_mission_killed_at_random_moments_resumes_from_its_journal() -> Resu
     eprintln!(
         "seed {seed}: {killed} kills; stopped: {} ({:?})",
         last.message, last.step
+    );
+    // Stopped, the service stays up saying how, and takes no more commands: `cairn op` hears
+    // a command refused, not acknowledged as taken.
+    let after = site.cairn(&["op", "pause", "--reason", "after the stop"]).await;
+    let refused = after.err().map(|e| format!("{e:#}")).unwrap_or_default();
+    assert!(
+        refused.contains("not taken, the mission has stopped"),
+        "a command after the stop: {refused:?}"
     );
 
     let journal = Journal::open(&site.config.mission_journal())?;

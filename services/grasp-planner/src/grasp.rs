@@ -134,7 +134,10 @@ pub enum GraspError {
     Unreachable { counts: Box<GraspCounts> },
     #[error("no grasp is free of collisions ({counts:?})")]
     NoCollisionFreeGrasp { counts: Box<GraspCounts> },
-    #[error("no grasp holds the stone with force closure ({counts:?})")]
+    #[error(
+        "no grasp holds the stone with force closure: {} ({counts:?})",
+        why_no_closure(counts)
+    )]
     NoForceClosure { counts: Box<GraspCounts> },
     #[error(
         "grasps hold the stone at the pick but none fits at the place: put it down on another face and regrasp ({counts:?})"
@@ -142,6 +145,29 @@ pub enum GraspError {
     NeedsFlip { counts: Box<GraspCounts> },
     #[error("no flip: {detail}")]
     NoFlip { detail: String },
+}
+
+/// What refused the hypotheses that reached no hold, in words: a detection seen from one side
+/// has most of them refused for bearing on the side no LiDAR saw, which "no force closure"
+/// alone does not say.
+fn why_no_closure(c: &GraspCounts) -> String {
+    let parts = [
+        (c.no_contact, "met no surface to bear on"),
+        (c.beyond_stroke, "were wider than the jaws open"),
+        (c.no_closure, "had contacts without closure"),
+        (c.unseen_contact, "would bear where the stone was not seen"),
+        (c.too_heavy, "would slip under the planned motion's loads"),
+    ];
+    let said: Vec<String> = parts
+        .iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, what)| format!("{n} {what}"))
+        .collect();
+    if said.is_empty() {
+        format!("of {} hypotheses none held", c.hypotheses)
+    } else {
+        format!("of {} hypotheses, {}", c.hypotheses, said.join(", "))
+    }
 }
 
 /// The contacts of two jaw plates closing along `jaw` on a stone, tool point near `centre` with

@@ -530,8 +530,10 @@ fn a_detection_is_held_only_where_it_was_seen() {
     assert_eq!(counts.unseen_contact, 0, "{counts:?}");
     // The machine stands at the origin: the stone's -x side faces it.
     match plan(&detected(&|n| n.x < -0.5)) {
-        Err(GraspError::NoForceClosure { counts }) => {
+        Err(ref e @ GraspError::NoForceClosure { ref counts }) => {
             assert!(counts.unseen_contact > 0, "{counts:?}");
+            // The refusal says why in words, not only in the counts.
+            assert!(e.to_string().contains("would bear where the stone was not seen"), "{e}");
         }
         other => panic!("seen from one side only: {other:?}"),
     }
