@@ -120,6 +120,32 @@ impl PointGrid {
             }
         });
     }
+
+    /// The points inside the axis-aligned box from `lo` to `hi` (bounds included), in `out`
+    /// (cleared first). Only the cells the box overlaps are looked up: for a long thin box
+    /// (a jaw plate, a stick) far fewer than a sphere round it spans.
+    pub fn within_box(&self, lo: &Point3<f64>, hi: &Point3<f64>, out: &mut Vec<usize>) {
+        out.clear();
+        // NaN bounds fail every comparison: such a box holds nothing.
+        let inside =
+            |p: &Point3<f64>| p.x >= lo.x && p.y >= lo.y && p.z >= lo.z && p.x <= hi.x && p.y <= hi.y && p.z <= hi.z;
+        let ([x0, y0, z0], [x1, y1, z1]) = (voxel_key(lo, self.cell), voxel_key(hi, self.cell));
+        let span = |a: i32, b: i32| (i64::from(b) - i64::from(a) + 1).max(0);
+        // A box over more cells than hold points (a huge or infinite one): every point, once.
+        if span(x0, x1).saturating_mul(span(y0, y1)).saturating_mul(span(z0, z1)) > self.cells.len() as i64 {
+            out.extend((0..self.points.len()).filter(|&i| inside(&self.points[i])));
+            return;
+        }
+        for x in x0..=x1 {
+            for y in y0..=y1 {
+                for z in z0..=z1 {
+                    if let Some(bucket) = self.cells.get(&[x, y, z]) {
+                        out.extend(bucket.iter().map(|&i| i as usize).filter(|&i| inside(&self.points[i])));
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// One point per occupied voxel (the centroid of its points), in first-seen voxel order.
@@ -220,6 +246,36 @@ mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn within_box_matches_brute_force_and_survives_huge_and_nan_boxes() {
+        let points = lattice(30, 0.07);
+        let grid = PointGrid::new(points.clone(), 0.1);
+        let mut out = Vec::new();
+        let brute = |lo: &Point3<f64>, hi: &Point3<f64>| -> Vec<usize> {
+            (0..points.len())
+                .filter(|&i| {
+                    let p = &points[i];
+                    (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k])
+                })
+                .collect()
+        };
+        for (lo, hi) in [
+            (Point3::new(0.3, 0.2, -0.1), Point3::new(0.9, 0.45, 0.02)),
+            (Point3::new(-1.0, -1.0, -1.0), Point3::new(0.05, 3.0, 1.0)),
+            (Point3::new(0.5, 0.5, 0.5), Point3::new(0.4, 0.6, 0.6)),
+            (
+                Point3::new(f64::NEG_INFINITY, 0.5, -1.0),
+                Point3::new(f64::INFINITY, 0.8, 1.0),
+            ),
+        ] {
+            grid.within_box(&lo, &hi, &mut out);
+            out.sort_unstable();
+            assert_eq!(out, brute(&lo, &hi), "{lo:?}..{hi:?}");
+        }
+        grid.within_box(&Point3::new(f64::NAN, 0.0, 0.0), &Point3::new(1.0, 1.0, 1.0), &mut out);
+        assert!(out.is_empty());
     }
 
     #[test]

@@ -44,7 +44,7 @@ impl std::fmt::Display for Obstacle {
 struct SceneStone {
     id: String,
     world_from_stone: Isometry3<f64>,
-    hull: ConvexPolyhedron,
+    hull: Hull,
     /// Bounding sphere in the world: centre and radius.
     centre: Point3<f64>,
     radius: f64,
@@ -89,27 +89,36 @@ fn to_vec3(p: &Point3<f64>) -> Vec3 {
     Vec3::new(p.x as f32, p.y as f32, p.z as f32)
 }
 
+/// The ground `GROUND_CELL` cell `(cx, cy)` stands on: the lowest return within
+/// `STANDING_REACH` cells of it.
+fn ground_near(lowest: &HashMap<(i64, i64), f64>, (cx, cy): (i64, i64)) -> f64 {
+    let mut low = f64::INFINITY;
+    for dx in -STANDING_REACH..=STANDING_REACH {
+        for dy in -STANDING_REACH..=STANDING_REACH {
+            if let Some(z) = lowest.get(&(cx + dx, cy + dy)) {
+                low = low.min(*z);
+            }
+        }
+    }
+    low
+}
+
+/// The ground cell of `p`.
+fn ground_cell(p: &Point3<f64>) -> (i64, i64) {
+    ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64)
+}
+
 /// The `GROUND_CELL` cells where a map point stands `STANDS_PROUD` above the lowest return
 /// within `STANDING_REACH` cells, each as a circle through the cell's corners.
 fn standing_cells(
     points: &[Point3<f64>],
     lowest: &HashMap<(i64, i64), f64>,
 ) -> Vec<cairn_geometry::machine_limits::GroundObstacle> {
-    let ground_near = |(cx, cy): (i64, i64)| {
-        let mut low = f64::INFINITY;
-        for dx in -STANDING_REACH..=STANDING_REACH {
-            for dy in -STANDING_REACH..=STANDING_REACH {
-                if let Some(z) = lowest.get(&(cx + dx, cy + dy)) {
-                    low = low.min(*z);
-                }
-            }
-        }
-        low
-    };
+    let ground_near = |cell: (i64, i64)| ground_near(lowest, cell);
     // The highest point per cell, then one comparison per cell.
     let mut highest: HashMap<(i64, i64), f64> = HashMap::new();
     for p in points {
-        let key = ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64);
+        let key = ground_cell(p);
         let high = highest.entry(key).or_insert(p.z);
         *high = high.max(p.z);
     }
@@ -135,16 +144,79 @@ fn standing_cells(
 
 /// Whether world point `p` lies within `margin` of `hull`, the hull's frame at
 /// `stone_from_world` (inside counts as within).
-fn within_hull(hull: &ConvexPolyhedron, stone_from_world: &Isometry3<f64>, p: &Point3<f64>, margin: f64) -> bool {
-    let local = stone_from_world * p;
+fn within_hull(hull: &Hull, stone_from_world: &Isometry3<f64>, p: &Point3<f64>, margin: f64) -> bool {
+    let local = to_vec3(&(stone_from_world * p));
+    let margin = margin as f32;
+    // The facets' planes first: a point is at least as far from the hull as it is beyond any of
+    // them, and inside when beyond none. Only a point in the shell between needs the exact
+    // distance (GJK, whose support queries scan every vertex: most of a scene's build went
+    // there).
+    let mut beyond = f32::MIN;
+    for (normal, offset) in &hull.planes {
+        let d = normal.dot(local) - offset;
+        if d > margin {
+            return false;
+        }
+        beyond = beyond.max(d);
+    }
+    // Within every facet (by the facets' own tolerance, for the points that lie on the hull, as
+    // a stone's map points do, when the margin is well above it): inside.
+    if hull.complete && (beyond <= 0.0 || (beyond <= FACET_TOLERANCE && margin >= 10.0 * FACET_TOLERANCE)) {
+        return true;
+    }
     let identity = parry3d::math::Pose::IDENTITY;
-    query::PointQuery::distance_to_point(hull, &identity, to_vec3(&local), true) <= margin as f32
+    query::PointQuery::distance_to_point(&hull.shape, &identity, local, true) <= margin
+}
+
+/// A stone's convex hull in its own frame, with its facets' planes.
+pub struct Hull {
+    pub shape: ConvexPolyhedron,
+    /// The outward unit normal and offset (inside: normal · p ≤ offset) of each facet that
+    /// bounds the hull: a point beyond one by more than a margin is further than that from it.
+    planes: Vec<(Vec3, f32)>,
+    /// Whether every facet bounds the hull, so that a point within them all is inside. Parry
+    /// built one generated boulder's hull with a facet turned the wrong way: for such a hull
+    /// only GJK says a point is inside.
+    complete: bool,
+}
+
+impl std::ops::Deref for Hull {
+    type Target = ConvexPolyhedron;
+    fn deref(&self) -> &ConvexPolyhedron {
+        &self.shape
+    }
+}
+
+/// How far a hull's point may lie beyond a facet's plane for the facet to bound it, m.
+const FACET_TOLERANCE: f32 = 1e-4;
+
+impl Hull {
+    fn new(shape: ConvexPolyhedron) -> Hull {
+        let (points, corners) = (shape.points(), shape.vertices_adj_to_face());
+        let mut planes = Vec::with_capacity(shape.faces().len());
+        let mut complete = true;
+        for face in shape.faces() {
+            let corner = corners
+                .get(face.first_vertex_or_edge as usize)
+                .and_then(|&v| points.get(v as usize));
+            let farthest = points.iter().map(|p| face.normal.dot(*p)).fold(f32::MIN, f32::max);
+            match corner.map(|c| face.normal.dot(*c)) {
+                Some(offset) if farthest - offset <= FACET_TOLERANCE => planes.push((face.normal, offset)),
+                _ => complete = false,
+            }
+        }
+        Hull {
+            shape,
+            planes,
+            complete,
+        }
+    }
 }
 
 /// A mesh's convex hull in its own frame; `None` for a degenerate mesh.
-pub fn hull_of(mesh: &Mesh) -> Option<ConvexPolyhedron> {
+pub fn hull_of(mesh: &Mesh) -> Option<Hull> {
     let points: Vec<Vec3> = mesh.vertices.iter().map(to_vec3).collect();
-    ConvexPolyhedron::from_convex_hull(&points)
+    ConvexPolyhedron::from_convex_hull(&points).map(Hull::new)
 }
 
 impl Scene {
@@ -156,16 +228,26 @@ impl Scene {
         moved: Option<&LocalizedStone>,
         own_margin: f64,
     ) -> Self {
-        let moved_hull = moved.and_then(|m| hull_of(&m.mesh).map(|h| (h, m.world_from_stone.inverse())));
+        let moved_hull = moved.and_then(|m| {
+            hull_of(&m.mesh).map(|h| {
+                (
+                    h,
+                    m.world_from_stone.inverse(),
+                    m.world_from_stone * Point3::origin(),
+                    m.mesh.radius(),
+                )
+            })
+        });
         let mut ground: HashMap<(i64, i64), f64> = HashMap::new();
         let mut kept = Vec::with_capacity(map.len());
         for p in map {
-            let key = ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64);
-            let low = ground.entry(key).or_insert(p.z);
+            let low = ground.entry(ground_cell(p)).or_insert(p.z);
             *low = low.min(p.z);
             let own = moved_hull
                 .as_ref()
-                .is_some_and(|(hull, stone_from_world)| within_hull(hull, stone_from_world, p, own_margin));
+                .is_some_and(|(hull, stone_from_world, centre, radius)| {
+                    (p - centre).norm() <= radius + own_margin && within_hull(hull, stone_from_world, p, own_margin)
+                });
             if !own {
                 kept.push(*p);
             }
@@ -187,8 +269,15 @@ impl Scene {
         // What stands in the map and is not a localized stone: those are walked round by
         // their own hulls' circles, which fit them closer than map cells do.
         let stones_from_world: Vec<Isometry3<f64>> = stones.iter().map(|s| s.world_from_stone.inverse()).collect();
+        // Only a point proud of the ground can make its cell an obstacle: the hull tests (the
+        // dear part of a scene) are for those alone.
+        let mut under: HashMap<(i64, i64), f64> = HashMap::new();
         let unknown: Vec<Point3<f64>> = kept
             .iter()
+            .filter(|p| {
+                let cell = ground_cell(p);
+                p.z - *under.entry(cell).or_insert_with(|| ground_near(&ground, cell)) > STANDS_PROUD
+            })
             .filter(|p| {
                 !stones.iter().zip(&stones_from_world).any(|(s, stone_from_world)| {
                     (*p - s.centre).norm() <= s.radius + own_margin
@@ -246,8 +335,11 @@ impl Scene {
         self.queries += 1;
         let grown = half.add_scalar(clearance);
         let centre = Point3::from(world_from_box.translation.vector);
+        // The box's own bounds, axis-aligned: a jaw plate's or the stick's are far smaller
+        // than a sphere round it (the cells looked up were most of the planning time).
+        let reach = world_from_box.rotation.to_rotation_matrix().matrix().abs() * grown;
         let mut near = Vec::new();
-        self.map.within(&centre, grown.norm(), &mut near);
+        self.map.within_box(&(centre - reach), &(centre + reach), &mut near);
         near.sort_unstable();
         let box_from_world = world_from_box.inverse();
         let mut hit = near
@@ -338,9 +430,14 @@ impl Scene {
             .filter(move |s| !ignore.contains(&s.id.as_str()))
             .filter(move |s| (s.centre - centre).norm() <= s.radius + reach)
             .filter(move |s| {
-                query::intersection_test(&box_pose, &cuboid, &parry_from_isometry(&s.world_from_stone), &s.hull)
-                    .map(|i| i.intersecting)
-                    .unwrap_or(true)
+                query::intersection_test(
+                    &box_pose,
+                    &cuboid,
+                    &parry_from_isometry(&s.world_from_stone),
+                    &s.hull.shape,
+                )
+                .map(|i| i.intersecting)
+                .unwrap_or(true)
             })
     }
 
@@ -348,7 +445,7 @@ impl Scene {
     /// `radius`) comes within `clearance` of.
     pub fn hull_hits(
         &mut self,
-        hull: &ConvexPolyhedron,
+        hull: &Hull,
         radius: f64,
         world_from_stone: &Isometry3<f64>,
         clearance: f64,
@@ -374,9 +471,14 @@ impl Scene {
                     .filter(|s| !ignore.contains(&s.id.as_str()))
                     .filter(|s| (s.centre - centre).norm() <= s.radius + radius + clearance)
                     .find(|s| {
-                        query::distance(&pose, hull, &parry_from_isometry(&s.world_from_stone), &s.hull)
-                            .map(|d| d.distance <= clearance as f32)
-                            .unwrap_or(true)
+                        query::distance(
+                            &pose,
+                            &hull.shape,
+                            &parry_from_isometry(&s.world_from_stone),
+                            &s.hull.shape,
+                        )
+                        .map(|d| d.distance <= clearance as f32)
+                        .unwrap_or(true)
                     })
                     .map(|s| Obstacle::Stone(s.id.clone()))
             });
@@ -403,6 +505,61 @@ impl Scene {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The face planes' shortcut gives the exact test's answer: points in, on, near and far
+    /// from the hulls of generated boulders, at margins from none to 10 cm, under a pose.
+    #[test]
+    fn the_hull_test_agrees_with_the_exact_distance() {
+        use rand::{Rng, SeedableRng};
+        let boulders = cairn_sim::stones::generate(
+            cairn_site_config::StonePreset::Boulders,
+            6,
+            3,
+            cairn_sim::stones::Rock {
+                density: 2700.0,
+                density_std_dev: 0.0,
+            },
+        )
+        .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let world_from_stone = Isometry3::new(Vector3::new(3.0, -1.0, 0.4), Vector3::new(0.3, -0.2, 1.1));
+        let stone_from_world = world_from_stone.inverse();
+        let (mut inside, mut outside) = (0, 0);
+        for boulder in &boulders {
+            let hull = hull_of(&boulder.mesh).unwrap();
+            let radius = boulder.mesh.radius();
+            for _ in 0..2000 {
+                let local = Point3::new(
+                    rng.random_range(-1.2..1.2) * radius,
+                    rng.random_range(-1.2..1.2) * radius,
+                    rng.random_range(-1.2..1.2) * radius,
+                );
+                let margin = rng.random_range(0.0..0.1);
+                let exact = query::PointQuery::distance_to_point(
+                    &hull.shape,
+                    &parry3d::math::Pose::IDENTITY,
+                    to_vec3(&local),
+                    true,
+                ) as f64;
+                // Ties within float error either way.
+                if (exact - margin).abs() < 1e-4 {
+                    continue;
+                }
+                let world = world_from_stone * local;
+                assert_eq!(
+                    within_hull(&hull, &stone_from_world, &world, margin),
+                    exact <= margin,
+                    "{local:?} at {exact} m, margin {margin}"
+                );
+                if exact <= margin { inside += 1 } else { outside += 1 }
+            }
+        }
+        assert!(inside > 1000 && outside > 1000, "{inside} in, {outside} out");
+        // The shortcut inside is taken on most: not on a hull whose facets do not all bound it.
+        let complete = boulders.iter().filter(|b| hull_of(&b.mesh).unwrap().complete).count();
+        eprintln!("{complete} of {} hulls bounded by all their facets", boulders.len());
+        assert!(complete * 2 > boulders.len(), "{complete} of {}", boulders.len());
+    }
 
     #[test]
     fn what_stands_on_the_mapped_ground_is_in_the_way_of_a_walk() {

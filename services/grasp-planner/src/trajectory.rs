@@ -15,10 +15,9 @@ use cairn_geometry::machine_limits::{self, ARM, TrajectoryProblem};
 use cairn_site_config::LimitsConfig;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use nalgebra::{Isometry3, Translation3, Vector3};
-use parry3d::shape::ConvexPolyhedron;
 
 use crate::grasp::{gripper_boxes, gripper_hits, stones_touched};
-use crate::scene::Scene;
+use crate::scene::{Hull, Scene};
 use crate::station::Station;
 
 /// A stone this close to the jaws (beyond the clearance), m, is risen out of before a pick,
@@ -98,7 +97,7 @@ pub fn knots(segment: &Segment, knot_step: f64) -> Vec<(f64, Vec<f64>)> {
 
 /// A held stone, as part of the arm.
 pub struct Held<'a> {
-    pub hull: &'a ConvexPolyhedron,
+    pub hull: &'a Hull,
     pub radius: f64,
     pub gripper_from_stone: Isometry3<f64>,
     pub id: &'a str,
@@ -336,7 +335,7 @@ pub enum MotionError {
 /// The stone in the hand for the motion's checks.
 pub struct MotionStone<'a> {
     pub id: &'a str,
-    pub hull: &'a ConvexPolyhedron,
+    pub hull: &'a Hull,
     pub radius: f64,
     pub mass: f64,
     /// 1-σ of `mass`, kg.
@@ -1090,7 +1089,7 @@ mod tests {
     use nalgebra::Point3;
 
     /// A 100 kg stone of `hull` (radius `radius`) held at `gripper_from_stone`.
-    fn held<'a>(hull: &'a ConvexPolyhedron, radius: f64, gripper_from_stone: Isometry3<f64>) -> Held<'a> {
+    fn held<'a>(hull: &'a Hull, radius: f64, gripper_from_stone: Isometry3<f64>) -> Held<'a> {
         Held {
             hull,
             radius,

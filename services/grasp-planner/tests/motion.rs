@@ -11,7 +11,7 @@ use cairn_geometry::MachineModel;
 use cairn_geometry::kinematics::Joints;
 use cairn_geometry::machine_limits::ARM;
 use cairn_grasp_planner::grasp::{GraspProblem, MachineNow, StoneToMove, plan_grasps};
-use cairn_grasp_planner::scene::{LocalizedStone, Scene, hull_of};
+use cairn_grasp_planner::scene::{Hull, LocalizedStone, Scene, hull_of};
 use cairn_grasp_planner::trajectory::{MotionStone, Phase, Step, knots, plan_motion};
 use cairn_protocol::messages::{JointTrajectory, TrajectoryPoint};
 use cairn_sim::machine::Controller;
@@ -20,7 +20,6 @@ use cairn_sim::world::SimWorld;
 use cairn_site_config::grasp_planner::GraspPlannerParams;
 use cairn_site_config::{SiteConfig, StonePreset};
 use nalgebra::{Isometry3, Point3};
-use parry3d::shape::ConvexPolyhedron;
 
 /// The arm's pose at the start of each motion: the jaws out ahead, off the ground.
 const START: Joints = Joints {
@@ -50,7 +49,7 @@ fn ground_and(shape: &cairn_sim::stones::StoneShape, world_from_stone: &Isometry
 }
 
 /// The stone to move as the motion planner sees it, its hull `hull`.
-fn motion_stone<'a>(stone: &'a StoneToMove, hull: &'a ConvexPolyhedron) -> MotionStone<'a> {
+fn motion_stone<'a>(stone: &'a StoneToMove, hull: &'a Hull) -> MotionStone<'a> {
     MotionStone {
         id: &stone.id,
         hull,
