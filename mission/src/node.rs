@@ -56,8 +56,9 @@ pub async fn serve(node: Node, design: Design) -> anyhow::Result<ShutdownReason>
             }
         }
         Err(by) => {
-            console.close(format!("the mission was aborted by {by} before it started"));
-            sequencer.idle(format!("aborted by {by} before it started")).await
+            let aborted = format!("aborted by {by} before it started");
+            console.close(format!("the mission was {aborted}"));
+            sequencer.idle(aborted).await
         }
     }
     let reason = shutdown.await;

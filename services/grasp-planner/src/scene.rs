@@ -44,10 +44,30 @@ impl std::fmt::Display for Obstacle {
 struct SceneStone {
     id: String,
     world_from_stone: Isometry3<f64>,
+    stone_from_world: Isometry3<f64>,
     hull: Hull,
     /// Bounding sphere in the world: centre and radius.
     centre: Point3<f64>,
     radius: f64,
+}
+
+impl SceneStone {
+    /// `None` for a stone whose mesh has no hull.
+    fn new(stone: &LocalizedStone) -> Option<SceneStone> {
+        Some(SceneStone {
+            id: stone.id.clone(),
+            world_from_stone: stone.world_from_stone,
+            stone_from_world: stone.world_from_stone.inverse(),
+            hull: hull_of(&stone.mesh)?,
+            centre: stone.world_from_stone * Point3::origin(),
+            radius: stone.mesh.radius(),
+        })
+    }
+
+    /// Whether world point `p` lies within `margin` of the stone's hull: a map return of it.
+    fn holds(&self, p: &Point3<f64>, margin: f64) -> bool {
+        (p - self.centre).norm() <= self.radius + margin && within_hull(&self.hull, &self.stone_from_world, p, margin)
+    }
 }
 
 /// The obstacles of one request, indexed for the gripper's queries.
@@ -103,32 +123,16 @@ fn ground_near(lowest: &HashMap<(i64, i64), f64>, (cx, cy): (i64, i64)) -> f64 {
     low
 }
 
-/// The ground cell of `p`.
-fn ground_cell(p: &Point3<f64>) -> (i64, i64) {
-    ((p.x / GROUND_CELL).floor() as i64, (p.y / GROUND_CELL).floor() as i64)
+/// The ground cell of (x, y).
+fn ground_cell(x: f64, y: f64) -> (i64, i64) {
+    ((x / GROUND_CELL).floor() as i64, (y / GROUND_CELL).floor() as i64)
 }
 
-/// The `GROUND_CELL` cells where a map point stands `STANDS_PROUD` above the lowest return
-/// within `STANDING_REACH` cells, each as a circle through the cell's corners.
-fn standing_cells(
-    points: &[Point3<f64>],
-    lowest: &HashMap<(i64, i64), f64>,
-) -> Vec<cairn_geometry::machine_limits::GroundObstacle> {
-    let ground_near = |cell: (i64, i64)| ground_near(lowest, cell);
-    // The highest point per cell, then one comparison per cell.
-    let mut highest: HashMap<(i64, i64), f64> = HashMap::new();
-    for p in points {
-        let key = ground_cell(p);
-        let high = highest.entry(key).or_insert(p.z);
-        *high = high.max(p.z);
-    }
-    let mut cells: Vec<(i64, i64)> = highest
-        .into_iter()
-        .filter(|(key, z)| z - ground_near(*key) > STANDS_PROUD)
-        .map(|(key, _)| key)
-        .collect();
+/// The `GROUND_CELL` cells of `proud` (map points `STANDS_PROUD` above the ground near them,
+/// `ground_near`), each as a circle through the cell's corners.
+fn standing_cells(proud: &[Point3<f64>]) -> Vec<cairn_geometry::machine_limits::GroundObstacle> {
     // In order: the same scene gives the same obstacles, whatever the hash.
-    cells.sort_unstable();
+    let cells: std::collections::BTreeSet<(i64, i64)> = proud.iter().map(|p| ground_cell(p.x, p.y)).collect();
     cells
         .into_iter()
         .map(|(cx, cy)| {
@@ -228,65 +232,36 @@ impl Scene {
         moved: Option<&LocalizedStone>,
         own_margin: f64,
     ) -> Self {
-        let moved_hull = moved.and_then(|m| {
-            hull_of(&m.mesh).map(|h| {
-                (
-                    h,
-                    m.world_from_stone.inverse(),
-                    m.world_from_stone * Point3::origin(),
-                    m.mesh.radius(),
-                )
-            })
-        });
+        let moved_stone = moved.and_then(SceneStone::new);
         let mut ground: HashMap<(i64, i64), f64> = HashMap::new();
         let mut kept = Vec::with_capacity(map.len());
         for p in map {
-            let low = ground.entry(ground_cell(p)).or_insert(p.z);
+            let low = ground.entry(ground_cell(p.x, p.y)).or_insert(p.z);
             *low = low.min(p.z);
-            let own = moved_hull
-                .as_ref()
-                .is_some_and(|(hull, stone_from_world, centre, radius)| {
-                    (p - centre).norm() <= radius + own_margin && within_hull(hull, stone_from_world, p, own_margin)
-                });
-            if !own {
+            if !moved_stone.as_ref().is_some_and(|m| m.holds(p, own_margin)) {
                 kept.push(*p);
             }
         }
         let stones: Vec<SceneStone> = stones
             .iter()
             .filter(|s| moved.is_none_or(|m| m.id != s.id))
-            .filter_map(|s| {
-                let hull = hull_of(&s.mesh)?;
-                Some(SceneStone {
-                    id: s.id.clone(),
-                    world_from_stone: s.world_from_stone,
-                    hull,
-                    centre: s.world_from_stone * Point3::origin(),
-                    radius: s.mesh.radius(),
-                })
-            })
+            .filter_map(SceneStone::new)
             .collect();
         // What stands in the map and is not a localized stone: those are walked round by
         // their own hulls' circles, which fit them closer than map cells do.
-        let stones_from_world: Vec<Isometry3<f64>> = stones.iter().map(|s| s.world_from_stone.inverse()).collect();
-        // Only a point proud of the ground can make its cell an obstacle: the hull tests (the
-        // dear part of a scene) are for those alone.
+        // Proud of the ground first: the hull tests (the dear part of a scene) are for those
+        // points alone, the others cannot make a cell an obstacle.
         let mut under: HashMap<(i64, i64), f64> = HashMap::new();
         let unknown: Vec<Point3<f64>> = kept
             .iter()
             .filter(|p| {
-                let cell = ground_cell(p);
+                let cell = ground_cell(p.x, p.y);
                 p.z - *under.entry(cell).or_insert_with(|| ground_near(&ground, cell)) > STANDS_PROUD
             })
-            .filter(|p| {
-                !stones.iter().zip(&stones_from_world).any(|(s, stone_from_world)| {
-                    (*p - s.centre).norm() <= s.radius + own_margin
-                        && within_hull(&s.hull, stone_from_world, p, own_margin)
-                })
-            })
+            .filter(|p| !stones.iter().any(|s| s.holds(p, own_margin)))
             .copied()
             .collect();
-        let standing = standing_cells(&unknown, &ground);
+        let standing = standing_cells(&unknown);
         Self {
             map: PointGrid::new(kept, MAP_CELL),
             stones,
@@ -302,7 +277,7 @@ impl Scene {
     /// The ground's height at (x, y): the lowest map return in its cell or the nearest cell
     /// that has one (within 3 cells), else `fallback`.
     pub fn ground_height(&self, x: f64, y: f64, fallback: f64) -> f64 {
-        let (cx, cy) = ((x / GROUND_CELL).floor() as i64, (y / GROUND_CELL).floor() as i64);
+        let (cx, cy) = ground_cell(x, y);
         for ring in 0..=3i64 {
             let mut lowest: Option<f64> = None;
             for dx in -ring..=ring {
