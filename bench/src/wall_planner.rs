@@ -86,6 +86,9 @@ pub struct WallBuildOutcome {
     /// world's 3 s after a placement, m: where the planner's physics, which had each at rest,
     /// and the true stones disagree.
     pub placement_drift: f64,
+    /// Largest rise of a true stone above its planned pose to clear the true stones under it
+    /// (which lie where the planner had them to within the refinement's noise), m.
+    pub placement_lift: f64,
     /// Largest move of any stone over the four 0.1 g shakes, m; and stones fallen.
     pub shake_displacement: f64,
     pub fallen: usize,
@@ -103,6 +106,10 @@ pub struct WallBuildOutcome {
 }
 
 const JUDGE_HZ: f64 = 60.0;
+/// A stone put into the judging world may cut this far into what is there, m.
+const PLACE_TOLERANCE: f64 = 0.002;
+/// It is raised at most this far to clear it, m.
+const MAX_LIFT: f64 = 0.2;
 
 fn to_vec3(p: &Point3<f64>) -> Vec3 {
     Vec3::new(p.x as f32, p.y as f32, p.z as f32)
@@ -137,22 +144,59 @@ impl Judge {
         );
     }
 
-    fn add_stone(&mut self, mesh: &Mesh, density: f64, pose: &Isometry3<f64>, friction: f64) {
+    /// Adds the stone at `pose`, raised (if need be) until it cuts into nothing already in the
+    /// world by more than `PLACE_TOLERANCE`: the machine lowers a stone onto its place and lets
+    /// go at contact, it cannot put it into a neighbour that lies a little off where the plan
+    /// had it. Returns how far it was raised, m.
+    fn add_stone(&mut self, mesh: &Mesh, density: f64, pose: &Isometry3<f64>, friction: f64) -> f64 {
         let vertices: Vec<Vec3> = mesh.vertices.iter().map(to_vec3).collect();
+        // Rapier's own V-HACD with its defaults: another decomposition than scanning's.
+        let shape = SharedShape::convex_decomposition(&vertices, &mesh.triangles);
+        let lift = self.lift_to_contact(&shape, pose);
         let body = self.world.bodies.insert(
             RigidBodyBuilder::dynamic()
-                .pose(parry_from_isometry(pose))
+                .pose(parry_from_isometry(&(Translation3::new(0.0, 0.0, lift) * pose)))
                 .angular_damping(1.0)
                 .linear_damping(0.1),
         );
-        // Rapier's own V-HACD with its defaults: another decomposition than scanning's.
-        let collider = ColliderBuilder::convex_decomposition(&vertices, &mesh.triangles)
+        let collider = ColliderBuilder::new(shape)
             .density(density as f32)
             .friction(friction as f32);
         self.world
             .colliders
             .insert_with_parent(collider, body, &mut self.world.bodies);
         self.bodies.push(body);
+        lift
+    }
+
+    /// The least rise of `shape` at `pose` (to 1 mm, at most `MAX_LIFT`) that keeps it from
+    /// cutting into any collider of the world by more than `PLACE_TOLERANCE`, m.
+    fn lift_to_contact(&self, shape: &SharedShape, pose: &Isometry3<f64>) -> f64 {
+        let cuts = |dz: f64| {
+            let here = parry_from_isometry(&(Translation3::new(0.0, 0.0, dz) * pose));
+            self.world.colliders.iter().any(|(_, c)| {
+                matches!(
+                    parry3d::query::contact(&here, shape.as_ref(), c.position(), c.shape(), 0.0),
+                    Ok(Some(k)) if f64::from(-k.dist) > PLACE_TOLERANCE
+                )
+            })
+        };
+        if !cuts(0.0) {
+            return 0.0;
+        }
+        let (mut blocked, mut free) = (0.0, MAX_LIFT);
+        if cuts(free) {
+            return free;
+        }
+        while free - blocked > 0.001 {
+            let middle = (blocked + free) / 2.0;
+            if cuts(middle) {
+                blocked = middle;
+            } else {
+                free = middle;
+            }
+        }
+        free
     }
 
     fn poses(&self) -> Vec<Isometry3<f64>> {
@@ -374,12 +418,19 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
         let world_from_model = isometry_from_pose("plan", &reply.best.world_from_stone)?;
         let world_from_true = world_from_model * true_from_model.inverse();
         let shape = &shapes[k];
-        judge.add_stone(
+        let lift = judge.add_stone(
             &shape.mesh,
             shape.mass.mass / shape.mass.volume,
             &world_from_true,
             judge_friction,
         );
+        outcome.placement_lift = outcome.placement_lift.max(lift);
+        if lift > 0.005 {
+            eprintln!(
+                "wall_planner/{}: {} raised {lift:.3} m onto the true stones under it",
+                config.name, shape.id
+            );
+        }
         judged_index.push(k);
         let judged_before = judge.poses();
         judge.run(3.0);
@@ -474,6 +525,16 @@ pub fn build_wall(config: &WallBuildConfig) -> anyhow::Result<WallBuildOutcome> 
     outcome.shake_displacement = shaken.moved_m;
     let fallen = shaken.fallen;
     outcome.fallen = fallen.len();
+    for n in &fallen {
+        if let Some(k) = judged_index.get(*n) {
+            eprintln!(
+                "wall_planner/{}: {} (placed {}) fell in the 0.1 g shakes",
+                config.name,
+                shapes[*k].id,
+                n + 1
+            );
+        }
+    }
     // Measured on the wall as it stood before the shakes.
     let placed: Vec<JudgedStone> = judged_index
         .iter()
@@ -582,6 +643,12 @@ fn report(report: &mut Report, name: &str, outcome: &WallBuildOutcome, design: &
         outcome.placement_drift,
         "m",
         "largest move of any stone in the judging world's 3 s after each placement (the planner had each at rest)",
+    );
+    report.add(
+        at("placement_lift"),
+        outcome.placement_lift,
+        "m",
+        "largest rise of a true stone above its planned pose so as not to cut into the true stones it goes onto (placed, as the machine does, at contact)",
     );
     report.add(
         at("shake_displacement"),
