@@ -348,8 +348,9 @@ async fn at_speed_zero_the_twin_waits_for_a_slow_consumer_and_no_scan_is_dropped
         s.mapping.outputs.input_queue = 128;
         // The wait for a consumer that is there but slow: on a loaded 2-core CI machine
         // mapping once took more than the default 2 s to take its first scans in, and the
-        // twin went on without it (a consumer gone is let go at once, by its token).
-        s.sim.lockstep.timeout_s = 10.0;
+        // twin went on without it (a consumer gone is let go at once, by its token). With the
+        // mission tests' processes running beside it (2026-12-25) it once took more than 10 s.
+        s.sim.lockstep.timeout_s = 30.0;
     })?;
     site.start_router().await?;
     site.spawn_service(ServiceName::Sim)?;
